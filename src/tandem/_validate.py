@@ -1,0 +1,85 @@
+"""Input checks used at the public boundary: shape, finiteness and ranges, with clear messages."""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+from numpy.typing import NDArray
+
+from tandem.errors import InvalidInputError
+
+FloatArray = NDArray[np.float64]
+
+
+def as_vector(name: str, value: npt.ArrayLike, size: int) -> FloatArray:
+    """Return ``value`` as a finite float vector of shape ``(size,)`` or raise.
+
+    Args:
+        name: field name used in the error message.
+        value: anything array-like.
+        size: required length.
+
+    """
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(
+            f"{name} must be numeric with shape ({size},); got {value!r}"
+        ) from exc
+    if arr.shape != (size,):
+        raise InvalidInputError(f"{name} must have shape ({size},); got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise InvalidInputError(f"{name} must be finite; got {arr.tolist()}")
+    return arr
+
+
+def as_matrix(name: str, value: npt.ArrayLike, shape: tuple[int, int]) -> FloatArray:
+    """Return ``value`` as a finite float matrix of the given shape or raise."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(
+            f"{name} must be numeric with shape {shape}; got {value!r}"
+        ) from exc
+    if arr.shape != shape:
+        raise InvalidInputError(f"{name} must have shape {shape}; got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise InvalidInputError(f"{name} must be finite")
+    return arr
+
+
+def as_transform(name: str, value: npt.ArrayLike, tol: float = 1e-6) -> FloatArray:
+    """Return ``value`` as a (4, 4) rigid transform or raise if it is not one."""
+    T = as_matrix(name, value, (4, 4))
+    R = T[:3, :3]
+    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=tol):
+        raise InvalidInputError(f"{name} last row must be [0, 0, 0, 1]; got {T[3].tolist()}")
+    if not np.allclose(R.T @ R, np.eye(3), atol=tol) or np.linalg.det(R) < 0:
+        raise InvalidInputError(f"{name} rotation part must be orthonormal with det +1")
+    return T
+
+
+def unit_vector(name: str, value: npt.ArrayLike) -> FloatArray:
+    """Return ``value`` as a finite (3,) vector normalised to length 1; zero length is an error."""
+    v = as_vector(name, value, 3)
+    norm = float(np.linalg.norm(v))
+    if norm < 1e-12:
+        raise InvalidInputError(f"{name} must be a non-zero direction; got {v.tolist()}")
+    return v / norm
+
+
+def positive(name: str, value: float, *, allow_zero: bool = False) -> float:
+    """Return ``value`` as a float if it is finite and positive (or zero when allowed)."""
+    v = float(value)
+    ok = np.isfinite(v) and (v >= 0.0 if allow_zero else v > 0.0)
+    if not ok:
+        allowed = ">= 0" if allow_zero else "> 0"
+        raise InvalidInputError(f"{name} must be finite and {allowed}; got {value!r}")
+    return v
+
+
+def readonly(arr: FloatArray) -> FloatArray:
+    """Return a read-only copy of ``arr`` (for frozen dataclasses)."""
+    out = np.array(arr, dtype=np.float64, copy=True)
+    out.flags.writeable = False
+    return out

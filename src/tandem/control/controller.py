@@ -1,0 +1,300 @@
+"""The constrained least-squares tick (paper §V).
+
+``min_dq ‖J_p dq - dx_obj‖² + μ dqᵀ D dq + Σ_soft ρ_f s_f²``  subject to every enabled fixture's
+rows ``G dq (+ s_f) ≥ h`` (``s_f ≥ 0`` for soft fixtures). ``J_p`` is the position part of the
+combined tip Jacobian. The small Tikhonov term ``μ D`` keeps the problem strictly convex when
+``J_p`` loses rank and chooses, among equally good steps, the one that moves the cable before
+the arm (``D = diag(joint_weights)``: arm joints in 1/rad², the cable in 1/m²).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from tandem._validate import as_vector, positive
+from tandem.control.result import FloatArray, Status, TickResult
+from tandem.control.solvers import BACKENDS, SolverName
+from tandem.errors import InvalidInputError
+from tandem.fixtures.base import Fixture, FixtureContext, Hardness, Rows
+from tandem.kinematics.coupled import N_Q, CoupledKinematics, CoupledState
+
+
+@dataclass(frozen=True)
+class ControllerSettings:
+    """Numerical settings of the tick.
+
+    Attributes:
+        solver: QP back-end.
+        regularization: μ, weight of the Tikhonov term [m² per unit of D].
+        joint_weights: the diagonal of D, six arm joints [1/rad²] then the cable [1/m²]. The
+            defaults make rolling the CDM (joint 6 turns it about the shaft) and pulling the cable
+            cheap, and moving the shaft expensive: the paper's "minimal movements of the UR5".
+        max_iterations: re-linearisation iterations per tick (the paper used ~4).
+        convergence_m: stop iterating when the iteration's step is below this (norm of dq).
+        violation_tolerance: a hard row may be violated by at most this after the solve.
+        active_tolerance: a row with ``G dq - h`` below this counts as active.
+        stuck_ratio: STUCK when the achieved tip motion is below this fraction of the request.
+
+    """
+
+    solver: SolverName = SolverName.DAQP
+    regularization: float = 1e-7
+    joint_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1e-3, 1e-2)
+    max_iterations: int = 1
+    convergence_m: float = 1e-9
+    violation_tolerance: float = 1e-9
+    active_tolerance: float = 1e-10
+    stuck_ratio: float = 1e-3
+
+    def __post_init__(self) -> None:
+        positive("regularization", self.regularization)
+        w = as_vector("joint_weights", self.joint_weights, N_Q)
+        if np.any(w <= 0.0):
+            raise InvalidInputError(f"joint_weights must all be > 0; got {w.tolist()}")
+        if self.max_iterations < 1:
+            raise InvalidInputError(f"max_iterations must be >= 1; got {self.max_iterations!r}")
+
+
+class Controller:
+    """Solves one tick for a set of fixtures. Holds preallocated buffers, no control state."""
+
+    def __init__(
+        self,
+        kinematics: CoupledKinematics,
+        fixtures: Sequence[Fixture],
+        settings: ControllerSettings | None = None,
+    ) -> None:
+        self.kinematics = kinematics
+        self.fixtures = list(fixtures)
+        names = [f.name for f in self.fixtures]
+        if len(set(names)) != len(names):
+            raise InvalidInputError(f"fixture names must be unique; got {names}")
+        self.settings = settings or ControllerSettings()
+        self._backend = BACKENDS[self.settings.solver]
+        self._layout_revision = -1
+        self._D = np.diag(self.settings.joint_weights) * self.settings.regularization
+
+    def fixture(self, name: str) -> Fixture:
+        """The fixture called ``name``."""
+        for f in self.fixtures:
+            if f.name == name:
+                return f
+        raise InvalidInputError(
+            f"no fixture named {name!r}; fixtures: {', '.join(f.name for f in self.fixtures)}"
+        )
+
+    # -- layout -------------------------------------------------------------------------------
+    def _layout(self) -> None:
+        if Fixture.revision == self._layout_revision:
+            return
+        self._layout_revision = Fixture.revision
+        on = [f for f in self.fixtures if f.enabled]
+        self._on = on
+        soft = [f for f in on if f.hardness is Hardness.SOFT]
+        self._n_var = N_Q + len(soft)
+        self._slack_col = {id(f): N_Q + i for i, f in enumerate(soft)}
+        self._spans: list[tuple[Fixture, int, int]] = []
+        r = 0
+        for f in on:
+            self._spans.append((f, r, r + f.n_rows))
+            r += f.n_rows
+        self._n_fix_rows = r
+        m = r + len(soft)
+        self._A = np.zeros((m, self._n_var))
+        self._b = np.zeros(m)
+        for i, f in enumerate(soft):  # slack rows s_f >= 0 and the slack columns
+            col = N_Q + i
+            self._A[r + i, col] = 1.0
+            start, stop = next((s, e) for g, s, e in self._spans if g is f)
+            self._A[start:stop, col] = 1.0
+        self._H = np.zeros((self._n_var, self._n_var))
+        for i, f in enumerate(soft):
+            self._H[N_Q + i, N_Q + i] = f.slack_weight
+        self._f = np.zeros(self._n_var)
+        self._soft = soft
+        self._names = [f.name for f in on]
+        self._hard = [f.hardness is Hardness.HARD for f in on]
+        self._starts = np.array([s for _, s, _ in self._spans], dtype=np.intp)
+        self._hard_idx = np.flatnonzero(self._hard)
+        self._views = [(f, self._A[s:e, :N_Q], self._b[s:e]) for f, s, e in self._spans]
+
+    def _fill(self, ctx: FixtureContext) -> None:
+        for f, G_view, h_view in self._views:
+            G, h = f.rows(ctx)
+            G_view[...] = G
+            h_view[...] = h
+
+    # -- solve --------------------------------------------------------------------------------
+    def solve(self, state: CoupledState, dx_obj: npt.ArrayLike, *, dt: float) -> TickResult:
+        """One tick at ``state`` towards the tip displacement ``dx_obj`` (3,) [m] in period ``dt``."""
+        try:
+            target = _as_step_target(dx_obj)
+            if not dt > 0.0 or not math.isfinite(dt):
+                positive("dt", dt)
+        except InvalidInputError as exc:
+            return TickResult.hold(Status.INVALID_INPUT, str(exc))
+        self._layout()
+        cfg = self.settings
+        q0 = state.q
+        p0 = state.p_tip
+        dq = np.zeros(N_Q)
+        build = solve = 0.0
+        solver_its = 0
+        it = 0
+        G0: FloatArray | None = None
+        h0: FloatArray | None = None
+        x_last = dq
+        st = state
+        J = st.tip_position_jacobian
+        r = target
+        for it in range(1, cfg.max_iterations + 1):
+            tb = time.perf_counter()
+            if it > 1:
+                st = self.kinematics.state(q0 + dq)
+                J = st.tip_position_jacobian
+                r = target - (st.p_tip - p0)
+            ctx = FixtureContext(state=st, dt=dt, dq_prior=dq)
+            self._fill(ctx)
+            if it == 1:
+                # Rows at the measured state: the final step is checked against these.
+                G0 = self._A[: self._n_fix_rows, :N_Q].copy() if cfg.max_iterations > 1 else None
+                h0 = self._b[: self._n_fix_rows].copy() if cfg.max_iterations > 1 else None
+            self._H[:N_Q, :N_Q] = J.T @ J + self._D
+            self._f[:N_Q] = -(J.T @ r)
+            ts = time.perf_counter()
+            build += ts - tb
+            out = self._backend(self._H, self._f, self._A, self._b, 0)
+            solve += time.perf_counter() - ts
+            solver_its += out.iterations
+            if not out.ok:
+                if out.infeasible:
+                    conflict = self.conflicting_fixtures(ctx)
+                    return TickResult.hold(
+                        Status.INFEASIBLE,
+                        f"no step satisfies the hard fixtures together: {', '.join(conflict)}",
+                        conflicting=conflict,
+                        build_time_s=build,
+                        solve_time_s=solve,
+                        iterations=it,
+                    )
+                return TickResult.hold(
+                    Status.SOLVER_FAILURE, out.message, build_time_s=build, solve_time_s=solve
+                )
+            delta = out.x[:N_Q]
+            if not math.isfinite(float(out.x.sum())):
+                return TickResult.hold(Status.SOLVER_FAILURE, "solver returned a non-finite step")
+            dq = dq + delta
+            x_last = out.x
+            if math.sqrt(float(delta @ delta)) <= cfg.convergence_m:
+                break
+        if G0 is None or h0 is None:
+            G0, h0 = self._A[: self._n_fix_rows, :N_Q], self._b[: self._n_fix_rows]
+        # Safety check of the whole step against every row linearised at the measured state.
+        slack_all = G0 @ dq - h0
+        return self._finish(state, target, dq, x_last, slack_all, build, solve, it, solver_its)
+
+    def _finish(
+        self,
+        state: CoupledState,
+        target: FloatArray,
+        dq: FloatArray,
+        x_last: FloatArray,
+        slack_all: FloatArray,
+        build: float,
+        solve: float,
+        iterations: int,
+        solver_its: int,
+    ) -> TickResult:
+        cfg = self.settings
+        if self._n_var > N_Q:  # soft fixtures: their rows hold with the slack added
+            slack_all = slack_all + self._A[: self._n_fix_rows, N_Q:] @ x_last[N_Q:]
+        worst = np.minimum.reduceat(slack_all, self._starts) if self._starts.size else slack_all
+        names = self._names
+        worst_list = worst.tolist()
+        residuals = dict(zip(names, worst_list, strict=True))
+        slacks = {f.name: float(x_last[self._slack_col[id(f)]]) for f in self._soft}
+        active = [n for n, w in zip(names, worst_list, strict=True) if w < cfg.active_tolerance]
+        unsafe: list[str] = []
+        if self._hard_idx.size and float(worst[self._hard_idx].min()) < -cfg.violation_tolerance:
+            unsafe = [
+                f"{n} by {-w:.3g}"
+                for n, w, hard in zip(names, worst_list, self._hard, strict=True)
+                if hard and w < -cfg.violation_tolerance
+            ]
+        achieved = state.tip_position_jacobian @ dq
+        err = achieved - target
+        obj_res = math.sqrt(float(err @ err))
+        if unsafe:
+            return TickResult.hold(
+                Status.UNSAFE_STEP,
+                "solver step violates hard fixtures beyond tolerance "
+                f"{cfg.violation_tolerance:g}: {'; '.join(unsafe)}",
+                residuals=residuals,
+                slacks=slacks,
+                active=tuple(active),
+                objective_residual_m=obj_res,
+                build_time_s=build,
+                solve_time_s=solve,
+                iterations=iterations,
+                solver_iterations=solver_its,
+            )
+        if slacks and max(slacks.values()) > cfg.active_tolerance:
+            status = Status.SOFTENED
+        elif float(target @ target) > 0.0 and math.sqrt(float(achieved @ achieved)) < (
+            cfg.stuck_ratio * math.sqrt(float(target @ target))
+        ):
+            status = Status.STUCK
+        else:
+            status = Status.SOLVED
+        return TickResult(
+            dq,
+            status,
+            "",
+            tuple(active),
+            (),
+            residuals,
+            slacks,
+            obj_res,
+            build,
+            solve,
+            iterations,
+            solver_its,
+        )
+
+    # -- diagnosis ----------------------------------------------------------------------------
+    def conflicting_fixtures(self, ctx: FixtureContext) -> tuple[str, ...]:
+        """Names of an irreducible set of hard fixtures whose rows cannot hold together.
+
+        Deletion filter: drop each fixture in turn and keep it dropped when the rest stay
+        infeasible; what remains is a minimal conflicting set.
+        """
+        hard = [f for f in self._on if f.hardness is Hardness.HARD]
+        rows = {f.name: f.rows(ctx) for f in hard}
+        keep = [f.name for f in hard]
+        for name in list(keep):
+            trial = [n for n in keep if n != name]
+            if trial and not self._feasible([rows[n] for n in trial]):
+                keep = trial
+        return tuple(keep)
+
+    def _feasible(self, rows: list[Rows]) -> bool:
+        G = np.vstack([r.G for r in rows])
+        h = np.concatenate([r.h for r in rows])
+        return self._backend(np.eye(N_Q), np.zeros(N_Q), G, h, 0).ok
+
+
+def _as_step_target(dx_obj: npt.ArrayLike) -> FloatArray:
+    if (
+        isinstance(dx_obj, np.ndarray)
+        and dx_obj.shape == (3,)
+        and dx_obj.dtype == np.float64
+        and math.isfinite(float(dx_obj.sum()))
+    ):
+        return dx_obj
+    return as_vector("dx_obj", dx_obj, 3)

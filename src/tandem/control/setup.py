@@ -1,0 +1,70 @@
+"""The paper's fixture set (§V–VI) built from a calibrated scene."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from tandem.fixtures import (
+    Fixture,
+    InsertionCone,
+    JointPositionLimits,
+    JointVelocityLimits,
+    RemoteCenterOfMotion,
+    VirtualWall,
+)
+from tandem.kinematics.coupled import CoupledKinematics
+
+
+@dataclass(frozen=True)
+class FixtureSettings:
+    """Parameters of the paper's fixtures (defaults: §VI).
+
+    Attributes:
+        rcm_radius_m: ε, radius of the RCM cylinder.
+        rcm_planes: planes approximating it.
+        theta_tol_rad: axis tolerance.
+        wall_depth_m: depth of the virtual wall past ``p_RCM`` along the entry axis.
+        cable_range_m: cable operating range.
+        cable_speed_mps: cable speed limit (assumption: not published).
+        arm_speed_scale: fraction of the arm's rated joint speed allowed (assumption).
+
+    """
+
+    rcm_radius_m: float = 0.002
+    rcm_planes: int = 16
+    theta_tol_rad: float = float(np.deg2rad(12.0))
+    wall_depth_m: float = 0.002
+    cable_range_m: tuple[float, float] = (0.0, 0.005)
+    cable_speed_mps: float = 0.001
+    arm_speed_scale: float = 0.1
+
+
+def paper_fixtures(
+    kin: CoupledKinematics,
+    *,
+    p_rcm: npt.ArrayLike,
+    entry_axis: npt.ArrayLike,
+    settings: FixtureSettings | None = None,
+) -> list[Fixture]:
+    """Velocity and position limits, RCM, axis cone and wall: 14 + 14 + 16 + 1 + 1 = 46 rows.
+
+    Args:
+        kin: kinematics.
+        p_rcm: (3,) centre of the screw hole, base frame [m].
+        entry_axis: (3,) desired insertion direction (into the cup), base frame.
+        settings: fixture parameters.
+
+    """
+    cfg = settings or FixtureSettings()
+    return [
+        JointVelocityLimits.symmetric(
+            kin, cable_speed_mps=cfg.cable_speed_mps, arm_scale=cfg.arm_speed_scale
+        ),
+        JointPositionLimits.for_kinematics(kin, cable_range_m=cfg.cable_range_m),
+        RemoteCenterOfMotion(p_rcm, radius_m=cfg.rcm_radius_m, n_planes=cfg.rcm_planes),
+        InsertionCone(entry_axis, theta_tol_rad=cfg.theta_tol_rad),
+        VirtualWall.at_depth(p_rcm, entry_axis, cfg.wall_depth_m),
+    ]

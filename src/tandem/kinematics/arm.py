@@ -1,0 +1,250 @@
+"""Serial arms described by standard Denavit–Hartenberg parameters (UR5 CB3, UR5e, UR10).
+
+Standard DH: ``T_{i-1,i} = Rz(q_i) · Tz(d_i) · Tx(a_i) · Rx(α_i)``. Joint ``i`` turns about the
+z axis of frame ``i-1``. Everything is in metres and radians.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+from numpy.typing import NDArray
+
+from tandem._validate import as_vector, readonly
+from tandem.errors import InvalidInputError, UnknownNameError
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class DHParameters:
+    """Standard DH table of a 6-joint arm: ``a`` [m], ``d`` [m], ``alpha`` [rad], each (6,)."""
+
+    a: FloatArray
+    d: FloatArray
+    alpha: FloatArray
+
+    def __post_init__(self) -> None:
+        for name in ("a", "d", "alpha"):
+            object.__setattr__(
+                self, name, readonly(as_vector(f"DH {name}", getattr(self, name), 6))
+            )
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    """Joint position limits [rad] and speed limits [rad/s], each (6,)."""
+
+    lower: FloatArray
+    upper: FloatArray
+    speed: FloatArray
+
+    def __post_init__(self) -> None:
+        for name in ("lower", "upper", "speed"):
+            object.__setattr__(
+                self, name, readonly(as_vector(f"limit {name}", getattr(self, name), 6))
+            )
+        if np.any(self.lower >= self.upper):
+            raise InvalidInputError("joint limits: every lower bound must be below its upper bound")
+        if np.any(self.speed <= 0.0):
+            raise InvalidInputError("joint speed limits must be > 0 rad/s")
+
+
+@dataclass(frozen=True)
+class ArmModel:
+    """A 6-joint arm: name, DH table and limits.
+
+    ``forward(q)`` gives ``T_base_flange``; ``jacobian(q, point)`` the (6, 6) geometric Jacobian,
+    rows [linear; angular] in the base frame, of a point fixed in the flange frame.
+    """
+
+    name: str
+    dh: DHParameters
+    limits: JointLimits
+    _dh: tuple[tuple[float, float, float, float], ...] = field(
+        init=False, repr=False, compare=False
+    )
+
+    def __post_init__(self) -> None:
+        rows = zip(self.dh.a, self.dh.d, np.cos(self.dh.alpha), np.sin(self.dh.alpha), strict=True)
+        object.__setattr__(self, "_dh", tuple(tuple(map(float, r)) for r in rows))
+
+    def check_q(self, q: npt.ArrayLike) -> FloatArray:
+        """Validate joint angles: shape (6,), finite, within the position limits."""
+        arr = as_vector(f"{self.name} joint angles q", q, 6)
+        bad = (arr < self.limits.lower) | (arr > self.limits.upper)
+        if np.any(bad):
+            j = int(np.argmax(bad))
+            raise InvalidInputError(
+                f"{self.name} joint {j + 1} angle {arr[j]:.6g} rad is outside its limits "
+                f"[{self.limits.lower[j]:.6g}, {self.limits.upper[j]:.6g}] rad"
+            )
+        return arr
+
+    def frames(self, q: npt.ArrayLike) -> FloatArray:
+        """(7, 4, 4) poses ``T_base_i`` of frames 0 (base) to 6 (flange)."""
+        out: list[FloatArray] = []
+        self._chain(self.check_q(q).tolist(), out)
+        return np.stack(out)
+
+    def chain(self, q: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """``(T_base_flange (4, 4), Z, O, Z×O)`` for a validated ``q``, each (6, 3) after T.
+
+        Row i of ``Z``/``O`` is the axis/origin of joint i+1 (z axis and origin of frame i);
+        ``Z×O`` holds ``z_i × o_i``, so that ``z_i × (p - o_i) = z_i × p - z_i × o_i``.
+        """
+        return self._chain(q.tolist(), None)
+
+    def _chain(
+        self, q: list[float], keep: list[FloatArray] | None
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        # Plain floats: six 4×4 products are faster this way than through numpy.
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0
+        px = py = pz = 0.0
+        Z: list[tuple[float, float, float]] = []
+        O: list[tuple[float, float, float]] = []
+        ZxO: list[tuple[float, float, float]] = []
+        for (a, d, ca, sa), qi in zip(self._dh, q, strict=True):
+            if keep is not None:
+                keep.append(_as_transform(r00, r01, r02, r10, r11, r12, r20, r21, r22, px, py, pz))
+            Z.append((r02, r12, r22))
+            O.append((px, py, pz))
+            ZxO.append((r12 * pz - r22 * py, r22 * px - r02 * pz, r02 * py - r12 * px))
+            c, s = math.cos(qi), math.sin(qi)
+            # Link transform Rz(q) Tz(d) Tx(a) Rx(alpha): rows (c, -s ca, s sa, a c),
+            # (s, c ca, -c sa, a s), (0, sa, ca, d).
+            l01, l02, l03 = -s * ca, s * sa, a * c
+            l11, l12, l13 = c * ca, -c * sa, a * s
+            px, py, pz = (
+                r00 * l03 + r01 * l13 + r02 * d + px,
+                r10 * l03 + r11 * l13 + r12 * d + py,
+                r20 * l03 + r21 * l13 + r22 * d + pz,
+            )
+            r00, r01, r02, r10, r11, r12, r20, r21, r22 = (
+                r00 * c + r01 * s,
+                r00 * l01 + r01 * l11 + r02 * sa,
+                r00 * l02 + r01 * l12 + r02 * ca,
+                r10 * c + r11 * s,
+                r10 * l01 + r11 * l11 + r12 * sa,
+                r10 * l02 + r11 * l12 + r12 * ca,
+                r20 * c + r21 * s,
+                r20 * l01 + r21 * l11 + r22 * sa,
+                r20 * l02 + r21 * l12 + r22 * ca,
+            )
+        T = _as_transform(r00, r01, r02, r10, r11, r12, r20, r21, r22, px, py, pz)
+        if keep is not None:
+            keep.append(T)
+        Z_O_ZxO = np.array((Z, O, ZxO))  # one conversion instead of three
+        return T, Z_O_ZxO[0], Z_O_ZxO[1], Z_O_ZxO[2]
+
+    def forward(self, q: npt.ArrayLike) -> FloatArray:
+        """``T_base_flange`` (4, 4), metres."""
+        return np.asarray(self.frames(q)[6], dtype=np.float64)
+
+    def jacobian(self, q: npt.ArrayLike, point: npt.ArrayLike | None = None) -> FloatArray:
+        """(6, 6) geometric Jacobian of a point fixed to the flange.
+
+        Args:
+            q: (6,) joint angles [rad].
+            point: (3,) point in the flange frame [m]; the flange origin when omitted.
+
+        Returns:
+            Rows [v; ω] in the base frame: ``v = J[:3] @ qdot`` [m/s], ``ω = J[3:] @ qdot``.
+
+        """
+        T, Z, O, _ = self.chain(self.check_q(q))
+        p_flange = np.zeros(3) if point is None else as_vector("point", point, 3)
+        p = T[:3, :3] @ p_flange + T[:3, 3]
+        J = np.empty((6, 6))
+        J[:3] = linear_jacobian(Z, O, p)
+        J[3:] = Z.T
+        return J
+
+
+def _as_transform(*v: float) -> FloatArray:
+    r00, r01, r02, r10, r11, r12, r20, r21, r22, px, py, pz = v
+    return np.array(
+        [[r00, r01, r02, px], [r10, r11, r12, py], [r20, r21, r22, pz], [0.0, 0.0, 0.0, 1.0]]
+    )
+
+
+def linear_jacobian(Z: FloatArray, O: FloatArray, p_base: FloatArray) -> FloatArray:
+    """(3, 6) linear Jacobian ``z_i × (p - o_i)`` of the material point at ``p_base``.
+
+    Args:
+        Z: (6, 3) joint axes in the base frame (from :meth:`ArmModel.chain`).
+        O: (6, 3) joint origins in the base frame [m].
+        p_base: (3,) the point, base frame [m].
+
+    """
+    D = p_base - O
+    J = np.empty((3, 6))
+    J[0] = Z[:, 1] * D[:, 2] - Z[:, 2] * D[:, 1]
+    J[1] = Z[:, 2] * D[:, 0] - Z[:, 0] * D[:, 2]
+    J[2] = Z[:, 0] * D[:, 1] - Z[:, 1] * D[:, 0]
+    return J
+
+
+_HALF_PI = np.pi / 2.0
+_FULL_TURN = 2.0 * np.pi
+
+
+def _ur_limits(speed_deg_s: list[float]) -> JointLimits:
+    return JointLimits(
+        lower=np.full(6, -_FULL_TURN), upper=np.full(6, _FULL_TURN), speed=np.deg2rad(speed_deg_s)
+    )
+
+
+def UR5() -> ArmModel:
+    """UR5 (CB3) with the DH table of the UR manual; ±360° and 180°/s on every joint."""
+    return ArmModel(
+        name="UR5",
+        dh=DHParameters(
+            a=np.array([0.0, -0.425, -0.39225, 0.0, 0.0, 0.0]),
+            d=np.array([0.089159, 0.0, 0.0, 0.10915, 0.09465, 0.0823]),
+            alpha=np.array([_HALF_PI, 0.0, 0.0, _HALF_PI, -_HALF_PI, 0.0]),
+        ),
+        limits=_ur_limits([180.0] * 6),
+    )
+
+
+def UR5E() -> ArmModel:
+    """UR5e (e-Series) nominal DH table; ±360° and 180°/s on every joint."""
+    return ArmModel(
+        name="UR5e",
+        dh=DHParameters(
+            a=np.array([0.0, -0.425, -0.3922, 0.0, 0.0, 0.0]),
+            d=np.array([0.1625, 0.0, 0.0, 0.1333, 0.0997, 0.0996]),
+            alpha=np.array([_HALF_PI, 0.0, 0.0, _HALF_PI, -_HALF_PI, 0.0]),
+        ),
+        limits=_ur_limits([180.0] * 6),
+    )
+
+
+def UR10() -> ArmModel:
+    """UR10 (CB3) DH table; ±360°, 120°/s on base and shoulder, 180°/s on the others."""
+    return ArmModel(
+        name="UR10",
+        dh=DHParameters(
+            a=np.array([0.0, -0.612, -0.5723, 0.0, 0.0, 0.0]),
+            d=np.array([0.1273, 0.0, 0.0, 0.163941, 0.1157, 0.0922]),
+            alpha=np.array([_HALF_PI, 0.0, 0.0, _HALF_PI, -_HALF_PI, 0.0]),
+        ),
+        limits=_ur_limits([120.0, 120.0, 180.0, 180.0, 180.0, 180.0]),
+    )
+
+
+_ARMS = {"ur5": UR5, "ur5e": UR5E, "ur10": UR10}
+
+
+def arm_model(name: str) -> ArmModel:
+    """Arm model by name (case-insensitive): ``ur5``, ``ur5e`` or ``ur10``."""
+    try:
+        return _ARMS[name.lower()]()
+    except KeyError:
+        raise UnknownNameError(
+            f"unknown arm {name!r}; known arms: {', '.join(sorted(_ARMS))}"
+        ) from None

@@ -1,0 +1,189 @@
+"""The arm and the CDM as one 7-variable system, ``q = [q_arm (6) [rad], l (cable) [m]]``.
+
+``T_base_tip = T_base_flange(q_arm) · T_flange_cdmbase · T_cdmbase_tip(l)`` with
+``T_flange_cdmbase`` constant (the paper's F_Base). The shaft axis is the z axis of the CDM base
+frame. Jacobians are (6, 7), rows [linear; angular] in the arm base frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+import numpy.typing as npt
+from numpy.typing import NDArray
+
+from tandem._validate import as_transform, as_vector, readonly
+from tandem.kinematics.arm import ArmModel
+from tandem.kinematics.cdm import RANGE_TOLERANCE_M, CDMModel
+
+FloatArray = NDArray[np.float64]
+
+N_ARM = 6
+N_Q = 7
+
+
+@dataclass(frozen=True)
+class CoupledKinematics:
+    """Arm + CDM kinematics. Build a :class:`CoupledState` once per tick with :meth:`state`."""
+
+    arm: ArmModel
+    cdm: CDMModel
+    T_flange_cdmbase: FloatArray
+
+    _lower: FloatArray = field(init=False, repr=False, compare=False)
+    _upper: FloatArray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        T = as_transform("T_flange_cdmbase", self.T_flange_cdmbase)
+        object.__setattr__(self, "T_flange_cdmbase", readonly(T))
+        tol = RANGE_TOLERANCE_M
+        p = self.cdm.params
+        lo = np.concatenate([self.arm.limits.lower, [p.cable_min_m - tol]])
+        hi = np.concatenate([self.arm.limits.upper, [p.cable_max_m + tol]])
+        object.__setattr__(self, "_lower", lo)
+        object.__setattr__(self, "_upper", hi)
+
+    def check_q(self, q: npt.ArrayLike) -> FloatArray:
+        """Validate a (7,) configuration: arm joints within limits, cable within the CDM model."""
+        arr = np.asarray(q, dtype=np.float64) if not isinstance(q, np.ndarray) else q
+        if (
+            arr.shape == (N_Q,)
+            and arr.dtype == np.float64
+            and bool(np.all((arr >= self._lower) & (arr <= self._upper)))
+        ):
+            return arr  # fast path: NaN fails the comparisons and takes the slow path
+        arr = as_vector("q (6 arm joints [rad] + cable length [m])", q, N_Q)
+        self.arm.check_q(arr[:N_ARM])
+        self.cdm.check_cable(arr[N_ARM])
+        return arr
+
+    def state(self, q: npt.ArrayLike) -> CoupledState:
+        """Evaluate everything a control tick needs at ``q`` (validated)."""
+        return CoupledState.build(self, self.check_q(q))
+
+    def forward(self, q: npt.ArrayLike) -> FloatArray:
+        """``T_base_tip`` (4, 4)."""
+        return self.state(q).T_base_tip
+
+    def jacobian(self, q: npt.ArrayLike) -> FloatArray:
+        """(6, 7) Jacobian of the tip: ``[J_arm at the tip | J_CDM in the base frame]``."""
+        return self.state(q).tip_jacobian()
+
+    def base_jacobian(self, q: npt.ArrayLike) -> FloatArray:
+        """(6, 7) Jacobian of the CDM base (cable column zero)."""
+        st = self.state(q)
+        return st.point_jacobian(st.p_base)
+
+    def axis_point_jacobian(self, q: npt.ArrayLike, offset_m: float) -> FloatArray:
+        """(6, 7) Jacobian of the shaft-axis point ``offset_m`` from the CDM base along the axis."""
+        st = self.state(q)
+        return st.point_jacobian(st.p_base + float(offset_m) * st.axis)
+
+
+@dataclass(frozen=True)
+class CoupledState:
+    """Kinematic quantities at one configuration (base frame, metres).
+
+    Attributes:
+        q: (7,) configuration.
+        T_base_flange, T_base_cdmbase: (4, 4) poses.
+        Z, O, ZxO: (6, 3) joint axes, origins and their cross products (see ``ArmModel.chain``).
+        p_base: (3,) CDM base; axis: (3,) unit shaft axis; p_tip: (3,) model tip.
+        cdm_column: (6,) the CDM's Jacobian column in the base frame, [dp/dl; dθ/dl · y].
+        bend_rad: the model's tip bend angle.
+
+    """
+
+    q: FloatArray
+    T_base_flange: FloatArray
+    Z: FloatArray = field(repr=False)
+    O: FloatArray = field(repr=False)
+    ZxO: FloatArray = field(repr=False)
+    T_base_cdmbase: FloatArray = field(repr=False)
+    p_base: FloatArray = field(repr=False)
+    axis: FloatArray = field(repr=False)
+    p_tip: FloatArray = field(repr=False)
+    bend_rad: float = field(repr=False)
+    cdm_column: FloatArray = field(repr=False)
+
+    @classmethod
+    def build(cls, kin: CoupledKinematics, q: FloatArray) -> CoupledState:
+        """Compute the state from a validated ``q``."""
+        T_base_flange, Z, O, ZxO = kin.arm.chain(q[:N_ARM])
+        T_base_cdmbase = T_base_flange @ kin.T_flange_cdmbase
+        px, pz, dpx, dpz = kin.cdm._eval(float(q[N_ARM]))
+        R = T_base_cdmbase[:3, :3]
+        ex, ey, ez = R.T  # columns of R
+        p_base = T_base_cdmbase[:3, 3]
+        col = np.empty(6)
+        col[:3] = ex * dpx + ez * dpz
+        col[3:] = ey * (2.0 * (pz * dpx - px * dpz) / (px * px + pz * pz))
+        return cls(
+            q=q,
+            T_base_flange=T_base_flange,
+            Z=Z,
+            O=O,
+            ZxO=ZxO,
+            T_base_cdmbase=T_base_cdmbase,
+            p_base=p_base,
+            axis=ez,
+            p_tip=p_base + ex * px + ez * pz,
+            bend_rad=2.0 * math.atan2(px, pz),
+            cdm_column=col,
+        )
+
+    @cached_property
+    def T_base_tip(self) -> FloatArray:
+        """(4, 4) tip frame: z along the tip tangent, y normal to the bending plane."""
+        c, s = math.cos(self.bend_rad), math.sin(self.bend_rad)
+        R = self.T_base_cdmbase[:3, :3]
+        T = np.eye(4)
+        T[:3, 0] = R[:, 0] * c - R[:, 2] * s
+        T[:3, 1] = R[:, 1]
+        T[:3, 2] = R[:, 0] * s + R[:, 2] * c
+        T[:3, 3] = self.p_tip
+        return T
+
+    def linear_jacobian(self, p_base: FloatArray) -> FloatArray:
+        """(3, 6) arm linear Jacobian ``z_i × (p - o_i)`` of the point at ``p_base``."""
+        x, y, z = p_base.tolist()
+        # Rows z_i × p = Z @ [p]×, minus the per-state constant z_i × o_i.
+        S = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+        return np.asarray((self.Z @ S - self.ZxO).T, dtype=np.float64)
+
+    def point_jacobian(self, p_base: FloatArray) -> FloatArray:
+        """(6, 7) Jacobian of the point at ``p_base`` fixed to the flange (cable column zero)."""
+        J = np.zeros((6, N_Q))
+        J[:3, :N_ARM] = self.linear_jacobian(p_base)
+        J[3:, :N_ARM] = self.Z.T
+        return J
+
+    @cached_property
+    def _tip_jacobian(self) -> FloatArray:
+        J = np.empty((6, N_Q))
+        J[:3, :N_ARM] = self.linear_jacobian(self.p_tip)
+        J[3:, :N_ARM] = self.Z.T
+        J[:, N_ARM] = self.cdm_column
+        J.flags.writeable = False
+        return J
+
+    def tip_jacobian(self) -> FloatArray:
+        """(6, 7) combined Jacobian of the CDM tip (computed once per state, read-only)."""
+        return self._tip_jacobian
+
+    @cached_property
+    def tip_position_jacobian(self) -> FloatArray:
+        """(3, 7) position rows of :meth:`tip_jacobian` (the objective's ``J_p``), read-only."""
+        J = np.empty((3, N_Q))
+        J[:, :N_ARM] = self.linear_jacobian(self.p_tip)
+        J[:, N_ARM] = self.cdm_column[:3]
+        J.flags.writeable = False
+        return J
+
+    def closest_axis_point(self, p: FloatArray) -> tuple[FloatArray, float]:
+        """Closest point on the (infinite) shaft axis to ``p`` and its offset from the CDM base."""
+        t = float((p - self.p_base) @ self.axis)
+        return self.p_base + t * self.axis, t

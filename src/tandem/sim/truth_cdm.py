@@ -1,0 +1,97 @@
+"""The simulator's "true" CDM: deliberately not the controller's fitted model.
+
+Assumptions (docs/simulator.md lists them with their values):
+
+* **Notch-joint chain.** ``n_joints`` equally spaced notch joints along ``length_m``; the total bend
+  ``Θ`` is shared unequally: cable friction lowers the tension towards the tip, so joint j gets a
+  share ∝ ``exp(-friction · j / n)``. The shape is therefore not a circular arc.
+* **Bend law.** ``Θ(l) = π (1 - exp(-l/τ)) / (1 - exp(-l_max/τ))`` as for the stand-in model, but
+  this CDM was made slightly differently from the one that was calibrated: ``τ`` is scaled by
+  ``(1 + manufacturing)``.
+* **Cable hysteresis.** The cable acts through a play (backlash) of width ``backlash_m``: the
+  effective length follows the motor only after the play is taken up.
+* **Plastic deformation.** Repeated bending stretches the cable: the effective length loses
+  ``plastic_per_rad2 · Θ²``, an error that grows with the bend.
+* **Out-of-plane twist.** The bending plane is turned by ``twist_rad`` about the CDM axis.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class TruthCDMParameters:
+    """Parameters of the true CDM (SI)."""
+
+    length_m: float = 0.035
+    n_joints: int = 14
+    cable_max_m: float = 0.018
+    tau_m: float = 0.00873
+    manufacturing: float = 0.06
+    friction: float = 0.5
+    backlash_m: float = 0.00015
+    plastic_per_rad2: float = 0.00012
+    twist_rad: float = float(np.deg2rad(1.5))
+
+
+class TruthCDM:
+    """Stateful true CDM: call :meth:`actuate` with each new motor length, then read the tip."""
+
+    def __init__(self, params: TruthCDMParameters | None = None) -> None:
+        self.params = params or TruthCDMParameters()
+        p = self.params
+        share = np.exp(-p.friction * np.arange(p.n_joints) / p.n_joints)
+        self._share = share / share.sum()
+        self._effective = 0.0  # cable length after the play [m]
+
+    def reset(self, motor_length_m: float) -> None:
+        """Start with the play centred at ``motor_length_m`` minus half the backlash."""
+        self._effective = max(0.0, motor_length_m - 0.5 * self.params.backlash_m)
+
+    def actuate(self, motor_length_m: float) -> None:
+        """Advance the play model to a new motor position."""
+        half = 0.5 * self.params.backlash_m
+        if motor_length_m - self._effective > half:
+            self._effective = motor_length_m - half
+        elif self._effective - motor_length_m > half:
+            self._effective = motor_length_m + half
+        self._effective = max(self._effective, 0.0)
+
+    def bend(self) -> float:
+        """Total bend Θ [rad] at the current effective cable length."""
+        p = self.params
+        tau = p.tau_m * (1.0 + p.manufacturing)
+        scale = 1.0 - np.exp(-p.cable_max_m / tau)
+
+        def law(l: float) -> float:
+            return float(np.pi * (1.0 - np.exp(-max(l, 0.0) / tau)) / scale)
+
+        th = law(self._effective)
+        return law(self._effective - p.plastic_per_rad2 * th * th)
+
+    def shape(self) -> FloatArray:
+        """(n_joints + 1, 3) points base → tip (segment ends) in the CDM base frame [m]."""
+        p = self.params
+        seg = p.length_m / p.n_joints
+        angles = np.cumsum(self._share * self.bend())
+        # Each segment: half straight, the notch joint, half straight.
+        heading = np.concatenate([[0.0], angles])
+        d_before = 0.5 * seg * np.column_stack([np.sin(heading[:-1]), np.cos(heading[:-1])])
+        d_after = 0.5 * seg * np.column_stack([np.sin(heading[1:]), np.cos(heading[1:])])
+        steps = np.empty((2 * p.n_joints, 2))
+        steps[0::2] = d_before
+        steps[1::2] = d_after
+        pts2 = np.vstack([[0.0, 0.0], np.cumsum(steps, axis=0)[1::2]])
+        c, s = np.cos(p.twist_rad), np.sin(p.twist_rad)
+        x, z = pts2[:, 0], pts2[:, 1]
+        return np.column_stack([c * x, s * x, z])
+
+    def tip(self) -> FloatArray:
+        """(3,) tip position in the CDM base frame [m]."""
+        return np.asarray(self.shape()[-1], dtype=np.float64)

@@ -1,0 +1,74 @@
+"""Which tip positions behind the cup the CDM can reach under the paper's fixtures (Fig. 7).
+
+The shaft passes through ``p_RCM``, tilted at most ``θ_tol`` from the entry axis; the CDM base
+is ``d`` along the shaft with ``wall_depth ≤ d ≤ base_sphere``; any roll; any cable length in the
+operating range. For a target ``P`` (cup frame) and a shaft direction ``s``, the bend must give
+the radial distance ``ρ = |P - (P·s) s| = p_x(l)`` and the depth ``P·s = d + p_z(l)``. By symmetry
+the best ``s`` lies in the plane of the entry axis and ``P``, so one signed tilt is searched.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tandem.kinematics import CDMModel
+from tandem.sim.scene import Anatomy
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Reach:
+    """Per target: how far outside the workspace it is [m] (0 = reachable) and a witness pose."""
+
+    violation_m: FloatArray
+    tilt_rad: FloatArray
+    cable_m: FloatArray
+    depth_m: FloatArray
+
+    @property
+    def reachable(self) -> NDArray[np.bool_]:
+        """Targets inside the workspace."""
+        return np.asarray(self.violation_m <= 1e-6)
+
+
+def reach(points_cup: FloatArray, cdm: CDMModel, anatomy: Anatomy, n_tilt: int = 241) -> Reach:
+    """Evaluate reachability of (N, 3) cup-frame points [m]."""
+    P = np.atleast_2d(np.asarray(points_cup, dtype=np.float64))
+    lo, hi = anatomy.cable_range_m
+    table_l = np.linspace(lo, hi, 401)
+    table = np.array([cdm.position(float(l)) for l in table_l])
+    px_t, pz_t = table[:, 0], table[:, 2]
+    if np.any(np.diff(px_t) <= 0):
+        raise ValueError("the CDM model's p_x must grow over the operating cable range")
+    r = np.hypot(P[:, 0], P[:, 1])
+    phi = np.arctan2(P[:, 1], P[:, 0])
+    tilts = np.linspace(-anatomy.theta_tol_rad, anatomy.theta_tol_rad, n_tilt)
+    # s in the plane of z and P: s = (sin t cos φ, sin t sin φ, cos t)
+    st, ct = np.sin(tilts)[None, :], np.cos(tilts)[None, :]
+    axial = r[:, None] * st + P[:, 2:3] * ct
+    rho = np.abs(r[:, None] * ct - P[:, 2:3] * st)
+    cable = np.interp(rho, px_t, table_l)
+    pz = np.interp(cable, table_l, pz_t)
+    depth = axial - pz
+    viol = np.maximum.reduce(
+        [
+            np.zeros_like(depth),
+            anatomy.wall_depth_m - depth,
+            depth - anatomy.base_sphere_m,
+            rho - px_t[-1],
+            px_t[0] - rho,
+        ]
+    )
+    best = np.argmin(viol, axis=1)
+    idx = np.arange(P.shape[0])
+    del phi
+    return Reach(
+        violation_m=viol[idx, best],
+        tilt_rad=tilts[best],
+        cable_m=cable[idx, best],
+        depth_m=depth[idx, best],
+    )
