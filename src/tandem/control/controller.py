@@ -147,8 +147,6 @@ class Controller:
         build = solve = 0.0
         solver_its = 0
         it = 0
-        G0: FloatArray | None = None
-        h0: FloatArray | None = None
         x_last = dq
         st = state
         J = st.tip_position_jacobian
@@ -161,10 +159,6 @@ class Controller:
                 r = target - (st.p_tip - p0)
             ctx = FixtureContext(state=st, dt=dt, dq_prior=dq)
             self._fill(ctx)
-            if it == 1:
-                # Rows at the measured state: the final step is checked against these.
-                G0 = self._A[: self._n_fix_rows, :N_Q].copy() if cfg.max_iterations > 1 else None
-                h0 = self._b[: self._n_fix_rows].copy() if cfg.max_iterations > 1 else None
             self._H[:N_Q, :N_Q] = J.T @ J + self._D
             self._f[:N_Q] = -(J.T @ r)
             ts = time.perf_counter()
@@ -193,10 +187,11 @@ class Controller:
             x_last = out.x
             if math.sqrt(float(delta @ delta)) <= cfg.convergence_m:
                 break
-        if G0 is None or h0 is None:
-            G0, h0 = self._A[: self._n_fix_rows, :N_Q], self._b[: self._n_fix_rows]
-        # Safety check of the whole step against every row linearised at the measured state.
-        slack_all = G0 @ dq - h0
+        # Safety check, independent of the solver's own tolerance: the last increment against the
+        # rows it was solved for (linearised at the last iterate, with the earlier increments
+        # already folded into the velocity and position rows).
+        m = self._n_fix_rows
+        slack_all = self._A[:m, :N_Q] @ x_last[:N_Q] - self._b[:m]
         return self._finish(state, target, dq, x_last, slack_all, build, solve, it, solver_its)
 
     def _finish(

@@ -1,0 +1,116 @@
+"""Property-based and optimality tests of the tick (hypothesis; KKT; agreement between solvers)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from scipy.optimize import nnls
+
+from tandem.control import Controller, ControllerSettings, SolverName, Status, paper_fixtures
+from tandem.fixtures import FixtureContext, Hardness, RemoteCenterOfMotion
+from tandem.kinematics.coupled import N_Q
+
+floats = st.floats(min_value=-1.0, max_value=1.0, allow_nan=False)
+
+
+def _state_and_controller(kin, scene, joint_noise, cable, solver=SolverName.DAQP):
+    q = np.array(scene.q_home, dtype=float)
+    q[:6] += np.asarray(joint_noise) * 0.01
+    q[6] = cable
+    fixtures = paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis)
+    return kin.state(q), Controller(kin, fixtures, ControllerSettings(solver=solver))
+
+
+@settings(
+    max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    joint_noise=st.lists(floats, min_size=6, max_size=6),
+    cable=st.floats(min_value=0.0, max_value=0.005),
+    command=st.lists(st.floats(min_value=-2e-4, max_value=2e-4), min_size=3, max_size=3),
+    dt=st.sampled_from([0.002, 0.008, 0.02]),
+)
+def test_every_returned_step_satisfies_every_hard_row(kin, scene, joint_noise, cable, command, dt):
+    """Either every hard row holds within tolerance, or the status does not move and dq is zero."""
+    state, ctrl = _state_and_controller(kin, scene, joint_noise, cable)
+    r = ctrl.solve(state, np.array(command), dt=dt)
+    ctx = FixtureContext(state=state, dt=dt, dq_prior=np.zeros(N_Q))
+    if r.status.moves:
+        for f in ctrl.fixtures:
+            G, h = f.rows(ctx)
+            assert np.min(G @ r.dq - h) >= -ctrl.settings.violation_tolerance, f.name
+    else:
+        assert np.all(r.dq == 0.0)
+        assert r.message
+
+
+@settings(
+    max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    joint_noise=st.lists(floats, min_size=6, max_size=6),
+    cable=st.floats(min_value=0.0, max_value=0.005),
+)
+def test_holding_still_is_feasible_inside_every_fixture(kin, scene, joint_noise, cable):
+    """Where zero satisfies every row, a zero command gives a zero step that may be commanded.
+
+    (The RCM's rows are an inscribed polygon, so "inside" is judged on the rows, not the circle.)
+    """
+    state, ctrl = _state_and_controller(kin, scene, joint_noise, cable)
+    ctx = FixtureContext(state=state, dt=0.008, dq_prior=np.zeros(N_Q))
+    inside = all(np.all(f.rows(ctx).h <= 0.0) for f in ctrl.fixtures)
+    r = ctrl.solve(state, np.zeros(3), dt=0.008)
+    if inside:
+        assert r.status.moves
+        assert np.linalg.norm(r.dq) < 1e-9
+
+
+def _kkt_residual(H, f, A, b, x):
+    """Smallest stationarity residual over multipliers λ ≥ 0 on the active rows."""
+    slack = A @ x - b
+    active = slack < 1e-9
+    grad = H @ x + f
+    if not np.any(active):
+        return float(np.linalg.norm(grad)), float(slack.min())
+    lam, res = nnls(A[active].T, grad)
+    return float(res), float(slack.min())
+
+
+@pytest.mark.parametrize("seed", range(30))
+def test_solution_satisfies_kkt_and_matches_quadprog(kin, scene, seed):
+    """The DAQP step is a KKT point of the assembled QP and equals quadprog's step."""
+    rng = np.random.default_rng(seed)
+    noise = rng.uniform(-0.1, 0.1, 6)  # stays inside the RCM cylinder
+    cable = rng.uniform(0.0, 0.005)
+    command = rng.normal(scale=2e-5, size=3)
+    state, ctrl = _state_and_controller(kin, scene, noise, cable)
+    r = ctrl.solve(state, command, dt=0.008)
+    assert r.status.moves
+    H, f, A, b = ctrl._H, ctrl._f, ctrl._A, ctrl._b
+    res, min_slack = _kkt_residual(H, f, A, b, r.dq)
+    scale = np.linalg.norm(f) + 1e-30
+    assert res / scale < 1e-6
+    assert min_slack >= -1e-12
+    state_q, ctrl_q = _state_and_controller(kin, scene, noise, cable, SolverName.QUADPROG)
+    rq = ctrl_q.solve(state_q, command, dt=0.008)
+    assert rq.status.moves
+    J = state.tip_position_jacobian
+    # Same tip motion (the objective) to solver precision; same step up to the tiny regulariser.
+    assert np.linalg.norm(J @ (r.dq - rq.dq)) < 1e-12 + 1e-6 * np.linalg.norm(command)
+    assert np.linalg.norm(r.dq - rq.dq) < 1e-6
+
+
+def test_soft_rcm_is_reported_as_softened_only_when_used(kin, scene):
+    """A soft RCM that is not needed reports no slack; the step stays solved."""
+    state, ctrl = _state_and_controller(kin, scene, np.zeros(6), 0.002)
+    rcm = ctrl.fixture("rcm")
+    assert isinstance(rcm, RemoteCenterOfMotion)
+    rcm.hardness = Hardness.SOFT
+    try:
+        r = ctrl.solve(state, np.array([1e-6, 0.0, 0.0]), dt=0.008)
+        assert r.status is Status.SOLVED
+        assert r.slacks["rcm"] == pytest.approx(0.0, abs=1e-12)
+    finally:
+        rcm.hardness = Hardness.HARD

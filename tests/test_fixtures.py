@@ -1,0 +1,277 @@
+"""The fixture contract (one parametrised test over every class) and each fixture's behaviour."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tandem.control import Controller, ControllerSettings, Status, paper_fixtures
+from tandem.fixtures import (
+    FIXTURE_CLASSES,
+    Fixture,
+    FixtureContext,
+    HalfSpace,
+    Hardness,
+    InsertionCone,
+    JointPositionLimits,
+    JointVelocityLimits,
+    RawRows,
+    RemoteCenterOfMotion,
+    TrackedPoint,
+    VirtualWall,
+)
+
+
+def build(cls, kin, scene) -> Fixture:
+    """One instance of each fixture class in the default scene."""
+    builders = {
+        JointVelocityLimits: lambda: JointVelocityLimits.symmetric(kin, cable_speed_mps=0.001),
+        JointPositionLimits: lambda: JointPositionLimits.for_kinematics(
+            kin, cable_range_m=(0.0, 0.005)
+        ),
+        RemoteCenterOfMotion: lambda: RemoteCenterOfMotion(scene.p_rcm),
+        InsertionCone: lambda: InsertionCone(scene.entry_axis),
+        VirtualWall: lambda: VirtualWall.at_depth(scene.p_rcm, scene.entry_axis, 0.002),
+        HalfSpace: lambda: HalfSpace(
+            scene.p_rcm + 0.03 * scene.entry_axis, scene.entry_axis, tracked=TrackedPoint.TIP
+        ),
+        RawRows: lambda: RawRows(np.eye(7)[:2], [-1.0, -1.0]),
+    }
+    return builders[cls]()
+
+
+def home(scene, cable=0.002):
+    q = np.array(scene.q_home)
+    q[6] = cable
+    return q
+
+
+@pytest.mark.parametrize("cls", FIXTURE_CLASSES, ids=lambda c: c.__name__)
+def test_fixture_contract(cls, kin, scene):
+    """Rows have the declared count, touch only the declared columns, are finite; repr is readable."""
+    f = build(cls, kin, scene)
+    ctx = FixtureContext(state=kin.state(home(scene)), dt=0.008, dq_prior=np.zeros(7))
+    G, h = f.rows(ctx)
+    assert G.shape == (f.n_rows, 7)
+    assert h.shape == (f.n_rows,)
+    assert np.all(np.isfinite(G)) and np.all(np.isfinite(h))
+    assert np.all(G[:, ~f.columns] == 0.0)
+    assert f.name in repr(f) and cls.__name__ in repr(f)
+    # Inside the fixture at home, holding still is allowed.
+    assert np.all(h <= 1e-12)
+    assert f.margin(ctx.state) >= 0.0
+
+
+GEOMETRIC = [JointPositionLimits, RemoteCenterOfMotion, InsertionCone, VirtualWall, HalfSpace]
+
+
+@pytest.mark.parametrize("cls", GEOMETRIC, ids=lambda c: c.__name__)
+def test_rows_are_the_derivative_of_the_constraint(cls, kin, scene):
+    """G equals the derivative of the constraint value -h(q) (central differences)."""
+    f = build(cls, kin, scene)
+    q = home(scene)
+    G = f.rows(FixtureContext(kin.state(q), 0.008, np.zeros(7))).G
+    eps = 1e-7
+    fd = np.zeros_like(G)
+    for i in range(7):
+        d = np.zeros(7)
+        d[i] = eps
+        hp = f.rows(FixtureContext(kin.state(q + d), 0.008, np.zeros(7))).h
+        hm = f.rows(FixtureContext(kin.state(q - d), 0.008, np.zeros(7))).h
+        fd[:, i] = -(hp - hm) / (2 * eps)
+    assert np.abs(G - fd).max() < 1e-6
+
+
+def _controller(kin, fixtures):
+    return Controller(kin, fixtures, ControllerSettings())
+
+
+def _tip_goal_towards(kin, q, direction, distance):
+    st = kin.state(q)
+    return st, np.asarray(direction, dtype=float) / np.linalg.norm(direction) * distance
+
+
+def test_wall_cuts_a_motion_back_to_the_boundary(kin, scene):
+    """A step that would pull the CDM base back through the wall is stopped at the wall.
+
+    With one linearisation the step lands on the linearised wall (exact to first order, here a
+    large 50 µm request leaves a micrometre of second-order error); re-linearising within the tick
+    (the paper's ~4 iterations) makes the true, nonlinear wall hold.
+    """
+    q = home(scene)
+    st = kin.state(q)
+    depth = float((st.p_base - scene.p_rcm) @ scene.entry_axis)
+    wall = VirtualWall.at_depth(scene.p_rcm, scene.entry_axis, depth - 1e-5)  # 10 µm behind
+    vel = JointVelocityLimits.symmetric(kin, cable_speed_mps=1e-9)  # cable (almost) frozen
+    request = -5e-5 * scene.entry_axis  # 50 µm straight back out of the cup
+    ctrl = Controller(kin, [vel, wall], ControllerSettings(max_iterations=1))
+    r = ctrl.solve(st, request, dt=0.008)
+    assert r.status is Status.SOLVED and "wall" in r.active
+    assert abs(r.residuals["wall"]) < 1e-12  # on the linearised boundary
+    new_depth = (kin.state(q + r.dq).p_base - scene.p_rcm) @ scene.entry_axis
+    assert new_depth == pytest.approx(depth - 1e-5, abs=2e-6)
+    ctrl4 = Controller(kin, [vel, wall], ControllerSettings(max_iterations=4))
+    r4 = ctrl4.solve(st, request, dt=0.008)
+    assert r4.status is Status.SOLVED and r4.iterations > 1
+    new_depth4 = (kin.state(q + r4.dq).p_base - scene.p_rcm) @ scene.entry_axis
+    assert new_depth4 >= depth - 1e-5 - 1e-10
+    assert np.linalg.norm(kin.state(q + r4.dq).p_tip - st.p_tip - request) < 1e-9
+    # A motion that stays inside is left alone: deeper into the cup.
+    r2 = ctrl.solve(st, 5e-6 * scene.entry_axis, dt=0.008)
+    assert r2.status is Status.SOLVED and "wall" not in r2.active
+    assert r2.objective_residual_m < 1e-9
+
+
+def test_velocity_limits_scale_with_the_period(kin, scene):
+    """Dq never exceeds speed · dt, whatever the period."""
+    st = kin.state(home(scene))
+    vel = JointVelocityLimits.symmetric(kin, cable_speed_mps=0.001, arm_scale=0.01)
+    ctrl = _controller(kin, [vel])
+    for dt in (0.002, 0.008, 0.02):
+        r = ctrl.solve(st, np.array([0.01, 0.0, 0.0]), dt=dt)
+        assert r.status.moves
+        assert np.all(
+            np.abs(r.dq) <= np.concatenate([kin.arm.limits.speed * 0.01, [0.001]]) * dt + 1e-15
+        )
+        assert "velocity_limits" in r.active
+
+
+def test_position_limits_stop_the_cable_at_its_range(kin, scene):
+    """The cable stops at the top of its operating range, recomputed from the current q."""
+    q = home(scene, cable=0.005 - 2e-7)
+    st = kin.state(q)
+    pos = JointPositionLimits.for_kinematics(kin, cable_range_m=(0.0, 0.005))
+    ctrl = _controller(kin, [pos, JointVelocityLimits.symmetric(kin, cable_speed_mps=0.001)])
+    # More bend: the tip moves along +dp/dl.
+    r = ctrl.solve(st, st.cdm_column[:3] * 1e-5, dt=0.008)
+    assert r.status.moves
+    assert q[6] + r.dq[6] <= 0.005 + 1e-15
+    assert "position_limits" in r.active
+
+
+def test_rcm_keeps_the_axis_within_the_cylinder(kin, scene):
+    """Pushing the shaft sideways stops where the axis is ε from p_RCM."""
+    q = home(scene)
+    st = kin.state(q)
+    rcm = RemoteCenterOfMotion(scene.p_rcm, radius_m=1e-5)  # a 10 µm cylinder
+    ctrl = _controller(kin, [rcm])
+    sideways = st.T_base_cdmbase[:3, 0]
+    r = ctrl.solve(st, 1e-4 * sideways, dt=0.008)
+    assert r.status.moves and "rcm" in r.active
+    p_c, _ = kin.state(q + r.dq).closest_axis_point(scene.p_rcm)
+    dist = np.linalg.norm(p_c - scene.p_rcm)
+    assert dist <= 1e-5 * (1 + 1e-3)
+    assert dist >= 1e-5 * np.cos(np.pi / 16) * 0.95
+
+
+def test_cone_holds_the_axis_angle(kin, scene):
+    """A step that would tilt the shaft past θ_tol is cut back to θ_tol (to first order)."""
+    q = home(scene)
+    st = kin.state(q)
+    # A desired axis 11.95° from the current shaft, in the plane that joint 5 tilts it in.
+    tol = np.deg2rad(12.0)
+    tilt_dir = st.Z[4]  # joint 5 turns the shaft about this axis
+    angle = np.deg2rad(11.95)
+    k = tilt_dir / np.linalg.norm(tilt_dir)
+    s = st.axis
+    desired = s * np.cos(angle) + np.cross(k, s) * np.sin(angle) + k * (k @ s) * (1 - np.cos(angle))
+    cone = InsertionCone(desired, theta_tol_rad=tol)
+    cut = False
+    # Only wrist joint 5 may move, so the requested motion can only come from tilting.
+    others = [i for i in range(7) if i != 4]
+    freeze = RawRows(np.vstack([np.eye(7)[others], -np.eye(7)[others]]), np.zeros(12))
+    ctrl = _controller(kin, [cone, freeze])
+    J = st.tip_jacobian()
+    # First-order row: the overshoot is second order, Δθ² / (2 sin θ) ≈ 2e-6 rad for Δθ = 0.05°.
+    second_order = np.deg2rad(0.05) ** 2 / (2 * np.sin(tol)) * 1.5
+    for sign in (1.0, -1.0):  # one of the two directions tilts away from the desired axis
+        r = ctrl.solve(st, sign * J[:3, 4] * 0.01, dt=0.008)
+        assert r.status.moves
+        new = np.arccos(np.clip(kin.state(q + r.dq).axis @ desired, -1, 1))
+        assert new <= tol + second_order
+        if "axis_cone" in r.active:
+            assert new == pytest.approx(tol, abs=second_order)
+            cut = True
+    assert cut
+
+
+def test_disabled_fixture_produces_no_rows(kin, scene):
+    """Switching a fixture off removes its rows from the problem."""
+    q = home(scene)
+    st = kin.state(q)
+    wall = VirtualWall.at_depth(scene.p_rcm, scene.entry_axis, 0.1)  # far too deep: infeasible
+    ctrl = _controller(kin, [JointVelocityLimits.symmetric(kin, cable_speed_mps=0.001), wall])
+    assert ctrl.solve(st, np.zeros(3), dt=0.008).status is Status.INFEASIBLE
+    wall.enabled = False
+    assert ctrl.solve(st, np.zeros(3), dt=0.008).status.moves
+
+
+def test_infeasible_names_the_conflict_and_holds(kin, scene):
+    """Two walls that cannot both hold give INFEASIBLE, name both, and a zero step."""
+    q = home(scene)
+    fixtures = paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis)
+    st = kin.state(q)
+    depth = float((st.p_base - scene.p_rcm) @ scene.entry_axis)
+    # The base must be 1 mm deeper *and* no deeper than it is now.
+    fixtures.append(
+        HalfSpace(
+            scene.p_rcm + (depth - 0.001) * scene.entry_axis,
+            -scene.entry_axis,
+            tracked=TrackedPoint.CDM_BASE,
+            name="ceiling",
+        )
+    )
+    fixtures[4] = VirtualWall.at_depth(scene.p_rcm, scene.entry_axis, depth + 0.001)
+    ctrl = _controller(kin, fixtures)
+    r = ctrl.solve(st, np.array([1e-6, 0, 0]), dt=0.008)
+    assert r.status is Status.INFEASIBLE
+    assert set(r.conflicting) == {"wall", "ceiling"}
+    assert np.all(r.dq == 0.0)
+    assert "wall" in r.message and "ceiling" in r.message
+
+
+def test_unreachable_wall_in_one_tick_conflicts_with_velocity_limits(kin, scene):
+    """A wall 5 mm away cannot be reached in one 8 ms tick: velocity limits and wall conflict."""
+    q = home(scene)
+    st = kin.state(q)
+    depth = float((st.p_base - scene.p_rcm) @ scene.entry_axis)
+    fixtures = [
+        JointVelocityLimits.symmetric(kin, cable_speed_mps=0.001, arm_scale=0.01),
+        RemoteCenterOfMotion(scene.p_rcm),
+        VirtualWall.at_depth(scene.p_rcm, scene.entry_axis, depth + 0.005),
+    ]
+    r = _controller(kin, fixtures).solve(st, np.zeros(3), dt=0.008)
+    assert r.status is Status.INFEASIBLE
+    assert set(r.conflicting) == {"velocity_limits", "wall"}
+
+
+def test_soft_fixture_yields_with_slack(kin, scene):
+    """A soft wall may be violated at a cost: the step is taken and the status says so."""
+    q = home(scene)
+    st = kin.state(q)
+    depth = float((st.p_base - scene.p_rcm) @ scene.entry_axis)
+    wall = VirtualWall.at_depth(
+        scene.p_rcm, scene.entry_axis, depth + 0.005, hardness=Hardness.SOFT
+    )
+    vel = JointVelocityLimits.symmetric(kin, cable_speed_mps=0.001, arm_scale=0.01)
+    r = _controller(kin, [vel, wall]).solve(st, np.zeros(3), dt=0.008)
+    assert r.status is Status.SOFTENED
+    assert r.slacks["wall"] > 0.0
+    assert r.residuals["velocity_limits"] >= -1e-12
+
+
+def test_invalid_target_is_a_status_not_a_crash(kin, scene):
+    """NaN in the objective or a bad period gives INVALID_INPUT and a zero step."""
+    st = kin.state(home(scene))
+    ctrl = _controller(kin, [JointVelocityLimits.symmetric(kin, cable_speed_mps=0.001)])
+    for target, dt in [(np.array([np.nan, 0, 0]), 0.008), (np.zeros(3), 0.0), (np.zeros(2), 0.008)]:
+        r = ctrl.solve(st, target, dt=dt)
+        assert r.status is Status.INVALID_INPUT
+        assert np.all(r.dq == 0.0) and r.message
+
+
+def test_paper_setup_has_46_rows(kin, scene):
+    """14 velocity + 14 position + 16 RCM + 1 cone + 1 wall = 46 inequality rows."""
+    fixtures = paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis)
+    assert [f.n_rows for f in fixtures] == [14, 14, 16, 1, 1]
+    assert sum(f.n_rows for f in fixtures) == 46
