@@ -62,6 +62,23 @@ def test_fixture_contract(cls, kin, scene):
     assert f.margin(ctx.state) >= 0.0
 
 
+@pytest.mark.parametrize("cls", FIXTURE_CLASSES, ids=lambda c: c.__name__)
+def test_rows_into_writes_exactly_the_rows(cls, kin, scene):
+    """The in-place fast path writes what rows() returns, over stale values, at any state."""
+    f = build(cls, kin, scene)
+    rng = np.random.default_rng(0)
+    for q in (home(scene, 0.001), home(scene, 0.004)):
+        q = q.copy()
+        q[:6] += rng.normal(scale=1e-3, size=6)
+        ctx = FixtureContext(state=kin.state(q), dt=0.008, dq_prior=rng.normal(scale=1e-5, size=7))
+        G = np.where(f.columns, rng.normal(size=(f.n_rows, 7)), 0.0)  # stale, unused cols zero
+        h = rng.normal(size=f.n_rows)
+        f.rows_into(ctx, G, h)
+        expected = f.rows(ctx)
+        assert np.array_equal(G, expected.G)
+        assert np.array_equal(h, expected.h)
+
+
 GEOMETRIC = [JointPositionLimits, RemoteCenterOfMotion, InsertionCone, VirtualWall, HalfSpace]
 
 

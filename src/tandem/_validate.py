@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+from typing import TypeVar
+
 import numpy as np
 import numpy.typing as npt
 from numpy.typing import NDArray
 
 from tandem.errors import InvalidInputError
 
+T = TypeVar("T")
 FloatArray = NDArray[np.float64]
 
 
@@ -83,3 +86,13 @@ def readonly(arr: FloatArray) -> FloatArray:
     out = np.array(arr, dtype=np.float64, copy=True)
     out.flags.writeable = False
     return out
+
+
+def frozen_new(cls: type[T], values: dict[str, object]) -> T:
+    """Make a frozen dataclass instance from field values without the per-field ``__init__`` cost.
+
+    For hot paths only (one object per control tick); ``values`` must name every field.
+    """
+    obj = object.__new__(cls)
+    obj.__dict__.update(values)
+    return obj

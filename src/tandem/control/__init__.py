@@ -1,6 +1,7 @@
 """The constrained-optimisation controller: fixtures stacked into one QP per tick."""
 
 from tandem.control.controller import Controller, ControllerSettings
+from tandem.control.objectives import CenterShaftOnRCM, ObjectiveTerm, Terms
 from tandem.control.result import Status, TickResult
 from tandem.control.setup import FixtureSettings, paper_fixtures
 from tandem.control.solvers import SolverName
@@ -14,15 +15,18 @@ from tandem.control.step import (
 )
 
 __all__ = [
+    "CenterShaftOnRCM",
     "Controller",
     "ControllerSettings",
     "FixtureSettings",
     "Measurement",
+    "ObjectiveTerm",
     "PathState",
     "SolverName",
     "Status",
     "StepOutput",
     "StepSettings",
+    "Terms",
     "TickResult",
     "TrackerLossPolicy",
     "control_step",

@@ -1,6 +1,7 @@
 """The constrained least-squares tick (paper §V).
 
-``min_dq ‖J_p dq - dx_obj‖² + μ dqᵀ D dq + Σ_soft ρ_f s_f²``  subject to every enabled fixture's
+``min_dq ‖J_p dq - dx_obj‖² + Σ_terms w ‖M dq - v‖² + μ dqᵀ D dq + Σ_soft ρ_f s_f²``  subject to
+every enabled fixture's
 rows ``G dq (+ s_f) ≥ h`` (``s_f ≥ 0`` for soft fixtures). ``J_p`` is the position part of the
 combined tip Jacobian. The small Tikhonov term ``μ D`` keeps the problem strictly convex when
 ``J_p`` loses rank and chooses, among equally good steps, the one that moves the cable before
@@ -13,11 +14,13 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from tandem._validate import as_vector, positive
+from tandem._validate import as_vector, frozen_new, positive
+from tandem.control.objectives import ObjectiveTerm
 from tandem.control.result import FloatArray, Status, TickResult
 from tandem.control.solvers import BACKENDS, SolverName
 from tandem.errors import InvalidInputError
@@ -69,9 +72,11 @@ class Controller:
         kinematics: CoupledKinematics,
         fixtures: Sequence[Fixture],
         settings: ControllerSettings | None = None,
+        objectives: Sequence[ObjectiveTerm] = (),
     ) -> None:
         self.kinematics = kinematics
         self.fixtures = list(fixtures)
+        self.objectives = list(objectives)
         names = [f.name for f in self.fixtures]
         if len(set(names)) != len(names):
             raise InvalidInputError(f"fixture names must be unique; got {names}")
@@ -118,17 +123,18 @@ class Controller:
             self._H[N_Q + i, N_Q + i] = f.slack_weight
         self._f = np.zeros(self._n_var)
         self._soft = soft
-        self._names = [f.name for f in on]
+        self._names = tuple(f.name for f in on)
         self._hard = [f.hardness is Hardness.HARD for f in on]
         self._starts = np.array([s for _, s, _ in self._spans], dtype=np.intp)
         self._hard_idx = np.flatnonzero(self._hard)
+        self._all_hard = all(self._hard)
         self._views = [(f, self._A[s:e, :N_Q], self._b[s:e]) for f, s, e in self._spans]
+        self._A_fix, self._b_fix = self._A[:r, :N_Q], self._b[:r]
+        self._Hq, self._fq = self._H[:N_Q, :N_Q], self._f[:N_Q]
 
     def _fill(self, ctx: FixtureContext) -> None:
         for f, G_view, h_view in self._views:
-            G, h = f.rows(ctx)
-            G_view[...] = G
-            h_view[...] = h
+            f.rows_into(ctx, G_view, h_view)
 
     # -- solve --------------------------------------------------------------------------------
     def solve(self, state: CoupledState, dx_obj: npt.ArrayLike, *, dt: float) -> TickResult:
@@ -143,7 +149,7 @@ class Controller:
         cfg = self.settings
         q0 = state.q
         p0 = state.p_tip
-        dq = np.zeros(N_Q)
+        dq = _ZERO_STEP
         build = solve = 0.0
         solver_its = 0
         it = 0
@@ -157,10 +163,17 @@ class Controller:
                 st = self.kinematics.state(q0 + dq)
                 J = st.tip_position_jacobian
                 r = target - (st.p_tip - p0)
-            ctx = FixtureContext(state=st, dt=dt, dq_prior=dq)
+            ctx = frozen_new(FixtureContext, {"state": st, "dt": dt, "dq_prior": dq})
             self._fill(ctx)
-            self._H[:N_Q, :N_Q] = J.T @ J + self._D
-            self._f[:N_Q] = -(J.T @ r)
+            H, f = self._Hq, self._fq  # views into the QP's buffers
+            np.matmul(J.T, J, out=H)
+            H += self._D
+            np.matmul(r, J, out=f)
+            np.negative(f, out=f)
+            for term in self.objectives:
+                M, v = term.terms(ctx)
+                H += term.weight * (M.T @ M)
+                f -= term.weight * (M.T @ v)
             ts = time.perf_counter()
             build += ts - tb
             out = self._backend(self._H, self._f, self._A, self._b, 0)
@@ -185,13 +198,12 @@ class Controller:
                 return TickResult.hold(Status.SOLVER_FAILURE, "solver returned a non-finite step")
             dq = dq + delta
             x_last = out.x
-            if math.sqrt(float(delta @ delta)) <= cfg.convergence_m:
+            if cfg.max_iterations > 1 and math.sqrt(float(delta @ delta)) <= cfg.convergence_m:
                 break
         # Safety check, independent of the solver's own tolerance: the last increment against the
         # rows it was solved for (linearised at the last iterate, with the earlier increments
         # already folded into the velocity and position rows).
-        m = self._n_fix_rows
-        slack_all = self._A[:m, :N_Q] @ x_last[:N_Q] - self._b[:m]
+        slack_all = self._A_fix @ x_last[:N_Q] - self._b_fix
         return self._finish(state, target, dq, x_last, slack_all, build, solve, it, solver_its)
 
     def _finish(
@@ -210,57 +222,43 @@ class Controller:
         if self._n_var > N_Q:  # soft fixtures: their rows hold with the slack added
             slack_all = slack_all + self._A[: self._n_fix_rows, N_Q:] @ x_last[N_Q:]
         worst = np.minimum.reduceat(slack_all, self._starts) if self._starts.size else slack_all
-        names = self._names
-        worst_list = worst.tolist()
-        residuals = dict(zip(names, worst_list, strict=True))
         slacks = {f.name: float(x_last[self._slack_col[id(f)]]) for f in self._soft}
-        active = [n for n, w in zip(names, worst_list, strict=True) if w < cfg.active_tolerance]
-        unsafe: list[str] = []
-        if self._hard_idx.size and float(worst[self._hard_idx].min()) < -cfg.violation_tolerance:
-            unsafe = [
-                f"{n} by {-w:.3g}"
-                for n, w, hard in zip(names, worst_list, self._hard, strict=True)
-                if hard and w < -cfg.violation_tolerance
-            ]
         achieved = state.tip_position_jacobian @ dq
         err = achieved - target
         obj_res = math.sqrt(float(err @ err))
-        if unsafe:
+        common: dict[str, Any] = {
+            "fixture_names": self._names,
+            "fixture_worst": worst,
+            "slacks": slacks,
+            "active_tolerance": cfg.active_tolerance,
+            "objective_residual_m": obj_res,
+            "build_time_s": build,
+            "solve_time_s": solve,
+            "iterations": iterations,
+            "solver_iterations": solver_its,
+        }
+        hard_worst = worst if self._all_hard else worst[self._hard_idx]
+        if hard_worst.size and float(hard_worst.min()) < -cfg.violation_tolerance:
+            unsafe = [
+                f"{n} by {-w:.3g}"
+                for n, w, hard in zip(self._names, worst.tolist(), self._hard, strict=True)
+                if hard and w < -cfg.violation_tolerance
+            ]
             return TickResult.hold(
                 Status.UNSAFE_STEP,
                 "solver step violates hard fixtures beyond tolerance "
                 f"{cfg.violation_tolerance:g}: {'; '.join(unsafe)}",
-                residuals=residuals,
-                slacks=slacks,
-                active=tuple(active),
-                objective_residual_m=obj_res,
-                build_time_s=build,
-                solve_time_s=solve,
-                iterations=iterations,
-                solver_iterations=solver_its,
+                **common,
             )
+        t2 = float(target @ target)
         if slacks and max(slacks.values()) > cfg.active_tolerance:
             status = Status.SOFTENED
-        elif float(target @ target) > 0.0 and math.sqrt(float(achieved @ achieved)) < (
-            cfg.stuck_ratio * math.sqrt(float(target @ target))
-        ):
+        elif t2 > 0.0 and float(achieved @ achieved) < cfg.stuck_ratio**2 * t2:
             status = Status.STUCK
         else:
             status = Status.SOLVED
-        return TickResult(
-            dq,
-            status,
-            "",
-            tuple(active),
-            (),
-            residuals,
-            slacks,
-            obj_res,
-            build,
-            solve,
-            iterations,
-            solver_its,
-        )
+        common.update(dq=dq, status=status, message="", conflicting=())
+        return frozen_new(TickResult, common)
 
     # -- diagnosis ----------------------------------------------------------------------------
     def conflicting_fixtures(self, ctx: FixtureContext) -> tuple[str, ...]:
@@ -282,6 +280,10 @@ class Controller:
         G = np.vstack([r.G for r in rows])
         h = np.concatenate([r.h for r in rows])
         return self._backend(np.eye(N_Q), np.zeros(N_Q), G, h, 0).ok
+
+
+_ZERO_STEP = np.zeros(N_Q)
+_ZERO_STEP.flags.writeable = False
 
 
 def _as_step_target(dx_obj: npt.ArrayLike) -> FloatArray:

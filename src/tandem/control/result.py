@@ -38,10 +38,12 @@ class TickResult:
         dq: (7,) step to command (zeros unless ``status.moves``): six [rad], then cable [m].
         status: outcome.
         message: why, in words (names fixtures and values on failure).
-        active: names of fixtures with at least one active row.
         conflicting: names of the fixtures that together make the problem infeasible.
-        residuals: per fixture, ``min(G dq - h)`` (≥ 0 satisfied) in the fixture's row units.
+        fixture_names: the enabled fixtures, in row order.
+        fixture_worst: per enabled fixture, ``min(G dq - h)`` (≥ 0 satisfied, slack included
+            for soft fixtures) in the fixture's row units; None when nothing was solved.
         slacks: per soft fixture, the slack used.
+        active_tolerance: a fixture whose worst row is below this counts as active.
         objective_residual_m: ``‖J_p dq - dx_obj‖`` [m].
         build_time_s, solve_time_s: time to assemble and to solve (all iterations).
         iterations: re-linearisation iterations used; ``solver_iterations``: the solver's count.
@@ -51,15 +53,35 @@ class TickResult:
     dq: FloatArray
     status: Status
     message: str = ""
-    active: tuple[str, ...] = ()
     conflicting: tuple[str, ...] = ()
-    residuals: dict[str, float] = field(default_factory=dict)
+    fixture_names: tuple[str, ...] = ()
+    fixture_worst: FloatArray | None = None
     slacks: dict[str, float] = field(default_factory=dict)
+    active_tolerance: float = 1e-10
     objective_residual_m: float = float("nan")
     build_time_s: float = 0.0
     solve_time_s: float = 0.0
     iterations: int = 0
     solver_iterations: int = 0
+
+    @property
+    def residuals(self) -> dict[str, float]:
+        """Per fixture, ``min(G dq - h)`` (≥ 0: satisfied)."""
+        if self.fixture_worst is None:
+            return {}
+        return dict(zip(self.fixture_names, self.fixture_worst.tolist(), strict=True))
+
+    @property
+    def active(self) -> tuple[str, ...]:
+        """Names of the fixtures with at least one active row."""
+        if self.fixture_worst is None:
+            return ()
+        tol = self.active_tolerance
+        return tuple(
+            n
+            for n, w in zip(self.fixture_names, self.fixture_worst.tolist(), strict=True)
+            if w < tol
+        )
 
     @classmethod
     def hold(cls, status: Status, message: str, **kwargs: object) -> TickResult:

@@ -12,6 +12,7 @@ so that both terms are displacements in metres.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 from enum import Enum
 
@@ -147,7 +148,11 @@ def control_step(
     # Advance past every waypoint already within the tolerance (paper step 6).
     index = path.index
     n = path.waypoints.shape[0]
-    while index < n and np.linalg.norm(path.waypoints[index] - tip) < settings.waypoint_tolerance_m:
+    tol2 = settings.waypoint_tolerance_m**2
+    while index < n:
+        d = path.waypoints[index] - tip
+        if float(d @ d) >= tol2:
+            break
         index += 1
     if index != path.index:
         path = replace(path, index=index, prev_dx=None)
@@ -159,7 +164,7 @@ def control_step(
     if path.prev_dx is not None:
         dx_obj = dx_obj + settings.kd * (dx - path.prev_dx)
     limit = settings.tip_speed_mps * settings.dt
-    norm = float(np.linalg.norm(dx_obj))
+    norm = math.sqrt(float(dx_obj @ dx_obj))
     if norm > limit:
         dx_obj = dx_obj * (limit / norm)
     result = controller.solve(state, dx_obj, dt=settings.dt)

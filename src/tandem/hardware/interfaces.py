@@ -34,14 +34,14 @@ class TrackerFrame:
 
 
 class ArmDevice(Protocol):
-    """A position-servoed 6-joint arm (UR ``servoJ`` semantics)."""
+    """A velocity-commanded 6-joint arm (UR ``speedJ`` semantics: re-sent every period)."""
 
     def read_q(self) -> FloatArray:
         """(6,) measured joint angles [rad]."""
         ...
 
-    def servo_to(self, q_target: FloatArray) -> None:
-        """Set the joint position target [rad] for the next control period."""
+    def speed(self, qd: FloatArray) -> None:
+        """Command joint velocities [rad/s] for the next control period (zeros = stop)."""
         ...
 
 

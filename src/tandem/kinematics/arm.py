@@ -18,6 +18,9 @@ from tandem.errors import InvalidInputError, UnknownNameError
 
 FloatArray = NDArray[np.float64]
 
+# Link twist classes for the forward-kinematics fast paths.
+_GENERIC, _ALPHA_ZERO, _ALPHA_PLUS, _ALPHA_MINUS = 0, 1, 2, 3
+
 
 @dataclass(frozen=True)
 class DHParameters:
@@ -64,13 +67,22 @@ class ArmModel:
     name: str
     dh: DHParameters
     limits: JointLimits
-    _dh: tuple[tuple[float, float, float, float], ...] = field(
+    _dh: tuple[tuple[float, float, float, float, int], ...] = field(
         init=False, repr=False, compare=False
     )
 
     def __post_init__(self) -> None:
-        rows = zip(self.dh.a, self.dh.d, np.cos(self.dh.alpha), np.sin(self.dh.alpha), strict=True)
-        object.__setattr__(self, "_dh", tuple(tuple(map(float, r)) for r in rows))
+        rows = []
+        for a, d, alpha in zip(self.dh.a, self.dh.d, self.dh.alpha, strict=True):
+            ca, sa = float(np.cos(alpha)), float(np.sin(alpha))
+            kind = _GENERIC
+            if abs(sa) < 1e-15:
+                kind = _ALPHA_ZERO if ca > 0 else _GENERIC
+            elif abs(ca) < 1e-15:
+                kind = _ALPHA_PLUS if sa > 0 else _ALPHA_MINUS
+            # A joint classified as special uses the exact 0/±1 values.
+            rows.append((float(a), float(d), ca, sa, kind))
+        object.__setattr__(self, "_dh", tuple(rows))
 
     def check_q(self, q: npt.ArrayLike) -> FloatArray:
         """Validate joint angles: shape (6,), finite, within the position limits."""
@@ -101,39 +113,42 @@ class ArmModel:
     def _chain(
         self, q: list[float], keep: list[FloatArray] | None
     ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        # Plain floats: six 4×4 products are faster this way than through numpy.
-        r00, r01, r02, r10, r11, r12, r20, r21, r22 = 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0
+        # Plain floats: six 4×4 products are faster this way than through numpy. The rotation
+        # is kept as its columns x, y, z. Link i turns them by Rz(q_i) then Rx(alpha_i):
+        #   x' = c x + s y,  w = -s x + c y,  y' = ca w + sa z,  z' = -sa w + ca z,
+        #   p' = p + a x' + d z.   alpha = 0, ±π/2 (every UR joint) skip the zero products.
+        x0, x1, x2, y0, y1, y2, z0, z1, z2 = 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0
         px = py = pz = 0.0
         Z: list[tuple[float, float, float]] = []
         O: list[tuple[float, float, float]] = []
         ZxO: list[tuple[float, float, float]] = []
-        for (a, d, ca, sa), qi in zip(self._dh, q, strict=True):
+        for (a, d, ca, sa, kind), qi in zip(self._dh, q, strict=True):
             if keep is not None:
-                keep.append(_as_transform(r00, r01, r02, r10, r11, r12, r20, r21, r22, px, py, pz))
-            Z.append((r02, r12, r22))
+                keep.append(_as_transform(x0, y0, z0, x1, y1, z1, x2, y2, z2, px, py, pz))
+            Z.append((z0, z1, z2))
             O.append((px, py, pz))
-            ZxO.append((r12 * pz - r22 * py, r22 * px - r02 * pz, r02 * py - r12 * px))
+            ZxO.append((z1 * pz - z2 * py, z2 * px - z0 * pz, z0 * py - z1 * px))
             c, s = math.cos(qi), math.sin(qi)
-            # Link transform Rz(q) Tz(d) Tx(a) Rx(alpha): rows (c, -s ca, s sa, a c),
-            # (s, c ca, -c sa, a s), (0, sa, ca, d).
-            l01, l02, l03 = -s * ca, s * sa, a * c
-            l11, l12, l13 = c * ca, -c * sa, a * s
-            px, py, pz = (
-                r00 * l03 + r01 * l13 + r02 * d + px,
-                r10 * l03 + r11 * l13 + r12 * d + py,
-                r20 * l03 + r21 * l13 + r22 * d + pz,
-            )
-            r00, r01, r02, r10, r11, r12, r20, r21, r22 = (
-                r00 * c + r01 * s,
-                r00 * l01 + r01 * l11 + r02 * sa,
-                r00 * l02 + r01 * l12 + r02 * ca,
-                r10 * c + r11 * s,
-                r10 * l01 + r11 * l11 + r12 * sa,
-                r10 * l02 + r11 * l12 + r12 * ca,
-                r20 * c + r21 * s,
-                r20 * l01 + r21 * l11 + r22 * sa,
-                r20 * l02 + r21 * l12 + r22 * ca,
-            )
+            nx0, nx1, nx2 = c * x0 + s * y0, c * x1 + s * y1, c * x2 + s * y2
+            w0, w1, w2 = c * y0 - s * x0, c * y1 - s * x1, c * y2 - s * x2
+            px, py, pz = px + a * nx0 + d * z0, py + a * nx1 + d * z1, pz + a * nx2 + d * z2
+            x0, x1, x2 = nx0, nx1, nx2
+            if kind == _ALPHA_ZERO:
+                y0, y1, y2 = w0, w1, w2
+            elif kind == _ALPHA_PLUS:
+                y0, y1, y2, z0, z1, z2 = z0, z1, z2, -w0, -w1, -w2
+            elif kind == _ALPHA_MINUS:
+                y0, y1, y2, z0, z1, z2 = -z0, -z1, -z2, w0, w1, w2
+            else:
+                y0, y1, y2, z0, z1, z2 = (
+                    ca * w0 + sa * z0,
+                    ca * w1 + sa * z1,
+                    ca * w2 + sa * z2,
+                    ca * z0 - sa * w0,
+                    ca * z1 - sa * w1,
+                    ca * z2 - sa * w2,
+                )
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = x0, y0, z0, x1, y1, z1, x2, y2, z2
         T = _as_transform(r00, r01, r02, r10, r11, r12, r20, r21, r22, px, py, pz)
         if keep is not None:
             keep.append(T)

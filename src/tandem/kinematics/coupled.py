@@ -8,14 +8,15 @@ frame. Jacobians are (6, 7), rows [linear; angular] in the arm base frame.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from functools import cached_property
+from typing import Any, cast
 
 import numpy as np
 import numpy.typing as npt
 from numpy.typing import NDArray
 
-from tandem._validate import as_transform, as_vector, readonly
+from tandem._validate import as_transform, as_vector, frozen_new, readonly
 from tandem.kinematics.arm import ArmModel
 from tandem.kinematics.cdm import RANGE_TOLERANCE_M, CDMModel
 
@@ -83,6 +84,24 @@ class CoupledKinematics:
         return st.point_jacobian(st.p_base + float(offset_m) * st.axis)
 
 
+class cached:  # noqa: N801 - used like @property
+    """A read-only value computed once per instance (functools.cached_property locks in 3.11).
+
+    A non-data descriptor: the first access stores the value in the instance's ``__dict__``
+    under the same name, so later accesses never reach the descriptor again.
+    """
+
+    def __init__(self, fn: Callable[[Any], FloatArray]) -> None:
+        self.fn = fn
+        self.name = fn.__name__
+        self.__doc__ = fn.__doc__
+
+    def __get__(self, obj: Any, owner: Any = None) -> FloatArray:
+        value = self.fn(obj)
+        obj.__dict__[self.name] = value
+        return value
+
+
 @dataclass(frozen=True)
 class CoupledState:
     """Kinematic quantities at one configuration (base frame, metres).
@@ -116,26 +135,30 @@ class CoupledState:
         T_base_cdmbase = T_base_flange @ kin.T_flange_cdmbase
         px, pz, dpx, dpz = kin.cdm._eval(float(q[N_ARM]))
         R = T_base_cdmbase[:3, :3]
-        ex, ey, ez = R.T  # columns of R
         p_base = T_base_cdmbase[:3, 3]
+        # Columns: dp/dl and the tip offset, both in the base frame, from one product.
+        M = R @ np.array([[dpx, px], [0.0, 0.0], [dpz, pz]])
         col = np.empty(6)
-        col[:3] = ex * dpx + ez * dpz
-        col[3:] = ey * (2.0 * (pz * dpx - px * dpz) / (px * px + pz * pz))
-        return cls(
-            q=q,
-            T_base_flange=T_base_flange,
-            Z=Z,
-            O=O,
-            ZxO=ZxO,
-            T_base_cdmbase=T_base_cdmbase,
-            p_base=p_base,
-            axis=ez,
-            p_tip=p_base + ex * px + ez * pz,
-            bend_rad=2.0 * math.atan2(px, pz),
-            cdm_column=col,
+        col[:3] = M[:, 0]
+        col[3:] = R[:, 1] * (2.0 * (pz * dpx - px * dpz) / (px * px + pz * pz))
+        return frozen_new(
+            cls,
+            {
+                "q": q,
+                "T_base_flange": T_base_flange,
+                "Z": Z,
+                "O": O,
+                "ZxO": ZxO,
+                "T_base_cdmbase": T_base_cdmbase,
+                "p_base": p_base,
+                "axis": T_base_cdmbase[:3, 2],
+                "p_tip": p_base + M[:, 1],
+                "bend_rad": 2.0 * math.atan2(px, pz),
+                "cdm_column": col,
+            },
         )
 
-    @cached_property
+    @cached
     def T_base_tip(self) -> FloatArray:
         """(4, 4) tip frame: z along the tip tangent, y normal to the bending plane."""
         c, s = math.cos(self.bend_rad), math.sin(self.bend_rad)
@@ -152,7 +175,14 @@ class CoupledState:
         x, y, z = p_base.tolist()
         # Rows z_i × p = Z @ [p]×, minus the per-state constant z_i × o_i.
         S = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-        return np.asarray((self.Z @ S - self.ZxO).T, dtype=np.float64)
+        return cast(FloatArray, (self.Z @ S - self.ZxO).T)
+
+    def directional_jacobian(self, p_base: FloatArray, n: FloatArray) -> FloatArray:
+        """(6,) ``nᵀ J(p)`` for the arm columns: ``Z (p × n) - (Z×O) n``, cheaper than J itself."""
+        px, py, pz = p_base.tolist()
+        nx, ny, nz = n.tolist()
+        c = np.array([py * nz - pz * ny, pz * nx - px * nz, px * ny - py * nx])
+        return cast(FloatArray, self.Z @ c - self.ZxO @ n)
 
     def point_jacobian(self, p_base: FloatArray) -> FloatArray:
         """(6, 7) Jacobian of the point at ``p_base`` fixed to the flange (cable column zero)."""
@@ -161,7 +191,7 @@ class CoupledState:
         J[3:, :N_ARM] = self.Z.T
         return J
 
-    @cached_property
+    @cached
     def _tip_jacobian(self) -> FloatArray:
         J = np.empty((6, N_Q))
         J[:3, :N_ARM] = self.linear_jacobian(self.p_tip)
@@ -174,7 +204,7 @@ class CoupledState:
         """(6, 7) combined Jacobian of the CDM tip (computed once per state, read-only)."""
         return self._tip_jacobian
 
-    @cached_property
+    @cached
     def tip_position_jacobian(self) -> FloatArray:
         """(3, 7) position rows of :meth:`tip_jacobian` (the objective's ``J_p``), read-only."""
         J = np.empty((3, N_Q))

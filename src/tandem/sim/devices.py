@@ -19,38 +19,45 @@ FloatArray = NDArray[np.float64]
 
 @dataclass(frozen=True)
 class ArmSimParameters:
-    """UR5 servo model: position target followed with a first-order lag, quantised encoders."""
+    """UR5 velocity servo (``speedJ``): the joint velocity follows the command with a lag.
+
+    ``encoder_resolution_rad`` quantises the reported angles only; the servo integrates the
+    commanded velocity at full resolution, as the robot controller does.
+    """
 
     rate_hz: float = 125.0
-    servo_time_constant_s: float = 0.002
+    velocity_time_constant_s: float = 0.002
     encoder_resolution_rad: float = 2.0 * np.pi / 2**20
     speed_limit_rad_s: float = np.pi
 
 
 class SimulatedArm:
-    """Joints follow the commanded target (``servoJ`` semantics)."""
+    """Joints follow commanded velocities (``speedJ`` semantics), re-sent every period."""
 
     def __init__(self, q0: FloatArray, params: ArmSimParameters | None = None) -> None:
         self.params = params or ArmSimParameters()
         self.q = np.array(q0, dtype=np.float64)
-        self._target = self.q.copy()
-        dt = 1.0 / self.params.rate_hz
-        self._alpha = 1.0 - np.exp(-dt / self.params.servo_time_constant_s)
-        self._max_step = self.params.speed_limit_rad_s * dt
+        self.qd = np.zeros_like(self.q)
+        self._qd_cmd = np.zeros_like(self.q)
+        self._dt = 1.0 / self.params.rate_hz
+        self._alpha = 1.0 - np.exp(-self._dt / self.params.velocity_time_constant_s)
 
     def read_q(self) -> FloatArray:
         """Encoder reading [rad]."""
         res = self.params.encoder_resolution_rad
         return np.asarray(np.round(self.q / res) * res, dtype=np.float64)
 
-    def servo_to(self, q_target: FloatArray) -> None:
-        """New position target [rad]."""
-        self._target = np.array(q_target, dtype=np.float64)
+    def speed(self, qd: FloatArray) -> None:
+        """Joint velocity command [rad/s] for the next period."""
+        lim = self.params.speed_limit_rad_s
+        self._qd_cmd = np.clip(np.asarray(qd, dtype=np.float64), -lim, lim)
 
     def step(self) -> None:
-        """Advance one robot period."""
-        move = np.clip(self._alpha * (self._target - self.q), -self._max_step, self._max_step)
-        self.q = self.q + move
+        """Advance one robot period (the velocity settles within the period, then integrates)."""
+        qd0 = self.qd
+        qd1 = qd0 + self._alpha * (self._qd_cmd - qd0)
+        self.q = self.q + 0.5 * (qd0 + qd1) * self._dt
+        self.qd = qd1
 
 
 @dataclass(frozen=True)
@@ -86,10 +93,8 @@ class SimulatedCable:
 
     def step(self) -> None:
         """Advance one robot period."""
-        move = float(
-            np.clip(self._alpha * (self._target - self.position), -self._max_step, self._max_step)
-        )
-        self.position += move
+        move = self._alpha * (self._target - self.position)
+        self.position += max(-self._max_step, min(self._max_step, move))
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,7 @@ score the run (true error, constraint violations by true geometry).
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -16,6 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tandem.control import (
+    CenterShaftOnRCM,
     Controller,
     ControllerSettings,
     FixtureSettings,
@@ -26,9 +28,10 @@ from tandem.control import (
     control_step,
     paper_fixtures,
 )
-from tandem.kinematics import CDMModel, CoupledKinematics
+from tandem.kinematics import CDMModel, CoupledKinematics, arm_model
 from tandem.kinematics.coupled import CoupledState
-from tandem.kinematics.transforms import invert
+from tandem.kinematics.ik import solve_flange_pose
+from tandem.kinematics.transforms import invert, make_transform
 from tandem.sim.devices import (
     ArmSimParameters,
     CableSimParameters,
@@ -44,8 +47,9 @@ from tandem.sim.workspace import reach
 
 FloatArray = NDArray[np.float64]
 
-#: Tolerance of the true-geometry violation count [m, rad, or the limit's unit].
-VIOLATION_TOLERANCE = 1e-6
+#: A true-geometry violation counts when it exceeds this [m, rad, or the limit's unit]: 10 µm,
+#: above what the encoders resolve at the shaft (2π/2^20 rad × 0.5 m ≈ 3 µm).
+VIOLATION_TOLERANCE = 1e-5
 
 
 @dataclass(frozen=True)
@@ -84,6 +88,7 @@ class ExperimentSettings:
     arm: ArmSimParameters = field(default_factory=ArmSimParameters)
     cable: CableSimParameters = field(default_factory=CableSimParameters)
     tracker: TrackerSimParameters = field(default_factory=TrackerSimParameters)
+    center_shaft_weight: float = 0.01
     timeout_factor: float = 3.0
 
 
@@ -164,12 +169,25 @@ def true_calibration(scene: Scene, cdm: CDMModel) -> Calibration:
 
 
 def start_configuration(scene: Scene, cdm: CDMModel, first_waypoint_cup: FloatArray) -> FloatArray:
-    """Home pose rolled and bent so that the model tip is near the first waypoint."""
-    r = reach(first_waypoint_cup[None, :], cdm, scene.anatomy)
-    q = np.array(scene.q_home, dtype=np.float64)
-    q[5] += float(np.arctan2(first_waypoint_cup[1], first_waypoint_cup[0]))
-    q[6] = float(r.cable_m[0])
-    return q
+    """A configuration whose model tip is on the first waypoint (inside every fixture).
+
+    The workspace witness gives the shaft tilt, the CDM-base depth and the cable length; the roll
+    turns the bending plane towards the waypoint; the arm reaches that CDM-base pose by IK.
+    """
+    P = np.asarray(first_waypoint_cup, dtype=np.float64)
+    r = reach(P[None, :], cdm, scene.anatomy)
+    tilt, depth, cable = float(r.tilt_rad[0]), float(r.depth_m[0]), float(r.cable_m[0])
+    phi = float(np.arctan2(P[1], P[0]))
+    s = np.array([np.sin(tilt) * np.cos(phi), np.sin(tilt) * np.sin(phi), np.cos(tilt)])
+    radial = P - (P @ s) * s
+    if np.linalg.norm(radial) < 1e-9:  # straight ahead: keep the home roll
+        radial = np.array([1.0, 0.0, 0.0]) - s[0] * s
+    x = radial / np.linalg.norm(radial)
+    T_cup_cdmbase = make_transform(np.column_stack([x, np.cross(s, x), s]), depth * s)
+    T_base_flange = scene.T_base_cup @ T_cup_cdmbase @ invert(scene.T_flange_cdmbase)
+    arm = arm_model(scene.arm_name)
+    q_arm = solve_flange_pose(arm, T_base_flange, np.asarray(scene.q_home[:6]))
+    return np.concatenate([q_arm, [cable]])
 
 
 def run_trial(
@@ -199,12 +217,7 @@ def run_trial(
 
     dt = cfg.step.dt
     rate = 1.0 / dt
-    arm_params = ArmSimParameters(
-        rate_hz=rate,
-        servo_time_constant_s=cfg.arm.servo_time_constant_s,
-        encoder_resolution_rad=cfg.arm.encoder_resolution_rad,
-        speed_limit_rad_s=cfg.arm.speed_limit_rad_s,
-    )
+    arm_params = dataclasses.replace(cfg.arm, rate_hz=rate)
     q0 = start_configuration(scene, calib.cdm, waypoints_cup[0])
     arm = SimulatedArm(q0[:6], arm_params)
     cable = SimulatedCable(float(q0[6]), rate, cfg.cable)
@@ -217,6 +230,11 @@ def run_trial(
         kin,
         paper_fixtures(kin, p_rcm=calib.p_rcm, entry_axis=calib.entry_axis, settings=cfg.fixtures),
         cfg.controller,
+        objectives=(
+            [CenterShaftOnRCM(calib.p_rcm, weight=cfg.center_shaft_weight)]
+            if cfg.center_shaft_weight > 0
+            else []
+        ),
     )
     # The true fixtures, on true geometry, score violations.
     judge = paper_fixtures(
@@ -260,10 +278,10 @@ def run_trial(
         status = out.status
         statuses[status.value] = statuses.get(status.value, 0) + 1
         if status.moves:
-            arm.servo_to(meas.q[:6] + out.dq[:6])
+            arm.speed(out.dq[:6] / dt)
             cable.move_to(float(meas.q[6] + out.dq[6]))
         else:
-            arm.servo_to(meas.q[:6])
+            arm.speed(np.zeros(6))
             cable.move_to(float(meas.q[6]))
         if started_at is None and path.index >= 1:
             started_at = t

@@ -26,11 +26,16 @@ FloatArray = NDArray[np.float64]
 
 @dataclass(frozen=True)
 class Curve:
-    """A curve given by linear ramps of roll [rad], cable [m] and CDM-base depth [m]."""
+    """A curve given by ramps of roll [rad], cable [m] and CDM-base depth [m].
+
+    ``wave`` adds ``amplitude · sin(2π · cycles · t)`` [m] to the cable ramp, so that the bend
+    goes back and forth along the curve (the cable reverses direction ``2 · cycles`` times).
+    """
 
     roll: tuple[float, float]
     cable: tuple[float, float]
     depth: tuple[float, float]
+    wave: tuple[float, float] = (0.0, 0.0)
 
 
 def _deg(pair: tuple[float, float]) -> tuple[float, float]:
@@ -40,16 +45,16 @@ def _deg(pair: tuple[float, float]) -> tuple[float, float]:
 PAPER_PATHS: dict[str, tuple[tuple[Curve, ...], int]] = {
     "paper1": (
         (
-            Curve(_deg((-40.0, 60.0)), (0.0014, 0.0032), (0.006, 0.006)),
-            Curve(_deg((60.0, 120.0)), (0.0032, 0.0045), (0.006, 0.005)),
-            Curve(_deg((120.0, 60.0)), (0.0045, 0.0025), (0.005, 0.007)),
+            Curve(_deg((-40.0, 45.0)), (0.0014, 0.0030), (0.006, 0.006), (0.0004, 1.5)),
+            Curve(_deg((45.0, 100.0)), (0.0030, 0.0042), (0.006, 0.005), (0.0003, 1.0)),
+            Curve(_deg((100.0, 45.0)), (0.0042, 0.0024), (0.005, 0.007), (0.0004, 1.5)),
         ),
         100,
     ),
     "paper2": (
         (
-            Curve(_deg((200.0, 260.0)), (0.0020, 0.0040), (0.006, 0.006)),
-            Curve(_deg((260.0, 320.0)), (0.0040, 0.0025), (0.006, 0.008)),
+            Curve(_deg((195.0, 255.0)), (0.0020, 0.0038), (0.006, 0.006), (0.0004, 1.5)),
+            Curve(_deg((255.0, 315.0)), (0.0038, 0.0024), (0.006, 0.008), (0.0003, 1.0)),
         ),
         66,
     ),
@@ -61,7 +66,9 @@ def _curve_points(curve: Curve, cdm: CDMModel, n: int = 400) -> FloatArray:
     out = np.empty((n, 3))
     for i, ti in enumerate(t):
         roll = curve.roll[0] + ti * (curve.roll[1] - curve.roll[0])
+        amplitude, cycles = curve.wave
         l = curve.cable[0] + ti * (curve.cable[1] - curve.cable[0])
+        l += amplitude * np.sin(2.0 * np.pi * cycles * ti)
         d = curve.depth[0] + ti * (curve.depth[1] - curve.depth[0])
         px, _, pz = cdm.position(l)
         out[i] = [px * np.cos(roll), px * np.sin(roll), d + pz]

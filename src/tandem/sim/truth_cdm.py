@@ -35,7 +35,7 @@ class TruthCDMParameters:
     tau_m: float = 0.00873
     manufacturing: float = 0.06
     friction: float = 0.5
-    backlash_m: float = 0.00015
+    backlash_m: float = 0.0004
     plastic_per_rad2: float = 0.00012
     twist_rad: float = float(np.deg2rad(1.5))
 
@@ -49,6 +49,9 @@ class TruthCDM:
         share = np.exp(-p.friction * np.arange(p.n_joints) / p.n_joints)
         self._share = share / share.sum()
         self._effective = 0.0  # cable length after the play [m]
+        self._cos_twist, self._sin_twist = np.cos(p.twist_rad), np.sin(p.twist_rad)
+        self._tip_for = float("nan")
+        self._tip = np.zeros(3)
 
     def reset(self, motor_length_m: float) -> None:
         """Start with the play centred at ``motor_length_m`` minus half the backlash."""
@@ -93,5 +96,14 @@ class TruthCDM:
         return np.column_stack([c * x, s * x, z])
 
     def tip(self) -> FloatArray:
-        """(3,) tip position in the CDM base frame [m]."""
-        return np.asarray(self.shape()[-1], dtype=np.float64)
+        """(3,) tip position in the CDM base frame [m] (cached while the play is not taken up)."""
+        if self._tip_for != self._effective:
+            p = self.params
+            heading = np.concatenate([[0.0], np.cumsum(self._share * self.bend())])
+            half = 0.5 * p.length_m / p.n_joints
+            sin_h, cos_h = np.sin(heading), np.cos(heading)
+            x = half * float(sin_h[:-1].sum() + sin_h[1:].sum())
+            z = half * float(cos_h[:-1].sum() + cos_h[1:].sum())
+            self._tip = np.array([self._cos_twist * x, self._sin_twist * x, z])
+            self._tip_for = self._effective
+        return self._tip

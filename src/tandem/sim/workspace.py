@@ -45,7 +45,6 @@ def reach(points_cup: FloatArray, cdm: CDMModel, anatomy: Anatomy, n_tilt: int =
     if np.any(np.diff(px_t) <= 0):
         raise ValueError("the CDM model's p_x must grow over the operating cable range")
     r = np.hypot(P[:, 0], P[:, 1])
-    phi = np.arctan2(P[:, 1], P[:, 0])
     tilts = np.linspace(-anatomy.theta_tol_rad, anatomy.theta_tol_rad, n_tilt)
     # s in the plane of z and P: s = (sin t cos φ, sin t sin φ, cos t)
     st, ct = np.sin(tilts)[None, :], np.cos(tilts)[None, :]
@@ -63,9 +62,9 @@ def reach(points_cup: FloatArray, cdm: CDMModel, anatomy: Anatomy, n_tilt: int =
             px_t[0] - rho,
         ]
     )
-    best = np.argmin(viol, axis=1)
+    # Among the feasible tilts prefer the one closest to the entry axis (then the least violating).
+    best = np.argmin(viol * 1e6 + np.abs(tilts)[None, :], axis=1)
     idx = np.arange(P.shape[0])
-    del phi
     return Reach(
         violation_m=viol[idx, best],
         tilt_rad=tilts[best],

@@ -1,0 +1,52 @@
+"""``tandem bench``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from rich.console import Console
+from rich.table import Table
+
+from tandem.errors import InvalidInputError
+
+
+def run_bench_command(args: argparse.Namespace, console: Console) -> int:
+    """Run the tick benchmark and print the figures."""
+    from tandem.bench.tick import run
+
+    if args.ticks < 1 or args.baseline_ticks < 0:
+        raise InvalidInputError(
+            f"--ticks must be >= 1 and --baseline-ticks >= 0; got {args.ticks}, {args.baseline_ticks}"
+        )
+    if not args.json:
+        console.print(f"timing {args.ticks} ticks and {args.baseline_ticks} cvxpy solves ...")
+    result = run(ticks=args.ticks, baseline_ticks=args.baseline_ticks, seed=args.seed)
+    s = result.summary()
+    if args.json:
+        print(json.dumps(s))
+        return 0 if s["violations"] == 0 else 1
+    table = Table(title="Whole control tick (kinematics + 46 fixture rows + QP + safety check)")
+    table.add_column("figure")
+    table.add_column("value", justify="right")
+    for key in (
+        "tick_median_us",
+        "tick_p95_us",
+        "tick_p99_us",
+        "solve_median_us",
+        "baseline_solve_median_us",
+        "speedup_tick_vs_baseline_solve",
+    ):
+        table.add_row(key, f"{s[key]:.1f}")
+    for name, value in s["solver_medians_us"].items():
+        table.add_row(f"solve median, {name} [us]", f"{value:.1f}")
+    table.add_row("ticks", str(s["ticks"]))
+    table.add_row("violations", str(s["violations"]))
+    table.add_row("baseline max |dq difference|", f"{s['baseline_max_step_diff']:.2e}")
+    console.print(table)
+    m = s["machine"]
+    console.print(
+        f"machine: {m['cores']} cores, {m['cpu']}, Python {m['python']}, numpy {m['numpy']}, "
+        f"commit {m['commit']}"
+    )
+    return 0 if s["violations"] == 0 else 1

@@ -1,0 +1,143 @@
+"""``tandem experiment``: the paper's experiment in the simulator, reported as Table I."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from tandem.sim.experiment import TrialResult
+
+
+def table_one(results: list[TrialResult]) -> list[Table]:
+    """One table per path, laid out like the paper's Table I (plus the simulator's truth)."""
+    tables = []
+    for path in dict.fromkeys(r.path for r in results):
+        rs = [r for r in results if r.path == path]
+        t = Table(title=f"Path {path}")
+        t.add_column("")
+        for i in range(len(rs)):
+            t.add_column(f"Trial {i + 1}", justify="right")
+        rows = [
+            ("Mean Error (mm)", "mean_error_mm", "{:.2f}"),
+            ("Maximum Error (mm)", "max_error_mm", "{:.2f}"),
+            ("Stdev of Error (mm)", "std_error_mm", "{:.2f}"),
+            ("True mean error (mm)", "true_mean_error_mm", "{:.2f}"),
+            ("True max error (mm)", "true_max_error_mm", "{:.2f}"),
+            ("Traversal (s, simulated)", "duration_s", "{:.0f}"),
+            ("Waypoints reached", "waypoints_reached", "{}"),
+            ("Constraint violations", "constraint_violations", "{}"),
+        ]
+        summaries = [r.summary() for r in rs]
+        for label, key, fmt in rows:
+            t.add_row(label, *[fmt.format(s[key]) for s in summaries])
+        tables.append(t)
+    return tables
+
+
+def run_experiment_command(args: argparse.Namespace, console: Console) -> int:
+    """Plan, run, report and write the results."""
+    from tandem.kinematics import default_cdm
+    from tandem.sim.campaign import plan, run_plan, upper_bound_test
+    from tandem.sim.experiment import ExperimentSettings
+    from tandem.sim.scene import default_scene
+
+    scene = default_scene()
+    cdm = default_cdm()
+    specs = plan(
+        paper=args.paper, path=args.path, trials=args.trials, seed=args.seed, cdm=cdm, scene=scene
+    )
+    out_dir = Path(args.out) if args.out else None
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    settings = ExperimentSettings()
+    wall0 = time.perf_counter()
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed:.0f}/{task.total:.0f} waypoints"),
+        TimeElapsedColumn(),
+        console=console,
+        transient=False,
+    ) as progress:
+        tasks = [
+            progress.add_task(f"{s.path} trial {i + 1} (seed {s.seed})", total=len(s.waypoints_cup))
+            for i, s in enumerate(specs)
+        ]
+
+        def on_tick(i: int, rec: object) -> None:
+            idx = getattr(rec, "goal_index", 0)
+            progress.update(tasks[i], completed=idx)
+
+        results = run_plan(specs, scene=scene, settings=settings, cdm=cdm, on_tick=on_tick)
+    wall = time.perf_counter() - wall0
+    for t in table_one(results):
+        console.print(t)
+    test = upper_bound_test(results)
+    console.print(
+        f"One-sided t-test, H0: mean tracked error >= {test.bound_mm:.1f} mm: "
+        f"n = {test.samples}, mean = {test.mean_mm:.3f} mm, t = {test.t:.1f}, p = {test.p:.2g}"
+    )
+    simulated = sum(r.duration_s for r in results)
+    console.print(
+        f"Simulated {simulated:.0f} s in {wall:.1f} s of wall time "
+        f"({simulated / max(wall, 1e-9):.0f}x real time)."
+    )
+    record = {
+        "trials": [r.summary() for r in results],
+        "t_test": {
+            "bound_mm": test.bound_mm,
+            "samples": test.samples,
+            "mean_mm": test.mean_mm,
+            "t": test.t,
+            "p": test.p,
+        },
+        "wall_s": wall,
+        "simulated_s": simulated,
+    }
+    written: list[Path] = []
+    if out_dir is not None:
+        res = out_dir / "results.json"
+        res.write_text(json.dumps(record, indent=2) + "\n")
+        written.append(res)
+        if not args.no_figures:
+            written += _figures(out_dir, results, cdm, scene)
+    if args.json_file:
+        Path(args.json_file).write_text(json.dumps(record, indent=2) + "\n")
+        written.append(Path(args.json_file))
+    for w in written:
+        console.print(f"wrote {w}")
+    bad = sum(r.constraint_violations for r in results)
+    incomplete = sum(r.waypoints_reached < r.waypoints_total for r in results)
+    return 0 if bad == 0 and incomplete == 0 else 1
+
+
+def _figures(out_dir: Path, results: list[TrialResult], cdm: object, scene: object) -> list[Path]:
+    from tandem.sim.geometry import distance_to_polyline
+    from tandem.viz.figures import figure7_workspace, figure9_paths
+
+    goals = list({r.path: r.waypoints_cup for r in results}.items())
+    anatomy = scene.anatomy  # type: ignore[attr-defined]
+    f7 = figure7_workspace(
+        out_dir / "fig7_workspace.png",
+        cdm=cdm,  # type: ignore[arg-type]
+        anatomy=anatomy,
+        goal_paths_cup=[g for _, g in goals],
+    )
+    traces = [
+        (
+            f"{r.path} seed {r.seed}",
+            r.marker_cup,
+            distance_to_polyline(r.marker_cup, r.waypoints_cup),
+        )
+        for r in results
+    ]
+    f9 = figure9_paths(
+        out_dir / "fig9_paths.png", goal_paths_cup=goals, traces_cup=traces, anatomy=anatomy
+    )
+    return [f7, f9]
