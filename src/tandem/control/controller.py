@@ -24,7 +24,7 @@ from tandem.control.objectives import ObjectiveTerm
 from tandem.control.result import FloatArray, Status, TickResult
 from tandem.control.solvers import BACKENDS, SolverName
 from tandem.errors import InvalidInputError
-from tandem.fixtures.base import Fixture, FixtureContext, Hardness, Rows
+from tandem.fixtures.base import ZERO_STEP, Fixture, FixtureContext, Hardness, Rows
 from tandem.kinematics.coupled import N_Q, CoupledKinematics, CoupledState
 
 
@@ -149,7 +149,7 @@ class Controller:
         cfg = self.settings
         q0 = state.q
         p0 = state.p_tip
-        dq = _ZERO_STEP
+        dq = ZERO_STEP
         build = solve = 0.0
         solver_its = 0
         it = 0
@@ -194,7 +194,7 @@ class Controller:
                     Status.SOLVER_FAILURE, out.message, build_time_s=build, solve_time_s=solve
                 )
             delta = out.x[:N_Q]
-            if not math.isfinite(float(out.x.sum())):
+            if not math.isfinite(float(out.x @ out.x)):
                 return TickResult.hold(Status.SOLVER_FAILURE, "solver returned a non-finite step")
             dq = dq + delta
             x_last = out.x
@@ -280,10 +280,6 @@ class Controller:
         G = np.vstack([r.G for r in rows])
         h = np.concatenate([r.h for r in rows])
         return self._backend(np.eye(N_Q), np.zeros(N_Q), G, h, 0).ok
-
-
-_ZERO_STEP = np.zeros(N_Q)
-_ZERO_STEP.flags.writeable = False
 
 
 def _as_step_target(dx_obj: npt.ArrayLike) -> FloatArray:

@@ -53,7 +53,8 @@ class CoupledKinematics:
         if (
             arr.shape == (N_Q,)
             and arr.dtype == np.float64
-            and bool(np.all((arr >= self._lower) & (arr <= self._upper)))
+            and (arr >= self._lower).all()
+            and (arr <= self._upper).all()
         ):
             return arr  # fast path: NaN fails the comparisons and takes the slow path
         arr = as_vector("q (6 arm joints [rad] + cable length [m])", q, N_Q)

@@ -1,0 +1,69 @@
+"""The command line: version, experiment on a user path, bad input, and the benchmark's keys."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from rich.console import Console
+
+from tandem import __version__
+from tandem.cli.main import main
+from tandem.kinematics import default_cdm
+from tandem.sim.paths import paper_path, save_path_csv
+
+
+def run(args, capsys=None):
+    console = Console(record=True, width=120)
+    code = main(args, console=console)
+    return code, console.export_text()
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0
+    assert __version__ in capsys.readouterr().out
+
+
+def test_experiment_on_a_csv_path_writes_json(tmp_path):
+    """A user path from CSV runs end to end; the JSON holds the trials with the documented keys."""
+    f = tmp_path / "mine.csv"
+    save_path_csv(f, paper_path("paper1", default_cdm())[40:46])
+    out = tmp_path / "out.json"
+    code, text = run(["experiment", "--path", str(f), "--trials", "1", "--json", str(out)])
+    assert code == 0
+    assert "Mean Error (mm)" in text and "t-test" in text
+    data = json.loads(out.read_text())
+    (trial,) = data["trials"]
+    assert trial["path"] == "mine"
+    assert trial["waypoints_reached"] == trial["waypoints_total"] == 6
+    assert trial["constraint_violations"] == 0
+
+
+def test_bad_path_file_is_an_error_before_anything_runs(tmp_path, capsys):
+    """A malformed CSV exits with status 2 and names the problem."""
+    f = tmp_path / "bad.csv"
+    f.write_text("x_mm,y_mm,z_mm\n1,2\n")
+    code, _ = run(["experiment", "--path", str(f)])
+    assert code == 2
+    assert "line 2" in capsys.readouterr().err
+
+
+def test_bench_json_has_the_keys(capsys):
+    """`tandem bench --json` prints one JSON object with the documented keys and no violations."""
+    code = main(["bench", "--ticks", "300", "--baseline-ticks", "20", "--json"])
+    data = json.loads(capsys.readouterr().out)
+    assert code == 0
+    for key in (
+        "ticks",
+        "tick_median_us",
+        "tick_p99_us",
+        "solve_median_us",
+        "baseline_solve_median_us",
+        "violations",
+    ):
+        assert key in data
+    assert data["ticks"] == 300
+    assert data["violations"] == 0
+    assert data["baseline_max_step_diff"] < 1e-3

@@ -1,0 +1,202 @@
+"""The simulated setup: devices, the true CDM, paths, and closed-loop trials."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from tandem.errors import InvalidInputError, UnknownNameError
+from tandem.kinematics import default_cdm
+from tandem.sim.campaign import resolve_path
+from tandem.sim.devices import (
+    CableSimParameters,
+    SimulatedArm,
+    SimulatedCable,
+    SimulatedTracker,
+    TrackerSimParameters,
+)
+from tandem.sim.experiment import ExperimentSettings, run_trial
+from tandem.sim.paths import check_reachable, load_path_csv, paper_path, path_length, save_path_csv
+from tandem.sim.truth_cdm import TruthCDM, TruthCDMParameters
+from tandem.sim.workspace import reach
+
+
+def short_path(n: int = 8) -> np.ndarray:
+    return paper_path("paper2", default_cdm())[:n]
+
+
+def test_paper_paths_have_the_papers_shape(scene):
+    """paper1: 100 waypoints ≈ 70 mm; paper2: 66 waypoints ≈ 45 mm; all reachable."""
+    cdm = default_cdm()
+    for name, n, length in [("paper1", 100, 0.070), ("paper2", 66, 0.045)]:
+        wp = paper_path(name, cdm)
+        assert wp.shape == (n, 3)
+        assert path_length(wp) == pytest.approx(length, rel=0.1)
+        check_reachable(wp, cdm, scene.anatomy)
+
+
+def test_paper_paths_need_the_bend(scene):
+    """No waypoint is reachable by a rigid tool pivoting in the hole within the 12° cone."""
+    for name in ("paper1", "paper2"):
+        wp = paper_path(name, default_cdm())
+        off_axis = np.arctan2(np.hypot(wp[:, 0], wp[:, 1]), wp[:, 2])
+        assert np.all(off_axis > scene.anatomy.theta_tol_rad)
+
+
+def test_workspace_rejects_points_the_cdm_cannot_reach(scene):
+    """Straight ahead too deep, far to the side, or in front of the hole: all unreachable."""
+    r = reach(
+        np.array([[0, 0, 0.060], [0.035, 0, 0.030], [0.0, 0.0, -0.01]]),
+        default_cdm(),
+        scene.anatomy,
+    )
+    assert not np.any(r.reachable)
+    ok = reach(paper_path("paper1", default_cdm())[:3], default_cdm(), scene.anatomy)
+    assert np.all(ok.reachable)
+
+
+def test_path_csv_round_trip_and_errors(tmp_path, scene):
+    """A path survives CSV (mm); malformed or unreachable files raise with the line or waypoint."""
+    wp = short_path()
+    f = tmp_path / "p.csv"
+    save_path_csv(f, wp)
+    assert load_path_csv(f) == pytest.approx(wp, abs=1e-7)
+    cases = {
+        "x,y,z\n1,2,3\n": "header",
+        "x_mm,y_mm,z_mm\n1,2\n3,4,5\n": "line 2",
+        "x_mm,y_mm,z_mm\n1,2,abc\n3,4,5\n": "numbers",
+        "x_mm,y_mm,z_mm\n1,2,nan\n3,4,5\n": "finite",
+        "x_mm,y_mm,z_mm\n1,2,3\n": "at least 2",
+        "": "empty",
+    }
+    for text, fragment in cases.items():
+        f.write_text(text)
+        with pytest.raises(InvalidInputError, match=fragment):
+            load_path_csv(f)
+    f.write_text("x_mm,y_mm,z_mm\n10,0,36\n60,0,10\n")
+    with pytest.raises(InvalidInputError, match="outside the reachable workspace"):
+        resolve_path(str(f), default_cdm(), scene)
+    with pytest.raises(UnknownNameError):
+        paper_path("paper3", default_cdm())
+
+
+def test_truth_cdm_differs_from_the_model_and_grows_with_bend():
+    """The true CDM is not the fitted model, and the difference grows with the bend."""
+    truth, model = TruthCDM(), default_cdm()
+    gaps = []
+    for l in (0.001, 0.003, 0.005):
+        truth.reset(l + truth.params.backlash_m / 2)
+        truth.actuate(l + truth.params.backlash_m / 2)
+        gaps.append(np.linalg.norm(truth.tip() - model.position(l)))
+    assert gaps[0] > 1e-5
+    assert gaps[0] < gaps[1] < gaps[2]
+
+
+def test_truth_cdm_has_hysteresis():
+    """Going up and coming back to the same motor position leaves a different bend (the play)."""
+    t = TruthCDM(TruthCDMParameters(backlash_m=0.0004))
+    t.reset(0.002)
+    t.actuate(0.003)
+    up = t.bend()
+    t.actuate(0.004)
+    t.actuate(0.003)
+    assert t.bend() > up
+    assert np.linalg.norm(t.shape()[-1] - t.tip()) < 1e-15
+
+
+def test_tracker_noise_rate_latency_and_loss():
+    """RMS noise as configured, frames at the configured rate, NaN while the view is blocked."""
+    params = TrackerSimParameters(
+        rate_hz=50.0, latency_s=0.02, noise_rms_m=0.0003, dropout_rate_hz=0.0
+    )
+    tr = SimulatedTracker(np.eye(4), np.random.default_rng(1), params)
+    frames = []
+    for k in range(1, 5001):
+        t = k * 0.002
+        tr.observe(t, np.array([t, 0.0, 0.0]))  # the marker moves at 1 m/s along x
+        frames.append(tr.latest())
+    unique = {f.frame: f for f in frames}
+    assert len(unique) == pytest.approx(10.0 * 50, abs=2)
+    errs = np.array([f.position_ref - [f.time_s, 0, 0] for f in unique.values() if f.visible])
+    assert len(errs) >= len(unique) - 2  # the placeholder and the frame before any sample
+    assert np.sqrt((errs**2).sum(axis=1).mean()) == pytest.approx(0.0003, rel=0.1)
+    # The frame published at time t describes the marker at t - latency, not later.
+    last = frames[-1]
+    assert last.time_s <= 10.0 - 0.02 + 1e-9
+    lossy = SimulatedTracker(
+        np.eye(4), np.random.default_rng(2), dataclasses.replace(params, dropout_rate_hz=2.0)
+    )
+    seen = []
+    for k in range(1, 5001):
+        lossy.observe(k * 0.002, np.zeros(3))
+        seen.append(lossy.latest().visible)
+    assert 0.2 < np.mean(seen) < 0.99
+
+
+def test_arm_follows_velocity_and_reports_quantised_angles():
+    """The arm integrates the commanded velocity; the encoder reading is quantised."""
+    arm = SimulatedArm(np.zeros(6))
+    for _ in range(125):
+        arm.speed(np.full(6, 0.1))
+        arm.step()
+    assert arm.q == pytest.approx(np.full(6, 0.1), rel=0.02)
+    res = arm.params.encoder_resolution_rad
+    assert np.allclose(arm.read_q() / res, np.round(arm.read_q() / res))
+    cable = SimulatedCable(0.0, 125.0, CableSimParameters(speed_limit_mps=0.001))
+    cable.move_to(0.01)
+    for _ in range(125):
+        cable.step()
+    assert cable.position == pytest.approx(0.001, rel=1e-6)  # rate-limited to 1 mm/s
+
+
+def test_short_path_reaches_every_waypoint_without_violations(scene):
+    """A few waypoints: all reached, zero violations by true geometry, error in the paper's range."""
+    r = run_trial("short", short_path(), seed=3, scene=scene)
+    s = r.summary()
+    assert s["waypoints_reached"] == s["waypoints_total"] == 8
+    assert s["constraint_violations"] == 0
+    assert 0.1 < s["mean_error_mm"] < 0.7
+    assert s["true_mean_error_mm"] < 0.6
+
+
+def test_a_seed_reproduces_a_trial(scene):
+    """The same seed gives exactly the same trial."""
+    a = run_trial("short", short_path(5), seed=7, scene=scene)
+    b = run_trial("short", short_path(5), seed=7, scene=scene)
+    c = run_trial("short", short_path(5), seed=8, scene=scene)
+    assert np.array_equal(a.errors_m, b.errors_m)
+    assert a.duration_s == b.duration_s
+    assert not np.array_equal(a.errors_m, c.errors_m)
+
+
+def test_tracker_dropouts_are_survived(scene):
+    """With frequent loss of line of sight the controller holds, then resumes and finishes."""
+    cfg = ExperimentSettings(tracker=TrackerSimParameters(dropout_rate_hz=1.0))
+    r = run_trial("short", short_path(), seed=4, scene=scene, settings=cfg)
+    assert r.statuses.get("tracker_lost", 0) > 50
+    assert r.waypoints_reached == 8
+    assert r.constraint_violations == 0
+
+
+def test_trial_json_has_the_documented_keys(scene):
+    """The per-trial record has every key the issue lists."""
+    s = run_trial("short", short_path(3), seed=1, scene=scene).summary()
+    for key in (
+        "path",
+        "seed",
+        "mean_error_mm",
+        "max_error_mm",
+        "std_error_mm",
+        "true_mean_error_mm",
+        "true_max_error_mm",
+        "duration_s",
+        "wall_s",
+        "waypoints_reached",
+        "waypoints_total",
+        "constraint_violations",
+        "mean_iterations",
+        "mean_solve_ms",
+    ):
+        assert key in s
