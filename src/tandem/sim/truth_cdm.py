@@ -32,7 +32,7 @@ class TruthCDMParameters:
     length_m: float = 0.035
     n_joints: int = 14
     cable_max_m: float = 0.018
-    tau_m: float = 0.00873
+    tau_m: float = 0.008713  # the stand-in model's law (scripts/make_standin_cdm.py)
     manufacturing: float = 0.06
     friction: float = 0.5
     backlash_m: float = 0.0004
