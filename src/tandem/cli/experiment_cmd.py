@@ -81,7 +81,8 @@ def run_experiment_command(args: argparse.Namespace, console: Console) -> int:
     test = upper_bound_test(results)
     console.print(
         f"One-sided t-test, H0: mean tracked error >= {test.bound_mm:.1f} mm: "
-        f"n = {test.samples}, mean = {test.mean_mm:.3f} mm, t = {test.t:.1f}, p = {test.p:.2g}"
+        f"n = {test.samples}, mean = {test.mean_mm:.3f} mm, t = {test.t:.1f}, "
+        f"p {'< 1e-300' if test.p == 0.0 else f'= {test.p:.2g}'}"
     )
     simulated = sum(r.duration_s for r in results)
     console.print(
