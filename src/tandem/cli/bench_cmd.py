@@ -39,7 +39,7 @@ def run_bench_command(args: argparse.Namespace, console: Console) -> int:
     ):
         table.add_row(key, f"{s[key]:.1f}")
     for name, value in s["solver_medians_us"].items():
-        table.add_row(f"solve median, {name} [us]", f"{value:.1f}")
+        table.add_row(f"solve median, {name} (us)", f"{value:.1f}")
     table.add_row("ticks", str(s["ticks"]))
     table.add_row("violations", str(s["violations"]))
     table.add_row("baseline max |dq difference|", f"{s['baseline_max_step_diff']:.2e}")

@@ -56,6 +56,20 @@ def run_experiment_command(args: argparse.Namespace, console: Console) -> int:
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
     settings = ExperimentSettings()
+    calibration = None
+    calib_record: dict[str, float | int] = {}
+    if args.calibrated:
+        from tandem.sim.calibrated import calibrate_setup
+
+        setup = calibrate_setup(scene, seed=args.seed)
+        calibration = setup.calibration
+        calib_record = setup.summary()
+        t = Table(title="Calibration in the simulator (errors against the truth)")
+        t.add_column("")
+        t.add_column("value", justify="right")
+        for key, value in calib_record.items():
+            t.add_row(key, f"{value:.3f}" if isinstance(value, float) else str(value))
+        console.print(t)
     wall0 = time.perf_counter()
     with Progress(
         TextColumn("{task.description}"),
@@ -74,7 +88,9 @@ def run_experiment_command(args: argparse.Namespace, console: Console) -> int:
             idx = getattr(rec, "goal_index", 0)
             progress.update(tasks[i], completed=idx)
 
-        results = run_plan(specs, scene=scene, settings=settings, cdm=cdm, on_tick=on_tick)
+        results = run_plan(
+            specs, scene=scene, settings=settings, cdm=cdm, calibration=calibration, on_tick=on_tick
+        )
     wall = time.perf_counter() - wall0
     for t in table_one(results):
         console.print(t)
@@ -100,6 +116,8 @@ def run_experiment_command(args: argparse.Namespace, console: Console) -> int:
         },
         "wall_s": wall,
         "simulated_s": simulated,
+        "calibrated": bool(args.calibrated),
+        "calibration": calib_record,
     }
     written: list[Path] = []
     if out_dir is not None:

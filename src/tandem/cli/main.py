@@ -45,6 +45,16 @@ def _parser() -> argparse.ArgumentParser:
     ex.add_argument("--out", help="directory for figures and per-trial results")
     ex.add_argument("--json", dest="json_file", help="write the results as JSON to this file")
     ex.add_argument("--no-figures", action="store_true", help="do not draw the PNG figures")
+    ex.add_argument(
+        "--calibrated",
+        action="store_true",
+        help="calibrate the simulated setup first (hand-eye, pivot, CDM fit) and run the "
+        "controller on the calibrated parameters instead of the simulator's truth",
+    )
+
+    from tandem.cli.calibrate_cmd import add_parser as add_calibrate
+
+    add_calibrate(sub)
 
     be = sub.add_parser(
         "bench",
@@ -71,6 +81,10 @@ def main(argv: Sequence[str] | None = None, console: Console | None = None) -> i
             from tandem.cli.experiment_cmd import run_experiment_command
 
             return run_experiment_command(args, console)
+        if args.command == "calibrate":
+            from tandem.cli.calibrate_cmd import run_calibrate_command
+
+            return run_calibrate_command(args, console)
         if args.command == "bench":
             from tandem.cli.bench_cmd import run_bench_command
 

@@ -10,7 +10,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tandem.kinematics import CDMModel
-from tandem.sim.experiment import ExperimentSettings, TickRecord, TrialResult, run_trial
+from tandem.sim.experiment import (
+    Calibration,
+    ExperimentSettings,
+    TickRecord,
+    TrialResult,
+    run_trial,
+)
 from tandem.sim.paths import PAPER_PATHS, check_reachable, load_path_csv, paper_path
 from tandem.sim.scene import Scene
 
@@ -63,6 +69,7 @@ def run_plan(
     scene: Scene,
     settings: ExperimentSettings,
     cdm: CDMModel,
+    calibration: Calibration | None = None,
     on_tick: Callable[[int, TickRecord], None] | None = None,
 ) -> list[TrialResult]:
     """Run every trial in order; ``on_tick(trial_index, record)`` follows progress."""
@@ -77,6 +84,7 @@ def run_plan(
                 scene=scene,
                 settings=settings,
                 cdm=cdm,
+                calibration=calibration,
                 on_tick=cb,
             )
         )

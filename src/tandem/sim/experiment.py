@@ -242,8 +242,12 @@ def run_trial(
     )
     path = PathState.start(calib.base_from_cup(waypoints_cup))
     T_base_cup_inv = invert(scene.T_base_cup)
+    # True tip → true cup frame (the true error); tracked marker → the cup as the system believes
+    # it lies (the error as the paper measures it, tracker and calibrated path alike).
     R_cb, t_cb = T_base_cup_inv[:3, :3], T_base_cup_inv[:3, 3]
     R_br, t_br = calib.T_base_ref[:3, :3], calib.T_base_ref[:3, 3]
+    T_cup_ref = invert(calib.T_base_cup) @ calib.T_base_ref
+    R_cr, t_cr = T_cup_ref[:3, :3], T_cup_ref[:3, 3]
 
     length = float(np.linalg.norm(np.diff(waypoints_cup, axis=0), axis=1).sum())
     timeout = cfg.timeout_factor * (length / cfg.step.tip_speed_mps) + 60.0
@@ -297,14 +301,14 @@ def run_trial(
         if scoring:
             true_tips.append(true_cup)
             if frame.frame != last_frame and frame.visible:
-                markers.append(R_cb @ marker_base + t_cb)
+                markers.append(R_cr @ frame.position_ref + t_cr)
         last_frame = frame.frame
         if on_tick is not None or record_ticks:
             rec = TickRecord(
                 time_s=t,
                 q=meas.q,
                 dq=out.dq,
-                marker_cup=R_cb @ marker_base + t_cb,
+                marker_cup=R_cr @ frame.position_ref + t_cr,
                 true_tip_cup=true_cup,
                 goal_index=path.index,
                 status=status,

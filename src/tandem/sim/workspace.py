@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from tandem.errors import InvalidInputError
 from tandem.kinematics import CDMModel
 from tandem.sim.scene import Anatomy
 
@@ -43,7 +44,10 @@ def reach(points_cup: FloatArray, cdm: CDMModel, anatomy: Anatomy, n_tilt: int =
     table = np.array([cdm.position(float(l)) for l in table_l])
     px_t, pz_t = table[:, 0], table[:, 2]
     if np.any(np.diff(px_t) <= 0):
-        raise ValueError("the CDM model's p_x must grow over the operating cable range")
+        raise InvalidInputError(
+            "the CDM model's bend (p_x) must grow with the cable over the operating range "
+            f"{lo * 1e3:g}-{hi * 1e3:g} mm; this model's does not"
+        )
     r = np.hypot(P[:, 0], P[:, 1])
     tilts = np.linspace(-anatomy.theta_tol_rad, anatomy.theta_tol_rad, n_tilt)
     # s in the plane of z and P: s = (sin t cos φ, sin t sin φ, cos t)

@@ -1,0 +1,218 @@
+"""Fit the paper's CDM model to free-bending samples (paper §II-B, ref. [10]).
+
+Samples are ``(cable length, tracked tip position in the CDM base frame)``. The fit
+
+1. finds the bending plane: the angle φ about the CDM axis that best puts the samples in the
+   x-z plane (the CDM base frame's x may be off the true bending direction);
+2. fits ``p_x = B_n(l / l_max)``, a Bernstein polynomial whose degree ``n`` is chosen by k-fold
+   cross-validation, with non-decreasing weights so that ``p_x`` grows with the cable (a
+   Bernstein polynomial with increasing weights is monotone: more pull, more bend);
+3. fits ``p_z = Σ_{i=1..3} a_i sin(b_i p_x + c_i)`` by nonlinear least squares from several
+   starts (scipy), with ``p_x`` from step 2.
+
+It reports the RMS and maximum 3-D residual and the cross-validated RMS, and returns parameters
+in the paper's form, valid over the sampled cable range.
+"""
+
+from __future__ import annotations
+
+import csv
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import least_squares, lsq_linear
+
+from tandem.calibration.exceptions import CalibrationInputError
+from tandem.calibration.poses import SkippedRowsWarning
+from tandem.kinematics.cdm import CDMForm, CDMModel, CDMParameters, bernstein_basis
+
+FloatArray = NDArray[np.float64]
+SAMPLES_HEADER = ["cable_mm", "x_mm", "y_mm", "z_mm"]
+MIN_SAMPLES = 12
+
+
+@dataclass(frozen=True)
+class CDMFitResult:
+    """The fitted model and how well it fits (SI)."""
+
+    params: CDMParameters
+    degree: int
+    bend_plane_rad: float
+    rms_m: float
+    max_m: float
+    cv_rms_m: float
+    n_samples: int
+
+    def predict(self, cable_m: FloatArray) -> FloatArray:
+        """(N, 3) predicted tip positions in the CDM base frame (bending plane turned by φ)."""
+        model = CDMModel(self.params)
+        c, s = np.cos(self.bend_plane_rad), np.sin(self.bend_plane_rad)
+        out = []
+        for l in np.asarray(cable_m, dtype=np.float64):
+            px, _, pz = model.position(float(l))
+            out.append([c * px, s * px, pz])
+        return np.array(out)
+
+
+def read_samples_csv(path: str | Path) -> tuple[FloatArray, FloatArray]:
+    """Read ``cable_mm,x_mm,y_mm,z_mm``: (N,) cable [m] and (N, 3) tip [m]; NaN rows skipped."""
+    p = Path(path)
+    try:
+        rows = list(csv.reader(p.read_text().splitlines()))
+    except OSError as exc:
+        raise CalibrationInputError(f"cannot read CDM sample file {p}: {exc.strerror}") from None
+    if not rows or [h.strip() for h in rows[0]] != SAMPLES_HEADER:
+        got = ",".join(rows[0]) if rows else "nothing"
+        raise CalibrationInputError(
+            f"CDM sample file {p}: header must be {','.join(SAMPLES_HEADER)}; got {got}"
+        )
+    values = []
+    for lineno, row in enumerate(rows[1:], start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
+        if len(row) != 4:
+            raise CalibrationInputError(
+                f"CDM sample file {p} line {lineno}: expected 4 values; got {len(row)}"
+            )
+        try:
+            values.append([float(c) for c in row])
+        except ValueError:
+            raise CalibrationInputError(
+                f"CDM sample file {p} line {lineno}: values must be numbers in mm; got {row}"
+            ) from None
+    data = np.array(values, dtype=np.float64).reshape(-1, 4)
+    ok = np.all(np.isfinite(data), axis=1)
+    if (~ok).any():
+        warnings.warn(
+            f"CDM sample file {p}: {int((~ok).sum())} rows with NaN (tip not visible) were skipped",
+            SkippedRowsWarning,
+            stacklevel=2,
+        )
+    data = data[ok] / 1000.0
+    return data[:, 0], data[:, 1:]
+
+
+def write_samples_csv(path: str | Path, cable_m: FloatArray, tip_m: FloatArray) -> None:
+    """Write samples as ``cable_mm,x_mm,y_mm,z_mm``."""
+    rows = np.column_stack([cable_m, tip_m]) * 1000.0
+    lines = [",".join(SAMPLES_HEADER)] + [",".join(f"{v:.6f}" for v in r) for r in rows]
+    Path(path).write_text("\n".join(lines) + "\n")
+
+
+def _bernstein_design(l: FloatArray, degree: int, norm: float) -> FloatArray:
+    return np.stack([bernstein_basis(float(li) / norm, degree) for li in l])
+
+
+def _monotone_fit(l: FloatArray, y: FloatArray, degree: int, norm: float) -> FloatArray:
+    """Bernstein weights β_k = β_0 + Σ_{j≤k} δ_j with δ_j ≥ 0, least squares (scipy)."""
+    B = _bernstein_design(l, degree, norm)
+    # Columns: β_0 (free), then δ_1..δ_n (≥ 0); β = C @ [β_0, δ].
+    C = np.tril(np.ones((degree + 1, degree + 1)))
+    lower = np.concatenate([[-np.inf], np.zeros(degree)])
+    sol = lsq_linear(B @ C, y, bounds=(lower, np.full(degree + 1, np.inf)))
+    return np.asarray(C @ sol.x, dtype=np.float64)
+
+
+def _sine_fit(px: FloatArray, z: FloatArray) -> FloatArray:
+    span = max(float(np.ptp(px)), 1e-6)
+    best: FloatArray | None = None
+    best_cost = np.inf
+
+    def model(theta: FloatArray) -> FloatArray:
+        a, b, c = theta[0::3], theta[1::3], theta[2::3]
+        return np.asarray(
+            np.sum(a[:, None] * np.sin(b[:, None] * px[None, :] + c[:, None]), axis=0)
+        )
+
+    amp = float(np.max(np.abs(z)))
+    for k in (0.5, 1.0, 1.5, 2.0, 3.0):
+        b1 = k * np.pi / 2.0 / span
+        x0 = np.array([amp, b1, np.pi / 2, 0.01 * amp, 2 * b1, 0.0, 0.01 * amp, 3 * b1, 0.0])
+        sol = least_squares(lambda th: model(th) - z, x0, method="lm", max_nfev=4000)
+        if sol.cost < best_cost:
+            best, best_cost = sol.x, sol.cost
+    assert best is not None
+    return best.reshape(3, 3)
+
+
+def fit_cdm(
+    cable_m: FloatArray,
+    tip_m: FloatArray,
+    *,
+    degrees: range = range(2, 9),
+    folds: int = 5,
+    length_m: float = 0.035,
+    outer_diameter_m: float = 0.006,
+    seed: int = 0,
+) -> CDMFitResult:
+    """Fit the paper's model to (N,) cable lengths [m] and (N, 3) tip positions [m]."""
+    l = np.asarray(cable_m, dtype=np.float64).reshape(-1)
+    P = np.asarray(tip_m, dtype=np.float64)
+    if P.shape != (l.size, 3):
+        raise CalibrationInputError(
+            f"CDM fit needs one (x, y, z) per cable length; got {l.size} lengths and shape {P.shape}"
+        )
+    ok = np.isfinite(l) & np.all(np.isfinite(P), axis=1)
+    l, P = l[ok], P[ok]
+    if l.size < MIN_SAMPLES:
+        raise CalibrationInputError(f"CDM fit needs at least {MIN_SAMPLES} samples; got {l.size}")
+    if np.ptp(l) < 1e-4:
+        raise CalibrationInputError(
+            f"CDM fit needs samples over a range of cable lengths; these span {np.ptp(l) * 1e3:.3g} mm"
+        )
+    x, y, z = P[:, 0], P[:, 1], P[:, 2]
+    phi = 0.5 * float(np.arctan2(2.0 * np.sum(x * y), np.sum(x * x - y * y)))
+    if np.mean(np.cos(phi) * x + np.sin(phi) * y) < 0:
+        phi += np.pi
+    xb = np.cos(phi) * x + np.sin(phi) * y
+    norm = float(l.max())
+    rng = np.random.default_rng(seed)
+    fold = rng.permutation(l.size) % folds
+    cv: dict[int, float] = {}
+    for n in degrees:
+        if l.size - l.size // folds <= n + 1:
+            continue
+        err = []
+        for k in range(folds):
+            tr, te = fold != k, fold == k
+            w = _monotone_fit(l[tr], xb[tr], n, norm)
+            err.append(_bernstein_design(l[te], n, norm) @ w - xb[te])
+        cv[n] = float(np.sqrt(np.mean(np.concatenate(err) ** 2)))
+    if not cv:
+        raise CalibrationInputError("too few samples for any Bernstein degree; take more samples")
+    # The smallest degree within 2 % of the best cross-validated error (parsimony).
+    best = min(cv.values())
+    degree = min(n for n, e in cv.items() if e <= 1.02 * best)
+    wx = _monotone_fit(l, xb, degree, norm)
+    px = _bernstein_design(l, degree, norm) @ wx
+    sine = _sine_fit(px, z)
+    params = CDMParameters(
+        x_coeffs=wx,
+        z_coeffs=np.zeros(0),
+        sine=sine,
+        cable_norm_m=norm,
+        cable_min_m=float(l.min()),
+        cable_max_m=float(l.max()),
+        length_m=length_m,
+        outer_diameter_m=outer_diameter_m,
+        form=CDMForm.PAPER,
+        description=(
+            f"Fitted by tandem calibrate cdm from {l.size} free-bending samples "
+            f"(cable {l.min() * 1e3:.2f}-{l.max() * 1e3:.2f} mm, Bernstein degree {degree} by "
+            f"{folds}-fold cross-validation, bending plane {np.rad2deg(phi):.2f} deg from x)."
+        ),
+    )
+    result = CDMFitResult(params, degree, phi, 0.0, 0.0, 0.0, int(l.size))
+    resid = np.linalg.norm(result.predict(l) - P, axis=1)
+    return CDMFitResult(
+        params=params,
+        degree=degree,
+        bend_plane_rad=phi,
+        rms_m=float(np.sqrt(np.mean(resid**2))),
+        max_m=float(resid.max()),
+        cv_rms_m=cv[degree],
+        n_samples=int(l.size),
+    )

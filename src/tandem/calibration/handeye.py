@@ -1,0 +1,215 @@
+"""Hand-eye and robot-world calibration: F_Base and F_TR from one run (paper §IV-A).
+
+A jig seated in the CDM channel is tracked while the robot moves through poses. With
+``T_base_flange`` from the robot and ``T_ref_jig`` from the tracker,
+
+    T_ref_jig,i = T_ref_base · T_base_flange,i · T_flange_jig       (AX = YB form)
+
+gives ``X = T_flange_jig`` (the paper's F_Base, up to the jig's offset along the CDM) and
+``Y = T_ref_base`` (F_TR). OpenCV's closed-form solvers give a first estimate; a nonlinear least
+squares over all poses (scipy) refines both, weighting position and rotation residuals by their
+own scatter.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from tandem.calibration.exceptions import CalibrationInputError
+from tandem.errors import UnknownNameError
+from tandem.kinematics.transforms import invert, rotation_log
+
+FloatArray = NDArray[np.float64]
+MIN_POSES = 3
+
+
+class HandEyeMethod(Enum):
+    """OpenCV's initial solvers: robot-world (AX = YB) or hand-eye (AX = XB) then Y by averaging."""
+
+    SHAH = "shah"
+    LI = "li"
+    TSAI = "tsai"
+    PARK = "park"
+    HORAUD = "horaud"
+    ANDREFF = "andreff"
+    DANIILIDIS = "daniilidis"
+
+    @classmethod
+    def parse(cls, name: str) -> HandEyeMethod:
+        """Method by name, listing the known ones on error."""
+        try:
+            return cls(name.lower())
+        except ValueError:
+            known = ", ".join(m.value for m in cls)
+            raise UnknownNameError(f"unknown hand-eye method {name!r}; known: {known}") from None
+
+
+@dataclass(frozen=True)
+class HandEyeResult:
+    """The calibration and its residuals (SI)."""
+
+    T_flange_jig: FloatArray
+    T_ref_base: FloatArray
+    rms_m: float
+    rms_rad: float
+    n_poses: int
+    method: HandEyeMethod
+    refined: bool
+
+
+def _valid_pairs(A: FloatArray, B: FloatArray) -> tuple[FloatArray, FloatArray]:
+    A = np.asarray(A, dtype=np.float64)
+    B = np.asarray(B, dtype=np.float64)
+    for name, T in (("robot flange poses", A), ("tracked jig poses", B)):
+        if T.ndim != 3 or T.shape[1:] != (4, 4):
+            raise CalibrationInputError(f"{name} must be (N, 4, 4); got shape {T.shape}")
+    if A.shape[0] != B.shape[0]:
+        raise CalibrationInputError(
+            f"hand-eye needs paired poses: {A.shape[0]} robot poses but {B.shape[0]} tracked poses "
+            "(row i of one file pairs with row i of the other)"
+        )
+    ok = np.all(np.isfinite(A.reshape(len(A), -1)), axis=1) & np.all(
+        np.isfinite(B.reshape(len(B), -1)), axis=1
+    )
+    A, B = A[ok], B[ok]
+    if A.shape[0] < MIN_POSES:
+        raise CalibrationInputError(
+            f"hand-eye needs at least {MIN_POSES} visible pose pairs; got {A.shape[0]}"
+        )
+    _check_rotation_spread(A)
+    return A, B
+
+
+def _check_rotation_spread(A: FloatArray) -> None:
+    """The robot must rotate about at least two different axes between poses."""
+    axes = []
+    for i in range(1, A.shape[0]):
+        w = rotation_log(A[0, :3, :3].T @ A[i, :3, :3])
+        if np.linalg.norm(w) > np.deg2rad(1.0):
+            axes.append(w / np.linalg.norm(w))
+    if len(axes) < 2:
+        raise CalibrationInputError(
+            "hand-eye needs the robot to rotate between poses (at least 1° about two different "
+            "axes); these poses barely rotate"
+        )
+    sv = np.linalg.svd(np.array(axes), compute_uv=False)
+    if sv[1] < 0.05 * sv[0]:
+        raise CalibrationInputError(
+            "hand-eye is degenerate: every rotation between the robot poses is about (nearly) "
+            "the same axis; rotate about at least two different axes"
+        )
+
+
+def _initial(A: FloatArray, B: FloatArray, method: HandEyeMethod) -> tuple[FloatArray, FloatArray]:
+    import cv2
+
+    if method in (HandEyeMethod.SHAH, HandEyeMethod.LI):
+        flag = {
+            HandEyeMethod.SHAH: cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH,
+            HandEyeMethod.LI: cv2.CALIB_ROBOT_WORLD_HAND_EYE_LI,
+        }[method]
+        Binv = np.array([invert(b) for b in B])  # world2cam = T_jig_ref
+        Ainv = np.array([invert(a) for a in A])  # base2gripper = T_flange_base
+        R_bw, t_bw, R_gc, t_gc = cv2.calibrateRobotWorldHandEye(
+            list(Binv[:, :3, :3]),
+            list(Binv[:, :3, 3]),
+            list(Ainv[:, :3, :3]),
+            list(Ainv[:, :3, 3]),
+            method=flag,
+        )
+        T_jig_flange = np.eye(4)
+        T_jig_flange[:3, :3], T_jig_flange[:3, 3] = R_gc, np.ravel(t_gc)
+        Y = np.eye(4)
+        Y[:3, :3], Y[:3, 3] = R_bw, np.ravel(t_bw)  # base2world = T_ref_base
+        return invert(T_jig_flange), Y
+    flag = {
+        HandEyeMethod.TSAI: cv2.CALIB_HAND_EYE_TSAI,
+        HandEyeMethod.PARK: cv2.CALIB_HAND_EYE_PARK,
+        HandEyeMethod.HORAUD: cv2.CALIB_HAND_EYE_HORAUD,
+        HandEyeMethod.ANDREFF: cv2.CALIB_HAND_EYE_ANDREFF,
+        HandEyeMethod.DANIILIDIS: cv2.CALIB_HAND_EYE_DANIILIDIS,
+    }[method]
+    Binv = np.array([invert(b) for b in B])  # target2cam = T_jig_ref
+    R_cg, t_cg = cv2.calibrateHandEye(
+        list(A[:, :3, :3]),
+        list(A[:, :3, 3]),
+        list(Binv[:, :3, :3]),
+        list(Binv[:, :3, 3]),
+        method=flag,
+    )
+    X = np.eye(4)
+    X[:3, :3], X[:3, 3] = R_cg, np.ravel(t_cg)
+    # Y from every pose: T_base_ref,i = A_i X B_i⁻¹, averaged (rotation by the chordal mean).
+    Ys = np.array([a @ X @ bi for a, bi in zip(A, Binv, strict=True)])
+    T_base_ref = np.eye(4)
+    T_base_ref[:3, :3] = Rotation.from_matrix(Ys[:, :3, :3]).mean().as_matrix()
+    T_base_ref[:3, 3] = Ys[:, :3, 3].mean(axis=0)
+    return X, invert(T_base_ref)
+
+
+def _errors(
+    A: FloatArray, B: FloatArray, X: FloatArray, Y: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    pred = Y @ A @ X
+    dp = pred[:, :3, 3] - B[:, :3, 3]
+    dr = np.array([rotation_log(b[:3, :3].T @ p[:3, :3]) for p, b in zip(pred, B, strict=True)])
+    return dp, dr
+
+
+def _pack(X: FloatArray, Y: FloatArray) -> FloatArray:
+    return np.concatenate([rotation_log(X[:3, :3]), X[:3, 3], rotation_log(Y[:3, :3]), Y[:3, 3]])
+
+
+def _unpack(x: FloatArray) -> tuple[FloatArray, FloatArray]:
+    out = []
+    for k in (0, 6):
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_rotvec(x[k : k + 3]).as_matrix()
+        T[:3, 3] = x[k + 3 : k + 6]
+        out.append(T)
+    return out[0], out[1]
+
+
+def hand_eye(
+    T_base_flange: FloatArray,
+    T_ref_jig: FloatArray,
+    method: HandEyeMethod = HandEyeMethod.SHAH,
+    *,
+    refine: bool = True,
+) -> HandEyeResult:
+    """``T_flange_jig`` and ``T_ref_base`` from paired (N, 4, 4) poses [m]; NaN pairs are skipped."""
+    A, B = _valid_pairs(T_base_flange, T_ref_jig)
+    X, Y = _initial(A, B, method)
+    if not (np.all(np.isfinite(X)) and np.all(np.isfinite(Y))):
+        raise CalibrationInputError(f"OpenCV's {method.value} solver returned no solution")
+    if refine:
+        # Weighted by the residuals' own scatter, re-estimated once after the first pass (the
+        # closed-form start inflates it); floored so that a perfect start stays well posed.
+        for _ in range(2):
+            dp, dr = _errors(A, B, X, Y)
+            sp = max(float(np.sqrt(np.mean(dp**2))), 1e-9)
+            sr = max(float(np.sqrt(np.mean(dr**2))), 1e-9)
+
+            def residual(x: FloatArray, sp: float = sp, sr: float = sr) -> FloatArray:
+                Xi, Yi = _unpack(x)
+                ep, er = _errors(A, B, Xi, Yi)
+                return np.concatenate([ep.ravel() / sp, er.ravel() / sr])
+
+            sol = least_squares(residual, _pack(X, Y), method="lm", x_scale="jac")
+            X, Y = _unpack(sol.x)
+    dp, dr = _errors(A, B, X, Y)
+    return HandEyeResult(
+        T_flange_jig=X,
+        T_ref_base=Y,
+        rms_m=float(np.sqrt(np.mean(np.sum(dp**2, axis=1)))),
+        rms_rad=float(np.sqrt(np.mean(np.sum(dr**2, axis=1)))),
+        n_poses=int(A.shape[0]),
+        method=method,
+        refined=refine,
+    )

@@ -1,0 +1,161 @@
+"""Pivot calibration (Yaniv, "Which pivot calibration?", SPIE 9415, 2015).
+
+A tool whose tip (here: the centre of the digitizer's 5 mm ball seated in the screw hole) stays at
+a fixed point while the tool is pivoted gives, for every tracked pose ``(R_i, t_i)``,
+``R_i t_tip + t_i = p_pivot``: the tip offset in the tool frame and the pivot point in the
+tracker frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tandem.calibration.exceptions import CalibrationInputError
+from tandem.errors import UnknownNameError
+
+FloatArray = NDArray[np.float64]
+MIN_POSES = 3
+
+
+class PivotMethod(Enum):
+    """Which algorithm."""
+
+    AOS = "aos"  # algebraic one-step
+    TWO_STEP = "two-step"  # algebraic two-step
+    SPHERE = "sphere"  # sphere fit of the tool origins
+    RANSAC = "ransac"  # algebraic one-step inside RANSAC, for outliers
+
+    @classmethod
+    def parse(cls, name: str) -> PivotMethod:
+        """Method by name, listing the known ones on error."""
+        try:
+            return cls(name)
+        except ValueError:
+            known = ", ".join(m.value for m in cls)
+            raise UnknownNameError(f"unknown pivot method {name!r}; known: {known}") from None
+
+
+@dataclass(frozen=True)
+class PivotResult:
+    """Pivot point (tracker frame [m]), tip offset (tool frame [m]), residuals."""
+
+    pivot_point: FloatArray
+    tip_offset: FloatArray
+    rms_m: float
+    residuals_m: FloatArray
+    inliers: NDArray[np.bool_]
+    method: PivotMethod
+
+    @property
+    def n_poses(self) -> int:
+        """Poses used (inliers)."""
+        return int(self.inliers.sum())
+
+
+def _check(T: FloatArray) -> FloatArray:
+    T = np.asarray(T, dtype=np.float64)
+    if T.ndim != 3 or T.shape[1:] != (4, 4):
+        raise CalibrationInputError(f"pivot calibration needs (N, 4, 4) poses; got shape {T.shape}")
+    T = T[np.all(np.isfinite(T.reshape(T.shape[0], -1)), axis=1)]
+    if T.shape[0] < MIN_POSES:
+        raise CalibrationInputError(
+            f"pivot calibration needs at least {MIN_POSES} visible poses; got {T.shape[0]}"
+        )
+    return T
+
+
+def _residuals(T: FloatArray, tip: FloatArray, pivot: FloatArray) -> FloatArray:
+    return np.asarray(np.linalg.norm(T[:, :3, :3] @ tip + T[:, :3, 3] - pivot, axis=1))
+
+
+def _aos(T: FloatArray) -> tuple[FloatArray, FloatArray]:
+    n = T.shape[0]
+    A = np.zeros((3 * n, 6))
+    A[:, :3] = T[:, :3, :3].reshape(3 * n, 3)
+    A[:, 3:] = -np.tile(np.eye(3), (n, 1))
+    b = -T[:, :3, 3].reshape(3 * n)
+    sv = np.linalg.svd(A, compute_uv=False)
+    if sv[-1] < 1e-9 * sv[0]:
+        raise CalibrationInputError(
+            "pivot poses do not constrain the pivot: the tool must be pivoted about at least two "
+            "different axes (the poses' rotations are (nearly) about a single axis)"
+        )
+    x, *_ = np.linalg.lstsq(A, b, rcond=None)
+    return x[:3], x[3:]
+
+
+def _two_step(T: FloatArray) -> tuple[FloatArray, FloatArray]:
+    R, t = T[:, :3, :3], T[:, :3, 3]
+    i, j = np.triu_indices(T.shape[0], k=1)
+    A = (R[i] - R[j]).reshape(-1, 3)
+    b = (t[j] - t[i]).reshape(-1)
+    sv = np.linalg.svd(A, compute_uv=False)
+    if sv[-1] < 1e-9 * sv[0]:
+        raise CalibrationInputError(
+            "pivot poses do not constrain the tip: pivot the tool about at least two axes"
+        )
+    tip, *_ = np.linalg.lstsq(A, b, rcond=None)
+    pivot = np.asarray(np.mean(R @ tip + t, axis=0), dtype=np.float64)
+    return np.asarray(tip, dtype=np.float64), pivot
+
+
+def _sphere(T: FloatArray) -> tuple[FloatArray, FloatArray]:
+    t = T[:, :3, 3]
+    # |t|² = 2 c·t + k with k = r² - |c|²: linear in (c, k).
+    A = np.column_stack([2.0 * t, np.ones(t.shape[0])])
+    b = np.einsum("ij,ij->i", t, t)
+    sv = np.linalg.svd(A, compute_uv=False)
+    if sv[-1] < 1e-9 * sv[0]:
+        raise CalibrationInputError("tool origins do not span a sphere: pivot about two axes")
+    x, *_ = np.linalg.lstsq(A, b, rcond=None)
+    centre = x[:3]
+    tip = np.mean(np.einsum("nji,nj->ni", T[:, :3, :3], centre - t), axis=0)
+    return tip, centre
+
+
+_SOLVERS = {PivotMethod.AOS: _aos, PivotMethod.TWO_STEP: _two_step, PivotMethod.SPHERE: _sphere}
+
+
+def pivot_calibration(
+    T_tracker_tool: FloatArray,
+    method: PivotMethod = PivotMethod.AOS,
+    *,
+    ransac_threshold_m: float = 0.0015,
+    ransac_iterations: int = 200,
+    seed: int = 0,
+) -> PivotResult:
+    """Pivot point and tip offset from (N, 4, 4) tool poses [m] (NaN poses are ignored).
+
+    RANSAC fits the one-step model to random triples of poses, keeps the largest set whose
+    residuals are below ``ransac_threshold_m`` and refits on it.
+    """
+    T = _check(T_tracker_tool)
+    if method is not PivotMethod.RANSAC:
+        tip, pivot = _SOLVERS[method](T)
+        res = _residuals(T, tip, pivot)
+        inliers = np.ones(T.shape[0], dtype=bool)
+    else:
+        rng = np.random.default_rng(seed)
+        best = np.zeros(T.shape[0], dtype=bool)
+        for _ in range(ransac_iterations):
+            idx = rng.choice(T.shape[0], size=MIN_POSES, replace=False)
+            try:
+                tip, pivot = _aos(T[idx])
+            except CalibrationInputError:
+                continue
+            inl = _residuals(T, tip, pivot) < ransac_threshold_m
+            if inl.sum() > best.sum():
+                best = inl
+        if best.sum() < MIN_POSES:
+            raise CalibrationInputError(
+                f"RANSAC found no {MIN_POSES} poses that agree within {ransac_threshold_m * 1e3:g} mm"
+            )
+        tip, pivot = _aos(T[best])
+        res = _residuals(T, tip, pivot)
+        inliers = best
+    rms = float(np.sqrt(np.mean(res[inliers] ** 2)))
+    return PivotResult(pivot, tip, rms, res, inliers, method)

@@ -1,0 +1,110 @@
+"""Pose files as optical trackers export them: ``qw,qx,qy,qz,x_mm,y_mm,z_mm``, one pose a row.
+
+A row of NaN means the tool was not visible; such rows are skipped with a warning. Quaternions may
+be slightly un-normalised (NDI reports them so); one whose norm is not within 1 ± 0.01 is not a
+rotation and is refused.
+"""
+
+from __future__ import annotations
+
+import csv
+import warnings
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+
+from tandem.calibration.exceptions import CalibrationInputError
+
+FloatArray = NDArray[np.float64]
+HEADER = ["qw", "qx", "qy", "qz", "x_mm", "y_mm", "z_mm"]
+QUATERNION_NORM_TOLERANCE = 0.01
+
+
+class SkippedRowsWarning(UserWarning):
+    """Rows of a pose file were skipped because the tool was not visible."""
+
+
+def transforms_from_rows(
+    rows: FloatArray, *, source: str = "poses"
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """(N, 7) rows → (N, 4, 4) transforms in metres and a mask of the visible rows.
+
+    Invisible rows (any NaN) give NaN transforms and ``False`` in the mask.
+    """
+    rows = np.asarray(rows, dtype=np.float64)
+    if rows.ndim != 2 or rows.shape[1] != 7:
+        raise CalibrationInputError(
+            f"{source}: expected 7 columns {','.join(HEADER)}; got {rows.shape}"
+        )
+    visible = np.all(np.isfinite(rows), axis=1)
+    T = np.full((rows.shape[0], 4, 4), np.nan)
+    for i in np.flatnonzero(visible):
+        qw, qx, qy, qz = rows[i, :4]
+        norm = float(np.sqrt(qw * qw + qx * qx + qy * qy + qz * qz))
+        if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
+            raise CalibrationInputError(
+                f"{source} row {i + 1}: quaternion ({qw:g}, {qx:g}, {qy:g}, {qz:g}) has norm "
+                f"{norm:.4g}; a rotation needs norm 1 (within {QUATERNION_NORM_TOLERANCE})"
+            )
+        T[i] = np.eye(4)
+        T[i, :3, :3] = Rotation.from_quat([qx, qy, qz, qw]).as_matrix()
+        T[i, :3, 3] = rows[i, 4:] / 1000.0
+    return T, visible
+
+
+def rows_from_transforms(T: FloatArray) -> FloatArray:
+    """(N, 4, 4) transforms [m] → (N, 7) rows ``qw,qx,qy,qz,x_mm,y_mm,z_mm``."""
+    T = np.asarray(T, dtype=np.float64)
+    q = Rotation.from_matrix(T[:, :3, :3]).as_quat()  # x, y, z, w
+    return np.column_stack([q[:, 3], q[:, :3], T[:, :3, 3] * 1000.0])
+
+
+def read_poses_csv(path: str | Path) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """Read a pose file: (N, 4, 4) transforms [m] (NaN where not visible) and the visible mask."""
+    p = Path(path)
+    try:
+        lines = p.read_text().splitlines()
+    except OSError as exc:
+        raise CalibrationInputError(f"cannot read pose file {p}: {exc.strerror}") from None
+    rows = list(csv.reader(lines))
+    if not rows or [h.strip() for h in rows[0]] != HEADER:
+        got = ",".join(rows[0]) if rows else "nothing"
+        raise CalibrationInputError(f"pose file {p}: header must be {','.join(HEADER)}; got {got}")
+    values = []
+    for lineno, row in enumerate(rows[1:], start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
+        if len(row) != 7:
+            raise CalibrationInputError(
+                f"pose file {p} line {lineno}: expected 7 values; got {len(row)}"
+            )
+        try:
+            values.append([float(c) for c in row])
+        except ValueError:
+            raise CalibrationInputError(
+                f"pose file {p} line {lineno}: values must be numbers; got {row}"
+            ) from None
+    if not values:
+        raise CalibrationInputError(f"pose file {p} has no poses")
+    T, visible = transforms_from_rows(np.array(values), source=f"pose file {p}")
+    hidden = int((~visible).sum())
+    if hidden:
+        warnings.warn(
+            f"pose file {p}: {hidden} of {len(visible)} rows are NaN (tool not visible) and were skipped",
+            SkippedRowsWarning,
+            stacklevel=2,
+        )
+    return T, visible
+
+
+def write_poses_csv(path: str | Path, T: FloatArray) -> None:
+    """Write (N, 4, 4) transforms [m] as a pose file (NaN transforms as rows of NaN)."""
+    T = np.asarray(T, dtype=np.float64)
+    out = np.full((T.shape[0], 7), np.nan)
+    ok = np.all(np.isfinite(T.reshape(T.shape[0], -1)), axis=1)
+    if ok.any():
+        out[ok] = rows_from_transforms(T[ok])
+    lines = [",".join(HEADER)] + [",".join(f"{v:.9g}" for v in row) for row in out]
+    Path(path).write_text("\n".join(lines) + "\n")
