@@ -103,7 +103,11 @@ def write_samples_csv(path: str | Path, cable_m: FloatArray, tip_m: FloatArray) 
 
 
 def _bernstein_design(l: FloatArray, degree: int, norm: float) -> FloatArray:
-    return np.stack([bernstein_basis(float(li) / norm, degree) for li in l])
+    """(N, degree + 1) Bernstein basis at every sample (vectorised ``bernstein_basis``)."""
+    s = (np.asarray(l, dtype=np.float64) / norm)[:, None]
+    k = np.arange(degree + 1)[None, :]
+    binom = bernstein_basis(0.5, degree) / 0.5**degree  # C(n, k)
+    return np.asarray(binom[None, :] * s**k * (1.0 - s) ** (degree - k), dtype=np.float64)
 
 
 def _monotone_fit(l: FloatArray, y: FloatArray, degree: int, norm: float) -> FloatArray:
@@ -127,11 +131,20 @@ def _sine_fit(px: FloatArray, z: FloatArray) -> FloatArray:
             np.sum(a[:, None] * np.sin(b[:, None] * px[None, :] + c[:, None]), axis=0)
         )
 
+    def jac(theta: FloatArray) -> FloatArray:
+        a, b, c = theta[0::3], theta[1::3], theta[2::3]
+        arg = b[:, None] * px[None, :] + c[:, None]
+        J = np.empty((px.size, 9))
+        J[:, 0::3] = np.sin(arg).T
+        J[:, 1::3] = (a[:, None] * px[None, :] * np.cos(arg)).T
+        J[:, 2::3] = (a[:, None] * np.cos(arg)).T
+        return J
+
     amp = float(np.max(np.abs(z)))
     for k in (0.5, 1.0, 1.5, 2.0, 3.0):
         b1 = k * np.pi / 2.0 / span
         x0 = np.array([amp, b1, np.pi / 2, 0.01 * amp, 2 * b1, 0.0, 0.01 * amp, 3 * b1, 0.0])
-        sol = least_squares(lambda th: model(th) - z, x0, method="lm", max_nfev=4000)
+        sol = least_squares(lambda th: model(th) - z, x0, jac=jac, method="lm", max_nfev=2000)
         if sol.cost < best_cost:
             best, best_cost = sol.x, sol.cost
     assert best is not None

@@ -131,7 +131,8 @@ def pivot_calibration(
     """Pivot point and tip offset from (N, 4, 4) tool poses [m] (NaN poses are ignored).
 
     RANSAC fits the one-step model to random triples of poses, keeps the largest set whose
-    residuals are below ``ransac_threshold_m`` and refits on it.
+    residuals are below ``ransac_threshold_m``, then refits on that set and re-selects the poses
+    within the threshold until the set no longer changes.
     """
     T = _check(T_tracker_tool)
     if method is not PivotMethod.RANSAC:
@@ -154,8 +155,14 @@ def pivot_calibration(
             raise CalibrationInputError(
                 f"RANSAC found no {MIN_POSES} poses that agree within {ransac_threshold_m * 1e3:g} mm"
             )
-        tip, pivot = _aos(T[best])
-        res = _residuals(T, tip, pivot)
+        # Local optimisation: refit on the consensus set and re-select until it settles.
         inliers = best
+        for _ in range(10):
+            tip, pivot = _aos(T[inliers])
+            res = _residuals(T, tip, pivot)
+            new = res < ransac_threshold_m
+            if new.sum() < MIN_POSES or np.array_equal(new, inliers):
+                break
+            inliers = new
     rms = float(np.sqrt(np.mean(res[inliers] ** 2)))
     return PivotResult(pivot, tip, rms, res, inliers, method)

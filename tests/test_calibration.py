@@ -1,0 +1,297 @@
+"""Calibration: accuracy over many seeds, agreement with independent solutions, bad input."""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from tandem.calibration import (
+    HandEyeMethod,
+    PivotMethod,
+    fit_cdm,
+    hand_eye,
+    pivot_calibration,
+    read_poses_csv,
+    write_poses_csv,
+)
+from tandem.calibration.cdm_fit import read_samples_csv, write_samples_csv
+from tandem.calibration.exceptions import CalibrationInputError
+from tandem.calibration.poses import SkippedRowsWarning
+from tandem.cli.main import main
+from tandem.kinematics import CDMModel, CDMParameters
+from tandem.kinematics.transforms import invert, make_transform, rotation_angle
+from tandem.sim.calibration_data import cdm_samples, handeye_poses, pivot_poses
+
+SEEDS = range(40)
+
+
+def true_pivot(scene):
+    T = invert(scene.T_base_ref)
+    return T[:3, :3] @ scene.p_rcm + T[:3, 3]
+
+
+def independent_one_step(T):
+    """Yaniv's one-step solution through the normal equations (a second implementation)."""
+    M = np.zeros((6, 6))
+    v = np.zeros(6)
+    for Ti in T:
+        A = np.hstack([Ti[:3, :3], -np.eye(3)])
+        M += A.T @ A
+        v += A.T @ (-Ti[:3, 3])
+    return np.linalg.solve(M, v)
+
+
+def test_pivot_accuracy_over_seeds(scene):
+    """20 poses over ±30° at 0.35 mm: the pivot within 0.6 mm in ≥ 90 % of seeds; = one-step."""
+    truth = true_pivot(scene)
+    ok = 0
+    for seed in SEEDS:
+        T = pivot_poses(scene, np.random.default_rng(seed))
+        r = pivot_calibration(T, PivotMethod.AOS)
+        ok += np.linalg.norm(r.pivot_point - truth) < 0.0006
+        x = independent_one_step(T)
+        assert np.linalg.norm(r.pivot_point - x[3:]) < 1e-5  # 0.01 mm
+        assert np.linalg.norm(r.tip_offset - x[:3]) < 1e-5
+    assert ok / len(SEEDS) >= 0.9
+
+
+def test_two_step_and_sphere_find_the_pivot_without_noise(scene):
+    """Every method recovers the exact pivot and tip from noise-free poses."""
+    from tandem.sim.calibration_data import CalibrationDataParameters
+
+    exact = CalibrationDataParameters(noise_rms_m=0.0, rotation_noise_rms_rad=0.0)
+    T = pivot_poses(scene, np.random.default_rng(0), exact)
+    for m in PivotMethod:
+        r = pivot_calibration(T, m)
+        assert np.linalg.norm(r.pivot_point - true_pivot(scene)) < 1e-9
+        assert r.tip_offset == pytest.approx([0.0, 0.0, -0.160], abs=1e-9)
+        assert r.rms_m < 1e-9
+
+
+def test_ransac_rejects_gross_outliers(scene):
+    """With 3 of 20 poses off by centimetres, RANSAC finds the 17 good ones.
+
+    Its answer then equals the one-step solution on the clean poses (so it keeps the accuracy the
+    17 good poses allow: ≈ 86 % of seeds within 0.6 mm, against 94 % for 20 good poses), while
+    the plain one-step solution on all 20 is ruined.
+    """
+    truth = true_pivot(scene)
+    same = ok = bad_aos = 0
+    for seed in SEEDS:
+        rng = np.random.default_rng(seed)
+        T = pivot_poses(scene, rng)
+        outliers = rng.choice(len(T), 3, replace=False)
+        for i in outliers:
+            T[i, :3, 3] += rng.normal(scale=0.02, size=3)
+        clean = np.ones(len(T), dtype=bool)
+        clean[outliers] = False
+        r = pivot_calibration(T, PivotMethod.RANSAC, seed=seed)
+        oracle = pivot_calibration(T[clean])
+        same += np.linalg.norm(r.pivot_point - oracle.pivot_point) < 1e-5
+        ok += np.linalg.norm(r.pivot_point - truth) < 0.0006
+        bad_aos += np.linalg.norm(pivot_calibration(T).pivot_point - truth) > 0.0006
+    assert same / len(SEEDS) >= 0.95
+    assert ok / len(SEEDS) >= 0.8
+    assert bad_aos / len(SEEDS) > 0.5
+
+
+def _handeye_errors(scene, r):
+    X = scene.T_flange_cdmbase @ make_transform(np.eye(3), [0, 0, 0.035])
+    Y = invert(scene.T_base_ref)
+    return (
+        np.linalg.norm(r.T_flange_jig[:3, 3] - X[:3, 3]),
+        np.rad2deg(rotation_angle(r.T_flange_jig[:3, :3].T @ X[:3, :3])),
+        np.linalg.norm(r.T_ref_base[:3, 3] - Y[:3, 3]),
+    )
+
+
+def test_handeye_accuracy_over_seeds_and_better_than_linear(scene):
+    """15 poses: F_Base ≤ 0.6 mm and 0.1°, F_TR ≤ 1 mm in ≥ 90 % of seeds; beats OpenCV alone."""
+    ok = 0
+    refined_t, linear_t = [], []
+    for seed in SEEDS:
+        A, B = handeye_poses(scene, np.random.default_rng(seed))
+        et, er, ey = _handeye_errors(scene, hand_eye(A, B))
+        ok += et < 0.0006 and er < 0.1 and ey < 0.001
+        refined_t.append(et)
+        linear_t.append(_handeye_errors(scene, hand_eye(A, B, refine=False))[0])
+    assert ok / len(SEEDS) >= 0.9
+    assert np.median(refined_t) < np.median(linear_t)
+    assert np.percentile(refined_t, 90) < np.percentile(linear_t, 90)
+
+
+@pytest.mark.parametrize("method", list(HandEyeMethod), ids=lambda m: m.value)
+def test_every_handeye_method_is_exact_without_noise(scene, method):
+    """With noise-free poses each OpenCV method (mapped to this setup) recovers X and Y exactly."""
+    from tandem.sim.calibration_data import CalibrationDataParameters
+
+    exact = CalibrationDataParameters(
+        noise_rms_m=0.0, rotation_noise_rms_rad=0.0, robot_error_m=0.0, robot_error_rad=0.0
+    )
+    A, B = handeye_poses(scene, np.random.default_rng(1), exact)
+    et, er, ey = _handeye_errors(scene, hand_eye(A, B, method, refine=False))
+    assert et < 1e-9 and er < 1e-5 and ey < 1e-9  # er in degrees
+
+
+def test_cdm_fit_held_out_error_is_at_the_noise(tmp_path):
+    """Held-out RMS within 1.5× the tracker noise; the file loads and gives the same model."""
+    for seed in range(5):
+        cable, tips = cdm_samples(np.random.default_rng(seed))
+        test = np.zeros(len(cable), dtype=bool)
+        test[2:-2:4] = True
+        fit = fit_cdm(cable[~test], tips[~test])
+        held = np.linalg.norm(fit.predict(cable[test]) - tips[test], axis=1)
+        assert np.sqrt(np.mean(held**2)) < 1.5 * 0.00035
+        assert fit.max_m >= fit.rms_m
+    path = tmp_path / "cdm.json"
+    fit.params.save(path)
+    loaded = CDMModel(CDMParameters.load(path))
+    assert loaded.position(0.003) == pytest.approx(CDMModel(fit.params).position(0.003))
+
+
+def test_cdm_fit_recovers_an_exact_paper_form_model():
+    """Noise-free samples of a model in the paper's form are fitted to (nearly) zero error."""
+    cable = np.linspace(0.0, 0.005, 60)
+    arc = []
+    for l in cable:
+        th = np.deg2rad(90.0) * l / 0.005
+        px = 0.035 * (1 - np.cos(th)) / max(th, 1e-9) if th > 0 else 0.0
+        pz = 0.035 * np.sin(th) / th if th > 0 else 0.035
+        arc.append([px, 0.0, pz])
+    fit = fit_cdm(cable, np.array(arc))
+    assert fit.rms_m < 2e-5
+    assert abs(fit.bend_plane_rad) < 1e-9
+
+
+def test_pose_files_round_trip_and_skip_hidden_rows(tmp_path):
+    """Poses survive the CSV (mm, quaternions); NaN rows are skipped with a warning."""
+    rng = np.random.default_rng(0)
+    T = np.array(
+        [
+            make_transform(Rotation.random(random_state=i).as_matrix(), rng.normal(size=3))
+            for i in range(5)
+        ]
+    )
+    T[2] = np.nan
+    f = tmp_path / "poses.csv"
+    write_poses_csv(f, T)
+    with pytest.warns(SkippedRowsWarning, match="1 of 5"):
+        back, visible = read_poses_csv(f)
+    assert visible.tolist() == [True, True, False, True, True]
+    assert back[visible] == pytest.approx(T[visible], abs=1e-8)
+
+
+@pytest.mark.parametrize(
+    ("text", "fragment"),
+    [
+        ("qw,qx,qy,qz,x,y,z\n1,0,0,0,0,0,0\n", "header"),
+        ("qw,qx,qy,qz,x_mm,y_mm,z_mm\n1,0,0,0,0,0\n", "7 values"),
+        ("qw,qx,qy,qz,x_mm,y_mm,z_mm\n2,0,0,0,0,0,0\n", "norm 2"),
+        ("qw,qx,qy,qz,x_mm,y_mm,z_mm\n1,0,0,a,0,0,0\n", "numbers"),
+    ],
+)
+def test_bad_pose_files(tmp_path, text, fragment):
+    """Bad headers, short rows, non-rotation quaternions and text are refused by name."""
+    f = tmp_path / "bad.csv"
+    f.write_text(text)
+    with pytest.raises(CalibrationInputError, match=fragment):
+        read_poses_csv(f)
+
+
+def test_bad_calibration_inputs(scene):
+    """Too few poses, no rotation, single-axis rotation and mismatched rows are refused."""
+    T = pivot_poses(scene, np.random.default_rng(0))
+    with pytest.raises(CalibrationInputError, match="at least 3"):
+        pivot_calibration(T[:2])
+    same = np.repeat(T[:1], 5, axis=0)
+    with pytest.raises(CalibrationInputError, match="two"):
+        pivot_calibration(same)
+    A, B = handeye_poses(scene, np.random.default_rng(0))
+    with pytest.raises(CalibrationInputError, match="at least 3"):
+        hand_eye(A[:2], B[:2])
+    with pytest.raises(CalibrationInputError, match="15 robot poses but 14"):
+        hand_eye(A, B[:14])
+    single = np.array(
+        [
+            A[0] @ make_transform(Rotation.from_rotvec([0, 0, a]).as_matrix(), [0.01 * a, 0, 0])
+            for a in np.linspace(-0.5, 0.5, 8)
+        ]
+    )
+    with pytest.raises(CalibrationInputError, match="same axis"):
+        hand_eye(single, B[:8])
+    with pytest.raises(CalibrationInputError, match="rotate"):
+        hand_eye(np.repeat(A[:1], 6, axis=0), B[:6])
+    with pytest.raises(CalibrationInputError, match="at least 12"):
+        fit_cdm(np.linspace(0, 0.005, 5), np.zeros((5, 3)))
+    with pytest.raises(CalibrationInputError, match="range of cable"):
+        fit_cdm(np.full(20, 0.002), np.zeros((20, 3)))
+
+
+def test_cli_writes_the_documented_json(tmp_path, capsys):
+    """Calibrate pivot/handeye/cdm produce the JSON keys of the issue from simulated files."""
+    assert main(["calibrate", "simulate", "--out", str(tmp_path), "--seed", "3"]) == 0
+    out = tmp_path / "r.json"
+    assert (
+        main(
+            ["calibrate", "pivot", "--poses", str(tmp_path / "pivot_poses.csv"), "--json", str(out)]
+        )
+        == 0
+    )
+    p = json.loads(out.read_text())
+    truth = json.loads((tmp_path / "truth.json").read_text())
+    assert set(p) >= {"pivot_point_mm", "tip_offset_mm", "rms_mm"}
+    assert np.linalg.norm(np.array(p["pivot_point_mm"]) - truth["pivot_point_mm"]) < 1.0
+    args = ["calibrate", "handeye", "--robot", str(tmp_path / "flange_poses.csv")]
+    args += ["--tracker", str(tmp_path / "jig_poses.csv"), "--json", str(out)]
+    assert main(args) == 0
+    h = json.loads(out.read_text())
+    assert set(h) >= {"T_flange_jig", "T_tracker_base", "rms_mm", "rms_deg"}
+    assert np.abs(np.array(h["T_flange_jig"]) - truth["T_flange_jig"])[:3, 3].max() < 1.0
+    params = tmp_path / "cdm.json"
+    args = [
+        "calibrate",
+        "cdm",
+        "--samples",
+        str(tmp_path / "cdm_samples.csv"),
+        "--out",
+        str(params),
+    ]
+    assert main([*args, "--json", str(out)]) == 0
+    c = json.loads(out.read_text())
+    assert set(c) >= {"degree", "rms_mm", "max_mm"}
+    assert CDMParameters.load(params).form.value == "paper"
+
+
+def test_sample_file_round_trip(tmp_path):
+    """CDM samples survive the CSV; NaN rows are skipped with a warning."""
+    cable, tips = cdm_samples(np.random.default_rng(0))
+    tips[3] = np.nan
+    f = tmp_path / "s.csv"
+    write_samples_csv(f, cable, tips)
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        c2, t2 = read_samples_csv(f)
+    assert any(issubclass(x.category, SkippedRowsWarning) for x in w)
+    assert len(c2) == len(cable) - 1
+    assert t2[:3] == pytest.approx(tips[:3], abs=1e-8)
+
+
+def test_calibrated_run_matches_the_run_on_true_parameters(scene):
+    """Calibrating first changes the (tracked) mean error by less than 0.1 mm."""
+    from tandem.kinematics import default_cdm
+    from tandem.sim.calibrated import calibrate_setup
+    from tandem.sim.experiment import run_trial
+    from tandem.sim.paths import paper_path
+
+    wp = paper_path("paper2", default_cdm())[:20]
+    setup = calibrate_setup(scene, seed=5)
+    assert setup.p_rcm_error_mm < 1.5
+    a = run_trial("p", wp, seed=5, scene=scene).summary()
+    b = run_trial("p", wp, seed=5, scene=scene, calibration=setup.calibration).summary()
+    assert b["waypoints_reached"] == b["waypoints_total"]
+    assert b["constraint_violations"] == 0
+    assert abs(a["mean_error_mm"] - b["mean_error_mm"]) < 0.1
