@@ -89,7 +89,13 @@ def run_experiment_command(args: argparse.Namespace, console: Console) -> int:
             progress.update(tasks[i], completed=idx)
 
         results = run_plan(
-            specs, scene=scene, settings=settings, cdm=cdm, calibration=calibration, on_tick=on_tick
+            specs,
+            scene=scene,
+            settings=settings,
+            cdm=cdm,
+            calibration=calibration,
+            on_tick=on_tick,
+            log_root=out_dir,
         )
     wall = time.perf_counter() - wall0
     for t in table_one(results):
@@ -125,38 +131,17 @@ def run_experiment_command(args: argparse.Namespace, console: Console) -> int:
         res.write_text(json.dumps(record, indent=2) + "\n")
         written.append(res)
         if not args.no_figures:
-            written += _figures(out_dir, results, cdm, scene)
+            from tandem.io.runlog import run_directories
+            from tandem.report import write_report
+
+            written += write_report(list(run_directories([out_dir])), out_dir / "report.html")
     if args.json_file:
         Path(args.json_file).write_text(json.dumps(record, indent=2) + "\n")
         written.append(Path(args.json_file))
     for w in written:
         console.print(f"wrote {w}")
+    if out_dir is not None and not args.no_figures:
+        console.print(f"[bold]Report:[/] {out_dir / 'report.html'}")
     bad = sum(r.constraint_violations for r in results)
     incomplete = sum(r.waypoints_reached < r.waypoints_total for r in results)
     return 0 if bad == 0 and incomplete == 0 else 1
-
-
-def _figures(out_dir: Path, results: list[TrialResult], cdm: object, scene: object) -> list[Path]:
-    from tandem.sim.geometry import distance_to_polyline
-    from tandem.viz.figures import figure7_workspace, figure9_paths
-
-    goals = list({r.path: r.waypoints_cup for r in results}.items())
-    anatomy = scene.anatomy  # type: ignore[attr-defined]
-    f7 = figure7_workspace(
-        out_dir / "fig7_workspace.png",
-        cdm=cdm,  # type: ignore[arg-type]
-        anatomy=anatomy,
-        goal_paths_cup=[g for _, g in goals],
-    )
-    traces = [
-        (
-            f"{r.path} seed {r.seed}",
-            r.marker_cup,
-            distance_to_polyline(r.marker_cup, r.waypoints_cup),
-        )
-        for r in results
-    ]
-    f9 = figure9_paths(
-        out_dir / "fig9_paths.png", goal_paths_cup=goals, traces_cup=traces, anatomy=anatomy
-    )
-    return [f7, f9]

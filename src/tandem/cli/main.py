@@ -42,9 +42,13 @@ def _parser() -> argparse.ArgumentParser:
     )
     ex.add_argument("--trials", type=int, default=1, help="trials of the path (default: 1)")
     ex.add_argument("--seed", type=int, default=0, help="seed of the first trial (default: 0)")
-    ex.add_argument("--out", help="directory for figures and per-trial results")
+    ex.add_argument(
+        "--out", help="directory for one run directory per trial, results.json and the report"
+    )
     ex.add_argument("--json", dest="json_file", help="write the results as JSON to this file")
-    ex.add_argument("--no-figures", action="store_true", help="do not draw the PNG figures")
+    ex.add_argument(
+        "--no-figures", action="store_true", help="do not write the report and its PNG figures"
+    )
     ex.add_argument(
         "--calibrated",
         action="store_true",
@@ -55,6 +59,10 @@ def _parser() -> argparse.ArgumentParser:
     from tandem.cli.calibrate_cmd import add_parser as add_calibrate
 
     add_calibrate(sub)
+
+    rp = sub.add_parser("report", help="write an HTML report of recorded runs")
+    rp.add_argument("runs", nargs="+", help="run directories, or folders that hold them")
+    rp.add_argument("--out", help="HTML file (default: report.html beside the first run)")
 
     be = sub.add_parser(
         "bench",
@@ -85,6 +93,17 @@ def main(argv: Sequence[str] | None = None, console: Console | None = None) -> i
             from tandem.cli.calibrate_cmd import run_calibrate_command
 
             return run_calibrate_command(args, console)
+        if args.command == "report":
+            from pathlib import Path
+
+            from tandem.io.runlog import run_directories
+            from tandem.report import write_report
+
+            dirs = list(run_directories(args.runs))
+            out = Path(args.out) if args.out else dirs[0].parent / "report.html"
+            for f in write_report(dirs, out):
+                console.print(f"wrote {f}")
+            return 0
         if args.command == "bench":
             from tandem.cli.bench_cmd import run_bench_command
 

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
+from enum import Enum
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from tandem.io.runlog import RunLogWriter
 from tandem.kinematics import CDMModel
 from tandem.sim.experiment import (
     Calibration,
@@ -16,6 +19,7 @@ from tandem.sim.experiment import (
     TickRecord,
     TrialResult,
     run_trial,
+    true_calibration,
 )
 from tandem.sim.paths import PAPER_PATHS, check_reachable, load_path_csv, paper_path
 from tandem.sim.scene import Scene
@@ -63,6 +67,41 @@ def plan(
     return out
 
 
+def _plain(value: Any) -> Any:
+    if isinstance(value, Enum):
+        return value.value
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def trial_meta(
+    spec: TrialSpec, scene: Scene, settings: ExperimentSettings, calibration: Calibration
+) -> dict[str, Any]:
+    """What a run directory's ``meta.json`` records about the trial (SI, named units)."""
+    return {
+        "kind": "simulation",
+        "path": spec.path,
+        "seed": spec.seed,
+        "settings": _plain(asdict(settings)),
+        "scene": {
+            "arm": scene.arm_name,
+            "T_flange_cdmbase": scene.T_flange_cdmbase,
+            "T_base_cup": scene.T_base_cup,
+            "T_base_ref": scene.T_base_ref,
+            "anatomy": _plain(asdict(scene.anatomy)),
+        },
+        "controller_calibration": {
+            "T_flange_cdmbase": calibration.T_flange_cdmbase,
+            "T_base_cup": calibration.T_base_cup,
+            "T_base_ref": calibration.T_base_ref,
+            "cdm": calibration.cdm.params.to_dict(),
+        },
+    }
+
+
 def run_plan(
     specs: list[TrialSpec],
     *,
@@ -71,23 +110,58 @@ def run_plan(
     cdm: CDMModel,
     calibration: Calibration | None = None,
     on_tick: Callable[[int, TickRecord], None] | None = None,
+    log_root: Path | None = None,
 ) -> list[TrialResult]:
-    """Run every trial in order; ``on_tick(trial_index, record)`` follows progress."""
+    """Run every trial in order; ``on_tick(trial_index, record)`` follows progress.
+
+    With ``log_root``, each trial writes a run directory ``trial-NN-PATH-seedS`` under it as it runs.
+    """
     results = []
     for i, spec in enumerate(specs):
-        cb = None if on_tick is None else (lambda rec, i=i: on_tick(i, rec))
-        results.append(
-            run_trial(
+        calib = calibration or true_calibration(scene, cdm)
+        writer = None
+        if log_root is not None:
+            writer = RunLogWriter(
+                log_root / f"trial-{i + 1:02d}-{spec.path}-seed{spec.seed}",
+                trial_meta(spec, scene, settings, calib),
+                spec.waypoints_cup,
+            )
+
+        def cb(rec: TickRecord, i: int = i, writer: RunLogWriter | None = writer) -> None:
+            if writer is not None:
+                writer.write(
+                    time_s=rec.time_s,
+                    q=rec.q,
+                    dq=rec.dq,
+                    marker_cup_m=rec.marker_cup,
+                    true_tip_cup_m=rec.true_tip_cup,
+                    goal_index=rec.goal_index,
+                    status=rec.status.value,
+                    active=rec.active,
+                    solve_time_s=rec.solve_time_s,
+                    iterations=rec.iterations,
+                )
+            if on_tick is not None:
+                on_tick(i, rec)
+
+        try:
+            result = run_trial(
                 spec.path,
                 spec.waypoints_cup,
                 seed=spec.seed,
                 scene=scene,
                 settings=settings,
                 cdm=cdm,
-                calibration=calibration,
-                on_tick=cb,
+                calibration=calib,
+                on_tick=cb if (writer is not None or on_tick is not None) else None,
             )
-        )
+        except BaseException:
+            if writer is not None:
+                writer.close(status="interrupted")
+            raise
+        if writer is not None:
+            writer.close(result.summary())
+        results.append(result)
     return results
 
 

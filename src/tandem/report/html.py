@@ -1,0 +1,190 @@
+"""``tandem report``: one self-contained HTML file (figures embedded) for recorded runs.
+
+It holds the paper's Table I layout, the one-sided t-test, the error over time, an error
+histogram, the Fig. 7 and Fig. 9 style plots and the distribution of solve times; every figure
+is also written as a PNG next to the HTML file.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tandem.io.runlog import RunLog
+from tandem.kinematics import CDMModel, CDMParameters
+from tandem.sim.geometry import distance_to_polyline
+from tandem.sim.scene import Anatomy
+
+FloatArray = NDArray[np.float64]
+
+_TABLE_ROWS = (
+    ("Mean Error (mm)", "mean_error_mm", "{:.2f}"),
+    ("Maximum Error (mm)", "max_error_mm", "{:.2f}"),
+    ("Stdev of Error (mm)", "std_error_mm", "{:.2f}"),
+    ("True mean error (mm)", "true_mean_error_mm", "{:.2f}"),
+    ("Traversal (s)", "duration_s", "{:.0f}"),
+    ("Waypoints reached", "waypoints_reached", "{}"),
+    ("Constraint violations", "constraint_violations", "{}"),
+)
+
+
+def tracked_errors(log: RunLog) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Per new tracker sample after the first waypoint: time [s], marker [mm] (N, 3), error [mm]."""
+    t = log.ticks["time_s"].astype(np.float64)
+    m = log.xyz("marker")
+    started = log.ticks["goal_index"].astype(np.float64) >= 1
+    visible = np.all(np.isfinite(m), axis=1)
+    fresh = np.ones(len(t), dtype=bool)
+    fresh[1:] = np.any(m[1:] != m[:-1], axis=1)  # a new frame changes the reading
+    keep = started & visible & fresh
+    if not keep.any():
+        return np.zeros(0), np.zeros((0, 3)), np.zeros(0)
+    err = distance_to_polyline(m[keep], log.waypoints_mm)
+    return t[keep], m[keep], err
+
+
+def _png(fig: Any, path: Path) -> str:
+    import matplotlib.pyplot as plt
+
+    fig.savefig(path, bbox_inches="tight", dpi=110)
+    plt.close(fig)
+    return base64.b64encode(path.read_bytes()).decode("ascii")
+
+
+def _plots(logs: list[RunLog], stem: Path) -> dict[str, tuple[str, Path]]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from tandem.viz.figures import figure7_workspace, figure9_paths
+
+    out: dict[str, tuple[str, Path]] = {}
+    data = [(log, *tracked_errors(log)) for log in logs]
+
+    fig, ax = plt.subplots(figsize=(8, 3.2))
+    for log, t, _, e in data:
+        if t.size:
+            ax.plot(t - t[0], e, lw=0.6, label=log.directory.name)
+    ax.axhline(1.0, color="k", ls="--", lw=0.8)
+    ax.set_xlabel("time since the first waypoint [s]")
+    ax.set_ylabel("tracked error [mm]")
+    ax.legend(fontsize=7)
+    p = stem.with_name(stem.name + "-error-time.png")
+    out["Error over time"] = (_png(fig, p), p)
+
+    fig, ax = plt.subplots(figsize=(6, 3.2))
+    pooled = np.concatenate([e for *_, e in data]) if data else np.zeros(0)
+    ax.hist(pooled, bins=60, color="tab:blue")
+    ax.set_xlabel("tracked error [mm]")
+    ax.set_ylabel("samples")
+    p = stem.with_name(stem.name + "-error-histogram.png")
+    out["Error histogram"] = (_png(fig, p), p)
+
+    fig, ax = plt.subplots(figsize=(6, 3.2))
+    solve = np.concatenate([log.ticks["solve_time_us"].astype(float) for log in logs])
+    solve = solve[solve > 0]
+    if solve.size:
+        ax.hist(solve, bins=80, range=(0.0, float(np.percentile(solve, 99.5))), color="tab:green")
+        ax.set_title(f"median {np.median(solve):.1f} µs, p99 {np.percentile(solve, 99):.1f} µs")
+    ax.set_xlabel("QP solve time per tick [µs]")
+    ax.set_ylabel("ticks")
+    p = stem.with_name(stem.name + "-solve-time.png")
+    out["Solve time"] = (_png(fig, p), p)
+
+    meta = logs[0].meta
+    anatomy = Anatomy(
+        **{
+            **meta["scene"]["anatomy"],
+            "cable_range_m": tuple(meta["scene"]["anatomy"]["cable_range_m"]),
+        }
+    )
+    cdm = CDMModel(CDMParameters.from_dict(meta["controller_calibration"]["cdm"]))
+    goals = {log.meta["path"]: log.waypoints_mm / 1e3 for log in logs}
+    p = stem.with_name(stem.name + "-fig7-workspace.png")
+    figure7_workspace(p, cdm=cdm, anatomy=anatomy, goal_paths_cup=list(goals.values()))
+    out["Workspace and fixtures (Fig. 7)"] = (base64.b64encode(p.read_bytes()).decode("ascii"), p)
+    p = stem.with_name(stem.name + "-fig9-paths.png")
+    traces = [(log.directory.name, m / 1e3, e / 1e3) for log, _, m, e in data]
+    figure9_paths(p, goal_paths_cup=list(goals.items()), traces_cup=traces, anatomy=anatomy)
+    out["Goal paths and tracked tip (Fig. 9)"] = (
+        base64.b64encode(p.read_bytes()).decode("ascii"),
+        p,
+    )
+    return out
+
+
+def _table_one(logs: list[RunLog]) -> str:
+    parts = []
+    for path in dict.fromkeys(log.meta["path"] for log in logs):
+        rs = [log.meta.get("results", {}) for log in logs if log.meta["path"] == path]
+        head = "".join(f"<th>Trial {i + 1}</th>" for i in range(len(rs)))
+        body = ""
+        for label, key, fmt in _TABLE_ROWS:
+            cells = "".join(f"<td>{fmt.format(r[key]) if key in r else '—'}</td>" for r in rs)
+            body += f"<tr><th>{html.escape(label)}</th>{cells}</tr>"
+        parts.append(
+            f"<h3>Path {html.escape(path)}</h3><table><tr><th></th>{head}</tr>{body}</table>"
+        )
+    return "".join(parts)
+
+
+def write_report(run_dirs: list[Path], out: Path) -> list[Path]:
+    """Write the HTML report and its PNG figures; returns the files written."""
+    from scipy import stats
+
+    logs = [RunLog.read(d) for d in run_dirs]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    stem = out.with_suffix("")
+    plots = _plots(logs, stem)
+    pooled = np.concatenate([tracked_errors(log)[2] for log in logs])
+    if pooled.size > 1:
+        t, p = stats.ttest_1samp(pooled, 1.0, alternative="less")
+        test = (
+            f"One-sided t-test, H0: mean tracked error ≥ 1 mm: n = {pooled.size}, "
+            f"mean = {pooled.mean():.3f} mm, t = {t:.1f}, p {'< 1e-300' if p == 0 else f'= {p:.2g}'}."
+        )
+    else:
+        test = "Too few tracked samples for the t-test."
+    incomplete = [log.directory.name for log in logs if log.meta.get("status") != "complete"]
+    warn = (
+        f"<p class='warn'>Runs that did not complete: {html.escape(', '.join(incomplete))}</p>"
+        if incomplete
+        else ""
+    )
+    figures = "".join(
+        f"<h2>{html.escape(title)}</h2><img alt='{html.escape(title)}' src='data:image/png;base64,{b64}'>"
+        for title, (b64, _) in plots.items()
+    )
+    runs = "".join(
+        f"<li>{html.escape(log.directory.name)}: {html.escape(str(log.meta.get('status')))}, "
+        f"{len(log)} ticks, seed {log.meta.get('seed')}</li>"
+        for log in logs
+    )
+    page = f"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>tandem report</title>
+<style>
+body {{ font-family: system-ui, sans-serif; margin: 2em auto; max-width: 60em; }}
+table {{ border-collapse: collapse; margin: 0.5em 0 1.5em; }}
+th, td {{ border: 1px solid #bbb; padding: 0.25em 0.7em; text-align: right; }}
+th:first-child {{ text-align: left; }}
+img {{ max-width: 100%; }}
+.warn {{ color: #a00; }}
+</style></head><body>
+<h1>tandem run report</h1>
+{warn}
+<h2>Summary of CDM tip errors (cf. paper Table I)</h2>
+{_table_one(logs)}
+<p>{html.escape(test)}</p>
+{figures}
+<h2>Runs</h2><ul>{runs}</ul>
+<p>Made by tandem from {len(logs)} run director{"y" if len(logs) == 1 else "ies"}.</p>
+</body></html>
+"""
+    out.write_text(page)
+    return [out, *(p for _, p in plots.values())]
