@@ -5,13 +5,15 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import asdict
 from pathlib import Path
 
+import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from tandem.sim.experiment import TrialResult
+from tandem.sim.experiment import TickRecord, TrialResult
 
 
 def table_one(results: list[TrialResult]) -> list[Table]:
@@ -70,6 +72,21 @@ def run_experiment_command(args: argparse.Namespace, console: Console) -> int:
         for key, value in calib_record.items():
             t.add_row(key, f"{value:.3f}" if isinstance(value, float) else str(value))
         console.print(t)
+    live = None
+    if args.view:
+        from tandem.sim.experiment import start_configuration, true_calibration
+        from tandem.viz.viewer import LiveView, SceneGeometry
+
+        calib = calibration or true_calibration(scene, cdm)
+        geometry = SceneGeometry(
+            scene.kinematics(calib.cdm),
+            np.asarray(np.linalg.inv(scene.T_base_cup), dtype=np.float64),
+            {**asdict(scene.anatomy)},
+            specs[0].waypoints_cup,
+        )
+        q0 = start_configuration(scene, calib.cdm, specs[0].waypoints_cup[0])
+        live = LiveView(geometry, q0, host=args.host, port=args.port)
+        console.print(f"live view: http://{args.host}:{args.port}")
     wall0 = time.perf_counter()
     with Progress(
         TextColumn("{task.description}"),
@@ -84,9 +101,10 @@ def run_experiment_command(args: argparse.Namespace, console: Console) -> int:
             for i, s in enumerate(specs)
         ]
 
-        def on_tick(i: int, rec: object) -> None:
-            idx = getattr(rec, "goal_index", 0)
-            progress.update(tasks[i], completed=idx)
+        def on_tick(i: int, rec: TickRecord) -> None:
+            progress.update(tasks[i], completed=rec.goal_index)
+            if live is not None:
+                live.on_tick(f"{specs[i].path} trial {i + 1}", rec)
 
         results = run_plan(
             specs,
@@ -142,6 +160,13 @@ def run_experiment_command(args: argparse.Namespace, console: Console) -> int:
         console.print(f"wrote {w}")
     if out_dir is not None and not args.no_figures:
         console.print(f"[bold]Report:[/] {out_dir / 'report.html'}")
+    if live is not None:
+        console.print("live view stays open; Ctrl-C to stop")
+        try:
+            while True:
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            live.view.stop()
     bad = sum(r.constraint_violations for r in results)
     incomplete = sum(r.waypoints_reached < r.waypoints_total for r in results)
     return 0 if bad == 0 and incomplete == 0 else 1

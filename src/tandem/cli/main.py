@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from collections.abc import Sequence
 
@@ -49,6 +50,11 @@ def _parser() -> argparse.ArgumentParser:
     ex.add_argument(
         "--no-figures", action="store_true", help="do not write the report and its PNG figures"
     )
+    ex.add_argument("--view", action="store_true", help="show the simulation live in the browser")
+    ex.add_argument("--port", type=int, default=8080, help="port of the live view (default 8080)")
+    ex.add_argument(
+        "--host", default="127.0.0.1", help="address of the live view (default 127.0.0.1)"
+    )
     ex.add_argument(
         "--calibrated",
         action="store_true",
@@ -59,6 +65,15 @@ def _parser() -> argparse.ArgumentParser:
     from tandem.cli.calibrate_cmd import add_parser as add_calibrate
 
     add_calibrate(sub)
+
+    vw = sub.add_parser("view", help="replay a recorded run in the browser (3D)")
+    vw.add_argument("run", help="a run directory")
+    vw.add_argument("--port", type=int, default=8080)
+    vw.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address to listen on (default 127.0.0.1, this machine only)",
+    )
 
     rp = sub.add_parser("report", help="write an HTML report of recorded runs")
     rp.add_argument("runs", nargs="+", help="run directories, or folders that hold them")
@@ -93,6 +108,13 @@ def main(argv: Sequence[str] | None = None, console: Console | None = None) -> i
             from tandem.cli.calibrate_cmd import run_calibrate_command
 
             return run_calibrate_command(args, console)
+        if args.command == "view":
+            from tandem.viz.viewer import replay
+
+            console.print(f"tandem view: http://{args.host}:{args.port}  (Ctrl-C to stop)")
+            with contextlib.suppress(KeyboardInterrupt):
+                replay(args.run, host=args.host, port=args.port)
+            return 0
         if args.command == "report":
             from pathlib import Path
 
