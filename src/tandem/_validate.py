@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+from enum import Enum
 from typing import TypeVar
 
 import numpy as np
 import numpy.typing as npt
 from numpy.typing import NDArray
 
-from tandem.errors import InvalidInputError
+from tandem.errors import InvalidInputError, UnknownNameError
 
 T = TypeVar("T")
+E = TypeVar("E", bound=Enum)
 FloatArray = NDArray[np.float64]
 
 
@@ -96,3 +98,12 @@ def frozen_new(cls: type[T], values: dict[str, object]) -> T:
     obj = object.__new__(cls)
     obj.__dict__.update(values)
     return obj
+
+
+def parse_enum(cls: type[E], name: str, what: str) -> E:
+    """The member of ``cls`` whose value is ``name`` (case-insensitive); else list the known ones."""
+    for member in cls:
+        if str(member.value).lower() == name.lower():
+            return member
+    known = ", ".join(str(m.value) for m in cls)
+    raise UnknownNameError(f"unknown {what} {name!r}; known: {known}")

@@ -16,7 +16,6 @@ in the paper's form, valid over the sampled cable range.
 
 from __future__ import annotations
 
-import csv
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,10 +26,12 @@ from scipy.optimize import least_squares, lsq_linear
 
 from tandem.calibration.exceptions import CalibrationInputError
 from tandem.calibration.poses import SkippedRowsWarning
+from tandem.errors import InvalidInputError
+from tandem.io.csvfile import read_numeric_csv, write_numeric_csv
 from tandem.kinematics.cdm import CDMForm, CDMModel, CDMParameters, bernstein_basis
 
 FloatArray = NDArray[np.float64]
-SAMPLES_HEADER = ["cable_mm", "x_mm", "y_mm", "z_mm"]
+SAMPLES_HEADER = ("cable_mm", "x_mm", "y_mm", "z_mm")
 MIN_SAMPLES = 12
 
 
@@ -59,35 +60,14 @@ class CDMFitResult:
 
 def read_samples_csv(path: str | Path) -> tuple[FloatArray, FloatArray]:
     """Read ``cable_mm,x_mm,y_mm,z_mm``: (N,) cable [m] and (N, 3) tip [m]; NaN rows skipped."""
-    p = Path(path)
     try:
-        rows = list(csv.reader(p.read_text().splitlines()))
-    except OSError as exc:
-        raise CalibrationInputError(f"cannot read CDM sample file {p}: {exc.strerror}") from None
-    if not rows or [h.strip() for h in rows[0]] != SAMPLES_HEADER:
-        got = ",".join(rows[0]) if rows else "nothing"
-        raise CalibrationInputError(
-            f"CDM sample file {p}: header must be {','.join(SAMPLES_HEADER)}; got {got}"
-        )
-    values = []
-    for lineno, row in enumerate(rows[1:], start=2):
-        if not row or all(not c.strip() for c in row):
-            continue
-        if len(row) != 4:
-            raise CalibrationInputError(
-                f"CDM sample file {p} line {lineno}: expected 4 values; got {len(row)}"
-            )
-        try:
-            values.append([float(c) for c in row])
-        except ValueError:
-            raise CalibrationInputError(
-                f"CDM sample file {p} line {lineno}: values must be numbers in mm; got {row}"
-            ) from None
-    data = np.array(values, dtype=np.float64).reshape(-1, 4)
+        data, _ = read_numeric_csv(path, SAMPLES_HEADER, what="CDM sample file")
+    except InvalidInputError as exc:
+        raise CalibrationInputError(str(exc)) from None
     ok = np.all(np.isfinite(data), axis=1)
     if (~ok).any():
         warnings.warn(
-            f"CDM sample file {p}: {int((~ok).sum())} rows with NaN (tip not visible) were skipped",
+            f"CDM sample file {path}: {int((~ok).sum())} rows with NaN (tip not visible) were skipped",
             SkippedRowsWarning,
             stacklevel=2,
         )
@@ -97,9 +77,7 @@ def read_samples_csv(path: str | Path) -> tuple[FloatArray, FloatArray]:
 
 def write_samples_csv(path: str | Path, cable_m: FloatArray, tip_m: FloatArray) -> None:
     """Write samples as ``cable_mm,x_mm,y_mm,z_mm``."""
-    rows = np.column_stack([cable_m, tip_m]) * 1000.0
-    lines = [",".join(SAMPLES_HEADER)] + [",".join(f"{v:.6f}" for v in r) for r in rows]
-    Path(path).write_text("\n".join(lines) + "\n")
+    write_numeric_csv(path, SAMPLES_HEADER, np.column_stack([cable_m, tip_m]) * 1000.0)
 
 
 def _bernstein_design(l: FloatArray, degree: int, norm: float) -> FloatArray:

@@ -21,8 +21,8 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
+from tandem._validate import parse_enum
 from tandem.calibration.exceptions import CalibrationInputError
-from tandem.errors import UnknownNameError
 from tandem.kinematics.transforms import invert, rotation_log
 
 FloatArray = NDArray[np.float64]
@@ -42,12 +42,8 @@ class HandEyeMethod(Enum):
 
     @classmethod
     def parse(cls, name: str) -> HandEyeMethod:
-        """Method by name, listing the known ones on error."""
-        try:
-            return cls(name.lower())
-        except ValueError:
-            known = ", ".join(m.value for m in cls)
-            raise UnknownNameError(f"unknown hand-eye method {name!r}; known: {known}") from None
+        """Member by name, listing the known ones on error."""
+        return parse_enum(cls, name, "hand-eye method")
 
 
 @dataclass(frozen=True)

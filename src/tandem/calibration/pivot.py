@@ -14,8 +14,8 @@ from enum import Enum
 import numpy as np
 from numpy.typing import NDArray
 
+from tandem._validate import parse_enum
 from tandem.calibration.exceptions import CalibrationInputError
-from tandem.errors import UnknownNameError
 
 FloatArray = NDArray[np.float64]
 MIN_POSES = 3
@@ -31,12 +31,8 @@ class PivotMethod(Enum):
 
     @classmethod
     def parse(cls, name: str) -> PivotMethod:
-        """Method by name, listing the known ones on error."""
-        try:
-            return cls(name)
-        except ValueError:
-            known = ", ".join(m.value for m in cls)
-            raise UnknownNameError(f"unknown pivot method {name!r}; known: {known}") from None
+        """Member by name, listing the known ones on error."""
+        return parse_enum(cls, name, "pivot method")
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,6 @@ rotation and is refused.
 
 from __future__ import annotations
 
-import csv
 import warnings
 from pathlib import Path
 
@@ -16,9 +15,11 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from tandem.calibration.exceptions import CalibrationInputError
+from tandem.errors import InvalidInputError
+from tandem.io.csvfile import read_numeric_csv, write_numeric_csv
 
 FloatArray = NDArray[np.float64]
-HEADER = ["qw", "qx", "qy", "qz", "x_mm", "y_mm", "z_mm"]
+HEADER = ("qw", "qx", "qy", "qz", "x_mm", "y_mm", "z_mm")
 QUATERNION_NORM_TOLERANCE = 0.01
 
 
@@ -63,36 +64,15 @@ def rows_from_transforms(T: FloatArray) -> FloatArray:
 
 def read_poses_csv(path: str | Path) -> tuple[FloatArray, NDArray[np.bool_]]:
     """Read a pose file: (N, 4, 4) transforms [m] (NaN where not visible) and the visible mask."""
-    p = Path(path)
     try:
-        lines = p.read_text().splitlines()
-    except OSError as exc:
-        raise CalibrationInputError(f"cannot read pose file {p}: {exc.strerror}") from None
-    rows = list(csv.reader(lines))
-    if not rows or [h.strip() for h in rows[0]] != HEADER:
-        got = ",".join(rows[0]) if rows else "nothing"
-        raise CalibrationInputError(f"pose file {p}: header must be {','.join(HEADER)}; got {got}")
-    values = []
-    for lineno, row in enumerate(rows[1:], start=2):
-        if not row or all(not c.strip() for c in row):
-            continue
-        if len(row) != 7:
-            raise CalibrationInputError(
-                f"pose file {p} line {lineno}: expected 7 values; got {len(row)}"
-            )
-        try:
-            values.append([float(c) for c in row])
-        except ValueError:
-            raise CalibrationInputError(
-                f"pose file {p} line {lineno}: values must be numbers; got {row}"
-            ) from None
-    if not values:
-        raise CalibrationInputError(f"pose file {p} has no poses")
-    T, visible = transforms_from_rows(np.array(values), source=f"pose file {p}")
+        values, _ = read_numeric_csv(path, HEADER, what="pose file")
+    except InvalidInputError as exc:
+        raise CalibrationInputError(str(exc)) from None
+    T, visible = transforms_from_rows(values, source=f"pose file {path}")
     hidden = int((~visible).sum())
     if hidden:
         warnings.warn(
-            f"pose file {p}: {hidden} of {len(visible)} rows are NaN (tool not visible) and were skipped",
+            f"pose file {path}: {hidden} of {len(visible)} rows are NaN (tool not visible) and were skipped",
             SkippedRowsWarning,
             stacklevel=2,
         )
@@ -106,5 +86,4 @@ def write_poses_csv(path: str | Path, T: FloatArray) -> None:
     ok = np.all(np.isfinite(T.reshape(T.shape[0], -1)), axis=1)
     if ok.any():
         out[ok] = rows_from_transforms(T[ok])
-    lines = [",".join(HEADER)] + [",".join(f"{v:.9g}" for v in row) for row in out]
-    Path(path).write_text("\n".join(lines) + "\n")
+    write_numeric_csv(path, HEADER, out, "{:.9g}")

@@ -13,6 +13,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from tandem.sim.campaign import TABLE_I_ROWS
 from tandem.sim.experiment import TickRecord, TrialResult
 
 
@@ -25,18 +26,8 @@ def table_one(results: list[TrialResult]) -> list[Table]:
         t.add_column("")
         for i in range(len(rs)):
             t.add_column(f"Trial {i + 1}", justify="right")
-        rows = [
-            ("Mean Error (mm)", "mean_error_mm", "{:.2f}"),
-            ("Maximum Error (mm)", "max_error_mm", "{:.2f}"),
-            ("Stdev of Error (mm)", "std_error_mm", "{:.2f}"),
-            ("True mean error (mm)", "true_mean_error_mm", "{:.2f}"),
-            ("True max error (mm)", "true_max_error_mm", "{:.2f}"),
-            ("Traversal (s, simulated)", "duration_s", "{:.0f}"),
-            ("Waypoints reached", "waypoints_reached", "{}"),
-            ("Constraint violations", "constraint_violations", "{}"),
-        ]
         summaries = [r.summary() for r in rs]
-        for label, key, fmt in rows:
+        for label, key, fmt in TABLE_I_ROWS:
             t.add_row(label, *[fmt.format(s[key]) for s in summaries])
         tables.append(t)
     return tables
@@ -118,12 +109,8 @@ def run_experiment_command(args: argparse.Namespace, console: Console) -> int:
     wall = time.perf_counter() - wall0
     for t in table_one(results):
         console.print(t)
-    test = upper_bound_test(results)
-    console.print(
-        f"One-sided t-test, H0: mean tracked error >= {test.bound_mm:.1f} mm: "
-        f"n = {test.samples}, mean = {test.mean_mm:.3f} mm, t = {test.t:.1f}, "
-        f"p {'< 1e-300' if test.p == 0.0 else f'= {test.p:.2g}'}"
-    )
+    test = upper_bound_test(np.concatenate([r.errors_m for r in results]) * 1e3)
+    console.print(test.describe())
     simulated = sum(r.duration_s for r in results)
     console.print(
         f"Simulated {simulated:.0f} s in {wall:.1f} s of wall time "

@@ -13,7 +13,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from tandem.errors import UnknownNameError
+from tandem._validate import parse_enum
 
 FloatArray = NDArray[np.float64]
 
@@ -30,12 +30,8 @@ class SolverName(Enum):
 
     @classmethod
     def parse(cls, name: str) -> SolverName:
-        """Solver by name, with an error listing the known ones."""
-        try:
-            return cls(name.lower())
-        except ValueError:
-            known = ", ".join(s.value for s in cls)
-            raise UnknownNameError(f"unknown QP solver {name!r}; known solvers: {known}") from None
+        """Member by name, listing the known ones on error."""
+        return parse_enum(cls, name, "QP solver")
 
 
 class QPOutcome(NamedTuple):

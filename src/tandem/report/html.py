@@ -17,20 +17,11 @@ from numpy.typing import NDArray
 
 from tandem.io.runlog import RunLog
 from tandem.kinematics import CDMModel, CDMParameters
+from tandem.sim.campaign import TABLE_I_ROWS, upper_bound_test
 from tandem.sim.geometry import distance_to_polyline
 from tandem.sim.scene import Anatomy
 
 FloatArray = NDArray[np.float64]
-
-_TABLE_ROWS = (
-    ("Mean Error (mm)", "mean_error_mm", "{:.2f}"),
-    ("Maximum Error (mm)", "max_error_mm", "{:.2f}"),
-    ("Stdev of Error (mm)", "std_error_mm", "{:.2f}"),
-    ("True mean error (mm)", "true_mean_error_mm", "{:.2f}"),
-    ("Traversal (s)", "duration_s", "{:.0f}"),
-    ("Waypoints reached", "waypoints_reached", "{}"),
-    ("Constraint violations", "constraint_violations", "{}"),
-)
 
 
 def tracked_errors(log: RunLog) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -125,7 +116,7 @@ def _table_one(logs: list[RunLog]) -> str:
         rs = [log.meta.get("results", {}) for log in logs if log.meta["path"] == path]
         head = "".join(f"<th>Trial {i + 1}</th>" for i in range(len(rs)))
         body = ""
-        for label, key, fmt in _TABLE_ROWS:
+        for label, key, fmt in TABLE_I_ROWS:
             cells = "".join(f"<td>{fmt.format(r[key]) if key in r else '—'}</td>" for r in rs)
             body += f"<tr><th>{html.escape(label)}</th>{cells}</tr>"
         parts.append(
@@ -136,21 +127,12 @@ def _table_one(logs: list[RunLog]) -> str:
 
 def write_report(run_dirs: list[Path], out: Path) -> list[Path]:
     """Write the HTML report and its PNG figures; returns the files written."""
-    from scipy import stats
-
     logs = [RunLog.read(d) for d in run_dirs]
     out.parent.mkdir(parents=True, exist_ok=True)
     stem = out.with_suffix("")
     plots = _plots(logs, stem)
     pooled = np.concatenate([tracked_errors(log)[2] for log in logs])
-    if pooled.size > 1:
-        t, p = stats.ttest_1samp(pooled, 1.0, alternative="less")
-        test = (
-            f"One-sided t-test, H0: mean tracked error ≥ 1 mm: n = {pooled.size}, "
-            f"mean = {pooled.mean():.3f} mm, t = {t:.1f}, p {'< 1e-300' if p == 0 else f'= {p:.2g}'}."
-        )
-    else:
-        test = "Too few tracked samples for the t-test."
+    test = upper_bound_test(pooled).describe() if pooled.size > 1 else "Too few tracked samples."
     incomplete = [log.directory.name for log in logs if log.meta.get("status") != "complete"]
     warn = (
         f"<p class='warn'>Runs that did not complete: {html.escape(', '.join(incomplete))}</p>"

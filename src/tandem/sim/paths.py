@@ -9,7 +9,6 @@ lie outside what a rigid tool pivoting in the hole could reach.
 
 from __future__ import annotations
 
-import csv
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,11 +16,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tandem.errors import InvalidInputError, UnknownNameError
+from tandem.io.csvfile import read_numeric_csv, write_numeric_csv
 from tandem.kinematics import CDMModel
 from tandem.sim.scene import Anatomy
 from tandem.sim.workspace import reach
 
 FloatArray = NDArray[np.float64]
+PATH_HEADER = ("x_mm", "y_mm", "z_mm")
 
 
 @dataclass(frozen=True)
@@ -102,49 +103,22 @@ def path_length(points: FloatArray) -> float:
 
 def load_path_csv(path: str | Path) -> FloatArray:
     """Read ``x_mm,y_mm,z_mm`` rows (cup frame) into (N, 3) metres; malformed files raise."""
-    p = Path(path)
-    try:
-        text = p.read_text()
-    except OSError as exc:
-        raise InvalidInputError(f"cannot read path file {p}: {exc.strerror}") from None
-    rows = list(csv.reader(text.splitlines()))
-    if not rows:
-        raise InvalidInputError(f"path file {p} is empty; expected a header x_mm,y_mm,z_mm")
-    header = [h.strip() for h in rows[0]]
-    if header != ["x_mm", "y_mm", "z_mm"]:
+    values, lines = read_numeric_csv(path, PATH_HEADER, what="path file")
+    bad = ~np.all(np.isfinite(values), axis=1)
+    if bad.any():
         raise InvalidInputError(
-            f"path file {p}: header must be x_mm,y_mm,z_mm; got {','.join(header)}"
+            f"path file {path} line {lines[bad][0]}: values must be finite; got {values[bad][0].tolist()}"
         )
-    points = []
-    for lineno, row in enumerate(rows[1:], start=2):
-        if not row or all(not c.strip() for c in row):
-            continue
-        if len(row) != 3:
-            raise InvalidInputError(
-                f"path file {p} line {lineno}: expected 3 values; got {len(row)}"
-            )
-        try:
-            values = [float(c) for c in row]
-        except ValueError:
-            raise InvalidInputError(
-                f"path file {p} line {lineno}: values must be numbers in mm; got {row}"
-            ) from None
-        if not all(np.isfinite(values)):
-            raise InvalidInputError(
-                f"path file {p} line {lineno}: values must be finite; got {row}"
-            )
-        points.append(values)
-    if len(points) < 2:
+    if len(values) < 2:
         raise InvalidInputError(
-            f"path file {p}: a path needs at least 2 waypoints; got {len(points)}"
+            f"path file {path}: a path needs at least 2 waypoints; got {len(values)}"
         )
-    return np.asarray(points, dtype=np.float64) / 1000.0
+    return values / 1000.0
 
 
 def save_path_csv(path: str | Path, points_cup: FloatArray) -> None:
     """Write (N, 3) cup-frame points [m] as ``x_mm,y_mm,z_mm``."""
-    lines = ["x_mm,y_mm,z_mm"] + [",".join(f"{v * 1000.0:.4f}" for v in row) for row in points_cup]
-    Path(path).write_text("\n".join(lines) + "\n")
+    write_numeric_csv(path, PATH_HEADER, np.asarray(points_cup) * 1000.0, "{:.4f}")
 
 
 def check_reachable(points_cup: FloatArray, cdm: CDMModel, anatomy: Anatomy) -> None:

@@ -1,0 +1,64 @@
+"""Numeric CSV files with a fixed header, as users write them (paths, poses, samples)."""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tandem.errors import InvalidInputError
+
+FloatArray = NDArray[np.float64]
+
+
+def read_numeric_csv(
+    path: str | Path, header: Sequence[str], *, what: str
+) -> tuple[FloatArray, NDArray[np.int64]]:
+    """Rows of numbers under exactly ``header``: (N, len(header)) values and their line numbers.
+
+    ``nan`` is accepted (a tracker's "not visible"); callers decide what else is allowed. Blank
+    lines are skipped. A missing file, another header, a short row or a non-number raises
+    :class:`InvalidInputError` naming ``what``, the file and the line.
+    """
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise InvalidInputError(f"cannot read {what} {p}: {exc.strerror}") from None
+    rows = list(csv.reader(text.splitlines()))
+    expected = ",".join(header)
+    if not rows:
+        raise InvalidInputError(f"{what} {p} is empty; expected the header {expected}")
+    got = [h.strip() for h in rows[0]]
+    if got != list(header):
+        raise InvalidInputError(f"{what} {p}: header must be {expected}; got {','.join(got)}")
+    values: list[list[float]] = []
+    lines: list[int] = []
+    for lineno, row in enumerate(rows[1:], start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
+        if len(row) != len(header):
+            raise InvalidInputError(
+                f"{what} {p} line {lineno}: expected {len(header)} values; got {len(row)}"
+            )
+        try:
+            values.append([float(c) for c in row])
+        except ValueError:
+            raise InvalidInputError(
+                f"{what} {p} line {lineno}: values must be numbers; got {row}"
+            ) from None
+        lines.append(lineno)
+    if not values:
+        raise InvalidInputError(f"{what} {p} has a header but no rows")
+    return np.array(values, dtype=np.float64), np.array(lines, dtype=np.int64)
+
+
+def write_numeric_csv(
+    path: str | Path, header: Sequence[str], rows: FloatArray, fmt: str = "{:.6f}"
+) -> None:
+    """Write (N, len(header)) numbers under ``header``."""
+    lines = [",".join(header)] + [",".join(fmt.format(v) for v in row) for row in np.asarray(rows)]
+    Path(path).write_text("\n".join(lines) + "\n")
