@@ -51,6 +51,19 @@ COLUMNS: tuple[str, ...] = (
     "iterations",
 )
 TEXT_COLUMNS = ("status", "active")
+# One %-format for a whole row (much faster than a csv.writer of formatted fields). Text columns
+# hold no commas: statuses are enum values, fixture names are separated by ";".
+_ROW_FORMAT = (
+    "%.4f,"
+    + "%.9g," * 6
+    + "%.7g,"
+    + "%.6g," * 6
+    + "%.6g,"
+    + "%.5f," * 6
+    + "%d,"
+    + "%.5f," * 3
+    + "%s,%s,%.2f,%d\n"
+)
 
 
 def _jsonable(value: Any) -> Any:
@@ -87,8 +100,7 @@ class RunLogWriter:
         ]
         (self.directory / "waypoints.csv").write_text("\n".join(lines) + "\n")
         self._file: TextIO = open(self.directory / "ticks.csv", "w", newline="", buffering=1)  # noqa: SIM115
-        self._csv = csv.writer(self._file, lineterminator="\n")
-        self._csv.writerow(COLUMNS)
+        self._file.write(",".join(COLUMNS) + "\n")
 
     def _write_meta(self) -> None:
         tmp = self.directory / "meta.json.tmp"
@@ -111,18 +123,23 @@ class RunLogWriter:
     ) -> None:
         """Append one tick (SI in, the file's units out) and flush the line."""
         n = self._waypoints.shape[0]
-        goal = self._waypoints[min(goal_index, n - 1)] * 1e3
-        row: list[object] = [f"{time_s:.4f}"]
-        row += [f"{v:.9g}" for v in q[:6]]
-        row.append(f"{q[6] * 1e3:.7g}")
-        row += [f"{v:.6g}" for v in dq[:6]]
-        row.append(f"{dq[6] * 1e3:.6g}")
-        row += [f"{v * 1e3:.5f}" for v in marker_cup_m]
-        row += [f"{v * 1e3:.5f}" for v in true_tip_cup_m]
-        row.append(goal_index)
-        row += [f"{v:.5f}" for v in goal]
-        row += [status, ";".join(active), f"{solve_time_s * 1e6:.2f}", iterations]
-        self._csv.writerow(row)
+        goal = self._waypoints[min(goal_index, n - 1)]
+        values = (
+            time_s,
+            *q[:6].tolist(),
+            q[6] * 1e3,
+            *dq[:6].tolist(),
+            dq[6] * 1e3,
+            *(marker_cup_m * 1e3).tolist(),
+            *(true_tip_cup_m * 1e3).tolist(),
+            goal_index,
+            *(goal * 1e3).tolist(),
+            status,
+            ";".join(active),
+            solve_time_s * 1e6,
+            iterations,
+        )
+        self._file.write(_ROW_FORMAT % values)
 
     def close(self, results: dict[str, Any] | None = None, *, status: str = "complete") -> None:
         """Finish the run: close the table and record the results in ``meta.json``."""

@@ -61,7 +61,17 @@ def _plots(logs: list[RunLog], stem: Path) -> dict[str, tuple[str, Path]]:
     fig, ax = plt.subplots(figsize=(8, 3.2))
     for log, t, _, e in data:
         if t.size:
-            ax.plot(t - t[0], e, lw=0.6, label=log.directory.name)
+            (line,) = ax.plot(t - t[0], e, lw=0.4, alpha=0.25)
+            period = float(np.median(np.diff(t))) if t.size > 1 else 1.0
+            k = max(1, round(1.0 / max(period, 1e-3)))  # samples in one second
+            smooth = np.convolve(e, np.ones(k) / k, mode="same")
+            ax.plot(
+                t - t[0],
+                smooth,
+                lw=1.2,
+                color=line.get_color(),
+                label=f"{log.directory.name} (1 s mean)",
+            )
     ax.axhline(1.0, color="k", ls="--", lw=0.8)
     ax.set_xlabel("time since the first waypoint [s]")
     ax.set_ylabel("tracked error [mm]")
