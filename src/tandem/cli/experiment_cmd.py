@@ -92,8 +92,12 @@ def run_experiment_command(args: argparse.Namespace, console: Console) -> int:
             for i, s in enumerate(specs)
         ]
 
+        shown = [-1] * len(specs)
+
         def on_tick(i: int, rec: TickRecord) -> None:
-            progress.update(tasks[i], completed=rec.goal_index)
+            if rec.goal_index != shown[i]:  # the bar moves with the waypoints, not every tick
+                shown[i] = rec.goal_index
+                progress.update(tasks[i], completed=rec.goal_index)
             if live is not None:
                 live.on_tick(f"{specs[i].path} trial {i + 1}", rec)
 

@@ -50,7 +50,7 @@ class SimulatedArm:
     def speed(self, qd: FloatArray) -> None:
         """Joint velocity command [rad/s] for the next period."""
         lim = self.params.speed_limit_rad_s
-        self._qd_cmd = np.clip(np.asarray(qd, dtype=np.float64), -lim, lim)
+        self._qd_cmd = np.minimum(np.maximum(np.asarray(qd, dtype=np.float64), -lim), lim)
 
     def step(self) -> None:
         """Advance one robot period (the velocity settles within the period, then integrates)."""

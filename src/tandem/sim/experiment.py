@@ -28,6 +28,7 @@ from tandem.control import (
     control_step,
     paper_fixtures,
 )
+from tandem.fixtures import JointVelocityLimits
 from tandem.kinematics import CDMModel, CoupledKinematics, arm_model
 from tandem.kinematics.coupled import CoupledState
 from tandem.kinematics.ik import solve_flange_pose
@@ -240,6 +241,9 @@ def run_trial(
     judge = paper_fixtures(
         kin_true, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis, settings=cfg.fixtures
     )
+    # Judged every tick on the true state; the velocity limits are left out (their margin is a
+    # constant: no configuration violates an increment limit).
+    judged = [f for f in judge if not isinstance(f, JointVelocityLimits)]
     path = PathState.start(calib.base_from_cup(waypoints_cup))
     T_base_cup_inv = invert(scene.T_base_cup)
     # True tip → true cup frame (the true error); tracked marker → the cup as the system believes
@@ -291,7 +295,7 @@ def run_trial(
             started_at = t
         scoring = started_at is not None
         if scoring:
-            for f in judge:
+            for f in judged:
                 if f.margin(st_true) < -VIOLATION_TOLERANCE:
                     violation_kinds[f.name] += 1
             if status.moves:
