@@ -292,3 +292,37 @@ def test_paper_setup_has_46_rows(kin, scene):
     fixtures = paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis)
     assert [f.n_rows for f in fixtures] == [14, 14, 16, 1, 1]
     assert sum(f.n_rows for f in fixtures) == 46
+
+
+@pytest.mark.parametrize("cls", FIXTURE_CLASSES, ids=lambda c: c.__name__)
+def test_a_motion_inside_the_fixture_is_left_alone(cls, kin, scene):
+    """A 2 µm tip motion that violates nothing is achieved exactly and the fixture is not active."""
+    f = build(cls, kin, scene)
+    st = kin.state(home(scene))
+    r = _controller(kin, [f]).solve(st, np.array([2e-6, -1e-6, 1e-6]), dt=0.008)
+    assert r.status is Status.SOLVED
+    assert f.name not in r.active
+    assert r.objective_residual_m < 1e-10
+
+
+def test_halfspace_on_the_tip_cuts_the_motion_at_the_plane(kin, scene):
+    """A plane 5 µm ahead of the tip stops a 20 µm tip motion towards it at the plane."""
+    q = home(scene)
+    st = kin.state(q)
+    n = np.array([1.0, 0.0, 0.0])
+    plane = HalfSpace(st.p_tip + 5e-6 * n, -n, tracked=TrackedPoint.TIP, name="ahead")
+    r = _controller(kin, [plane]).solve(st, 2e-5 * n, dt=0.008)
+    assert r.status is Status.SOLVED
+    assert "ahead" in r.active
+    moved = (kin.state(q + r.dq).p_tip - st.p_tip) @ n
+    assert moved == pytest.approx(5e-6, abs=1e-9)
+
+
+def test_raw_rows_bound_the_cable_step(kin, scene):
+    """Raw rows dl ≤ 1 µm cap the cable step of a motion that would need more."""
+    st = kin.state(home(scene))
+    raw = RawRows(-np.eye(7)[6:7], [-1e-6], name="cable_cap")
+    r = _controller(kin, [raw]).solve(st, st.cdm_column[:3] * 1e-5, dt=0.008)
+    assert r.status is Status.SOLVED
+    assert r.dq[6] <= 1e-6 + 1e-15
+    assert "cable_cap" in r.active
