@@ -201,7 +201,6 @@ def run_trial(
     calibration: Calibration | None = None,
     cdm: CDMModel | None = None,
     on_tick: Callable[[TickRecord], None] | None = None,
-    record_ticks: bool = False,
 ) -> TrialResult:
     """Run one trial: approach the first waypoint, then follow the path to its end.
 
@@ -241,9 +240,10 @@ def run_trial(
     judge = paper_fixtures(
         kin_true, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis, settings=cfg.fixtures
     )
-    # Judged every tick on the true state; the velocity limits are left out (their margin is a
-    # constant: no configuration violates an increment limit).
+    # Judged every tick on the true state: the geometric fixtures and position limits by their
+    # margins, the velocity limits by the true joint and cable speeds.
     judged = [f for f in judge if not isinstance(f, JointVelocityLimits)]
+    speed_limits = next(f for f in judge if isinstance(f, JointVelocityLimits))
     path = PathState.start(calib.base_from_cup(waypoints_cup))
     T_base_cup_inv = invert(scene.T_base_cup)
     # True tip → true cup frame (the true error); tracked marker → the cup as the system believes
@@ -267,6 +267,7 @@ def run_trial(
     last_frame = -1
     while t < timeout:
         t += dt
+        cable_before = cable.position
         arm.step()
         cable.step()
         truth.actuate(cable.position)
@@ -298,6 +299,11 @@ def run_trial(
             for f in judged:
                 if f.margin(st_true) < -VIOLATION_TOLERANCE:
                     violation_kinds[f.name] += 1
+            speed = np.append(arm.qd, (cable.position - cable_before) / dt)
+            if np.any(speed > speed_limits.upper_speed + VIOLATION_TOLERANCE) or np.any(
+                speed < speed_limits.lower_speed - VIOLATION_TOLERANCE
+            ):
+                violation_kinds[speed_limits.name] += 1
             if status.moves:
                 its.append(out.result.iterations)
                 solves.append(out.result.solve_time_s)
@@ -307,21 +313,21 @@ def run_trial(
             if frame.frame != last_frame and frame.visible:
                 markers.append(R_cr @ frame.position_ref + t_cr)
         last_frame = frame.frame
-        if on_tick is not None or record_ticks:
-            rec = TickRecord(
-                time_s=t,
-                q=meas.q,
-                dq=out.dq,
-                marker_cup=R_cr @ frame.position_ref + t_cr,
-                true_tip_cup=true_cup,
-                goal_index=path.index,
-                status=status,
-                active=out.result.active,
-                solve_time_s=out.result.solve_time_s,
-                iterations=out.result.iterations,
+        if on_tick is not None:
+            on_tick(
+                TickRecord(
+                    time_s=t,
+                    q=meas.q,
+                    dq=out.dq,
+                    marker_cup=R_cr @ frame.position_ref + t_cr,
+                    true_tip_cup=true_cup,
+                    goal_index=path.index,
+                    status=status,
+                    active=out.result.active,
+                    solve_time_s=out.result.solve_time_s,
+                    iterations=out.result.iterations,
+                )
             )
-            if on_tick is not None:
-                on_tick(rec)
         if status is Status.PATH_COMPLETE:
             break
     marker_arr = np.array(markers).reshape(-1, 3)
