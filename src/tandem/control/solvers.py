@@ -8,6 +8,7 @@ the same optimum; ``tandem bench`` re-measures both. Only well-kept libraries ar
 from __future__ import annotations
 
 from enum import Enum
+from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
@@ -44,16 +45,26 @@ class QPOutcome(NamedTuple):
     message: str
 
 
+@lru_cache(maxsize=16)
+def _daqp_bounds(m: int, n_eq: int) -> tuple[FloatArray, NDArray[np.int32]]:
+    """Upper bounds (+∞) and constraint senses for ``m`` rows, the first ``n_eq`` equalities.
+
+    Cached across calls: DAQP reads these without changing them (its buffers must be writable).
+    """
+    upper = np.full(m, _INF)
+    sense = np.zeros(m, dtype=np.int32)
+    sense[:n_eq] = 5
+    return upper, sense
+
+
 def solve_daqp(H: FloatArray, f: FloatArray, A: FloatArray, b: FloatArray, n_eq: int) -> QPOutcome:
     """Solve with DAQP."""
     import daqp
 
-    m = b.shape[0]
-    upper = np.full(m, _INF)
-    sense = np.zeros(m, dtype=np.int32)
+    upper, sense = _daqp_bounds(b.shape[0], n_eq)
     if n_eq:
+        upper = upper.copy()
         upper[:n_eq] = b[:n_eq]
-        sense[:n_eq] = 5
     # DAQP's default primal tolerance (1e-6) is larger than a whole tick's step here.
     x, _, flag, info = daqp.solve(H, f, A, upper, b, sense, primal_tol=PRIMAL_TOLERANCE)
     iterations = int(info.get("iterations", 0)) if isinstance(info, dict) else 0
