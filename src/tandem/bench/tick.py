@@ -48,6 +48,14 @@ class BenchResult:
             "tick_median_us": float(np.median(self.tick_us)),
             "tick_p95_us": float(np.percentile(self.tick_us, 95)),
             "tick_p99_us": float(np.percentile(self.tick_us, 99)),
+            # The host's load drifts within a run: medians of 10 consecutive windows of ticks
+            # show how much (the quietest and the busiest window).
+            "tick_median_window_min_us": float(
+                min(np.median(w) for w in np.array_split(self.tick_us, 10))
+            ),
+            "tick_median_window_max_us": float(
+                max(np.median(w) for w in np.array_split(self.tick_us, 10))
+            ),
             "solve_median_us": float(np.median(self.solve_us)),
             "solver_medians_us": self.solver_medians_us,
             "baseline": "cvxpy (parametrised, built once)",

@@ -33,6 +33,8 @@ def run_bench_command(args: argparse.Namespace, console: Console) -> int:
         "tick_median_us",
         "tick_p95_us",
         "tick_p99_us",
+        "tick_median_window_min_us",
+        "tick_median_window_max_us",
         "solve_median_us",
         "baseline_solve_median_us",
         "speedup_tick_vs_baseline_solve",
