@@ -4,13 +4,13 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from enum import Enum
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from tandem.errors import InvalidInputError
 from tandem.io.runlog import RunLogWriter
 from tandem.kinematics import CDMModel
 from tandem.sim.experiment import (
@@ -53,8 +53,6 @@ def plan(
         runs = [("paper1", 3), ("paper2", 2)]
     else:
         if trials < 1:
-            from tandem.errors import InvalidInputError
-
             raise InvalidInputError(f"--trials must be >= 1; got {trials}")
         runs = [(path, trials)]
     out: list[TrialSpec] = []
@@ -67,31 +65,24 @@ def plan(
     return out
 
 
-def _plain(value: Any) -> Any:
-    if isinstance(value, Enum):
-        return value.value
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    return value
-
-
 def trial_meta(
     spec: TrialSpec, scene: Scene, settings: ExperimentSettings, calibration: Calibration
 ) -> dict[str, Any]:
-    """What a run directory's ``meta.json`` records about the trial (SI, named units)."""
+    """What a run directory's ``meta.json`` records about the trial (SI, named units).
+
+    Arrays and enums are made JSON-ready by the writer.
+    """
     return {
         "kind": "simulation",
         "path": spec.path,
         "seed": spec.seed,
-        "settings": _plain(asdict(settings)),
+        "settings": asdict(settings),
         "scene": {
             "arm": scene.arm_name,
             "T_flange_cdmbase": scene.T_flange_cdmbase,
             "T_base_cup": scene.T_base_cup,
             "T_base_ref": scene.T_base_ref,
-            "anatomy": _plain(asdict(scene.anatomy)),
+            "anatomy": asdict(scene.anatomy),
         },
         "controller_calibration": {
             "T_flange_cdmbase": calibration.T_flange_cdmbase,
