@@ -206,6 +206,24 @@ class RunLog:
         """(T, 3) columns ``{prefix}_x_mm`` … ``{prefix}_z_mm``."""
         return np.column_stack([self.ticks[f"{prefix}_{a}_mm"] for a in _XYZ]).astype(np.float64)
 
+    def tracked_errors(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Each new tracker sample after the first waypoint: time [s], marker [mm] (N, 3), error [mm].
+
+        The error is the paper's: distance from the marker to the closest point of the path.
+        """
+        from tandem.sim.geometry import distance_to_polyline
+
+        t = self.ticks["time_s"].astype(np.float64)
+        m = self.xyz("marker")
+        started = self.ticks["goal_index"].astype(np.float64) >= 1
+        visible = np.all(np.isfinite(m), axis=1)
+        fresh = np.ones(len(t), dtype=bool)
+        fresh[1:] = np.any(m[1:] != m[:-1], axis=1)  # a new frame changes the reading
+        keep = started & visible & fresh
+        if not keep.any():
+            return np.zeros(0), np.zeros((0, 3)), np.zeros(0)
+        return t[keep], m[keep], distance_to_polyline(m[keep], self.waypoints_mm)
+
     def q(self) -> FloatArray:
         """(T, 7) joints [rad] and cable [m]."""
         cols = [self.ticks[f"q{i}_rad"] for i in range(1, 7)] + [self.ticks["cable_mm"] / 1e3]

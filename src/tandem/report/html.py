@@ -18,25 +18,9 @@ from numpy.typing import NDArray
 from tandem.io.runlog import RunLog
 from tandem.kinematics import CDMModel, CDMParameters
 from tandem.sim.campaign import TABLE_I_ROWS, upper_bound_test
-from tandem.sim.geometry import distance_to_polyline
 from tandem.sim.scene import Anatomy
 
 FloatArray = NDArray[np.float64]
-
-
-def tracked_errors(log: RunLog) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Per new tracker sample after the first waypoint: time [s], marker [mm] (N, 3), error [mm]."""
-    t = log.ticks["time_s"].astype(np.float64)
-    m = log.xyz("marker")
-    started = log.ticks["goal_index"].astype(np.float64) >= 1
-    visible = np.all(np.isfinite(m), axis=1)
-    fresh = np.ones(len(t), dtype=bool)
-    fresh[1:] = np.any(m[1:] != m[:-1], axis=1)  # a new frame changes the reading
-    keep = started & visible & fresh
-    if not keep.any():
-        return np.zeros(0), np.zeros((0, 3)), np.zeros(0)
-    err = distance_to_polyline(m[keep], log.waypoints_mm)
-    return t[keep], m[keep], err
 
 
 def _png(fig: Any, path: Path) -> str:
@@ -47,7 +31,10 @@ def _png(fig: Any, path: Path) -> str:
     return base64.b64encode(path.read_bytes()).decode("ascii")
 
 
-def _plots(logs: list[RunLog], stem: Path) -> dict[str, tuple[str, Path]]:
+Tracked = tuple[FloatArray, FloatArray, FloatArray]
+
+
+def _plots(logs: list[RunLog], tracked: list[Tracked], stem: Path) -> dict[str, tuple[str, Path]]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -56,7 +43,7 @@ def _plots(logs: list[RunLog], stem: Path) -> dict[str, tuple[str, Path]]:
     from tandem.viz.figures import figure7_workspace, figure9_paths
 
     out: dict[str, tuple[str, Path]] = {}
-    data = [(log, *tracked_errors(log)) for log in logs]
+    data = [(log, *tr) for log, tr in zip(logs, tracked, strict=True)]
 
     fig, ax = plt.subplots(figsize=(8, 3.2))
     for log, t, _, e in data:
@@ -140,8 +127,9 @@ def write_report(run_dirs: list[Path], out: Path) -> list[Path]:
     logs = [RunLog.read(d) for d in run_dirs]
     out.parent.mkdir(parents=True, exist_ok=True)
     stem = out.with_suffix("")
-    plots = _plots(logs, stem)
-    pooled = np.concatenate([tracked_errors(log)[2] for log in logs])
+    tracked = [log.tracked_errors() for log in logs]
+    plots = _plots(logs, tracked, stem)
+    pooled = np.concatenate([e for *_, e in tracked])
     test = upper_bound_test(pooled).describe() if pooled.size > 1 else "Too few tracked samples."
     incomplete = [log.directory.name for log in logs if log.meta.get("status") != "complete"]
     warn = (

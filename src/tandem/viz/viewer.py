@@ -182,8 +182,6 @@ def replay(
     stop: threading.Event | None = None,
 ) -> None:
     """Serve a recorded run with play/pause and a time slider until ``stop`` is set (or Ctrl-C)."""
-    from tandem.report.html import tracked_errors
-
     log = RunLog.read(run_dir)
     geometry = SceneGeometry.from_meta(log.meta, log.waypoints_mm / 1e3)
     t = log.ticks["time_s"].astype(np.float64)
@@ -192,24 +190,22 @@ def replay(
         raise InvalidInputError(f"{run_dir} has no ticks to replay")
     view = SceneView(geometry, q[0], host=host, port=port)
     tip = log.xyz("true_tip") / 1e3
-    tt, marker, err = tracked_errors(log)
+    tt, marker, err = log.tracked_errors()
     gui = view.server.gui
     playing = gui.add_checkbox("Play", initial_value=True)
     speed = gui.add_slider("Speed (x real time)", min=1, max=50, step=1, initial_value=10)
-    slider = gui.add_slider(
-        "Time [s]", min=0.0, max=float(t[-1]) if len(t) else 1.0, step=0.1, initial_value=0.0
-    )
+    slider = gui.add_slider("Time [s]", min=0.0, max=float(t[-1]), step=0.1, initial_value=0.0)
     statuses = log.ticks["status"]
     stop = stop or threading.Event()
     last = time.monotonic()
     shown = -1.0
     while not stop.is_set():
         now = time.monotonic()
-        if playing.value and len(t):
+        if playing.value:
             nxt = slider.value + (now - last) * speed.value
             slider.value = float(nxt if nxt <= t[-1] else 0.0)  # type: ignore[misc]
         last = now
-        if slider.value != shown and len(t):
+        if slider.value != shown:
             k = int(np.clip(np.searchsorted(t, slider.value), 0, len(t) - 1))
             j = int(np.searchsorted(tt, t[k], side="right"))
             view.show(
