@@ -94,7 +94,6 @@ def test_limits_come_with_the_models():
     [
         (np.zeros(5), re.escape("shape (6,)")),
         (np.array([0, 0, np.nan, 0, 0, 0]), "finite"),
-        (np.array([0, 0, 7.0, 0, 0, 0]), "joint 3 angle 7"),
         ("abc", "numeric"),
     ],
 )
@@ -102,6 +101,17 @@ def test_bad_joint_input_is_named(q, fragment):
     """Bad joint vectors raise an error that says what was wrong."""
     with pytest.raises(InvalidInputError, match=fragment):
         tandem.UR5().forward(q)
+
+
+def test_limits_are_checked_where_the_robot_is_commanded(kin):
+    """Kinematics works at any angle; the controller's configuration check enforces ±360°."""
+    arm = tandem.UR5()
+    q = np.array([0, 0, 7.0, 0, 0, 0])
+    assert np.all(np.isfinite(arm.forward(q)))
+    with pytest.raises(InvalidInputError, match="joint 3 angle 7"):
+        arm.check_q(q)
+    with pytest.raises(InvalidInputError, match="joint 3 angle 7"):
+        kin.state(np.append(q, 0.001))
 
 
 def test_unknown_arm_lists_known_ones():

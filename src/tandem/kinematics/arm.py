@@ -96,10 +96,16 @@ class ArmModel:
             )
         return arr
 
+    def _angles(self, q: npt.ArrayLike) -> FloatArray:
+        """Shape and finiteness only: geometry is defined at any angle; limits are checked by
+        :meth:`check_q` (and enforced by the position-limit fixture).
+        """
+        return as_vector(f"{self.name} joint angles q", q, 6)
+
     def frames(self, q: npt.ArrayLike) -> FloatArray:
-        """(7, 4, 4) poses ``T_base_i`` of frames 0 (base) to 6 (flange)."""
+        """(7, 4, 4) poses ``T_base_i`` of frames 0 (base) to 6 (flange), any finite angles."""
         out: list[FloatArray] = []
-        self._chain(self.check_q(q).tolist(), out)
+        self._chain(self._angles(q).tolist(), out)
         return np.stack(out)
 
     def chain(self, q: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
@@ -170,7 +176,7 @@ class ArmModel:
             Rows [v; ω] in the base frame: ``v = J[:3] @ qdot`` [m/s], ``ω = J[3:] @ qdot``.
 
         """
-        T, Z, O, _ = self.chain(self.check_q(q))
+        T, Z, O, _ = self.chain(self._angles(q))
         p_flange = np.zeros(3) if point is None else as_vector("point", point, 3)
         p = T[:3, :3] @ p_flange + T[:3, 3]
         J = np.empty((6, 6))
