@@ -97,8 +97,10 @@ class ArmModel:
         return arr
 
     def _angles(self, q: npt.ArrayLike) -> FloatArray:
-        """Shape and finiteness only: geometry is defined at any angle; limits are checked by
-        :meth:`check_q` (and enforced by the position-limit fixture).
+        """Validate shape and finiteness only.
+
+        Geometry is defined at any angle; limits are checked by :meth:`check_q` (and enforced by
+        the position-limit fixture).
         """
         return as_vector(f"{self.name} joint angles q", q, 6)
 
