@@ -295,3 +295,16 @@ def test_calibrated_run_matches_the_run_on_true_parameters(scene):
     assert b["waypoints_reached"] == b["waypoints_total"]
     assert b["constraint_violations"] == 0
     assert abs(a["mean_error_mm"] - b["mean_error_mm"]) < 0.1
+
+
+def test_cdm_fit_switches_form_past_the_fold():
+    """Samples to 18 mm (≈180°) cannot be fitted in the paper's form; the Bernstein form can."""
+    from tandem.sim.calibration_data import CalibrationDataParameters
+
+    far = CalibrationDataParameters(cdm_cable_max_m=0.018)
+    cable, tips = cdm_samples(np.random.default_rng(1), p=far)
+    fit = fit_cdm(cable, tips)
+    assert fit.params.form.value == "bernstein"
+    assert fit.rms_m < 1.5 * 0.00035
+    near = fit_cdm(*cdm_samples(np.random.default_rng(1)))
+    assert near.params.form.value == "paper"

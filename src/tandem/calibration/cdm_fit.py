@@ -17,8 +17,10 @@ in the paper's form, valid over the sampled cable range.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -88,6 +90,20 @@ def _bernstein_design(l: FloatArray, degree: int, norm: float) -> FloatArray:
     return np.asarray(binom[None, :] * s**k * (1.0 - s) ** (degree - k), dtype=np.float64)
 
 
+_Fit = Callable[[FloatArray, FloatArray, int, float], FloatArray]
+
+
+def _plain_fit(l: FloatArray, y: FloatArray, degree: int, norm: float) -> FloatArray:
+    """Least-squares Bernstein weights."""
+    w, *_ = np.linalg.lstsq(_bernstein_design(l, degree, norm), y, rcond=None)
+    return np.asarray(w, dtype=np.float64)
+
+
+def _rms(params: CDMParameters, phi: float, l: FloatArray, P: FloatArray) -> float:
+    fit = CDMFitResult(params, 0, phi, 0.0, 0.0, 0.0, int(l.size))
+    return float(np.sqrt(np.mean(np.sum((fit.predict(l) - P) ** 2, axis=1))))
+
+
 def _monotone_fit(l: FloatArray, y: FloatArray, degree: int, norm: float) -> FloatArray:
     """Bernstein weights β_k = β_0 + Σ_{j≤k} δ_j with δ_j ≥ 0, least squares (scipy)."""
     B = _bernstein_design(l, degree, norm)
@@ -139,7 +155,11 @@ def fit_cdm(
     outer_diameter_m: float = 0.006,
     seed: int = 0,
 ) -> CDMFitResult:
-    """Fit the paper's model to (N,) cable lengths [m] and (N, 3) tip positions [m]."""
+    """Fit the CDM model to (N,) cable lengths [m] and (N, 3) tip positions [m].
+
+    The paper's form is used unless the bends go past the point where ``p_x`` stops growing and
+    the all-Bernstein form fits clearly better (RMS more than 1.2× lower).
+    """
     l = np.asarray(cable_m, dtype=np.float64).reshape(-1)
     P = np.asarray(tip_m, dtype=np.float64)
     if P.shape != (l.size, 3):
@@ -160,42 +180,68 @@ def fit_cdm(
         phi += np.pi
     xb = np.cos(phi) * x + np.sin(phi) * y
     norm = float(l.max())
-    rng = np.random.default_rng(seed)
-    fold = rng.permutation(l.size) % folds
-    cv: dict[int, float] = {}
-    for n in degrees:
-        if l.size - l.size // folds <= n + 1:
-            continue
-        err = []
-        for k in range(folds):
-            tr, te = fold != k, fold == k
-            w = _monotone_fit(l[tr], xb[tr], n, norm)
-            err.append(_bernstein_design(l[te], n, norm) @ w - xb[te])
-        cv[n] = float(np.sqrt(np.mean(np.concatenate(err) ** 2)))
-    if not cv:
-        raise CalibrationInputError("too few samples for any Bernstein degree; take more samples")
-    # The smallest degree within 2 % of the best cross-validated error (parsimony).
-    best = min(cv.values())
-    degree = min(n for n, e in cv.items() if e <= 1.02 * best)
+    fold = np.random.default_rng(seed).permutation(l.size) % folds
+
+    def cv_degree(y: FloatArray, fit: _Fit) -> tuple[int, float]:
+        cv: dict[int, float] = {}
+        for n in degrees:
+            if l.size - l.size // folds <= n + 1:
+                continue
+            err = []
+            for k in range(folds):
+                tr, te = fold != k, fold == k
+                err.append(_bernstein_design(l[te], n, norm) @ fit(l[tr], y[tr], n, norm) - y[te])
+            cv[n] = float(np.sqrt(np.mean(np.concatenate(err) ** 2)))
+        if not cv:
+            raise CalibrationInputError(
+                "too few samples for any Bernstein degree; take more samples"
+            )
+        # The smallest degree within 2 % of the best cross-validated error (parsimony).
+        best = min(cv.values())
+        n = min(d for d, e in cv.items() if e <= 1.02 * best)
+        return n, cv[n]
+
+    common: dict[str, Any] = {
+        "cable_norm_m": norm,
+        "cable_min_m": float(l.min()),
+        "cable_max_m": float(l.max()),
+        "length_m": length_m,
+        "outer_diameter_m": outer_diameter_m,
+    }
+    source = (
+        f"{l.size} free-bending samples, cable {l.min() * 1e3:.2f}-{l.max() * 1e3:.2f} mm, "
+        f"bending plane {np.rad2deg(phi):.2f} deg from x, degrees by {folds}-fold cross-validation"
+    )
+    # The paper's form: monotone p_x(l), then p_z as three sines of p_x.
+    degree, cv_rms = cv_degree(xb, _monotone_fit)
     wx = _monotone_fit(l, xb, degree, norm)
-    px = _bernstein_design(l, degree, norm) @ wx
-    sine = _sine_fit(px, z)
+    sine = _sine_fit(_bernstein_design(l, degree, norm) @ wx, z)
     params = CDMParameters(
         x_coeffs=wx,
         z_coeffs=np.zeros(0),
         sine=sine,
-        cable_norm_m=norm,
-        cable_min_m=float(l.min()),
-        cable_max_m=float(l.max()),
-        length_m=length_m,
-        outer_diameter_m=outer_diameter_m,
         form=CDMForm.PAPER,
-        description=(
-            f"Fitted by tandem calibrate cdm from {l.size} free-bending samples "
-            f"(cable {l.min() * 1e3:.2f}-{l.max() * 1e3:.2f} mm, Bernstein degree {degree} by "
-            f"{folds}-fold cross-validation, bending plane {np.rad2deg(phi):.2f} deg from x)."
-        ),
+        description=f"Fitted by tandem calibrate cdm (paper form, p_x degree {degree}) from {source}.",
+        **common,
     )
+    paper_rms = _rms(params, phi, l, P)
+    # Past ≈ 134° of bend p_x stops growing and p_z is no function of p_x: then both coordinates
+    # are fitted as Bernstein polynomials of l (tandem's form), when that fits clearly better.
+    dx, cvx = cv_degree(xb, _plain_fit)
+    dz, _ = cv_degree(z, _plain_fit)
+    alt = CDMParameters(
+        x_coeffs=_plain_fit(l, xb, dx, norm),
+        z_coeffs=_plain_fit(l, z, dz, norm),
+        sine=np.zeros((0, 3)),
+        form=CDMForm.BERNSTEIN,
+        description=(
+            f"Fitted by tandem calibrate cdm (Bernstein form, degrees {dx} and {dz}: the paper's "
+            f"form does not fit these bends) from {source}."
+        ),
+        **common,
+    )
+    if paper_rms > 1.2 * _rms(alt, phi, l, P) + 1e-5:
+        params, degree, cv_rms = alt, dx, cvx
     result = CDMFitResult(params, degree, phi, 0.0, 0.0, 0.0, int(l.size))
     resid = np.linalg.norm(result.predict(l) - P, axis=1)
     return CDMFitResult(
@@ -204,6 +250,6 @@ def fit_cdm(
         bend_plane_rad=phi,
         rms_m=float(np.sqrt(np.mean(resid**2))),
         max_m=float(resid.max()),
-        cv_rms_m=cv[degree],
+        cv_rms_m=cv_rms,
         n_samples=int(l.size),
     )

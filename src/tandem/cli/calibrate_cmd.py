@@ -142,6 +142,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         fit.params.save(args.out)
         record = {
             "degree": fit.degree,
+            "form": fit.params.form.value,
             "rms_mm": fit.rms_m * 1e3,
             "max_mm": fit.max_m * 1e3,
             "cv_rms_mm": fit.cv_rms_m * 1e3,
