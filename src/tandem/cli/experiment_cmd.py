@@ -96,6 +96,8 @@ def run_experiment_command(args: argparse.Namespace, console: Console) -> int:
 
         def on_tick(i: int, rec: TickRecord) -> None:
             if rec.goal_index != shown[i]:  # the bar moves with the waypoints, not every tick
+                if live is not None and shown[i] == -1:
+                    live.start_trial(specs[i].waypoints_cup)
                 shown[i] = rec.goal_index
                 progress.update(tasks[i], completed=rec.goal_index)
             if live is not None:

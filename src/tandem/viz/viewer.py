@@ -111,8 +111,10 @@ class SceneView:
         )
         s.add_mesh_simple("/fixtures/wall", v, f, color=(240, 150, 40), opacity=0.25, side="double")
         wp = geometry.waypoints_cup_m
-        s.add_spline_catmull_rom("/path/goal", wp, color=(20, 20, 20), thickness=0.0004)
-        s.add_point_cloud("/path/waypoints", wp, (20, 20, 20), point_size=0.0006)
+        self._goal = s.add_spline_catmull_rom(
+            "/path/goal", wp, color=(20, 20, 20), thickness=0.0004
+        )
+        self._waypoints = s.add_point_cloud("/path/waypoints", wp, (20, 20, 20), point_size=0.0006)
         self._trace = s.add_point_cloud(
             "/trace", np.zeros((1, 3)), (0, 0, 0), point_size=0.0009, visible=False
         )
@@ -168,6 +170,13 @@ class SceneView:
             self._trace.colors = _error_colors(trace_err_mm)
             self._trace.visible = True
         self._status.content = text
+
+    def set_path(self, waypoints_cup_m: FloatArray) -> None:
+        """Show another goal path (and clear the trace)."""
+        pts = np.asarray(waypoints_cup_m, dtype=np.float32)
+        self._goal.points = pts
+        self._waypoints.points = pts
+        self._trace.visible = False
 
     def stop(self) -> None:
         """Close the server."""
@@ -239,6 +248,13 @@ class LiveView:
         self._trace: list[FloatArray] = []
         self._err: list[float] = []
         self._last_marker = np.full(3, np.nan)
+        self._waypoints = geometry.waypoints_cup_m
+
+    def start_trial(self, waypoints_cup_m: FloatArray) -> None:
+        """A new trial begins: show its path, start a new trace."""
+        self._waypoints = np.asarray(waypoints_cup_m, dtype=np.float64)
+        self._trace, self._err = [], []
+        self.view.set_path(self._waypoints)
 
     def on_tick(self, label: str, rec: Any) -> None:
         """Record the tick; redraw at most every ``period_s`` of wall time."""
@@ -251,9 +267,7 @@ class LiveView:
             from tandem.sim.geometry import distance_to_polyline
 
             self._trace.append(m)
-            self._err.append(
-                float(distance_to_polyline(m[None, :], self.view.geometry.waypoints_cup_m)[0]) * 1e3
-            )
+            self._err.append(float(distance_to_polyline(m[None, :], self._waypoints)[0]) * 1e3)
         self._last_marker = m
         now = time.monotonic()
         if now < self._next:
@@ -266,5 +280,5 @@ class LiveView:
             trace,
             np.array(self._err[::3]),
             f"**{label}** (live)  \nt = {rec.time_s:.1f} s, waypoint {rec.goal_index} of "
-            f"{len(self.view.geometry.waypoints_cup_m)}  \nstatus: {rec.status.value}",
+            f"{len(self._waypoints)}  \nstatus: {rec.status.value}",
         )
