@@ -16,8 +16,8 @@ demo: $(STAMP)
 	$(BIN)/tandem experiment --paper --out runs/paper
 
 lint: $(STAMP)
-	$(BIN)/ruff check src tests scripts
-	$(BIN)/ruff format --check src tests scripts
+	$(BIN)/ruff check src tests scripts examples
+	$(BIN)/ruff format --check src tests scripts examples
 	$(BIN)/mypy
 
 browser:
