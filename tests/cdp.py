@@ -10,6 +10,7 @@ import subprocess
 import tempfile
 import time
 import urllib.request
+from collections.abc import Callable
 from pathlib import Path
 
 from websockets.sync.client import connect
@@ -34,8 +35,20 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def screenshot(browser: str, url: str, out: Path, *, wait_s: float = 6.0) -> None:
-    """Load ``url``, wait ``wait_s`` for it to render, and write a PNG screenshot to ``out``."""
+def screenshot(
+    browser: str,
+    url: str,
+    out: Path,
+    *,
+    wait_s: float = 6.0,
+    ready: Callable[[Path], bool] | None = None,
+    timeout_s: float = 60.0,
+) -> None:
+    """Load ``url`` and write a PNG screenshot to ``out`` once the page has rendered.
+
+    The first screenshot is taken after ``wait_s``; with ``ready``, more are taken every two
+    seconds until ``ready(out)`` holds or ``timeout_s`` has passed (slow machines render late).
+    """
     port = free_port()
     profile = tempfile.mkdtemp(prefix="tandem-chromium-")
     proc = subprocess.Popen(
@@ -76,8 +89,13 @@ def screenshot(browser: str, url: str, out: Path, *, wait_s: float = 6.0) -> Non
             call("Page.enable")
             call("Page.navigate", url=url)
             time.sleep(wait_s)
-            shot = call("Page.captureScreenshot", format="png")
-            out.write_bytes(base64.b64decode(shot["result"]["data"]))
+            give_up = time.monotonic() + timeout_s
+            while True:
+                shot = call("Page.captureScreenshot", format="png")
+                out.write_bytes(base64.b64decode(shot["result"]["data"]))
+                if ready is None or ready(out) or time.monotonic() > give_up:
+                    break
+                time.sleep(2.0)
     finally:
         proc.terminate()
         proc.wait(timeout=20)

@@ -51,6 +51,40 @@ def test_scene_geometry_puts_the_cdm_at_the_recorded_tip(recorded_run):
     assert np.linalg.norm(arm[0] - geo.to_cup(np.zeros(3))) < 1e-12  # the robot base
 
 
+def _problems(shot: Path) -> list[str]:
+    """What the screenshot lacks: the CDM, the screw-hole ring, a drawn canvas."""
+    import matplotlib.image as mpimg
+
+    img = (mpimg.imread(shot)[:, :, :3] * 255).astype(int)
+    scene_area = img[:, :850]  # left of the GUI panel
+    r, g, b = scene_area[..., 0], scene_area[..., 1], scene_area[..., 2]
+    cdm_orange = (r > 200) & (g > 120) & (g < 200) & (b < 120)
+    hole_red = (r > 180) & (g < 110) & (b < 110)
+    drawn = np.any(np.abs(scene_area - 255) > 12, axis=2)
+    problems = []
+    if cdm_orange.sum() <= 100:
+        problems.append("the CDM is not visible")
+    if hole_red.sum() <= 10:
+        problems.append("the screw-hole ring is not visible")
+    if drawn.mean() <= 0.03:
+        problems.append("the canvas is (nearly) blank")
+    return problems
+
+
+def _listening_addresses(port: int) -> set[str] | None:
+    """IPv4 addresses with a socket listening on ``port``, from /proc/net/tcp (None if absent)."""
+    table = Path("/proc/net/tcp")
+    if not table.exists():
+        return None
+    found = set()
+    for line in table.read_text().splitlines()[1:]:
+        local, state = line.split()[1], line.split()[3]
+        addr, port_hex = local.split(":")
+        if state == "0A" and int(port_hex, 16) == port:  # 0A = LISTEN
+            found.add(socket.inet_ntoa(bytes.fromhex(addr)[::-1]))
+    return found
+
+
 def _chromium() -> str | None:
     return shutil.which("chromium") or shutil.which("chromium-browser")
 
@@ -77,25 +111,18 @@ def test_view_renders_the_recorded_scene_in_chromium(recorded_run):
             time.sleep(0.2)
         else:
             pytest.fail("tandem view did not start listening within 30 s")
-        # Only this machine's loopback address serves it by default.
-        with socket.socket() as s:
-            s.connect(("127.0.0.1", port))
+        # It listens on the loopback address only (read from the kernel's socket table; no
+        # traffic to any other address is needed to tell).
+        listening = _listening_addresses(port)
+        if listening is not None:
+            assert listening == {"127.0.0.1"}, listening
         ARTIFACTS.mkdir(exist_ok=True)
         shot = ARTIFACTS / "viewer.png"
         shot.unlink(missing_ok=True)
-        screenshot(browser, f"http://127.0.0.1:{port}/", shot)
+        screenshot(browser, f"http://127.0.0.1:{port}/", shot, ready=lambda p: not _problems(p))
         assert shot.is_file()
-        import matplotlib.image as mpimg
-
-        img = (mpimg.imread(shot)[:, :, :3] * 255).astype(int)
-        scene_area = img[:, :850]  # left of the GUI panel
-        r, g, b = scene_area[..., 0], scene_area[..., 1], scene_area[..., 2]
-        cdm_orange = (r > 200) & (g > 120) & (g < 200) & (b < 120)
-        hole_red = (r > 180) & (g < 110) & (b < 110)
-        drawn = np.any(np.abs(scene_area - 255) > 12, axis=2)
-        assert cdm_orange.sum() > 100, "the CDM is not visible"
-        assert hole_red.sum() > 10, "the screw-hole ring is not visible"
-        assert drawn.mean() > 0.03, "the canvas is (nearly) blank"
+        problems = _problems(shot)
+        assert not problems, f"{', '.join(problems)} (screenshot: {shot})"
     finally:
         server.terminate()
         server.wait(timeout=10)
