@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from tandem.control import Controller, ControllerSettings, SolverName, paper_fixtures
 from tandem.fixtures import FixtureContext
 from tandem.kinematics.coupled import N_Q
-from tandem.sim.scene import default_scene
+from tandem.sim.scene import Scene, default_scene
 
 FloatArray = NDArray[np.float64]
 
@@ -93,8 +93,7 @@ def machine_info() -> dict[str, Any]:
     }
 
 
-def _states(n: int, seed: int) -> tuple[list[FloatArray], list[FloatArray]]:
-    scene = default_scene()
+def _states(scene: Scene, n: int, seed: int) -> tuple[list[FloatArray], list[FloatArray]]:
     rng = np.random.default_rng(seed)
     qs, cmds = [], []
     for _ in range(n):
@@ -112,7 +111,7 @@ def run(ticks: int = 10_000, baseline_ticks: int = 2_000, seed: int = 0) -> Benc
     scene = default_scene()
     kin = scene.kinematics()
     dt = 0.008
-    qs, cmds = _states(ticks, seed)
+    qs, cmds = _states(scene, ticks, seed)
 
     def controller(solver: SolverName) -> Controller:
         fixtures = paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis)

@@ -229,10 +229,6 @@ class CDMModel:
             )
         return value
 
-    def evaluate(self, cable_m: float) -> tuple[float, float, float, float]:
-        """``(p_x, p_z, dp_x/dl, dp_z/dl)`` at a validated cable length [m]."""
-        return self._eval(self.check_cable(cable_m))
-
     def _eval(self, cable_m: float) -> tuple[float, float, float, float]:
         """(p_x, p_z, dp_x/dl, dp_z/dl) without range checks."""
         px, dpx = _horner(self._x_poly, cable_m)

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import numpy.typing as npt
 from numpy.typing import NDArray
@@ -21,12 +19,6 @@ def rot_x(angle_rad: float) -> FloatArray:
     """Rotation about x by ``angle_rad``."""
     c, s = np.cos(angle_rad), np.sin(angle_rad)
     return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def rot_y(angle_rad: float) -> FloatArray:
-    """Rotation about y by ``angle_rad``."""
-    c, s = np.cos(angle_rad), np.sin(angle_rad)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
 def rot_z(angle_rad: float) -> FloatArray:
@@ -73,23 +65,3 @@ def rotation_log(R: npt.ArrayLike) -> FloatArray:
         axis = M[:, int(np.argmax(np.diag(M)))]
         return np.asarray(axis / np.linalg.norm(axis) * angle, dtype=np.float64)
     return np.asarray(w * (angle / (2.0 * np.sin(angle))), dtype=np.float64)
-
-
-def rotation_exp(w: npt.ArrayLike) -> FloatArray:
-    """Rotation matrix of a rotation vector (Rodrigues)."""
-    w = np.asarray(w, dtype=np.float64)
-    angle = float(np.linalg.norm(w))
-    if angle < 1e-12:
-        return np.eye(3) + skew(w)
-    K = skew(w / angle)
-    return np.asarray(np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * (K @ K))
-
-
-def perpendicular_basis(axis: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
-    """Two unit vectors that complete the unit ``axis`` to a right-handed orthonormal basis."""
-    x, y, z = np.asarray(axis, dtype=np.float64).tolist()
-    # e1 = a × helper with helper = x̂ (or ŷ when a is close to x̂), written out for speed.
-    e1 = np.array([0.0, z, -y]) if abs(x) < 0.9 else np.array([-z, 0.0, x])
-    e1 /= math.sqrt(float(e1 @ e1))
-    e2 = np.array([y * e1[2] - z * e1[1], z * e1[0] - x * e1[2], x * e1[1] - y * e1[0]])
-    return e1, e2

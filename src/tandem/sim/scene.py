@@ -14,7 +14,7 @@ import numpy as np
 
 from tandem._validate import readonly
 from tandem.kinematics import CDMModel, CoupledKinematics, arm_model, default_cdm
-from tandem.kinematics.transforms import invert, make_transform, rot_x, rot_z
+from tandem.kinematics.transforms import make_transform, rot_x, rot_z
 
 FloatArray = np.typing.NDArray[np.float64]
 
@@ -72,16 +72,6 @@ class Scene:
         return CoupledKinematics(
             arm_model(self.arm_name), cdm or default_cdm(), self.T_flange_cdmbase
         )
-
-    def cup_from_base(self, p_base: FloatArray) -> FloatArray:
-        """Points (…, 3) from the base frame to the cup frame."""
-        T = invert(self.T_base_cup)
-        return np.asarray(p_base @ T[:3, :3].T + T[:3, 3], dtype=np.float64)
-
-    def base_from_cup(self, p_cup: FloatArray) -> FloatArray:
-        """Points (…, 3) from the cup frame to the base frame."""
-        T = self.T_base_cup
-        return np.asarray(p_cup @ T[:3, :3].T + T[:3, 3], dtype=np.float64)
 
 
 def default_scene(*, insertion_m: float = 0.006) -> Scene:
