@@ -34,10 +34,13 @@ def test_round_trip(tmp_path):
                 time_s=0.008 * k,
                 q=q,
                 dq=dq,
+                frame=10 + k,
                 marker_cup_m=rng.normal(size=3) * 0.01,
+                tip_cup_m=rng.normal(size=3) * 0.01,
                 true_tip_cup_m=rng.normal(size=3) * 0.01,
                 goal_index=k % 4,
                 status="solved",
+                supervision="run",
                 active=("rcm", "wall") if k == 2 else (),
                 solve_time_s=1e-5,
                 iterations=1,
@@ -46,7 +49,7 @@ def test_round_trip(tmp_path):
             rows.append(rec)
         w.close({"mean_error_mm": 0.4})
     log = RunLog.read(tmp_path / "run")
-    assert log.meta["status"] == "complete"
+    assert log.meta["status"] == "completed"
     assert log.meta["results"]["mean_error_mm"] == 0.4
     assert log.meta["seed"] == 3
     assert log.waypoints_mm == pytest.approx(wp * 1e3, abs=1e-5)
@@ -55,7 +58,9 @@ def test_round_trip(tmp_path):
     q = log.q()
     for k, rec in enumerate(rows):
         assert q[k] == pytest.approx(rec["q"], rel=1e-6, abs=1e-12)
-        assert log.xyz("marker")[k] == pytest.approx(rec["marker_cup_m"] * 1e3, abs=1e-5)
+        assert log.xyz("marker")[k] == pytest.approx(rec["marker_cup_m"] * 1e3, abs=1e-6)
+        assert log.xyz("tip")[k] == pytest.approx(rec["tip_cup_m"] * 1e3, abs=1e-6)
+        assert log.column("frame")[k] == rec["frame"]
         assert log.xyz("goal")[k] == pytest.approx(wp[rec["goal_index"]] * 1e3, abs=1e-5)
     assert log.ticks["active"][2] == "rcm;wall"
     frame = pd.read_csv(tmp_path / "run" / "ticks.csv")
@@ -98,7 +103,7 @@ def test_an_interrupted_run_leaves_a_readable_log(tmp_path):
 def test_report_has_the_table_and_the_figures(tmp_path, scene):
     """A short run gives an HTML report with Table I, the t-test and five embedded figures."""
     wp = paper_path("paper2", default_cdm())[:6]
-    run_plan(
+    campaign = run_plan(
         [TrialSpec("short", wp, 1), TrialSpec("short", wp, 2)],
         scene=scene,
         settings=ExperimentSettings(),
@@ -106,7 +111,7 @@ def test_report_has_the_table_and_the_figures(tmp_path, scene):
         log_root=tmp_path,
     )
     dirs = list(run_directories([tmp_path]))
-    assert len(dirs) == 2
+    assert dirs == campaign.directories and len(dirs) == 2
     files = write_report(dirs, tmp_path / "report.html")
     page = (tmp_path / "report.html").read_text()
     for text in (

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from tandem.errors import InvalidInputError, UnknownNameError
+from tandem.hardware import TIP_TOOL
 from tandem.kinematics import default_cdm
 from tandem.sim.campaign import resolve_path
 from tandem.sim.devices import (
@@ -19,8 +20,10 @@ from tandem.sim.devices import (
 )
 from tandem.sim.experiment import ExperimentSettings, run_trial
 from tandem.sim.paths import check_reachable, load_path_csv, paper_path, path_length, save_path_csv
+from tandem.sim.scene import default_scene
 from tandem.sim.truth_cdm import TruthCDM, TruthCDMParameters
 from tandem.sim.workspace import reach
+from tandem.sim.world import SimDeviceSettings
 
 
 def short_path(n: int = 8) -> np.ndarray:
@@ -106,6 +109,10 @@ def test_truth_cdm_has_hysteresis():
     assert np.linalg.norm(t.shape()[-1] - t.tip()) < 1e-15
 
 
+def _observe(tracker, t, p):
+    tracker.observe(t, np.asarray(p, dtype=float), np.eye(3), np.eye(3))
+
+
 def test_tracker_noise_rate_latency_and_loss():
     """RMS noise as configured, frames at the configured rate, NaN while the view is blocked."""
     params = TrackerSimParameters(
@@ -115,11 +122,14 @@ def test_tracker_noise_rate_latency_and_loss():
     frames = []
     for k in range(1, 5001):
         t = k * 0.002
-        tr.observe(t, np.array([t, 0.0, 0.0]))  # the marker moves at 1 m/s along x
-        frames.append(tr.latest())
+        _observe(tr, t, [t, 0.0, 0.0])  # the marker moves at 1 m/s along x
+        frames.append(tr.read())
     unique = {f.frame: f for f in frames}
     assert len(unique) == pytest.approx(10.0 * 50, abs=2)
-    errs = np.array([f.position_ref - [f.time_s, 0, 0] for f in unique.values() if f.visible])
+    tips = {n: f.tool(TIP_TOOL) for n, f in unique.items()}
+    errs = np.array(
+        [tips[n].position_ref - [f.time_s, 0, 0] for n, f in unique.items() if tips[n].visible]
+    )
     assert len(errs) >= len(unique) - 2  # the placeholder and the frame before any sample
     assert np.sqrt((errs**2).sum(axis=1).mean()) == pytest.approx(0.0003, rel=0.1)
     # The frame published at time t describes the marker at t - latency, not later.
@@ -130,25 +140,80 @@ def test_tracker_noise_rate_latency_and_loss():
     )
     seen = []
     for k in range(1, 5001):
-        lossy.observe(k * 0.002, np.zeros(3))
-        seen.append(lossy.latest().visible)
+        _observe(lossy, k * 0.002, np.zeros(3))
+        seen.append(lossy.read().tool(TIP_TOOL).visible)
     assert 0.2 < np.mean(seen) < 0.99
+
+
+def test_tracker_freezes_and_is_blocked_on_request():
+    """A frozen tracker repeats its last frame (number and time); a block hides the tip only."""
+    params = TrackerSimParameters(dropout_rate_hz=0.0)
+    tr = SimulatedTracker(np.eye(4), np.random.default_rng(0), params)
+    for k in range(1, 60):
+        _observe(tr, k * 0.008, np.zeros(3))
+    tr.block(0.5, 0.1)
+    blocked = []
+    for k in range(60, 90):
+        _observe(tr, k * 0.008, np.zeros(3))
+        f = tr.read()
+        blocked.append((f.time_s, f.tool(TIP_TOOL).visible))
+    assert all(not v for t, v in blocked if 0.5 <= t < 0.6)
+    assert any(v for t, v in blocked if t >= 0.6)
+    before = tr.read()
+    tr.freeze()
+    for k in range(90, 120):
+        _observe(tr, k * 0.008, np.zeros(3))
+    assert tr.read() is before
+
+
+def test_simulated_devices_meet_the_hardware_protocols():
+    """The simulator's devices are the Protocols the runner drives (checked at run time too)."""
+    from tandem.hardware import ArmDevice, CableDevice, Pacer, TrackerDevice
+    from tandem.sim.world import SimWorld
+
+    kin = default_scene().kinematics()
+    world = SimWorld(
+        kin, np.eye(4), np.array(default_scene().q_home), dt=0.008, rng=np.random.default_rng(0)
+    )
+    assert isinstance(world.arm, ArmDevice)
+    assert isinstance(world.cable, CableDevice)
+    assert isinstance(world.tracker, TrackerDevice)
+    assert isinstance(world, Pacer)
 
 
 def test_arm_follows_velocity_and_reports_quantised_angles():
     """The arm integrates the commanded velocity; the encoder reading is quantised."""
     arm = SimulatedArm(np.zeros(6))
     for _ in range(125):
-        arm.speed(np.full(6, 0.1))
+        arm.command_velocity(np.full(6, 0.1))
         arm.step()
     assert arm.q == pytest.approx(np.full(6, 0.1), rel=0.02)
     res = arm.params.encoder_resolution_rad
-    assert np.allclose(arm.read_q() / res, np.round(arm.read_q() / res))
+    reading = arm.read().q
+    assert np.allclose(reading / res, np.round(reading / res))
+    assert np.abs(reading - arm.q).max() <= res / 2 + 1e-15
     cable = SimulatedCable(0.0, 125.0, CableSimParameters(speed_limit_mps=0.001))
-    cable.move_to(0.01)
+    cable.command_length(0.01)
     for _ in range(125):
         cable.step()
     assert cable.position == pytest.approx(0.001, rel=1e-6)  # rate-limited to 1 mm/s
+
+
+def test_a_failed_or_stopped_device_refuses_commands():
+    """After fail() every call raises its DeviceError; after stop() commands are refused."""
+    from tandem.hardware import DeviceError, DeviceFault
+
+    arm = SimulatedArm(np.zeros(6))
+    arm.fail(DeviceFault.PROTECTIVE_STOP, "test")
+    with pytest.raises(DeviceError, match="protective_stop"):
+        arm.read()
+    with pytest.raises(DeviceError):
+        arm.command_velocity(np.zeros(6))
+    cable = SimulatedCable(0.0, 125.0)
+    cable.stop()
+    cable.read()
+    with pytest.raises(DeviceError, match="stopped"):
+        cable.command_length(0.001)
 
 
 def test_short_path_reaches_every_waypoint_without_violations(scene):
@@ -173,7 +238,9 @@ def test_a_seed_reproduces_a_trial(scene):
 
 def test_tracker_dropouts_are_survived(scene):
     """With frequent loss of line of sight the controller holds, then resumes and finishes."""
-    cfg = ExperimentSettings(tracker=TrackerSimParameters(dropout_rate_hz=1.0))
+    cfg = ExperimentSettings(
+        devices=SimDeviceSettings(tracker=TrackerSimParameters(dropout_rate_hz=1.0))
+    )
     r = run_trial("short", short_path(), seed=4, scene=scene, settings=cfg)
     assert r.statuses.get("tracker_lost", 0) > 50
     assert r.waypoints_reached == 8

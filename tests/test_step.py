@@ -11,6 +11,7 @@ from tandem.control import (
     PathState,
     Status,
     StepSettings,
+    TipTracking,
     TrackerLossPolicy,
     control_step,
     paper_fixtures,
@@ -32,9 +33,9 @@ def test_marker_replaces_the_model_translation(setup, kin):
     tip = kin.state(q).p_tip
     marker = tip + np.array([0.0005, 0.0, 0.0])
     path = PathState.start([tip + np.array([0.0, 0.005, 0.0])])
-    out = control_step(ctrl, Measurement(q, marker, frame=1), path, StepSettings())
+    out = control_step(ctrl, Measurement(q, marker, frame=1), path, TipTracking(), StepSettings())
     assert out.tip_estimate == pytest.approx(marker)
-    assert out.path.tip_offset == pytest.approx([0.0005, 0.0, 0.0])
+    assert out.tracking.offset == pytest.approx([0.0005, 0.0, 0.0])
     # The achieved tip motion points from the marker towards the goal, at the speed limit.
     motion = kin.state(q).tip_position_jacobian @ out.dq
     expected = (path.waypoints[0] - marker) / np.linalg.norm(path.waypoints[0] - marker)
@@ -47,10 +48,10 @@ def test_waypoints_advance_within_tolerance_and_complete(setup, kin):
     ctrl, q = setup
     tip = kin.state(q).p_tip
     path = PathState.start([tip + [0.0002, 0, 0], tip + [0.0004, 0, 0], tip + [0.01, 0, 0]])
-    out = control_step(ctrl, Measurement(q), path, StepSettings())
-    assert out.path.index == 2
+    out = control_step(ctrl, Measurement(q), path, TipTracking(), StepSettings())
+    assert out.goal.index == 2
     near = PathState.start([tip + [0.0002, 0, 0]])
-    done = control_step(ctrl, Measurement(q), near, StepSettings())
+    done = control_step(ctrl, Measurement(q), near, TipTracking(), StepSettings())
     assert done.status is Status.PATH_COMPLETE and np.all(done.dq == 0)
 
 
@@ -60,17 +61,23 @@ def test_tracker_loss_holds_then_resumes(setup, kin):
     tip = kin.state(q).p_tip
     path = PathState.start([tip + [0.0, 0.005, 0.0]])
     s = StepSettings()
-    out = control_step(ctrl, Measurement(q, tip.copy(), frame=1), path, s)
+
+    def step(marker, frame, prev, settings=s):
+        return control_step(
+            ctrl, Measurement(q, marker, frame=frame), prev.goal, prev.tracking, settings
+        )
+
+    out = control_step(ctrl, Measurement(q, tip.copy(), frame=1), path, TipTracking(), s)
     assert out.status.moves
-    lost = control_step(ctrl, Measurement(q, np.full(3, np.nan), frame=2), out.path, s)
+    lost = step(np.full(3, np.nan), 2, out)
     assert lost.status is Status.TRACKER_LOST and np.all(lost.dq == 0)
-    still = control_step(ctrl, Measurement(q, np.full(3, np.nan), frame=2), lost.path, s)
+    still = step(np.full(3, np.nan), 2, lost)
     assert still.status is Status.TRACKER_LOST
-    back = control_step(ctrl, Measurement(q, tip.copy(), frame=3), still.path, s)
+    back = step(tip.copy(), 3, still)
     assert back.status.moves
-    model = StepSettings(on_tracker_loss=TrackerLossPolicy.MODEL)
-    cont = control_step(ctrl, Measurement(q, np.full(3, np.nan), frame=4), back.path, model)
+    cont = step(np.full(3, np.nan), 4, back, StepSettings(on_tracker_loss=TrackerLossPolicy.MODEL))
     assert cont.status.moves
+    assert cont.tip_estimate == pytest.approx(tip)  # the model plus the last offset (zero)
 
 
 def test_step_is_pure(setup, kin):
@@ -78,9 +85,12 @@ def test_step_is_pure(setup, kin):
     ctrl, q = setup
     tip = kin.state(q).p_tip
     path = PathState.start([tip + [0.0, 0.005, 0.0]])
-    a = control_step(ctrl, Measurement(q, tip, frame=1), path, StepSettings())
-    b = control_step(ctrl, Measurement(q, tip, frame=1), path, StepSettings())
-    assert np.array_equal(a.dq, b.dq) and path.index == 0 and path.last_frame == -1
+    tracking = TipTracking()
+    a = control_step(ctrl, Measurement(q, tip, frame=1), path, tracking, StepSettings())
+    b = control_step(ctrl, Measurement(q, tip, frame=1), path, tracking, StepSettings())
+    assert np.array_equal(a.dq, b.dq) and np.any(a.dq != 0.0)
+    assert path.index == 0 and path.prev_dx is None and tracking.last_frame == -1
+    assert a.goal.prev_dx is not None and a.tracking.last_frame == 1
 
 
 def test_bad_measurement_holds_with_invalid_input(setup):
@@ -89,7 +99,7 @@ def test_bad_measurement_holds_with_invalid_input(setup):
     bad = q.copy()
     bad[6] = 0.05
     path = PathState.start([[0.0, 0.0, 0.0]])
-    out = control_step(ctrl, Measurement(bad), path, StepSettings())
+    out = control_step(ctrl, Measurement(bad), path, TipTracking(), StepSettings())
     assert out.status is Status.INVALID_INPUT and "cable length" in out.result.message
     assert np.all(out.dq == 0)
 

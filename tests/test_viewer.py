@@ -129,39 +129,23 @@ def test_view_renders_the_recorded_scene_in_chromium(recorded_run):
 
 
 def test_live_view_follows_the_trials(scene):
-    """The live view takes each trial's path and traces the tracked marker as ticks come in."""
-    from tandem.control import Status
-    from tandem.sim.experiment import TickRecord, start_configuration
+    """The live view takes each trial's path and traces exactly the tracked-error samples."""
+    from tandem.sim.experiment import build_trial, start_configuration
     from tandem.viz.viewer import LiveView
 
     cdm = default_cdm()
-    wp1 = paper_path("paper1", cdm)[:5]
-    wp2 = paper_path("paper2", cdm)[:5]
-    geo = SceneGeometry(
-        scene.kinematics(cdm), np.linalg.inv(scene.T_base_cup), {**scene.anatomy.__dict__}, wp1
-    )
-    q0 = start_configuration(scene, cdm, wp1[0])
-    live = LiveView(geo, q0, port=free_port(), period_s=0.0)
+    wp1 = paper_path("paper1", cdm)[:4]
+    wp2 = paper_path("paper2", cdm)[:4]
+    geo = SceneGeometry.for_scene(scene, cdm, wp1)
+    live = LiveView(geo, start_configuration(scene, cdm, wp1[0]), port=free_port(), period_s=0.0)
     try:
-        for waypoints in (wp1, wp2):
-            live.start_trial(waypoints)
-            for k in range(4):
-                live.on_tick(
-                    "trial",
-                    TickRecord(
-                        time_s=0.008 * k,
-                        q=q0,
-                        dq=np.zeros(7),
-                        marker_cup=waypoints[1] + 1e-4 * k,
-                        true_tip_cup=waypoints[1],
-                        goal_index=1,
-                        status=Status.SOLVED,
-                        active=(),
-                        solve_time_s=1e-5,
-                        iterations=1,
-                    ),
-                )
-            assert len(live._trace) == 4  # a new trace per trial
-            assert live._err[0] == pytest.approx(0.0, abs=1e-6)  # on a waypoint: no error
+        for seed, waypoints in enumerate((wp1, wp2)):
+            observer = live.observer(f"trial {seed}", waypoints)
+            trial = build_trial(waypoints, seed=seed, scene=scene, observers=[observer])
+            trial.runner.run()
+            samples = np.array(trial.scorer.tracked.markers_cup)
+            assert len(live._trace) == len(samples) > 10  # a new trace per trial
+            assert np.allclose(np.array(live._trace), samples)
+            assert np.allclose(live._waypoints, waypoints)
     finally:
         live.view.stop()

@@ -16,6 +16,7 @@ in the paper's form, valid over the sampled cable range.
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -242,6 +243,7 @@ def fit_cdm(
     )
     if paper_rms > 1.2 * _rms(alt, phi, l, P) + 1e-5:
         params, degree, cv_rms = alt, dx, cvx
+    params = dataclasses.replace(params, bend_plane_rad=phi)
     result = CDMFitResult(params, degree, phi, 0.0, 0.0, 0.0, int(l.size))
     resid = np.linalg.norm(result.predict(l) - P, axis=1)
     return CDMFitResult(

@@ -4,11 +4,36 @@ from __future__ import annotations
 
 import argparse
 import json
+from typing import Any
 
 from rich.console import Console
 from rich.table import Table
 
+from tandem.cli.common import non_negative_int
 from tandem.errors import InvalidInputError
+
+
+def add_parser(sub: Any) -> None:
+    """Register ``bench``."""
+    be = sub.add_parser(
+        "bench",
+        help="time the whole control tick against a cvxpy baseline and a mink peer",
+        description="Time kinematics + all fixture rows + QP solve + safety check over random "
+        "feasible states, the same QPs through parametrised cvxpy, and a mink tick on a UR5 "
+        "position task (when mink is installed).",
+    )
+    be.add_argument("--ticks", type=int, default=10_000, help="ticks to time (default: 10000)")
+    be.add_argument(
+        "--baseline-ticks", type=int, default=2_000, help="cvxpy solves (default: 2000)"
+    )
+    be.add_argument(
+        "--seed", type=non_negative_int, default=0, help="seed of the random states (default: 0)"
+    )
+    be.add_argument(
+        "--json",
+        action="store_true",
+        help="print one JSON object on stdout instead of the table (a flag: it takes no file)",
+    )
 
 
 def run_bench_command(args: argparse.Namespace, console: Console) -> int:

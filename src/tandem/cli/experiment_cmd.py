@@ -5,56 +5,179 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import asdict
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from rich.console import Console
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from tandem.sim.campaign import TABLE_I_ROWS
-from tandem.sim.experiment import TickRecord, TrialResult
+from tandem.analysis.table import TABLE_I_ROWS, upper_bound_test
+from tandem.cli.common import (
+    add_run_options,
+    non_negative_int,
+    output_dir,
+    output_file,
+    port,
+    run_overrides,
+)
+from tandem.errors import InvalidInputError
+from tandem.runtime import signals
+from tandem.runtime.events import Observer, RunContext, RunOutcome, TickEvent
+from tandem.sim.experiment import TrialResult
+
+#: Exit status when a run was interrupted by SIGINT/SIGTERM (128 + SIGINT, as shells do).
+EXIT_INTERRUPTED = 130
 
 
-def table_one(results: list[TrialResult]) -> list[Table]:
+def add_parser(sub: Any) -> None:
+    """Register ``experiment``."""
+    ex = sub.add_parser(
+        "experiment",
+        help="run the paper's path-following experiment in the simulator",
+        description="Follow goal paths behind the acetabular cup in the simulated setup and "
+        "report the errors as the paper's Table I. Paths are in the cup frame: origin at the "
+        "centre of the screw hole, z along the entry axis into the cup, millimetres. Exit status: "
+        "0 every trial reached every waypoint with no constraint violation; 1 otherwise (the "
+        "output says which); 2 bad input (nothing ran); 130 interrupted (partial results kept).",
+    )
+    ex.add_argument(
+        "--paper",
+        action="store_true",
+        help="the paper's whole experiment: paper1 three trials, paper2 two trials",
+    )
+    ex.add_argument(
+        "--path",
+        help="paper1, paper2, or a CSV file x_mm,y_mm,z_mm in the cup frame (default: paper1)",
+    )
+    ex.add_argument("--trials", type=int, help="trials of the path (default: 1)")
+    ex.add_argument(
+        "--seed",
+        type=non_negative_int,
+        default=0,
+        help="seed of the first trial; each next trial adds 1 (default: 0)",
+    )
+    ex.add_argument("--config", help="a run configuration (TOML) whose settings to use")
+    ex.add_argument(
+        "--out", help="a new directory for one run directory per trial, results.json and the report"
+    )
+    ex.add_argument("--json", dest="json_file", help="write the results as JSON to this file")
+    ex.add_argument(
+        "--no-figures", action="store_true", help="do not write the report and its PNG figures"
+    )
+    ex.add_argument("--view", action="store_true", help="show the simulation live in the browser")
+    ex.add_argument(
+        "--port", type=port, default=8080, help="port of the live view (0-65535, default 8080)"
+    )
+    ex.add_argument(
+        "--host", default="127.0.0.1", help="address of the live view (default 127.0.0.1)"
+    )
+    ex.add_argument(
+        "--calibrated",
+        action="store_true",
+        help="calibrate the simulated setup first (hand-eye, pivot, CDM fit) and run the "
+        "controller on the calibrated parameters, with fixtures tightened by the calibration's "
+        "uncertainty [calibration.source='simulated']",
+    )
+    add_run_options(ex)
+
+
+def table_one(results: Sequence[TrialResult], title: str = "Path") -> list[Table]:
     """One table per path, laid out like the paper's Table I (plus the simulator's truth)."""
     tables = []
     for path in dict.fromkeys(r.path for r in results):
         rs = [r for r in results if r.path == path]
-        t = Table(title=f"Path {path}")
+        t = Table(title=f"{title} {path}")
         t.add_column("")
         for i in range(len(rs)):
             t.add_column(f"Trial {i + 1}", justify="right")
         summaries = [r.summary() for r in rs]
         for label, key, fmt in TABLE_I_ROWS:
             t.add_row(label, *[fmt.format(s[key]) for s in summaries])
+        t.add_row(
+            "Fixture activity (ticks)",
+            *[
+                ", ".join(f"{k} {v}" for k, v in s["fixture_active_ticks"].items() if v) or "none"  # type: ignore[attr-defined]
+                for s in summaries
+            ],
+        )
         tables.append(t)
     return tables
 
 
+class _Progress:
+    """Runner observer moving a progress bar with the waypoints (not every tick)."""
+
+    def __init__(self, progress: Progress, task: TaskID) -> None:
+        self.progress = progress
+        self.task = task
+        self._shown = -1
+
+    def on_start(self, context: RunContext) -> None:
+        del context
+
+    def on_tick(self, tick: TickEvent) -> None:
+        index = int(getattr(tick.step.goal, "index", 0))
+        if index != self._shown:
+            self._shown = index
+            self.progress.update(self.task, completed=index)
+
+    def on_end(self, outcome: RunOutcome) -> None:
+        del outcome
+
+
+def _check_arguments(args: argparse.Namespace) -> None:
+    if args.paper and (args.path is not None or args.trials is not None):
+        given = ", ".join(f for f, v in (("--path", args.path), ("--trials", args.trials)) if v)
+        raise InvalidInputError(
+            f"--paper runs the paper's own paths and trials; it cannot be combined with {given}"
+        )
+
+
 def run_experiment_command(args: argparse.Namespace, console: Console) -> int:
     """Plan, run, report and write the results."""
-    from tandem.kinematics import default_cdm
-    from tandem.sim.campaign import plan, run_plan, upper_bound_test
-    from tandem.sim.experiment import ExperimentSettings
-    from tandem.sim.scene import default_scene
+    with signals.catching():
+        return _run(args, console)
 
-    scene = default_scene()
-    cdm = default_cdm()
-    specs = plan(
-        paper=args.paper, path=args.path, trials=args.trials, seed=args.seed, cdm=cdm, scene=scene
-    )
-    out_dir = Path(args.out) if args.out else None
-    if out_dir is not None:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    settings = ExperimentSettings()
-    calibration = None
-    calib_record: dict[str, float | int] = {}
+
+def _run(args: argparse.Namespace, console: Console) -> int:
+    from tandem.config import load_config
+    from tandem.config.build import experiment_settings, load_cdm, scene_for
+    from tandem.sim.campaign import plan, run_plan
+    from tandem.sim.experiment import true_calibration
+
+    _check_arguments(args)
+    overrides = run_overrides(args)
     if args.calibrated:
+        overrides.append("calibration.source='simulated'")
+    cfg = load_config(args.config, overrides)
+    if not cfg.devices.simulated:
+        raise InvalidInputError(
+            "tandem experiment runs on the simulator; for real devices use tandem run --config"
+        )
+    scene = scene_for(cfg)
+    cdm = load_cdm(cfg)
+    settings = experiment_settings(cfg)
+    specs = plan(
+        paper=args.paper,
+        path=args.path or cfg.run.path,
+        trials=args.trials if args.trials is not None else 1,
+        seed=args.seed,
+        cdm=cdm,
+        scene=scene,
+    )
+    out_dir = output_dir(args.out, "--out")
+    json_file = output_file(args.json_file, "--json")
+    calibration = true_calibration(scene, cdm)
+    calib_record: dict[str, float | int] = {}
+    if cfg.calibration.source == "simulated":
+        from tandem.config.build import calibration_data
         from tandem.sim.calibrated import calibrate_setup
 
-        setup = calibrate_setup(scene, seed=args.seed)
+        seed = cfg.calibration.seed if cfg.calibration.seed is not None else args.seed
+        setup = calibrate_setup(scene, seed=seed, data=calibration_data(cfg))
         calibration = setup.calibration
         calib_record = setup.summary()
         t = Table(title="Calibration in the simulator (errors against the truth)")
@@ -65,19 +188,13 @@ def run_experiment_command(args: argparse.Namespace, console: Console) -> int:
         console.print(t)
     live = None
     if args.view:
-        from tandem.sim.experiment import start_configuration, true_calibration
+        from tandem.sim.experiment import start_configuration
         from tandem.viz.viewer import LiveView, SceneGeometry
 
-        calib = calibration or true_calibration(scene, cdm)
-        geometry = SceneGeometry(
-            scene.kinematics(calib.cdm),
-            np.asarray(np.linalg.inv(scene.T_base_cup), dtype=np.float64),
-            {**asdict(scene.anatomy)},
-            specs[0].waypoints_cup,
-        )
-        q0 = start_configuration(scene, calib.cdm, specs[0].waypoints_cup[0])
+        geometry = SceneGeometry.for_scene(scene, calibration.cdm, specs[0].waypoints_cup)
+        q0 = start_configuration(scene, calibration.cdm, specs[0].waypoints_cup[0])
         live = LiveView(geometry, q0, host=args.host, port=args.port)
-        console.print(f"live view: http://{args.host}:{args.port}")
+        console.print(f"live view: {live.view.url}")
     wall0 = time.perf_counter()
     with Progress(
         TextColumn("{task.description}"),
@@ -92,30 +209,28 @@ def run_experiment_command(args: argparse.Namespace, console: Console) -> int:
             for i, s in enumerate(specs)
         ]
 
-        shown = [-1] * len(specs)
-
-        def on_tick(i: int, rec: TickRecord) -> None:
-            if rec.goal_index != shown[i]:  # the bar moves with the waypoints, not every tick
-                if live is not None and shown[i] == -1:
-                    live.start_trial(specs[i].waypoints_cup)
-                shown[i] = rec.goal_index
-                progress.update(tasks[i], completed=rec.goal_index)
+        def observers(i: int, spec: Any) -> list[Observer]:
+            obs: list[Observer] = [_Progress(progress, tasks[i])]
             if live is not None:
-                live.on_tick(f"{specs[i].path} trial {i + 1}", rec)
+                obs.append(live.observer(f"{spec.path} trial {i + 1}", spec.waypoints_cup))
+            return obs
 
-        results = run_plan(
+        campaign = run_plan(
             specs,
             scene=scene,
             settings=settings,
             cdm=cdm,
             calibration=calibration,
-            on_tick=on_tick,
+            observers_for=observers,
             log_root=out_dir,
         )
+    results = campaign.results
     wall = time.perf_counter() - wall0
     for t in table_one(results):
         console.print(t)
-    test = upper_bound_test(np.concatenate([r.errors_m for r in results]) * 1e3)
+    test = upper_bound_test(
+        np.concatenate([r.errors_m for r in results]) * 1e3 if results else np.zeros(0)
+    )
     console.print(test.describe())
     simulated = sum(r.duration_s for r in results)
     console.print(
@@ -123,43 +238,58 @@ def run_experiment_command(args: argparse.Namespace, console: Console) -> int:
         f"({simulated / max(wall, 1e-9):.0f}x real time)."
     )
     record = {
+        "controller": cfg.controller.mode,
         "trials": [r.summary() for r in results],
-        "t_test": {
-            "bound_mm": test.bound_mm,
-            "samples": test.samples,
-            "mean_mm": test.mean_mm,
-            "t": test.t,
-            "p": test.p,
-        },
+        "t_test": test.to_dict(),
         "wall_s": wall,
         "simulated_s": simulated,
-        "calibrated": bool(args.calibrated),
+        "calibrated": cfg.calibration.source == "simulated",
         "calibration": calib_record,
+        "interrupted": campaign.interrupted,
     }
     written: list[Path] = []
     if out_dir is not None:
         res = out_dir / "results.json"
         res.write_text(json.dumps(record, indent=2) + "\n")
         written.append(res)
-        if not args.no_figures:
-            from tandem.io.runlog import run_directories
+        if not args.no_figures and campaign.directories:
             from tandem.report import write_report
 
-            written += write_report(list(run_directories([out_dir])), out_dir / "report.html")
-    if args.json_file:
-        Path(args.json_file).write_text(json.dumps(record, indent=2) + "\n")
-        written.append(Path(args.json_file))
+            written += write_report(campaign.directories, out_dir / "report.html")
+    if json_file is not None:
+        json_file.write_text(json.dumps(record, indent=2) + "\n")
+        written.append(json_file)
     for w in written:
         console.print(f"wrote {w}")
-    if out_dir is not None and not args.no_figures:
+    if out_dir is not None and not args.no_figures and campaign.directories:
         console.print(f"[bold]Report:[/] {out_dir / 'report.html'}")
+    received = signals.requested()
+    if campaign.interrupted or received is not None:
+        where = f"; partial run in {out_dir}" if out_dir is not None else ""
+        console.print(f"interrupted ({received or 'signal'}) after {len(results)} trial(s){where}")
+        return EXIT_INTERRUPTED
     if live is not None:
         console.print("live view stays open; Ctrl-C to stop")
-        try:
-            while True:
-                time.sleep(1.0)
-        except KeyboardInterrupt:
-            live.view.stop()
-    bad = sum(r.constraint_violations for r in results)
-    incomplete = sum(r.waypoints_reached < r.waypoints_total for r in results)
-    return 0 if bad == 0 and incomplete == 0 else 1
+        while signals.requested() is None:
+            time.sleep(0.2)
+        live.view.stop()
+    return _exit_status(results, console)
+
+
+def _exit_status(results: Sequence[TrialResult], console: Console) -> int:
+    problems = []
+    for r in results:
+        s = r.summary()
+        if r.constraint_violations:
+            kinds = ", ".join(f"{k} {v}" for k, v in r.violation_kinds.items() if v)
+            problems.append(
+                f"{r.path} seed {r.seed}: {r.constraint_violations} violations ({kinds})"
+            )
+        if r.waypoints_reached < r.waypoints_total:
+            problems.append(
+                f"{r.path} seed {r.seed}: reached {r.waypoints_reached} of {r.waypoints_total} "
+                f"waypoints ({s['status']}: {s['stop_reason'] or 'incomplete'})"
+            )
+    for p in problems:
+        console.print(f"[yellow]not a clean run:[/] {p}", markup=True, highlight=False)
+    return 1 if problems else 0

@@ -3,22 +3,34 @@
 from tandem.control.controller import Controller, ControllerSettings
 from tandem.control.objectives import CenterShaftOnRCM, ObjectiveTerm, Terms
 from tandem.control.result import Status, TickResult
-from tandem.control.setup import FixtureSettings, paper_fixtures
+from tandem.control.setup import (
+    CENTER_SHAFT_WEIGHT,
+    ControllerMode,
+    FixtureSettings,
+    build_controller,
+    paper_fixtures,
+)
 from tandem.control.solvers import SolverName
 from tandem.control.step import (
+    Goal,
     Measurement,
     PathState,
     StepOutput,
     StepSettings,
+    TipTracking,
     TrackerLossPolicy,
     control_step,
+    track_tip,
 )
 
 __all__ = [
+    "CENTER_SHAFT_WEIGHT",
     "CenterShaftOnRCM",
     "Controller",
+    "ControllerMode",
     "ControllerSettings",
     "FixtureSettings",
+    "Goal",
     "Measurement",
     "ObjectiveTerm",
     "PathState",
@@ -28,7 +40,10 @@ __all__ = [
     "StepSettings",
     "Terms",
     "TickResult",
+    "TipTracking",
     "TrackerLossPolicy",
+    "build_controller",
     "control_step",
     "paper_fixtures",
+    "track_tip",
 ]

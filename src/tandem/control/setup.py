@@ -1,12 +1,16 @@
-"""The paper's fixture set (§V–VI) built from a calibrated scene."""
+"""The paper's fixture set (§V–VI) built from a calibrated scene, and the controller around it."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import Enum
 
 import numpy as np
 import numpy.typing as npt
 
+from tandem._validate import parse_enum
+from tandem.control.controller import Controller, ControllerSettings
+from tandem.control.objectives import CenterShaftOnRCM, ObjectiveTerm
 from tandem.fixtures import (
     Fixture,
     InsertionCone,
@@ -16,6 +20,24 @@ from tandem.fixtures import (
     VirtualWall,
 )
 from tandem.kinematics.coupled import CoupledKinematics
+
+
+class ControllerMode(Enum):
+    """Which controller runs.
+
+    * ``PAPER``: the paper's objective (the tip) and fixtures only.
+    * ``TANDEM``: the same, plus tandem's documented secondary objective
+      (:class:`~tandem.control.objectives.CenterShaftOnRCM`: pivot about the hole rather than
+      slide the shaft, which keeps the RCM fixture mostly inactive).
+    """
+
+    PAPER = "paper"
+    TANDEM = "tandem"
+
+    @classmethod
+    def parse(cls, name: str) -> ControllerMode:
+        """Member by name, listing the known ones on error."""
+        return parse_enum(cls, name, "controller")
 
 
 @dataclass(frozen=True)
@@ -68,3 +90,28 @@ def paper_fixtures(
         InsertionCone(entry_axis, theta_tol_rad=cfg.theta_tol_rad),
         VirtualWall.at_depth(p_rcm, entry_axis, cfg.wall_depth_m),
     ]
+
+
+#: Weight of tandem's secondary objective (``ControllerMode.TANDEM``) [per m² of residual].
+CENTER_SHAFT_WEIGHT = 0.01
+
+
+def build_controller(
+    kin: CoupledKinematics,
+    *,
+    p_rcm: npt.ArrayLike,
+    entry_axis: npt.ArrayLike,
+    mode: ControllerMode = ControllerMode.TANDEM,
+    fixtures: FixtureSettings | None = None,
+    settings: ControllerSettings | None = None,
+) -> Controller:
+    """The paper's fixtures and, for ``TANDEM``, the secondary objective, around one controller."""
+    objectives: list[ObjectiveTerm] = []
+    if mode is ControllerMode.TANDEM:
+        objectives.append(CenterShaftOnRCM(p_rcm, weight=CENTER_SHAFT_WEIGHT))
+    return Controller(
+        kin,
+        paper_fixtures(kin, p_rcm=p_rcm, entry_axis=entry_axis, settings=fixtures),
+        settings,
+        objectives=objectives,
+    )

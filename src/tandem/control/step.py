@@ -1,13 +1,16 @@
 """One control step as a pure function (paper §V, loop steps 1–7).
 
-``control_step(controller, measurement, path, settings) -> StepOutput``: forward kinematics;
-the model tip translated onto the tracked marker when a new tracker frame arrives; ``dx`` to the
-current waypoint; the objective ``dx_obj = k_p dx + k_d Δdx`` limited to the tip speed; the QP; the
-waypoint advanced when the tip estimate is within the tolerance. The simulator and the hardware
-runner call exactly this.
+``control_step(controller, measurement, goal, tracking, settings) -> StepOutput``: forward
+kinematics; the model tip translated onto the tracked marker when a new tracker frame arrives;
+the goal's requested tip displacement (a path's next waypoint, a teleoperation velocity, …)
+limited to the tip speed; the QP. Goals and the tracker correction are immutable values: the step
+returns their next versions, so the same inputs always give the same outputs. The runner calls
+exactly this, on simulated and on real devices.
 
-``k_d`` multiplies the change of ``dx`` over one period (the paper's ``k_d d(dx)/dt`` times ``dt``)
-so that both terms are displacements in metres.
+For a path, ``dx_obj = k_p dx + k_d Δdx`` with ``dx`` from the tip estimate to the current
+waypoint; ``k_d`` multiplies the change of ``dx`` over one period (the paper's ``k_d d(dx)/dt``
+times ``dt``) so that both terms are displacements in metres. A waypoint is passed when the tip
+estimate is within the tolerance.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 from enum import Enum
+from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -23,6 +27,7 @@ from tandem._validate import as_matrix, positive
 from tandem.control.controller import Controller
 from tandem.control.result import FloatArray, Status, TickResult
 from tandem.errors import InvalidInputError
+from tandem.kinematics.coupled import CoupledState
 
 
 class TrackerLossPolicy(Enum):
@@ -34,7 +39,7 @@ class TrackerLossPolicy(Enum):
 
 @dataclass(frozen=True)
 class StepSettings:
-    """Settings of the path-following loop (defaults: the paper's §VI)."""
+    """Settings of the control loop (defaults: the paper's §VI)."""
 
     dt: float = 0.008
     kp: float = 0.8
@@ -69,15 +74,48 @@ class Measurement:
 
 
 @dataclass(frozen=True)
+class TipTracking:
+    """The tracker correction: the offset of the marker from the model tip, and frame bookkeeping.
+
+    Attributes:
+        offset: (3,) marker − model tip at the last visible frame [m], or None before the first.
+        last_frame: the last tracker frame number used.
+        lost: whether the last new frame had the marker out of sight.
+
+    """
+
+    offset: FloatArray | None = None
+    last_frame: int = -1
+    lost: bool = False
+
+
+class Goal(Protocol):
+    """Where the tip should go: each tick it turns the tip estimate into a requested displacement.
+
+    Implementations are immutable; :meth:`advance` returns the goal's next state.
+    """
+
+    @property
+    def point(self) -> FloatArray | None:
+        """(3,) the current target point in the base frame [m], or None (none, or done)."""
+        ...
+
+    def advance(self, tip: FloatArray, settings: StepSettings) -> tuple[Goal, FloatArray | None]:
+        """``(next goal, dx_obj)``.
+
+        ``dx_obj`` is the requested tip displacement (3,) [m] before the speed limit, or None
+        when the goal is complete.
+        """
+        ...
+
+
+@dataclass(frozen=True)
 class PathState:
-    """Progress along a path of waypoints (base frame [m])."""
+    """Progress along a path of waypoints (base frame [m]): the paper's path-following goal."""
 
     waypoints: FloatArray
     index: int = 0
     prev_dx: FloatArray | None = None
-    tip_offset: FloatArray | None = None
-    last_frame: int = -1
-    marker_lost: bool = False
 
     @classmethod
     def start(cls, waypoints: npt.ArrayLike) -> PathState:
@@ -94,20 +132,43 @@ class PathState:
         return bool(self.index >= self.waypoints.shape[0])
 
     @property
-    def goal(self) -> FloatArray | None:
+    def point(self) -> FloatArray | None:
         """The current waypoint, or None when done."""
         return None if self.done else self.waypoints[self.index]
+
+    def advance(
+        self, tip: FloatArray, settings: StepSettings
+    ) -> tuple[PathState, FloatArray | None]:
+        """Pass every waypoint already within the tolerance (paper step 6), then ``k_p dx + k_d Δdx``."""
+        index = self.index
+        n = self.waypoints.shape[0]
+        tol2 = settings.waypoint_tolerance_m**2
+        while index < n:
+            d = self.waypoints[index] - tip
+            if float(d @ d) >= tol2:
+                break
+            index += 1
+        path = self if index == self.index else replace(self, index=index, prev_dx=None)
+        if path.done:
+            return path, None
+        dx = path.waypoints[path.index] - tip
+        dx_obj = settings.kp * dx
+        if path.prev_dx is not None:
+            dx_obj = dx_obj + settings.kd * (dx - path.prev_dx)
+        return replace(path, prev_dx=dx), dx_obj
 
 
 @dataclass(frozen=True)
 class StepOutput:
-    """Result of one step: the step to command, the new path state and diagnostics."""
+    """Result of one step: the step to command, the next goal and tracking, and diagnostics."""
 
     dq: FloatArray
-    path: PathState
+    goal: Goal
+    tracking: TipTracking
     result: TickResult
     tip_estimate: FloatArray | None
-    goal: FloatArray | None
+    goal_point: FloatArray | None
+    state: CoupledState | None = None
 
     @property
     def status(self) -> Status:
@@ -115,58 +176,67 @@ class StepOutput:
         return self.result.status
 
 
-def _hold(path: PathState, status: Status, message: str, tip: FloatArray | None) -> StepOutput:
-    return StepOutput(np.zeros(7), path, TickResult.hold(status, message), tip, path.goal)
+def _hold(
+    goal: Goal,
+    tracking: TipTracking,
+    status: Status,
+    message: str,
+    tip: FloatArray | None,
+    state: CoupledState | None,
+) -> StepOutput:
+    result = TickResult.hold(status, message)
+    return StepOutput(np.zeros(7), goal, tracking, result, tip, goal.point, state)
+
+
+def track_tip(
+    p_model: FloatArray, measurement: Measurement, tracking: TipTracking
+) -> tuple[TipTracking, bool]:
+    """Update the tracker correction from a measurement; returns ``(tracking, visible_now)``.
+
+    A frame number not seen before carries new data: a visible marker sets the offset, a NaN
+    marker marks the tracker as lost. A repeated frame number changes nothing.
+    """
+    marker = measurement.marker_base
+    if marker is None or measurement.frame == tracking.last_frame:
+        return tracking, not tracking.lost
+    visible = bool(np.all(np.isfinite(marker)))
+    if visible:
+        return TipTracking(marker - p_model, measurement.frame, False), True
+    return TipTracking(tracking.offset, measurement.frame, True), False
 
 
 def control_step(
-    controller: Controller, measurement: Measurement, path: PathState, settings: StepSettings
+    controller: Controller,
+    measurement: Measurement,
+    goal: Goal,
+    tracking: TipTracking,
+    settings: StepSettings,
 ) -> StepOutput:
-    """One tick of the path-following loop (pure: the same inputs give the same outputs)."""
+    """One tick of the control loop (pure: the same inputs give the same outputs)."""
     try:
         state = controller.kinematics.state(measurement.q)
     except InvalidInputError as exc:
-        return _hold(path, Status.INVALID_INPUT, f"measurement: {exc}", None)
+        return _hold(goal, tracking, Status.INVALID_INPUT, f"measurement: {exc}", None, None)
     p_model = state.p_tip
-    offset = path.tip_offset
     marker = measurement.marker_base
     if marker is not None:
         if marker.shape != (3,):
             msg = f"measurement: marker_base must have shape (3,); got {marker.shape}"
-            return _hold(path, Status.INVALID_INPUT, msg, None)
-        if measurement.frame != path.last_frame:
-            visible = bool(np.all(np.isfinite(marker)))
-            path = replace(path, last_frame=measurement.frame, marker_lost=not visible)
-            if visible:
-                offset = marker - p_model
-                path = replace(path, tip_offset=offset)
-        if path.marker_lost and (
-            settings.on_tracker_loss is TrackerLossPolicy.HOLD or offset is None
+            return _hold(goal, tracking, Status.INVALID_INPUT, msg, None, state)
+        tracking, _ = track_tip(p_model, measurement, tracking)
+        if tracking.lost and (
+            settings.on_tracker_loss is TrackerLossPolicy.HOLD or tracking.offset is None
         ):
-            return _hold(path, Status.TRACKER_LOST, "tip marker not visible: holding still", None)
+            msg = "tip marker not visible: holding still"
+            return _hold(goal, tracking, Status.TRACKER_LOST, msg, None, state)
+    offset = tracking.offset
     tip = p_model if offset is None else p_model + offset
-    # Advance past every waypoint already within the tolerance (paper step 6).
-    index = path.index
-    n = path.waypoints.shape[0]
-    tol2 = settings.waypoint_tolerance_m**2
-    while index < n:
-        d = path.waypoints[index] - tip
-        if float(d @ d) >= tol2:
-            break
-        index += 1
-    if index != path.index:
-        path = replace(path, index=index, prev_dx=None)
-    if path.done:
-        return _hold(path, Status.PATH_COMPLETE, "every waypoint reached", tip)
-    goal = path.waypoints[path.index]
-    dx = goal - tip
-    dx_obj = settings.kp * dx
-    if path.prev_dx is not None:
-        dx_obj = dx_obj + settings.kd * (dx - path.prev_dx)
+    goal, dx_obj = goal.advance(tip, settings)
+    if dx_obj is None:
+        return _hold(goal, tracking, Status.PATH_COMPLETE, "every waypoint reached", tip, state)
     limit = settings.tip_speed_mps * settings.dt
     norm = math.sqrt(float(dx_obj @ dx_obj))
     if norm > limit:
         dx_obj = dx_obj * (limit / norm)
     result = controller.solve(state, dx_obj, dt=settings.dt)
-    path = replace(path, prev_dx=dx)
-    return StepOutput(result.dq, path, result, tip, goal)
+    return StepOutput(result.dq, goal, tracking, result, tip, goal.point, state)

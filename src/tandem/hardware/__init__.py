@@ -1,5 +1,29 @@
-"""Device interfaces shared by the simulator and (later) the real adapters."""
+"""Device interfaces and the adapters for real devices (each imported only when it is used)."""
 
-from tandem.hardware.interfaces import ArmDevice, CableDevice, TrackerDevice, TrackerFrame
+from tandem.hardware.interfaces import (
+    TIP_TOOL,
+    ArmDevice,
+    ArmReading,
+    CableDevice,
+    CableReading,
+    DeviceError,
+    DeviceFault,
+    Pacer,
+    ToolPose,
+    TrackerDevice,
+    TrackerFrame,
+)
 
-__all__ = ["ArmDevice", "CableDevice", "TrackerDevice", "TrackerFrame"]
+__all__ = [
+    "TIP_TOOL",
+    "ArmDevice",
+    "ArmReading",
+    "CableDevice",
+    "CableReading",
+    "DeviceError",
+    "DeviceFault",
+    "Pacer",
+    "ToolPose",
+    "TrackerDevice",
+    "TrackerFrame",
+]

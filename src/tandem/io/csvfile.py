@@ -24,10 +24,7 @@ def read_numeric_csv(
     :class:`InvalidInputError` naming ``what``, the file and the line.
     """
     p = Path(path)
-    try:
-        text = p.read_text()
-    except OSError as exc:
-        raise InvalidInputError(f"cannot read {what} {p}: {exc.strerror}") from None
+    text = read_text_file(p, what)
     rows = list(csv.reader(text.splitlines()))
     expected = ",".join(header)
     if not rows:
@@ -48,12 +45,45 @@ def read_numeric_csv(
             values.append([float(c) for c in row])
         except ValueError:
             raise InvalidInputError(
-                f"{what} {p} line {lineno}: values must be numbers; got {row}"
+                f"{what} {p} line {lineno}: values must be numbers; got {','.join(row)}"
             ) from None
         lines.append(lineno)
     if not values:
         raise InvalidInputError(f"{what} {p} has a header but no rows")
     return np.array(values, dtype=np.float64), np.array(lines, dtype=np.int64)
+
+
+def read_text_file(path: Path, what: str) -> str:
+    """The text of a UTF-8 file (a byte-order mark, as Excel writes one, is dropped).
+
+    A missing or unreadable file, and one that is not UTF-8 text (UTF-16, binary), raise
+    :class:`InvalidInputError` saying so.
+    """
+    try:
+        data = path.read_bytes()
+    except IsADirectoryError:
+        raise InvalidInputError(f"cannot read {what} {path}: it is a directory") from None
+    except OSError as exc:
+        raise InvalidInputError(f"cannot read {what} {path}: {exc.strerror}") from None
+    if data[:2] in (b"\xff\xfe", b"\xfe\xff"):
+        raise InvalidInputError(
+            f"{what} {path} is UTF-16 text; save it as UTF-8 (in Excel: 'CSV UTF-8')"
+        )
+    if b"\x00" in data:
+        raise InvalidInputError(f"{what} {path} is not a text file (it holds binary data)")
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise InvalidInputError(
+            f"{what} {path} is not UTF-8 text (byte {exc.start}); save it as UTF-8"
+        ) from None
+
+
+def format_number(value: float) -> str:
+    """A compact number for messages: ``12.35``, ``1e+308``, ``nan``."""
+    if value != value or abs(value) == float("inf"):
+        return str(value)
+    return f"{value:.2f}" if abs(value) < 1e6 else f"{value:.3g}"
 
 
 def write_numeric_csv(

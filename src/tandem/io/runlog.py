@@ -4,14 +4,15 @@ A run directory holds
 
 * ``meta.json`` — format version, tandem version, start time, the settings, the scene (frames,
   anatomy, the controller's CDM parameters), the path; ``status`` is ``running`` until the run
-  ends, then ``complete`` (or ``interrupted``) with the trial's results;
+  ends, then ``completed``, ``stopped`` or ``interrupted`` with ``stop_reason`` and the results;
 * ``waypoints.csv`` — ``x_mm,y_mm,z_mm`` in the cup frame;
 * ``ticks.csv`` — one row per control tick, written and flushed line by line as the run goes,
   so a crash or Ctrl-C leaves a readable table of every tick up to that moment. Plain CSV with a
   header: ``pandas.read_csv`` reads it directly.
 
-Units are in the column names (millimetres for positions, radians for joints); see
-``docs/run-directory.md``.
+A run directory is created by one writer only: an existing directory is refused, so two runs can
+never write into the same files. Units are in the column names (millimetres for positions,
+radians for joints); see ``docs/run-directory.md``.
 """
 
 from __future__ import annotations
@@ -19,7 +20,9 @@ from __future__ import annotations
 import csv
 import datetime as dt
 import json
-from collections.abc import Iterator
+import os
+import tempfile
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
@@ -30,10 +33,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tandem import __version__
+from tandem.analysis.tracking import distance_to_polyline, tracked_sample_mask
 from tandem.errors import InvalidInputError
+from tandem.kinematics.transforms import invert
+from tandem.runtime.events import RunContext, RunOutcome, TickEvent
 
 FloatArray = NDArray[np.float64]
-FORMAT = "tandem-run-v1"
+FORMAT = "tandem-run-v2"
+READABLE_FORMATS = ("tandem-run-v1", FORMAT)
 
 _XYZ = ("x", "y", "z")
 COLUMNS: tuple[str, ...] = (
@@ -42,16 +49,21 @@ COLUMNS: tuple[str, ...] = (
     "cable_mm",
     *(f"dq{i}_rad" for i in range(1, 7)),
     "dcable_mm",
+    "frame",
     *(f"marker_{a}_mm" for a in _XYZ),
+    *(f"tip_{a}_mm" for a in _XYZ),
     *(f"true_tip_{a}_mm" for a in _XYZ),
     "goal_index",
     *(f"goal_{a}_mm" for a in _XYZ),
+    *(f"cmd_v{a}_mm_s" for a in _XYZ),
+    *(f"force_{a}_n" for a in _XYZ),
     "status",
+    "supervision",
     "active",
     "solve_time_us",
     "iterations",
 )
-TEXT_COLUMNS = ("status", "active")
+TEXT_COLUMNS = ("status", "supervision", "active")
 # One %-format for a whole row (much faster than a csv.writer of formatted fields). Text columns
 # hold no commas: statuses are enum values, fixture names are separated by ";".
 _ROW_FORMAT = (
@@ -60,11 +72,14 @@ _ROW_FORMAT = (
     + "%.7g,"
     + "%.6g," * 6
     + "%.6g,"
-    + "%.5f," * 6
+    + "%d,"
+    + "%.6f," * 9
     + "%d,"
     + "%.5f," * 3
-    + "%s,%s,%.2f,%d\n"
+    + "%.5g," * 6
+    + "%s,%s,%s,%.2f,%d\n"
 )
+_NAN3 = (float("nan"),) * 3
 
 
 def _jsonable(value: Any) -> Any:
@@ -72,23 +87,47 @@ def _jsonable(value: Any) -> Any:
         return value.value
     if isinstance(value, np.ndarray):
         return value.tolist()
-    if isinstance(value, (np.floating, np.integer)):
+    if isinstance(value, np.floating | np.integer):
         return value.item()
     if isinstance(value, dict):
         return {k: _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
+    if isinstance(value, list | tuple):
         return [_jsonable(v) for v in value]
+    if isinstance(value, float) and not np.isfinite(value):
+        return None if np.isnan(value) else ("inf" if value > 0 else "-inf")
     return value
 
 
+def write_json_atomic(path: Path, data: Any) -> None:
+    """Write JSON to ``path`` through a private temporary file and a rename (never half-written)."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(json.dumps(_jsonable(data), indent=2) + "\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
 class RunLogWriter:
-    """Writes one run directory as the run goes. Use as a context manager."""
+    """Writes one run directory as the run goes. Use as a context manager.
+
+    The directory must not exist yet (its parents may): creating it is how one writer claims it.
+    """
 
     def __init__(
         self, directory: str | Path, meta: dict[str, Any], waypoints_cup_m: FloatArray
     ) -> None:
         self.directory = Path(directory)
-        self.directory.mkdir(parents=True, exist_ok=True)
+        self.directory.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.directory.mkdir()
+        except FileExistsError:
+            raise InvalidInputError(
+                f"run directory {self.directory} already exists: another run wrote (or is writing) "
+                "there; choose a new --out or remove it"
+            ) from None
         self.meta = {
             "format": FORMAT,
             "tandem_version": __version__,
@@ -96,7 +135,7 @@ class RunLogWriter:
             "status": "running",
             **_jsonable(meta),
         }
-        self._waypoints = np.asarray(waypoints_cup_m, dtype=np.float64)
+        self._waypoints = np.asarray(waypoints_cup_m, dtype=np.float64).reshape(-1, 3)
         self._write_meta()
         lines = ["x_mm,y_mm,z_mm"] + [
             ",".join(f"{v * 1e3:.5f}" for v in p) for p in self._waypoints
@@ -106,9 +145,7 @@ class RunLogWriter:
         self._file.write(",".join(COLUMNS) + "\n")
 
     def _write_meta(self) -> None:
-        tmp = self.directory / "meta.json.tmp"
-        tmp.write_text(json.dumps(self.meta, indent=2) + "\n")
-        tmp.replace(self.directory / "meta.json")  # atomic: never a half-written meta.json
+        write_json_atomic(self.directory / "meta.json", self.meta)
 
     def write(
         self,
@@ -116,43 +153,65 @@ class RunLogWriter:
         time_s: float,
         q: FloatArray,
         dq: FloatArray,
+        frame: int,
         marker_cup_m: FloatArray,
-        true_tip_cup_m: FloatArray,
+        tip_cup_m: FloatArray | None,
+        true_tip_cup_m: FloatArray | None,
         goal_index: int,
         status: str,
+        supervision: str,
         active: tuple[str, ...],
         solve_time_s: float,
         iterations: int,
+        command_mps: FloatArray | None = None,
+        force_n: FloatArray | None = None,
     ) -> None:
-        """Append one tick (SI in, the file's units out) and flush the line."""
+        """Append one tick (SI in, the file's units out); the line reaches the OS at once."""
         n = self._waypoints.shape[0]
-        goal = self._waypoints[min(goal_index, n - 1)]
+        goal = self._waypoints[min(goal_index, n - 1)] if n else np.full(3, np.nan)
         values = (
             time_s,
             *q[:6].tolist(),
             q[6] * 1e3,
             *dq[:6].tolist(),
             dq[6] * 1e3,
+            frame,
             *(marker_cup_m * 1e3).tolist(),
-            *(true_tip_cup_m * 1e3).tolist(),
+            *(_NAN3 if tip_cup_m is None else (tip_cup_m * 1e3).tolist()),
+            *(_NAN3 if true_tip_cup_m is None else (true_tip_cup_m * 1e3).tolist()),
             goal_index,
             *(goal * 1e3).tolist(),
+            *(_NAN3 if command_mps is None else (command_mps * 1e3).tolist()),
+            *(_NAN3 if force_n is None else force_n.tolist()),
             status,
+            supervision,
             ";".join(active),
             solve_time_s * 1e6,
             iterations,
         )
         self._file.write(_ROW_FORMAT % values)
 
-    def close(self, results: dict[str, Any] | None = None, *, status: str = "complete") -> None:
-        """Finish the run: close the table and record the results in ``meta.json``."""
+    def close(
+        self,
+        results: dict[str, Any] | None = None,
+        *,
+        status: str = "completed",
+        stop_reason: str = "",
+    ) -> None:
+        """Finish the run: close the table and record how it ended in ``meta.json``."""
         if not self._file.closed:
             self._file.close()
         self.meta["status"] = status
+        self.meta["stop_reason"] = stop_reason
         self.meta["ended"] = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
         if results is not None:
             self.meta["results"] = _jsonable(results)
         self._write_meta()
+
+    @property
+    def closed(self) -> bool:
+        """Whether :meth:`close` was called."""
+        return self._file.closed
 
     def __enter__(self) -> RunLogWriter:
         return self
@@ -164,7 +223,87 @@ class RunLogWriter:
         tb: TracebackType | None,
     ) -> None:
         if not self._file.closed:
-            self.close(status="interrupted" if exc_type is not None else "complete")
+            self.close(status="interrupted" if exc_type is not None else "completed")
+
+
+class RunLogObserver:
+    """Runner observer that writes every tick to a :class:`RunLogWriter` (cup frame, mm).
+
+    Args:
+        writer: the open run directory.
+        true_tip_cup: in simulation, gives the true tip in the true cup frame [m] for the tick
+            just run (called after the simulator's scorer has seen it); None on hardware.
+        extra: per tick, the teleoperation command [m/s] and guidance force [N] (or None).
+        close: close the run directory with the run's outcome when it ends (False: the caller
+            closes it, with the results it computes afterwards).
+
+    """
+
+    def __init__(
+        self,
+        writer: RunLogWriter,
+        *,
+        true_tip_cup: Callable[[], FloatArray] | None = None,
+        extra: Callable[[], tuple[FloatArray | None, FloatArray | None]] | None = None,
+        close: bool = True,
+    ) -> None:
+        self.writer = writer
+        self._close = close
+        self._true_tip = true_tip_cup
+        self._extra = extra
+        self._R = np.eye(3)
+        self._t = np.zeros(3)
+        self.results: dict[str, Any] | None = None
+
+    def on_start(self, context: RunContext) -> None:
+        """Remember the believed cup frame."""
+        T = invert(context.T_base_cup)
+        self._R, self._t = T[:3, :3], T[:3, 3]
+
+    def on_tick(self, tick: TickEvent) -> None:
+        """Write one row."""
+        step = tick.step
+        tip = step.tip_estimate
+        command, force = self._extra() if self._extra is not None else (None, None)
+        self.writer.write(
+            time_s=tick.time_s,
+            q=tick.q,
+            dq=tick.dq_sent,
+            frame=tick.frame.frame if tick.frame is not None else 0,
+            marker_cup_m=self._R @ tick.marker_base + self._t,
+            tip_cup_m=None if tip is None else self._R @ tip + self._t,
+            true_tip_cup_m=self._true_tip() if self._true_tip is not None else None,
+            goal_index=int(getattr(step.goal, "index", 0)),
+            status=step.status.value,
+            supervision=tick.verdict.action.value,
+            active=step.result.active,
+            solve_time_s=step.result.solve_time_s,
+            iterations=step.result.iterations,
+            command_mps=command,
+            force_n=force,
+        )
+
+    def on_end(self, outcome: RunOutcome) -> None:
+        """Close the run directory with the outcome (unless the caller closes it)."""
+        if self._close:
+            self.writer.close(
+                self.results, status=outcome.status.value, stop_reason=outcome.stop_reason
+            )
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise InvalidInputError(f"cannot read {path}: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise InvalidInputError(f"{path} is not UTF-8 text") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InvalidInputError(
+            f"{path} is not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})"
+        ) from None
 
 
 @dataclass(frozen=True)
@@ -178,48 +317,49 @@ class RunLog:
 
     @classmethod
     def read(cls, directory: str | Path) -> RunLog:
-        """Read a run directory (also one whose run was interrupted)."""
+        """Read a run directory (also one whose run was interrupted); damage is a clear error."""
         d = Path(directory)
         meta_file = d / "meta.json"
         if not meta_file.is_file():
             raise InvalidInputError(f"{d} is not a tandem run directory: it has no meta.json")
-        meta = json.loads(meta_file.read_text())
-        if meta.get("format") != FORMAT:
+        meta = _read_json(meta_file)
+        if not isinstance(meta, dict) or meta.get("format") not in READABLE_FORMATS:
+            got = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
             raise InvalidInputError(
-                f"{meta_file}: format must be {FORMAT!r}; got {meta.get('format')!r}"
+                f"{meta_file}: format must be one of {', '.join(READABLE_FORMATS)}; got {got!r}"
             )
-        wp = np.loadtxt(d / "waypoints.csv", delimiter=",", skiprows=1, ndmin=2)
-        with open(d / "ticks.csv", newline="") as f:
-            reader = csv.reader(f)
-            header = next(reader)
-            rows = [r for r in reader if len(r) == len(header)]  # a torn last line is dropped
-        ticks: dict[str, NDArray[Any]] = {}
-        for j, name in enumerate(header):
-            col = [r[j] for r in rows]
-            ticks[name] = np.array(col, dtype=object if name in TEXT_COLUMNS else np.float64)
+        wp = _read_waypoints(d / "waypoints.csv")
+        ticks = _read_ticks(d / "ticks.csv")
         return cls(d, meta, wp, ticks)
 
     def __len__(self) -> int:
         return len(self.ticks["time_s"])
 
     def xyz(self, prefix: str) -> FloatArray:
-        """(T, 3) columns ``{prefix}_x_mm`` … ``{prefix}_z_mm``."""
+        """(T, 3) columns ``{prefix}_x_mm`` … ``{prefix}_z_mm`` (NaN when the log lacks them)."""
+        if f"{prefix}_x_mm" not in self.ticks:
+            return np.full((len(self), 3), np.nan)
         return np.column_stack([self.ticks[f"{prefix}_{a}_mm"] for a in _XYZ]).astype(np.float64)
 
+    def column(self, name: str) -> FloatArray:
+        """A numeric column (NaN when the log lacks it)."""
+        if name not in self.ticks:
+            return np.full(len(self), np.nan)
+        return np.asarray(self.ticks[name], dtype=np.float64)
+
     def tracked_errors(self) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """Each new tracker sample after the first waypoint: time [s], marker [mm] (N, 3), error [mm].
-
-        The error is the paper's: distance from the marker to the closest point of the path.
-        """
-        from tandem.sim.geometry import distance_to_polyline
-
+        """The tracked-error samples (:mod:`tandem.analysis.tracking`): time [s], marker [mm], error [mm]."""
         t = self.ticks["time_s"].astype(np.float64)
+        if not len(t):
+            return np.zeros(0), np.zeros((0, 3)), np.zeros(0)
         m = self.xyz("marker")
         started = self.ticks["goal_index"].astype(np.float64) >= 1
         visible = np.all(np.isfinite(m), axis=1)
-        fresh = np.ones(len(t), dtype=bool)
-        fresh[1:] = np.any(m[1:] != m[:-1], axis=1)  # a new frame changes the reading
-        keep = started & visible & fresh
+        if "frame" in self.ticks:
+            frames = self.ticks["frame"].astype(np.int64)
+        else:  # tandem-run-v1 did not log the frame number: a new frame changes the reading
+            frames = np.cumsum(np.concatenate([[True], np.any(m[1:] != m[:-1], axis=1)]))
+        keep = tracked_sample_mask(frames, visible, started)
         if not keep.any():
             return np.zeros(0), np.zeros((0, 3)), np.zeros(0)
         return t[keep], m[keep], distance_to_polyline(m[keep], self.waypoints_mm)
@@ -228,6 +368,57 @@ class RunLog:
         """(T, 7) joints [rad] and cable [m]."""
         cols = [self.ticks[f"q{i}_rad"] for i in range(1, 7)] + [self.ticks["cable_mm"] / 1e3]
         return np.column_stack(cols).astype(np.float64)
+
+
+def _read_waypoints(path: Path) -> FloatArray:
+    from tandem.io.csvfile import read_numeric_csv
+
+    values, _ = read_numeric_csv(path, ("x_mm", "y_mm", "z_mm"), what="run waypoints")
+    return values
+
+
+def _read_ticks(path: Path) -> dict[str, NDArray[Any]]:
+    try:
+        f = open(path, newline="", encoding="utf-8")  # noqa: SIM115
+    except OSError as exc:
+        raise InvalidInputError(f"cannot read {path}: {exc.strerror}") from None
+    with f:
+        reader = csv.reader(f)
+        try:
+            header = next(reader)
+        except StopIteration:
+            raise InvalidInputError(f"{path} is empty: it has no header line") from None
+        except (UnicodeDecodeError, csv.Error) as exc:
+            raise InvalidInputError(f"{path} is not a readable CSV file: {exc}") from None
+        missing = [c for c in ("time_s", "goal_index", "status") if c not in header]
+        if missing:
+            raise InvalidInputError(f"{path}: header lacks the columns {', '.join(missing)}")
+        try:
+            rows = [r for r in reader if len(r) == len(header)]  # a torn last line is dropped
+        except (UnicodeDecodeError, csv.Error) as exc:
+            raise InvalidInputError(f"{path} is not a readable CSV file: {exc}") from None
+    ticks: dict[str, NDArray[Any]] = {}
+    for j, name in enumerate(header):
+        col = [r[j] for r in rows]
+        if name in TEXT_COLUMNS:
+            ticks[name] = np.array(col, dtype=object)
+            continue
+        try:
+            ticks[name] = np.array(col, dtype=np.float64)
+        except ValueError:
+            bad = next(i for i, v in enumerate(col) if not _is_number(v))
+            raise InvalidInputError(
+                f"{path} line {bad + 2}: column {name} must be a number; got {col[bad]!r}"
+            ) from None
+    return ticks
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def run_directories(paths: list[str | Path]) -> Iterator[Path]:

@@ -93,6 +93,8 @@ class CDMParameters:
         form: which ``p_z`` model is used.
         description: where the numbers came from.
         stand_in: True when the numbers are not a calibration of a real CDM.
+        bend_plane_rad: angle about the CDM axis from the hand-eye jig's x to the bending
+            direction, as the free-bending fit found it (0 when the frame is already aligned).
 
     """
 
@@ -107,6 +109,7 @@ class CDMParameters:
     form: CDMForm
     description: str = ""
     stand_in: bool = False
+    bend_plane_rad: float = 0.0
 
     def __post_init__(self) -> None:
         x = np.asarray(self.x_coeffs, dtype=np.float64).reshape(-1)
@@ -142,6 +145,7 @@ class CDMParameters:
             "format": "tandem-cdm-v1",
             "description": self.description,
             "stand_in": self.stand_in,
+            "bend_plane_rad": self.bend_plane_rad,
             "form": self.form.value,
             "length_m": self.length_m,
             "outer_diameter_m": self.outer_diameter_m,
@@ -180,6 +184,7 @@ class CDMParameters:
                 form=form,
                 description=str(data.get("description", "")),
                 stand_in=bool(data.get("stand_in", False)),
+                bend_plane_rad=float(data.get("bend_plane_rad", 0.0)),
             )
         except KeyError as exc:
             raise InvalidInputError(f"CDM parameter file lacks the key {exc.args[0]!r}") from None

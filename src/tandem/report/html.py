@@ -15,10 +15,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from tandem.analysis.table import TABLE_I_ROWS, upper_bound_test
+from tandem.anatomy import Anatomy
 from tandem.io.runlog import RunLog
 from tandem.kinematics import CDMModel, CDMParameters
-from tandem.sim.campaign import TABLE_I_ROWS, upper_bound_test
-from tandem.sim.scene import Anatomy
 
 FloatArray = NDArray[np.float64]
 

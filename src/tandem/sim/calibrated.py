@@ -1,6 +1,6 @@
 """Calibrate the simulated setup end to end, as the paper's §IV does.
 
-The controller's :class:`~tandem.sim.experiment.Calibration` is then built from the results
+The controller's :class:`~tandem.calibration.system.SystemCalibration` is then built from the results
 instead of the simulator's truth.
 
 * F_Base and F_TR: hand-eye with the jig in the CDM channel (robot-world form, refined).
@@ -27,15 +27,15 @@ from tandem.calibration import (
     hand_eye,
     pivot_calibration,
 )
+from tandem.calibration.system import SystemCalibration, compose
 from tandem.kinematics import CDMModel
-from tandem.kinematics.transforms import invert, make_transform, rot_z, rotation_angle
+from tandem.kinematics.transforms import invert, make_transform, rotation_angle
 from tandem.sim.calibration_data import (
     CalibrationDataParameters,
     cdm_samples,
     handeye_poses,
     pivot_poses,
 )
-from tandem.sim.experiment import Calibration
 from tandem.sim.scene import Scene
 from tandem.sim.truth_cdm import TruthCDMParameters
 
@@ -46,7 +46,7 @@ FloatArray = NDArray[np.float64]
 class SetupCalibration:
     """The calibration the controller will use, the raw results, and their errors vs the truth."""
 
-    calibration: Calibration
+    calibration: SystemCalibration
     pivot: PivotResult
     handeye: HandEyeResult
     cdm_fit: CDMFitResult
@@ -88,23 +88,12 @@ def calibrate_setup(
     piv = pivot_calibration(pivot_poses(scene, rng, data))
     cable, tips = cdm_samples(rng, truth, data)
     fit = fit_cdm(cable, tips)
-    model = CDMModel(fit.params)
-    straight_length = float(model.position(fit.params.cable_min_m)[2])
-    # The jig's origin is the tip of the straight CDM: step back along z to the CDM base, and
-    # turn the base frame so that x is the fitted bending direction.
-    T_flange_cdmbase = (
-        he.T_flange_jig
-        @ make_transform(np.eye(3), [0.0, 0.0, -straight_length])
-        @ make_transform(rot_z(fit.bend_plane_rad), np.zeros(3))
-    )
-    T_base_ref = invert(he.T_ref_base)
     T_ref_cup_true = invert(scene.T_base_ref) @ scene.T_base_cup
-    T_ref_cup = make_transform(T_ref_cup_true[:3, :3], piv.pivot_point)
-    calibration = Calibration(
-        cdm=model,
-        T_flange_cdmbase=T_flange_cdmbase,
-        T_base_ref=T_base_ref,
-        T_base_cup=T_base_ref @ T_ref_cup,
+    calibration = compose(
+        cdm=CDMModel(fit.params),
+        T_flange_jig=he.T_flange_jig,
+        T_ref_base=he.T_ref_base,
+        T_ref_cup=make_transform(T_ref_cup_true[:3, :3], piv.pivot_point),
     )
     T_flange_jig_true = scene.T_flange_cdmbase @ make_transform(np.eye(3), [0, 0, 0.035])
     T_ref_base_true = invert(scene.T_base_ref)

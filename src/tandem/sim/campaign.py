@@ -1,8 +1,9 @@
-"""A set of trials (the paper's experiment, or a user's path), and the statistics over them."""
+"""A set of trials (the paper's experiment, or a user's path) run one after the other, with logs."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -10,21 +11,25 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from tandem.calibration.system import SystemCalibration
 from tandem.errors import InvalidInputError
-from tandem.io.runlog import RunLogWriter
+from tandem.io.runlog import RunLogObserver, RunLogWriter
 from tandem.kinematics import CDMModel
+from tandem.runtime.events import Observer, RunStatus
 from tandem.sim.experiment import (
-    Calibration,
     ExperimentSettings,
-    TickRecord,
     TrialResult,
-    run_trial,
+    build_trial,
+    trial_result,
     true_calibration,
 )
-from tandem.sim.paths import PAPER_PATHS, check_reachable, load_path_csv, paper_path
+from tandem.sim.paths import PAPER_PATHS, check_path, load_path_csv, paper_path
 from tandem.sim.scene import Scene
 
 FloatArray = NDArray[np.float64]
+
+#: The most trials one command runs (a typo such as --trials 100000000 is refused at once).
+MAX_TRIALS = 1000
 
 
 @dataclass(frozen=True)
@@ -40,8 +45,8 @@ def resolve_path(name_or_file: str, cdm: CDMModel, scene: Scene) -> tuple[str, F
     """``paper1``/``paper2`` or a CSV file → (name, waypoints); a bad or unreachable file raises."""
     if name_or_file in PAPER_PATHS:
         return name_or_file, paper_path(name_or_file, cdm)
-    points = load_path_csv(name_or_file)
-    check_reachable(points, cdm, scene.anatomy)
+    points = load_path_csv(name_or_file, builtins=tuple(PAPER_PATHS))
+    check_path(points, cdm, scene.anatomy)
     return Path(name_or_file).stem, points
 
 
@@ -49,11 +54,13 @@ def plan(
     *, paper: bool, path: str, trials: int, seed: int, cdm: CDMModel, scene: Scene
 ) -> list[TrialSpec]:
     """Trials to run: the paper's 3 + 2, or ``trials`` of one path. Seeds count up from ``seed``."""
+    if seed < 0:
+        raise InvalidInputError(f"--seed must be >= 0; got {seed}")
     if paper:
         runs = [("paper1", 3), ("paper2", 2)]
     else:
-        if trials < 1:
-            raise InvalidInputError(f"--trials must be >= 1; got {trials}")
+        if not 1 <= trials <= MAX_TRIALS:
+            raise InvalidInputError(f"--trials must be in 1..{MAX_TRIALS}; got {trials}")
         runs = [(path, trials)]
     out: list[TrialSpec] = []
     k = 0
@@ -65,8 +72,13 @@ def plan(
     return out
 
 
+def trial_directory_name(index: int, spec: TrialSpec) -> str:
+    """``trial-NN-PATH-seedS``: the run directory of the index-th trial (from 0)."""
+    return f"trial-{index + 1:02d}-{spec.path}-seed{spec.seed}"
+
+
 def trial_meta(
-    spec: TrialSpec, scene: Scene, settings: ExperimentSettings, calibration: Calibration
+    spec: TrialSpec, scene: Scene, settings: ExperimentSettings, calibration: SystemCalibration
 ) -> dict[str, Any]:
     """What a run directory's ``meta.json`` records about the trial (SI, named units).
 
@@ -76,6 +88,7 @@ def trial_meta(
         "kind": "simulation",
         "path": spec.path,
         "seed": spec.seed,
+        "controller": settings.mode.value,
         "settings": asdict(settings),
         "scene": {
             "arm": scene.arm_name,
@@ -93,113 +106,71 @@ def trial_meta(
     }
 
 
+@dataclass
+class CampaignResult:
+    """The trials that ran, and whether a signal cut the campaign short."""
+
+    results: list[TrialResult]
+    interrupted: bool
+    directories: list[Path]
+
+
 def run_plan(
-    specs: list[TrialSpec],
+    specs: Sequence[TrialSpec],
     *,
     scene: Scene,
     settings: ExperimentSettings,
     cdm: CDMModel,
-    calibration: Calibration | None = None,
-    on_tick: Callable[[int, TickRecord], None] | None = None,
+    calibration: SystemCalibration | None = None,
+    observers_for: Callable[[int, TrialSpec], Sequence[Observer]] | None = None,
     log_root: Path | None = None,
-) -> list[TrialResult]:
-    """Run every trial in order; ``on_tick(trial_index, record)`` follows progress.
+) -> CampaignResult:
+    """Run every trial in order; ``observers_for(index, spec)`` gives each trial's observers.
 
-    With ``log_root``, each trial writes a run directory ``trial-NN-PATH-seedS`` under it as it runs.
+    With ``log_root``, each trial writes a run directory ``trial-NN-PATH-seedS`` under it as it
+    runs. A signal (SIGINT/SIGTERM) ends the current trial cleanly and skips the rest.
     """
-    results = []
+    results: list[TrialResult] = []
+    directories: list[Path] = []
+    calib = calibration or true_calibration(scene, cdm)
     for i, spec in enumerate(specs):
-        calib = calibration or true_calibration(scene, cdm)
-        writer = None
+        wall0 = time.perf_counter()
+        extra = list(observers_for(i, spec)) if observers_for is not None else []
+        trial = build_trial(
+            spec.waypoints_cup,
+            seed=spec.seed,
+            scene=scene,
+            settings=settings,
+            calibration=calib,
+            cdm=cdm,
+            observers=extra,
+        )
+        log: RunLogObserver | None = None
         if log_root is not None:
+            directory = log_root / trial_directory_name(i, spec)
             writer = RunLogWriter(
-                log_root / f"trial-{i + 1:02d}-{spec.path}-seed{spec.seed}",
-                trial_meta(spec, scene, settings, calib),
-                spec.waypoints_cup,
+                directory, trial_meta(spec, scene, settings, calib), spec.waypoints_cup
             )
-
-        def cb(rec: TickRecord, i: int = i, writer: RunLogWriter | None = writer) -> None:
-            if writer is not None:
-                writer.write(
-                    time_s=rec.time_s,
-                    q=rec.q,
-                    dq=rec.dq,
-                    marker_cup_m=rec.marker_cup,
-                    true_tip_cup_m=rec.true_tip_cup,
-                    goal_index=rec.goal_index,
-                    status=rec.status.value,
-                    active=rec.active,
-                    solve_time_s=rec.solve_time_s,
-                    iterations=rec.iterations,
-                )
-            if on_tick is not None:
-                on_tick(i, rec)
-
-        try:
-            result = run_trial(
-                spec.path,
-                spec.waypoints_cup,
-                seed=spec.seed,
-                scene=scene,
-                settings=settings,
-                cdm=cdm,
-                calibration=calib,
-                on_tick=cb if (writer is not None or on_tick is not None) else None,
+            directories.append(directory)
+            log = RunLogObserver(writer, true_tip_cup=trial.scorer.true_tip, close=False)
+            trial.runner.observers.append(log)
+        outcome = trial.runner.run()
+        result = trial_result(
+            spec.path,
+            spec.seed,
+            spec.waypoints_cup,
+            trial,
+            outcome,
+            time.perf_counter() - wall0,
+            settings.mode,
+        )
+        if log is not None:
+            log.writer.close(
+                result.summary(), status=outcome.status.value, stop_reason=outcome.stop_reason
             )
-        except BaseException:
-            if writer is not None:
-                writer.close(status="interrupted")
-            raise
-        if writer is not None:
-            writer.close(result.summary())
+        if outcome.error is not None:
+            raise outcome.error
         results.append(result)
-    return results
-
-
-#: The rows of the paper's Table I, then the simulator's truth: label, trial-summary key, format.
-TABLE_I_ROWS: tuple[tuple[str, str, str], ...] = (
-    ("Mean Error (mm)", "mean_error_mm", "{:.2f}"),
-    ("Maximum Error (mm)", "max_error_mm", "{:.2f}"),
-    ("Stdev of Error (mm)", "std_error_mm", "{:.2f}"),
-    ("True mean error (mm)", "true_mean_error_mm", "{:.2f}"),
-    ("True max error (mm)", "true_max_error_mm", "{:.2f}"),
-    ("Traversal (s, simulated)", "duration_s", "{:.0f}"),
-    ("Waypoints reached", "waypoints_reached", "{}"),
-    ("Constraint violations", "constraint_violations", "{}"),
-)
-
-
-@dataclass(frozen=True)
-class UpperBoundTest:
-    """One-sided t-test of the pooled tracked error against an upper bound (paper §VII)."""
-
-    bound_mm: float
-    samples: int
-    mean_mm: float
-    t: float
-    p: float
-
-    def describe(self) -> str:
-        """One line for terminals and reports."""
-        p = "< 1e-300" if self.p == 0.0 else f"= {self.p:.2g}"
-        return (
-            f"One-sided t-test, H0: mean tracked error >= {self.bound_mm:.1f} mm: n = {self.samples}, "
-            f"mean = {self.mean_mm:.3f} mm, t = {self.t:.1f}, p {p}"
-        )
-
-
-def upper_bound_test(errors_mm: FloatArray, bound_mm: float = 1.0) -> UpperBoundTest:
-    """H0: mean error ≥ ``bound_mm``; H1: below. Small p supports "error stays below the bound"."""
-    from scipy import stats
-
-    e = np.asarray(errors_mm, dtype=np.float64)
-    if e.size < 2:
-        return UpperBoundTest(
-            bound_mm,
-            int(e.size),
-            float(np.mean(e)) if e.size else float("nan"),
-            float("nan"),
-            float("nan"),
-        )
-    t, p = stats.ttest_1samp(e, bound_mm, alternative="less")
-    return UpperBoundTest(bound_mm, int(e.size), float(e.mean()), float(t), float(p))
+        if outcome.status is RunStatus.INTERRUPTED:
+            return CampaignResult(results, True, directories)
+    return CampaignResult(results, False, directories)

@@ -1,20 +1,59 @@
-"""Simulated UR5, cable actuator and optical tracker, behind the :mod:`tandem.hardware` interfaces.
+"""Simulated UR5, cable actuator and optical tracker, implementing the :mod:`tandem.hardware` Protocols.
 
-Each device owns its own random generator (seeded by the experiment) and advances by
-:meth:`step` once per robot period. Parameters are assumptions (docs/simulator.md).
+The physics (``step``, ``observe``) is driven by :class:`~tandem.sim.world.SimWorld` once per
+control period; the runner only sees the Protocol methods (``read``, ``command_*``, ``stop``,
+``close``). Each device can be told to fail (:meth:`fail`), as a real one would, by raising
+:class:`~tandem.hardware.DeviceError` from then on. Parameters are assumptions
+(docs/simulator.md).
 """
 
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from tandem.hardware.interfaces import TrackerFrame
+from tandem._validate import frozen_new
+from tandem.hardware.interfaces import (
+    TIP_TOOL,
+    ArmReading,
+    CableReading,
+    DeviceError,
+    DeviceFault,
+    ToolPose,
+    TrackerFrame,
+)
 
 FloatArray = NDArray[np.float64]
+Clock = Callable[[], float]
+
+
+def _zero_clock() -> float:
+    return 0.0
+
+
+class _Faultable:
+    """A latched device fault: once set, every call raises it."""
+
+    name = "sim_device"
+    _fault: DeviceError | None = None
+    _stopped: bool = False
+
+    def fail(self, fault: DeviceFault, message: str) -> None:
+        """From now on, every call raises ``DeviceError(self.name, fault, message)``."""
+        self._fault = DeviceError(self.name, fault, message)
+
+    def _check(self) -> None:
+        if self._fault is not None:
+            raise self._fault
+
+    def _check_command(self) -> None:
+        self._check()
+        if self._stopped:
+            raise DeviceError(self.name, DeviceFault.COMMAND_REJECTED, "stopped: commands refused")
 
 
 @dataclass(frozen=True)
@@ -31,26 +70,53 @@ class ArmSimParameters:
     speed_limit_rad_s: float = np.pi
 
 
-class SimulatedArm:
+class SimulatedArm(_Faultable):
     """Joints follow commanded velocities (``speedJ`` semantics), re-sent every period."""
 
-    def __init__(self, q0: FloatArray, params: ArmSimParameters | None = None) -> None:
+    name = "sim_arm"
+
+    def __init__(
+        self, q0: FloatArray, params: ArmSimParameters | None = None, clock: Clock = _zero_clock
+    ) -> None:
         self.params = params or ArmSimParameters()
         self.q = np.array(q0, dtype=np.float64)
         self.qd = np.zeros_like(self.q)
         self._qd_cmd = np.zeros_like(self.q)
         self._dt = 1.0 / self.params.rate_hz
         self._alpha = 1.0 - np.exp(-self._dt / self.params.velocity_time_constant_s)
+        self._clock = clock
+        self._glitch: FloatArray | None = None
 
-    def read_q(self) -> FloatArray:
-        """Encoder reading [rad]."""
+    # -- ArmDevice ------------------------------------------------------------------------------
+    def read(self) -> ArmReading:
+        """Encoder reading [rad] and the servo's velocity [rad/s]."""
+        self._check()
         res = self.params.encoder_resolution_rad
-        return np.asarray(np.round(self.q / res) * res, dtype=np.float64)
+        q = np.round(self.q / res) * res
+        if self._glitch is not None:
+            q = q + self._glitch
+            self._glitch = None
+        return frozen_new(ArmReading, {"q": q, "qd": self.qd.copy(), "time_s": self._clock()})
 
-    def speed(self, qd: FloatArray) -> None:
-        """Joint velocity command [rad/s] for the next period."""
+    def command_velocity(self, qd: FloatArray) -> None:
+        """Joint velocity command [rad/s] for the next period (the servo saturates at its limit)."""
+        self._check_command()
         lim = self.params.speed_limit_rad_s
         self._qd_cmd = np.minimum(np.maximum(np.asarray(qd, dtype=np.float64), -lim), lim)
+
+    def stop(self) -> None:
+        """Zero velocity; later commands are refused."""
+        self._qd_cmd = np.zeros_like(self.q)
+        self._stopped = True
+
+    def close(self) -> None:
+        """Nothing to disconnect."""
+        self.stop()
+
+    # -- simulation -----------------------------------------------------------------------------
+    def glitch_once(self, offset: FloatArray) -> None:
+        """The next reading is off by ``offset`` [rad] (an implausible encoder value)."""
+        self._glitch = np.asarray(offset, dtype=np.float64)
 
     def step(self) -> None:
         """Advance one robot period (the velocity settles within the period, then integrates)."""
@@ -69,11 +135,17 @@ class CableSimParameters:
     counts_per_m: float = 49_152_000.0
 
 
-class SimulatedCable:
+class SimulatedCable(_Faultable):
     """Motor position follows the target; :attr:`position` drives the true CDM."""
 
+    name = "sim_cable"
+
     def __init__(
-        self, length0_m: float, rate_hz: float, params: CableSimParameters | None = None
+        self,
+        length0_m: float,
+        rate_hz: float,
+        params: CableSimParameters | None = None,
+        clock: Clock = _zero_clock,
     ) -> None:
         self.params = params or CableSimParameters()
         self.position = float(length0_m)
@@ -81,16 +153,31 @@ class SimulatedCable:
         dt = 1.0 / rate_hz
         self._alpha = 1.0 - np.exp(-dt / self.params.time_constant_s)
         self._max_step = self.params.speed_limit_mps * dt
+        self._clock = clock
 
-    def read_length(self) -> float:
+    # -- CableDevice ----------------------------------------------------------------------------
+    def read(self) -> CableReading:
         """Encoder reading [m]."""
+        self._check()
         c = self.params.counts_per_m
-        return float(np.round(self.position * c) / c)
+        length = float(np.round(self.position * c) / c)
+        return frozen_new(CableReading, {"length_m": length, "time_s": self._clock()})
 
-    def move_to(self, length_m: float) -> None:
+    def command_length(self, length_m: float) -> None:
         """New target [m]."""
+        self._check_command()
         self._target = float(length_m)
 
+    def stop(self) -> None:
+        """Halt where the motor is; later commands are refused."""
+        self._target = self.position
+        self._stopped = True
+
+    def close(self) -> None:
+        """Nothing to disconnect."""
+        self.stop()
+
+    # -- simulation -----------------------------------------------------------------------------
     def step(self) -> None:
         """Advance one robot period."""
         move = self._alpha * (self._target - self.position)
@@ -101,9 +188,10 @@ class SimulatedCable:
 class TrackerSimParameters:
     """Optical tracker: rate, latency, noise and line-of-sight loss.
 
-    ``noise_rms_m`` is the 3-D RMS (paper: Polaris 0.35 mm); each axis gets ``rms / √3``.
-    A dropout starts with probability ``dropout_rate_hz · frame period`` per frame and lasts a
-    uniform time in ``dropout_duration_s``.
+    ``noise_rms_m`` is the 3-D RMS of the position (paper: Polaris 0.35 mm); each axis gets
+    ``rms / √3``. The orientation is reported without noise (the controller uses the position
+    only). A dropout starts with probability ``dropout_rate_hz · frame period`` per frame and
+    lasts a uniform time in ``dropout_duration_s``.
     """
 
     rate_hz: float = 60.0
@@ -113,8 +201,15 @@ class TrackerSimParameters:
     dropout_duration_s: tuple[float, float] = (0.1, 0.6)
 
 
-class SimulatedTracker:
-    """Reports the marker position in the reference frame; NaN while the line of sight is lost."""
+#: What the tracker history keeps per sample: time, true tip position, and what gives its
+#: orientation (the CDM base rotation and the CDM's own tip rotation).
+_Sample = tuple[float, FloatArray, FloatArray, FloatArray]
+
+
+class SimulatedTracker(_Faultable):
+    """Reports the tip marker in the reference frame; NaN while the line of sight is lost."""
+
+    name = "sim_tracker"
 
     def __init__(
         self,
@@ -126,18 +221,46 @@ class SimulatedTracker:
         self._R = np.asarray(T_ref_base[:3, :3])
         self._t = np.asarray(T_ref_base[:3, 3])
         self._rng = rng
-        self._history: deque[tuple[float, FloatArray]] = deque(maxlen=256)
-        self._frame = TrackerFrame(np.full(3, np.nan), 0, 0.0)
+        self._history: deque[_Sample] = deque(maxlen=256)
+        self._frame = TrackerFrame({TIP_TOOL: ToolPose.missing()}, 0, 0.0)
         self._next_time = 0.0
         self._lost_until = -1.0
+        self._blocked: tuple[float, float] | None = None
+        self._frozen = False
 
-    def observe(self, time_s: float, marker_base: FloatArray) -> None:
-        """Record the true marker position at ``time_s`` and publish frames that are due."""
-        self._history.append((time_s, np.array(marker_base)))
+    # -- TrackerDevice --------------------------------------------------------------------------
+    def read(self) -> TrackerFrame:
+        """The newest published frame."""
+        self._check()
+        return self._frame
+
+    def stop(self) -> None:
+        """Nothing to stop."""
+        self._stopped = True
+
+    def close(self) -> None:
+        """Nothing to disconnect."""
+        self.stop()
+
+    # -- simulation -----------------------------------------------------------------------------
+    def freeze(self) -> None:
+        """Keep delivering the current frame from now on (no new frame numbers)."""
+        self._frozen = True
+
+    def block(self, start_s: float, duration_s: float) -> None:
+        """The marker is out of sight for frames captured in ``[start_s, start_s + duration_s)``."""
+        self._blocked = (start_s, start_s + duration_s)
+
+    def observe(
+        self, time_s: float, tip_base: FloatArray, R_base_cdmbase: FloatArray, R_cdm_tip: FloatArray
+    ) -> None:
+        """Record the true tip pose at ``time_s`` and publish the frames that are due."""
+        self._history.append((time_s, tip_base, R_base_cdmbase, R_cdm_tip))
         p = self.params
         while self._next_time + p.latency_s <= time_s:
             capture = self._next_time
-            self._publish(capture)
+            if not self._frozen:
+                self._publish(capture)
             self._next_time += 1.0 / p.rate_hz
 
     def _publish(self, capture_s: float) -> None:
@@ -145,22 +268,21 @@ class SimulatedTracker:
         if capture_s >= self._lost_until and self._rng.random() < p.dropout_rate_hz / p.rate_hz:
             lo, hi = p.dropout_duration_s
             self._lost_until = capture_s + self._rng.uniform(lo, hi)
-        true = self._at(capture_s)
-        if capture_s < self._lost_until or true is None:
-            pos = np.full(3, np.nan)
+        sample = self._at(capture_s)
+        blocked = self._blocked is not None and self._blocked[0] <= capture_s < self._blocked[1]
+        if capture_s < self._lost_until or sample is None or blocked:
+            tool = ToolPose.missing()
         else:
             noise = self._rng.normal(scale=p.noise_rms_m / np.sqrt(3.0), size=3)
-            pos = self._R @ true + self._t + noise
-        self._frame = TrackerFrame(pos, self._frame.frame + 1, capture_s)
+            _, tip, R_bc, R_ct = sample
+            T = np.eye(4)
+            T[:3, :3] = self._R @ (R_bc @ R_ct)
+            T[:3, 3] = self._R @ tip + self._t + noise
+            tool = ToolPose(T, p.noise_rms_m)
+        self._frame = TrackerFrame({TIP_TOOL: tool}, self._frame.frame + 1, capture_s)
 
-    def _at(self, time_s: float) -> FloatArray | None:
-        best = None
-        for t, pos in reversed(self._history):
-            if t <= time_s + 1e-12:
-                best = pos
-                break
-        return best
-
-    def latest(self) -> TrackerFrame:
-        """The newest published frame."""
-        return self._frame
+    def _at(self, time_s: float) -> _Sample | None:
+        for sample in reversed(self._history):
+            if sample[0] <= time_s + 1e-12:
+                return sample
+        return None

@@ -9,16 +9,17 @@ lie outside what a rigid tool pivoting in the hole could reach.
 
 from __future__ import annotations
 
+import difflib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 
+from tandem.anatomy import Anatomy
 from tandem.errors import InvalidInputError, UnknownNameError
-from tandem.io.csvfile import read_numeric_csv, write_numeric_csv
+from tandem.io.csvfile import format_number, read_numeric_csv, write_numeric_csv
 from tandem.kinematics import CDMModel
-from tandem.sim.scene import Anatomy
 from tandem.sim.workspace import reach
 
 FloatArray = NDArray[np.float64]
@@ -101,17 +102,44 @@ def path_length(points: FloatArray) -> float:
     return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
 
 
-def load_path_csv(path: str | Path) -> FloatArray:
-    """Read ``x_mm,y_mm,z_mm`` rows (cup frame) into (N, 3) metres; malformed files raise."""
+#: The most waypoints a path may have (a dense 0.1 mm path of 1 m has 10,000).
+MAX_WAYPOINTS = 10_000
+#: Path segments are checked for reachability at points this far apart at most [m].
+SEGMENT_CHECK_STEP_M = 0.00025
+
+
+def load_path_csv(path: str | Path, *, builtins: tuple[str, ...] = ()) -> FloatArray:
+    """Read ``x_mm,y_mm,z_mm`` rows (cup frame) into (N, 3) metres; malformed files raise.
+
+    ``builtins`` are the names of built-in paths, suggested when ``path`` is not a file.
+    """
+    p = Path(path)
+    if builtins and not p.exists():
+        close = difflib.get_close_matches(str(path), builtins, n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise InvalidInputError(
+            f"cannot read path file {path}: no such file; built-in paths are "
+            f"{', '.join(builtins)}{hint}"
+        )
     values, lines = read_numeric_csv(path, PATH_HEADER, what="path file")
     bad = ~np.all(np.isfinite(values), axis=1)
     if bad.any():
+        shown = ", ".join(format_number(v) for v in values[bad][0])
         raise InvalidInputError(
-            f"path file {path} line {lines[bad][0]}: values must be finite; got {values[bad][0].tolist()}"
+            f"path file {path} line {lines[bad][0]}: values must be finite; got ({shown})"
         )
     if len(values) < 2:
         raise InvalidInputError(
             f"path file {path}: a path needs at least 2 waypoints; got {len(values)}"
+        )
+    if len(values) > MAX_WAYPOINTS:
+        raise InvalidInputError(
+            f"path file {path} has {len(values)} waypoints; at most {MAX_WAYPOINTS} are allowed "
+            "(resample it: waypoints 0.1 mm apart are far denser than the 1 mm tolerance needs)"
+        )
+    if path_length(values) < 1e-3:  # mm here: every waypoint within a micrometre
+        raise InvalidInputError(
+            f"path file {path} has zero length: all {len(values)} waypoints are the same point"
         )
     return values / 1000.0
 
@@ -121,21 +149,81 @@ def save_path_csv(path: str | Path, points_cup: FloatArray) -> None:
     write_numeric_csv(path, PATH_HEADER, np.asarray(points_cup) * 1000.0, "{:.4f}")
 
 
+def _workspace_text(anatomy: Anatomy) -> str:
+    return (
+        f"shaft within {np.rad2deg(anatomy.theta_tol_rad):.0f} deg of the entry axis, CDM base "
+        f"{anatomy.wall_depth_m * 1e3:.0f}-{anatomy.base_sphere_m * 1e3:.0f} mm past the hole, "
+        f"cable {anatomy.cable_range_m[0] * 1e3:.0f}-{anatomy.cable_range_m[1] * 1e3:.0f} mm"
+    )
+
+
+def _point_text(p: FloatArray) -> str:
+    return f"({', '.join(format_number(v * 1e3) for v in p)}) mm"
+
+
 def check_reachable(points_cup: FloatArray, cdm: CDMModel, anatomy: Anatomy) -> None:
     """Raise ``InvalidInputError`` naming the waypoints the CDM cannot reach."""
     r = reach(points_cup, cdm, anatomy)
     bad = np.flatnonzero(~r.reachable)
-    if bad.size:
-        shown = ", ".join(
-            f"#{i + 1} ({', '.join(f'{v * 1e3:.2f}' for v in points_cup[i])}) mm, "
-            f"{r.violation_m[i] * 1e3:.2f} mm outside"
-            for i in bad[:5]
+    if not bad.size:
+        return
+    shown = ", ".join(
+        f"#{i + 1} {_point_text(points_cup[i])}, {format_number(r.violation_m[i] * 1e3)} mm outside"
+        for i in bad[:5]
+    )
+    more = f" and {bad.size - 5} more" if bad.size > 5 else ""
+    hint = ""
+    if np.all(np.abs(points_cup) < 1e-3):
+        hint = (
+            "; every waypoint lies within 1 mm of the hole centre: are these metres? "
+            "Path files are in millimetres"
         )
-        more = f" and {bad.size - 5} more" if bad.size > 5 else ""
-        raise InvalidInputError(
-            f"{bad.size} of {len(points_cup)} waypoints lie outside the reachable workspace "
-            f"(shaft within {np.rad2deg(anatomy.theta_tol_rad):.0f} deg of the entry axis, CDM base "
-            f"{anatomy.wall_depth_m * 1e3:.0f}-{anatomy.base_sphere_m * 1e3:.0f} mm past the hole, "
-            f"cable {anatomy.cable_range_m[0] * 1e3:.0f}-{anatomy.cable_range_m[1] * 1e3:.0f} mm): "
-            f"{shown}{more}"
-        )
+    raise InvalidInputError(
+        f"{bad.size} of {len(points_cup)} waypoints lie outside the reachable workspace "
+        f"({_workspace_text(anatomy)}): {shown}{more}{hint}"
+    )
+
+
+def check_segments(points_cup: FloatArray, cdm: CDMModel, anatomy: Anatomy) -> None:
+    """Raise ``InvalidInputError`` naming the segments between waypoints that leave the workspace.
+
+    The tip follows the straight chord between two waypoints, not only the waypoints, so each
+    segment is checked at points ``SEGMENT_CHECK_STEP_M`` apart.
+    """
+    P = np.asarray(points_cup, dtype=np.float64)
+    chunks: list[FloatArray] = []
+    owner: list[NDArray[np.intp]] = []
+    for i in range(P.shape[0] - 1):
+        n = int(np.ceil(np.linalg.norm(P[i + 1] - P[i]) / SEGMENT_CHECK_STEP_M))
+        if n < 2:
+            continue
+        t = np.linspace(0.0, 1.0, n + 1)[1:-1, None]
+        chunks.append(P[i] + t * (P[i + 1] - P[i]))
+        owner.append(np.full(n - 1, i))
+    worst: dict[int, tuple[float, FloatArray]] = {}
+    if chunks:
+        samples = np.vstack(chunks)
+        seg = np.concatenate(owner)
+        r = reach(samples, cdm, anatomy)
+        for k in np.flatnonzero(~r.reachable):
+            i, v = int(seg[k]), float(r.violation_m[k])
+            if v > worst.get(i, (0.0,))[0]:
+                worst[i] = (v, samples[k])
+    if not worst:
+        return
+    items = sorted(worst.items())
+    shown = ", ".join(
+        f"segment {i + 1}->{i + 2} by {format_number(v * 1e3)} mm (at {_point_text(p)})"
+        for i, (v, p) in items[:5]
+    )
+    more = f" and {len(items) - 5} more" if len(items) > 5 else ""
+    raise InvalidInputError(
+        f"{len(items)} path segments leave the reachable workspace between reachable waypoints "
+        f"({_workspace_text(anatomy)}): {shown}{more}; add waypoints along the way"
+    )
+
+
+def check_path(points_cup: FloatArray, cdm: CDMModel, anatomy: Anatomy) -> None:
+    """Every waypoint and every straight segment between them within reach, else a clear error."""
+    check_reachable(points_cup, cdm, anatomy)
+    check_segments(points_cup, cdm, anatomy)

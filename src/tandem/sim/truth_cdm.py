@@ -52,6 +52,7 @@ class TruthCDM:
         self._cos_twist, self._sin_twist = np.cos(p.twist_rad), np.sin(p.twist_rad)
         self._tip_for = float("nan")
         self._tip = np.zeros(3)
+        self._tip_rotation = np.eye(3)
 
     def reset(self, motor_length_m: float) -> None:
         """Start with the play centred at ``motor_length_m`` minus half the backlash."""
@@ -99,11 +100,23 @@ class TruthCDM:
         """(3,) tip position in the CDM base frame [m] (cached while the play is not taken up)."""
         if self._tip_for != self._effective:
             p = self.params
-            heading = np.concatenate([[0.0], np.cumsum(self._share * self.bend())])
+            bend = self.bend()
+            heading = np.concatenate([[0.0], np.cumsum(self._share * bend)])
             half = 0.5 * p.length_m / p.n_joints
             sin_h, cos_h = np.sin(heading), np.cos(heading)
             x = half * float(sin_h[:-1].sum() + sin_h[1:].sum())
             z = half * float(cos_h[:-1].sum() + cos_h[1:].sum())
             self._tip = np.array([self._cos_twist * x, self._sin_twist * x, z])
+            c, s = np.cos(bend), np.sin(bend)
+            ct, st = self._cos_twist, self._sin_twist
+            # Rz(twist) · Ry(bend): the tip tangent turned by the bend in the twisted plane.
+            self._tip_rotation = np.array(
+                [[ct * c, -st, ct * s], [st * c, ct, st * s], [-s, 0.0, c]]
+            )
             self._tip_for = self._effective
         return self._tip
+
+    def tip_rotation(self) -> FloatArray:
+        """(3, 3) ``R_cdmbase_tip``: z along the true tip tangent, y normal to the bending plane."""
+        self.tip()
+        return self._tip_rotation

@@ -14,9 +14,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from tandem.anatomy import Anatomy
 from tandem.errors import InvalidInputError
 from tandem.kinematics import CDMModel
-from tandem.sim.scene import Anatomy
 
 FloatArray = NDArray[np.float64]
 
@@ -30,10 +30,16 @@ class Reach:
     cable_m: FloatArray
     depth_m: FloatArray
 
+    FIELDS = ("violation_m", "tilt_rad", "cable_m", "depth_m")
+
     @property
     def reachable(self) -> NDArray[np.bool_]:
         """Targets inside the workspace."""
         return np.asarray(self.violation_m <= 1e-6)
+
+
+#: Points evaluated at once (bounds the memory of a long path's check to tens of MB).
+_CHUNK = 2000
 
 
 def reach(points_cup: FloatArray, cdm: CDMModel, anatomy: Anatomy, n_tilt: int = 241) -> Reach:
@@ -48,6 +54,23 @@ def reach(points_cup: FloatArray, cdm: CDMModel, anatomy: Anatomy, n_tilt: int =
             "the CDM model's bend (p_x) must grow with the cable over the operating range "
             f"{lo * 1e3:g}-{hi * 1e3:g} mm; this model's does not"
         )
+    parts = [
+        _reach(P[i : i + _CHUNK], table_l, px_t, pz_t, anatomy, n_tilt)
+        for i in range(0, P.shape[0], _CHUNK)
+    ]
+    if not parts:
+        return Reach(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0))
+    return Reach(*(np.concatenate([getattr(p, f) for p in parts]) for f in Reach.FIELDS))
+
+
+def _reach(
+    P: FloatArray,
+    table_l: FloatArray,
+    px_t: FloatArray,
+    pz_t: FloatArray,
+    anatomy: Anatomy,
+    n_tilt: int,
+) -> Reach:
     r = np.hypot(P[:, 0], P[:, 1])
     tilts = np.linspace(-anatomy.theta_tol_rad, anatomy.theta_tol_rad, n_tilt)
     # s in the plane of z and P: s = (sin t cos φ, sin t sin φ, cos t)

@@ -12,8 +12,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from tandem.anatomy import Anatomy
 from tandem.kinematics import CDMModel
-from tandem.sim.scene import Anatomy
 
 FloatArray = NDArray[np.float64]
 

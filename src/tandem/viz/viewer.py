@@ -7,8 +7,11 @@ server listens on 127.0.0.1 unless another host is asked for explicitly.
 
 from __future__ import annotations
 
+import errno
+import socket
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -16,10 +19,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from tandem.analysis.tracking import distance_to_polyline, is_tracked_sample
 from tandem.errors import InvalidInputError
 from tandem.io.runlog import RunLog
 from tandem.kinematics import CDMModel, CDMParameters, CoupledKinematics, arm_model
 from tandem.kinematics.transforms import invert
+from tandem.runtime import signals
+from tandem.runtime.events import RunContext, RunOutcome, TickEvent
 from tandem.viz import meshes
 
 FloatArray = NDArray[np.float64]
@@ -43,6 +49,18 @@ class SceneGeometry:
         kin = CoupledKinematics(arm_model(scene["arm"]), cdm, np.array(scene["T_flange_cdmbase"]))
         return cls(kin, invert(np.array(scene["T_base_cup"])), scene["anatomy"], waypoints_cup_m)
 
+    @classmethod
+    def for_scene(cls, scene: Any, cdm: CDMModel, waypoints_cup_m: FloatArray) -> SceneGeometry:
+        """Geometry of a simulated scene with the controller's CDM model."""
+        from dataclasses import asdict
+
+        return cls(
+            scene.kinematics(cdm),
+            invert(np.asarray(scene.T_base_cup)),
+            asdict(scene.anatomy),
+            waypoints_cup_m,
+        )
+
     def to_cup(self, p_base: FloatArray) -> FloatArray:
         """Points (…, 3) from the base to the cup frame."""
         T = self.T_cup_base
@@ -59,6 +77,27 @@ class SceneGeometry:
         # The CDM drawn from the flange: the rigid shaft, then the bending section.
         cdm = np.vstack([st.T_base_flange[:3, 3], shape @ st.T_base_cdmbase[:3, :3].T + st.p_base])
         return self.to_cup(arm), self.to_cup(cdm)
+
+
+def check_bindable(host: str, port: int) -> None:
+    """Refuse, before a server starts, an address that cannot be listened on (a clear error)."""
+    if not 0 <= port <= 65535:
+        raise InvalidInputError(f"port must be in 0-65535; got {port}")
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except (socket.gaierror, UnicodeError) as exc:
+        raise InvalidInputError(f"cannot listen on host {host!r}: {exc}") from None
+    family, kind, proto, _, address = infos[0]
+    with socket.socket(family, kind, proto) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind(address)
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                raise InvalidInputError(
+                    f"port {port} on {host} is in use; choose another --port"
+                ) from None
+            raise InvalidInputError(f"cannot listen on {host}:{port}: {exc.strerror}") from None
 
 
 def _error_colors(err_mm: FloatArray) -> NDArray[np.uint8]:
@@ -85,8 +124,14 @@ class SceneView:
     ) -> None:
         import viser
 
+        check_bindable(host, port)
         self.geometry = geometry
         self.server = viser.ViserServer(host=host, port=port, label="tandem", verbose=False)
+        bound = self.server.get_port()
+        if port != 0 and bound != port:  # viser moves to the next free port without a word
+            self.server.stop()
+            raise InvalidInputError(f"port {port} on {host} is in use; choose another --port")
+        self.url = f"http://{host}:{bound}"
         s = self.server.scene
         s.set_up_direction("-z")
         cam = self.server.initial_camera
@@ -189,8 +234,12 @@ def replay(
     host: str = DEFAULT_HOST,
     port: int = 8080,
     stop: threading.Event | None = None,
+    on_ready: Callable[[str], None] | None = None,
 ) -> None:
-    """Serve a recorded run with play/pause and a time slider until ``stop`` is set (or Ctrl-C)."""
+    """Serve a recorded run with play/pause and a time slider until ``stop`` is set (or Ctrl-C).
+
+    ``on_ready`` receives the URL once the server listens.
+    """
     log = RunLog.read(run_dir)
     geometry = SceneGeometry.from_meta(log.meta, log.waypoints_mm / 1e3)
     t = log.ticks["time_s"].astype(np.float64)
@@ -198,6 +247,8 @@ def replay(
     if not len(t):
         raise InvalidInputError(f"{run_dir} has no ticks to replay")
     view = SceneView(geometry, q[0], host=host, port=port)
+    if on_ready is not None:
+        on_ready(view.url)
     tip = log.xyz("true_tip") / 1e3
     tt, marker, err = log.tracked_errors()
     gui = view.server.gui
@@ -208,7 +259,7 @@ def replay(
     stop = stop or threading.Event()
     last = time.monotonic()
     shown = -1.0
-    while not stop.is_set():
+    while not stop.is_set() and signals.requested() is None:
         now = time.monotonic()
         if playing.value:
             nxt = slider.value + (now - last) * speed.value
@@ -231,7 +282,7 @@ def replay(
 
 
 class LiveView:
-    """Shows a simulation as it runs: pass :meth:`on_tick` as the trial's tick callback."""
+    """Shows runs as they go: :meth:`observer` gives each trial's runner observer."""
 
     def __init__(
         self,
@@ -247,38 +298,102 @@ class LiveView:
         self._next = 0.0
         self._trace: list[FloatArray] = []
         self._err: list[float] = []
-        self._last_marker = np.full(3, np.nan)
+        self._last_frame = -1
         self._waypoints = geometry.waypoints_cup_m
 
     def start_trial(self, waypoints_cup_m: FloatArray) -> None:
         """A new trial begins: show its path, start a new trace."""
         self._waypoints = np.asarray(waypoints_cup_m, dtype=np.float64)
         self._trace, self._err = [], []
+        self._last_frame = -1
         self.view.set_path(self._waypoints)
 
-    def on_tick(self, label: str, rec: Any) -> None:
-        """Record the tick; redraw at most every ``period_s`` of wall time."""
-        m = rec.marker_cup
-        if (
-            rec.goal_index >= 1
-            and np.all(np.isfinite(m))
-            and not np.array_equal(m, self._last_marker)
-        ):
-            from tandem.sim.geometry import distance_to_polyline
+    def observer(
+        self,
+        label: str,
+        waypoints_cup_m: FloatArray,
+        *,
+        true_tip_cup: Callable[[], FloatArray] | None = None,
+    ) -> LiveTrialObserver:
+        """A runner observer that shows one trial (its path, the robot, the tracked trace)."""
+        return LiveTrialObserver(self, label, waypoints_cup_m, true_tip_cup)
 
-            self._trace.append(m)
-            self._err.append(float(distance_to_polyline(m[None, :], self._waypoints)[0]) * 1e3)
-        self._last_marker = m
+    def show_tick(
+        self,
+        label: str,
+        *,
+        time_s: float,
+        q: FloatArray,
+        marker_cup: FloatArray,
+        frame: int,
+        tip_cup: FloatArray,
+        goal_index: int,
+        status: str,
+    ) -> None:
+        """Record one tick; redraw at most every ``period_s`` of wall time."""
+        visible = bool(np.all(np.isfinite(marker_cup)))
+        if is_tracked_sample(frame, self._last_frame, visible, goal_index >= 1):
+            self._trace.append(marker_cup)
+            d = distance_to_polyline(marker_cup[None, :], self._waypoints)[0]
+            self._err.append(float(d) * 1e3)
+        self._last_frame = frame
         now = time.monotonic()
         if now < self._next:
             return
         self._next = now + self._period
         trace = np.array(self._trace[::3]).reshape(-1, 3)
         self.view.show(
-            rec.q,
-            rec.true_tip_cup,
+            q,
+            tip_cup,
             trace,
             np.array(self._err[::3]),
-            f"**{label}** (live)  \nt = {rec.time_s:.1f} s, waypoint {rec.goal_index} of "
-            f"{len(self._waypoints)}  \nstatus: {rec.status.value}",
+            f"**{label}** (live)  \nt = {time_s:.1f} s, waypoint {goal_index} of "
+            f"{len(self._waypoints)}  \nstatus: {status}",
         )
+
+
+class LiveTrialObserver:
+    """Runner observer feeding one trial to a :class:`LiveView`."""
+
+    def __init__(
+        self,
+        live: LiveView,
+        label: str,
+        waypoints_cup_m: FloatArray,
+        true_tip_cup: Callable[[], FloatArray] | None,
+    ) -> None:
+        self.live = live
+        self.label = label
+        self.waypoints = np.asarray(waypoints_cup_m, dtype=np.float64)
+        self._true_tip = true_tip_cup
+        self._T = np.eye(4)
+
+    def on_start(self, context: RunContext) -> None:
+        """Show this trial's path."""
+        self._T = invert(context.T_base_cup)
+        self.live.start_trial(self.waypoints)
+
+    def on_tick(self, tick: TickEvent) -> None:
+        """Show the tick (the true tip in simulation, else the controller's estimate)."""
+        R, t = self._T[:3, :3], self._T[:3, 3]
+        marker = R @ tick.marker_base + t
+        if self._true_tip is not None:
+            tip = self._true_tip()
+        elif tick.step.tip_estimate is not None:
+            tip = R @ tick.step.tip_estimate + t
+        else:
+            tip = np.full(3, np.nan)
+        self.live.show_tick(
+            self.label,
+            time_s=tick.time_s,
+            q=tick.q,
+            marker_cup=marker,
+            frame=tick.frame.frame if tick.frame is not None else 0,
+            tip_cup=tip,
+            goal_index=int(getattr(tick.step.goal, "index", 0)),
+            status=tick.step.status.value,
+        )
+
+    def on_end(self, outcome: RunOutcome) -> None:
+        """Nothing to close (the view stays open)."""
+        del outcome

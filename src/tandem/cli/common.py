@@ -1,0 +1,120 @@
+"""What several commands share: run options, output paths checked before anything runs."""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+from tandem.errors import InvalidInputError
+
+
+def port(text: str) -> int:
+    """Argparse type: a TCP port, 0–65535 (0: any free port)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"a port must be an integer 0-65535; got {text!r}"
+        ) from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"a port must be in 0-65535; got {value}")
+    return value
+
+
+def non_negative_int(text: str) -> int:
+    """Argparse type: an integer >= 0 (seeds)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0; got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0; got {value}")
+    return value
+
+
+def add_run_options(p: argparse.ArgumentParser) -> None:
+    """The options every run command takes (each is a config key; ``--set`` reaches any key)."""
+    g = p.add_argument_group("controller and run settings")
+    g.add_argument(
+        "--controller",
+        choices=("paper", "tandem"),
+        help="paper: the paper's objective and fixtures only; tandem: plus the documented "
+        "secondary objective (default: tandem) [controller.mode]",
+    )
+    g.add_argument(
+        "--jacobian",
+        choices=("static", "adaptive"),
+        help="the CDM Jacobian: the fitted model (static, the paper's) or updated online from "
+        "the tracker (adaptive) (default: static) [controller.jacobian]",
+    )
+    g.add_argument(
+        "--tip-speed-mm-s",
+        type=float,
+        metavar="V",
+        help="tip speed limit in mm/s (default: 0.5, the paper's) [controller.tip_speed_mm_s]",
+    )
+    g.add_argument(
+        "--cable-max-mm",
+        type=float,
+        metavar="L",
+        help="top of the cable range in mm (default: 5, about 90 deg of bend) "
+        "[fixtures.cable_max_mm]",
+    )
+    g.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="set any configuration key, e.g. --set sim.truth.backlash_mm=0.2 (repeatable)",
+    )
+
+
+def run_overrides(args: argparse.Namespace) -> list[str]:
+    """The ``--set`` items the run options stand for, then the user's own ``--set``."""
+    out = []
+    if args.controller is not None:
+        out.append(f"controller.mode='{args.controller}'")
+    if args.jacobian is not None:
+        out.append(f"controller.jacobian='{args.jacobian}'")
+    if args.tip_speed_mm_s is not None:
+        out.append(f"controller.tip_speed_mm_s={args.tip_speed_mm_s!r}")
+    if args.cable_max_mm is not None:
+        out.append(f"fixtures.cable_max_mm={args.cable_max_mm!r}")
+    return out + list(args.set)
+
+
+def output_file(value: str | None, flag: str) -> Path | None:
+    """A file the command will write: its folder must exist and it must not be a folder."""
+    if value is None:
+        return None
+    p = Path(value)
+    if p.is_dir():
+        raise InvalidInputError(f"{flag} {value}: is a directory; give a file name")
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise InvalidInputError(f"{flag} {value}: the folder {parent} does not exist")
+    if not os.access(parent, os.W_OK) or (p.exists() and not os.access(p, os.W_OK)):
+        raise InvalidInputError(f"{flag} {value}: cannot write there (permission denied)")
+    return p
+
+
+def output_dir(value: str | None, flag: str) -> Path | None:
+    """A new or empty folder the command will fill; created now."""
+    if value is None:
+        return None
+    p = Path(value)
+    if p.exists() and not p.is_dir():
+        raise InvalidInputError(f"{flag} {value}: exists and is not a directory")
+    if p.is_dir() and any(p.iterdir()):
+        raise InvalidInputError(
+            f"{flag} {value} is not empty; choose a new directory (runs are never mixed or "
+            "overwritten)"
+        )
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InvalidInputError(f"{flag} {value}: cannot create it: {exc.strerror}") from None
+    if not os.access(p, os.W_OK):
+        raise InvalidInputError(f"{flag} {value}: cannot write there (permission denied)")
+    return p

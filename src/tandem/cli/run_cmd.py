@@ -1,0 +1,124 @@
+"""``tandem run --config FILE.toml``: a path on the devices the file names (simulated or real)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+from tandem.cli.common import add_run_options, output_dir, output_file, port, run_overrides
+from tandem.errors import TandemError
+
+
+def add_parser(sub: Any) -> None:
+    """Register ``run``."""
+    rn = sub.add_parser(
+        "run",
+        help="run a path on the devices of a configuration file (simulated or real)",
+        description="Run a path on the devices the configuration names: kind = 'sim' for the "
+        "simulator, or a UR over RTDE, an NDI tracker and an EPOS cable motor, through the same "
+        "runner and safety supervisor. See examples/sim.toml and examples/lab.toml. Exit status: "
+        "0 completed, 1 stopped (the JSON and the output say why), 2 bad configuration (nothing "
+        "moved), 130 interrupted.",
+    )
+    rn.add_argument("--config", required=True, help="the run configuration (TOML)")
+    rn.add_argument(
+        "--path", help="paper1, paper2 or a CSV file x_mm,y_mm,z_mm (default: the config's)"
+    )
+    rn.add_argument(
+        "--check",
+        action="store_true",
+        help="connect to every device, read one sample, check the calibration and the fixtures "
+        "against the current pose, print a table; moves nothing",
+    )
+    rn.add_argument("--out", help="a new directory for the run directory (meta, waypoints, ticks)")
+    rn.add_argument(
+        "--json",
+        dest="json_file",
+        help="write a summary (status, stop_reason, waypoints, violations, errors) to this file; "
+        "written on every exit path",
+    )
+    rn.add_argument(
+        "--igtl",
+        type=port,
+        metavar="PORT",
+        help="stream Flange, CDMBase, Tip and Path to 3D Slicer",
+    )
+    rn.add_argument("--igtl-host", help="address the OpenIGTLink server binds (default 127.0.0.1)")
+    add_run_options(rn)
+
+
+def _overrides(args: argparse.Namespace) -> list[str]:
+    out = []
+    if args.path is not None:
+        out.append(f"run.path={json.dumps(args.path)}")
+    if args.igtl is not None:
+        out.append(f"igtl.port={args.igtl}")
+    if args.igtl_host is not None:
+        out.append(f"igtl.host={json.dumps(args.igtl_host)}")
+    return out + run_overrides(args)
+
+
+def run_run_command(args: argparse.Namespace, console: Console) -> int:
+    """Check or run; the JSON summary is written on every exit path."""
+    from tandem.config import load_config
+    from tandem.runtime import signals
+    from tandem.session import Session
+
+    cfg = load_config(args.config, _overrides(args))
+    out_dir = None if args.check else output_dir(args.out, "--out")
+    json_file = output_file(args.json_file, "--json")
+    with signals.catching():
+        session = Session.open(cfg)
+        try:
+            if args.check:
+                rows, ok = session.check()
+                _print_check(console, rows)
+                return 0 if ok else 2
+            summary = session.run(out_dir=out_dir, json_file=json_file, console=console)
+        except TandemError:
+            raise
+        finally:
+            session.close()
+    _print_summary(console, summary)
+    if summary["status"] == "completed":
+        return 0
+    if summary["status"] == "interrupted":
+        return 130
+    return 1
+
+
+def _print_check(console: Console, rows: list[tuple[str, str, str]]) -> None:
+    t = Table(title="tandem run --check (nothing moved)")
+    t.add_column("check")
+    t.add_column("result")
+    t.add_column("detail")
+    for name, result, detail in rows:
+        style = "green" if result == "ok" else "red"
+        t.add_row(name, f"[{style}]{result}[/]", detail)
+    console.print(t)
+
+
+def _print_summary(console: Console, summary: dict[str, Any]) -> None:
+    t = Table(title=f"tandem run: {summary['status']}")
+    t.add_column("")
+    t.add_column("value", justify="right")
+    for key in (
+        "stop_reason",
+        "waypoints_reached",
+        "waypoints_total",
+        "duration_s",
+        "mean_error_mm",
+        "max_error_mm",
+        "constraint_violations",
+    ):
+        value = summary.get(key)
+        text = f"{value:.3f}" if isinstance(value, float) else str(value)
+        t.add_row(key, text)
+    console.print(t)
+    for key in ("json_file", "run_directory"):
+        if summary.get(key):
+            console.print(f"wrote {summary[key]}")

@@ -1,0 +1,79 @@
+"""``tandem view`` (replay a run in the browser) and ``tandem report`` (an HTML report)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+
+from tandem.cli.common import output_file, port
+from tandem.errors import InvalidInputError
+
+
+def add_parsers(sub: Any) -> None:
+    """Register ``view`` and ``report``."""
+    vw = sub.add_parser(
+        "view",
+        help="replay a recorded run in the browser (3D)",
+        description="Serve a recorded run directory in the browser: the robot, the CDM, the cup, "
+        "the fixtures, the goal path and the tracked trace, with play/pause and a time slider. "
+        "Ctrl-C stops it.",
+    )
+    vw.add_argument("run", help="a run directory (or a campaign folder: its first run)")
+    vw.add_argument(
+        "--port", type=port, default=8080, help="port to listen on (0-65535; default 8080)"
+    )
+    vw.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address to listen on (default 127.0.0.1, this machine only)",
+    )
+    rp = sub.add_parser(
+        "report",
+        help="write an HTML report of recorded runs",
+        description="One self-contained HTML file (figures embedded, also written as PNG) with "
+        "the paper's Table I, the t-test and the figures of the given run directories.",
+    )
+    rp.add_argument("runs", nargs="+", help="run directories, or folders that hold them")
+    rp.add_argument(
+        "--out", help="HTML file to write (default: report.html beside the first run directory)"
+    )
+    rp.add_argument(
+        "--force", action="store_true", help="overwrite the HTML file if it exists already"
+    )
+
+
+def run_view_command(args: argparse.Namespace, console: Console) -> int:
+    """Replay until Ctrl-C."""
+    from tandem.io.runlog import run_directories
+    from tandem.runtime import signals
+    from tandem.viz.viewer import replay
+
+    run = next(iter(run_directories([args.run])))
+    with signals.catching():
+        replay(
+            run,
+            host=args.host,
+            port=args.port,
+            on_ready=lambda url: console.print(f"tandem view: {url}  (Ctrl-C to stop)"),
+        )
+    return 0
+
+
+def run_report_command(args: argparse.Namespace, console: Console) -> int:
+    """Write the report of the given runs."""
+    from tandem.io.runlog import run_directories
+    from tandem.report import write_report
+
+    dirs = list(run_directories(args.runs))
+    out = output_file(args.out, "--out") if args.out else dirs[0].parent / "report.html"
+    assert out is not None
+    if out.exists() and not args.force:
+        raise InvalidInputError(
+            f"{out} exists already; give --out another file or --force to overwrite it"
+        )
+    for f in write_report(dirs, Path(out)):
+        console.print(f"wrote {f}")
+    return 0

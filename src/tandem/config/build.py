@@ -1,0 +1,215 @@
+"""From a run configuration to what runs: settings (SI), the scene, the path, the calibration, devices.
+
+The simulated and the real runs share everything here but the devices themselves: the same
+controller, fixtures, supervisor, goal and runner are built from the same keys.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tandem.calibration.system import SystemCalibration, compose, cup_frame_ref
+from tandem.config.model import RunConfig
+from tandem.control import (
+    ControllerMode,
+    ControllerSettings,
+    FixtureSettings,
+    SolverName,
+    StepSettings,
+    TrackerLossPolicy,
+)
+from tandem.errors import InvalidInputError
+from tandem.kinematics import CDMModel, CDMParameters, default_cdm
+from tandem.runtime.supervisor import SupervisorSettings
+from tandem.sim.calibration_data import CalibrationDataParameters
+from tandem.sim.devices import ArmSimParameters, TrackerSimParameters
+from tandem.sim.experiment import ExperimentSettings
+from tandem.sim.faults import FaultSchedule
+from tandem.sim.scene import Scene, default_scene
+from tandem.sim.truth_cdm import TruthCDMParameters
+from tandem.sim.world import SimDeviceSettings
+
+FloatArray = NDArray[np.float64]
+
+
+def step_settings(cfg: RunConfig) -> StepSettings:
+    """Gains, speed, tolerance and period."""
+    c = cfg.controller
+    return StepSettings(
+        dt=1.0 / cfg.run.rate_hz,
+        kp=c.kp,
+        kd=c.kd,
+        tip_speed_mps=c.tip_speed_mm_s * 1e-3,
+        waypoint_tolerance_m=c.waypoint_tolerance_mm * 1e-3,
+        on_tracker_loss=TrackerLossPolicy(c.on_tracker_loss),
+    )
+
+
+def fixture_settings(cfg: RunConfig) -> FixtureSettings:
+    """The paper's fixtures in SI."""
+    f = cfg.fixtures
+    return FixtureSettings(
+        rcm_radius_m=f.rcm_radius_mm * 1e-3,
+        rcm_planes=f.rcm_planes,
+        theta_tol_rad=float(np.deg2rad(f.axis_tolerance_deg)),
+        wall_depth_m=f.wall_depth_mm * 1e-3,
+        cable_range_m=(f.cable_min_mm * 1e-3, f.cable_max_mm * 1e-3),
+        cable_speed_mps=f.cable_speed_mm_s * 1e-3,
+        arm_speed_scale=f.arm_speed_scale,
+    )
+
+
+def sim_device_settings(cfg: RunConfig) -> SimDeviceSettings:
+    """The simulated devices' assumptions and the injected faults."""
+    s = cfg.sim
+    faults = FaultSchedule(**cfg.faults.model_dump())
+    return SimDeviceSettings(
+        truth=dataclasses.replace(
+            TruthCDMParameters(),
+            backlash_m=s.truth.backlash_mm * 1e-3,
+            manufacturing=s.truth.manufacturing,
+            friction=s.truth.friction,
+            plastic_per_rad2=s.truth.plastic_mm_per_rad2 * 1e-3,
+            twist_rad=float(np.deg2rad(s.truth.twist_deg)),
+        ),
+        arm=dataclasses.replace(ArmSimParameters(), rate_hz=cfg.run.rate_hz),
+        tracker=dataclasses.replace(
+            TrackerSimParameters(),
+            noise_rms_m=s.tracker.noise_rms_mm * 1e-3,
+            rate_hz=s.tracker.rate_hz,
+            latency_s=s.tracker.latency_ms * 1e-3,
+            dropout_rate_hz=s.tracker.dropout_rate_hz,
+        ),
+        faults=faults,
+    )
+
+
+def experiment_settings(cfg: RunConfig) -> ExperimentSettings:
+    """Everything a simulated trial needs besides the path and the seed."""
+    return ExperimentSettings(
+        step=step_settings(cfg),
+        fixtures=fixture_settings(cfg),
+        controller=ControllerSettings(solver=SolverName.parse(cfg.controller.solver)),
+        mode=ControllerMode.parse(cfg.controller.mode),
+        devices=sim_device_settings(cfg),
+        supervisor=SupervisorSettings(
+            tracker_max_age_s=cfg.supervisor.tracker_max_age_s,
+            tracker_loss_stop_s=cfg.supervisor.tracker_loss_stop_s,
+            hold_stop_s=cfg.supervisor.hold_stop_s,
+        ),
+    )
+
+
+def calibration_data(cfg: RunConfig) -> CalibrationDataParameters:
+    """The simulated calibration runs' sizes and noise."""
+    c = cfg.sim.calibration
+    return dataclasses.replace(
+        CalibrationDataParameters(),
+        noise_rms_m=c.tracker_noise_mm * 1e-3,
+        rotation_noise_rms_rad=float(np.deg2rad(c.rotation_noise_deg)),
+        pivot_poses=c.pivot_poses,
+        handeye_poses=c.handeye_poses,
+        handeye_rotation_rad=float(np.deg2rad(c.handeye_rotation_deg)),
+    )
+
+
+def scene_for(cfg: RunConfig) -> Scene:
+    """The simulated setup, with the workspace limits of the configured fixtures."""
+    scene = default_scene()
+    f = fixture_settings(cfg)
+    anatomy = dataclasses.replace(
+        scene.anatomy,
+        theta_tol_rad=f.theta_tol_rad,
+        wall_depth_m=f.wall_depth_m,
+        cable_range_m=f.cable_range_m,
+    )
+    return dataclasses.replace(scene, anatomy=anatomy)
+
+
+def load_cdm(cfg: RunConfig) -> CDMModel:
+    """The controller's CDM model: the shipped stand-in or a parameter file."""
+    name = cfg.calibration.cdm
+    model = default_cdm() if name == "standin" else CDMModel(_load_cdm_file(name))
+    p = model.params
+    lo, hi = cfg.fixtures.cable_min_mm * 1e-3, cfg.fixtures.cable_max_mm * 1e-3
+    if lo < p.cable_min_m - 1e-12 or hi > p.cable_max_m + 1e-12:
+        raise InvalidInputError(
+            f"fixtures.cable_min_mm..cable_max_mm = {cfg.fixtures.cable_min_mm:g}.."
+            f"{cfg.fixtures.cable_max_mm:g} mm lies outside the CDM model's valid range "
+            f"{p.cable_min_m * 1e3:g}..{p.cable_max_m * 1e3:g} mm ({name})"
+        )
+    return model
+
+
+def _load_cdm_file(name: str) -> CDMParameters:
+    try:
+        return CDMParameters.load(name)
+    except OSError as exc:
+        raise InvalidInputError(
+            f"calibration.cdm = {name!r}: cannot read it: {exc.strerror}"
+        ) from None
+
+
+def _read_json(key: str, name: str) -> dict[str, Any]:
+    try:
+        data = json.loads(Path(name).read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise InvalidInputError(f"{key} = {name!r}: cannot read it: {exc.strerror}") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InvalidInputError(f"{key} = {name!r} is not valid JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise InvalidInputError(f"{key} = {name!r} must hold a JSON object")
+    return data
+
+
+def _matrix_m(key: str, data: dict[str, Any], field: str) -> FloatArray:
+    from tandem._validate import as_transform
+
+    if field not in data:
+        raise InvalidInputError(f"{key}: the file lacks {field!r} (a 4x4, translation in mm)")
+    try:
+        T = np.array(data[field], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"{key}: {field} must be a 4x4 matrix of numbers") from None
+    if T.shape == (4, 4):
+        T = _mm_to_m(T)
+    return as_transform(f"{key} {field}", T)
+
+
+def _mm_to_m(T: FloatArray) -> FloatArray:
+    out = T.copy()
+    out[:3, 3] *= 1e-3
+    return out
+
+
+def calibration_from_files(cfg: RunConfig, cdm: CDMModel) -> SystemCalibration:
+    """The system calibration from ``tandem calibrate`` outputs (hand-eye, pivot) and the axis."""
+    c = cfg.calibration
+    if c.handeye is None or c.pivot is None or c.entry_axis_ref is None:
+        raise InvalidInputError(
+            "calibration.source = 'files' needs calibration.handeye, calibration.pivot and "
+            "calibration.entry_axis_ref"
+        )
+    he = _read_json("calibration.handeye", c.handeye)
+    piv = _read_json("calibration.pivot", c.pivot)
+    if "pivot_point_mm" not in piv:
+        raise InvalidInputError(
+            f"calibration.pivot = {c.pivot!r}: the file lacks 'pivot_point_mm' "
+            "(write it with tandem calibrate pivot --json)"
+        )
+    pivot_ref = np.asarray(piv["pivot_point_mm"], dtype=np.float64) * 1e-3
+    if pivot_ref.shape != (3,) or not np.all(np.isfinite(pivot_ref)):
+        raise InvalidInputError("calibration.pivot: pivot_point_mm must be 3 finite numbers")
+    hint = np.asarray(c.cup_x_axis_ref) if c.cup_x_axis_ref is not None else None
+    return compose(
+        cdm=cdm,
+        T_flange_jig=_matrix_m("calibration.handeye", he, "T_flange_jig"),
+        T_ref_base=_matrix_m("calibration.handeye", he, "T_tracker_base"),
+        T_ref_cup=cup_frame_ref(pivot_ref, np.asarray(c.entry_axis_ref), hint),
+    )

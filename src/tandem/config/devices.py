@@ -1,0 +1,144 @@
+"""The ``[devices]`` tables of a run configuration: which arm, cable motor and tracker to use.
+
+Each table has a ``kind``: ``sim`` (the simulator; all three devices then share one simulated
+world) or the name of a real adapter. Units are the user's (mm, Hz) and say so in the keys; the
+adapters' own settings classes (SI) are built from them.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class Section(BaseModel):
+    """A table of the configuration: unknown keys are errors, values are checked on load."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class SimArmConfig(Section):
+    """The simulated UR5 (``speedJ`` servo)."""
+
+    kind: Literal["sim"] = "sim"
+
+
+class URArmConfig(Section):
+    """A Universal Robots arm over RTDE (``ur-rtde``)."""
+
+    kind: Literal["ur_rtde"]
+    host: str = Field(min_length=1, description="the robot controller's address")
+    series: Literal["cb3", "e_series"] = "cb3"
+    frequency_hz: float | None = Field(None, gt=0, le=500)
+    acceleration_rad_s2: float = Field(0.5, gt=0, le=40)
+    model: Literal["ur5", "ur5e", "ur10"] = "ur5"
+
+    def settings(self) -> Any:
+        """The adapter's settings."""
+        from tandem.hardware.ur import URSeries, URSettings
+
+        return URSettings(
+            host=self.host,
+            series=URSeries(self.series),
+            frequency_hz=self.frequency_hz,
+            acceleration_rad_s2=self.acceleration_rad_s2,
+        )
+
+
+class SimCableConfig(Section):
+    """The simulated cable motor."""
+
+    kind: Literal["sim"] = "sim"
+
+
+class EPOSCableConfig(Section):
+    """A Maxon EPOS over CANopen (``canopen``), profile position mode."""
+
+    kind: Literal["epos"]
+    interface: str = "socketcan"
+    channel: str = "can0"
+    bitrate: int = Field(1_000_000, gt=0)
+    node_id: int = Field(1, ge=1, le=127)
+    encoder_counts_per_rev: int = Field(2048, gt=0)
+    gear_ratio: float = Field(24.0, gt=0)
+    cable_mm_per_rev: float = Field(1.0, gt=0)
+    profile_velocity_rpm: int = Field(1000, gt=0)
+    profile_acceleration_rpm_s: int = Field(10000, gt=0)
+    homing: Literal["current_position", "none"] = "current_position"
+    eds_file: str | None = None
+
+    def settings(self, cable_min_mm: float, cable_max_mm: float) -> Any:
+        """The adapter's settings, with the software limits of the fixtures' cable range."""
+        from tandem.hardware.epos import EPOSSettings, HomingMode
+
+        return EPOSSettings(
+            interface=self.interface,
+            channel=self.channel,
+            bitrate=self.bitrate,
+            node_id=self.node_id,
+            encoder_counts_per_rev=self.encoder_counts_per_rev,
+            gear_ratio=self.gear_ratio,
+            cable_mm_per_rev=self.cable_mm_per_rev,
+            cable_min_mm=cable_min_mm,
+            cable_max_mm=cable_max_mm,
+            profile_velocity_rpm=self.profile_velocity_rpm,
+            profile_acceleration_rpm_s=self.profile_acceleration_rpm_s,
+            homing=HomingMode[self.homing.upper()],
+            eds_file=self.eds_file,
+        )
+
+
+class SimTrackerConfig(Section):
+    """The simulated optical tracker."""
+
+    kind: Literal["sim"] = "sim"
+
+
+class NDITrackerConfig(Section):
+    """An NDI Polaris/Vega/Aurora (``scikit-surgerynditracker``)."""
+
+    kind: Literal["ndi"]
+    model: Literal["polaris", "vega", "aurora"] = "polaris"
+    romfiles: list[str] = Field(default_factory=list)
+    tool_names: list[str] = Field(default_factory=lambda: ["reference", "tip"])
+    reference_tool: str = "reference"
+    serial_port: str | int | None = None
+    ip_address: str | None = None
+    port: int = Field(8765, ge=1, le=65535)
+
+    def settings(self) -> Any:
+        """The adapter's settings (tool names map onto tandem's ``tip``)."""
+        from tandem.hardware.ndi import NDIModel, NDISettings
+
+        return NDISettings(
+            model=NDIModel(self.model),
+            romfiles=tuple(self.romfiles),
+            tool_names=tuple(self.tool_names),
+            reference_tool=self.reference_tool,
+            serial_port=self.serial_port,
+            ip_address=self.ip_address,
+            port=self.port,
+        )
+
+
+ArmConfig = Annotated[SimArmConfig | URArmConfig, Field(discriminator="kind")]
+CableConfig = Annotated[SimCableConfig | EPOSCableConfig, Field(discriminator="kind")]
+TrackerConfig = Annotated[SimTrackerConfig | NDITrackerConfig, Field(discriminator="kind")]
+
+
+class DevicesSection(Section):
+    """The arm, the cable motor and the tracker."""
+
+    arm: ArmConfig = SimArmConfig()
+    cable: CableConfig = SimCableConfig()
+    tracker: TrackerConfig = SimTrackerConfig()
+
+    @property
+    def simulated(self) -> bool:
+        """Whether the devices are the simulator's."""
+        return self.arm.kind == "sim"
+
+    def kinds(self) -> dict[str, str]:
+        """``{"arm": kind, ...}``."""
+        return {"arm": self.arm.kind, "cable": self.cable.kind, "tracker": self.tracker.kind}

@@ -1,0 +1,199 @@
+"""Reading a run configuration: TOML file, ``--set KEY=VALUE`` overrides, and clear errors.
+
+Every error names the key, the value and what is allowed (a typo in a key gets a "did you mean"),
+and is a :class:`ConfigError` (exit code 2 on the command line, before anything moves).
+"""
+
+from __future__ import annotations
+
+import difflib
+import tomllib
+import types
+import typing
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ValidationError
+
+from tandem.config.model import RunConfig
+from tandem.errors import InvalidInputError
+
+
+class ConfigError(InvalidInputError):
+    """The run configuration is not valid; the message says which key and why."""
+
+
+def _section_models(annotation: Any) -> list[type[BaseModel]]:
+    """The model classes an annotation may hold (through Optional, unions and Annotated)."""
+    origin = typing.get_origin(annotation)
+    if origin is typing.Annotated:
+        return _section_models(typing.get_args(annotation)[0])
+    if origin in (typing.Union, types.UnionType):
+        out: list[type[BaseModel]] = []
+        for arg in typing.get_args(annotation):
+            out += _section_models(arg)
+        return out
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return [annotation]
+    return []
+
+
+def _walk(loc: Sequence[int | str]) -> tuple[list[str], list[type[BaseModel]]]:
+    """The key path of an error location (union tags dropped) and the models at its end."""
+    keys: list[str] = []
+    models: list[type[BaseModel]] = [RunConfig]
+    for part in loc:
+        part = str(part)
+        fields = {name: f for m in models for name, f in m.model_fields.items()}
+        if part in fields:
+            keys.append(part)
+            models = _section_models(fields[part].annotation)
+            continue
+        tagged = [m for m in models if _tag(m) == part]
+        if tagged:
+            models = tagged
+            continue
+        keys.append(part)
+        models = []
+    return keys, models
+
+
+def _tag(model: type[BaseModel]) -> str | None:
+    field = model.model_fields.get("kind")
+    if field is None:
+        return None
+    args = typing.get_args(field.annotation)
+    return str(args[0]) if args else None
+
+
+def _describe(error: Any) -> str:
+    loc = error["loc"]
+    kind = error["type"]
+    keys, _ = _walk(loc)
+    key = ".".join(keys) or "(the whole file)"
+    if kind == "extra_forbidden":
+        parent, models = _walk(loc[:-1])
+        known = sorted({name for m in models for name in m.model_fields})
+        close = difflib.get_close_matches(keys[-1], known, n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        where = ".".join(parent) or "the top level"
+        return f"unknown key {key} (known keys in {where}: {', '.join(known)}){hint}"
+    message = str(error["msg"]).removeprefix("Value error, ")
+    if kind in ("value_error", "assertion_error") and not keys:
+        return message
+    value = error.get("input")
+    shown = "" if isinstance(value, dict) else f" = {value!r}"
+    return f"{key}{shown}: {message}"
+
+
+def format_validation_error(exc: ValidationError, source: str) -> str:
+    """One line per problem, each naming the key, the value and what is allowed."""
+    lines = [_describe(e) for e in exc.errors()]
+    return f"{source}: " + "; ".join(lines)
+
+
+def parse_override(item: str) -> tuple[list[str], Any]:
+    """``"a.b=value"`` → (["a", "b"], value); the value is read as TOML (else as a string)."""
+    if "=" not in item:
+        raise ConfigError(f"--set takes KEY=VALUE (e.g. controller.kp=0.6); got {item!r}")
+    key, text = item.split("=", 1)
+    keys = [k.strip() for k in key.strip().split(".")]
+    if not all(keys):
+        raise ConfigError(f"--set key {key!r} is not a dotted key such as controller.kp")
+    try:
+        value = tomllib.loads(f"v = {text.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = text.strip()
+    return keys, value
+
+
+def apply_overrides(raw: dict[str, Any], overrides: Sequence[str]) -> dict[str, Any]:
+    """A copy of ``raw`` with every ``--set KEY=VALUE`` written into it."""
+    out = _copy(raw)
+    for item in overrides:
+        keys, value = parse_override(item)
+        node = out
+        for k in keys[:-1]:
+            child = node.setdefault(k, {})
+            if not isinstance(child, dict):
+                raise ConfigError(f"--set {item}: {k} is a value, not a table")
+            node = child
+        node[keys[-1]] = value
+    return out
+
+
+def _copy(raw: dict[str, Any]) -> dict[str, Any]:
+    return {k: _copy(v) if isinstance(v, dict) else v for k, v in raw.items()}
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """The tables of a TOML file; unreadable or malformed files raise :class:`ConfigError`."""
+    p = Path(path)
+    try:
+        data = p.read_bytes()
+    except IsADirectoryError:
+        raise ConfigError(f"cannot read config {p}: it is a directory") from None
+    except OSError as exc:
+        raise ConfigError(f"cannot read config {p}: {exc.strerror}") from None
+    try:
+        return tomllib.loads(data.decode("utf-8-sig"))
+    except UnicodeDecodeError:
+        raise ConfigError(f"config {p} is not UTF-8 text") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config {p} is not valid TOML: {exc}") from None
+
+
+def validate(raw: dict[str, Any], source: str) -> RunConfig:
+    """Check a raw configuration."""
+    try:
+        return RunConfig.model_validate(raw)
+    except ValidationError as exc:
+        raise ConfigError(format_validation_error(exc, source)) from None
+
+
+def _resolve(value: str | None, base: Path) -> str | None:
+    if value is None:
+        return None
+    p = Path(value).expanduser()
+    return str(p if p.is_absolute() else base / p)
+
+
+def resolve_paths(config: RunConfig, base: Path) -> RunConfig:
+    """File names in the configuration, relative to ``base`` (the config file's folder)."""
+    cal = config.calibration
+    updates: dict[str, Any] = {
+        "calibration": cal.model_copy(
+            update={
+                "handeye": _resolve(cal.handeye, base),
+                "pivot": _resolve(cal.pivot, base),
+                "cdm": cal.cdm if cal.cdm == "standin" else _resolve(cal.cdm, base),
+            }
+        )
+    }
+    if config.run.path not in ("paper1", "paper2"):
+        updates["run"] = config.run.model_copy(update={"path": _resolve(config.run.path, base)})
+    tracker = config.devices.tracker
+    if tracker.kind == "ndi":
+        romfiles = [str(_resolve(r, base)) for r in tracker.romfiles]
+        updates["devices"] = config.devices.model_copy(
+            update={"tracker": tracker.model_copy(update={"romfiles": romfiles})}
+        )
+    return config.model_copy(update=updates)
+
+
+def load_config(path: str | Path | None, overrides: Sequence[str] = ()) -> RunConfig:
+    """The configuration of ``path`` (defaults when None) with the overrides applied.
+
+    Relative file names in the file are taken from the file's folder; in overrides and without
+    a file, from the current directory.
+    """
+    raw = read_toml(path) if path is not None else {}
+    source = str(path) if path is not None else "the default configuration"
+    if path is not None:
+        config = resolve_paths(validate(raw, source), Path(path).resolve().parent)
+        raw = config.model_dump(mode="python", exclude_unset=False)
+    if overrides:
+        source += " with --set " + " ".join(overrides)
+        raw = apply_overrides(raw, overrides)
+    return validate(raw, source)

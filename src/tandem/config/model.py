@@ -1,0 +1,195 @@
+"""A run configuration (``tandem run --config FILE.toml``): every setting of a run, checked on load.
+
+One model serves simulated and real runs, the experiment and sweeps: the experiment's flags and
+``--set KEY=VALUE`` write into the same keys. Units are the user's and named in the keys (mm,
+deg, Hz, s); :mod:`tandem.config.build` converts to the SI settings of the library.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from tandem.config.devices import DevicesSection, Section
+
+Vec3 = tuple[float, float, float]
+
+
+class RunSection(Section):
+    """What to run."""
+
+    path: str = Field("paper1", description="paper1 | paper2 | a CSV file x_mm,y_mm,z_mm")
+    seed: int = Field(0, ge=0, description="seed of the simulated devices' noise")
+    rate_hz: float = Field(125.0, gt=0, le=1000, description="control rate")
+    time_limit_s: float | None = Field(
+        None,
+        gt=0,
+        description="stop after this long (default: 3x the path at the tip speed + 60 s)",
+    )
+
+
+class ControllerSection(Section):
+    """The controller (defaults: the paper's §VI)."""
+
+    mode: Literal["paper", "tandem"] = "tandem"
+    jacobian: Literal["static", "adaptive"] = "static"
+    tip_speed_mm_s: float = Field(0.5, gt=0, le=20)
+    kp: float = Field(0.8, gt=0, le=2)
+    kd: float = Field(0.2, ge=0, le=2)
+    waypoint_tolerance_mm: float = Field(1.0, gt=0, le=10)
+    solver: Literal["daqp", "quadprog"] = "daqp"
+    on_tracker_loss: Literal["hold", "model"] = "hold"
+
+
+class FixturesSection(Section):
+    """The paper's fixtures (§V–VI)."""
+
+    rcm_radius_mm: float = Field(2.0, gt=0, le=20)
+    rcm_planes: int = Field(16, ge=3, le=64)
+    axis_tolerance_deg: float = Field(12.0, gt=0, lt=90)
+    wall_depth_mm: float = Field(2.0, ge=0, le=50)
+    cable_min_mm: float = Field(0.0, ge=0)
+    cable_max_mm: float = Field(5.0, gt=0)
+    cable_speed_mm_s: float = Field(1.0, gt=0, le=50)
+    arm_speed_scale: float = Field(0.1, gt=0, le=1)
+
+    @model_validator(mode="after")
+    def _cable_range(self) -> FixturesSection:
+        if self.cable_min_mm >= self.cable_max_mm:
+            raise ValueError(
+                f"cable_min_mm ({self.cable_min_mm}) must be below cable_max_mm ({self.cable_max_mm})"
+            )
+        return self
+
+
+class CalibrationSection(Section):
+    """What the controller believes about the setup.
+
+    ``source``: ``truth`` (simulation only: the simulator's own frames), ``simulated`` (run the
+    paper's three calibrations on simulated data first), or ``files`` (the outputs of
+    ``tandem calibrate``: ``handeye``, ``pivot``, and ``cdm``).
+    """
+
+    source: Literal["truth", "simulated", "files"] = "truth"
+    seed: int | None = Field(None, ge=0, description="seed of the simulated calibration data")
+    cdm: str = Field("standin", description="'standin' or a CDM parameter file (JSON)")
+    handeye: str | None = None
+    pivot: str | None = None
+    entry_axis_ref: Vec3 | None = Field(
+        None, description="the desired entry axis in the reference-body frame (into the cup)"
+    )
+    cup_x_axis_ref: Vec3 | None = Field(
+        None, description="a direction in the reference frame that orients the cup frame's x"
+    )
+    confidence: float = Field(
+        0.999,
+        gt=0.5,
+        lt=1.0,
+        description="the fixtures hold on the true setup with this confidence",
+    )
+
+
+class SupervisorSection(Section):
+    """The safety supervisor."""
+
+    tracker_max_age_s: float = Field(0.2, gt=0)
+    tracker_loss_stop_s: float = Field(2.0, gt=0)
+    hold_stop_s: float = Field(5.0, gt=0)
+
+
+class FaultsSection(Section):
+    """Faults the simulated devices show (seconds from the start of the run; see examples/sim.toml)."""
+
+    tracker_freeze_at_s: float | None = Field(None, ge=0)
+    tracker_dropout_at_s: float | None = Field(None, ge=0)
+    tracker_dropout_s: float = Field(1.0, gt=0)
+    arm_error_at_s: float | None = Field(None, ge=0)
+    cable_error_at_s: float | None = Field(None, ge=0)
+    deadline_overrun_at_s: float | None = Field(None, ge=0)
+    encoder_glitch_at_s: float | None = Field(None, ge=0)
+
+
+class IGTLSection(Section):
+    """Streaming to 3D Slicer over OpenIGTLink."""
+
+    port: int | None = Field(None, ge=1, le=65535, description="off when not set")
+    host: str = "127.0.0.1"
+    rate_hz: float | None = Field(None, gt=0)
+
+
+class SimTrackerSection(Section):
+    """The simulated tracker (assumptions, docs/simulator.md)."""
+
+    noise_rms_mm: float = Field(0.35, ge=0, le=10)
+    rate_hz: float = Field(60.0, gt=0, le=1000)
+    latency_ms: float = Field(15.0, ge=0, le=1000)
+    dropout_rate_hz: float = Field(0.02, ge=0, le=10)
+
+
+class SimTruthSection(Section):
+    """The simulated true CDM (assumptions, docs/simulator.md)."""
+
+    backlash_mm: float = Field(0.4, ge=0, le=5)
+    manufacturing: float = Field(0.06, gt=-0.5, lt=0.5)
+    friction: float = Field(0.5, ge=0, le=5)
+    plastic_mm_per_rad2: float = Field(0.12, ge=0, le=5)
+    twist_deg: float = Field(1.5, ge=-45, le=45)
+
+
+class SimCalibrationSection(Section):
+    """The simulated calibration data (used with ``calibration.source = "simulated"``)."""
+
+    tracker_noise_mm: float = Field(0.35, ge=0, le=10)
+    rotation_noise_deg: float = Field(0.05, ge=0, le=10)
+    pivot_poses: int = Field(20, ge=4, le=1000)
+    handeye_poses: int = Field(15, ge=3, le=1000)
+    handeye_rotation_deg: float = Field(40.0, gt=0, le=90)
+
+
+class SimSection(Section):
+    """The simulator."""
+
+    tracker: SimTrackerSection = SimTrackerSection()
+    truth: SimTruthSection = SimTruthSection()
+    calibration: SimCalibrationSection = SimCalibrationSection()
+
+
+class RunConfig(Section):
+    """Every setting of a run."""
+
+    run: RunSection = RunSection()
+    controller: ControllerSection = ControllerSection()
+    fixtures: FixturesSection = FixturesSection()
+    calibration: CalibrationSection = CalibrationSection()
+    devices: DevicesSection = DevicesSection()
+    supervisor: SupervisorSection = SupervisorSection()
+    faults: FaultsSection = FaultsSection()
+    igtl: IGTLSection = IGTLSection()
+    sim: SimSection = SimSection()
+
+    @model_validator(mode="after")
+    def _consistent(self) -> RunConfig:
+        kinds = self.devices.kinds()
+        simulated = [k for k, v in kinds.items() if v == "sim"]
+        if simulated and len(simulated) != len(kinds):
+            real = ", ".join(f"devices.{k}.kind = {v!r}" for k, v in kinds.items() if v != "sim")
+            raise ValueError(
+                f"the simulated devices share one simulated world: {real} cannot run with "
+                f"simulated {', '.join(simulated)}; make every device 'sim' or none"
+            )
+        if not simulated and self.calibration.source != "files":
+            raise ValueError(
+                f"calibration.source = {self.calibration.source!r} needs simulated devices; real "
+                "devices need calibration.source = 'files' (with handeye, pivot and cdm)"
+            )
+        if self.calibration.source == "files":
+            missing = [k for k in ("handeye", "pivot") if getattr(self.calibration, k) is None]
+            if self.calibration.entry_axis_ref is None:
+                missing.append("entry_axis_ref")
+            if missing:
+                raise ValueError(
+                    "calibration.source = 'files' needs "
+                    + ", ".join(f"calibration.{k}" for k in missing)
+                )
+        return self

@@ -1,0 +1,129 @@
+"""What the runner tells its observers: the run's context, every tick, and how the run ended."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tandem.control.step import StepOutput
+from tandem.hardware.interfaces import TrackerFrame
+from tandem.kinematics.coupled import CoupledKinematics, CoupledState
+
+FloatArray = NDArray[np.float64]
+
+
+class RunStatus(Enum):
+    """How a run ended."""
+
+    RUNNING = "running"
+    COMPLETED = "completed"  # the goal was reached
+    STOPPED = "stopped"  # the supervisor, a device or the time limit ended it
+    INTERRUPTED = "interrupted"  # SIGINT / SIGTERM
+
+
+class Supervision(Enum):
+    """The supervisor's verdict on one tick."""
+
+    RUN = "run"  # the step was checked and sent
+    HOLD = "hold"  # hold still this tick
+    STOP = "stop"  # stop every device and end the run
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """A supervision verdict and why."""
+
+    action: Supervision
+    reason: str = ""
+
+
+RUN = Verdict(Supervision.RUN)
+
+
+@dataclass(frozen=True)
+class RunContext:
+    """What observers may know about a run before it starts.
+
+    Attributes:
+        kinematics: the controller's (believed) kinematics.
+        T_base_ref: the believed pose of the tracker's reference body [m].
+        T_base_cup: the believed cup frame [m] (origin at p_RCM, z into the cup).
+        goal_points_base: (N, 3) the path's waypoints [m] (empty for goals without a path).
+        period_s: the control period [s].
+        meta: what the run's configuration says about it (for logs).
+
+    """
+
+    kinematics: CoupledKinematics
+    T_base_ref: FloatArray
+    T_base_cup: FloatArray
+    goal_points_base: FloatArray
+    period_s: float
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class TickEvent:
+    """One control tick as the runner saw and decided it.
+
+    Attributes:
+        index: tick number from 0.
+        time_s: the tick's time on the runner clock [s].
+        q: (7,) measured joints [rad] and cable [m].
+        frame: the tracker frame read this tick (None without a tracker).
+        marker_base: (3,) the tip marker in the base frame [m] (NaN when not visible).
+        state: the believed kinematics at ``q`` (None when the reading was invalid).
+        step: the control step's output.
+        verdict: the supervisor's verdict.
+        sent: whether ``step.dq`` was commanded (False: held still or stopped).
+
+    """
+
+    index: int
+    time_s: float
+    q: FloatArray
+    frame: TrackerFrame | None
+    marker_base: FloatArray
+    state: CoupledState | None
+    step: StepOutput
+    verdict: Verdict
+    sent: bool
+
+    @property
+    def dq_sent(self) -> FloatArray:
+        """(7,) the step actually commanded (zeros when held)."""
+        return self.step.dq if self.sent else np.zeros(7)
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    """How the run ended, and its progress."""
+
+    status: RunStatus
+    stop_reason: str
+    ticks: int
+    duration_s: float
+    waypoints_reached: int
+    waypoints_total: int
+    statuses: dict[str, int]
+    error: BaseException | None = None
+
+
+class Observer(Protocol):
+    """Something that follows a run: a log writer, a live view, a stream to Slicer, a scorer."""
+
+    def on_start(self, context: RunContext) -> None:
+        """Before the first tick."""
+        ...
+
+    def on_tick(self, tick: TickEvent) -> None:
+        """After every tick's commands were sent."""
+        ...
+
+    def on_end(self, outcome: RunOutcome) -> None:
+        """After every device was stopped (on every exit path)."""
+        ...

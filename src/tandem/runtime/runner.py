@@ -1,0 +1,282 @@
+"""One runner for simulated and real devices: read → measure → control → supervise → send → log.
+
+The loop runs at the pacer's period. Every exit path — the goal reached, a supervisor stop, a
+device error, the time limit, SIGINT/SIGTERM, an exception — ends in ``stop()`` on every device
+and ``on_end`` to every observer with a status that says why; nothing is commanded after an error.
+"""
+
+from __future__ import annotations
+
+import traceback
+from collections.abc import Callable, Sequence
+from contextlib import suppress
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tandem.control.controller import Controller
+from tandem.control.result import Status
+from tandem.control.step import (
+    Goal,
+    Measurement,
+    PathState,
+    StepSettings,
+    TipTracking,
+    control_step,
+)
+from tandem.hardware.interfaces import (
+    TIP_TOOL,
+    ArmDevice,
+    CableDevice,
+    DeviceError,
+    Pacer,
+    TrackerDevice,
+    TrackerFrame,
+)
+from tandem.runtime import signals
+from tandem.runtime.events import (
+    Observer,
+    RunContext,
+    RunOutcome,
+    RunStatus,
+    Supervision,
+    TickEvent,
+    Verdict,
+)
+from tandem.runtime.supervisor import Supervisor
+
+FloatArray = NDArray[np.float64]
+_NO_MARKER = np.full(3, np.nan)
+_NO_MARKER.flags.writeable = False
+
+
+@dataclass
+class Devices:
+    """The devices of one run and the clock that paces it."""
+
+    arm: ArmDevice
+    cable: CableDevice
+    tracker: TrackerDevice | None
+    pacer: Pacer
+
+    def all(self) -> list[ArmDevice | CableDevice | TrackerDevice]:
+        """The devices, the arm first (it is the one to stop first)."""
+        out: list[ArmDevice | CableDevice | TrackerDevice] = [self.arm, self.cable]
+        if self.tracker is not None:
+            out.append(self.tracker)
+        return out
+
+
+class GoalSource:
+    """Gives the goal for each tick; the default keeps the goal the control step returned.
+
+    A path is one :class:`~tandem.control.step.PathState` that the step advances; a
+    teleoperation source makes a new goal every tick from the operator's input.
+    """
+
+    def __init__(self, goal: Goal) -> None:
+        self.initial = goal
+
+    def goal_for_tick(self, time_s: float, previous: Goal) -> Goal:
+        """The goal to pursue this tick, given the one the last tick left."""
+        return previous
+
+    def progress(self, goal: Goal) -> tuple[int, int]:
+        """``(waypoints reached, waypoints in all)`` (0, 0 for goals without waypoints)."""
+        if isinstance(goal, PathState):
+            return int(goal.index), int(goal.waypoints.shape[0])
+        return 0, 0
+
+    def points(self) -> FloatArray:
+        """(N, 3) the path's points in the base frame [m], for logs and views."""
+        if isinstance(self.initial, PathState):
+            return self.initial.waypoints
+        return np.zeros((0, 3))
+
+
+class Runner:
+    """Drives a controller on a set of devices under a supervisor.
+
+    Args:
+        devices: arm, cable, tracker and pacer.
+        controller: the QP controller (its kinematics are what the controller believes).
+        goals: the goal source.
+        step_settings: gains, speed limit, period (``dt`` must equal the pacer's period).
+        supervisor: the safety supervisor.
+        T_base_ref: the believed pose of the tracker's reference body [m] (tracker → base).
+        T_base_cup: the believed cup frame [m], for observers.
+        observers: who follows the run.
+        time_limit_s: stop when the run takes longer than this (None: no limit).
+        meta: what observers may record about the run's configuration.
+
+    """
+
+    def __init__(
+        self,
+        *,
+        devices: Devices,
+        controller: Controller,
+        goals: GoalSource,
+        step_settings: StepSettings,
+        supervisor: Supervisor,
+        T_base_ref: FloatArray,
+        T_base_cup: FloatArray,
+        observers: Sequence[Observer] = (),
+        time_limit_s: float | None = None,
+        meta: dict[str, object] | None = None,
+    ) -> None:
+        if abs(devices.pacer.period_s - step_settings.dt) > 1e-12:
+            raise ValueError(
+                f"the control period {step_settings.dt} s differs from the pacer's "
+                f"{devices.pacer.period_s} s"
+            )
+        self.devices = devices
+        self.controller = controller
+        self.goals = goals
+        self.settings = step_settings
+        self.supervisor = supervisor
+        self._R_br = np.asarray(T_base_ref[:3, :3], dtype=np.float64)
+        self._t_br = np.asarray(T_base_ref[:3, 3], dtype=np.float64)
+        self.context = RunContext(
+            kinematics=controller.kinematics,
+            T_base_ref=np.asarray(T_base_ref, dtype=np.float64),
+            T_base_cup=np.asarray(T_base_cup, dtype=np.float64),
+            goal_points_base=goals.points(),
+            period_s=step_settings.dt,
+            meta=dict(meta or {}),
+        )
+        self.observers = list(observers)
+        self.time_limit_s = time_limit_s
+
+    def run(self) -> RunOutcome:
+        """Run until the goal is reached or something stops it; always stops every device."""
+        with signals.catching():
+            return self._run()
+
+    def _run(self) -> RunOutcome:
+        for obs in self.observers:
+            obs.on_start(self.context)
+        dev = self.devices
+        goal = self.goals.initial
+        tracking = TipTracking()
+        statuses: dict[str, int] = {}
+        status, reason = RunStatus.COMPLETED, ""
+        error: BaseException | None = None
+        ticks = 0
+        t = t0 = 0.0
+        settings = self.settings
+        dt = settings.dt
+        try:
+            while True:
+                received = signals.requested()
+                if received is not None:
+                    status, reason = RunStatus.INTERRUPTED, f"{received} received"
+                    self._hold_all(None)
+                    break
+                t = dev.pacer.begin()
+                if ticks == 0:
+                    t0 = t - dt
+                if self.time_limit_s is not None and t - t0 > self.time_limit_s:
+                    status = RunStatus.STOPPED
+                    reason = f"time limit of {self.time_limit_s:.0f} s reached"
+                    self._hold_all(None)
+                    break
+                try:
+                    arm = dev.arm.read()
+                    cable = dev.cable.read()
+                    frame = dev.tracker.read() if dev.tracker is not None else None
+                except DeviceError as exc:
+                    status, reason = RunStatus.STOPPED, f"device error: {exc}"
+                    self._hold_all(exc.device)
+                    break
+                q = np.concatenate([arm.q, [cable.length_m]])
+                marker = self._marker_base(frame)
+                verdict = self.supervisor.check_inputs(t, q, frame)
+                goal = self.goals.goal_for_tick(t, goal)
+                meas = Measurement(q, marker, frame.frame if frame is not None else 0)
+                out = control_step(self.controller, meas, goal, tracking, settings)
+                goal, tracking = out.goal, out.tracking
+                statuses[out.status.value] = statuses.get(out.status.value, 0) + 1
+                if verdict.action is Supervision.RUN:
+                    verdict = self.supervisor.check_step(t, q, out)
+                sent = False
+                if verdict.action is Supervision.STOP:
+                    status, reason = RunStatus.STOPPED, verdict.reason
+                    self._hold_all(None, q)
+                else:
+                    try:
+                        if verdict.action is Supervision.RUN:
+                            dev.arm.command_velocity(out.dq[:6] / dt)
+                            dev.cable.command_length(float(q[6] + out.dq[6]))
+                            sent = True
+                        else:
+                            dev.arm.command_velocity(np.zeros(6))
+                            dev.cable.command_length(float(q[6]))
+                    except DeviceError as exc:
+                        status, reason = RunStatus.STOPPED, f"device error: {exc}"
+                        verdict = Verdict(Supervision.STOP, reason)
+                        sent = False
+                        self._hold_all(exc.device, q)
+                event = TickEvent(ticks, t, q, frame, marker, out.state, out, verdict, sent)
+                ticks += 1
+                for obs in self.observers:
+                    obs.on_tick(event)
+                if verdict.action is Supervision.STOP:
+                    break
+                if out.status is Status.PATH_COMPLETE:
+                    break
+                deadline = self.supervisor.check_deadline(dev.pacer.end())
+                if deadline.action is Supervision.STOP:
+                    status, reason = RunStatus.STOPPED, deadline.reason
+                    self._hold_all(None, q)
+                    break
+        except Exception as exc:  # a bug must still leave the devices stopped and the log closed
+            status = RunStatus.STOPPED
+            reason = f"internal error: {type(exc).__name__}: {exc}"
+            error = exc
+            error.__traceback_text__ = traceback.format_exc()  # type: ignore[attr-defined]
+        finally:
+            self._stop_all()
+        reached, total = self.goals.progress(goal)
+        outcome = RunOutcome(
+            status=status,
+            stop_reason=reason,
+            ticks=ticks,
+            duration_s=max(t - t0, 0.0),
+            waypoints_reached=reached,
+            waypoints_total=total,
+            statuses=statuses,
+            error=error,
+        )
+        for obs in self.observers:
+            obs.on_end(outcome)
+        return outcome
+
+    def _marker_base(self, frame: TrackerFrame | None) -> FloatArray:
+        if frame is None:
+            return _NO_MARKER
+        tool = frame.tools.get(TIP_TOOL)
+        if tool is None:
+            return _NO_MARKER
+        return np.asarray(self._R_br @ tool.T_ref_tool[:3, 3] + self._t_br, dtype=np.float64)
+
+    def _hold_all(self, failed: str | None, q: FloatArray | None = None) -> None:
+        """Best-effort hold on every device that has not failed (before stopping them)."""
+        dev = self.devices
+        _quietly(lambda: dev.arm.command_velocity(np.zeros(6)), dev.arm.name != failed)
+        if q is not None:
+            length = float(q[6])
+            _quietly(lambda: dev.cable.command_length(length), dev.cable.name != failed)
+
+    def _stop_all(self) -> None:
+        for device in self.devices.all():
+            _quietly(device.stop)
+
+
+def _quietly(call: Callable[[], None], enabled: bool = True) -> None:
+    """Call a device, ignoring its errors (used only on the way to stopping it)."""
+    if not enabled:
+        return
+    with suppress(Exception):  # stopping must go on whatever one device says
+        call()

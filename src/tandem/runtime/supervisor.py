@@ -1,0 +1,220 @@
+"""The safety supervisor: the same for simulated and real devices, between the controller and them.
+
+It watches what comes in and what goes out, independently of the controller:
+
+* **inputs** — a joint reading that jumps further than the joints can move in a period is
+  implausible (stop); tracker data older than ``tracker_max_age_s`` are stale (stop); a tip marker
+  out of sight holds the robot until it is back, and stops the run after ``tracker_loss_stop_s``;
+* **every step before it is sent** — within the velocity and position limits, and, on the
+  kinematic model at the configuration it leads to (not on the controller's linear rows), no hard
+  fixture violated or, where the robot is already outside one, not violated further;
+* **time** — a tick whose work took longer than the period missed its deadline (stop); a
+  controller that cannot find a safe step for ``hold_stop_s`` ends the run (stop).
+
+Its verdicts are values (:class:`~tandem.runtime.events.Verdict`); the runner acts on them.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tandem._validate import positive
+from tandem.control.result import Status
+from tandem.control.step import StepOutput
+from tandem.errors import InvalidInputError
+from tandem.fixtures.base import Fixture, Hardness
+from tandem.fixtures.joint_limits import JointPositionLimits, JointVelocityLimits
+from tandem.hardware.interfaces import TIP_TOOL, TrackerFrame
+from tandem.kinematics.coupled import N_ARM, CoupledKinematics, CoupledState
+from tandem.runtime.events import RUN, Supervision, Verdict
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class SupervisorSettings:
+    """Limits of the supervisor.
+
+    Attributes:
+        tracker_max_age_s: tracker data older than this stop the run (a frozen tracker).
+        tracker_loss_stop_s: the tip marker may be out of sight this long (holding still).
+        hold_stop_s: the controller may hold (infeasible, unsafe, invalid input) this long.
+        reading_speed_factor: a joint reading may move at most this times the joint's rated
+            speed over one period from the previous reading.
+        margin_tolerance: numerical tolerance of the fixture and limit checks [m, rad].
+        require_tracker: stop when a tracker frame carries no tip tool at all.
+
+    """
+
+    tracker_max_age_s: float = 0.2
+    tracker_loss_stop_s: float = 2.0
+    hold_stop_s: float = 5.0
+    reading_speed_factor: float = 1.5
+    margin_tolerance: float = 1e-9
+    require_tracker: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("tracker_max_age_s", "tracker_loss_stop_s", "hold_stop_s"):
+            positive(f"supervisor.{name}", getattr(self, name))
+        positive("supervisor.reading_speed_factor", self.reading_speed_factor)
+        positive("supervisor.margin_tolerance", self.margin_tolerance)
+
+
+def _stop(reason: str) -> Verdict:
+    return Verdict(Supervision.STOP, reason)
+
+
+class Supervisor:
+    """Checks inputs, steps and deadlines of one run.
+
+    Args:
+        kinematics: the controller's kinematics (the model the steps are checked on).
+        fixtures: the controller's fixtures; the enabled hard ones are checked.
+        period_s: the control period [s].
+        settings: limits.
+
+    """
+
+    def __init__(
+        self,
+        kinematics: CoupledKinematics,
+        fixtures: Sequence[Fixture],
+        period_s: float,
+        settings: SupervisorSettings | None = None,
+    ) -> None:
+        self.kinematics = kinematics
+        self.fixtures = list(fixtures)
+        self.period_s = positive("period_s", period_s)
+        self.settings = settings or SupervisorSettings()
+        self._max_reading_step = (
+            kinematics.arm.limits.speed * self.period_s * self.settings.reading_speed_factor
+        )
+        self._q_prev: FloatArray | None = None
+        self._lost_since: float | None = None
+        self._hold_since: float | None = None
+
+    # -- inputs ---------------------------------------------------------------------------------
+    def check_inputs(self, time_s: float, q: FloatArray, frame: TrackerFrame | None) -> Verdict:
+        """Plausible joint reading, fresh tracker data, tip marker in sight (or not for too long)."""
+        s = self.settings
+        if not np.all(np.isfinite(q)):
+            return _stop(f"implausible reading: non-finite joint or cable value {q.tolist()}")
+        prev, self._q_prev = self._q_prev, q
+        if prev is not None:
+            jump = np.abs(q[:N_ARM] - prev[:N_ARM])
+            bad = jump > self._max_reading_step
+            if bad.any():
+                j = int(np.argmax(bad))
+                return _stop(
+                    f"implausible joint reading: joint {j + 1} moved {jump[j]:.4g} rad in one "
+                    f"{self.period_s * 1e3:.3g} ms period (at most {self._max_reading_step[j]:.3g} "
+                    "rad is possible)"
+                )
+        if frame is None:
+            return RUN
+        age = time_s - frame.time_s
+        if age > s.tracker_max_age_s:
+            return _stop(
+                f"tracker data stale: the newest frame ({frame.frame}) is {age:.3f} s old "
+                f"(limit {s.tracker_max_age_s:g} s)"
+            )
+        if s.require_tracker and TIP_TOOL not in frame.tools:
+            return _stop(f"the tracker does not report the tip tool {TIP_TOOL!r}")
+        if frame.tool(TIP_TOOL).visible:
+            self._lost_since = None
+            return RUN
+        if self._lost_since is None:
+            self._lost_since = time_s
+        lost = time_s - self._lost_since
+        if lost > s.tracker_loss_stop_s:
+            return _stop(
+                f"tip marker not visible for {lost:.2f} s (limit {s.tracker_loss_stop_s:g} s)"
+            )
+        return Verdict(Supervision.HOLD, "tip marker not visible")
+
+    # -- steps ----------------------------------------------------------------------------------
+    def check_step(self, time_s: float, q: FloatArray, out: StepOutput) -> Verdict:
+        """The step the controller proposes, checked just before it is sent."""
+        if not out.status.moves:
+            return self._holding(time_s, out)
+        self._hold_since = None
+        state = out.state
+        if state is None:  # pragma: no cover - a moving status always has a state
+            return _stop("no kinematic state for a moving step")
+        return self.check_dq(state, q, out.dq)
+
+    def check_dq(self, state: CoupledState, q: FloatArray, dq: FloatArray) -> Verdict:
+        """``dq`` within every enabled limit and hard fixture on the model, at ``q + dq``."""
+        tol = self.settings.margin_tolerance
+        if dq.shape != (7,) or not np.all(np.isfinite(dq)):
+            return _stop(f"refused a step that is not 7 finite values: {dq!r}")
+        for f in self.fixtures:
+            if not f.enabled:
+                continue
+            if isinstance(f, JointVelocityLimits):
+                lo, hi = f.lower_speed * self.period_s, f.upper_speed * self.period_s
+                bad = (dq < lo - tol) | (dq > hi + tol)
+                if bad.any():
+                    j = int(np.argmax(bad))
+                    return _stop(
+                        f"refused a step beyond the velocity limits: variable {j + 1} by "
+                        f"{dq[j]:.4g} in one period, allowed [{lo[j]:.4g}, {hi[j]:.4g}]"
+                    )
+            elif isinstance(f, JointPositionLimits):
+                nxt = q + dq
+                now_out = np.maximum(f.lower - q, q - f.upper)
+                new_out = np.maximum(f.lower - nxt, nxt - f.upper)
+                bad = new_out > np.maximum(now_out, 0.0) + tol
+                if bad.any():
+                    j = int(np.argmax(bad))
+                    return _stop(
+                        f"refused a step beyond the position limits: variable {j + 1} would be "
+                        f"{nxt[j]:.6g}, allowed [{f.lower[j]:.6g}, {f.upper[j]:.6g}]"
+                    )
+        try:
+            nxt_state = self.kinematics.state(q + dq)
+        except InvalidInputError as exc:
+            return _stop(f"refused a step outside the kinematic model: {exc}")
+        for f in self.fixtures:
+            if not f.enabled or f.hardness is not Hardness.HARD:
+                continue
+            if isinstance(f, JointVelocityLimits | JointPositionLimits):
+                continue
+            before = f.margin(state)
+            after = f.margin(nxt_state)
+            if after < min(before, 0.0) - tol:
+                return _stop(
+                    f"refused a step that would violate the hard fixture {f.name!r}: its margin "
+                    f"would go from {before:.4g} to {after:.4g} (model geometry)"
+                )
+        return RUN
+
+    def _holding(self, time_s: float, out: StepOutput) -> Verdict:
+        status = out.status
+        if status in (Status.TRACKER_LOST, Status.PATH_COMPLETE):
+            self._hold_since = None
+            return Verdict(Supervision.HOLD, out.result.message)
+        if self._hold_since is None:
+            self._hold_since = time_s
+        held = time_s - self._hold_since
+        if held > self.settings.hold_stop_s:
+            return _stop(
+                f"the controller found no safe step for {held:.2f} s "
+                f"(limit {self.settings.hold_stop_s:g} s): {status.value}: {out.result.message}"
+            )
+        return Verdict(Supervision.HOLD, f"{status.value}: {out.result.message}")
+
+    # -- time -----------------------------------------------------------------------------------
+    def check_deadline(self, work_s: float) -> Verdict:
+        """A tick's work must fit in its period."""
+        if math.isfinite(work_s) and work_s <= self.period_s:
+            return RUN
+        return _stop(
+            f"missed the control deadline: the tick took {work_s * 1e3:.2f} ms of a "
+            f"{self.period_s * 1e3:.2f} ms period"
+        )

@@ -1,0 +1,442 @@
+"""One run of a configuration, on simulated or real devices, through the same runner and supervisor.
+
+:meth:`Session.open` builds everything from a :class:`~tandem.config.RunConfig`: the CDM model and
+the path (refused before anything moves if it cannot be reached), the calibration, the devices
+(the simulator's, or the adapters the file names), the controller, the supervisor and the runner.
+:meth:`Session.check` reads one sample of every device and checks the fixtures at the current
+pose; :meth:`Session.run` runs, logs, streams to Slicer and returns the summary.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from rich.console import Console
+
+from tandem.anatomy import Anatomy
+from tandem.calibration.system import SystemCalibration
+from tandem.config import RunConfig
+from tandem.config.build import (
+    calibration_data,
+    calibration_from_files,
+    experiment_settings,
+    fixture_settings,
+    load_cdm,
+    scene_for,
+    step_settings,
+)
+from tandem.control import (
+    ControllerMode,
+    ControllerSettings,
+    PathState,
+    SolverName,
+    build_controller,
+)
+from tandem.errors import InvalidInputError
+from tandem.hardware.interfaces import TIP_TOOL, DeviceError
+from tandem.io.runlog import RunLogObserver, RunLogWriter, write_json_atomic
+from tandem.kinematics import CDMModel, arm_model
+from tandem.kinematics.transforms import invert
+from tandem.runtime.events import Observer, RunOutcome, RunStatus
+from tandem.runtime.observers import IGTLObserver, TrackedError
+from tandem.runtime.runner import Devices, GoalSource, Runner
+from tandem.runtime.supervisor import Supervisor, SupervisorSettings
+from tandem.sim.campaign import resolve_path
+from tandem.sim.experiment import SimTrial, build_trial, trial_result, true_calibration
+
+FloatArray = NDArray[np.float64]
+
+
+def _anatomy_for(cfg: RunConfig) -> Anatomy:
+    f = fixture_settings(cfg)
+    return Anatomy(
+        wall_depth_m=f.wall_depth_m, theta_tol_rad=f.theta_tol_rad, cable_range_m=f.cable_range_m
+    )
+
+
+class Session:
+    """Everything one configuration runs; build it with :meth:`open`, end it with :meth:`close`."""
+
+    def __init__(
+        self,
+        cfg: RunConfig,
+        *,
+        path_name: str,
+        waypoints_cup: FloatArray,
+        calibration: SystemCalibration,
+        runner: Runner,
+        trial: SimTrial | None,
+        meta: dict[str, Any],
+    ) -> None:
+        self.cfg = cfg
+        self.path_name = path_name
+        self.waypoints_cup = waypoints_cup
+        self.calibration = calibration
+        self.runner = runner
+        self.trial = trial
+        self.meta = meta
+        self._closed = False
+
+    # -- building -------------------------------------------------------------------------------
+    @classmethod
+    def open(cls, cfg: RunConfig) -> Session:
+        """Build the run (simulated devices, or connect to the real ones). Nothing moves yet."""
+        cdm = load_cdm(cfg)
+        if cfg.devices.simulated:
+            return cls._open_sim(cfg, cdm)
+        return cls._open_hardware(cfg, cdm)
+
+    @classmethod
+    def _open_sim(cls, cfg: RunConfig, cdm: CDMModel) -> Session:
+        scene = scene_for(cfg)
+        name, waypoints = resolve_path(cfg.run.path, cdm, scene)
+        source = cfg.calibration.source
+        if source == "truth":
+            calibration = true_calibration(scene, cdm)
+        elif source == "simulated":
+            from tandem.sim.calibrated import calibrate_setup
+
+            seed = cfg.calibration.seed if cfg.calibration.seed is not None else cfg.run.seed
+            calibration = calibrate_setup(scene, seed=seed, data=calibration_data(cfg)).calibration
+        else:
+            calibration = calibration_from_files(cfg, cdm)
+        settings = experiment_settings(cfg)
+        trial = build_trial(
+            waypoints,
+            seed=cfg.run.seed,
+            scene=scene,
+            settings=settings,
+            calibration=calibration,
+            cdm=cdm,
+        )
+        if cfg.run.time_limit_s is not None:
+            trial.runner.time_limit_s = cfg.run.time_limit_s
+        from tandem.sim.campaign import TrialSpec, trial_meta
+
+        meta = trial_meta(TrialSpec(name, waypoints, cfg.run.seed), scene, settings, calibration)
+        meta["config"] = cfg.model_dump(mode="json")
+        return cls(
+            cfg,
+            path_name=name,
+            waypoints_cup=waypoints,
+            calibration=calibration,
+            runner=trial.runner,
+            trial=trial,
+            meta=meta,
+        )
+
+    @classmethod
+    def _open_hardware(cls, cfg: RunConfig, cdm: CDMModel) -> Session:
+        from tandem.sim.paths import PAPER_PATHS, check_path, load_path_csv, paper_path
+
+        calibration = calibration_from_files(cfg, cdm)
+        anatomy = _anatomy_for(cfg)
+        if cfg.run.path in PAPER_PATHS:
+            name, waypoints = cfg.run.path, paper_path(cfg.run.path, cdm)
+        else:
+            waypoints = load_path_csv(cfg.run.path, builtins=tuple(PAPER_PATHS))
+            name = Path(cfg.run.path).stem
+        check_path(waypoints, cdm, anatomy)
+        arm_name = cfg.devices.arm.model if cfg.devices.arm.kind == "ur_rtde" else "ur5"
+        kin = calibration.kinematics(arm_name)
+        steps = step_settings(cfg)
+        controller = build_controller(
+            kin,
+            p_rcm=calibration.p_rcm,
+            entry_axis=calibration.entry_axis,
+            mode=ControllerMode.parse(cfg.controller.mode),
+            fixtures=fixture_settings(cfg),
+            settings=ControllerSettings(solver=SolverName.parse(cfg.controller.solver)),
+        )
+        devices = open_devices(cfg)
+        length = float(np.linalg.norm(np.diff(waypoints, axis=0), axis=1).sum())
+        limit = cfg.run.time_limit_s or 3.0 * length / steps.tip_speed_mps + 60.0
+        s = cfg.supervisor
+        runner = Runner(
+            devices=devices,
+            controller=controller,
+            goals=GoalSource(PathState.start(calibration.base_from_cup(waypoints))),
+            step_settings=steps,
+            supervisor=Supervisor(
+                kin,
+                controller.fixtures,
+                steps.dt,
+                SupervisorSettings(
+                    tracker_max_age_s=s.tracker_max_age_s,
+                    tracker_loss_stop_s=s.tracker_loss_stop_s,
+                    hold_stop_s=s.hold_stop_s,
+                ),
+            ),
+            T_base_ref=calibration.T_base_ref,
+            T_base_cup=calibration.T_base_cup,
+            time_limit_s=limit,
+        )
+        meta = {
+            "kind": "hardware",
+            "path": name,
+            "seed": None,
+            "controller": cfg.controller.mode,
+            "config": cfg.model_dump(mode="json"),
+            "scene": {
+                "arm": arm_name,
+                "T_flange_cdmbase": calibration.T_flange_cdmbase,
+                "T_base_cup": calibration.T_base_cup,
+                "T_base_ref": calibration.T_base_ref,
+                "anatomy": dataclasses.asdict(anatomy),
+            },
+            "controller_calibration": {
+                "T_flange_cdmbase": calibration.T_flange_cdmbase,
+                "T_base_cup": calibration.T_base_cup,
+                "T_base_ref": calibration.T_base_ref,
+                "cdm": cdm.params.to_dict(),
+            },
+        }
+        return cls(
+            cfg,
+            path_name=name,
+            waypoints_cup=waypoints,
+            calibration=calibration,
+            runner=runner,
+            trial=None,
+            meta=meta,
+        )
+
+    # -- checking -------------------------------------------------------------------------------
+    def check(self) -> tuple[list[tuple[str, str, str]], bool]:
+        """Read one sample of every device and check the fixtures at the current pose."""
+        rows: list[tuple[str, str, str]] = []
+        dev = self.runner.devices
+        if (
+            self.trial is not None
+        ):  # the simulated tracker publishes its first frames (nothing moves)
+            world = self.trial.world
+            while world.time_s < 3 * world.tracker.params.latency_s + 2 * world.period_s:
+                world.begin()
+        kinds = self.cfg.devices.kinds()
+        q: FloatArray | None = None
+        try:
+            arm = dev.arm.read()
+            rows.append((f"devices.arm ({kinds['arm']})", "ok", "q = " + _deg(arm.q)))
+            cable = dev.cable.read()
+            rows.append(
+                (f"devices.cable ({kinds['cable']})", "ok", f"cable {cable.length_m * 1e3:.3f} mm")
+            )
+            q = np.concatenate([arm.q, [cable.length_m]])
+            if dev.tracker is not None:
+                frame = dev.tracker.read()
+                tip = frame.tool(TIP_TOOL)
+                detail = f"frame {frame.frame}, tip {'visible' if tip.visible else 'NOT visible'}"
+                rows.append((f"devices.tracker ({kinds['tracker']})", "ok", detail))
+        except DeviceError as exc:
+            rows.append(("devices", "FAILED", str(exc)))
+            return rows, False
+        cal = self.calibration
+        rows.append(
+            (
+                "calibration",
+                "ok",
+                f"p_RCM {_mm(cal.p_rcm)} mm, F_Base translation {_mm(cal.T_flange_cdmbase[:3, 3])} mm"
+                f" ({self.cfg.calibration.source})",
+            )
+        )
+        ok = True
+        kin = self.runner.controller.kinematics
+        try:
+            state = kin.state(q)
+        except InvalidInputError as exc:
+            rows.append(("current pose", "FAILED", str(exc)))
+            return rows, False
+        for f in self.runner.controller.fixtures:
+            margins = f.named_margins(state)
+            if not margins:
+                continue
+            bad = {k: v for k, v in margins.items() if v < 0.0}
+            shown = ", ".join(f"{k} {v:.3f}" for k, v in margins.items())
+            rows.append((f"fixture {f.name}", "ok" if not bad else "OUTSIDE", shown))
+            ok &= not bad
+        first = cal.base_from_cup(self.waypoints_cup[:1])[0]
+        rows.append(
+            (
+                f"path {self.path_name}",
+                "ok",
+                f"{len(self.waypoints_cup)} waypoints, all reachable; the model tip is "
+                f"{np.linalg.norm(state.p_tip - first) * 1e3:.2f} mm from the first",
+            )
+        )
+        return rows, ok
+
+    # -- running --------------------------------------------------------------------------------
+    def run(
+        self,
+        *,
+        out_dir: Path | None = None,
+        json_file: Path | None = None,
+        console: Console | None = None,
+        observers: list[Observer] | None = None,
+    ) -> dict[str, Any]:
+        """Run to the end; log, stream, and write the summary on every exit path."""
+        runner = self.runner
+        extra: list[Observer] = list(observers or [])
+        tracked: TrackedError | None = None
+        if self.trial is None:
+            tracked = TrackedError()
+            extra.append(tracked)
+        log: RunLogObserver | None = None
+        if out_dir is not None:
+            writer = RunLogWriter(out_dir / f"run-{self.path_name}", self.meta, self.waypoints_cup)
+            truth = self.trial.scorer.true_tip if self.trial is not None else None
+            log = RunLogObserver(writer, true_tip_cup=truth, close=False)
+            extra.append(log)
+        streamer = None
+        if self.cfg.igtl.port is not None:
+            from tandem.hardware.igtl import IGTLSettings, IGTLStreamer
+
+            streamer = IGTLStreamer(
+                IGTLSettings(
+                    port=self.cfg.igtl.port, host=self.cfg.igtl.host, rate_hz=self.cfg.igtl.rate_hz
+                )
+            )
+            streamer.start()
+            if console is not None:
+                console.print(
+                    f"OpenIGTLink: streaming on {self.cfg.igtl.host}:{self.cfg.igtl.port}"
+                )
+            extra.append(IGTLObserver(streamer))
+        runner.observers.extend(extra)
+        wall0 = time.perf_counter()
+        outcome: RunOutcome | None = None
+        try:
+            outcome = runner.run()
+        finally:
+            if streamer is not None:
+                streamer.stop()
+            if outcome is None:  # pragma: no cover - the runner returns on every exit path
+                outcome = RunOutcome(RunStatus.STOPPED, "internal error", 0, 0.0, 0, 0, {})
+            summary = self._summary(outcome, tracked, time.perf_counter() - wall0)
+            if log is not None:
+                log.writer.close(
+                    summary, status=outcome.status.value, stop_reason=outcome.stop_reason
+                )
+                summary["run_directory"] = str(log.writer.directory)
+            if json_file is not None:
+                write_json_atomic(json_file, summary)
+                summary["json_file"] = str(json_file)
+        if outcome.error is not None:
+            raise outcome.error
+        return summary
+
+    def _summary(
+        self, outcome: RunOutcome, tracked: TrackedError | None, wall_s: float
+    ) -> dict[str, Any]:
+        base: dict[str, Any] = {
+            "status": outcome.status.value,
+            "stop_reason": outcome.stop_reason,
+            "kind": "simulation" if self.trial is not None else "hardware",
+            "path": self.path_name,
+            "controller": self.cfg.controller.mode,
+            "waypoints_reached": outcome.waypoints_reached,
+            "waypoints_total": outcome.waypoints_total,
+            "duration_s": outcome.duration_s,
+            "wall_s": wall_s,
+            "ticks": outcome.ticks,
+            "statuses": outcome.statuses,
+        }
+        if self.trial is not None:
+            result = trial_result(
+                self.path_name,
+                self.cfg.run.seed,
+                self.waypoints_cup,
+                self.trial,
+                outcome,
+                wall_s,
+                ControllerMode.parse(self.cfg.controller.mode),
+            ).summary()
+            return {**result, **base, "duration_s": result["duration_s"]}
+        assert tracked is not None
+        return {**base, **tracked.summary(), "constraint_violations": None}
+
+    def close(self) -> None:
+        """Stop and disconnect every device (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        for device in self.runner.devices.all():
+            try:
+                device.close()
+            except Exception:
+                continue
+
+
+def open_devices(cfg: RunConfig) -> Devices:
+    """Connect to the real devices the configuration names (closing them again on failure)."""
+    from tandem.runtime.pacing import RealTimePacer
+
+    d = cfg.devices
+    opened: list[Any] = []
+    period = 1.0 / cfg.run.rate_hz
+    try:
+        key = "devices.arm"
+        arm_cfg = d.arm
+        assert arm_cfg.kind == "ur_rtde"
+        if arm_cfg.frequency_hz is not None and abs(arm_cfg.frequency_hz - cfg.run.rate_hz) > 1e-9:
+            raise InvalidInputError(
+                f"devices.arm.frequency_hz = {arm_cfg.frequency_hz:g} differs from run.rate_hz = "
+                f"{cfg.run.rate_hz:g}: the loop runs at the arm's rate; set one of them"
+            )
+        from tandem.hardware.ur import URArm
+
+        settings = dataclasses.replace(arm_cfg.settings(), frequency_hz=cfg.run.rate_hz)
+        arm = URArm(settings)
+        opened.append(arm)
+        key = "devices.cable"
+        cable_cfg = d.cable
+        assert cable_cfg.kind == "epos"
+        from tandem.hardware.epos import EPOSCable
+
+        cable = EPOSCable(cable_cfg.settings(cfg.fixtures.cable_min_mm, cfg.fixtures.cable_max_mm))
+        opened.append(cable)
+        key = "devices.tracker"
+        tracker_cfg = d.tracker
+        assert tracker_cfg.kind == "ndi"
+        if TIP_TOOL not in tracker_cfg.tool_names:
+            raise InvalidInputError(
+                f"devices.tracker.tool_names = {tracker_cfg.tool_names}: one tool must be named "
+                f"{TIP_TOOL!r} (the marker on the CDM tip)"
+            )
+        from tandem.hardware.ndi import NDITrackerDevice
+
+        tracker = NDITrackerDevice(tracker_cfg.settings())
+        opened.append(tracker)
+        pacer = arm.pacer() if hasattr(arm, "pacer") else RealTimePacer(period)
+        return Devices(arm=arm, cable=cable, tracker=tracker, pacer=pacer)
+    except DeviceError as exc:
+        _close_all(opened)
+        raise InvalidInputError(f"{key}: {exc}") from None
+    except BaseException:
+        _close_all(opened)
+        raise
+
+
+def _close_all(devices: list[Any]) -> None:
+    for device in reversed(devices):
+        try:
+            device.close()
+        except Exception:
+            continue
+
+
+def _deg(q: FloatArray) -> str:
+    return "[" + ", ".join(f"{math.degrees(v):.2f}" for v in q) + "] deg"
+
+
+def _mm(p: FloatArray) -> str:
+    return "(" + ", ".join(f"{v * 1e3:.2f}" for v in p) + ")"
+
+
+__all__ = ["Session", "arm_model", "invert", "open_devices"]

@@ -1,0 +1,61 @@
+"""Faults the simulated devices can be told to show, at times from the start of a run [s].
+
+Each is ``None`` (off) by default. They are set from the ``[faults]`` table of a run
+configuration (and so with ``--set faults.KEY=VALUE``):
+
+* ``tracker_freeze_at_s``: from then on the tracker keeps delivering its last frame (same frame
+  number, same capture time): data arrive but are no longer new.
+* ``tracker_dropout_at_s`` with ``tracker_dropout_s``: the tip marker is not visible for that
+  long (frames stay fresh, the tool reads NaN), as when someone blocks the line of sight.
+* ``arm_error_at_s`` / ``cable_error_at_s``: the device raises its error (a protective stop of
+  the arm, a drive fault of the cable motor) on every call from then on.
+* ``deadline_overrun_at_s``: the first tick at or after that time takes 1.5 control periods.
+* ``encoder_glitch_at_s``: one arm reading at or after that time has joint 3 off by 0.5 rad.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+from tandem.errors import InvalidInputError
+
+#: How far an encoder glitch moves joint 3 [rad], and which joint (0-based).
+GLITCH_RAD = 0.5
+GLITCH_JOINT = 2
+#: How long an injected deadline overrun makes the tick take, in control periods.
+OVERRUN_PERIODS = 1.5
+
+
+@dataclass(frozen=True)
+class FaultSchedule:
+    """When each injected fault starts [s from the start of the run]; None = never."""
+
+    tracker_freeze_at_s: float | None = None
+    tracker_dropout_at_s: float | None = None
+    tracker_dropout_s: float = 1.0
+    arm_error_at_s: float | None = None
+    cable_error_at_s: float | None = None
+    deadline_overrun_at_s: float | None = None
+    encoder_glitch_at_s: float | None = None
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if value is None:
+                continue
+            if not isinstance(value, int | float) or not value >= 0.0 or value == float("inf"):
+                raise InvalidInputError(
+                    f"faults.{f.name} must be a finite time >= 0 s; got {value!r}"
+                )
+
+    @property
+    def any(self) -> bool:
+        """Whether any fault is scheduled."""
+        return any(
+            getattr(self, f.name) is not None for f in fields(self) if f.name.endswith("_at_s")
+        )
+
+
+def due(at_s: float | None, time_s: float) -> bool:
+    """Whether a fault scheduled at ``at_s`` is active at ``time_s``."""
+    return at_s is not None and time_s >= at_s
