@@ -109,30 +109,31 @@ def _tip_goal_towards(kin, q, direction, distance):
 
 
 def test_wall_cuts_a_motion_back_to_the_boundary(kin, scene):
-    """A step that would pull the CDM base back through the wall is stopped at the wall.
+    """A step that would pull the CDM base back through the wall stops short of it, on true geometry.
 
-    With one linearisation the step lands on the linearised wall (exact to first order, here a
-    large 50 µm request leaves a micrometre of second-order error); re-linearising within the tick
-    (the paper's ~4 iterations) makes the true, nonlinear wall hold.
+    The row is tightened by the bound on its second-order remainder for the step the velocity
+    limits allow, so one linearisation keeps the true (nonlinear) wall; with the margins off the
+    step lands on the linearised wall, a little past the true one.
     """
     q = home(scene)
     st = kin.state(q)
     depth = float((st.p_base - scene.p_rcm) @ scene.entry_axis)
-    wall = VirtualWall.at_depth(scene.p_rcm, scene.entry_axis, depth - 1e-5)  # 10 µm behind
-    vel = JointVelocityLimits.symmetric(kin, cable_speed_mps=1e-9)  # cable (almost) frozen
-    request = -5e-5 * scene.entry_axis  # 50 µm straight back out of the cup
-    ctrl = Controller(kin, [vel, wall], ControllerSettings(max_iterations=1))
-    r = ctrl.solve(st, request, dt=0.008)
-    assert r.status is Status.SOLVED and "wall" in r.active
-    assert abs(r.residuals["wall"]) < 1e-12  # on the linearised boundary
-    new_depth = (kin.state(q + r.dq).p_base - scene.p_rcm) @ scene.entry_axis
-    assert new_depth == pytest.approx(depth - 1e-5, abs=2e-6)
-    ctrl4 = Controller(kin, [vel, wall], ControllerSettings(max_iterations=4))
-    r4 = ctrl4.solve(st, request, dt=0.008)
-    assert r4.status is Status.SOLVED and r4.iterations > 1
-    new_depth4 = (kin.state(q + r4.dq).p_base - scene.p_rcm) @ scene.entry_axis
-    assert new_depth4 >= depth - 1e-5 - 1e-10
-    assert np.linalg.norm(kin.state(q + r4.dq).p_tip - st.p_tip - request) < 1e-9
+    wall_depth = depth - 1e-4  # 100 µm behind the CDM base (more than the ~40 µm margin)
+    vel = JointVelocityLimits.symmetric(kin, cable_speed_mps=1e-9, arm_scale=0.1)
+    request = -2e-4 * scene.entry_axis  # 200 µm straight back out of the cup
+    for iterations in (1, 4):
+        wall = VirtualWall.at_depth(scene.p_rcm, scene.entry_axis, wall_depth)
+        ctrl = Controller(kin, [vel, wall], ControllerSettings(max_iterations=iterations))
+        r = ctrl.solve(st, request, dt=0.008)
+        assert r.status is Status.SOLVED and "wall" in r.active
+        new_depth = (kin.state(q + r.dq).p_base - scene.p_rcm) @ scene.entry_axis
+        assert new_depth >= wall_depth  # the true wall holds
+        if iterations == 1:  # re-linearised increments are bounded less tightly, hence kept farther
+            assert new_depth < depth - 5e-5  # the base did move most of the way towards it
+    first_order = Controller(
+        kin, [vel, wall], ControllerSettings(max_iterations=1, second_order_margins=False)
+    ).solve(st, request, dt=0.008)
+    assert abs(first_order.residuals["wall"]) < 1e-12  # on the linearised boundary
     # A motion that stays inside is left alone: deeper into the cup.
     r2 = ctrl.solve(st, 5e-6 * scene.entry_axis, dt=0.008)
     assert r2.status is Status.SOLVED and "wall" not in r2.active

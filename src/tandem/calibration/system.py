@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from tandem.calibration.uncertainty import CalibrationMargins, CalibrationUncertainty
 from tandem.errors import InvalidInputError
 from tandem.kinematics import CDMModel, CoupledKinematics, arm_model
 from tandem.kinematics.transforms import invert, make_transform, rot_z
@@ -23,6 +24,8 @@ class SystemCalibration:
         T_flange_cdmbase: F_Base [m].
         T_base_ref: F_TR, the tracker's reference body in the robot base frame [m].
         T_base_cup: the cup frame [m]: origin at p_RCM, z along the entry axis into the cup.
+        uncertainty: what the calibration's residuals say about its errors, as they affect the
+            fixtures (None: exact, e.g. the simulator's truth).
 
     """
 
@@ -30,6 +33,11 @@ class SystemCalibration:
     T_flange_cdmbase: FloatArray
     T_base_ref: FloatArray
     T_base_cup: FloatArray
+    uncertainty: CalibrationUncertainty | None = None
+
+    def margins(self, confidence: float) -> CalibrationMargins | None:
+        """How much to tighten the fixtures for ``confidence`` (None without an uncertainty)."""
+        return None if self.uncertainty is None else self.uncertainty.margins(confidence)
 
     @property
     def p_rcm(self) -> FloatArray:
@@ -74,12 +82,25 @@ def cup_frame_ref(
     raise InvalidInputError("the cup's x direction must not be parallel to the entry axis")
 
 
+def jig_to_cdmbase(cdm: CDMModel) -> FloatArray:
+    """``T_jig_cdmbase``: the jig's origin is the straight CDM's tip; its base is back along z.
+
+    The frame turns about z by the fitted bending-plane angle so that x is the bending direction.
+    """
+    p = cdm.params
+    straight_length = float(cdm.position(p.cable_min_m)[2])
+    return make_transform(np.eye(3), [0.0, 0.0, -straight_length]) @ make_transform(
+        rot_z(p.bend_plane_rad), np.zeros(3)
+    )
+
+
 def compose(
     *,
     cdm: CDMModel,
     T_flange_jig: FloatArray,
     T_ref_base: FloatArray,
     T_ref_cup: FloatArray,
+    uncertainty: CalibrationUncertainty | None = None,
 ) -> SystemCalibration:
     """The system calibration from the three calibrations (paper §IV).
 
@@ -87,17 +108,12 @@ def compose(
     straight CDM's length (the model at its smallest cable), and turns so that x is the fitted
     bending direction (``cdm.params.bend_plane_rad``).
     """
-    p = cdm.params
-    straight_length = float(cdm.position(p.cable_min_m)[2])
-    T_flange_cdmbase = (
-        T_flange_jig
-        @ make_transform(np.eye(3), [0.0, 0.0, -straight_length])
-        @ make_transform(rot_z(p.bend_plane_rad), np.zeros(3))
-    )
+    T_flange_cdmbase = T_flange_jig @ jig_to_cdmbase(cdm)
     T_base_ref = invert(T_ref_base)
     return SystemCalibration(
         cdm=cdm,
         T_flange_cdmbase=T_flange_cdmbase,
         T_base_ref=T_base_ref,
         T_base_cup=T_base_ref @ T_ref_cup,
+        uncertainty=uncertainty,
     )

@@ -25,6 +25,7 @@ from tandem.control.result import FloatArray, Status, TickResult
 from tandem.control.solvers import BACKENDS, SolverName
 from tandem.errors import InvalidInputError
 from tandem.fixtures.base import ZERO_STEP, Fixture, FixtureContext, Hardness, Rows
+from tandem.fixtures.joint_limits import JointVelocityLimits
 from tandem.kinematics.coupled import N_Q, CoupledKinematics, CoupledState
 
 
@@ -43,6 +44,10 @@ class ControllerSettings:
         violation_tolerance: a hard row may be violated by at most this after the solve.
         active_tolerance: a row with ``G dq - h`` below this counts as active.
         stuck_ratio: STUCK when the achieved tip motion is below this fraction of the request.
+        second_order_margins: tighten the geometric fixtures' rows by the bound on their
+            second-order remainder for the step the velocity limits allow, so that the true
+            (nonlinear) constraints hold after the step, not only their linear models. Without
+            an enabled velocity-limit fixture the step is unbounded and the rows stay first order.
 
     """
 
@@ -54,6 +59,7 @@ class ControllerSettings:
     violation_tolerance: float = 1e-9
     active_tolerance: float = 1e-10
     stuck_ratio: float = 1e-3
+    second_order_margins: bool = True
 
     def __post_init__(self) -> None:
         positive("regularization", self.regularization)
@@ -123,6 +129,14 @@ class Controller:
             self._H[N_Q + i, N_Q + i] = f.slack_weight
         self._f = np.zeros(self._n_var)
         self._soft = soft
+        vel = [f for f in on if isinstance(f, JointVelocityLimits)]
+        self._speed_bound = (
+            np.maximum(np.abs(vel[0].lower_speed), np.abs(vel[0].upper_speed))
+            if vel and self.settings.second_order_margins
+            else None
+        )
+        self._bound_dt = float("nan")
+        self._bound0: FloatArray | None = None
         self._names = tuple(f.name for f in on)
         self._hard = [f.hardness is Hardness.HARD for f in on]
         self._starts = np.array([s for _, s, _ in self._spans], dtype=np.intp)
@@ -131,6 +145,17 @@ class Controller:
         self._views = [(f, self._A[s:e, :N_Q], self._b[s:e]) for f, s, e in self._spans]
         self._A_fix, self._b_fix = self._A[:r, :N_Q], self._b[:r]
         self._Hq, self._fq = self._H[:N_Q, :N_Q], self._f[:N_Q]
+
+    def _step_bound(self, dt: float, dq_prior: FloatArray) -> FloatArray | None:
+        """(7,) bound on ``|dq|`` this iteration from the velocity limits (None: unbounded)."""
+        if self._speed_bound is None:
+            return None
+        if dq_prior is ZERO_STEP:
+            if dt != self._bound_dt:
+                self._bound_dt = dt
+                self._bound0 = self._speed_bound * dt
+            return self._bound0
+        return np.asarray(np.abs(self._speed_bound * dt) + np.abs(dq_prior), dtype=np.float64)
 
     def _fill(self, ctx: FixtureContext) -> None:
         for f, G_view, h_view in self._views:
@@ -163,7 +188,10 @@ class Controller:
                 st = self.kinematics.state(q0 + dq)
                 J = st.tip_position_jacobian
                 r = target - (st.p_tip - p0)
-            ctx = frozen_new(FixtureContext, {"state": st, "dt": dt, "dq_prior": dq})
+            ctx = frozen_new(
+                FixtureContext,
+                {"state": st, "dt": dt, "dq_prior": dq, "step_bound": self._step_bound(dt, dq)},
+            )
             self._fill(ctx)
             H, f = self._Hq, self._fq  # views into the QP's buffers
             np.matmul(J.T, J, out=H)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from enum import Enum
 
@@ -9,8 +10,10 @@ import numpy as np
 import numpy.typing as npt
 
 from tandem._validate import parse_enum
+from tandem.calibration.uncertainty import CalibrationMargins
 from tandem.control.controller import Controller, ControllerSettings
 from tandem.control.objectives import CenterShaftOnRCM, ObjectiveTerm
+from tandem.errors import InvalidInputError
 from tandem.fixtures import (
     Fixture,
     InsertionCone,
@@ -52,6 +55,9 @@ class FixtureSettings:
         cable_range_m: cable operating range.
         cable_speed_mps: cable speed limit (assumption: not published).
         arm_speed_scale: fraction of the arm's rated joint speed allowed (assumption).
+        calibration_confidence: with a calibration that carries its uncertainty, the RCM, cone
+            and wall are tightened so that each holds on the true setup with this probability
+            (:mod:`tandem.calibration.uncertainty`).
 
     """
 
@@ -62,6 +68,27 @@ class FixtureSettings:
     cable_range_m: tuple[float, float] = (0.0, 0.005)
     cable_speed_mps: float = 0.001
     arm_speed_scale: float = 0.1
+    calibration_confidence: float = 0.999
+
+    def tightened(self, margins: CalibrationMargins | None) -> FixtureSettings:
+        """These settings with the RCM, cone and wall tightened by calibration margins."""
+        if margins is None:
+            return self
+        radius = self.rcm_radius_m - margins.rcm_m
+        theta = self.theta_tol_rad - margins.cone_rad
+        if radius <= 0.0 or theta <= 0.0:
+            raise InvalidInputError(
+                f"the calibration is too uncertain for the fixtures: at {margins.confidence:g} "
+                f"confidence it needs {margins.rcm_m * 1e3:.3f} mm of the {self.rcm_radius_m * 1e3:g}"
+                f" mm RCM radius and {np.rad2deg(margins.cone_rad):.3f} deg of the "
+                f"{np.rad2deg(self.theta_tol_rad):g} deg cone; recalibrate with more poses"
+            )
+        return dataclasses.replace(
+            self,
+            rcm_radius_m=radius,
+            theta_tol_rad=theta,
+            wall_depth_m=self.wall_depth_m + margins.wall_m,
+        )
 
 
 def paper_fixtures(

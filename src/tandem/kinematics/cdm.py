@@ -15,6 +15,7 @@ The tip tangent is estimated as that of the circular arc from the base (tangent 
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from dataclasses import dataclass, field
@@ -219,6 +220,24 @@ class CDMModel:
         z = p.z_coeffs if p.z_coeffs.size else np.zeros(2)
         object.__setattr__(self, "_z_poly", _power_coefficients(z, p.cable_norm_m))
         object.__setattr__(self, "_sine", tuple(tuple(map(float, row)) for row in p.sine))
+
+    @functools.cached_property
+    def derivative_bounds(self) -> tuple[float, float]:
+        """Bounds on ``|dp/dl|`` [m/m] and ``|d²p/dl²|`` [1/m] over the model's valid range.
+
+        Taken on a dense grid (2000 intervals; the second derivative by central differences of
+        the analytic first derivative) with a 1.5× margin for what the grid misses: the
+        polynomials here are of low degree, so their derivatives vary little between samples.
+        """
+        p = self.params
+        lo, hi = p.cable_min_m, p.cable_max_m
+        grid = np.linspace(lo, hi, 2001)
+        h = (hi - lo) / 2000.0
+        d1 = np.array([self._eval(float(l))[2:] for l in grid])
+        first = float(np.max(np.hypot(d1[:, 0], d1[:, 1])))
+        d2 = np.diff(d1, axis=0) / h
+        second = float(np.max(np.hypot(d2[:, 0], d2[:, 1]))) if len(d2) else 0.0
+        return 1.5 * first, 1.5 * second
 
     def check_cable(self, cable_m: float) -> float:
         """Validate a cable length [m] against the model's valid range."""

@@ -114,6 +114,7 @@ class CoupledState:
         p_base: (3,) CDM base; axis: (3,) unit shaft axis; p_tip: (3,) model tip.
         cdm_column: (6,) the CDM's Jacobian column in the base frame, [dp/dl; dθ/dl · y].
         bend_rad: the model's tip bend angle.
+        cdm_bounds: the CDM model's bounds on ``|dp/dl|`` and ``|d²p/dl²|`` (its whole range).
 
     """
 
@@ -128,6 +129,7 @@ class CoupledState:
     p_tip: FloatArray = field(repr=False)
     bend_rad: float = field(repr=False)
     cdm_column: FloatArray = field(repr=False)
+    cdm_bounds: tuple[float, float] = field(repr=False, default=(0.0, 0.0))
 
     @classmethod
     def build(cls, kin: CoupledKinematics, q: FloatArray) -> CoupledState:
@@ -156,6 +158,7 @@ class CoupledState:
                 "p_tip": p_base + M[:, 1],
                 "bend_rad": 2.0 * math.atan2(px, pz),
                 "cdm_column": col,
+                "cdm_bounds": kin.cdm.derivative_bounds,
             },
         )
 

@@ -27,7 +27,13 @@ from tandem.calibration import (
     hand_eye,
     pivot_calibration,
 )
-from tandem.calibration.system import SystemCalibration, compose
+from tandem.calibration.system import SystemCalibration, compose, jig_to_cdmbase
+from tandem.calibration.uncertainty import (
+    fixture_uncertainty,
+    handeye_covariance,
+    pivot_covariance,
+    straight_length_sd,
+)
 from tandem.kinematics import CDMModel
 from tandem.kinematics.transforms import invert, make_transform, rotation_angle
 from tandem.sim.calibration_data import (
@@ -70,6 +76,20 @@ class SetupCalibration:
             "cdm_degree": self.cdm_fit.degree,
             "cdm_rms_mm": self.cdm_fit.rms_m * 1e3,
             "cdm_max_mm": self.cdm_fit.max_m * 1e3,
+            **self.uncertainty_summary(),
+        }
+
+    def uncertainty_summary(self) -> dict[str, float]:
+        """The calibration's own uncertainty as the fixtures see it (1 σ; mm, deg)."""
+        u = self.calibration.uncertainty
+        if u is None:  # pragma: no cover - simulated calibrations always carry it
+            return {}
+        return {
+            "rcm_offset_sd_mm": float(np.sqrt(np.linalg.eigvalsh(u.offset_cov_m2).max()) * 1e3),
+            "rcm_depth_sd_mm": u.depth_sd_m * 1e3,
+            "entry_tilt_sd_deg": float(
+                np.rad2deg(np.sqrt(np.linalg.eigvalsh(u.tilt_cov_rad2).max()))
+            ),
         }
 
 
@@ -85,15 +105,29 @@ def calibrate_setup(
     data = data or CalibrationDataParameters()
     flange, jig = handeye_poses(scene, rng, data)
     he = hand_eye(flange, jig)
-    piv = pivot_calibration(pivot_poses(scene, rng, data))
+    digitizer = pivot_poses(scene, rng, data)
+    piv = pivot_calibration(digitizer)
     cable, tips = cdm_samples(rng, truth, data)
     fit = fit_cdm(cable, tips)
+    model = CDMModel(fit.params)
     T_ref_cup_true = invert(scene.T_base_ref) @ scene.T_base_cup
+    uncertainty = fixture_uncertainty(
+        X=he.T_flange_jig,
+        Y=he.T_ref_base,
+        cov_handeye=handeye_covariance(flange, jig, he.T_flange_jig, he.T_ref_base),
+        pivot_ref=piv.pivot_point,
+        cov_pivot=pivot_covariance(digitizer[piv.inliers], piv.tip_offset, piv.pivot_point),
+        entry_axis_ref=T_ref_cup_true[:3, 2],
+        T_jig_cdmbase=jig_to_cdmbase(model),
+        insertion_m=scene.insertion_m,
+        straight_length_sd_m=straight_length_sd(fit.rms_m, fit.degree, fit.n_samples),
+    )
     calibration = compose(
-        cdm=CDMModel(fit.params),
+        cdm=model,
         T_flange_jig=he.T_flange_jig,
         T_ref_base=he.T_ref_base,
         T_ref_cup=make_transform(T_ref_cup_true[:3, :3], piv.pivot_point),
+        uncertainty=uncertainty,
     )
     T_flange_jig_true = scene.T_flange_cdmbase @ make_transform(np.eye(3), [0, 0, 0.035])
     T_ref_base_true = invert(scene.T_base_ref)

@@ -201,7 +201,7 @@ def build_trial(
         p_rcm=calib.p_rcm,
         entry_axis=calib.entry_axis,
         mode=cfg.mode,
-        fixtures=cfg.fixtures,
+        fixtures=cfg.fixtures.tightened(calib.margins(cfg.fixtures.calibration_confidence)),
         settings=cfg.controller,
     )
     # The true fixtures, on true geometry, score violations.

@@ -1,0 +1,231 @@
+"""How uncertain a calibration is, and how much that must tighten the fixtures built from it.
+
+The controller keeps the fixtures it *believes* in. A calibration error moves them in the patient:
+a p_RCM 0.4 mm off lets the true shaft pass 0.4 mm further from the true hole centre than the
+controller thinks. So tandem propagates each calibration's uncertainty to what the fixtures use
+and tightens them by a documented multiple of it:
+
+* **covariances from the residuals** — the pivot's linear least squares,
+  ``Cov = σ² (AᵀA)⁻¹`` with ``σ²`` from its residuals; the hand-eye refinement's
+  ``Cov = s² (JᵀJ)⁻¹`` with ``J`` the Jacobian of its weighted residuals (right perturbations
+  ``X = X̂ Exp(δ)``, ``Y = Ŷ Exp(δ)``) and ``s²`` their variance per degree of freedom;
+* **propagated** (numerical Jacobians) to three quantities at the nominal insertion, in the CDM
+  base frame: p_RCM's offset from the shaft axis (x, y: the RCM), its position along the shaft
+  (z: the wall, whose depth is counted from p_RCM), and the entry axis' tilt from the shaft
+  (the cone); the F_Base, F_TR (tracker-to-robot registration) and pivot errors all enter;
+* **margins** — the RCM radius is reduced by ``k₂ √λ_max(Cov_xy)``, the cone by
+  ``k₂ √λ_max(Cov_tilt)``, the wall moved in by ``k₁ σ_z``, with ``k₂ = √χ²₂(c)`` (a 2-D radius
+  that holds with confidence c) and ``k₁ = Φ⁻¹(c)`` (one-sided), c = 0.999 by default: each fixture
+  holds on the true setup with probability c under the Gaussian error model.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+from scipy.stats import chi2, norm
+
+from tandem.errors import InvalidInputError
+from tandem.kinematics.transforms import invert, make_transform
+
+FloatArray = NDArray[np.float64]
+
+#: Finite-difference step of the numerical Jacobians [rad or m].
+_H = 1e-7
+
+
+def _exp(delta: FloatArray) -> FloatArray:
+    """``Exp([ω, t])``: a small rigid motion (rotation vector ω [rad], translation t [m])."""
+    return make_transform(Rotation.from_rotvec(delta[:3]).as_matrix(), delta[3:])
+
+
+def _jacobian(f: object, x0: FloatArray) -> FloatArray:
+    fn = f  # typed loosely: a callable of x
+    y0 = np.asarray(fn(x0))  # type: ignore[operator]
+    J = np.empty((y0.size, x0.size))
+    for i in range(x0.size):
+        e = np.zeros_like(x0)
+        e[i] = _H
+        J[:, i] = (np.asarray(fn(x0 + e)) - np.asarray(fn(x0 - e))) / (2 * _H)  # type: ignore[operator]
+    return J
+
+
+def _handeye_residuals(A: FloatArray, B: FloatArray, X: FloatArray, Y: FloatArray) -> FloatArray:
+    pred = Y @ A @ X
+    dp = pred[:, :3, 3] - B[:, :3, 3]
+    dr = Rotation.from_matrix(np.transpose(B[:, :3, :3], (0, 2, 1)) @ pred[:, :3, :3]).as_rotvec()
+    return np.concatenate([dp, dr], axis=1)
+
+
+def handeye_covariance(
+    T_base_flange: FloatArray, T_ref_jig: FloatArray, X: FloatArray, Y: FloatArray
+) -> FloatArray:
+    """(12, 12) covariance of ``[δX (rotation, translation), δY (rotation, translation)]``.
+
+    ``X = T_flange_jig``, ``Y = T_ref_base`` as calibrated from the paired poses (NaN pairs are
+    skipped); position and rotation residuals are weighted by their own scatter.
+    """
+    A = np.asarray(T_base_flange, dtype=np.float64)
+    B = np.asarray(T_ref_jig, dtype=np.float64)
+    ok = np.all(np.isfinite(A.reshape(len(A), -1)), axis=1) & np.all(
+        np.isfinite(B.reshape(len(B), -1)), axis=1
+    )
+    A, B = A[ok], B[ok]
+    r = _handeye_residuals(A, B, X, Y)
+    sp = max(float(np.sqrt(np.mean(r[:, :3] ** 2))), 1e-12)
+    sr = max(float(np.sqrt(np.mean(r[:, 3:] ** 2))), 1e-12)
+    scale = np.array([sp] * 3 + [sr] * 3)
+
+    def weighted(delta: FloatArray) -> FloatArray:
+        res = _handeye_residuals(A, B, X @ _exp(delta[:6]), Y @ _exp(delta[6:]))
+        return np.asarray((res / scale).ravel(), dtype=np.float64)
+
+    J = _jacobian(weighted, np.zeros(12))
+    dof = max(J.shape[0] - 12, 1)
+    s2 = float(np.sum(weighted(np.zeros(12)) ** 2)) / dof
+    return np.asarray(np.linalg.pinv(J.T @ J) * s2, dtype=np.float64)
+
+
+def pivot_covariance(T_tracker_tool: FloatArray, tip: FloatArray, pivot: FloatArray) -> FloatArray:
+    """(3, 3) covariance of the pivot point [m²] from the one-step least squares' residuals."""
+    T = np.asarray(T_tracker_tool, dtype=np.float64)
+    T = T[np.all(np.isfinite(T.reshape(len(T), -1)), axis=1)]
+    n = T.shape[0]
+    A = np.zeros((3 * n, 6))
+    A[:, :3] = T[:, :3, :3].reshape(3 * n, 3)
+    A[:, 3:] = -np.tile(np.eye(3), (n, 1))
+    resid = (T[:, :3, :3] @ tip + T[:, :3, 3] - pivot).ravel()
+    s2 = float(resid @ resid) / max(3 * n - 6, 1)
+    cov = np.linalg.pinv(A.T @ A) * s2
+    return np.asarray(cov[3:, 3:], dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class CalibrationMargins:
+    """How much the fixtures are tightened: RCM radius and wall [m], cone angle [rad]."""
+
+    confidence: float
+    rcm_m: float
+    wall_m: float
+    cone_rad: float
+
+
+@dataclass(frozen=True)
+class CalibrationUncertainty:
+    """Covariances of what the fixtures use, in the CDM base frame at the nominal insertion.
+
+    Attributes:
+        offset_cov_m2: (2, 2) p_RCM's offset from the shaft axis (x, y).
+        depth_sd_m: standard deviation of p_RCM's position along the shaft.
+        tilt_cov_rad2: (2, 2) the entry axis' tilt from the shaft axis.
+
+    """
+
+    offset_cov_m2: FloatArray
+    depth_sd_m: float
+    tilt_cov_rad2: FloatArray
+
+    def margins(self, confidence: float) -> CalibrationMargins:
+        """The tightening that keeps each fixture with probability ``confidence``."""
+        if not 0.5 < confidence < 1.0:
+            raise InvalidInputError(
+                f"calibration.confidence must be in (0.5, 1); got {confidence!r}"
+            )
+        k2 = float(np.sqrt(chi2.ppf(confidence, 2)))
+        k1 = float(norm.ppf(confidence))
+        return CalibrationMargins(
+            confidence=confidence,
+            rcm_m=k2 * float(np.sqrt(max(np.linalg.eigvalsh(self.offset_cov_m2).max(), 0.0))),
+            wall_m=k1 * self.depth_sd_m,
+            cone_rad=k2 * float(np.sqrt(max(np.linalg.eigvalsh(self.tilt_cov_rad2).max(), 0.0))),
+        )
+
+    def to_dict(self) -> dict[str, object]:
+        """JSON-ready (mm and degrees)."""
+        return {
+            "rcm_offset_sd_mm": (np.sqrt(np.diag(self.offset_cov_m2)) * 1e3).tolist(),
+            "rcm_depth_sd_mm": self.depth_sd_m * 1e3,
+            "entry_tilt_sd_deg": np.rad2deg(np.sqrt(np.diag(self.tilt_cov_rad2))).tolist(),
+        }
+
+
+def fixture_uncertainty(
+    *,
+    X: FloatArray,
+    Y: FloatArray,
+    cov_handeye: FloatArray,
+    pivot_ref: FloatArray,
+    cov_pivot: FloatArray,
+    entry_axis_ref: FloatArray,
+    T_jig_cdmbase: FloatArray,
+    insertion_m: float = 0.006,
+    entry_axis_sd_rad: float = 0.0,
+    straight_length_sd_m: float = 0.0,
+) -> CalibrationUncertainty:
+    """Propagate the calibrations' covariances to what the fixtures use.
+
+    Args:
+        X: ``T_flange_jig`` from the hand-eye calibration.
+        Y: ``T_ref_base`` (F_TR) from the same.
+        cov_handeye: (12, 12) covariance of their perturbations (:func:`handeye_covariance`).
+        pivot_ref: (3,) p_RCM in the reference frame [m].
+        cov_pivot: (3, 3) its covariance [m²] (:func:`pivot_covariance`).
+        entry_axis_ref: (3,) the entry axis in the reference frame (from planning).
+        T_jig_cdmbase: the CDM base in the jig frame (the straight CDM's length back, the bend
+            plane's turn).
+        insertion_m: the CDM base's nominal depth past p_RCM along the entry axis.
+        entry_axis_sd_rad: standard uncertainty of the planned entry axis itself (per axis).
+        straight_length_sd_m: standard uncertainty of the straight CDM's length (from the CDM
+            fit), which places the CDM base along the shaft.
+
+    """
+    a_ref = np.asarray(entry_axis_ref, dtype=np.float64)
+    a_ref = a_ref / np.linalg.norm(a_ref)
+    base_from_ref = invert(Y)
+    # The nominal CDM base: on the entry axis, insertion_m past p_RCM, its x as the cup's.
+    T_ref_cdmbase_nominal = _frame_on_axis(pivot_ref + insertion_m * a_ref, a_ref)
+    T_base_cdmbase0 = base_from_ref @ T_ref_cdmbase_nominal
+    # q fixed: F_Base perturbed moves the CDM base with it (T_base_flange = T0 · C⁻¹ · X⁻¹).
+    T_base_flange = T_base_cdmbase0 @ invert(T_jig_cdmbase) @ invert(X)
+
+    def quantities(delta: FloatArray) -> FloatArray:
+        Xd = X @ _exp(delta[:6])
+        Yd = Y @ _exp(delta[6:12])
+        p_ref = pivot_ref + delta[12:15]
+        T_bc = T_base_flange @ Xd @ T_jig_cdmbase
+        T_cb = invert(T_bc)
+        Yinv = invert(Yd)
+        v = T_cb[:3, :3] @ (Yinv[:3, :3] @ p_ref + Yinv[:3, 3]) + T_cb[:3, 3]
+        a = T_cb[:3, :3] @ (Yinv[:3, :3] @ a_ref)
+        return np.concatenate([v, a[:2]])
+
+    G = _jacobian(quantities, np.zeros(15))
+    cov_in = np.zeros((15, 15))
+    cov_in[:12, :12] = cov_handeye
+    cov_in[12:, 12:] = cov_pivot
+    cov = G @ cov_in @ G.T
+    tilt = cov[3:, 3:] + np.eye(2) * entry_axis_sd_rad**2
+    return CalibrationUncertainty(
+        offset_cov_m2=cov[:2, :2],
+        depth_sd_m=float(np.sqrt(max(cov[2, 2], 0.0) + straight_length_sd_m**2)),
+        tilt_cov_rad2=tilt,
+    )
+
+
+def straight_length_sd(rms_m: float, degree: int, n_samples: int) -> float:
+    """Standard uncertainty [m] of a fitted model's value from its residuals.
+
+    ``σ/√3`` per coordinate (the residual RMS is 3-D) times ``√(parameters / samples)``, the usual
+    size of a least-squares prediction's error at a point well inside the data.
+    """
+    return float(rms_m / np.sqrt(3.0) * np.sqrt((degree + 1) / max(n_samples, 1)))
+
+
+def _frame_on_axis(origin: FloatArray, z: FloatArray) -> FloatArray:
+    hint = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = hint - (hint @ z) * z
+    x = x / np.linalg.norm(x)
+    return make_transform(np.column_stack([x, np.cross(z, x), z]), origin)
