@@ -66,4 +66,5 @@ def test_bench_json_has_the_keys(capsys):
         assert key in data
     assert data["ticks"] == 300
     assert data["violations"] == 0
-    assert data["baseline_max_step_diff"] < 1e-3
+    # cvxpy solved the same QPs: the same tip motion to its own solver tolerance.
+    assert data["baseline_max_tip_motion_diff_rel"] < 1e-4

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from scipy.optimize import nnls
 
@@ -23,6 +23,12 @@ def _state_and_controller(kin, scene, joint_noise, cable, solver=SolverName.DAQP
     return kin.state(q), Controller(kin, fixtures, ControllerSettings(solver=solver))
 
 
+def _inside(ctrl, state, dt):
+    """Whether the zero step satisfies every row (the robot inside every fixture)."""
+    ctx = FixtureContext(state=state, dt=dt, dq_prior=np.zeros(N_Q))
+    return all(np.all(f.rows(ctx).h <= 0.0) for f in ctrl.fixtures)
+
+
 @settings(
     max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )
@@ -33,17 +39,18 @@ def _state_and_controller(kin, scene, joint_noise, cable, solver=SolverName.DAQP
     dt=st.sampled_from([0.002, 0.008, 0.02]),
 )
 def test_every_returned_step_satisfies_every_hard_row(kin, scene, joint_noise, cable, command, dt):
-    """Either every hard row holds within tolerance, or the status does not move and dq is zero."""
+    """Inside every fixture, the tick returns a step that may be commanded and keeps every row.
+
+    (Zero is feasible there, so any other status would be a failure of the tick.)
+    """
     state, ctrl = _state_and_controller(kin, scene, joint_noise, cable)
+    assume(_inside(ctrl, state, dt))
     r = ctrl.solve(state, np.array(command), dt=dt)
+    assert r.status.moves, r.message
     ctx = FixtureContext(state=state, dt=dt, dq_prior=np.zeros(N_Q))
-    if r.status.moves:
-        for f in ctrl.fixtures:
-            G, h = f.rows(ctx)
-            assert np.min(G @ r.dq - h) >= -ctrl.settings.violation_tolerance, f.name
-    else:
-        assert np.all(r.dq == 0.0)
-        assert r.message
+    for f in ctrl.fixtures:
+        G, h = f.rows(ctx)
+        assert np.min(G @ r.dq - h) >= -ctrl.settings.violation_tolerance, f.name
 
 
 @settings(
@@ -59,12 +66,25 @@ def test_holding_still_is_feasible_inside_every_fixture(kin, scene, joint_noise,
     (The RCM's rows are an inscribed polygon, so "inside" is judged on the rows, not the circle.)
     """
     state, ctrl = _state_and_controller(kin, scene, joint_noise, cable)
-    ctx = FixtureContext(state=state, dt=0.008, dq_prior=np.zeros(N_Q))
-    inside = all(np.all(f.rows(ctx).h <= 0.0) for f in ctrl.fixtures)
+    assume(_inside(ctrl, state, 0.008))
     r = ctrl.solve(state, np.zeros(3), dt=0.008)
-    if inside:
-        assert r.status.moves
-        assert np.linalg.norm(r.dq) < 1e-9
+    assert r.status.moves, r.message
+    assert np.linalg.norm(r.dq) < 1e-9
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_outside_a_fixture_the_tick_still_says_why_it_holds(kin, scene, seed):
+    """Far outside the RCM no step can restore it within one tick: INFEASIBLE, zero step, named."""
+    rng = np.random.default_rng(seed)
+    q = np.array(scene.q_home, dtype=float)
+    q[6] = rng.uniform(0.0, 0.005)
+    state = kin.state(q)
+    offset = state.T_base_cdmbase[:3, 0] * 0.05  # p_RCM 50 mm off the shaft
+    fixtures = paper_fixtures(kin, p_rcm=scene.p_rcm + offset, entry_axis=scene.entry_axis)
+    r = Controller(kin, fixtures).solve(state, rng.normal(scale=2e-6, size=3), dt=0.008)
+    assert r.status is Status.INFEASIBLE
+    assert np.all(r.dq == 0.0)
+    assert "rcm" in r.conflicting and "rcm" in r.message
 
 
 def _kkt_residual(H, f, A, b, x):

@@ -59,7 +59,13 @@ def test_fixture_contract(cls, kin, scene):
     assert f.name in repr(f) and cls.__name__ in repr(f)
     # Inside the fixture at home, holding still is allowed.
     assert np.all(h <= 1e-12)
-    assert f.margin(ctx.state) >= 0.0
+    margins = f.named_margins(ctx.state)
+    if isinstance(f, JointVelocityLimits):  # judged on motion, not on a pose
+        assert margins == {}
+    else:  # strictly inside at home, reported in mm or degrees as the key says
+        assert f.margin(ctx.state) > 0.0
+        assert margins and all(v > 0.0 for v in margins.values())
+        assert all(k.endswith(("_mm", "_deg")) for k in margins)
 
 
 @pytest.mark.parametrize("cls", FIXTURE_CLASSES, ids=lambda c: c.__name__)
@@ -327,3 +333,32 @@ def test_raw_rows_bound_the_cable_step(kin, scene):
     assert r.status is Status.SOLVED
     assert r.dq[6] <= 1e-6 + 1e-15
     assert "cable_cap" in r.active
+
+
+def test_a_later_change_of_slack_weight_takes_effect(kin, scene):
+    """Re-weighting a soft fixture after the controller was built changes its next solve."""
+    q = home(scene)
+    st = kin.state(q)
+    depth = float((st.p_base - scene.p_rcm) @ scene.entry_axis)
+    wall = VirtualWall.at_depth(
+        scene.p_rcm, scene.entry_axis, depth + 0.005, hardness=Hardness.SOFT
+    )
+    vel = JointVelocityLimits.symmetric(kin, cable_speed_mps=0.001, arm_scale=0.01)
+    ctrl = _controller(kin, [vel, wall])
+    stiff = ctrl.solve(st, np.zeros(3), dt=0.008).slacks["wall"]
+    wall.slack_weight = 1e-12  # almost free to violate: the arm no longer strains to reach it
+    loose = ctrl.solve(st, np.zeros(3), dt=0.008).slacks["wall"]
+    assert loose > stiff + 1e-6
+
+
+def test_controllers_do_not_share_layout_state(kin, scene):
+    """Switching a fixture off in one controller leaves another controller's problem as it was."""
+    st = kin.state(home(scene))
+    a = paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis)
+    b = paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis)
+    ca, cb = _controller(kin, a), _controller(kin, b)
+    ra = ca.solve(st, np.array([2e-6, 0.0, 0.0]), dt=0.008)
+    a[2].enabled = False
+    assert "rcm" not in ca.solve(st, np.array([2e-6, 0.0, 0.0]), dt=0.008).fixture_names
+    rb = cb.solve(st, np.array([2e-6, 0.0, 0.0]), dt=0.008)
+    assert rb.fixture_names == ra.fixture_names and "rcm" in rb.fixture_names

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import shutil
 import socket
 import subprocess
 import sys
@@ -12,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cdp import free_port, screenshot
+from browser import free_port
 from tandem.kinematics import default_cdm
 from tandem.sim.campaign import TrialSpec, run_plan
 from tandem.sim.experiment import ExperimentSettings
@@ -71,31 +70,43 @@ def _problems(shot: Path) -> list[str]:
     return problems
 
 
-def _listening_addresses(port: int) -> set[str] | None:
-    """IPv4 addresses with a socket listening on ``port``, from /proc/net/tcp (None if absent)."""
-    table = Path("/proc/net/tcp")
-    if not table.exists():
-        return None
-    found = set()
-    for line in table.read_text().splitlines()[1:]:
-        local, state = line.split()[1], line.split()[3]
-        addr, port_hex = local.split(":")
-        if state == "0A" and int(port_hex, 16) == port:  # 0A = LISTEN
-            found.add(socket.inet_ntoa(bytes.fromhex(addr)[::-1]))
-    return found
+def _listening_addresses(port: int) -> set[str]:
+    """Addresses with a socket listening on ``port`` (from the kernel's socket table, psutil)."""
+    import psutil
+
+    return {
+        c.laddr.ip
+        for c in psutil.net_connections(kind="tcp")
+        if c.status == psutil.CONN_LISTEN and c.laddr.port == port
+    }
 
 
-def _chromium() -> str | None:
-    return shutil.which("chromium") or shutil.which("chromium-browser")
+def _wait_listening(port: int, timeout_s: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.2)
+    pytest.fail(f"nothing listened on port {port} within {timeout_s:.0f} s")
+
+
+def _screenshot_until_rendered(page, url: str, shot: Path, timeout_s: float = 60.0) -> None:
+    """Load ``url`` and screenshot it until the 3D scene has rendered (slow machines render late)."""
+    page.goto(url)
+    page.wait_for_selector("canvas", timeout=timeout_s * 1e3)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        page.wait_for_timeout(2000)
+        page.screenshot(path=str(shot))
+        if not _problems(shot) or time.monotonic() > deadline:
+            return
 
 
 def test_view_renders_the_recorded_scene_in_chromium(recorded_run):
     """`tandem view RUN --port N` serves on 127.0.0.1:N and Chromium renders the 3D scene."""
-    browser = _chromium()
-    if browser is None:
-        pytest.skip(
-            "Chromium is not installed and could not be installed (make test tries apt-get)"
-        )
+    from browser import page
+
     port = free_port()
     server = subprocess.Popen(
         [sys.executable, "-m", "tandem.cli.main", "view", str(recorded_run), "--port", str(port)],
@@ -103,24 +114,15 @@ def test_view_renders_the_recorded_scene_in_chromium(recorded_run):
         stderr=subprocess.DEVNULL,
     )
     try:
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline:
-            with socket.socket() as s:
-                if s.connect_ex(("127.0.0.1", port)) == 0:
-                    break
-            time.sleep(0.2)
-        else:
-            pytest.fail("tandem view did not start listening within 30 s")
-        # It listens on the loopback address only (read from the kernel's socket table; no
-        # traffic to any other address is needed to tell).
-        listening = _listening_addresses(port)
-        if listening is not None:
-            assert listening == {"127.0.0.1"}, listening
+        _wait_listening(port)
+        # It listens on the loopback address only (the kernel's socket table tells; no traffic
+        # to any other address is needed).
+        assert _listening_addresses(port) == {"127.0.0.1"}
         ARTIFACTS.mkdir(exist_ok=True)
         shot = ARTIFACTS / "viewer.png"
         shot.unlink(missing_ok=True)
-        screenshot(browser, f"http://127.0.0.1:{port}/", shot, ready=lambda p: not _problems(p))
-        assert shot.is_file()
+        with page() as p:
+            _screenshot_until_rendered(p, f"http://127.0.0.1:{port}/", shot)
         problems = _problems(shot)
         assert not problems, f"{', '.join(problems)} (screenshot: {shot})"
     finally:

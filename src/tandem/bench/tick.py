@@ -36,7 +36,7 @@ class BenchResult:
     solve_us: FloatArray
     solver_medians_us: dict[str, float]
     baseline_us: FloatArray
-    baseline_max_step_diff: float
+    baseline_tip_motion_diff: float
     violations: int
     not_solved: int
     machine: dict[str, Any] = field(default_factory=dict)
@@ -63,7 +63,7 @@ class BenchResult:
             "baseline_solve_median_us": float(np.median(self.baseline_us))
             if self.baseline_us.size
             else float("nan"),
-            "baseline_max_step_diff": self.baseline_max_step_diff,
+            "baseline_max_tip_motion_diff_rel": self.baseline_tip_motion_diff,
             "speedup_tick_vs_baseline_solve": float(
                 np.median(self.baseline_us) / np.median(self.tick_us)
             )
@@ -156,7 +156,7 @@ def run(ticks: int = 10_000, baseline_ticks: int = 2_000, seed: int = 0) -> Benc
         solve_us=solve_us,
         solver_medians_us=medians,
         baseline_us=baseline_us,
-        baseline_max_step_diff=diff,
+        baseline_tip_motion_diff=diff,
         violations=violations,
         not_solved=not_solved,
         machine=machine_info(),
@@ -185,7 +185,8 @@ def _baseline(
     out = np.empty(len(qs))
     worst = 0.0
     for i, (q, c) in enumerate(zip(qs, cmds, strict=True)):
-        ctrl.solve(kin.state(q), c, dt=dt)  # assemble exactly the QP the tick solved
+        state = kin.state(q)
+        ctrl.solve(state, c, dt=dt)  # assemble exactly the QP the tick solved
         L.value = np.linalg.cholesky(ctrl._H)
         f.value = ctrl._f.copy()
         A.value = ctrl._A.copy()
@@ -194,5 +195,9 @@ def _baseline(
         prob.solve(warm_start=True)
         out[i] = (time.perf_counter() - t0) * 1e6
         if x.value is not None:
-            worst = max(worst, float(np.max(np.abs(x.value - steps[i]))))
+            # Compared where the objective is: the tip motion, relative to the request (joint
+            # space differences along the weakly regularised redundant directions are allowed).
+            J = state.tip_position_jacobian
+            gap = np.linalg.norm(J @ (x.value - steps[i])) / np.linalg.norm(c)
+            worst = max(worst, float(gap))
     return out, worst

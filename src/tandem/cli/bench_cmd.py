@@ -69,7 +69,10 @@ def run_bench_command(args: argparse.Namespace, console: Console) -> int:
         table.add_row(f"solve median, {name} (us)", f"{value:.1f}")
     table.add_row("ticks", str(s["ticks"]))
     table.add_row("violations", str(s["violations"]))
-    table.add_row("baseline max |dq difference|", f"{s['baseline_max_step_diff']:.2e}")
+    table.add_row(
+        "baseline tip motion difference (max, relative)",
+        f"{s['baseline_max_tip_motion_diff_rel']:.2e}",
+    )
     console.print(table)
     m = s["machine"]
     console.print(

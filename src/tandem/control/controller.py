@@ -102,9 +102,10 @@ class Controller:
 
     # -- layout -------------------------------------------------------------------------------
     def _layout(self) -> None:
-        if Fixture.revision == self._layout_revision:
+        revision = sum(f.revision for f in self.fixtures)  # each change raises one fixture's
+        if revision == self._layout_revision:
             return
-        self._layout_revision = Fixture.revision
+        self._layout_revision = revision
         on = [f for f in self.fixtures if f.enabled]
         self._on = on
         soft = [f for f in on if f.hardness is Hardness.SOFT]
