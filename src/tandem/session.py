@@ -39,6 +39,7 @@ from tandem.control import (
     build_controller,
 )
 from tandem.errors import InvalidInputError
+from tandem.fixtures.base import Hardness
 from tandem.hardware.interfaces import TIP_TOOL, DeviceError
 from tandem.io.runlog import RunLogObserver, RunLogWriter, write_json_atomic
 from tandem.kinematics import CDMModel, arm_model
@@ -51,6 +52,16 @@ from tandem.sim.campaign import resolve_path
 from tandem.sim.experiment import SimTrial, build_trial, trial_result, true_calibration
 
 FloatArray = NDArray[np.float64]
+
+#: How far outside a hard fixture the start pose may lie [m, rad] (encoder and rounding noise).
+START_POSE_TOLERANCE = 1e-5
+#: The configuration keys that set each of the paper's fixtures.
+_FIXTURE_KEYS = {
+    "position_limits": "fixtures.cable_min_mm, fixtures.cable_max_mm and the arm's joint limits",
+    "rcm": "fixtures.rcm_radius_mm",
+    "axis_cone": "fixtures.axis_tolerance_deg",
+    "wall": "fixtures.wall_depth_mm",
+}
 
 
 def _anatomy_for(cfg: RunConfig) -> Anatomy:
@@ -133,16 +144,9 @@ class Session:
 
     @classmethod
     def _open_hardware(cls, cfg: RunConfig, cdm: CDMModel) -> Session:
-        from tandem.sim.paths import PAPER_PATHS, check_path, load_path_csv, paper_path
-
         calibration = calibration_from_files(cfg, cdm)
         anatomy = _anatomy_for(cfg)
-        if cfg.run.path in PAPER_PATHS:
-            name, waypoints = cfg.run.path, paper_path(cfg.run.path, cdm)
-        else:
-            waypoints = load_path_csv(cfg.run.path, builtins=tuple(PAPER_PATHS))
-            name = Path(cfg.run.path).stem
-        check_path(waypoints, cdm, anatomy)
+        name, waypoints = resolve_path(cfg.run.path, cdm, anatomy)
         arm_name = cfg.devices.arm.model if cfg.devices.arm.kind == "ur_rtde" else "ur5"
         kin = calibration.kinematics(arm_name)
         steps = step_settings(cfg)
@@ -271,6 +275,44 @@ class Session:
         )
         return rows, ok
 
+    def check_start_pose(self) -> None:
+        """Refuse (before anything moves) to start from a pose outside a hard fixture.
+
+        Raises:
+            InvalidInputError: the current pose lies outside a hard fixture or the kinematic
+                model; the message names the fixtures, their margins and the keys that set them.
+
+        """
+        dev = self.runner.devices
+        try:
+            q = np.concatenate([dev.arm.read().q, [dev.cable.read().length_m]])
+        except DeviceError:
+            return  # the run itself reports the device (and stops it)
+        try:
+            state = self.runner.controller.kinematics.state(q)
+        except InvalidInputError as exc:
+            raise InvalidInputError(
+                f"the current pose is outside the kinematic model ({exc}); nothing moved"
+            ) from None
+        outside = []
+        for f in self.runner.controller.fixtures:
+            if not f.enabled or f.hardness is not Hardness.HARD:
+                continue
+            margin = f.margin(state)
+            if margin < -START_POSE_TOLERANCE:
+                shown = ", ".join(f"{k} {v:.3f}" for k, v in f.named_margins(state, margin).items())
+                outside.append(
+                    f"{f.name!r} ({shown}; set by {_FIXTURE_KEYS.get(f.name, 'fixtures')})"
+                )
+        if outside:
+            raise InvalidInputError(
+                "the current pose lies outside the hard fixture"
+                + ("s " if len(outside) > 1 else " ")
+                + "; ".join(outside)
+                + ": nothing moved. Bring the robot inside (tandem run --check shows every "
+                "margin) or change the limits"
+            )
+
     # -- running --------------------------------------------------------------------------------
     def run(
         self,
@@ -280,7 +322,14 @@ class Session:
         console: Console | None = None,
         observers: list[Observer] | None = None,
     ) -> dict[str, Any]:
-        """Run to the end; log, stream, and write the summary on every exit path."""
+        """Run to the end; log, stream, and write the summary on every exit path.
+
+        Raises:
+            InvalidInputError: the current pose lies outside a hard fixture (nothing moved, nothing
+                was written).
+
+        """
+        self.check_start_pose()
         runner = self.runner
         extra: list[Observer] = list(observers or [])
         tracked: TrackedError | None = None

@@ -79,6 +79,13 @@ def _describe(error: Any) -> str:
         hint = f"; did you mean {close[0]!r}?" if close else ""
         where = ".".join(parent) or "the top level"
         return f"unknown key {key} (known keys in {where}: {', '.join(known)}){hint}"
+    if kind in ("union_tag_invalid", "union_tag_not_found"):  # a table's ``kind``
+        _, models = _walk(loc)
+        tags = ", ".join(repr(t) for t in (_tag(m) for m in models) if t is not None)
+        value = error.get("input")
+        if kind == "union_tag_not_found" or not isinstance(value, dict):
+            return f"{key}.kind is missing: set it to one of {tags}"
+        return f"{key}.kind = {value.get('kind')!r} is not a known kind; use one of {tags}"
     message = str(error["msg"]).removeprefix("Value error, ")
     if kind in ("value_error", "assertion_error") and not keys:
         return message
@@ -171,7 +178,9 @@ def resolve_paths(config: RunConfig, base: Path) -> RunConfig:
             }
         )
     }
-    if config.run.path not in ("paper1", "paper2"):
+    from tandem.sim.paths import BUILTIN_PATHS
+
+    if config.run.path not in BUILTIN_PATHS:
         updates["run"] = config.run.model_copy(update={"path": _resolve(config.run.path, base)})
     tracker = config.devices.tracker
     if tracker.kind == "ndi":

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from tandem.anatomy import Anatomy
 from tandem.calibration.system import SystemCalibration
 from tandem.errors import InvalidInputError
 from tandem.io.runlog import RunLogObserver, RunLogWriter
@@ -23,8 +24,9 @@ from tandem.sim.experiment import (
     trial_result,
     true_calibration,
 )
-from tandem.sim.paths import PAPER_PATHS, check_path, load_path_csv, paper_path
+from tandem.sim.paths import BUILTIN_PATHS, PAPER_PATHS, check_path, load_path_csv, paper_path
 from tandem.sim.scene import Scene
+from tandem.sim.stress import STRESS_PATHS, stress_path
 
 FloatArray = NDArray[np.float64]
 
@@ -41,12 +43,23 @@ class TrialSpec:
     seed: int
 
 
-def resolve_path(name_or_file: str, cdm: CDMModel, scene: Scene) -> tuple[str, FloatArray]:
-    """``paper1``/``paper2`` or a CSV file → (name, waypoints); a bad or unreachable file raises."""
+def resolve_path(
+    name_or_file: str, cdm: CDMModel, scene: Scene | Anatomy
+) -> tuple[str, FloatArray]:
+    """A built-in path (``paper1``, ``paper2``, ``stress-*``) or a CSV file → (name, waypoints).
+
+    A malformed file, or one whose waypoints or segments cannot be reached, raises before
+    anything moves.
+    """
+    anatomy = scene if isinstance(scene, Anatomy) else scene.anatomy
     if name_or_file in PAPER_PATHS:
         return name_or_file, paper_path(name_or_file, cdm)
-    points = load_path_csv(name_or_file, builtins=tuple(PAPER_PATHS))
-    check_path(points, cdm, scene.anatomy)
+    if name_or_file in STRESS_PATHS:
+        points = stress_path(name_or_file, cdm, anatomy)
+        check_path(points, cdm, anatomy)
+        return name_or_file, points
+    points = load_path_csv(name_or_file, builtins=BUILTIN_PATHS)
+    check_path(points, cdm, anatomy)
     return Path(name_or_file).stem, points
 
 

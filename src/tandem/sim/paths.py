@@ -40,6 +40,10 @@ class Curve:
     wave: tuple[float, float] = (0.0, 0.0)
 
 
+#: The stress paths' names (:mod:`tandem.sim.stress` builds them).
+STRESS_PATH_NAMES: tuple[str, ...] = ("stress-cone", "stress-wall", "stress-cable")
+
+
 def _deg(pair: tuple[float, float]) -> tuple[float, float]:
     return float(np.deg2rad(pair[0])), float(np.deg2rad(pair[1]))
 
@@ -63,7 +67,12 @@ PAPER_PATHS: dict[str, tuple[tuple[Curve, ...], int]] = {
 }
 
 
-def _curve_points(curve: Curve, cdm: CDMModel, n: int = 400) -> FloatArray:
+#: Every name ``--path`` knows besides a CSV file.
+BUILTIN_PATHS: tuple[str, ...] = (*PAPER_PATHS, *STRESS_PATH_NAMES)
+
+
+def curve_points(curve: Curve, cdm: CDMModel, n: int = 400) -> FloatArray:
+    """(n, 3) points along a curve (cup frame [m])."""
     t = np.linspace(0.0, 1.0, n)
     out = np.empty((n, 3))
     for i, ti in enumerate(t):
@@ -93,7 +102,7 @@ def paper_path(name: str, cdm: CDMModel) -> FloatArray:
         raise UnknownNameError(
             f"unknown path {name!r}; built-in paths: {', '.join(PAPER_PATHS)} (or a CSV file)"
         ) from None
-    dense = np.vstack([_curve_points(c, cdm) for c in curves])
+    dense = np.vstack([curve_points(c, cdm) for c in curves])
     return resample(dense, n)
 
 
@@ -104,6 +113,9 @@ def path_length(points: FloatArray) -> float:
 
 #: The most waypoints a path may have (a dense 0.1 mm path of 1 m has 10,000).
 MAX_WAYPOINTS = 10_000
+#: Waypoint coordinates beyond this [mm] are refused as the file is read: the reachable workspace
+#: spans a few centimetres, and absurd values (1e308) would overflow the workspace arithmetic.
+MAX_COORDINATE_MM = 1000.0
 #: Path segments are checked for reachability at points this far apart at most [m].
 SEGMENT_CHECK_STEP_M = 0.00025
 
@@ -127,6 +139,14 @@ def load_path_csv(path: str | Path, *, builtins: tuple[str, ...] = ()) -> FloatA
         shown = ", ".join(format_number(v) for v in values[bad][0])
         raise InvalidInputError(
             f"path file {path} line {lines[bad][0]}: values must be finite; got ({shown})"
+        )
+    far = np.any(np.abs(values) > MAX_COORDINATE_MM, axis=1)
+    if far.any():
+        shown = ", ".join(format_number(v) for v in values[far][0])
+        raise InvalidInputError(
+            f"path file {path} line {lines[far][0]}: each coordinate must lie within "
+            f"{MAX_COORDINATE_MM:g} mm of the hole centre (the reachable workspace spans a few "
+            f"centimetres); got ({shown}) mm"
         )
     if len(values) < 2:
         raise InvalidInputError(
