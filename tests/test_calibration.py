@@ -20,6 +20,7 @@ from tandem.calibration import (
 )
 from tandem.calibration.cdm_fit import read_samples_csv, write_samples_csv
 from tandem.calibration.exceptions import CalibrationInputError
+from tandem.calibration.pivot import PoorFitWarning
 from tandem.calibration.poses import SkippedRowsWarning
 from tandem.cli.main import main
 from tandem.kinematics import CDMModel, CDMParameters
@@ -93,7 +94,9 @@ def test_ransac_rejects_gross_outliers(scene):
         oracle = pivot_calibration(T[clean])
         same += np.linalg.norm(r.pivot_point - oracle.pivot_point) < 1e-5
         ok += np.linalg.norm(r.pivot_point - truth) < 0.0006
-        bad_aos += np.linalg.norm(pivot_calibration(T).pivot_point - truth) > 0.0006
+        with pytest.warns(PoorFitWarning, match="bad fit"):  # the ruined fit is flagged
+            aos = pivot_calibration(T)
+        bad_aos += np.linalg.norm(aos.pivot_point - truth) > 0.0006
     assert same / len(SEEDS) >= 0.95
     assert ok / len(SEEDS) >= 0.8
     assert bad_aos / len(SEEDS) > 0.5

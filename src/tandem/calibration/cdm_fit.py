@@ -26,12 +26,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import least_squares, lsq_linear
+from scipy.special import comb
 
 from tandem.calibration.exceptions import CalibrationInputError
 from tandem.calibration.poses import SkippedRowsWarning
 from tandem.errors import InvalidInputError
-from tandem.io.csvfile import read_numeric_csv, write_numeric_csv
-from tandem.kinematics.cdm import CDMForm, CDMModel, CDMParameters, bernstein_basis
+from tandem.io.csvfile import format_number, read_numeric_csv, write_numeric_csv
+from tandem.kinematics.cdm import CDMForm, CDMModel, CDMParameters
 
 FloatArray = NDArray[np.float64]
 SAMPLES_HEADER = ("cable_mm", "x_mm", "y_mm", "z_mm")
@@ -62,11 +63,32 @@ class CDMFitResult:
 
 
 def read_samples_csv(path: str | Path) -> tuple[FloatArray, FloatArray]:
-    """Read ``cable_mm,x_mm,y_mm,z_mm``: (N,) cable [m] and (N, 3) tip [m]; NaN rows skipped."""
+    """Read ``cable_mm,x_mm,y_mm,z_mm``: (N,) cable [m] and (N, 3) tip [m]; NaN rows skipped.
+
+    Raises:
+        CalibrationInputError: a malformed file, an infinite value, or a negative cable length
+            (the cable is pulled from the straight CDM, so ``cable_mm`` >= 0), naming the line.
+
+    """
     try:
-        data, _ = read_numeric_csv(path, SAMPLES_HEADER, what="CDM sample file")
+        data, lines = read_numeric_csv(path, SAMPLES_HEADER, what="CDM sample file")
     except InvalidInputError as exc:
         raise CalibrationInputError(str(exc)) from None
+    infinite = np.flatnonzero(np.any(np.isinf(data), axis=1))
+    if infinite.size:
+        i = int(infinite[0])
+        raise CalibrationInputError(
+            f"CDM sample file {path} line {lines[i]}: values must be finite numbers (or nan: tip "
+            f"not visible); got {','.join(format_number(v) for v in data[i])}"
+        )
+    negative = np.flatnonzero(data[:, 0] < 0.0)
+    if negative.size:
+        i = int(negative[0])
+        more = f" ({negative.size} rows are negative)" if negative.size > 1 else ""
+        raise CalibrationInputError(
+            f"CDM sample file {path} line {lines[i]}: cable_mm must be >= 0 (the cable length "
+            f"pulled from the straight CDM); got {data[i, 0]:g}{more}"
+        )
     ok = np.all(np.isfinite(data), axis=1)
     if (~ok).any():
         warnings.warn(
@@ -87,7 +109,7 @@ def _bernstein_design(l: FloatArray, degree: int, norm: float) -> FloatArray:
     """(N, degree + 1) Bernstein basis at every sample (vectorised ``bernstein_basis``)."""
     s = (np.asarray(l, dtype=np.float64) / norm)[:, None]
     k = np.arange(degree + 1)[None, :]
-    binom = bernstein_basis(0.5, degree) / 0.5**degree  # C(n, k)
+    binom = comb(degree, np.arange(degree + 1))
     return np.asarray(binom[None, :] * s**k * (1.0 - s) ** (degree - k), dtype=np.float64)
 
 
@@ -169,6 +191,11 @@ def fit_cdm(
         )
     ok = np.isfinite(l) & np.all(np.isfinite(P), axis=1)
     l, P = l[ok], P[ok]
+    if np.any(l < 0.0):
+        raise CalibrationInputError(
+            f"CDM fit needs cable lengths >= 0 m (pulled from the straight CDM); {int((l < 0).sum())} "
+            f"are negative, the smallest {float(l.min()) * 1e3:g} mm"
+        )
     if l.size < MIN_SAMPLES:
         raise CalibrationInputError(f"CDM fit needs at least {MIN_SAMPLES} samples; got {l.size}")
     if np.ptp(l) < 1e-4:

@@ -4,12 +4,18 @@ A tool whose tip (here: the centre of the digitizer's 5 mm ball seated in the sc
 a fixed point while the tool is pivoted gives, for every tracked pose ``(R_i, t_i)``,
 ``R_i t_tip + t_i = p_pivot``: the tip offset in the tool frame and the pivot point in the
 tracker frame.
+
+Every method refuses poses that cannot determine the answer (too few, or rotations about a single
+axis or none at all). A fit whose RMS residual exceeds :data:`RMS_WARNING_M` raises a
+:class:`PoorFitWarning`: the tip probably moved in the hole, or some poses are outliers.
 """
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from enum import Enum
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -19,6 +25,30 @@ from tandem.calibration.exceptions import CalibrationInputError
 
 FloatArray = NDArray[np.float64]
 MIN_POSES = 3
+#: The sphere fit has four unknowns (centre and radius): it needs at least this many poses.
+MIN_SPHERE_POSES = 4
+#: An RMS residual above this [m] means a bad fit (a seated 5 mm ball on a tracker of ~0.25 mm
+#: RMS noise fits within a few tenths of a millimetre): it is reported with a warning.
+RMS_WARNING_M = 0.001
+#: Relative (and, for a zero matrix, absolute) floor of the smallest singular value.
+_RANK_TOLERANCE = 1e-9
+_NOT_CONSTRAINED = (
+    "pivot poses do not constrain the pivot: the tool must be pivoted about at least two "
+    "different axes (the poses' rotations are (nearly) about a single axis, or the same)"
+)
+
+
+class PoorFitWarning(UserWarning):
+    """A calibration fitted its data badly (large residuals); the message says how badly."""
+
+
+def _rank_deficient(sv: NDArray[np.floating[Any]]) -> bool:
+    """Whether singular values ``sv`` (descending) leave the system under-determined.
+
+    The floor is relative to the largest value but never below ``_RANK_TOLERANCE`` itself, so an
+    all-zero matrix (every pose the same) counts as rank-deficient.
+    """
+    return bool(sv[-1] < _RANK_TOLERANCE * max(float(sv[0]), 1.0))
 
 
 class PivotMethod(Enum):
@@ -75,11 +105,8 @@ def _aos(T: FloatArray) -> tuple[FloatArray, FloatArray]:
     A[:, 3:] = -np.tile(np.eye(3), (n, 1))
     b = -T[:, :3, 3].reshape(3 * n)
     sv = np.linalg.svd(A, compute_uv=False)
-    if sv[-1] < 1e-9 * sv[0]:
-        raise CalibrationInputError(
-            "pivot poses do not constrain the pivot: the tool must be pivoted about at least two "
-            "different axes (the poses' rotations are (nearly) about a single axis)"
-        )
+    if _rank_deficient(sv):
+        raise CalibrationInputError(_NOT_CONSTRAINED)
     x, *_ = np.linalg.lstsq(A, b, rcond=None)
     return x[:3], x[3:]
 
@@ -89,24 +116,30 @@ def _two_step(T: FloatArray) -> tuple[FloatArray, FloatArray]:
     i, j = np.triu_indices(T.shape[0], k=1)
     A = (R[i] - R[j]).reshape(-1, 3)
     b = (t[j] - t[i]).reshape(-1)
+    # Every row is a difference of two rotations: all zero when the poses do not rotate.
     sv = np.linalg.svd(A, compute_uv=False)
-    if sv[-1] < 1e-9 * sv[0]:
-        raise CalibrationInputError(
-            "pivot poses do not constrain the tip: pivot the tool about at least two axes"
-        )
+    if _rank_deficient(sv):
+        raise CalibrationInputError(_NOT_CONSTRAINED)
     tip, *_ = np.linalg.lstsq(A, b, rcond=None)
     pivot = np.asarray(np.mean(R @ tip + t, axis=0), dtype=np.float64)
     return np.asarray(tip, dtype=np.float64), pivot
 
 
 def _sphere(T: FloatArray) -> tuple[FloatArray, FloatArray]:
+    if T.shape[0] < MIN_SPHERE_POSES:
+        raise CalibrationInputError(
+            f"the sphere fit needs at least {MIN_SPHERE_POSES} visible poses (a sphere has four "
+            f"unknowns); got {T.shape[0]}; take more poses or use --method aos"
+        )
     t = T[:, :3, 3]
     # |t|² = 2 c·t + k with k = r² - |c|²: linear in (c, k).
     A = np.column_stack([2.0 * t, np.ones(t.shape[0])])
     b = np.einsum("ij,ij->i", t, t)
     sv = np.linalg.svd(A, compute_uv=False)
-    if sv[-1] < 1e-9 * sv[0]:
-        raise CalibrationInputError("tool origins do not span a sphere: pivot about two axes")
+    if _rank_deficient(sv):
+        raise CalibrationInputError(
+            "tool origins do not span a sphere: pivot the tool about at least two different axes"
+        )
     x, *_ = np.linalg.lstsq(A, b, rcond=None)
     centre = x[:3]
     tip = np.mean(np.einsum("nji,nj->ni", T[:, :3, :3], centre - t), axis=0)
@@ -129,6 +162,24 @@ def pivot_calibration(
     RANSAC fits the one-step model to random triples of poses, keeps the largest set whose
     residuals are below ``ransac_threshold_m``, then refits on that set and re-selects the poses
     within the threshold until the set no longer changes.
+
+    Args:
+        T_tracker_tool: (N, 4, 4) tool poses in the tracker frame [m]; NaN poses are ignored.
+        method: the algorithm.
+        ransac_threshold_m: RANSAC's inlier threshold [m].
+        ransac_iterations: RANSAC's random triples.
+        seed: RANSAC's random seed.
+
+    Returns:
+        The pivot point, the tip offset and the residuals.
+
+    Raises:
+        CalibrationInputError: the poses cannot determine the pivot (too few, or not rotating
+            about two different axes).
+
+    Warns:
+        PoorFitWarning: the RMS residual exceeds :data:`RMS_WARNING_M`.
+
     """
     T = _check(T_tracker_tool)
     if method is not PivotMethod.RANSAC:
@@ -161,4 +212,13 @@ def pivot_calibration(
                 break
             inliers = new
     rms = float(np.sqrt(np.mean(res[inliers] ** 2)))
+    if rms > RMS_WARNING_M:
+        hint = "" if method is PivotMethod.RANSAC else " or --method ransac for outliers"
+        warnings.warn(
+            f"pivot calibration ({method.value}): RMS residual {rms * 1e3:.3g} mm is above "
+            f"{RMS_WARNING_M * 1e3:g} mm, a bad fit (did the tip move in the hole, or are some "
+            f"poses outliers?); check the poses{hint}",
+            PoorFitWarning,
+            stacklevel=2,
+        )
     return PivotResult(pivot, tip, rms, res, inliers, method)

@@ -2,7 +2,7 @@
 
 A row of NaN means the tool was not visible; such rows are skipped with a warning. Quaternions may
 be slightly un-normalised (NDI reports them so); one whose norm is not within 1 ± 0.01 is not a
-rotation and is refused.
+rotation and is refused. Errors name the file line (the header is line 1), as path errors do.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from tandem.calibration.exceptions import CalibrationInputError
 from tandem.errors import InvalidInputError
-from tandem.io.csvfile import read_numeric_csv, write_numeric_csv
+from tandem.io.csvfile import format_number, read_numeric_csv, write_numeric_csv
 
 FloatArray = NDArray[np.float64]
 HEADER = ("qw", "qx", "qy", "qz", "x_mm", "y_mm", "z_mm")
@@ -28,16 +28,40 @@ class SkippedRowsWarning(UserWarning):
 
 
 def transforms_from_rows(
-    rows: FloatArray, *, source: str = "poses"
+    rows: FloatArray, *, source: str = "poses", lines: NDArray[np.int64] | None = None
 ) -> tuple[FloatArray, NDArray[np.bool_]]:
     """(N, 7) rows → (N, 4, 4) transforms in metres and a mask of the visible rows.
 
     Invisible rows (any NaN) give NaN transforms and ``False`` in the mask.
+
+    Args:
+        rows: (N, 7) ``qw,qx,qy,qz,x_mm,y_mm,z_mm``.
+        source: what the rows are, for error messages (e.g. ``pose file F``).
+        lines: (N,) the file line of each row, named in errors ("line 3"); without it errors
+            name the row ("row 1", counting from 1).
+
+    Returns:
+        (N, 4, 4) transforms [m] (NaN where not visible) and the (N,) visible mask.
+
+    Raises:
+        CalibrationInputError: wrong shape, an infinite value, or a quaternion that is not a
+            rotation.
+
     """
     rows = np.asarray(rows, dtype=np.float64)
     if rows.ndim != 2 or rows.shape[1] != 7:
         raise CalibrationInputError(
             f"{source}: expected 7 columns {','.join(HEADER)}; got {rows.shape}"
+        )
+
+    def where(i: int) -> str:
+        return f"{source} line {int(lines[i])}" if lines is not None else f"{source} row {i + 1}"
+
+    infinite = np.flatnonzero(np.any(np.isinf(rows), axis=1))
+    if infinite.size:
+        raise CalibrationInputError(
+            f"{where(int(infinite[0]))}: values must be finite numbers (or nan: tool not "
+            f"visible); got {','.join(format_number(v) for v in rows[infinite[0]])}"
         )
     visible = np.all(np.isfinite(rows), axis=1)
     T = np.full((rows.shape[0], 4, 4), np.nan)
@@ -46,7 +70,7 @@ def transforms_from_rows(
         norm = float(np.sqrt(qw * qw + qx * qx + qy * qy + qz * qz))
         if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
             raise CalibrationInputError(
-                f"{source} row {i + 1}: quaternion ({qw:g}, {qx:g}, {qy:g}, {qz:g}) has norm "
+                f"{where(int(i))}: quaternion ({qw:g}, {qx:g}, {qy:g}, {qz:g}) has norm "
                 f"{norm:.4g}; a rotation needs norm 1 (within {QUATERNION_NORM_TOLERANCE})"
             )
         T[i] = np.eye(4)
@@ -65,18 +89,26 @@ def rows_from_transforms(T: FloatArray) -> FloatArray:
 def read_poses_csv(path: str | Path) -> tuple[FloatArray, NDArray[np.bool_]]:
     """Read a pose file: (N, 4, 4) transforms [m] (NaN where not visible) and the visible mask."""
     try:
-        values, _ = read_numeric_csv(path, HEADER, what="pose file")
+        values, lines = read_numeric_csv(path, HEADER, what="pose file")
     except InvalidInputError as exc:
         raise CalibrationInputError(str(exc)) from None
-    T, visible = transforms_from_rows(values, source=f"pose file {path}")
+    T, visible = transforms_from_rows(values, source=f"pose file {path}", lines=lines)
     hidden = int((~visible).sum())
     if hidden:
         warnings.warn(
-            f"pose file {path}: {hidden} of {len(visible)} rows are NaN (tool not visible) and were skipped",
+            f"pose file {path}: {hidden} of {len(visible)} rows are NaN (tool not visible) and "
+            f"were skipped ({_lines_text(lines[~visible])})",
             SkippedRowsWarning,
             stacklevel=2,
         )
     return T, visible
+
+
+def _lines_text(lines: NDArray[np.int64], shown: int = 5) -> str:
+    """``line 3`` / ``lines 3, 5, 9`` / ``lines 3, 5, 9, 10, 11 and 4 more``."""
+    head = ", ".join(str(int(n)) for n in lines[:shown])
+    more = f" and {len(lines) - shown} more" if len(lines) > shown else ""
+    return f"line{'s' if len(lines) > 1 else ''} {head}{more}"
 
 
 def write_poses_csv(path: str | Path, T: FloatArray) -> None:

@@ -6,44 +6,133 @@ import argparse
 import json
 import warnings
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 import numpy as np
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
+
+from tandem.cli.common import non_negative_int, output_dir, output_file
+from tandem.errors import InvalidInputError
+
+EXIT_STATUS = (
+    "Exit status: 0 done; 2 bad input (the message names the file, the line and what is "
+    "allowed; nothing is written). Warnings (skipped rows, a poor fit) go to stderr, before the "
+    "result."
+)
 
 
 def add_parser(sub: Any) -> None:
     """Register ``calibrate`` and its subcommands."""
-    cal = sub.add_parser("calibrate", help="pivot, hand-eye and CDM calibration from CSV files")
+    cal = sub.add_parser(
+        "calibrate",
+        help="pivot, hand-eye and CDM calibration from CSV files",
+        description="The calibrations of paper §IV from tracker, robot and bending data in CSV "
+        "files (millimetres; poses as qw,qx,qy,qz,x_mm,y_mm,z_mm, a row of nan where the tool "
+        f"was not visible). {EXIT_STATUS}",
+    )
     csub = cal.add_subparsers(dest="what", metavar="WHAT", required=True)
 
-    pv = csub.add_parser("pivot", help="pivot calibration of a tracked tool (p_RCM)")
-    pv.add_argument("--poses", required=True, help="poses CSV qw,qx,qy,qz,x_mm,y_mm,z_mm")
-    pv.add_argument(
-        "--method", default="aos", help="aos | two-step | sphere | ransac (default: aos)"
+    pv = csub.add_parser(
+        "pivot",
+        help="pivot calibration of a tracked tool (p_RCM)",
+        description="Pivot calibration: the digitizer's ball is seated in the screw hole and the "
+        "tool pivoted about it. Gives the pivot point in the tracker frame, which is p_RCM, the "
+        "origin of the cup frame (the centre of the screw hole; the cup frame's z is the entry "
+        "axis into the cup), and the tip offset in the tool frame. At least 3 poses (4 for "
+        "sphere), rotated about at least two different axes; an RMS residual above 1 mm is "
+        f"warned about as a bad fit. {EXIT_STATUS}",
     )
-    pv.add_argument("--json", dest="json_file", help="write the result as JSON")
+    pv.add_argument(
+        "--poses", required=True, metavar="FILE", help="poses CSV qw,qx,qy,qz,x_mm,y_mm,z_mm"
+    )
+    pv.add_argument(
+        "--method",
+        default="aos",
+        help="aos (algebraic one-step) | two-step | sphere (fit of the tool origins) | ransac "
+        "(one-step inside RANSAC, for outliers) (default: aos)",
+    )
+    pv.add_argument(
+        "--json", dest="json_file", metavar="FILE", help="write the result as JSON to this file"
+    )
 
-    he = csub.add_parser("handeye", help="hand-eye + robot-world calibration (F_Base and F_TR)")
-    he.add_argument("--robot", required=True, help="robot flange poses CSV (T_base_flange)")
-    he.add_argument("--tracker", required=True, help="tracked jig poses CSV (T_ref_jig), same rows")
+    he = csub.add_parser(
+        "handeye",
+        help="hand-eye + robot-world calibration (F_Base and F_TR)",
+        description="Hand-eye and robot-world calibration from one run: a jig seated in the CDM "
+        "channel is tracked while the robot moves through poses rotated about at least two "
+        "different axes. Row i of the robot file pairs with row i of the tracker file. Gives "
+        "F_Base (T_flange_jig) and F_TR (T_tracker_base), translations in mm. "
+        f"{EXIT_STATUS}",
+    )
+    he.add_argument(
+        "--robot",
+        required=True,
+        metavar="FILE",
+        help="robot flange poses CSV (T_base_flange)",
+    )
+    he.add_argument(
+        "--tracker",
+        required=True,
+        metavar="FILE",
+        help="tracked jig poses CSV (T_ref_jig), same rows",
+    )
     he.add_argument(
         "--method",
         default="shah",
-        help="OpenCV start: shah | li (robot-world) | tsai | park | horaud | andreff | daniilidis",
+        help="OpenCV's closed-form start: shah | li (robot-world) | tsai | park | horaud | "
+        "andreff | daniilidis (hand-eye) (default: shah)",
     )
-    he.add_argument("--no-refine", action="store_true", help="keep OpenCV's closed-form result")
-    he.add_argument("--json", dest="json_file", help="write the result as JSON")
+    he.add_argument(
+        "--no-refine",
+        action="store_true",
+        help="keep OpenCV's closed-form result (default: refine by least squares over all poses)",
+    )
+    he.add_argument(
+        "--json", dest="json_file", metavar="FILE", help="write the result as JSON to this file"
+    )
 
-    cd = csub.add_parser("cdm", help="fit the CDM model to free-bending samples")
-    cd.add_argument("--samples", required=True, help="samples CSV cable_mm,x_mm,y_mm,z_mm")
-    cd.add_argument("--out", required=True, help="CDM parameter file to write (JSON)")
-    cd.add_argument("--json", dest="json_file", help="write the fit summary as JSON")
+    cd = csub.add_parser(
+        "cdm",
+        help="fit the CDM model to free-bending samples",
+        description="Fit the CDM model (paper §II-B) to free-bending samples: the cable length "
+        "pulled from the straight CDM (cable_mm >= 0) and the tracked tip in the CDM base frame. "
+        "Writes the parameter file that a run configuration's calibration can load. At least 12 "
+        f"samples over a range of cable lengths. {EXIT_STATUS}",
+    )
+    cd.add_argument(
+        "--samples", required=True, metavar="FILE", help="samples CSV cable_mm,x_mm,y_mm,z_mm"
+    )
+    cd.add_argument(
+        "--out", required=True, metavar="FILE", help="CDM parameter file to write (JSON)"
+    )
+    cd.add_argument(
+        "--json",
+        dest="json_file",
+        metavar="FILE",
+        help="write the fit summary as JSON to this file",
+    )
 
-    sm = csub.add_parser("simulate", help="write the simulated setup's calibration data sets")
-    sm.add_argument("--out", required=True, help="directory for the CSV files and the truth")
-    sm.add_argument("--seed", type=int, default=0)
+    sm = csub.add_parser(
+        "simulate",
+        help="write the simulated setup's calibration data sets",
+        description="Write the data sets the simulated setup would give (hand-eye poses, pivot "
+        "poses, free-bending samples, as CSV) and their truth (truth.json), to try the other "
+        f"calibrate commands on. {EXIT_STATUS}",
+    )
+    sm.add_argument(
+        "--out",
+        required=True,
+        metavar="DIR",
+        help="a new or empty directory for the CSV files and truth.json",
+    )
+    sm.add_argument(
+        "--seed",
+        type=non_negative_int,
+        default=0,
+        help="seed of the simulated noise, an integer >= 0 (default: 0)",
+    )
 
 
 def _matrix_mm(T: np.ndarray) -> list[list[float]]:
@@ -52,9 +141,9 @@ def _matrix_mm(T: np.ndarray) -> list[list[float]]:
     return [[float(v) for v in row] for row in out]
 
 
-def _write(json_file: str | None, record: dict[str, Any], console: Console) -> None:
-    if json_file:
-        Path(json_file).write_text(json.dumps(record, indent=2) + "\n")
+def _write(json_file: Path | None, record: dict[str, Any], console: Console) -> None:
+    if json_file is not None:
+        json_file.write_text(json.dumps(record, indent=2) + "\n")
         console.print(f"wrote {json_file}")
 
 
@@ -67,14 +156,27 @@ def _summary(console: Console, title: str, rows: list[tuple[str, str]]) -> None:
     console.print(t)
 
 
-def run_calibrate_command(args: argparse.Namespace, console: Console) -> int:
-    """Dispatch to the calibration."""
-    with warnings.catch_warnings(record=True) as caught:
+def run_calibrate_command(
+    args: argparse.Namespace, console: Console, err: Console | None = None
+) -> int:
+    """Dispatch to the calibration; warnings go to ``err`` (stderr) as they are raised."""
+    err = err or Console(stderr=True)
+
+    def show(
+        message: Warning | str,
+        category: type[Warning],
+        filename: str,
+        lineno: int,
+        file: TextIO | None = None,
+        line: str | None = None,
+    ) -> None:
+        del category, filename, lineno, file, line
+        err.print(f"[yellow]warning:[/] {escape(str(message))}", highlight=False)
+
+    with warnings.catch_warnings():
         warnings.simplefilter("always")
-        code = _run(args, console)
-    for w in caught:
-        console.print(f"[yellow]warning:[/] {w.message}")
-    return code
+        warnings.showwarning = show
+        return _run(args, console)
 
 
 def _run(args: argparse.Namespace, console: Console) -> int:
@@ -88,9 +190,23 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     )
     from tandem.calibration.cdm_fit import read_samples_csv
 
+    if args.what == "simulate":
+        return _simulate(args, console)
+    # Every output path is checked before any input is read or anything is computed.
+    json_file = output_file(args.json_file, "--json")
+    params_file = output_file(args.out, "--out") if args.what == "cdm" else None
+    if (
+        params_file is not None
+        and json_file is not None
+        and json_file.resolve() == params_file.resolve()
+    ):
+        raise InvalidInputError(
+            f"--json {args.json_file} is the --out parameter file; give the summary another name"
+        )
     if args.what == "pivot":
+        pivot_method = PivotMethod.parse(args.method)
         T, _ = read_poses_csv(args.poses)
-        r = pivot_calibration(T, PivotMethod.parse(args.method))
+        r = pivot_calibration(T, pivot_method)
         record = {
             "pivot_point_mm": (r.pivot_point * 1e3).tolist(),
             "tip_offset_mm": (r.tip_offset * 1e3).tolist(),
@@ -108,9 +224,10 @@ def _run(args: argparse.Namespace, console: Console) -> int:
             ],
         )
     elif args.what == "handeye":
+        handeye_method = HandEyeMethod.parse(args.method)
         A, _ = read_poses_csv(args.robot)
         B, _ = read_poses_csv(args.tracker)
-        he = hand_eye(A, B, HandEyeMethod.parse(args.method), refine=not args.no_refine)
+        he = hand_eye(A, B, handeye_method, refine=not args.no_refine)
         record = {
             "T_flange_jig": _matrix_mm(he.T_flange_jig),
             "T_tracker_base": _matrix_mm(he.T_ref_base),
@@ -137,9 +254,10 @@ def _run(args: argparse.Namespace, console: Console) -> int:
             ],
         )
     elif args.what == "cdm":
+        assert params_file is not None
         cable, tips = read_samples_csv(args.samples)
         fit = fit_cdm(cable, tips)
-        fit.params.save(args.out)
+        fit.params.save(params_file)
         record = {
             "degree": fit.degree,
             "form": fit.params.form.value,
@@ -148,7 +266,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
             "cv_rms_mm": fit.cv_rms_m * 1e3,
             "bend_plane_deg": float(np.rad2deg(fit.bend_plane_rad)),
             "samples": fit.n_samples,
-            "params_file": str(args.out),
+            "params_file": str(params_file),
         }
         _summary(
             console,
@@ -160,10 +278,8 @@ def _run(args: argparse.Namespace, console: Console) -> int:
                 ("bending plane from x (deg)", f"{record['bend_plane_deg']:.2f}"),
             ],
         )
-        console.print(f"wrote {args.out}")
-    else:
-        return _simulate(args, console)
-    _write(args.json_file, record, console)
+        console.print(f"wrote {params_file}")
+    _write(json_file, record, console)
     return 0
 
 
@@ -174,10 +290,10 @@ def _simulate(args: argparse.Namespace, console: Console) -> int:
     from tandem.sim.calibration_data import cdm_samples, handeye_poses, pivot_poses
     from tandem.sim.scene import default_scene
 
+    out = output_dir(args.out, "--out")
+    assert out is not None
     scene = default_scene()
     rng = np.random.default_rng(args.seed)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     flange, jig = handeye_poses(scene, rng)
     write_poses_csv(out / "flange_poses.csv", flange)
     write_poses_csv(out / "jig_poses.csv", jig)

@@ -168,8 +168,13 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         cdm=cdm,
         scene=scene,
     )
-    out_dir = output_dir(args.out, "--out")
+    # Everything that can be refused is checked before --out is created (nothing is written).
     json_file = output_file(args.json_file, "--json")
+    if args.view:
+        from tandem.viz.viewer import check_bindable
+
+        check_bindable(args.host, args.port)
+    out_dir = output_dir(args.out, "--out")
     calibration = true_calibration(scene, cdm)
     calib_record: dict[str, float | int] = {}
     if cfg.calibration.source == "simulated":

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 from typing import Any
 
 from rich.console import Console
@@ -69,10 +70,16 @@ def run_run_command(args: argparse.Namespace, console: Console) -> int:
     from tandem.session import Session
 
     cfg = load_config(args.config, _overrides(args))
-    out_dir = None if args.check else output_dir(args.out, "--out")
     json_file = output_file(args.json_file, "--json")
+    existed = args.out is not None and Path(args.out).exists()
+    out_dir = None if args.check else output_dir(args.out, "--out")
     with signals.catching():
-        session = Session.open(cfg)
+        try:
+            session = Session.open(cfg)
+        except TandemError:
+            if out_dir is not None and not existed and not any(out_dir.iterdir()):
+                out_dir.rmdir()  # nothing ran: leave no empty directory behind
+            raise
         try:
             if args.check:
                 rows, ok = session.check()

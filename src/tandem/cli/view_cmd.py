@@ -19,7 +19,9 @@ def add_parsers(sub: Any) -> None:
         help="replay a recorded run in the browser (3D)",
         description="Serve a recorded run directory in the browser: the robot, the CDM, the cup, "
         "the fixtures, the goal path and the tracked trace, with play/pause and a time slider. "
-        "Ctrl-C stops it.",
+        "Positions are shown in the cup frame (origin at the centre of the screw hole, z along "
+        "the entry axis into the cup). Ctrl-C stops it. Exit status: 0 stopped; 2 bad input (a "
+        "damaged run directory, a port in use or an address that cannot be listened on).",
     )
     vw.add_argument("run", help="a run directory (or a campaign folder: its first run)")
     vw.add_argument(
@@ -34,7 +36,9 @@ def add_parsers(sub: Any) -> None:
         "report",
         help="write an HTML report of recorded runs",
         description="One self-contained HTML file (figures embedded, also written as PNG) with "
-        "the paper's Table I, the t-test and the figures of the given run directories.",
+        "the paper's Table I, the t-test and the figures of the given run directories. An "
+        "existing report is kept unless --force. Exit status: 0 written; 2 bad input (a damaged "
+        "run directory, an existing report without --force).",
     )
     rp.add_argument("runs", nargs="+", help="run directories, or folders that hold them")
     rp.add_argument(

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
 from types import TracebackType
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 import numpy as np
 from numpy.typing import NDArray
@@ -36,7 +36,9 @@ from tandem import __version__
 from tandem.analysis.tracking import distance_to_polyline, tracked_sample_mask
 from tandem.errors import InvalidInputError
 from tandem.kinematics.transforms import invert
-from tandem.runtime.events import RunContext, RunOutcome, TickEvent
+
+if TYPE_CHECKING:  # annotations only: the run log is read without importing the runner
+    from tandem.runtime.events import RunContext, RunOutcome, TickEvent
 
 FloatArray = NDArray[np.float64]
 FORMAT = "tandem-run-v2"

@@ -50,7 +50,7 @@ def _plots(logs: list[RunLog], tracked: list[Tracked], stem: Path) -> dict[str, 
         if t.size:
             (line,) = ax.plot(t - t[0], e, lw=0.4, alpha=0.25)
             period = float(np.median(np.diff(t))) if t.size > 1 else 1.0
-            k = max(1, round(1.0 / max(period, 1e-3)))  # samples in one second
+            k = min(max(1, round(1.0 / max(period, 1e-3))), e.size)  # samples in one second
             smooth = np.convolve(e, np.ones(k) / k, mode="same")
             ax.plot(
                 t - t[0],

@@ -88,7 +88,9 @@ class IGTLObserver:
 
     Poses are in the robot base frame; the streamer converts to millimetres. The tip's pose is
     the model's tip frame with its position replaced by the controller's tip estimate (the marker
-    where the tracker sees it).
+    where the tracker sees it), as the run log records it. A tick without an estimate (the marker
+    out of sight, an invalid reading) sends nothing: the robot is held still then, so the last
+    poses sent stay right.
     """
 
     def __init__(self, streamer: Any) -> None:
@@ -102,12 +104,11 @@ class IGTLObserver:
     def on_tick(self, tick: TickEvent) -> None:
         """Send the three poses."""
         st = tick.state
-        if st is None:
+        estimate = tick.step.tip_estimate
+        if st is None or estimate is None:
             return
         T_tip = np.array(st.T_base_tip)
-        estimate = tick.step.tip_estimate
-        if estimate is not None:
-            T_tip[:3, 3] = estimate
+        T_tip[:3, 3] = estimate
         self.streamer.send_poses(tick.time_s, st.T_base_flange, st.T_base_cdmbase, T_tip)
 
     def on_end(self, outcome: RunOutcome) -> None:

@@ -3,6 +3,11 @@
 The loop runs at the pacer's period. Every exit path — the goal reached, a supervisor stop, a
 device error, the time limit, SIGINT/SIGTERM, an exception — ends in ``stop()`` on every device
 and ``on_end`` to every observer with a status that says why; nothing is commanded after an error.
+
+A stop found outside a tick's own verdict (a device that fails when read, a missed deadline, the
+time limit) is told to the observers as one closing tick: the last measured joints, the last
+control step, the supervisor's STOP and nothing sent. So the last row of a run log always says
+how a stopped run stopped.
 """
 
 from __future__ import annotations
@@ -16,11 +21,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tandem.control.controller import Controller
-from tandem.control.result import Status
+from tandem.control.result import Status, TickResult
 from tandem.control.step import (
     Goal,
     Measurement,
     PathState,
+    StepOutput,
     StepSettings,
     TipTracking,
     control_step,
@@ -167,6 +173,8 @@ class Runner:
         t = t0 = 0.0
         settings = self.settings
         dt = settings.dt
+        q_last = np.full(7, np.nan)  # the last joints measured (for a closing tick)
+        out_last: StepOutput | None = None
         try:
             while True:
                 received = signals.requested()
@@ -180,7 +188,9 @@ class Runner:
                 if self.time_limit_s is not None and t - t0 > self.time_limit_s:
                     status = RunStatus.STOPPED
                     reason = f"time limit of {self.time_limit_s:.0f} s reached"
-                    self._hold_all(None)
+                    self._hold_all(None, q_last if out_last is not None else None)
+                    self._closing_tick(ticks, t, q_last, out_last, goal, tracking, reason)
+                    ticks += 1
                     break
                 try:
                     arm = dev.arm.read()
@@ -189,14 +199,18 @@ class Runner:
                 except DeviceError as exc:
                     status, reason = RunStatus.STOPPED, f"device error: {exc}"
                     self._hold_all(exc.device)
+                    self._closing_tick(ticks, t, q_last, out_last, goal, tracking, reason)
+                    ticks += 1
                     break
                 q = np.concatenate([arm.q, [cable.length_m]])
+                q_last = q
                 marker = self._marker_base(frame)
                 verdict = self.supervisor.check_inputs(t, q, frame)
                 goal = self.goals.goal_for_tick(t, goal)
                 meas = Measurement(q, marker, frame.frame if frame is not None else 0)
                 out = control_step(self.controller, meas, goal, tracking, settings)
                 goal, tracking = out.goal, out.tracking
+                out_last = out
                 statuses[out.status.value] = statuses.get(out.status.value, 0) + 1
                 if verdict.action is Supervision.RUN:
                     verdict = self.supervisor.check_step(t, q, out)
@@ -226,10 +240,13 @@ class Runner:
                     break
                 if out.status is Status.PATH_COMPLETE:
                     break
-                deadline = self.supervisor.check_deadline(dev.pacer.end())
+                work_s = dev.pacer.end()
+                deadline = self.supervisor.check_deadline(work_s)
                 if deadline.action is Supervision.STOP:
                     status, reason = RunStatus.STOPPED, deadline.reason
                     self._hold_all(None, q)
+                    self._closing_tick(ticks, t + work_s, q, out, goal, tracking, reason)
+                    ticks += 1
                     break
         except Exception as exc:  # a bug must still leave the devices stopped and the log closed
             status = RunStatus.STOPPED
@@ -252,6 +269,25 @@ class Runner:
         for obs in self.observers:
             obs.on_end(outcome)
         return outcome
+
+    def _closing_tick(
+        self,
+        index: int,
+        time_s: float,
+        q: FloatArray,
+        out: StepOutput | None,
+        goal: Goal,
+        tracking: TipTracking,
+        reason: str,
+    ) -> None:
+        """Tell the observers about a stop that no tick's verdict carried (nothing was sent)."""
+        if out is None:  # stopped before any control step: a hold that says why
+            result = TickResult.hold(Status.INVALID_INPUT, reason)
+            out = StepOutput(np.zeros(7), goal, tracking, result, None, goal.point, None)
+        stop = Verdict(Supervision.STOP, reason)
+        event = TickEvent(index, time_s, q, None, _NO_MARKER, out.state, out, stop, False)
+        for obs in self.observers:
+            obs.on_tick(event)
 
     def _marker_base(self, frame: TrackerFrame | None) -> FloatArray:
         if frame is None:

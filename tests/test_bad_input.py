@@ -1,0 +1,944 @@
+"""The 26 rows of docs/bad-input.md: each repro, and the behaviour a user expects.
+
+Every test is named after its row. A refusal exits with status 2, names the field, the value and
+what is allowed, shows no traceback, and leaves nothing written or run. Where a regression could
+only show as a traceback or a hang (signals, ports, concurrent runs), the command runs in a
+subprocess with a timeout; elsewhere ``tandem.cli.main.main`` runs in-process.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import tracemalloc
+import urllib.request
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from tandem.analysis.tracking import distance_to_polyline
+from tandem.calibration import (
+    PivotMethod,
+    fit_cdm,
+    pivot_calibration,
+    read_poses_csv,
+    write_poses_csv,
+)
+from tandem.calibration.cdm_fit import write_samples_csv
+from tandem.calibration.exceptions import CalibrationInputError
+from tandem.calibration.pivot import PoorFitWarning
+from tandem.cli.main import main
+from tandem.errors import InvalidInputError
+from tandem.io.runlog import COLUMNS, RunLog, RunLogWriter
+from tandem.kinematics import default_cdm
+from tandem.sim.calibration_data import cdm_samples, pivot_poses
+from tandem.sim.campaign import TrialSpec, run_plan
+from tandem.sim.experiment import ExperimentSettings
+from tandem.sim.paths import load_path_csv, paper_path, save_path_csv
+from tandem.sim.workspace import reach
+
+REPO = Path(__file__).resolve().parents[1]
+TANDEM = [sys.executable, "-m", "tandem.cli.main"]
+#: Long enough that no regression hangs the suite, short enough to notice one.
+TIMEOUT_S = 60
+#: Wide consoles, so that rich and argparse do not wrap the messages the tests look for.
+WIDE = {"COLUMNS": "400"}
+
+
+@pytest.fixture(autouse=True)
+def _wide_console(monkeypatch):
+    for key, value in WIDE.items():
+        monkeypatch.setenv(key, value)
+
+
+def cli(capsys, *args) -> tuple[int, str, str]:
+    """``tandem ARGS`` in-process: exit status, stdout, stderr (argparse's exits included)."""
+    try:
+        code = main([str(a) for a in args])
+    except SystemExit as exc:
+        code = int(exc.code or 0)
+    out, err = capsys.readouterr()
+    assert "Traceback" not in out + err
+    return code, out, err
+
+
+def tandem(
+    *args, cwd: Path | None = None, timeout: float = TIMEOUT_S
+) -> subprocess.CompletedProcess:
+    """``tandem ARGS`` in a subprocess, with a timeout."""
+    return subprocess.run(
+        [*TANDEM, *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=cwd,
+        env={**os.environ, **WIDE},
+        check=False,
+    )
+
+
+def flat(text: str) -> str:
+    """Whitespace collapsed, so that wrapped lines read as one."""
+    return " ".join(text.split())
+
+
+def write_path(f: Path, n: int = 3, start: int = 0) -> Path:
+    save_path_csv(f, paper_path("paper2", default_cdm())[start : start + n])
+    return f
+
+
+def write_rows(f: Path, header: str, rows: list[str]) -> Path:
+    f.write_text("\n".join([header, *rows]) + "\n")
+    return f
+
+
+@pytest.fixture
+def short3(tmp_path) -> Path:
+    return write_path(tmp_path / "short3.csv", 3)
+
+
+@pytest.fixture(scope="module")
+def recorded_run(tmp_path_factory, scene) -> Path:
+    root = tmp_path_factory.mktemp("runs")
+    run_plan(
+        [TrialSpec("short", paper_path("paper2", default_cdm())[:4], 1)],
+        scene=scene,
+        settings=ExperimentSettings(),
+        cdm=default_cdm(),
+        log_root=root,
+    )
+    (run,) = list(root.iterdir())
+    return run
+
+
+@pytest.fixture(scope="module")
+def pivot_T(scene) -> np.ndarray:
+    return pivot_poses(scene, np.random.default_rng(0))
+
+
+def read_ticks_with_pandas(run: Path) -> pd.DataFrame:
+    """ticks.csv as pandas reads it: every row with exactly the header's fields."""
+    frame = pd.read_csv(run / "ticks.csv")
+    assert list(frame.columns) == list(COLUMNS)
+    return frame
+
+
+# --- 1 ------------------------------------------------------------------------------------------
+
+
+def test_row_01_two_runs_into_one_out_are_refused(tmp_path, short3):
+    """Two experiments started at once into one --out: one runs, the other is refused (exit 2)."""
+    out = tmp_path / "conc"
+    cmd = [*TANDEM, "experiment", "--path", str(short3), "--out", str(out), "--no-figures"]
+    env = {**os.environ, **WIDE}
+    procs = [
+        subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        for _ in range(2)
+    ]
+    results = [(p.wait(timeout=TIMEOUT_S), *p.communicate()) for p in procs]
+    assert sorted(code for code, *_ in results) == [0, 2]
+    (loser,) = [flat(err) for code, _, err in results if code == 2]
+    assert "already exists" in loser or "is not empty" in loser
+    assert all("Traceback" not in out + err for _, out, err in results)
+    (run,) = [d for d in out.iterdir() if d.is_dir()]
+    assert run.name == "trial-01-short3-seed0"
+    frame = read_ticks_with_pandas(run)
+    assert len(frame) == len(RunLog.read(run)) > 0  # no torn rows: pandas and RunLog agree
+    assert json.loads((out / "results.json").read_text())["trials"][0]["path"] == "short3"
+    assert not list(run.glob("*.tmp"))  # meta.json's temporary file is private and removed
+
+
+def test_row_01_a_run_directory_is_claimed_once(tmp_path, short3, capsys):
+    """An existing run directory is refused by the writer; a second, different run is refused."""
+    taken = tmp_path / "taken"
+    taken.mkdir()
+    with pytest.raises(InvalidInputError, match="already exists"):
+        RunLogWriter(taken, {}, np.zeros((2, 3)))
+    out = tmp_path / "C"
+    assert cli(capsys, "experiment", "--path", short3, "--out", out, "--no-figures")[0] == 0
+    before = sorted(p.name for p in out.iterdir())
+    code, stdout, err = cli(
+        capsys, "experiment", "--path", short3, "--out", out, "--calibrated", "--no-figures"
+    )
+    assert code == 2
+    assert f"--out {out} is not empty" in flat(err)
+    assert "Calibration" not in stdout  # refused before calibrating
+    assert sorted(p.name for p in out.iterdir()) == before
+
+
+# --- 2 ------------------------------------------------------------------------------------------
+
+
+def test_row_02_a_path_over_10000_waypoints_is_refused_quickly(tmp_path, capsys):
+    """huge.csv (10^5 rows) is refused with the count and the limit, in seconds, before a run."""
+    wp = paper_path("paper2", default_cdm())[:2] * 1e3
+    huge = tmp_path / "huge.csv"
+    rows = [",".join(f"{v:.4f}" for v in wp[i % 2]) for i in range(100_000)]
+    write_rows(huge, "x_mm,y_mm,z_mm", rows)
+    t0 = time.perf_counter()
+    code, _, err = cli(capsys, "experiment", "--path", huge, "--out", tmp_path / "o")
+    assert time.perf_counter() - t0 < 20
+    assert code == 2
+    assert "has 100000 waypoints; at most 10000 are allowed" in flat(err)
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(("n_points", "n_waypoints"), [(100_000, 100), (1_000, 10_000)])
+def test_row_02_scoring_memory_stays_bounded(n_points, n_waypoints):
+    """10^5 markers, or 10^4 waypoints: peak memory stays far below one markers × segments array."""
+    rng = np.random.default_rng(0)
+    P = rng.normal(size=(n_points, 3))
+    W = np.cumsum(rng.normal(size=(n_waypoints, 3)), axis=0)
+    unchunked = n_points * (n_waypoints - 1) * 3 * 8  # bytes of one (N, M, 3) array
+    assert unchunked > 200e6
+    tracemalloc.start()
+    try:
+        d = distance_to_polyline(P, W)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert d.shape == (n_points,) and np.all(np.isfinite(d)) and np.all(d >= 0)
+    assert peak < 100e6
+
+
+def test_row_02_scoring_memory_grows_linearly_with_the_run():
+    """Ten times the markers adds memory per marker, not per marker × waypoint."""
+    rng = np.random.default_rng(1)
+    W = np.cumsum(rng.normal(size=(200, 3)), axis=0)
+    peaks = []
+    for n in (10_000, 100_000):
+        P = rng.normal(size=(n, 3))
+        tracemalloc.start()
+        try:
+            distance_to_polyline(P, W)
+            peaks.append(tracemalloc.get_traced_memory()[1])
+        finally:
+            tracemalloc.stop()
+    per_marker = (peaks[1] - peaks[0]) / 90_000
+    assert per_marker < 100  # bytes; one row of the unchunked array would be 199 × 24 = 4776
+
+
+def test_row_02_chunked_distance_agrees_with_brute_force(monkeypatch):
+    """In chunks of 5 elements or all at once, the distance equals dense sampling of each segment."""
+    rng = np.random.default_rng(2)
+    W = np.cumsum(rng.normal(size=(7, 3)), axis=0)
+    P = rng.normal(size=(40, 3)) * 2.0 + W.mean(axis=0)
+    s = np.linspace(0.0, 1.0, 20_001)[:, None]
+    dense = np.vstack([W[i] + s * (W[i + 1] - W[i]) for i in range(len(W) - 1)])
+    brute = np.array([np.min(np.linalg.norm(dense - p, axis=1)) for p in P])
+    whole = distance_to_polyline(P, W)
+    monkeypatch.setattr("tandem.analysis.tracking._CHUNK_ELEMENTS", 5)
+    chunked = distance_to_polyline(P, W)
+    step = np.max(np.linalg.norm(np.diff(W, axis=0), axis=1)) / 20_000
+    assert whole == pytest.approx(brute, abs=step)
+    assert chunked == pytest.approx(whole, abs=1e-12)
+
+
+def test_row_02_reach_works_in_chunks(scene):
+    """Reachability of 5·10^4 points stays below 100 MB and answers every point alike."""
+    p = paper_path("paper2", default_cdm())[:1]
+    P = np.repeat(p, 50_000, axis=0)
+    reach(P[:3], default_cdm(), scene.anatomy)  # the CDM table, once
+    tracemalloc.start()
+    try:
+        r = reach(P, default_cdm(), scene.anatomy)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 100e6
+    assert r.reachable.all() and r.reachable.shape == (50_000,)
+
+
+# --- 3 ------------------------------------------------------------------------------------------
+
+
+def test_row_03_a_segment_leaving_the_workspace_is_refused(tmp_path, capsys):
+    """chord.csv: both waypoints reachable, the chord between them not: refused, by how much."""
+    chord = write_rows(
+        tmp_path / "chord.csv", "x_mm,y_mm,z_mm", ["22.288,0,26.2857", "-22.288,0,26.2857"]
+    )
+    code, out, err = cli(capsys, "experiment", "--path", chord, "--out", tmp_path / "o")
+    assert code == 2
+    assert "segment 1->2 by 10.71 mm" in flat(err)
+    assert "add waypoints along the way" in flat(err)
+    assert "Mean Error" not in out and not (tmp_path / "o").exists()
+
+
+def test_row_03_exit_1_says_why(tmp_path, capsys):
+    """A run that does not reach every waypoint exits 1 with a line saying which and why."""
+    f = write_path(tmp_path / "short5.csv", 5)
+    code, out, _ = cli(
+        capsys, "experiment", "--path", f, "--set", "faults.arm_error_at_s=0.5", "--no-figures"
+    )
+    assert code == 1
+    assert "not a clean run: short5 seed 0: reached 1 of 5 waypoints" in flat(out)
+    assert "protective" in out
+
+
+# --- 4 ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("target", ["nodir/sub/out.json", "."])
+@pytest.mark.parametrize("command", ["experiment", "run", "pivot", "handeye"])
+def test_row_04_an_output_file_is_checked_before_anything_runs(
+    tmp_path, short3, pivot_T, capsys, monkeypatch, command, target
+):
+    """--json into a missing folder, or at a directory: refused at once, nothing computed."""
+    monkeypatch.chdir(tmp_path)
+    poses = tmp_path / "poses.csv"
+    write_poses_csv(poses, pivot_T)
+    argv = {
+        "experiment": ["experiment", "--path", short3, "--out", tmp_path / "o"],
+        "run": ["run", "--config", REPO / "examples" / "sim.toml", "--path", short3],
+        "pivot": ["calibrate", "pivot", "--poses", poses],
+        "handeye": ["calibrate", "handeye", "--robot", poses, "--tracker", poses],
+    }[command]
+    code, out, err = cli(capsys, *argv, "--json", target)
+    assert code == 2
+    expected = "the folder nodir/sub does not exist" if "/" in target else "is a directory"
+    assert f"--json {target}: {expected}" in flat(err)
+    assert out == ""  # no table, no progress: nothing ran
+    assert not (tmp_path / "o").exists()
+
+
+# --- 5 ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("argv", "flag", "value", "reason"),
+    [
+        (["experiment", "--path", "{short3}"], "--out", "/proc/x", "cannot create it"),
+        (
+            ["experiment", "--path", "{short3}"],
+            "--out",
+            "existing_file",
+            "exists and is not a directory",
+        ),
+        (
+            ["run", "--config", str(REPO / "examples" / "sim.toml")],
+            "--out",
+            "/proc/x",
+            "cannot create it",
+        ),
+        (["calibrate", "simulate"], "--out", "/proc/x", "cannot create it"),
+        (["calibrate", "simulate"], "--out", "existing_file", "exists and is not a directory"),
+        (
+            ["calibrate", "cdm", "--samples", "{samples}"],
+            "--out",
+            "nodir/x.json",
+            "the folder nodir does not exist",
+        ),
+        (
+            ["calibrate", "pivot", "--poses", "{poses}"],
+            "--json",
+            "nodir/x.json",
+            "the folder nodir does not exist",
+        ),
+    ],
+)
+def test_row_05_an_output_path_that_cannot_be_created_is_refused_first(
+    tmp_path, short3, pivot_T, capsys, monkeypatch, argv, flag, value, reason
+):
+    """/proc/x, an existing file, a missing folder: exit 2 naming the flag, before computing."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "existing_file").write_text("keep me\n")
+    poses = tmp_path / "poses.csv"
+    write_poses_csv(poses, pivot_T)
+    samples = tmp_path / "samples.csv"
+    write_samples_csv(samples, *cdm_samples(np.random.default_rng(0)))
+    names = {"short3": short3, "samples": samples, "poses": poses}
+    argv = [a.format(**{k: str(v) for k, v in names.items()}) for a in argv]
+    before = sorted(p.name for p in tmp_path.iterdir())
+    code, out, err = cli(capsys, *argv, flag, value)
+    assert code == 2
+    assert f"error: {flag} {value}: {reason}" in flat(err)
+    assert out == ""  # the fit, the calibration, the run: none of them ran
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+    assert (tmp_path / "existing_file").read_text() == "keep me\n"
+
+
+# --- 6 ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["experiment", "--path", "{short3}", "--out", "seedm1"],
+        ["calibrate", "simulate", "--out", "seedm1"],
+    ],
+)
+def test_row_06_a_negative_seed_is_refused_up_front(tmp_path, short3, capsys, monkeypatch, argv):
+    """--seed -1: an argparse error naming the value and the bound; no run directory left."""
+    monkeypatch.chdir(tmp_path)
+    argv = [a.format(short3=short3) for a in argv]
+    code, out, err = cli(capsys, *argv, "--seed", "-1")
+    assert code == 2
+    assert "argument --seed: must be >= 0; got -1" in flat(err)
+    assert out == ""
+    assert not (tmp_path / "seedm1").exists()
+
+
+def test_row_06_a_huge_seed_works(tmp_path, capsys):
+    """--seed 2**70 is a valid seed for calibrate simulate."""
+    code, out, _ = cli(capsys, "calibrate", "simulate", "--out", tmp_path / "s", "--seed", 2**70)
+    assert code == 0
+    assert (tmp_path / "s" / "truth.json").is_file() and "wrote" in out
+
+
+# --- 7 ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("argv", "port"),
+    [(["view", "RUN"], "70000"), (["view", "RUN"], "-1"), (["experiment", "--view"], "70000")],
+)
+def test_row_07_a_port_out_of_range_is_an_argparse_error(tmp_path, argv, port):
+    """--port 70000 / -1: argparse refuses it (exit 2, the range named) and nothing hangs."""
+    argv = [str(tmp_path) if a == "RUN" else a for a in argv]
+    r = tandem(*argv, "--port", port)
+    assert r.returncode == 2
+    assert f"argument --port: a port must be in 0-65535; got {port}" in flat(r.stderr)
+    assert "Traceback" not in r.stderr and "http://" not in r.stdout
+
+
+def test_row_07_an_unknown_host_is_refused(recorded_run):
+    """--host 999.0.0.1: a one-line error naming the host, instead of a silent hang."""
+    r = tandem("view", recorded_run, "--host", "999.0.0.1", "--port", "0")
+    assert r.returncode == 2
+    assert "cannot listen on host '999.0.0.1'" in flat(r.stderr)
+    assert "Traceback" not in r.stderr and "http://" not in r.stdout
+
+
+# --- 8 ------------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def busy_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        yield s.getsockname()[1]
+
+
+def test_row_08_a_port_in_use_is_refused_by_view(recorded_run, busy_port):
+    """`tandem view RUN --port P` with P taken: "port P ... is in use", no URL, exit 2."""
+    r = tandem("view", recorded_run, "--port", busy_port)
+    assert r.returncode == 2
+    assert f"port {busy_port} on 127.0.0.1 is in use; choose another --port" in flat(r.stderr)
+    assert "http://" not in r.stdout and "Traceback" not in r.stderr
+
+
+def test_row_08_a_port_in_use_is_refused_by_experiment_view(tmp_path, short3, busy_port):
+    """`experiment --view --port P` with P taken: refused before --out is created or a run starts."""
+    out = tmp_path / "o"
+    r = tandem("experiment", "--path", short3, "--view", "--port", busy_port, "--out", out)
+    assert r.returncode == 2
+    assert f"port {busy_port} on 127.0.0.1 is in use" in flat(r.stderr)
+    assert "Traceback" not in r.stderr and "waypoints" not in r.stdout
+    assert not out.exists()
+
+
+def test_row_08_port_0_prints_the_url_actually_bound(recorded_run):
+    """With --port 0 the URL names the port the server listens on, and that port answers."""
+    from tandem.viz.viewer import replay
+
+    stop = threading.Event()
+    seen: list[tuple[str, int]] = []
+
+    def ready(url: str) -> None:
+        port = int(url.rsplit(":", 1)[1])
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10) as page:
+            seen.append((url, page.status))
+        stop.set()
+
+    timer = threading.Timer(TIMEOUT_S, stop.set)  # a regression cannot hang the suite
+    timer.start()
+    try:
+        replay(recorded_run, port=0, stop=stop, on_ready=ready)
+    finally:
+        timer.cancel()
+    ((url, status),) = seen
+    assert re.fullmatch(r"http://127\.0\.0\.1:\d+", url) and not url.endswith(":0")
+    assert status == 200
+
+
+# --- 9 ------------------------------------------------------------------------------------------
+
+
+def _damage(run: Path, kind: str) -> None:
+    if kind == "badmeta":
+        (run / "meta.json").write_text('{\n"format": ,\n}\n')
+    elif kind == "zeroticks":
+        (run / "ticks.csv").write_text("")
+    elif kind == "noticks":
+        (run / "ticks.csv").unlink()
+    else:
+        (run / "waypoints.csv").unlink()
+
+
+@pytest.mark.parametrize(
+    ("kind", "message"),
+    [
+        ("badmeta", "meta.json is not valid JSON (line 2"),
+        ("zeroticks", "ticks.csv is empty: it has no header line"),
+        ("noticks", "cannot read {run}/ticks.csv: No such file or directory"),
+        ("nowp", "cannot read run waypoints {run}/waypoints.csv: No such file or directory"),
+    ],
+)
+@pytest.mark.parametrize("command", ["view", "report"])
+def test_row_09_a_damaged_run_directory_is_a_clear_error(
+    tmp_path, recorded_run, capsys, monkeypatch, command, kind, message
+):
+    """Invalid meta.json, empty or missing ticks.csv, missing waypoints.csv: one line, exit 2."""
+    import shutil
+
+    run = tmp_path / f"{kind}_run"
+    shutil.copytree(recorded_run, run)
+    _damage(run, kind)
+
+    def no_server(*args, **kwargs):
+        raise AssertionError("the viewer started a server for a damaged run")
+
+    monkeypatch.setattr("tandem.viz.viewer.SceneView", no_server)
+    argv = (
+        [command, run, "--port", "0"]
+        if command == "view"
+        else [command, run, "--out", tmp_path / "r.html"]
+    )
+    code, out, err = cli(capsys, *argv)
+    assert code == 2
+    assert message.format(run=run) in flat(err)
+    assert "http://" not in out
+    assert not (tmp_path / "r.html").exists()
+
+
+# --- 10 -----------------------------------------------------------------------------------------
+
+PATH_TEXT = "x_mm,y_mm,z_mm\n-11.9112,-3.1916,37.9050\n-12.3608,-3.5886,37.6061\n"
+
+
+@pytest.mark.parametrize(
+    ("name", "data", "message"),
+    [
+        ("utf16.csv", PATH_TEXT.encode("utf-16"), "is UTF-16 text; save it as UTF-8"),
+        ("binary.csv", bytes(range(256)) * 4, "is not a text file (it holds binary data)"),
+        (
+            "latin1.csv",
+            PATH_TEXT.replace("x_mm", "x_mm\xb5").encode("latin-1"),
+            "is not UTF-8 text",
+        ),
+    ],
+)
+def test_row_10_a_file_that_is_not_utf8_text_is_refused(tmp_path, capsys, name, data, message):
+    """UTF-16 (Excel "Unicode text"), binary and Latin-1 files: a clear error, exit 2."""
+    f = tmp_path / name
+    f.write_bytes(data)
+    code, _, err = cli(capsys, "experiment", "--path", f)
+    assert code == 2
+    assert f"path file {f} {message}" in flat(err)
+    code, _, err = cli(capsys, "calibrate", "handeye", "--robot", f, "--tracker", f)
+    assert code == 2
+    assert f"pose file {f} {message}" in flat(err)
+
+
+def test_row_10_a_utf8_file_with_a_bom_is_read(tmp_path):
+    """Excel's "CSV UTF-8" (a byte-order mark first) reads like plain UTF-8."""
+    bom = tmp_path / "bom.csv"
+    bom.write_bytes(PATH_TEXT.encode("utf-8-sig"))
+    plain = tmp_path / "plain.csv"
+    plain.write_text(PATH_TEXT)
+    assert load_path_csv(bom) == pytest.approx(load_path_csv(plain))
+
+
+# --- 11 -----------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("which", ["all", "one"])
+def test_row_11_negative_cable_lengths_are_refused_by_line(tmp_path, capfd, which):
+    """cdm_neg.csv (all negative) and cdm_someneg.csv (one): "cable_mm must be >= 0", the line."""
+    cable, tips = cdm_samples(np.random.default_rng(0))
+    if which == "all":
+        cable = -np.abs(cable) - 1e-4
+        line, value = 2, f"{cable[0] * 1e3:g}"
+    else:
+        cable = cable.copy()
+        cable[4] = -0.001
+        line, value = 6, "-1"
+    f = tmp_path / f"cdm_{which}neg.csv"
+    write_samples_csv(f, cable, tips)
+    out_file = tmp_path / "x.json"
+    code, out, err = cli(capfd, "calibrate", "cdm", "--samples", f, "--out", out_file)
+    assert code == 2
+    assert f"CDM sample file {f} line {line}: cable_mm must be >= 0" in flat(err)
+    assert f"got {value}" in flat(err)
+    assert "DLASCL" not in out + err  # LAPACK never sees the data
+    assert not out_file.exists()
+    with pytest.raises(CalibrationInputError, match="cable lengths >= 0"):
+        fit_cdm(cable, tips)
+
+
+# --- 12 -----------------------------------------------------------------------------------------
+
+
+def test_row_12_identical_poses_are_refused_by_every_method(tmp_path, pivot_T, capsys):
+    """pivot_ident.csv (ten identical poses): two-step refuses with the same message as aos."""
+    f = tmp_path / "pivot_ident.csv"
+    write_poses_csv(f, np.repeat(pivot_T[:1], 10, axis=0))
+    errors = {}
+    for method in ("aos", "two-step", "sphere", "ransac"):
+        code, out, err = cli(capsys, "calibrate", "pivot", "--poses", f, "--method", method)
+        assert code == 2, method
+        assert "Pivot calibration" not in out
+        errors[method] = flat(err)
+    assert errors["two-step"] == errors["aos"]
+    assert "pivoted about at least two different axes" in errors["aos"]
+    with pytest.raises(CalibrationInputError, match="two different axes"):
+        pivot_calibration(np.repeat(pivot_T[:1], 10, axis=0), PivotMethod.TWO_STEP)
+
+
+# --- 13 -----------------------------------------------------------------------------------------
+
+
+def test_row_13_a_non_empty_out_is_refused_and_a_report_is_not_overwritten(tmp_path, capsys):
+    """A second campaign into C is refused; `tandem report RUN` does not replace C/report.html."""
+    short5 = write_path(tmp_path / "short5.csv", 5)
+    short3 = write_path(tmp_path / "short3.csv", 3)
+    C = tmp_path / "C"
+    argv = ["experiment", "--path", short5, "--trials", "2", "--out", C, "--no-figures"]
+    assert cli(capsys, *argv)[0] == 0
+    report = C / "report.html"
+    report.write_text("<html>the 2-trial campaign</html>\n")
+    before = {p.name: p.stat().st_mtime_ns for p in C.iterdir()}
+    code, out, err = cli(capsys, "experiment", "--path", short3, "--out", C)
+    assert code == 2
+    assert f"--out {C} is not empty; choose a new directory" in flat(err)
+    assert "waypoints" not in out
+    assert {p.name: p.stat().st_mtime_ns for p in C.iterdir()} == before
+    code, _, err = cli(capsys, "report", C / "trial-01-short5-seed0")
+    assert code == 2
+    assert f"{report} exists already; give --out another file or --force" in flat(err)
+    assert report.read_text() == "<html>the 2-trial campaign</html>\n"
+    assert len(json.loads((C / "results.json").read_text())["trials"]) == 2
+
+
+# --- 14 -----------------------------------------------------------------------------------------
+
+
+def test_row_14_messages_with_brackets_are_printed_verbatim(tmp_path, capsys):
+    """Rich markup in a message ([nan, …], a file named [bold]x[/bold].csv) is printed as is."""
+    nan = write_rows(
+        tmp_path / "nan.csv", "x_mm,y_mm,z_mm", ["-11.9,-3.19,37.9", "nan,-3.5886,37.6061"]
+    )
+    code, _, err = cli(capsys, "experiment", "--path", nan)
+    assert code == 2
+    assert f"path file {nan} line 3: values must be finite; got (nan, -3.59, 37.61)" in flat(err)
+    odd = tmp_path / "[bold]x[/bold].csv"
+    code, _, err = cli(capsys, "experiment", "--path", odd)
+    assert code == 2
+    assert f"cannot read path file {odd}: no such file" in flat(err)
+
+
+# --- 15 -----------------------------------------------------------------------------------------
+
+
+def test_row_15_a_path_in_metres_gets_a_units_hint(tmp_path, capsys):
+    """metres2.csv (0.01, 0.0, 0.03): refused with "are these metres? … millimetres"."""
+    f = write_rows(tmp_path / "metres2.csv", "x_mm,y_mm,z_mm", ["0.01,0.0,0.03", "0.012,0.0,0.031"])
+    code, _, err = cli(capsys, "experiment", "--path", f)
+    assert code == 2
+    assert (
+        "within 1 mm of the hole centre: are these metres? Path files are in millimetres"
+        in flat(err)
+    )
+
+
+# --- 16, 17 -------------------------------------------------------------------------------------
+
+
+def _interrupt(tmp_path: Path, sig: signal.Signals, *extra: str) -> tuple[int, str, str, Path]:
+    out = tmp_path / "sig"
+    proc = subprocess.Popen(
+        [*TANDEM, "experiment", "--path", "paper2", "--out", str(out), *extra],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, **WIDE},
+    )
+    ticks = out / "trial-01-paper2-seed0" / "ticks.csv"
+    deadline = time.monotonic() + TIMEOUT_S
+    while time.monotonic() < deadline and proc.poll() is None:
+        if ticks.exists() and ticks.read_bytes().count(b"\n") > 500:  # 4 s of a 90 s path
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before the signal"
+    proc.send_signal(sig)
+    stdout, stderr = proc.communicate(timeout=TIMEOUT_S)
+    return proc.returncode, stdout, stderr, out
+
+
+def _check_interrupted(code: int, stdout: str, stderr: str, out: Path, name: str) -> None:
+    assert code == 130
+    assert f"interrupted ({name}) after 1 trial(s); partial run in {out}" in flat(stdout)
+    assert "Traceback" not in stderr
+    run = out / "trial-01-paper2-seed0"
+    log = RunLog.read(run)
+    assert log.meta["status"] == "interrupted"
+    assert len(read_ticks_with_pandas(run)) == len(log) > 500
+    results = json.loads((out / "results.json").read_text())
+    assert results["interrupted"] is True
+    assert results["trials"][0]["status"] == "interrupted"
+
+
+def test_row_16_sigint_ends_the_experiment_with_partial_results(tmp_path):
+    """Ctrl-C (SIGINT) mid-run: "interrupted; partial run in DIR", exit 130, results and report."""
+    code, stdout, stderr, out = _interrupt(tmp_path, signal.SIGINT)
+    _check_interrupted(code, stdout, stderr, out, "SIGINT")
+    assert (out / "report.html").is_file()
+
+
+def test_row_16_a_run_shorter_than_a_second_still_gets_its_report(tmp_path, capsys):
+    """A trial with under a second of tracked samples (interrupted early, or a tiny path)."""
+    f = write_rows(tmp_path / "tiny.csv", "x_mm,y_mm,z_mm", PATH_TEXT.splitlines()[1:])
+    code, _, _ = cli(capsys, "experiment", "--path", f, "--out", tmp_path / "o")
+    assert code == 0
+    assert (tmp_path / "o" / "report.html").is_file()
+
+
+def test_row_17_sigterm_is_treated_like_sigint(tmp_path):
+    """SIGTERM (kill -TERM) mid-run: status "interrupted" (not "running"), exit 130, results written."""
+    code, stdout, stderr, out = _interrupt(tmp_path, signal.SIGTERM, "--no-figures")
+    _check_interrupted(code, stdout, stderr, out, "SIGTERM")
+
+
+# --- 18-22 --------------------------------------------------------------------------------------
+
+
+def test_row_18_paper_with_path_or_trials_is_refused(tmp_path, capsys):
+    """--paper --path my.csv --trials 7: an error naming both conflicting options."""
+    code, out, err = cli(capsys, "experiment", "--paper", "--path", "my.csv", "--trials", "7")
+    assert code == 2
+    assert (
+        "--paper runs the paper's own paths and trials; it cannot be combined with --path, --trials"
+        in flat(err)
+    )
+    assert out == ""
+
+
+def test_row_19_a_zero_length_path_is_refused(tmp_path, capsys):
+    """alldup.csv (2 identical waypoints): refused, instead of t = nan."""
+    f = write_rows(tmp_path / "alldup.csv", "x_mm,y_mm,z_mm", ["-11.9,-3.19,37.9"] * 2)
+    code, out, err = cli(capsys, "experiment", "--path", f)
+    assert code == 2
+    assert f"path file {f} has zero length: all 2 waypoints are the same point" in flat(err)
+    assert "nan" not in out
+
+
+def test_row_20_huge_values_are_refused_compactly_without_warnings(tmp_path, capsys):
+    """huge_val.csv (1e308): refused by line with compact numbers; no numpy warning leaks."""
+    f = write_rows(
+        tmp_path / "huge_val.csv", "x_mm,y_mm,z_mm", ["-11.9,-3.19,37.9", "1e308,0,37.9"]
+    )
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        code, _, err = cli(capsys, "experiment", "--path", f)
+    assert code == 2
+    assert f"path file {f} line 3: each coordinate must lie within 1000 mm" in flat(err)
+    assert "got (1e+308, 0.00, 37.90) mm" in flat(err)
+    assert not re.search(r"\d{20}", err)
+    assert not caught and "RuntimeWarning" not in err
+
+
+def test_row_20_far_but_finite_values_are_shown_compactly(tmp_path, capsys):
+    """A waypoint 900 mm out: the unreachable-waypoint message, numbers short, no warnings."""
+    f = write_rows(tmp_path / "far.csv", "x_mm,y_mm,z_mm", ["-11.9,-3.19,37.9", "900,0,37.9"])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        code, _, err = cli(capsys, "experiment", "--path", f)
+    assert code == 2
+    assert "#2 (900.00, 0.00, 37.90) mm" in flat(err)
+    assert not caught
+
+
+def test_row_21_a_typo_in_a_built_in_path_gets_a_hint(capsys):
+    """--path paper3: the built-in paths, and "did you mean 'paper2'?"."""
+    code, _, err = cli(capsys, "experiment", "--path", "paper3")
+    assert code == 2
+    assert "built-in paths are paper1, paper2" in flat(err)
+    assert flat(err).endswith("did you mean 'paper2'?")
+
+
+def test_row_22_too_many_trials_are_refused_at_once(capsys):
+    """--trials 100000000: refused in well under a second's work, naming the bound."""
+    t0 = time.perf_counter()
+    code, out, err = cli(capsys, "experiment", "--trials", "100000000")
+    assert time.perf_counter() - t0 < 10
+    assert code == 2
+    assert "--trials must be in 1..1000; got 100000000" in flat(err)
+    assert out == ""
+
+
+# --- 23 -----------------------------------------------------------------------------------------
+
+
+def test_row_23_warnings_go_to_stderr_before_the_result(tmp_path, pivot_T, capsys, monkeypatch):
+    """pivot_nan.csv: the skipped-row warning is on stderr (not stdout), printed before the table."""
+    T = pivot_T.copy()
+    T[2] = np.nan
+    f = tmp_path / "pivot_nan.csv"
+    write_poses_csv(f, T)
+    code, out, err = cli(capsys, "calibrate", "pivot", "--poses", f)
+    assert code == 0
+    assert "warning" not in out and "Pivot calibration" in out
+    assert (
+        f"warning: pose file {f}: 1 of 20 rows are NaN (tool not visible) and were skipped (line 4)"
+        in flat(err)
+    )
+    both = io.StringIO()  # one stream for both, as a terminal shows them
+    monkeypatch.setattr(sys, "stdout", both)
+    monkeypatch.setattr(sys, "stderr", both)
+    assert main(["calibrate", "pivot", "--poses", str(f)]) == 0
+    text = both.getvalue()
+    assert 0 <= text.index("warning:") < text.index("Pivot calibration")
+
+
+def test_row_23_a_warning_is_not_lost_when_an_error_follows(tmp_path, capsys):
+    """All-NaN poses: the warning, then the error, both on stderr; exit 2."""
+    f = tmp_path / "pivot_allnan.csv"
+    write_poses_csv(f, np.full((5, 4, 4), np.nan))
+    code, out, err = cli(capsys, "calibrate", "pivot", "--poses", f)
+    assert code == 2
+    assert out == ""
+    text = flat(err)
+    assert "5 of 5 rows are NaN" in text
+    assert text.index("warning:") < text.index(
+        "error: pivot calibration needs at least 3 visible poses; got 0"
+    )
+
+
+# --- 24 -----------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("argv", "fragments"),
+    [
+        (
+            [],
+            [
+                "Exit status: 0 success, 1 goal not met",
+                "2 bad input (nothing moved), 130 interrupted",
+            ],
+        ),
+        (
+            ["experiment"],
+            [
+                "origin at the centre of the screw hole, z along the entry axis",
+                "Exit status",
+                "130 interrupted",
+            ],
+        ),
+        (["view"], ["port to listen on (0-65535; default 8080)", "cup frame", "Exit status"]),
+        (["report"], ["--force", "overwrite the HTML file", "Exit status"]),
+        (["bench"], ["seed of the random states (default: 0)", "a flag: it takes no file"]),
+        (["calibrate"], ["Exit status: 0 done; 2 bad input"]),
+        (
+            ["calibrate", "pivot"],
+            ["p_RCM, the origin of the cup frame", "(default: aos)", "Exit status"],
+        ),
+        (["calibrate", "handeye"], ["(default: shah)", "F_Base", "Exit status"]),
+        (["calibrate", "cdm"], ["free-bending samples", "cable_mm >= 0", "Exit status"]),
+        (
+            ["calibrate", "simulate"],
+            ["seed of the simulated noise, an integer >= 0 (default: 0)", "Exit status"],
+        ),
+    ],
+)
+def test_row_24_the_help_is_complete(capsys, argv, fragments):
+    """Every command has a description; defaults, the cup frame and exit codes are stated."""
+    code, out, _ = cli(capsys, *argv, "--help")
+    assert code == 0
+    for fragment in fragments:
+        assert fragment in flat(out), fragment
+
+
+def test_row_24_tandem_without_a_command_exits_2(capsys):
+    """`tandem` alone: usage on stderr and exit status 2."""
+    code, out, err = cli(capsys)
+    assert code == 2
+    assert "a command is required" in err and out == ""
+
+
+# --- 25 -----------------------------------------------------------------------------------------
+
+
+def test_row_25_pose_errors_name_the_file_line(tmp_path, capsys):
+    """pivot_unnorm.csv: "line 4" (the file line, header = line 1), as path errors say."""
+    rows = ["1,0,0,0,0,0,0", "", "0.9,0,0,0,1,2,3"]  # a blank line 3, the bad pose on line 4
+    f = write_rows(tmp_path / "pivot_unnorm.csv", "qw,qx,qy,qz,x_mm,y_mm,z_mm", rows)
+    code, _, err = cli(capsys, "calibrate", "pivot", "--poses", f)
+    assert code == 2
+    assert (
+        f"pose file {f} line 4: quaternion (0.9, 0, 0, 0) has norm 0.9; a rotation needs norm 1"
+        in flat(err)
+    )
+    assert not re.search(r"\brow \d", err)
+    g = write_rows(
+        tmp_path / "pivot_inf.csv",
+        "qw,qx,qy,qz,x_mm,y_mm,z_mm",
+        ["1,0,0,0,0,0,0", "1,0,0,0,inf,0,0"],
+    )
+    with pytest.raises(CalibrationInputError, match=r"line 3: values must be finite numbers"):
+        read_poses_csv(g)
+
+
+# --- 26 -----------------------------------------------------------------------------------------
+
+
+def test_row_26_the_sphere_fit_needs_four_poses(tmp_path, pivot_T, capsys):
+    """pivot3.csv: sphere refuses 3 poses (4 unknowns); aos on the same file is right."""
+    f = tmp_path / "pivot3.csv"
+    write_poses_csv(f, pivot_T[:3])
+    code, out, err = cli(capsys, "calibrate", "pivot", "--poses", f, "--method", "sphere")
+    assert code == 2
+    assert (
+        "the sphere fit needs at least 4 visible poses (a sphere has four unknowns); got 3"
+        in flat(err)
+    )
+    assert out == ""
+    code, out, err = cli(capsys, "calibrate", "pivot", "--poses", f, "--method", "aos")
+    assert code == 0 and "warning" not in err
+
+
+def test_row_26_a_bad_fit_is_warned_about(tmp_path, pivot_T, capsys):
+    """Poses whose tip moved by millimetres: the RMS is reported as a bad fit, on stderr."""
+    T = pivot_T.copy()
+    T[:, :3, 3] += np.random.default_rng(3).normal(scale=0.003, size=(len(T), 3))
+    with pytest.warns(PoorFitWarning, match="bad fit"):
+        pivot_calibration(T, PivotMethod.AOS)
+    f = tmp_path / "pivot_moved.csv"
+    write_poses_csv(f, T)
+    code, out, err = cli(capsys, "calibrate", "pivot", "--poses", f)
+    assert code == 0 and "Pivot calibration" in out
+    assert re.search(
+        r"warning: pivot calibration \(aos\): RMS residual [\d.]+ mm is above 1 mm, a bad fit",
+        flat(err),
+    )
+
+
+def test_row_26_good_poses_give_no_warning(scene):
+    """Simulated pivot poses (tracker noise only) fit well: no warning from aos, two-step, ransac."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for method in (PivotMethod.AOS, PivotMethod.TWO_STEP, PivotMethod.RANSAC):
+            r = pivot_calibration(pivot_poses(scene, np.random.default_rng(0)), method)
+            assert r.rms_m < 0.001

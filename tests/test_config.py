@@ -1,0 +1,324 @@
+"""Run configurations: clear errors naming the key (exit 2, nothing moves), overrides, examples."""
+
+from __future__ import annotations
+
+import io
+import json
+import shutil
+import socket
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rich.console import Console
+
+from tandem.cli.main import main
+from tandem.config import ConfigError, RunConfig, load_config
+from tandem.config.loading import apply_overrides, parse_override
+from tandem.errors import InvalidInputError
+from tandem.kinematics import default_cdm
+from tandem.session import Session
+from tandem.sim.paths import paper_path, save_path_csv
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM_TOML = ROOT / "examples" / "sim.toml"
+LAB_TOML = ROOT / "examples" / "lab.toml"
+
+
+@pytest.fixture(autouse=True)
+def _wide_errors(monkeypatch):
+    """Rich wraps at 80 columns when not on a terminal; keep each message on one line."""
+    monkeypatch.setenv("COLUMNS", "1000")
+
+
+@pytest.fixture(scope="module")
+def short_path(tmp_path_factory) -> Path:
+    f = tmp_path_factory.mktemp("paths") / "short.csv"
+    save_path_csv(f, paper_path("paper2", default_cdm())[:8])
+    return f
+
+
+def tandem_run(capsys, tmp_path: Path, *args: str) -> tuple[int, str]:
+    """``tandem run ARGS --json J --out O``: (exit status, stderr); checks nothing was written."""
+    summary, out = tmp_path / "summary.json", tmp_path / "out"
+    code = main(
+        ["run", *args, "--json", str(summary), "--out", str(out)],
+        console=Console(file=io.StringIO()),
+    )
+    err = capsys.readouterr().err
+    if code == 2:
+        assert not summary.exists()  # a bad configuration runs nothing and reports nothing
+        assert not out.exists() or not any(out.iterdir())
+        assert "Traceback" not in err
+    return code, err
+
+
+def sim(short_path: Path, *sets: str) -> list[str]:
+    argv = ["--config", str(SIM_TOML), "--set", f"run.path={json.dumps(str(short_path))}"]
+    for s in sets:
+        argv += ["--set", s]
+    return argv
+
+
+# -- errors that name the key ---------------------------------------------------------------------
+def test_an_unknown_device_kind_names_the_key_and_the_kinds(capsys, tmp_path, short_path):
+    """devices.arm.kind = "urx": exit 2, naming the key, the value and the kinds allowed."""
+    code, err = tandem_run(capsys, tmp_path, *sim(short_path, 'devices.arm.kind="urx"'))
+    assert code == 2
+    assert "devices.arm.kind = 'urx'" in err and "'sim', 'ur_rtde'" in err
+
+
+def test_a_table_without_its_kind_says_so(capsys, tmp_path):
+    """A [devices.arm] table that forgets `kind` is told to set it, with the kinds allowed."""
+    f = tmp_path / "nokind.toml"
+    f.write_text('[devices.arm]\nhost = "192.168.1.10"\n')
+    code, err = tandem_run(capsys, tmp_path, "--config", str(f))
+    assert code == 2
+    assert "devices.arm.kind is missing" in err and "'ur_rtde'" in err
+
+
+def test_a_typo_in_a_key_suggests_the_key_meant(capsys, tmp_path):
+    """[devices.arm] hots = ... is an unknown key: "did you mean 'host'", and host is missing."""
+    f = tmp_path / "typo.toml"
+    f.write_text('[devices.arm]\nkind = "ur_rtde"\nhots = "192.168.1.10"\n')
+    code, err = tandem_run(capsys, tmp_path, "--config", str(f))
+    assert code == 2
+    assert "unknown key devices.arm.hots" in err and "did you mean 'host'?" in err
+    assert "devices.arm.host: Field required" in err
+
+
+def test_a_value_out_of_range_names_the_key_the_value_and_the_bound(capsys, tmp_path, short_path):
+    """controller.kp = -1: the key, the value and 'greater than 0'."""
+    code, err = tandem_run(capsys, tmp_path, *sim(short_path, "controller.kp=-1"))
+    assert code == 2
+    assert "controller.kp = -1: Input should be greater than 0" in err
+
+
+def test_mixing_simulated_and_real_devices_is_refused(capsys, tmp_path, short_path):
+    """A real tracker with simulated arm and cable: the offending key is named."""
+    code, err = tandem_run(capsys, tmp_path, *sim(short_path, 'devices.tracker.kind="ndi"'))
+    assert code == 2
+    assert "devices.tracker.kind = 'ndi'" in err and "make every device 'sim' or none" in err
+
+
+def test_a_missing_calibration_file_is_named_with_its_key_from_the_config_folder(
+    capsys, tmp_path, short_path
+):
+    """calibration.handeye = "calib/none.json" is looked for next to the config, and named."""
+    folder = tmp_path / "configs"
+    folder.mkdir()
+    f = folder / "files.toml"
+    f.write_text(
+        f"[run]\npath = {json.dumps(str(short_path))}\n"
+        '[calibration]\nsource = "files"\nhandeye = "calib/none.json"\n'
+        'pivot = "calib/pivot.json"\nentry_axis_ref = [0.0, 0.0, 1.0]\n'
+    )
+    code, err = tandem_run(capsys, tmp_path, "--config", str(f))
+    assert code == 2
+    expected = folder.resolve() / "calib" / "none.json"
+    assert f"calibration.handeye = '{expected}': cannot read it: No such file" in err
+
+
+def test_limits_that_exclude_the_path_refuse_it_before_motion_naming_waypoints(
+    capsys, tmp_path, short_path
+):
+    """A 1 mm cable range cannot bend to waypoints 6-8: refused, naming them (exit 2)."""
+    code, err = tandem_run(capsys, tmp_path, *sim(short_path, "fixtures.cable_max_mm=1"))
+    assert code == 2
+    assert "3 of 8 waypoints lie outside the reachable workspace" in err
+    assert "#6 " in err and "#8 " in err and "cable 0-1 mm" in err
+
+
+def test_a_start_pose_outside_a_hard_fixture_is_refused_and_nothing_moves(tmp_path, short_path):
+    """The arm 6 mm off the RCM: run() refuses naming the fixture and its key; nothing moved."""
+    session = Session.open(load_config(SIM_TOML, [f"run.path={json.dumps(str(short_path))}"]))
+    try:
+        world = session.trial.world
+        world.arm.q = world.arm.q + np.array([0.02, 0, 0, 0, 0, 0])
+        q0 = world.true_q()
+        out = tmp_path / "out"
+        with pytest.raises(InvalidInputError) as info:
+            session.run(out_dir=out, json_file=tmp_path / "summary.json")
+        text = str(info.value)
+        assert "outside the hard fixture 'rcm'" in text and "fixtures.rcm_radius_mm" in text
+        assert "nothing moved" in text
+        assert world.time_s == 0.0 and np.array_equal(world.true_q(), q0)
+        assert not out.exists() and not (tmp_path / "summary.json").exists()
+    finally:
+        session.close()
+
+
+def test_an_unreachable_ur_host_fails_at_the_arm_with_its_key(capsys, tmp_path):
+    """lab.toml with its files present and host 127.0.0.1: the arm fails first, exit 2."""
+    pytest.importorskip("rtde_control", reason="ur_rtde is not installed (tandem[hardware])")
+    with socket.socket() as s:
+        s.settimeout(0.5)
+        if s.connect_ex(("127.0.0.1", 30004)) == 0:
+            pytest.skip("something listens on 127.0.0.1:30004 (the RTDE port): not unreachable")
+    cfg_dir = tmp_path / "lab"
+    calib = cfg_dir / "calib"
+    data = tmp_path / "data"
+    quiet = Console(file=io.StringIO())
+    assert main(["calibrate", "simulate", "--out", str(data)], console=quiet) == 0
+    calib.mkdir(parents=True)
+    argv_he = ["calibrate", "handeye", "--robot", str(data / "flange_poses.csv")]
+    argv_he += ["--tracker", str(data / "jig_poses.csv"), "--json", str(calib / "handeye.json")]
+    assert main(argv_he, console=quiet) == 0
+    argv_pv = ["calibrate", "pivot", "--poses", str(data / "pivot_poses.csv")]
+    assert main([*argv_pv, "--json", str(calib / "pivot.json")], console=quiet) == 0
+    argv_cdm = ["calibrate", "cdm", "--samples", str(data / "cdm_samples.csv")]
+    assert main([*argv_cdm, "--out", str(calib / "cdm.json")], console=quiet) == 0
+    (cfg_dir / "roms").mkdir()
+    for rom in ("reference.rom", "cdm_tip.rom"):
+        (cfg_dir / "roms" / rom).write_bytes(b"")  # never read: the arm is connected first
+    text = LAB_TOML.read_text()
+    assert 'host = "192.168.1.10"' in text
+    (cfg_dir / "lab.toml").write_text(text.replace('host = "192.168.1.10"', 'host = "127.0.0.1"'))
+    code, err = tandem_run(capsys, tmp_path, "--config", str(cfg_dir / "lab.toml"))
+    assert code == 2
+    message = err[err.index("error:") :]
+    assert message.startswith("error: devices.arm: ur: disconnected:")
+    assert "127.0.0.1" in message
+    assert "devices.cable" not in message and "devices.tracker" not in message
+
+
+def test_a_malformed_toml_file_is_a_clear_error(capsys, tmp_path):
+    """An unclosed table header: 'is not valid TOML' with the line."""
+    f = tmp_path / "bad.toml"
+    f.write_text("[run\npath = 'paper1'\n")
+    code, err = tandem_run(capsys, tmp_path, "--config", str(f))
+    assert code == 2
+    assert f"config {f} is not valid TOML" in err and "line 1" in err
+
+
+def test_a_directory_given_as_config_is_a_clear_error(capsys, tmp_path):
+    """--config DIR: 'it is a directory'."""
+    folder = tmp_path / "a_folder"
+    folder.mkdir()
+    code, err = tandem_run(capsys, tmp_path, "--config", str(folder))
+    assert code == 2
+    assert f"cannot read config {folder}: it is a directory" in err
+
+
+# -- --set ----------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("item", "keys", "value"),
+    [
+        ("controller.kp=0.6", ["controller", "kp"], 0.6),
+        ("igtl.port=18944", ["igtl", "port"], 18944),
+        ('controller.mode="paper"', ["controller", "mode"], "paper"),
+        ("controller.mode=paper", ["controller", "mode"], "paper"),  # not TOML: a string
+        ("run.path=/tmp/a path.csv", ["run", "path"], "/tmp/a path.csv"),
+        ("calibration.entry_axis_ref=[0, 0, 1]", ["calibration", "entry_axis_ref"], [0, 0, 1]),
+        ("igtl.rate_hz = 30", ["igtl", "rate_hz"], 30),
+        ("sim.truth.backlash_mm=0.2", ["sim", "truth", "backlash_mm"], 0.2),
+        ("a.b=x=y", ["a", "b"], "x=y"),
+    ],
+)
+def test_set_reads_values_as_toml_else_as_strings(item, keys, value):
+    """Numbers, quoted strings, arrays and dotted keys as TOML; anything else as the text."""
+    assert parse_override(item) == (keys, value)
+
+
+@pytest.mark.parametrize(
+    ("item", "message"),
+    [
+        ("controller.kp", "--set takes KEY=VALUE"),
+        ("controller..kp=1", "is not a dotted key"),
+        ("=1", "is not a dotted key"),
+    ],
+)
+def test_set_refuses_malformed_items(item, message):
+    """An item without '=' or with an empty key part is a ConfigError saying what is expected."""
+    with pytest.raises(ConfigError, match=message):
+        parse_override(item)
+
+
+def test_set_writes_nested_keys_into_new_tables_and_refuses_a_value_as_a_table():
+    """a.b.c=1 creates the tables; controller.kp.x=1 when kp is a value is an error."""
+    raw = {"controller": {"kp": 0.8}}
+    out = apply_overrides(raw, ["sim.truth.backlash_mm=0.2", "controller.kd=0.1"])
+    assert out == {"controller": {"kp": 0.8, "kd": 0.1}, "sim": {"truth": {"backlash_mm": 0.2}}}
+    assert raw == {"controller": {"kp": 0.8}}  # the input is not changed
+    with pytest.raises(ConfigError, match="kp is a value, not a table"):
+        apply_overrides(raw, ["controller.kp.x=1"])
+
+
+def test_set_overrides_the_file_and_is_validated(capsys, tmp_path, short_path):
+    """--set reaches nested keys of the file; a bad value through --set names the key too."""
+    cfg = load_config(SIM_TOML, ["sim.truth.backlash_mm=0.2", "controller.mode=paper"])
+    assert cfg.sim.truth.backlash_mm == 0.2 and cfg.controller.mode == "paper"
+    assert load_config(SIM_TOML).sim.truth.backlash_mm == 0.4  # the file's own value
+    code, err = tandem_run(capsys, tmp_path, *sim(short_path, "controller.mode=fast"))
+    assert code == 2
+    assert "controller.mode = 'fast'" in err and "'paper' or 'tandem'" in err
+    code, err = tandem_run(capsys, tmp_path, *sim(short_path, "controller.kp.x=1"))
+    assert code == 2 and "kp is a value, not a table" in err
+
+
+# -- file names ---------------------------------------------------------------------------------
+def test_relative_file_names_are_taken_from_the_config_folder(
+    capsys, tmp_path, short_path, monkeypatch
+):
+    """run.path = "short.csv" next to the config runs from anywhere; --set paths stay as given."""
+    folder = tmp_path / "cfg"
+    folder.mkdir()
+    shutil.copy(short_path, folder / "short.csv")
+    f = folder / "run.toml"
+    f.write_text('[run]\npath = "short.csv"\n')
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    assert load_config(f).run.path == str(folder.resolve() / "short.csv")
+    assert load_config(f, ['run.path="other.csv"']).run.path == "other.csv"  # from the cwd
+    code, _ = tandem_run(capsys, tmp_path, "--config", str(f))
+    assert code == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["path"] == "short" and summary["status"] == "completed"
+
+
+# -- the examples -------------------------------------------------------------------------------
+def test_the_example_configs_validate():
+    """sim.toml is all-simulated; lab.toml names the paper's UR5, EPOS and Polaris, from files."""
+    sim_cfg = load_config(SIM_TOML)
+    assert isinstance(sim_cfg, RunConfig) and sim_cfg.devices.simulated
+    lab = load_config(LAB_TOML)
+    assert lab.devices.kinds() == {"arm": "ur_rtde", "cable": "epos", "tracker": "ndi"}
+    assert lab.calibration.source == "files"
+    assert lab.calibration.handeye == str(LAB_TOML.parent / "calib" / "handeye.json")
+    assert lab.devices.tracker.romfiles[0] == str(LAB_TOML.parent / "roms" / "reference.rom")
+
+
+@pytest.mark.parametrize("check", [True, False], ids=["check", "run"])
+def test_lab_toml_fails_only_on_its_missing_calibration_files(capsys, tmp_path, check):
+    """Without calib/ next to it, lab.toml stops at the first file, naming its key (exit 2)."""
+    args = ["--config", str(LAB_TOML)] + (["--check"] if check else [])
+    code, err = tandem_run(capsys, tmp_path, *args)
+    assert code == 2
+    cdm = LAB_TOML.parent / "calib" / "cdm.json"
+    assert f"error: calibration.cdm = '{cdm}': cannot read it: No such file or directory" in err
+
+
+def test_check_on_sim_toml_prints_the_table_and_moves_nothing(capsys):
+    """--check: exit 0, every device, fixture and the path ok; the simulated robot stays put."""
+    buf = io.StringIO()
+    code = main(["run", "--config", str(SIM_TOML), "--check"], console=Console(file=buf, width=200))
+    out = buf.getvalue()
+    assert code == 0, capsys.readouterr().err
+    assert "tandem run --check (nothing moved)" in out
+    for row in ("devices.arm (sim)", "devices.cable (sim)", "devices.tracker (sim)"):
+        assert row in out
+    for row in ("fixture rcm", "fixture axis_cone", "fixture wall", "path paper2"):
+        assert row in out
+    assert "OUTSIDE" not in out and "FAILED" not in out
+    session = Session.open(load_config(SIM_TOML))
+    try:
+        world = session.trial.world
+        q0 = world.true_q()
+        rows, ok = session.check()
+        assert ok
+        assert ("devices.tracker (sim)", "ok", "frame 3, tip visible") in rows
+        assert np.array_equal(world.true_q(), q0)
+        assert np.array_equal(world.arm.qd, np.zeros(6))
+    finally:
+        session.close()

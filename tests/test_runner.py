@@ -1,0 +1,257 @@
+"""The runner end to end on simulated devices, through the code path that drives real hardware."""
+
+from __future__ import annotations
+
+import io
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from rich.console import Console
+
+from tandem.cli.main import main
+from tandem.hardware import DeviceError
+from tandem.io.runlog import RunLog
+from tandem.kinematics import default_cdm
+from tandem.runtime.events import RunStatus
+from tandem.runtime.runner import Devices
+from tandem.sim.experiment import ExperimentSettings, build_trial, run_trial
+from tandem.sim.faults import FaultSchedule
+from tandem.sim.paths import load_path_csv, paper_path, save_path_csv
+from tandem.sim.world import SimDeviceSettings
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM_TOML = ROOT / "examples" / "sim.toml"
+DQ_COLUMNS = [*(f"dq{i}_rad" for i in range(1, 7)), "dcable_mm"]
+FAULT_AT_S = 1.5
+
+
+@pytest.fixture(scope="module")
+def short_path(tmp_path_factory) -> Path:
+    """The first 8 waypoints of paper2 as a path file (about 8 s simulated, 0.5 s of wall time)."""
+    f = tmp_path_factory.mktemp("paths") / "short.csv"
+    save_path_csv(f, paper_path("paper2", default_cdm())[:8])
+    return f
+
+
+def run(tmp_path: Path, path: Path, *sets: str) -> tuple[int, dict, Path]:
+    """``tandem run --config examples/sim.toml`` in-process; (exit status, JSON summary, run dir)."""
+    summary, out = tmp_path / "summary.json", tmp_path / "out"
+    argv = ["run", "--config", str(SIM_TOML), "--set", f"run.path={json.dumps(str(path))}"]
+    for s in sets:
+        argv += ["--set", s]
+    argv += ["--json", str(summary), "--out", str(out)]
+    code = main(argv, console=Console(file=io.StringIO()))
+    return code, json.loads(summary.read_text()), out / f"run-{path.stem}"
+
+
+def test_a_short_path_completes_with_the_documented_summary(tmp_path, short_path):
+    """Exit 0; the JSON has every documented key; the run directory reads back and agrees."""
+    code, s, run_dir = run(tmp_path, short_path)
+    assert code == 0
+    assert s["status"] == "completed"
+    assert s["stop_reason"] == ""
+    assert s["waypoints_reached"] == s["waypoints_total"] == 8
+    assert s["constraint_violations"] == 0
+    assert isinstance(s["duration_s"], float) and 3.0 < s["duration_s"] < 30.0
+    assert 0.0 < s["mean_error_mm"] <= s["max_error_mm"] < 3.0
+    log = RunLog.read(run_dir)
+    assert log.meta["status"] == "completed" and log.meta["stop_reason"] == ""
+    assert log.meta["results"]["waypoints_reached"] == 8
+    table = pd.read_csv(run_dir / "ticks.csv")
+    assert len(table) == len(log) == s["ticks"]
+    assert table["status"].iloc[-1] == "path_complete"
+    assert table["goal_index"].iloc[-1] == 8
+
+
+def test_tandem_run_and_run_trial_give_identical_errors(tmp_path, short_path):
+    """The same seed through `tandem run` and through the experiment's run_trial: same errors."""
+    code, s, run_dir = run(tmp_path, short_path, "run.seed=5")
+    assert code == 0
+    waypoints = load_path_csv(short_path)  # as `tandem run` reads it (rounded in the file)
+    r = run_trial("short", waypoints, seed=5)
+    expected = r.summary()
+    assert s["mean_error_mm"] == expected["mean_error_mm"]
+    assert s["max_error_mm"] == expected["max_error_mm"]
+    assert s["tracker_samples"] == expected["tracker_samples"]
+    _, _, logged_mm = RunLog.read(run_dir).tracked_errors()
+    np.testing.assert_allclose(logged_mm, r.errors_m * 1e3, atol=1e-5)
+    other = run_trial("short", waypoints, seed=6).summary()
+    assert other["mean_error_mm"] != s["mean_error_mm"]  # the seed matters
+
+
+STOPPING_FAULTS = [
+    # A frozen tracker's newest frame was captured up to a frame period (and the latency) before.
+    pytest.param(["faults.tracker_freeze_at_s=1.5"], "tracker data stale", 0.15, id="freeze"),
+    pytest.param(
+        ["faults.tracker_dropout_at_s=1.5", "faults.tracker_dropout_s=3.0"],
+        "tip marker not visible for",
+        2.0,
+        id="long_dropout",
+    ),
+    pytest.param(["faults.arm_error_at_s=1.5"], "sim_arm: protective_stop", 0.0, id="arm_error"),
+    pytest.param(["faults.cable_error_at_s=1.5"], "sim_cable: drive_fault", 0.0, id="cable"),
+    pytest.param(
+        ["faults.deadline_overrun_at_s=1.5"], "missed the control deadline", 0.0, id="deadline"
+    ),
+    pytest.param(
+        ["faults.encoder_glitch_at_s=1.5"],
+        "implausible joint reading: joint 3",
+        0.0,
+        id="encoder_glitch",
+    ),
+]
+
+
+@pytest.mark.parametrize(("sets", "reason", "delay_s"), STOPPING_FAULTS)
+def test_an_injected_fault_stops_the_run_cleanly(tmp_path, short_path, sets, reason, delay_s):
+    """Status stopped naming the fault, exit 1, zero violations, a log ending in a zero stop."""
+    code, s, run_dir = run(tmp_path, short_path, *sets)
+    assert code == 1
+    assert s["status"] == "stopped"
+    assert reason in s["stop_reason"]
+    assert s["constraint_violations"] == 0
+    assert s["waypoints_reached"] < s["waypoints_total"]
+    log = RunLog.read(run_dir)
+    assert log.meta["status"] == "stopped"
+    assert log.meta["stop_reason"] == s["stop_reason"]
+    table = pd.read_csv(run_dir / "ticks.csv")
+    last = table.iloc[-1]
+    assert last["supervision"] == "stop"
+    assert (last[DQ_COLUMNS] == 0.0).all()
+    # The fault stopped it: the run went on until the fault (and its detection delay), no longer.
+    assert FAULT_AT_S + delay_s <= last["time_s"] <= FAULT_AT_S + delay_s + 0.1
+    assert (table["supervision"].iloc[:-1] != "stop").all()
+
+
+def test_a_dropout_shorter_than_the_hold_limit_holds_then_completes(tmp_path, short_path):
+    """0.8 s out of sight (limit 2 s): held still meanwhile (tracker_lost), then completed."""
+    code, s, run_dir = run(
+        tmp_path, short_path, "faults.tracker_dropout_at_s=1.5", "faults.tracker_dropout_s=0.8"
+    )
+    assert code == 0
+    assert s["status"] == "completed" and s["waypoints_reached"] == 8
+    assert s["constraint_violations"] == 0
+    table = pd.read_csv(run_dir / "ticks.csv")
+    during = table[(table["time_s"] > 1.6) & (table["time_s"] < 2.3)]
+    assert (during["status"] == "tracker_lost").all()
+    assert (during["supervision"] == "hold").all()
+    assert (during[DQ_COLUMNS] == 0.0).all(axis=None)
+    assert len(during) > 80  # 0.7 s at 125 Hz
+    after = table[table["time_s"] > 2.5]
+    assert (after["supervision"] == "run").any()
+
+
+class Recording:
+    """A device proxy that records every call: (device, method, arguments, raised, result)."""
+
+    def __init__(self, device, calls: list) -> None:
+        self._device = device
+        self._calls = calls
+        self.name = device.name
+
+    def __getattr__(self, attr):
+        target = getattr(self._device, attr)
+
+        def call(*args):
+            try:
+                result = target(*args)
+            except DeviceError:
+                self._calls.append((self.name, attr, args, True, None))
+                raise
+            self._calls.append((self.name, attr, args, False, result))
+            return result
+
+        return call
+
+
+@pytest.mark.parametrize(
+    ("fault", "failed"), [("arm_error_at_s", "sim_arm"), ("cable_error_at_s", "sim_cable")]
+)
+def test_after_a_device_error_the_failed_device_gets_no_command_and_the_others_stop(fault, failed):
+    """No command reaches the failed device; the others are only held still, then stopped."""
+    settings = ExperimentSettings(devices=SimDeviceSettings(faults=FaultSchedule(**{fault: 1.0})))
+    trial = build_trial(paper_path("paper2", default_cdm())[:8], seed=0, settings=settings)
+    world = trial.world
+    calls: list = []
+    arm, cable, tracker = (Recording(d, calls) for d in (world.arm, world.cable, world.tracker))
+    trial.runner.devices = Devices(arm, cable, tracker, world)
+    outcome = trial.runner.run()
+    assert outcome.status is RunStatus.STOPPED
+    assert outcome.stop_reason.startswith(f"device error: {failed}:")
+    first_error = next(i for i, c in enumerate(calls) if c[3])
+    assert calls[first_error][0] == failed
+    assert any(c[1].startswith("command_") for c in calls[:first_error])  # it was moving before
+    after = calls[first_error + 1 :]
+    assert not [c for c in after if c[0] == failed and c[1].startswith("command_")]
+    readings = [c[4] for c in calls[:first_error] if c[:2] == ("sim_cable", "read")]
+    last_cable = readings[-1].length_m
+    for _, method, args, raised, _ in after:
+        assert not raised
+        if method == "command_velocity":
+            assert np.array_equal(args[0], np.zeros(6))
+        if method == "command_length":
+            assert args[0] == pytest.approx(last_cable, abs=1e-7)
+    stopped = {c[0] for c in after if c[1] == "stop"}
+    assert stopped == {"sim_arm", "sim_cable", "sim_tracker"}
+    for device in ("sim_arm", "sim_cable", "sim_tracker"):
+        own = [c[1] for c in after if c[0] == device]
+        if own:
+            assert own[-1] == "stop"  # nothing after its stop
+    for _ in range(5):  # the simulated arm comes to rest once stopped
+        world.begin()
+    assert world.arm.qd == pytest.approx(np.zeros(6), abs=1e-9)
+
+
+def _start(tmp_path: Path) -> tuple[subprocess.Popen, Path, Path]:
+    summary, out = tmp_path / "summary.json", tmp_path / "out"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tandem.cli.main", "run", "--config", str(SIM_TOML)]
+        + ["--json", str(summary), "--out", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    return proc, summary, out / "run-paper2"
+
+
+def _wait_for_rows(proc: subprocess.Popen, ticks: Path, rows: int, timeout_s: float = 60) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if ticks.is_file() and ticks.read_text().count("\n") > rows:
+            return
+        if proc.poll() is not None:
+            pytest.fail(f"tandem run ended before the signal: {proc.communicate()}")
+        time.sleep(0.02)
+    proc.kill()
+    pytest.fail("ticks.csv did not grow in time")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_signal_interrupts_the_run_cleanly(tmp_path, sig):
+    """Exit 130, JSON status interrupted, the log closed as interrupted, no traceback."""
+    proc, summary, run_dir = _start(tmp_path)  # paper2: about 9 s of wall time
+    try:
+        _wait_for_rows(proc, run_dir / "ticks.csv", 200)
+        proc.send_signal(sig)
+        _, stderr = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, stderr
+    assert "Traceback" not in stderr
+    s = json.loads(summary.read_text())
+    assert s["status"] == "interrupted"
+    assert s["stop_reason"] == f"{sig.name} received"
+    assert s["waypoints_reached"] < s["waypoints_total"] == 66
+    assert s["constraint_violations"] == 0
+    log = RunLog.read(run_dir)
+    assert log.meta["status"] == "interrupted" and "ended" in log.meta
+    table = pd.read_csv(run_dir / "ticks.csv")
+    assert len(table) == len(log) == s["ticks"] > 200

@@ -1,0 +1,243 @@
+"""The safety supervisor on the real coupled kinematics and the paper's fixtures."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tandem.control import paper_fixtures
+from tandem.control.result import Status, TickResult
+from tandem.control.step import PathState, StepOutput, TipTracking
+from tandem.hardware import TIP_TOOL
+from tandem.hardware.interfaces import ToolPose, TrackerFrame
+from tandem.kinematics import CoupledKinematics
+from tandem.kinematics.ik import solve_flange_pose
+from tandem.kinematics.transforms import invert
+from tandem.runtime.events import Supervision
+from tandem.runtime.supervisor import Supervisor, SupervisorSettings
+from tandem.sim.scene import Scene, default_scene
+
+DT = 0.008
+
+
+@pytest.fixture(scope="module")
+def setup() -> tuple[Scene, CoupledKinematics]:
+    scene = default_scene()
+    return scene, scene.kinematics()
+
+
+def make_supervisor(setup, **settings) -> Supervisor:
+    scene, kin = setup
+    fixtures = paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis)
+    return Supervisor(kin, fixtures, DT, SupervisorSettings(**settings))
+
+
+def inside(scene: Scene) -> np.ndarray:
+    """The home pose (straight CDM 6 mm past the hole) with 2 mm of cable: inside every fixture."""
+    q = np.array(scene.q_home, dtype=float)
+    q[6] = 0.002
+    return q
+
+
+def base_shifted(kin: CoupledKinematics, q: np.ndarray, shift_m: np.ndarray) -> np.ndarray:
+    """``q`` with the CDM base translated by ``shift_m`` (base frame), its orientation kept."""
+    T = kin.state(q).T_base_cdmbase.copy()
+    T[:3, 3] += shift_m
+    T_flange = T @ invert(np.asarray(kin.T_flange_cdmbase))
+    return np.append(solve_flange_pose(kin.arm, T_flange, q[:6]), q[6])
+
+
+def base_step(kin: CoupledKinematics, q: np.ndarray, v_m: np.ndarray) -> np.ndarray:
+    """The (7,) arm step that translates the CDM base by ``v_m`` without turning it."""
+    J = kin.base_jacobian(q)[:, :6]
+    return np.append(np.linalg.solve(J, np.concatenate([v_m, np.zeros(3)])), 0.0)
+
+
+def frame(time_s: float, visible: bool = True, number: int = 1) -> TrackerFrame:
+    pose = ToolPose(np.eye(4), 0.0003) if visible else ToolPose.missing()
+    return TrackerFrame({TIP_TOOL: pose}, number, time_s)
+
+
+def held_step(status: Status, message: str, q: np.ndarray, kin: CoupledKinematics) -> StepOutput:
+    goal = PathState.start(np.zeros((1, 3)))
+    result = TickResult.hold(status, message)
+    return StepOutput(np.zeros(7), goal, TipTracking(), result, None, None, kin.state(q))
+
+
+# -- inputs -------------------------------------------------------------------------------------
+def test_a_stale_tracker_frame_stops_naming_its_age_and_the_limit(setup):
+    """A frame 0.5 s old against a 0.2 s limit stops the run; one 0.1 s old does not."""
+    q = inside(setup[0])
+    v = make_supervisor(setup).check_inputs(0.5, q, frame(0.0, number=7))
+    assert v.action is Supervision.STOP
+    assert "stale" in v.reason and "0.500 s old" in v.reason and "limit 0.2 s" in v.reason
+    assert make_supervisor(setup).check_inputs(0.1, q, frame(0.0)).action is Supervision.RUN
+
+
+def test_a_lost_tip_marker_holds_then_stops_after_the_loss_limit(setup):
+    """Out of sight: HOLD from the first frame, STOP once longer than tracker_loss_stop_s."""
+    sup = make_supervisor(setup, tracker_loss_stop_s=2.0)
+    q = inside(setup[0])
+    verdicts = [sup.check_inputs(t, q, frame(t, visible=False)) for t in (1.0, 2.0, 2.99)]
+    assert [v.action for v in verdicts] == [Supervision.HOLD] * 3
+    assert "not visible" in verdicts[0].reason
+    v = sup.check_inputs(3.05, q, frame(3.05, visible=False))
+    assert v.action is Supervision.STOP
+    assert "2.05 s" in v.reason and "limit 2 s" in v.reason
+
+
+def test_the_marker_back_in_sight_resets_the_loss_timer(setup):
+    """Seen again in between, a later loss gets its full tracker_loss_stop_s before the stop."""
+    sup = make_supervisor(setup, tracker_loss_stop_s=2.0)
+    q = inside(setup[0])
+    assert sup.check_inputs(1.0, q, frame(1.0, visible=False)).action is Supervision.HOLD
+    assert sup.check_inputs(2.5, q, frame(2.5, visible=False)).action is Supervision.HOLD
+    assert sup.check_inputs(2.6, q, frame(2.6)).action is Supervision.RUN
+    assert sup.check_inputs(2.7, q, frame(2.7, visible=False)).action is Supervision.HOLD
+    assert sup.check_inputs(4.6, q, frame(4.6, visible=False)).action is Supervision.HOLD
+    assert sup.check_inputs(4.8, q, frame(4.8, visible=False)).action is Supervision.STOP
+
+
+def test_an_implausible_joint_jump_stops_naming_the_joint(setup):
+    """Joint 3 jumping 0.5 rad in one period stops the run; a 1 mrad move is plausible."""
+    q = inside(setup[0])
+    sup = make_supervisor(setup)
+    assert sup.check_inputs(0.0, q, None).action is Supervision.RUN
+    nudged = q + np.array([1e-3, 0, 0, 0, 0, 0, 0])
+    assert sup.check_inputs(DT, nudged, None).action is Supervision.RUN
+    jumped = nudged + np.array([0, 0, 0.5, 0, 0, 0, 0])
+    v = sup.check_inputs(2 * DT, jumped, None)
+    assert v.action is Supervision.STOP
+    assert "implausible joint reading: joint 3 moved 0.5 rad" in v.reason
+
+
+# -- steps --------------------------------------------------------------------------------------
+def test_check_dq_accepts_a_tiny_feasible_step(setup):
+    """A micro-radian step from inside every fixture is sent (the checks are not always-stop)."""
+    scene, kin = setup
+    q = inside(scene)
+    dq = np.array([1e-6, -1e-6, 1e-6, 0.0, 0.0, 1e-6, 1e-6])
+    assert make_supervisor(setup).check_dq(kin.state(q), q, dq).action is Supervision.RUN
+
+
+def test_check_dq_refuses_a_step_beyond_the_velocity_limits(setup):
+    """0.01 rad of joint 1 in 8 ms is beyond 10 % of the UR5's speed: refused, naming it."""
+    scene, kin = setup
+    q = inside(scene)
+    dq = np.array([0.01, 0, 0, 0, 0, 0, 0])
+    v = make_supervisor(setup).check_dq(kin.state(q), q, dq)
+    assert v.action is Supervision.STOP
+    assert "velocity limits: variable 1" in v.reason
+
+
+def test_check_dq_refuses_a_step_beyond_the_position_limits(setup):
+    """5 µm more cable at 4.998 mm passes the 5 mm limit: refused; the same step at 2 mm is not."""
+    scene, kin = setup
+    dq = np.array([0, 0, 0, 0, 0, 0, 5e-6])
+    near = inside(scene)
+    near[6] = 0.004998
+    v = make_supervisor(setup).check_dq(kin.state(near), near, dq)
+    assert v.action is Supervision.STOP
+    assert "position limits: variable 7" in v.reason
+    q = inside(scene)
+    assert make_supervisor(setup).check_dq(kin.state(q), q, dq).action is Supervision.RUN
+
+
+def test_check_dq_refuses_a_step_through_the_wall(setup):
+    """2 µm before the wall, moving the CDM base 5 µm back out is refused; 5 µm deeper is not."""
+    scene, kin = setup
+    axis = scene.entry_axis
+    # The home base is 6 mm past the hole and the wall 2 mm: 2 µm of margin remain.
+    q = base_shifted(kin, inside(scene), -(0.004 - 2e-6) * axis)
+    sup = make_supervisor(setup)
+    wall = next(f for f in sup.fixtures if f.name == "wall")
+    assert wall.margin(kin.state(q)) == pytest.approx(2e-6, abs=1e-8)
+    v = sup.check_dq(kin.state(q), q, base_step(kin, q, -5e-6 * axis))
+    assert v.action is Supervision.STOP
+    assert "'wall'" in v.reason and "model geometry" in v.reason
+    assert sup.check_dq(kin.state(q), q, base_step(kin, q, 5e-6 * axis)).action is Supervision.RUN
+
+
+def test_check_dq_refuses_a_step_that_moves_the_shaft_off_the_rcm(setup):
+    """With the shaft 1.998 mm off p_RCM (2 mm allowed), 5 µm further sideways is refused."""
+    scene, kin = setup
+    side = np.asarray(scene.T_base_cup)[:3, 0]
+    q = base_shifted(kin, inside(scene), 0.001998 * side)
+    sup = make_supervisor(setup)
+    v = sup.check_dq(kin.state(q), q, base_step(kin, q, 5e-6 * side))
+    assert v.action is Supervision.STOP
+    assert "'rcm'" in v.reason
+
+
+def test_check_dq_allows_a_step_back_towards_a_fixture_it_is_outside_of(setup):
+    """0.5 mm outside the RCM, a step back towards it is sent; one further out is refused."""
+    scene, kin = setup
+    side = np.asarray(scene.T_base_cup)[:3, 0]
+    q = base_shifted(kin, inside(scene), 0.0025 * side)
+    sup = make_supervisor(setup)
+    rcm = next(f for f in sup.fixtures if f.name == "rcm")
+    assert rcm.margin(kin.state(q)) == pytest.approx(-0.0005, abs=1e-8)
+    state = kin.state(q)
+    assert sup.check_dq(state, q, base_step(kin, q, -5e-6 * side)).action is Supervision.RUN
+    assert sup.check_dq(state, q, base_step(kin, q, 5e-6 * side)).action is Supervision.STOP
+
+
+def test_check_dq_refuses_a_step_that_is_not_finite(setup):
+    """A NaN in the step is refused before any fixture is evaluated."""
+    scene, kin = setup
+    q = inside(scene)
+    dq = np.array([0, 0, np.nan, 0, 0, 0, 0])
+    v = make_supervisor(setup).check_dq(kin.state(q), q, dq)
+    assert v.action is Supervision.STOP
+    assert "7 finite values" in v.reason
+
+
+# -- time ---------------------------------------------------------------------------------------
+def test_a_missed_deadline_stops(setup):
+    """12 ms of work in an 8 ms period stops the run; 4 ms and exactly 8 ms do not."""
+    sup = make_supervisor(setup)
+    v = sup.check_deadline(0.012)
+    assert v.action is Supervision.STOP
+    assert "missed the control deadline" in v.reason and "12.00 ms of a 8.00 ms" in v.reason
+    assert sup.check_deadline(0.004).action is Supervision.RUN
+    assert sup.check_deadline(DT).action is Supervision.RUN
+    assert sup.check_deadline(float("nan")).action is Supervision.STOP
+
+
+def test_a_controller_holding_longer_than_hold_stop_s_stops_with_its_message(setup):
+    """INFEASIBLE holds until hold_stop_s has passed, then stops quoting the controller."""
+    scene, kin = setup
+    q = inside(scene)
+    sup = make_supervisor(setup, hold_stop_s=5.0)
+    message = "no step satisfies the hard fixtures together: rcm, axis_cone"
+    out = held_step(Status.INFEASIBLE, message, q, kin)
+    for t in (0.0, 2.0, 4.99):
+        v = sup.check_step(t, q, out)
+        assert v.action is Supervision.HOLD
+        assert message in v.reason
+    v = sup.check_step(5.1, q, out)
+    assert v.action is Supervision.STOP
+    assert "5.10 s (limit 5 s)" in v.reason and f"infeasible: {message}" in v.reason
+
+
+def test_a_moving_step_resets_the_hold_timer(setup):
+    """A tick that moves in between gives the next hold its full hold_stop_s."""
+    scene, kin = setup
+    q = inside(scene)
+    sup = make_supervisor(setup, hold_stop_s=5.0)
+    held = held_step(Status.INFEASIBLE, "no step", q, kin)
+    moving = held_step(Status.SOLVED, "", q, kin)
+    assert sup.check_step(0.0, q, held).action is Supervision.HOLD
+    assert sup.check_step(4.0, q, moving).action is Supervision.RUN
+    assert sup.check_step(4.1, q, held).action is Supervision.HOLD
+    assert sup.check_step(9.0, q, held).action is Supervision.HOLD
+    assert sup.check_step(9.2, q, held).action is Supervision.STOP
+
+
+def test_holding_for_a_lost_tracker_never_counts_towards_hold_stop_s(setup):
+    """TRACKER_LOST holds are the tracker limit's business: no stop from the hold timer."""
+    scene, kin = setup
+    q = inside(scene)
+    sup = make_supervisor(setup, hold_stop_s=1.0)
+    out = held_step(Status.TRACKER_LOST, "tip marker not visible: holding still", q, kin)
+    assert all(sup.check_step(t, q, out).action is Supervision.HOLD for t in (0.0, 5.0, 10.0))
