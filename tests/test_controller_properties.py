@@ -24,8 +24,12 @@ def _state_and_controller(kin, scene, joint_noise, cable, solver=SolverName.DAQP
 
 
 def _inside(ctrl, state, dt):
-    """Whether the zero step satisfies every row (the robot inside every fixture)."""
-    ctx = FixtureContext(state=state, dt=dt, dq_prior=np.zeros(N_Q))
+    """Whether the zero step satisfies every row the controller solves.
+
+    Second-order margins included: the robot inside every fixture by more than one tick's
+    curvature.
+    """
+    ctx = ctrl.context(state, dt)
     return all(np.all(f.rows(ctx).h <= 0.0) for f in ctrl.fixtures)
 
 

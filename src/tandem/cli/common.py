@@ -49,6 +49,13 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
         "the tracker (adaptive) (default: static) [controller.jacobian]",
     )
     g.add_argument(
+        "--tracking",
+        choices=("auto", "waypoint", "path"),
+        help="follow the path by heading for the next waypoint (the paper's) or by tracking the "
+        "path's closest point and tangent; auto: waypoint with the static Jacobian, path with "
+        "the adaptive one (default: auto) [controller.tracking]",
+    )
+    g.add_argument(
         "--tip-speed-mm-s",
         type=float,
         metavar="V",
@@ -77,6 +84,8 @@ def run_overrides(args: argparse.Namespace) -> list[str]:
         out.append(f"controller.mode='{args.controller}'")
     if args.jacobian is not None:
         out.append(f"controller.jacobian='{args.jacobian}'")
+    if args.tracking is not None:
+        out.append(f"controller.tracking='{args.tracking}'")
     if args.tip_speed_mm_s is not None:
         out.append(f"controller.tip_speed_mm_s={args.tip_speed_mm_s!r}")
     if args.cable_max_mm is not None:

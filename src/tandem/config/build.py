@@ -20,10 +20,13 @@ from tandem.control import (
     ControllerMode,
     ControllerSettings,
     FixtureSettings,
+    JacobianMode,
     SolverName,
     StepSettings,
     TrackerLossPolicy,
+    TrackingMode,
 )
+from tandem.control.estimation import AdaptiveSettings, TipFilterSettings
 from tandem.errors import InvalidInputError
 from tandem.kinematics import CDMModel, CDMParameters, default_cdm
 from tandem.runtime.supervisor import SupervisorSettings
@@ -92,17 +95,31 @@ def sim_device_settings(cfg: RunConfig) -> SimDeviceSettings:
 
 def experiment_settings(cfg: RunConfig) -> ExperimentSettings:
     """Everything a simulated trial needs besides the path and the seed."""
+    c = cfg.controller
     return ExperimentSettings(
         step=step_settings(cfg),
         fixtures=fixture_settings(cfg),
-        controller=ControllerSettings(solver=SolverName.parse(cfg.controller.solver)),
-        mode=ControllerMode.parse(cfg.controller.mode),
+        controller=ControllerSettings(solver=SolverName.parse(c.solver)),
+        mode=ControllerMode.parse(c.mode),
+        jacobian=JacobianMode.parse(c.jacobian),
+        tracking=None if c.tracking == "auto" else TrackingMode.parse(c.tracking),
+        adaptive=adaptive_settings(cfg),
         devices=sim_device_settings(cfg),
         supervisor=SupervisorSettings(
             tracker_max_age_s=cfg.supervisor.tracker_max_age_s,
             tracker_loss_stop_s=cfg.supervisor.tracker_loss_stop_s,
             hold_stop_s=cfg.supervisor.hold_stop_s,
         ),
+    )
+
+
+def adaptive_settings(cfg: RunConfig) -> AdaptiveSettings:
+    """The adaptive feedback's settings (the cable's speed and range from the fixtures)."""
+    f = fixture_settings(cfg)
+    return AdaptiveSettings(
+        tip=TipFilterSettings(measurement_noise_m=cfg.controller.tracker_noise_mm * 1e-3),
+        cable_speed_mps=f.cable_speed_mps,
+        cable_range_m=f.cable_range_m,
     )
 
 

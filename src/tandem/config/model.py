@@ -34,6 +34,12 @@ class ControllerSection(Section):
 
     mode: Literal["paper", "tandem"] = "tandem"
     jacobian: Literal["static", "adaptive"] = "static"
+    tracking: Literal["auto", "waypoint", "path"] = Field(
+        "auto", description="auto: waypoint with the static Jacobian, path with the adaptive one"
+    )
+    tracker_noise_mm: float = Field(
+        0.35, gt=0, le=10, description="the tracker's 3-D RMS noise the adaptive filter assumes"
+    )
     tip_speed_mm_s: float = Field(0.5, gt=0, le=20)
     kp: float = Field(0.8, gt=0, le=2)
     kd: float = Field(0.2, ge=0, le=2)

@@ -147,6 +147,13 @@ class Controller:
         self._A_fix, self._b_fix = self._A[:r, :N_Q], self._b[:r]
         self._Hq, self._fq = self._H[:N_Q, :N_Q], self._f[:N_Q]
 
+    def context(self, state: CoupledState, dt: float) -> FixtureContext:
+        """The context the first iteration of a tick at ``state`` linearises its fixtures in."""
+        self._layout()
+        return FixtureContext(
+            state=state, dt=dt, dq_prior=ZERO_STEP, step_bound=self._step_bound(dt, ZERO_STEP)
+        )
+
     def _step_bound(self, dt: float, dq_prior: FloatArray) -> FloatArray | None:
         """(7,) bound on ``|dq|`` this iteration from the velocity limits (None: unbounded)."""
         if self._speed_bound is None:
@@ -163,8 +170,29 @@ class Controller:
             f.rows_into(ctx, G_view, h_view)
 
     # -- solve --------------------------------------------------------------------------------
-    def solve(self, state: CoupledState, dx_obj: npt.ArrayLike, *, dt: float) -> TickResult:
-        """One tick at ``state`` towards the tip displacement ``dx_obj`` (3,) [m] in period ``dt``."""
+    def solve(
+        self,
+        state: CoupledState,
+        dx_obj: npt.ArrayLike,
+        *,
+        dt: float,
+        cdm_column: FloatArray | None = None,
+        prior: FloatArray | None = None,
+    ) -> TickResult:
+        """One tick at ``state`` towards the tip displacement ``dx_obj`` (3,) [m] in period ``dt``.
+
+        Args:
+            state: kinematics at the measured configuration.
+            dx_obj: (3,) requested tip displacement [m].
+            dt: the period [s].
+            cdm_column: (3,) the cable's tip Jacobian column to use in the *objective* instead of
+                the model's (an online estimate; zeros while the cable crosses its backlash). The
+                fixtures always use the model.
+            prior: (7,) part of the step decided before the solve (a feedforward, e.g. the cable
+                crossing its play); the fixtures are linearised after it and the returned step
+                includes it.
+
+        """
         try:
             target = _as_step_target(dx_obj)
             if not dt > 0.0 or not math.isfinite(dt):
@@ -181,13 +209,21 @@ class Controller:
         it = 0
         x_last = dq
         st = state
-        J = st.tip_position_jacobian
+        J = self._objective_jacobian(st, cdm_column)
         r = target
+        if prior is not None and prior.any():
+            dq = np.array(prior, dtype=np.float64)
+            try:
+                st = self.kinematics.state(q0 + dq)
+            except InvalidInputError as exc:
+                return TickResult.hold(Status.INVALID_INPUT, f"feedforward step: {exc}")
+            J = self._objective_jacobian(st, cdm_column)
+            r = target - self._objective_jacobian(state, cdm_column) @ dq
         for it in range(1, cfg.max_iterations + 1):
             tb = time.perf_counter()
             if it > 1:
                 st = self.kinematics.state(q0 + dq)
-                J = st.tip_position_jacobian
+                J = self._objective_jacobian(st, cdm_column)
                 r = target - (st.p_tip - p0)
             ctx = frozen_new(
                 FixtureContext,
@@ -233,11 +269,21 @@ class Controller:
         # rows it was solved for (linearised at the last iterate, with the earlier increments
         # already folded into the velocity and position rows).
         slack_all = self._A_fix @ x_last[:N_Q] - self._b_fix
-        return self._finish(state, target, dq, x_last, slack_all, build, solve, it, solver_its)
+        J0 = self._objective_jacobian(state, cdm_column)
+        return self._finish(J0, target, dq, x_last, slack_all, build, solve, it, solver_its)
+
+    @staticmethod
+    def _objective_jacobian(st: CoupledState, cdm_column: FloatArray | None) -> FloatArray:
+        """(3, 7) the objective's tip Jacobian: the model's, with the cable column replaced."""
+        if cdm_column is None:
+            return st.tip_position_jacobian
+        J = np.array(st.tip_position_jacobian)
+        J[:, N_Q - 1] = cdm_column
+        return J
 
     def _finish(
         self,
-        state: CoupledState,
+        J0: FloatArray,
         target: FloatArray,
         dq: FloatArray,
         x_last: FloatArray,
@@ -252,7 +298,7 @@ class Controller:
             slack_all = slack_all + self._A[: self._n_fix_rows, N_Q:] @ x_last[N_Q:]
         worst = np.minimum.reduceat(slack_all, self._starts) if self._starts.size else slack_all
         slacks = {f.name: float(x_last[self._slack_col[id(f)]]) for f in self._soft}
-        achieved = state.tip_position_jacobian @ dq
+        achieved = J0 @ dq
         err = achieved - target
         obj_res = math.sqrt(float(err @ err))
         common: dict[str, Any] = {

@@ -119,6 +119,42 @@ def paper_fixtures(
     ]
 
 
+class JacobianMode(Enum):
+    """How the CDM's Jacobian and the tip are estimated.
+
+    * ``STATIC``: the fitted model, the model tip moved onto each new marker (the paper's).
+    * ``ADAPTIVE``: tandem's adaptive feedback (:mod:`tandem.control.estimation`): a tip Kalman
+      filter with the tracker's latency compensated, the cable's play identified and crossed,
+      and the CDM column corrected online.
+    """
+
+    STATIC = "static"
+    ADAPTIVE = "adaptive"
+
+    @classmethod
+    def parse(cls, name: str) -> JacobianMode:
+        """Member by name, listing the known ones on error."""
+        return parse_enum(cls, name, "Jacobian mode")
+
+
+class TrackingMode(Enum):
+    """How a path is followed.
+
+    * ``WAYPOINT``: head for the current waypoint, pass it within the tolerance (the paper's).
+    * ``PATH``: back to the path's closest point, then along its tangent
+      (:class:`~tandem.control.goals.PathTracker`); the adaptive feedback's default, whose
+      filtered tip estimate is precise enough to track the path itself.
+    """
+
+    WAYPOINT = "waypoint"
+    PATH = "path"
+
+    @classmethod
+    def parse(cls, name: str) -> TrackingMode:
+        """Member by name, listing the known ones on error."""
+        return parse_enum(cls, name, "tracking mode")
+
+
 #: Weight of tandem's secondary objective (``ControllerMode.TANDEM``) [per m² of residual].
 CENTER_SHAFT_WEIGHT = 0.01
 

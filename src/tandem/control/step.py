@@ -25,6 +25,7 @@ import numpy.typing as npt
 
 from tandem._validate import as_matrix, positive
 from tandem.control.controller import Controller
+from tandem.control.estimation.adaptive import AdaptiveFeedback
 from tandem.control.result import FloatArray, Status, TickResult
 from tandem.errors import InvalidInputError
 from tandem.kinematics.coupled import CoupledState
@@ -65,12 +66,16 @@ class Measurement:
         marker_base: (3,) tip marker position in the robot base frame [m] (NaN when the tracker
             cannot see it), or None when no tracker is used.
         frame: tracker frame number; a frame number not seen before carries new data.
+        time_s: the tick's time [s] (runner clock).
+        marker_time_s: when the tracker frame was captured [s] (runner clock; its latency).
 
     """
 
     q: FloatArray
     marker_base: FloatArray | None = None
     frame: int = 0
+    time_s: float = 0.0
+    marker_time_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -211,26 +216,47 @@ def control_step(
     goal: Goal,
     tracking: TipTracking,
     settings: StepSettings,
+    feedback: AdaptiveFeedback | None = None,
 ) -> StepOutput:
-    """One tick of the control loop (pure: the same inputs give the same outputs)."""
+    """One tick of the control loop.
+
+    Pure with the paper's static feedback (``feedback`` None): the same inputs give the same
+    outputs. The adaptive feedback is a stateful estimator that this call advances.
+    """
     try:
         state = controller.kinematics.state(measurement.q)
     except InvalidInputError as exc:
         return _hold(goal, tracking, Status.INVALID_INPUT, f"measurement: {exc}", None, None)
-    p_model = state.p_tip
     marker = measurement.marker_base
-    if marker is not None:
-        if marker.shape != (3,):
-            msg = f"measurement: marker_base must have shape (3,); got {marker.shape}"
-            return _hold(goal, tracking, Status.INVALID_INPUT, msg, None, state)
-        tracking, _ = track_tip(p_model, measurement, tracking)
-        if tracking.lost and (
-            settings.on_tracker_loss is TrackerLossPolicy.HOLD or tracking.offset is None
-        ):
+    if marker is not None and marker.shape != (3,):
+        msg = f"measurement: marker_base must have shape (3,); got {marker.shape}"
+        return _hold(goal, tracking, Status.INVALID_INPUT, msg, None, state)
+    column: FloatArray | None = None
+    prior: FloatArray | None = None
+    if feedback is not None:
+        est = feedback.estimate(
+            state,
+            measurement.time_s,
+            marker,
+            measurement.frame,
+            measurement.marker_time_s,
+            settings.dt,
+        )
+        if est.tip is None:
             msg = "tip marker not visible: holding still"
             return _hold(goal, tracking, Status.TRACKER_LOST, msg, None, state)
-    offset = tracking.offset
-    tip = p_model if offset is None else p_model + offset
+        tip, column, prior = est.tip, est.column, est.prior
+    else:
+        p_model = state.p_tip
+        if marker is not None:
+            tracking, _ = track_tip(p_model, measurement, tracking)
+            if tracking.lost and (
+                settings.on_tracker_loss is TrackerLossPolicy.HOLD or tracking.offset is None
+            ):
+                msg = "tip marker not visible: holding still"
+                return _hold(goal, tracking, Status.TRACKER_LOST, msg, None, state)
+        offset = tracking.offset
+        tip = p_model if offset is None else p_model + offset
     goal, dx_obj = goal.advance(tip, settings)
     if dx_obj is None:
         return _hold(goal, tracking, Status.PATH_COMPLETE, "every waypoint reached", tip, state)
@@ -238,5 +264,5 @@ def control_step(
     norm = math.sqrt(float(dx_obj @ dx_obj))
     if norm > limit:
         dx_obj = dx_obj * (limit / norm)
-    result = controller.solve(state, dx_obj, dt=settings.dt)
+    result = controller.solve(state, dx_obj, dt=settings.dt, cdm_column=column, prior=prior)
     return StepOutput(result.dq, goal, tracking, result, tip, goal.point, state)

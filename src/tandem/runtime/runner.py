@@ -21,11 +21,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tandem.control.controller import Controller
+from tandem.control.estimation.adaptive import AdaptiveFeedback
 from tandem.control.result import Status, TickResult
 from tandem.control.step import (
     Goal,
     Measurement,
-    PathState,
     StepOutput,
     StepSettings,
     TipTracking,
@@ -90,15 +90,15 @@ class GoalSource:
 
     def progress(self, goal: Goal) -> tuple[int, int]:
         """``(waypoints reached, waypoints in all)`` (0, 0 for goals without waypoints)."""
-        if isinstance(goal, PathState):
-            return int(goal.index), int(goal.waypoints.shape[0])
-        return 0, 0
+        waypoints = getattr(goal, "waypoints", None)
+        if waypoints is None:
+            return 0, 0
+        return int(getattr(goal, "index", 0)), int(waypoints.shape[0])
 
     def points(self) -> FloatArray:
         """(N, 3) the path's points in the base frame [m], for logs and views."""
-        if isinstance(self.initial, PathState):
-            return self.initial.waypoints
-        return np.zeros((0, 3))
+        waypoints = getattr(self.initial, "waypoints", None)
+        return np.zeros((0, 3)) if waypoints is None else np.asarray(waypoints)
 
 
 class Runner:
@@ -131,6 +131,7 @@ class Runner:
         observers: Sequence[Observer] = (),
         time_limit_s: float | None = None,
         meta: dict[str, object] | None = None,
+        feedback: AdaptiveFeedback | None = None,
     ) -> None:
         if abs(devices.pacer.period_s - step_settings.dt) > 1e-12:
             raise ValueError(
@@ -154,6 +155,7 @@ class Runner:
         )
         self.observers = list(observers)
         self.time_limit_s = time_limit_s
+        self.feedback = feedback
 
     def run(self) -> RunOutcome:
         """Run until the goal is reached or something stops it; always stops every device."""
@@ -207,8 +209,14 @@ class Runner:
                 marker = self._marker_base(frame)
                 verdict = self.supervisor.check_inputs(t, q, frame)
                 goal = self.goals.goal_for_tick(t, goal)
-                meas = Measurement(q, marker, frame.frame if frame is not None else 0)
-                out = control_step(self.controller, meas, goal, tracking, settings)
+                meas = Measurement(
+                    q,
+                    marker,
+                    frame.frame if frame is not None else 0,
+                    t,
+                    frame.time_s if frame is not None else t,
+                )
+                out = control_step(self.controller, meas, goal, tracking, settings, self.feedback)
                 goal, tracking = out.goal, out.tracking
                 out_last = out
                 statuses[out.status.value] = statuses.get(out.status.value, 0) + 1

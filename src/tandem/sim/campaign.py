@@ -24,7 +24,14 @@ from tandem.sim.experiment import (
     trial_result,
     true_calibration,
 )
-from tandem.sim.paths import BUILTIN_PATHS, PAPER_PATHS, check_path, load_path_csv, paper_path
+from tandem.sim.paths import (
+    BUILTIN_PATHS,
+    PAPER_PATHS,
+    WIDE_PATHS,
+    check_path,
+    load_path_csv,
+    paper_path,
+)
 from tandem.sim.scene import Scene
 from tandem.sim.stress import STRESS_PATHS, stress_path
 
@@ -54,6 +61,10 @@ def resolve_path(
     anatomy = scene if isinstance(scene, Anatomy) else scene.anatomy
     if name_or_file in PAPER_PATHS:
         return name_or_file, paper_path(name_or_file, cdm)
+    if name_or_file in WIDE_PATHS:
+        points = paper_path(name_or_file, cdm)
+        check_path(points, cdm, anatomy)
+        return name_or_file, points
     if name_or_file in STRESS_PATHS:
         points = stress_path(name_or_file, cdm, anatomy)
         check_path(points, cdm, anatomy)

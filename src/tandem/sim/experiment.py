@@ -10,6 +10,7 @@ constraint violations by true geometry).
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -24,11 +25,15 @@ from tandem.control import (
     ControllerMode,
     ControllerSettings,
     FixtureSettings,
+    JacobianMode,
     PathState,
     StepSettings,
+    TrackingMode,
     build_controller,
     paper_fixtures,
 )
+from tandem.control.estimation import AdaptiveFeedback, AdaptiveSettings
+from tandem.control.goals import PathTracker
 from tandem.kinematics import CDMModel, CoupledKinematics, arm_model
 from tandem.kinematics.ik import solve_flange_pose
 from tandem.kinematics.transforms import invert, make_transform
@@ -62,6 +67,9 @@ class ExperimentSettings:
     fixtures: FixtureSettings = field(default_factory=FixtureSettings)
     controller: ControllerSettings = field(default_factory=ControllerSettings)
     mode: ControllerMode = ControllerMode.TANDEM
+    jacobian: JacobianMode = JacobianMode.STATIC
+    tracking: TrackingMode | None = None  # None: WAYPOINT with STATIC, PATH with ADAPTIVE
+    adaptive: AdaptiveSettings = field(default_factory=AdaptiveSettings)
     devices: SimDeviceSettings = field(default_factory=SimDeviceSettings)
     supervisor: SupervisorSettings = field(default_factory=SupervisorSettings)
     timeout_factor: float = 3.0
@@ -213,15 +221,45 @@ def build_trial(
     runner = Runner(
         devices=Devices(world.arm, world.cable, world.tracker, world),
         controller=controller,
-        goals=GoalSource(PathState.start(calib.base_from_cup(waypoints_cup))),
+        goals=GoalSource(path_goal(calib.base_from_cup(waypoints_cup), cfg)),
         step_settings=cfg.step,
         supervisor=Supervisor(kin, controller.fixtures, dt, cfg.supervisor),
         T_base_ref=calib.T_base_ref,
         T_base_cup=calib.T_base_cup,
         observers=[scorer, *observers],
         time_limit_s=cfg.timeout_factor * (length / cfg.step.tip_speed_mps) + 60.0,
+        feedback=adaptive_feedback(cfg.jacobian, cfg.adaptive, cfg.fixtures),
     )
     return SimTrial(runner, world, scorer, controller, calib)
+
+
+def tracking_mode(settings: ExperimentSettings) -> TrackingMode:
+    """The tracking mode in use (the default follows the Jacobian mode)."""
+    if settings.tracking is not None:
+        return settings.tracking
+    return (
+        TrackingMode.PATH if settings.jacobian is JacobianMode.ADAPTIVE else TrackingMode.WAYPOINT
+    )
+
+
+def path_goal(waypoints_base: FloatArray, settings: ExperimentSettings) -> PathState | PathTracker:
+    """The path goal for the tracking mode in use."""
+    if tracking_mode(settings) is TrackingMode.PATH:
+        return PathTracker.start(waypoints_base)
+    return PathState.start(waypoints_base)
+
+
+def adaptive_feedback(
+    mode: JacobianMode, settings: AdaptiveSettings, fixtures: FixtureSettings
+) -> AdaptiveFeedback | None:
+    """The adaptive feedback for ``ADAPTIVE`` (crossing the play within the cable's limits)."""
+    if mode is JacobianMode.STATIC:
+        return None
+    return AdaptiveFeedback(
+        dataclasses.replace(
+            settings, cable_speed_mps=fixtures.cable_speed_mps, cable_range_m=fixtures.cable_range_m
+        )
+    )
 
 
 def trial_result(

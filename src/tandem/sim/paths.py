@@ -9,6 +9,7 @@ lie outside what a rigid tool pivoting in the hole could reach.
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 from dataclasses import dataclass
 from pathlib import Path
@@ -67,8 +68,20 @@ PAPER_PATHS: dict[str, tuple[tuple[Curve, ...], int]] = {
 }
 
 
+#: Paths that need bends past the paper's 90 deg (cable 5.5-8.8 mm, about 95-130 deg): run them
+#: with ``--cable-max-mm 10`` (the model and the stand-in reach about 140 deg at 10 mm).
+WIDE_PATHS: dict[str, tuple[tuple[Curve, ...], int]] = {
+    "wide1": (
+        (
+            Curve(_deg((-20.0, 40.0)), (0.0055, 0.0075), (0.006, 0.006), (0.0004, 1.5)),
+            Curve(_deg((40.0, 90.0)), (0.0075, 0.0088), (0.006, 0.007), (0.0003, 1.0)),
+        ),
+        80,
+    ),
+}
+
 #: Every name ``--path`` knows besides a CSV file.
-BUILTIN_PATHS: tuple[str, ...] = (*PAPER_PATHS, *STRESS_PATH_NAMES)
+BUILTIN_PATHS: tuple[str, ...] = (*PAPER_PATHS, *WIDE_PATHS, *STRESS_PATH_NAMES)
 
 
 def curve_points(curve: Curve, cdm: CDMModel, n: int = 400) -> FloatArray:
@@ -97,10 +110,10 @@ def resample(polyline: FloatArray, n: int) -> FloatArray:
 def paper_path(name: str, cdm: CDMModel) -> FloatArray:
     """(N, 3) waypoints of ``paper1`` or ``paper2`` in the cup frame [m]."""
     try:
-        curves, n = PAPER_PATHS[name]
+        curves, n = {**PAPER_PATHS, **WIDE_PATHS}[name]
     except KeyError:
         raise UnknownNameError(
-            f"unknown path {name!r}; built-in paths: {', '.join(PAPER_PATHS)} (or a CSV file)"
+            f"unknown path {name!r}; built-in paths: {', '.join(BUILTIN_PATHS)} (or a CSV file)"
         ) from None
     dense = np.vstack([curve_points(c, cdm) for c in curves])
     return resample(dense, n)
@@ -187,9 +200,20 @@ def check_reachable(points_cup: FloatArray, cdm: CDMModel, anatomy: Anatomy) -> 
     bad = np.flatnonzero(~r.reachable)
     if not bad.size:
         return
+    # What the waypoints would need with the model's whole cable range (to say "more cable").
+    lo, hi = cdm.params.cable_min_m, cdm.params.cable_max_m
+    wide = reach(points_cup[bad[:5]], cdm, dataclasses.replace(anatomy, cable_range_m=(lo, hi)))
+
+    def needs(k: int) -> str:
+        cable = float(wide.cable_m[k])
+        if wide.reachable[k] and cable > anatomy.cable_range_m[1]:
+            return f", needs {cable * 1e3:.2f} mm of cable (see --cable-max-mm)"
+        return ""
+
     shown = ", ".join(
-        f"#{i + 1} {_point_text(points_cup[i])}, {format_number(r.violation_m[i] * 1e3)} mm outside"
-        for i in bad[:5]
+        f"#{i + 1} {_point_text(points_cup[i])}, "
+        f"{format_number(r.violation_m[i] * 1e3)} mm outside{needs(k)}"
+        for k, i in enumerate(bad[:5])
     )
     more = f" and {bad.size - 5} more" if bad.size > 5 else ""
     hint = ""

@@ -43,24 +43,47 @@ _CHUNK = 2000
 
 
 def reach(points_cup: FloatArray, cdm: CDMModel, anatomy: Anatomy, n_tilt: int = 241) -> Reach:
-    """Evaluate reachability of (N, 3) cup-frame points [m]."""
+    """Evaluate reachability of (N, 3) cup-frame points [m].
+
+    Past about 134° of bend the tip's radial reach ``p_x`` shrinks again, so a radial distance
+    has up to two cable lengths: the table of the model over the cable range is split where
+    ``p_x`` peaks, each monotone branch is inverted, and the better of the two is kept.
+    """
     P = np.atleast_2d(np.asarray(points_cup, dtype=np.float64))
     lo, hi = anatomy.cable_range_m
     table_l = np.linspace(lo, hi, 401)
     table = np.array([cdm.position(float(l)) for l in table_l])
     px_t, pz_t = table[:, 0], table[:, 2]
-    if np.any(np.diff(px_t) <= 0):
-        raise InvalidInputError(
-            "the CDM model's bend (p_x) must grow with the cable over the operating range "
-            f"{lo * 1e3:g}-{hi * 1e3:g} mm; this model's does not"
-        )
-    parts = [
-        _reach(P[i : i + _CHUNK], table_l, px_t, pz_t, anatomy, n_tilt)
-        for i in range(0, P.shape[0], _CHUNK)
-    ]
-    if not parts:
+    peak = int(np.argmax(px_t))
+    branches = [(table_l[: peak + 1], px_t[: peak + 1], pz_t[: peak + 1])]
+    if peak < len(table_l) - 1:  # the folded branch, with p_x reversed to increase
+        branches.append((table_l[peak:][::-1], px_t[peak:][::-1], pz_t[peak:][::-1]))
+    for bl, bx, _ in branches:
+        if len(bl) > 1 and np.any(np.diff(bx) <= 0):
+            raise InvalidInputError(
+                "the CDM model's bend (p_x) must grow with the cable up to one peak over the "
+                f"operating range {lo * 1e3:g}-{hi * 1e3:g} mm; this model's does not"
+            )
+    out = []
+    for i in range(0, P.shape[0], _CHUNK):
+        chunk = P[i : i + _CHUNK]
+        best = None
+        for bl, bx, bz in branches:
+            if len(bl) < 2:
+                continue
+            r = _reach(chunk, bl, bx, bz, anatomy, n_tilt)
+            if best is None:
+                best = r
+            else:
+                take = r.violation_m < best.violation_m
+                best = Reach(
+                    *(np.where(take, getattr(r, f), getattr(best, f)) for f in Reach.FIELDS)
+                )
+        assert best is not None
+        out.append(best)
+    if not out:
         return Reach(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0))
-    return Reach(*(np.concatenate([getattr(p, f) for p in parts]) for f in Reach.FIELDS))
+    return Reach(*(np.concatenate([getattr(p, f) for p in out]) for f in Reach.FIELDS))
 
 
 def _reach(
@@ -78,15 +101,15 @@ def _reach(
     axial = r[:, None] * st + P[:, 2:3] * ct
     rho = np.abs(r[:, None] * ct - P[:, 2:3] * st)
     cable = np.interp(rho, px_t, table_l)
-    pz = np.interp(cable, table_l, pz_t)
+    pz = np.interp(rho, px_t, pz_t)  # p_x increases along each branch (l may not)
     depth = axial - pz
     viol = np.maximum.reduce(
         [
             np.zeros_like(depth),
             anatomy.wall_depth_m - depth,
             depth - anatomy.base_sphere_m,
-            rho - px_t[-1],
-            px_t[0] - rho,
+            rho - px_t.max(),
+            px_t.min() - rho,
         ]
     )
     # Among the feasible tilts prefer the one closest to the entry axis (then the least violating).

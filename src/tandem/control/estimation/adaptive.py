@@ -1,0 +1,206 @@
+"""tandem's adaptive feedback (``--jacobian adaptive``), in place of the paper's static correction.
+
+The paper moves the model tip onto the last marker. Instead, every tick this
+
+1. follows the cable's play with the identified width (:mod:`.backlash`) and puts the model tip
+   at the *effective* cable length;
+2. predicts the tip's motion from the measured joints and cable with the corrected Jacobian
+   column, and corrects it with each tracker frame at the frame's own capture time (the tip
+   Kalman filter, :mod:`.tip_filter`) — the correction no longer jumps with each frame's noise;
+3. over windows of frames, scores the play hypotheses and updates the column correction
+   (:mod:`.jacobian`);
+4. when the motor has entered the play far enough to mean a reversal, crosses it at the cable's
+   speed limit as a feedforward step, with the cable's column zeroed in the objective so that the
+   arm moves the tip meanwhile (the cable moves no tip while it crosses its play).
+
+Only the objective and the tip estimate change: every fixture, the supervisor and the
+velocity and position limits stay on the model and hard whatever the estimates say.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tandem.control.estimation.backlash import PlayEstimator, PlaySettings
+from tandem.control.estimation.jacobian import CDMColumnEstimator, JacobianSettings
+from tandem.control.estimation.tip_filter import TipFilter, TipFilterSettings
+from tandem.kinematics.coupled import N_Q, CoupledState
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class AdaptiveSettings:
+    """Settings of the adaptive feedback.
+
+    Attributes:
+        tip: the tip filter's noise model.
+        play: the play's identification.
+        jacobian: the column estimator.
+        window_s: length of the windows of tracker frames used for identification [s].
+        cable_speed_mps: the speed at which the play is crossed (the cable's velocity limit).
+        cable_range_m: the cable's position limits (a crossing never leaves them).
+
+    """
+
+    tip: TipFilterSettings = field(default_factory=TipFilterSettings)
+    play: PlaySettings = field(default_factory=PlaySettings)
+    jacobian: JacobianSettings = field(default_factory=JacobianSettings)
+    window_s: float = 0.2
+    cable_speed_mps: float = 0.001
+    cable_range_m: tuple[float, float] = (0.0, 0.005)
+
+
+@dataclass(frozen=True)
+class FeedbackEstimate:
+    """What the feedback gives the control step.
+
+    Attributes:
+        tip: (3,) the tip estimate, base frame [m]; None while the marker is lost (hold).
+        column: (3,) the cable's column for the objective (zeros while crossing the play).
+        prior: (7,) the feedforward step (the play being crossed), or None.
+        crossing: whether the play is being crossed.
+
+    """
+
+    tip: FloatArray | None
+    column: FloatArray | None
+    prior: FloatArray | None
+    crossing: bool
+
+
+@dataclass
+class _Frame:
+    time_s: float
+    z: FloatArray
+    predicted: FloatArray  # the filter's cumulative predicted motion at the capture
+    effective: float  # the effective cable length at the capture
+    crossing_ticks: int  # crossings so far (a window with a crossing is not used for δc)
+
+
+class AdaptiveFeedback:
+    """Tip filter + play + column estimator, one per run (stateful; not shared between runs)."""
+
+    def __init__(self, settings: AdaptiveSettings | None = None) -> None:
+        self.settings = settings or AdaptiveSettings()
+        s = self.settings
+        self.filter = TipFilter(s.tip)
+        self.play = PlayEstimator(s.play, cable_min_m=s.cable_range_m[0])
+        self.jacobian = CDMColumnEstimator(s.jacobian, noise_var_m2=self.filter.R)
+        self._last_p: FloatArray | None = None
+        self._last_e = 0.0
+        self._last_frame = -1
+        self._lost = True
+        self._history: deque[tuple[float, float]] = deque(maxlen=64)
+        self._window_start: _Frame | None = None
+        self._last_sample_s = 0.0
+        self.crossing_ticks = 0
+        self.crossing_ticks_now = False
+
+    # -- one tick ---------------------------------------------------------------------------------
+    def estimate(
+        self,
+        state: CoupledState,
+        time_s: float,
+        marker_base: FloatArray | None,
+        frame: int,
+        marker_time_s: float,
+        dt: float,
+    ) -> FeedbackEstimate:
+        """The tick's tip estimate, objective column and feedforward (see the module docstring)."""
+        m = float(state.q[N_Q - 1])
+        self.play.step(m)
+        e = self.play.effective_m
+        R_bc = state.T_base_cdmbase[:3, :3]
+        c_model = state.cdm_column[:3]
+        p_eff = state.p_tip + c_model * (e - m)
+        if self._last_p is None:
+            dp = np.zeros(3)
+        else:
+            dp = (p_eff - self._last_p) + (R_bc @ self.jacobian.delta) * (e - self._last_e)
+        self._last_p, self._last_e = p_eff, e
+        self.filter.predict(time_s, dp)
+        self._history.append((time_s, e))
+        if marker_base is not None and frame != self._last_frame:
+            self._last_frame = frame
+            visible = bool(np.all(np.isfinite(marker_base)))
+            self._lost = not visible
+            if visible:
+                self.filter.update(marker_time_s, marker_base)
+                self._sample_play(state, m, c_model, time_s)
+                self._identify(marker_time_s, marker_base, R_bc, c_model)
+            else:
+                self._window_start = None  # a window may not span a loss of sight
+        step = self._crossing_step(m, dt)
+        crossing = step != 0.0
+        self.crossing_ticks_now = crossing
+        tip = None if (self._lost or self.filter.p is None) else np.array(self.filter.p)
+        if crossing:
+            self.crossing_ticks += 1
+            prior = np.zeros(N_Q)
+            prior[N_Q - 1] = step
+            return FeedbackEstimate(tip, np.zeros(3), prior, True)
+        column = R_bc @ self.jacobian.column(R_bc.T @ c_model)
+        return FeedbackEstimate(tip, column, None, False)
+
+    # -- the play -----------------------------------------------------------------------------------
+    def _crossing_step(self, motor_m: float, dt: float) -> float:
+        """The feedforward cable step that crosses the play, or 0 (not crossing)."""
+        play = self.play
+        b = play.width_m
+        if b <= 0.0 or play.side != 0:
+            return 0.0
+        target = play.crossing_target()
+        remaining = abs(target - motor_m)
+        entered = b - remaining
+        ps = self.settings.play
+        if entered < max(ps.commit_fraction * b, ps.commit_min_m) or remaining < 2e-6:
+            return 0.0
+        step = math.copysign(
+            min(self.settings.cable_speed_mps * dt * (1.0 - 1e-6), remaining), target - motor_m
+        )
+        lo, hi = self.settings.cable_range_m
+        nxt = min(max(motor_m + step, lo), hi)
+        return nxt - motor_m if abs(nxt - motor_m) > 1e-12 else 0.0
+
+    # -- identification -----------------------------------------------------------------------------
+    def _sample_play(
+        self, state: CoupledState, motor_m: float, c_model: FloatArray, time_s: float
+    ) -> None:
+        """Where the cable acts, from the filtered tip against the model at the motor's length."""
+        p = self.filter.p
+        c2 = float(c_model @ c_model)
+        if p is None or c2 < 1e-12 or self.crossing_ticks_now:
+            return
+        offset = float(c_model @ (p - state.p_tip)) / c2
+        self.play.observe(offset, motor_m, time_s - self._last_sample_s)
+        self._last_sample_s = time_s
+
+    def _effective_at(self, time_s: float) -> float:
+        for t, e in reversed(self._history):
+            if t <= time_s + 1e-9:
+                return e
+        return self._history[0][1]
+
+    def _identify(
+        self, capture_s: float, z: FloatArray, R_bc: FloatArray, c_model: FloatArray
+    ) -> None:
+        predicted, _ = self.filter.predicted_at(capture_s)
+        frame = _Frame(capture_s, z, predicted, self._effective_at(capture_s), self.crossing_ticks)
+        start = self._window_start
+        if start is None:
+            self._window_start = frame
+            return
+        dt = capture_s - start.time_s
+        if dt < self.settings.window_s:
+            return
+        self._window_start = frame
+        residual = (z - start.z) - (frame.predicted - start.predicted)
+        de = frame.effective - start.effective
+        if frame.crossing_ticks == start.crossing_ticks:  # no crossing inside the window
+            self.jacobian.observe(R_bc.T @ residual, de, R_bc.T @ c_model, dt)
