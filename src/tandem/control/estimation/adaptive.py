@@ -26,12 +26,15 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from tandem._validate import frozen_new
 from tandem.control.estimation.backlash import PlayEstimator, PlaySettings
 from tandem.control.estimation.jacobian import CDMColumnEstimator, JacobianSettings
 from tandem.control.estimation.tip_filter import TipFilter, TipFilterSettings
 from tandem.kinematics.coupled import N_Q, CoupledState
 
 FloatArray = NDArray[np.float64]
+_ZERO3 = np.zeros(3)
+_ZERO3.flags.writeable = False
 
 
 @dataclass(frozen=True)
@@ -92,7 +95,7 @@ class AdaptiveFeedback:
         self.filter = TipFilter(s.tip)
         self.play = PlayEstimator(s.play, cable_min_m=s.cable_range_m[0])
         self.jacobian = CDMColumnEstimator(s.jacobian, noise_var_m2=self.filter.R)
-        self._last_p: FloatArray | None = None
+        self._last_p: tuple[float, float, float] | None = None
         self._last_e = 0.0
         self._last_frame = -1
         self._lost = True
@@ -114,23 +117,34 @@ class AdaptiveFeedback:
     ) -> FeedbackEstimate:
         """The tick's tip estimate, objective column and feedforward (see the module docstring)."""
         m = float(state.q[N_Q - 1])
-        self.play.step(m)
-        e = self.play.effective_m
+        play = self.play
+        play.step(m)
+        e = play.effective_m
+        cx, cy, cz = state.cdm_column[:3].tolist()
+        px, py, pz = state.p_tip.tolist()
+        de_m = e - m
+        p_eff = (px + cx * de_m, py + cy * de_m, pz + cz * de_m)
+        last = self._last_p
+        delta = self.jacobian.delta
+        corrected = self.jacobian.corrected
         R_bc = state.T_base_cdmbase[:3, :3]
-        c_model = state.cdm_column[:3]
-        p_eff = state.p_tip + c_model * (e - m)
-        if self._last_p is None:
-            dp = np.zeros(3)
+        if last is None:
+            dp = (0.0, 0.0, 0.0)
         else:
-            dp = (p_eff - self._last_p) + (R_bc @ self.jacobian.delta) * (e - self._last_e)
+            dp = (p_eff[0] - last[0], p_eff[1] - last[1], p_eff[2] - last[2])
+            if corrected and e != self._last_e:
+                dx, dy, dz = ((R_bc @ delta) * (e - self._last_e)).tolist()
+                dp = (dp[0] + dx, dp[1] + dy, dp[2] + dz)
         self._last_p, self._last_e = p_eff, e
         self.filter.predict(time_s, dp)
         self._history.append((time_s, e))
         if marker_base is not None and frame != self._last_frame:
             self._last_frame = frame
-            visible = bool(np.all(np.isfinite(marker_base)))
+            mx, my, mz = marker_base.tolist()
+            visible = math.isfinite(mx + my + mz)
             self._lost = not visible
             if visible:
+                c_model = state.cdm_column[:3]
                 self.filter.update(marker_time_s, marker_base)
                 self._sample_play(state, m, c_model, time_s)
                 self._identify(marker_time_s, marker_base, R_bc, c_model)
@@ -139,14 +153,19 @@ class AdaptiveFeedback:
         step = self._crossing_step(m, dt)
         crossing = step != 0.0
         self.crossing_ticks_now = crossing
-        tip = None if (self._lost or self.filter.p is None) else np.array(self.filter.p)
+        tip = None if self._lost else self.filter.p
         if crossing:
             self.crossing_ticks += 1
             prior = np.zeros(N_Q)
             prior[N_Q - 1] = step
-            return FeedbackEstimate(tip, np.zeros(3), prior, True)
-        column = R_bc @ self.jacobian.column(R_bc.T @ c_model)
-        return FeedbackEstimate(tip, column, None, False)
+            return frozen_new(
+                FeedbackEstimate,
+                {"tip": tip, "column": _ZERO3, "prior": prior, "crossing": True},
+            )
+        column = state.cdm_column[:3] + R_bc @ delta if corrected else state.cdm_column[:3]
+        return frozen_new(
+            FeedbackEstimate, {"tip": tip, "column": column, "prior": None, "crossing": False}
+        )
 
     # -- the play -----------------------------------------------------------------------------------
     def _crossing_step(self, motor_m: float, dt: float) -> float:
@@ -173,11 +192,13 @@ class AdaptiveFeedback:
         self, state: CoupledState, motor_m: float, c_model: FloatArray, time_s: float
     ) -> None:
         """Where the cable acts, from the filtered tip against the model at the motor's length."""
-        p = self.filter.p
-        c2 = float(c_model @ c_model)
+        p = self.filter.p_tuple()
+        cx, cy, cz = c_model.tolist()
+        c2 = cx * cx + cy * cy + cz * cz
         if p is None or c2 < 1e-12 or self.crossing_ticks_now:
             return
-        offset = float(c_model @ (p - state.p_tip)) / c2
+        tx, ty, tz = state.p_tip.tolist()
+        offset = (cx * (p[0] - tx) + cy * (p[1] - ty) + cz * (p[2] - tz)) / c2
         self.play.observe(offset, motor_m, time_s - self._last_sample_s)
         self._last_sample_s = time_s
 
@@ -190,16 +211,15 @@ class AdaptiveFeedback:
     def _identify(
         self, capture_s: float, z: FloatArray, R_bc: FloatArray, c_model: FloatArray
     ) -> None:
+        start = self._window_start
+        if start is not None and capture_s - start.time_s < self.settings.window_s:
+            return  # inside a window: nothing to do until it closes
         predicted, _ = self.filter.predicted_at(capture_s)
         frame = _Frame(capture_s, z, predicted, self._effective_at(capture_s), self.crossing_ticks)
-        start = self._window_start
+        self._window_start = frame
         if start is None:
-            self._window_start = frame
             return
         dt = capture_s - start.time_s
-        if dt < self.settings.window_s:
-            return
-        self._window_start = frame
         residual = (z - start.z) - (frame.predicted - start.predicted)
         de = frame.effective - start.effective
         if frame.crossing_ticks == start.crossing_ticks:  # no crossing inside the window

@@ -68,6 +68,7 @@ class CDMColumnEstimator:
         self.settings = settings or JacobianSettings()
         self.noise_var = 2.0 * noise_var_m2  # the difference of two frames
         self.delta = np.zeros(3)
+        self.corrected = False  # whether delta is non-zero
         self.P = self.settings.initial_sd**2
         self._nis = 1.0
         self.updates = 0
@@ -82,6 +83,7 @@ class CDMColumnEstimator:
     def reset(self) -> None:
         """Back to the model."""
         self.delta = np.zeros(3)
+        self.corrected = False
         self.P = self.settings.initial_sd**2
         self._nis = 1.0
 
@@ -105,6 +107,7 @@ class CDMColumnEstimator:
             return False
         K = self.P * de / S
         self.delta = self.delta + K * residual
+        self.corrected = True
         self.P = (1.0 - K * de) * self.P
         limit = s.max_fraction * float(np.linalg.norm(c_model))
         norm = float(np.linalg.norm(self.delta))

@@ -61,16 +61,27 @@ class TipFilterSettings:
 
 
 class TipFilter:
-    """Latency-compensated Kalman filter of the tip position (see the module docstring)."""
+    """Latency-compensated Kalman filter of the tip position (see the module docstring).
+
+    Between corrections the estimate moves exactly as the model predicts, so it is kept as the
+    sum of the predicted motions so far and an offset that only the corrections change
+    (``p = Σ Δp + b``): a tick costs a few float additions.
+    """
 
     def __init__(self, settings: TipFilterSettings | None = None) -> None:
         self.settings = settings or TipFilterSettings()
-        self.R = self.settings.measurement_noise_m**2 / 3.0
-        self.p: FloatArray | None = None
+        s = self.settings
+        self.R = s.measurement_noise_m**2 / 3.0
+        self._q_drift = s.drift_m_per_sqrt_s**2
+        self._q_motion = s.motion_fraction**2
         self.P = 0.0
-        self._cum = np.zeros(3)
+        self._b: tuple[float, float, float] | None = None  # p = cumulative motion + b
+        self._cum = (0.0, 0.0, 0.0)
         self._cum_q = 0.0
-        self._history: deque[tuple[float, FloatArray, float]] = deque()
+        # Enough ticks for the history at up to 1 kHz (a late frame is matched within it).
+        self._history: deque[tuple[float, float, float, float, float]] = deque(
+            maxlen=max(8, int(1000 * self.settings.history_s))
+        )
         self._time = -math.inf
         self.rejected = 0
         self.rejected_in_a_row = 0
@@ -79,67 +90,87 @@ class TipFilter:
     @property
     def initialised(self) -> bool:
         """Whether a first measurement was taken."""
-        return self.p is not None
+        return self._b is not None
+
+    @property
+    def p(self) -> FloatArray | None:
+        """(3,) the tip estimate now [m], or None before the first measurement."""
+        b = self._b
+        if b is None:
+            return None
+        c = self._cum
+        return np.array([c[0] + b[0], c[1] + b[1], c[2] + b[2]])
+
+    def p_tuple(self) -> tuple[float, float, float] | None:
+        """The estimate as floats (cheaper than :attr:`p`)."""
+        b = self._b
+        if b is None:
+            return None
+        c = self._cum
+        return (c[0] + b[0], c[1] + b[1], c[2] + b[2])
 
     @property
     def sd_m(self) -> float:
         """The estimate's standard deviation per axis [m]."""
         return math.sqrt(self.P)
 
-    def predict(self, time_s: float, dp_model: FloatArray) -> None:
+    def predict(self, time_s: float, dp_model: tuple[float, float, float] | FloatArray) -> None:
         """Advance to ``time_s`` with the model's predicted tip motion (3,) [m] since the last tick."""
-        s = self.settings
-        dt = time_s - self._time if math.isfinite(self._time) else 0.0
-        q = s.drift_m_per_sqrt_s**2 * max(dt, 0.0) + (s.motion_fraction**2) * float(
-            dp_model @ dp_model
+        dx, dy, dz = dp_model
+        dt = time_s - self._time if self._time != -math.inf else 0.0
+        q = self._q_drift * (dt if dt > 0.0 else 0.0) + self._q_motion * (
+            dx * dx + dy * dy + dz * dz
         )
         self._time = time_s
-        self._cum = self._cum + dp_model
+        c = self._cum
+        self._cum = (c[0] + dx, c[1] + dy, c[2] + dz)
         self._cum_q += q
-        if self.p is not None:
-            self.p = self.p + dp_model
+        if self._b is not None:
             self.P += q
-        self._history.append((time_s, self._cum, self._cum_q))
-        horizon = time_s - s.history_s
-        while len(self._history) > 1 and self._history[1][0] <= horizon:
-            self._history.popleft()
+        self._history.append((time_s, *self._cum, self._cum_q))
+
+    def _lookup(self, time_s: float) -> tuple[float, float, float, float]:
+        for entry in reversed(self._history):
+            if entry[0] <= time_s + 1e-9:
+                return entry[1], entry[2], entry[3], entry[4]
+        if self._history:
+            first = self._history[0]
+            return first[1], first[2], first[3], first[4]
+        return (*self._cum, self._cum_q)
 
     def predicted_at(self, time_s: float) -> tuple[FloatArray, float]:
-        """Cumulative predicted motion and process variance at ``time_s`` (the latest before)."""
-        for t, cum, cq in reversed(self._history):
-            if t <= time_s + 1e-9:
-                return cum, cq
-        _, cum, cq = self._history[0] if self._history else (0.0, self._cum, self._cum_q)
-        return cum, cq
+        """Cumulative predicted motion (3,) and process variance at ``time_s`` (the latest before)."""
+        x, y, z, q = self._lookup(time_s)
+        return np.array([x, y, z]), q
 
     def update(self, capture_time_s: float, z: FloatArray) -> bool:
         """Correct with a tracker measurement ``z`` (3,) [m] captured at ``capture_time_s``.
 
         Returns whether it was used (False: rejected as an outlier).
         """
-        cum_c, q_c = self.predicted_at(capture_time_s)
-        since = self._cum - cum_c
+        zx, zy, zz = z.tolist() if isinstance(z, np.ndarray) else z
+        cx, cy, cz, q_c = self._lookup(capture_time_s)
         q_since = self._cum_q - q_c
-        if self.p is None:
-            self.p = z + since
+        b = self._b
+        if b is None:
+            self._b = (zx - cx, zy - cy, zz - cz)
             self.P = self.R + q_since
             self.updates += 1
             return True
-        p_c = self.p - since
+        nx, ny, nz = zx - (cx + b[0]), zy - (cy + b[1]), zz - (cz + b[2])
         P_c = max(self.P - q_since, 1e-18)
-        nu = z - p_c
         S = P_c + self.R
-        if float(nu @ nu) / S > OUTLIER_NIS:
+        if (nx * nx + ny * ny + nz * nz) / S > OUTLIER_NIS:
             self.rejected += 1
             self.rejected_in_a_row += 1
             if self.rejected_in_a_row >= 3:  # the model drifted, not the tracker: start again
-                self.p = z + since
+                self._b = (zx - cx, zy - cy, zz - cz)
                 self.P = self.R + q_since
                 self.rejected_in_a_row = 0
                 return True
             return False
         K = P_c / S
-        self.p = self.p + K * nu
+        self._b = (b[0] + K * nx, b[1] + K * ny, b[2] + K * nz)
         self.P = (1.0 - K) * P_c + q_since
         self.rejected_in_a_row = 0
         self.updates += 1

@@ -1,0 +1,200 @@
+"""``tandem compare``: two settings (static vs adaptive by default) on the same paths and seeds."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from tandem.analysis.table import TABLE_I_ROWS, upper_bound_test
+from tandem.cli.common import (
+    add_run_options,
+    non_negative_int,
+    output_dir,
+    output_file,
+    run_overrides,
+)
+from tandem.errors import InvalidInputError
+from tandem.runtime import signals
+
+DEFAULT_A = ["controller.jacobian='static'"]
+DEFAULT_B = ["controller.jacobian='adaptive'"]
+#: The metrics whose ratio the comparison prints.
+RATIO_KEYS = (
+    "mean_error_mm",
+    "max_error_mm",
+    "std_error_mm",
+    "true_mean_error_mm",
+    "true_max_error_mm",
+    "duration_s",
+)
+
+
+def add_parser(sub: Any) -> None:
+    """Register ``compare``."""
+    cp = sub.add_parser(
+        "compare",
+        help="run two settings (static vs adaptive by default) on the same paths and seeds",
+        description="Run the experiment twice, with settings A and B, on the same paths, seeds, "
+        "truth model and noise; print both Table I layouts side by side with B/A, write one JSON "
+        "with both arms' results and one report page with both error-over-time curves. A and B "
+        "default to --a controller.jacobian=static --b controller.jacobian=adaptive; the run "
+        "options (--controller, --tip-speed-mm-s, ...) apply to both. Exit status: 0 when both "
+        "arms reached every waypoint with no violation, 1 otherwise, 2 bad input, 130 interrupted.",
+    )
+    cp.add_argument("--paper", action="store_true", help="the paper's 3 + 2 trials")
+    cp.add_argument(
+        "--path", help="paper1, paper2, wide1, stress-*, or a CSV file (default paper1)"
+    )
+    cp.add_argument("--trials", type=int, help="trials of the path (default: 1)")
+    cp.add_argument("--seed", type=non_negative_int, default=0, help="first seed (default: 0)")
+    cp.add_argument("--config", help="a run configuration (TOML) whose settings both arms use")
+    cp.add_argument(
+        "--a", action="append", default=None, metavar="KEY=VALUE", help="a setting of arm A"
+    )
+    cp.add_argument(
+        "--b", action="append", default=None, metavar="KEY=VALUE", help="a setting of arm B"
+    )
+    cp.add_argument("--out", help="a new directory for both arms' run directories and the page")
+    cp.add_argument("--json", dest="json_file", help="write both arms' results as JSON")
+    add_run_options(cp)
+
+
+def _label(items: list[str]) -> str:
+    return ", ".join(i.replace("'", "").replace('"', "") for i in items)
+
+
+def run_compare_command(args: argparse.Namespace, console: Console) -> int:
+    """Run both arms, print, write."""
+    with signals.catching():
+        return _run(args, console)
+
+
+def _run(args: argparse.Namespace, console: Console) -> int:
+    from tandem.config import load_config
+    from tandem.config.build import experiment_settings, load_cdm, scene_for
+    from tandem.sim.campaign import plan, run_plan
+    from tandem.sim.experiment import true_calibration
+
+    if args.paper and (args.path is not None or args.trials is not None):
+        raise InvalidInputError(
+            "--paper runs the paper's own paths and trials; drop --path/--trials"
+        )
+    arms = {"A": args.a or DEFAULT_A, "B": args.b or DEFAULT_B}
+    if arms["A"] == arms["B"]:
+        raise InvalidInputError(f"--a and --b are the same settings ({_label(arms['A'])})")
+    common = run_overrides(args)
+    configs = {k: load_config(args.config, common + v) for k, v in arms.items()}
+    for k, cfg in configs.items():
+        if not cfg.devices.simulated or cfg.calibration.source == "files":
+            raise InvalidInputError(f"arm {k}: tandem compare runs on the simulator")
+    out_dir = output_dir(args.out, "--out")
+    json_file = output_file(args.json_file, "--json")
+    labels = {k: f"{k}: {_label(v)}" for k, v in arms.items()}
+    results: dict[str, Any] = {}
+    dirs: dict[str, list[Path]] = {}
+    wall0 = time.perf_counter()
+    for k, cfg in configs.items():
+        scene = scene_for(cfg)
+        cdm = load_cdm(cfg)
+        specs = plan(
+            paper=args.paper,
+            path=args.path or cfg.run.path,
+            trials=args.trials if args.trials is not None else 1,
+            seed=args.seed,
+            cdm=cdm,
+            scene=scene,
+        )
+        console.print(f"[bold]{labels[k]}[/]: {len(specs)} trial(s)")
+        campaign = run_plan(
+            specs,
+            scene=scene,
+            settings=experiment_settings(cfg),
+            cdm=cdm,
+            calibration=true_calibration(scene, cdm),
+            log_root=out_dir / k if out_dir is not None else None,
+        )
+        results[k] = campaign.results
+        dirs[k] = campaign.directories
+        if campaign.interrupted:
+            console.print("interrupted")
+            return 130
+    summaries: dict[str, dict[str, list[dict[str, Any]]]] = {}
+    for k, rs in results.items():
+        for r in rs:
+            summaries.setdefault(r.path, {}).setdefault(labels[k], []).append(r.summary())
+    ratios = {
+        path: _ratios(by_arm[labels["A"]], by_arm[labels["B"]])
+        for path, by_arm in summaries.items()
+    }
+    for path, by_arm in summaries.items():
+        console.print(_side_by_side(path, by_arm, ratios[path]))
+    record = {
+        "wall_s": time.perf_counter() - wall0,
+        "arms": {
+            k: {
+                "label": labels[k],
+                "settings": arms[k],
+                "trials": [r.summary() for r in results[k]],
+                "t_test": upper_bound_test(
+                    np.concatenate([r.errors_m for r in results[k]]) * 1e3
+                ).to_dict(),
+            }
+            for k in arms
+        },
+        "ratio_b_over_a": ratios,
+    }
+    written: list[Path] = []
+    if out_dir is not None:
+        from tandem.report.compare import write_comparison
+
+        (out_dir / "compare.json").write_text(json.dumps(record, indent=2) + "\n")
+        written.append(out_dir / "compare.json")
+        written += write_comparison(
+            runs={labels[k]: v for k, v in dirs.items()},
+            summaries=summaries,
+            ratios=ratios,
+            out=out_dir / "compare.html",
+        )
+    if json_file is not None:
+        json_file.write_text(json.dumps(record, indent=2) + "\n")
+        written.append(json_file)
+    for w in written:
+        console.print(f"wrote {w}")
+    clean = all(
+        r.constraint_violations == 0 and r.waypoints_reached == r.waypoints_total
+        for rs in results.values()
+        for r in rs
+    )
+    return 0 if clean else 1
+
+
+def _ratios(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> dict[str, float]:
+    out = {}
+    for key in RATIO_KEYS:
+        ma = float(np.mean([s[key] for s in a]))
+        mb = float(np.mean([s[key] for s in b]))
+        out[key] = mb / ma if ma > 0 else float("nan")
+    return out
+
+
+def _side_by_side(
+    path: str, by_arm: dict[str, list[dict[str, Any]]], ratios: dict[str, float]
+) -> Table:
+    t = Table(title=f"Path {path}")
+    t.add_column("")
+    for label, trials in by_arm.items():
+        for i in range(len(trials)):
+            t.add_column(f"{label.split(':')[0]} trial {i + 1}", justify="right")
+    t.add_column("B/A", justify="right")
+    for name, key, fmt in TABLE_I_ROWS:
+        cells = [fmt.format(s[key]) for trials in by_arm.values() for s in trials]
+        r = ratios.get(key)
+        t.add_row(name, *cells, "" if r is None else f"{r:.2f}")
+    return t
