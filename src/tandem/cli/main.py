@@ -33,9 +33,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"tandem {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
-    from tandem.cli import bench_cmd, calibrate_cmd, experiment_cmd, run_cmd, view_cmd
+    from tandem.cli import bench_cmd, calibrate_cmd, compare_cmd, experiment_cmd, run_cmd, view_cmd
 
     experiment_cmd.add_parser(sub)
+    compare_cmd.add_parser(sub)
     run_cmd.add_parser(sub)
     calibrate_cmd.add_parser(sub)
     view_cmd.add_parsers(sub)
@@ -48,6 +49,10 @@ def _dispatch(args: argparse.Namespace, console: Console) -> int:
         from tandem.cli.experiment_cmd import run_experiment_command
 
         return run_experiment_command(args, console)
+    if args.command == "compare":
+        from tandem.cli.compare_cmd import run_compare_command
+
+        return run_compare_command(args, console)
     if args.command == "run":
         from tandem.cli.run_cmd import run_run_command
 
