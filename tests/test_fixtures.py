@@ -15,11 +15,13 @@ from tandem.fixtures import (
     InsertionCone,
     JointPositionLimits,
     JointVelocityLimits,
+    LesionFixture,
     RawRows,
     RemoteCenterOfMotion,
     TrackedPoint,
     VirtualWall,
 )
+from tandem.sim.lesion import synthetic_lesion
 
 
 def build(cls, kin, scene) -> Fixture:
@@ -36,6 +38,7 @@ def build(cls, kin, scene) -> Fixture:
             scene.p_rcm + 0.03 * scene.entry_axis, scene.entry_axis, tracked=TrackedPoint.TIP
         ),
         RawRows: lambda: RawRows(np.eye(7)[:2], [-1.0, -1.0]),
+        LesionFixture: lambda: LesionFixture(synthetic_lesion(0), scene.T_base_cup, cdm=kin.cdm),
     }
     return builders[cls]()
 

@@ -19,8 +19,10 @@ def add_parser(sub: Any) -> None:
         "bench",
         help="time the whole control tick against a cvxpy baseline and a mink peer",
         description="Time kinematics + all fixture rows + QP solve + safety check over random "
-        "feasible states, the same QPs through parametrised cvxpy, and a mink tick on a UR5 "
-        "position task (when mink is installed).",
+        "feasible states, compiled and reference, the same QPs through parametrised cvxpy, a "
+        "mink tick on a UR5 position task (when mink is installed), the supervisor's check of "
+        "each step and the compiled kernels' start-up (compile and cached load, each in a "
+        "fresh process).",
     )
     be.add_argument("--ticks", type=int, default=10_000, help="ticks to time (default: 10000)")
     be.add_argument(
@@ -28,6 +30,19 @@ def add_parser(sub: Any) -> None:
     )
     be.add_argument(
         "--seed", type=non_negative_int, default=0, help="seed of the random states (default: 0)"
+    )
+    be.add_argument(
+        "--peer-ticks",
+        type=non_negative_int,
+        default=2_000,
+        help="mink peer ticks, at most --ticks; 0 skips the peer (default: 2000)",
+    )
+    be.add_argument(
+        "--compile-timing",
+        choices=("auto", "cold", "cached"),
+        default="auto",
+        help="cold: also time the compile with an empty numba cache (seconds); cached: only "
+        "the cached load; auto: cold for runs of 1000 ticks or more (default: auto)",
     )
     be.add_argument(
         "--json",
@@ -45,13 +60,36 @@ def run_bench_command(args: argparse.Namespace, console: Console) -> int:
             f"--ticks must be >= 1 and --baseline-ticks >= 0; got {args.ticks}, {args.baseline_ticks}"
         )
     if not args.json:
-        console.print(f"timing {args.ticks} ticks and {args.baseline_ticks} cvxpy solves ...")
-    result = run(ticks=args.ticks, baseline_ticks=args.baseline_ticks, seed=args.seed)
+        console.print(
+            f"timing {args.ticks} ticks (compiled and reference), {args.baseline_ticks} cvxpy "
+            f"solves and {min(args.peer_ticks, args.ticks)} mink ticks ..."
+        )
+    cold = {"auto": None, "cold": True, "cached": False}[args.compile_timing]
+    result = run(
+        ticks=args.ticks,
+        baseline_ticks=args.baseline_ticks,
+        seed=args.seed,
+        peer_ticks=args.peer_ticks,
+        compile_timing=cold,
+    )
     s = result.summary()
     if args.json:
         print(json.dumps(s))
         return 0 if s["violations"] == 0 else 1
-    table = Table(title="Whole control tick (kinematics + 46 fixture rows + QP + safety check)")
+    console.print(_table(s))
+    m = s["machine"]
+    console.print(
+        f"machine: {m['cores']} cores, {m['cpu']}, Python {m['python']}, numpy {m['numpy']}, "
+        f"numba {m['numba']}, daqp {m['daqp']}, commit {m['commit']}; load average "
+        f"{m['load_average_1min']:.2f} at the start, {m['load_average_1min_end']:.2f} at the end"
+    )
+    return 0 if s["violations"] == 0 else 1
+
+
+def _table(s: dict[str, Any]) -> Table:
+    table = Table(
+        title=f"Whole control tick ({s['tick']}: kinematics + 46 fixture rows + QP + check)"
+    )
     table.add_column("figure")
     table.add_column("value", justify="right")
     for key in (
@@ -61,22 +99,39 @@ def run_bench_command(args: argparse.Namespace, console: Console) -> int:
         "tick_median_window_min_us",
         "tick_median_window_max_us",
         "solve_median_us",
+        "reference_tick_median_us",
+        "reference_tick_p95_us",
+        "reference_tick_p99_us",
+        "speedup_tick_vs_reference",
         "baseline_solve_median_us",
         "speedup_tick_vs_baseline_solve",
+        "control_step_median_us",
+        "supervisor_check_median_us",
+        "supervisor_check_p99_us",
     ):
         table.add_row(key, f"{s[key]:.1f}")
     for name, value in s["solver_medians_us"].items():
         table.add_row(f"solve median, {name} (us)", f"{value:.1f}")
+    peer = s["peer"]
+    if peer.get("available"):
+        table.add_row("peer: " + peer["name"], "")
+        table.add_row("peer tick_median_us", f"{peer['tick_median_us']:.1f}")
+        table.add_row("peer tick_p99_us", f"{peer['tick_p99_us']:.1f}")
+        table.add_row("ratio peer / tick (median)", f"{peer['ratio_peer_over_tick']:.2f}")
+    else:
+        table.add_row("peer", str(peer.get("reason", "unavailable")))
+    comp = s["compile"]
+    for key in ("first_call_in_run_s", "cold_compile_s", "cached_load_s", "import_s"):
+        if key in comp:
+            table.add_row(f"compile: {key}", f"{comp[key]:.2f}")
+    if "cache" in comp:
+        table.add_row("compile: numba cache", str(comp["cache"]))
     table.add_row("ticks", str(s["ticks"]))
     table.add_row("violations", str(s["violations"]))
+    table.add_row("reference violations", str(s["reference_violations"]))
+    table.add_row("max step difference vs reference", f"{s['max_step_diff_vs_reference']:.2e}")
     table.add_row(
         "baseline tip motion difference (max, relative)",
         f"{s['baseline_max_tip_motion_diff_rel']:.2e}",
     )
-    console.print(table)
-    m = s["machine"]
-    console.print(
-        f"machine: {m['cores']} cores, {m['cpu']}, Python {m['python']}, numpy {m['numpy']}, "
-        f"commit {m['commit']}"
-    )
-    return 0 if s["violations"] == 0 else 1
+    return table

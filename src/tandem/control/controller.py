@@ -14,7 +14,7 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -27,6 +27,10 @@ from tandem.errors import InvalidInputError
 from tandem.fixtures.base import ZERO_STEP, Fixture, FixtureContext, Hardness, Rows
 from tandem.fixtures.joint_limits import JointVelocityLimits
 from tandem.kinematics.coupled import N_Q, CoupledKinematics, CoupledState
+from tandem.kinematics.jit import NUMBA_AVAILABLE
+
+if TYPE_CHECKING:
+    from tandem.control.compiled.problem import CompiledProblem
 
 
 @dataclass(frozen=True)
@@ -48,6 +52,13 @@ class ControllerSettings:
             second-order remainder for the step the velocity limits allow, so that the true
             (nonlinear) constraints hold after the step, not only their linear models. Without
             an enabled velocity-limit fixture the step is unbounded and the rows stay first order.
+        compiled: run the tick's numerical work in compiled kernels (numba; on by default
+            where numba is installed): the kinematics, every fixture that has a kernel
+            (:meth:`~tandem.fixtures.base.Fixture.kernel`; the others, such as the lesion and
+            user fixtures, through their Python rows into the same arrays), the objective, the
+            QP (DAQP through its C interface) and the safety check. The same step, status,
+            active set and messages as the reference (``False``) to rounding; the reference
+            stays the definition (:mod:`tandem.control.compiled`).
 
     """
 
@@ -60,6 +71,7 @@ class ControllerSettings:
     active_tolerance: float = 1e-10
     stuck_ratio: float = 1e-3
     second_order_margins: bool = True
+    compiled: bool = NUMBA_AVAILABLE
 
     def __post_init__(self) -> None:
         positive("regularization", self.regularization)
@@ -68,6 +80,11 @@ class ControllerSettings:
             raise InvalidInputError(f"joint_weights must all be > 0; got {w.tolist()}")
         if self.max_iterations < 1:
             raise InvalidInputError(f"max_iterations must be >= 1; got {self.max_iterations!r}")
+        if self.compiled and not NUMBA_AVAILABLE:
+            raise InvalidInputError(
+                "the compiled tick needs numba (pip install 'numba>=0.60'); "
+                "or set compiled=False for the reference tick"
+            )
 
 
 class Controller:
@@ -80,15 +97,19 @@ class Controller:
         settings: ControllerSettings | None = None,
         objectives: Sequence[ObjectiveTerm] = (),
     ) -> None:
-        self.kinematics = kinematics
+        self.settings = settings or ControllerSettings()
+        # The compiled tick evaluates its states with the compiled kernel too: a twin of
+        # ``kinematics`` (equal to it) whose ``state`` is compiled, used by ``control_step``.
+        self.kinematics = kinematics.with_compiled(self.settings.compiled)
         self.fixtures = list(fixtures)
         self.objectives = list(objectives)
         names = [f.name for f in self.fixtures]
         if len(set(names)) != len(names):
             raise InvalidInputError(f"fixture names must be unique; got {names}")
-        self.settings = settings or ControllerSettings()
+        self._compiled: CompiledProblem | None = None
         self._backend = BACKENDS[self.settings.solver]
         self._layout_revision = -1
+        self._changes_seen = -1
         self._D = np.diag(self.settings.joint_weights) * self.settings.regularization
 
     def fixture(self, name: str) -> Fixture:
@@ -102,6 +123,10 @@ class Controller:
 
     # -- layout -------------------------------------------------------------------------------
     def _layout(self) -> None:
+        changes = Fixture.changes
+        if changes == self._changes_seen:  # no fixture anywhere changed since the last check
+            return
+        self._changes_seen = changes
         revision = sum(f.revision for f in self.fixtures)  # each change raises one fixture's
         if revision == self._layout_revision:
             return
@@ -118,24 +143,32 @@ class Controller:
             r += f.n_rows
         self._n_fix_rows = r
         m = r + len(soft)
-        self._A = np.zeros((m, self._n_var))
-        self._b = np.zeros(m)
-        for i, f in enumerate(soft):  # slack rows s_f >= 0 and the slack columns
-            col = N_Q + i
-            self._A[r + i, col] = 1.0
-            start, stop = next((s, e) for g, s, e in self._spans if g is f)
-            self._A[start:stop, col] = 1.0
-        self._H = np.zeros((self._n_var, self._n_var))
-        for i, f in enumerate(soft):
-            self._H[N_Q + i, N_Q + i] = f.slack_weight
-        self._f = np.zeros(self._n_var)
-        self._soft = soft
         vel = [f for f in on if isinstance(f, JointVelocityLimits)]
         self._speed_bound = (
             np.maximum(np.abs(vel[0].lower_speed), np.abs(vel[0].upper_speed))
             if vel and self.settings.second_order_margins
             else None
         )
+        self._compiled = None
+        if self.settings.compiled:  # the QP's arrays live in the compiled tick's workspace
+            from tandem.control.compiled.problem import CompiledProblem
+
+            self._compiled = CompiledProblem(self, m, self._n_var)
+            ws = self._compiled.ws
+            self._A, self._b, self._H, self._f = ws.A, ws.b, ws.H, ws.f
+        else:
+            self._A = np.zeros((m, self._n_var))
+            self._b = np.zeros(m)
+            self._H = np.zeros((self._n_var, self._n_var))
+            self._f = np.zeros(self._n_var)
+        for i, f in enumerate(soft):  # slack rows s_f >= 0 and the slack columns
+            col = N_Q + i
+            self._A[r + i, col] = 1.0
+            start, stop = next((s, e) for g, s, e in self._spans if g is f)
+            self._A[start:stop, col] = 1.0
+        for i, f in enumerate(soft):
+            self._H[N_Q + i, N_Q + i] = f.slack_weight
+        self._soft = soft
         self._bound_dt = float("nan")
         self._bound0: FloatArray | None = None
         self._names = tuple(f.name for f in on)
@@ -146,6 +179,8 @@ class Controller:
         self._views = [(f, self._A[s:e, :N_Q], self._b[s:e]) for f, s, e in self._spans]
         self._A_fix, self._b_fix = self._A[:r, :N_Q], self._b[:r]
         self._Hq, self._fq = self._H[:N_Q, :N_Q], self._f[:N_Q]
+        if self._compiled is not None:
+            self._compiled.bind()
 
     def context(self, state: CoupledState, dt: float) -> FixtureContext:
         """The context the first iteration of a tick at ``state`` linearises its fixtures in."""
@@ -193,6 +228,25 @@ class Controller:
                 includes it.
 
         """
+        compiled = self._compiled
+        tried = (
+            compiled is not None
+            and type(dx_obj) is np.ndarray
+            and dx_obj.shape == (3,)
+            and dx_obj.dtype == np.float64
+            and dt > 0.0
+            and math.isfinite(dt)
+            and Fixture.changes == self._changes_seen
+        )
+        if tried:
+            assert compiled is not None
+            # The compiled tick answers every tick whose QP it solves (its kernel checks that
+            # the request is finite); a tick it cannot solve (a bad request, infeasible, a
+            # solver failure, a feedforward off the model) is decided, and diagnosed, by the
+            # reference below, so the two never disagree on why a tick holds.
+            result = compiled.solve(state, cast(FloatArray, dx_obj), dt, cdm_column, prior)
+            if result is not None:
+                return result
         try:
             target = _as_step_target(dx_obj)
             if not dt > 0.0 or not math.isfinite(dt):
@@ -200,6 +254,21 @@ class Controller:
         except InvalidInputError as exc:
             return TickResult.hold(Status.INVALID_INPUT, str(exc))
         self._layout()
+        if self._compiled is not None and not (tried and self._compiled is compiled):
+            result = self._compiled.solve(state, target, dt, cdm_column, prior)
+            if result is not None:
+                return result
+        return self._solve_reference(state, target, dt, cdm_column, prior)
+
+    def _solve_reference(
+        self,
+        state: CoupledState,
+        target: FloatArray,
+        dt: float,
+        cdm_column: FloatArray | None,
+        prior: FloatArray | None,
+    ) -> TickResult:
+        """The reference tick (numpy), after the input checks and the layout."""
         cfg = self.settings
         q0 = state.q
         p0 = state.p_tip
@@ -293,14 +362,40 @@ class Controller:
         iterations: int,
         solver_its: int,
     ) -> TickResult:
-        cfg = self.settings
         if self._n_var > N_Q:  # soft fixtures: their rows hold with the slack added
             slack_all = slack_all + self._A[: self._n_fix_rows, N_Q:] @ x_last[N_Q:]
         worst = np.minimum.reduceat(slack_all, self._starts) if self._starts.size else slack_all
-        slacks = {f.name: float(x_last[self._slack_col[id(f)]]) for f in self._soft}
         achieved = J0 @ dq
         err = achieved - target
         obj_res = math.sqrt(float(err @ err))
+        return self._result(
+            worst, achieved, obj_res, target, dq, x_last, build, solve, iterations, solver_its
+        )
+
+    def _result(
+        self,
+        worst: FloatArray,
+        achieved: FloatArray | None,
+        obj_res: float,
+        target: FloatArray,
+        dq: FloatArray,
+        x_last: FloatArray,
+        build: float,
+        solve: float,
+        iterations: int,
+        solver_its: int,
+        *,
+        hard_min: float | None = None,
+        t2: float | None = None,
+        a2: float | None = None,
+    ) -> TickResult:
+        """The tick's result from the step's per-fixture worst rows and tip motion (both paths).
+
+        ``hard_min`` (the worst hard fixture's ``worst``, +inf without any), ``t2 = target ·
+        target`` and ``a2 = achieved · achieved`` may be passed already computed.
+        """
+        cfg = self.settings
+        slacks = {f.name: float(x_last[self._slack_col[id(f)]]) for f in self._soft}
         common: dict[str, Any] = {
             "fixture_names": self._names,
             "fixture_worst": worst,
@@ -312,8 +407,10 @@ class Controller:
             "iterations": iterations,
             "solver_iterations": solver_its,
         }
-        hard_worst = worst if self._all_hard else worst[self._hard_idx]
-        if hard_worst.size and float(hard_worst.min()) < -cfg.violation_tolerance:
+        if hard_min is None:
+            hard_worst = worst if self._all_hard else worst[self._hard_idx]
+            hard_min = float(hard_worst.min()) if hard_worst.size else math.inf
+        if hard_min < -cfg.violation_tolerance:
             unsafe = [
                 f"{n} by {-w:.3g}"
                 for n, w, hard in zip(self._names, worst.tolist(), self._hard, strict=True)
@@ -325,10 +422,15 @@ class Controller:
                 f"{cfg.violation_tolerance:g}: {'; '.join(unsafe)}",
                 **common,
             )
-        t2 = float(target @ target)
+        if t2 is None:
+            t2 = float(target @ target)
+        if a2 is None:
+            if achieved is None:
+                raise ValueError("a2 or achieved is needed")
+            a2 = float(achieved @ achieved)
         if slacks and max(slacks.values()) > cfg.active_tolerance:
             status = Status.SOFTENED
-        elif t2 > 0.0 and float(achieved @ achieved) < cfg.stuck_ratio**2 * t2:
+        elif t2 > 0.0 and a2 < cfg.stuck_ratio**2 * t2:
             status = Status.STUCK
         else:
             status = Status.SOLVED

@@ -7,10 +7,11 @@ frame. Jacobians are (6, 7), rows [linear; angular] in the arm base frame.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, cast
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -20,6 +21,9 @@ from tandem._validate import as_transform, as_vector, frozen_new, readonly
 from tandem.kinematics.arm import ArmModel
 from tandem.kinematics.cdm import RANGE_TOLERANCE_M, CDMModel
 
+if TYPE_CHECKING:
+    from tandem.kinematics.compiled import CompiledStates
+
 FloatArray = NDArray[np.float64]
 
 N_ARM = 6
@@ -28,14 +32,22 @@ N_Q = 7
 
 @dataclass(frozen=True)
 class CoupledKinematics:
-    """Arm + CDM kinematics. Build a :class:`CoupledState` once per tick with :meth:`state`."""
+    """Arm + CDM kinematics. Build a :class:`CoupledState` once per tick with :meth:`state`.
+
+    ``compiled``: :meth:`state` evaluates the compiled kernel of :mod:`tandem.kinematics.compiled`
+    (numba; the same numbers to rounding, several times faster) instead of this module's numpy
+    reference. Off by default; a :class:`~tandem.control.Controller` whose settings ask for the
+    compiled tick holds a compiled twin (:meth:`with_compiled`). Not part of equality.
+    """
 
     arm: ArmModel
     cdm: CDMModel
     T_flange_cdmbase: FloatArray
+    compiled: bool = field(default=False, compare=False, kw_only=True)
 
     _lower: FloatArray = field(init=False, repr=False, compare=False)
     _upper: FloatArray = field(init=False, repr=False, compare=False)
+    _states: CompiledStates | None = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         T = as_transform("T_flange_cdmbase", self.T_flange_cdmbase)
@@ -46,6 +58,18 @@ class CoupledKinematics:
         hi = np.concatenate([self.arm.limits.upper, [p.cable_max_m + tol]])
         object.__setattr__(self, "_lower", lo)
         object.__setattr__(self, "_upper", hi)
+        states = None
+        if self.compiled:
+            from tandem.kinematics.compiled import CompiledStates
+
+            states = CompiledStates(self)
+        object.__setattr__(self, "_states", states)
+
+    def with_compiled(self, compiled: bool) -> CoupledKinematics:
+        """The same kinematics with :meth:`state` compiled or not (``self`` when it already is)."""
+        if compiled == self.compiled:
+            return self
+        return dataclasses.replace(self, compiled=compiled)
 
     def check_q(self, q: npt.ArrayLike) -> FloatArray:
         """Validate a (7,) configuration: arm joints within limits, cable within the CDM model."""
@@ -64,6 +88,8 @@ class CoupledKinematics:
 
     def state(self, q: npt.ArrayLike) -> CoupledState:
         """Evaluate everything a control tick needs at ``q`` (validated)."""
+        if self._states is not None:
+            return self._states.state(q)
         return CoupledState.build(self, self.check_q(q))
 
     def forward(self, q: npt.ArrayLike) -> FloatArray:

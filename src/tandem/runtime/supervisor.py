@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,7 +32,11 @@ from tandem.fixtures.base import Fixture, Hardness
 from tandem.fixtures.joint_limits import JointPositionLimits, JointVelocityLimits
 from tandem.hardware.interfaces import TIP_TOOL, TrackerFrame
 from tandem.kinematics.coupled import N_ARM, CoupledKinematics, CoupledState
+from tandem.kinematics.jit import NUMBA_AVAILABLE
 from tandem.runtime.events import RUN, Supervision, Verdict
+
+if TYPE_CHECKING:
+    from tandem.control.compiled.check import StepCheck
 
 FloatArray = NDArray[np.float64]
 
@@ -48,6 +53,9 @@ class SupervisorSettings:
             speed over one period from the previous reading.
         margin_tolerance: numerical tolerance of the fixture and limit checks [m, rad].
         require_tracker: stop when a tracker frame carries no tip tool at all.
+        compiled: check steps with the compiled kernels (numba; on where it is installed): the
+            next state, the limits and every margin of a fixture that has a kernel in one
+            call; the same verdicts and messages as the reference (False).
 
     """
 
@@ -57,12 +65,17 @@ class SupervisorSettings:
     reading_speed_factor: float = 1.5
     margin_tolerance: float = 1e-9
     require_tracker: bool = True
+    compiled: bool = NUMBA_AVAILABLE
 
     def __post_init__(self) -> None:
         for name in ("tracker_max_age_s", "tracker_loss_stop_s", "hold_stop_s"):
             positive(f"supervisor.{name}", getattr(self, name))
         positive("supervisor.reading_speed_factor", self.reading_speed_factor)
         positive("supervisor.margin_tolerance", self.margin_tolerance)
+        if self.compiled and not NUMBA_AVAILABLE:
+            raise InvalidInputError(
+                "supervisor.compiled needs numba (pip install 'numba>=0.60'); or set it to false"
+            )
 
 
 def _stop(reason: str) -> Verdict:
@@ -87,10 +100,12 @@ class Supervisor:
         period_s: float,
         settings: SupervisorSettings | None = None,
     ) -> None:
-        self.kinematics = kinematics
-        self.fixtures = list(fixtures)
         self.period_s = positive("period_s", period_s)
         self.settings = settings or SupervisorSettings()
+        self.kinematics = kinematics.with_compiled(self.settings.compiled)
+        self.fixtures = list(fixtures)
+        self._check: StepCheck | None = None
+        self._check_revision = -1
         self._max_reading_step = (
             kinematics.arm.limits.speed * self.period_s * self.settings.reading_speed_factor
         )
@@ -153,6 +168,21 @@ class Supervisor:
         tol = self.settings.margin_tolerance
         if dq.shape != (7,) or not np.all(np.isfinite(dq)):
             return _stop(f"refused a step that is not 7 finite values: {dq!r}")
+        if self.settings.compiled:
+            revision = sum(f.revision for f in self.fixtures)
+            if revision != self._check_revision:
+                from tandem.control.compiled.check import StepCheck
+
+                self._check = StepCheck(self.kinematics, self.fixtures)
+                self._check_revision = revision
+            if self._check is not None and self._check.run(state, q, dq, self.period_s, tol):
+                return RUN
+            # Something is wrong (or may be): the reference decides and says what.
+        return self._check_reference(state, q, dq)
+
+    def _check_reference(self, state: CoupledState, q: FloatArray, dq: FloatArray) -> Verdict:
+        """:meth:`check_dq` in numpy, fixture by fixture (the definition; it writes the message)."""
+        tol = self.settings.margin_tolerance
         for f in self.fixtures:
             if not f.enabled:
                 continue

@@ -1,0 +1,125 @@
+"""The supervisor's check of a step, compiled: limits, the next state and every margin in one call.
+
+:class:`StepCheck` answers the common case, a step that breaks nothing, with one kernel call
+(:func:`supervise`); whenever it finds something wrong, :class:`~tandem.runtime.supervisor.
+Supervisor` runs its reference check, which decides and writes the message. Fixtures without a
+kernel (the lesion, user fixtures) have their Python ``margin`` evaluated on both states.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tandem.control.compiled.rows import margins, step_limits
+from tandem.fixtures.base import Fixture, Hardness
+from tandem.fixtures.joint_limits import JointPositionLimits, JointVelocityLimits
+from tandem.kinematics.compiled import SIZE, PackedState, pack, state_into
+from tandem.kinematics.coupled import CoupledKinematics, CoupledState
+from tandem.kinematics.jit import njit
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+OK, LIMIT, OUTSIDE_MODEL, MARGIN = 0, 1, 2, 3
+
+
+@njit
+def supervise(
+    st0: FloatArray,
+    st1: FloatArray,
+    q: FloatArray,
+    dq: FloatArray,
+    kin_params: FloatArray,
+    limits: IntArray,
+    fixtures: IntArray,
+    params: FloatArray,
+    period: float,
+    tol: float,
+) -> int:  # pragma: no cover
+    """``OK`` or the first kind of failure: ``LIMIT``, ``OUTSIDE_MODEL`` or ``MARGIN``.
+
+    ``limits`` and ``fixtures`` are kernel tables (:mod:`rows`) of the enabled limit fixtures and
+    of the enabled hard geometric ones; ``st1`` receives the packed state at ``q + dq``.
+    """
+    bad = np.empty(limits.shape[0], dtype=np.int64)
+    step_limits(limits, params, q, dq, period, tol, bad)
+    for i in range(bad.shape[0]):
+        if bad[i] >= 0:
+            return LIMIT
+    nxt = np.empty(7)
+    for i in range(7):
+        nxt[i] = q[i] + dq[i]
+    if not state_into(nxt, kin_params, st1):
+        return OUTSIDE_MODEL
+    k = fixtures.shape[0]
+    before = np.empty(k)
+    after = np.empty(k)
+    margins(st0, fixtures, params, before)
+    margins(st1, fixtures, params, after)
+    for i in range(k):
+        if after[i] < min(before[i], 0.0) - tol:
+            return MARGIN
+    return OK
+
+
+class StepCheck:
+    """The compiled check for one supervisor and the current state of its fixtures.
+
+    Rebuilt by the supervisor when a fixture's ``revision`` changes (switched on or off, hardness,
+    geometry).
+    """
+
+    def __init__(self, kinematics: CoupledKinematics, fixtures: Sequence[Fixture]) -> None:
+        states = kinematics._states
+        if states is None:  # pragma: no cover - the supervisor holds a compiled kinematics
+            raise ValueError("the compiled step check needs a compiled kinematics")
+        self.kin_params = states.params
+        self.cdm_bounds = kinematics.cdm.derivative_bounds
+        on = [f for f in fixtures if f.enabled]
+        limit_types = JointVelocityLimits | JointPositionLimits
+        lims = [f for f in on if isinstance(f, limit_types)]
+        geo = [f for f in on if f.hardness is Hardness.HARD and not isinstance(f, limit_types)]
+        #: A limit fixture without a kernel (a user subclass): every step goes to the reference.
+        self.reference_only = any(f.kernel() is None for f in lims)
+        self.python = [f for f in geo if f.kernel() is None]
+        rows: list[list[list[int]]] = [[], []]
+        chunks: list[FloatArray] = []
+        offset = 0
+        for which, group in ((0, lims), (1, [f for f in geo if f not in self.python])):
+            for f in group:
+                kernel = f.kernel()
+                if kernel is None:
+                    continue
+                p = np.ascontiguousarray(kernel.params, dtype=np.float64).reshape(-1)
+                rows[which].append([int(kernel.kind), 0, f.n_rows, offset])
+                chunks.append(p)
+                offset += p.size
+        self.limits = np.array(rows[0], dtype=np.int64).reshape(-1, 4)
+        self.fixtures = np.array(rows[1], dtype=np.int64).reshape(-1, 4)
+        self.params = np.concatenate(chunks) if chunks else np.zeros(0)
+        self.packed0 = np.empty(SIZE)
+
+    def run(
+        self, state: CoupledState, q: FloatArray, dq: FloatArray, period: float, tol: float
+    ) -> bool:
+        """Whether the step certainly passes (False: let the reference check decide)."""
+        if self.reference_only:
+            return False
+        q = np.ascontiguousarray(q, dtype=np.float64)
+        st1 = np.empty(SIZE)
+        code = supervise(
+            pack(state, self.packed0), st1, q, dq, self.kin_params,
+            self.limits, self.fixtures, self.params, period, tol,
+        )  # fmt: skip
+        if code != OK:
+            return False
+        if self.python:
+            nxt = PackedState.of(st1, self.cdm_bounds)
+            for f in self.python:
+                before, after = f.margin(state), f.margin(nxt)
+                if after < min(before, 0.0) - tol:
+                    return False
+        return True
