@@ -7,8 +7,11 @@ import dataclasses
 import numpy as np
 import pytest
 
+from estimation_reference import ReferenceAdaptiveFeedback
 from tandem.control import ControllerMode, JacobianMode
 from tandem.control.estimation import (
+    AdaptiveFeedback,
+    AdaptiveSettings,
     CDMColumnEstimator,
     JacobianSettings,
     PlayEstimator,
@@ -213,3 +216,84 @@ def test_a_smaller_play_is_identified_in_closed_loop(scene):
     trial = build_trial(wp, seed=4, scene=scene, settings=s)
     trial.runner.run()
     assert trial.runner.feedback.play.width_m == pytest.approx(0.0002, abs=0.05e-3)
+
+
+# -- the fast implementation against the reference -----------------------------------------------
+def _estimator_inputs(kin, scene, seed: int, n_ticks: int = 2500) -> list[tuple]:
+    """``AdaptiveFeedback.estimate`` arguments over a synthetic open-loop run.
+
+    The motor pulls and releases (reversals every second or so) behind a 0.4 mm play; the true
+    tip lies on a CDM 20 % longer than the model's, so the column is wrong; the arm sways. A
+    tracker frame every second tick (8 ms ticks), captured 30 ms earlier, 0.2 mm noise; runs of
+    lost frames (NaN), single outliers (10 mm), and no marker at all for the first ticks.
+    """
+    rng = np.random.default_rng(seed)
+    dt, latency, width = 0.008, 0.03, 0.0004
+    q0 = np.array(scene.q_home)
+    sway = rng.uniform(0.2, 1.0, size=6)
+    e, truth, out = None, [], []
+    frame, marker, marker_time, lost_for = 0, None, 0.0, 0
+    for k in range(n_ticks):
+        t = k * dt
+        m = 0.0026 + 0.0012 * np.sin(2 * np.pi * t / 2.5) + 0.0003 * np.sin(2 * np.pi * 1.7 * t)
+        e = m - width / 2 if e is None else min(max(e, m - width / 2), m + width / 2)
+        q = q0.copy()
+        q[:6] += 0.01 * np.sin(sway * t)
+        q[6] = m
+        qe = q.copy()
+        qe[6] = e
+        st_e = kin.state(qe)
+        truth.append(st_e.p_base + 1.2 * (st_e.p_tip - st_e.p_base))
+        if k >= 5 and k % 2 == 0:
+            frame += 1
+            marker_time = t - latency
+            z = truth[max(k - round(latency / dt), 0)] + rng.normal(
+                scale=0.0002 / np.sqrt(3), size=3
+            )
+            if lost_for > 0:
+                lost_for -= 1
+                z = np.full(3, np.nan)
+            elif rng.random() < 0.01:
+                lost_for = int(rng.integers(1, 20))
+            elif rng.random() < 0.01:
+                z = z + np.array([0.01, 0.0, 0.0])
+            marker = z
+        out.append((kin.state(q), t, marker, frame, marker_time, dt))
+    return out
+
+
+@pytest.mark.parametrize(
+    "settings",
+    [
+        AdaptiveSettings(play=PlaySettings(min_samples=10)),
+        AdaptiveSettings(play=PlaySettings(known_width_m=0.0004), window_s=0.1),
+        AdaptiveSettings(),
+    ],
+    ids=["identified-play", "known-play", "defaults"],
+)
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_fast_estimator_gives_the_reference_outputs(kin, scene, settings, seed):
+    """Every tick's tip, column, prior and crossing, and the final estimates, equal the frozen copy's.
+
+    The run must reach every branch the speed-ups touched: crossings, column corrections,
+    lost frames, outliers, the play's identification.
+    """
+    inputs = _estimator_inputs(kin, scene, seed)
+    fast, ref = AdaptiveFeedback(settings), ReferenceAdaptiveFeedback(settings)
+    for args in inputs:
+        a, b = fast.estimate(*args), ref.estimate(*args)
+        assert a.crossing == b.crossing
+        for x, y in ((a.tip, b.tip), (a.column, b.column), (a.prior, b.prior)):
+            assert (x is None) == (y is None)
+            if x is not None:
+                assert x.shape == y.shape and np.abs(x - y).max() <= 1e-12
+    assert fast.crossing_ticks == ref.crossing_ticks > 0
+    assert fast.jacobian.updates == ref.jacobian.updates > 0
+    assert np.abs(fast.jacobian.delta - ref.jacobian.delta).max() <= 1e-12
+    assert fast.filter.rejected == ref.filter.rejected > 0
+    assert fast.filter.updates == ref.filter.updates
+    assert pytest.approx(ref.filter.P, rel=1e-12) == fast.filter.P
+    assert fast.play.width_m == pytest.approx(ref.play.width_m, abs=1e-15)
+    assert fast.play.width_m > 0.0002  # found (or given)
+    assert fast.play.effective_m == pytest.approx(ref.play.effective_m, abs=1e-15)
+    assert fast.play.samples == ref.play.samples

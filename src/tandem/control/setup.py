@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import Enum
 
@@ -167,14 +168,18 @@ def build_controller(
     mode: ControllerMode = ControllerMode.TANDEM,
     fixtures: FixtureSettings | None = None,
     settings: ControllerSettings | None = None,
+    extra_fixtures: Sequence[Fixture] = (),
 ) -> Controller:
-    """The paper's fixtures and, for ``TANDEM``, the secondary objective, around one controller."""
+    """The paper's fixtures (and ``extra_fixtures``) and, for ``TANDEM``, the secondary objective."""
     objectives: list[ObjectiveTerm] = []
     if mode is ControllerMode.TANDEM:
         objectives.append(CenterShaftOnRCM(p_rcm, weight=CENTER_SHAFT_WEIGHT))
     return Controller(
         kin,
-        paper_fixtures(kin, p_rcm=p_rcm, entry_axis=entry_axis, settings=fixtures),
+        [
+            *paper_fixtures(kin, p_rcm=p_rcm, entry_axis=entry_axis, settings=fixtures),
+            *extra_fixtures,
+        ],
         settings,
         objectives=objectives,
     )

@@ -174,6 +174,7 @@ class StepOutput:
     tip_estimate: FloatArray | None
     goal_point: FloatArray | None
     state: CoupledState | None = None
+    request: FloatArray | None = None  # dx_obj after the speed limit (base frame [m])
 
     @property
     def status(self) -> Status:
@@ -259,10 +260,10 @@ def control_step(
         tip = p_model if offset is None else p_model + offset
     goal, dx_obj = goal.advance(tip, settings)
     if dx_obj is None:
-        return _hold(goal, tracking, Status.PATH_COMPLETE, "every waypoint reached", tip, state)
+        return _hold(goal, tracking, Status.PATH_COMPLETE, "the goal is complete", tip, state)
     limit = settings.tip_speed_mps * settings.dt
     norm = math.sqrt(float(dx_obj @ dx_obj))
     if norm > limit:
         dx_obj = dx_obj * (limit / norm)
     result = controller.solve(state, dx_obj, dt=settings.dt, cdm_column=column, prior=prior)
-    return StepOutput(result.dq, goal, tracking, result, tip, goal.point, state)
+    return StepOutput(result.dq, goal, tracking, result, tip, goal.point, state, dx_obj)

@@ -26,7 +26,6 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from tandem._validate import frozen_new
 from tandem.control.estimation.backlash import PlayEstimator, PlaySettings
 from tandem.control.estimation.jacobian import CDMColumnEstimator, JacobianSettings
 from tandem.control.estimation.tip_filter import TipFilter, TipFilterSettings
@@ -35,6 +34,7 @@ from tandem.kinematics.coupled import N_Q, CoupledState
 FloatArray = NDArray[np.float64]
 _ZERO3 = np.zeros(3)
 _ZERO3.flags.writeable = False
+_new = object.__new__  # FeedbackEstimate without its __init__ (one per tick; see frozen_new)
 
 
 @dataclass(frozen=True)
@@ -115,57 +115,67 @@ class AdaptiveFeedback:
         marker_time_s: float,
         dt: float,
     ) -> FeedbackEstimate:
-        """The tick's tip estimate, objective column and feedforward (see the module docstring)."""
-        m = float(state.q[N_Q - 1])
+        """The tick's tip estimate, objective column and feedforward (see the module docstring).
+
+        A hot path (every control tick): plain floats rather than numpy's small-array calls,
+        each computed once and only where it is used (``R_bc δc`` serves the predicted motion and
+        the column alike, and neither while the play is crossed at a standstill).
+        """
+        m = state.q.item(N_Q - 1)
         play = self.play
         play.step(m)
         e = play.effective_m
-        cx, cy, cz = state.cdm_column[:3].tolist()
+        cx, cy, cz, _, _, _ = state.cdm_column.tolist()
         px, py, pz = state.p_tip.tolist()
         de_m = e - m
         p_eff = (px + cx * de_m, py + cy * de_m, pz + cz * de_m)
         last = self._last_p
-        delta = self.jacobian.delta
-        corrected = self.jacobian.corrected
-        R_bc = state.T_base_cdmbase[:3, :3]
+        jac = self.jacobian
+        corrected, delta = jac.corrected, jac.delta_xyz  # as at the tick's start
+        rd = None  # R_bc δc as floats, once it is needed
         if last is None:
             dp = (0.0, 0.0, 0.0)
         else:
             dp = (p_eff[0] - last[0], p_eff[1] - last[1], p_eff[2] - last[2])
             if corrected and e != self._last_e:
-                dx, dy, dz = ((R_bc @ delta) * (e - self._last_e)).tolist()
-                dp = (dp[0] + dx, dp[1] + dy, dp[2] + dz)
+                rd = _rotate(state.T_base_cdmbase, delta)
+                de = e - self._last_e
+                dp = (dp[0] + rd[0] * de, dp[1] + rd[1] * de, dp[2] + rd[2] * de)
         self._last_p, self._last_e = p_eff, e
-        self.filter.predict(time_s, dp)
+        filt = self.filter
+        filt.predict(time_s, dp)
         self._history.append((time_s, e))
         if marker_base is not None and frame != self._last_frame:
             self._last_frame = frame
-            mx, my, mz = marker_base.tolist()
-            visible = math.isfinite(mx + my + mz)
+            z = marker_base.tolist()
+            visible = math.isfinite(z[0] + z[1] + z[2])
             self._lost = not visible
             if visible:
-                c_model = state.cdm_column[:3]
-                self.filter.update(marker_time_s, marker_base)
-                self._sample_play(state, m, c_model, time_s)
-                self._identify(marker_time_s, marker_base, R_bc, c_model)
+                filt.update(marker_time_s, z)
+                self._sample_play(m, cx, cy, cz, px, py, pz, time_s)
+                self._identify(marker_time_s, marker_base, state)
             else:
                 self._window_start = None  # a window may not span a loss of sight
-        step = self._crossing_step(m, dt)
+        # (the play is crossed only from inside it: skip the call otherwise)
+        step = self._crossing_step(m, dt) if play.side == 0 and play.width_m > 0.0 else 0.0
         crossing = step != 0.0
         self.crossing_ticks_now = crossing
-        tip = None if self._lost else self.filter.p
+        tip = None if self._lost else filt.p
+        out = _new(FeedbackEstimate)
         if crossing:
             self.crossing_ticks += 1
             prior = np.zeros(N_Q)
             prior[N_Q - 1] = step
-            return frozen_new(
-                FeedbackEstimate,
-                {"tip": tip, "column": _ZERO3, "prior": prior, "crossing": True},
-            )
-        column = state.cdm_column[:3] + R_bc @ delta if corrected else state.cdm_column[:3]
-        return frozen_new(
-            FeedbackEstimate, {"tip": tip, "column": column, "prior": None, "crossing": False}
-        )
+            out.__dict__.update(tip=tip, column=_ZERO3, prior=prior, crossing=True)
+            return out
+        if corrected:
+            if rd is None:
+                rd = _rotate(state.T_base_cdmbase, delta)
+            column = np.array((cx + rd[0], cy + rd[1], cz + rd[2]))
+        else:
+            column = state.cdm_column[:3]
+        out.__dict__.update(tip=tip, column=column, prior=None, crossing=False)
+        return out
 
     # -- the play -----------------------------------------------------------------------------------
     def _crossing_step(self, motor_m: float, dt: float) -> float:
@@ -189,15 +199,24 @@ class AdaptiveFeedback:
 
     # -- identification -----------------------------------------------------------------------------
     def _sample_play(
-        self, state: CoupledState, motor_m: float, c_model: FloatArray, time_s: float
+        self,
+        motor_m: float,
+        cx: float,
+        cy: float,
+        cz: float,
+        tx: float,
+        ty: float,
+        tz: float,
+        time_s: float,
     ) -> None:
-        """Where the cable acts, from the filtered tip against the model at the motor's length."""
+        """Where the cable acts, from the filtered tip against the model at the motor's length.
+
+        ``c`` the model's column and ``t`` the model tip, base frame.
+        """
         p = self.filter.p_tuple()
-        cx, cy, cz = c_model.tolist()
         c2 = cx * cx + cy * cy + cz * cz
         if p is None or c2 < 1e-12 or self.crossing_ticks_now:
             return
-        tx, ty, tz = state.p_tip.tolist()
         offset = (cx * (p[0] - tx) + cy * (p[1] - ty) + cz * (p[2] - tz)) / c2
         self.play.observe(offset, motor_m, time_s - self._last_sample_s)
         self._last_sample_s = time_s
@@ -208,9 +227,7 @@ class AdaptiveFeedback:
                 return e
         return self._history[0][1]
 
-    def _identify(
-        self, capture_s: float, z: FloatArray, R_bc: FloatArray, c_model: FloatArray
-    ) -> None:
+    def _identify(self, capture_s: float, z: FloatArray, state: CoupledState) -> None:
         start = self._window_start
         if start is not None and capture_s - start.time_s < self.settings.window_s:
             return  # inside a window: nothing to do until it closes
@@ -223,4 +240,12 @@ class AdaptiveFeedback:
         residual = (z - start.z) - (frame.predicted - start.predicted)
         de = frame.effective - start.effective
         if frame.crossing_ticks == start.crossing_ticks:  # no crossing inside the window
-            self.jacobian.observe(R_bc.T @ residual, de, R_bc.T @ c_model, dt)
+            R_bc = state.T_base_cdmbase[:3, :3]
+            self.jacobian.observe(R_bc.T @ residual, de, R_bc.T @ state.cdm_column[:3], dt)
+
+
+def _rotate(T_a_b: FloatArray, v: tuple[float, float, float]) -> tuple[float, float, float]:
+    """``R_a_b @ v`` in floats (a 3 × 3 matrix product costs more in numpy than its 15 flops)."""
+    (r0, r1, r2, _), (r3, r4, r5, _), (r6, r7, r8, _), _ = T_a_b.tolist()
+    x, y, z = v
+    return (r0 * x + r1 * y + r2 * z, r3 * x + r4 * y + r5 * z, r6 * x + r7 * y + r8 * z)

@@ -100,18 +100,18 @@ class PlayEstimator:
             e = motor_m - half
         elif e - motor_m > half:
             e = motor_m + half
-        if motor_m - e >= half - SIDE_TOLERANCE_M:
-            self.side = 1
-        elif e - motor_m >= half - SIDE_TOLERANCE_M:
-            self.side = -1
+        edge = half - SIDE_TOLERANCE_M
+        if motor_m - e >= edge:
+            self.side = self.last_side = 1
+        elif e - motor_m >= edge:
+            self.side = self.last_side = -1
         else:
             self.side = 0
-        if self.side:
-            self.last_side = self.side
-        self.effective_m = max(e, self.cable_min_m)
-        travel = (motor_m - self._extreme) * self._direction
+        self.effective_m = self.cable_min_m if self.cable_min_m > e else e  # max(e, min)
+        direction = self._direction
+        travel = (motor_m - self._extreme) * direction
         if travel < -DIRECTION_HYSTERESIS_M:  # turned at the extreme
-            self._direction = -self._direction
+            self._direction = -direction
             self._turn = self._extreme
             self._extreme = motor_m
         elif travel > 0.0:
@@ -140,12 +140,13 @@ class PlayEstimator:
         if abs(motor_m - self._turn) < self.width_m + s.margin_m:
             return  # the play may not be taken up yet
         lam = math.exp(-dt / s.memory_s)
-        w = lam * self._weight[direction] + 1.0
-        self._mean[direction] += (offset_m - self._mean[direction]) / w
-        self._weight[direction] = w
-        self.samples[direction] += 1
-        if min(self.samples.values()) >= s.min_samples:
-            width = self._mean[-1] - self._mean[1]
+        mean, weight, samples = self._mean, self._weight, self.samples
+        w = lam * weight[direction] + 1.0
+        mean[direction] += (offset_m - mean[direction]) / w
+        weight[direction] = w
+        samples[direction] += 1
+        if samples[1] >= s.min_samples and samples[-1] >= s.min_samples:
+            width = mean[-1] - mean[1]
             self.set_width(min(max(width, 0.0), s.max_width_m), motor_m)
 
     def set_width(self, width_m: float, motor_m: float) -> None:

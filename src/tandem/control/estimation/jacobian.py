@@ -67,6 +67,7 @@ class CDMColumnEstimator:
     def __init__(self, settings: JacobianSettings | None = None, *, noise_var_m2: float) -> None:
         self.settings = settings or JacobianSettings()
         self.noise_var = 2.0 * noise_var_m2  # the difference of two frames
+        self.delta_xyz = (0.0, 0.0, 0.0)
         self.delta = np.zeros(3)
         self.corrected = False  # whether delta is non-zero
         self.P = self.settings.initial_sd**2
@@ -75,6 +76,16 @@ class CDMColumnEstimator:
         self.skipped_no_excitation = 0
         self.bounded = 0
         self.fallbacks = 0
+
+    @property
+    def delta(self) -> FloatArray:
+        """(3,) the correction ``δc`` (CDM base frame [m/m]); :attr:`delta_xyz` as floats."""
+        return self._delta
+
+    @delta.setter
+    def delta(self, value: FloatArray) -> None:
+        self._delta = value
+        self.delta_xyz = tuple(value.tolist())
 
     def column(self, c_model: FloatArray) -> FloatArray:
         """(3,) the corrected column (CDM base frame) for the model's ``c_model``."""

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -99,7 +100,7 @@ class TipFilter:
         if b is None:
             return None
         c = self._cum
-        return np.array([c[0] + b[0], c[1] + b[1], c[2] + b[2]])
+        return np.array((c[0] + b[0], c[1] + b[1], c[2] + b[2]))
 
     def p_tuple(self) -> tuple[float, float, float] | None:
         """The estimate as floats (cheaper than :attr:`p`)."""
@@ -117,21 +118,25 @@ class TipFilter:
     def predict(self, time_s: float, dp_model: tuple[float, float, float] | FloatArray) -> None:
         """Advance to ``time_s`` with the model's predicted tip motion (3,) [m] since the last tick."""
         dx, dy, dz = dp_model
-        dt = time_s - self._time if self._time != -math.inf else 0.0
+        last = self._time
+        dt = time_s - last if last != -math.inf else 0.0
         q = self._q_drift * (dt if dt > 0.0 else 0.0) + self._q_motion * (
             dx * dx + dy * dy + dz * dz
         )
         self._time = time_s
         c = self._cum
-        self._cum = (c[0] + dx, c[1] + dy, c[2] + dz)
-        self._cum_q += q
+        x, y, z = c[0] + dx, c[1] + dy, c[2] + dz
+        self._cum = (x, y, z)
+        cum_q = self._cum_q + q
+        self._cum_q = cum_q
         if self._b is not None:
             self.P += q
-        self._history.append((time_s, *self._cum, self._cum_q))
+        self._history.append((time_s, x, y, z, cum_q))
 
     def _lookup(self, time_s: float) -> tuple[float, float, float, float]:
+        limit = time_s + 1e-9
         for entry in reversed(self._history):
-            if entry[0] <= time_s + 1e-9:
+            if entry[0] <= limit:
                 return entry[1], entry[2], entry[3], entry[4]
         if self._history:
             first = self._history[0]
@@ -143,7 +148,7 @@ class TipFilter:
         x, y, z, q = self._lookup(time_s)
         return np.array([x, y, z]), q
 
-    def update(self, capture_time_s: float, z: FloatArray) -> bool:
+    def update(self, capture_time_s: float, z: FloatArray | Sequence[float]) -> bool:
         """Correct with a tracker measurement ``z`` (3,) [m] captured at ``capture_time_s``.
 
         Returns whether it was used (False: rejected as an outlier).

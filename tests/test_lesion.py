@@ -1,0 +1,558 @@
+"""The lesion surface (loading, checks, closest points) and the lesion fixture (rows, closed loop)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+
+from tandem.control import Controller, ControllerSettings, Status, paper_fixtures
+from tandem.errors import InvalidInputError
+from tandem.fixtures import FixtureContext, Hardness, LesionFixture, LesionMesh
+from tandem.kinematics.coupled import N_Q
+from tandem.kinematics.transforms import invert, make_transform, rot_z
+from tandem.sim.experiment import start_configuration
+from tandem.sim.lesion import synthetic_lesion, write_synthetic_lesion
+from tandem.sim.paths import paper_path
+
+SLACK = 1e-9  # the true signed distance may exceed -margin by this after a step
+
+
+@pytest.fixture(scope="module")
+def mesh() -> LesionMesh:
+    return synthetic_lesion(0)
+
+
+@pytest.fixture(scope="module")
+def coarse() -> LesionMesh:
+    """1,280 faces: enough for the oracles, which visit every face."""
+    return synthetic_lesion(0, subdivisions=3)
+
+
+@pytest.fixture(scope="module")
+def lesion(mesh, kin, scene) -> LesionFixture:
+    return LesionFixture(mesh, scene.T_base_cup, cdm=kin.cdm)
+
+
+def home(scene, cable=0.002):
+    q = np.array(scene.q_home)
+    q[6] = cable
+    return q
+
+
+def sphere_mm(radius_mm=10.0, centre_mm=(0.0, 0.0, 0.0), subdivisions=2) -> trimesh.Trimesh:
+    s = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius_mm)
+    s.apply_translation(centre_mm)
+    return s
+
+
+def write(path, vertices, faces):
+    trimesh.Trimesh(vertices, faces, process=False).export(str(path))
+    return path
+
+
+# -- independent oracles --------------------------------------------------------------------------
+def brute_distance(mesh: LesionMesh, p: np.ndarray) -> float:
+    """Unsigned distance by projection onto each face's plane, else onto its three edges."""
+    tri = mesh.vertices_m[mesh.faces]
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    n = np.cross(b - a, c - a)
+    n /= np.linalg.norm(n, axis=1)[:, None]
+    q = p - np.einsum("ij,ij->i", p - a, n)[:, None] * n
+    inside = np.ones(len(tri), dtype=bool)
+    for u, v in ((a, b), (b, c), (c, a)):
+        inside &= np.einsum("ij,ij->i", np.cross(v - u, q - u), n) >= 0.0
+    best = np.where(inside, np.linalg.norm(p - q, axis=1), np.inf)
+    for u, v in ((a, b), (b, c), (c, a)):
+        e = v - u
+        t = np.clip(np.einsum("ij,ij->i", p - u, e) / np.einsum("ij,ij->i", e, e), 0.0, 1.0)
+        best = np.minimum(best, np.linalg.norm(p - (u + t[:, None] * e), axis=1))
+    return float(best.min())
+
+
+def winding_number(mesh: LesionMesh, p: np.ndarray) -> float:
+    """Generalised winding number (1 inside a closed outward surface, 0 outside)."""
+    r = mesh.vertices_m[mesh.faces] - p
+    la = np.linalg.norm(r, axis=2)
+    A, B, C = r[:, 0], r[:, 1], r[:, 2]
+    num = np.einsum("ij,ij->i", A, np.cross(B, C))
+    den = (
+        la[:, 0] * la[:, 1] * la[:, 2]
+        + np.einsum("ij,ij->i", A, B) * la[:, 2]
+        + np.einsum("ij,ij->i", B, C) * la[:, 0]
+        + np.einsum("ij,ij->i", C, A) * la[:, 1]
+    )
+    return float(np.sum(2.0 * np.arctan2(num, den)) / (4.0 * np.pi))
+
+
+def random_points(mesh: LesionMesh, n: int, seed: int) -> np.ndarray:
+    """Points inside, outside and within 0.2 mm of the surface."""
+    rng = np.random.default_rng(seed)
+    centre = mesh.vertices_m.mean(axis=0)
+    spread = centre + rng.normal(scale=0.015, size=(n, 3))
+    v = mesh.vertices_m[rng.integers(len(mesh.vertices_m), size=n)]
+    near = v + rng.normal(scale=2e-4, size=(n, 3))
+    return np.vstack([spread, near])
+
+
+# -- the surface ----------------------------------------------------------------------------------
+def test_closest_matches_brute_force_and_the_winding_number(coarse):
+    """Distances equal a brute-force oracle; the sign agrees with the winding number; n is ∇s."""
+    mesh = coarse
+    P = random_points(mesh, 150, seed=1)
+    c, n, s = mesh.closest(P)
+    brute = np.array([brute_distance(mesh, p) for p in P])
+    assert np.abs(np.abs(s) - brute).max() < 1e-12
+    wn = np.array([winding_number(mesh, p) for p in P])
+    assert np.all((wn > 0.5) == (s < 0.0))
+    assert 0.2 < np.mean(s < 0.0) < 0.8  # both sides were tried
+    assert np.allclose(np.linalg.norm(n, axis=1), 1.0)
+    assert np.allclose(np.einsum("ij,ij->i", n, P - c), s, atol=1e-15)
+    assert np.array_equal(mesh.contains(P), s < 0.0)
+    # The gradient: a small step along n changes s by the step.
+    h = 1e-7
+    deep = np.abs(s) > 1e-5
+    assert np.allclose(mesh.closest(P[deep] + h * n[deep])[2] - s[deep], h, atol=1e-12)
+
+
+def test_closest_agrees_with_trimesh(mesh):
+    """Trimesh's own closest point and containment (they need rtree) say the same.
+
+    Trimesh's candidate search sometimes misses the nearest face (its point is then a farther
+    surface point; the brute-force test above shows ours is the nearest): never nearer than ours.
+    """
+    pytest.importorskip("rtree")
+    tm = trimesh.Trimesh(mesh.vertices_m, mesh.faces, process=False)
+    P = random_points(mesh, 100, seed=2)
+    tm_points, dist, _ = trimesh.proximity.closest_point(tm, P)
+    _, _, s = mesh.closest(P)
+    assert np.all(np.abs(s) <= dist + 1e-12)
+    assert np.mean(np.isclose(np.abs(s), dist, rtol=0.0, atol=1e-12)) > 0.8
+    assert np.all(np.abs(mesh.closest(tm_points)[2]) < 1e-12)  # trimesh's points are on ours
+    clear = np.abs(s) > 1e-6  # ray tests are unreliable on the surface itself
+    assert np.array_equal(tm.contains(P[clear]), mesh.contains(P[clear]))
+
+
+def test_inverted_winding_is_turned_outward(mesh):
+    """A mesh wound inwards (negative volume) is flipped, so inside stays inside."""
+    flipped = LesionMesh(mesh.vertices_m, mesh.faces[:, ::-1])
+    assert flipped.volume_m3 == pytest.approx(mesh.volume_m3)
+    assert flipped.volume_m3 > 0.0
+    centre = mesh.vertices_m.mean(axis=0)
+    assert flipped.contains([centre])[0]
+    assert np.allclose(flipped.face_normals, mesh.face_normals)
+
+
+@pytest.mark.parametrize("suffix", [".stl", ".ply", ".obj"])
+def test_files_round_trip(mesh, tmp_path, suffix):
+    """save() writes millimetres; load() reads them back into the same surface."""
+    path = tmp_path / f"lesion{suffix}"
+    mesh.save(path)
+    raw = trimesh.load(str(path), force="mesh")
+    assert np.ptp(raw.vertices, axis=0).max() == pytest.approx(
+        np.ptp(mesh.vertices_m, axis=0).max() * 1e3, rel=1e-6
+    )
+    back = LesionMesh.load(path)
+    assert len(back.faces) == len(mesh.faces)
+    assert back.volume_m3 == pytest.approx(mesh.volume_m3, rel=1e-6)
+    P = random_points(mesh, 40, seed=3)
+    assert np.allclose(back.closest(P)[2], mesh.closest(P)[2], atol=1e-8)  # STL is float32
+
+
+def test_write_synthetic_lesion_writes_what_synthetic_lesion_builds(tmp_path, mesh):
+    path = write_synthetic_lesion(tmp_path / "blob.stl", seed=0)
+    back = LesionMesh.load(path)
+    assert back.volume_m3 == pytest.approx(mesh.volume_m3, rel=1e-6)
+
+
+def test_lps_flip_and_ct_transform_put_a_known_point_where_expected(tmp_path):
+    """p_cup = T_cup_file · diag(-1, -1, 1) · p_file, translation in mm; a flip keeps it outward."""
+    centre_lps = np.array([10.0, 20.0, 30.0])
+    s = sphere_mm(8.0, centre_lps)
+    path = write(tmp_path / "ct.stl", s.vertices, s.faces)
+    T = make_transform(rot_z(np.pi / 2), [1.0, 2.0, 3.0])  # mm
+    loaded = LesionMesh.load(path, T_cup_file=T, lps=True)
+    ras = np.array([-10.0, -20.0, 30.0])
+    expected_m = (rot_z(np.pi / 2) @ ras + [1.0, 2.0, 3.0]) * 1e-3
+    assert np.allclose(expected_m, [0.021, -0.008, 0.033])  # (20, -10, 30) + (1, 2, 3) mm
+    assert np.allclose(loaded.vertices_m.mean(axis=0), expected_m, atol=1e-7)
+    assert loaded.volume_m3 > 0.0  # the reflection's reversed winding was turned back outward
+    assert loaded.contains([expected_m])[0]
+    assert not loaded.contains([centre_lps * 1e-3])[0]
+    # Without the flip the same transform lands elsewhere.
+    plain = LesionMesh.load(path, T_cup_file=T)
+    assert np.allclose(
+        plain.vertices_m.mean(axis=0), (rot_z(np.pi / 2) @ centre_lps + [1, 2, 3]) * 1e-3, atol=1e-7
+    )
+    with pytest.raises(InvalidInputError, match="T_cup_file"):
+        LesionMesh.load(path, T_cup_file=np.diag([2.0, 2.0, 2.0, 1.0]))
+
+
+def _open(tmp_path):
+    s = sphere_mm()
+    return write(tmp_path / "open.stl", s.vertices, s.faces[1:])
+
+
+def _duplicated_face(tmp_path):
+    s = sphere_mm()
+    return write(tmp_path / "dup.ply", s.vertices, np.vstack([s.faces, s.faces[:1]]))
+
+
+def _touching_spheres(tmp_path):
+    """Two spheres sharing one vertex (the first's largest x, mirrored)."""
+    s = sphere_mm()
+    v = np.asarray(s.vertices)
+    j = int(np.argmax(v[:, 0]))
+    mirrored = v.copy()
+    mirrored[:, 0] = 2.0 * v[j, 0] - v[:, 0]
+    idx = np.arange(len(v)) + len(v)
+    idx[j] = j  # the shared vertex
+    faces = np.vstack([s.faces, idx[s.faces][:, ::-1]])
+    verts = np.vstack([v, mirrored])
+    return write(tmp_path / "touching.ply", verts, faces)
+
+
+def _flipped_face(tmp_path):
+    s = sphere_mm()
+    f = np.array(s.faces)
+    f[0] = f[0, ::-1]
+    return write(tmp_path / "winding.ply", s.vertices, f)
+
+
+def _empty(tmp_path):
+    path = tmp_path / "empty.stl"
+    path.write_bytes(b"")
+    return path
+
+
+def _garbage_ply(tmp_path):
+    path = tmp_path / "garbage.ply"
+    path.write_bytes(b"ply\nformat nonsense\n\x00\x01\x02")
+    return path
+
+
+def _metres(tmp_path):
+    s = sphere_mm(15.0)
+    return write(tmp_path / "metres.stl", np.asarray(s.vertices) * 1e-3, s.faces)
+
+
+def _huge(tmp_path):
+    s = sphere_mm(15.0)
+    return write(tmp_path / "micro.obj", np.asarray(s.vertices) * 1e3, s.faces)
+
+
+def _flat(tmp_path):
+    v = np.array([[0.0, 0.0, 0.0], [20.0, 0.0, 0.0], [0.0, 20.0, 0.0]])
+    return write(tmp_path / "flat.ply", v, np.array([[0, 1, 2], [0, 2, 1]]))
+
+
+def _missing(tmp_path):
+    return tmp_path / "missing.stl"
+
+
+def _wrong_type(tmp_path):
+    path = tmp_path / "lesion.vtk"
+    path.write_text("# vtk DataFile Version 3.0\n")
+    return path
+
+
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        (_open, r"open: 3 edges belong to one face only.*closed \(watertight\)"),
+        (_duplicated_face, r"non-manifold: 3 edges are shared by more than two faces"),
+        (_touching_spheres, r"non-manifold: 1 vertices join surfaces that touch only there"),
+        (_flipped_face, r"winding: inconsistent"),
+        (_empty, r"holds no triangles"),
+        (_garbage_ply, r"cannot read .*garbage\.ply|holds no triangles"),
+        (_metres, r"extent: 0\.03 mm read as 'mm'.*are these metres\? pass units='m'"),
+        (_huge, r"extent: 3e\+04 mm.*a lesion spans 1-200 mm"),
+        (_flat, r"volume: 0 mm³.*degenerate"),
+        (_wrong_type, r"has type '\.vtk'; allowed: \.stl, \.ply, \.obj"),
+        (_missing, r"missing\.stl does not exist"),
+    ],
+    ids=lambda x: x.__name__[1:] if callable(x) else "",
+)
+def test_bad_meshes_are_refused_with_a_clear_error(tmp_path, make, message):
+    with pytest.raises(InvalidInputError, match=message):
+        LesionMesh.load(make(tmp_path))
+
+
+def test_a_mesh_in_metres_loads_with_units_m(tmp_path):
+    """The refused metre file is accepted when its unit is declared."""
+    mesh = LesionMesh.load(_metres(tmp_path), units="m")
+    assert np.ptp(mesh.vertices_m, axis=0).max() == pytest.approx(0.03, rel=1e-3)
+    with pytest.raises(InvalidInputError, match="units: 'cm'"):
+        LesionMesh.load(_metres(tmp_path), units="cm")
+
+
+def test_vertices_in_millimetres_are_refused_by_the_constructor():
+    s = sphere_mm(15.0)
+    with pytest.raises(InvalidInputError, match=r"extent: 3e\+04 mm.*metres"):
+        LesionMesh(np.asarray(s.vertices), np.asarray(s.faces))
+
+
+def test_faceted_obj_with_per_face_normals_is_one_closed_surface(tmp_path):
+    """OBJ faces that repeat a vertex under different normals still share it (not "open")."""
+    s = sphere_mm(10.0)
+    lines = [f"v {x:.9f} {y:.9f} {z:.9f}" for x, y, z in s.vertices]
+    lines += [f"vn {x:.6f} {y:.6f} {z:.6f}" for x, y, z in s.face_normals]
+    lines += [
+        f"f {a + 1}//{i + 1} {b + 1}//{i + 1} {c + 1}//{i + 1}"
+        for i, (a, b, c) in enumerate(s.faces)
+    ]
+    path = tmp_path / "faceted.obj"
+    path.write_text("\n".join(lines) + "\n")
+    assert len(trimesh.load(str(path), force="mesh").vertices) > len(s.vertices)  # split there
+    mesh = LesionMesh.load(path)
+    assert len(mesh.vertices_m) == len(s.vertices)
+    assert mesh.volume_m3 == pytest.approx(s.volume * 1e-9, rel=1e-6)
+
+
+# -- the synthetic lesion -------------------------------------------------------------------------
+@pytest.mark.parametrize("seed", [0, 1, 7])
+def test_synthetic_lesion_holds_the_whole_cdm_at_home_and_at_the_paths_starts(kin, scene, seed):
+    """Closed and outward; the CDM's whole length (base to tip) ≥ 1 mm inside at those poses."""
+    mesh = synthetic_lesion(seed)
+    T_cup_base = invert(np.asarray(scene.T_base_cup))
+    configs = [home(scene, c) for c in (0.0, 0.001, 0.002)] + [
+        start_configuration(scene, kin.cdm, paper_path(name, kin.cdm)[0])
+        for name in ("paper1", "paper2")
+    ]
+    fixture = LesionFixture(mesh, scene.T_base_cup, cdm=kin.cdm)
+    for q in configs:
+        st = kin.state(q)
+        T = T_cup_base @ st.T_base_cdmbase
+        body = kin.cdm.shape(q[6], 30) @ T[:3, :3].T + T[:3, 3]
+        assert mesh.closest(body)[2].max() < -1e-3
+        fixture.check_contains(st)
+    extent = np.ptp(mesh.vertices_m, axis=0)
+    assert np.all((extent > 0.03) & (extent < 0.05))
+    assert mesh.vertices_m[:, 2].min() > 0.0  # behind the hole
+
+
+def test_synthetic_lesions_differ_by_seed_only():
+    a, b, c = synthetic_lesion(0), synthetic_lesion(0), synthetic_lesion(1)
+    assert np.array_equal(a.vertices_m, b.vertices_m)
+    assert np.abs(a.vertices_m - c.vertices_m).max() > 1e-3  # the bumps move the wall by mm
+    with pytest.raises(InvalidInputError, match="subdivisions"):
+        synthetic_lesion(0, subdivisions=9)
+
+
+# -- the fixture ----------------------------------------------------------------------------------
+@pytest.mark.parametrize("cable", [0.0, 2e-6, 0.002])
+def test_sample_points_lie_on_the_model_arc_with_their_jacobians(kin, scene, lesion, cable):
+    """Points at 50 %, 75 % and 100 % of CDMModel.shape; J_p against central differences.
+
+    Cable 0 and 2 µm take the straight and the small-bend (series) branches of the arc formula;
+    at the cable's lower end the difference is one-sided.
+    """
+    q = home(scene, cable)
+    rng = np.random.default_rng(4)
+    q[:6] += rng.normal(scale=0.01, size=6)
+    st = kin.state(q)
+    P, J = lesion.sample_points(st)
+    T = st.T_base_cdmbase
+    shape = kin.cdm.shape(cable, 5)[2:] @ T[:3, :3].T + T[:3, 3]  # fractions 0.5, 0.75, 1
+    assert np.allclose(P, shape, atol=1e-15)
+    assert np.array_equal(P[-1], st.p_tip)
+
+    def points(x):
+        return lesion.sample_points(kin.state(x))[0]
+
+    eps = 1e-7
+    fd = np.zeros_like(J)
+    for i in range(N_Q):
+        d = np.zeros(N_Q)
+        d[i] = eps
+        if i == N_Q - 1 and cable < eps:
+            fd[:, :, i] = (points(q + d) - points(q)) / eps
+        else:
+            fd[:, :, i] = (points(q + d) - points(q - d)) / (2 * eps)
+    tol = 1e-6 if cable >= eps else 2e-4  # one-sided: first-order error ½ |d²p/dl²| ε
+    assert np.abs(J[:, :, :6] - fd[:, :, :6]).max() < 1e-6
+    assert np.abs(J[:, :, 6] - fd[:, :, 6]).max() < tol
+
+
+@pytest.mark.parametrize("cable", [0.0005, 0.001, 0.002])
+def test_rows_are_the_derivative_of_the_signed_distance(kin, scene, lesion, mesh, cable):
+    """G = -d(s + margin)/dq (central differences, ±1e-7) where the nearest feature stays put."""
+    q = home(scene, cable)
+    rng = np.random.default_rng(5)
+    q[:6] += rng.normal(scale=0.005, size=6)
+    G, h = lesion.rows(FixtureContext(kin.state(q), 0.008, np.zeros(N_Q)))
+
+    def normals(state):
+        return mesh.closest((lesion.sample_points(state)[0] - lesion._t) @ lesion._R)[1]
+
+    assert np.allclose(-h, -lesion.signed_distances(kin.state(q)) - lesion.margin_m)
+    eps = 1e-7
+    fd = np.zeros_like(G)
+    for i in range(N_Q):
+        d = np.zeros(N_Q)
+        d[i] = eps
+        sp, sm = kin.state(q + d), kin.state(q - d)
+        assert np.allclose(normals(sp), normals(sm), atol=1e-5)  # the same face on both sides
+        hp = lesion.rows(FixtureContext(sp, 0.008, np.zeros(N_Q))).h
+        hm = lesion.rows(FixtureContext(sm, 0.008, np.zeros(N_Q))).h
+        fd[:, i] = -(hp - hm) / (2 * eps)
+    assert np.abs(G - fd).max() < 1e-6
+    assert np.abs(G).max() > 0.1  # the rows are not trivially zero
+
+
+def test_margin_is_the_smallest_distance_inside_less_the_margin(kin, scene, lesion):
+    st = kin.state(home(scene))
+    s = lesion.signed_distances(st)
+    assert lesion.margin(st) == pytest.approx(-s.max() - 0.0005)
+    assert lesion.named_margins(st) == {"lesion_mm": pytest.approx(lesion.margin(st) * 1e3)}
+    assert lesion.sample_names == ("CDM at 50% of its length", "CDM at 75% of its length", "tip")
+
+
+def test_check_contains_names_the_point_outside(kin, scene):
+    """A 6 mm ball around the tip holds the tip but not the CDM's middle: that point is named."""
+    st = kin.state(home(scene))
+    tip_cup = invert(np.asarray(scene.T_base_cup)) @ np.append(st.p_tip, 1.0)
+    s = sphere_mm(6.0, tip_cup[:3] * 1e3, subdivisions=3)
+    ball = LesionMesh(np.asarray(s.vertices) * 1e-3, np.asarray(s.faces))
+    f = LesionFixture(ball, scene.T_base_cup, cdm=kin.cdm)
+    d = f.signed_distances(st)
+    assert d[2] < -0.005 and d[0] > 0.0
+    expected = rf"CDM at 50% of its length is {d[0] * 1e3:.3f} mm outside"
+    with pytest.raises(InvalidInputError, match=expected) as err:
+        f.check_contains(st)
+    assert "tip" not in str(err.value)  # the tip is well inside
+    assert "0.5 mm inside the lesion before motion" in str(err.value)
+    # Hard, it holds the robot; soft, it yields with slack.
+    fixtures = paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis)
+    r = Controller(kin, [*fixtures, f]).solve(st, np.zeros(3), dt=0.008)
+    assert r.status is Status.INFEASIBLE and "lesion" in r.conflicting
+    soft = LesionFixture(ball, scene.T_base_cup, cdm=kin.cdm, hardness=Hardness.SOFT)
+    assert (
+        Controller(kin, [*fixtures, soft]).solve(st, np.zeros(3), dt=0.008).status
+        is Status.SOFTENED
+    )
+
+
+def test_check_contains_names_a_point_within_the_margin(kin, scene, mesh, lesion):
+    """Inside, but closer to the wall than the margin: refused too, with how far inside it is."""
+    st = kin.state(home(scene))
+    lesion.check_contains(st)  # the default 0.5 mm margin holds at home
+    s_tip = lesion.signed_distances(st)[-1]
+    wide = LesionFixture(mesh, scene.T_base_cup, cdm=kin.cdm, margin_m=-s_tip + 1e-4)
+    with pytest.raises(InvalidInputError, match=rf"the tip is only {-s_tip * 1e3:.3f} mm inside"):
+        wide.check_contains(st)
+
+
+def test_sample_fractions_always_include_the_tip(kin, scene, mesh):
+    f = LesionFixture(mesh, scene.T_base_cup, cdm=kin.cdm, sample_fractions=(0.25,))
+    assert f.sample_fractions == (0.25, 1.0) and f.n_rows == 2
+    with pytest.raises(InvalidInputError, match=r"sample_fractions must lie in \(0, 1\]"):
+        LesionFixture(mesh, scene.T_base_cup, cdm=kin.cdm, sample_fractions=(0.0, 0.5))
+
+
+def _push(kin, scene, lesion, q, direction_base, ticks, *, second_order=True):
+    """Push the tip along ``direction_base`` at full speed; apply each step exactly.
+
+    Returns the last q, the worst true signed distance after a step, the ticks with the lesion
+    active, the first of them, and the worst of ``s + margin - B`` (B: the rows' remainder bound
+    for the step the velocity limits allow, whether or not the controller adds it).
+    """
+    fixtures = [*paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis), lesion]
+    ctrl = Controller(kin, fixtures, ControllerSettings(second_order_margins=second_order))
+    vel = fixtures[0]
+    step_bound = np.maximum(-vel.lower_speed, vel.upper_speed) * 0.008
+    worst, active, first_contact, excess = -np.inf, 0, None, -np.inf
+    for tick in range(ticks):
+        st = kin.state(q)
+        bound = (
+            lesion.rows(FixtureContext(st, 0.008, np.zeros(N_Q), step_bound)).h
+            - lesion.rows(FixtureContext(st, 0.008, np.zeros(N_Q))).h
+        )
+        r = ctrl.solve(st, 0.05 * direction_base, dt=0.008)  # far more than a tick allows
+        if second_order:  # inside by more than a tick's remainder: holding still is allowed
+            assert r.status.moves or r.status is Status.STUCK, r.message
+        q = q + r.dq
+        s = lesion.signed_distances(kin.state(q))
+        worst = max(worst, float(s.max()))
+        excess = max(excess, float(np.max(s + lesion.margin_m - bound)))
+        if "lesion" in r.active:
+            active += 1
+            first_contact = tick if first_contact is None else first_contact
+    return q, worst, active, first_contact, excess
+
+
+def test_pushing_straight_into_the_wall_holds_on_true_geometry(kin, scene, lesion, mesh):
+    """200 ticks at full speed into the far wall: true s ≤ -margin every tick, contact counted.
+
+    The tip starts 4 mm from the wall, reaches it in a few free ticks, and then rests against
+    it (within a millimetre: the margin plus the remainder bounds).
+    """
+    q = home(scene, 0.0)
+    axis = np.asarray(scene.T_base_cup)[:3, 2]  # straight ahead, deeper into the lesion
+    start = lesion.signed_distances(kin.state(q))[-1]
+    assert -0.006 < start < -0.003
+    q, worst, active, first, _ = _push(kin, scene, lesion, q, axis, 200)
+    assert worst <= -lesion.margin_m + SLACK
+    assert first is not None and first >= 1  # some free motion first
+    assert active >= 150
+    assert lesion.signed_distances(kin.state(q))[-1] > -lesion.margin_m - 0.001  # at the wall
+
+
+def test_without_second_order_margins_the_overshoot_stays_within_the_bound(kin, scene, lesion):
+    """Along the curved side wall: first-order rows overshoot, but never past their bound B."""
+    q = home(scene, 0.002)
+    st = kin.state(q)
+    P, _ = lesion.sample_points(st)
+    _, n, _ = lesion.mesh.closest((P - lesion._t) @ lesion._R)
+    R = np.asarray(scene.T_base_cup)[:3, :3]
+    tangent = np.cross(R @ n[-1], R[:, 1])
+    direction = R @ n[-1] + 0.7 * tangent / np.linalg.norm(tangent)  # into and along the wall
+    _, worst_2nd, active, _, _ = _push(kin, scene, lesion, q, direction, 60)
+    assert worst_2nd <= -lesion.margin_m + SLACK and active > 0
+    _, worst_1st, _, _, excess = _push(kin, scene, lesion, q, direction, 60, second_order=False)
+    assert worst_1st > -lesion.margin_m + 1e-7  # the linear rows alone let it through
+    assert excess <= SLACK  # but by less than the bound the second-order rows add
+
+
+unit = st.floats(min_value=-1.0, max_value=1.0, allow_nan=False)
+
+
+def _tip_normal(lesion, state):
+    P, _ = lesion.sample_points(state)
+    return lesion.T_base_cup[:3, :3] @ lesion.mesh.closest((P - lesion._t) @ lesion._R)[1][-1]
+
+
+@settings(
+    max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    cable=st.floats(min_value=0.0, max_value=0.0025),
+    warmup=st.lists(unit, min_size=3, max_size=3),
+    ticks=st.integers(min_value=0, max_value=8),
+    command=st.lists(unit, min_size=3, max_size=3),
+    size=st.floats(min_value=1e-4, max_value=0.01),
+)
+def test_a_step_with_the_fixture_active_keeps_every_sample_point_inside(
+    kin, scene, lesion, cable, warmup, ticks, command, size
+):
+    """A step the lesion cuts keeps every sample point inside, on the true mesh.
+
+    From any state whose rows ask less than the margin back. A few ticks towards (and along) the wall nearest the tip first bring the CDM against it
+    (where the re-evaluated bounds may ask it back a little: ``0 < h < margin``); the tested step
+    pushes at a random angle into that wall.
+    """
+    fixtures = [*paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis), lesion]
+    ctrl = Controller(kin, fixtures)
+    q = home(scene, cable)
+    towards = _tip_normal(lesion, kin.state(q)) + 0.8 * np.asarray(warmup)
+    for _ in range(ticks):
+        q = q + ctrl.solve(kin.state(q), 0.01 * towards, dt=0.008).dq
+    state = kin.state(q)
+    assume(np.all(lesion.rows(ctrl.context(state, 0.008)).h < lesion.margin_m))
+    push = size * (_tip_normal(lesion, state) + 0.8 * np.asarray(command))
+    r = ctrl.solve(state, push, dt=0.008)
+    assume(r.status.moves or r.status is Status.STUCK)  # other fixtures may hold it
+    assume("lesion" in r.active)
+    assert np.all(lesion.signed_distances(kin.state(q + r.dq)) <= -lesion.margin_m + SLACK)
