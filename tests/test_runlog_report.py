@@ -135,3 +135,160 @@ def test_not_a_run_directory_is_a_clear_error(tmp_path):
         RunLog.read(tmp_path)
     with pytest.raises(InvalidInputError, match="no tandem run directory"):
         list(run_directories([tmp_path]))
+
+
+#: The row format of the writer that formatted each row whole (tandem-run-v2 as first written).
+_REFERENCE_ROW = (
+    "%.4f,"
+    + "%.9g," * 6
+    + "%.7g,"
+    + "%.6g," * 6
+    + "%.6g,"
+    + "%d,"
+    + "%.6f," * 9
+    + "%d,"
+    + "%.5f," * 3
+    + "%.5g," * 6
+    + "%s,%s,%s,%.2f,%d\n"
+)
+
+
+def reference_row(waypoints: np.ndarray, rec: dict) -> str:
+    """One row as the first tandem-run-v2 writer wrote it (one %-format of every value)."""
+    nan3 = (float("nan"),) * 3
+    n = waypoints.shape[0]
+    goal = waypoints[min(rec["goal_index"], n - 1)] if n else np.full(3, np.nan)
+    tip, true_tip = rec["tip_cup_m"], rec["true_tip_cup_m"]
+    command, force = rec.get("command_mps"), rec.get("force_n")
+    values = (
+        rec["time_s"],
+        *rec["q"][:6].tolist(),
+        rec["q"][6] * 1e3,
+        *rec["dq"][:6].tolist(),
+        rec["dq"][6] * 1e3,
+        rec["frame"],
+        *(rec["marker_cup_m"] * 1e3).tolist(),
+        *(nan3 if tip is None else (tip * 1e3).tolist()),
+        *(nan3 if true_tip is None else (true_tip * 1e3).tolist()),
+        rec["goal_index"],
+        *(goal * 1e3).tolist(),
+        *(nan3 if command is None else (command * 1e3).tolist()),
+        *(nan3 if force is None else force.tolist()),
+        rec["status"],
+        rec["supervision"],
+        ";".join(rec["active"]),
+        rec["solve_time_s"] * 1e6,
+        rec["iterations"],
+    )
+    return _REFERENCE_ROW % values
+
+
+def random_ticks(rng: np.random.Generator, n: int):
+    """Ticks like a run's: frames and goals that repeat, a lost marker, holds, teleoperation."""
+    marker = rng.normal(size=3) * 0.01
+    frame, goal = 0, 0
+    for k in range(n):
+        if rng.random() < 0.5:  # a new tracker frame (sometimes with the marker lost)
+            frame += 1
+            marker = np.full(3, np.nan) if rng.random() < 0.05 else rng.normal(size=3) * 0.01
+        elif rng.random() < 0.05:  # the same frame seen in another cup frame
+            marker = marker + 1e-4
+        if rng.random() < 0.02:
+            goal += 1
+        moving = rng.random() < 0.9
+        yield dict(
+            time_s=0.008 * (k + 1),
+            q=rng.normal(size=7) * [1, 1, 1, 1, 1, 1, 0.001],
+            dq=rng.normal(size=7) * 1e-4 if moving else np.zeros(7),
+            frame=frame,
+            marker_cup_m=marker,
+            tip_cup_m=rng.normal(size=3) * 0.01 if rng.random() < 0.95 else None,
+            true_tip_cup_m=rng.normal(size=3) * 0.01 if rng.random() < 0.9 else None,
+            goal_index=goal,
+            status=str(rng.choice(["solved", "tracker_lost", "softened"])),
+            supervision="run" if moving else "hold",
+            active=tuple(rng.choice(["rcm", "wall", "axis_cone"], size=rng.integers(0, 3))),
+            solve_time_s=float(rng.uniform(1e-6, 1e-3)),
+            iterations=int(rng.integers(0, 4)),
+            command_mps=rng.normal(size=3) * 1e-3 if k % 7 == 0 else None,
+            force_n=rng.normal(size=3) if k % 11 == 0 else None,
+        )
+
+
+def test_the_writer_writes_the_reference_rows_byte_for_byte(tmp_path):
+    """The batched, piecewise-formatted rows are the whole-row reference's, byte for byte."""
+    rng = np.random.default_rng(5)
+    wp = rng.normal(scale=0.01, size=(20, 3))
+    expected = [",".join(COLUMNS) + "\n"]
+    with RunLogWriter(tmp_path / "run", {}, wp) as w:
+        for rec in random_ticks(rng, 3000):
+            w.write(**rec)
+            expected.append(reference_row(wp, rec))
+    assert (tmp_path / "run" / "ticks.csv").read_text() == "".join(expected)
+    log = RunLog.read(tmp_path / "run")
+    assert len(log) == 3000
+
+
+def test_rows_reach_the_file_while_the_run_goes(tmp_path, monkeypatch):
+    """Rows are handed to the OS within the flush interval, and all of them at close."""
+    from tandem.io import runlog
+
+    monkeypatch.setattr(runlog, "FLUSH_INTERVAL_S", 0.0)
+    rng = np.random.default_rng(6)
+    ticks = tmp_path / "run" / "ticks.csv"
+    w = RunLogWriter(tmp_path / "run", {}, np.zeros((2, 3)))
+    recs = list(random_ticks(rng, 5))
+    for k, rec in enumerate(recs):
+        w.write(**rec)
+        assert ticks.read_text().count("\n") == k + 2  # header + every row so far
+    monkeypatch.setattr(runlog, "FLUSH_INTERVAL_S", 3600.0)
+    for rec in recs:
+        w.write(**rec)
+    assert ticks.read_text().count("\n") == 6  # waiting in the writer
+    w.close()
+    assert ticks.read_text().count("\n") == 11
+
+
+def test_a_log_of_the_first_v2_writer_reads_as_a_new_one(tmp_path):
+    """RunLog.read gives the same table for a file in the first writer's bytes and a new one."""
+    rng = np.random.default_rng(7)
+    wp = rng.normal(scale=0.01, size=(5, 3))
+    recs = list(random_ticks(rng, 200))
+    with RunLogWriter(tmp_path / "new", {"path": "p"}, wp) as w:
+        for rec in recs:
+            w.write(**rec)
+    with RunLogWriter(tmp_path / "old", {"path": "p"}, wp):
+        pass
+    (tmp_path / "old" / "ticks.csv").write_text(
+        ",".join(COLUMNS) + "\n" + "".join(reference_row(wp, r) for r in recs)
+    )
+    new, old = RunLog.read(tmp_path / "new"), RunLog.read(tmp_path / "old")
+    assert list(new.ticks) == list(old.ticks) == list(COLUMNS)
+    for name in COLUMNS:
+        a, b = new.ticks[name], old.ticks[name]
+        if a.dtype == object:
+            assert list(a) == list(b)
+        else:
+            assert np.array_equal(a, b, equal_nan=True)
+
+
+def test_the_fast_reader_reads_what_the_csv_reader_reads(tmp_path):
+    """Numpy's parse of a plain table equals the csv module's, a torn last line dropped by both."""
+    from tandem.io.runlog import _csv_ticks, _plain_ticks
+
+    rng = np.random.default_rng(8)
+    wp = rng.normal(scale=0.01, size=(5, 3))
+    with RunLogWriter(tmp_path / "run", {}, wp) as w:
+        for rec in random_ticks(rng, 300):
+            w.write(**rec)
+    path = tmp_path / "run" / "ticks.csv"
+    text = path.read_text()
+    for table in (text, text + "12.5,0.1,0.2"):  # the second as a kill leaves it
+        fast, slow = _plain_ticks(table), _csv_ticks(path, table)
+        assert fast is not None and list(fast) == list(slow) == list(COLUMNS)
+        for name in COLUMNS:
+            a, b = fast[name], slow[name]
+            assert len(a) == 300
+            assert list(a) == list(b) if a.dtype == object else np.array_equal(a, b, True), name
+    assert _plain_ticks(text.replace("solved", '"solved"')) is None  # left to the csv module
+    assert _plain_ticks(text.replace("\n1", "\nx", 1)) is None  # the csv reader names the line

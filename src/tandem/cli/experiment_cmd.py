@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +25,7 @@ from tandem.cli.common import (
 )
 from tandem.errors import InvalidInputError
 from tandem.runtime import signals
-from tandem.runtime.events import Observer, RunContext, RunOutcome, TickEvent
+from tandem.runtime.events import LoopTiming, Observer
 from tandem.sim.experiment import TrialResult
 
 #: Exit status when a run was interrupted by SIGINT/SIGTERM (128 + SIGINT, as shells do).
@@ -67,7 +67,18 @@ def add_parser(sub: Any) -> None:
     ex.add_argument(
         "--no-figures", action="store_true", help="do not write the report and its PNG figures"
     )
-    ex.add_argument("--view", action="store_true", help="show the simulation live in the browser")
+    ex.add_argument(
+        "--jobs",
+        type=_jobs,
+        metavar="N",
+        help="trials run at once, each in a worker process (default: one per core; 1: one after "
+        "the other in this process); results, logs and seeds are the same",
+    )
+    ex.add_argument(
+        "--view",
+        action="store_true",
+        help="show the simulation live in the browser (runs the trials one after the other)",
+    )
     ex.add_argument(
         "--port", type=port, default=8080, help="port of the live view (0-65535, default 8080)"
     )
@@ -107,25 +118,65 @@ def table_one(results: Sequence[TrialResult], title: str = "Path") -> list[Table
     return tables
 
 
-class _Progress:
-    """Runner observer moving a progress bar with the waypoints (not every tick)."""
+def _jobs(text: str) -> int:
+    """Argparse type: an integer >= 1 (worker processes)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1; got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1; got {value}")
+    return value
 
-    def __init__(self, progress: Progress, task: TaskID) -> None:
+
+class _Bars:
+    """The progress bars, moved with the waypoints and redrawn at most every 0.1 s.
+
+    The display has no refresh thread (``auto_refresh=False``), so worker processes can be
+    forked while it shows.
+    """
+
+    def __init__(self, progress: Progress, tasks: list[TaskID]) -> None:
         self.progress = progress
-        self.task = task
-        self._shown = -1
+        self.tasks = tasks
+        self._drawn = 0.0
 
-    def on_start(self, context: RunContext) -> None:
-        del context
+    def __call__(self, index: int, reached: int) -> None:
+        self.progress.update(self.tasks[index], completed=reached)
+        now = time.monotonic()
+        if now - self._drawn >= 0.1:
+            self._drawn = now
+            self.progress.refresh()
 
-    def on_tick(self, tick: TickEvent) -> None:
-        index = int(getattr(tick.step.goal, "index", 0))
-        if index != self._shown:
-            self._shown = index
-            self.progress.update(self.task, completed=index)
 
-    def on_end(self, outcome: RunOutcome) -> None:
-        del outcome
+#: The loop's parts as ``tandem experiment`` names them (observers by their class).
+_PART_NAMES = {
+    "observer TrialScorer": "scorer",
+    "observer RunLogObserver": "run log",
+    "pacer": "simulator",
+}
+
+
+def _timing_line(results: Sequence[TrialResult]) -> tuple[str, dict[str, float]]:
+    """Mean time per tick of each part of the loop over every trial [µs], and a line to print."""
+    total = LoopTiming()
+    for r in results:
+        if r.timing is not None:
+            total.add(r.timing)
+    if not total.ticks:
+        return "", {}
+    parts: dict[str, float] = {}
+    for key, us in total.per_tick_us().items():
+        name = _PART_NAMES.get(key, "observers" if key.startswith("observer ") else key)
+        parts[name] = parts.get(name, 0.0) + us
+    sim = sum(v for k, v in parts.items() if k not in ("control", "supervisor", "total"))
+    shown = ", ".join(f"{k} {v:.0f}" for k, v in parts.items() if k != "total")
+    line = (
+        f"Per tick (µs, mean of {total.ticks} ticks): {shown}; total {parts['total']:.0f} "
+        f"(controller and supervisor {parts['control'] + parts['supervisor']:.0f}, "
+        f"the rest {sim:.0f})."
+    )
+    return line, parts
 
 
 def _check_arguments(args: argparse.Namespace) -> None:
@@ -133,6 +184,10 @@ def _check_arguments(args: argparse.Namespace) -> None:
         given = ", ".join(f for f, v in (("--path", args.path), ("--trials", args.trials)) if v)
         raise InvalidInputError(
             f"--paper runs the paper's own paths and trials; it cannot be combined with {given}"
+        )
+    if args.view and args.jobs is not None and args.jobs > 1:
+        raise InvalidInputError(
+            f"--view shows one trial at a time; it cannot be combined with --jobs {args.jobs}"
         )
 
 
@@ -200,6 +255,9 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         q0 = start_configuration(scene, calibration.cdm, specs[0].waypoints_cup[0])
         live = LiveView(geometry, q0, host=args.host, port=args.port)
         console.print(f"live view: {live.view.url}")
+    from tandem.sim.pool import available_cores
+
+    jobs = 1 if live is not None else min(args.jobs or available_cores(), len(specs))
     wall0 = time.perf_counter()
     with Progress(
         TextColumn("{task.description}"),
@@ -208,17 +266,19 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         TimeElapsedColumn(),
         console=console,
         transient=False,
+        auto_refresh=False,
     ) as progress:
         tasks = [
             progress.add_task(f"{s.path} trial {i + 1} (seed {s.seed})", total=len(s.waypoints_cup))
             for i, s in enumerate(specs)
         ]
 
-        def observers(i: int, spec: Any) -> list[Observer]:
-            obs: list[Observer] = [_Progress(progress, tasks[i])]
-            if live is not None:
-                obs.append(live.observer(f"{spec.path} trial {i + 1}", spec.waypoints_cup))
-            return obs
+        observers: Callable[[int, Any], list[Observer]] | None = None
+        if live is not None:
+            view = live
+
+            def observers(i: int, spec: Any) -> list[Observer]:
+                return [view.observer(f"{spec.path} trial {i + 1}", spec.waypoints_cup)]
 
         campaign = run_plan(
             specs,
@@ -228,6 +288,8 @@ def _run(args: argparse.Namespace, console: Console) -> int:
             calibration=calibration,
             observers_for=observers,
             log_root=out_dir,
+            jobs=jobs,
+            on_progress=_Bars(progress, tasks),
         )
     results = campaign.results
     wall = time.perf_counter() - wall0
@@ -238,16 +300,22 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     )
     console.print(test.describe())
     simulated = sum(r.duration_s for r in results)
+    processes = f"{jobs} processes" if jobs > 1 else "1 process"
     console.print(
         f"Simulated {simulated:.0f} s in {wall:.1f} s of wall time "
-        f"({simulated / max(wall, 1e-9):.0f}x real time)."
+        f"({simulated / max(wall, 1e-9):.0f}x real time, {len(results)} trial(s) on {processes})."
     )
+    line, parts = _timing_line(results)
+    if line:
+        console.print(line, highlight=False)
     record = {
         "controller": cfg.controller.mode,
         "trials": [r.summary() for r in results],
         "t_test": test.to_dict(),
         "wall_s": wall,
         "simulated_s": simulated,
+        "jobs": jobs,
+        "tick_us": parts,
         "calibrated": cfg.calibration.source == "simulated",
         "calibration": calib_record,
         "interrupted": campaign.interrupted,

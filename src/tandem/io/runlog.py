@@ -6,9 +6,10 @@ A run directory holds
   anatomy, the controller's CDM parameters), the path; ``status`` is ``running`` until the run
   ends, then ``completed``, ``stopped`` or ``interrupted`` with ``stop_reason`` and the results;
 * ``waypoints.csv`` — ``x_mm,y_mm,z_mm`` in the cup frame;
-* ``ticks.csv`` — one row per control tick, written and flushed line by line as the run goes,
-  so a crash or Ctrl-C leaves a readable table of every tick up to that moment. Plain CSV with a
-  header: ``pandas.read_csv`` reads it directly.
+* ``ticks.csv`` — one row per control tick, handed to the OS as the run goes (at least every
+  :data:`FLUSH_INTERVAL_S` of wall time, and at the end), so a Ctrl-C leaves a readable table of
+  every tick and a crash or kill of every tick up to a fraction of a second before it. Plain CSV
+  with a header: ``pandas.read_csv`` reads it directly.
 
 A run directory is created by one writer only: an existing directory is refused, so two runs can
 never write into the same files. Units are in the column names (millimetres for positions,
@@ -19,9 +20,11 @@ from __future__ import annotations
 
 import csv
 import datetime as dt
+import io
 import json
 import os
 import tempfile
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from enum import Enum
@@ -66,22 +69,32 @@ COLUMNS: tuple[str, ...] = (
     "iterations",
 )
 TEXT_COLUMNS = ("status", "supervision", "active")
-# One %-format for a whole row (much faster than a csv.writer of formatted fields). Text columns
-# hold no commas: statuses are enum values, fixture names are separated by ";".
+# One row is ``_ROW_FORMAT % values`` (text columns hold no commas: statuses are enum values,
+# fixture names are separated by ";"). The writer formats it in pieces, the same bytes: the
+# columns that change every tick, and cached pieces for those that repeat from tick to tick (the
+# tracker frame, the goal, the texts), so each row formats about half its numbers.
+_HEAD_FORMAT = "%.4f," + "%.9g," * 6 + "%.7g," + "%.6g," * 6 + "%.6g,"  # time, q, dq
+_MARKER_FORMAT = "%d," + "%.6f," * 3  # frame, marker
+_TIPS_FORMAT = "%.6f," * 6  # tip estimate, true tip
+_GOAL_FORMAT = "%d," + "%.5f," * 3  # goal index, goal
+_EXTRA_FORMAT = "%.5g," * 3  # teleoperation command, guidance force (each)
+_TEXT_FORMAT = "%s,%s,%s,"  # status, supervision, active
+_TAIL_FORMAT = "%.2f,%d\n"  # solve time, iterations
 _ROW_FORMAT = (
-    "%.4f,"
-    + "%.9g," * 6
-    + "%.7g,"
-    + "%.6g," * 6
-    + "%.6g,"
-    + "%d,"
-    + "%.6f," * 9
-    + "%d,"
-    + "%.5f," * 3
-    + "%.5g," * 6
-    + "%s,%s,%s,%.2f,%d\n"
+    _HEAD_FORMAT
+    + _MARKER_FORMAT
+    + _TIPS_FORMAT
+    + _GOAL_FORMAT
+    + _EXTRA_FORMAT * 2
+    + _TEXT_FORMAT
+    + _TAIL_FORMAT
 )
 _NAN3 = (float("nan"),) * 3
+_NAN_EXTRA = _EXTRA_FORMAT % _NAN3
+#: The writer hands its rows to the OS at least this often [s of wall time], and at close.
+FLUSH_INTERVAL_S = 0.1
+#: ... and whenever this many rows are waiting.
+FLUSH_ROWS = 512
 
 
 def _jsonable(value: Any) -> Any:
@@ -143,8 +156,19 @@ class RunLogWriter:
             ",".join(f"{v * 1e3:.5f}" for v in p) for p in self._waypoints
         ]
         (self.directory / "waypoints.csv").write_text("\n".join(lines) + "\n")
-        self._file: TextIO = open(self.directory / "ticks.csv", "w", newline="", buffering=1)  # noqa: SIM115
+        self._file: TextIO = open(self.directory / "ticks.csv", "w", newline="")  # noqa: SIM115
         self._file.write(",".join(COLUMNS) + "\n")
+        self._file.flush()
+        self._pending: list[str] = []
+        self._flushed_at = time.monotonic()
+        # The last formatted pieces that repeat from tick to tick, with what they show.
+        self._marker_key: tuple[object, ...] = ()
+        self._marker_text = ""
+        self._rows_pending = 0
+        self._goal_index = -1
+        self._goal_text = ""
+        self._text_key: tuple[object, ...] = ()
+        self._text = ""
 
     def _write_meta(self) -> None:
         write_json_atomic(self.directory / "meta.json", self.meta)
@@ -168,30 +192,64 @@ class RunLogWriter:
         command_mps: FloatArray | None = None,
         force_n: FloatArray | None = None,
     ) -> None:
-        """Append one tick (SI in, the file's units out); the line reaches the OS at once."""
-        n = self._waypoints.shape[0]
-        goal = self._waypoints[min(goal_index, n - 1)] if n else np.full(3, np.nan)
-        values = (
-            time_s,
-            *q[:6].tolist(),
-            q[6] * 1e3,
-            *dq[:6].tolist(),
-            dq[6] * 1e3,
-            frame,
-            *(marker_cup_m * 1e3).tolist(),
-            *(_NAN3 if tip_cup_m is None else (tip_cup_m * 1e3).tolist()),
-            *(_NAN3 if true_tip_cup_m is None else (true_tip_cup_m * 1e3).tolist()),
-            goal_index,
-            *(goal * 1e3).tolist(),
-            *(_NAN3 if command_mps is None else (command_mps * 1e3).tolist()),
-            *(_NAN3 if force_n is None else force_n.tolist()),
-            status,
-            supervision,
-            ";".join(active),
-            solve_time_s * 1e6,
-            iterations,
+        """Append one tick (SI in, the file's units out).
+
+        Rows reach the OS in batches: at least every :data:`FLUSH_INTERVAL_S` of wall time (and
+        every :data:`FLUSH_ROWS` rows), and at :meth:`close`, so a kill loses at most the last
+        fraction of a second.
+        """
+        ql = q.tolist()
+        dql = dq.tolist()
+        parts = self._pending
+        parts.append(
+            _HEAD_FORMAT
+            % (time_s, *ql[:6], q[6] * 1e3, *dql[:6], dq[6] * 1e3)  # q[6] * 1e3 as a numpy product
         )
-        self._file.write(_ROW_FORMAT % values)
+        parts.append(self._marker_piece(frame, marker_cup_m))
+        tip = _NAN3 if tip_cup_m is None else (tip_cup_m * 1e3).tolist()
+        true_tip = _NAN3 if true_tip_cup_m is None else (true_tip_cup_m * 1e3).tolist()
+        parts.append(_TIPS_FORMAT % (*tip, *true_tip))
+        if goal_index != self._goal_index:
+            n = self._waypoints.shape[0]
+            goal = self._waypoints[min(goal_index, n - 1)] if n else np.full(3, np.nan)
+            self._goal_index = goal_index
+            self._goal_text = _GOAL_FORMAT % (goal_index, *(goal * 1e3).tolist())
+        parts.append(self._goal_text)
+        parts.append(
+            _NAN_EXTRA
+            if command_mps is None
+            else _EXTRA_FORMAT % tuple((command_mps * 1e3).tolist())
+        )
+        parts.append(_NAN_EXTRA if force_n is None else _EXTRA_FORMAT % tuple(force_n.tolist()))
+        text_key = (status, supervision, active)
+        if text_key != self._text_key:
+            self._text_key = text_key
+            self._text = _TEXT_FORMAT % (status, supervision, ";".join(active))
+        parts.append(self._text)
+        parts.append(_TAIL_FORMAT % (solve_time_s * 1e6, iterations))
+        self._rows_pending += 1
+        if (
+            self._rows_pending >= FLUSH_ROWS
+            or time.monotonic() - self._flushed_at >= FLUSH_INTERVAL_S
+        ):
+            self.flush()
+
+    def _marker_piece(self, frame: int, marker_cup_m: FloatArray) -> str:
+        """``frame,x,y,z,`` of the marker, formatted again only when it changed."""
+        key = (frame, *marker_cup_m.tolist())
+        if key != self._marker_key:  # NaN never compares equal: a lost marker is formatted again
+            self._marker_key = key
+            self._marker_text = _MARKER_FORMAT % (frame, *(marker_cup_m * 1e3).tolist())
+        return self._marker_text
+
+    def flush(self) -> None:
+        """Hand the rows written so far to the OS."""
+        if self._pending:
+            self._file.write("".join(self._pending))
+            self._pending.clear()
+            self._rows_pending = 0
+        self._file.flush()
+        self._flushed_at = time.monotonic()
 
     def close(
         self,
@@ -202,6 +260,7 @@ class RunLogWriter:
     ) -> None:
         """Finish the run: close the table and record how it ended in ``meta.json``."""
         if not self._file.closed:
+            self.flush()
             self._file.close()
         self.meta["status"] = status
         self.meta["stop_reason"] = stop_reason
@@ -256,6 +315,8 @@ class RunLogObserver:
         self._R = np.eye(3)
         self._t = np.zeros(3)
         self.results: dict[str, Any] | None = None
+        self._marker_base: FloatArray | None = None  # the last tick's, and it in the cup frame
+        self._marker_cup = np.full(3, np.nan)
 
     def on_start(self, context: RunContext) -> None:
         """Remember the believed cup frame."""
@@ -267,18 +328,21 @@ class RunLogObserver:
         step = tick.step
         tip = step.tip_estimate
         command, force = self._extra() if self._extra is not None else (None, None)
+        if tick.marker_base is not self._marker_base:  # the runner repeats a frame's array
+            self._marker_base = tick.marker_base
+            self._marker_cup = self._R @ tick.marker_base + self._t
         self.writer.write(
             time_s=tick.time_s,
             q=tick.q,
             dq=tick.dq_sent,
             frame=tick.frame.frame if tick.frame is not None else 0,
-            marker_cup_m=self._R @ tick.marker_base + self._t,
+            marker_cup_m=self._marker_cup,
             tip_cup_m=None if tip is None else self._R @ tip + self._t,
             true_tip_cup_m=self._true_tip() if self._true_tip is not None else None,
             goal_index=int(getattr(step.goal, "index", 0)),
             status=step.status.value,
             supervision=tick.verdict.action.value,
-            active=step.result.active,
+            active=tick.active,
             solve_time_s=step.result.solve_time_s,
             iterations=step.result.iterations,
             command_mps=command,
@@ -381,24 +445,69 @@ def _read_waypoints(path: Path) -> FloatArray:
 
 def _read_ticks(path: Path) -> dict[str, NDArray[Any]]:
     try:
-        f = open(path, newline="", encoding="utf-8")  # noqa: SIM115
+        with open(path, newline="", encoding="utf-8") as f:
+            text = f.read()
     except OSError as exc:
         raise InvalidInputError(f"cannot read {path}: {exc.strerror}") from None
-    with f:
-        reader = csv.reader(f)
-        try:
-            header = next(reader)
-        except StopIteration:
-            raise InvalidInputError(f"{path} is empty: it has no header line") from None
-        except (UnicodeDecodeError, csv.Error) as exc:
-            raise InvalidInputError(f"{path} is not a readable CSV file: {exc}") from None
-        missing = [c for c in ("time_s", "goal_index", "status") if c not in header]
-        if missing:
-            raise InvalidInputError(f"{path}: header lacks the columns {', '.join(missing)}")
-        try:
-            rows = [r for r in reader if len(r) == len(header)]  # a torn last line is dropped
-        except (UnicodeDecodeError, csv.Error) as exc:
-            raise InvalidInputError(f"{path} is not a readable CSV file: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise InvalidInputError(f"{path} is not a readable CSV file: {exc}") from None
+    fast = _plain_ticks(text)
+    return fast if fast is not None else _csv_ticks(path, text)
+
+
+def _plain_ticks(text: str) -> dict[str, NDArray[Any]] | None:
+    """The columns of a plain table (as the writer writes it) parsed by numpy, or None.
+
+    None (anything unusual: quotes, carriage returns, a header without the key columns, no
+    rows, a value numpy does not parse) leaves the file to :func:`_csv_ticks`, which reads
+    everything the csv module reads and names what is wrong.
+    """
+    if '"' in text or "\r" in text:
+        return None
+    lines = text.split("\n")
+    header = lines[0].split(",")
+    n = len(header)
+    if n < 2 or any(c not in header for c in ("time_s", "goal_index", "status")):
+        return None
+    rows = [line for line in lines[1:] if line.count(",") == n - 1]  # a torn last line is dropped
+    if not rows:
+        return None
+    numeric = [j for j, name in enumerate(header) if name not in TEXT_COLUMNS]
+    try:
+        values = np.loadtxt(
+            rows, delimiter=",", usecols=numeric, dtype=np.float64, comments=None, ndmin=2
+        )
+    except ValueError:
+        return None
+    columns = np.ascontiguousarray(values.T)
+    fields = [row.split(",") for row in rows] if len(numeric) < n else []
+    ticks: dict[str, NDArray[Any]] = {}
+    k = 0
+    for j, name in enumerate(header):
+        if name in TEXT_COLUMNS:
+            ticks[name] = np.array([r[j] for r in fields], dtype=object)
+        else:
+            ticks[name] = columns[k]
+            k += 1
+    return ticks
+
+
+def _csv_ticks(path: Path, text: str) -> dict[str, NDArray[Any]]:
+    """The columns of any table the csv module reads; a clear error for a damaged one."""
+    reader = csv.reader(io.StringIO(text, newline=""))
+    try:
+        header = next(reader)
+    except StopIteration:
+        raise InvalidInputError(f"{path} is empty: it has no header line") from None
+    except csv.Error as exc:
+        raise InvalidInputError(f"{path} is not a readable CSV file: {exc}") from None
+    missing = [c for c in ("time_s", "goal_index", "status") if c not in header]
+    if missing:
+        raise InvalidInputError(f"{path}: header lacks the columns {', '.join(missing)}")
+    try:
+        rows = [r for r in reader if len(r) == len(header)]  # a torn last line is dropped
+    except csv.Error as exc:
+        raise InvalidInputError(f"{path} is not a readable CSV file: {exc}") from None
     ticks: dict[str, NDArray[Any]] = {}
     for j, name in enumerate(header):
         col = [r[j] for r in rows]

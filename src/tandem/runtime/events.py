@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from enum import Enum
+from functools import cached_property
 from typing import Any, Protocol
 
 import numpy as np
@@ -98,6 +99,61 @@ class TickEvent:
         """(7,) the step actually commanded (zeros when held)."""
         return self.step.dq if self.sent else np.zeros(7)
 
+    @cached_property
+    def active(self) -> tuple[str, ...]:
+        """The fixtures with an active row this tick (``step.result.active``, computed once)."""
+        return self.step.result.active
+
+
+@dataclass
+class LoopTiming:
+    """Where a run's loop spent its wall time, summed over its ticks [s].
+
+    The runner times each part of every tick with ``time.perf_counter``: the pacer (on hardware
+    the wait for the period, in simulation the physics of one period), the device reads and
+    commands, the control step, the supervisor and each observer. The rest is the runner's own
+    work (``runner_s``).
+    """
+
+    ticks: int = 0
+    total_s: float = 0.0
+    pacer_s: float = 0.0
+    devices_s: float = 0.0
+    control_s: float = 0.0
+    supervisor_s: float = 0.0
+    observers_s: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def runner_s(self) -> float:
+        """The loop's own time: everything but the parts timed separately [s]."""
+        parts = self.pacer_s + self.devices_s + self.control_s + self.supervisor_s
+        return self.total_s - parts - sum(self.observers_s.values())
+
+    def per_tick_us(self) -> dict[str, float]:
+        """Each part's mean time per tick [µs]: ``pacer``, ``devices``, ``control``, …, ``total``."""
+        n = max(self.ticks, 1)
+        out = {
+            "pacer": self.pacer_s,
+            "devices": self.devices_s,
+            "control": self.control_s,
+            "supervisor": self.supervisor_s,
+            **{f"observer {k}": v for k, v in self.observers_s.items()},
+            "runner": self.runner_s,
+            "total": self.total_s,
+        }
+        return {k: v / n * 1e6 for k, v in out.items()}
+
+    def add(self, other: LoopTiming) -> None:
+        """Add another run's times to these."""
+        self.ticks += other.ticks
+        self.total_s += other.total_s
+        self.pacer_s += other.pacer_s
+        self.devices_s += other.devices_s
+        self.control_s += other.control_s
+        self.supervisor_s += other.supervisor_s
+        for k, v in other.observers_s.items():
+            self.observers_s[k] = self.observers_s.get(k, 0.0) + v
+
 
 @dataclass(frozen=True)
 class RunOutcome:
@@ -111,6 +167,7 @@ class RunOutcome:
     waypoints_total: int
     statuses: dict[str, int]
     error: BaseException | None = None
+    timing: LoopTiming | None = None
 
 
 class Observer(Protocol):

@@ -23,7 +23,8 @@ class TrackedError:
     system believes it lies (the paper's own measurement: tracker and calibration alike).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, *, from_start: bool = False) -> None:
+        self.from_start = from_start  # score every tick (goals without waypoints: teleoperation)
         self.markers_cup: list[FloatArray] = []
         self.started_at: float | None = None
         self.end_time = 0.0
@@ -39,13 +40,13 @@ class TrackedError:
 
     def on_tick(self, tick: TickEvent) -> None:
         """Take the tick's sample, if it is one."""
-        started = int(getattr(tick.step.goal, "index", 0)) >= 1
+        started = self.from_start or int(getattr(tick.step.goal, "index", 0)) >= 1
         if started and self.started_at is None:
             self.started_at = tick.time_s
         self.end_time = tick.time_s
         frame = tick.frame
-        if frame is None:
-            return
+        if frame is None or frame.frame == self._last_frame:
+            return  # no frame, or no new one: never a sample (is_tracked_sample needs a new frame)
         if is_tracked_sample(frame.frame, self._last_frame, frame.tool(TIP_TOOL).visible, started):
             R, t = self._T[:3, :3], self._T[:3, 3]
             self.markers_cup.append(R @ tick.marker_base + t)

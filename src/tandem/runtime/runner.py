@@ -8,10 +8,15 @@ A stop found outside a tick's own verdict (a device that fails when read, a miss
 time limit) is told to the observers as one closing tick: the last measured joints, the last
 control step, the supervisor's STOP and nothing sent. So the last row of a run log always says
 how a stopped run stopped.
+
+The loop times its parts (:class:`~tandem.runtime.events.LoopTiming`, in the outcome): the
+pacer, the device reads and commands, the control step, the supervisor, each observer, and the
+rest, its own work.
 """
 
 from __future__ import annotations
 
+import time
 import traceback
 from collections.abc import Callable, Sequence
 from contextlib import suppress
@@ -20,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from tandem._validate import frozen_new
 from tandem.control.controller import Controller
 from tandem.control.estimation.adaptive import AdaptiveFeedback
 from tandem.control.result import Status, TickResult
@@ -42,6 +48,7 @@ from tandem.hardware.interfaces import (
 )
 from tandem.runtime import signals
 from tandem.runtime.events import (
+    LoopTiming,
     Observer,
     RunContext,
     RunOutcome,
@@ -156,6 +163,9 @@ class Runner:
         self.observers = list(observers)
         self.time_limit_s = time_limit_s
         self.feedback = feedback
+        self.timing: LoopTiming | None = None  # the last run's, once it has ended
+        self._marker_frame: TrackerFrame | None = None
+        self._marker = _NO_MARKER
 
     def run(self) -> RunOutcome:
         """Run until the goal is reached or something stops it; always stops every device."""
@@ -177,6 +187,12 @@ class Runner:
         dt = settings.dt
         q_last = np.full(7, np.nan)  # the last joints measured (for a closing tick)
         out_last: StepOutput | None = None
+        timing = LoopTiming()
+        observed = [(obs, type(obs).__name__) for obs in self.observers]
+        observer_s = {name: 0.0 for _, name in observed}
+        pacer_s = devices_s = control_s = supervisor_s = 0.0
+        clock = time.perf_counter
+        loop0 = clock()
         try:
             while True:
                 received = signals.requested()
@@ -184,7 +200,10 @@ class Runner:
                     status, reason = RunStatus.INTERRUPTED, f"{received} received"
                     self._hold_all(None)
                     break
+                c0 = clock()
                 t = dev.pacer.begin()
+                c1 = clock()
+                pacer_s += c1 - c0
                 if ticks == 0:
                     t0 = t - dt
                 if self.time_limit_s is not None and t - t0 > self.time_limit_s:
@@ -204,24 +223,39 @@ class Runner:
                     self._closing_tick(ticks, t, q_last, out_last, goal, tracking, reason)
                     ticks += 1
                     break
-                q = np.concatenate([arm.q, [cable.length_m]])
+                c2 = clock()
+                devices_s += c2 - c1
+                q = np.empty(7)
+                q[:6] = arm.q
+                q[6] = cable.length_m
                 q_last = q
                 marker = self._marker_base(frame)
+                c3 = clock()
                 verdict = self.supervisor.check_inputs(t, q, frame)
+                c4 = clock()
                 goal = self.goals.goal_for_tick(t, goal)
-                meas = Measurement(
-                    q,
-                    marker,
-                    frame.frame if frame is not None else 0,
-                    t,
-                    frame.time_s if frame is not None else t,
+                meas = frozen_new(
+                    Measurement,
+                    {
+                        "q": q,
+                        "marker_base": marker,
+                        "frame": frame.frame if frame is not None else 0,
+                        "time_s": t,
+                        "marker_time_s": frame.time_s if frame is not None else t,
+                    },
                 )
+                c5 = clock()
                 out = control_step(self.controller, meas, goal, tracking, settings, self.feedback)
+                c6 = clock()
+                control_s += c6 - c5
                 goal, tracking = out.goal, out.tracking
                 out_last = out
-                statuses[out.status.value] = statuses.get(out.status.value, 0) + 1
+                key = out.status.value
+                statuses[key] = statuses.get(key, 0) + 1
                 if verdict.action is Supervision.RUN:
                     verdict = self.supervisor.check_step(t, q, out)
+                c7 = clock()
+                supervisor_s += (c4 - c3) + (c7 - c6)
                 sent = False
                 if verdict.action is Supervision.STOP:
                     status, reason = RunStatus.STOPPED, verdict.reason
@@ -240,16 +274,24 @@ class Runner:
                         verdict = Verdict(Supervision.STOP, reason)
                         sent = False
                         self._hold_all(exc.device, q)
-                event = TickEvent(ticks, t, q, frame, marker, out.state, out, verdict, sent)
+                c8 = clock()
+                devices_s += c8 - c7
+                event = _tick_event(ticks, t, q, frame, marker, out, verdict, sent)
                 ticks += 1
-                for obs in self.observers:
+                for obs, name in observed:
                     obs.on_tick(event)
+                    c9 = clock()
+                    observer_s[name] += c9 - c8
+                    c8 = c9
                 if verdict.action is Supervision.STOP:
                     break
                 if out.status is Status.PATH_COMPLETE:
                     break
                 work_s = dev.pacer.end()
+                c10 = clock()
+                pacer_s += c10 - c8
                 deadline = self.supervisor.check_deadline(work_s)
+                supervisor_s += clock() - c10
                 if deadline.action is Supervision.STOP:
                     status, reason = RunStatus.STOPPED, deadline.reason
                     self._hold_all(None, q)
@@ -263,6 +305,12 @@ class Runner:
             error.__traceback_text__ = traceback.format_exc()  # type: ignore[attr-defined]
         finally:
             self._stop_all()
+        timing.ticks = ticks
+        timing.total_s = clock() - loop0
+        timing.pacer_s, timing.devices_s = pacer_s, devices_s
+        timing.control_s, timing.supervisor_s = control_s, supervisor_s
+        timing.observers_s = observer_s
+        self.timing = timing
         reached, total = self.goals.progress(goal)
         outcome = RunOutcome(
             status=status,
@@ -273,6 +321,7 @@ class Runner:
             waypoints_total=total,
             statuses=statuses,
             error=error,
+            timing=timing,
         )
         for obs in self.observers:
             obs.on_end(outcome)
@@ -300,10 +349,15 @@ class Runner:
     def _marker_base(self, frame: TrackerFrame | None) -> FloatArray:
         if frame is None:
             return _NO_MARKER
+        if frame is self._marker_frame:  # the same frame as the last tick: the same marker
+            return self._marker
         tool = frame.tools.get(TIP_TOOL)
-        if tool is None:
-            return _NO_MARKER
-        return np.asarray(self._R_br @ tool.T_ref_tool[:3, 3] + self._t_br, dtype=np.float64)
+        marker = _NO_MARKER
+        if tool is not None:
+            marker = np.asarray(self._R_br @ tool.T_ref_tool[:3, 3] + self._t_br, dtype=np.float64)
+            marker.flags.writeable = False  # shared by the ticks that see this frame
+        self._marker_frame, self._marker = frame, marker
+        return marker
 
     def _hold_all(self, failed: str | None, q: FloatArray | None = None) -> None:
         """Best-effort hold on every device that has not failed (before stopping them)."""
@@ -316,6 +370,33 @@ class Runner:
     def _stop_all(self) -> None:
         for device in self.devices.all():
             _quietly(device.stop)
+
+
+def _tick_event(
+    index: int,
+    time_s: float,
+    q: FloatArray,
+    frame: TrackerFrame | None,
+    marker: FloatArray,
+    out: StepOutput,
+    verdict: Verdict,
+    sent: bool,
+) -> TickEvent:
+    """The tick's event (built without the frozen dataclass's per-field ``__init__``)."""
+    return frozen_new(
+        TickEvent,
+        {
+            "index": index,
+            "time_s": time_s,
+            "q": q,
+            "frame": frame,
+            "marker_base": marker,
+            "state": out.state,
+            "step": out,
+            "verdict": verdict,
+            "sent": sent,
+        },
+    )
 
 
 def _quietly(call: Callable[[], None], enabled: bool = True) -> None:

@@ -1,4 +1,8 @@
-"""A set of trials (the paper's experiment, or a user's path) run one after the other, with logs."""
+"""A set of trials (the paper's experiment, or a user's path) with logs, serial or in parallel.
+
+The trials run one after the other in this process, or in worker processes (one per core), with
+the same results, logs and seeds either way.
+"""
 
 from __future__ import annotations
 
@@ -16,7 +20,7 @@ from tandem.calibration.system import SystemCalibration
 from tandem.errors import InvalidInputError
 from tandem.io.runlog import RunLogObserver, RunLogWriter
 from tandem.kinematics import CDMModel
-from tandem.runtime.events import Observer, RunStatus
+from tandem.runtime.events import Observer, RunContext, RunOutcome, RunStatus, TickEvent
 from tandem.sim.experiment import (
     ExperimentSettings,
     TrialResult,
@@ -32,6 +36,7 @@ from tandem.sim.paths import (
     load_path_csv,
     paper_path,
 )
+from tandem.sim.pool import report_progress, run_in_pool, stop_requested
 from tandem.sim.scene import Scene
 from tandem.sim.stress import STRESS_PATHS, stress_path
 
@@ -139,6 +144,104 @@ class CampaignResult:
     directories: list[Path]
 
 
+@dataclass(frozen=True)
+class _Trial:
+    """One trial of a campaign and everything it is run with (what a worker receives)."""
+
+    index: int
+    spec: TrialSpec
+    scene: Scene
+    settings: ExperimentSettings
+    cdm: CDMModel
+    calibration: SystemCalibration
+    log_root: Path | None
+
+
+@dataclass
+class _TrialDone:
+    """A trial that ran: its result, how it ended, its run directory and its error, if any."""
+
+    index: int
+    result: TrialResult
+    interrupted: bool
+    directory: Path | None
+    error: BaseException | None
+
+
+class _Progress:
+    """Runner observer reporting the waypoints reached (when they change, not every tick)."""
+
+    def __init__(self, index: int, report: Callable[[int, int], None]) -> None:
+        self.index = index
+        self.report = report
+        self._shown = -1
+
+    def on_start(self, context: RunContext) -> None:
+        del context
+
+    def on_tick(self, tick: TickEvent) -> None:
+        reached = int(getattr(tick.step.goal, "index", 0))
+        if reached != self._shown:
+            self._shown = reached
+            self.report(self.index, reached)
+
+    def on_end(self, outcome: RunOutcome) -> None:
+        del outcome
+
+
+def _run_one(
+    job: _Trial,
+    observers: Sequence[Observer] = (),
+    progress: Callable[[int, int], None] | None = None,
+) -> _TrialDone:
+    """Build, run and score one trial, writing its run directory (the same in a worker)."""
+    wall0 = time.perf_counter()
+    spec = job.spec
+    extra = list(observers)
+    if progress is not None:
+        extra.append(_Progress(job.index, progress))
+    trial = build_trial(
+        spec.waypoints_cup,
+        seed=spec.seed,
+        scene=job.scene,
+        settings=job.settings,
+        calibration=job.calibration,
+        cdm=job.cdm,
+        observers=extra,
+    )
+    log: RunLogObserver | None = None
+    directory: Path | None = None
+    if job.log_root is not None:
+        directory = job.log_root / trial_directory_name(job.index, spec)
+        meta = trial_meta(spec, job.scene, job.settings, job.calibration)
+        writer = RunLogWriter(directory, meta, spec.waypoints_cup)
+        log = RunLogObserver(writer, true_tip_cup=trial.scorer.true_tip, close=False)
+        trial.runner.observers.append(log)
+    outcome = trial.runner.run()
+    result = trial_result(
+        spec.path,
+        spec.seed,
+        spec.waypoints_cup,
+        trial,
+        outcome,
+        time.perf_counter() - wall0,
+        job.settings.mode,
+    )
+    if log is not None:
+        log.writer.close(
+            result.summary(), status=outcome.status.value, stop_reason=outcome.stop_reason
+        )
+    interrupted = outcome.status is RunStatus.INTERRUPTED
+    return _TrialDone(job.index, result, interrupted, directory, outcome.error)
+
+
+def _run_in_worker(job: _Trial) -> _TrialDone | None:
+    """A worker's trial (None: the campaign was stopping, so it did not start)."""
+    if stop_requested():
+        return None
+    return _run_one(job, progress=report_progress)
+
+
 def run_plan(
     specs: Sequence[TrialSpec],
     *,
@@ -148,53 +251,58 @@ def run_plan(
     calibration: SystemCalibration | None = None,
     observers_for: Callable[[int, TrialSpec], Sequence[Observer]] | None = None,
     log_root: Path | None = None,
+    jobs: int = 1,
+    on_progress: Callable[[int, int], None] | None = None,
 ) -> CampaignResult:
-    """Run every trial in order; ``observers_for(index, spec)`` gives each trial's observers.
+    """Run every trial; ``observers_for(index, spec)`` gives each trial's observers.
 
     With ``log_root``, each trial writes a run directory ``trial-NN-PATH-seedS`` under it as it
-    runs. A signal (SIGINT/SIGTERM) ends the current trial cleanly and skips the rest.
+    runs. A signal (SIGINT/SIGTERM) ends the current trial(s) cleanly and skips the rest.
+
+    Args:
+        specs: the trials.
+        scene: the simulated setup.
+        settings: the experiment's settings.
+        cdm: the controller's CDM model.
+        calibration: what the controller believes (default: the truth, with ``cdm``).
+        observers_for: observers for each trial. They run in this process, so they make the
+            trials run one after the other, whatever ``jobs`` says.
+        log_root: where the run directories go (None: no logs).
+        jobs: trials run at once, each in a worker process (:mod:`tandem.sim.pool`); 1 runs
+            them one after the other in this process. Results, logs and seeds are the same.
+        on_progress: ``on_progress(index, waypoints_reached)`` in this process as trials go.
+
     """
+    calib = calibration or true_calibration(scene, cdm)
+    trials = [
+        _Trial(i, spec, scene, settings, cdm, calib, log_root) for i, spec in enumerate(specs)
+    ]
+    if jobs > 1 and len(trials) > 1 and observers_for is None:
+        done = run_in_pool(
+            _run_in_worker,
+            trials,
+            jobs=jobs,
+            stops=lambda d: d.interrupted or d.error is not None,
+            on_progress=on_progress,
+        )
+        for d in done:
+            if d.error is not None:
+                raise d.error
+        return CampaignResult(
+            [d.result for d in done],
+            any(d.interrupted for d in done),
+            [d.directory for d in done if d.directory is not None],
+        )
     results: list[TrialResult] = []
     directories: list[Path] = []
-    calib = calibration or true_calibration(scene, cdm)
-    for i, spec in enumerate(specs):
-        wall0 = time.perf_counter()
-        extra = list(observers_for(i, spec)) if observers_for is not None else []
-        trial = build_trial(
-            spec.waypoints_cup,
-            seed=spec.seed,
-            scene=scene,
-            settings=settings,
-            calibration=calib,
-            cdm=cdm,
-            observers=extra,
-        )
-        log: RunLogObserver | None = None
-        if log_root is not None:
-            directory = log_root / trial_directory_name(i, spec)
-            writer = RunLogWriter(
-                directory, trial_meta(spec, scene, settings, calib), spec.waypoints_cup
-            )
-            directories.append(directory)
-            log = RunLogObserver(writer, true_tip_cup=trial.scorer.true_tip, close=False)
-            trial.runner.observers.append(log)
-        outcome = trial.runner.run()
-        result = trial_result(
-            spec.path,
-            spec.seed,
-            spec.waypoints_cup,
-            trial,
-            outcome,
-            time.perf_counter() - wall0,
-            settings.mode,
-        )
-        if log is not None:
-            log.writer.close(
-                result.summary(), status=outcome.status.value, stop_reason=outcome.stop_reason
-            )
-        if outcome.error is not None:
-            raise outcome.error
-        results.append(result)
-        if outcome.status is RunStatus.INTERRUPTED:
+    for job in trials:
+        extra = observers_for(job.index, job.spec) if observers_for is not None else ()
+        d = _run_one(job, extra, on_progress)
+        if d.directory is not None:
+            directories.append(d.directory)
+        if d.error is not None:
+            raise d.error
+        results.append(d.result)
+        if d.interrupted:
             return CampaignResult(results, True, directories)
     return CampaignResult(results, False, directories)

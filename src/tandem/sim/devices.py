@@ -9,6 +9,7 @@ control period; the runner only sees the Protocol methods (``read``, ``command_*
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -83,7 +84,8 @@ class SimulatedArm(_Faultable):
         self.qd = np.zeros_like(self.q)
         self._qd_cmd = np.zeros_like(self.q)
         self._dt = 1.0 / self.params.rate_hz
-        self._alpha = 1.0 - np.exp(-self._dt / self.params.velocity_time_constant_s)
+        self._half_dt = 0.5 * self._dt
+        self._alpha = float(1.0 - np.exp(-self._dt / self.params.velocity_time_constant_s))
         self._clock = clock
         self._glitch: FloatArray | None = None
 
@@ -92,7 +94,7 @@ class SimulatedArm(_Faultable):
         """Encoder reading [rad] and the servo's velocity [rad/s]."""
         self._check()
         res = self.params.encoder_resolution_rad
-        q = np.round(self.q / res) * res
+        q = np.rint(self.q / res) * res  # np.round's arithmetic without its wrapper
         if self._glitch is not None:
             q = q + self._glitch
             self._glitch = None
@@ -122,7 +124,8 @@ class SimulatedArm(_Faultable):
         """Advance one robot period (the velocity settles within the period, then integrates)."""
         qd0 = self.qd
         qd1 = qd0 + self._alpha * (self._qd_cmd - qd0)
-        self.q = self.q + 0.5 * (qd0 + qd1) * self._dt
+        # (qd0 + qd1) · (dt/2) is (0.5 (qd0 + qd1)) · dt exactly: halving is exact.
+        self.q = self.q + (qd0 + qd1) * self._half_dt
         self.qd = qd1
 
 
@@ -151,16 +154,22 @@ class SimulatedCable(_Faultable):
         self.position = float(length0_m)
         self._target = self.position
         dt = 1.0 / rate_hz
-        self._alpha = 1.0 - np.exp(-dt / self.params.time_constant_s)
-        self._max_step = self.params.speed_limit_mps * dt
+        # Python floats (not numpy scalars): the same values, and the per-period arithmetic on
+        # the motor position stays in cheap float operations.
+        self._alpha = float(1.0 - np.exp(-dt / self.params.time_constant_s))
+        self._max_step = float(self.params.speed_limit_mps * dt)
+        self._counts_per_m = float(self.params.counts_per_m)
         self._clock = clock
 
     # -- CableDevice ----------------------------------------------------------------------------
     def read(self) -> CableReading:
         """Encoder reading [m]."""
         self._check()
-        c = self.params.counts_per_m
-        length = float(np.round(self.position * c) / c)
+        c = self._counts_per_m
+        counts = self.position * c
+        # round() is round-half-even, as np.round; copysign keeps np.round's -0.0 for a count
+        # that rounds to zero from below, so the reading is the same float either way.
+        length = math.copysign(round(counts) / c, counts)
         return frozen_new(CableReading, {"length_m": length, "time_s": self._clock()})
 
     def command_length(self, length_m: float) -> None:
@@ -221,6 +230,7 @@ class SimulatedTracker(_Faultable):
         self._R = np.asarray(T_ref_base[:3, :3])
         self._t = np.asarray(T_ref_base[:3, 3])
         self._rng = rng
+        self._axis_sigma_m = self.params.noise_rms_m / np.sqrt(3.0)  # each axis' noise
         self._history: deque[_Sample] = deque(maxlen=256)
         self._frame = TrackerFrame({TIP_TOOL: ToolPose.missing()}, 0, 0.0)
         self._next_time = 0.0
@@ -273,7 +283,7 @@ class SimulatedTracker(_Faultable):
         if capture_s < self._lost_until or sample is None or blocked:
             tool = ToolPose.missing()
         else:
-            noise = self._rng.normal(scale=p.noise_rms_m / np.sqrt(3.0), size=3)
+            noise = self._rng.normal(scale=self._axis_sigma_m, size=3)
             _, tip, R_bc, R_ct = sample
             T = np.eye(4)
             T[:3, :3] = self._R @ (R_bc @ R_ct)

@@ -18,6 +18,7 @@ Assumptions (docs/simulator.md lists them with their values):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import accumulate
 
 import numpy as np
 from numpy.typing import NDArray
@@ -48,6 +49,10 @@ class TruthCDM:
         p = self.params
         share = np.exp(-p.friction * np.arange(p.n_joints) / p.n_joints)
         self._share = share / share.sum()
+        self._share_list: list[float] = self._share.tolist()
+        self._tau = p.tau_m * (1.0 + p.manufacturing)
+        self._scale = 1.0 - np.exp(-p.cable_max_m / self._tau)
+        self._half_segment = 0.5 * p.length_m / p.n_joints
         self._effective = 0.0  # cable length after the play [m]
         self._cos_twist, self._sin_twist = np.cos(p.twist_rad), np.sin(p.twist_rad)
         self._tip_for = float("nan")
@@ -69,15 +74,13 @@ class TruthCDM:
 
     def bend(self) -> float:
         """Total bend Θ [rad] at the current effective cable length."""
-        p = self.params
-        tau = p.tau_m * (1.0 + p.manufacturing)
-        scale = 1.0 - np.exp(-p.cable_max_m / tau)
+        tau, scale = self._tau, self._scale
 
         def law(l: float) -> float:
             return float(np.pi * (1.0 - np.exp(-max(l, 0.0) / tau)) / scale)
 
         th = law(self._effective)
-        return law(self._effective - p.plastic_per_rad2 * th * th)
+        return law(self._effective - self.params.plastic_per_rad2 * th * th)
 
     def shape(self) -> FloatArray:
         """(n_joints + 1, 3) points base → tip (segment ends) in the CDM base frame [m]."""
@@ -99,15 +102,18 @@ class TruthCDM:
     def tip(self) -> FloatArray:
         """(3,) tip position in the CDM base frame [m] (cached while the play is not taken up)."""
         if self._tip_for != self._effective:
-            p = self.params
             bend = self.bend()
-            heading = np.concatenate([[0.0], np.cumsum(self._share * bend)])
-            half = 0.5 * p.length_m / p.n_joints
-            sin_h, cos_h = np.sin(heading), np.cos(heading)
-            x = half * float(sin_h[:-1].sum() + sin_h[1:].sum())
-            z = half * float(cos_h[:-1].sum() + cos_h[1:].sum())
+            # The heading of each segment: 0, then the joints' cumulative angles (np.cumsum's
+            # running sum of share · Θ), and Θ itself for the tip's rotation: one np.sin and one
+            # np.cos for all. The sums are numpy's, in its order (_numpy_sum).
+            angles = accumulate(share * bend for share in self._share_list)
+            h = np.array([0.0, *angles, bend])
+            sin_h, cos_h = np.sin(h).tolist(), np.cos(h).tolist()
+            s, c = sin_h.pop(), cos_h.pop()
+            half = self._half_segment
+            x = half * (_numpy_sum(sin_h[:-1]) + _numpy_sum(sin_h[1:]))
+            z = half * (_numpy_sum(cos_h[:-1]) + _numpy_sum(cos_h[1:]))
             self._tip = np.array([self._cos_twist * x, self._sin_twist * x, z])
-            c, s = np.cos(bend), np.sin(bend)
             ct, st = self._cos_twist, self._sin_twist
             # Rz(twist) · Ry(bend): the tip tangent turned by the bend in the twisted plane.
             self._tip_rotation = np.array(
@@ -120,3 +126,31 @@ class TruthCDM:
         """(3, 3) ``R_cdmbase_tip``: z along the true tip tangent, y normal to the bending plane."""
         self.tip()
         return self._tip_rotation
+
+
+def _numpy_sum(values: list[float]) -> float:
+    """``float(np.sum(values))`` in numpy's own order, without an array (plain floats are cheaper).
+
+    numpy adds a float64 array pairwise: below 8 elements one after the other, up to 128 in
+    eight running sums combined as a tree and the rest one by one, onto the identity 0.0.
+    ``tests/test_sim.py`` checks this against ``np.sum``. Longer lists are left to numpy.
+    """
+    n = len(values)
+    if n > 128:
+        return float(np.sum(np.array(values)))
+    if n < 8:
+        res = 0.0
+        for v in values:
+            res += v
+        return 0.0 + res
+    r0, r1, r2, r3, r4, r5, r6, r7 = values[:8]
+    i = 8
+    while i < n - n % 8:
+        b0, b1, b2, b3, b4, b5, b6, b7 = values[i : i + 8]
+        r0, r1, r2, r3 = r0 + b0, r1 + b1, r2 + b2, r3 + b3
+        r4, r5, r6, r7 = r4 + b4, r5 + b5, r6 + b6, r7 + b7
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    for v in values[i:]:
+        res += v
+    return 0.0 + res

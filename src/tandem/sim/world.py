@@ -27,6 +27,7 @@ from tandem.sim.devices import (
     TrackerSimParameters,
 )
 from tandem.sim.faults import GLITCH_JOINT, GLITCH_RAD, OVERRUN_PERIODS, FaultSchedule, due
+from tandem.sim.true_arm import FlangePose
 from tandem.sim.truth_cdm import TruthCDM, TruthCDMParameters
 
 FloatArray = NDArray[np.float64]
@@ -54,7 +55,14 @@ class SimWorld:
         rng: the tracker's random generator.
         settings: device parameters and faults.
 
+    Attributes:
+        T_base_cdmbase: (4, 4) the true CDM base pose at the current time [m].
+
     """
+
+    T_base_cdmbase: FloatArray
+    _true_tip: FloatArray
+    _true_state: CoupledState | None
 
     def __init__(
         self,
@@ -79,11 +87,13 @@ class SimWorld:
         self.truth.reset(self.cable.position)
         self.tracker = SimulatedTracker(invert(T_base_ref), rng, cfg.tracker)
         self.faults = cfg.faults
+        self._any_faults = cfg.faults.any
         self.cable_speed_mps = 0.0
-        self.true_state: CoupledState = CoupledState.build(kin_true, self.true_q())
         self._overrun_done = False
         self._glitch_done = False
         self._fault_started: set[str] = set()
+        self._flange_pose = FlangePose(kin_true.arm)
+        self._settle()
 
     def now(self) -> float:
         """Simulated time [s]."""
@@ -93,11 +103,16 @@ class SimWorld:
         """(7,) true joint angles [rad] and motor cable length [m]."""
         return np.concatenate([self.arm.q, [self.cable.position]])
 
+    @property
+    def true_state(self) -> CoupledState:
+        """The true kinematic state at the current time (built on first use each period)."""
+        if self._true_state is None:
+            self._true_state = CoupledState.build(self.kin_true, self.true_q())
+        return self._true_state
+
     def true_tip_base(self) -> FloatArray:
-        """(3,) the true CDM tip in the base frame [m] (at the current time)."""
-        st = self.true_state
-        R = st.T_base_cdmbase[:3, :3]
-        return np.asarray(R @ self.truth.tip() + st.p_base, dtype=np.float64)
+        """(3,) the true CDM tip in the base frame [m] (at the current time; read-only)."""
+        return self._true_tip
 
     # -- Pacer ------------------------------------------------------------------------------------
     def begin(self) -> float:
@@ -109,14 +124,27 @@ class SimWorld:
         self.cable.step()
         self.cable_speed_mps = (self.cable.position - before) / self.period_s
         self.truth.actuate(self.cable.position)
-        self.true_state = CoupledState.build(self.kin_true, self.true_q())
-        if self.faults.any:
+        self._settle()
+        if self._any_faults:
             self._inject(t)
-        st = self.true_state
         self.tracker.observe(
-            t, self.true_tip_base(), st.T_base_cdmbase[:3, :3], self.truth.tip_rotation()
+            t, self._true_tip, self.T_base_cdmbase[:3, :3], self.truth.tip_rotation()
         )
         return t
+
+    def _settle(self) -> None:
+        """The true CDM base and tip at the devices' new positions.
+
+        Only the arm's flange pose is evaluated each period (:class:`FlangePose`: the same
+        arithmetic as :meth:`CoupledState.build`, so the values are identical); the full true
+        state, with its Jacobians, is built only when something asks for :attr:`true_state`.
+        """
+        T = self._flange_pose(self.arm.q.tolist()) @ self.kin_true.T_flange_cdmbase
+        self.T_base_cdmbase = T
+        tip = np.asarray(T[:3, :3] @ self.truth.tip() + T[:3, 3], dtype=np.float64)
+        tip.flags.writeable = False
+        self._true_tip = tip
+        self._true_state = None
 
     def end(self) -> float:
         """The tick's work time on the simulated clock: zero, unless an overrun is injected."""

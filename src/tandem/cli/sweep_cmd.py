@@ -1,0 +1,259 @@
+"""``tandem sweep``: a grid or random design of simulated trials, on a process pool or Ray."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
+from rich.table import Table
+
+if TYPE_CHECKING:
+    from tandem.sweep import Sweep, SweepOutcome
+
+#: Exit status when SIGINT/SIGTERM stopped the sweep (finished trials kept).
+EXIT_INTERRUPTED = 130
+#: Problem lines printed in full (the rest are counted; the report lists every one).
+_SHOWN_PROBLEMS = 20
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1; got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1; got {value}")
+    return value
+
+
+def add_parser(sub: Any) -> None:
+    """Register ``sweep``."""
+    p = sub.add_parser(
+        "sweep",
+        help="run a grid or random design of simulated trials (Monte Carlo campaigns)",
+        description="Run every trial of a sweep file (a grid or random design over run-"
+        "configuration keys x paths x seeds) on the simulator, in parallel, into a resumable "
+        "directory: trials/ID.json per finished trial, results.parquet and results.csv (one row "
+        "per trial), sweep.html (errors against each parameter). A rerun with the same --out "
+        "skips finished trials. Exit status: 0 every trial completed; 1 a trial failed or was "
+        "stopped (the output says which); 2 bad input (nothing ran); 130 interrupted (finished "
+        "trials kept; rerun to finish).",
+    )
+    p.add_argument("--config", required=True, metavar="SWEEP.toml", help="the sweep file")
+    p.add_argument(
+        "--backend",
+        choices=("serial", "process", "ray"),
+        help="where trials run: in this process, a local process pool, or Ray (default: "
+        "process; ray with --address)",
+    )
+    p.add_argument(
+        "--address",
+        metavar="ADDR",
+        help="a running Ray cluster to use (e.g. auto, or HOST:6379); without it --backend ray "
+        "starts a local Ray and stops it at the end",
+    )
+    p.add_argument(
+        "--workers",
+        type=_positive_int,
+        metavar="N",
+        help="worker processes, or the CPUs of the local Ray (default: every core)",
+    )
+    p.add_argument(
+        "--start-method",
+        choices=("spawn", "fork", "forkserver"),
+        default=None,
+        help="how the process pool starts its workers (default: spawn, clean interpreters; "
+        "each imports tandem once, about 2 s, in parallel)",
+    )
+    p.add_argument(
+        "--out", metavar="DIR", help="the sweep directory (default: sweep-NAME, NAME the file's)"
+    )
+    p.add_argument("--retry-failed", action="store_true", help="run failed trials again")
+    p.add_argument("--dry-run", action="store_true", help="check the file, list trials, run none")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="set a run-configuration key for every trial, e.g. --set run.time_limit_s=60",
+    )
+
+
+def run_sweep_command(args: argparse.Namespace, console: Console) -> int:
+    """Check the sweep, run it with a progress bar, print the summary and where it wrote."""
+    from tandem.runtime import signals
+
+    with signals.catching():
+        return _run(args, console)
+
+
+def _run(args: argparse.Namespace, console: Console) -> int:
+    from tandem.sweep import Backend, load_sweep, run_sweep
+    from tandem.sweep.backends import DEFAULT_START_METHOD, available_cores
+    from tandem.sweep.exceptions import SweepError
+
+    sweep = load_sweep(args.config, args.set)
+    if args.backend is not None:
+        backend = Backend.parse(args.backend)
+    else:
+        backend = Backend.RAY if args.address else Backend.PROCESS
+    if args.address and backend is not Backend.RAY:
+        raise SweepError(f"--address {args.address} is a Ray cluster's; use it with --backend ray")
+    if args.start_method is not None and backend is not Backend.PROCESS:
+        raise SweepError("--start-method is for --backend process")
+    out = Path(args.out) if args.out else Path(f"sweep-{sweep.name}")
+    n = len(sweep.trials)
+    extra = f" ({sweep.duplicates} repeated draws run once)" if sweep.duplicates else ""
+    console.print(
+        f"sweep {escape(str(sweep.source))}: {n} trials{extra} = "
+        f"{_points(sweep)} points x {len({t.path for t in sweep.trials})} paths x "
+        f"{len({t.seed for t in sweep.trials})} seeds"
+    )
+    if args.dry_run:
+        _print_plan(console, sweep)
+        return 0
+    where = {Backend.PROCESS: "workers", Backend.RAY: "CPUs"}
+    cores = args.workers or available_cores()
+    wall0 = time.perf_counter()
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("trials, {task.fields[failed]} failed"),
+        TimeElapsedColumn(),
+        TextColumn("left"),
+        TimeRemainingColumn(),
+        console=console,
+        transient=False,
+    ) as progress:
+        task = progress.add_task("starting", total=None, failed=0)
+        failed = 0
+
+        def on_start(to_run: int, done: int) -> None:
+            if backend is Backend.SERIAL:
+                label = "serial"
+            elif args.address:
+                label = f"ray ({args.address})"
+            else:
+                label = f"{backend.value} ({min(cores, to_run) or cores} {where[backend]})"
+            resumed = f", {done} done before" if done else ""
+            progress.update(task, total=to_run, description=f"{label}{resumed}")
+
+        def on_record(record: dict[str, Any]) -> None:
+            nonlocal failed
+            failed += record.get("status") == "failed"
+            progress.update(task, advance=1, failed=failed)
+
+        outcome = run_sweep(
+            sweep,
+            out,
+            backend=backend,
+            workers=args.workers,
+            address=args.address,
+            start_method=args.start_method or DEFAULT_START_METHOD,
+            retry_failed=args.retry_failed,
+            on_start=on_start,
+            on_record=on_record,
+        )
+    _print_summary(console, outcome, time.perf_counter() - wall0)
+    for f in outcome.files:
+        console.print(f"wrote {escape(str(f))}")
+    if outcome.interrupted is not None:
+        console.print(
+            f"interrupted ({outcome.interrupted}): {len(outcome.not_run)} trial(s) not run; "
+            f"rerun the same command to finish them (finished trials are kept in {escape(str(out))})"
+        )
+        return EXIT_INTERRUPTED
+    return _exit_status(console, outcome)
+
+
+def _points(sweep: Sweep) -> int:
+    return len({tuple(sorted((k, repr(v)) for k, v in t.parameters.items())) for t in sweep.trials})
+
+
+def _print_plan(console: Console, sweep: Sweep) -> None:
+    t = Table(title="Trials (dry run: nothing ran)")
+    for col in ("#", "id", "path", "seed", *sweep.parameters):
+        t.add_column(col)
+    for spec in sweep.trials:
+        t.add_row(
+            str(spec.index),
+            spec.trial_id,
+            spec.path,
+            str(spec.seed),
+            *[repr(spec.parameters[k]) for k in sweep.parameters],
+        )
+    console.print(t)
+
+
+def _fmt(values: list[float], fmt: str) -> str:
+    return fmt.format(sum(values) / len(values)) if values else "-"
+
+
+def _print_summary(console: Console, outcome: SweepOutcome, wall_s: float) -> None:
+    records = outcome.records
+    counts = {
+        s: sum(r.get("status") == s for r in records) for s in ("completed", "stopped", "failed")
+    }
+    ran = [r["summary"] for r in records if r.get("summary")]
+    t = Table(title=f"Sweep {outcome.sweep.name}")
+    t.add_column("")
+    t.add_column("value", justify="right")
+    t.add_row("trials in the sweep", str(len(outcome.sweep.trials)))
+    t.add_row("run now / finished earlier", f"{len(outcome.ran)} / {len(outcome.skipped)}")
+    for status, count in counts.items():
+        t.add_row(status, str(count))
+    for key, label in (
+        ("true_mean_error_mm", "true mean error (mean over trials, mm)"),
+        ("true_max_error_mm", "true max error (mean over trials, mm)"),
+        ("mean_error_mm", "tracked mean error (mean over trials, mm)"),
+    ):
+        values = [float(s[key]) for s in ran if isinstance(s.get(key), int | float)]
+        t.add_row(label, _fmt(values, "{:.3f}"))
+    violations = sum(int(s.get("constraint_violations") or 0) for s in ran)
+    t.add_row("constraint violations (all trials)", str(violations))
+    trial_s = sum(
+        float(r.get("trial_wall_s") or 0.0) for r in records if r["trial_id"] in set(outcome.ran)
+    )
+    on = (
+        "serial"
+        if outcome.backend.value == "serial"
+        else f"{outcome.backend.value}, {outcome.workers} workers"
+    )
+    t.add_row("wall time", f"{wall_s:.1f} s ({on})")
+    t.add_row("trial time run now (sum)", f"{trial_s:.1f} s")
+    console.print(t)
+
+
+def _short(text: str, limit: int = 200) -> str:
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
+def _exit_status(console: Console, outcome: SweepOutcome) -> int:
+    problems = []
+    for r in outcome.records:
+        params = ", ".join(f"{k}={v!r}" for k, v in (r.get("parameters") or {}).items())
+        who = f"{r['trial_id']} ({r['path']}, seed {r['seed']}{', ' + params if params else ''})"
+        if r.get("status") == "failed":
+            error = _short(f"{r.get('error_type')}: {r.get('error')}")
+            problems.append(f"[red]failed[/]: {escape(who)}: {escape(error)}")
+        elif r.get("status") == "stopped":
+            reason = (r.get("summary") or {}).get("stop_reason") or "stopped"
+            problems.append(f"[yellow]stopped[/]: {escape(who)}: {escape(_short(str(reason)))}")
+    for line in problems[:_SHOWN_PROBLEMS]:
+        console.print(line, highlight=False)
+    if len(problems) > _SHOWN_PROBLEMS:
+        console.print(f"... and {len(problems) - _SHOWN_PROBLEMS} more (see sweep.html)")
+    return 1 if problems else 0

@@ -1,0 +1,311 @@
+"""Where a sweep's trials run: in this process, a local process pool, or Ray.
+
+:func:`execute` yields one record per trial as trials finish (in the order they finish), and
+stops cleanly when ``stop()`` turns true (SIGINT/SIGTERM): trials not started are not run, the
+running ones end at their next tick with the status ``interrupted`` (a rerun runs them again).
+
+- ``serial``: one after the other, in this process.
+- ``process``: a :class:`concurrent.futures.ProcessPoolExecutor` with one worker per core by
+  default. ``spawn`` (default) starts clean interpreters, each importing tandem once (about 2 s,
+  in parallel, once per sweep). ``fork`` skips that only when this process has already imported
+  the simulator, and copies this process's state mid-flight (the progress bar's thread, locks);
+  measured on the 2-core machine (``python -m tandem.sweep.bench``), the two run 40 trials within
+  10 % of each other, so the safe one is the default.
+- ``ray``: ``@ray.remote`` tasks (one CPU each) on a running cluster (``address``), or on a local
+  Ray started with ``num_cpus = workers`` and no dashboard, shut down at the end. Ray is optional:
+  ``pip install "ray>=2.11,<3"``. On a cluster, every node needs tandem installed and the
+  sweep's CSV and calibration files at the same paths.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable, Generator, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from contextlib import AbstractContextManager
+from enum import Enum
+from typing import Any
+
+from tandem.runtime import signals
+from tandem.sweep.design import TrialSpec
+from tandem.sweep.exceptions import BackendUnavailableError, SweepError
+from tandem.sweep.runner import failed_record, not_run_record, run_trial
+
+__all__ = [
+    "DEFAULT_START_METHOD",
+    "Backend",
+    "Records",
+    "TrialFunction",
+    "available_cores",
+    "check_available",
+    "execute",
+]
+
+TrialFunction = Callable[[TrialSpec], dict[str, Any]]
+#: The records of a sweep's trials as they finish; ``close()`` stops the backend.
+Records = Generator[dict[str, Any], None, None]
+#: The process pool's default start method (see the module docstring and ``tandem.sweep.bench``).
+DEFAULT_START_METHOD = "spawn"
+#: How often a waiting backend checks for a stop request [s].
+_POLL_S = 0.2
+_STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
+_RAY_HINT = 'pip install "ray>=2.11,<3" (into the environment tandem runs in)'
+
+
+class Backend(Enum):
+    """Where the trials run."""
+
+    SERIAL = "serial"
+    PROCESS = "process"
+    RAY = "ray"
+
+    @classmethod
+    def parse(cls, name: str) -> Backend:
+        """The backend called ``name``."""
+        try:
+            return cls(name)
+        except ValueError:
+            known = ", ".join(b.value for b in cls)
+            raise SweepError(f"unknown backend {name!r}; use one of {known}") from None
+
+
+def available_cores() -> int:
+    """The cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+def check_available(backend: Backend) -> None:
+    """Raise :class:`BackendUnavailableError` now if ``backend`` cannot run here (Ray missing)."""
+    if backend is Backend.RAY:
+        _import_ray()
+
+
+def _never() -> bool:
+    return False
+
+
+def execute(
+    specs: Sequence[TrialSpec],
+    *,
+    backend: Backend = Backend.PROCESS,
+    workers: int | None = None,
+    address: str | None = None,
+    start_method: str = DEFAULT_START_METHOD,
+    fn: TrialFunction = run_trial,
+    stop: Callable[[], bool] = _never,
+) -> Records:
+    """Run ``fn`` on every spec; yield the records as the trials finish (close it when done).
+
+    ``workers``: processes (``process``) or the CPUs of a local Ray (``ray``); default: every
+    core. ``fn`` must be a module-level function for ``process`` and ``ray`` (it is pickled).
+
+    Raises:
+        SweepError: a bad option (``workers < 1``, ``address`` without Ray, an unknown start
+            method).
+        BackendUnavailableError: Ray is not installed or cannot start or connect.
+
+    """
+    if workers is not None and workers < 1:
+        raise SweepError(f"--workers must be >= 1; got {workers}")
+    if address is not None and backend is not Backend.RAY:
+        raise SweepError(f"--address {address} is a Ray cluster's; use it with --backend ray")
+    if not specs:
+        return _serial((), fn, stop)
+    if backend is Backend.SERIAL:
+        return _serial(specs, fn, stop)
+    if backend is Backend.PROCESS:
+        methods = multiprocessing.get_all_start_methods()
+        if start_method not in methods:
+            raise SweepError(
+                f"start method {start_method!r} is not available here; use one of {methods}"
+            )
+        n = min(workers or available_cores(), len(specs))
+        return _process(specs, fn, stop, n, start_method)
+    return _ray(specs, fn, stop, workers, address)
+
+
+def _serial(specs: Sequence[TrialSpec], fn: TrialFunction, stop: Callable[[], bool]) -> Records:
+    for spec in specs:
+        if stop():
+            return
+        yield fn(spec)
+
+
+# -- the process pool ---------------------------------------------------------------------------
+_worker: dict[str, Any] = {}
+
+
+def _init_worker(event: Any) -> None:
+    """In each worker: SIGINT/SIGTERM and the driver's stop event end the running trial cleanly."""
+    catching: AbstractContextManager[None] = signals.catching()
+    catching.__enter__()  # for the worker's whole life (a signal never raises mid-trial)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)  # blocked while it started
+    _worker.update(event=event, catching=catching)
+
+    def watch() -> None:
+        event.wait()
+        os.kill(os.getpid(), signal.SIGINT)  # the handler above: the runner stops at its next tick
+
+    threading.Thread(target=watch, name="tandem-sweep-stop", daemon=True).start()
+
+
+def _call(fn: TrialFunction, spec: TrialSpec) -> dict[str, Any]:
+    event = _worker.get("event")
+    if (event is not None and event.is_set()) or signals.requested() is not None:
+        return not_run_record(spec)
+    return fn(spec)
+
+
+def _process(
+    specs: Sequence[TrialSpec],
+    fn: TrialFunction,
+    stop: Callable[[], bool],
+    n: int,
+    start_method: str,
+) -> Records:
+    ctx = multiprocessing.get_context(start_method)
+    event = ctx.Event()
+    pool = ProcessPoolExecutor(
+        max_workers=n, mp_context=ctx, initializer=_init_worker, initargs=(event,)
+    )
+    try:
+        # Workers start while submitting: with SIGINT/SIGTERM blocked they inherit the block, so
+        # a Ctrl-C while one imports cannot kill it (its initializer unblocks them, handled).
+        # Here, a signal received meanwhile is delivered when the block is lifted.
+        mask = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
+        try:
+            futures: dict[Future[dict[str, Any]], TrialSpec] = {
+                pool.submit(_call, fn, spec): spec for spec in specs
+            }
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+        pending = set(futures)
+        stopping = False
+        while pending:
+            done, pending = wait(pending, timeout=_POLL_S, return_when=FIRST_COMPLETED)
+            if not stopping and stop():
+                stopping = True
+                event.set()
+                for f in pending:
+                    f.cancel()
+            for f in sorted(done, key=lambda f: futures[f].index):
+                if f.cancelled():
+                    continue
+                exc = f.exception()
+                if exc is None:
+                    yield f.result()
+                elif stopping:  # a worker ended by the stop request: run again next time
+                    yield not_run_record(futures[f])
+                elif isinstance(exc, BrokenProcessPool):
+                    yield failed_record(
+                        futures[f],
+                        exc,
+                        "a worker process died while this trial was queued or "
+                        "running (killed for memory?): ",
+                    )
+                else:  # pragma: no cover - run_trial catches its own errors
+                    yield failed_record(futures[f], exc)
+    finally:
+        event.set()
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+# -- Ray ----------------------------------------------------------------------------------------
+def _ray_call(fn: TrialFunction, spec: TrialSpec) -> dict[str, Any]:
+    with signals.catching():  # ray.cancel interrupts the main thread: the runner stops cleanly
+        return fn(spec)
+
+
+def _import_ray() -> Any:
+    try:
+        import ray
+    except ImportError:
+        raise BackendUnavailableError(
+            f"--backend ray needs Ray, which is not installed: {_RAY_HINT}"
+        ) from None
+    return ray
+
+
+def _start_ray(ray: Any, workers: int | None, address: str | None) -> bool:
+    """Connect to ``address`` or start a local Ray; returns whether tandem started (owns) it."""
+    if ray.is_initialized():
+        return False
+    try:
+        if address is not None:
+            ray.init(address=address, logging_level=logging.WARNING, log_to_driver=True)
+        else:
+            ray.init(
+                num_cpus=workers or available_cores(),
+                include_dashboard=False,
+                logging_level=logging.WARNING,
+            )
+    except Exception as exc:
+        where = f"connect to the Ray cluster at {address}" if address else "start a local Ray"
+        raise BackendUnavailableError(
+            f"cannot {where}: {type(exc).__name__}: {exc}"
+            + ("" if address else "; try --backend process")
+        ) from None
+    return True
+
+
+def _ray(
+    specs: Sequence[TrialSpec],
+    fn: TrialFunction,
+    stop: Callable[[], bool],
+    workers: int | None,
+    address: str | None,
+) -> Records:
+    ray = _import_ray()
+    owned = _start_ray(ray, workers, address)
+    return _ray_loop(ray, owned, specs, fn, stop)
+
+
+def _ray_loop(
+    ray: Any,
+    owned: bool,
+    specs: Sequence[TrialSpec],
+    fn: TrialFunction,
+    stop: Callable[[], bool],
+) -> Records:
+    from ray.exceptions import RayError, TaskCancelledError
+
+    refs: dict[Any, TrialSpec] = {}
+    pending: list[Any] = []
+    try:
+        task = ray.remote(num_cpus=1, max_retries=0)(_ray_call)
+        refs = {task.remote(fn, spec): spec for spec in specs}
+        pending = list(refs)
+        stopping = False
+        while pending:
+            done, pending = ray.wait(pending, num_returns=len(pending), timeout=_POLL_S)
+            if not stopping and stop():
+                stopping = True
+                for ref in pending:
+                    ray.cancel(ref, force=False)
+            for ref in sorted(done, key=lambda r: refs[r].index):
+                try:
+                    yield ray.get(ref)
+                except TaskCancelledError:
+                    continue
+                except RayError as exc:  # stopping: Ray's own processes may have had the signal
+                    if stopping:
+                        yield not_run_record(refs[ref])
+                    else:
+                        yield failed_record(refs[ref], exc, "the Ray task failed: ")
+    finally:
+        for ref in pending:
+            ray.cancel(ref, force=True)
+        if owned:
+            deadline = time.monotonic() + 10.0
+            while pending and time.monotonic() < deadline:
+                _, pending = ray.wait(pending, num_returns=len(pending), timeout=_POLL_S)
+            ray.shutdown()

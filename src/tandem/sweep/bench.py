@@ -1,0 +1,221 @@
+"""``python -m tandem.sweep.bench``: the sweep engine's overhead on each backend (not a test).
+
+It runs the same short trials (``--trials``, default 40: the first ``--waypoints`` (30) of
+paper2, one seed each) serially to time each trial, then on the process pool (``spawn`` and
+``fork``) and on a local Ray (when installed), and prints each backend's wall time against the
+slowest core's share: the sum of the serial trial times split over the workers. Issue 13's
+target is a ratio <= 1.2 with the process pool and with Ray (2 cores, 40 trials). The wall
+times include starting and stopping the backend (the pool's workers, ``ray.init`` and
+``ray.shutdown``); "after start" leaves Ray's start out. The table and report are not written.
+
+The ratio is the product of three factors, printed too: ``engine`` (wall time / the busiest
+worker's summed trial times: what the pool or Ray adds), ``balance`` (the busiest worker /
+an even split of the parallel trial times) and ``contention`` (the trials' summed times in
+parallel / serially: trials slowed by sharing the machine; 1.0 on idle cores). On a machine
+that other jobs load, only the first two say anything about the engine.
+
+Measured on the 2-core machine (Intel Xeon, KVM, 2 vCPUs; Python 3.11.7, numpy 2.4.6, Ray 2.61.0,
+pyarrow 26.0.1), 40 trials, while other jobs shared it (load average 3-7; it printed):
+
+=================  ==========  =========  ======  =======  ==========
+backend            waypoints   wall/share engine  balance  contention
+=================  ==========  =========  ======  =======  ==========
+process (spawn)    30          3.22       1.08    1.00     2.98
+process (fork)     30          3.86       1.00    1.01     3.82
+Ray (incl. start)  30          2.68       1.31    1.00     2.04
+process (spawn)    10          1.90-3.99  1.09-1.19  1.00  1.79-3.34
+process (fork)     10          1.93-3.30  1.00-1.01  1.00  1.99-3.23
+Ray (incl. start)  10          1.39-2.95  1.16-1.89  1.00  1.27-1.53
+=================  ==========  =========  ======  =======  ==========
+
+The engine (about 1.5-2 s of worker imports for the pool, 5-8 s of ``ray.init`` for Ray, once
+per sweep) and the balance stay near 1; the ratio's excess is the machine's other load
+(``contention``), which this benchmark cannot remove. On idle cores the ratio is about
+engine x balance.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from tandem.sweep.backends import Backend, available_cores
+from tandem.sweep.campaign import machine_info, run_sweep
+from tandem.sweep.design import SeedRange, Sweep, SweepFile, plan_sweep
+
+__all__ = ["bench", "main"]
+
+
+def _sweep(folder: Path, trials: int, waypoints: int) -> Sweep:
+    from tandem.kinematics import default_cdm
+    from tandem.sim.paths import paper_path, save_path_csv
+
+    csv = folder / "bench-path.csv"
+    save_path_csv(csv, paper_path("paper2", default_cdm())[:waypoints])
+    file = SweepFile(paths=[csv.name], seeds=SeedRange(start=0, count=trials))
+    return plan_sweep(file, source=folder / "bench.toml")
+
+
+def _timed(sweep: Sweep, out: Path, backend: Backend, **kw: Any) -> dict[str, Any]:
+    started: list[float] = []
+    t0 = time.perf_counter()
+    outcome = run_sweep(
+        sweep,
+        out,
+        backend=backend,
+        report=False,
+        on_start=lambda n, done: started.append(time.perf_counter()),
+        **kw,
+    )
+    t1 = time.perf_counter()
+    ok = sum(r["status"] == "completed" for r in outcome.records)
+    if ok != len(sweep.trials):
+        raise RuntimeError(f"{backend.value}: only {ok} of {len(sweep.trials)} trials completed")
+    busy: dict[str, float] = {}
+    for r in outcome.records:
+        busy[r["worker"]] = busy.get(r["worker"], 0.0) + float(r["trial_wall_s"])
+    return {
+        "wall_s": outcome.run_wall_s,
+        "after_start_s": outcome.run_wall_s - ((started[0] - t0) if started else 0.0),
+        "trial_sum_s": sum(float(r["trial_wall_s"]) for r in outcome.records),
+        "trial_cpu_sum_s": sum(float(r["trial_cpu_s"]) for r in outcome.records),
+        "busiest_worker_s": max(busy.values()),
+        "total_s": t1 - t0,
+    }
+
+
+def bench(
+    *,
+    trials: int = 40,
+    waypoints: int = 30,
+    workers: int | None = None,
+    ray: bool = True,
+    start_methods: tuple[str, ...] = ("spawn", "fork"),
+) -> dict[str, Any]:
+    """Run the benchmark; returns the figures (seconds and ratios)."""
+    n = workers or available_cores()
+    out: dict[str, Any] = {
+        "machine": machine_info(),
+        "trials": trials,
+        "waypoints": waypoints,
+        "workers": n,
+        "load_average_start": os.getloadavg(),
+    }
+    with tempfile.TemporaryDirectory(prefix="tandem-sweep-bench-") as tmp:
+        folder = Path(tmp)
+        sweep = _sweep(folder, trials, waypoints)
+        serial = _timed(sweep, folder / "serial", Backend.SERIAL)
+        share = serial["trial_sum_s"] / n
+        out["serial"] = serial
+        out["core_share_s"] = share
+        runs: dict[str, dict[str, Any]] = {}
+        for method in start_methods:
+            r = _timed(
+                sweep, folder / f"process-{method}", Backend.PROCESS, workers=n, start_method=method
+            )
+            runs[f"process ({method})"] = r
+        if ray:
+            try:
+                import ray as _ray  # noqa: F401
+            except ImportError:
+                out["ray"] = "not installed"
+            else:
+                r = _timed(sweep, folder / "ray", Backend.RAY, workers=n)
+                runs["Ray"] = r
+        for r in runs.values():
+            r["ratio"] = r["wall_s"] / share
+            r["ratio_after_start"] = r["after_start_s"] / share
+            # ratio = engine x balance x contention:
+            r["engine"] = r["wall_s"] / r["busiest_worker_s"]  # wall beyond the busiest worker
+            r["balance"] = r["busiest_worker_s"] / (r["trial_sum_s"] / n)  # uneven split
+            r["contention"] = r["trial_sum_s"] / serial["trial_sum_s"]  # trials slowed in parallel
+        out["runs"] = runs
+    out["load_average_end"] = os.getloadavg()
+    return out
+
+
+def _print(result: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    s = result["serial"]
+    t = Table(
+        title=f"tandem sweep: {result['trials']} trials of {result['waypoints']} waypoints, "
+        f"{result['workers']} workers ({result['machine']['cores']} cores)"
+    )
+    for col in (
+        "backend",
+        "wall [s]",
+        "wall / core share",
+        "after start [s]",
+        "ratio after start",
+        "trials' sum [s]",
+        "trials' CPU [s]",
+        "engine",
+        "balance",
+        "contention",
+    ):
+        t.add_column(col, justify="right" if col != "backend" else "left")
+    t.add_row(
+        "serial",
+        f"{s['wall_s']:.1f}",
+        *["-"] * 3,
+        f"{s['trial_sum_s']:.1f}",
+        f"{s['trial_cpu_sum_s']:.1f}",
+        *["-"] * 3,
+    )
+    for name, r in result["runs"].items():
+        t.add_row(
+            name,
+            f"{r['wall_s']:.1f}",
+            f"{r['ratio']:.2f}",
+            f"{r['after_start_s']:.1f}",
+            f"{r['ratio_after_start']:.2f}",
+            f"{r['trial_sum_s']:.1f}",
+            f"{r['trial_cpu_sum_s']:.1f}",
+            f"{r['engine']:.2f}",
+            f"{r['balance']:.2f}",
+            f"{r['contention']:.2f}",
+        )
+    console = Console(width=max(Console().width, 150))
+    console.print(t)
+    console.print(
+        f"slowest core's share: {s['trial_sum_s']:.1f} s / {result['workers']} = "
+        f"{result['core_share_s']:.1f} s (target: wall <= 1.2x). Load average "
+        f"{result['load_average_start'][0]:.1f} at the start, {result['load_average_end'][0]:.1f} "
+        "at the end."
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command line: ``python -m tandem.sweep.bench [--trials N] [--json]``."""
+    p = argparse.ArgumentParser(prog="python -m tandem.sweep.bench", description=__doc__)
+    p.add_argument("--trials", type=int, default=40)
+    p.add_argument("--waypoints", type=int, default=30, help="of paper2 (default 30)")
+    p.add_argument("--workers", type=int, help="default: every core")
+    p.add_argument("--no-ray", action="store_true")
+    p.add_argument("--start-methods", default="spawn,fork", help="default: spawn,fork")
+    p.add_argument("--json", action="store_true", help="print the figures as JSON")
+    args = p.parse_args(argv)
+    result = bench(
+        trials=args.trials,
+        waypoints=args.waypoints,
+        workers=args.workers,
+        ray=not args.no_ray,
+        start_methods=tuple(m for m in args.start_methods.split(",") if m),
+    )
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        _print(result)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,447 @@
+"""The sweep file (``tandem sweep --config SWEEP.toml``) and the trials it stands for.
+
+A sweep is a design over run-configuration keys, crossed with paths and seeds::
+
+    base = "sim.toml"                 # optional run configuration (relative to this file)
+    paths = ["paper1", "short.csv"]   # built-in names or CSV files (relative to this file)
+    seeds = {start = 0, count = 3}    # or a list: [0, 1, 2]
+    design = "grid"                   # grid: every combination; random: `samples` draws
+    samples = 20                      # random only: how many parameter points
+    random_seed = 0                   # random only: the seed of the draws
+
+    [parameters]                      # any run-configuration key, dotted
+    "sim.truth.backlash_mm" = [0.0, 0.4, 0.8]                   # values (grid) / choices (random)
+    "sim.tracker.noise_rms_mm" = {low = 0.1, high = 1.0, log = true}  # random: (log-)uniform
+    "fixtures.rcm_planes" = {low = 8, high = 32, integer = true}      # random: integers
+
+Trials are the parameter points (the grid's product, or the random draws) × paths × seeds, in
+that order; every path and seed sees the same points. Each trial's whole run configuration is
+built and checked here, before anything runs, so that a typo in a key or a value out of range
+fails at once and names the key. A trial's id is a hash of that configuration: a rerun of the
+same sweep finds the trials it has already finished.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from tandem.config import ConfigError, RunConfig, load_config
+from tandem.config.loading import (
+    apply_overrides,
+    parse_override,
+    read_toml,
+    resolve_paths,
+    validate,
+)
+from tandem.sweep.exceptions import SweepError
+
+__all__ = [
+    "MAX_TRIALS",
+    "Parameter",
+    "SeedRange",
+    "Sweep",
+    "SweepFile",
+    "TrialSpec",
+    "load_sweep",
+    "plan_sweep",
+    "toml_literal",
+    "trial_id",
+]
+
+#: The most trials one sweep file may stand for (a guard against a runaway grid).
+MAX_TRIALS = 100_000
+#: Keys of a ``{low, high}`` range table.
+_RANGE_KEYS = frozenset({"low", "high", "log", "integer"})
+#: Keys a sweep may not vary, and what to use instead.
+_RESERVED = {
+    "run.path": "list the paths in `paths = [...]`",
+    "run.seed": "list the seeds in `seeds = [...]` or `seeds = {start, count}`",
+    "devices": "sweeps run on the simulator's devices",
+    "igtl": "sweeps do not stream to 3D Slicer",
+}
+
+
+#: Pydantic error types that only say a union's other member did not match.
+_UNION_MISMATCH = frozenset({"list_type", "model_type", "model_attributes_type", "dict_type"})
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Parameter(_Model):
+    """One swept key: a list of ``values``, or a range ``low``..``high`` (random designs)."""
+
+    values: tuple[Any, ...] | None = None
+    low: float | None = None
+    high: float | None = None
+    log: bool = False
+    integer: bool = False
+
+    @model_validator(mode="after")
+    def _one_kind(self) -> Parameter:
+        if self.values is not None:
+            if self.low is not None or self.high is not None or self.log or self.integer:
+                raise ValueError("give a list of values or a range {low, high}, not both")
+            if not self.values:
+                raise ValueError("the list of values is empty")
+            seen = [json.dumps(v, sort_keys=True, default=str) for v in self.values]
+            twice = sorted({s for s in seen if seen.count(s) > 1})
+            if twice:
+                raise ValueError(f"the value {twice[0]} is listed twice")
+            return self
+        if self.low is None or self.high is None:
+            raise ValueError("a range needs both low and high, e.g. {low = 0.1, high = 1.0}")
+        if not (math.isfinite(self.low) and math.isfinite(self.high)):
+            raise ValueError("low and high must be finite numbers")
+        if self.high <= self.low:
+            raise ValueError(f"high ({self.high:g}) must be above low ({self.low:g})")
+        if self.log and self.low <= 0:
+            raise ValueError(f"log = true needs low > 0; got low = {self.low:g}")
+        if self.integer and math.ceil(self.low) > math.floor(self.high):
+            raise ValueError(f"no integer lies in {self.low:g}..{self.high:g}")
+        return self
+
+    @property
+    def is_range(self) -> bool:
+        """Whether this is a ``{low, high}`` range (else a list of values)."""
+        return self.values is None
+
+    def _bounds(self) -> tuple[float, float]:
+        if self.low is None or self.high is None:  # pragma: no cover - the validator refuses it
+            raise SweepError("a range needs both low and high")
+        return self.low, self.high
+
+    def corners(self) -> list[Any]:
+        """The values worth checking on their own: every listed value, or both ends of the range."""
+        if self.values is not None:
+            return list(self.values)
+        lo, hi = self._bounds()
+        if self.integer:
+            return [math.ceil(lo), math.floor(hi)]
+        return [lo, hi]
+
+    def draw(self, rng: np.random.Generator) -> Any:
+        """One random value: a uniform choice, or uniform (log-uniform with ``log``) in the range."""
+        if self.values is not None:
+            return self.values[int(rng.integers(len(self.values)))]
+        lo, hi = self._bounds()
+        if self.integer:
+            lo_i, hi_i = math.ceil(lo), math.floor(hi)
+            if not self.log:
+                return int(rng.integers(lo_i, hi_i + 1))
+            # log-uniform over the integers' cells (lo_i >= 1: log needs low > 0)
+            x = math.exp(rng.uniform(math.log(lo_i - 0.5), math.log(hi_i + 0.5)))
+            return int(min(max(round(x), lo_i), hi_i))
+        x = math.exp(rng.uniform(math.log(lo), math.log(hi))) if self.log else rng.uniform(lo, hi)
+        return float(f"{x:.6g}")  # 6 significant digits: readable tables, exact round trips
+
+
+class SeedRange(_Model):
+    """``seeds = {start, count}``: the seeds start, start + 1, ... (count of them)."""
+
+    start: int = Field(0, ge=0)
+    count: int = Field(ge=1)
+
+    def seeds(self) -> list[int]:
+        """The seeds."""
+        return list(range(self.start, self.start + self.count))
+
+
+class SweepFile(_Model):
+    """The tables of a sweep file, checked (see the module docstring for the format)."""
+
+    base: str | None = Field(None, description="a run configuration (TOML), relative to this file")
+    paths: list[str] | None = Field(
+        None, min_length=1, description="built-in paths or CSV files (default: the base's path)"
+    )
+    seeds: list[int] | SeedRange = Field(default_factory=lambda: [0])
+    design: Literal["grid", "random"] = "grid"
+    samples: int | None = Field(None, ge=1, description="random designs: the parameter points")
+    random_seed: int = Field(0, ge=0, description="random designs: the seed of the draws")
+    parameters: dict[str, Parameter] = Field(default_factory=dict)
+
+    @field_validator("parameters", mode="before")
+    @classmethod
+    def _flatten(cls, value: Any) -> Any:
+        if not isinstance(value, dict):
+            return value
+        return _flatten_parameters(value, "")
+
+    @field_validator("seeds", mode="after")
+    @classmethod
+    def _seeds(cls, value: list[int] | SeedRange) -> list[int] | SeedRange:
+        if isinstance(value, list):
+            if not value:
+                raise ValueError("give at least one seed")
+            if any(s < 0 for s in value):
+                raise ValueError("seeds must be >= 0")
+            if len(set(value)) != len(value):
+                raise ValueError("a seed is listed twice")
+        return value
+
+    @model_validator(mode="after")
+    def _consistent(self) -> SweepFile:
+        ranges = [k for k, p in self.parameters.items() if p.is_range]
+        if self.design == "grid":
+            if ranges:
+                raise ValueError(
+                    f"parameters.{ranges[0]} is a range {{low, high}}; a grid needs a list of "
+                    "values (or set design = 'random' and samples = N)"
+                )
+            if self.samples is not None:
+                raise ValueError("samples is for design = 'random'; a grid runs every combination")
+        elif self.samples is None:
+            raise ValueError("design = 'random' needs samples = N (the parameter points to draw)")
+        for key in self.parameters:
+            for reserved, hint in _RESERVED.items():
+                if key == reserved or key.startswith(reserved + "."):
+                    raise ValueError(f"parameters.{key} cannot be swept: {hint}")
+        return self
+
+    def seed_list(self) -> list[int]:
+        """The seeds, as a list."""
+        return self.seeds.seeds() if isinstance(self.seeds, SeedRange) else list(self.seeds)
+
+
+def _flatten_parameters(table: dict[str, Any], prefix: str) -> dict[str, Any]:
+    """``{"sim": {"truth": {"backlash_mm": [..]}}}`` (TOML dotted keys) → ``{"sim.truth.backlash_mm": ..}``."""
+    out: dict[str, Any] = {}
+    for k, v in table.items():
+        key = f"{prefix}.{k.strip()}" if prefix else k.strip()
+        if isinstance(v, dict) and not set(v) & _RANGE_KEYS:
+            out.update(_flatten_parameters(v, key))
+        elif isinstance(v, list):
+            out[key] = {"values": v}
+        elif isinstance(v, dict):
+            out[key] = v
+        else:
+            raise ValueError(
+                f"parameters.{key} = {v!r}: give a list of values or a range {{low, high}}; "
+                "a constant belongs in the base configuration or --set"
+            )
+    return out
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    """One trial: what it runs (the whole run configuration) and what it is called."""
+
+    trial_id: str
+    index: int
+    path: str  # as the sweep file names it
+    seed: int
+    parameters: dict[str, Any]  # the swept keys' values
+    config: dict[str, Any] = field(repr=False)  # the run configuration (JSON), checked
+
+    def set_items(self) -> list[str]:
+        """The ``--set KEY=VALUE`` items of this trial (``tandem run`` reproduces it with them)."""
+        items = [f"{k}={toml_literal(v)}" for k, v in self.parameters.items()]
+        return [
+            *items,
+            f"run.path={toml_literal(self.config['run']['path'])}",
+            f"run.seed={self.seed}",
+        ]
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """A checked sweep: its file, the swept keys (in file order) and the trials (in run order)."""
+
+    source: Path
+    file: SweepFile
+    parameters: tuple[str, ...]
+    trials: tuple[TrialSpec, ...]
+    duplicates: int = 0  # random draws that repeated an earlier trial (run once)
+
+    @property
+    def name(self) -> str:
+        """The sweep's name (the file's stem)."""
+        return self.source.stem
+
+
+def toml_literal(value: Any) -> str:
+    """``value`` as a TOML literal (the right-hand side of ``--set KEY=VALUE``)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if math.isnan(value):
+            return "nan"
+        if math.isinf(value):
+            return "inf" if value > 0 else "-inf"
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value, ensure_ascii=False)
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(toml_literal(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return (
+            "{"
+            + ", ".join(f"{json.dumps(str(k))} = {toml_literal(v)}" for k, v in value.items())
+            + "}"
+        )
+    raise SweepError(f"the value {value!r} ({type(value).__name__}) cannot be a run setting")
+
+
+def trial_id(config: RunConfig) -> str:
+    """A stable id of a trial: the first 16 hex digits of the SHA-256 of its run configuration."""
+    text = json.dumps(config.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
+
+
+def _format(exc: ValidationError, source: str) -> str:
+    lines = []
+    errors = exc.errors()
+    tops = [e["loc"][:1] for e in errors]
+    for e in errors:
+        if e["type"] in _UNION_MISMATCH and tops.count(e["loc"][:1]) > 1:
+            continue  # the other member of a union (``seeds``: a list or a table) says more
+        loc = [str(p) for p in e["loc"] if p not in ("list[int]", "SeedRange")]
+        key = ".".join(loc) or "(the whole file)"
+        msg = str(e["msg"]).removeprefix("Value error, ")
+        value = e.get("input")
+        if e["type"] == "extra_forbidden":
+            msg = "unknown key (known: " + ", ".join(_known_keys(loc)) + ")"
+        if not loc:
+            lines.append(msg)
+        else:
+            shown = "" if isinstance(value, dict) else f" = {value!r}"
+            lines.append(f"{key}{shown}: {msg}")
+    return f"{source}: " + "; ".join(dict.fromkeys(lines))
+
+
+def _known_keys(loc: list[str]) -> list[str]:
+    if len(loc) >= 2 and loc[0] == "parameters":
+        return sorted(Parameter.model_fields)
+    if loc and loc[0] == "seeds":
+        return sorted(SeedRange.model_fields)
+    return sorted(SweepFile.model_fields)
+
+
+def load_sweep(path: str | Path, overrides: Sequence[str] = ()) -> Sweep:
+    """Read and check a sweep file; ``overrides`` (``--set KEY=VALUE``) apply to every trial.
+
+    Raises:
+        SweepError: the file, a key or a value is not valid (nothing has run).
+
+    """
+    p = Path(path)
+    try:
+        raw = read_toml(p)
+    except ConfigError as exc:
+        raise SweepError(str(exc).replace("config", "sweep file", 1)) from None
+    try:
+        file = SweepFile.model_validate(raw)
+    except ValidationError as exc:
+        raise SweepError(_format(exc, str(p))) from None
+    return plan_sweep(file, source=p, overrides=overrides)
+
+
+def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) -> Sweep:
+    """The trials of a checked sweep file; ``source`` is its path (relative names start there)."""
+    folder = source.resolve().parent
+    label = str(source)
+    base_path = _file(folder, file.base, "base") if file.base is not None else None
+    swept = set(file.parameters)
+    for item in overrides:
+        key = ".".join(parse_override(item)[0])
+        if key in swept:
+            raise SweepError(
+                f"--set {item}: {key} is swept in {label} [parameters]; set it in one place"
+            )
+    try:
+        base = load_config(base_path, overrides)
+    except ConfigError as exc:
+        raise SweepError(f"{label}: base: {exc}") from None
+    base = resolve_paths(base, Path.cwd())  # --set file names are the current folder's
+    base_raw = base.model_dump(mode="python")
+    base_raw["devices"] = {}  # the simulator's devices, whatever the base names
+    base_raw["igtl"] = {**base_raw["igtl"], "port": None}
+    paths = [_path(folder, p) for p in (file.paths or [base.run.path])]
+    keys = tuple(file.parameters)
+    for key, param in file.parameters.items():  # each key and value on its own: a clear message
+        for value in param.corners():
+            item = f"{key}={toml_literal(value)}"
+            _config(base_raw, [item], f"{label} [parameters]", folder)
+    points = _points(file)
+    seeds = file.seed_list()
+    total = len(points) * len(paths) * len(seeds)
+    if total > MAX_TRIALS:
+        raise SweepError(
+            f"{label}: {total} trials ({len(points)} points x {len(paths)} paths x {len(seeds)} "
+            f"seeds) is more than {MAX_TRIALS}; split the sweep"
+        )
+    trials: list[TrialSpec] = []
+    seen: set[str] = set()
+    duplicates = 0
+    for point, (name, resolved), seed in itertools.product(points, paths, seeds):
+        items = [f"{k}={toml_literal(v)}" for k, v in point.items()]
+        items += [f"run.path={toml_literal(resolved)}", f"run.seed={seed}"]
+        shown = ", ".join(f"{k} = {v!r}" for k, v in point.items()) or "no parameters"
+        cfg = _config(base_raw, items, f"{label} trial ({shown}; path {name}, seed {seed})", folder)
+        tid = trial_id(cfg)
+        if tid in seen:
+            duplicates += 1
+            continue
+        seen.add(tid)
+        config = cfg.model_dump(mode="json")
+        trials.append(TrialSpec(tid, len(trials), name, seed, dict(point), config))
+    return Sweep(source, file, keys, tuple(trials), duplicates)
+
+
+def _config(base_raw: dict[str, Any], items: list[str], source: str, folder: Path) -> RunConfig:
+    try:
+        cfg = validate(apply_overrides(base_raw, items), source)
+    except ConfigError as exc:
+        raise SweepError(str(exc)) from None
+    return resolve_paths(cfg, folder)
+
+
+def _points(file: SweepFile) -> list[dict[str, Any]]:
+    params = file.parameters
+    if file.design == "grid":
+        lists = [params[k].values or () for k in params]
+        return [dict(zip(params, combo, strict=True)) for combo in itertools.product(*lists)]
+    assert file.samples is not None
+    rng = np.random.default_rng(file.random_seed)
+    order = sorted(params)  # draws do not depend on the order of the keys in the file
+    points = []
+    for _ in range(file.samples):
+        drawn = {k: params[k].draw(rng) for k in order}
+        points.append({k: drawn[k] for k in params})
+    return points
+
+
+def _file(folder: Path, name: str, key: str) -> Path:
+    p = Path(name).expanduser()
+    p = p if p.is_absolute() else folder / p
+    if not p.is_file():
+        raise SweepError(f"{key} = {name!r}: no such file ({p})")
+    return p
+
+
+def _path(folder: Path, name: str) -> tuple[str, str]:
+    from tandem.sim.paths import BUILTIN_PATHS
+
+    if name in BUILTIN_PATHS:
+        return name, name
+    p = Path(name).expanduser()
+    p = p if p.is_absolute() else folder / p
+    if not p.is_file():
+        raise SweepError(
+            f"paths: {name!r} is neither a built-in path ({', '.join(BUILTIN_PATHS)}) nor a file "
+            f"({p} does not exist)"
+        )
+    return name, str(p)

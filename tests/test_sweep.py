@@ -1,0 +1,381 @@
+"""tandem sweep: the design, resuming, failure records, the table, and the process and Ray backends."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+from pathlib import Path
+
+import pytest
+from rich.console import Console
+
+from tandem.cli.main import main
+from tandem.kinematics import default_cdm
+from tandem.sim.paths import paper_path, save_path_csv
+from tandem.sweep import (
+    Backend,
+    BackendUnavailableError,
+    SweepError,
+    load_sweep,
+    run_sweep,
+    run_trial,
+)
+from tandem.sweep.results import CSV_FILE, REPORT_FILE, TABLE_FILE
+
+ROOT = Path(__file__).resolve().parents[1]
+#: Fields that hold wall-clock times or the process that ran a trial (they differ run to run).
+TIMING = {"trial_wall_s", "trial_cpu_s", "worker"}
+TIMING_SUMMARY = {"wall_s", "mean_solve_ms"}
+
+
+@pytest.fixture(scope="module")
+def tiny_csv(tmp_path_factory) -> Path:
+    """The first 4 waypoints of paper2: a trial of well under a second."""
+    path = tmp_path_factory.mktemp("paths") / "tiny.csv"
+    save_path_csv(path, paper_path("paper2", default_cdm())[:4])
+    return path
+
+
+def write(folder: Path, text: str, name: str = "sweep.toml") -> Path:
+    f = folder / name
+    f.write_text(text)
+    return f
+
+
+def cli(*args: str) -> tuple[int, str]:
+    console = Console(record=True, width=200)
+    code = main(["sweep", *args], console=console)
+    return code, console.export_text()
+
+
+def comparable(record: dict) -> dict:
+    """A record without its timings (the simulation itself is deterministic)."""
+    out = {k: v for k, v in record.items() if k not in TIMING}
+    if out.get("summary"):
+        out["summary"] = {k: v for k, v in out["summary"].items() if k not in TIMING_SUMMARY}
+    return out
+
+
+# -- the design ---------------------------------------------------------------------------------
+def test_grid_is_every_combination_of_values_paths_and_seeds(tmp_path, tiny_csv):
+    """A grid runs each point of the values' product on every path with every seed, in order."""
+    f = write(
+        tmp_path,
+        f"""
+paths = ["paper1", "{tiny_csv}"]
+seeds = {{start = 5, count = 2}}
+[parameters]
+sim.truth.backlash_mm = [0.0, 0.4]          # a TOML dotted key
+"controller.jacobian" = ["static", "adaptive"]
+""",
+    )
+    sweep = load_sweep(f)
+    assert sweep.parameters == ("sim.truth.backlash_mm", "controller.jacobian")
+    combos = [
+        (t.parameters["sim.truth.backlash_mm"], t.parameters["controller.jacobian"], t.path, t.seed)
+        for t in sweep.trials
+    ]
+    expected = [
+        (b, j, p, s)
+        for b in (0.0, 0.4)
+        for j in ("static", "adaptive")
+        for p in ("paper1", str(tiny_csv))
+        for s in (5, 6)
+    ]
+    assert combos == expected
+    assert [t.index for t in sweep.trials] == list(range(16))
+    assert len({t.trial_id for t in sweep.trials}) == 16
+    first = sweep.trials[0].config
+    assert first["sim"]["truth"]["backlash_mm"] == 0.0 and first["run"]["seed"] == 5
+    assert first["devices"]["arm"]["kind"] == "sim"
+
+
+def test_trial_ids_are_stable_and_follow_the_settings(tmp_path, tiny_csv):
+    """Ids repeat across loads and key orders, and change when a setting of the trial changes."""
+    body = '"controller.kp" = [0.6, 0.8]\n"controller.kd" = [0.1, 0.2]\n'
+    a = write(tmp_path, f'paths = ["{tiny_csv}"]\n[parameters]\n{body}', "a.toml")
+    b = write(
+        tmp_path,
+        f'paths = ["{tiny_csv}"]\n[parameters]\n' + "\n".join(reversed(body.splitlines())) + "\n",
+        "b.toml",
+    )
+    ids = [t.trial_id for t in load_sweep(a).trials]
+    assert ids == [t.trial_id for t in load_sweep(a).trials]
+    assert sorted(ids) == sorted(t.trial_id for t in load_sweep(b).trials)
+    changed = [t.trial_id for t in load_sweep(a, ["sim.truth.backlash_mm=0.1"]).trials]
+    assert not set(ids) & set(changed)
+
+
+def test_random_design_is_reproducible_by_its_seed(tmp_path, tiny_csv):
+    """The same random_seed draws the same points; ranges, log ranges, integers and choices hold."""
+    text = f"""
+paths = ["{tiny_csv}"]
+design = "random"
+samples = 6
+random_seed = SEED
+[parameters]
+"sim.truth.backlash_mm" = {{low = 0.0, high = 0.8}}
+"sim.tracker.noise_rms_mm" = {{low = 0.05, high = 1.0, log = true}}
+"fixtures.rcm_planes" = {{low = 8, high = 32, integer = true}}
+"controller.jacobian" = ["static", "adaptive"]
+"""
+    one = load_sweep(write(tmp_path, text.replace("SEED", "3"), "one.toml"))
+    again = load_sweep(write(tmp_path, text.replace("SEED", "3"), "again.toml"))
+    other = load_sweep(write(tmp_path, text.replace("SEED", "4"), "other.toml"))
+    points = [t.parameters for t in one.trials]
+    assert len(points) == 6
+    assert points == [t.parameters for t in again.trials]
+    assert [t.trial_id for t in one.trials] == [t.trial_id for t in again.trials]
+    assert points != [t.parameters for t in other.trials]
+    for p in points:
+        assert 0.0 <= p["sim.truth.backlash_mm"] <= 0.8
+        assert 0.05 <= p["sim.tracker.noise_rms_mm"] <= 1.0
+        assert isinstance(p["fixtures.rcm_planes"], int) and 8 <= p["fixtures.rcm_planes"] <= 32
+        assert p["controller.jacobian"] in ("static", "adaptive")
+
+
+BAD = {
+    "unknown run key": ('"controller.kpp" = [0.5]', ["controller.kpp", "did you mean 'kp'"]),
+    "value out of range": ('"controller.kp" = [0.5, 5.0]', ["controller.kp", "5.0"]),
+    "unknown choice": ('"controller.jacobian" = ["static", "sideways"]', ["controller.jacobian"]),
+    "range in a grid": ('"controller.kp" = {low = 0.5, high = 1.0}', ["controller.kp", "random"]),
+    "swept seed": ('"run.seed" = [1, 2]', ["run.seed", "seeds"]),
+    "swept device": ('"devices.arm.kind" = ["ur_rtde"]', ["devices.arm.kind", "simulator"]),
+    "empty list": ('"controller.kp" = []', ["controller.kp", "empty"]),
+    "value twice": ('"controller.kp" = [0.5, 0.5]', ["controller.kp", "twice"]),
+    "a constant": ('"controller.kp" = 0.5', ["controller.kp", "list of values"]),
+    "range without high": ('"controller.kp" = {low = 0.5}', ["controller.kp", "high"]),
+    "typo in a range": ('"controller.kp" = {low = 0.5, hgh = 1.0}', ["controller.kp", "hgh"]),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD), ids=list(BAD))
+def test_bad_parameters_are_refused_naming_the_key(tmp_path, tiny_csv, case):
+    """Each bad key or value is a SweepError whose message names it (nothing has run)."""
+    line, words = BAD[case]
+    f = write(tmp_path, f'paths = ["{tiny_csv}"]\n[parameters]\n{line}\n')
+    with pytest.raises(SweepError) as e:
+        load_sweep(f)
+    for word in words:
+        assert word in str(e.value)
+
+
+@pytest.mark.parametrize(
+    ("text", "words"),
+    [
+        ('design = "random"\n', ["samples"]),
+        ("samples = 3\n", ["samples", "random"]),
+        ("seeds = {count = 0}\n", ["seeds.count"]),
+        ("seeds = [1, 1]\n", ["seeds", "twice"]),
+        ('paths = ["nowhere.csv"]\n', ["nowhere.csv", "built-in"]),
+        ('base = "missing.toml"\n', ["base", "missing.toml"]),
+        ("sample = 3\n", ["sample", "unknown key"]),
+        (
+            'design = "random"\nsamples = 2\n[parameters]\n"x.y" = {low = 0, high = 1, log = true}\n',
+            ["x.y", "low > 0"],
+        ),
+    ],
+)
+def test_bad_sweep_files_are_refused_naming_the_key(tmp_path, text, words):
+    """Top-level mistakes name their key too."""
+    with pytest.raises(SweepError) as e:
+        load_sweep(write(tmp_path, text))
+    for word in words:
+        assert word in str(e.value)
+
+
+def test_bad_input_exits_2_before_anything_runs(tmp_path, tiny_csv, capsys):
+    """The command refuses a bad sweep with exit status 2 and creates no output directory."""
+    f = write(tmp_path, f'paths = ["{tiny_csv}"]\n[parameters]\n"controller.kpp" = [0.5]\n')
+    out = tmp_path / "out"
+    code, _ = cli("--config", str(f), "--out", str(out))
+    assert code == 2
+    assert "controller.kpp" in capsys.readouterr().err
+    assert not out.exists()
+    good = write(tmp_path, f'paths = ["{tiny_csv}"]\n', "good.toml")
+    assert (
+        cli("--config", str(good), "--out", str(out), "--address", "auto", "--backend", "process")[
+            0
+        ]
+        == 2
+    )
+    assert not out.exists()
+
+
+def test_the_shipped_examples_plan():
+    """sweep-small.toml is at most 8 trials of the short path; sweep-backlash.toml is 72."""
+    small = load_sweep(ROOT / "examples" / "sweep-small.toml")
+    assert 1 <= len(small.trials) <= 8
+    assert {t.config["run"]["path"] for t in small.trials} == {
+        str(ROOT / "examples" / "short-path.csv")
+    }
+    assert len(load_sweep(ROOT / "examples" / "sweep-backlash.toml").trials) == 72
+
+
+# -- running ------------------------------------------------------------------------------------
+EXECUTED: list[str] = []
+
+
+def counting_trial(spec):
+    """run_trial, counted (the serial backend runs it in this process)."""
+    EXECUTED.append(spec.trial_id)
+    return run_trial(spec)
+
+
+@pytest.fixture(scope="module")
+def three(tmp_path_factory, tiny_csv):
+    """A 3-trial sweep whose third trial fails when it is built (an unreachable path)."""
+    folder = tmp_path_factory.mktemp("three")
+    f = write(
+        folder,
+        f"""
+paths = ["{tiny_csv}"]
+seeds = [0]
+[parameters]
+"fixtures.wall_depth_mm" = [2.0, 3.0, 40.0]   # 40 mm: every waypoint is out of reach
+""",
+    )
+    out = folder / "out"
+    code, text = cli("--config", str(f), "--out", str(out), "--backend", "serial")
+    return {"file": f, "out": out, "code": code, "text": text, "sweep": load_sweep(f)}
+
+
+def test_a_failing_trial_is_recorded_and_the_others_complete(three):
+    """The failure is a record with its error; the sweep goes on; exit status 1 names the trial."""
+    assert three["code"] == 1
+    bad = next(t for t in three["sweep"].trials if t.parameters["fixtures.wall_depth_mm"] == 40.0)
+    assert f"failed: {bad.trial_id}" in three["text"]
+    records = {
+        t.trial_id: json.loads((three["out"] / "trials" / f"{t.trial_id}.json").read_text())
+        for t in three["sweep"].trials
+    }
+    assert records[bad.trial_id]["status"] == "failed"
+    assert records[bad.trial_id]["error_type"] == "InvalidInputError"
+    assert "outside the reachable workspace" in records[bad.trial_id]["error"]
+    assert records[bad.trial_id]["summary"] is None
+    others = [r for tid, r in records.items() if tid != bad.trial_id]
+    assert [r["status"] for r in others] == ["completed", "completed"]
+    assert all(r["summary"]["waypoints_reached"] == 4 for r in others)
+    page = (three["out"] / REPORT_FILE).read_text()
+    assert bad.trial_id in page and "data:image/png;base64," in page
+
+
+def test_the_table_has_one_row_per_trial_and_parquet_and_csv_agree(three):
+    """Leading columns, each parameter, the status and the flattened summary; both files alike."""
+    pq = pytest.importorskip("pyarrow.parquet", reason="pyarrow is not installed")
+    import pyarrow.csv as pacsv
+
+    table = pq.read_table(three["out"] / TABLE_FILE)
+    assert table.num_rows == 3
+    names = table.column_names
+    assert names[:4] == ["trial_id", "path", "seed", "fixtures.wall_depth_mm"]
+    for col in (
+        "status",
+        "error_type",
+        "error",
+        "trial_wall_s",
+        "true_mean_error_mm",
+        "true_max_error_mm",
+        "mean_error_mm",
+        "waypoints_reached",
+        "constraint_violations",
+        "fixture_active_ticks.rcm",
+        "violation_kinds.rcm",
+        "fixture_min_true_margin.rcm_mm",
+        "statuses.solved",
+    ):
+        assert col in names, col
+    rows = table.to_pylist()
+    assert [r["trial_id"] for r in rows] == [t.trial_id for t in three["sweep"].trials]
+    assert [r["status"] for r in rows] == ["completed", "completed", "failed"]
+    assert rows[2]["error_type"] == "InvalidInputError" and rows[2]["true_mean_error_mm"] is None
+    assert table.schema.field("fixtures.wall_depth_mm").type == "double"
+    csv = pacsv.read_csv(
+        three["out"] / CSV_FILE,
+        convert_options=pacsv.ConvertOptions(column_types=table.schema, strings_can_be_null=True),
+    )
+    assert csv.column_names == names
+    for a, b in zip(csv.to_pylist(), rows, strict=True):
+        for k in names:
+            same = a[k] == b[k] or (
+                isinstance(a[k], float)
+                and isinstance(b[k], float)
+                and math.isnan(a[k])
+                and math.isnan(b[k])
+            )
+            assert same, (k, a[k], b[k])
+
+
+def test_a_rerun_runs_only_the_missing_trials(tmp_path, tiny_csv):
+    """Delete one trial's JSON: the rerun runs that trial alone and keeps the other records."""
+    f = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [0, 1, 2]\n')
+    sweep = load_sweep(f)
+    out = tmp_path / "out"
+    EXECUTED.clear()
+    first = run_sweep(sweep, out, backend=Backend.SERIAL, fn=counting_trial, report=False)
+    assert sorted(EXECUTED) == sorted(t.trial_id for t in sweep.trials)
+    assert len(first.records) == 3 and not first.skipped
+    gone = sweep.trials[1].trial_id
+    (out / "trials" / f"{gone}.json").unlink()
+    EXECUTED.clear()
+    second = run_sweep(load_sweep(f), out, backend=Backend.SERIAL, fn=counting_trial, report=False)
+    assert [gone] == EXECUTED
+    assert second.ran == [gone] and sorted(second.skipped) == sorted(set(first.ran) - {gone})
+    assert [comparable(r) for r in second.records] == [comparable(r) for r in first.records]
+    EXECUTED.clear()
+    run_sweep(load_sweep(f), out, backend=Backend.SERIAL, fn=counting_trial, report=False)
+    assert EXECUTED == []
+
+
+def interrupting_trial(spec):
+    """run_trial, then a SIGINT as if typed at the terminal."""
+    record = run_trial(spec)
+    os.kill(os.getpid(), signal.SIGINT)
+    return record
+
+
+def test_sigint_stops_the_sweep_and_keeps_finished_trials(tmp_path, tiny_csv):
+    """A SIGINT ends the sweep after the running trial; the rest run on the next call."""
+    f = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [0, 1, 2]\n')
+    sweep = load_sweep(f)
+    out = tmp_path / "out"
+    stopped = run_sweep(sweep, out, backend=Backend.SERIAL, fn=interrupting_trial, report=False)
+    assert stopped.interrupted == "SIGINT"
+    assert stopped.ran == [sweep.trials[0].trial_id]
+    assert stopped.not_run == [t.trial_id for t in sweep.trials[1:]]
+    assert len(list((out / "trials").glob("*.json"))) == 1
+    EXECUTED.clear()
+    rest = run_sweep(sweep, out, backend=Backend.SERIAL, fn=counting_trial, report=False)
+    assert rest.interrupted is None and stopped.not_run == EXECUTED
+    assert len(rest.records) == 3
+
+
+def test_the_process_backend_gives_the_serial_records(tmp_path, three):
+    """Two worker processes (spawn) produce the same records as the serial run, timings aside."""
+    sweep = three["sweep"]
+    outcome = run_sweep(sweep, tmp_path / "out", backend=Backend.PROCESS, workers=2, report=False)
+    serial = [
+        json.loads((three["out"] / "trials" / f"{t.trial_id}.json").read_text())
+        for t in sweep.trials
+    ]
+    assert [comparable(r) for r in outcome.records] == [comparable(r) for r in serial]
+    assert len({r["worker"] for r in outcome.records}) >= 1
+    assert all(r["worker"] != serial[0]["worker"] for r in outcome.records)
+
+
+def test_a_ray_sweep_on_a_local_two_cpu_ray(tmp_path, three):
+    """A local Ray (2 CPUs, started and stopped by tandem) runs the trials like the serial run."""
+    ray = pytest.importorskip("ray", reason="ray is not installed (pip install 'ray>=2.11,<3')")
+    sweep = three["sweep"]
+    try:
+        outcome = run_sweep(sweep, tmp_path / "out", backend=Backend.RAY, workers=2, report=False)
+    except BackendUnavailableError as exc:
+        pytest.skip(f"Ray cannot start here: {exc}")
+    assert not ray.is_initialized()  # tandem started it, tandem stopped it
+    serial = [
+        json.loads((three["out"] / "trials" / f"{t.trial_id}.json").read_text())
+        for t in sweep.trials
+    ]
+    assert [comparable(r) for r in outcome.records] == [comparable(r) for r in serial]
