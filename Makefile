@@ -13,6 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
+	rm -rf runs/paper
 	$(BIN)/tandem experiment --paper --out runs/paper
 
 lint: $(STAMP)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -36,10 +37,11 @@ from tandem.control import (
     ControllerSettings,
     PathState,
     SolverName,
+    StepSettings,
     build_controller,
 )
 from tandem.errors import InvalidInputError
-from tandem.fixtures.base import Hardness
+from tandem.fixtures.base import Fixture, Hardness
 from tandem.hardware.interfaces import TIP_TOOL, DeviceError
 from tandem.io.runlog import RunLogObserver, RunLogWriter, write_json_atomic
 from tandem.kinematics import CDMModel, arm_model
@@ -50,6 +52,7 @@ from tandem.runtime.runner import Devices, GoalSource, Runner
 from tandem.runtime.supervisor import Supervisor, SupervisorSettings
 from tandem.sim.campaign import resolve_path
 from tandem.sim.experiment import SimTrial, build_trial, trial_result, true_calibration
+from tandem.sim.scene import Scene
 
 FloatArray = NDArray[np.float64]
 
@@ -61,6 +64,7 @@ _FIXTURE_KEYS = {
     "rcm": "fixtures.rcm_radius_mm",
     "axis_cone": "fixtures.axis_tolerance_deg",
     "wall": "fixtures.wall_depth_mm",
+    "lesion": "teleop.lesion (or --lesion) and teleop.margin_mm",
 }
 
 
@@ -107,16 +111,7 @@ class Session:
     def _open_sim(cls, cfg: RunConfig, cdm: CDMModel) -> Session:
         scene = scene_for(cfg)
         name, waypoints = resolve_path(cfg.run.path, cdm, scene)
-        source = cfg.calibration.source
-        if source == "truth":
-            calibration = true_calibration(scene, cdm)
-        elif source == "simulated":
-            from tandem.sim.calibrated import calibrate_setup
-
-            seed = cfg.calibration.seed if cfg.calibration.seed is not None else cfg.run.seed
-            calibration = calibrate_setup(scene, seed=seed, data=calibration_data(cfg)).calibration
-        else:
-            calibration = calibration_from_files(cfg, cdm)
+        calibration = sim_calibration(cfg, scene, cdm)
         settings = experiment_settings(cfg)
         trial = build_trial(
             waypoints,
@@ -147,60 +142,15 @@ class Session:
         calibration = calibration_from_files(cfg, cdm)
         anatomy = _anatomy_for(cfg)
         name, waypoints = resolve_path(cfg.run.path, cdm, anatomy)
-        arm_name = cfg.devices.arm.model if cfg.devices.arm.kind == "ur_rtde" else "ur5"
-        kin = calibration.kinematics(arm_name)
         steps = step_settings(cfg)
-        controller = build_controller(
-            kin,
-            p_rcm=calibration.p_rcm,
-            entry_axis=calibration.entry_axis,
-            mode=ControllerMode.parse(cfg.controller.mode),
-            fixtures=fixture_settings(cfg),
-            settings=ControllerSettings(solver=SolverName.parse(cfg.controller.solver)),
-        )
-        devices = open_devices(cfg)
         length = float(np.linalg.norm(np.diff(waypoints, axis=0), axis=1).sum())
-        limit = cfg.run.time_limit_s or 3.0 * length / steps.tip_speed_mps + 60.0
-        s = cfg.supervisor
-        runner = Runner(
-            devices=devices,
-            controller=controller,
-            goals=GoalSource(PathState.start(calibration.base_from_cup(waypoints))),
-            step_settings=steps,
-            supervisor=Supervisor(
-                kin,
-                controller.fixtures,
-                steps.dt,
-                SupervisorSettings(
-                    tracker_max_age_s=s.tracker_max_age_s,
-                    tracker_loss_stop_s=s.tracker_loss_stop_s,
-                    hold_stop_s=s.hold_stop_s,
-                ),
-            ),
-            T_base_ref=calibration.T_base_ref,
-            T_base_cup=calibration.T_base_cup,
-            time_limit_s=limit,
+        runner = hardware_runner(
+            cfg,
+            calibration,
+            GoalSource(PathState.start(calibration.base_from_cup(waypoints))),
+            steps=steps,
+            time_limit_s=cfg.run.time_limit_s or 3.0 * length / steps.tip_speed_mps + 60.0,
         )
-        meta = {
-            "kind": "hardware",
-            "path": name,
-            "seed": None,
-            "controller": cfg.controller.mode,
-            "config": cfg.model_dump(mode="json"),
-            "scene": {
-                "arm": arm_name,
-                "T_flange_cdmbase": calibration.T_flange_cdmbase,
-                "T_base_cup": calibration.T_base_cup,
-                "T_base_ref": calibration.T_base_ref,
-                "anatomy": dataclasses.asdict(anatomy),
-            },
-            "controller_calibration": {
-                "T_flange_cdmbase": calibration.T_flange_cdmbase,
-                "T_base_cup": calibration.T_base_cup,
-                "T_base_ref": calibration.T_base_ref,
-                "cdm": cdm.params.to_dict(),
-            },
-        }
         return cls(
             cfg,
             path_name=name,
@@ -208,7 +158,7 @@ class Session:
             calibration=calibration,
             runner=runner,
             trial=None,
-            meta=meta,
+            meta=hardware_meta(cfg, calibration, name),
         )
 
     # -- checking -------------------------------------------------------------------------------
@@ -339,8 +289,9 @@ class Session:
         log: RunLogObserver | None = None
         if out_dir is not None:
             writer = RunLogWriter(out_dir / f"run-{self.path_name}", self.meta, self.waypoints_cup)
+            self._log_opened(writer.directory)
             truth = self.trial.scorer.true_tip if self.trial is not None else None
-            log = RunLogObserver(writer, true_tip_cup=truth, close=False)
+            log = RunLogObserver(writer, true_tip_cup=truth, extra=self._log_extra(), close=False)
             extra.append(log)
         streamer = None
         if self.cfg.igtl.port is not None:
@@ -379,6 +330,14 @@ class Session:
         if outcome.error is not None:
             raise outcome.error
         return summary
+
+    def _log_opened(self, directory: Path) -> None:
+        """The run directory exists (subclasses add their files)."""
+        del directory
+
+    def _log_extra(self) -> Callable[[], tuple[FloatArray | None, FloatArray | None]] | None:
+        """The log's per-tick command and force columns (none for path following)."""
+        return None
 
     def _summary(
         self, outcome: RunOutcome, tracked: TrackedError | None, wall_s: float
@@ -420,6 +379,89 @@ class Session:
                 device.close()
             except Exception:
                 continue
+
+
+def sim_calibration(cfg: RunConfig, scene: Scene, cdm: CDMModel) -> SystemCalibration:
+    """The controller's calibration of a simulated setup (``calibration.source``)."""
+    source = cfg.calibration.source
+    if source == "truth":
+        return true_calibration(scene, cdm)
+    if source == "simulated":
+        from tandem.sim.calibrated import calibrate_setup
+
+        seed = cfg.calibration.seed if cfg.calibration.seed is not None else cfg.run.seed
+        return calibrate_setup(scene, seed=seed, data=calibration_data(cfg)).calibration
+    return calibration_from_files(cfg, cdm)
+
+
+def hardware_runner(
+    cfg: RunConfig,
+    calibration: SystemCalibration,
+    goals: GoalSource,
+    *,
+    steps: StepSettings,
+    time_limit_s: float | None,
+    extra_fixtures: Sequence[Fixture] = (),
+) -> Runner:
+    """The runner on the real devices the configuration names (connected here)."""
+    kin = calibration.kinematics(_arm_name(cfg))
+    controller = build_controller(
+        kin,
+        p_rcm=calibration.p_rcm,
+        entry_axis=calibration.entry_axis,
+        mode=ControllerMode.parse(cfg.controller.mode),
+        fixtures=fixture_settings(cfg),
+        settings=ControllerSettings(solver=SolverName.parse(cfg.controller.solver)),
+        extra_fixtures=extra_fixtures,
+    )
+    s = cfg.supervisor
+    return Runner(
+        devices=open_devices(cfg),
+        controller=controller,
+        goals=goals,
+        step_settings=steps,
+        supervisor=Supervisor(
+            kin,
+            controller.fixtures,
+            steps.dt,
+            SupervisorSettings(
+                tracker_max_age_s=s.tracker_max_age_s,
+                tracker_loss_stop_s=s.tracker_loss_stop_s,
+                hold_stop_s=s.hold_stop_s,
+            ),
+        ),
+        T_base_ref=calibration.T_base_ref,
+        T_base_cup=calibration.T_base_cup,
+        time_limit_s=time_limit_s,
+    )
+
+
+def hardware_meta(cfg: RunConfig, calibration: SystemCalibration, name: str) -> dict[str, Any]:
+    """The run log's metadata of a run on real devices."""
+    return {
+        "kind": "hardware",
+        "path": name,
+        "seed": None,
+        "controller": cfg.controller.mode,
+        "config": cfg.model_dump(mode="json"),
+        "scene": {
+            "arm": _arm_name(cfg),
+            "T_flange_cdmbase": calibration.T_flange_cdmbase,
+            "T_base_cup": calibration.T_base_cup,
+            "T_base_ref": calibration.T_base_ref,
+            "anatomy": dataclasses.asdict(_anatomy_for(cfg)),
+        },
+        "controller_calibration": {
+            "T_flange_cdmbase": calibration.T_flange_cdmbase,
+            "T_base_cup": calibration.T_base_cup,
+            "T_base_ref": calibration.T_base_ref,
+            "cdm": calibration.cdm.params.to_dict(),
+        },
+    }
+
+
+def _arm_name(cfg: RunConfig) -> str:
+    return cfg.devices.arm.model if cfg.devices.arm.kind == "ur_rtde" else "ur5"
 
 
 def open_devices(cfg: RunConfig) -> Devices:

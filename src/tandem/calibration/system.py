@@ -54,6 +54,11 @@ class SystemCalibration:
         T = self.T_base_cup
         return np.asarray(points_cup @ T[:3, :3].T + T[:3, 3], dtype=np.float64)
 
+    def cup_from_base(self, points_base: FloatArray) -> FloatArray:
+        """Base-frame points (…, 3) into the believed cup frame (the inverse of ``base_from_cup``)."""
+        T = self.T_base_cup
+        return np.asarray((points_base - T[:3, 3]) @ T[:3, :3], dtype=np.float64)
+
     def kinematics(self, arm_name: str) -> CoupledKinematics:
         """The believed kinematics of the arm ``arm_name`` with this CDM and F_Base."""
         return CoupledKinematics(arm_model(arm_name), self.cdm, self.T_flange_cdmbase)

@@ -33,11 +33,22 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"tandem {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
-    from tandem.cli import bench_cmd, calibrate_cmd, compare_cmd, experiment_cmd, run_cmd, view_cmd
+    from tandem.cli import (
+        bench_cmd,
+        calibrate_cmd,
+        compare_cmd,
+        experiment_cmd,
+        run_cmd,
+        sweep_cmd,
+        teleop_cmd,
+        view_cmd,
+    )
 
     experiment_cmd.add_parser(sub)
+    sweep_cmd.add_parser(sub)
     compare_cmd.add_parser(sub)
     run_cmd.add_parser(sub)
+    teleop_cmd.add_parser(sub)
     calibrate_cmd.add_parser(sub)
     view_cmd.add_parsers(sub)
     bench_cmd.add_parser(sub)
@@ -53,6 +64,14 @@ def _dispatch(args: argparse.Namespace, console: Console) -> int:
         from tandem.cli.compare_cmd import run_compare_command
 
         return run_compare_command(args, console)
+    if args.command == "sweep":
+        from tandem.cli.sweep_cmd import run_sweep_command
+
+        return run_sweep_command(args, console)
+    if args.command == "teleop":
+        from tandem.cli.teleop_cmd import run_teleop_command
+
+        return run_teleop_command(args, console)
     if args.command == "run":
         from tandem.cli.run_cmd import run_run_command
 

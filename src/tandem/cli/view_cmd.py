@@ -16,14 +16,18 @@ def add_parsers(sub: Any) -> None:
     """Register ``view`` and ``report``."""
     vw = sub.add_parser(
         "view",
-        help="replay a recorded run in the browser (3D)",
+        help="replay recorded runs in the browser (3D)",
         description="Serve a recorded run directory in the browser: the robot, the CDM, the cup, "
-        "the fixtures, the goal path and the tracked trace, with play/pause and a time slider. "
+        "the fixtures (highlighted while active), the goal path, the tracked trace and the "
+        "guidance force, with play/pause and a time slider. Given a campaign folder (the --out "
+        "of `tandem experiment`), a dropdown lists its runs and replays the one chosen. "
         "Positions are shown in the cup frame (origin at the centre of the screw hole, z along "
         "the entry axis into the cup). Ctrl-C stops it. Exit status: 0 stopped; 2 bad input (a "
         "damaged run directory, a port in use or an address that cannot be listened on).",
     )
-    vw.add_argument("run", help="a run directory (or a campaign folder: its first run)")
+    vw.add_argument(
+        "run", help="a run directory, or a campaign folder of them (a run selector is shown)"
+    )
     vw.add_argument(
         "--port", type=port, default=8080, help="port to listen on (0-65535; default 8080)"
     )
@@ -51,14 +55,12 @@ def add_parsers(sub: Any) -> None:
 
 def run_view_command(args: argparse.Namespace, console: Console) -> int:
     """Replay until Ctrl-C."""
-    from tandem.io.runlog import run_directories
     from tandem.runtime import signals
     from tandem.viz.viewer import replay
 
-    run = next(iter(run_directories([args.run])))
     with signals.catching():
         replay(
-            run,
+            args.run,
             host=args.host,
             port=args.port,
             on_ready=lambda url: console.print(f"tandem view: {url}  (Ctrl-C to stop)"),

@@ -182,6 +182,9 @@ def resolve_paths(config: RunConfig, base: Path) -> RunConfig:
 
     if config.run.path not in BUILTIN_PATHS:
         updates["run"] = config.run.model_copy(update={"path": _resolve(config.run.path, base)})
+    lesion = config.teleop.lesion
+    if lesion is not None and not lesion.strip().lower().startswith("synthetic"):
+        updates["teleop"] = config.teleop.model_copy(update={"lesion": _resolve(lesion, base)})
     tracker = config.devices.tracker
     if tracker.kind == "ndi":
         romfiles = [str(_resolve(r, base)) for r in tracker.romfiles]

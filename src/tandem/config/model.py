@@ -124,6 +124,48 @@ class IGTLSection(Section):
     rate_hz: float | None = Field(None, gt=0)
 
 
+class TeleopSection(Section):
+    """The surgeon's mode (``tandem teleop``)."""
+
+    max_speed_mm_s: float = Field(2.0, gt=0, le=20, description="commanded speeds are clamped")
+    lesion: str | None = Field(
+        None, description="a closed mesh (STL/PLY/OBJ, mm, cup frame), or synthetic[:SEED]"
+    )
+    lesion_transform_mm: list[list[float]] | None = Field(
+        None, description="4x4 from the mesh file's (CT) frame to the cup frame, translation mm"
+    )
+    lesion_lps: bool = Field(False, description="the mesh is in LPS (Slicer's files); flip to RAS")
+    margin_mm: float = Field(0.5, ge=0, le=5, description="the curette's radius")
+    sample_fractions: list[float] = Field(
+        default_factory=lambda: [0.5, 0.75, 1.0],
+        description="points along the CDM kept inside the lesion (fractions of its length)",
+    )
+    reach_mm: float = Field(
+        2.0, gt=0, le=10, description="coverage: wall within this of the tip centre counts"
+    )
+    start_mm: Vec3 | None = Field(
+        None, description="simulation: the tip's start in the cup frame (default: the home pose)"
+    )
+    start_cable_mm: float = Field(
+        1.0, ge=0, le=20, description="simulation: the cable at the home pose (without start_mm)"
+    )
+    time_limit_s: float | None = Field(None, gt=0, description="stop after this long")
+    stiffness_n_per_mm: float = Field(1.0, ge=0, le=100, description="guidance spring")
+    damping_n_per_mm_s: float = Field(0.5, ge=0, le=100, description="guidance damper")
+    relax_s: float = Field(0.2, gt=0, le=10)
+    force_limit_n: float = Field(3.0, gt=0, le=50)
+    deadman: bool = Field(False, description="devices with a button: hold it to move")
+
+    @model_validator(mode="after")
+    def _reach_beyond_radius(self) -> TeleopSection:
+        if self.reach_mm <= self.margin_mm:
+            raise ValueError(
+                f"reach_mm ({self.reach_mm}) must exceed margin_mm ({self.margin_mm}), the "
+                "curette's radius: the tip's centre never comes closer to the wall than that"
+            )
+        return self
+
+
 class SimTrackerSection(Section):
     """The simulated tracker (assumptions, docs/simulator.md)."""
 
@@ -172,6 +214,7 @@ class RunConfig(Section):
     supervisor: SupervisorSection = SupervisorSection()
     faults: FaultsSection = FaultsSection()
     igtl: IGTLSection = IGTLSection()
+    teleop: TeleopSection = TeleopSection()
     sim: SimSection = SimSection()
 
     @model_validator(mode="after")

@@ -23,7 +23,8 @@ from tandem.kinematics import CDMModel, CDMParameters
 FloatArray = NDArray[np.float64]
 
 
-def _png(fig: Any, path: Path) -> str:
+def png(fig: Any, path: Path) -> str:
+    """Save ``fig`` as a PNG at ``path``, close it; returns the file as base64."""
     import matplotlib.pyplot as plt
 
     fig.savefig(path, bbox_inches="tight", dpi=110)
@@ -64,7 +65,7 @@ def _plots(logs: list[RunLog], tracked: list[Tracked], stem: Path) -> dict[str, 
     ax.set_ylabel("tracked error [mm]")
     ax.legend(fontsize=7)
     p = stem.with_name(stem.name + "-error-time.png")
-    out["Error over time"] = (_png(fig, p), p)
+    out["Error over time"] = (png(fig, p), p)
 
     fig, ax = plt.subplots(figsize=(6, 3.2))
     pooled = np.concatenate([e for *_, e in data]) if data else np.zeros(0)
@@ -72,7 +73,7 @@ def _plots(logs: list[RunLog], tracked: list[Tracked], stem: Path) -> dict[str, 
     ax.set_xlabel("tracked error [mm]")
     ax.set_ylabel("samples")
     p = stem.with_name(stem.name + "-error-histogram.png")
-    out["Error histogram"] = (_png(fig, p), p)
+    out["Error histogram"] = (png(fig, p), p)
 
     fig, ax = plt.subplots(figsize=(6, 3.2))
     solve = np.concatenate([log.ticks["solve_time_us"].astype(float) for log in logs])
@@ -83,7 +84,10 @@ def _plots(logs: list[RunLog], tracked: list[Tracked], stem: Path) -> dict[str, 
     ax.set_xlabel("QP solve time per tick [µs]")
     ax.set_ylabel("ticks")
     p = stem.with_name(stem.name + "-solve-time.png")
-    out["Solve time"] = (_png(fig, p), p)
+    out["Solve time"] = (png(fig, p), p)
+
+    p = stem.with_name(stem.name + "-fixtures.png")
+    out["Active fixtures over time"] = (png(activity_figure(logs), p), p)
 
     meta = logs[0].meta
     anatomy = Anatomy(
@@ -107,6 +111,30 @@ def _plots(logs: list[RunLog], tracked: list[Tracked], stem: Path) -> dict[str, 
     return out
 
 
+def activity_figure(logs: list[RunLog]) -> Any:
+    """A figure with one row per fixture and run: a mark on every tick the fixture was active."""
+    import matplotlib.pyplot as plt
+
+    rows: list[tuple[str, FloatArray]] = []
+    for log in logs:
+        t = log.ticks["time_s"].astype(np.float64)
+        active = [str(a).split(";") for a in log.ticks.get("active", [])]
+        names = sorted({n for a in active for n in a if n})
+        for name in names:
+            hit = np.array([name in a for a in active], dtype=bool)
+            label = name if len(logs) == 1 else f"{log.directory.name}: {name}"
+            rows.append((label, t[hit] - (t[0] if t.size else 0.0)))
+    fig, ax = plt.subplots(figsize=(8, 0.9 + 0.28 * max(len(rows), 1)))
+    for i, (_, when) in enumerate(rows):
+        ax.plot(when, np.full(when.size, i), "|", ms=6, color="tab:red", alpha=0.6)
+    ax.set_yticks(range(len(rows)), [label for label, _ in rows], fontsize=7)
+    ax.set_ylim(-0.7, max(len(rows), 1) - 0.3)
+    ax.set_xlabel("time since the start of the run [s]")
+    if not rows:
+        ax.set_title("no fixture was active")
+    return fig
+
+
 def _table_one(logs: list[RunLog]) -> str:
     parts = []
     for path in dict.fromkeys(log.meta["path"] for log in logs):
@@ -122,32 +150,10 @@ def _table_one(logs: list[RunLog]) -> str:
     return "".join(parts)
 
 
-def write_report(run_dirs: list[Path], out: Path) -> list[Path]:
-    """Write the HTML report and its PNG figures; returns the files written."""
-    logs = [RunLog.read(d) for d in run_dirs]
-    out.parent.mkdir(parents=True, exist_ok=True)
-    stem = out.with_suffix("")
-    tracked = [log.tracked_errors() for log in logs]
-    plots = _plots(logs, tracked, stem)
-    pooled = np.concatenate([e for *_, e in tracked])
-    test = upper_bound_test(pooled).describe() if pooled.size > 1 else "Too few tracked samples."
-    incomplete = [log.directory.name for log in logs if log.meta.get("status") != "complete"]
-    warn = (
-        f"<p class='warn'>Runs that did not complete: {html.escape(', '.join(incomplete))}</p>"
-        if incomplete
-        else ""
-    )
-    figures = "".join(
-        f"<h2>{html.escape(title)}</h2><img alt='{html.escape(title)}' src='data:image/png;base64,{b64}'>"
-        for title, (b64, _) in plots.items()
-    )
-    runs = "".join(
-        f"<li>{html.escape(log.directory.name)}: {html.escape(str(log.meta.get('status')))}, "
-        f"{len(log)} ticks, seed {log.meta.get('seed')}</li>"
-        for log in logs
-    )
-    page = f"""<!doctype html>
-<html lang="en"><head><meta charset="utf-8"><title>tandem report</title>
+def page(title: str, body: str) -> str:
+    """A self-contained HTML page in the report's style."""
+    return f"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}</title>
 <style>
 body {{ font-family: system-ui, sans-serif; margin: 2em auto; max-width: 60em; }}
 table {{ border-collapse: collapse; margin: 0.5em 0 1.5em; }}
@@ -156,15 +162,53 @@ th:first-child {{ text-align: left; }}
 img {{ max-width: 100%; }}
 .warn {{ color: #a00; }}
 </style></head><body>
-<h1>tandem run report</h1>
+{body}
+</body></html>
+"""
+
+
+def figures_html(plots: dict[str, tuple[str, Path]]) -> str:
+    """Each figure under its title, embedded."""
+    return "".join(
+        f"<h2>{html.escape(title)}</h2><img alt='{html.escape(title)}' src='data:image/png;base64,{b64}'>"
+        for title, (b64, _) in plots.items()
+    )
+
+
+def write_report(run_dirs: list[Path], out: Path) -> list[Path]:
+    """Write the HTML report and its PNG figures; returns the files written.
+
+    Teleoperation runs get their own page (:func:`tandem.report.teleop.write_teleop_report`).
+    """
+    logs = [RunLog.read(d) for d in run_dirs]
+    if any(log.meta.get("teleop") for log in logs):
+        from tandem.report.teleop import write_teleop_report
+
+        return write_teleop_report(logs, out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    stem = out.with_suffix("")
+    tracked = [log.tracked_errors() for log in logs]
+    plots = _plots(logs, tracked, stem)
+    pooled = np.concatenate([e for *_, e in tracked])
+    test = upper_bound_test(pooled).describe() if pooled.size > 1 else "Too few tracked samples."
+    incomplete = [log.directory.name for log in logs if log.meta.get("status") != "completed"]
+    warn = (
+        f"<p class='warn'>Runs that did not complete: {html.escape(', '.join(incomplete))}</p>"
+        if incomplete
+        else ""
+    )
+    runs = "".join(
+        f"<li>{html.escape(log.directory.name)}: {html.escape(str(log.meta.get('status')))}, "
+        f"{len(log)} ticks, seed {log.meta.get('seed')}</li>"
+        for log in logs
+    )
+    body = f"""<h1>tandem run report</h1>
 {warn}
 <h2>Summary of CDM tip errors (cf. paper Table I)</h2>
 {_table_one(logs)}
 <p>{html.escape(test)}</p>
-{figures}
+{figures_html(plots)}
 <h2>Runs</h2><ul>{runs}</ul>
-<p>Made by tandem from {len(logs)} run director{"y" if len(logs) == 1 else "ies"}.</p>
-</body></html>
-"""
-    out.write_text(page)
+<p>Made by tandem from {len(logs)} run director{"y" if len(logs) == 1 else "ies"}.</p>"""
+    out.write_text(page("tandem report", body))
     return [out, *(p for _, p in plots.values())]

@@ -55,7 +55,7 @@ class SetupCalibration:
     calibration: SystemCalibration
     pivot: PivotResult
     handeye: HandEyeResult
-    cdm_fit: CDMFitResult
+    cdm_fit: CDMFitResult | None
     f_base_error_mm: float
     f_base_error_deg: float
     f_tr_error_mm: float
@@ -73,9 +73,15 @@ class SetupCalibration:
             "pivot_rms_mm": self.pivot.rms_m * 1e3,
             "handeye_rms_mm": self.handeye.rms_m * 1e3,
             "handeye_rms_deg": float(np.rad2deg(self.handeye.rms_rad)),
-            "cdm_degree": self.cdm_fit.degree,
-            "cdm_rms_mm": self.cdm_fit.rms_m * 1e3,
-            "cdm_max_mm": self.cdm_fit.max_m * 1e3,
+            **(
+                {
+                    "cdm_degree": self.cdm_fit.degree,
+                    "cdm_rms_mm": self.cdm_fit.rms_m * 1e3,
+                    "cdm_max_mm": self.cdm_fit.max_m * 1e3,
+                }
+                if self.cdm_fit is not None
+                else {}
+            ),
             **self.uncertainty_summary(),
         }
 
@@ -99,17 +105,26 @@ def calibrate_setup(
     seed: int,
     data: CalibrationDataParameters | None = None,
     truth: TruthCDMParameters | None = None,
+    cdm: CDMModel | None = None,
 ) -> SetupCalibration:
-    """Simulate the three calibration runs with their noise and calibrate from them."""
+    """Simulate the three calibration runs with their noise and calibrate from them.
+
+    ``cdm`` skips the CDM calibration run and uses that model, with no uncertainty in its
+    straight length (``cdm_fit`` is then None).
+    """
     rng = np.random.default_rng(seed)
     data = data or CalibrationDataParameters()
     flange, jig = handeye_poses(scene, rng, data)
     he = hand_eye(flange, jig)
     digitizer = pivot_poses(scene, rng, data)
     piv = pivot_calibration(digitizer)
-    cable, tips = cdm_samples(rng, truth, data)
-    fit = fit_cdm(cable, tips)
-    model = CDMModel(fit.params)
+    fit = None
+    if cdm is None:
+        cable, tips = cdm_samples(rng, truth, data)
+        fit = fit_cdm(cable, tips)
+        model = CDMModel(fit.params)
+    else:
+        model = cdm
     T_ref_cup_true = invert(scene.T_base_ref) @ scene.T_base_cup
     uncertainty = fixture_uncertainty(
         X=he.T_flange_jig,
@@ -120,7 +135,9 @@ def calibrate_setup(
         entry_axis_ref=T_ref_cup_true[:3, 2],
         T_jig_cdmbase=jig_to_cdmbase(model),
         insertion_m=scene.insertion_m,
-        straight_length_sd_m=straight_length_sd(fit.rms_m, fit.degree, fit.n_samples),
+        straight_length_sd_m=(
+            straight_length_sd(fit.rms_m, fit.degree, fit.n_samples) if fit is not None else 0.0
+        ),
     )
     calibration = compose(
         cdm=model,

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,10 +34,12 @@ from tandem.control import (
 )
 from tandem.control.estimation import AdaptiveFeedback, AdaptiveSettings
 from tandem.control.goals import PathTracker
+from tandem.fixtures.base import Fixture
+from tandem.hardware.interfaces import Pacer
 from tandem.kinematics import CDMModel, CoupledKinematics, arm_model
 from tandem.kinematics.ik import solve_flange_pose
 from tandem.kinematics.transforms import invert, make_transform
-from tandem.runtime.events import Observer, RunOutcome
+from tandem.runtime.events import LoopTiming, Observer, RunOutcome
 from tandem.runtime.runner import Devices, GoalSource, Runner
 from tandem.runtime.supervisor import Supervisor, SupervisorSettings
 from tandem.sim.scene import Scene, default_scene
@@ -51,6 +53,7 @@ __all__ = [
     "VIOLATION_TOLERANCE",
     "ExperimentSettings",
     "SimTrial",
+    "TrialParts",
     "TrialResult",
     "build_trial",
     "run_trial",
@@ -99,6 +102,7 @@ class TrialResult:
     fixture_active_ticks: dict[str, int] = field(default_factory=dict)
     fixture_min_true_margin: dict[str, float] = field(default_factory=dict)
     controller: str = ControllerMode.TANDEM.value
+    timing: LoopTiming | None = field(default=None, compare=False)  # where the loop's time went
 
     @property
     def waypoints_total(self) -> int:
@@ -167,6 +171,28 @@ def start_configuration(scene: Scene, cdm: CDMModel, first_waypoint_cup: FloatAr
     return np.concatenate([q_arm, [cable]])
 
 
+@dataclass(frozen=True)
+class TrialParts:
+    """What a trial other than path following changes (all optional).
+
+    Attributes:
+        q0: (7,) the start configuration (default: the model tip on the first waypoint).
+        goals: makes the goal source from the controller's calibration (default: the path).
+        fixtures: extra fixtures for the controller (in its believed geometry).
+        judge: the same fixtures in the true geometry (they score violations).
+        pacer: wraps the simulated world's clock (e.g. to run in real time).
+        time_limit_s: the run's time limit (default: from the path's length).
+
+    """
+
+    q0: FloatArray | None = None
+    goals: Callable[[SystemCalibration], GoalSource] | None = None
+    fixtures: Sequence[Fixture] = ()
+    judge: Sequence[Fixture] = ()
+    pacer: Callable[[SimWorld], Pacer] | None = None
+    time_limit_s: float | None = None
+
+
 @dataclass
 class SimTrial:
     """A trial ready to run: the runner on simulated devices, and its scorer."""
@@ -187,15 +213,25 @@ def build_trial(
     calibration: SystemCalibration | None = None,
     cdm: CDMModel | None = None,
     observers: Sequence[Observer] = (),
+    parts: TrialParts | None = None,
 ) -> SimTrial:
-    """The runner, the simulated world and the scorer of one trial (nothing runs yet)."""
+    """The runner, the simulated world and the scorer of one trial (nothing runs yet).
+
+    ``parts`` replaces the path's goal, start pose and time limit and adds fixtures (the surgeon's
+    mode: an operator's goal source and a lesion).
+    """
     scene = scene or default_scene()
     cfg = settings or ExperimentSettings()
     kin_true = scene.kinematics(cdm)
     calib = calibration or true_calibration(scene, kin_true.cdm)
     kin = CoupledKinematics(kin_true.arm, calib.cdm, calib.T_flange_cdmbase)
     dt = cfg.step.dt
-    q0 = start_configuration(scene, calib.cdm, waypoints_cup[0])
+    extra = parts or TrialParts()
+    q0 = (
+        np.asarray(extra.q0, dtype=np.float64)
+        if extra.q0 is not None
+        else start_configuration(scene, calib.cdm, waypoints_cup[0])
+    )
     world = SimWorld(
         kin_true,
         np.asarray(scene.T_base_ref),
@@ -211,23 +247,36 @@ def build_trial(
         mode=cfg.mode,
         fixtures=cfg.fixtures.tightened(calib.margins(cfg.fixtures.calibration_confidence)),
         settings=cfg.controller,
+        extra_fixtures=extra.fixtures,
     )
     # The true fixtures, on true geometry, score violations.
-    judge = paper_fixtures(
-        kin_true, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis, settings=cfg.fixtures
+    judge = [
+        *paper_fixtures(
+            kin_true, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis, settings=cfg.fixtures
+        ),
+        *extra.judge,
+    ]
+    scorer = TrialScorer(
+        world, judge, np.asarray(scene.T_base_cup), from_start=extra.goals is not None
     )
-    scorer = TrialScorer(world, judge, np.asarray(scene.T_base_cup))
     length = float(np.linalg.norm(np.diff(waypoints_cup, axis=0), axis=1).sum())
+    limit = cfg.timeout_factor * (length / cfg.step.tip_speed_mps) + 60.0
     runner = Runner(
-        devices=Devices(world.arm, world.cable, world.tracker, world),
+        devices=Devices(
+            world.arm, world.cable, world.tracker, extra.pacer(world) if extra.pacer else world
+        ),
         controller=controller,
-        goals=GoalSource(path_goal(calib.base_from_cup(waypoints_cup), cfg)),
+        goals=(
+            extra.goals(calib)
+            if extra.goals is not None
+            else GoalSource(path_goal(calib.base_from_cup(waypoints_cup), cfg))
+        ),
         step_settings=cfg.step,
         supervisor=Supervisor(kin, controller.fixtures, dt, cfg.supervisor),
         T_base_ref=calib.T_base_ref,
         T_base_cup=calib.T_base_cup,
         observers=[scorer, *observers],
-        time_limit_s=cfg.timeout_factor * (length / cfg.step.tip_speed_mps) + 60.0,
+        time_limit_s=extra.time_limit_s if extra.time_limit_s is not None else limit,
         feedback=adaptive_feedback(cfg.jacobian, cfg.adaptive, cfg.fixtures),
     )
     return SimTrial(runner, world, scorer, controller, calib)
@@ -298,6 +347,7 @@ def trial_result(
         fixture_active_ticks=dict(sc.active_ticks),
         fixture_min_true_margin=dict(sc.min_margins),
         controller=mode.value,
+        timing=outcome.timing,
     )
 
 

@@ -1,4 +1,4 @@
-"""The paper's figures as PNG files (matplotlib, headless): Fig. 7 workspace and Fig. 9 paths.
+"""Figures as PNG files (matplotlib, headless): Fig. 7 workspace, Fig. 9 paths, lesion coverage.
 
 Everything is drawn in the cup frame, in millimetres.
 """
@@ -10,9 +10,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 from numpy.typing import NDArray
 
 from tandem.anatomy import Anatomy
+from tandem.errors import InvalidInputError
 from tandem.kinematics import CDMModel
 
 FloatArray = NDArray[np.float64]
@@ -161,6 +163,68 @@ def figure9_paths(
     _equal_aspect(ax, np.vstack(pts))
     ax.set_title("Goal paths (black) and tracked CDM tip (cf. paper Fig. 9)")
     ax.view_init(elev=35, azim=-50)
+    out = Path(path)
+    fig.savefig(out, bbox_inches="tight")
+    plt.close(fig)
+    return out
+
+
+def figure_lesion_coverage(
+    path: str | Path,
+    *,
+    vertices_cup_m: npt.ArrayLike,
+    faces: npt.ArrayLike,
+    covered: npt.ArrayLike,
+    trace_cup_m: npt.ArrayLike,
+    fraction: float | None = None,
+) -> Path:
+    """The lesion wall coloured by coverage (grey → green) with the tip trace, in 3D.
+
+    Args:
+        path: PNG file to write.
+        vertices_cup_m: (V, 3) lesion vertices, cup frame [m].
+        faces: (F, 3) vertex indices.
+        covered: (V,) bool, or float in [0, 1]: how much of each vertex the tip has reached.
+        trace_cup_m: (M, 3) tip positions [m] (may be empty).
+        fraction: the covered share of the wall's area for the title (default: from
+            ``covered``, weighted by the faces' areas).
+
+    Returns:
+        ``path``.
+
+    """
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import LinearSegmentedColormap
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # type: ignore[import-untyped]
+
+    from tandem.viz.lesion_layer import COVERED_COLOR, UNCOVERED_COLOR, check_mesh
+
+    v, f = check_mesh(vertices_cup_m, faces)
+    c = np.clip(np.nan_to_num(np.asarray(covered, dtype=np.float64).reshape(-1)), 0.0, 1.0)
+    if c.shape != (len(v),):
+        raise InvalidInputError(f"covered must have one value per vertex ({len(v)}); got {c.shape}")
+    trace = np.asarray(trace_cup_m, dtype=np.float64).reshape(-1, 3) * 1e3
+    fig, ax = _axes3d()
+    cmap = LinearSegmentedColormap.from_list(
+        "coverage", [np.array(UNCOVERED_COLOR) / 255, np.array(COVERED_COLOR) / 255]
+    )
+    vm = v * 1e3
+    face_value = c[f].mean(axis=1)
+    poly = Poly3DCollection(vm[f], facecolors=cmap(face_value), edgecolors="none", alpha=0.35)
+    ax.add_collection3d(poly)
+    if len(trace):
+        ax.plot(trace[:, 0], trace[:, 1], trace[:, 2], color="tab:red", lw=1.0, label="tip trace")
+        ax.legend(loc="upper left", fontsize=7)
+    sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0.0, 100.0))
+    fig.colorbar(sm, ax=ax, shrink=0.6, pad=0.12, label="covered [%]")
+    tri = vm[f]
+    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    share = 100.0 * (
+        float(area @ face_value / max(float(area.sum()), 1e-12)) if fraction is None else fraction
+    )
+    ax.set_title(f"Lesion wall reached by the tip: {share:.0f} % of its area")
+    _equal_aspect(ax, np.vstack([vm, trace]) if len(trace) else vm)
+    ax.view_init(elev=25, azim=-55)
     out = Path(path)
     fig.savefig(out, bbox_inches="tight")
     plt.close(fig)

@@ -73,3 +73,42 @@ def plane(centre: FloatArray, normal: FloatArray, half_size: float) -> tuple[Flo
         centre + half_size * (a * u + b * w) for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1))
     ]
     return np.array(corners), np.array([(0, 1, 2), (0, 2, 3)], dtype=np.int32)
+
+
+def solid_cylinder(radius: float, z0: float, z1: float, n: int = 24) -> tuple[FloatArray, IntArray]:
+    """Closed cylinder (side and both caps) around the z axis from ``z0`` to ``z1``."""
+    v, f = cylinder(radius, z0, z1, n)
+    f = f[:, ::-1]  # outward normals (the open cylinder's winding faces in)
+    centres = np.array([[0.0, 0.0, z0], [0.0, 0.0, z1]])
+    c0, c1 = 2 * n, 2 * n + 1
+    caps = [(c0, (i + 1) % n, i) for i in range(n)] + [
+        (c1, n + i, n + (i + 1) % n) for i in range(n)
+    ]
+    return np.vstack([v, centres]), np.vstack([f, np.array(caps, dtype=np.int32)])
+
+
+def frame_along(direction: FloatArray) -> FloatArray:
+    """(3, 3) rotation whose z column is the unit vector of ``direction`` (x, y completed)."""
+    z = np.asarray(direction, dtype=np.float64) / np.linalg.norm(direction)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    return np.column_stack([x, np.cross(z, x), z])
+
+
+def tube(p0: FloatArray, p1: FloatArray, radius: float, n: int = 24) -> tuple[FloatArray, IntArray]:
+    """Closed cylinder of ``radius`` from point ``p0`` to point ``p1`` (a link between joints)."""
+    p0, p1 = np.asarray(p0, dtype=np.float64), np.asarray(p1, dtype=np.float64)
+    length = float(np.linalg.norm(p1 - p0))
+    v, f = solid_cylinder(radius, 0.0, length, n)
+    return v @ frame_along(p1 - p0).T + p0, f
+
+
+def merge(parts: list[tuple[FloatArray, IntArray]]) -> tuple[FloatArray, IntArray]:
+    """One mesh of several (faces re-indexed)."""
+    vs, fs, offset = [], [], 0
+    for v, f in parts:
+        vs.append(v)
+        fs.append(f + offset)
+        offset += v.shape[0]
+    return np.vstack(vs), np.vstack(fs).astype(np.int32)

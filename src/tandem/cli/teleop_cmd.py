@@ -1,0 +1,190 @@
+"""``tandem teleop``: the surgeon's mode, on the devices of a configuration (simulated or real)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+from tandem.cli.common import add_run_options, output_dir, output_file, port, run_overrides
+from tandem.errors import TandemError
+
+
+def add_parser(sub: Any) -> None:
+    """Register ``teleop``."""
+    tp = sub.add_parser(
+        "teleop",
+        help="teleoperate the CDM tip inside a lesion, with every fixture hard and haptic guidance",
+        description="The surgeon's mode: each tick the operator's commanded tip velocity (cup "
+        "frame, clamped to teleop.max_speed_mm_s) is the goal of the same QP as path following, "
+        "with every fixture hard; a lesion mesh keeps the tip and points along the CDM inside "
+        "the cavity; the guidance force (what the fixtures blocked) goes back to a force-capable "
+        "device. Exit status: 0 completed, 1 stopped, 2 bad input (nothing moved), 130 "
+        "interrupted.",
+    )
+    tp.add_argument("--config", help="the run configuration (TOML); default: the simulator")
+    tp.add_argument(
+        "--input",
+        required=True,
+        metavar="DEVICE",
+        help="spacemouse, touch (Geomagic Touch: input and force), keyboard, browser (a "
+        "draggable handle at the tip of the live view) or script:FILE.csv (t_s,vx_mm_s,vy_mm_s,"
+        "vz_mm_s in the cup frame)",
+    )
+    tp.add_argument(
+        "--lesion",
+        metavar="FILE",
+        help="the lesion: a closed mesh (STL, PLY or OBJ; mm, cup frame, see teleop."
+        "lesion_transform_mm and teleop.lesion_lps for CT coordinates) or synthetic[:SEED]",
+    )
+    tp.add_argument("--out", help="a new directory for the run directory (meta, ticks, lesion)")
+    tp.add_argument(
+        "--json",
+        dest="json_file",
+        help="write the summary (status, stop_reason, violations, lesion penetration and "
+        "contact, velocity tracking, guidance force, coverage); written on every exit path",
+    )
+    tp.add_argument(
+        "--no-figures",
+        action="store_true",
+        help="do not write the report (report.html in --out: coverage, speed, force, fixtures)",
+    )
+    tp.add_argument(
+        "--igtl", type=port, metavar="PORT", help="stream Flange, CDMBase and Tip to 3D Slicer"
+    )
+    tp.add_argument("--igtl-host", help="address the OpenIGTLink server binds (default 127.0.0.1)")
+    tp.add_argument(
+        "--view",
+        action="store_true",
+        help="show the run live in the browser (implied by --input browser)",
+    )
+    tp.add_argument("--port", type=port, default=8080, help="port of the live view (default 8080)")
+    tp.add_argument("--host", default="127.0.0.1", help="address of the live view")
+    tp.add_argument(
+        "--real-time",
+        action="store_true",
+        help="simulated devices run at the wall clock's pace (the default for every input but "
+        "a script)",
+    )
+    tp.add_argument(
+        "--time-limit-s",
+        type=float,
+        metavar="S",
+        help="stop after this long [teleop.time_limit_s] (default: a script's length + 30 s, "
+        "else none)",
+    )
+    add_run_options(tp)
+
+
+def _overrides(args: argparse.Namespace) -> list[str]:
+    out = []
+    if args.lesion is not None:
+        out.append(f"teleop.lesion={json.dumps(args.lesion)}")
+    if args.time_limit_s is not None:
+        out.append(f"teleop.time_limit_s={args.time_limit_s!r}")
+    if args.igtl is not None:
+        out.append(f"igtl.port={args.igtl}")
+    if args.igtl_host is not None:
+        out.append(f"igtl.host={json.dumps(args.igtl_host)}")
+    return out + run_overrides(args)
+
+
+def run_teleop_command(args: argparse.Namespace, console: Console) -> int:
+    """Open the input, build the run, run it; the JSON summary is written on every exit path."""
+    from tandem.config import load_config
+    from tandem.runtime import signals
+    from tandem.teleop.inputs import InputKind, open_input, parse_input_spec
+    from tandem.teleop.session import TeleopSession, input_settings
+
+    cfg = load_config(args.config, _overrides(args))
+    kind, _ = parse_input_spec(args.input)
+    json_file = output_file(args.json_file, "--json")
+    view = args.view or kind is InputKind.BROWSER
+    if view:
+        from tandem.viz.scene_view import check_bindable
+
+        check_bindable(args.host, args.port)
+    existed = args.out is not None and Path(args.out).exists()
+    out_dir = output_dir(args.out, "--out")
+    real_time = args.real_time or kind is not InputKind.SCRIPT
+    with signals.catching():
+        session: TeleopSession | None = None
+        live = None
+        try:
+            device = open_input(args.input, **input_settings(args.input, cfg))
+            try:
+                session = TeleopSession.open_teleop(cfg, device, real_time=real_time)
+            except BaseException:
+                device.close()
+                raise
+            observers = []
+            if view:
+                from tandem.teleop.live import open_live_view
+
+                live, observer = open_live_view(session, host=args.host, port=args.port)
+                console.print(f"live view: {live.view.url}")
+                observers.append(observer)
+            if kind is not InputKind.SCRIPT:
+                console.print(_hint(kind))
+            summary = session.run(
+                out_dir=out_dir, json_file=json_file, console=console, observers=observers
+            )
+        except TandemError:
+            if out_dir is not None and not existed and not any(out_dir.iterdir()):
+                out_dir.rmdir()  # nothing ran: leave no empty directory behind
+            raise
+        finally:
+            if session is not None:
+                session.close()
+            if live is not None:
+                live.view.stop()
+    _print_summary(console, summary)
+    if out_dir is not None and summary.get("run_directory") and not args.no_figures:
+        from tandem.report import write_report
+
+        report = write_report([Path(summary["run_directory"])], out_dir / "report.html")
+        console.print(f"Report: {report[0]}")
+    if summary["status"] == "completed":
+        return 0
+    if summary["status"] == "interrupted":
+        return 130
+    return 1
+
+
+def _hint(kind: Any) -> str:
+    from tandem.teleop.inputs import InputKind
+
+    return {
+        InputKind.BROWSER: "drag the handle at the tip in the live view; Ctrl-C ends the run",
+        InputKind.KEYBOARD: "w/s a/d r/f move the tip along x, y, z; space engages; q ends",
+        InputKind.SPACEMOUSE: "push the cap to move the tip; Ctrl-C ends the run",
+        InputKind.TOUCH: "hold the stylus button and move it; Ctrl-C ends the run",
+    }.get(kind, "Ctrl-C ends the run")
+
+
+def _print_summary(console: Console, summary: dict[str, Any]) -> None:
+    t = Table(title=f"tandem teleop: {summary['status']}")
+    t.add_column("")
+    t.add_column("value", justify="right")
+    for key in (
+        "stop_reason",
+        "duration_s",
+        "constraint_violations",
+        "lesion_max_penetration_mm",
+        "lesion_contact_ticks",
+        "mean_velocity_tracking_error_mm_s",
+        "max_guidance_force_n",
+        "coverage_fraction",
+        "tip_travel_mm",
+    ):
+        value = summary.get(key)
+        text = f"{value:.3f}" if isinstance(value, float) else str(value)
+        t.add_row(key, text)
+    console.print(t)
+    for key in ("json_file", "run_directory"):
+        if summary.get(key):
+            console.print(f"wrote {summary[key]}")

@@ -1,0 +1,163 @@
+"""Haptic guidance from each tick's QP: push the surgeon's hand back toward what the fixtures allow.
+
+The QP follows the commanded tip motion as far as every hard fixture lets it. What it could *not*
+do is the blocked part of the command, as a velocity (cup frame):
+
+    u = (dx_requested - dx_achieved) / dt,   dx_achieved = J_p dq   (the QP's own tip motion).
+
+In free motion (no fixture active) ``u`` is zero to solver precision and so is the force. While a
+fixture is active, the blocked command accumulates into a virtual penetration ``x`` (how far the
+surgeon's command has pushed past what the fixtures allow), which relaxes with time constant
+``τ`` once the command stops pushing; the force is a spring on ``x`` and a damper on ``u``,
+capped at the device's limit:
+
+    x ← x + u dt  (fixture active),   x ← x e^(-dt/τ)  (otherwise),
+    F = -(K x + B u),   |F| ≤ F_max,
+
+``-u`` and ``-x`` point from the blocked command back toward the achievable motion, i.e. back into
+the safe set. ``K`` [N/m], ``B`` [N per m/s], ``τ`` [s] and ``F_max`` [N] come from the
+configuration; a small dead band on ``u`` keeps the solver's rounding from buzzing the device.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tandem._validate import positive
+from tandem.runtime.events import RunContext, RunOutcome, TickEvent
+from tandem.teleop.inputs import InputDevice
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class GuidanceSettings:
+    """The guidance law's gains and limits (defaults sized for a Geomagic Touch, ~3.3 N peak).
+
+    Attributes:
+        stiffness_n_per_m: K, force per metre of virtual penetration (1000 = 1 N per mm).
+        damping_n_s_per_m: B, force per blocked velocity (500 = 0.5 N per mm/s).
+        relax_s: τ, how fast the penetration relaxes once the command no longer pushes [s].
+        force_limit_n: F_max.
+        deadband_mps: blocked velocities below this count as none.
+
+    """
+
+    stiffness_n_per_m: float = 1000.0
+    damping_n_s_per_m: float = 500.0
+    relax_s: float = 0.2
+    force_limit_n: float = 3.0
+    deadband_mps: float = 1e-6
+
+    def __post_init__(self) -> None:
+        positive("stiffness_n_per_m", self.stiffness_n_per_m, allow_zero=True)
+        positive("damping_n_s_per_m", self.damping_n_s_per_m, allow_zero=True)
+        positive("relax_s", self.relax_s)
+        positive("force_limit_n", self.force_limit_n)
+        positive("deadband_mps", self.deadband_mps, allow_zero=True)
+
+
+class Guidance:
+    """The guidance force, tick by tick (stateful: the virtual penetration)."""
+
+    def __init__(self, settings: GuidanceSettings | None = None) -> None:
+        self.settings = settings or GuidanceSettings()
+        self.penetration_m = np.zeros(3)
+        self.force_n = np.zeros(3)
+        self.max_force_n = 0.0
+
+    def update(
+        self,
+        requested_cup_m: FloatArray,
+        achieved_cup_m: FloatArray,
+        dt: float,
+        *,
+        fixture_active: bool,
+    ) -> FloatArray:
+        """The force (3,) [N] in the cup frame for one tick's requested and achieved tip motion."""
+        s = self.settings
+        u = (np.asarray(requested_cup_m, dtype=np.float64) - achieved_cup_m) / dt
+        pushing = fixture_active and float(np.linalg.norm(u)) >= s.deadband_mps
+        if pushing:
+            self.penetration_m = self.penetration_m + u * dt
+        else:
+            u = np.zeros(3)
+            self.penetration_m = self.penetration_m * math.exp(-dt / s.relax_s)
+        f = -(s.stiffness_n_per_m * self.penetration_m + s.damping_n_s_per_m * u)
+        norm = math.sqrt(float(f @ f))
+        if norm > s.force_limit_n:
+            f = f * (s.force_limit_n / norm)
+            norm = s.force_limit_n
+        if norm < 1e-9:
+            f, norm = np.zeros(3), 0.0
+        self.force_n = f
+        self.max_force_n = max(self.max_force_n, norm)
+        return f
+
+
+class GuidanceObserver:
+    """Runner observer: each tick's guidance force from its QP, rendered on the input device.
+
+    The requested tip motion is the operator's (``v dt``, the goal's ``commanded_m``; else the
+    step's objective); the achieved one is the QP's own ``J_p dq`` at the believed state (zero
+    when the step was held).
+    A fixture counts as pushing back when one is active, or when a requested motion was held.
+
+    Args:
+        guidance: the guidance law (its state: the virtual penetration).
+        device: the operator's input; its :meth:`render_force` receives the force.
+        T_base_cup: the believed cup frame (forces are in it).
+        dt: the control period [s].
+
+    """
+
+    def __init__(
+        self, guidance: Guidance, device: InputDevice, T_base_cup: FloatArray, dt: float
+    ) -> None:
+        self.guidance = guidance
+        self.device = device
+        self._R_cup_base = np.asarray(T_base_cup, dtype=np.float64)[:3, :3].T
+        self.dt = positive("dt", dt)
+        self.contact_ticks = 0
+
+    @property
+    def force_n(self) -> FloatArray:
+        """The last tick's force (3,) [N], cup frame."""
+        return self.guidance.force_n
+
+    def on_start(self, context: RunContext) -> None:
+        """No force before the first tick."""
+        del context
+        self.device.render_force(np.zeros(3))
+
+    def on_tick(self, tick: TickEvent) -> None:
+        """Compute and render the tick's force."""
+        step = tick.step
+        commanded = getattr(step.goal, "commanded_m", None)
+        requested = commanded if commanded is not None else step.request
+        if requested is None:
+            requested = np.zeros(3)
+        state = step.state
+        achieved = (
+            state.tip_position_jacobian @ tick.dq_sent
+            if state is not None and tick.sent
+            else np.zeros(3)
+        )
+        held = not tick.sent and float(np.linalg.norm(requested)) > 0.0
+        force = self.guidance.update(
+            self._R_cup_base @ requested,
+            self._R_cup_base @ achieved,
+            self.dt,
+            fixture_active=bool(step.result.active) or held,
+        )
+        self.device.render_force(force)
+
+    def on_end(self, outcome: RunOutcome) -> None:
+        """Let go of the operator's hand."""
+        del outcome
+        self.guidance.force_n = np.zeros(3)
+        self.device.render_force(np.zeros(3))

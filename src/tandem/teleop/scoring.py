@@ -1,0 +1,143 @@
+"""Scoring a teleoperation: lesion contact and penetration, free-space velocity tracking, coverage.
+
+* ``lesion_max_penetration_mm`` — how far the tip (and the CDM's sample points) got beyond the
+  lesion wall (0 when it stayed inside). Simulated devices only: it is measured on the
+  simulator's *true* CDM against the true lesion in the true cup, which the controller never sees;
+  on real devices nothing measures the whole CDM, and it is None;
+* ``lesion_contact_ticks`` — ticks on which the lesion fixture was active;
+* ``mean_velocity_tracking_error_mm_s`` — the commanded tip velocity against the achieved one,
+  both averaged over ``window_s``, over windows in which no fixture was active and the command was
+  steady (free-space tracking). The achieved velocity is the true tip's in simulation and the
+  tracked marker's (in the believed cup frame) on real devices;
+* the coverage of the lesion wall by the same tip.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import TYPE_CHECKING
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tandem.analysis.coverage import CoverageMap
+from tandem.fixtures.lesion import LesionMesh
+from tandem.kinematics.transforms import invert
+from tandem.runtime.events import RunContext, RunOutcome, TickEvent
+from tandem.teleop.goal import TeleopSource
+
+if TYPE_CHECKING:
+    from tandem.sim.world import SimWorld
+
+FloatArray = NDArray[np.float64]
+
+
+class TeleopScorer:
+    """Runner observer: the tip against the lesion, and free-space velocity tracking.
+
+    Args:
+        source: the teleoperation source (its last clamped command, cup frame).
+        T_base_cup: the cup frame the tip is measured in (the true one in simulation).
+        lesion: the lesion (cup frame) or None.
+        reach_m: the coverage reach.
+        world: the simulated setup (None on real devices: the tracked marker is the tip).
+        sample_fraction: in simulation, the true CDM's points from this fraction of its length to
+            the tip count for the penetration (the points the lesion fixture keeps inside).
+        window_s: the velocity averaging window.
+
+    """
+
+    def __init__(
+        self,
+        source: TeleopSource,
+        T_base_cup: FloatArray,
+        lesion: LesionMesh | None,
+        *,
+        reach_m: float,
+        world: SimWorld | None = None,
+        sample_fraction: float = 0.5,
+        window_s: float = 0.1,
+    ) -> None:
+        self.world = world
+        self.lesion = lesion
+        T = invert(np.asarray(T_base_cup, dtype=np.float64))
+        self._R, self._t = T[:3, :3], T[:3, 3]
+        self.source = source
+        self.window_s = window_s
+        n = world.truth.params.n_joints if world is not None else 0
+        self._first = min(n, int(np.floor(sample_fraction * n)))
+        self.max_penetration_m = 0.0
+        self.contact_ticks = 0
+        self.coverage = CoverageMap(lesion.vertices_m, lesion.faces, reach_m) if lesion else None
+        self.start_tip_cup: FloatArray | None = None
+        self.last_tip_cup: FloatArray | None = None
+        self._hist: deque[tuple[float, FloatArray, FloatArray, bool]] = deque()
+        self._errors: list[float] = []
+
+    def on_start(self, context: RunContext) -> None:
+        """Nothing to prepare."""
+        del context
+
+    def _tip(self, tick: TickEvent) -> FloatArray:
+        p = self.world.true_tip_base() if self.world is not None else tick.marker_base
+        return np.asarray(self._R @ p + self._t, dtype=np.float64)
+
+    def on_tick(self, tick: TickEvent) -> None:
+        """Score the tick."""
+        tip = self._tip(tick)
+        visible = bool(np.all(np.isfinite(tip)))
+        if visible:
+            if self.start_tip_cup is None:
+                self.start_tip_cup = tip
+            self.last_tip_cup = tip
+        if "lesion" in tick.step.result.active:
+            self.contact_ticks += 1
+        if self.lesion is not None and self.world is not None:
+            st = self.world.true_state
+            shape = self.world.truth.shape()[self._first :]
+            body = shape @ st.T_base_cdmbase[:3, :3].T + st.p_base
+            _, _, signed = self.lesion.closest(body @ self._R.T + self._t)
+            self.max_penetration_m = max(self.max_penetration_m, float(signed.max()))
+        if self.coverage is not None:
+            self.coverage.update(tip)
+        self._track_velocity(tick, tip, visible)
+
+    def _track_velocity(self, tick: TickEvent, tip: FloatArray, visible: bool) -> None:
+        free = visible and tick.sent and not tick.step.result.active
+        cmd = np.array(self.source.command_cup_mps)
+        h = self._hist
+        h.append((tick.time_s, tip, cmd, free))
+        while len(h) > 2 and h[1][0] <= tick.time_s - self.window_s + 1e-9:
+            h.popleft()  # keep one sample at or before the window's start
+        t0, p0, _, _ = h[0]
+        if tick.time_s - t0 >= self.window_s - 1e-9 and all(e[3] for e in h):
+            cmds = np.array([e[2] for e in h])
+            if np.ptp(cmds, axis=0).max() < 1e-9:  # a steady command over the window
+                v = (tip - p0) / (tick.time_s - t0)
+                self._errors.append(float(np.linalg.norm(v - cmds[-1])))
+
+    def on_end(self, outcome: RunOutcome) -> None:
+        """Nothing to close."""
+        del outcome
+
+    def summary(self) -> dict[str, object]:
+        """The teleoperation keys of the run's JSON summary."""
+        start, last = self.start_tip_cup, self.last_tip_cup
+        return {
+            "lesion_max_penetration_mm": (
+                max(self.max_penetration_m, 0.0) * 1e3
+                if self.lesion is not None and self.world is not None
+                else None
+            ),
+            "lesion_contact_ticks": self.contact_ticks,
+            "mean_velocity_tracking_error_mm_s": (
+                float(np.mean(self._errors)) * 1e3 if self._errors else None
+            ),
+            "free_motion_windows": len(self._errors),
+            "coverage_fraction": self.coverage.fraction if self.coverage is not None else None,
+            "start_tip_cup_mm": None if start is None else (start * 1e3).tolist(),
+            "final_tip_cup_mm": None if last is None else (last * 1e3).tolist(),
+            "tip_travel_mm": (
+                None if start is None or last is None else float(np.linalg.norm(last - start)) * 1e3
+            ),
+        }

@@ -1,0 +1,448 @@
+"""The surgeon's mode as one run: an operator's input, the lesion, guidance, on sim or real devices.
+
+:meth:`TeleopSession.open` builds what :class:`~tandem.session.Session` builds for path following
+(the calibration, the devices, the controller with every fixture hard, the supervisor, the
+runner), with three differences: the goal is the operator's command
+(:class:`~tandem.teleop.goal.TeleopSource`), the lesion is one more hard fixture, and two
+observers follow every tick: the haptic guidance (rendered on the input device) and the
+teleoperation scorer (lesion contact and penetration, free-space velocity tracking, coverage).
+
+In simulation the lesion judged for violations is the same mesh in the *true* cup frame, at the
+configured margin; the controller's lesion sits in the *believed* cup frame, tightened by the
+calibration's position margin (the larger of the RCM and wall margins, for the confidence of
+``calibration.confidence``), since a lesion wall can face any way.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tandem.calibration.system import SystemCalibration
+from tandem.config import RunConfig
+from tandem.config.build import (
+    calibration_from_files,
+    experiment_settings,
+    load_cdm,
+    scene_for,
+    step_settings,
+)
+from tandem.errors import InvalidInputError
+from tandem.fixtures.base import Fixture
+from tandem.fixtures.lesion import LesionFixture, LesionMesh
+from tandem.kinematics import CDMModel
+from tandem.runtime.events import Observer, RunOutcome, RunStatus
+from tandem.runtime.observers import TrackedError
+from tandem.runtime.pacing import WallClockPacer
+from tandem.session import (
+    Session,
+    hardware_meta,
+    hardware_runner,
+    sim_calibration,
+)
+from tandem.sim.experiment import TrialParts, build_trial, start_configuration
+from tandem.sim.paths import check_reachable
+from tandem.teleop.goal import TeleopSource
+from tandem.teleop.guidance import Guidance, GuidanceObserver, GuidanceSettings
+from tandem.teleop.inputs import InputDevice, InputKind, parse_input_spec
+from tandem.teleop.scoring import TeleopScorer
+
+FloatArray = NDArray[np.float64]
+
+#: The name of the built-in lesion (``synthetic`` or ``synthetic:SEED``).
+SYNTHETIC = "synthetic"
+#: The run directory's copy of the lesion (mm, cup frame; PLY keeps the vertex order).
+LESION_FILE = "lesion.ply"
+#: A scripted run stops this long after its script should have ended [s].
+SCRIPT_GRACE_S = 30.0
+
+
+def load_lesion(spec: str, cfg: RunConfig) -> LesionMesh:
+    """The lesion ``spec`` names: ``synthetic[:SEED]``, or a mesh file read with ``cfg.teleop``.
+
+    Raises:
+        InvalidInputError: a bad seed, or a file that is not a closed lesion surface.
+
+    """
+    text = spec.strip()
+    head, sep, tail = text.partition(":")
+    if head.lower() == SYNTHETIC and not Path(text).is_file():
+        from tandem.sim.lesion import synthetic_lesion
+
+        try:
+            seed = int(tail) if sep else 0
+        except ValueError:
+            seed = -1
+        if seed < 0:
+            raise InvalidInputError(
+                f"lesion {spec!r}: the synthetic lesion's seed must be a whole number >= 0, "
+                "as synthetic:7"
+            )
+        return synthetic_lesion(seed)
+    t = cfg.teleop
+    return LesionMesh.load(text, T_cup_file=t.lesion_transform_mm, lps=t.lesion_lps)
+
+
+def input_settings(spec: str, cfg: RunConfig) -> dict[str, Any]:
+    """The input device's settings that come from ``[teleop]``."""
+    kind, _ = parse_input_spec(spec)
+    t = cfg.teleop
+    speed = t.max_speed_mm_s * 1e-3
+    if kind is InputKind.SPACEMOUSE:
+        return {"max_speed_mps": speed, "require_button": t.deadman}
+    if kind is InputKind.TOUCH:
+        return {"max_speed_mps": speed, "max_force_n": t.force_limit_n}
+    if kind is InputKind.KEYBOARD:
+        return {"speed_mps": min(speed, 1e-3)}
+    return {}
+
+
+def guidance_settings(cfg: RunConfig) -> GuidanceSettings:
+    """The guidance law of ``[teleop]`` in SI."""
+    t = cfg.teleop
+    return GuidanceSettings(
+        stiffness_n_per_m=t.stiffness_n_per_mm * 1e3,
+        damping_n_s_per_m=t.damping_n_per_mm_s * 1e3,
+        relax_s=t.relax_s,
+        force_limit_n=t.force_limit_n,
+    )
+
+
+class TeleopSession(Session):
+    """A :class:`~tandem.session.Session` whose goal is an operator's command.
+
+    Build it with :meth:`open_teleop`; :meth:`run` adds the guidance and the scorer.
+    """
+
+    def __init__(
+        self,
+        cfg: RunConfig,
+        *,
+        base: Session,
+        device: InputDevice,
+        source: TeleopSource,
+        lesion: LesionMesh | None,
+        guidance: GuidanceObserver,
+        scorer: TeleopScorer,
+        q0: FloatArray,
+    ) -> None:
+        super().__init__(
+            cfg,
+            path_name="teleop",
+            waypoints_cup=base.waypoints_cup,
+            calibration=base.calibration,
+            runner=base.runner,
+            trial=base.trial,
+            meta=base.meta,
+        )
+        self.device = device
+        self.source = source
+        self.lesion = lesion
+        self.guidance = guidance
+        self.scorer = scorer
+        self.q0 = q0
+
+    @classmethod
+    def open_teleop(
+        cls,
+        cfg: RunConfig,
+        device: InputDevice,
+        *,
+        lesion: LesionMesh | None = None,
+        real_time: bool = False,
+    ) -> TeleopSession:
+        """Build the run around an opened input device; nothing moves yet.
+
+        Args:
+            cfg: the configuration (its ``[teleop]`` section).
+            device: the operator's input (closed by :meth:`close`).
+            lesion: the lesion (default: ``teleop.lesion``, or none).
+            real_time: simulated devices run no faster than the wall clock (live inputs).
+
+        """
+        if lesion is None and cfg.teleop.lesion is not None:
+            lesion = load_lesion(cfg.teleop.lesion, cfg)
+        cdm = load_cdm(cfg)
+        limit = _time_limit(cfg, device)
+        if cfg.devices.simulated:
+            return cls._open_sim_teleop(cfg, cdm, device, lesion, real_time, limit)
+        return cls._open_hardware_teleop(cfg, cdm, device, lesion, limit)
+
+    @classmethod
+    def _open_sim_teleop(
+        cls,
+        cfg: RunConfig,
+        cdm: CDMModel,
+        device: InputDevice,
+        lesion: LesionMesh | None,
+        real_time: bool,
+        limit: float | None,
+    ) -> TeleopSession:
+        scene = scene_for(cfg)
+        calibration = sim_calibration(cfg, scene, cdm)
+        t = cfg.teleop
+        if t.start_mm is not None:
+            start = np.asarray(t.start_mm, dtype=np.float64) * 1e-3
+            try:
+                check_reachable(start[None, :], calibration.cdm, scene.anatomy)
+            except InvalidInputError as exc:
+                raise InvalidInputError(f"teleop.start_mm = {list(t.start_mm)}: {exc}") from None
+            q0 = start_configuration(scene, calibration.cdm, start)
+        else:
+            q0 = np.array(scene.q_home, dtype=np.float64)
+            q0[6] = t.start_cable_mm * 1e-3
+            lo, hi = cfg.fixtures.cable_min_mm, cfg.fixtures.cable_max_mm
+            if not lo <= t.start_cable_mm <= hi:
+                raise InvalidInputError(
+                    f"teleop.start_cable_mm = {t.start_cable_mm:g} lies outside the cable range "
+                    f"fixtures.cable_min_mm..cable_max_mm = {lo:g}..{hi:g} mm"
+                )
+        kin = calibration.kinematics(scene.arm_name)
+        start_cup = calibration.cup_from_base(kin.state(q0).p_tip[None, :])
+        source = _source(cfg, device, calibration)
+        settings = experiment_settings(cfg)
+        settings = dataclasses.replace(
+            settings,
+            step=dataclasses.replace(settings.step, tip_speed_mps=t.max_speed_mm_s * 1e-3),
+        )
+        truth = scene.kinematics(cdm)
+        parts = TrialParts(
+            q0=q0,
+            goals=lambda _c: source,
+            fixtures=_lesion_fixtures(cfg, lesion, calibration, calibration.cdm, tighten=True),
+            judge=_lesion_fixtures(
+                cfg,
+                lesion,
+                dataclasses.replace(calibration, T_base_cup=scene.T_base_cup),
+                truth.cdm,
+                tighten=False,
+            ),
+            pacer=WallClockPacer if real_time else None,
+            time_limit_s=limit,
+        )
+        trial = build_trial(
+            start_cup,
+            seed=cfg.run.seed,
+            scene=scene,
+            settings=settings,
+            calibration=calibration,
+            cdm=cdm,
+            parts=parts,
+        )
+        from tandem.sim.campaign import TrialSpec, trial_meta
+
+        meta = trial_meta(
+            TrialSpec("teleop", start_cup, cfg.run.seed), scene, settings, calibration
+        )
+        base = Session(
+            cfg,
+            path_name="teleop",
+            waypoints_cup=start_cup,
+            calibration=calibration,
+            runner=trial.runner,
+            trial=trial,
+            meta=meta,
+        )
+        scorer = TeleopScorer(
+            source,
+            np.asarray(scene.T_base_cup),
+            lesion,
+            reach_m=t.reach_mm * 1e-3,
+            world=trial.world,
+            sample_fraction=min(t.sample_fractions),
+        )
+        return cls._finish(cfg, base, device, source, lesion, scorer, q0)
+
+    @classmethod
+    def _open_hardware_teleop(
+        cls,
+        cfg: RunConfig,
+        cdm: CDMModel,
+        device: InputDevice,
+        lesion: LesionMesh | None,
+        limit: float | None,
+    ) -> TeleopSession:
+        calibration = calibration_from_files(cfg, cdm)
+        source = _source(cfg, device, calibration)
+        steps = dataclasses.replace(step_settings(cfg), tip_speed_mps=source.max_speed_mps)
+        runner = hardware_runner(
+            cfg,
+            calibration,
+            source,
+            steps=steps,
+            time_limit_s=limit,
+            extra_fixtures=_lesion_fixtures(
+                cfg, lesion, calibration, calibration.cdm, tighten=True
+            ),
+        )
+        q0 = np.concatenate([runner.devices.arm.read().q, [runner.devices.cable.read().length_m]])
+        state = runner.controller.kinematics.state(q0)
+        start_cup = calibration.cup_from_base(state.p_tip[None, :])
+        base = Session(
+            cfg,
+            path_name="teleop",
+            waypoints_cup=start_cup,
+            calibration=calibration,
+            runner=runner,
+            trial=None,
+            meta=hardware_meta(cfg, calibration, "teleop"),
+        )
+        scorer = TeleopScorer(
+            source, calibration.T_base_cup, lesion, reach_m=cfg.teleop.reach_mm * 1e-3
+        )
+        return cls._finish(cfg, base, device, source, lesion, scorer, q0)
+
+    @classmethod
+    def _finish(
+        cls,
+        cfg: RunConfig,
+        base: Session,
+        device: InputDevice,
+        source: TeleopSource,
+        lesion: LesionMesh | None,
+        scorer: TeleopScorer,
+        q0: FloatArray,
+    ) -> TeleopSession:
+        guidance = GuidanceObserver(
+            Guidance(guidance_settings(cfg)),
+            device,
+            base.calibration.T_base_cup,
+            base.runner.settings.dt,
+        )
+        base.meta["config"] = cfg.model_dump(mode="json")
+        base.meta["teleop"] = {
+            "input": device.name,
+            "lesion": cfg.teleop.lesion,
+            "lesion_file": LESION_FILE if lesion is not None else None,
+            "reach_mm": cfg.teleop.reach_mm,
+            "margin_mm": cfg.teleop.margin_mm,
+        }
+        return cls(
+            cfg,
+            base=base,
+            device=device,
+            source=source,
+            lesion=lesion,
+            guidance=guidance,
+            scorer=scorer,
+            q0=q0,
+        )
+
+    # -- running --------------------------------------------------------------------------------
+    def run(
+        self,
+        *,
+        out_dir: Path | None = None,
+        json_file: Path | None = None,
+        console: Any = None,
+        observers: list[Observer] | None = None,
+    ) -> dict[str, Any]:
+        """Run until the input ends, the time limit, a stop or Ctrl-C (see :meth:`Session.run`)."""
+        mine: list[Observer] = [self.guidance, self.scorer]
+        return super().run(
+            out_dir=out_dir,
+            json_file=json_file,
+            console=console,
+            observers=[*mine, *(observers or [])],
+        )
+
+    def _log_opened(self, directory: Path) -> None:
+        if self.lesion is not None:
+            self.lesion.save(directory / LESION_FILE)
+
+    def _log_extra(self) -> Callable[[], tuple[FloatArray | None, FloatArray | None]]:
+        source, guidance = self.source, self.guidance
+        return lambda: (source.command_cup_mps, guidance.force_n)
+
+    def _summary(
+        self, outcome: RunOutcome, tracked: TrackedError | None, wall_s: float
+    ) -> dict[str, Any]:
+        summary: dict[str, Any] = {
+            "status": outcome.status.value,
+            "stop_reason": outcome.stop_reason
+            or ("the input ended" if outcome.status is RunStatus.COMPLETED else ""),
+            "kind": "simulation" if self.trial is not None else "hardware",
+            "mode": "teleop",
+            "input": self.device.name,
+            "controller": self.cfg.controller.mode,
+            "duration_s": outcome.duration_s,
+            "wall_s": wall_s,
+            "ticks": outcome.ticks,
+            "statuses": outcome.statuses,
+            "constraint_violations": None,
+            "max_guidance_force_n": self.guidance.guidance.max_force_n,
+        }
+        if self.trial is not None:
+            sc = self.trial.scorer
+            summary["constraint_violations"] = int(sum(sc.violation_kinds.values()))
+            summary["violation_kinds"] = dict(sc.violation_kinds)
+            summary["fixture_active_ticks"] = dict(sc.active_ticks)
+            summary["fixture_min_true_margin"] = dict(sc.min_margins)
+        summary.update(self.scorer.summary())
+        return summary
+
+    def close(self) -> None:
+        """Release the input device, then every robot device."""
+        try:
+            self.device.close()
+        finally:
+            super().close()
+
+
+def _source(cfg: RunConfig, device: InputDevice, calibration: SystemCalibration) -> TeleopSource:
+    return TeleopSource(
+        device,
+        T_base_cup=calibration.T_base_cup,
+        max_speed_mps=cfg.teleop.max_speed_mm_s * 1e-3,
+    )
+
+
+def _lesion_fixtures(
+    cfg: RunConfig,
+    lesion: LesionMesh | None,
+    calibration: SystemCalibration,
+    cdm: CDMModel,
+    *,
+    tighten: bool,
+) -> list[Fixture]:
+    """The lesion fixture in ``calibration``'s cup frame (tightened by its margins: the controller's)."""
+    if lesion is None:
+        return []
+    margin = cfg.teleop.margin_mm * 1e-3
+    if tighten:
+        m = calibration.margins(cfg.calibration.confidence)
+        if m is not None:
+            margin += max(m.rcm_m, m.wall_m)
+    return [
+        LesionFixture(
+            lesion,
+            calibration.T_base_cup,
+            cdm=cdm,
+            margin_m=margin,
+            sample_fractions=cfg.teleop.sample_fractions,
+        )
+    ]
+
+
+def _time_limit(cfg: RunConfig, device: InputDevice) -> float | None:
+    if cfg.teleop.time_limit_s is not None:
+        return cfg.teleop.time_limit_s
+    duration = getattr(device, "duration_s", None)
+    if duration is not None:
+        return float(duration) + SCRIPT_GRACE_S
+    return None
+
+
+__all__ = [
+    "LESION_FILE",
+    "SYNTHETIC",
+    "TeleopSession",
+    "guidance_settings",
+    "input_settings",
+    "load_lesion",
+]

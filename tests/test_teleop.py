@@ -1,0 +1,298 @@
+"""The surgeon's mode: scripted teleoperation on the simulator, guidance, coverage, the CLI."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tandem.analysis.coverage import CoverageMap
+from tandem.cli.main import main
+from tandem.config.loading import load_config
+from tandem.errors import InvalidInputError
+from tandem.fixtures.lesion import LesionMesh
+from tandem.runtime.events import RunContext, RunOutcome, TickEvent
+from tandem.sim.lesion import synthetic_lesion
+from tandem.teleop.goal import TeleopSource
+from tandem.teleop.guidance import Guidance, GuidanceSettings
+from tandem.teleop.inputs import OperatorInput, open_input
+from tandem.teleop.session import TeleopSession
+
+REQUIRED_KEYS = (
+    "status",
+    "stop_reason",
+    "duration_s",
+    "constraint_violations",
+    "lesion_max_penetration_mm",
+    "lesion_contact_ticks",
+    "mean_velocity_tracking_error_mm_s",
+    "max_guidance_force_n",
+    "coverage_fraction",
+)
+
+
+@dataclass
+class Recorder:
+    """Every tick: the true tip (cup frame), the guidance force, the active fixtures."""
+
+    session: TeleopSession
+    tips: list[np.ndarray] = field(default_factory=list)
+    forces: list[np.ndarray] = field(default_factory=list)
+    active: list[tuple[str, ...]] = field(default_factory=list)
+    commands: list[np.ndarray] = field(default_factory=list)
+
+    def on_start(self, context: RunContext) -> None:
+        del context
+
+    def on_tick(self, tick: TickEvent) -> None:
+        self.tips.append(np.array(self.session.scorer.last_tip_cup))
+        self.forces.append(np.array(self.session.guidance.force_n))
+        self.active.append(tick.step.result.active)
+        self.commands.append(np.array(self.session.source.command_cup_mps))
+
+    def on_end(self, outcome: RunOutcome) -> None:
+        del outcome
+
+
+def write_script(path: Path, rows: list[tuple[float, float, float, float]]) -> Path:
+    lines = ["t_s,vx_mm_s,vy_mm_s,vz_mm_s"] + [",".join(f"{v:g}" for v in r) for r in rows]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def run_script(
+    tmp_path: Path,
+    rows: list[tuple[float, float, float, float]],
+    *,
+    lesion: LesionMesh | None = None,
+    overrides: tuple[str, ...] = (),
+) -> tuple[dict[str, object], Recorder]:
+    cfg = load_config(None, list(overrides))
+    device = open_input(f"script:{write_script(tmp_path / 'input.csv', rows)}")
+    session = TeleopSession.open_teleop(cfg, device, lesion=lesion)
+    rec = Recorder(session)
+    try:
+        summary = session.run(observers=[rec])
+    finally:
+        session.close()
+    return summary, rec
+
+
+@pytest.fixture(scope="module")
+def lesion() -> LesionMesh:
+    return synthetic_lesion(5, subdivisions=3)
+
+
+def test_free_space_velocity_tracking_and_no_force(tmp_path: Path) -> None:
+    summary, rec = run_script(tmp_path, [(0, 0.5, 0, -1.0), (3, 0, 0, 0)])
+    assert summary["status"] == "completed"
+    assert summary["constraint_violations"] == 0
+    assert not any(rec.active[10:]), "free space: no fixture should be active"
+    err = summary["mean_velocity_tracking_error_mm_s"]
+    assert isinstance(err, float) and err < 0.25, err  # of a 1.1 mm/s command
+    assert summary["max_guidance_force_n"] == 0.0
+    travel = rec.tips[-1] - rec.tips[0]
+    assert np.allclose(travel * 1e3, [1.5, 0.0, -3.0], atol=0.4), travel * 1e3
+
+
+def test_push_into_the_lesion_wall_stays_inside_and_force_points_back(
+    tmp_path: Path, lesion: LesionMesh
+) -> None:
+    summary, rec = run_script(tmp_path, [(0, 2.0, 0, 0), (12, 0, 0, 0)], lesion=lesion)
+    assert summary["constraint_violations"] == 0, summary["violation_kinds"]
+    assert summary["lesion_contact_ticks"] > 100
+    assert summary["lesion_max_penetration_mm"] == 0.0  # the true CDM never left the lesion
+    tips = np.array(rec.tips)
+    _, _, signed = lesion.closest(tips)
+    assert signed.max() < -0.5e-3 + 1e-5  # the tip kept the curette's margin
+    # The force points back into the lesion (against the outward normal at the tip's wall point).
+    forces = np.array(rec.forces)
+    pushing = np.linalg.norm(forces, axis=1) > 0.2
+    assert pushing.sum() > 100
+    _, normals, _ = lesion.closest(tips[pushing])
+    assert np.all(np.einsum("ij,ij->i", forces[pushing], normals) < 0.0)
+    assert summary["max_guidance_force_n"] <= 3.0 + 1e-12
+
+
+def test_sliding_along_the_wall(tmp_path: Path, lesion: LesionMesh) -> None:
+    rows = [(0, 2.0, 0, 0), (8, 0.5, 2.0, 0), (14, 0, 0, 0)]
+    summary, rec = run_script(tmp_path, rows, lesion=lesion)
+    assert summary["constraint_violations"] == 0
+    tips = np.array(rec.tips)
+    contact = np.array(["lesion" in a for a in rec.active])
+    # While in contact during the second row, the tip still moves (along the wall) in +y.
+    late = contact & (np.arange(len(tips)) > 8 * 125 + 50)
+    assert late.sum() > 100
+    assert tips[late][-1, 1] - tips[late][0, 1] > 2e-3
+    assert summary["coverage_fraction"] > 0.0
+
+
+def test_pushing_out_through_the_cone_and_the_wall_is_stopped(tmp_path: Path) -> None:
+    # Little cable and a narrow cone: a long sideways push must tilt the shaft into the cone;
+    # pulling the tip back out then brings the CDM base against the virtual wall.
+    summary, rec = run_script(
+        tmp_path,
+        [(0, 0, 2.0, 0), (9, 0, 0, -2.0), (15, 0, 0, 0)],
+        overrides=("fixtures.axis_tolerance_deg=4", "fixtures.cable_max_mm=2"),
+    )
+    assert summary["constraint_violations"] == 0, summary["violation_kinds"]
+    active = summary["fixture_active_ticks"]
+    assert isinstance(active, dict)
+    assert active["axis_cone"] > 50, active
+    assert active["wall"] > 50, active
+    assert summary["max_guidance_force_n"] > 0.5
+    # The force never helps a blocked command on, and opposes it while the push goes on (it is
+    # orthogonal while an earlier push's penetration relaxes after the command turns).
+    forces, commands = np.array(rec.forces), np.array(rec.commands)
+    pushing = np.linalg.norm(forces, axis=1) > 0.2
+    assert pushing.sum() > 100
+    along = np.einsum("ij,ij->i", forces[pushing], commands[pushing])
+    assert np.all(along <= 1e-12)
+    assert np.mean(along < 0.0) > 0.9
+
+
+def test_a_lesion_that_does_not_hold_the_start_is_refused_before_motion(tmp_path: Path) -> None:
+    moved = synthetic_lesion(1, subdivisions=3)
+    shifted = LesionMesh(moved.vertices_m + np.array([0.0, 0.0, 0.03]), moved.faces)
+    with pytest.raises(InvalidInputError, match="lesion"):
+        run_script(tmp_path, [(0, 1.0, 0, 0), (1, 0, 0, 0)], lesion=shifted)
+
+
+def test_teleop_cli_with_a_script_and_a_lesion_file(tmp_path: Path) -> None:
+    mesh = synthetic_lesion(9, subdivisions=3)
+    stl = tmp_path / "lesion.stl"
+    mesh.save(stl)
+    script = write_script(tmp_path / "in.csv", [(0, 1.0, -1.0, 0.5), (3, 0, 0, 0)])
+    out, js = tmp_path / "out", tmp_path / "s.json"
+    code = main(
+        ["teleop", "--input", f"script:{script}", "--lesion", str(stl)]
+        + ["--out", str(out), "--json", str(js)]
+    )
+    assert code == 0
+    summary = json.loads(js.read_text())
+    for key in REQUIRED_KEYS:
+        assert key in summary, key
+    assert summary["status"] == "completed" and summary["constraint_violations"] == 0
+    run_dir = out / "run-teleop"
+    assert (run_dir / "lesion.ply").is_file()
+    header = (run_dir / "ticks.csv").read_text().splitlines()[0]
+    assert "force_x_n" in header and "cmd_vx_mm_s" in header
+    # The report replays the run's coverage from its log: the same share as the live scorer.
+    from tandem.io.runlog import RunLog
+    from tandem.report.teleop import _tip_cup_m
+    from tandem.viz.viewer import RecordedLesion
+
+    page = (out / "report.html").read_text()
+    assert "Lesion coverage" in page and "Active fixtures over time" in page
+    assert (out / "report-coverage.png").is_file()
+    log = RunLog.read(run_dir)
+    tip = _tip_cup_m(log)
+    replayed = RecordedLesion.read(run_dir / "lesion.ply", tip, log.meta["teleop"]["reach_mm"])
+    assert replayed.coverage is not None
+    share = replayed.coverage.fraction_of(replayed.first_reached < len(tip))
+    assert summary["coverage_fraction"] > 0.0
+    assert abs(share - summary["coverage_fraction"]) < 0.02
+
+
+def test_teleop_cli_refuses_a_bad_lesion_and_writes_nothing(tmp_path: Path) -> None:
+    bad = tmp_path / "open.stl"
+    mesh = synthetic_lesion(0, subdivisions=2)
+    import trimesh  # LesionMesh refuses open meshes: write one directly
+
+    trimesh.Trimesh(mesh.vertices_m * 1e3, mesh.faces[:-3], process=False).export(str(bad))
+    script = write_script(tmp_path / "in.csv", [(0, 1.0, 0, 0), (1, 0, 0, 0)])
+    out = tmp_path / "out"
+    code = main(["teleop", "--input", f"script:{script}", "--lesion", str(bad), "--out", str(out)])
+    assert code == 2
+    assert not out.exists()
+
+
+# -- the pieces ---------------------------------------------------------------------------------
+class _Still:
+    name = "still"
+    has_force = False
+
+    def __init__(self, v: np.ndarray, enabled: bool = True) -> None:
+        self.v, self.enabled = v, enabled
+
+    def read(self, time_s: float) -> OperatorInput:
+        if not self.enabled:
+            return OperatorInput.still(time_s, enabled=False)
+        return OperatorInput(time_s, self.v)
+
+    def render_force(self, force_n: np.ndarray) -> None:
+        del force_n
+
+    def close(self) -> None:
+        pass
+
+
+def test_teleop_source_clamps_and_turns_the_command_into_the_base_frame() -> None:
+    R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, [0.1, 0.2, 0.3]
+    src = TeleopSource(_Still(np.array([0.003, 0.004, 0.0])), T_base_cup=T, max_speed_mps=0.002)
+    goal = src.goal_for_tick(0.0, src.initial)
+    assert np.allclose(src.command_cup_mps, [0.0012, 0.0016, 0.0])
+    assert np.allclose(goal.velocity_mps, R @ [0.0012, 0.0016, 0.0])  # type: ignore[attr-defined]
+    off = TeleopSource(_Still(np.zeros(3), enabled=False), T_base_cup=T)
+    g = off.goal_for_tick(0.0, off.initial)
+    assert not g.enabled  # type: ignore[attr-defined]
+
+
+def test_guidance_law_spring_damper_cap_and_relaxation() -> None:
+    s = GuidanceSettings(stiffness_n_per_m=1000.0, damping_n_s_per_m=500.0, force_limit_n=3.0)
+    g = Guidance(s)
+    dt = 0.008
+    blocked = np.array([0.002 * dt, 0.0, 0.0])  # 2 mm/s requested along +x, none achieved
+    f = g.update(blocked, np.zeros(3), dt, fixture_active=True)
+    assert np.allclose(f, [-(1000.0 * 0.002 * dt + 500.0 * 0.002), 0.0, 0.0])
+    for _ in range(2000):
+        f = g.update(blocked, np.zeros(3), dt, fixture_active=True)
+    assert np.isclose(np.linalg.norm(f), 3.0) and f[0] < 0  # capped, still pushing back
+    # Free motion: no force at all, however the command differs from the motion.
+    free = Guidance(s)
+    assert np.all(free.update(blocked, np.zeros(3), dt, fixture_active=False) == 0.0)
+    # Once the push stops, the virtual penetration relaxes with time constant relax_s.
+    x0 = float(np.linalg.norm(g.penetration_m))
+    for _ in range(round(s.relax_s / dt)):
+        g.update(np.zeros(3), np.zeros(3), dt, fixture_active=True)
+    assert np.isclose(np.linalg.norm(g.penetration_m), x0 * np.exp(-1.0), rtol=0.05)
+
+
+def square_mesh(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """A 20 mm square in z = 0 cut into 2 n² triangles (vertices [m])."""
+    g = np.linspace(0.0, 20e-3, n + 1)
+    xx, yy = np.meshgrid(g, g, indexing="ij")
+    V = np.column_stack([xx.ravel(), yy.ravel(), np.zeros(xx.size)])
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    a, b, c, d = (
+        idx[:-1, :-1].ravel(),
+        idx[1:, :-1].ravel(),
+        idx[:-1, 1:].ravel(),
+        idx[1:, 1:].ravel(),
+    )
+    F = np.vstack([np.column_stack([a, b, d]), np.column_stack([a, d, c])])
+    return V, F
+
+
+@pytest.mark.parametrize("n", [1, 3, 40])
+def test_coverage_is_an_area_fraction_whatever_the_mesh(n: int) -> None:
+    # A disc of radius 2 mm touched in the middle of a 20 mm square: pi r^2 / 400 mm^2 of it,
+    # whether the square is two triangles or 3,200.
+    V, F = square_mesh(n)
+    cov = CoverageMap(V, F, reach_m=2e-3)
+    assert cov.fraction == 0.0
+    cov.update(np.array([10e-3, 10e-3, 0.5e-3]))
+    disc = np.pi * (2.0**2 - 0.5**2) / 400.0
+    assert abs(cov.fraction - disc) < 0.25 * disc
+    cov.update(np.array([np.nan, 0.0, 0.0]))  # an invisible tip covers nothing
+    assert abs(cov.fraction - disc) < 0.25 * disc
+    shown = cov.covered
+    assert shown.shape == (len(V),) and 0.0 < shown.max() <= 1.0
+    if n > 1:  # the corner's faces are far from the disc
+        corner = np.argmin(np.linalg.norm(V, axis=1))
+        assert shown[corner] == 0.0

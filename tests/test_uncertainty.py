@@ -1,0 +1,98 @@
+"""The calibrations' uncertainties against the simulator's truth: the stated regions cover it.
+
+The fixtures are tightened by margins computed from these covariances (``calibration.
+uncertainty``), so the safety claim "the true fixture holds with the stated confidence" rests on
+them. Each test draws many simulated calibrations and checks the share of seeds whose true error
+lies inside the stated region with a binomial test: a covariance that is too small (the margins
+too thin) fails.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.stats import binomtest, chi2
+
+from tandem.calibration import pivot_calibration
+from tandem.calibration.uncertainty import pivot_covariance
+from tandem.kinematics.transforms import invert
+from tandem.sim.calibrated import calibrate_setup
+from tandem.sim.calibration_data import pivot_poses
+from tandem.sim.scene import Scene
+
+CONFIDENCE = 0.9
+ALPHA = 1e-3
+
+
+def covered_at_least(hits: int, n: int, rate: float) -> bool:
+    """Not significantly below ``rate`` (one-sided binomial test at ``ALPHA``)."""
+    return bool(binomtest(hits, n, rate, alternative="less").pvalue >= ALPHA)
+
+
+def test_pivot_covariance_is_calibrated(scene: Scene) -> None:
+    """The pivot's 90 % ellipsoid holds the true pivot on 90 % of seeds: not fewer, not more."""
+    T = invert(scene.T_base_ref)
+    truth = T[:3, :3] @ scene.p_rcm + T[:3, 3]
+    n, d2 = 200, []
+    for seed in range(n):
+        poses = pivot_poses(scene, np.random.default_rng(seed))
+        r = pivot_calibration(poses)
+        C = pivot_covariance(poses[r.inliers], r.tip_offset, r.pivot_point)
+        e = r.pivot_point - truth
+        d2.append(float(e @ np.linalg.solve(C, e)))
+    hits = int(np.sum(np.array(d2) <= chi2.ppf(CONFIDENCE, 3)))
+    assert binomtest(hits, n, CONFIDENCE).pvalue >= ALPHA, hits  # two-sided: neither too wide
+    assert np.mean(d2) == pytest.approx(3.0, rel=0.25)  # E[χ²₃] = 3
+
+
+@pytest.fixture(scope="module")
+def setups(scene: Scene) -> list[tuple[np.ndarray, np.ndarray, object]]:
+    """Per seed: the errors of p_RCM and of the entry axis in the CDM base frame, and margins.
+
+    The CDM calibration run is skipped (the true CDM model is used), since it costs seconds per
+    seed; the straight length's uncertainty is then zero on both sides.
+    """
+    model = scene.kinematics(None).cdm
+    q = np.asarray(scene.q_home)
+    out = []
+    for seed in range(40):
+        cal = calibrate_setup(scene, seed=seed, cdm=model).calibration
+        believed = invert(cal.kinematics(scene.arm_name).state(q).T_base_cdmbase)
+        true = invert(scene.kinematics(model).state(q).T_base_cdmbase)
+        e_p = (believed[:3, :3] @ cal.p_rcm + believed[:3, 3]) - (
+            true[:3, :3] @ scene.p_rcm + true[:3, 3]
+        )
+        e_a = believed[:3, :3] @ cal.entry_axis - true[:3, :3] @ scene.entry_axis
+        out.append((e_p, e_a, cal.margins(CONFIDENCE)))
+    return out
+
+
+def test_rcm_margin_covers_the_true_offset(
+    setups: list[tuple[np.ndarray, np.ndarray, object]],
+) -> None:
+    hits = sum(np.linalg.norm(e[:2]) <= m.rcm_m for e, _, m in setups)  # type: ignore[attr-defined]
+    assert covered_at_least(int(hits), len(setups), CONFIDENCE), hits
+
+
+def test_wall_margin_covers_the_true_depth(
+    setups: list[tuple[np.ndarray, np.ndarray, object]],
+) -> None:
+    # The base's depth past p_RCM is -z of p_RCM in the base frame; the wall is one-sided: the
+    # danger is a true depth shallower than believed, i.e. -e_z > 0.
+    hits = sum(-e[2] <= m.wall_m for e, _, m in setups)  # type: ignore[attr-defined]
+    assert covered_at_least(int(hits), len(setups), CONFIDENCE), hits
+
+
+def test_cone_margin_covers_the_true_tilt(
+    setups: list[tuple[np.ndarray, np.ndarray, object]],
+) -> None:
+    hits = sum(np.linalg.norm(a[:2]) <= m.cone_rad for _, a, m in setups)  # type: ignore[attr-defined]
+    assert covered_at_least(int(hits), len(setups), CONFIDENCE), hits
+
+
+def test_thinner_margins_would_be_caught(
+    setups: list[tuple[np.ndarray, np.ndarray, object]],
+) -> None:
+    """The test has power: margins at a third of their size fail the same coverage check."""
+    hits = sum(np.linalg.norm(e[:2]) <= m.rcm_m / 3.0 for e, _, m in setups)  # type: ignore[attr-defined]
+    assert not covered_at_least(int(hits), len(setups), CONFIDENCE), hits
