@@ -68,3 +68,16 @@ def test_bench_json_has_the_keys(capsys):
     assert data["violations"] == 0
     # cvxpy solved the same QPs: the same tip motion to its own solver tolerance.
     assert data["baseline_max_tip_motion_diff_rel"] < 1e-4
+    assert "estimator" not in data  # only with --jacobian adaptive
+
+
+def test_bench_with_the_adaptive_jacobian_reports_what_the_estimator_adds(capsys):
+    argv = ["bench", "--ticks", "300", "--baseline-ticks", "0", "--peer-ticks", "0"]
+    code = main([*argv, "--compile-timing", "cached", "--jacobian", "adaptive", "--json"])
+    data = json.loads(capsys.readouterr().out)
+    assert code == 0
+    added = data["estimator_added_median_us"]
+    assert added == data["estimator"]["tick_median_us"] > 0.0
+    assert data["tick_with_estimator_median_us"] == data["tick_median_us"] + added
+    # The estimator really ran on its recorded inputs: tracker frames and bend reversals.
+    assert 0.0 < data["estimator"]["frame_share"] < 1.0 and data["estimator"]["crossing_ticks"] > 0

@@ -101,7 +101,7 @@ def test_an_interrupted_run_leaves_a_readable_log(tmp_path):
 
 
 def test_report_has_the_table_and_the_figures(tmp_path, scene):
-    """A short run gives an HTML report with Table I, the t-test and five embedded figures."""
+    """A short run gives an HTML report with Table I, the t-test and six embedded figures."""
     wp = paper_path("paper2", default_cdm())[:6]
     campaign = run_plan(
         [TrialSpec("short", wp, 1), TrialSpec("short", wp, 2)],
@@ -120,9 +120,11 @@ def test_report_has_the_table_and_the_figures(tmp_path, scene):
         "Stdev of Error (mm)",
         "Trial 2",
         "t-test",
+        "Active fixtures over time",
     ):
         assert text in page
-    assert page.count("data:image/png;base64,") == 5
+    assert "did not complete" not in page  # both runs completed
+    assert page.count("data:image/png;base64,") == 6
     assert all(f.exists() and f.stat().st_size > 1000 for f in files)
     assert 'src="http' not in page and "src='http" not in page  # self-contained
     assert main(["report", str(tmp_path), "--out", str(tmp_path / "again.html")]) == 0

@@ -182,19 +182,18 @@ def test_teleop_cli_with_a_script_and_a_lesion_file(tmp_path: Path) -> None:
     assert "force_x_n" in header and "cmd_vx_mm_s" in header
     # The report replays the run's coverage from its log: the same share as the live scorer.
     from tandem.io.runlog import RunLog
-    from tandem.report.teleop import _tip_cup_m
-    from tandem.viz.viewer import RecordedLesion
+    from tandem.viz.viewer import RecordedLesion, scored_tip_cup_m
 
     page = (out / "report.html").read_text()
     assert "Lesion coverage" in page and "Active fixtures over time" in page
     assert (out / "report-coverage.png").is_file()
     log = RunLog.read(run_dir)
-    tip = _tip_cup_m(log)
+    tip = scored_tip_cup_m(log)
     replayed = RecordedLesion.read(run_dir / "lesion.ply", tip, log.meta["teleop"]["reach_mm"])
     assert replayed.coverage is not None
     share = replayed.coverage.fraction_of(replayed.first_reached < len(tip))
     assert summary["coverage_fraction"] > 0.0
-    assert abs(share - summary["coverage_fraction"]) < 0.02
+    assert abs(share - summary["coverage_fraction"]) < 1e-3
 
 
 def test_teleop_cli_refuses_a_bad_lesion_and_writes_nothing(tmp_path: Path) -> None:
@@ -296,3 +295,28 @@ def test_coverage_is_an_area_fraction_whatever_the_mesh(n: int) -> None:
     if n > 1:  # the corner's faces are far from the disc
         corner = np.argmin(np.linalg.norm(V, axis=1))
         assert shown[corner] == 0.0
+
+
+def test_a_reach_inside_the_curette_is_refused() -> None:
+    with pytest.raises(InvalidInputError, match="reach_mm"):
+        load_config(None, ["teleop.reach_mm=0.4", "teleop.margin_mm=0.5"])
+
+
+def test_a_reach_inside_the_calibrated_standoff_is_refused_before_motion(
+    tmp_path: Path, lesion: LesionMesh
+) -> None:
+    # 0.6 mm passes the curette's 0.5 mm, but the calibrated controller keeps the tip another
+    # ~1 mm (the calibration's margin) from the wall: nothing would ever count as covered.
+    with pytest.raises(InvalidInputError, match="standoff"):
+        run_script(
+            tmp_path,
+            [(0, 1.0, 0, 0), (1, 0, 0, 0)],
+            lesion=lesion,
+            overrides=("teleop.reach_mm=0.6", 'calibration.source="simulated"'),
+        )
+
+
+def test_a_wall_without_area_has_no_coverage_map() -> None:
+    V = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0]], dtype=float) * 1e-3  # collinear
+    with pytest.raises(InvalidInputError, match="area"):
+        CoverageMap(V, np.array([[0, 1, 2]]), reach_m=1e-3)

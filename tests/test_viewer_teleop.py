@@ -253,6 +253,15 @@ def test_a_teleop_run_replays_its_lesion_coloured_as_the_tip_reaches_it(view, ca
     start = view.lesion.covered_fraction()
     rec.show(view, float(rec.time_s[-1]))
     assert view.lesion.covered_fraction() > start
+    # No path to track: the trace holds every new marker frame (from the first tick), no error.
+    assert not rec.has_path and rec.trace_time_s[0] < rec.time_s[0] + 0.1
+    assert len(rec.trace_time_s) > 0.5 * len(rec.time_s) / 2 and not rec.trace_err_mm.any()
+    from tandem.report import write_report
+
+    path_run = sorted(campaign.iterdir())[1]
+    with pytest.raises(InvalidInputError, match="together with path-following runs"):
+        write_report([run, path_run], tmp_path / "mixed.html")
+    assert not (tmp_path / "mixed.html").exists()
     (run / "lesion.ply").write_text("not a mesh")
     with pytest.raises(InvalidInputError, match="cannot read the run's lesion"):
         RecordedRun.read(run)

@@ -1,10 +1,11 @@
 """The coverage map: which part of the lesion wall the curette has come close enough to scrape.
 
 A point of the wall counts as covered once the tip's centre has been within ``reach_m`` of it
-(the curette's radius plus the depth it scrapes). The wall is sampled uniformly by area (every
-face's centroid plus random points, a fixed seed, about one per ``(reach_m / 8)²``), so the
-covered fraction is an area fraction whatever the mesh's resolution. The per-vertex value shown
-in the viewer is the covered share of the faces around each vertex.
+(the curette's radius plus the depth it scrapes). The wall is sampled uniformly by area (random
+points with a fixed seed, about one per ``(reach_m / 8)²`` and at most :data:`MAX_SAMPLES`),
+so the covered fraction is an area fraction whatever the mesh's resolution. Each face's
+centroid is sampled too, for display only: the per-vertex value shown in the viewer is the
+covered share of the samples on the faces around each vertex.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from tandem._validate import positive
+from tandem.errors import InvalidInputError
 
 FloatArray = NDArray[np.float64]
 
@@ -33,8 +35,10 @@ class CoverageMap:
         tri = self.vertices_m[self.faces]
         e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
         area = 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
-        total = max(float(area.sum()), 1e-30)
-        n = int(min(MAX_SAMPLES, np.ceil(total / (self.reach_m / 8.0) ** 2)))
+        total = float(area.sum())
+        if not total > 0.0:
+            raise InvalidInputError(f"a coverage map needs a wall with area; got {total!r} m²")
+        n = int(min(MAX_SAMPLES, max(1.0, np.ceil(total / (self.reach_m / 8.0) ** 2))))
         rng = np.random.default_rng(seed)
         face = rng.choice(len(area), size=n, p=area / total)
         u, v = rng.random(n), rng.random(n)
@@ -44,11 +48,9 @@ class CoverageMap:
         centroids = tri.mean(axis=1)
         self.samples_m = np.vstack([centroids, random_points])
         self._face = np.concatenate([np.arange(len(area)), face])
-        # A centroid stands for its face's area; the random samples share the rest equally.
-        weights = np.concatenate([np.zeros(len(area)), np.full(n, 1.0 / max(n, 1))])
-        if n == 0:
-            weights[: len(area)] = area / total
-        self._weights = weights
+        # The area fraction counts the random samples only (equal weights); the centroids
+        # (weight 0) make sure every face has a sample for the per-vertex display.
+        self._weights = np.concatenate([np.zeros(len(area)), np.full(n, 1.0 / n)])
         self._per_face = np.bincount(self._face, minlength=len(area)).astype(np.float64)
         self._area = area
         self._samples_covered = np.zeros(len(self.samples_m), dtype=bool)

@@ -45,6 +45,14 @@ def add_parser(sub: Any) -> None:
         "the cached load; auto: cold for runs of 1000 ticks or more (default: auto)",
     )
     be.add_argument(
+        "--jacobian",
+        choices=("static", "adaptive"),
+        default="static",
+        help="adaptive: also time the adaptive feedback (tip filter, play, CDM column) that "
+        "runs before the QP each tick, on recorded inputs (tandem.bench.estimator), and report "
+        "what it adds to the median tick (default: static)",
+    )
+    be.add_argument(
         "--json",
         action="store_true",
         help="print one JSON object on stdout instead of the table (a flag: it takes no file)",
@@ -73,6 +81,13 @@ def run_bench_command(args: argparse.Namespace, console: Console) -> int:
         compile_timing=cold,
     )
     s = result.summary()
+    if args.jacobian == "adaptive":
+        from tandem.bench import estimator
+
+        est = estimator.run(ticks=min(args.ticks, 5000), repeats=5)
+        s["estimator"] = est
+        s["estimator_added_median_us"] = est["tick_median_us"]
+        s["tick_with_estimator_median_us"] = s["tick_median_us"] + est["tick_median_us"]
     if args.json:
         print(json.dumps(s))
         return 0 if s["violations"] == 0 else 1
@@ -126,6 +141,13 @@ def _table(s: dict[str, Any]) -> Table:
             table.add_row(f"compile: {key}", f"{comp[key]:.2f}")
     if "cache" in comp:
         table.add_row("compile: numba cache", str(comp["cache"]))
+    if "estimator" in s:
+        table.add_row(
+            "adaptive feedback: added median (us)", f"{s['estimator_added_median_us']:.1f}"
+        )
+        table.add_row(
+            "tick + adaptive feedback, median (us)", f"{s['tick_with_estimator_median_us']:.1f}"
+        )
     table.add_row("ticks", str(s["ticks"]))
     table.add_row("violations", str(s["violations"]))
     table.add_row("reference violations", str(s["reference_violations"]))

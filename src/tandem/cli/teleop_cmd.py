@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from rich.console import Console
+from rich.markup import escape as rich_escape
 from rich.table import Table
 
 from tandem.cli.common import add_run_options, output_dir, output_file, port, run_overrides
@@ -146,8 +147,11 @@ def run_teleop_command(args: argparse.Namespace, console: Console) -> int:
     if out_dir is not None and summary.get("run_directory") and not args.no_figures:
         from tandem.report import write_report
 
-        report = write_report([Path(summary["run_directory"])], out_dir / "report.html")
-        console.print(f"Report: {report[0]}")
+        try:  # the run is over and logged: a report that fails does not change its outcome
+            report = write_report([Path(summary["run_directory"])], out_dir / "report.html")
+            console.print(f"Report: {report[0]}")
+        except (OSError, TandemError) as exc:
+            console.print(f"[red]the report could not be written:[/red] {rich_escape(str(exc))}")
     if summary["status"] == "completed":
         return 0
     if summary["status"] == "interrupted":

@@ -17,6 +17,7 @@ from numpy.typing import NDArray
 
 from tandem.analysis.table import TABLE_I_ROWS, upper_bound_test
 from tandem.anatomy import Anatomy
+from tandem.errors import InvalidInputError
 from tandem.io.runlog import RunLog
 from tandem.kinematics import CDMModel, CDMParameters
 
@@ -167,10 +168,11 @@ img {{ max-width: 100%; }}
 """
 
 
-def figures_html(plots: dict[str, tuple[str, Path]]) -> str:
-    """Each figure under its title, embedded."""
+def figures_html(plots: dict[str, tuple[str, Path]], level: int = 2) -> str:
+    """Each figure under its title (a heading of ``level``), embedded."""
     return "".join(
-        f"<h2>{html.escape(title)}</h2><img alt='{html.escape(title)}' src='data:image/png;base64,{b64}'>"
+        f"<h{level}>{html.escape(title)}</h{level}>"
+        f"<img alt='{html.escape(title)}' src='data:image/png;base64,{b64}'>"
         for title, (b64, _) in plots.items()
     )
 
@@ -181,7 +183,14 @@ def write_report(run_dirs: list[Path], out: Path) -> list[Path]:
     Teleoperation runs get their own page (:func:`tandem.report.teleop.write_teleop_report`).
     """
     logs = [RunLog.read(d) for d in run_dirs]
-    if any(log.meta.get("teleop") for log in logs):
+    teleop = [log for log in logs if log.meta.get("teleop")]
+    if teleop and len(teleop) < len(logs):
+        names = ", ".join(log.directory.name for log in teleop)
+        raise InvalidInputError(
+            f"cannot report teleoperation runs ({names}) together with path-following runs: "
+            "give each kind its own tandem report"
+        )
+    if teleop:
         from tandem.report.teleop import write_teleop_report
 
         return write_teleop_report(logs, out)

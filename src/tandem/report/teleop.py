@@ -38,14 +38,6 @@ SUMMARY_KEYS = (
 )
 
 
-def _tip_cup_m(log: RunLog) -> FloatArray:
-    """The true tip where the simulator logged it, else the controller's estimate [m]."""
-    tip = log.xyz("true_tip") / 1e3
-    lost = ~np.all(np.isfinite(tip), axis=1)
-    tip[lost] = log.xyz("tip")[lost] / 1e3
-    return tip
-
-
 def _motion_figure(log: RunLog) -> Any:
     """Commanded and achieved tip speed, and the guidance force, over time."""
     import matplotlib.pyplot as plt
@@ -54,7 +46,9 @@ def _motion_figure(log: RunLog) -> Any:
     t = t - (t[0] if t.size else 0.0)
     cmd = np.column_stack([log.column(f"cmd_v{a}_mm_s") for a in "xyz"])
     force = np.column_stack([log.column(f"force_{a}_n") for a in "xyz"])
-    tip = _tip_cup_m(log) * 1e3
+    tip = log.xyz("true_tip")  # the truth in simulation; on hardware the controller's estimate
+    lost = ~np.all(np.isfinite(tip), axis=1)
+    tip[lost] = log.xyz("tip")[lost]
     speed = np.full(t.size, np.nan)
     if t.size > 1:
         dt = np.diff(t)
@@ -87,7 +81,7 @@ def write_teleop_report(logs: list[RunLog], out: Path) -> list[Path]:
     matplotlib.use("Agg")
 
     from tandem.viz.figures import figure_lesion_coverage
-    from tandem.viz.viewer import RecordedLesion
+    from tandem.viz.viewer import RecordedLesion, scored_tip_cup_m
 
     out.parent.mkdir(parents=True, exist_ok=True)
     stem = out.with_suffix("")
@@ -97,20 +91,21 @@ def write_teleop_report(logs: list[RunLog], out: Path) -> list[Path]:
         tag = "" if len(logs) == 1 else f"-{i + 1}"
         plots: dict[str, tuple[str, Path]] = {}
         teleop = log.meta.get("teleop") or {}
-        tip = _tip_cup_m(log)
+        tip = scored_tip_cup_m(log)
+        lesion = None
         if teleop.get("lesion_file"):
             lesion = RecordedLesion.read(
                 log.directory / str(teleop["lesion_file"]), tip, teleop.get("reach_mm")
             )
+        if lesion is not None and lesion.coverage is not None:  # without a reach: unknown
             p = stem.with_name(f"{stem.name}{tag}-coverage.png")
-            cov = lesion.coverage
             figure_lesion_coverage(
                 p,
                 vertices_cup_m=lesion.vertices_cup_m,
                 faces=lesion.faces,
                 covered=lesion.covered_at(len(tip) - 1),
                 trace_cup_m=tip[np.all(np.isfinite(tip), axis=1)],
-                fraction=cov.fraction_of(lesion.first_reached < len(tip)) if cov else None,
+                fraction=lesion.coverage.fraction_of(lesion.first_reached < len(tip)),
             )
             plots["Lesion coverage"] = (base64.b64encode(p.read_bytes()).decode("ascii"), p)
         p = stem.with_name(f"{stem.name}{tag}-motion.png")
@@ -120,7 +115,7 @@ def write_teleop_report(logs: list[RunLog], out: Path) -> list[Path]:
         written.extend(path for _, path in plots.values())
         sections.append(
             f"<h2>Run {html.escape(log.directory.name)}</h2>"
-            f"{_summary_table(log)}{figures_html(plots)}"
+            f"{_summary_table(log)}{figures_html(plots, level=3)}"
         )
     body = (
         "<h1>tandem teleoperation report</h1>"

@@ -1,7 +1,10 @@
 """Scoring a teleoperation: lesion contact and penetration, free-space velocity tracking, coverage.
 
-* ``lesion_max_penetration_mm`` — how far the tip (and the CDM's sample points) got beyond the
-  lesion wall (0 when it stayed inside). Simulated devices only: it is measured on the
+* ``lesion_max_penetration_mm`` — how far the centre line of the CDM (its points from the
+  fixture's first sample fraction to the tip) got beyond the lesion wall itself (0 when it
+  stayed inside; the curette's radius, ``teleop.margin_mm``, is not subtracted: the run's
+  ``constraint_violations`` judge that margin, this says whether bone outside the lesion was
+  reached by the centre line). Simulated devices only: it is measured on the
   simulator's *true* CDM against the true lesion in the true cup, which the controller never sees;
   on real devices nothing measures the whole CDM, and it is None;
 * ``lesion_contact_ticks`` — ticks on which the lesion fixture was active;

@@ -418,6 +418,13 @@ def _lesion_fixtures(
         m = calibration.margins(cfg.calibration.confidence)
         if m is not None:
             margin += max(m.rcm_m, m.wall_m)
+    if cfg.teleop.reach_mm * 1e-3 <= margin:
+        raise InvalidInputError(
+            f"teleop.reach_mm ({cfg.teleop.reach_mm:g}) must exceed the tip's standoff from the "
+            f"lesion wall, {margin * 1e3:.3g} mm (teleop.margin_mm {cfg.teleop.margin_mm:g} plus "
+            "the calibration's margin): the tip never comes that close, so no wall would count "
+            "as covered"
+        )
     return [
         LesionFixture(
             lesion,

@@ -83,7 +83,7 @@ class LiveView:
         marker_cup: FloatArray,
         frame: int,
         tip_cup: FloatArray,
-        goal_index: int,
+        goal_index: int | None,
         status: str,
         active: tuple[str, ...] = (),
         force_n: FloatArray | None = None,
@@ -93,13 +93,19 @@ class LiveView:
 
         ``active`` names the fixtures to highlight; ``force_n`` (3,) [N, cup frame] is drawn as
         an arrow at the tip; ``coverage`` is called (at most every ``coverage_period_s``) for the
-        lesion's per-vertex coverage when a lesion is shown.
+        lesion's per-vertex coverage when a lesion is shown. ``goal_index`` None: a goal
+        without a path (teleoperation): every new marker frame is traced, with no error.
         """
         visible = bool(np.all(np.isfinite(marker_cup)))
-        if is_tracked_sample(frame, self._last_frame, visible, goal_index >= 1):
+        started = goal_index is None or goal_index >= 1
+        if is_tracked_sample(frame, self._last_frame, visible, started):
             self._trace.append(marker_cup)
-            d = distance_to_polyline(marker_cup[None, :], self._waypoints)[0]
-            self._err.append(float(d) * 1e3)
+            d = (
+                0.0
+                if goal_index is None
+                else float(distance_to_polyline(marker_cup[None, :], self._waypoints)[0])
+            )
+            self._err.append(d * 1e3)
         self._last_frame = frame
         now = time.monotonic()
         if now < self._next:
@@ -112,8 +118,9 @@ class LiveView:
             tip_cup,
             trace,
             np.array(self._err[::3]),
-            f"**{label}** (live)  \nt = {time_s:.1f} s, waypoint {goal_index} of "
-            f"{len(self._waypoints)}  \nstatus: {status}",
+            f"**{label}** (live)  \nt = {time_s:.1f} s"
+            + ("" if goal_index is None else f", waypoint {goal_index} of {len(self._waypoints)}")
+            + f"  \nstatus: {status}",
         )
         view.highlight(active)
         view.show_force(tip_cup, np.zeros(3) if force_n is None else force_n)
@@ -179,7 +186,7 @@ class LiveTrialObserver:
             marker_cup=marker,
             frame=tick.frame.frame if tick.frame is not None else 0,
             tip_cup=tip,
-            goal_index=int(getattr(tick.step.goal, "index", 0)),
+            goal_index=_goal_index(tick),
             status=tick.step.status.value,
             active=tick.step.result.active,
             force_n=self._force() if self._force is not None else None,
@@ -189,3 +196,9 @@ class LiveTrialObserver:
     def on_end(self, outcome: RunOutcome) -> None:
         """Nothing to close (the view stays open)."""
         del outcome
+
+
+def _goal_index(tick: TickEvent) -> int | None:
+    """The path goal's waypoint index; None for a goal without a path (teleoperation)."""
+    index = getattr(tick.step.goal, "index", None)
+    return None if index is None else int(index)

@@ -420,10 +420,12 @@ class SceneView:
 
 
 def _spline_points(points: npt.ArrayLike) -> FloatArray:
-    """(N, 3) points for a viser spline: a single point is doubled.
+    """(N, 3) points for a viser spline: a single point is doubled (no point: the origin twice).
 
     The browser's spline of one point fails, and with it the client's whole connection (a
     teleoperation's "path" is only its start).
     """
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(pts) == 0:
+        return np.zeros((2, 3))
     return np.vstack([pts, pts]) if len(pts) == 1 else pts

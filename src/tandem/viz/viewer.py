@@ -62,6 +62,7 @@ class RecordedRun:
     trace_cup_m: FloatArray
     trace_err_mm: FloatArray
     lesion: RecordedLesion | None = None
+    has_path: bool = True  # False for teleoperation: no waypoints to count
 
     @classmethod
     def read(cls, run_dir: str | Path) -> RecordedRun:
@@ -75,12 +76,18 @@ class RecordedRun:
         tip[lost] = log.xyz("tip")[lost] / 1e3
         force = np.column_stack([log.column(f"force_{a}_n") for a in "xyz"])
         active_col = log.ticks.get("active", np.full(len(t), "", dtype=object))
-        tt, marker, err = log.tracked_errors()
         teleop = log.meta.get("teleop") or {}
+        if teleop:  # no path to track: every new marker frame is traced, with no error
+            tt, marker = _marker_trace(log)
+            err = np.zeros(len(tt))
+        else:
+            tt, marker, err = log.tracked_errors()
         lesion = None
         if teleop.get("lesion_file"):
             lesion = RecordedLesion.read(
-                log.directory / str(teleop["lesion_file"]), tip, teleop.get("reach_mm")
+                log.directory / str(teleop["lesion_file"]),
+                scored_tip_cup_m(log),
+                teleop.get("reach_mm"),
             )
         return cls(
             name=log.directory.name,
@@ -97,6 +104,7 @@ class RecordedRun:
             trace_cup_m=marker / 1e3,
             trace_err_mm=err,
             lesion=lesion,
+            has_path=not teleop,
         )
 
     def show(self, view: SceneView, time_s: float) -> None:
@@ -109,8 +117,9 @@ class RecordedRun:
             self.tip_cup_m[k],
             self.trace_cup_m[:j:3],
             self.trace_err_mm[:j:3],
-            f"**{self.name}**  \nt = {t[k]:.1f} s, waypoint {int(self.goal_index[k])}"
-            f" of {self.waypoints}  \nstatus: {self.status[k]}"
+            f"**{self.name}**  \nt = {t[k]:.1f} s"
+            + (f", waypoint {int(self.goal_index[k])} of {self.waypoints}" if self.has_path else "")
+            + f"  \nstatus: {self.status[k]}"
             + (f"  \nactive: {', '.join(self.active[k])}" if self.active[k] else ""),
         )
         view.highlight(self.active[k])
@@ -151,7 +160,10 @@ class RecordedLesion:
             raise InvalidInputError(f"the run's lesion {path} holds no triangle mesh")
         vertices = np.asarray(mesh.vertices, dtype=np.float64) / 1e3
         faces = np.asarray(mesh.faces, dtype=np.int64)
-        if not (isinstance(reach_mm, int | float) and reach_mm > 0):
+        if not float(mesh.area) > 0.0:
+            raise InvalidInputError(f"the run's lesion {path} has no area (degenerate faces)")
+        reach_given = isinstance(reach_mm, int | float) and not isinstance(reach_mm, bool)
+        if not (reach_given and reach_mm > 0):
             return cls(vertices, faces, None, np.zeros(0, dtype=np.int64))
         coverage = CoverageMap(vertices, faces, float(reach_mm) / 1e3)
         return cls(vertices, faces, coverage, coverage.first_reached(tip_cup_m))
@@ -161,6 +173,31 @@ class RecordedLesion:
         if self.coverage is None:
             return np.zeros(len(self.vertices_cup_m))
         return self.coverage.vertex_share(self.first_reached <= k)
+
+
+def scored_tip_cup_m(log: RunLog) -> FloatArray:
+    """(N, 3) the tip the run's teleoperation scorer covered the wall with, cup frame [m].
+
+    The simulator's true tip where the run logged it; on hardware the tracker's marker (held
+    between frames, NaN while out of sight), as :class:`~tandem.teleop.scoring.TeleopScorer`.
+    """
+    tip = log.xyz("true_tip") / 1e3
+    if np.all(np.isnan(tip)):
+        tip = log.xyz("marker") / 1e3
+    return tip
+
+
+def _marker_trace(log: RunLog) -> tuple[FloatArray, FloatArray]:
+    """Every new, visible marker frame: time [s], marker [mm] (cup frame as calibrated)."""
+    from tandem.analysis.tracking import tracked_sample_mask
+
+    t = log.ticks["time_s"].astype(np.float64)
+    m = log.xyz("marker")
+    if not len(t):
+        return np.zeros(0), np.zeros((0, 3))
+    frames = log.ticks["frame"].astype(np.int64) if "frame" in log.ticks else np.arange(len(t))
+    keep = tracked_sample_mask(frames, np.all(np.isfinite(m), axis=1), np.ones(len(t), bool))
+    return t[keep], m[keep]
 
 
 def replay(
