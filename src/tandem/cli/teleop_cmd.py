@@ -171,20 +171,14 @@ def _hint(kind: Any) -> str:
 
 
 def _print_summary(console: Console, summary: dict[str, Any]) -> None:
+    from tandem.report.teleop import SUMMARY_KEYS
+
     t = Table(title=f"tandem teleop: {summary['status']}")
     t.add_column("")
     t.add_column("value", justify="right")
-    for key in (
-        "stop_reason",
-        "duration_s",
-        "constraint_violations",
-        "lesion_max_penetration_mm",
-        "lesion_contact_ticks",
-        "mean_velocity_tracking_error_mm_s",
-        "max_guidance_force_n",
-        "coverage_fraction",
-        "tip_travel_mm",
-    ):
+    for key in SUMMARY_KEYS:
+        if key in ("status", "input"):  # in the title; the input was given
+            continue
         value = summary.get(key)
         text = f"{value:.3f}" if isinstance(value, float) else str(value)
         t.add_row(key, text)

@@ -14,6 +14,7 @@ from numpy.typing import NDArray
 from tandem.analysis.table import TABLE_I_ROWS
 from tandem.analysis.tracking import distance_to_polyline
 from tandem.io.runlog import RunLog
+from tandem.report.html import page
 
 FloatArray = NDArray[np.float64]
 
@@ -123,20 +124,9 @@ def write_comparison(
             f"<h2>Path {html.escape(path)}</h2>{_table(by_arm, ratios.get(path, {}))}"
             f"<img alt='true error over time, {html.escape(path)}' src='data:image/png;base64,{b64}'>"
         )
-    page = f"""<!doctype html>
-<html lang="en"><head><meta charset="utf-8"><title>tandem compare</title>
-<style>
-body {{ font-family: system-ui, sans-serif; margin: 2em auto; max-width: 70em; }}
-table {{ border-collapse: collapse; margin: 0.5em 0 1.5em; }}
-th, td {{ border: 1px solid #bbb; padding: 0.25em 0.6em; text-align: right; }}
-th:first-child {{ text-align: left; }}
-img {{ max-width: 100%; }}
-</style></head><body>
-<h1>tandem compare: {" vs ".join(html.escape(lb) for lb in logs)}</h1>
+    body = f"""<h1>tandem compare: {" vs ".join(html.escape(lb) for lb in logs)}</h1>
 <p>The same paths, seeds, truth model and noise; the ratio is the second setting's mean over
 its trials divided by the first's.</p>
-{"".join(parts)}
-</body></html>
-"""
-    out.write_text(page)
+{"".join(parts)}"""
+    out.write_text(page("tandem compare", body))
     return written

@@ -1,0 +1,48 @@
+"""`tandem compare`: two settings on the same paths and seeds, one JSON, one page."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from tandem.cli.main import main
+
+ROOT = Path(__file__).resolve().parents[1]
+SHORT = str(ROOT / "examples" / "short-path.csv")
+
+
+def test_compare_runs_both_arms_on_the_same_seeds_and_writes_one_json_and_one_page(
+    tmp_path: Path,
+) -> None:
+    out, js = tmp_path / "cmp", tmp_path / "cmp.json"
+    argv = ["compare", "--path", SHORT, "--trials", "2", "--seed", "7"]
+    code = main(
+        [*argv, "--b", "controller.tip_speed_mm_s=1.0", "--out", str(out), "--json", str(js)]
+    )
+    assert code == 0
+    data = json.loads(js.read_text())
+    a, b = data["arms"]["A"], data["arms"]["B"]
+    assert [t["seed"] for t in a["trials"]] == [t["seed"] for t in b["trials"]] == [7, 8]
+    for trial in a["trials"] + b["trials"]:  # each arm has the experiment's keys
+        for key in ("true_mean_error_mm", "fixture_active_ticks", "constraint_violations"):
+            assert key in trial
+        assert trial["constraint_violations"] == 0
+    # The ratio is B's mean over A's, path by path.
+    ratio = data["ratio_b_over_a"]["short-path"]["duration_s"]
+    mean = {
+        arm: sum(t["duration_s"] for t in data["arms"][arm]["trials"]) / 2 for arm in ("A", "B")
+    }
+    assert ratio == pytest.approx(mean["B"] / mean["A"])
+    assert ratio < 0.8  # twice the tip speed: a shorter traversal
+    page = (out / "compare.html").read_text()
+    assert page.count("data:image/png;base64,") == 1 and "short-path" in page
+    assert len(list((out / "A").iterdir())) == len(list((out / "B").iterdir())) == 2
+
+
+def test_compare_refuses_a_bad_setting_before_anything_runs(tmp_path: Path) -> None:
+    out = tmp_path / "cmp"
+    code = main(["compare", "--path", SHORT, "--b", "controller.nonsense=1", "--out", str(out)])
+    assert code == 2
+    assert not out.exists()
