@@ -23,7 +23,7 @@ from typing import Protocol
 import numpy as np
 import numpy.typing as npt
 
-from tandem._validate import as_matrix, positive
+from tandem._validate import as_matrix, frozen_new, positive
 from tandem.control.controller import Controller
 from tandem.control.estimation.adaptive import AdaptiveFeedback
 from tandem.control.result import FloatArray, Status, TickResult
@@ -145,22 +145,32 @@ class PathState:
         self, tip: FloatArray, settings: StepSettings
     ) -> tuple[PathState, FloatArray | None]:
         """Pass every waypoint already within the tolerance (paper step 6), then ``k_p dx + k_d Δdx``."""
+        waypoints = self.waypoints
         index = self.index
-        n = self.waypoints.shape[0]
+        n = waypoints.shape[0]
         tol2 = settings.waypoint_tolerance_m**2
+        dx: FloatArray | None = None
         while index < n:
-            d = self.waypoints[index] - tip
+            d = waypoints[index] - tip
             if float(d @ d) >= tol2:
+                dx = d  # the current waypoint's displacement
                 break
             index += 1
-        path = self if index == self.index else replace(self, index=index, prev_dx=None)
-        if path.done:
-            return path, None
-        dx = path.waypoints[path.index] - tip
+        if dx is None:  # every waypoint passed
+            return (self if index == self.index else self._next(index, None)), None
+        prev_dx = self.prev_dx if index == self.index else None  # a new waypoint starts afresh
         dx_obj = settings.kp * dx
-        if path.prev_dx is not None:
-            dx_obj = dx_obj + settings.kd * (dx - path.prev_dx)
-        return replace(path, prev_dx=dx), dx_obj
+        if prev_dx is not None:
+            dx_obj = dx_obj + settings.kd * (dx - prev_dx)
+        return self._next(index, dx), dx_obj
+
+    def _next(self, index: int, prev_dx: FloatArray | None) -> PathState:
+        """``replace(self, index=index, prev_dx=prev_dx)``, without its ``__init__`` per tick."""
+        if type(self) is not PathState:  # a subclass may have fields of its own
+            return replace(self, index=index, prev_dx=prev_dx)
+        return frozen_new(
+            PathState, {"waypoints": self.waypoints, "index": index, "prev_dx": prev_dx}
+        )
 
 
 @dataclass(frozen=True)
@@ -205,10 +215,14 @@ def track_tip(
     marker = measurement.marker_base
     if marker is None or measurement.frame == tracking.last_frame:
         return tracking, not tracking.lost
-    visible = bool(np.all(np.isfinite(marker)))
-    if visible:
-        return TipTracking(marker - p_model, measurement.frame, False), True
-    return TipTracking(tracking.offset, measurement.frame, True), False
+    if all(map(math.isfinite, marker.tolist())):  # visible
+        return _tracking(marker - p_model, measurement.frame, False), True
+    return _tracking(tracking.offset, measurement.frame, True), False
+
+
+def _tracking(offset: FloatArray | None, last_frame: int, lost: bool) -> TipTracking:
+    """``TipTracking(offset, last_frame, lost)`` without the frozen dataclass's ``__init__``."""
+    return frozen_new(TipTracking, {"offset": offset, "last_frame": last_frame, "lost": lost})
 
 
 def control_step(
@@ -266,4 +280,16 @@ def control_step(
     if norm > limit:
         dx_obj = dx_obj * (limit / norm)
     result = controller.solve(state, dx_obj, dt=settings.dt, cdm_column=column, prior=prior)
-    return StepOutput(result.dq, goal, tracking, result, tip, goal.point, state, dx_obj)
+    return frozen_new(  # StepOutput(...) without its per-field __init__ (once per tick)
+        StepOutput,
+        {
+            "dq": result.dq,
+            "goal": goal,
+            "tracking": tracking,
+            "result": result,
+            "tip_estimate": tip,
+            "goal_point": goal.point,
+            "state": state,
+            "request": dx_obj,
+        },
+    )

@@ -11,6 +11,7 @@ raises, so it can be called on every exit path.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from enum import Enum
@@ -82,7 +83,8 @@ class ToolPose:
     @property
     def visible(self) -> bool:
         """Whether the tool was seen in this frame."""
-        return bool(np.isfinite(self.T_ref_tool[0, 3]) and np.all(np.isfinite(self.T_ref_tool)))
+        T = self.T_ref_tool
+        return math.isfinite(T[0, 3]) and bool(np.isfinite(T).all())
 
     @property
     def position_ref(self) -> FloatArray:

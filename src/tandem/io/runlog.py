@@ -91,6 +91,8 @@ _ROW_FORMAT = (
 )
 _NAN3 = (float("nan"),) * 3
 _NAN_EXTRA = _EXTRA_FORMAT % _NAN3
+_ZERO_STEP = np.zeros(7)  # the step logged for a tick that sent none (TickEvent.dq_sent)
+_ZERO_STEP.flags.writeable = False
 #: The writer hands its rows to the OS at least this often [s of wall time], and at close.
 FLUSH_INTERVAL_S = 0.1
 #: ... and whenever this many rows are waiting.
@@ -198,16 +200,51 @@ class RunLogWriter:
         every :data:`FLUSH_ROWS` rows), and at :meth:`close`, so a kill loses at most the last
         fraction of a second.
         """
+        self._append(
+            time_s,
+            q,
+            dq,
+            self._marker_piece(frame, marker_cup_m),
+            tip_cup_m,
+            true_tip_cup_m,
+            goal_index,
+            status,
+            supervision,
+            active,
+            solve_time_s,
+            iterations,
+            command_mps,
+            force_n,
+        )
+
+    def _append(
+        self,
+        time_s: float,
+        q: FloatArray,
+        dq: FloatArray,
+        marker_text: str,
+        tip_cup_m: FloatArray | None,
+        true_tip_cup_m: FloatArray | None,
+        goal_index: int,
+        status: str,
+        supervision: str,
+        active: tuple[str, ...],
+        solve_time_s: float,
+        iterations: int,
+        command_mps: FloatArray | None,
+        force_n: FloatArray | None,
+    ) -> None:
+        """:meth:`write` with the marker's piece already formatted (positional: once per tick).
+
+        Products are taken on plain floats: the same IEEE products as numpy's, one by one.
+        """
         ql = q.tolist()
         dql = dq.tolist()
         parts = self._pending
-        parts.append(
-            _HEAD_FORMAT
-            % (time_s, *ql[:6], q[6] * 1e3, *dql[:6], dq[6] * 1e3)  # q[6] * 1e3 as a numpy product
-        )
-        parts.append(self._marker_piece(frame, marker_cup_m))
-        tip = _NAN3 if tip_cup_m is None else (tip_cup_m * 1e3).tolist()
-        true_tip = _NAN3 if true_tip_cup_m is None else (true_tip_cup_m * 1e3).tolist()
+        parts.append(_HEAD_FORMAT % (time_s, *ql[:6], ql[6] * 1e3, *dql[:6], dql[6] * 1e3))
+        parts.append(marker_text)
+        tip = _NAN3 if tip_cup_m is None else [v * 1e3 for v in tip_cup_m.tolist()]
+        true_tip = _NAN3 if true_tip_cup_m is None else [v * 1e3 for v in true_tip_cup_m.tolist()]
         parts.append(_TIPS_FORMAT % (*tip, *true_tip))
         if goal_index != self._goal_index:
             n = self._waypoints.shape[0]
@@ -315,8 +352,11 @@ class RunLogObserver:
         self._R = np.eye(3)
         self._t = np.zeros(3)
         self.results: dict[str, Any] | None = None
-        self._marker_base: FloatArray | None = None  # the last tick's, and it in the cup frame
+        # The last tick's marker and frame number, the marker in the cup frame, and its piece.
+        self._marker_base: FloatArray | None = None
         self._marker_cup = np.full(3, np.nan)
+        self._marker_frame = -1
+        self._marker_text = ""
 
     def on_start(self, context: RunContext) -> None:
         """Remember the believed cup frame."""
@@ -326,27 +366,32 @@ class RunLogObserver:
     def on_tick(self, tick: TickEvent) -> None:
         """Write one row."""
         step = tick.step
+        result = step.result
         tip = step.tip_estimate
         command, force = self._extra() if self._extra is not None else (None, None)
-        if tick.marker_base is not self._marker_base:  # the runner repeats a frame's array
-            self._marker_base = tick.marker_base
-            self._marker_cup = self._R @ tick.marker_base + self._t
-        self.writer.write(
-            time_s=tick.time_s,
-            q=tick.q,
-            dq=tick.dq_sent,
-            frame=tick.frame.frame if tick.frame is not None else 0,
-            marker_cup_m=self._marker_cup,
-            tip_cup_m=None if tip is None else self._R @ tip + self._t,
-            true_tip_cup_m=self._true_tip() if self._true_tip is not None else None,
-            goal_index=int(getattr(step.goal, "index", 0)),
-            status=step.status.value,
-            supervision=tick.verdict.action.value,
-            active=tick.active,
-            solve_time_s=step.result.solve_time_s,
-            iterations=step.result.iterations,
-            command_mps=command,
-            force_n=force,
+        frame = tick.frame.frame if tick.frame is not None else 0
+        marker = tick.marker_base
+        if marker is not self._marker_base or frame != self._marker_frame:
+            if marker is not self._marker_base:  # the runner repeats a frame's array
+                self._marker_base = marker
+                self._marker_cup = self._R @ marker + self._t
+            self._marker_frame = frame
+            self._marker_text = self.writer._marker_piece(frame, self._marker_cup)
+        self.writer._append(
+            tick.time_s,
+            tick.q,
+            step.dq if tick.sent else _ZERO_STEP,
+            self._marker_text,
+            None if tip is None else self._R @ tip + self._t,
+            self._true_tip() if self._true_tip is not None else None,
+            int(getattr(step.goal, "index", 0)),
+            result.status.value,
+            tick.verdict.action.value,
+            tick.active,
+            result.solve_time_s,
+            result.iterations,
+            command,
+            force,
         )
 
     def on_end(self, outcome: RunOutcome) -> None:

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from enum import Enum
-from functools import cached_property
-from typing import Any, Protocol
+from typing import Any, Protocol, overload
 
 import numpy as np
 from numpy.typing import NDArray
@@ -67,6 +66,27 @@ class RunContext:
     meta: dict[str, Any] = field(default_factory=dict)
 
 
+class _Active:
+    """:attr:`TickEvent.active`: ``step.result.active``, computed on first use and kept.
+
+    A non-data descriptor (no lock, unlike ``functools.cached_property`` in Python 3.11): the
+    first access stores the value in the event's ``__dict__``, where later accesses find it.
+    """
+
+    @overload
+    def __get__(self, obj: None, owner: type | None = None) -> _Active: ...
+    @overload
+    def __get__(self, obj: TickEvent, owner: type | None = None) -> tuple[str, ...]: ...
+    def __get__(
+        self, obj: TickEvent | None, owner: type | None = None
+    ) -> tuple[str, ...] | _Active:
+        if obj is None:
+            return self
+        value = obj.step.result.active
+        obj.__dict__["active"] = value
+        return value
+
+
 @dataclass(frozen=True)
 class TickEvent:
     """One control tick as the runner saw and decided it.
@@ -81,6 +101,8 @@ class TickEvent:
         step: the control step's output.
         verdict: the supervisor's verdict.
         sent: whether ``step.dq`` was commanded (False: held still or stopped).
+        active: the fixtures with an active row this tick (``step.result.active``, computed
+            once).
 
     """
 
@@ -99,10 +121,7 @@ class TickEvent:
         """(7,) the step actually commanded (zeros when held)."""
         return self.step.dq if self.sent else np.zeros(7)
 
-    @cached_property
-    def active(self) -> tuple[str, ...]:
-        """The fixtures with an active row this tick (``step.result.active``, computed once)."""
-        return self.step.result.active
+    active = _Active()
 
 
 @dataclass

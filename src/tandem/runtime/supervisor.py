@@ -109,7 +109,11 @@ class Supervisor:
         self._max_reading_step = (
             kinematics.arm.limits.speed * self.period_s * self.settings.reading_speed_factor
         )
-        self._q_prev: FloatArray | None = None
+        self._max_reading_list: list[float] = self._max_reading_step.tolist()
+        self._q_prev: list[float] | None = None  # the last reading, as plain floats
+        self._frame_seen: TrackerFrame | None = None  # the last frame, and its tip's visibility
+        self._frame_visible = False
+        self._changes_seen = -1
         self._lost_since: float | None = None
         self._hold_since: float | None = None
 
@@ -117,19 +121,20 @@ class Supervisor:
     def check_inputs(self, time_s: float, q: FloatArray, frame: TrackerFrame | None) -> Verdict:
         """Plausible joint reading, fresh tracker data, tip marker in sight (or not for too long)."""
         s = self.settings
-        if not np.all(np.isfinite(q)):
-            return _stop(f"implausible reading: non-finite joint or cable value {q.tolist()}")
-        prev, self._q_prev = self._q_prev, q
+        values = q.tolist()  # plain floats: the same comparisons, without numpy's per-call cost
+        if not all(map(math.isfinite, values)):
+            return _stop(f"implausible reading: non-finite joint or cable value {values}")
+        prev, self._q_prev = self._q_prev, values
         if prev is not None:
-            jump = np.abs(q[:N_ARM] - prev[:N_ARM])
-            bad = jump > self._max_reading_step
-            if bad.any():
-                j = int(np.argmax(bad))
-                return _stop(
-                    f"implausible joint reading: joint {j + 1} moved {jump[j]:.4g} rad in one "
-                    f"{self.period_s * 1e3:.3g} ms period (at most {self._max_reading_step[j]:.3g} "
-                    "rad is possible)"
-                )
+            limit = self._max_reading_list
+            for j in range(N_ARM):
+                jump = abs(values[j] - prev[j])
+                if jump > limit[j]:
+                    return _stop(
+                        f"implausible joint reading: joint {j + 1} moved {jump:.4g} rad in one "
+                        f"{self.period_s * 1e3:.3g} ms period (at most "
+                        f"{self._max_reading_step[j]:.3g} rad is possible)"
+                    )
         if frame is None:
             return RUN
         age = time_s - frame.time_s
@@ -140,7 +145,10 @@ class Supervisor:
             )
         if s.require_tracker and TIP_TOOL not in frame.tools:
             return _stop(f"the tracker does not report the tip tool {TIP_TOOL!r}")
-        if frame.tool(TIP_TOOL).visible:
+        if frame is not self._frame_seen:  # a frame is immutable: its tool's visibility too
+            self._frame_seen = frame
+            self._frame_visible = frame.tool(TIP_TOOL).visible
+        if self._frame_visible:
             self._lost_since = None
             return RUN
         if self._lost_since is None:
@@ -166,15 +174,18 @@ class Supervisor:
     def check_dq(self, state: CoupledState, q: FloatArray, dq: FloatArray) -> Verdict:
         """``dq`` within every enabled limit and hard fixture on the model, at ``q + dq``."""
         tol = self.settings.margin_tolerance
-        if dq.shape != (7,) or not np.all(np.isfinite(dq)):
+        if dq.shape != (7,) or not all(map(math.isfinite, dq.tolist())):
             return _stop(f"refused a step that is not 7 finite values: {dq!r}")
         if self.settings.compiled:
-            revision = sum(f.revision for f in self.fixtures)
-            if revision != self._check_revision:
-                from tandem.control.compiled.check import StepCheck
+            changes = Fixture.changes
+            if changes != self._changes_seen:  # some fixture changed since the last check
+                self._changes_seen = changes
+                revision = sum(f.revision for f in self.fixtures)
+                if revision != self._check_revision:
+                    from tandem.control.compiled.check import StepCheck
 
-                self._check = StepCheck(self.kinematics, self.fixtures)
-                self._check_revision = revision
+                    self._check = StepCheck(self.kinematics, self.fixtures)
+                    self._check_revision = revision
             if self._check is not None and self._check.run(state, q, dq, self.period_s, tol):
                 return RUN
             # Something is wrong (or may be): the reference decides and says what.

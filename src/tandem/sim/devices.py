@@ -27,6 +27,7 @@ from tandem.hardware.interfaces import (
     ToolPose,
     TrackerFrame,
 )
+from tandem.kinematics.jit import NUMBA_AVAILABLE
 
 FloatArray = NDArray[np.float64]
 Clock = Callable[[], float]
@@ -88,6 +89,11 @@ class SimulatedArm(_Faultable):
         self._alpha = float(1.0 - np.exp(-self._dt / self.params.velocity_time_constant_s))
         self._clock = clock
         self._glitch: FloatArray | None = None
+        self._step_kernel = None
+        if NUMBA_AVAILABLE:
+            from tandem.sim.kernels import arm_step
+
+            self._step_kernel = arm_step
 
     # -- ArmDevice ------------------------------------------------------------------------------
     def read(self) -> ArmReading:
@@ -122,6 +128,13 @@ class SimulatedArm(_Faultable):
 
     def step(self) -> None:
         """Advance one robot period (the velocity settles within the period, then integrates)."""
+        kernel = self._step_kernel
+        if kernel is not None and self._qd_cmd.shape == self.q.shape:
+            # The arithmetic below, compiled (the same bits); new arrays each period, as below.
+            q, qd = np.empty_like(self.q), np.empty_like(self.qd)
+            kernel(self.q, self.qd, self._qd_cmd, self._alpha, self._half_dt, q, qd)
+            self.q, self.qd = q, qd
+            return
         qd0 = self.qd
         qd1 = qd0 + self._alpha * (self._qd_cmd - qd0)
         # (qd0 + qd1) · (dt/2) is (0.5 (qd0 + qd1)) · dt exactly: halving is exact.
@@ -213,6 +226,8 @@ class TrackerSimParameters:
 #: What the tracker history keeps per sample: time, true tip position, and what gives its
 #: orientation (the CDM base rotation and the CDM's own tip rotation).
 _Sample = tuple[float, FloatArray, FloatArray, FloatArray]
+_EYE4 = np.eye(4)
+_EYE4.flags.writeable = False  # copied for each frame's pose
 
 
 class SimulatedTracker(_Faultable):
@@ -267,7 +282,8 @@ class SimulatedTracker(_Faultable):
         """Record the true tip pose at ``time_s`` and publish the frames that are due."""
         self._history.append((time_s, tip_base, R_base_cdmbase, R_cdm_tip))
         p = self.params
-        while self._next_time + p.latency_s <= time_s:
+        latency = p.latency_s
+        while self._next_time + latency <= time_s:
             capture = self._next_time
             if not self._frozen:
                 self._publish(capture)
@@ -285,11 +301,16 @@ class SimulatedTracker(_Faultable):
         else:
             noise = self._rng.normal(scale=self._axis_sigma_m, size=3)
             _, tip, R_bc, R_ct = sample
-            T = np.eye(4)
+            T = _EYE4.copy()  # np.eye(4), then the pose
             T[:3, :3] = self._R @ (R_bc @ R_ct)
             T[:3, 3] = self._R @ tip + self._t + noise
-            tool = ToolPose(T, p.noise_rms_m)
-        self._frame = TrackerFrame({TIP_TOOL: tool}, self._frame.frame + 1, capture_s)
+            # ToolPose(T, rms) and TrackerFrame(...) without their per-field __init__ (a frame
+            # per tracker period).
+            tool = frozen_new(ToolPose, {"T_ref_tool": T, "quality": p.noise_rms_m})
+        self._frame = frozen_new(
+            TrackerFrame,
+            {"tools": {TIP_TOOL: tool}, "frame": self._frame.frame + 1, "time_s": capture_s},
+        )
 
     def _at(self, time_s: float) -> _Sample | None:
         for sample in reversed(self._history):

@@ -4,7 +4,9 @@
 origin and their cross products, which the controller's Jacobians need and the simulated world
 does not. :class:`FlangePose` evaluates only ``T_base_flange``, with the same floating-point
 operations in the same order as ``ArmModel.chain``, so the pose is the same to the last bit
-(``tests/test_sim.py`` checks it on every arm model) at less than half the cost.
+(``tests/test_sim.py`` checks it on every arm model) at less than half the cost. Where numba is
+installed, the same arithmetic runs compiled (:func:`tandem.sim.kernels.flange_pose`, the same
+bits again) at a fraction of the interpreter's cost.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tandem.kinematics.arm import ArmModel
+from tandem.kinematics.jit import NUMBA_AVAILABLE
 
 FloatArray = NDArray[np.float64]
 
@@ -27,7 +30,7 @@ _GENERIC, _ALPHA_ZERO, _ALPHA_PLUS, _ALPHA_MINUS = 0, 1, 2, 3
 class FlangePose:
     """``T_base_flange(q)`` of one arm model (standard DH), for the simulated truth."""
 
-    def __init__(self, arm: ArmModel) -> None:
+    def __init__(self, arm: ArmModel, *, compiled: bool = NUMBA_AVAILABLE) -> None:
         rows = []
         for a, d, alpha in zip(arm.dh.a, arm.dh.d, arm.dh.alpha, strict=True):
             ca, sa = float(np.cos(alpha)), float(np.sin(alpha))
@@ -38,9 +41,23 @@ class FlangePose:
                 kind = _ALPHA_PLUS if sa > 0 else _ALPHA_MINUS
             rows.append((float(a), float(d), ca, sa, kind))
         self._dh = tuple(rows)
+        self._dh_array = np.array(rows, dtype=np.float64)
+        self._kernel = None
+        if compiled:
+            from tandem.sim.kernels import flange_pose
 
-    def __call__(self, q: list[float]) -> FloatArray:
-        """(4, 4) ``T_base_flange`` at the six joint angles ``q`` [rad] (a list of floats)."""
+            self._kernel = flange_pose
+
+    def __call__(self, q: list[float] | FloatArray) -> FloatArray:
+        """(4, 4) ``T_base_flange`` at the six joint angles ``q`` [rad] (floats or an array)."""
+        if self._kernel is not None:
+            arr = np.asarray(q, dtype=np.float64)
+            if arr.shape == (len(self._dh),):  # else the loop below says what is wrong
+                out = np.empty((4, 4))
+                self._kernel(arr, self._dh_array, out)
+                return out
+        if isinstance(q, np.ndarray):
+            q = q.tolist()
         # Rotation columns x, y, z and origin p, turned link by link by Rz(q_i) then Rx(alpha_i)
         # exactly as in ArmModel._chain.
         x0, x1, x2, y0, y1, y2, z0, z1, z2 = 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0

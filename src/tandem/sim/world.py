@@ -139,7 +139,7 @@ class SimWorld:
         arithmetic as :meth:`CoupledState.build`, so the values are identical); the full true
         state, with its Jacobians, is built only when something asks for :attr:`true_state`.
         """
-        T = self._flange_pose(self.arm.q.tolist()) @ self.kin_true.T_flange_cdmbase
+        T = self._flange_pose(self.arm.q) @ self.kin_true.T_flange_cdmbase
         self.T_base_cdmbase = T
         tip = np.asarray(T[:3, :3] @ self.truth.tip() + T[:3, 3], dtype=np.float64)
         tip.flags.writeable = False
