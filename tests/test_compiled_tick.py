@@ -126,7 +126,8 @@ def _assert_same(ref, comp, r_ref, r_comp, data_rtol=DATA_RTOL, *, exact=True):
     assert r_comp.message == r_ref.message
     assert r_comp.conflicting == r_ref.conflicting
     assert r_comp.fixture_names == r_ref.fixture_names
-    assert r_comp.active == r_ref.active
+    if exact:  # a soft QP is 1e16-conditioned: its step (and so its active rows) is checked
+        assert r_comp.active == r_ref.active  # below by feasibility on the reference's rows
     assert r_comp.slacks.keys() == r_ref.slacks.keys()
     size = float(np.max(np.abs(r_ref.dq)))
     if exact:

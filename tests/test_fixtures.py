@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from tandem.control import Controller, ControllerSettings, Status, paper_fixtures
+from tandem.errors import InvalidInputError
 from tandem.fixtures import (
     FIXTURE_CLASSES,
     Fixture,
@@ -365,3 +366,31 @@ def test_controllers_do_not_share_layout_state(kin, scene):
     assert "rcm" not in ca.solve(st, np.array([2e-6, 0.0, 0.0]), dt=0.008).fixture_names
     rb = cb.solve(st, np.array([2e-6, 0.0, 0.0]), dt=0.008)
     assert rb.fixture_names == ra.fixture_names and "rcm" in rb.fixture_names
+
+
+def test_reassigned_geometry_reaches_the_rows_the_margin_and_the_kernel(kin, scene):
+    """A cone axis, a cone angle or an RCM radius assigned later is what every path uses."""
+    ctx = FixtureContext(state=kin.state(home(scene)), dt=0.008, dq_prior=np.zeros(7))
+    s = ctx.state.axis
+    cone = InsertionCone(scene.entry_axis, theta_tol_rad=np.deg2rad(12.0))
+    tilted = np.array([s[1], -s[0], 0.0]) / np.hypot(s[0], s[1])  # perpendicular to the shaft
+    revision = cone.revision
+    cone.axis = tilted
+    cone.theta_tol_rad = np.deg2rad(80.0)
+    assert cone.revision == revision + 2
+    assert cone.rows(ctx).h[0] == pytest.approx(np.cos(np.deg2rad(80.0)) - tilted @ s, abs=1e-12)
+    assert cone.margin(ctx.state) == pytest.approx(np.deg2rad(80.0) - np.pi / 2, abs=1e-9)
+    kernel = cone.kernel()
+    assert kernel is not None and np.allclose(kernel.params[:4], [*tilted, np.cos(np.deg2rad(80))])
+    with pytest.raises(InvalidInputError, match="theta_tol_rad"):
+        cone.theta_tol_rad = 2.0
+    rcm = RemoteCenterOfMotion(scene.p_rcm, radius_m=0.002)
+    h_wide = rcm.rows(ctx).h.copy()
+    rcm.radius_m = 0.001
+    # Every plane moves in by the change of its offset, ε cos(π/n).
+    assert np.allclose(rcm.rows(ctx).h - h_wide, 0.001 * np.cos(np.pi / rcm.n_rows), atol=1e-15)
+    kernel = rcm.kernel()
+    assert kernel is not None and kernel.params[3] == 0.001
+    assert kernel.params[5] == pytest.approx(0.001 * np.cos(np.pi / rcm.n_rows))
+    with pytest.raises(ValueError, match="read-only"):
+        rcm.p_rcm[0] = 1.0  # in-place edits would bypass the revision: refused

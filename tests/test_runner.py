@@ -209,6 +209,43 @@ def test_after_a_device_error_the_failed_device_gets_no_command_and_the_others_s
     assert world.arm.qd == pytest.approx(np.zeros(6), abs=1e-9)
 
 
+class _FailingObserver:
+    """An observer with a bug: it raises on tick ``at`` (after that tick's commands were sent)."""
+
+    def __init__(self, at: int) -> None:
+        self.at, self.seen = at, 0
+
+    def on_start(self, context: object) -> None:
+        pass
+
+    def on_tick(self, tick: object) -> None:
+        self.seen += 1
+        if self.seen == self.at:
+            raise RuntimeError("observer bug")
+
+    def on_end(self, outcome: object) -> None:
+        pass
+
+
+def test_an_internal_error_holds_every_device_still_then_stops_it():
+    """A bug mid-run: the last velocity command is zero before every device is stopped."""
+    trial = build_trial(paper_path("paper2", default_cdm())[:8], seed=0)
+    world = trial.world
+    calls: list = []
+    arm, cable, tracker = (Recording(d, calls) for d in (world.arm, world.cable, world.tracker))
+    trial.runner.devices = Devices(arm, cable, tracker, world)
+    trial.runner.observers.append(_FailingObserver(at=200))
+    outcome = trial.runner.run()
+    assert outcome.status is RunStatus.STOPPED
+    assert outcome.stop_reason == "internal error: RuntimeError: observer bug"
+    velocities = [c[2][0] for c in calls if c[:2] == ("sim_arm", "command_velocity")]
+    assert len(velocities) > 150 and np.any(velocities[-2] != 0.0)  # it was moving ...
+    assert np.array_equal(velocities[-1], np.zeros(6))  # ... and was held still
+    own = [c[1] for c in calls if c[0] == "sim_arm"]
+    assert own[-1] == "stop" and own[-2] == "command_velocity"
+    assert {c[0] for c in calls if c[1] == "stop"} == {"sim_arm", "sim_cable", "sim_tracker"}
+
+
 def _start(tmp_path: Path) -> tuple[subprocess.Popen, Path, Path]:
     summary, out = tmp_path / "summary.json", tmp_path / "out"
     proc = subprocess.Popen(

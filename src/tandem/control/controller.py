@@ -410,11 +410,11 @@ class Controller:
         if hard_min is None:
             hard_worst = worst if self._all_hard else worst[self._hard_idx]
             hard_min = float(hard_worst.min()) if hard_worst.size else math.inf
-        if hard_min < -cfg.violation_tolerance:
+        if not hard_min >= -cfg.violation_tolerance:  # NaN (an undefined row) is unsafe too
             unsafe = [
                 f"{n} by {-w:.3g}"
                 for n, w, hard in zip(self._names, worst.tolist(), self._hard, strict=True)
-                if hard and w < -cfg.violation_tolerance
+                if hard and not w >= -cfg.violation_tolerance
             ]
             return TickResult.hold(
                 Status.UNSAFE_STEP,

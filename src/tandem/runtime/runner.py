@@ -303,6 +303,7 @@ class Runner:
             reason = f"internal error: {type(exc).__name__}: {exc}"
             error = exc
             error.__traceback_text__ = traceback.format_exc()  # type: ignore[attr-defined]
+            self._hold_all(None)  # zero velocity first: the last command must not stay in force
         finally:
             self._stop_all()
         timing.ticks = ticks

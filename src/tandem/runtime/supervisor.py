@@ -228,7 +228,7 @@ class Supervisor:
                 continue
             before = f.margin(state)
             after = f.margin(nxt_state)
-            if after < min(before, 0.0) - tol:
+            if not after >= min(before, 0.0) - tol:  # NaN (an undefined margin) refuses too
                 return _stop(
                     f"refused a step that would violate the hard fixture {f.name!r}: its margin "
                     f"would go from {before:.4g} to {after:.4g} (model geometry)"

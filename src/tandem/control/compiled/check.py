@@ -60,7 +60,7 @@ def supervise(
     margins(st0, fixtures, params, before)
     margins(st1, fixtures, params, after)
     for i in range(k):
-        if after[i] < min(before[i], 0.0) - tol:
+        if not after[i] >= min(before[i], 0.0) - tol:  # NaN refuses too
             return MARGIN
     return OK
 
@@ -120,6 +120,6 @@ class StepCheck:
             nxt = PackedState.of(st1, self.cdm_bounds)
             for f in self.python:
                 before, after = f.margin(state), f.margin(nxt)
-                if after < min(before, 0.0) - tol:
+                if not after >= min(before, 0.0) - tol:  # NaN refuses too
                     return False
         return True

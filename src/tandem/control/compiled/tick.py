@@ -263,9 +263,11 @@ def run(
         worst = work[ints[F_WORST] : ints[F_WORST] + nspans]
         _worst_rows(A, b, x, nfix, starts, worst)
         hard_min = math.inf
-        for k in range(nspans):
-            if hard[k] != 0 and worst[k] < hard_min:
+        for k in range(nspans):  # a NaN row (an undefined fixture) makes hard_min NaN: unsafe
+            if hard[k] != 0 and (worst[k] < hard_min or math.isnan(worst[k])):
                 hard_min = worst[k]
+                if math.isnan(hard_min):
+                    break
     residual = t2 = a2 = nan
     if flags & ACHIEVED:
         ach = work[ints[F_ACH] : ints[F_ACH] + 3]
@@ -310,5 +312,5 @@ def _worst_rows(
             for j in range(7, nv):
                 soft += A[r, j] * x[j]
             value = value + soft
-        if r == starts[k] or value < worst[k]:
-            worst[k] = value
+        if r == starts[k] or value < worst[k] or math.isnan(value):
+            worst[k] = value  # NaN stays: no later value compares below it
