@@ -1,7 +1,8 @@
 """The simulator's compiled kernels (tandem.sim.kernels) give the Python arithmetic's bits.
 
-The flange pose and the arm servo's period run compiled where numba is installed; each is
-checked here against the same arithmetic in Python (the reference it replaced), bit for bit.
+The flange pose, the arm servo's period, its encoder reading and speed clamp, and the true CDM's
+tip run compiled where numba is installed; each is checked here against the same arithmetic in
+Python or numpy (the reference it replaced), bit for bit.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from tandem.kinematics.arm import UR5, ArmModel, DHParameters
 from tandem.kinematics.jit import NUMBA_AVAILABLE
 from tandem.sim.devices import ArmSimParameters, SimulatedArm
 from tandem.sim.true_arm import FlangePose
+from tandem.sim.truth_cdm import TruthCDM, TruthCDMParameters
 
 pytestmark = pytest.mark.skipif(not NUMBA_AVAILABLE, reason="the kernels need numba")
 
@@ -66,3 +68,60 @@ def test_the_compiled_arm_period_is_numpys_to_the_last_bit():
         assert fast.q is not q_before and fast.qd is not qd_before  # new arrays each period
         assert np.array_equal(fast.q, ref.q) and np.array_equal(fast.qd, ref.qd)
         assert np.array_equal(fast.read().q, ref.read().q)
+
+
+def python_reading(arm: SimulatedArm) -> np.ndarray:
+    """SimulatedArm.read's encoder rounding as numpy evaluates it."""
+    res = arm.params.encoder_resolution_rad
+    return np.rint(arm.q / res) * res
+
+
+def test_the_compiled_encoder_reading_and_speed_clamp_are_numpys_to_the_last_bit():
+    """Readings after a period, readings of set joints, and clamped commands (NaN, ±0, limits)."""
+    rng = np.random.default_rng(8)
+    arm = SimulatedArm(rng.uniform(-3, 3, 6), ArmSimParameters())
+    lim = arm.params.speed_limit_rad_s
+    specials = np.array([np.nan, -0.0, 0.0, lim, -lim, np.inf, -np.inf, 1e300])
+    for k in range(3000):
+        qd = rng.normal(scale=rng.choice([0.01, 1.0, 5.0]), size=6)
+        if k % 7 == 0:
+            qd[rng.integers(6)] = rng.choice(specials)
+        arm.command_velocity(qd)
+        want = np.minimum(np.maximum(qd, -lim), lim)
+        assert np.array_equal(arm._qd_cmd, want, equal_nan=True)
+        assert np.array_equal(np.signbit(arm._qd_cmd), np.signbit(want))
+        if np.isnan(qd).any():
+            arm.command_velocity(np.zeros(6))
+        arm.step()
+        first, second = arm.read().q, arm.read().q
+        assert np.array_equal(first, python_reading(arm)) and np.array_equal(second, first)
+        assert first is not second  # each reading its own array
+        if k % 100 == 0:  # joints set from outside: read from them, not from the period's
+            arm.q = (
+                rng.uniform(-3, 3, 6)
+                + rng.integers(-4, 4, 6) * arm.params.encoder_resolution_rad / 2
+            )
+            assert np.array_equal(arm.read().q, python_reading(arm))
+
+
+def python_tip(truth: TruthCDM) -> tuple[np.ndarray, np.ndarray]:
+    """TruthCDM.tip in Python (its reference): the tip and its rotation."""
+    ref = TruthCDM(truth.params, compiled=False)
+    ref._effective = truth._effective
+    return ref.tip(), ref.tip_rotation()
+
+
+@pytest.mark.parametrize("n_joints", [3, 7, 8, 14, 16, 23, 40, 127])
+def test_the_compiled_true_tip_is_the_python_one_to_the_last_bit(n_joints):
+    """Every cable length (and chains whose sums take each of numpy's paths): the same tip bits."""
+    rng = np.random.default_rng(n_joints)
+    params = TruthCDMParameters(n_joints=n_joints, twist_rad=float(rng.uniform(-0.1, 0.1)))
+    truth = TruthCDM(params)
+    assert truth._kernel is not None
+    for length in [0.0, params.cable_max_m, *rng.uniform(-0.001, 0.03, 1500)]:
+        truth.actuate(float(length))
+        tip, rotation = truth.tip(), truth.tip_rotation()
+        want_tip, want_rotation = python_tip(truth)
+        assert np.array_equal(tip, want_tip) and np.array_equal(rotation, want_rotation)
+        assert np.array_equal(np.signbit(rotation), np.signbit(want_rotation))
+    assert TruthCDM(TruthCDMParameters(n_joints=200))._kernel is None  # numpy sums past 128

@@ -72,7 +72,7 @@ TEXT_COLUMNS = ("status", "supervision", "active")
 # One row is ``_ROW_FORMAT % values`` (text columns hold no commas: statuses are enum values,
 # fixture names are separated by ";"). The writer formats it in pieces, the same bytes: the
 # columns that change every tick, and cached pieces for those that repeat from tick to tick (the
-# tracker frame, the goal, the texts), so each row formats about half its numbers.
+# tracker frame, the goal, the texts, joints 1-5), joined by one format (_ROW_PIECES_FORMAT).
 _HEAD_FORMAT = "%.4f," + "%.9g," * 6 + "%.7g," + "%.6g," * 6 + "%.6g,"  # time, q, dq
 _MARKER_FORMAT = "%d," + "%.6f," * 3  # frame, marker
 _TIPS_FORMAT = "%.6f," * 6  # tip estimate, true tip
@@ -87,6 +87,17 @@ _ROW_FORMAT = (
     + _GOAL_FORMAT
     + _EXTRA_FORMAT * 2
     + _TEXT_FORMAT
+    + _TAIL_FORMAT
+)
+#: The whole row in one format: the cached pieces (joints 1-5, marker, goal, extras, texts) as
+#: ``%s``, the same bytes as ``_ROW_FORMAT``'s numbers.
+_JOINTS_FORMAT = "%.9g," * 5  # q1-q5 (most ticks repeat them: the encoders' resolution)
+_ROW_PIECES_FORMAT = (
+    "%.4f,%s%.9g,%.7g,"  # time, q1-q5, q6, cable
+    + "%.6g," * 7  # dq
+    + "%s"  # marker
+    + _TIPS_FORMAT
+    + "%s%s%s%s"  # goal, command, force, texts
     + _TAIL_FORMAT
 )
 _NAN3 = (float("nan"),) * 3
@@ -171,6 +182,8 @@ class RunLogWriter:
         self._goal_text = ""
         self._text_key: tuple[object, ...] = ()
         self._text = ""
+        self._joints_key: list[float] = []
+        self._joints_text = ""
 
     def _write_meta(self) -> None:
         write_json_atomic(self.directory / "meta.json", self.meta)
@@ -240,30 +253,44 @@ class RunLogWriter:
         """
         ql = q.tolist()
         dql = dq.tolist()
-        parts = self._pending
-        parts.append(_HEAD_FORMAT % (time_s, *ql[:6], ql[6] * 1e3, *dql[:6], dql[6] * 1e3))
-        parts.append(marker_text)
+        joints = ql[:5]
+        # Formatted again when they changed (a zero, maybe -0.0, which == 0.0, always).
+        if joints != self._joints_key or 0.0 in joints:
+            self._joints_key = joints
+            self._joints_text = _JOINTS_FORMAT % tuple(joints)
         tip = _NAN3 if tip_cup_m is None else [v * 1e3 for v in tip_cup_m.tolist()]
         true_tip = _NAN3 if true_tip_cup_m is None else [v * 1e3 for v in true_tip_cup_m.tolist()]
-        parts.append(_TIPS_FORMAT % (*tip, *true_tip))
         if goal_index != self._goal_index:
             n = self._waypoints.shape[0]
             goal = self._waypoints[min(goal_index, n - 1)] if n else np.full(3, np.nan)
             self._goal_index = goal_index
             self._goal_text = _GOAL_FORMAT % (goal_index, *(goal * 1e3).tolist())
-        parts.append(self._goal_text)
-        parts.append(
-            _NAN_EXTRA
-            if command_mps is None
-            else _EXTRA_FORMAT % tuple((command_mps * 1e3).tolist())
-        )
-        parts.append(_NAN_EXTRA if force_n is None else _EXTRA_FORMAT % tuple(force_n.tolist()))
         text_key = (status, supervision, active)
         if text_key != self._text_key:
             self._text_key = text_key
             self._text = _TEXT_FORMAT % (status, supervision, ";".join(active))
-        parts.append(self._text)
-        parts.append(_TAIL_FORMAT % (solve_time_s * 1e6, iterations))
+        self._pending.append(
+            _ROW_PIECES_FORMAT
+            % (
+                time_s,
+                self._joints_text,
+                ql[5],
+                ql[6] * 1e3,
+                *dql[:6],
+                dql[6] * 1e3,
+                marker_text,
+                *tip,
+                *true_tip,
+                self._goal_text,
+                _NAN_EXTRA
+                if command_mps is None
+                else _EXTRA_FORMAT % tuple((command_mps * 1e3).tolist()),
+                _NAN_EXTRA if force_n is None else _EXTRA_FORMAT % tuple(force_n.tolist()),
+                self._text,
+                solve_time_s * 1e6,
+                iterations,
+            )
+        )
         self._rows_pending += 1
         if (
             self._rows_pending >= FLUSH_ROWS

@@ -90,17 +90,28 @@ class SimulatedArm(_Faultable):
         self._clock = clock
         self._glitch: FloatArray | None = None
         self._step_kernel = None
+        # The encoder reading of the current self.q, when the compiled period made it.
+        self._reading_for: FloatArray | None = None
+        self._reading_q = self.q
         if NUMBA_AVAILABLE:
-            from tandem.sim.kernels import arm_step
+            from tandem.sim.kernels import arm_step, encoder_reading, velocity_clamp
 
             self._step_kernel = arm_step
+            self._encoder_kernel = encoder_reading
+            self._clamp_kernel = velocity_clamp
 
     # -- ArmDevice ------------------------------------------------------------------------------
     def read(self) -> ArmReading:
         """Encoder reading [rad] and the servo's velocity [rad/s]."""
         self._check()
         res = self.params.encoder_resolution_rad
-        q = np.rint(self.q / res) * res  # np.round's arithmetic without its wrapper
+        if self._reading_for is self.q:  # the compiled period's reading of these joints
+            q, self._reading_for = self._reading_q, None  # each reading its own array
+        elif self._step_kernel is not None and self.q.shape == (6,):
+            q = np.empty(6)  # the arithmetic below, compiled (the same bits)
+            self._encoder_kernel(self.q, res, q)
+        else:
+            q = np.rint(self.q / res) * res  # np.round's arithmetic without its wrapper
         if self._glitch is not None:
             q = q + self._glitch
             self._glitch = None
@@ -110,7 +121,13 @@ class SimulatedArm(_Faultable):
         """Joint velocity command [rad/s] for the next period (the servo saturates at its limit)."""
         self._check_command()
         lim = self.params.speed_limit_rad_s
-        self._qd_cmd = np.minimum(np.maximum(np.asarray(qd, dtype=np.float64), -lim), lim)
+        cmd = np.asarray(qd, dtype=np.float64)
+        if self._step_kernel is not None and cmd.ndim == 1:
+            out = np.empty_like(cmd)  # the clamp below, compiled (the same bits)
+            self._clamp_kernel(cmd, lim, out)
+            self._qd_cmd = out
+            return
+        self._qd_cmd = np.minimum(np.maximum(cmd, -lim), lim)
 
     def stop(self) -> None:
         """Zero velocity; later commands are refused."""
@@ -132,8 +149,12 @@ class SimulatedArm(_Faultable):
         if kernel is not None and self._qd_cmd.shape == self.q.shape:
             # The arithmetic below, compiled (the same bits); new arrays each period, as below.
             q, qd = np.empty_like(self.q), np.empty_like(self.qd)
-            kernel(self.q, self.qd, self._qd_cmd, self._alpha, self._half_dt, q, qd)
+            # With the encoder reading of the new joints, which read() hands out once.
+            reading = np.empty_like(q)
+            res = self.params.encoder_resolution_rad
+            kernel(self.q, self.qd, self._qd_cmd, self._alpha, self._half_dt, q, qd, res, reading)
             self.q, self.qd = q, qd
+            self._reading_q, self._reading_for = reading, q
             return
         qd0 = self.qd
         qd1 = qd0 + self._alpha * (self._qd_cmd - qd0)

@@ -6,8 +6,8 @@ and ``cos``), so the simulated world is the same to the last bit with or without
 (``tests/test_sim_speed_kernels.py`` checks each against its Python twin). They only save the
 Python interpreter's per-operation cost on six-element arithmetic, once per control period.
 
-Importing this module imports numba; :mod:`tandem.sim.true_arm` and :mod:`tandem.sim.devices`
-do so only where numba is installed.
+Importing this module imports numba; :mod:`tandem.sim.true_arm`, :mod:`tandem.sim.devices` and
+:mod:`tandem.sim.truth_cdm` do so only where numba is installed.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from tandem.kinematics.jit import njit
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["arm_step", "flange_pose"]
+__all__ = ["arm_step", "encoder_reading", "flange_pose", "truth_tip", "velocity_clamp"]
 
 
 @njit
@@ -69,14 +69,95 @@ def arm_step(
     half_dt: float,
     q_out: FloatArray,
     qd_out: FloatArray,
+    resolution: float,
+    reading_out: FloatArray,
 ) -> None:  # pragma: no cover - compiled
     """One servo period of ``SimulatedArm.step``: ``qd_out`` and ``q_out`` from ``q`` and ``qd``.
 
     Per joint ``qd1 = qd + α (qd_cmd - qd)`` and ``q + (qd + qd1) · dt/2``, as numpy evaluates
-    the same expressions element by element.
+    the same expressions element by element; ``reading_out`` is the new joints' encoder reading
+    (:func:`encoder_reading` of ``q_out``).
     """
     for i in range(q.shape[0]):
         qd0 = qd[i]
         qd1 = qd0 + alpha * (qd_cmd[i] - qd0)
         qd_out[i] = qd1
-        q_out[i] = q[i] + (qd0 + qd1) * half_dt
+        q1 = q[i] + (qd0 + qd1) * half_dt
+        q_out[i] = q1
+        reading_out[i] = np.rint(q1 / resolution) * resolution
+
+
+@njit
+def encoder_reading(q: FloatArray, resolution: float, out: FloatArray) -> None:  # pragma: no cover
+    """``out = np.rint(q / resolution) * resolution``, element by element (round half to even)."""
+    for i in range(q.shape[0]):
+        out[i] = np.rint(q[i] / resolution) * resolution
+
+
+@njit
+def velocity_clamp(qd: FloatArray, limit: float, out: FloatArray) -> None:  # pragma: no cover
+    """``out = np.minimum(np.maximum(qd, -limit), limit)``, NaN kept as numpy keeps it."""
+    low = -limit
+    for i in range(qd.shape[0]):
+        v = qd[i]
+        if v < low:  # np.maximum(v, -limit): -limit only where v is smaller (never for NaN)
+            v = low
+        if v > limit:  # np.minimum(v, limit)
+            v = limit
+        out[i] = v
+
+
+@njit
+def _numpy_sum(values: FloatArray, start: int, stop: int) -> float:  # pragma: no cover
+    """``np.sum(values[start:stop])`` in numpy's order for up to 128 elements (truth_cdm's)."""
+    n = stop - start
+    if n < 8:
+        res = 0.0
+        for i in range(start, stop):
+            res += values[i]
+        return float(0.0 + res)
+    r0, r1, r2, r3 = values[start], values[start + 1], values[start + 2], values[start + 3]
+    r4, r5, r6, r7 = values[start + 4], values[start + 5], values[start + 6], values[start + 7]
+    i = 8
+    while i < n - n % 8:
+        j = start + i
+        r0, r1, r2, r3 = r0 + values[j], r1 + values[j + 1], r2 + values[j + 2], r3 + values[j + 3]
+        r4, r5 = r4 + values[j + 4], r5 + values[j + 5]
+        r6, r7 = r6 + values[j + 6], r7 + values[j + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    for k in range(start + i, stop):
+        res += values[k]
+    return float(0.0 + res)
+
+
+@njit
+def truth_tip(
+    share: FloatArray,
+    bend: float,
+    half_segment: float,
+    cos_twist: float,
+    sin_twist: float,
+    tip: FloatArray,
+    rotation: FloatArray,
+) -> None:  # pragma: no cover - compiled
+    """``TruthCDM.tip``'s arithmetic: the tip (3,) and its rotation (3, 3) at the bend Θ.
+
+    Headings ``0, share_0 Θ, share_0 Θ + share_1 Θ, …`` (a running sum), their sines and
+    cosines, each coordinate the half segment times two of numpy's pairwise sums.
+    """
+    n = share.shape[0]
+    sin_h = np.empty(n + 1)
+    cos_h = np.empty(n + 1)
+    sin_h[0], cos_h[0] = math.sin(0.0), math.cos(0.0)
+    acc = 0.0
+    for j in range(n):
+        acc = share[j] * bend if j == 0 else acc + share[j] * bend
+        sin_h[j + 1], cos_h[j + 1] = math.sin(acc), math.cos(acc)
+    s, c = math.sin(bend), math.cos(bend)
+    x = half_segment * (_numpy_sum(sin_h, 0, n) + _numpy_sum(sin_h, 1, n + 1))
+    z = half_segment * (_numpy_sum(cos_h, 0, n) + _numpy_sum(cos_h, 1, n + 1))
+    tip[0], tip[1], tip[2] = cos_twist * x, sin_twist * x, z
+    rotation[0, 0], rotation[0, 1], rotation[0, 2] = cos_twist * c, -sin_twist, cos_twist * s
+    rotation[1, 0], rotation[1, 1], rotation[1, 2] = sin_twist * c, cos_twist, sin_twist * s
+    rotation[2, 0], rotation[2, 1], rotation[2, 2] = -s, 0.0, c

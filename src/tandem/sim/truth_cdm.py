@@ -23,6 +23,8 @@ from itertools import accumulate
 import numpy as np
 from numpy.typing import NDArray
 
+from tandem.kinematics.jit import NUMBA_AVAILABLE
+
 FloatArray = NDArray[np.float64]
 
 
@@ -41,10 +43,20 @@ class TruthCDMParameters:
     twist_rad: float = float(np.deg2rad(1.5))
 
 
-class TruthCDM:
-    """Stateful true CDM: call :meth:`actuate` with each new motor length, then read the tip."""
+#: The longest chain whose tip the compiled kernel computes (its sums are numpy's up to 128).
+_KERNEL_MAX_JOINTS = 127
 
-    def __init__(self, params: TruthCDMParameters | None = None) -> None:
+
+class TruthCDM:
+    """Stateful true CDM: call :meth:`actuate` with each new motor length, then read the tip.
+
+    Where numba is installed, :meth:`tip`'s arithmetic runs compiled
+    (:func:`tandem.sim.kernels.truth_tip`: the same operations in the same order, the same bits).
+    """
+
+    def __init__(
+        self, params: TruthCDMParameters | None = None, *, compiled: bool = NUMBA_AVAILABLE
+    ) -> None:
         self.params = params or TruthCDMParameters()
         p = self.params
         share = np.exp(-p.friction * np.arange(p.n_joints) / p.n_joints)
@@ -55,9 +67,15 @@ class TruthCDM:
         self._half_segment = 0.5 * p.length_m / p.n_joints
         self._effective = 0.0  # cable length after the play [m]
         self._cos_twist, self._sin_twist = np.cos(p.twist_rad), np.sin(p.twist_rad)
+        self._twist = (float(self._cos_twist), float(self._sin_twist))  # the kernel's arguments
         self._tip_for = float("nan")
         self._tip = np.zeros(3)
         self._tip_rotation = np.eye(3)
+        self._kernel = None
+        if compiled and p.n_joints <= _KERNEL_MAX_JOINTS:
+            from tandem.sim.kernels import truth_tip
+
+            self._kernel = truth_tip
 
     def reset(self, motor_length_m: float) -> None:
         """Start with the play centred at ``motor_length_m`` minus half the backlash."""
@@ -103,6 +121,20 @@ class TruthCDM:
         """(3,) tip position in the CDM base frame [m] (cached while the play is not taken up)."""
         if self._tip_for != self._effective:
             bend = self.bend()
+            if self._kernel is not None:
+                # The arithmetic below, compiled; new arrays each time (the tracker keeps them).
+                tip, rotation = np.empty(3), np.empty((3, 3))
+                self._kernel(
+                    self._share,
+                    bend,
+                    self._half_segment,
+                    *self._twist,
+                    tip,
+                    rotation,
+                )
+                self._tip, self._tip_rotation = tip, rotation
+                self._tip_for = self._effective
+                return tip
             # The heading of each segment: 0, then the joints' cumulative angles (np.cumsum's
             # running sum of share · Θ), and Θ itself for the tip's rotation: one np.sin and one
             # np.cos for all. The sums are numpy's, in its order (_numpy_sum).
