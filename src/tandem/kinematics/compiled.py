@@ -92,6 +92,56 @@ def _horner(poly: FloatArray, x: float) -> tuple[float, float]:  # pragma: no co
 
 
 @njit
+def dh_link(  # pragma: no cover - compiled; the frame as plain floats: no allocation
+    qj: float,
+    a: float,
+    d: float,
+    ca: float,
+    sa: float,
+    kind: float,
+    x0: float,
+    x1: float,
+    x2: float,
+    y0: float,
+    y1: float,
+    y2: float,
+    z0: float,
+    z1: float,
+    z2: float,
+    px: float,
+    py: float,
+    pz: float,
+) -> tuple[float, float, float, float, float, float, float, float, float, float, float, float]:
+    """One standard-DH link: the frame (axes x, y, z, origin p) turned by Rz(qj), then Rx(α).
+
+    The same plain-float operations, in the same order, as ``ArmModel._chain`` (``kind``: the
+    twist class of :mod:`tandem.sim.true_arm`, 1 α = 0, 2 α = +π/2, 3 α = -π/2, else general),
+    so every caller (the compiled state, the simulator's flange pose) gets the same bits.
+    """
+    c, s = math.cos(qj), math.sin(qj)
+    nx0, nx1, nx2 = c * x0 + s * y0, c * x1 + s * y1, c * x2 + s * y2
+    w0, w1, w2 = c * y0 - s * x0, c * y1 - s * x1, c * y2 - s * x2
+    px, py, pz = px + a * nx0 + d * z0, py + a * nx1 + d * z1, pz + a * nx2 + d * z2
+    x0, x1, x2 = nx0, nx1, nx2
+    if kind == 1.0:  # α = 0
+        y0, y1, y2 = w0, w1, w2
+    elif kind == 2.0:  # α = +π/2
+        y0, y1, y2, z0, z1, z2 = z0, z1, z2, -w0, -w1, -w2
+    elif kind == 3.0:  # α = -π/2
+        y0, y1, y2, z0, z1, z2 = -z0, -z1, -z2, w0, w1, w2
+    else:
+        y0, y1, y2, z0, z1, z2 = (
+            ca * w0 + sa * z0,
+            ca * w1 + sa * z1,
+            ca * w2 + sa * z2,
+            ca * z0 - sa * w0,
+            ca * z1 - sa * w1,
+            ca * z2 - sa * w2,
+        )
+    return x0, x1, x2, y0, y1, y2, z0, z1, z2, px, py, pz
+
+
+@njit
 def state_into(q: FloatArray, params: FloatArray, out: FloatArray) -> bool:  # pragma: no cover
     """Fill ``out`` (:data:`SIZE`,) with the packed state at ``q`` (7,), as ``CoupledState.build``.
 
@@ -128,26 +178,9 @@ def state_into(q: FloatArray, params: FloatArray, out: FloatArray) -> bool:  # p
         out[ZXO + 3 * j] = z1 * pz - z2 * py
         out[ZXO + 3 * j + 1] = z2 * px - z0 * pz
         out[ZXO + 3 * j + 2] = z0 * py - z1 * px
-        c, s = math.cos(q[j]), math.sin(q[j])
-        nx0, nx1, nx2 = c * x0 + s * y0, c * x1 + s * y1, c * x2 + s * y2
-        w0, w1, w2 = c * y0 - s * x0, c * y1 - s * x1, c * y2 - s * x2
-        px, py, pz = px + a * nx0 + d * z0, py + a * nx1 + d * z1, pz + a * nx2 + d * z2
-        x0, x1, x2 = nx0, nx1, nx2
-        if kind == 1.0:  # α = 0
-            y0, y1, y2 = w0, w1, w2
-        elif kind == 2.0:  # α = +π/2
-            y0, y1, y2, z0, z1, z2 = z0, z1, z2, -w0, -w1, -w2
-        elif kind == 3.0:  # α = -π/2
-            y0, y1, y2, z0, z1, z2 = -z0, -z1, -z2, w0, w1, w2
-        else:
-            y0, y1, y2, z0, z1, z2 = (
-                ca * w0 + sa * z0,
-                ca * w1 + sa * z1,
-                ca * w2 + sa * z2,
-                ca * z0 - sa * w0,
-                ca * z1 - sa * w1,
-                ca * z2 - sa * w2,
-            )
+        x0, x1, x2, y0, y1, y2, z0, z1, z2, px, py, pz = dh_link(
+            q[j], a, d, ca, sa, kind, x0, x1, x2, y0, y1, y2, z0, z1, z2, px, py, pz
+        )
     F = out[T_FLANGE : T_FLANGE + 16]
     F[0], F[1], F[2], F[3] = x0, y0, z0, px
     F[4], F[5], F[6], F[7] = x1, y1, z1, py

@@ -17,6 +17,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
+from tandem.kinematics.compiled import dh_link
 from tandem.kinematics.jit import njit
 
 FloatArray = NDArray[np.float64]
@@ -34,26 +35,9 @@ def flange_pose(q: FloatArray, dh: FloatArray, out: FloatArray) -> None:  # prag
     px = py = pz = 0.0
     for j in range(dh.shape[0]):
         a, d, ca, sa, kind = dh[j, 0], dh[j, 1], dh[j, 2], dh[j, 3], dh[j, 4]
-        c, s = math.cos(q[j]), math.sin(q[j])
-        nx0, nx1, nx2 = c * x0 + s * y0, c * x1 + s * y1, c * x2 + s * y2
-        w0, w1, w2 = c * y0 - s * x0, c * y1 - s * x1, c * y2 - s * x2
-        px, py, pz = px + a * nx0 + d * z0, py + a * nx1 + d * z1, pz + a * nx2 + d * z2
-        x0, x1, x2 = nx0, nx1, nx2
-        if kind == 1.0:  # α = 0
-            y0, y1, y2 = w0, w1, w2
-        elif kind == 2.0:  # α = +π/2
-            y0, y1, y2, z0, z1, z2 = z0, z1, z2, -w0, -w1, -w2
-        elif kind == 3.0:  # α = -π/2
-            y0, y1, y2, z0, z1, z2 = -z0, -z1, -z2, w0, w1, w2
-        else:
-            y0, y1, y2, z0, z1, z2 = (
-                ca * w0 + sa * z0,
-                ca * w1 + sa * z1,
-                ca * w2 + sa * z2,
-                ca * z0 - sa * w0,
-                ca * z1 - sa * w1,
-                ca * z2 - sa * w2,
-            )
+        x0, x1, x2, y0, y1, y2, z0, z1, z2, px, py, pz = dh_link(
+            q[j], a, d, ca, sa, kind, x0, x1, x2, y0, y1, y2, z0, z1, z2, px, py, pz
+        )
     out[0, 0], out[0, 1], out[0, 2], out[0, 3] = x0, y0, z0, px
     out[1, 0], out[1, 1], out[1, 2], out[1, 3] = x1, y1, z1, py
     out[2, 0], out[2, 1], out[2, 2], out[2, 3] = x2, y2, z2, pz
