@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
-from tandem.errors import InvalidInputError
+from tandem.errors import InvalidInputError, TandemError
 
 
 def port(text: str) -> int:
@@ -127,3 +131,42 @@ def output_dir(value: str | None, flag: str) -> Path | None:
     if not os.access(p, os.W_OK):
         raise InvalidInputError(f"{flag} {value}: cannot write there (permission denied)")
     return p
+
+
+def add_igtl_options(p: argparse.ArgumentParser, what: str) -> None:
+    """``--igtl PORT`` and ``--igtl-host`` (the ``[igtl]`` section of the configuration)."""
+    p.add_argument("--igtl", type=port, metavar="PORT", help=f"stream {what} to 3D Slicer")
+    p.add_argument("--igtl-host", help="address the OpenIGTLink server binds (default 127.0.0.1)")
+
+
+def igtl_overrides(args: argparse.Namespace) -> list[str]:
+    """The ``--set`` items ``--igtl`` and ``--igtl-host`` stand for."""
+    out = []
+    if args.igtl is not None:
+        out.append(f"igtl.port={args.igtl}")
+    if args.igtl_host is not None:
+        out.append(f"igtl.host={json.dumps(args.igtl_host)}")
+    return out
+
+
+@contextmanager
+def removed_if_nothing_ran(out_dir: Path | None, existed: bool) -> Iterator[None]:
+    """On bad input (a :class:`TandemError`), remove an ``out_dir`` this command made, if empty.
+
+    Nothing ran, so no empty directory is left behind.
+    """
+    try:
+        yield
+    except TandemError:
+        if out_dir is not None and not existed and not any(out_dir.iterdir()):
+            out_dir.rmdir()
+        raise
+
+
+def exit_status(summary: dict[str, Any]) -> int:
+    """0 completed, 130 interrupted, 1 stopped (the commands' documented exit status)."""
+    if summary["status"] == "completed":
+        return 0
+    if summary["status"] == "interrupted":
+        return 130
+    return 1

@@ -10,8 +10,16 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
-from tandem.cli.common import add_run_options, output_dir, output_file, port, run_overrides
-from tandem.errors import TandemError
+from tandem.cli.common import (
+    add_igtl_options,
+    add_run_options,
+    exit_status,
+    igtl_overrides,
+    output_dir,
+    output_file,
+    removed_if_nothing_ran,
+    run_overrides,
+)
 
 
 def add_parser(sub: Any) -> None:
@@ -42,13 +50,7 @@ def add_parser(sub: Any) -> None:
         help="write a summary (status, stop_reason, waypoints, violations, errors) to this file; "
         "written on every exit path",
     )
-    rn.add_argument(
-        "--igtl",
-        type=port,
-        metavar="PORT",
-        help="stream Flange, CDMBase, Tip and Path to 3D Slicer",
-    )
-    rn.add_argument("--igtl-host", help="address the OpenIGTLink server binds (default 127.0.0.1)")
+    add_igtl_options(rn, "Flange, CDMBase, Tip and Path")
     add_run_options(rn)
 
 
@@ -56,11 +58,7 @@ def _overrides(args: argparse.Namespace) -> list[str]:
     out = []
     if args.path is not None:
         out.append(f"run.path={json.dumps(args.path)}")
-    if args.igtl is not None:
-        out.append(f"igtl.port={args.igtl}")
-    if args.igtl_host is not None:
-        out.append(f"igtl.host={json.dumps(args.igtl_host)}")
-    return out + run_overrides(args)
+    return out + igtl_overrides(args) + run_overrides(args)
 
 
 def run_run_command(args: argparse.Namespace, console: Console) -> int:
@@ -74,28 +72,18 @@ def run_run_command(args: argparse.Namespace, console: Console) -> int:
     existed = args.out is not None and Path(args.out).exists()
     out_dir = None if args.check else output_dir(args.out, "--out")
     with signals.catching():
-        try:
+        with removed_if_nothing_ran(out_dir, existed):
             session = Session.open(cfg)
-        except TandemError:
-            if out_dir is not None and not existed and not any(out_dir.iterdir()):
-                out_dir.rmdir()  # nothing ran: leave no empty directory behind
-            raise
         try:
             if args.check:
                 rows, ok = session.check()
                 _print_check(console, rows)
                 return 0 if ok else 2
             summary = session.run(out_dir=out_dir, json_file=json_file, console=console)
-        except TandemError:
-            raise
         finally:
             session.close()
     _print_summary(console, summary)
-    if summary["status"] == "completed":
-        return 0
-    if summary["status"] == "interrupted":
-        return 130
-    return 1
+    return exit_status(summary)
 
 
 def _print_check(console: Console, rows: list[tuple[str, str, str]]) -> None:

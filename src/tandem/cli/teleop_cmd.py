@@ -11,7 +11,17 @@ from rich.console import Console
 from rich.markup import escape as rich_escape
 from rich.table import Table
 
-from tandem.cli.common import add_run_options, output_dir, output_file, port, run_overrides
+from tandem.cli.common import (
+    add_igtl_options,
+    add_run_options,
+    exit_status,
+    igtl_overrides,
+    output_dir,
+    output_file,
+    port,
+    removed_if_nothing_ran,
+    run_overrides,
+)
 from tandem.errors import TandemError
 
 
@@ -54,10 +64,7 @@ def add_parser(sub: Any) -> None:
         action="store_true",
         help="do not write the report (report.html in --out: coverage, speed, force, fixtures)",
     )
-    tp.add_argument(
-        "--igtl", type=port, metavar="PORT", help="stream Flange, CDMBase and Tip to 3D Slicer"
-    )
-    tp.add_argument("--igtl-host", help="address the OpenIGTLink server binds (default 127.0.0.1)")
+    add_igtl_options(tp, "Flange, CDMBase and Tip")
     tp.add_argument(
         "--view",
         action="store_true",
@@ -87,11 +94,7 @@ def _overrides(args: argparse.Namespace) -> list[str]:
         out.append(f"teleop.lesion={json.dumps(args.lesion)}")
     if args.time_limit_s is not None:
         out.append(f"teleop.time_limit_s={args.time_limit_s!r}")
-    if args.igtl is not None:
-        out.append(f"igtl.port={args.igtl}")
-    if args.igtl_host is not None:
-        out.append(f"igtl.host={json.dumps(args.igtl_host)}")
-    return out + run_overrides(args)
+    return out + igtl_overrides(args) + run_overrides(args)
 
 
 def run_teleop_command(args: argparse.Namespace, console: Console) -> int:
@@ -116,28 +119,25 @@ def run_teleop_command(args: argparse.Namespace, console: Console) -> int:
         session: TeleopSession | None = None
         live = None
         try:
-            device = open_input(args.input, **input_settings(args.input, cfg))
-            try:
-                session = TeleopSession.open_teleop(cfg, device, real_time=real_time)
-            except BaseException:
-                device.close()
-                raise
-            observers = []
-            if view:
-                from tandem.teleop.live import open_live_view
+            with removed_if_nothing_ran(out_dir, existed):
+                device = open_input(args.input, **input_settings(args.input, cfg))
+                try:
+                    session = TeleopSession.open_teleop(cfg, device, real_time=real_time)
+                except BaseException:
+                    device.close()
+                    raise
+                observers = []
+                if view:
+                    from tandem.teleop.live import open_live_view
 
-                live, observer = open_live_view(session, host=args.host, port=args.port)
-                console.print(f"live view: {live.view.url}")
-                observers.append(observer)
-            if kind is not InputKind.SCRIPT:
-                console.print(_hint(kind))
-            summary = session.run(
-                out_dir=out_dir, json_file=json_file, console=console, observers=observers
-            )
-        except TandemError:
-            if out_dir is not None and not existed and not any(out_dir.iterdir()):
-                out_dir.rmdir()  # nothing ran: leave no empty directory behind
-            raise
+                    live, observer = open_live_view(session, host=args.host, port=args.port)
+                    console.print(f"live view: {live.view.url}")
+                    observers.append(observer)
+                if kind is not InputKind.SCRIPT:
+                    console.print(_hint(kind))
+                summary = session.run(
+                    out_dir=out_dir, json_file=json_file, console=console, observers=observers
+                )
         finally:
             if session is not None:
                 session.close()
@@ -152,11 +152,7 @@ def run_teleop_command(args: argparse.Namespace, console: Console) -> int:
             console.print(f"Report: {report[0]}")
         except (OSError, TandemError) as exc:
             console.print(f"[red]the report could not be written:[/red] {rich_escape(str(exc))}")
-    if summary["status"] == "completed":
-        return 0
-    if summary["status"] == "interrupted":
-        return 130
-    return 1
+    return exit_status(summary)
 
 
 def _hint(kind: Any) -> str:
