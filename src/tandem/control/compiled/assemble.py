@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from tandem.control.compiled.rows import linear_row
-from tandem.kinematics.compiled import COLUMN, P_TIP, T_CDMBASE
+from tandem.control.compiled.rows import axis_point, linear_row
+from tandem.kinematics.compiled import COLUMN, P_TIP
 from tandem.kinematics.jit import njit
 
 FloatArray = NDArray[np.float64]
@@ -98,18 +98,7 @@ def _center_shaft(
 ) -> None:  # pragma: no cover
     """Add ``CenterShaftOnRCM.terms``: ``w MᵀM`` to ``H`` and ``-w Mᵀv`` to ``f``."""
     weight, gain = term[0], term[1]
-    s = np.empty(3)
-    pb = np.empty(3)
-    for k in range(3):
-        s[k] = st[T_CDMBASE + 4 * k + 2]
-        pb[k] = st[T_CDMBASE + 4 * k + 3]
-    t = (term[2] - pb[0]) * s[0] + (term[3] - pb[1]) * s[1] + (term[4] - pb[2]) * s[2]
-    pc = np.empty(3)
-    for k in range(3):
-        pc[k] = pb[k] + t * s[k]
-    LJ = np.empty((3, 6))
-    for k in range(3):
-        linear_row(st, k, pc[0], pc[1], pc[2], LJ[k])
+    s, pc, LJ = axis_point(st, term[2], term[3], term[4])
     P = np.empty((3, 3))
     for a in range(3):
         for c in range(3):

@@ -110,22 +110,34 @@ def _box(G: FloatArray) -> None:  # pragma: no cover
 
 
 @njit
-def _rcm(
-    st: FloatArray, P: FloatArray, G: FloatArray, h: FloatArray, d: FloatArray, bounded: bool
-) -> None:  # pragma: no cover
-    n_planes = int(P[6])
+def axis_point(
+    st: FloatArray, x: float, y: float, z: float
+) -> tuple[FloatArray, FloatArray, FloatArray]:  # pragma: no cover
+    """The shaft axis ``s``, its point ``p_c`` closest to ``(x, y, z)`` and that point's (3, 6) Jacobian.
+
+    As ``CoupledState.closest_axis_point``; for the RCM rows and the shaft-centring term.
+    """
     s = np.empty(3)
     pb = np.empty(3)
     for k in range(3):
         s[k] = st[T_CDMBASE + 4 * k + 2]
         pb[k] = st[T_CDMBASE + 4 * k + 3]
-    t = (P[0] - pb[0]) * s[0] + (P[1] - pb[1]) * s[1] + (P[2] - pb[2]) * s[2]
+    t = (x - pb[0]) * s[0] + (y - pb[1]) * s[1] + (z - pb[2]) * s[2]
     pc = np.empty(3)
     for k in range(3):
         pc[k] = pb[k] + t * s[k]
     LJ = np.empty((3, 6))
     for k in range(3):
         linear_row(st, k, pc[0], pc[1], pc[2], LJ[k])
+    return s, pc, LJ
+
+
+@njit
+def _rcm(
+    st: FloatArray, P: FloatArray, G: FloatArray, h: FloatArray, d: FloatArray, bounded: bool
+) -> None:  # pragma: no cover
+    n_planes = int(P[6])
+    s, pc, LJ = axis_point(st, P[0], P[1], P[2])
     offset = P[5]
     if bounded:
         b = point_bound(st, pc, d)
