@@ -56,6 +56,59 @@ class JointLimits:
             raise InvalidInputError("joint speed limits must be > 0 rad/s")
 
 
+def dh_link(
+    qj: float,
+    a: float,
+    d: float,
+    ca: float,
+    sa: float,
+    kind: float,
+    x0: float,
+    x1: float,
+    x2: float,
+    y0: float,
+    y1: float,
+    y2: float,
+    z0: float,
+    z1: float,
+    z2: float,
+    px: float,
+    py: float,
+    pz: float,
+) -> tuple[float, float, float, float, float, float, float, float, float, float, float, float]:
+    """One standard-DH link on plain floats: the frame (axes x, y, z, origin p) → the next.
+
+    Link j turns the axes by Rz(q_j) then Rx(α_j) and moves the origin:
+    ``x' = c x + s y``, ``w = -s x + c y``, ``y' = ca w + sa z``, ``z' = -sa w + ca z``,
+    ``p' = p + a x' + d z``; ``kind`` (the twist class of ``ArmModel._dh``) skips the zero
+    products of α = 0 and ±π/2 (every UR joint). This one function is the recurrence of the
+    arm's forward kinematics everywhere: :meth:`ArmModel.chain`, the simulator's flange pose,
+    and, compiled by numba from this same source, the compiled tick's state
+    (:func:`tandem.kinematics.compiled.dh_link`), so all of them give the same bits.
+    """
+    c, s = math.cos(qj), math.sin(qj)
+    nx0, nx1, nx2 = c * x0 + s * y0, c * x1 + s * y1, c * x2 + s * y2
+    w0, w1, w2 = c * y0 - s * x0, c * y1 - s * x1, c * y2 - s * x2
+    px, py, pz = px + a * nx0 + d * z0, py + a * nx1 + d * z1, pz + a * nx2 + d * z2
+    x0, x1, x2 = nx0, nx1, nx2
+    if kind == _ALPHA_ZERO:
+        y0, y1, y2 = w0, w1, w2
+    elif kind == _ALPHA_PLUS:
+        y0, y1, y2, z0, z1, z2 = z0, z1, z2, -w0, -w1, -w2
+    elif kind == _ALPHA_MINUS:
+        y0, y1, y2, z0, z1, z2 = -z0, -z1, -z2, w0, w1, w2
+    else:
+        y0, y1, y2, z0, z1, z2 = (
+            ca * w0 + sa * z0,
+            ca * w1 + sa * z1,
+            ca * w2 + sa * z2,
+            ca * z0 - sa * w0,
+            ca * z1 - sa * w1,
+            ca * z2 - sa * w2,
+        )
+    return x0, x1, x2, y0, y1, y2, z0, z1, z2, px, py, pz
+
+
 @dataclass(frozen=True)
 class ArmModel:
     """A 6-joint arm: name, DH table and limits.
@@ -83,6 +136,11 @@ class ArmModel:
             # A joint classified as special uses the exact 0/±1 values.
             rows.append((float(a), float(d), ca, sa, kind))
         object.__setattr__(self, "_dh", tuple(rows))
+
+    @property
+    def dh_rows(self) -> tuple[tuple[float, float, float, float, int], ...]:
+        """Per link ``(a [m], d [m], cos α, sin α, twist class)``, as :func:`dh_link` takes them."""
+        return self._dh
 
     def check_q(self, q: npt.ArrayLike) -> FloatArray:
         """Validate joint angles: shape (6,), finite, within the position limits."""
@@ -121,10 +179,7 @@ class ArmModel:
     def _chain(
         self, q: list[float], keep: list[FloatArray] | None
     ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        # Plain floats: six 4×4 products are faster this way than through numpy. The rotation
-        # is kept as its columns x, y, z. Link i turns them by Rz(q_i) then Rx(alpha_i):
-        #   x' = c x + s y,  w = -s x + c y,  y' = ca w + sa z,  z' = -sa w + ca z,
-        #   p' = p + a x' + d z.   alpha = 0, ±π/2 (every UR joint) skip the zero products.
+        # Plain floats: six 4×4 products are faster this way than through numpy (dh_link).
         x0, x1, x2, y0, y1, y2, z0, z1, z2 = 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0
         px = py = pz = 0.0
         Z: list[tuple[float, float, float]] = []
@@ -136,26 +191,9 @@ class ArmModel:
             Z.append((z0, z1, z2))
             O.append((px, py, pz))
             ZxO.append((z1 * pz - z2 * py, z2 * px - z0 * pz, z0 * py - z1 * px))
-            c, s = math.cos(qi), math.sin(qi)
-            nx0, nx1, nx2 = c * x0 + s * y0, c * x1 + s * y1, c * x2 + s * y2
-            w0, w1, w2 = c * y0 - s * x0, c * y1 - s * x1, c * y2 - s * x2
-            px, py, pz = px + a * nx0 + d * z0, py + a * nx1 + d * z1, pz + a * nx2 + d * z2
-            x0, x1, x2 = nx0, nx1, nx2
-            if kind == _ALPHA_ZERO:
-                y0, y1, y2 = w0, w1, w2
-            elif kind == _ALPHA_PLUS:
-                y0, y1, y2, z0, z1, z2 = z0, z1, z2, -w0, -w1, -w2
-            elif kind == _ALPHA_MINUS:
-                y0, y1, y2, z0, z1, z2 = -z0, -z1, -z2, w0, w1, w2
-            else:
-                y0, y1, y2, z0, z1, z2 = (
-                    ca * w0 + sa * z0,
-                    ca * w1 + sa * z1,
-                    ca * w2 + sa * z2,
-                    ca * z0 - sa * w0,
-                    ca * z1 - sa * w1,
-                    ca * z2 - sa * w2,
-                )
+            x0, x1, x2, y0, y1, y2, z0, z1, z2, px, py, pz = dh_link(
+                qi, a, d, ca, sa, kind, x0, x1, x2, y0, y1, y2, z0, z1, z2, px, py, pz
+            )
         r00, r01, r02, r10, r11, r12, r20, r21, r22 = x0, y0, z0, x1, y1, z1, x2, y2, z2
         T = _as_transform(r00, r01, r02, r10, r11, r12, r20, r21, r22, px, py, pz)
         if keep is not None:

@@ -20,6 +20,7 @@ import numpy.typing as npt
 from numpy.typing import NDArray
 
 from tandem.kinematics.arm import ArmModel
+from tandem.kinematics.arm import dh_link as arm_dh_link
 from tandem.kinematics.cdm import CDMForm, CDMModel
 from tandem.kinematics.coupled import CoupledKinematics, CoupledState
 from tandem.kinematics.jit import njit
@@ -66,7 +67,7 @@ def kinematic_parameters(
     sine = np.array(cdm._sine, dtype=np.float64).reshape(-1)
     head = np.concatenate(
         [
-            np.array(arm._dh, dtype=np.float64).reshape(-1),
+            np.array(arm.dh_rows, dtype=np.float64).reshape(-1),
             np.asarray(T_flange_cdmbase, dtype=np.float64).reshape(-1),
             [
                 1.0 if cdm.params.form is CDMForm.PAPER else 0.0,
@@ -91,54 +92,9 @@ def _horner(poly: FloatArray, x: float) -> tuple[float, float]:  # pragma: no co
     return value, slope
 
 
-@njit
-def dh_link(  # pragma: no cover - compiled; the frame as plain floats: no allocation
-    qj: float,
-    a: float,
-    d: float,
-    ca: float,
-    sa: float,
-    kind: float,
-    x0: float,
-    x1: float,
-    x2: float,
-    y0: float,
-    y1: float,
-    y2: float,
-    z0: float,
-    z1: float,
-    z2: float,
-    px: float,
-    py: float,
-    pz: float,
-) -> tuple[float, float, float, float, float, float, float, float, float, float, float, float]:
-    """One standard-DH link: the frame (axes x, y, z, origin p) turned by Rz(qj), then Rx(α).
-
-    The same plain-float operations, in the same order, as ``ArmModel._chain`` (``kind``: the
-    twist class of :mod:`tandem.sim.true_arm`, 1 α = 0, 2 α = +π/2, 3 α = -π/2, else general),
-    so every caller (the compiled state, the simulator's flange pose) gets the same bits.
-    """
-    c, s = math.cos(qj), math.sin(qj)
-    nx0, nx1, nx2 = c * x0 + s * y0, c * x1 + s * y1, c * x2 + s * y2
-    w0, w1, w2 = c * y0 - s * x0, c * y1 - s * x1, c * y2 - s * x2
-    px, py, pz = px + a * nx0 + d * z0, py + a * nx1 + d * z1, pz + a * nx2 + d * z2
-    x0, x1, x2 = nx0, nx1, nx2
-    if kind == 1.0:  # α = 0
-        y0, y1, y2 = w0, w1, w2
-    elif kind == 2.0:  # α = +π/2
-        y0, y1, y2, z0, z1, z2 = z0, z1, z2, -w0, -w1, -w2
-    elif kind == 3.0:  # α = -π/2
-        y0, y1, y2, z0, z1, z2 = -z0, -z1, -z2, w0, w1, w2
-    else:
-        y0, y1, y2, z0, z1, z2 = (
-            ca * w0 + sa * z0,
-            ca * w1 + sa * z1,
-            ca * w2 + sa * z2,
-            ca * z0 - sa * w0,
-            ca * z1 - sa * w1,
-            ca * z2 - sa * w2,
-        )
-    return x0, x1, x2, y0, y1, y2, z0, z1, z2, px, py, pz
+#: :func:`tandem.kinematics.arm.dh_link` compiled from its own source: one recurrence for the
+#: reference kinematics, the simulator and the compiled state.
+dh_link = njit(arm_dh_link)
 
 
 @njit

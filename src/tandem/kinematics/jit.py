@@ -44,9 +44,11 @@ def kernel_files() -> list[str]:
     """The modules whose code makes up compiled kernels, relative to the package, sorted.
 
     This module and every module that imports :func:`njit` from it; also
-    ``control/compiled/qp.py``, whose DAQP intrinsic is compiled into the tick's kernel.
+    ``control/compiled/qp.py``, whose DAQP intrinsic is compiled into the tick's kernel, and
+    ``kinematics/arm.py``, whose :func:`~tandem.kinematics.arm.dh_link` is compiled from its
+    Python source.
     """
-    names = {"kinematics/jit.py", "control/compiled/qp.py"}
+    names = {"kinematics/jit.py", "kinematics/arm.py", "control/compiled/qp.py"}
     for path in _PACKAGE_DIR.rglob("*.py"):
         if _MARK in path.read_bytes():
             names.add(path.relative_to(_PACKAGE_DIR).as_posix())
