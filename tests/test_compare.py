@@ -46,3 +46,14 @@ def test_compare_refuses_a_bad_setting_before_anything_runs(tmp_path: Path) -> N
     code = main(["compare", "--path", SHORT, "--b", "controller.nonsense=1", "--out", str(out)])
     assert code == 2
     assert not out.exists()
+
+
+def test_a_setting_of_arm_b_that_cannot_run_is_refused_before_arm_a_runs(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # The short path needs more than 0.5 mm of cable: arm B's plan fails, and nothing ran.
+    out = tmp_path / "cmp"
+    code = main(["compare", "--path", SHORT, "--b", "fixtures.cable_max_mm=0.5", "--out", str(out)])
+    assert code == 2
+    assert not out.exists()
+    assert "cable 0-0.5 mm" in capsys.readouterr().err  # the allowed range, as configured

@@ -94,12 +94,11 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     for k, cfg in configs.items():
         if not cfg.devices.simulated or cfg.calibration.source == "files":
             raise InvalidInputError(f"arm {k}: tandem compare runs on the simulator")
-    out_dir = output_dir(args.out, "--out")
-    json_file = output_file(args.json_file, "--json")
     labels = {k: f"{k}: {_label(v)}" for k, v in arms.items()}
     results: dict[str, Any] = {}
     dirs: dict[str, list[Path]] = {}
-    wall0 = time.perf_counter()
+    # Both arms' plans first: a setting of arm B that cannot run is refused before arm A runs.
+    plans = {}
     for k, cfg in configs.items():
         scene = scene_for(cfg)
         cdm = load_cdm(cfg)
@@ -111,6 +110,12 @@ def _run(args: argparse.Namespace, console: Console) -> int:
             cdm=cdm,
             scene=scene,
         )
+        plans[k] = (scene, cdm, specs)
+    json_file = output_file(args.json_file, "--json")
+    out_dir = output_dir(args.out, "--out")  # created once nothing more can be refused
+    wall0 = time.perf_counter()
+    for k, cfg in configs.items():
+        scene, cdm, specs = plans[k]
         console.print(f"[bold]{labels[k]}[/]: {len(specs)} trial(s)")
         campaign = run_plan(
             specs,

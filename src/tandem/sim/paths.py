@@ -184,9 +184,9 @@ def save_path_csv(path: str | Path, points_cup: FloatArray) -> None:
 
 def _workspace_text(anatomy: Anatomy) -> str:
     return (
-        f"shaft within {np.rad2deg(anatomy.theta_tol_rad):.0f} deg of the entry axis, CDM base "
-        f"{anatomy.wall_depth_m * 1e3:.0f}-{anatomy.base_sphere_m * 1e3:.0f} mm past the hole, "
-        f"cable {anatomy.cable_range_m[0] * 1e3:.0f}-{anatomy.cable_range_m[1] * 1e3:.0f} mm"
+        f"shaft within {np.rad2deg(anatomy.theta_tol_rad):.3g} deg of the entry axis, CDM base "
+        f"{anatomy.wall_depth_m * 1e3:.3g}-{anatomy.base_sphere_m * 1e3:.3g} mm past the hole, "
+        f"cable {anatomy.cable_range_m[0] * 1e3:.3g}-{anatomy.cable_range_m[1] * 1e3:.3g} mm"
     )
 
 
