@@ -320,3 +320,11 @@ def test_a_wall_without_area_has_no_coverage_map() -> None:
     V = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0]], dtype=float) * 1e-3  # collinear
     with pytest.raises(InvalidInputError, match="area"):
         CoverageMap(V, np.array([[0, 1, 2]]), reach_m=1e-3)
+
+
+def test_a_start_outside_the_lesion_names_the_points_outside(tmp_path: Path) -> None:
+    moved = synthetic_lesion(1, subdivisions=3)
+    shifted = LesionMesh(moved.vertices_m + np.array([0.0, 0.0, 0.03]), moved.faces)
+    with pytest.raises(InvalidInputError, match=r"mm outside the surface") as err:
+        run_script(tmp_path, [(0, 1.0, 0, 0), (1, 0, 0, 0)], lesion=shifted)
+    assert "CDM at 50% of its length" in str(err.value)

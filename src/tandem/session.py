@@ -250,7 +250,7 @@ class Session:
                 continue
             margin = f.margin(state)
             if margin < -START_POSE_TOLERANCE:
-                shown = ", ".join(f"{k} {v:.3f}" for k, v in f.named_margins(state, margin).items())
+                shown = f.describe_margin(state, margin)
                 outside.append(
                     f"{f.name!r} ({shown}; set by {_FIXTURE_KEYS.get(f.name, 'fixtures')})"
                 )
