@@ -163,7 +163,9 @@ def _assert_same(ref, comp, r_ref, r_comp, data_rtol=DATA_RTOL, *, exact=True):
     assert r_comp.objective_residual_m == pytest.approx(r_ref.objective_residual_m, abs=1e-12)
 
 
-def _run_states(kin, scene, ref, comp, n, *, seed, spread, scale, column=False, prior=False):
+def _run_states(
+    kin, scene, ref, comp, n, *, seed, spread, scale, column=False, prior=False, velocity=False
+):
     """``n`` random ticks on both controllers; returns how many of each status were seen.
 
     With several re-linearisations the last QP is built at ``q + dq`` of the earlier iterations,
@@ -182,6 +184,8 @@ def _run_states(kin, scene, ref, comp, n, *, seed, spread, scale, column=False, 
             p = np.zeros(7)
             p[6] = rng.uniform(-2e-6, 2e-6)
             kwargs["prior"] = p
+        if velocity:  # the arm's measured velocity (a servo lag's carry)
+            kwargs["arm_velocity"] = rng.normal(scale=rng.choice([1e-3, 3e-2]), size=6)
         r_ref = ref.solve(ref.kinematics.state(q), target, dt=DT, **kwargs)
         r_comp = comp.solve(comp.kinematics.state(q), target, dt=DT, **kwargs)
         _assert_same(ref, comp, r_ref, r_comp, data_rtol, exact=not ref._soft)
@@ -288,6 +292,19 @@ def test_tandem_objective_column_and_feedforward_agree(kin, scene):
     _run_states(kin, scene, ref, comp, 400, seed=4, spread=1e-3, scale=5.0, column=True)
     _run_states(kin, scene, ref, comp, 400, seed=6, spread=1e-3, scale=5.0, prior=True)
     _run_states(kin, scene, ref, comp, 200, seed=8, spread=1e-3, scale=5.0, column=True, prior=True)
+
+
+@pytest.mark.parametrize("iterations", [1, 2])
+def test_a_servo_lag_agrees(kin, scene, iterations):
+    """Rows on the realised motion: the fused tick, the general path and the feedforward."""
+    settings = ControllerSettings(servo_lag=0.25, max_iterations=iterations)
+    objectives = [CenterShaftOnRCM(scene.p_rcm, weight=0.01)]
+    ref, comp = _pair(kin, _paper(kin, scene), settings, objectives)
+    seen = _run_states(kin, scene, ref, comp, 300, seed=12, spread=1e-3, scale=20.0, velocity=True)
+    assert seen.get(Status.SOLVED, 0) > 50
+    _run_states(
+        kin, scene, ref, comp, 100, seed=13, spread=1e-3, scale=5.0, prior=True, velocity=True
+    )
 
 
 def test_paper_form_cdm_tick_agrees(scene):
@@ -466,6 +483,28 @@ def test_supervisor_verdicts_agree(kin, scene):
         kinds[key] = kinds.get(key, 0) + 1
     assert kinds["run"] > 200
     assert len(kinds) >= 4, kinds
+
+
+def test_supervisor_verdicts_agree_with_a_servo_lag(kin, scene):
+    """With a lag, both check the command's speeds and the state the arm will reach."""
+    fixtures = paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis)
+    ref = Supervisor(kin, fixtures, DT, SupervisorSettings(compiled=False, servo_lag=0.3))
+    comp = Supervisor(kin, fixtures, DT, SupervisorSettings(compiled=True, servo_lag=0.3))
+    rng = np.random.default_rng(51)
+    kinds: dict[str, int] = {}
+    for _ in range(600):
+        q = _random_q(rng, scene, 2e-3)
+        dq = rng.normal(size=7) * rng.choice([1e-6, 1e-4, 2e-3])
+        dq[6] *= 1e-2
+        move = dq.copy()
+        move[:6] = 0.7 * dq[:6] + 0.3 * DT * rng.normal(scale=0.05, size=6)
+        a = ref.check_dq(kin.state(q), q, dq, move)
+        b = comp.check_dq(comp.kinematics.state(q), q, dq, move)
+        assert a == b
+        key = a.reason.split(":")[0] if a.reason else "run"
+        kinds[key] = kinds.get(key, 0) + 1
+    assert kinds["run"] > 100
+    assert len(kinds) >= 3, kinds
 
 
 def test_supervisor_checks_a_fixture_without_a_kernel(kin, scene):

@@ -97,6 +97,48 @@ def test_truth_cdm_differs_from_the_model_and_grows_with_bend():
     assert gaps[0] < gaps[1] < gaps[2]
 
 
+def test_the_true_chain_points_are_exact_along_its_length():
+    """points_at: the base, every segment end, every notch and the tip, and straight between."""
+    truth = TruthCDM()
+    truth.reset(0.004)
+    n = truth.params.n_joints
+    line = truth.centre_line()
+    assert line.shape == (2 * n + 1, 3)
+    np.testing.assert_allclose(truth.points_at(np.arange(n + 1) / n), truth.shape(), atol=1e-15)
+    np.testing.assert_allclose(truth.points_at(np.array([1.0]))[0], truth.tip(), atol=1e-15)
+    np.testing.assert_allclose(truth.points_at(np.array([0.0]))[0], np.zeros(3), atol=0)
+    half = truth.params.length_m / (2 * n)
+    np.testing.assert_allclose(np.linalg.norm(np.diff(line, axis=0), axis=1), half, rtol=1e-12)
+    mid = truth.points_at(np.array([0.25 / n]))[0]  # a quarter of the way to the first notch
+    np.testing.assert_allclose(mid, 0.5 * line[1], atol=1e-15)
+
+
+def test_the_default_cdm_error_covers_the_true_cdm():
+    """teleop.cdm_error_mm's default bounds the true CDM's distance from the stand-in model.
+
+    At the lesion's sample fractions, over 0-5 mm of cable, with the play taken up either way.
+    """
+    from tandem.config.model import TeleopSection
+    from tandem.fixtures.lesion_kernels import arc_point
+
+    bound = TeleopSection().cdm_error_mm * 1e-3
+    model, fractions = default_cdm(), np.array([0.5, 0.75, 1.0])
+    worst = 0.0
+    for l in np.linspace(0.0, 0.005, 101):
+        px, pz, dpx, dpz = model._eval(float(l))
+        arc = np.array(
+            [[u[0], 0.0, u[1]] for u in (arc_point(px, pz, dpx, dpz, f) for f in fractions)]
+        )
+        for side in (-1.0, 1.0):
+            truth = TruthCDM()
+            truth.reset(l + side * truth.params.backlash_m)  # the play taken up one way
+            truth.actuate(l)
+            worst = max(
+                worst, float(np.linalg.norm(truth.points_at(fractions) - arc, axis=1).max())
+            )
+    assert 0.5 * bound < worst <= bound, worst
+
+
 def test_truth_cdm_has_hysteresis():
     """Going up and coming back to the same motor position leaves a different bend (the play)."""
     t = TruthCDM(TruthCDMParameters(backlash_m=0.0004))

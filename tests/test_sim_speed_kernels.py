@@ -47,10 +47,27 @@ def test_the_compiled_flange_pose_is_the_python_one_to_the_last_bit(make_arm):
 
 def python_step(arm: SimulatedArm) -> None:
     """SimulatedArm.step as numpy evaluates it (the reference of the compiled servo period)."""
-    qd0 = arm.qd
-    qd1 = qd0 + arm._alpha * (arm._qd_cmd - qd0)
-    arm.q = arm.q + (qd0 + qd1) * arm._half_dt
-    arm.qd = qd1
+    qd0, cmd = arm.qd, arm._qd_cmd
+    arm.qd = qd0 + arm._alpha * (cmd - qd0)
+    arm.q = arm.q + (cmd * arm._dt + (qd0 - cmd) * arm._lag_s)
+
+
+def test_a_period_moves_the_joints_by_the_exact_first_order_lag():
+    """The period's motion against the lag's closed form, and its carried-over share."""
+    params = ArmSimParameters()
+    arm = SimulatedArm(np.zeros(6), params)
+    tau, dt = params.velocity_time_constant_s, 1.0 / params.rate_hz
+    t = np.linspace(0.0, dt, 200_001)
+    qd0, u = 0.2, -0.1
+    arm.qd = np.full(6, qd0)
+    arm.command_velocity(np.full(6, u))
+    arm.step()
+    v = u + (qd0 - u) * np.exp(-t / tau)  # the velocity over the period
+    moved = float(np.sum((v[1:] + v[:-1]) * 0.5 * np.diff(t)))
+    assert arm.q[0] == pytest.approx(moved, rel=1e-8)
+    c = arm.servo_lag
+    assert 0.0 < c < 1.0
+    assert arm.q[0] == pytest.approx((1.0 - c) * u * dt + c * qd0 * dt, rel=1e-12)
 
 
 def test_the_compiled_arm_period_is_numpys_to_the_last_bit():

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import trimesh
 
 from tandem.analysis.coverage import CoverageMap
 from tandem.cli.main import main
@@ -305,15 +306,21 @@ def test_a_reach_inside_the_curette_is_refused() -> None:
 def test_a_reach_inside_the_calibrated_standoff_is_refused_before_motion(
     tmp_path: Path, lesion: LesionMesh
 ) -> None:
-    # 0.6 mm passes the curette's 0.5 mm, but the calibrated controller keeps the tip another
-    # ~1 mm (the calibration's margin) from the wall: nothing would ever count as covered.
+    # 2.2 mm passes the curette's 0.5 mm and the CDM error's 1.5 mm, but the calibrated
+    # controller keeps the tip another ~1 mm (the calibration's margin) from the wall: nothing
+    # would ever count as covered.
     with pytest.raises(InvalidInputError, match="standoff"):
         run_script(
             tmp_path,
             [(0, 1.0, 0, 0), (1, 0, 0, 0)],
             lesion=lesion,
-            overrides=("teleop.reach_mm=0.6", 'calibration.source="simulated"'),
+            overrides=("teleop.reach_mm=2.2", 'calibration.source="simulated"'),
         )
+
+
+def test_a_reach_inside_the_cdm_error_is_refused() -> None:
+    with pytest.raises(InvalidInputError, match="cdm_error_mm"):
+        load_config(None, ["teleop.reach_mm=1.9", "teleop.margin_mm=0.5"])
 
 
 def test_a_wall_without_area_has_no_coverage_map() -> None:
@@ -328,3 +335,59 @@ def test_a_start_outside_the_lesion_names_the_points_outside(tmp_path: Path) -> 
     with pytest.raises(InvalidInputError, match=r"mm outside the surface") as err:
         run_script(tmp_path, [(0, 1.0, 0, 0), (1, 0, 0, 0)], lesion=shifted)
     assert "CDM at 50% of its length" in str(err.value)
+
+
+#: A random operator's script (cup frame, mm/s) that presses the RCM, the cone and the lesion.
+PRESSING = [
+    (0.00, 0.914, -0.338, -0.923),
+    (2.32, -0.175, 0.042, -1.799),
+    (5.61, 0.929, -0.135, 0.721),
+    (9.24, -0.358, -0.620, 0.718),
+    (11.46, 0.123, -0.164, 0.729),
+    (14.59, -0.891, 0.586, -1.289),
+    (19.11, 0.0, 0.0, 0.0),
+]
+
+
+def test_pressing_the_rcm_and_the_cone_together_crosses_neither_on_the_true_setup(
+    tmp_path: Path,
+) -> None:
+    """A random operator's script that held the shaft on the RCM and the cone at once.
+
+    Before the arm's servo lag was planned for, it exceeded the true cone by 0.034° (and 3 of 10
+    such scripts crossed it); the lesion was judged on the model's CDM, not the true one.
+    """
+    summary, _ = run_script(tmp_path, PRESSING, lesion=synthetic_lesion(7))
+    assert summary["status"] == "completed"
+    assert summary["constraint_violations"] == 0, summary["violation_kinds"]
+    margins = summary["fixture_min_true_margin"]
+    assert isinstance(margins, dict)
+    assert margins["rcm_mm"] < 0.2 and margins["axis_cone_deg"] < 0.05  # both were pressed
+    assert summary["lesion_contact_ticks"] > 100
+    assert summary["lesion_max_penetration_mm"] == 0.0
+
+
+def test_the_lesion_is_judged_on_the_true_cdm_not_the_model(tmp_path: Path) -> None:
+    """The judge counts the true CDM's points, which cross where the model's stay inside.
+
+    Without the CDM model's error in the margin, scraping a made-up cavity takes the true points
+    past the margin (the model's own points, at the true joints, would not show it); with the
+    default error they stay inside.
+    """
+    # An ellipsoidal cavity (24 x 20 x 36 mm) about the start tip, a little deeper than it.
+    blob = trimesh.creation.icosphere(subdivisions=3)
+    blob.apply_scale([12.0, 10.0, 18.0])
+    blob.apply_translation([6.749, 0.0, 34.124])  # the home pose's tip at 1 mm of cable, - 6 mm z
+    cavity = LesionMesh(np.asarray(blob.vertices) * 1e-3, np.asarray(blob.faces))
+    rows = [(0, 0, 1.5, 0), (6, -1.5, 0, 0.5), (12, 0, 0, -1.5), (18, 0, 0, 0)]
+    kinds = {}
+    for error in (0.0, 1.5):
+        summary, _ = run_script(
+            tmp_path,
+            rows,
+            lesion=cavity,
+            overrides=(f"teleop.cdm_error_mm={error}", "teleop.reach_mm=3.5"),
+        )
+        assert isinstance(summary["violation_kinds"], dict)
+        kinds[error] = summary["violation_kinds"]["lesion"]
+    assert kinds[0.0] > 50 and kinds[1.5] == 0, kinds

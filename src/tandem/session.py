@@ -411,7 +411,9 @@ def hardware_runner(
         entry_axis=calibration.entry_axis,
         mode=ControllerMode.parse(cfg.controller.mode),
         fixtures=fixture_settings(cfg),
-        settings=ControllerSettings(solver=SolverName.parse(cfg.controller.solver)),
+        settings=ControllerSettings(
+            solver=SolverName.parse(cfg.controller.solver), servo_lag=_servo_lag(cfg)
+        ),
         extra_fixtures=extra_fixtures,
     )
     s = cfg.supervisor
@@ -428,12 +430,18 @@ def hardware_runner(
                 tracker_max_age_s=s.tracker_max_age_s,
                 tracker_loss_stop_s=s.tracker_loss_stop_s,
                 hold_stop_s=s.hold_stop_s,
+                servo_lag=_servo_lag(cfg),
             ),
         ),
         T_base_ref=calibration.T_base_ref,
         T_base_cup=calibration.T_base_cup,
         time_limit_s=time_limit_s,
     )
+
+
+def _servo_lag(cfg: RunConfig) -> float:
+    """The real arm's servo lag (``devices.arm.servo_lag``; 0 for an arm without the key)."""
+    return float(getattr(cfg.devices.arm, "servo_lag", 0.0))
 
 
 def hardware_meta(cfg: RunConfig, calibration: SystemCalibration, name: str) -> dict[str, Any]:

@@ -33,6 +33,15 @@ class URArmConfig(Section):
     frequency_hz: float | None = Field(None, gt=0, le=500)
     acceleration_rad_s2: float = Field(0.5, gt=0, le=40)
     model: Literal["ur5", "ur5e", "ur10"] = "ur5"
+    servo_lag: float = Field(
+        0.0,
+        ge=0,
+        lt=0.5,
+        description=(
+            "the share of a period's joint motion still set by the velocity at its start "
+            "(measure it from a speedJ step response; 0 plans as if the arm followed at once)"
+        ),
+    )
 
     def settings(self) -> Any:
         """The adapter's settings."""

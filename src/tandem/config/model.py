@@ -136,12 +136,22 @@ class TeleopSection(Section):
     )
     lesion_lps: bool = Field(False, description="the mesh is in LPS (Slicer's files); flip to RAS")
     margin_mm: float = Field(0.5, ge=0, le=5, description="the curette's radius")
+    cdm_error_mm: float = Field(
+        1.5,
+        ge=0,
+        le=10,
+        description=(
+            "how far the real CDM (tip and sample points) may lie from the model: the lesion is "
+            "kept this much further inside (the default covers the simulated CDM against the "
+            "stand-in model over 0-5 mm of cable, play included; docs/simulator.md)"
+        ),
+    )
     sample_fractions: list[float] = Field(
         default_factory=lambda: [0.5, 0.75, 1.0],
         description="points along the CDM kept inside the lesion (fractions of its length)",
     )
     reach_mm: float = Field(
-        2.0, gt=0, le=10, description="coverage: wall within this of the tip centre counts"
+        3.5, gt=0, le=10, description="coverage: wall within this of the tip centre counts"
     )
     start_mm: Vec3 | None = Field(
         None, description="simulation: the tip's start in the cup frame (default: the home pose)"
@@ -158,10 +168,12 @@ class TeleopSection(Section):
 
     @model_validator(mode="after")
     def _reach_beyond_radius(self) -> TeleopSection:
-        if self.reach_mm <= self.margin_mm:
+        standoff = self.margin_mm + self.cdm_error_mm
+        if self.reach_mm <= standoff:
             raise ValueError(
-                f"reach_mm ({self.reach_mm}) must exceed margin_mm ({self.margin_mm}), the "
-                "curette's radius: the tip's centre never comes closer to the wall than that"
+                f"reach_mm ({self.reach_mm}) must exceed margin_mm + cdm_error_mm "
+                f"({self.margin_mm} + {self.cdm_error_mm}), the curette's radius and the CDM "
+                "model's error: the tip's centre is kept that far from the wall"
             )
         return self
 

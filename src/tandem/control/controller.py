@@ -59,6 +59,13 @@ class ControllerSettings:
             QP (DAQP through its C interface) and the safety check. The same step, status,
             active set and messages as the reference (``False``) to rounding; the reference
             stays the definition (:mod:`tandem.control.compiled`).
+        servo_lag: the arm servo's lag ``c`` in [0, 0.5): over a period under the command ``dq``
+            the arm moves ``(1 - c)·dq + c·qd·dt`` (``qd`` its velocity at the period's start,
+            which the tick is given as ``arm_velocity``). With ``c > 0`` every fixture but the
+            velocity limits constrains that realised motion, not the command: a row
+            ``G dq ≥ h`` becomes ``G (D dq + carry) ≥ h`` (``D`` scales the arm's columns by
+            ``1 - c``, ``carry = c·qd·dt``), so a reversal is planned for the motion the arm
+            will still make. The velocity limits stay on the command.
 
     """
 
@@ -72,6 +79,7 @@ class ControllerSettings:
     stuck_ratio: float = 1e-3
     second_order_margins: bool = True
     compiled: bool = NUMBA_AVAILABLE
+    servo_lag: float = 0.0
 
     def __post_init__(self) -> None:
         positive("regularization", self.regularization)
@@ -80,6 +88,11 @@ class ControllerSettings:
             raise InvalidInputError(f"joint_weights must all be > 0; got {w.tolist()}")
         if self.max_iterations < 1:
             raise InvalidInputError(f"max_iterations must be >= 1; got {self.max_iterations!r}")
+        if not 0.0 <= self.servo_lag < 0.5:
+            raise InvalidInputError(
+                f"servo_lag must be in [0, 0.5); got {self.servo_lag!r} (beyond, the steps planned "
+                "on the realised motion oscillate along an active fixture)"
+            )
         if self.compiled and not NUMBA_AVAILABLE:
             raise InvalidInputError(
                 "the compiled tick needs numba (pip install 'numba>=0.60'); "
@@ -142,6 +155,16 @@ class Controller:
             self._spans.append((f, r, r + f.n_rows))
             r += f.n_rows
         self._n_fix_rows = r
+        # The rows on the realised motion (with a servo lag): all but the velocity limits'.
+        self._carry_rows = np.array(
+            [
+                i
+                for f, a, e in self._spans
+                if not isinstance(f, JointVelocityLimits)
+                for i in range(a, e)
+            ],
+            dtype=np.intp,
+        )
         m = r + len(soft)
         vel = [f for f in on if isinstance(f, JointVelocityLimits)]
         self._speed_bound = (
@@ -213,6 +236,7 @@ class Controller:
         dt: float,
         cdm_column: FloatArray | None = None,
         prior: FloatArray | None = None,
+        arm_velocity: FloatArray | None = None,
     ) -> TickResult:
         """One tick at ``state`` towards the tip displacement ``dx_obj`` (3,) [m] in period ``dt``.
 
@@ -226,9 +250,15 @@ class Controller:
             prior: (7,) part of the step decided before the solve (a feedforward, e.g. the cable
                 crossing its play); the fixtures are linearised after it and the returned step
                 includes it.
+            arm_velocity: (6,) the arm's measured joint velocities [rad/s], what it carries into
+                this period with ``settings.servo_lag`` (None: at rest).
 
         """
         compiled = self._compiled
+        try:
+            carry = self._carry(arm_velocity, dt)
+        except InvalidInputError as exc:
+            return TickResult.hold(Status.INVALID_INPUT, str(exc))
         tried = (
             compiled is not None
             and type(dx_obj) is np.ndarray
@@ -244,7 +274,7 @@ class Controller:
             # the request is finite); a tick it cannot solve (a bad request, infeasible, a
             # solver failure, a feedforward off the model) is decided, and diagnosed, by the
             # reference below, so the two never disagree on why a tick holds.
-            result = compiled.solve(state, cast(FloatArray, dx_obj), dt, cdm_column, prior)
+            result = compiled.solve(state, cast(FloatArray, dx_obj), dt, cdm_column, prior, carry)
             if result is not None:
                 return result
         try:
@@ -255,10 +285,28 @@ class Controller:
             return TickResult.hold(Status.INVALID_INPUT, str(exc))
         self._layout()
         if self._compiled is not None and not (tried and self._compiled is compiled):
-            result = self._compiled.solve(state, target, dt, cdm_column, prior)
+            result = self._compiled.solve(state, target, dt, cdm_column, prior, carry)
             if result is not None:
                 return result
-        return self._solve_reference(state, target, dt, cdm_column, prior)
+        return self._solve_reference(state, target, dt, cdm_column, prior, carry)
+
+    def _carry(self, arm_velocity: FloatArray | None, dt: float) -> FloatArray | None:
+        """(6,) ``c·qd·dt``: the arm's motion this period from its velocity (None: no lag)."""
+        c = self.settings.servo_lag
+        if c == 0.0:
+            return None
+        if arm_velocity is None:
+            return np.zeros(6)
+        return np.asarray(c * dt * as_vector("arm_velocity", arm_velocity, 6), dtype=np.float64)
+
+    def _apply_carry(self, carry: FloatArray | None) -> None:
+        """Turn the fixture rows on the command into rows on the realised motion (servo lag)."""
+        if carry is None:
+            return
+        rows = self._carry_rows
+        G = self._A_fix[rows, :6]
+        self._b_fix[rows] -= G @ carry
+        self._A_fix[rows, :6] = G * (1.0 - self.settings.servo_lag)
 
     def _solve_reference(
         self,
@@ -267,6 +315,7 @@ class Controller:
         dt: float,
         cdm_column: FloatArray | None,
         prior: FloatArray | None,
+        carry: FloatArray | None = None,
     ) -> TickResult:
         """The reference tick (numpy), after the input checks and the layout."""
         cfg = self.settings
@@ -299,6 +348,7 @@ class Controller:
                 {"state": st, "dt": dt, "dq_prior": dq, "step_bound": self._step_bound(dt, dq)},
             )
             self._fill(ctx)
+            self._apply_carry(carry)
             H, f = self._Hq, self._fq  # views into the QP's buffers
             np.matmul(J.T, J, out=H)
             H += self._D

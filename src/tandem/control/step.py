@@ -68,6 +68,8 @@ class Measurement:
         frame: tracker frame number; a frame number not seen before carries new data.
         time_s: the tick's time [s] (runner clock).
         marker_time_s: when the tracker frame was captured [s] (runner clock; its latency).
+        arm_velocity: (6,) the arm's measured joint velocities [rad/s] (the servo lag's carry;
+            None: not reported, taken as at rest).
 
     """
 
@@ -76,6 +78,7 @@ class Measurement:
     frame: int = 0
     time_s: float = 0.0
     marker_time_s: float = 0.0
+    arm_velocity: FloatArray | None = None
 
 
 @dataclass(frozen=True)
@@ -279,7 +282,14 @@ def control_step(
     norm = math.sqrt(float(dx_obj @ dx_obj))
     if norm > limit:
         dx_obj = dx_obj * (limit / norm)
-    result = controller.solve(state, dx_obj, dt=settings.dt, cdm_column=column, prior=prior)
+    result = controller.solve(
+        state,
+        dx_obj,
+        dt=settings.dt,
+        cdm_column=column,
+        prior=prior,
+        arm_velocity=measurement.arm_velocity,
+    )
     return frozen_new(  # StepOutput(...) without its per-field __init__ (once per tick)
         StepOutput,
         {

@@ -242,6 +242,7 @@ class Runner:
                         "frame": frame.frame if frame is not None else 0,
                         "time_s": t,
                         "marker_time_s": frame.time_s if frame is not None else t,
+                        "arm_velocity": arm.qd,
                     },
                 )
                 c5 = clock()
@@ -253,7 +254,7 @@ class Runner:
                 key = out.status.value
                 statuses[key] = statuses.get(key, 0) + 1
                 if verdict.action is Supervision.RUN:
-                    verdict = self.supervisor.check_step(t, q, out)
+                    verdict = self.supervisor.check_step(t, q, out, arm.qd)
                 c7 = clock()
                 supervisor_s += (c4 - c3) + (c7 - c6)
                 sent = False

@@ -56,6 +56,10 @@ class SupervisorSettings:
         compiled: check steps with the compiled kernels (numba; on where it is installed): the
             next state, the limits and every margin of a fixture that has a kernel in one
             call; the same verdicts and messages as the reference (False).
+        servo_lag: the arm servo's lag ``c`` (as :class:`~tandem.control.ControllerSettings`):
+            a step ``dq`` moves the arm ``(1 - c)·dq + c·qd·dt`` from its measured velocity
+            ``qd``; the limits and fixtures are checked where the arm will be, the velocity
+            limits on the command.
 
     """
 
@@ -66,12 +70,17 @@ class SupervisorSettings:
     margin_tolerance: float = 1e-9
     require_tracker: bool = True
     compiled: bool = NUMBA_AVAILABLE
+    servo_lag: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("tracker_max_age_s", "tracker_loss_stop_s", "hold_stop_s"):
             positive(f"supervisor.{name}", getattr(self, name))
         positive("supervisor.reading_speed_factor", self.reading_speed_factor)
         positive("supervisor.margin_tolerance", self.margin_tolerance)
+        if not 0.0 <= self.servo_lag < 0.5:
+            raise InvalidInputError(
+                f"supervisor.servo_lag must be in [0, 0.5); got {self.servo_lag!r}"
+            )
         if self.compiled and not NUMBA_AVAILABLE:
             raise InvalidInputError(
                 "supervisor.compiled needs numba (pip install 'numba>=0.60'); or set it to false"
@@ -110,6 +119,8 @@ class Supervisor:
             kinematics.arm.limits.speed * self.period_s * self.settings.reading_speed_factor
         )
         self._max_reading_list: list[float] = self._max_reading_step.tolist()
+        # A command's motion with the servo lag: its arm part scaled by 1 - c.
+        self._lag_scale = np.array([1.0 - self.settings.servo_lag] * 6 + [1.0])
         self._q_prev: list[float] | None = None  # the last reading, as plain floats
         self._frame_seen: TrackerFrame | None = None  # the last frame, and its tip's visibility
         self._frame_visible = False
@@ -161,21 +172,45 @@ class Supervisor:
         return Verdict(Supervision.HOLD, "tip marker not visible")
 
     # -- steps ----------------------------------------------------------------------------------
-    def check_step(self, time_s: float, q: FloatArray, out: StepOutput) -> Verdict:
-        """The step the controller proposes, checked just before it is sent."""
+    def check_step(
+        self,
+        time_s: float,
+        q: FloatArray,
+        out: StepOutput,
+        arm_velocity: FloatArray | None = None,
+    ) -> Verdict:
+        """The step the controller proposes, checked just before it is sent.
+
+        ``arm_velocity`` (6,): the arm's measured velocity [rad/s] (with a servo lag, where the
+        arm will be depends on it; None: at rest).
+        """
         if not out.status.moves:
             return self._holding(time_s, out)
         self._hold_since = None
         state = out.state
         if state is None:  # pragma: no cover - a moving status always has a state
             return _stop("no kinematic state for a moving step")
-        return self.check_dq(state, q, out.dq)
+        c = self.settings.servo_lag
+        if c == 0.0 or out.dq.shape != (7,):
+            return self.check_dq(state, q, out.dq)
+        move = out.dq * self._lag_scale
+        if arm_velocity is not None:
+            move[:6] += (c * self.period_s) * arm_velocity
+        return self.check_dq(state, q, out.dq, move)
 
-    def check_dq(self, state: CoupledState, q: FloatArray, dq: FloatArray) -> Verdict:
-        """``dq`` within every enabled limit and hard fixture on the model, at ``q + dq``."""
+    def check_dq(
+        self, state: CoupledState, q: FloatArray, dq: FloatArray, move: FloatArray | None = None
+    ) -> Verdict:
+        """``dq`` within every enabled limit and hard fixture on the model, at ``q + move``.
+
+        ``move`` (7,): the motion the arm makes under the command ``dq`` (default ``dq``); the
+        velocity limits judge the command, everything else the state it leads to.
+        """
         tol = self.settings.margin_tolerance
         if dq.shape != (7,) or not all(map(math.isfinite, dq.tolist())):
             return _stop(f"refused a step that is not 7 finite values: {dq!r}")
+        if move is not None and (move.shape != (7,) or not all(map(math.isfinite, move.tolist()))):
+            return _stop(f"refused a step whose motion is not 7 finite values: {move!r}")
         if self.settings.compiled:
             changes = Fixture.changes
             if changes != self._changes_seen:  # some fixture changed since the last check
@@ -186,18 +221,16 @@ class Supervisor:
 
                     self._check = StepCheck(self.kinematics, self.fixtures)
                     self._check_revision = revision
-            if self._check is not None and self._check.run(state, q, dq, self.period_s, tol):
+            if self._check is not None and self._check.run(state, q, dq, self.period_s, tol, move):
                 return RUN
             # Something is wrong (or may be): the reference decides and says what.
-        return self._check_reference(state, q, dq)
+        return self._check_reference(state, q, dq, move)
 
-    def _check_reference(self, state: CoupledState, q: FloatArray, dq: FloatArray) -> Verdict:
-        """:meth:`check_dq` in numpy, fixture by fixture (the definition; it writes the message)."""
+    def _check_speeds(self, dq: FloatArray) -> Verdict:
+        """The command ``dq`` within the enabled velocity limits."""
         tol = self.settings.margin_tolerance
         for f in self.fixtures:
-            if not f.enabled:
-                continue
-            if isinstance(f, JointVelocityLimits):
+            if f.enabled and isinstance(f, JointVelocityLimits):
                 lo, hi = f.lower_speed * self.period_s, f.upper_speed * self.period_s
                 bad = (dq < lo - tol) | (dq > hi + tol)
                 if bad.any():
@@ -206,7 +239,21 @@ class Supervisor:
                         f"refused a step beyond the velocity limits: variable {j + 1} by "
                         f"{dq[j]:.4g} in one period, allowed [{lo[j]:.4g}, {hi[j]:.4g}]"
                     )
-            elif isinstance(f, JointPositionLimits):
+        return RUN
+
+    def _check_reference(
+        self, state: CoupledState, q: FloatArray, dq: FloatArray, move: FloatArray | None = None
+    ) -> Verdict:
+        """:meth:`check_dq` in numpy, fixture by fixture (the definition; it writes the message)."""
+        tol = self.settings.margin_tolerance
+        verdict = self._check_speeds(dq)
+        if verdict is not RUN:
+            return verdict
+        dq = dq if move is None else move  # from here on: where the arm will be
+        for f in self.fixtures:
+            if not f.enabled:
+                continue
+            if isinstance(f, JointPositionLimits):
                 nxt = q + dq
                 now_out = np.maximum(f.lower - q, q - f.upper)
                 new_out = np.maximum(f.lower - nxt, nxt - f.upper)

@@ -62,8 +62,13 @@ class _Faultable:
 class ArmSimParameters:
     """UR5 velocity servo (``speedJ``): the joint velocity follows the command with a lag.
 
-    ``encoder_resolution_rad`` quantises the reported angles only; the servo integrates the
-    commanded velocity at full resolution, as the robot controller does.
+    The velocity is a first-order lag of the command (time constant
+    ``velocity_time_constant_s``), integrated exactly over each period: from ``qd0`` under a
+    command ``u`` the joints move ``u·dt + (qd0 - u)·τ(1 - e^(-dt/τ))``, so a fraction
+    :attr:`SimulatedArm.servo_lag` of a period's motion is still the previous velocity's (the
+    controller is told this fraction; a real arm's is measured). ``encoder_resolution_rad``
+    quantises the reported angles only; the servo integrates at full resolution, as the robot
+    controller does.
     """
 
     rate_hz: float = 125.0
@@ -85,8 +90,8 @@ class SimulatedArm(_Faultable):
         self.qd = np.zeros_like(self.q)
         self._qd_cmd = np.zeros_like(self.q)
         self._dt = 1.0 / self.params.rate_hz
-        self._half_dt = 0.5 * self._dt
         self._alpha = float(1.0 - np.exp(-self._dt / self.params.velocity_time_constant_s))
+        self._lag_s = self.params.velocity_time_constant_s * self._alpha  # τ(1 - e^(-dt/τ))
         self._clock = clock
         self._glitch: FloatArray | None = None
         self._step_kernel = None
@@ -152,15 +157,23 @@ class SimulatedArm(_Faultable):
             # With the encoder reading of the new joints, which read() hands out once.
             reading = np.empty_like(q)
             res = self.params.encoder_resolution_rad
-            kernel(self.q, self.qd, self._qd_cmd, self._alpha, self._half_dt, q, qd, res, reading)
+            args = (self._alpha, self._dt, self._lag_s, q, qd, res, reading)
+            kernel(self.q, self.qd, self._qd_cmd, *args)
             self.q, self.qd = q, qd
             self._reading_q, self._reading_for = reading, q
             return
-        qd0 = self.qd
-        qd1 = qd0 + self._alpha * (self._qd_cmd - qd0)
-        # (qd0 + qd1) · (dt/2) is (0.5 (qd0 + qd1)) · dt exactly: halving is exact.
-        self.q = self.q + (qd0 + qd1) * self._half_dt
-        self.qd = qd1
+        qd0, cmd = self.qd, self._qd_cmd
+        self.qd = qd0 + self._alpha * (cmd - qd0)
+        self.q = self.q + (cmd * self._dt + (qd0 - cmd) * self._lag_s)
+
+    @property
+    def servo_lag(self) -> float:
+        """The fraction ``c`` of a period's motion set by the velocity at its start.
+
+        A period moves the joints ``(1 - c)·u·dt + c·qd0·dt`` under the command ``u`` from the
+        velocity ``qd0``: ``c = τ(1 - e^(-dt/τ)) / dt``.
+        """
+        return self._lag_s / self._dt
 
 
 @dataclass(frozen=True)

@@ -240,13 +240,16 @@ def build_trial(
         rng=np.random.default_rng(seed),
         settings=cfg.devices,
     )
+    # The controller and the supervisor know the simulated servo's lag (an assumption: a lab
+    # measures its arm's; docs/simulator.md).
+    lag = world.arm.servo_lag
     controller = build_controller(
         kin,
         p_rcm=calib.p_rcm,
         entry_axis=calib.entry_axis,
         mode=cfg.mode,
         fixtures=cfg.fixtures.tightened(calib.margins(cfg.fixtures.calibration_confidence)),
-        settings=cfg.controller,
+        settings=dataclasses.replace(cfg.controller, servo_lag=lag),
         extra_fixtures=extra.fixtures,
     )
     # The true fixtures, on true geometry, score violations.
@@ -272,7 +275,9 @@ def build_trial(
             else GoalSource(path_goal(calib.base_from_cup(waypoints_cup), cfg))
         ),
         step_settings=cfg.step,
-        supervisor=Supervisor(kin, controller.fixtures, dt, cfg.supervisor),
+        supervisor=Supervisor(
+            kin, controller.fixtures, dt, dataclasses.replace(cfg.supervisor, servo_lag=lag)
+        ),
         T_base_ref=calib.T_base_ref,
         T_base_cup=calib.T_base_cup,
         observers=[scorer, *observers],

@@ -50,7 +50,8 @@ def arm_step(
     qd: FloatArray,
     qd_cmd: FloatArray,
     alpha: float,
-    half_dt: float,
+    dt: float,
+    lag_s: float,
     q_out: FloatArray,
     qd_out: FloatArray,
     resolution: float,
@@ -58,15 +59,15 @@ def arm_step(
 ) -> None:  # pragma: no cover - compiled
     """One servo period of ``SimulatedArm.step``: ``qd_out`` and ``q_out`` from ``q`` and ``qd``.
 
-    Per joint ``qd1 = qd + α (qd_cmd - qd)`` and ``q + (qd + qd1) · dt/2``, as numpy evaluates
-    the same expressions element by element; ``reading_out`` is the new joints' encoder reading
-    (:func:`encoder_reading` of ``q_out``).
+    Per joint ``qd + α (u - qd)`` and ``q + (u · dt + (qd - u) · lag_s)`` (``u`` the command),
+    as numpy evaluates the same expressions element by element; ``reading_out`` is the new
+    joints' encoder reading (:func:`encoder_reading` of ``q_out``).
     """
     for i in range(q.shape[0]):
         qd0 = qd[i]
-        qd1 = qd0 + alpha * (qd_cmd[i] - qd0)
-        qd_out[i] = qd1
-        q1 = q[i] + (qd0 + qd1) * half_dt
+        u = qd_cmd[i]
+        qd_out[i] = qd0 + alpha * (u - qd0)
+        q1 = q[i] + (u * dt + (qd0 - u) * lag_s)
         q_out[i] = q1
         reading_out[i] = np.rint(q1 / resolution) * resolution
 

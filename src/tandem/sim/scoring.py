@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 
 from tandem.fixtures.base import Fixture
 from tandem.fixtures.joint_limits import JointVelocityLimits
+from tandem.fixtures.lesion import LesionFixture
 from tandem.kinematics.coupled import CoupledState
 from tandem.kinematics.transforms import invert
 from tandem.runtime.events import RunContext, RunOutcome, TickEvent
@@ -45,7 +46,8 @@ class TrialScorer:
     Each scored tick records the true joints, CDM base, shaft axis and speeds; the fixtures with a
     batched margin (:mod:`tandem.sim.true_margins`: the paper's RCM, cone, wall and limits) judge
     them every :data:`BATCH_TICKS` ticks and at the end, any other fixture judges each tick on
-    :attr:`SimWorld.true_state`. :attr:`violation_kinds` and :attr:`min_margins` judge what is
+    :attr:`SimWorld.true_state`, and a lesion on the true CDM's own points at its sample fractions
+    (:meth:`SimWorld.true_points_base`: the simulator's chain, not the model's arc at true q). :attr:`violation_kinds` and :attr:`min_margins` judge what is
     pending before they answer, so they are up to date whenever they are read.
 
     Args:
@@ -108,7 +110,11 @@ class TrialScorer:
         if self._each_tick:
             st_true = world.true_state
             for f in self._each_tick:
-                margin = f.margin(st_true)
+                margin = (
+                    f.margin_of_points(world.true_points_base(f.sample_fractions))
+                    if isinstance(f, LesionFixture)
+                    else f.margin(st_true)
+                )
                 if margin < -VIOLATION_TOLERANCE:
                     self._violations[f.name] += 1
                 self._record(f.name, f.named_margins(st_true, margin))

@@ -100,22 +100,41 @@ class TruthCDM:
         th = law(self._effective)
         return law(self._effective - self.params.plastic_per_rad2 * th * th)
 
-    def shape(self) -> FloatArray:
-        """(n_joints + 1, 3) points base → tip (segment ends) in the CDM base frame [m]."""
+    def centre_line(self) -> FloatArray:
+        """(2 n_joints + 1, 3) the chain's corners base → tip, CDM base frame [m].
+
+        Each segment is half straight, the notch joint, half straight: the corners alternate
+        between segment ends (even rows, the base first and the tip last) and notches (odd rows),
+        ``length_m / (2 n_joints)`` apart along the CDM; the chain is straight between them.
+        """
         p = self.params
         seg = p.length_m / p.n_joints
         angles = np.cumsum(self._share * self.bend())
-        # Each segment: half straight, the notch joint, half straight.
         heading = np.concatenate([[0.0], angles])
         d_before = 0.5 * seg * np.column_stack([np.sin(heading[:-1]), np.cos(heading[:-1])])
         d_after = 0.5 * seg * np.column_stack([np.sin(heading[1:]), np.cos(heading[1:])])
         steps = np.empty((2 * p.n_joints, 2))
         steps[0::2] = d_before
         steps[1::2] = d_after
-        pts2 = np.vstack([[0.0, 0.0], np.cumsum(steps, axis=0)[1::2]])
+        pts2 = np.vstack([[0.0, 0.0], np.cumsum(steps, axis=0)])
         c, s = np.cos(p.twist_rad), np.sin(p.twist_rad)
         x, z = pts2[:, 0], pts2[:, 1]
         return np.column_stack([c * x, s * x, z])
+
+    def shape(self) -> FloatArray:
+        """(n_joints + 1, 3) points base → tip (segment ends) in the CDM base frame [m]."""
+        return self.centre_line()[0::2]
+
+    def points_at(self, fractions: FloatArray) -> FloatArray:
+        """(k, 3) the points at ``fractions`` (in [0, 1]) of the CDM's length from its base [m].
+
+        Exact: the chain is straight between the corners of :meth:`centre_line`.
+        """
+        line = self.centre_line()
+        u = np.clip(np.asarray(fractions, dtype=np.float64), 0.0, 1.0) * (len(line) - 1)
+        i = np.minimum(np.floor(u).astype(np.intp), len(line) - 2)
+        w = (u - i)[:, None]
+        return np.asarray((1.0 - w) * line[i] + w * line[i + 1], dtype=np.float64)
 
     def tip(self) -> FloatArray:
         """(3,) tip position in the CDM base frame [m] (cached while the play is not taken up)."""

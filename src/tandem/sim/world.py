@@ -10,6 +10,7 @@ read only by sim-side scoring, never by the controller.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -109,6 +110,12 @@ class SimWorld:
         if self._true_state is None:
             self._true_state = CoupledState.build(self.kin_true, self.true_q())
         return self._true_state
+
+    def true_points_base(self, fractions: Sequence[float] | FloatArray) -> FloatArray:
+        """(k, 3) the true CDM's points at ``fractions`` of its length, base frame [m] (now)."""
+        T = self.T_base_cdmbase
+        points = self.truth.points_at(np.asarray(fractions, dtype=np.float64))
+        return np.asarray(points @ T[:3, :3].T + T[:3, 3], dtype=np.float64)
 
     def true_tip_base(self) -> FloatArray:
         """(3,) the true CDM tip in the base frame [m] (at the current time; read-only)."""

@@ -1,7 +1,7 @@
 """Scoring a teleoperation: lesion contact and penetration, free-space velocity tracking, coverage.
 
-* ``lesion_max_penetration_mm`` — how far the centre line of the CDM (its points from the
-  fixture's first sample fraction to the tip) got beyond the lesion wall itself (0 when it
+* ``lesion_max_penetration_mm`` — how far the centre line of the CDM (the corners of its
+  notch-joint chain from the fixture's first sample fraction to the tip) got beyond the lesion wall itself (0 when it
   stayed inside; the curette's radius, ``teleop.margin_mm``, is not subtracted: the run's
   ``constraint_violations`` judge that margin, this says whether bone outside the lesion was
   reached by the centre line). Simulated devices only: it is measured on the
@@ -67,7 +67,8 @@ class TeleopScorer:
         self._R, self._t = T[:3, :3], T[:3, 3]
         self.source = source
         self.window_s = window_s
-        n = world.truth.params.n_joints if world is not None else 0
+        # The centre line's corners (segment ends and notches) from the first sample fraction on.
+        n = 2 * world.truth.params.n_joints if world is not None else 0
         self._first = min(n, int(np.floor(sample_fraction * n)))
         self.max_penetration_m = 0.0
         self.contact_ticks = 0
@@ -96,9 +97,9 @@ class TeleopScorer:
         if "lesion" in tick.step.result.active:
             self.contact_ticks += 1
         if self.lesion is not None and self.world is not None:
-            st = self.world.true_state
-            shape = self.world.truth.shape()[self._first :]
-            body = shape @ st.T_base_cdmbase[:3, :3].T + st.p_base
+            T = self.world.T_base_cdmbase
+            line = self.world.truth.centre_line()[self._first :]
+            body = line @ T[:3, :3].T + T[:3, 3]
             _, _, signed = self.lesion.closest(body @ self._R.T + self._t)
             self.max_penetration_m = max(self.max_penetration_m, float(signed.max()))
         if self.coverage is not None:

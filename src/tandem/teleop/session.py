@@ -8,9 +8,12 @@ observers follow every tick: the haptic guidance (rendered on the input device) 
 teleoperation scorer (lesion contact and penetration, free-space velocity tracking, coverage).
 
 In simulation the lesion judged for violations is the same mesh in the *true* cup frame, at the
-configured margin; the controller's lesion sits in the *believed* cup frame, tightened by the
-calibration's position margin (the larger of the RCM and wall margins, for the confidence of
-``calibration.confidence``), since a lesion wall can face any way.
+configured margin, and it judges the *true* CDM's points at the sample fractions (the simulator's
+notch-joint chain, not the model's arc). The controller's lesion sits in the *believed* cup frame
+and keeps the model's points further inside by ``teleop.cdm_error_mm`` (the CDM model's error, which
+nothing measures inside the bone) and by the calibration's position margin (the larger of the RCM
+and wall margins, for the confidence of ``calibration.confidence``), since a lesion wall can face
+any way.
 """
 
 from __future__ import annotations
@@ -413,17 +416,19 @@ def _lesion_fixtures(
     """The lesion fixture in ``calibration``'s cup frame (tightened by its margins: the controller's)."""
     if lesion is None:
         return []
-    margin = cfg.teleop.margin_mm * 1e-3
+    t = cfg.teleop
+    margin = t.margin_mm * 1e-3
     if tighten:
+        margin += t.cdm_error_mm * 1e-3
         m = calibration.margins(cfg.calibration.confidence)
         if m is not None:
             margin += max(m.rcm_m, m.wall_m)
-    if cfg.teleop.reach_mm * 1e-3 <= margin:
+    if t.reach_mm * 1e-3 <= margin:
         raise InvalidInputError(
-            f"teleop.reach_mm ({cfg.teleop.reach_mm:g}) must exceed the tip's standoff from the "
-            f"lesion wall, {margin * 1e3:.3g} mm (teleop.margin_mm {cfg.teleop.margin_mm:g} plus "
-            "the calibration's margin): the tip never comes that close, so no wall would count "
-            "as covered"
+            f"teleop.reach_mm ({t.reach_mm:g}) must exceed the tip's standoff from the "
+            f"lesion wall, {margin * 1e3:.3g} mm (teleop.margin_mm {t.margin_mm:g} plus "
+            f"teleop.cdm_error_mm {t.cdm_error_mm:g} plus the calibration's margin): the tip "
+            "never comes that close, so no wall would count as covered"
         )
     return [
         LesionFixture(

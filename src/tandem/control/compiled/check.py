@@ -32,6 +32,8 @@ def supervise(
     st1: FloatArray,
     q: FloatArray,
     dq: FloatArray,
+    move: FloatArray,
+    lagged: bool,
     kin_params: FloatArray,
     limits: IntArray,
     fixtures: IntArray,
@@ -42,16 +44,24 @@ def supervise(
     """``OK`` or the first kind of failure: ``LIMIT``, ``OUTSIDE_MODEL`` or ``MARGIN``.
 
     ``limits`` and ``fixtures`` are kernel tables (:mod:`rows`) of the enabled limit fixtures and
-    of the enabled hard geometric ones; ``st1`` receives the packed state at ``q + dq``.
+    of the enabled hard geometric ones; ``st1`` receives the packed state at ``q + move``
+    (``move`` the motion the command ``dq`` makes; ``dq`` itself without a servo lag). The
+    limits pass for both the command and the motion (stricter than the reference, which judges
+    the speeds on the command and the positions after the motion, and decides when they differ).
     """
     bad = np.empty(limits.shape[0], dtype=np.int64)
     step_limits(limits, params, q, dq, period, tol, bad)
     for i in range(bad.shape[0]):
         if bad[i] >= 0:
             return LIMIT
+    if lagged:
+        step_limits(limits, params, q, move, period, tol, bad)
+        for i in range(bad.shape[0]):
+            if bad[i] >= 0:
+                return LIMIT
     nxt = np.empty(7)
     for i in range(7):
-        nxt[i] = q[i] + dq[i]
+        nxt[i] = q[i] + move[i]
     if not state_into(nxt, kin_params, st1):
         return OUTSIDE_MODEL
     k = fixtures.shape[0]
@@ -103,16 +113,25 @@ class StepCheck:
         self.packed0 = np.empty(SIZE)
 
     def run(
-        self, state: CoupledState, q: FloatArray, dq: FloatArray, period: float, tol: float
+        self,
+        state: CoupledState,
+        q: FloatArray,
+        dq: FloatArray,
+        period: float,
+        tol: float,
+        move: FloatArray | None = None,
     ) -> bool:
-        """Whether the step certainly passes (False: let the reference check decide)."""
+        """Whether the step certainly passes (False: let the reference check decide).
+
+        ``move``: the motion the command ``dq`` makes (a servo lag; default ``dq``).
+        """
         if self.reference_only:
             return False
         q = np.ascontiguousarray(q, dtype=np.float64)
         st1 = np.empty(SIZE)
         code = supervise(
-            pack(state, self.packed0), st1, q, dq, self.kin_params,
-            self.limits, self.fixtures, self.params, period, tol,
+            pack(state, self.packed0), st1, q, dq, dq if move is None else move, move is not None,
+            self.kin_params, self.limits, self.fixtures, self.params, period, tol,
         )  # fmt: skip
         if code != OK:
             return False

@@ -93,6 +93,7 @@ class CompiledProblem:
             D=ctrl._D,
             speed=ctrl._speed_bound,
             cdm_bounds=ctrl.kinematics.cdm.derivative_bounds,
+            carry_rows=ctrl._carry_rows.astype(np.int64),
         )
         self.direct = self.ws.direct and ctrl.settings.solver is SolverName.DAQP
         self.fused = self.direct and not self.python_spans and not self.python_terms
@@ -128,8 +129,11 @@ class CompiledProblem:
         dt: float,
         cdm_column: FloatArray | None,
         prior: FloatArray | None,
+        carry: FloatArray | None = None,
     ) -> TickResult | None:
         """:meth:`Controller.solve` for a (3,) float64 ``target`` and a valid ``dt``, laid out.
+
+        ``carry`` (6,): the arm's motion from its velocity this period (a servo lag), or None.
 
         Returns None when the tick is not solved here (a request that is not finite, an
         infeasible QP, a solver failure, a feedforward that leaves the model): the controller's
@@ -139,9 +143,14 @@ class CompiledProblem:
         ws = self.ws
         packed0 = state.packed if type(state) is PackedState else pack(state, self.packed0)
         column = _NO_COLUMN if cdm_column is None else cdm_column
+        lag = 0
+        if carry is not None:
+            ws.lag[0] = ctrl.settings.servo_lag
+            ws.lag[1:] = carry
+            lag = tick.LAG
         if not self.fused or prior is not None or ctrl.settings.max_iterations != 1:
-            return self._solve_general(state, packed0, target, dt, cdm_column, column, prior)
-        flags = tick.ALL | tick.FIRST | (0 if cdm_column is None else tick.USE_COLUMN)
+            return self._solve_general(state, packed0, target, dt, cdm_column, column, prior, lag)
+        flags = tick.ALL | tick.FIRST | lag | (0 if cdm_column is None else tick.USE_COLUMN)
         t0 = time.perf_counter()
         out = tick.run(packed0, packed0, ws.work, ws.ints, target, column, _NO_STEP, flags, dt)
         total = time.perf_counter() - t0
@@ -161,8 +170,13 @@ class CompiledProblem:
         cdm_column: FloatArray | None,
         column: FloatArray,
         prior: FloatArray | None,
+        lag: int = 0,
     ) -> TickResult | None:
-        """Python fixtures or terms, several iterations, a feedforward or another solver."""
+        """Python fixtures or terms, several iterations, a feedforward or another solver.
+
+        ``lag`` (``tick.LAG`` or 0) turns the rows into rows on the realised motion once every
+        fixture has written them, before the QP.
+        """
         ctrl = self.ctrl
         cfg = ctrl.settings
         ws = self.ws
@@ -206,9 +220,11 @@ class CompiledProblem:
             ts = time.perf_counter()
             build += ts - tb
             if self.direct:
-                out = tick.run(*args, flags | tick.QP | tick.CHECK, dt)
+                out = tick.run(*args, flags | lag | tick.QP | tick.CHECK, dt)
                 ok, its = out[0] in (1, 2), out[1]
             else:
+                if lag:
+                    tick.run(*args, flags | lag, dt)
                 res = ctrl._backend(ctrl._H, ctrl._f, ctrl._A, ctrl._b, 0)
                 ok, its = res.ok, res.iterations
                 if ok:

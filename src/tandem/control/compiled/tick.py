@@ -31,6 +31,9 @@ ALL = ROWS | OBJECTIVE | QP | CHECK | ACHIEVED
 #: linearisation without a feedforward (``FIRST``); the objective's residual after a feedforward
 #: (``AFTER_PRIOR``) or re-linearised (``RELINEARISED``), else the request itself.
 USE_COLUMN, PRIOR_NONZERO, FIRST, AFTER_PRIOR, RELINEARISED = 32, 64, 128, 256, 512
+#: The servo lag's phase: the fixture rows (all but the velocity limits') become rows on the
+#: realised motion, before the QP (``Controller._apply_carry``; the lag and the carry in ``lag``).
+LAG = 1024
 #: :func:`run`'s exit flag when the request is not finite (DAQP's own flags are small).
 NOT_FINITE = -1000
 
@@ -39,9 +42,9 @@ NOT_FINITE = -1000
 (F_A, F_B, F_H, F_F, F_X, F_LAM, F_UP, F_WORST, F_ACH, F_DQ, F_D, F_DMAT, F_PAR, F_TERMS) = range(
     7, 21
 )
-F_SET, F_SPEED, F_CDM = 21, 22, 23
-(I_TABLE, I_STARTS, I_HARD, I_PROB, I_RES, I_SENSE) = range(24, 30)
-HEADER = 30
+F_SET, F_SPEED, F_CDM, F_LAG = 21, 22, 23, 24
+(I_TABLE, I_STARTS, I_HARD, I_PROB, I_RES, I_SENSE, I_CARRY) = range(25, 32)
+HEADER = 32
 
 
 class Workspace:
@@ -56,6 +59,8 @@ class Workspace:
         speed: (7,) the velocity limits' largest rates when the rows get their second-order
             margins (None: first order only).
         cdm_bounds: the CDM model's bounds on ``|dp/dl|`` and ``|d²p/dl²|``.
+        carry_rows: the fixture rows on the realised motion with a servo lag (the ``LAG``
+            phase; the tick writes the lag and its carry into :attr:`lag`).
 
     """
 
@@ -73,8 +78,10 @@ class Workspace:
         D: FloatArray,
         speed: FloatArray | None,
         cdm_bounds: tuple[float, float],
+        carry_rows: IntArray | None = None,
     ) -> None:
         k = starts.size
+        rows_lag = np.zeros(0, dtype=np.int64) if carry_rows is None else carry_rows
         sizes = [
             (F_A, m * n_var),
             (F_B, m),
@@ -93,6 +100,7 @@ class Workspace:
             (F_SET, qp.SETTINGS_WORDS),
             (F_SPEED, 7),
             (F_CDM, 2),
+            (F_LAG, 7),
         ]
         header = np.zeros(HEADER, dtype=np.int64)
         header[[M, NV, NFIX, NK, NSPANS, NTERMS, BOUNDED]] = [
@@ -110,6 +118,7 @@ class Workspace:
             (I_PROB, qp.PROBLEM_WORDS),
             (I_RES, qp.RESULT_WORDS),
             (I_SENSE, -(-m // 2)),
+            (I_CARRY, rows_lag.size + 1),
         ]
         offset = HEADER
         for slot, size in int_sizes:
@@ -136,6 +145,10 @@ class Workspace:
         self._ints(I_TABLE, table.size)[...] = table.reshape(-1)
         self._ints(I_STARTS, k)[...] = starts
         self._ints(I_HARD, k)[...] = hard
+        carry = self._ints(I_CARRY, rows_lag.size + 1)
+        carry[0] = rows_lag.size
+        carry[1:] = rows_lag
+        self.lag = self.view(F_LAG, 7)  # the servo lag c, then c·qd·dt (6)
         self.direct = qp.direct_available()
         if self.direct:
             self.view(F_SET, qp.SETTINGS_WORDS)[...] = qp.default_settings()
@@ -239,6 +252,18 @@ def run(
         elif flags & RELINEARISED:
             mode = assemble.RELINEARISED
         assemble.objective(st0, st, mode, target, dq_prior, column, use_column, D, terms, H, f)
+    if flags & LAG:
+        lag = work[ints[F_LAG] : ints[F_LAG] + 7]
+        scale = 1.0 - lag[0]
+        o = ints[I_CARRY]
+        for r in range(ints[o]):
+            i = ints[o + 1 + r]
+            acc = 0.0
+            for j in range(6):
+                acc += A[i, j] * lag[1 + j]
+            b[i] -= acc
+            for j in range(6):
+                A[i, j] = A[i, j] * scale
     flag, its, seconds = 0, 0, nan
     if flags & QP:
         res = ints[ints[I_RES] : ints[I_RES] + qp.RESULT_WORDS]

@@ -1,0 +1,120 @@
+"""The arm's servo lag: a period moves the arm ``(1 - c)·dq + c·qd·dt``, and the fixtures hold there.
+
+A velocity-servoed arm (``speedJ``) still carries part of its old velocity into each period. A
+tick that plans only the command ``dq`` can reverse towards safety and still cross a boundary by
+the carried motion (found in teleoperation, where the RCM and the cone are pressed at once). With
+``ControllerSettings.servo_lag`` every fixture row but the velocity limits' is on the realised
+motion; the supervisor checks the same state.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tandem.control import Controller, ControllerSettings, Status, paper_fixtures
+from tandem.fixtures.base import Hardness
+from tandem.fixtures.joint_limits import JointVelocityLimits
+from tandem.runtime.supervisor import Supervisor, SupervisorSettings
+from tandem.sim.devices import ArmSimParameters, SimulatedArm
+
+DT = 0.008
+LAG = SimulatedArm(np.zeros(6), ArmSimParameters()).servo_lag
+
+
+def _realised(dq: np.ndarray, qd: np.ndarray, c: float) -> np.ndarray:
+    move = dq.copy()
+    move[:6] = (1.0 - c) * dq[:6] + c * DT * qd
+    return move
+
+
+def _worst_crossing(kin, fixtures, q, move) -> float:
+    """The largest amount by which a hard fixture's margin goes below min(before, 0)."""
+    st0, st1 = kin.state(q), kin.state(q + move)
+    worst = 0.0
+    for f in fixtures:
+        if f.hardness is not Hardness.HARD or isinstance(f, JointVelocityLimits):
+            continue
+        worst = max(worst, min(f.margin(st0), 0.0) - f.margin(st1))
+    return worst
+
+
+def _states_at_the_rcm(scene, kin, rng, n):
+    """Joint states with the shaft near the RCM's edge, and velocities that carry it outwards."""
+    fixtures = paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis)
+    rcm = next(f for f in fixtures if f.name == "rcm")
+    speed = next(f for f in fixtures if isinstance(f, JointVelocityLimits)).upper_speed[:6]
+    out = []
+    while len(out) < n:
+        q = np.array(scene.q_home, dtype=float)
+        q[:6] += rng.normal(scale=3e-3, size=6)
+        q[6] = rng.uniform(0.0, 0.004)
+        st = kin.state(q)
+        if not 0.0 < rcm.margin(st) < 2e-4:
+            continue
+        # The velocity that moves the shaft fastest away from the RCM centre, scaled to the limits.
+        grad = np.array(
+            [(rcm.margin(kin.state(q + e)) - rcm.margin(st)) / 1e-7 for e in np.eye(7)[:6] * 1e-7]
+        )
+        qd = -grad / np.max(np.abs(grad / speed)) * rng.uniform(0.3, 0.9)
+        out.append((q, qd))
+    return fixtures, out
+
+
+def test_the_realised_motion_keeps_every_hard_fixture(scene, kin):
+    """With the lag planned for, the arm's actual motion crosses no boundary; without, it does."""
+    rng = np.random.default_rng(3)
+    fixtures, cases = _states_at_the_rcm(scene, kin, rng, 60)
+    aware = Controller(kin, fixtures, ControllerSettings(servo_lag=LAG))
+    naive = Controller(kin, fixtures, ControllerSettings())
+    crossed_naive = 0
+    moved = 0
+    for q, qd in cases:
+        target = -0.0005 * DT * kin.state(q).axis  # pull back along the shaft: a reversal
+        st = kin.state(q)
+        r = aware.solve(st, target, dt=DT, arm_velocity=qd)
+        if r.status.moves:
+            moved += 1
+            assert _worst_crossing(kin, fixtures, q, _realised(r.dq, qd, LAG)) <= 1e-9
+        r0 = naive.solve(st, target, dt=DT)
+        if r0.status.moves and _worst_crossing(kin, fixtures, q, _realised(r0.dq, qd, LAG)) > 1e-9:
+            crossed_naive += 1
+    assert moved >= 40
+    assert crossed_naive >= 10  # the case matters: planning the command alone crosses
+
+
+def test_the_supervisor_refuses_a_command_whose_motion_crosses(scene, kin):
+    """A step safe at ``q + dq`` is refused when the carried motion takes the arm out."""
+    rng = np.random.default_rng(4)
+    fixtures, cases = _states_at_the_rcm(scene, kin, rng, 20)
+    lagged = Supervisor(kin, fixtures, DT, SupervisorSettings(servo_lag=LAG))
+    plain = Supervisor(kin, fixtures, DT, SupervisorSettings())
+    naive = Controller(kin, fixtures, ControllerSettings())
+    refused = 0
+    for q, qd in cases:
+        st = kin.state(q)
+        r = naive.solve(st, -0.0005 * DT * st.axis, dt=DT)
+        if not r.status.moves:
+            continue
+        assert plain.check_dq(st, q, r.dq).action.value == "run"
+        crosses = _worst_crossing(kin, fixtures, q, _realised(r.dq, qd, LAG)) > 1e-9
+        verdict = lagged.check_dq(st, q, r.dq, _realised(r.dq, qd, LAG))
+        assert (verdict.action.value == "stop") == crosses, verdict.reason
+        refused += crosses
+    assert refused >= 3
+
+
+@pytest.mark.parametrize("lag", [-0.1, 0.5, float("nan")])
+def test_a_lag_outside_zero_to_one_is_refused(lag):
+    with pytest.raises(Exception, match="servo_lag"):
+        ControllerSettings(servo_lag=lag)
+    with pytest.raises(Exception, match="servo_lag"):
+        SupervisorSettings(servo_lag=lag)
+
+
+def test_a_bad_arm_velocity_holds_with_a_clear_reason(scene, kin):
+    fixtures = paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis)
+    ctrl = Controller(kin, fixtures, ControllerSettings(servo_lag=LAG))
+    st = kin.state(np.array(scene.q_home, dtype=float))
+    r = ctrl.solve(st, np.zeros(3), dt=DT, arm_velocity=np.full(6, np.nan))
+    assert r.status is Status.INVALID_INPUT and "arm_velocity" in r.message
