@@ -324,6 +324,7 @@ class TeleopSession(Session):
             "lesion_file": LESION_FILE if lesion is not None else None,
             "reach_mm": cfg.teleop.reach_mm,
             "margin_mm": cfg.teleop.margin_mm,
+            "cdm_error_mm": cfg.teleop.cdm_error_mm,
         }
         return cls(
             cfg,
