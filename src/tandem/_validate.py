@@ -83,6 +83,20 @@ def positive(name: str, value: float, *, allow_zero: bool = False) -> float:
     return v
 
 
+def lag_fraction(name: str, value: float) -> float:
+    """Return a servo lag ``c`` in [0, 0.5) or raise.
+
+    Beyond, planning on the realised motion oscillates along an active fixture
+    (docs/derivations.md "Servo lag").
+    """
+    if not 0.0 <= value < 0.5:
+        raise InvalidInputError(
+            f"{name} must be in [0, 0.5); got {value!r} (beyond, the steps planned on the "
+            "realised motion oscillate along an active fixture)"
+        )
+    return value
+
+
 def readonly(arr: FloatArray) -> FloatArray:
     """Return a read-only copy of ``arr`` (for frozen dataclasses)."""
     out = np.array(arr, dtype=np.float64, copy=True)

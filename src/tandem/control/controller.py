@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any, cast
 import numpy as np
 import numpy.typing as npt
 
-from tandem._validate import as_vector, frozen_new, positive
+from tandem._validate import as_vector, frozen_new, lag_fraction, positive
 from tandem.control.objectives import ObjectiveTerm
 from tandem.control.result import FloatArray, Status, TickResult
 from tandem.control.solvers import BACKENDS, SolverName
@@ -88,11 +88,7 @@ class ControllerSettings:
             raise InvalidInputError(f"joint_weights must all be > 0; got {w.tolist()}")
         if self.max_iterations < 1:
             raise InvalidInputError(f"max_iterations must be >= 1; got {self.max_iterations!r}")
-        if not 0.0 <= self.servo_lag < 0.5:
-            raise InvalidInputError(
-                f"servo_lag must be in [0, 0.5); got {self.servo_lag!r} (beyond, the steps planned "
-                "on the realised motion oscillate along an active fixture)"
-            )
+        lag_fraction("servo_lag", self.servo_lag)
         if self.compiled and not NUMBA_AVAILABLE:
             raise InvalidInputError(
                 "the compiled tick needs numba (pip install 'numba>=0.60'); "

@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
-from tandem._validate import positive
+from tandem._validate import lag_fraction, positive
 from tandem.control.result import Status
 from tandem.control.step import StepOutput
 from tandem.errors import InvalidInputError
@@ -77,10 +77,7 @@ class SupervisorSettings:
             positive(f"supervisor.{name}", getattr(self, name))
         positive("supervisor.reading_speed_factor", self.reading_speed_factor)
         positive("supervisor.margin_tolerance", self.margin_tolerance)
-        if not 0.0 <= self.servo_lag < 0.5:
-            raise InvalidInputError(
-                f"supervisor.servo_lag must be in [0, 0.5); got {self.servo_lag!r}"
-            )
+        lag_fraction("supervisor.servo_lag", self.servo_lag)
         if self.compiled and not NUMBA_AVAILABLE:
             raise InvalidInputError(
                 "supervisor.compiled needs numba (pip install 'numba>=0.60'); or set it to false"

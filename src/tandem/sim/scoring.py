@@ -47,8 +47,9 @@ class TrialScorer:
     batched margin (:mod:`tandem.sim.true_margins`: the paper's RCM, cone, wall and limits) judge
     them every :data:`BATCH_TICKS` ticks and at the end, any other fixture judges each tick on
     :attr:`SimWorld.true_state`, and a lesion on the true CDM's own points at its sample fractions
-    (:meth:`SimWorld.true_points_base`: the simulator's chain, not the model's arc at true q). :attr:`violation_kinds` and :attr:`min_margins` judge what is
-    pending before they answer, so they are up to date whenever they are read.
+    (:meth:`SimWorld.true_points_base`: the simulator's chain, not the model's arc at true q).
+    :attr:`violation_kinds` and :attr:`min_margins` judge what is pending before they answer, so
+    they are up to date whenever they are read.
 
     Args:
         world: the simulated setup (its true state is read here, never by the controller).

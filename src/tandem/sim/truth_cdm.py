@@ -70,6 +70,8 @@ class TruthCDM:
         self._twist = (float(self._cos_twist), float(self._sin_twist))  # the kernel's arguments
         self._tip_for = float("nan")
         self._tip = np.zeros(3)
+        self._line_for = float("nan")
+        self._line = np.zeros((2 * self.params.n_joints + 1, 3))
         self._tip_rotation = np.eye(3)
         self._kernel = None
         if compiled and p.n_joints <= _KERNEL_MAX_JOINTS:
@@ -106,7 +108,10 @@ class TruthCDM:
         Each segment is half straight, the notch joint, half straight: the corners alternate
         between segment ends (even rows, the base first and the tip last) and notches (odd rows),
         ``length_m / (2 n_joints)`` apart along the CDM; the chain is straight between them.
+        Computed once per effective cable length, as :meth:`tip` (read-only).
         """
+        if self._line_for == self._effective:
+            return self._line
         p = self.params
         seg = p.length_m / p.n_joints
         angles = np.cumsum(self._share * self.bend())
@@ -119,7 +124,10 @@ class TruthCDM:
         pts2 = np.vstack([[0.0, 0.0], np.cumsum(steps, axis=0)])
         c, s = np.cos(p.twist_rad), np.sin(p.twist_rad)
         x, z = pts2[:, 0], pts2[:, 1]
-        return np.column_stack([c * x, s * x, z])
+        line = np.column_stack([c * x, s * x, z])
+        line.flags.writeable = False
+        self._line, self._line_for = line, self._effective
+        return line
 
     def shape(self) -> FloatArray:
         """(n_joints + 1, 3) points base → tip (segment ends) in the CDM base frame [m]."""

@@ -94,6 +94,7 @@ class CompiledProblem:
             speed=ctrl._speed_bound,
             cdm_bounds=ctrl.kinematics.cdm.derivative_bounds,
             carry_rows=ctrl._carry_rows.astype(np.int64),
+            servo_lag=ctrl.settings.servo_lag,
         )
         self.direct = self.ws.direct and ctrl.settings.solver is SolverName.DAQP
         self.fused = self.direct and not self.python_spans and not self.python_terms
@@ -145,8 +146,7 @@ class CompiledProblem:
         column = _NO_COLUMN if cdm_column is None else cdm_column
         lag = 0
         if carry is not None:
-            ws.lag[0] = ctrl.settings.servo_lag
-            ws.lag[1:] = carry
+            ws.carry[...] = carry
             lag = tick.LAG
         if not self.fused or prior is not None or ctrl.settings.max_iterations != 1:
             return self._solve_general(state, packed0, target, dt, cdm_column, column, prior, lag)

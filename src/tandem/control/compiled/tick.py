@@ -60,7 +60,7 @@ class Workspace:
             margins (None: first order only).
         cdm_bounds: the CDM model's bounds on ``|dp/dl|`` and ``|d²p/dl²|``.
         carry_rows: the fixture rows on the realised motion with a servo lag (the ``LAG``
-            phase; the tick writes the lag and its carry into :attr:`lag`).
+            phase), and servo_lag: that lag ``c``; the tick writes its carry into :attr:`carry`.
 
     """
 
@@ -79,6 +79,7 @@ class Workspace:
         speed: FloatArray | None,
         cdm_bounds: tuple[float, float],
         carry_rows: IntArray | None = None,
+        servo_lag: float = 0.0,
     ) -> None:
         k = starts.size
         rows_lag = np.zeros(0, dtype=np.int64) if carry_rows is None else carry_rows
@@ -148,7 +149,9 @@ class Workspace:
         carry = self._ints(I_CARRY, rows_lag.size + 1)
         carry[0] = rows_lag.size
         carry[1:] = rows_lag
-        self.lag = self.view(F_LAG, 7)  # the servo lag c, then c·qd·dt (6)
+        lag = self.view(F_LAG, 7)  # the servo lag c, then its carry c·qd·dt (6)
+        lag[0] = servo_lag
+        self.carry = lag[1:]
         self.direct = qp.direct_available()
         if self.direct:
             self.view(F_SET, qp.SETTINGS_WORDS)[...] = qp.default_settings()
