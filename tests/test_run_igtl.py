@@ -94,8 +94,9 @@ def test_the_client_receives_the_named_transforms_and_the_path(streamed):
     messages, _, _ = streamed
     for name in ("Flange", "CDMBase", "Tip"):
         got = named(messages, name)
-        # The client connects while the run is under way, and the sender keeps only the newest
-        # pose: on a loaded machine a few arrive (the full suite on the 2-core VM: 6 of ~250).
+        # The simulated run is not paced to the wall clock and the sender keeps only the newest
+        # pose, so how many arrive depends on the two processes' speeds (9 to 204 seen on the
+        # 2-core VM, after different earlier tests; 6 once in the full suite).
         assert len(got) >= 3, name
         assert {m.header.type_name for m in got} == {"TRANSFORM"}
     paths = named(messages, "Path")
