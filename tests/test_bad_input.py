@@ -942,3 +942,19 @@ def test_row_26_good_poses_give_no_warning(scene):
         for method in (PivotMethod.AOS, PivotMethod.TWO_STEP, PivotMethod.RANSAC):
             r = pivot_calibration(pivot_poses(scene, np.random.default_rng(0)), method)
             assert r.rms_m < 0.001
+
+
+@pytest.mark.parametrize("shape", [(6,), (4, 4), (33,), (40, 3)])
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_the_finite_check_finds_any_non_finite_element(shape, bad):
+    # Small arrays are checked as plain floats, large ones by numpy: both must find every value.
+    from tandem._validate import all_finite
+
+    rng = np.random.default_rng(sum(shape))
+    arr = rng.normal(size=shape) * 1e300  # large but finite values
+    assert all_finite(arr)
+    for flat in range(arr.size):
+        broken = arr.copy()
+        broken.flat[flat] = bad
+        assert not all_finite(broken)
+        assert not all_finite(broken.T)  # a non-contiguous view too

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from enum import Enum
 from typing import TypeVar
 
@@ -14,6 +15,21 @@ from tandem.errors import InvalidInputError, UnknownNameError
 T = TypeVar("T")
 E = TypeVar("E", bound=Enum)
 FloatArray = NDArray[np.float64]
+
+
+#: Up to this many elements, :func:`all_finite` checks plain floats (numpy's per-call cost is more).
+_SMALL = 32
+
+
+def all_finite(arr: FloatArray) -> bool:
+    """Whether every element of the float array ``arr`` is finite (``np.isfinite(arr).all()``).
+
+    Small arrays (a joint vector, a pose) are checked as plain floats: the same answer at a
+    fraction of numpy's per-call cost, which a control tick pays several times.
+    """
+    if arr.size <= _SMALL:
+        return all(map(math.isfinite, arr.ravel().tolist()))
+    return bool(np.isfinite(arr).all())
 
 
 def as_vector(name: str, value: npt.ArrayLike, size: int) -> FloatArray:
@@ -33,7 +49,7 @@ def as_vector(name: str, value: npt.ArrayLike, size: int) -> FloatArray:
         ) from exc
     if arr.shape != (size,):
         raise InvalidInputError(f"{name} must have shape ({size},); got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not all_finite(arr):
         raise InvalidInputError(f"{name} must be finite; got {arr.tolist()}")
     return arr
 
@@ -48,7 +64,7 @@ def as_matrix(name: str, value: npt.ArrayLike, shape: tuple[int, int]) -> FloatA
         ) from exc
     if arr.shape != shape:
         raise InvalidInputError(f"{name} must have shape {shape}; got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not all_finite(arr):
         raise InvalidInputError(f"{name} must be finite")
     return arr
 

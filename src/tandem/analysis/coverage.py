@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial import cKDTree
 
 from tandem._validate import positive
 from tandem.errors import InvalidInputError
@@ -54,6 +53,8 @@ class CoverageMap:
         self._per_face = np.bincount(self._face, minlength=len(area)).astype(np.float64)
         self._area = area
         self._samples_covered = np.zeros(len(self.samples_m), dtype=bool)
+        from scipy.spatial import cKDTree  # on first use (SciPy start-up cost)
+
         self._tree = cKDTree(self.samples_m)
 
     def update(self, tip_cup_m: FloatArray) -> None:

@@ -25,8 +25,6 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import least_squares, lsq_linear
-from scipy.special import comb
 
 from tandem.calibration.exceptions import CalibrationInputError
 from tandem.calibration.poses import SkippedRowsWarning
@@ -107,6 +105,8 @@ def write_samples_csv(path: str | Path, cable_m: FloatArray, tip_m: FloatArray) 
 
 def _bernstein_design(l: FloatArray, degree: int, norm: float) -> FloatArray:
     """(N, degree + 1) Bernstein basis at every sample (vectorised ``bernstein_basis``)."""
+    from scipy.special import comb  # on first use (SciPy start-up cost)
+
     s = (np.asarray(l, dtype=np.float64) / norm)[:, None]
     k = np.arange(degree + 1)[None, :]
     binom = comb(degree, np.arange(degree + 1))
@@ -129,6 +129,8 @@ def _rms(params: CDMParameters, phi: float, l: FloatArray, P: FloatArray) -> flo
 
 def _monotone_fit(l: FloatArray, y: FloatArray, degree: int, norm: float) -> FloatArray:
     """Bernstein weights β_k = β_0 + Σ_{j≤k} δ_j with δ_j ≥ 0, least squares (scipy)."""
+    from scipy.optimize import lsq_linear  # on first use (SciPy start-up cost)
+
     B = _bernstein_design(l, degree, norm)
     # Columns: β_0 (free), then δ_1..δ_n (≥ 0); β = C @ [β_0, δ].
     C = np.tril(np.ones((degree + 1, degree + 1)))
@@ -138,6 +140,8 @@ def _monotone_fit(l: FloatArray, y: FloatArray, degree: int, norm: float) -> Flo
 
 
 def _sine_fit(px: FloatArray, z: FloatArray) -> FloatArray:
+    from scipy.optimize import least_squares  # on first use (SciPy start-up cost)
+
     span = max(float(np.ptp(px)), 1e-6)
     best: FloatArray | None = None
     best_cost = np.inf

@@ -18,12 +18,10 @@ from enum import Enum
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import least_squares
-from scipy.spatial.transform import Rotation
 
 from tandem._validate import parse_enum
 from tandem.calibration.exceptions import CalibrationInputError
-from tandem.kinematics.transforms import invert, rotation_log
+from tandem.kinematics.transforms import invert, rotation_log, scipy_rotation
 
 FloatArray = NDArray[np.float64]
 MIN_POSES = 3
@@ -144,7 +142,7 @@ def _initial(A: FloatArray, B: FloatArray, method: HandEyeMethod) -> tuple[Float
     # Y from every pose: T_base_ref,i = A_i X B_i⁻¹, averaged (rotation by the chordal mean).
     Ys = np.array([a @ X @ bi for a, bi in zip(A, Binv, strict=True)])
     T_base_ref = np.eye(4)
-    T_base_ref[:3, :3] = Rotation.from_matrix(Ys[:, :3, :3]).mean().as_matrix()
+    T_base_ref[:3, :3] = scipy_rotation().from_matrix(Ys[:, :3, :3]).mean().as_matrix()
     T_base_ref[:3, 3] = Ys[:, :3, 3].mean(axis=0)
     return X, invert(T_base_ref)
 
@@ -166,7 +164,7 @@ def _unpack(x: FloatArray) -> tuple[FloatArray, FloatArray]:
     out = []
     for k in (0, 6):
         T = np.eye(4)
-        T[:3, :3] = Rotation.from_rotvec(x[k : k + 3]).as_matrix()
+        T[:3, :3] = scipy_rotation().from_rotvec(x[k : k + 3]).as_matrix()
         T[:3, 3] = x[k + 3 : k + 6]
         out.append(T)
     return out[0], out[1]
@@ -180,6 +178,8 @@ def hand_eye(
     refine: bool = True,
 ) -> HandEyeResult:
     """``T_flange_jig`` and ``T_ref_base`` from paired (N, 4, 4) poses [m]; NaN pairs are skipped."""
+    from scipy.optimize import least_squares  # on first use (SciPy start-up cost)
+
     A, B = _valid_pairs(T_base_flange, T_ref_jig)
     X, Y = _initial(A, B, method)
     if not (np.all(np.isfinite(X)) and np.all(np.isfinite(Y))):

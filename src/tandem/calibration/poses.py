@@ -12,11 +12,11 @@ from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
 from tandem.calibration.exceptions import CalibrationInputError
 from tandem.errors import InvalidInputError
 from tandem.io.csvfile import format_number, read_numeric_csv, write_numeric_csv
+from tandem.kinematics.transforms import scipy_rotation
 
 FloatArray = NDArray[np.float64]
 HEADER = ("qw", "qx", "qy", "qz", "x_mm", "y_mm", "z_mm")
@@ -74,7 +74,7 @@ def transforms_from_rows(
                 f"{norm:.4g}; a rotation needs norm 1 (within {QUATERNION_NORM_TOLERANCE})"
             )
         T[i] = np.eye(4)
-        T[i, :3, :3] = Rotation.from_quat([qx, qy, qz, qw]).as_matrix()
+        T[i, :3, :3] = scipy_rotation().from_quat([qx, qy, qz, qw]).as_matrix()
         T[i, :3, 3] = rows[i, 4:] / 1000.0
     return T, visible
 
@@ -82,7 +82,7 @@ def transforms_from_rows(
 def rows_from_transforms(T: FloatArray) -> FloatArray:
     """(N, 4, 4) transforms [m] → (N, 7) rows ``qw,qx,qy,qz,x_mm,y_mm,z_mm``."""
     T = np.asarray(T, dtype=np.float64)
-    q = Rotation.from_matrix(T[:, :3, :3]).as_quat()  # x, y, z, w
+    q = scipy_rotation().from_matrix(T[:, :3, :3]).as_quat()  # x, y, z, w
     return np.column_stack([q[:, 3], q[:, :3], T[:, :3, 3] * 1000.0])
 
 

@@ -25,11 +25,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
-from scipy.stats import chi2, norm
 
 from tandem.errors import InvalidInputError
-from tandem.kinematics.transforms import invert, make_transform
+from tandem.kinematics.transforms import invert, make_transform, scipy_rotation
 
 FloatArray = NDArray[np.float64]
 
@@ -39,7 +37,7 @@ _H = 1e-7
 
 def _exp(delta: FloatArray) -> FloatArray:
     """``Exp([ω, t])``: a small rigid motion (rotation vector ω [rad], translation t [m])."""
-    return make_transform(Rotation.from_rotvec(delta[:3]).as_matrix(), delta[3:])
+    return make_transform(scipy_rotation().from_rotvec(delta[:3]).as_matrix(), delta[3:])
 
 
 def _jacobian(f: object, x0: FloatArray) -> FloatArray:
@@ -56,7 +54,11 @@ def _jacobian(f: object, x0: FloatArray) -> FloatArray:
 def _handeye_residuals(A: FloatArray, B: FloatArray, X: FloatArray, Y: FloatArray) -> FloatArray:
     pred = Y @ A @ X
     dp = pred[:, :3, 3] - B[:, :3, 3]
-    dr = Rotation.from_matrix(np.transpose(B[:, :3, :3], (0, 2, 1)) @ pred[:, :3, :3]).as_rotvec()
+    dr = (
+        scipy_rotation()
+        .from_matrix(np.transpose(B[:, :3, :3], (0, 2, 1)) @ pred[:, :3, :3])
+        .as_rotvec()
+    )
     return np.concatenate([dp, dr], axis=1)
 
 
@@ -134,6 +136,8 @@ class CalibrationUncertainty:
             raise InvalidInputError(
                 f"calibration.confidence must be in (0.5, 1); got {confidence!r}"
             )
+        from scipy.stats import chi2, norm  # on first use: SciPy's stats take half a second
+
         k2 = float(np.sqrt(chi2.ppf(confidence, 2)))
         k1 = float(norm.ppf(confidence))
         return CalibrationMargins(

@@ -19,9 +19,10 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
+from tandem._validate import all_finite
 from tandem.errors import TandemError
+from tandem.kinematics.transforms import scipy_rotation
 
 FloatArray = NDArray[np.float64]
 
@@ -84,7 +85,7 @@ class ToolPose:
     def visible(self) -> bool:
         """Whether the tool was seen in this frame."""
         T = self.T_ref_tool
-        return math.isfinite(T[0, 3]) and bool(np.isfinite(T).all())
+        return math.isfinite(T[0, 3]) and all_finite(T)
 
     @property
     def position_ref(self) -> FloatArray:
@@ -95,7 +96,7 @@ class ToolPose:
         """(4,) orientation as a unit quaternion (w, x, y, z); NaN when not visible."""
         if not self.visible:
             return np.full(4, np.nan)
-        x, y, z, w = Rotation.from_matrix(self.T_ref_tool[:3, :3]).as_quat()
+        x, y, z, w = scipy_rotation().from_matrix(self.T_ref_tool[:3, :3]).as_quat()
         return np.array([w, x, y, z])
 
     @classmethod
@@ -110,7 +111,7 @@ class ToolPose:
         """A pose from a (possibly slightly un-normalised) quaternion and a position [m]."""
         w, x, y, z = (float(v) for v in wxyz)
         T = np.eye(4)
-        T[:3, :3] = Rotation.from_quat([x, y, z, w]).as_matrix()
+        T[:3, :3] = scipy_rotation().from_quat([x, y, z, w]).as_matrix()
         T[:3, 3] = position_m
         return cls(T, float(quality))
 

@@ -37,7 +37,6 @@ from enum import Enum
 from typing import Any, Protocol, TypeVar
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from tandem.errors import InvalidInputError
 from tandem.hardware.interfaces import (
@@ -47,6 +46,7 @@ from tandem.hardware.interfaces import (
     ToolPose,
     TrackerFrame,
 )
+from tandem.kinematics.transforms import scipy_rotation
 from tandem.units import m_from_mm
 
 _LOG = logging.getLogger(__name__)
@@ -480,7 +480,7 @@ def _matrix_from_quaternion_row(row: FloatArray) -> FloatArray:
     if not np.all(np.isfinite(row)) or not np.any(row[:4]):
         return T
     qw, qx, qy, qz = row[:4]
-    T[:3, :3] = Rotation.from_quat([qx, qy, qz, qw]).as_matrix()
+    T[:3, :3] = scipy_rotation().from_quat([qx, qy, qz, qw]).as_matrix()
     T[:3, 3] = row[4:7]
     T[3] = [0.0, 0.0, 0.0, 1.0]
     return T

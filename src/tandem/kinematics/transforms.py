@@ -2,26 +2,40 @@
 
 Rotations off the control tick's hot path go through ``scipy.spatial.transform.Rotation``; the
 tick itself never calls these (its kinematics are written out in :mod:`tandem.kinematics.arm`).
+SciPy's ``spatial`` package is imported on first use: it is a third of a second of every
+process's start (a sweep's workers, a CLI command) that most of them never need.
 """
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import numpy.typing as npt
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
 FloatArray = NDArray[np.float64]
 
 
+def scipy_rotation() -> Any:
+    """``scipy.spatial.transform.Rotation`` (imported on first use)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation
+
+
 def rot_x(angle_rad: float) -> FloatArray:
     """Rotation about x by ``angle_rad``."""
-    return np.asarray(Rotation.from_rotvec([angle_rad, 0.0, 0.0]).as_matrix(), dtype=np.float64)
+    return np.asarray(
+        scipy_rotation().from_rotvec([angle_rad, 0.0, 0.0]).as_matrix(), dtype=np.float64
+    )
 
 
 def rot_z(angle_rad: float) -> FloatArray:
     """Rotation about z by ``angle_rad``."""
-    return np.asarray(Rotation.from_rotvec([0.0, 0.0, angle_rad]).as_matrix(), dtype=np.float64)
+    return np.asarray(
+        scipy_rotation().from_rotvec([0.0, 0.0, angle_rad]).as_matrix(), dtype=np.float64
+    )
 
 
 def make_transform(R: npt.ArrayLike, p: npt.ArrayLike) -> FloatArray:
@@ -44,9 +58,9 @@ def invert(T: npt.ArrayLike) -> FloatArray:
 
 def rotation_log(R: npt.ArrayLike) -> FloatArray:
     """Rotation vector (axis × angle, radians) of a rotation matrix."""
-    return np.asarray(Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_rotvec())
+    return np.asarray(scipy_rotation().from_matrix(np.asarray(R, dtype=np.float64)).as_rotvec())
 
 
 def rotation_angle(R: npt.ArrayLike) -> float:
     """Angle of a rotation matrix in radians, in [0, π]."""
-    return float(Rotation.from_matrix(np.asarray(R, dtype=np.float64)).magnitude())
+    return float(scipy_rotation().from_matrix(np.asarray(R, dtype=np.float64)).magnitude())

@@ -21,9 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
-from tandem.kinematics.transforms import invert, make_transform
+from tandem.kinematics.transforms import invert, make_transform, scipy_rotation
 from tandem.sim.scene import Scene
 from tandem.sim.truth_cdm import TruthCDM, TruthCDMParameters
 
@@ -54,7 +53,7 @@ def tracked_pose(
 ) -> FloatArray:
     """The tracker's noisy report of a tool pose."""
     w = rng.normal(scale=p.rotation_noise_rms_rad / np.sqrt(3.0), size=3)
-    R = T_ref_tool[:3, :3] @ Rotation.from_rotvec(w).as_matrix()
+    R = T_ref_tool[:3, :3] @ scipy_rotation().from_rotvec(w).as_matrix()
     t = T_ref_tool[:3, 3] + rng.normal(scale=p.noise_rms_m / np.sqrt(3.0), size=3)
     return make_transform(R, t)
 
@@ -62,7 +61,9 @@ def tracked_pose(
 def _random_rotation(max_angle: float, rng: np.random.Generator) -> FloatArray:
     axis = rng.normal(size=3)
     axis /= np.linalg.norm(axis)
-    return np.asarray(Rotation.from_rotvec(axis * rng.uniform(-max_angle, max_angle)).as_matrix())
+    return np.asarray(
+        scipy_rotation().from_rotvec(axis * rng.uniform(-max_angle, max_angle)).as_matrix()
+    )
 
 
 def pivot_poses(
