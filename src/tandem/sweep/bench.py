@@ -1,37 +1,26 @@
 """``python -m tandem.sweep.bench``: the sweep engine's overhead on each backend (not a test).
 
-It runs the same short trials (``--trials``, default 40: the first ``--waypoints`` (30) of
-paper2, one seed each) serially to time each trial, then on the process pool (``spawn`` and
-``fork``) and on a local Ray (when installed), and prints each backend's wall time against the
-slowest core's share: the sum of the serial trial times split over the workers. Issue 13's
-target is a ratio <= 1.2 with the process pool and with Ray (2 cores, 40 trials). The wall
-times include starting and stopping the backend (the pool's workers, ``ray.init`` and
-``ray.shutdown``); "after start" leaves Ray's start out. The table and report are not written.
+It runs the same trials (``--trials``, default 40: the whole of paper2, 66 waypoints and about
+90 s simulated, one seed each; ``--waypoints N`` keeps only the first N) serially to time each
+trial, then on the process pool (``spawn`` and ``fork``) and on a local Ray (when installed),
+and prints each backend's wall time against the slowest core's share: the sum of the serial
+trial times split over the workers. Issue 13's target is a ratio <= 1.2 with the process pool
+and with Ray (2 cores, 40 trials). The wall times include starting and stopping the backend (the
+pool's workers, ``ray.init`` and ``ray.shutdown``); "after start" leaves Ray's start out. The
+table and report are not written.
 
 The ratio is the product of three factors, printed too: ``engine`` (wall time / the busiest
 worker's summed trial times: what the pool or Ray adds), ``balance`` (the busiest worker /
 an even split of the parallel trial times) and ``contention`` (the trials' summed times in
-parallel / serially: trials slowed by sharing the machine; 1.0 on idle cores). On a machine
-that other jobs load, only the first two say anything about the engine.
+parallel / serially: trials slowed by sharing the machine, or by the machine's speed drifting
+between the serial run and this one; 1.0 on steady idle cores). On a machine that other jobs
+load, only the first two say anything about the engine.
 
-Measured on the 2-core machine (Intel Xeon, KVM, 2 vCPUs; Python 3.11.7, numpy 2.4.6, Ray 2.61.0,
-pyarrow 26.0.1), 40 trials, while other jobs shared it (load average 3-7; it printed):
-
-=================  ==========  =========  ======  =======  ==========
-backend            waypoints   wall/share engine  balance  contention
-=================  ==========  =========  ======  =======  ==========
-process (spawn)    30          3.22       1.08    1.00     2.98
-process (fork)     30          3.86       1.00    1.01     3.82
-Ray (incl. start)  30          2.68       1.31    1.00     2.04
-process (spawn)    10          1.90-3.99  1.09-1.19  1.00  1.79-3.34
-process (fork)     10          1.93-3.30  1.00-1.01  1.00  1.99-3.23
-Ray (incl. start)  10          1.39-2.95  1.16-1.89  1.00  1.27-1.53
-=================  ==========  =========  ======  =======  ==========
-
-The engine (about 1.5-2 s of worker imports for the pool, 5-8 s of ``ray.init`` for Ray, once
-per sweep) and the balance stay near 1; the ratio's excess is the machine's other load
-(``contention``), which this benchmark cannot remove. On idle cores the ratio is about
-engine x balance.
+The engine's cost is about fixed per sweep: the pool's workers import tandem (under a second
+each, in parallel; nothing with ``fork``), and a local Ray starts and stops its own processes
+(``ray.init`` 4-5 s and ``ray.shutdown`` about 1.4 s on 2 cores, whose CPU it takes from the
+trials while it starts). Its share of the wall time therefore falls as the trials get longer:
+the README gives the figures for whole paper2 trials and for 30-waypoint ones.
 """
 
 from __future__ import annotations
@@ -52,14 +41,18 @@ from tandem.sweep.design import SeedRange, Sweep, SweepFile, plan_sweep
 __all__ = ["bench", "main"]
 
 
-def _sweep(folder: Path, trials: int, waypoints: int) -> Sweep:
+def _sweep(folder: Path, trials: int, waypoints: int) -> tuple[Sweep, int]:
+    """``trials`` seeds of paper2's first ``waypoints`` waypoints (0: all); and how many."""
     from tandem.kinematics import default_cdm
     from tandem.sim.paths import paper_path, save_path_csv
 
+    points = paper_path("paper2", default_cdm())
+    if waypoints > 0:
+        points = points[:waypoints]
     csv = folder / "bench-path.csv"
-    save_path_csv(csv, paper_path("paper2", default_cdm())[:waypoints])
+    save_path_csv(csv, points)
     file = SweepFile(paths=[csv.name], seeds=SeedRange(start=0, count=trials))
-    return plan_sweep(file, source=folder / "bench.toml")
+    return plan_sweep(file, source=folder / "bench.toml"), int(points.shape[0])
 
 
 def _timed(sweep: Sweep, out: Path, backend: Backend, **kw: Any) -> dict[str, Any]:
@@ -93,7 +86,7 @@ def _timed(sweep: Sweep, out: Path, backend: Backend, **kw: Any) -> dict[str, An
 def bench(
     *,
     trials: int = 40,
-    waypoints: int = 30,
+    waypoints: int = 0,
     workers: int | None = None,
     ray: bool = True,
     start_methods: tuple[str, ...] = ("spawn", "fork"),
@@ -109,7 +102,7 @@ def bench(
     }
     with tempfile.TemporaryDirectory(prefix="tandem-sweep-bench-") as tmp:
         folder = Path(tmp)
-        sweep = _sweep(folder, trials, waypoints)
+        sweep, out["waypoints"] = _sweep(folder, trials, waypoints)
         serial = _timed(sweep, folder / "serial", Backend.SERIAL)
         share = serial["trial_sum_s"] / n
         out["serial"] = serial
@@ -197,12 +190,16 @@ def main(argv: list[str] | None = None) -> int:
     """Command line: ``python -m tandem.sweep.bench [--trials N] [--json]``."""
     p = argparse.ArgumentParser(prog="python -m tandem.sweep.bench", description=__doc__)
     p.add_argument("--trials", type=int, default=40)
-    p.add_argument("--waypoints", type=int, default=30, help="of paper2 (default 30)")
+    p.add_argument(
+        "--waypoints", type=int, default=0, help="the first N of paper2's (default 0: all 66)"
+    )
     p.add_argument("--workers", type=int, help="default: every core")
     p.add_argument("--no-ray", action="store_true")
     p.add_argument("--start-methods", default="spawn,fork", help="default: spawn,fork")
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
     args = p.parse_args(argv)
+    if args.waypoints < 0:
+        p.error(f"--waypoints must be >= 0 (0: the whole path); got {args.waypoints}")
     result = bench(
         trials=args.trials,
         waypoints=args.waypoints,
