@@ -75,7 +75,7 @@ def add_parser(sub: Any) -> None:
         choices=("spawn", "fork", "forkserver"),
         default=None,
         help="how the process pool starts its workers (default: spawn, clean interpreters; "
-        "each imports tandem once, about 2 s, in parallel)",
+        "each imports tandem once, about 1 s, in parallel)",
     )
     p.add_argument(
         "--out", metavar="DIR", help="the sweep directory (default: sweep-NAME, NAME the file's)"

@@ -3,7 +3,8 @@
 Each trial is independent (its own world, controller and seeded generator), so a worker runs
 exactly what the serial loop runs and gives the same result. The workers are forked from this
 process where the platform allows it and no other Python thread runs: a spawned interpreter
-would first import tandem again (about 2 s on the 2-core machine, as long as a whole trial).
+would first import tandem again (about 1 s on the 2-core machine, and its first trial loads the
+compiled kernels again).
 
 A stop request (SIGINT/SIGTERM to this process, or to the whole process group as a terminal's
 Ctrl-C sends it) ends the running trials at their next tick with the status ``interrupted`` (their

@@ -6,7 +6,7 @@ running ones end at their next tick with the status ``interrupted`` (a rerun run
 
 - ``serial``: one after the other, in this process.
 - ``process``: a :class:`concurrent.futures.ProcessPoolExecutor` with one worker per core by
-  default. ``spawn`` (default) starts clean interpreters, each importing tandem once (about 2 s,
+  default. ``spawn`` (default) starts clean interpreters, each importing tandem once (about 1 s,
   in parallel, once per sweep). ``fork`` skips that only when this process has already imported
   the simulator, and copies this process's state mid-flight (the progress bar's thread, locks);
   measured on the 2-core machine (``python -m tandem.sweep.bench``), the two run 40 trials within
