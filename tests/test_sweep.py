@@ -379,3 +379,26 @@ def test_a_ray_sweep_on_a_local_two_cpu_ray(tmp_path, three):
         for t in sweep.trials
     ]
     assert [comparable(r) for r in outcome.records] == [comparable(r) for r in serial]
+
+
+@pytest.mark.parametrize("waypoints", [0, 7])
+def test_the_sweep_benchmark_runs_whole_or_shortened_paper2_trials(tmp_path, waypoints):
+    from tandem.sim.paths import load_path_csv
+    from tandem.sweep.bench import _sweep
+
+    whole = paper_path("paper2", default_cdm())
+    sweep, n = _sweep(tmp_path, 3, waypoints)
+    assert n == (waypoints or len(whole))
+    assert [t.seed for t in sweep.trials] == [0, 1, 2]
+    points = load_path_csv(tmp_path / "bench-path.csv")
+    assert points.shape == (n, 3)
+    assert points == pytest.approx(whole[:n], abs=1e-7)  # the file holds tenths of a µm
+
+
+def test_the_sweep_benchmark_refuses_a_negative_waypoint_count(capsys):
+    from tandem.sweep.bench import main as bench_main
+
+    with pytest.raises(SystemExit) as exc:
+        bench_main(["--waypoints", "-1"])
+    assert exc.value.code == 2
+    assert "--waypoints must be >= 0" in capsys.readouterr().err

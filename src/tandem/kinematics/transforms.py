@@ -2,8 +2,9 @@
 
 Rotations off the control tick's hot path go through ``scipy.spatial.transform.Rotation``; the
 tick itself never calls these (its kinematics are written out in :mod:`tandem.kinematics.arm`).
-SciPy's ``spatial`` package is imported on first use: it is a third of a second of every
-process's start (a sweep's workers, a CLI command) that most of them never need.
+SciPy's ``spatial`` package is imported on first use (:func:`scipy_rotation`): a third of a
+second that a process needing no rotation (a command that only reads files, a sweep's driver)
+does not pay.
 """
 
 from __future__ import annotations

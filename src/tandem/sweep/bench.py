@@ -18,7 +18,7 @@ load, only the first two say anything about the engine.
 
 The engine's cost is about fixed per sweep: the pool's workers import tandem (under a second
 each, in parallel; nothing with ``fork``), and a local Ray starts and stops its own processes
-(``ray.init`` 4-5 s and ``ray.shutdown`` about 1.4 s on 2 cores, whose CPU it takes from the
+(``ray.init`` 3-5 s and ``ray.shutdown`` about 1.4 s on 2 cores, whose CPU it takes from the
 trials while it starts). Its share of the wall time therefore falls as the trials get longer:
 the README gives the figures for whole paper2 trials and for 30-waypoint ones.
 """
@@ -46,6 +46,8 @@ def _sweep(folder: Path, trials: int, waypoints: int) -> tuple[Sweep, int]:
     from tandem.kinematics import default_cdm
     from tandem.sim.paths import paper_path, save_path_csv
 
+    if waypoints < 0:
+        raise ValueError(f"waypoints must be >= 0 (0: the whole path); got {waypoints}")
     points = paper_path("paper2", default_cdm())
     if waypoints > 0:
         points = points[:waypoints]
