@@ -394,3 +394,53 @@ def test_reassigned_geometry_reaches_the_rows_the_margin_and_the_kernel(kin, sce
     assert kernel.params[5] == pytest.approx(0.001 * np.cos(np.pi / rcm.n_rows))
     with pytest.raises(ValueError, match="read-only"):
         rcm.p_rcm[0] = 1.0  # in-place edits would bypass the revision: refused
+
+
+@pytest.mark.parametrize("cls", FIXTURE_CLASSES, ids=lambda c: c.__name__)
+def test_a_fixtures_arrays_cannot_be_edited_in_place(cls, kin, scene):
+    """Every public float array a fixture holds is a read-only copy.
+
+    Compiled kernels copy a fixture's geometry at layout time, and only an assignment bumps its
+    revision: an array edited in place would leave them on the old geometry.
+    """
+    f = build(cls, kin, scene)
+    arrays = {}
+    for name in dir(f):
+        if name.startswith("_"):
+            continue
+        value = getattr(f, name)
+        if isinstance(value, np.ndarray) and value.dtype.kind == "f":
+            arrays[name] = value
+    if cls is not LesionFixture:  # the lesion's arrays live in its mesh (tested in test_lesion)
+        assert arrays, "every geometric fixture holds some float array"
+    for name, value in arrays.items():
+        assert not value.flags.writeable, f"{cls.__name__}.{name} is writable"
+
+
+def test_a_halfspace_and_raw_rows_keep_their_own_copies(kin, scene):
+    point = scene.p_rcm + 0.03 * scene.entry_axis
+    normal = np.array(scene.entry_axis, dtype=np.float64)
+    wall = HalfSpace(point, normal)
+    G, h = np.eye(7)[:2].copy(), np.array([-1.0, -1.0])
+    raw = RawRows(G, h)
+    kept = (wall.point.copy(), wall.normal.copy(), raw.G.copy(), raw.h.copy())
+    point += 1.0  # the caller's arrays change afterwards: the fixtures' do not
+    normal *= -1.0
+    G[0, 0] = 5.0
+    h[0] = 3.0
+    for now, before in zip((wall.point, wall.normal, raw.G, raw.h), kept, strict=True):
+        assert np.array_equal(now, before)
+    revision = wall.revision
+    wall.point = point  # an assignment is validated and bumps the revision
+    assert wall.revision == revision + 1 and np.array_equal(wall.point, point)
+    with pytest.raises(InvalidInputError, match="point"):
+        wall.point = [1.0, 2.0]
+    with pytest.raises(InvalidInputError, match="normal"):
+        wall.normal = [0.0, 0.0, 0.0]
+    revision = raw.revision
+    raw.G = np.eye(7)[[0, 6]]  # the same number of rows: taken, and its columns follow
+    assert raw.revision > revision and raw.columns.tolist() == [True] + [False] * 5 + [True]
+    with pytest.raises(InvalidInputError, match="G"):
+        raw.G = np.eye(7)[:3]
+    with pytest.raises(InvalidInputError, match="h"):
+        raw.h = [1.0]
