@@ -230,7 +230,7 @@ def _print_summary(console: Console, outcome: SweepOutcome, wall_s: float) -> No
     on = (
         "serial"
         if outcome.backend.value == "serial"
-        else f"{outcome.backend.value}, {outcome.workers} workers"
+        else f"{outcome.backend.value}, {outcome.workers} worker{'s' if outcome.workers != 1 else ''}"
     )
     t.add_row("wall time", f"{wall_s:.1f} s ({on})")
     t.add_row("trial time run now (sum)", f"{trial_s:.1f} s")
