@@ -957,7 +957,9 @@ def test_touch_stopped_servo_loop_is_a_timeout(touch: HD) -> None:
 
 def test_touch_servo_and_control_threads_share_state_safely(touch: HD) -> None:
     """A servo thread at full speed against reads and force updates: no error, no torn force."""
-    t = TouchInput(max_force_n=3.0)  # the real clock
+    # The real clock; the watchdog is tested on its own (above): a loaded host can starve the
+    # scheduler thread for over the default 0.5 s, which is not what this test is about.
+    t = TouchInput(max_force_n=3.0, stale_after_s=60.0)
     touch.buttons = 1
     stop = threading.Event()
 
