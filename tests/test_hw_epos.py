@@ -418,16 +418,25 @@ def test_a_drive_that_left_operation_enabled_refuses_commands(
     assert drive.position_counts == COUNTS_PER_MM
 
 
-def test_lost_drive_is_a_timeout_and_latches(cable: EPOSCable, drive: SimulatedCiA402Drive) -> None:
+def test_lost_drive_is_a_timeout_and_latches(
+    cable: EPOSCable,
+    drive: SimulatedCiA402Drive,
+    master: canopen.Network,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     drive.detach()  # the drive stops answering
     with pytest.raises(DeviceError, match=r"no answer from node 1 on socketcan/can0") as info:
         cable.read()
     assert info.value.fault is DeviceFault.TIMEOUT
-    started = time.monotonic()
+    sent: list[int] = []
+    send = master.send_message
+    monkeypatch.setattr(
+        master, "send_message", lambda can_id, *a, **k: (sent.append(can_id), send(can_id, *a, **k))
+    )
     with pytest.raises(DeviceError, match="latched") as info:
         cable.command_length(mm(1.0))
     assert info.value.fault is DeviceFault.TIMEOUT
-    assert time.monotonic() - started < 0.1  # refused at once, no SDO attempted
+    assert sent == []  # refused at once: not one frame sent to the drive
     cable.stop()  # never raises, even without an answer
 
 
