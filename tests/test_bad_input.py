@@ -741,7 +741,23 @@ def test_row_19_a_zero_length_path_is_refused(tmp_path, capsys):
     code, out, err = cli(capsys, "experiment", "--path", f)
     assert code == 2
     assert f"path file {f} has zero length: all 2 waypoints are the same point" in flat(err)
+    assert "metres?" not in flat(err)
     assert "nan" not in out
+
+
+def test_a_path_written_in_metres_is_refused_with_the_units_hint(tmp_path, capsys):
+    """Two distinct waypoints 0.6 µm apart (metres in mm columns): not "the same point"."""
+    f = write_rows(
+        tmp_path / "metres.csv",
+        "x_mm,y_mm,z_mm",
+        ["-0.0119,-0.00319,0.0379", "-0.0123,-0.0035,0.0376"],
+    )
+    code, out, err = cli(capsys, "experiment", "--path", f)
+    assert code == 2
+    msg = flat(err)
+    assert f"path file {f} has zero length: its 2 waypoints span 0.59 µm in all" in msg
+    assert "are these metres? Path files are in millimetres" in msg
+    assert out == ""
 
 
 def test_row_20_huge_values_are_refused_compactly_without_warnings(tmp_path, capsys):

@@ -170,10 +170,20 @@ def load_path_csv(path: str | Path, *, builtins: tuple[str, ...] = ()) -> FloatA
             f"path file {path} has {len(values)} waypoints; at most {MAX_WAYPOINTS} are allowed "
             "(resample it: waypoints 0.1 mm apart are far denser than the 1 mm tolerance needs)"
         )
-    if path_length(values) < 1e-3:  # mm here: every waypoint within a micrometre
-        raise InvalidInputError(
-            f"path file {path} has zero length: all {len(values)} waypoints are the same point"
+    length_mm = path_length(values)
+    if length_mm < 1e-3:  # mm here: every waypoint within a micrometre
+        same = (
+            f"all {len(values)} waypoints are the same point"
+            if length_mm == 0.0
+            else f"its {len(values)} waypoints span {format_number(length_mm * 1e3)} µm in all"
         )
+        hint = (
+            "; every waypoint lies within 1 mm of the hole centre: are these metres? "
+            "Path files are in millimetres"
+            if np.all(np.abs(values) < 1.0)
+            else ""
+        )
+        raise InvalidInputError(f"path file {path} has zero length: {same}{hint}")
     return values / 1000.0
 
 
