@@ -13,6 +13,7 @@ import pandas as pd
 import pytest
 
 from tandem.cli.main import main
+from tandem.errors import InvalidInputError
 from tandem.io.runlog import COLUMNS, RunLog, RunLogWriter, run_directories
 from tandem.kinematics import default_cdm
 from tandem.report import write_report
@@ -274,23 +275,57 @@ def test_a_log_of_the_first_v2_writer_reads_as_a_new_one(tmp_path):
             assert np.array_equal(a, b, equal_nan=True)
 
 
-def test_the_fast_reader_reads_what_the_csv_reader_reads(tmp_path):
-    """Numpy's parse of a plain table equals the csv module's, a torn last line dropped by both."""
-    from tandem.io.runlog import _csv_ticks, _plain_ticks
+@pytest.mark.parametrize("reader", ["numpy", "arrow"])
+def test_the_fast_readers_read_what_the_csv_reader_reads(tmp_path, reader):
+    """Numpy's and Arrow's parse of a plain table equal the csv module's.
 
+    Values, dtypes, empty texts, NaN and inf; a torn last line dropped by all three; anything
+    unusual left to the csv module.
+    """
+    from tandem.io.runlog import _arrow_ticks, _csv_ticks, _plain_ticks
+
+    fast_reader = _plain_ticks if reader == "numpy" else _arrow_ticks
     rng = np.random.default_rng(8)
     wp = rng.normal(scale=0.01, size=(5, 3))
+    recs = list(random_ticks(rng, 300))
+    recs[17]["q"] = np.array([np.inf, -np.inf, 0.0, -0.0, 1e-300, 1e300, 0.001])
+    recs[18]["active"] = ()
     with RunLogWriter(tmp_path / "run", {}, wp) as w:
-        for rec in random_ticks(rng, 300):
+        for rec in recs:
             w.write(**rec)
     path = tmp_path / "run" / "ticks.csv"
     text = path.read_text()
     for table in (text, text + "12.5,0.1,0.2"):  # the second as a kill leaves it
-        fast, slow = _plain_ticks(table), _csv_ticks(path, table)
+        fast, slow = fast_reader(table), _csv_ticks(path, table)
         assert fast is not None and list(fast) == list(slow) == list(COLUMNS)
         for name in COLUMNS:
             a, b = fast[name], slow[name]
-            assert len(a) == 300
+            assert len(a) == 300 and a.dtype == b.dtype, name
             assert list(a) == list(b) if a.dtype == object else np.array_equal(a, b, True), name
-    assert _plain_ticks(text.replace("solved", '"solved"')) is None  # left to the csv module
-    assert _plain_ticks(text.replace("\n1", "\nx", 1)) is None  # the csv reader names the line
+            if a.dtype != object:
+                assert np.array_equal(np.signbit(a), np.signbit(b)), name
+    assert fast_reader(text.replace("solved", '"solved"')) is None  # left to the csv module
+    assert fast_reader(text.replace("\n1", "\nx", 1)) is None  # the csv reader names the line
+    row = text.split("\n")[1]
+    empty = row.replace(row.split(",")[1], "", 1)
+    assert fast_reader(text.replace(row, empty, 1)) is None  # an empty number is not NaN
+    with pytest.raises(InvalidInputError, match="column q1_rad must be a number; got ''"):
+        _csv_ticks(path, text.replace(row, empty, 1))
+
+
+def test_long_tables_are_read_by_arrow(tmp_path, monkeypatch):
+    """RunLog.read picks Arrow for a long table (or once it is imported), numpy otherwise."""
+    from tandem.io import runlog
+
+    calls: list[str] = []
+    monkeypatch.setattr(runlog, "_arrow_ticks", lambda t: calls.append("arrow"))
+    monkeypatch.setattr(runlog, "_plain_ticks", lambda t: calls.append("numpy"))
+    monkeypatch.delitem(sys.modules, "pyarrow.csv", raising=False)
+    with RunLogWriter(tmp_path / "run", {}, np.zeros((2, 3))) as w:
+        for rec in random_ticks(np.random.default_rng(9), 20):
+            w.write(**rec)
+    path = tmp_path / "run" / "ticks.csv"
+    runlog._read_ticks(path)
+    monkeypatch.setattr(runlog, "ARROW_MIN_CHARS", 10)
+    runlog._read_ticks(path)
+    assert calls == ["numpy", "arrow"]

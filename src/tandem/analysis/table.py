@@ -57,12 +57,20 @@ class UpperBoundTest:
 
 
 def upper_bound_test(errors_mm: FloatArray, bound_mm: float = 1.0) -> UpperBoundTest:
-    """H0: mean error ≥ ``bound_mm``; H1: below. Small p supports "error stays below the bound"."""
-    from scipy import stats
+    """H0: mean error ≥ ``bound_mm``; H1: below. Small p supports "error stays below the bound".
 
-    e = np.asarray(errors_mm, dtype=np.float64)
+    ``scipy.stats.ttest_1samp(errors_mm, bound_mm, alternative="less")``, written out: the t
+    statistic from the sample's mean and unbiased variance, p from Student's t distribution with
+    n - 1 degrees of freedom (``scipy.special.stdtr``, what SciPy's own test calls). It spares
+    the second that importing ``scipy.stats`` takes; ``tests/test_runlog_report.py`` compares
+    the two.
+    """
+    e = np.asarray(errors_mm, dtype=np.float64).ravel()
     mean = float(np.mean(e)) if e.size else float("nan")
     if e.size < 2 or float(np.ptp(e)) == 0.0:
         return UpperBoundTest(bound_mm, int(e.size), mean, float("nan"), float("nan"))
-    t, p = stats.ttest_1samp(e, bound_mm, alternative="less")
-    return UpperBoundTest(bound_mm, int(e.size), mean, float(t), float(p))
+    from scipy.special import stdtr
+
+    n = e.size
+    t = (np.mean(e) - bound_mm) / np.sqrt(np.var(e, ddof=1) / n)
+    return UpperBoundTest(bound_mm, int(n), mean, float(t), float(stdtr(n - 1, t)))

@@ -23,6 +23,7 @@ import datetime as dt
 import io
 import json
 import os
+import sys
 import tempfile
 import time
 from collections.abc import Callable, Iterator
@@ -523,8 +524,61 @@ def _read_ticks(path: Path) -> dict[str, NDArray[Any]]:
         raise InvalidInputError(f"cannot read {path}: {exc.strerror}") from None
     except UnicodeDecodeError as exc:
         raise InvalidInputError(f"{path} is not a readable CSV file: {exc}") from None
-    fast = _plain_ticks(text)
+    fast = _arrow_ticks(text) if _use_arrow(text) else _plain_ticks(text)
     return fast if fast is not None else _csv_ticks(path, text)
+
+
+#: A table this long (characters, about 8,000 ticks) is parsed by Arrow's CSV reader, which
+#: takes a twentieth of numpy's time but half a second to import the first time.
+ARROW_MIN_CHARS = 2_000_000
+
+
+def _use_arrow(text: str) -> bool:
+    return len(text) >= ARROW_MIN_CHARS or "pyarrow.csv" in sys.modules
+
+
+def _arrow_ticks(text: str) -> dict[str, NDArray[Any]] | None:
+    """:func:`_plain_ticks` by ``pyarrow.csv`` (the same columns, values and dtypes), or None.
+
+    Every numeric column is read as float64 (``nan`` as NaN, an empty field refused), the text
+    columns as strings (empty ones kept), and a row with the wrong number of fields is dropped,
+    as both other readers drop it. Anything else unusual leaves the file to :func:`_csv_ticks`.
+    """
+    if '"' in text or "\r" in text:
+        return None
+    header = text[: text.find("\n")].split(",")
+    if len(header) < 2 or any(c not in header for c in ("time_s", "goal_index", "status")):
+        return None
+    if len(set(header)) != len(header):
+        return None
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+
+    types = {n: pa.string() if n in TEXT_COLUMNS else pa.float64() for n in header}
+    try:
+        table = pacsv.read_csv(
+            io.BytesIO(text.encode()),
+            read_options=pacsv.ReadOptions(use_threads=False),
+            parse_options=pacsv.ParseOptions(invalid_row_handler=lambda row: "skip"),
+            convert_options=pacsv.ConvertOptions(
+                column_types=types,
+                null_values=["nan"],
+                strings_can_be_null=False,
+                quoted_strings_can_be_null=False,
+            ),
+        )
+    except (pa.ArrowInvalid, ValueError):
+        return None
+    if table.num_rows == 0 or table.column_names != header:
+        return None
+    ticks: dict[str, NDArray[Any]] = {}
+    for name in header:
+        column = table.column(name)
+        if name in TEXT_COLUMNS:
+            ticks[name] = np.array(column.to_pylist(), dtype=object)
+        else:
+            ticks[name] = np.asarray(column.to_numpy(), dtype=np.float64)
+    return ticks
 
 
 def _plain_ticks(text: str) -> dict[str, NDArray[Any]] | None:
