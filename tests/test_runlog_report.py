@@ -131,6 +131,66 @@ def test_report_has_the_table_and_the_figures(tmp_path, scene):
     assert main(["report", str(tmp_path), "--out", str(tmp_path / "again.html")]) == 0
 
 
+def test_the_3d_figures_drawn_alongside_are_the_ones_drawn_here(
+    tmp_path, scene, monkeypatch, capfd
+):
+    """Fig. 7 and Fig. 9 from the forked child are byte for byte those drawn in this process.
+
+    A child that fails leaves them to this process, which draws them without a word of the
+    child's error.
+    """
+    from tandem.report import html as report_html
+    from tandem.viz import figures
+
+    wp = paper_path("paper2", default_cdm())[:4]
+    campaign = run_plan(
+        [TrialSpec("short", wp, 3)],
+        scene=scene,
+        settings=ExperimentSettings(),
+        cdm=default_cdm(),
+        log_root=tmp_path / "runs",
+    )
+    dirs = campaign.directories
+    names = ("-fig7-workspace.png", "-fig9-paths.png")
+    forked: list[int] = []
+    real_alongside = report_html._alongside
+
+    def counted(work):
+        wait = real_alongside(work)
+        forked.append(wait is not work)
+        return wait
+
+    monkeypatch.setattr(report_html, "_alongside", counted)
+    # As on the 2-core machine with no other thread (another test's may still be winding down).
+    monkeypatch.setattr("tandem.sim.pool.start_method", lambda: "fork")
+    monkeypatch.setattr("tandem.sim.pool.available_cores", lambda: 2)
+    write_report(dirs, tmp_path / "a.html")
+    assert forked == [True]
+    monkeypatch.setattr("tandem.sim.pool.start_method", lambda: "spawn")
+    write_report(dirs, tmp_path / "b.html")
+    assert forked == [True, False]
+    for name in names:
+        assert (tmp_path / f"a{name}").read_bytes() == (tmp_path / f"b{name}").read_bytes()
+    parent, real_fig9 = os.getpid(), figures.figure9_paths
+
+    def fails_in_the_child(*args, **kwargs):
+        if os.getpid() != parent:
+            raise RuntimeError("the child's failure")
+        return real_fig9(*args, **kwargs)
+
+    monkeypatch.setattr("tandem.sim.pool.start_method", lambda: "fork")
+    monkeypatch.setattr(figures, "figure9_paths", fails_in_the_child)
+    capfd.readouterr()
+    write_report(dirs, tmp_path / "c.html")
+    assert forked == [True, False, True]
+    assert (tmp_path / "c-fig9-paths.png").read_bytes() == (
+        tmp_path / "b-fig9-paths.png"
+    ).read_bytes()
+    assert (tmp_path / "c.html").read_text().count("data:image/png;base64,") == 6
+    out, err = capfd.readouterr()
+    assert "the child's failure" not in out + err
+
+
 def test_not_a_run_directory_is_a_clear_error(tmp_path):
     from tandem.errors import InvalidInputError
 

@@ -9,6 +9,11 @@ from __future__ import annotations
 
 import base64
 import html
+import multiprocessing
+import os
+import sys
+import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +51,26 @@ def _plots(logs: list[RunLog], tracked: list[Tracked], stem: Path) -> dict[str, 
 
     out: dict[str, tuple[str, Path]] = {}
     data = [(log, *tr) for log, tr in zip(logs, tracked, strict=True)]
+
+    # The two 3-D figures (half the drawing time) are drawn alongside the four plots.
+    meta = logs[0].meta
+    anatomy = Anatomy(
+        **{
+            **meta["scene"]["anatomy"],
+            "cable_range_m": tuple(meta["scene"]["anatomy"]["cable_range_m"]),
+        }
+    )
+    cdm = CDMModel(CDMParameters.from_dict(meta["controller_calibration"]["cdm"]))
+    goals = {log.meta["path"]: log.waypoints_mm / 1e3 for log in logs}
+    traces = [(log.directory.name, m / 1e3, e / 1e3) for log, _, m, e in data]
+    p7 = stem.with_name(stem.name + "-fig7-workspace.png")
+    p9 = stem.with_name(stem.name + "-fig9-paths.png")
+
+    def workspace_figures() -> None:
+        figure7_workspace(p7, cdm=cdm, anatomy=anatomy, goal_paths_cup=list(goals.values()))
+        figure9_paths(p9, goal_paths_cup=list(goals.items()), traces_cup=traces, anatomy=anatomy)
+
+    wait = _alongside(workspace_figures)
 
     fig, ax = plt.subplots(figsize=(8, 3.2))
     for log, t, _, e in data:
@@ -90,26 +115,58 @@ def _plots(logs: list[RunLog], tracked: list[Tracked], stem: Path) -> dict[str, 
     p = stem.with_name(stem.name + "-fixtures.png")
     out["Active fixtures over time"] = (png(activity_figure(logs), p), p)
 
-    meta = logs[0].meta
-    anatomy = Anatomy(
-        **{
-            **meta["scene"]["anatomy"],
-            "cable_range_m": tuple(meta["scene"]["anatomy"]["cable_range_m"]),
-        }
-    )
-    cdm = CDMModel(CDMParameters.from_dict(meta["controller_calibration"]["cdm"]))
-    goals = {log.meta["path"]: log.waypoints_mm / 1e3 for log in logs}
-    p = stem.with_name(stem.name + "-fig7-workspace.png")
-    figure7_workspace(p, cdm=cdm, anatomy=anatomy, goal_paths_cup=list(goals.values()))
-    out["Workspace and fixtures (Fig. 7)"] = (base64.b64encode(p.read_bytes()).decode("ascii"), p)
-    p = stem.with_name(stem.name + "-fig9-paths.png")
-    traces = [(log.directory.name, m / 1e3, e / 1e3) for log, _, m, e in data]
-    figure9_paths(p, goal_paths_cup=list(goals.items()), traces_cup=traces, anatomy=anatomy)
-    out["Goal paths and tracked tip (Fig. 9)"] = (
-        base64.b64encode(p.read_bytes()).decode("ascii"),
-        p,
-    )
+    wait()
+    for title, p in ((FIG7, p7), (FIG9, p9)):
+        out[title] = (base64.b64encode(p.read_bytes()).decode("ascii"), p)
     return out
+
+
+FIG7 = "Workspace and fixtures (Fig. 7)"
+FIG9 = "Goal paths and tracked tip (Fig. 9)"
+
+
+def _alongside(work: Callable[[], None]) -> Callable[[], None]:
+    """Start ``work`` in a forked child process, on another core; returns the call that waits.
+
+    Where this process cannot fork safely (another Python thread runs, no fork on the platform)
+    or has one core, ``work`` runs at the wait, in this process. A child that fails leaves the
+    work to this process at the wait, so that its error (if it is one) is raised here.
+    """
+    from tandem.sim.pool import available_cores, start_method
+
+    if available_cores() < 2 or start_method() != "fork":
+        return work
+    with warnings.catch_warnings():
+        # Python >= 3.12 warns about forking with other OS threads: the only ones here are the
+        # BLAS libraries' native pools (start_method checked that no other Python thread runs).
+        warnings.filterwarnings(
+            "ignore",
+            message=r".*use of fork\(\) may lead to deadlocks",
+            category=DeprecationWarning,
+        )
+        sys.stdout.flush()  # what the child inherits unwritten it must not write again
+        sys.stderr.flush()
+        child = multiprocessing.get_context("fork").Process(
+            target=_child, args=(work,), daemon=True
+        )
+        child.start()
+
+    def wait() -> None:
+        child.join()
+        if child.exitcode != 0:
+            work()
+
+    return wait
+
+
+def _child(work: Callable[[], None]) -> None:
+    """A forked child's whole life: ``work``, then an exit that flushes and prints nothing."""
+    code = 1
+    try:
+        work()
+        code = 0
+    finally:
+        os._exit(code)  # an error is raised again by the parent, which does the work itself
 
 
 def activity_figure(logs: list[RunLog]) -> Any:
