@@ -113,9 +113,12 @@ class SimWorld:
 
     def true_points_base(self, fractions: Sequence[float] | FloatArray) -> FloatArray:
         """(k, 3) the true CDM's points at ``fractions`` of its length, base frame [m] (now)."""
+        return self.cdm_to_base(self.truth.points_at(np.asarray(fractions, dtype=np.float64)))
+
+    def cdm_to_base(self, points_cdmbase: FloatArray) -> FloatArray:
+        """(k, 3) points of the true CDM base frame [m] in the robot base frame, now."""
         T = self.T_base_cdmbase
-        points = self.truth.points_at(np.asarray(fractions, dtype=np.float64))
-        return np.asarray(points @ T[:3, :3].T + T[:3, 3], dtype=np.float64)
+        return np.asarray(points_cdmbase @ T[:3, :3].T + T[:3, 3], dtype=np.float64)
 
     def true_tip_base(self) -> FloatArray:
         """(3,) the true CDM tip in the base frame [m] (at the current time; read-only)."""

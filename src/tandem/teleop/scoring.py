@@ -97,9 +97,7 @@ class TeleopScorer:
         if "lesion" in tick.step.result.active:
             self.contact_ticks += 1
         if self.lesion is not None and self.world is not None:
-            T = self.world.T_base_cdmbase
-            line = self.world.truth.centre_line()[self._first :]
-            body = line @ T[:3, :3].T + T[:3, 3]
+            body = self.world.cdm_to_base(self.world.truth.centre_line()[self._first :])
             _, _, signed = self.lesion.closest(body @ self._R.T + self._t)
             self.max_penetration_m = max(self.max_penetration_m, float(signed.max()))
         if self.coverage is not None:
