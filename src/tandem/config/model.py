@@ -41,8 +41,13 @@ class ControllerSection(Section):
         0.35, gt=0, le=10, description="the tracker's 3-D RMS noise the adaptive filter assumes"
     )
     tip_speed_mm_s: float = Field(0.5, gt=0, le=20)
-    kp: float = Field(0.8, gt=0, le=2)
-    kd: float = Field(0.2, ge=0, le=2)
+    kp: float = Field(
+        0.8,
+        gt=0,
+        le=2,
+        description="path gain; the tip speed limit binds unless kp x tolerance < speed x period",
+    )
+    kd: float = Field(0.2, ge=0, le=2, description="path damping gain, on the change of dx a tick")
     waypoint_tolerance_mm: float = Field(1.0, gt=0, le=10)
     solver: Literal["daqp", "quadprog"] = "daqp"
     on_tracker_loss: Literal["hold", "model"] = "hold"
