@@ -755,8 +755,14 @@ def test_a_path_written_in_metres_is_refused_with_the_units_hint(tmp_path, capsy
     code, out, err = cli(capsys, "experiment", "--path", f)
     assert code == 2
     msg = flat(err)
-    assert f"path file {f} has zero length: its 2 waypoints span 0.59 µm in all" in msg
+    assert f"path file {f} has zero length: its 2 waypoints span 0.588 µm in all" in msg
     assert "are these metres? Path files are in millimetres" in msg
+    f = write_rows(tmp_path / "close.csv", "x_mm,y_mm,z_mm", ["1.0,2.0,30.0", "1.000001,2.0,30.0"])
+    code, out, err = cli(capsys, "experiment", "--path", f)
+    assert code == 2
+    msg = flat(err)
+    assert "its 2 waypoints span 0.001 µm in all" in msg  # not rounded to zero
+    assert "are these metres?" not in msg  # 30 mm from the hole: millimetres
     assert out == ""
 
 

@@ -120,6 +120,8 @@ def test_malformed_parameter_files_are_rejected(tmp_path):
         ({"format": "other"}, "tandem-cdm-v1"),
         ({"form": "spline"}, "form"),
         ({"x_bernstein_m": [0.0]}, "x_coeffs"),
+        ({"bend_plane_rad": float("inf")}, r"bend_plane_rad must be a finite angle .*got inf"),
+        ({"bend_plane_rad": 7.0}, r"bend_plane_rad .*\[-2π, 2π\] rad; got 7\.0"),
     ]:
         path = tmp_path / "bad.json"
         path.write_text(json.dumps({**good, **change}))

@@ -152,15 +152,14 @@ def test_the_3d_figures_drawn_alongside_are_the_ones_drawn_here(
     )
     dirs = campaign.directories
     names = ("-fig7-workspace.png", "-fig9-paths.png")
-    forked: list[int] = []
-    real_alongside = report_html._alongside
+    forked: list[bool] = []
 
-    def counted(work):
-        wait = real_alongside(work)
-        forked.append(wait is not work)
-        return wait
+    class Counted(report_html.Alongside):
+        def __init__(self, work):
+            super().__init__(work)
+            forked.append(self.forked)
 
-    monkeypatch.setattr(report_html, "_alongside", counted)
+    monkeypatch.setattr(report_html, "Alongside", Counted)
     # As on the 2-core machine with no other thread (another test's may still be winding down).
     monkeypatch.setattr("tandem.sim.pool.start_method", lambda: "fork")
     monkeypatch.setattr("tandem.sim.pool.available_cores", lambda: 2)
@@ -364,6 +363,7 @@ def test_the_fast_readers_read_what_the_csv_reader_reads(tmp_path, reader):
             assert list(a) == list(b) if a.dtype == object else np.array_equal(a, b, True), name
             if a.dtype != object:
                 assert np.array_equal(np.signbit(a), np.signbit(b)), name
+            assert a.flags.writeable, name  # as the csv module's, whatever Arrow's buffers
     assert fast_reader(text.replace("solved", '"solved"')) is None  # left to the csv module
     assert fast_reader(text.replace("\n1", "\nx", 1)) is None  # the csv reader names the line
     row = text.split("\n")[1]

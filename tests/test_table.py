@@ -44,3 +44,21 @@ def test_upper_bound_test_without_spread_is_not_computed(errors) -> None:
     got = upper_bound_test(errors)
     assert math.isnan(got.t) and math.isnan(got.p)
     assert "not computed" in got.describe()
+
+
+@pytest.mark.parametrize(
+    "errors", [[1e-200, 2e-200, 3e-200], [0.0, 5e-324], [1e308, 1.5e308, 1.7e308]]
+)
+def test_upper_bound_test_of_extreme_spreads_is_silent_as_scipys(errors) -> None:
+    """Sub-normal or overflowing spreads: SciPy's t and p, and no warning SciPy does not give."""
+    import warnings
+
+    e = np.array(errors)
+    with warnings.catch_warnings(record=True) as ours:
+        warnings.simplefilter("always")
+        got = upper_bound_test(e, 1.0)
+    with warnings.catch_warnings(record=True) as scipys:
+        warnings.simplefilter("always")
+        expected = stats.ttest_1samp(e, 1.0, alternative="less")
+    assert {str(w.message) for w in ours} <= {str(w.message) for w in scipys}
+    assert np.array_equal([got.t, got.p], [expected.statistic, expected.pvalue], equal_nan=True)

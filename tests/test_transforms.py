@@ -31,6 +31,15 @@ def test_axis_rotations_are_scipys_bit_for_bit(rot, axis) -> None:
         assert np.signbit(got).tolist() == np.signbit(expected).tolist()
 
 
+@pytest.mark.parametrize(("rot", "axis"), [(rot_x, 0), (rot_z, 2)])
+@pytest.mark.parametrize("angle", [np.inf, -np.inf, np.nan, 1e150, -1.4e154, 1e300])
+def test_axis_rotations_of_angles_scipy_cannot_square_are_scipys(rot, axis, angle) -> None:
+    """Infinite, NaN or huge angles: SciPy's answer (NaN where its norm overflows), no error."""
+    rotvec = np.zeros(3)
+    rotvec[axis] = angle
+    np.testing.assert_array_equal(rot(angle), Rotation.from_rotvec(rotvec).as_matrix())
+
+
 def test_axis_rotation_is_a_rotation_about_its_axis() -> None:
     R = rot_z(0.3)
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-15)

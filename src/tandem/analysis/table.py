@@ -72,5 +72,6 @@ def upper_bound_test(errors_mm: FloatArray, bound_mm: float = 1.0) -> UpperBound
     from scipy.special import stdtr
 
     n = e.size
-    t = (np.mean(e) - bound_mm) / np.sqrt(np.var(e, ddof=1) / n)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # as SciPy's, silent
+        t = (np.mean(e) - bound_mm) / np.sqrt(np.var(e, ddof=1) / n)
     return UpperBoundTest(bound_mm, int(n), mean, float(t), float(stdtr(n - 1, t)))

@@ -577,7 +577,7 @@ def _arrow_ticks(text: str) -> dict[str, NDArray[Any]] | None:
         if name in TEXT_COLUMNS:
             ticks[name] = np.array(column.to_pylist(), dtype=object)
         else:
-            ticks[name] = np.asarray(column.to_numpy(), dtype=np.float64)
+            ticks[name] = np.array(column.to_numpy(), dtype=np.float64)  # writeable, as numpy's
     return ticks
 
 

@@ -126,6 +126,11 @@ class CDMParameters:
                 raise InvalidInputError("CDM form 'bernstein' needs at least 2 finite z_coeffs")
         else:  # pragma: no cover - enum is closed
             raise InvalidInputError(f"unknown CDM form {self.form!r}")
+        if not (math.isfinite(self.bend_plane_rad) and abs(self.bend_plane_rad) <= 2 * math.pi):
+            raise InvalidInputError(
+                f"CDM bend_plane_rad must be a finite angle in [-2π, 2π] rad; "
+                f"got {self.bend_plane_rad!r}"
+            )
         positive("cable_norm_m", self.cable_norm_m)
         positive("length_m", self.length_m)
         positive("outer_diameter_m", self.outer_diameter_m)

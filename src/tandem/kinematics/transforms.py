@@ -35,8 +35,13 @@ def _axis_rotation(axis: int, angle_rad: float) -> FloatArray:
     The same operations as SciPy's ``Rotation.from_rotvec(...).as_matrix()`` (the rotation
     vector's quaternion, then the quaternion's matrix), so the same bits, signed zeros included:
     a scene built here is the scene built with SciPy. ``tests/test_transforms.py`` compares them.
+    An infinite, NaN or huge angle (|a| >= 1e150) goes to SciPy itself.
     """
     angle = abs(angle_rad)  # the rotation vector's norm: sqrt(a * a) is |a| exactly
+    if not angle < 1e150:  # inf, NaN, or a norm whose square overflows in SciPy
+        vector = np.zeros(3)
+        vector[axis] = angle_rad
+        return np.asarray(scipy_rotation().from_rotvec(vector).as_matrix(), dtype=np.float64)
     if angle <= 1e-3:
         a2 = angle**2
         scale = 0.5 - a2 / 48 + a2**2 / 3840

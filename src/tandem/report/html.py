@@ -9,11 +9,6 @@ from __future__ import annotations
 
 import base64
 import html
-import multiprocessing
-import os
-import sys
-import warnings
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +20,7 @@ from tandem.anatomy import Anatomy
 from tandem.errors import InvalidInputError
 from tandem.io.runlog import RunLog
 from tandem.kinematics import CDMModel, CDMParameters
+from tandem.report.alongside import Alongside
 
 FloatArray = NDArray[np.float64]
 
@@ -45,11 +41,9 @@ def _plots(logs: list[RunLog], tracked: list[Tracked], stem: Path) -> dict[str, 
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     from tandem.viz.figures import figure7_workspace, figure9_paths
 
-    out: dict[str, tuple[str, Path]] = {}
     data = [(log, *tr) for log, tr in zip(logs, tracked, strict=True)]
 
     # The two 3-D figures (half the drawing time) are drawn alongside the four plots.
@@ -70,8 +64,21 @@ def _plots(logs: list[RunLog], tracked: list[Tracked], stem: Path) -> dict[str, 
         figure7_workspace(p7, cdm=cdm, anatomy=anatomy, goal_paths_cup=list(goals.values()))
         figure9_paths(p9, goal_paths_cup=list(goals.items()), traces_cup=traces, anatomy=anatomy)
 
-    wait = _alongside(workspace_figures)
+    with Alongside(workspace_figures) as drawing:
+        out = _trace_plots(logs, data, stem)
+        drawing.wait()
+    for title, p in ((FIG7, p7), (FIG9, p9)):
+        out[title] = (base64.b64encode(p.read_bytes()).decode("ascii"), p)
+    return out
 
+
+def _trace_plots(
+    logs: list[RunLog], data: list[tuple[RunLog, FloatArray, FloatArray, FloatArray]], stem: Path
+) -> dict[str, tuple[str, Path]]:
+    """The four 2-D plots: error over time, its histogram, the solve times, the fixtures."""
+    import matplotlib.pyplot as plt
+
+    out: dict[str, tuple[str, Path]] = {}
     fig, ax = plt.subplots(figsize=(8, 3.2))
     for log, t, _, e in data:
         if t.size:
@@ -114,59 +121,11 @@ def _plots(logs: list[RunLog], tracked: list[Tracked], stem: Path) -> dict[str, 
 
     p = stem.with_name(stem.name + "-fixtures.png")
     out["Active fixtures over time"] = (png(activity_figure(logs), p), p)
-
-    wait()
-    for title, p in ((FIG7, p7), (FIG9, p9)):
-        out[title] = (base64.b64encode(p.read_bytes()).decode("ascii"), p)
     return out
 
 
 FIG7 = "Workspace and fixtures (Fig. 7)"
 FIG9 = "Goal paths and tracked tip (Fig. 9)"
-
-
-def _alongside(work: Callable[[], None]) -> Callable[[], None]:
-    """Start ``work`` in a forked child process, on another core; returns the call that waits.
-
-    Where this process cannot fork safely (another Python thread runs, no fork on the platform)
-    or has one core, ``work`` runs at the wait, in this process. A child that fails leaves the
-    work to this process at the wait, so that its error (if it is one) is raised here.
-    """
-    from tandem.sim.pool import available_cores, start_method
-
-    if available_cores() < 2 or start_method() != "fork":
-        return work
-    with warnings.catch_warnings():
-        # Python >= 3.12 warns about forking with other OS threads: the only ones here are the
-        # BLAS libraries' native pools (start_method checked that no other Python thread runs).
-        warnings.filterwarnings(
-            "ignore",
-            message=r".*use of fork\(\) may lead to deadlocks",
-            category=DeprecationWarning,
-        )
-        sys.stdout.flush()  # what the child inherits unwritten it must not write again
-        sys.stderr.flush()
-        child = multiprocessing.get_context("fork").Process(
-            target=_child, args=(work,), daemon=True
-        )
-        child.start()
-
-    def wait() -> None:
-        child.join()
-        if child.exitcode != 0:
-            work()
-
-    return wait
-
-
-def _child(work: Callable[[], None]) -> None:
-    """A forked child's whole life: ``work``, then an exit that flushes and prints nothing."""
-    code = 1
-    try:
-        work()
-        code = 0
-    finally:
-        os._exit(code)  # an error is raised again by the parent, which does the work itself
 
 
 def activity_figure(logs: list[RunLog]) -> Any:

@@ -175,15 +175,9 @@ def load_path_csv(path: str | Path, *, builtins: tuple[str, ...] = ()) -> FloatA
         same = (
             f"all {len(values)} waypoints are the same point"
             if length_mm == 0.0
-            else f"its {len(values)} waypoints span {format_number(length_mm * 1e3)} µm in all"
+            else f"its {len(values)} waypoints span {length_mm * 1e3:.3g} µm in all"
         )
-        hint = (
-            "; every waypoint lies within 1 mm of the hole centre: are these metres? "
-            "Path files are in millimetres"
-            if np.all(np.abs(values) < 1.0)
-            else ""
-        )
-        raise InvalidInputError(f"path file {path} has zero length: {same}{hint}")
+        raise InvalidInputError(f"path file {path} has zero length: {same}{_metres_hint(values)}")
     return values / 1000.0
 
 
@@ -226,16 +220,20 @@ def check_reachable(points_cup: FloatArray, cdm: CDMModel, anatomy: Anatomy) -> 
         for k, i in enumerate(bad[:5])
     )
     more = f" and {bad.size - 5} more" if bad.size > 5 else ""
-    hint = ""
-    if np.all(np.abs(points_cup) < 1e-3):
-        hint = (
+    raise InvalidInputError(
+        f"{bad.size} of {len(points_cup)} waypoints lie outside the reachable workspace "
+        f"({_workspace_text(anatomy)}): {shown}{more}{_metres_hint(points_cup * 1e3)}"
+    )
+
+
+def _metres_hint(points_mm: FloatArray) -> str:
+    """A message's ending when every waypoint lies within 1 mm of the hole centre, else ""."""
+    if points_mm.size and np.all(np.linalg.norm(points_mm, axis=1) < 1.0):
+        return (
             "; every waypoint lies within 1 mm of the hole centre: are these metres? "
             "Path files are in millimetres"
         )
-    raise InvalidInputError(
-        f"{bad.size} of {len(points_cup)} waypoints lie outside the reachable workspace "
-        f"({_workspace_text(anatomy)}): {shown}{more}{hint}"
-    )
+    return ""
 
 
 def check_segments(points_cup: FloatArray, cdm: CDMModel, anatomy: Anatomy) -> None:
