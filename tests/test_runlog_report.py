@@ -366,6 +366,7 @@ def test_the_fast_readers_read_what_the_csv_reader_reads(tmp_path, reader):
             assert a.flags.writeable, name  # as the csv module's, whatever Arrow's buffers
     assert fast_reader(text.replace("solved", '"solved"')) is None  # left to the csv module
     assert fast_reader(text.replace("\n1", "\nx", 1)) is None  # the csv reader names the line
+    assert fast_reader(text.replace("\n1", "\nnan(1)", 1)) is None  # not a number to the others
     row = text.split("\n")[1]
     empty = row.replace(row.split(",")[1], "", 1)
     assert fast_reader(text.replace(row, empty, 1)) is None  # an empty number is not NaN

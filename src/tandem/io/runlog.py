@@ -544,7 +544,7 @@ def _arrow_ticks(text: str) -> dict[str, NDArray[Any]] | None:
     columns as strings (empty ones kept), and a row with the wrong number of fields is dropped,
     as both other readers drop it. Anything else unusual leaves the file to :func:`_csv_ticks`.
     """
-    if '"' in text or "\r" in text:
+    if '"' in text or "\r" in text or "nan(" in text:  # Arrow reads 'nan(123)', the others refuse
         return None
     header = text[: text.find("\n")].split(",")
     if len(header) < 2 or any(c not in header for c in ("time_s", "goal_index", "status")):
