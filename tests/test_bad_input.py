@@ -270,7 +270,7 @@ def test_row_03_a_segment_leaving_the_workspace_is_refused(tmp_path, capsys):
     )
     code, out, err = cli(capsys, "experiment", "--path", chord, "--out", tmp_path / "o")
     assert code == 2
-    assert "segment 1->2 by 10.71 mm" in flat(err)
+    assert "segment 1->2 by 10.53 mm" in flat(err)  # the wall: a plane ⟂ the entry axis
     assert "add waypoints along the way" in flat(err)
     assert "Mean Error" not in out and not (tmp_path / "o").exists()
 

@@ -309,3 +309,40 @@ def test_trial_json_has_the_documented_keys(scene):
         "mean_solve_ms",
     ):
         assert key in s
+
+
+@pytest.mark.parametrize("preferred_margin_m", [0.0, None])
+def test_a_start_pose_for_any_reachable_point_lies_inside_every_fixture(
+    scene, kin, monkeypatch, preferred_margin_m
+):
+    """reach() and the fixtures agree: every start pose inside every hard fixture.
+
+    The wall is a plane ⟂ the entry axis, not a depth along the tilted shaft: the witness pose of
+    every reachable point of a random sample across the workspace and its edges satisfies every
+    hard fixture of the model, with its tip on the point.
+    """
+    from tandem.control.setup import paper_fixtures
+    from tandem.sim import workspace
+    from tandem.sim.experiment import start_configuration
+
+    if preferred_margin_m is not None:  # 0: the witness may sit on the wall (the bare geometry)
+        monkeypatch.setattr(workspace, "PREFERRED_MARGIN_M", preferred_margin_m)
+    cdm = default_cdm()
+    fixtures = paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis)
+    rng = np.random.default_rng(2026)
+    n = 400
+    points = np.column_stack(
+        [rng.uniform(-0.02, 0.02, n), rng.uniform(-0.02, 0.02, n), rng.uniform(0.02, 0.045, n)]
+    )
+    r = reach(points, cdm, scene.anatomy)
+    assert 30 < r.reachable.sum() < n  # the sample spans the workspace and its outside
+    R, t = scene.T_base_cup[:3, :3], scene.T_base_cup[:3, 3]
+    for P in points[r.reachable]:
+        state = kin.state(start_configuration(scene, cdm, P))
+        assert np.linalg.norm(R.T @ (state.p_tip - t) - P) < 5e-5
+        for f in fixtures:
+            assert f.margin(state) >= -1e-9, (f.name, P)
+    # A tilted start that a depth-along-the-shaft test put 6 µm "inside": 0.1 mm inside.
+    state = kin.state(start_configuration(scene, cdm, np.array([0.005, 0.006, 0.035])))
+    wall = next(f for f in fixtures if f.name == "wall")
+    assert wall.margin(state) >= workspace.PREFERRED_MARGIN_M - 1e-6

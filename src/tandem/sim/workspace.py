@@ -1,7 +1,8 @@
 """Which tip positions behind the cup the CDM can reach under the paper's fixtures (Fig. 7).
 
-The shaft passes through ``p_RCM``, tilted at most ``θ_tol`` from the entry axis; the CDM base
-is ``d`` along the shaft with ``wall_depth ≤ d ≤ base_sphere``; any roll; any cable length in the
+The shaft passes through ``p_RCM``, tilted by ``t`` (at most ``θ_tol``) from the entry axis; the
+CDM base is ``d`` along the shaft, past the wall (a plane ⟂ the entry axis: ``d cos t ≥
+wall_depth``) and within the base sphere (``d ≤ base_sphere``); any roll; any cable length in the
 operating range. For a target ``P`` (cup frame) and a shaft direction ``s``, the bend must give
 the radial distance ``ρ = |P - (P·s) s| = p_x(l)`` and the depth ``P·s = d + p_z(l)``. By symmetry
 the best ``s`` lies in the plane of the entry axis and ``P``, so one signed tilt is searched.
@@ -40,6 +41,10 @@ class Reach:
 
 #: Points evaluated at once (bounds the memory of a long path's check to tens of MB).
 _CHUNK = 2000
+
+#: The witness pose keeps its CDM base this far inside the wall and the base sphere where it can
+#: (a start pose on the boundary would leave no room for the truth's deviation from the model).
+PREFERRED_MARGIN_M = 1e-4
 
 
 def reach(points_cup: FloatArray, cdm: CDMModel, anatomy: Anatomy, n_tilt: int = 241) -> Reach:
@@ -103,17 +108,15 @@ def _reach(
     cable = np.interp(rho, px_t, table_l)
     pz = np.interp(rho, px_t, pz_t)  # p_x increases along each branch (l may not)
     depth = axial - pz
+    wall = anatomy.wall_depth_m - depth * ct  # the wall is a plane ⟂ the entry axis
+    sphere = depth - anatomy.base_sphere_m
     viol = np.maximum.reduce(
-        [
-            np.zeros_like(depth),
-            anatomy.wall_depth_m - depth,
-            depth - anatomy.base_sphere_m,
-            rho - px_t.max(),
-            px_t.min() - rho,
-        ]
+        [np.zeros_like(depth), wall, sphere, rho - px_t.max(), px_t.min() - rho]
     )
-    # Among the feasible tilts prefer the one closest to the entry axis (then the least violating).
-    best = np.argmin(viol * 1e6 + np.abs(tilts)[None, :], axis=1)
+    # Among the feasible tilts prefer those whose CDM base keeps PREFERRED_MARGIN_M from the wall
+    # and the base sphere, then the one closest to the entry axis (then the least violating).
+    tight = np.maximum(wall, sphere) > -PREFERRED_MARGIN_M
+    best = np.argmin(viol * 1e6 + 10.0 * tight + np.abs(tilts)[None, :], axis=1)
     idx = np.arange(P.shape[0])
     return Reach(
         violation_m=viol[idx, best],
