@@ -390,3 +390,38 @@ def test_long_tables_are_read_by_arrow(tmp_path, monkeypatch):
     monkeypatch.setattr(runlog, "ARROW_MIN_CHARS", 10)
     runlog._read_ticks(path)
     assert calls == ["numpy", "arrow"]
+
+
+def test_meta_records_the_settings_in_effect_beside_the_inputs(tmp_path, scene):
+    """``in_effect``: what the trial ran with; ``settings`` keeps the inputs.
+
+    The simulated servo's lag the controller and supervisor are told, the tracking mode the
+    Jacobian chose and the fixtures as the controller holds them.
+    """
+    import dataclasses
+    import math
+
+    from tandem.control.setup import JacobianMode
+    from tandem.sim.devices import ArmSimParameters
+    from tandem.sim.world import SimDeviceSettings
+
+    tau = 0.004
+    devices = SimDeviceSettings(arm=ArmSimParameters(velocity_time_constant_s=tau))
+    settings = ExperimentSettings(devices=devices, jacobian=JacobianMode.ADAPTIVE)
+    campaign = run_plan(
+        [TrialSpec("short", paper_path("paper2", default_cdm())[:3], 1)],
+        scene=scene,
+        settings=settings,
+        cdm=default_cdm(),
+        log_root=tmp_path / "runs",
+    )
+    meta = RunLog.read(campaign.directories[0]).meta
+    dt = settings.step.dt
+    lag = tau * (1 - math.exp(-dt / tau)) / dt  # ArmSimParameters' docstring
+    assert meta["settings"]["controller"]["servo_lag"] == 0.0  # the input
+    assert meta["in_effect"]["controller"]["servo_lag"] == pytest.approx(lag, rel=1e-12)
+    assert meta["in_effect"]["supervisor"]["servo_lag"] == pytest.approx(lag, rel=1e-12)
+    assert meta["settings"]["tracking"] is None
+    assert meta["in_effect"]["tracking"] == "path"  # the adaptive Jacobian's default
+    wall = meta["in_effect"]["fixtures"]["wall_depth_m"]
+    assert wall == dataclasses.asdict(settings.fixtures)["wall_depth_m"]  # truth: not tightened

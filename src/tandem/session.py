@@ -125,7 +125,7 @@ class Session:
             trial.runner.time_limit_s = cfg.run.time_limit_s
         from tandem.sim.campaign import TrialSpec, trial_meta
 
-        meta = trial_meta(TrialSpec(name, waypoints, cfg.run.seed), scene, settings, calibration)
+        meta = trial_meta(TrialSpec(name, waypoints, cfg.run.seed), scene, settings, trial)
         meta["config"] = cfg.model_dump(mode="json")
         return cls(
             cfg,

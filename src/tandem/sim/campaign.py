@@ -23,6 +23,7 @@ from tandem.kinematics import CDMModel
 from tandem.runtime.events import Observer, RunContext, RunOutcome, RunStatus, TickEvent
 from tandem.sim.experiment import (
     ExperimentSettings,
+    SimTrial,
     TrialResult,
     build_trial,
     trial_result,
@@ -107,18 +108,21 @@ def trial_directory_name(index: int, spec: TrialSpec) -> str:
 
 
 def trial_meta(
-    spec: TrialSpec, scene: Scene, settings: ExperimentSettings, calibration: SystemCalibration
+    spec: TrialSpec, scene: Scene, settings: ExperimentSettings, trial: SimTrial
 ) -> dict[str, Any]:
     """What a run directory's ``meta.json`` records about the trial (SI, named units).
 
-    Arrays and enums are made JSON-ready by the writer.
+    ``settings`` are the inputs; ``in_effect`` what the trial runs with where it differs
+    (:meth:`SimTrial.settings_in_effect`). Arrays and enums are made JSON-ready by the writer.
     """
+    calibration = trial.calibration
     return {
         "kind": "simulation",
         "path": spec.path,
         "seed": spec.seed,
         "controller": settings.mode.value,
         "settings": asdict(settings),
+        "in_effect": trial.settings_in_effect(settings),
         "scene": {
             "arm": scene.arm_name,
             "T_flange_cdmbase": scene.T_flange_cdmbase,
@@ -213,7 +217,7 @@ def _run_one(
     directory: Path | None = None
     if job.log_root is not None:
         directory = job.log_root / trial_directory_name(job.index, spec)
-        meta = trial_meta(spec, job.scene, job.settings, job.calibration)
+        meta = trial_meta(spec, job.scene, job.settings, trial)
         writer = RunLogWriter(directory, meta, spec.waypoints_cup)
         log = RunLogObserver(writer, true_tip_cup=trial.scorer.true_tip, close=False)
         trial.runner.observers.append(log)

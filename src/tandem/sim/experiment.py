@@ -14,6 +14,7 @@ import dataclasses
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -202,6 +203,21 @@ class SimTrial:
     scorer: TrialScorer
     controller: Controller
     calibration: SystemCalibration
+    fixtures: FixtureSettings  # as the controller holds them (tightened by the uncertainty)
+
+    def settings_in_effect(self, settings: ExperimentSettings) -> dict[str, Any]:
+        """What the trial runs with where it differs from ``settings`` (the inputs).
+
+        The controller's and the supervisor's settings (the simulated servo's lag), the fixtures
+        as the controller holds them (tightened by the calibration's uncertainty), the tracking
+        mode the Jacobian mode chose.
+        """
+        return {
+            "controller": dataclasses.asdict(self.controller.settings),
+            "supervisor": dataclasses.asdict(self.runner.supervisor.settings),
+            "fixtures": dataclasses.asdict(self.fixtures),
+            "tracking": tracking_mode(settings).value,
+        }
 
 
 def build_trial(
@@ -243,12 +259,13 @@ def build_trial(
     # The controller and the supervisor know the simulated servo's lag (an assumption: a lab
     # measures its arm's; docs/simulator.md).
     lag = world.arm.servo_lag
+    fixtures = cfg.fixtures.tightened(calib.margins(cfg.fixtures.calibration_confidence))
     controller = build_controller(
         kin,
         p_rcm=calib.p_rcm,
         entry_axis=calib.entry_axis,
         mode=cfg.mode,
-        fixtures=cfg.fixtures.tightened(calib.margins(cfg.fixtures.calibration_confidence)),
+        fixtures=fixtures,
         settings=dataclasses.replace(cfg.controller, servo_lag=lag),
         extra_fixtures=extra.fixtures,
     )
@@ -284,7 +301,7 @@ def build_trial(
         time_limit_s=extra.time_limit_s if extra.time_limit_s is not None else limit,
         feedback=adaptive_feedback(cfg.jacobian, cfg.adaptive, cfg.fixtures),
     )
-    return SimTrial(runner, world, scorer, controller, calib)
+    return SimTrial(runner, world, scorer, controller, calib, fixtures)
 
 
 def tracking_mode(settings: ExperimentSettings) -> TrackingMode:

@@ -239,9 +239,7 @@ class TeleopSession(Session):
         )
         from tandem.sim.campaign import TrialSpec, trial_meta
 
-        meta = trial_meta(
-            TrialSpec("teleop", start_cup, cfg.run.seed), scene, settings, calibration
-        )
+        meta = trial_meta(TrialSpec("teleop", start_cup, cfg.run.seed), scene, settings, trial)
         base = Session(
             cfg,
             path_name="teleop",
