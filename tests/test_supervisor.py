@@ -241,3 +241,39 @@ def test_holding_for_a_lost_tracker_never_counts_towards_hold_stop_s(setup):
     sup = make_supervisor(setup, hold_stop_s=1.0)
     out = held_step(Status.TRACKER_LOST, "tip marker not visible: holding still", q, kin)
     assert all(sup.check_step(t, q, out).action is Supervision.HOLD for t in (0.0, 5.0, 10.0))
+
+
+@pytest.mark.parametrize(
+    ("name", "value", "most"),
+    [
+        ("tracker_max_age_s", 200.0, "1"),
+        ("tracker_loss_stop_s", 31.0, "30"),
+        ("hold_stop_s", 61, "60"),
+    ],
+)
+def test_a_wait_so_long_that_a_fault_goes_unnoticed_is_refused(name, value, most):
+    """A frozen tracker must be caught: 200 (milliseconds meant?) is refused, naming the limit."""
+    from tandem.errors import InvalidInputError
+    from tandem.runtime.supervisor import SupervisorSettings
+
+    with pytest.raises(InvalidInputError, match=rf"supervisor\.{name} must be at most {most} s"):
+        SupervisorSettings(**{name: value})
+    SupervisorSettings(**{name: float(most)})  # the limit itself is allowed
+
+
+def test_the_configuration_refuses_the_same_waits(capsys):
+    from tandem.cli.main import main
+
+    code = main(
+        [
+            "run",
+            "--config",
+            "examples/sim.toml",
+            "--set",
+            "supervisor.tracker_max_age_s=200",
+            "--check",
+        ]
+    )
+    assert code == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert "supervisor.tracker_max_age_s = 200" in err and "less than or equal to 1" in err

@@ -104,9 +104,15 @@ class CalibrationSection(Section):
 class SupervisorSection(Section):
     """The safety supervisor."""
 
-    tracker_max_age_s: float = Field(0.2, gt=0)
-    tracker_loss_stop_s: float = Field(2.0, gt=0)
-    hold_stop_s: float = Field(5.0, gt=0)
+    tracker_max_age_s: float = Field(
+        0.2, gt=0, le=1.0, description="older tracker data stop the run (a frozen tracker)"
+    )
+    tracker_loss_stop_s: float = Field(
+        2.0, gt=0, le=30.0, description="the marker may be out of sight this long (holding)"
+    )
+    hold_stop_s: float = Field(
+        5.0, gt=0, le=60.0, description="no safe step found this long stops the run"
+    )
 
 
 class FaultsSection(Section):
