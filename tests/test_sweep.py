@@ -204,6 +204,30 @@ def test_bad_input_exits_2_before_anything_runs(tmp_path, tiny_csv, capsys):
     assert not out.exists()
 
 
+@pytest.mark.parametrize(
+    ("rows", "words"),
+    [
+        (["x_mm,y_mm,z_mm", "1,2,30", "1,abc,31"], "line 3"),  # malformed
+        (["x_mm,y_mm,z_mm", "30,9,36.7", "6,10,45"], "2 of 2 waypoints lie outside"),
+    ],
+)
+def test_a_path_no_trial_can_run_is_refused_before_anything_runs(tmp_path, tiny_csv, rows, words):
+    """A malformed or unreachable path file: exit 2 at planning (--dry-run too), nothing ran."""
+    bad = tmp_path / "bad.csv"
+    bad.write_text("\n".join(rows) + "\n")
+    f = write(
+        tmp_path,
+        f'paths = ["{tiny_csv}", "{bad}"]\nseeds = [0, 1]\n'
+        '[parameters]\n"controller.jacobian" = ["static", "adaptive"]\n',
+    )
+    with pytest.raises(SweepError, match=rf"no trial can run path {bad}.*{words}"):
+        load_sweep(f)
+    out = tmp_path / "out"
+    assert cli("--config", str(f), "--dry-run")[0] == 2
+    assert cli("--config", str(f), "--out", str(out))[0] == 2
+    assert not out.exists()
+
+
 def test_the_shipped_examples_plan():
     """sweep-small.toml is at most 8 trials of the short path; sweep-backlash.toml is 72."""
     small = load_sweep(ROOT / "examples" / "sweep-small.toml")

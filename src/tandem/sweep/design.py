@@ -43,6 +43,7 @@ from tandem.config.loading import (
     resolve_paths,
     validate,
 )
+from tandem.errors import InvalidInputError
 from tandem.sweep.exceptions import SweepError
 
 __all__ = [
@@ -386,11 +387,16 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
     trials: list[TrialSpec] = []
     seen: set[str] = set()
     duplicates = 0
+    checked: dict[tuple[str, str, str], str | None] = {}
+    errors: dict[str, list[str]] = {name: [] for name, _ in paths}  # per path, per trial
     for point, (name, resolved), seed in itertools.product(points, paths, seeds):
         items = [f"{k}={toml_literal(v)}" for k, v in point.items()]
         items += [f"run.path={toml_literal(resolved)}", f"run.seed={seed}"]
         shown = ", ".join(f"{k} = {v!r}" for k, v in point.items()) or "no parameters"
         cfg = _config(base_raw, items, f"{label} trial ({shown}; path {name}, seed {seed})", folder)
+        error = _path_error(cfg, checked)
+        if error is not None:
+            errors[name].append(f"({shown}; seed {seed}): {error}")
         tid = trial_id(cfg)
         if tid in seen:
             duplicates += 1
@@ -398,7 +404,34 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
         seen.add(tid)
         config = cfg.model_dump(mode="json")
         trials.append(TrialSpec(tid, len(trials), name, seed, dict(point), config))
+    # A path no trial can run is a bad file, refused now; one that only some settings cannot
+    # reach is a result, and those trials run (and are recorded as failed, with the reason).
+    bad = [name for name, _ in paths if len(errors[name]) == len(points) * len(seeds)]
+    if bad:
+        raise SweepError(
+            f"{label}: no trial can run path {bad[0]} (nothing ran): {errors[bad[0]][0]}"
+            + (f"; nor paths {', '.join(bad[1:])}" if len(bad) > 1 else "")
+        )
     return Sweep(source, file, keys, tuple(trials), duplicates)
+
+
+def _path_error(cfg: RunConfig, checked: dict[tuple[str, str, str], str | None]) -> str | None:
+    """Why the trial's path cannot run (malformed, unreachable), as the trial will say; or None.
+
+    The check a trial makes before it moves (the file, every waypoint and segment in the
+    workspace of its fixtures and CDM model), made here once per path, model and fixtures.
+    """
+    from tandem.config.build import load_cdm, scene_for
+    from tandem.sim.campaign import resolve_path
+
+    key = (cfg.run.path, cfg.calibration.cdm, cfg.fixtures.model_dump_json())
+    if key not in checked:
+        try:
+            resolve_path(cfg.run.path, load_cdm(cfg), scene_for(cfg))
+            checked[key] = None
+        except InvalidInputError as exc:
+            checked[key] = str(exc)
+    return checked[key]
 
 
 def _config(base_raw: dict[str, Any], items: list[str], source: str, folder: Path) -> RunConfig:
