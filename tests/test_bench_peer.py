@@ -97,3 +97,33 @@ def test_run_peer_without_mink_says_why(monkeypatch: pytest.MonkeyPatch) -> None
     out = peer.run_peer(ticks=5)
     assert out["available"] is False
     assert "mink" in out["reason"] and "pip install" in out["reason"]
+
+
+def test_the_commit_recorded_is_tandems_not_the_current_folders(tmp_path, monkeypatch):
+    """Run from another git repository, ``machine.commit`` is still this checkout's commit."""
+    import shutil
+    import subprocess
+    from pathlib import Path
+
+    from tandem.bench.tick import tandem_commit
+
+    if shutil.which("git") is None:
+        pytest.skip("git is not installed: no commit to record")
+    other = tmp_path / "other"
+    other.mkdir()
+    env = {"GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t"}
+    env["GIT_COMMITTER_EMAIL"] = "t@t"
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    subprocess.run(["git", "init", "-q"], cwd=other, check=True)
+    subprocess.run(["git", "commit", "-q", "--allow-empty", "-m", "x"], cwd=other, check=True)
+    monkeypatch.chdir(other)
+    root = Path(__file__).resolve().parents[1]
+    mine = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True
+    )
+    expected = mine.stdout.strip() if mine.returncode == 0 else ""  # "" outside a checkout
+    theirs = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], cwd=other, capture_output=True, text=True
+    ).stdout.strip()
+    assert tandem_commit() == expected and tandem_commit() != theirs

@@ -25,6 +25,7 @@ import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -132,14 +133,32 @@ class BenchResult:
         }
 
 
+def tandem_commit() -> str:
+    """The short commit of the tandem checkout this code runs from ("" when not a checkout).
+
+    Asked of git in tandem's own folder, not the current one, and only believed when that folder
+    is the checkout's ``src/tandem`` (an installed copy in some other repository is not).
+    """
+    package = Path(__file__).resolve().parents[1]
+
+    def git(*args: str) -> str:
+        try:
+            done = subprocess.run(
+                ["git", *args], cwd=package, capture_output=True, text=True, check=False
+            )
+        except OSError:
+            return ""
+        return done.stdout.strip() if done.returncode == 0 else ""
+
+    top = git("rev-parse", "--show-toplevel")
+    if not top or Path(top).resolve() / "src" / "tandem" != package:
+        return ""
+    return git("rev-parse", "--short", "HEAD")
+
+
 def machine_info() -> dict[str, Any]:
     """Where the figures were measured."""
-    try:
-        commit = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=False
-        ).stdout.strip()
-    except OSError:
-        commit = ""
+    commit = tandem_commit()
     return {
         "cpu": platform.processor() or platform.machine(),
         "cores": os.cpu_count(),
