@@ -322,3 +322,31 @@ def test_check_on_sim_toml_prints_the_table_and_moves_nothing(capsys):
         assert np.array_equal(world.arm.qd, np.zeros(6))
     finally:
         session.close()
+
+
+@pytest.mark.parametrize(
+    ("override", "words"),
+    [
+        ('devices.tracker.reference_tool="ref"', "devices.tracker: reference_tool must be one of"),
+        ('devices.tracker.tool_names=["reference"]', "devices.tracker.tool_names = ['reference']"),
+        ("run.rate_hz=250", "run.rate_hz = 250 is above the CB3 controller's 125 Hz"),
+        ('devices.tracker.romfiles=["nowhere/a.rom", "nowhere/b.rom"]', "romfiles[0]"),
+    ],
+)
+def test_every_device_setting_is_checked_before_any_device_connects(monkeypatch, override, words):
+    """A wrong tracker or rate setting is named before the arm is even tried (no connection)."""
+    from tandem import session as session_module
+    from tandem.hardware import ur
+
+    tried: list[str] = []
+
+    def arm_connects(settings):
+        tried.append(settings.host)
+        raise AssertionError("the arm was connected before the settings were checked")
+
+    monkeypatch.setattr(ur, "URArm", arm_connects)
+    cfg = load_config(LAB_TOML, [override])
+    with pytest.raises(InvalidInputError) as info:
+        session_module.open_devices(cfg)
+    assert words in str(info.value)
+    assert tried == []

@@ -473,14 +473,20 @@ def _arm_name(cfg: RunConfig) -> str:
 
 
 def open_devices(cfg: RunConfig) -> Devices:
-    """Connect to the real devices the configuration names (closing them again on failure)."""
+    """Connect to the real devices the configuration names (closing them again on failure).
+
+    Every device's settings are checked first (rates, tools, ROM files, ...), so that a wrong
+    value is named before any device is connected; then they connect, the arm first.
+    """
+    from tandem.hardware.epos import EPOSCable
+    from tandem.hardware.ndi import NDITrackerDevice
+    from tandem.hardware.ur import URArm
     from tandem.runtime.pacing import RealTimePacer
 
     d = cfg.devices
-    opened: list[Any] = []
     period = 1.0 / cfg.run.rate_hz
+    key = "devices.arm"
     try:
-        key = "devices.arm"
         arm_cfg = d.arm
         assert arm_cfg.kind == "ur_rtde"
         if arm_cfg.frequency_hz is not None and abs(arm_cfg.frequency_hz - cfg.run.rate_hz) > 1e-9:
@@ -488,18 +494,18 @@ def open_devices(cfg: RunConfig) -> Devices:
                 f"devices.arm.frequency_hz = {arm_cfg.frequency_hz:g} differs from run.rate_hz = "
                 f"{cfg.run.rate_hz:g}: the loop runs at the arm's rate; set one of them"
             )
-        from tandem.hardware.ur import URArm
-
-        settings = dataclasses.replace(arm_cfg.settings(), frequency_hz=cfg.run.rate_hz)
-        arm = URArm(settings)
-        opened.append(arm)
+        arm_settings = arm_cfg.settings()
+        if cfg.run.rate_hz > arm_settings.series.rate_hz:
+            raise InvalidInputError(
+                f"run.rate_hz = {cfg.run.rate_hz:g} is above the {arm_settings.series.name} "
+                f"controller's {arm_settings.series.rate_hz:g} Hz (devices.arm.series = "
+                f"{arm_cfg.series!r}): the loop runs at the arm's rate"
+            )
+        arm_settings = dataclasses.replace(arm_settings, frequency_hz=cfg.run.rate_hz)
         key = "devices.cable"
         cable_cfg = d.cable
         assert cable_cfg.kind == "epos"
-        from tandem.hardware.epos import EPOSCable
-
-        cable = EPOSCable(cable_cfg.settings(cfg.fixtures.cable_min_mm, cfg.fixtures.cable_max_mm))
-        opened.append(cable)
+        cable_settings = cable_cfg.settings(cfg.fixtures.cable_min_mm, cfg.fixtures.cable_max_mm)
         key = "devices.tracker"
         tracker_cfg = d.tracker
         assert tracker_cfg.kind == "ndi"
@@ -508,9 +514,23 @@ def open_devices(cfg: RunConfig) -> Devices:
                 f"devices.tracker.tool_names = {tracker_cfg.tool_names}: one tool must be named "
                 f"{TIP_TOOL!r} (the marker on the CDM tip)"
             )
-        from tandem.hardware.ndi import NDITrackerDevice
-
-        tracker = NDITrackerDevice(tracker_cfg.settings())
+        tracker_settings = tracker_cfg.settings()
+        tracker_settings.validate()  # the ROM files exist and can be read
+    except InvalidInputError as exc:
+        message = str(exc)
+        raise InvalidInputError(
+            message if message.startswith(("devices.", "run.")) else f"{key}: {message}"
+        ) from None
+    opened: list[Any] = []
+    try:
+        key = "devices.arm"
+        arm = URArm(arm_settings)
+        opened.append(arm)
+        key = "devices.cable"
+        cable = EPOSCable(cable_settings)
+        opened.append(cable)
+        key = "devices.tracker"
+        tracker = NDITrackerDevice(tracker_settings)
         opened.append(tracker)
         pacer = arm.pacer() if hasattr(arm, "pacer") else RealTimePacer(period)
         return Devices(arm=arm, cable=cable, tracker=tracker, pacer=pacer)
