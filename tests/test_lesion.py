@@ -288,6 +288,20 @@ def test_a_mesh_in_metres_loads_with_units_m(tmp_path):
         LesionMesh.load(_metres(tmp_path), units="cm")
 
 
+def test_a_run_configuration_declares_the_mesh_unit(tmp_path):
+    """The hint's teleop.lesion_units: the same metre file through tandem teleop's loader."""
+    from tandem.config import ConfigError, load_config
+    from tandem.teleop.session import load_lesion
+
+    path = _metres(tmp_path)
+    with pytest.raises(InvalidInputError, match=r"teleop\.lesion_units = 'm'"):
+        load_lesion(str(path), load_config(None, []))
+    mesh = load_lesion(str(path), load_config(None, ["teleop.lesion_units=m"]))
+    assert np.ptp(mesh.vertices_m, axis=0).max() == pytest.approx(0.03, rel=1e-3)
+    with pytest.raises(ConfigError, match=r"teleop\.lesion_units"):
+        load_config(None, ["teleop.lesion_units=cm"])
+
+
 def test_vertices_in_millimetres_are_refused_by_the_constructor():
     s = sphere_mm(15.0)
     with pytest.raises(InvalidInputError, match=r"extent: 3e\+04 mm.*metres"):

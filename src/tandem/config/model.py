@@ -146,6 +146,7 @@ class TeleopSection(Section):
         None, description="4x4 from the mesh file's (CT) frame to the cup frame, translation mm"
     )
     lesion_lps: bool = Field(False, description="the mesh is in LPS (Slicer's files); flip to RAS")
+    lesion_units: Literal["mm", "m"] = Field("mm", description="the mesh file's length unit")
     margin_mm: float = Field(0.5, ge=0, le=5, description="the curette's radius")
     cdm_error_mm: float = Field(
         1.5,

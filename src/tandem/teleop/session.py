@@ -88,7 +88,9 @@ def load_lesion(spec: str, cfg: RunConfig) -> LesionMesh:
             )
         return synthetic_lesion(seed)
     t = cfg.teleop
-    return LesionMesh.load(text, T_cup_file=t.lesion_transform_mm, lps=t.lesion_lps)
+    return LesionMesh.load(
+        text, T_cup_file=t.lesion_transform_mm, lps=t.lesion_lps, units=t.lesion_units
+    )
 
 
 def input_settings(spec: str, cfg: RunConfig) -> dict[str, Any]:
