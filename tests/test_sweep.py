@@ -353,6 +353,23 @@ def test_a_rerun_runs_only_the_missing_trials(tmp_path, tiny_csv):
     assert EXECUTED == []
 
 
+def test_a_sweep_run_with_set_records_it_and_counts_the_trials_it_left_aside(tmp_path, tiny_csv):
+    """--set is in sweep.json and on the page; an earlier sweep's trials in --out are counted."""
+    f = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [0, 1]\n')
+    out = tmp_path / "out"
+    first = run_sweep(load_sweep(f), out, backend=Backend.SERIAL, fn=counting_trial)
+    assert first.others == 0 and not first.sweep.overrides
+    changed = load_sweep(f, ["sim.truth.backlash_mm=0.8"])
+    second = run_sweep(changed, out, backend=Backend.SERIAL, fn=counting_trial)
+    assert len(second.ran) == 2 and second.others == 2  # every trial's settings changed
+    manifest = json.loads((out / "sweep.json").read_text())
+    assert manifest["overrides"] == ["sim.truth.backlash_mm=0.8"]
+    assert "sim.truth.backlash_mm=0.8" in (out / REPORT_FILE).read_text()
+    assert all(t.config["sim"]["truth"]["backlash_mm"] == 0.8 for t in changed.trials)
+    code, text = cli("--config", str(f), "--out", str(out), "--set", "sim.truth.backlash_mm=0.8")
+    assert code == 0 and "other trials in --out" in text and "backlash_mm=0.8" in text
+
+
 def interrupting_trial(spec):
     """run_trial, then a SIGINT as if typed at the terminal."""
     record = run_trial(spec)

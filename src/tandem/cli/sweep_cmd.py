@@ -212,6 +212,10 @@ def _print_summary(console: Console, outcome: SweepOutcome, wall_s: float) -> No
     t.add_column("")
     t.add_column("value", justify="right")
     t.add_row("trials in the sweep", str(len(outcome.sweep.trials)))
+    if outcome.sweep.overrides:
+        t.add_row("--set (every trial)", escape("; ".join(outcome.sweep.overrides)))
+    if outcome.others:
+        t.add_row("other trials in --out (another sweep's; not in the table)", str(outcome.others))
     t.add_row("run now / finished earlier", f"{len(outcome.ran)} / {len(outcome.skipped)}")
     for status, count in counts.items():
         t.add_row(status, str(count))

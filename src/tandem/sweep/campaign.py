@@ -50,6 +50,7 @@ class SweepOutcome:
     run_wall_s: float = 0.0  # running the trials (backend start and stop included)
     wall_s: float = 0.0  # the whole call, the table and report included
     files: list[Path] = field(default_factory=list)
+    others: int = 0  # trial records in the directory that are not this sweep's (not in the table)
 
     def with_status(self, status: TrialStatus) -> list[dict[str, Any]]:
         """The records of one status."""
@@ -139,6 +140,9 @@ def run_sweep(
     outcome.records = [new.get(tid) or done[tid] for tid in ids if tid in new or tid in done]
     outcome.files = write_tables(outcome.records, sweep.parameters, store.directory)
     info = _run_info(outcome, start_method)
+    outcome.others = store.others(ids)
+    info["--set (every trial)"] = "; ".join(sweep.overrides) or "-"
+    info["other trials in this folder (not this sweep's; not in the table)"] = outcome.others
     if report:
         orders = {k: list(p.values) for k, p in sweep.file.parameters.items() if p.values}
         outcome.files.append(
@@ -188,5 +192,6 @@ def _manifest(outcome: SweepOutcome, info: dict[str, Any]) -> dict[str, Any]:
             for t in sweep.trials
         ],
         "duplicates": sweep.duplicates,
+        "overrides": list(sweep.overrides),
         "run": {**info, "wall_s": outcome.wall_s, "ran": outcome.ran, "not_run": outcome.not_run},
     }

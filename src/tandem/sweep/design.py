@@ -264,6 +264,7 @@ class Sweep:
     parameters: tuple[str, ...]
     trials: tuple[TrialSpec, ...]
     duplicates: int = 0  # random draws that repeated an earlier trial (run once)
+    overrides: tuple[str, ...] = ()  # the command's --set items (every trial has them)
 
     @property
     def name(self) -> str:
@@ -412,7 +413,7 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
             f"{label}: no trial can run path {bad[0]} (nothing ran): {errors[bad[0]][0]}"
             + (f"; nor paths {', '.join(bad[1:])}" if len(bad) > 1 else "")
         )
-    return Sweep(source, file, keys, tuple(trials), duplicates)
+    return Sweep(source, file, keys, tuple(trials), duplicates, tuple(overrides))
 
 
 def _path_error(cfg: RunConfig, checked: dict[tuple[str, str, str], str | None]) -> str | None:

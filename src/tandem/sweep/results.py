@@ -100,6 +100,11 @@ class ResultStore:
             return None
         return data if data.get("status") in _FINISHED else None
 
+    def others(self, trial_ids: Sequence[str]) -> int:
+        """How many stored trial records are not among ``trial_ids`` (an earlier sweep's)."""
+        mine = set(trial_ids)
+        return sum(1 for f in self.trials_dir.glob("*.json") if f.stem not in mine)
+
     def finished(self, trial_ids: Sequence[str]) -> dict[str, dict[str, Any]]:
         """The stored records of those trials that have one."""
         out = {}
