@@ -71,6 +71,18 @@ def test_bench_json_has_the_keys(capsys):
     assert "estimator" not in data  # only with --jacobian adaptive
 
 
+@pytest.mark.parametrize(
+    ("flag", "value"),
+    [("--peer-ticks", "500"), ("--baseline-ticks", "500"), ("--baseline-ticks", "-1")],
+)
+def test_bench_refuses_more_peer_or_baseline_ticks_than_ticks(capsys, flag, value):
+    """Asked for more than --ticks (they time the same states): refused, not quietly cut."""
+    code = main(["bench", "--ticks", "100", flag, value, "--json"])
+    assert code == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert f"{flag} must be in 0..--ticks (100)" in err and f"got {value}" in err
+
+
 def test_bench_with_the_adaptive_jacobian_reports_what_the_estimator_adds(capsys):
     argv = ["bench", "--ticks", "300", "--baseline-ticks", "0", "--peer-ticks", "0"]
     code = main([*argv, "--compile-timing", "cached", "--jacobian", "adaptive", "--json"])

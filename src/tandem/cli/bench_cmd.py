@@ -26,7 +26,10 @@ def add_parser(sub: Any) -> None:
     )
     be.add_argument("--ticks", type=int, default=10_000, help="ticks to time (default: 10000)")
     be.add_argument(
-        "--baseline-ticks", type=int, default=2_000, help="cvxpy solves (default: 2000)"
+        "--baseline-ticks",
+        type=int,
+        default=None,
+        help="cvxpy solves, at most --ticks (default: 2000, or --ticks if fewer)",
     )
     be.add_argument(
         "--seed", type=non_negative_int, default=0, help="seed of the random states (default: 0)"
@@ -34,8 +37,9 @@ def add_parser(sub: Any) -> None:
     be.add_argument(
         "--peer-ticks",
         type=non_negative_int,
-        default=2_000,
-        help="mink peer ticks, at most --ticks; 0 skips the peer (default: 2000)",
+        default=None,
+        help="mink peer ticks, at most --ticks; 0 skips the peer (default: 2000, or --ticks "
+        "if fewer)",
     )
     be.add_argument(
         "--compile-timing",
@@ -63,14 +67,22 @@ def run_bench_command(args: argparse.Namespace, console: Console) -> int:
     """Run the tick benchmark and print the figures."""
     from tandem.bench.tick import run
 
-    if args.ticks < 1 or args.baseline_ticks < 0:
-        raise InvalidInputError(
-            f"--ticks must be >= 1 and --baseline-ticks >= 0; got {args.ticks}, {args.baseline_ticks}"
-        )
+    if args.ticks < 1:
+        raise InvalidInputError(f"--ticks must be >= 1; got {args.ticks}")
+    for flag in ("baseline_ticks", "peer_ticks"):
+        given = getattr(args, flag)
+        name = "--" + flag.replace("_", "-")
+        if given is None:
+            setattr(args, flag, min(2_000, args.ticks))
+        elif given < 0 or given > args.ticks:
+            raise InvalidInputError(
+                f"{name} must be in 0..--ticks ({args.ticks}): it times the same random states; "
+                f"got {given}"
+            )
     if not args.json:
         console.print(
             f"timing {args.ticks} ticks (compiled and reference), {args.baseline_ticks} cvxpy "
-            f"solves and {min(args.peer_ticks, args.ticks)} mink ticks ..."
+            f"solves and {args.peer_ticks} mink ticks ..."
         )
     cold = {"auto": None, "cold": True, "cached": False}[args.compile_timing]
     result = run(
