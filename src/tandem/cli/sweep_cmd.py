@@ -142,12 +142,15 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         failed = 0
 
         def on_start(to_run: int, done: int) -> None:
-            if backend is Backend.SERIAL:
+            n = min(cores, to_run) or cores
+            if not to_run:
+                label = "nothing to run"
+            elif backend is Backend.SERIAL:
                 label = "serial"
             elif args.address:
                 label = f"ray ({args.address})"
             else:
-                label = f"{backend.value} ({min(cores, to_run) or cores} {where[backend]})"
+                label = f"{backend.value} ({n} {where[backend] if n != 1 else where[backend][:-1]})"
             resumed = f", {done} done before" if done else ""
             progress.update(task, total=to_run, description=f"{label}{resumed}")
 
