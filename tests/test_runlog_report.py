@@ -425,3 +425,29 @@ def test_meta_records_the_settings_in_effect_beside_the_inputs(tmp_path, scene):
     assert meta["in_effect"]["tracking"] == "path"  # the adaptive Jacobian's default
     wall = meta["in_effect"]["fixtures"]["wall_depth_m"]
     assert wall == dataclasses.asdict(settings.fixtures)["wall_depth_m"]  # truth: not tightened
+
+
+def test_a_folder_of_experiment_folders_is_reported_with_runs_told_apart(tmp_path, scene):
+    """runs/a and runs/b each hold trial-01-short-seed3: both found two levels down, both named."""
+    from tandem.io.runlog import unique_names
+
+    wp = paper_path("paper2", default_cdm())[:3]
+    for arm in ("a", "b"):
+        run_plan(
+            [TrialSpec("short", wp, 3)],
+            scene=scene,
+            settings=ExperimentSettings(),
+            cdm=default_cdm(),
+            log_root=tmp_path / "runs" / arm,
+        )
+    found = list(run_directories([tmp_path / "runs"]))
+    assert [d.parent.name for d in found] == ["a", "b"] and found[0].name == found[1].name
+    assert unique_names(found) == [f"a/{found[0].name}", f"b/{found[1].name}"]
+    assert unique_names(found[:1]) == [found[0].name]
+    out = tmp_path / "r.html"
+    assert main(["report", str(tmp_path / "runs"), "--out", str(out)]) == 0
+    page = out.read_text()
+    assert f"a/{found[0].name}" in page and f"b/{found[1].name}" in page
+    (tmp_path / "empty" / "x" / "y").mkdir(parents=True)
+    with pytest.raises(InvalidInputError, match=r"no tandem run directory .*3 levels down"):
+        list(run_directories([tmp_path / "empty"]))

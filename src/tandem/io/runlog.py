@@ -26,7 +26,7 @@ import os
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
@@ -453,6 +453,12 @@ class RunLog:
     meta: dict[str, Any]
     waypoints_mm: FloatArray
     ticks: dict[str, NDArray[Any]]
+    label: str = ""  # how reports name the run (default: the directory's name)
+
+    @property
+    def name(self) -> str:
+        """The run's name in reports: its label, or its directory's name."""
+        return self.label or self.directory.name
 
     @classmethod
     def read(cls, directory: str | Path) -> RunLog:
@@ -658,15 +664,43 @@ def _is_number(text: str) -> bool:
     return True
 
 
+#: How deep below a given folder run directories are looked for (runs/paper/trial-01-...: 2).
+RUN_SEARCH_DEPTH = 3
+
+
 def run_directories(paths: list[str | Path]) -> Iterator[Path]:
-    """Run directories among ``paths`` (each a run directory or a folder of them), sorted."""
+    """Run directories among ``paths`` (each a run directory or a folder holding them), sorted.
+
+    A folder's run directories are its children's, or where it has none, those found up to
+    :data:`RUN_SEARCH_DEPTH` levels down (a folder of ``tandem experiment --out`` folders).
+    """
     for p in map(Path, paths):
         if (p / "meta.json").is_file():
             yield p
         elif p.is_dir():
-            found = sorted(c for c in p.iterdir() if (c / "meta.json").is_file())
+            found: list[Path] = []
+            for depth in range(1, RUN_SEARCH_DEPTH + 1):
+                pattern = "/".join(["*"] * depth + ["meta.json"])
+                found = sorted(m.parent for m in p.glob(pattern) if m.is_file())
+                if found:
+                    break
             if not found:
-                raise InvalidInputError(f"{p} holds no tandem run directory (no meta.json)")
+                raise InvalidInputError(
+                    f"{p} holds no tandem run directory (no meta.json up to {RUN_SEARCH_DEPTH} "
+                    "levels down)"
+                )
             yield from found
         else:
             raise InvalidInputError(f"{p} is not a run directory or a folder of them")
+
+
+def unique_names(directories: Sequence[Path]) -> list[str]:
+    """A name per run directory: its own, or with as many parent folders as tell it apart."""
+    parts = [d.resolve().parts for d in directories]
+    names = []
+    for mine in parts:
+        k = 1
+        while k < len(mine) and sum(p[-k:] == mine[-k:] for p in parts) > 1:
+            k += 1
+        names.append("/".join(mine[-k:]))
+    return names

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import base64
 import html
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +19,7 @@ from numpy.typing import NDArray
 from tandem.analysis.table import TABLE_I_ROWS, upper_bound_test
 from tandem.anatomy import Anatomy
 from tandem.errors import InvalidInputError
-from tandem.io.runlog import RunLog
+from tandem.io.runlog import RunLog, unique_names
 from tandem.kinematics import CDMModel, CDMParameters
 from tandem.report.alongside import Alongside
 
@@ -56,7 +57,7 @@ def _plots(logs: list[RunLog], tracked: list[Tracked], stem: Path) -> dict[str, 
     )
     cdm = CDMModel(CDMParameters.from_dict(meta["controller_calibration"]["cdm"]))
     goals = {log.meta["path"]: log.waypoints_mm / 1e3 for log in logs}
-    traces = [(log.directory.name, m / 1e3, e / 1e3) for log, _, m, e in data]
+    traces = [(log.name, m / 1e3, e / 1e3) for log, _, m, e in data]
     p7 = stem.with_name(stem.name + "-fig7-workspace.png")
     p9 = stem.with_name(stem.name + "-fig9-paths.png")
 
@@ -91,7 +92,7 @@ def _trace_plots(
                 smooth,
                 lw=1.2,
                 color=line.get_color(),
-                label=f"{log.directory.name} (1 s mean)",
+                label=f"{log.name} (1 s mean)",
             )
     ax.axhline(1.0, color="k", ls="--", lw=0.8)
     ax.set_xlabel("time since the first waypoint [s]")
@@ -139,7 +140,7 @@ def activity_figure(logs: list[RunLog]) -> Any:
         names = sorted({n for a in active for n in a if n})
         for name in names:
             hit = np.array([name in a for a in active], dtype=bool)
-            label = name if len(logs) == 1 else f"{log.directory.name}: {name}"
+            label = name if len(logs) == 1 else f"{log.name}: {name}"
             rows.append((label, t[hit] - (t[0] if t.size else 0.0)))
     fig, ax = plt.subplots(figsize=(8, 0.9 + 0.28 * max(len(rows), 1)))
     for i, (_, when) in enumerate(rows):
@@ -198,10 +199,11 @@ def write_report(run_dirs: list[Path], out: Path) -> list[Path]:
 
     Teleoperation runs get their own page (:func:`tandem.report.teleop.write_teleop_report`).
     """
-    logs = [RunLog.read(d) for d in run_dirs]
+    labels = unique_names(run_dirs)  # runs of the same name from different folders
+    logs = [replace(RunLog.read(d), label=n) for d, n in zip(run_dirs, labels, strict=True)]
     teleop = [log for log in logs if log.meta.get("teleop")]
     if teleop and len(teleop) < len(logs):
-        names = ", ".join(log.directory.name for log in teleop)
+        names = ", ".join(log.name for log in teleop)
         raise InvalidInputError(
             f"cannot report teleoperation runs ({names}) together with path-following runs: "
             "give each kind its own tandem report"
@@ -216,14 +218,14 @@ def write_report(run_dirs: list[Path], out: Path) -> list[Path]:
     plots = _plots(logs, tracked, stem)
     pooled = np.concatenate([e for *_, e in tracked])
     test = upper_bound_test(pooled).describe() if pooled.size > 1 else "Too few tracked samples."
-    incomplete = [log.directory.name for log in logs if log.meta.get("status") != "completed"]
+    incomplete = [log.name for log in logs if log.meta.get("status") != "completed"]
     warn = (
         f"<p class='warn'>Runs that did not complete: {html.escape(', '.join(incomplete))}</p>"
         if incomplete
         else ""
     )
     runs = "".join(
-        f"<li>{html.escape(log.directory.name)}: {html.escape(str(log.meta.get('status')))}, "
+        f"<li>{html.escape(log.name)}: {html.escape(str(log.meta.get('status')))}, "
         f"{len(log)} ticks, seed {log.meta.get('seed')}</li>"
         for log in logs
     )

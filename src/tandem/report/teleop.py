@@ -71,7 +71,7 @@ def _summary_table(log: RunLog) -> str:
         value = results.get(key)
         text = f"{value:.3f}" if isinstance(value, float) else str(value)
         rows.append(f"<tr><td>{html.escape(key)}</td><td>{html.escape(text)}</td></tr>")
-    return f"<table><tr><th></th><th>{html.escape(log.directory.name)}</th></tr>{''.join(rows)}</table>"
+    return f"<table><tr><th></th><th>{html.escape(log.name)}</th></tr>{''.join(rows)}</table>"
 
 
 def write_teleop_report(logs: list[RunLog], out: Path) -> list[Path]:
@@ -114,7 +114,7 @@ def write_teleop_report(logs: list[RunLog], out: Path) -> list[Path]:
         plots["Active fixtures over time"] = (png(activity_figure([log]), p), p)
         written.extend(path for _, path in plots.values())
         sections.append(
-            f"<h2>Run {html.escape(log.directory.name)}</h2>"
+            f"<h2>Run {html.escape(log.name)}</h2>"
             f"{_summary_table(log)}{figures_html(plots, level=3)}"
         )
     body = (

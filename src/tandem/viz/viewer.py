@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 
 from tandem.analysis.coverage import CoverageMap
 from tandem.errors import InvalidInputError, TandemError
-from tandem.io.runlog import RunLog, run_directories
+from tandem.io.runlog import RunLog, run_directories, unique_names
 from tandem.runtime import signals
 from tandem.viz.geometry import SceneGeometry
 from tandem.viz.live import LiveTrialObserver, LiveView
@@ -223,8 +223,10 @@ def replay(
             directory) is drawn, its wall coloured as the tip reaches it.
 
     """
-    runs = {p.name: p for p in run_directories([run_dir])}
-    first = RecordedRun.read(next(iter(runs.values())))  # damage is refused before a server starts
+    found = list(run_directories([run_dir]))
+    runs = dict(zip(unique_names(found), found, strict=True))  # same names, other folders
+    first_name = next(iter(runs))
+    first = RecordedRun.read(runs[first_name])  # damage is refused before a server starts
     view = SceneView(first.geometry, first.q[0], host=host, port=port)
     if lesion is not None:
         view.set_lesion(*lesion)
@@ -233,9 +235,9 @@ def replay(
     if on_ready is not None:
         on_ready(view.url)
     gui = view.server.gui
-    chosen = [first.name]
+    chosen = [first_name]
     if len(runs) > 1:
-        selector = gui.add_dropdown("Run", tuple(runs), initial_value=first.name)
+        selector = gui.add_dropdown("Run", tuple(runs), initial_value=first_name)
 
         @selector.on_update
         def _(_: Any) -> None:
@@ -246,7 +248,7 @@ def replay(
     slider = gui.add_slider(
         "Time [s]", min=0.0, max=max(float(first.time_s[-1]), 0.1), step=0.1, initial_value=0.0
     )
-    run, tried = first, first.name
+    run, tried = first, first_name
     stop = stop or threading.Event()
     last = time.monotonic()
     shown = -1.0
