@@ -350,3 +350,16 @@ def test_every_device_setting_is_checked_before_any_device_connects(monkeypatch,
         session_module.open_devices(cfg)
     assert words in str(info.value)
     assert tried == []
+
+
+def test_a_simulated_tracker_slower_than_the_age_limit_is_refused():
+    """Frames up to latency + one period old, at or above the age limit, are refused.
+
+    The run could not start: the configuration names the three keys.
+    """
+    with pytest.raises(ConfigError, match=r"sim\.tracker\.latency_ms = 1000 .* 1\.02 s old"):
+        load_config(SIM_TOML, ["sim.tracker.latency_ms=1000"])
+    with pytest.raises(ConfigError, match=r"rate_hz = 4 .* 0\.265 s old"):
+        load_config(SIM_TOML, ["sim.tracker.rate_hz=4"])
+    cfg = load_config(SIM_TOML, ["sim.tracker.latency_ms=150", "supervisor.tracker_max_age_s=0.5"])
+    assert cfg.sim.tracker.latency_ms == 150

@@ -346,3 +346,24 @@ def test_a_start_pose_for_any_reachable_point_lies_inside_every_fixture(
     state = kin.state(start_configuration(scene, cdm, np.array([0.005, 0.006, 0.035])))
     wall = next(f for f in fixtures if f.name == "wall")
     assert wall.margin(state) >= workspace.PREFERRED_MARGIN_M - 1e-6
+
+
+def test_the_margin_preference_never_costs_reachability(scene, monkeypatch):
+    """Preferring a CDM base 0.1 mm inside the wall picks among feasible tilts only.
+
+    Every point's violation is what it is without the preference (a point whose best tilt clamps
+    the cable, 1 µm from the table's end, was once lost).
+    """
+    from tandem.sim import workspace
+
+    rng = np.random.default_rng(1)
+    n = 4000
+    points = np.column_stack(
+        [rng.uniform(-0.02, 0.02, n), rng.uniform(-0.02, 0.02, n), rng.uniform(0.0, 0.03, n)]
+    )
+    points = np.vstack([points, [[-0.01922612, -0.0027851, 0.02676364]]])
+    with_margin = reach(points, default_cdm(), scene.anatomy)
+    monkeypatch.setattr(workspace, "PREFERRED_MARGIN_M", -1.0)  # never "tight": no preference
+    without = reach(points, default_cdm(), scene.anatomy)
+    assert np.array_equal(with_margin.violation_m, without.violation_m)
+    assert with_margin.reachable[-1]

@@ -220,7 +220,7 @@ def test_a_path_no_trial_can_run_is_refused_before_anything_runs(tmp_path, tiny_
         f'paths = ["{tiny_csv}", "{bad}"]\nseeds = [0, 1]\n'
         '[parameters]\n"controller.jacobian" = ["static", "adaptive"]\n',
     )
-    with pytest.raises(SweepError, match=rf"no trial can run path {bad}.*{words}"):
+    with pytest.raises(SweepError, match=rf"no trial of path {bad} can run.*{words}"):
         load_sweep(f)
     out = tmp_path / "out"
     assert cli("--config", str(f), "--dry-run")[0] == 2

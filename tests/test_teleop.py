@@ -391,3 +391,18 @@ def test_the_lesion_is_judged_on_the_true_cdm_not_the_model(tmp_path: Path) -> N
         assert isinstance(summary["violation_kinds"], dict)
         kinds[error] = summary["violation_kinds"]["lesion"]
     assert kinds[0.0] > 50 and kinds[1.5] == 0, kinds
+
+
+def test_a_teleop_run_records_no_tracking_mode_in_effect(tmp_path: Path) -> None:
+    """meta.json's in_effect: the servo lag the controller is told, and no path tracking mode."""
+    cfg = load_config(None, [])
+    device = open_input(
+        f"script:{write_script(tmp_path / 'input.csv', [(0, 0.5, 0, 0), (1, 0, 0, 0)])}"
+    )
+    session = TeleopSession.open_teleop(cfg, device)
+    try:
+        in_effect = session.meta["in_effect"]
+        assert in_effect["tracking"] is None
+        assert in_effect["controller"]["servo_lag"] > 0.0
+    finally:
+        session.close()

@@ -20,10 +20,10 @@ import numpy as np
 from numpy.typing import NDArray
 from rich.console import Console
 
-from tandem.anatomy import Anatomy
 from tandem.calibration.system import SystemCalibration
 from tandem.config import RunConfig
 from tandem.config.build import (
+    anatomy_for,
     calibration_data,
     calibration_from_files,
     experiment_settings,
@@ -66,13 +66,6 @@ _FIXTURE_KEYS = {
     "wall": "fixtures.wall_depth_mm",
     "lesion": "teleop.lesion (or --lesion) and teleop.margin_mm",
 }
-
-
-def _anatomy_for(cfg: RunConfig) -> Anatomy:
-    f = fixture_settings(cfg)
-    return Anatomy(
-        wall_depth_m=f.wall_depth_m, theta_tol_rad=f.theta_tol_rad, cable_range_m=f.cable_range_m
-    )
 
 
 class Session:
@@ -140,7 +133,7 @@ class Session:
     @classmethod
     def _open_hardware(cls, cfg: RunConfig, cdm: CDMModel) -> Session:
         calibration = calibration_from_files(cfg, cdm)
-        anatomy = _anatomy_for(cfg)
+        anatomy = anatomy_for(cfg)
         name, waypoints = resolve_path(cfg.run.path, cdm, anatomy)
         steps = step_settings(cfg)
         length = float(np.linalg.norm(np.diff(waypoints, axis=0), axis=1).sum())
@@ -457,7 +450,7 @@ def hardware_meta(cfg: RunConfig, calibration: SystemCalibration, name: str) -> 
             "T_flange_cdmbase": calibration.T_flange_cdmbase,
             "T_base_cup": calibration.T_base_cup,
             "T_base_ref": calibration.T_base_ref,
-            "anatomy": dataclasses.asdict(_anatomy_for(cfg)),
+            "anatomy": dataclasses.asdict(anatomy_for(cfg)),
         },
         "controller_calibration": {
             "T_flange_cdmbase": calibration.T_flange_cdmbase,

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from tandem.anatomy import Anatomy
 from tandem.calibration.system import SystemCalibration, compose, cup_frame_ref
 from tandem.config.model import RunConfig
 from tandem.control import (
@@ -136,17 +137,17 @@ def calibration_data(cfg: RunConfig) -> CalibrationDataParameters:
     )
 
 
+def anatomy_for(cfg: RunConfig) -> Anatomy:
+    """The workspace limits of the configured fixtures (the rest: the default anatomy)."""
+    f = fixture_settings(cfg)
+    return Anatomy(
+        wall_depth_m=f.wall_depth_m, theta_tol_rad=f.theta_tol_rad, cable_range_m=f.cable_range_m
+    )
+
+
 def scene_for(cfg: RunConfig) -> Scene:
     """The simulated setup, with the workspace limits of the configured fixtures."""
-    scene = default_scene()
-    f = fixture_settings(cfg)
-    anatomy = dataclasses.replace(
-        scene.anatomy,
-        theta_tol_rad=f.theta_tol_rad,
-        wall_depth_m=f.wall_depth_m,
-        cable_range_m=f.cable_range_m,
-    )
-    return dataclasses.replace(scene, anatomy=anatomy)
+    return dataclasses.replace(default_scene(), anatomy=anatomy_for(cfg))
 
 
 def load_cdm(cfg: RunConfig) -> CDMModel:

@@ -251,6 +251,16 @@ class RunConfig(Section):
                 f"the simulated devices share one simulated world: {real} cannot run with "
                 f"simulated {', '.join(simulated)}; make every device 'sim' or none"
             )
+        tracker = self.sim.tracker
+        oldest_s = tracker.latency_ms * 1e-3 + 1.0 / tracker.rate_hz  # a frame just before the next
+        if simulated and oldest_s >= self.supervisor.tracker_max_age_s:
+            raise ValueError(
+                f"sim.tracker.latency_ms = {tracker.latency_ms:g} with sim.tracker.rate_hz = "
+                f"{tracker.rate_hz:g} delivers frames up to {oldest_s:.3g} s old, at or above "
+                f"supervisor.tracker_max_age_s = {self.supervisor.tracker_max_age_s:g} s (at "
+                "most 1): the supervisor would stop the run as soon as it starts; a faster or "
+                "less delayed tracker, or a longer age limit"
+            )
         if not simulated and self.calibration.source != "files":
             raise ValueError(
                 f"calibration.source = {self.calibration.source!r} needs simulated devices; real "

@@ -204,19 +204,20 @@ class SimTrial:
     controller: Controller
     calibration: SystemCalibration
     fixtures: FixtureSettings  # as the controller holds them (tightened by the uncertainty)
+    follows_path: bool = True  # False: another goal source (teleoperation), no tracking mode
 
     def settings_in_effect(self, settings: ExperimentSettings) -> dict[str, Any]:
         """What the trial runs with where it differs from ``settings`` (the inputs).
 
         The controller's and the supervisor's settings (the simulated servo's lag), the fixtures
         as the controller holds them (tightened by the calibration's uncertainty), the tracking
-        mode the Jacobian mode chose.
+        mode the Jacobian mode chose (None when the trial follows no path).
         """
         return {
             "controller": dataclasses.asdict(self.controller.settings),
             "supervisor": dataclasses.asdict(self.runner.supervisor.settings),
             "fixtures": dataclasses.asdict(self.fixtures),
-            "tracking": tracking_mode(settings).value,
+            "tracking": tracking_mode(settings).value if self.follows_path else None,
         }
 
 
@@ -301,7 +302,9 @@ def build_trial(
         time_limit_s=extra.time_limit_s if extra.time_limit_s is not None else limit,
         feedback=adaptive_feedback(cfg.jacobian, cfg.adaptive, cfg.fixtures),
     )
-    return SimTrial(runner, world, scorer, controller, calib, fixtures)
+    return SimTrial(
+        runner, world, scorer, controller, calib, fixtures, follows_path=extra.goals is None
+    )
 
 
 def tracking_mode(settings: ExperimentSettings) -> TrackingMode:

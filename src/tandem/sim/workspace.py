@@ -113,10 +113,12 @@ def _reach(
     viol = np.maximum.reduce(
         [np.zeros_like(depth), wall, sphere, rho - px_t.max(), px_t.min() - rho]
     )
-    # Among the feasible tilts prefer those whose CDM base keeps PREFERRED_MARGIN_M from the wall
-    # and the base sphere, then the one closest to the entry axis (then the least violating).
+    # The least violating tilt; among the feasible ones, those whose CDM base keeps
+    # PREFERRED_MARGIN_M from the wall and the base sphere first, then the one closest to the
+    # entry axis (|tilt| < 1 rad orders within each class).
     tight = np.maximum(wall, sphere) > -PREFERRED_MARGIN_M
-    best = np.argmin(viol * 1e6 + 10.0 * tight + np.abs(tilts)[None, :], axis=1)
+    score = np.where(viol > 0.0, 1e3 + viol * 1e6, 10.0 * tight)
+    best = np.argmin(score + np.abs(tilts)[None, :], axis=1)
     idx = np.arange(P.shape[0])
     return Reach(
         violation_m=viol[idx, best],

@@ -388,16 +388,16 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
     trials: list[TrialSpec] = []
     seen: set[str] = set()
     duplicates = 0
-    checked: dict[tuple[str, str, str], str | None] = {}
-    errors: dict[str, list[str]] = {name: [] for name, _ in paths}  # per path, per trial
-    for point, (name, resolved), seed in itertools.product(points, paths, seeds):
+    checked: dict[tuple[Any, ...], str | None] = {}
+    errors: list[list[str]] = [[] for _ in paths]  # per entry of paths, per trial
+    for point, (k, (name, resolved)), seed in itertools.product(points, enumerate(paths), seeds):
         items = [f"{k}={toml_literal(v)}" for k, v in point.items()]
         items += [f"run.path={toml_literal(resolved)}", f"run.seed={seed}"]
         shown = ", ".join(f"{k} = {v!r}" for k, v in point.items()) or "no parameters"
         cfg = _config(base_raw, items, f"{label} trial ({shown}; path {name}, seed {seed})", folder)
         error = _path_error(cfg, checked)
         if error is not None:
-            errors[name].append(f"({shown}; seed {seed}): {error}")
+            errors[k].append(f"({shown}; seed {seed}): {error}")
         tid = trial_id(cfg)
         if tid in seen:
             duplicates += 1
@@ -407,28 +407,31 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
         trials.append(TrialSpec(tid, len(trials), name, seed, dict(point), config))
     # A path no trial can run is a bad file, refused now; one that only some settings cannot
     # reach is a result, and those trials run (and are recorded as failed, with the reason).
-    bad = [name for name, _ in paths if len(errors[name]) == len(points) * len(seeds)]
+    bad = [k for k in range(len(paths)) if len(errors[k]) == len(points) * len(seeds)]
     if bad:
+        others = ", ".join(paths[k][0] for k in bad[1:])
         raise SweepError(
-            f"{label}: no trial can run path {bad[0]} (nothing ran): {errors[bad[0]][0]}"
-            + (f"; nor paths {', '.join(bad[1:])}" if len(bad) > 1 else "")
+            f"{label}: no trial of path {paths[bad[0]][0]} can run (nothing ran): "
+            f"{errors[bad[0]][0]}" + (f"; nor of paths {others}" if others else "")
         )
     return Sweep(source, file, keys, tuple(trials), duplicates, tuple(overrides))
 
 
-def _path_error(cfg: RunConfig, checked: dict[tuple[str, str, str], str | None]) -> str | None:
-    """Why the trial's path cannot run (malformed, unreachable), as the trial will say; or None.
+def _path_error(cfg: RunConfig, checked: dict[tuple[Any, ...], str | None]) -> str | None:
+    """Why the trial cannot follow its path, as the trial will say; or None.
 
-    The check a trial makes before it moves (the file, every waypoint and segment in the
-    workspace of its fixtures and CDM model), made here once per path, model and fixtures.
+    Malformed, unreachable, or a CDM model that does not cover the cable range: the check a trial makes before it moves (the file, every waypoint and segment in the
+    workspace of its fixtures and CDM model), made here once per path, model and workspace.
     """
-    from tandem.config.build import load_cdm, scene_for
+    from tandem.config.build import anatomy_for, load_cdm
     from tandem.sim.campaign import resolve_path
 
-    key = (cfg.run.path, cfg.calibration.cdm, cfg.fixtures.model_dump_json())
+    f = cfg.fixtures  # the workspace: what reachability depends on, and nothing else
+    workspace = (f.wall_depth_mm, f.axis_tolerance_deg, f.cable_min_mm, f.cable_max_mm)
+    key = (cfg.run.path, cfg.calibration.cdm, workspace)
     if key not in checked:
         try:
-            resolve_path(cfg.run.path, load_cdm(cfg), scene_for(cfg))
+            resolve_path(cfg.run.path, load_cdm(cfg), anatomy_for(cfg))
             checked[key] = None
         except InvalidInputError as exc:
             checked[key] = str(exc)
