@@ -48,7 +48,8 @@ def add_parser(sub: Any) -> None:
         "--json",
         dest="json_file",
         help="write a summary (status, stop_reason, waypoints, violations, errors) to this file; "
-        "written on every exit path",
+        "written however a started run ends; a refusal before anything moves (exit 2) writes "
+        "nothing",
     )
     add_igtl_options(rn, "Flange, CDMBase, Tip and Path")
     add_run_options(rn)
@@ -62,7 +63,7 @@ def _overrides(args: argparse.Namespace) -> list[str]:
 
 
 def run_run_command(args: argparse.Namespace, console: Console) -> int:
-    """Check or run; the JSON summary is written on every exit path."""
+    """Check or run; the JSON summary is written however a started run ends."""
     from tandem.config import load_config
     from tandem.runtime import signals
     from tandem.session import Session

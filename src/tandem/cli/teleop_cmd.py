@@ -57,7 +57,8 @@ def add_parser(sub: Any) -> None:
         "--json",
         dest="json_file",
         help="write the summary (status, stop_reason, violations, lesion penetration and "
-        "contact, velocity tracking, guidance force, coverage); written on every exit path",
+        "contact, velocity tracking, guidance force, coverage); written however a started run "
+        "ends; a refusal before anything moves (exit 2) writes nothing",
     )
     tp.add_argument(
         "--no-figures",
@@ -98,7 +99,7 @@ def _overrides(args: argparse.Namespace) -> list[str]:
 
 
 def run_teleop_command(args: argparse.Namespace, console: Console) -> int:
-    """Open the input, build the run, run it; the JSON summary is written on every exit path."""
+    """Open the input, build the run, run it; the JSON summary is written however a started run ends."""
     from tandem.config import load_config
     from tandem.runtime import signals
     from tandem.teleop.inputs import InputKind, open_input, parse_input_spec
