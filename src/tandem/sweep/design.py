@@ -390,14 +390,16 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
     duplicates = 0
     checked: dict[tuple[Any, ...], str | None] = {}
     errors: list[list[str]] = [[] for _ in paths]  # per entry of paths, per trial
-    for point, (k, (name, resolved)), seed in itertools.product(points, enumerate(paths), seeds):
+    for point, (entry, (name, resolved)), seed in itertools.product(
+        points, enumerate(paths), seeds
+    ):
         items = [f"{k}={toml_literal(v)}" for k, v in point.items()]
         items += [f"run.path={toml_literal(resolved)}", f"run.seed={seed}"]
         shown = ", ".join(f"{k} = {v!r}" for k, v in point.items()) or "no parameters"
         cfg = _config(base_raw, items, f"{label} trial ({shown}; path {name}, seed {seed})", folder)
         error = _path_error(cfg, checked)
         if error is not None:
-            errors[k].append(f"({shown}; seed {seed}): {error}")
+            errors[entry].append(f"({shown}; seed {seed}): {error}")
         tid = trial_id(cfg)
         if tid in seen:
             duplicates += 1
@@ -420,8 +422,9 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
 def _path_error(cfg: RunConfig, checked: dict[tuple[Any, ...], str | None]) -> str | None:
     """Why the trial cannot follow its path, as the trial will say; or None.
 
-    Malformed, unreachable, or a CDM model that does not cover the cable range: the check a trial makes before it moves (the file, every waypoint and segment in the
-    workspace of its fixtures and CDM model), made here once per path, model and workspace.
+    Malformed, unreachable, or a CDM model that does not cover the cable range: the check a
+    trial makes before it moves (the file, every waypoint and segment in the workspace of its
+    fixtures and CDM model), made here once per path, model and workspace.
     """
     from tandem.config.build import anatomy_for, load_cdm
     from tandem.sim.campaign import resolve_path
