@@ -12,6 +12,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 
 from tandem.config.devices import DevicesSection, Section
+from tandem.runtime.limits import MOST_WAIT_S
 
 Vec3 = tuple[float, float, float]
 
@@ -105,13 +106,22 @@ class SupervisorSection(Section):
     """The safety supervisor."""
 
     tracker_max_age_s: float = Field(
-        0.2, gt=0, le=1.0, description="older tracker data stop the run (a frozen tracker)"
+        0.2,
+        gt=0,
+        le=MOST_WAIT_S["tracker_max_age_s"],
+        description="older tracker data stop the run (a frozen tracker)",
     )
     tracker_loss_stop_s: float = Field(
-        2.0, gt=0, le=30.0, description="the marker may be out of sight this long (holding)"
+        2.0,
+        gt=0,
+        le=MOST_WAIT_S["tracker_loss_stop_s"],
+        description="the marker may be out of sight this long (holding)",
     )
     hold_stop_s: float = Field(
-        5.0, gt=0, le=60.0, description="no safe step found this long stops the run"
+        5.0,
+        gt=0,
+        le=MOST_WAIT_S["hold_stop_s"],
+        description="no safe step found this long stops the run",
     )
 
 
@@ -258,8 +268,8 @@ class RunConfig(Section):
                 f"sim.tracker.latency_ms = {tracker.latency_ms:g} with sim.tracker.rate_hz = "
                 f"{tracker.rate_hz:g} delivers frames up to {oldest_s:.3g} s old, at or above "
                 f"supervisor.tracker_max_age_s = {self.supervisor.tracker_max_age_s:g} s (at "
-                "most 1): the supervisor would stop the run as soon as it starts; a faster or "
-                "less delayed tracker, or a longer age limit"
+                f"most {MOST_WAIT_S['tracker_max_age_s']:g}): the supervisor would stop the run "
+                "as soon as it starts; a faster or less delayed tracker, or a longer age limit"
             )
         if not simulated and self.calibration.source != "files":
             raise ValueError(

@@ -34,6 +34,7 @@ from tandem.hardware.interfaces import TIP_TOOL, TrackerFrame
 from tandem.kinematics.coupled import N_ARM, CoupledKinematics, CoupledState
 from tandem.kinematics.jit import NUMBA_AVAILABLE
 from tandem.runtime.events import RUN, Supervision, Verdict
+from tandem.runtime.limits import MOST_WAIT_S, MOST_WAIT_WHY
 
 if TYPE_CHECKING:
     from tandem.control.compiled.check import StepCheck
@@ -75,11 +76,11 @@ class SupervisorSettings:
     def __post_init__(self) -> None:
         for name in ("tracker_max_age_s", "tracker_loss_stop_s", "hold_stop_s"):
             positive(f"supervisor.{name}", getattr(self, name))
-        for name, most in _MOST_S.items():
+        for name, most in MOST_WAIT_S.items():
             if getattr(self, name) > most:
                 raise InvalidInputError(
                     f"supervisor.{name} must be at most {most:g} s; got {getattr(self, name)!r} "
-                    f"({_MOST_WHY[name]})"
+                    f"({MOST_WAIT_WHY[name]})"
                 )
         positive("supervisor.reading_speed_factor", self.reading_speed_factor)
         positive("supervisor.margin_tolerance", self.margin_tolerance)
@@ -88,16 +89,6 @@ class SupervisorSettings:
             raise InvalidInputError(
                 "supervisor.compiled needs numba (pip install 'numba>=0.60'); or set it to false"
             )
-
-
-#: The longest each wait may be [s]: beyond, a frozen tracker or a lost marker goes unnoticed.
-_MOST_S = {"tracker_max_age_s": 1.0, "tracker_loss_stop_s": 30.0, "hold_stop_s": 60.0}
-_MOST_WHY = {
-    "tracker_max_age_s": "a tracker delivers 20-400 frames a second: data a second old mean a "
-    "frozen tracker, which the supervisor must catch; milliseconds?",
-    "tracker_loss_stop_s": "the robot holds still while the marker is out of sight, this long",
-    "hold_stop_s": "the robot holds still while no safe step is found, this long",
-}
 
 
 def _stop(reason: str) -> Verdict:
