@@ -429,12 +429,11 @@ def _path_error(cfg: RunConfig, checked: dict[tuple[Any, ...], str | None]) -> s
     from tandem.config.build import anatomy_for, load_cdm
     from tandem.sim.campaign import resolve_path
 
-    f = cfg.fixtures  # the workspace: what reachability depends on, and nothing else
-    workspace = (f.wall_depth_mm, f.axis_tolerance_deg, f.cable_min_mm, f.cable_max_mm)
-    key = (cfg.run.path, cfg.calibration.cdm, workspace)
+    anatomy = anatomy_for(cfg)  # the workspace: what reachability depends on, and nothing else
+    key = (cfg.run.path, cfg.calibration.cdm, anatomy)
     if key not in checked:
         try:
-            resolve_path(cfg.run.path, load_cdm(cfg), anatomy_for(cfg))
+            resolve_path(cfg.run.path, load_cdm(cfg), anatomy)
             checked[key] = None
         except InvalidInputError as exc:
             checked[key] = str(exc)
