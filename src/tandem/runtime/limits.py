@@ -1,0 +1,16 @@
+"""The supervisor's wait limits, shared by its settings and the run configuration's fields."""
+
+from __future__ import annotations
+
+__all__ = ["MOST_WAIT_S", "MOST_WAIT_WHY"]
+
+#: The longest each wait may be [s]: beyond, a frozen tracker or a lost marker goes unnoticed.
+MOST_WAIT_S = {"tracker_max_age_s": 1.0, "tracker_loss_stop_s": 30.0, "hold_stop_s": 60.0}
+
+#: Why each limit is there (said when a value above it is refused).
+MOST_WAIT_WHY = {
+    "tracker_max_age_s": "a tracker delivers 20-400 frames a second: data a second old mean a "
+    "frozen tracker, which the supervisor must catch; milliseconds?",
+    "tracker_loss_stop_s": "the robot holds still while the marker is out of sight, this long",
+    "hold_stop_s": "the robot holds still while no safe step is found, this long",
+}
