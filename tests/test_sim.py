@@ -342,6 +342,13 @@ def test_a_start_pose_for_any_reachable_point_lies_inside_every_fixture(
         assert np.linalg.norm(R.T @ (state.p_tip - t) - P) < 5e-5
         for f in fixtures:
             assert f.margin(state) >= -1e-9, (f.name, P)
+    # A point outside the workspace: the start pose still lies inside every fixture.
+    outside = points[~r.reachable]
+    assert np.any(r.violation_m[~r.reachable] > 1e-4)  # some by far more than the margin
+    for P in outside:
+        state = kin.state(start_configuration(scene, cdm, P))
+        for f in fixtures:
+            assert f.margin(state) >= -1e-9, (f.name, P)
     # A tilted start that a depth-along-the-shaft test put 6 µm "inside": 0.1 mm inside.
     state = kin.state(start_configuration(scene, cdm, np.array([0.005, 0.006, 0.035])))
     wall = next(f for f in fixtures if f.name == "wall")
@@ -367,3 +374,28 @@ def test_the_margin_preference_never_costs_reachability(scene, monkeypatch):
     without = reach(points, default_cdm(), scene.anatomy)
     assert np.array_equal(with_margin.violation_m, without.violation_m)
     assert with_margin.reachable[-1]
+
+
+@pytest.mark.parametrize("path", ["stress-wall", "stress-cone", "paper1"])
+def test_a_calibrated_trial_starts_inside_the_fixtures_the_controller_holds(scene, path):
+    """The start pose is placed with the calibration's frames and the tightened fixtures.
+
+    Placed in the true frames with the configured fixtures, the stress-wall path's start lay
+    0.04 mm outside the wall as tightened by the calibration's uncertainty, and ``tandem run``
+    refused it. Every hard fixture the controller holds must have room at the start.
+    """
+    from tandem.sim.calibrated import calibrate_setup
+    from tandem.sim.experiment import build_trial, held_fixtures
+
+    cdm = default_cdm()
+    calibration = calibrate_setup(scene, seed=3).calibration
+    settings = ExperimentSettings()
+    held = held_fixtures(settings.fixtures, calibration)
+    assert held.wall_depth_m > settings.fixtures.wall_depth_m  # the wall is tightened
+    _, waypoints = resolve_path(path, cdm, scene)
+    trial = build_trial(waypoints, seed=0, scene=scene, settings=settings, calibration=calibration)
+    q0 = np.concatenate([trial.world.arm.q, [trial.world.cable.position]])
+    state = trial.controller.kinematics.state(q0)
+    margins = {f.name: f.margin(state) for f in trial.controller.fixtures}
+    assert margins["wall"] > 0.0, margins
+    assert min(margins.values()) >= -1e-9, margins

@@ -139,10 +139,7 @@ def calibration_data(cfg: RunConfig) -> CalibrationDataParameters:
 
 def anatomy_for(cfg: RunConfig) -> Anatomy:
     """The workspace limits of the configured fixtures (the rest: the default anatomy)."""
-    f = fixture_settings(cfg)
-    return Anatomy(
-        wall_depth_m=f.wall_depth_m, theta_tol_rad=f.theta_tol_rad, cable_range_m=f.cable_range_m
-    )
+    return fixture_settings(cfg).workspace(Anatomy())
 
 
 def scene_for(cfg: RunConfig) -> Scene:

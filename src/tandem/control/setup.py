@@ -11,6 +11,7 @@ import numpy as np
 import numpy.typing as npt
 
 from tandem._validate import parse_enum
+from tandem.anatomy import Anatomy
 from tandem.calibration.uncertainty import CalibrationMargins
 from tandem.control.controller import Controller, ControllerSettings
 from tandem.control.objectives import CenterShaftOnRCM, ObjectiveTerm
@@ -89,6 +90,15 @@ class FixtureSettings:
             rcm_radius_m=radius,
             theta_tol_rad=theta,
             wall_depth_m=self.wall_depth_m + margins.wall_m,
+        )
+
+    def workspace(self, anatomy: Anatomy) -> Anatomy:
+        """``anatomy`` with the workspace limits these fixtures set (wall, cone, cable range)."""
+        return dataclasses.replace(
+            anatomy,
+            wall_depth_m=self.wall_depth_m,
+            theta_tol_rad=self.theta_tol_rad,
+            cable_range_m=self.cable_range_m,
         )
 
 

@@ -45,7 +45,7 @@ from tandem.runtime.runner import Devices, GoalSource, Runner
 from tandem.runtime.supervisor import Supervisor, SupervisorSettings
 from tandem.sim.scene import Scene, default_scene
 from tandem.sim.scoring import VIOLATION_TOLERANCE, TrialScorer
-from tandem.sim.workspace import reach
+from tandem.sim.workspace import PREFERRED_MARGIN_M, reach
 from tandem.sim.world import SimDeviceSettings, SimWorld
 
 FloatArray = NDArray[np.float64]
@@ -56,7 +56,9 @@ __all__ = [
     "SimTrial",
     "TrialParts",
     "TrialResult",
+    "believed_scene",
     "build_trial",
+    "held_fixtures",
     "run_trial",
     "start_configuration",
     "true_calibration",
@@ -150,15 +152,45 @@ def true_calibration(scene: Scene, cdm: CDMModel) -> SystemCalibration:
     )
 
 
+def held_fixtures(fixtures: FixtureSettings, calibration: SystemCalibration) -> FixtureSettings:
+    """The fixtures as the controller holds them: tightened by the calibration's uncertainty."""
+    return fixtures.tightened(calibration.margins(fixtures.calibration_confidence))
+
+
+def believed_scene(
+    scene: Scene, calibration: SystemCalibration, fixtures: FixtureSettings
+) -> Scene:
+    """``scene`` as the controller knows it: the calibration's frames, the held fixtures' workspace.
+
+    A start pose is placed with what the system knows (as a lab would place it), so it lies inside
+    the fixtures the controller and the supervisor hold, not only inside the true ones.
+    """
+    return dataclasses.replace(
+        scene,
+        T_flange_cdmbase=np.array(calibration.T_flange_cdmbase),
+        T_base_cup=np.array(calibration.T_base_cup),
+        T_base_ref=np.array(calibration.T_base_ref),
+        anatomy=held_fixtures(fixtures, calibration).workspace(scene.anatomy),
+    )
+
+
 def start_configuration(scene: Scene, cdm: CDMModel, first_waypoint_cup: FloatArray) -> FloatArray:
     """A configuration whose model tip is on the first waypoint (inside every fixture).
 
     The workspace witness gives the shaft tilt, the CDM-base depth and the cable length; the roll
-    turns the bending plane towards the waypoint; the arm reaches that CDM-base pose by IK.
+    turns the bending plane towards the waypoint; the arm reaches that CDM-base pose by IK. A
+    waypoint outside ``scene.anatomy`` gets the witness's pose with its CDM base moved inside the
+    wall and the base sphere: the start stays inside the fixtures, the tip as near as they allow
+    along the shaft (the run then approaches the waypoint under the fixtures).
     """
     P = np.asarray(first_waypoint_cup, dtype=np.float64)
-    r = reach(P[None, :], cdm, scene.anatomy)
+    a = scene.anatomy
+    r = reach(P[None, :], cdm, a)
     tilt, depth, cable = float(r.tilt_rad[0]), float(r.depth_m[0]), float(r.cable_m[0])
+    if r.violation_m[0] > 0.0:
+        shallowest, deepest = a.wall_depth_m / np.cos(tilt), a.base_sphere_m
+        room = min(PREFERRED_MARGIN_M, max(deepest - shallowest, 0.0) / 2.0)
+        depth = float(np.clip(depth, shallowest + room, deepest - room))
     phi = float(np.arctan2(P[1], P[0]))
     s = np.array([np.sin(tilt) * np.cos(phi), np.sin(tilt) * np.sin(phi), np.cos(tilt)])
     radial = P - (P @ s) * s
@@ -247,7 +279,9 @@ def build_trial(
     q0 = (
         np.asarray(extra.q0, dtype=np.float64)
         if extra.q0 is not None
-        else start_configuration(scene, calib.cdm, waypoints_cup[0])
+        else start_configuration(
+            believed_scene(scene, calib, cfg.fixtures), calib.cdm, waypoints_cup[0]
+        )
     )
     world = SimWorld(
         kin_true,
@@ -260,7 +294,7 @@ def build_trial(
     # The controller and the supervisor know the simulated servo's lag (an assumption: a lab
     # measures its arm's; docs/simulator.md).
     lag = world.arm.servo_lag
-    fixtures = cfg.fixtures.tightened(calib.margins(cfg.fixtures.calibration_confidence))
+    fixtures = held_fixtures(cfg.fixtures, calib)
     controller = build_controller(
         kin,
         p_rcm=calib.p_rcm,

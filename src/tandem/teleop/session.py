@@ -48,7 +48,7 @@ from tandem.session import (
     hardware_runner,
     sim_calibration,
 )
-from tandem.sim.experiment import TrialParts, build_trial, start_configuration
+from tandem.sim.experiment import TrialParts, believed_scene, build_trial, start_configuration
 from tandem.sim.paths import check_reachable
 from tandem.teleop.goal import TeleopSource
 from tandem.teleop.guidance import Guidance, GuidanceObserver, GuidanceSettings
@@ -190,6 +190,7 @@ class TeleopSession(Session):
     ) -> TeleopSession:
         scene = scene_for(cfg)
         calibration = sim_calibration(cfg, scene, cdm)
+        settings = experiment_settings(cfg)
         t = cfg.teleop
         if t.start_mm is not None:
             start = np.asarray(t.start_mm, dtype=np.float64) * 1e-3
@@ -197,7 +198,8 @@ class TeleopSession(Session):
                 check_reachable(start[None, :], calibration.cdm, scene.anatomy)
             except InvalidInputError as exc:
                 raise InvalidInputError(f"teleop.start_mm = {list(t.start_mm)}: {exc}") from None
-            q0 = start_configuration(scene, calibration.cdm, start)
+            believed = believed_scene(scene, calibration, settings.fixtures)
+            q0 = start_configuration(believed, calibration.cdm, start)
         else:
             q0 = np.array(scene.q_home, dtype=np.float64)
             q0[6] = t.start_cable_mm * 1e-3
@@ -210,7 +212,6 @@ class TeleopSession(Session):
         kin = calibration.kinematics(scene.arm_name)
         start_cup = calibration.cup_from_base(kin.state(q0).p_tip[None, :])
         source = _source(cfg, device, calibration)
-        settings = experiment_settings(cfg)
         settings = dataclasses.replace(
             settings,
             step=dataclasses.replace(settings.step, tip_speed_mps=t.max_speed_mm_s * 1e-3),
