@@ -399,3 +399,35 @@ def test_a_calibrated_trial_starts_inside_the_fixtures_the_controller_holds(scen
     margins = {f.name: f.margin(state) for f in trial.controller.fixtures}
     assert margins["wall"] > 0.0, margins
     assert min(margins.values()) >= -1e-9, margins
+
+
+def test_past_the_fold_the_witness_keeps_room_where_either_bend_branch_has_it(scene, monkeypatch):
+    """Past the fold, the witness keeps room from the wall where either bend branch has it.
+
+    With the cable range past the fold (two cable lengths per radius) the branches are merged by
+    the same order as the tilts: a point that some branch and tilt reach with room from the wall
+    and the base sphere gets a witness with that room (they were once merged on violation alone,
+    keeping a first branch that sat on the wall).
+    """
+    from tandem.sim import workspace
+
+    cdm = default_cdm()
+    anatomy = dataclasses.replace(scene.anatomy, cable_range_m=(0.0, cdm.params.cable_max_m))
+    m = workspace.PREFERRED_MARGIN_M
+    rng = np.random.default_rng(7)
+    n = 6000
+    points = np.column_stack(
+        [rng.uniform(-0.02, 0.02, n), rng.uniform(-0.02, 0.02, n), rng.uniform(-0.005, 0.03, n)]
+    )
+    r = reach(points, cdm, anatomy)
+    shrunk = dataclasses.replace(
+        anatomy, wall_depth_m=anatomy.wall_depth_m + m, base_sphere_m=anatomy.base_sphere_m - m
+    )
+    monkeypatch.setattr(workspace, "PREFERRED_MARGIN_M", 0.0)
+    roomy = reach(points, cdm, shrunk).reachable  # some branch and tilt leave the room
+    ok = r.reachable & roomy
+    assert ok.sum() > 500
+    room = np.minimum(
+        r.depth_m * np.cos(r.tilt_rad) - anatomy.wall_depth_m, anatomy.base_sphere_m - r.depth_m
+    )
+    assert np.all(room[ok] >= m - 1e-9), points[ok][room[ok] < m - 1e-9]

@@ -52,7 +52,8 @@ def reach(points_cup: FloatArray, cdm: CDMModel, anatomy: Anatomy, n_tilt: int =
 
     Past about 134° of bend the tip's radial reach ``p_x`` shrinks again, so a radial distance
     has up to two cable lengths: the table of the model over the cable range is split where
-    ``p_x`` peaks, each monotone branch is inverted, and the better of the two is kept.
+    ``p_x`` peaks, each monotone branch is inverted, and the better of the two is kept (by the
+    same order as the tilts within a branch: least violation, then room, then least tilt).
     """
     P = np.atleast_2d(np.asarray(points_cup, dtype=np.float64))
     lo, hi = anatomy.cable_range_m
@@ -72,20 +73,23 @@ def reach(points_cup: FloatArray, cdm: CDMModel, anatomy: Anatomy, n_tilt: int =
     out = []
     for i in range(0, P.shape[0], _CHUNK):
         chunk = P[i : i + _CHUNK]
-        best = None
+        best: tuple[Reach, FloatArray] | None = None
         for bl, bx, bz in branches:
             if len(bl) < 2:
                 continue
-            r = _reach(chunk, bl, bx, bz, anatomy, n_tilt)
+            r, score = _reach(chunk, bl, bx, bz, anatomy, n_tilt)
             if best is None:
-                best = r
+                best = r, score
             else:
-                take = r.violation_m < best.violation_m
-                best = Reach(
-                    *(np.where(take, getattr(r, f), getattr(best, f)) for f in Reach.FIELDS)
+                take = score < best[1]
+                best = (
+                    Reach(
+                        *(np.where(take, getattr(r, f), getattr(best[0], f)) for f in Reach.FIELDS)
+                    ),
+                    np.where(take, score, best[1]),
                 )
         assert best is not None
-        out.append(best)
+        out.append(best[0])
     if not out:
         return Reach(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0))
     return Reach(*(np.concatenate([getattr(p, f) for p in out]) for f in Reach.FIELDS))
@@ -98,7 +102,8 @@ def _reach(
     pz_t: FloatArray,
     anatomy: Anatomy,
     n_tilt: int,
-) -> Reach:
+) -> tuple[Reach, FloatArray]:
+    """One branch's best tilt per point, and its score (lower is better; see below)."""
     r = np.hypot(P[:, 0], P[:, 1])
     tilts = np.linspace(-anatomy.theta_tol_rad, anatomy.theta_tol_rad, n_tilt)
     # s in the plane of z and P: s = (sin t cos φ, sin t sin φ, cos t)
@@ -117,12 +122,13 @@ def _reach(
     # PREFERRED_MARGIN_M from the wall and the base sphere first, then the one closest to the
     # entry axis (|tilt| < 1 rad orders within each class).
     tight = np.maximum(wall, sphere) > -PREFERRED_MARGIN_M
-    score = np.where(viol > 0.0, 1e3 + viol * 1e6, 10.0 * tight)
-    best = np.argmin(score + np.abs(tilts)[None, :], axis=1)
+    score = np.where(viol > 0.0, 1e3 + viol * 1e6, 10.0 * tight) + np.abs(tilts)[None, :]
+    best = np.argmin(score, axis=1)
     idx = np.arange(P.shape[0])
-    return Reach(
+    witness = Reach(
         violation_m=viol[idx, best],
         tilt_rad=tilts[best],
         cable_m=cable[idx, best],
         depth_m=depth[idx, best],
     )
+    return witness, score[idx, best]
