@@ -363,3 +363,23 @@ def test_a_simulated_tracker_slower_than_the_age_limit_is_refused():
         load_config(SIM_TOML, ["sim.tracker.rate_hz=4"])
     cfg = load_config(SIM_TOML, ["sim.tracker.latency_ms=150", "supervisor.tracker_max_age_s=0.5"])
     assert cfg.sim.tracker.latency_ms == 150
+
+
+@pytest.mark.parametrize(
+    ("overrides", "named"),
+    [
+        (["faults.arm_error_at_s=5"], ["faults.arm_error_at_s = 5.0"]),
+        (
+            ["sim.tracker.noise_rms_mm=0.1", "sim.truth.backlash_mm=1"],
+            ["sim.tracker.noise_rms_mm = 0.1", "sim.truth.backlash_mm = 1.0"],
+        ),
+    ],
+)
+def test_simulator_settings_with_real_devices_are_refused_naming_them(overrides, named):
+    """[faults] and [sim] in a lab configuration would be ignored: refused, each key named."""
+    assert load_config(LAB_TOML).devices.kinds()["arm"] == "ur_rtde"  # valid without them
+    with pytest.raises(ConfigError, match="would have no effect") as info:
+        load_config(LAB_TOML, overrides)
+    for key in named:
+        assert key in str(info.value)
+    assert load_config(SIM_TOML, overrides).faults is not None  # the simulator takes them

@@ -271,6 +271,15 @@ class RunConfig(Section):
                 f"most {MOST_WAIT_S['tracker_max_age_s']:g}): the supervisor would stop the run "
                 "as soon as it starts; a faster or less delayed tracker, or a longer age limit"
             )
+        if not simulated:
+            unused = _changed("faults", self.faults, FaultsSection()) + _changed(
+                "sim", self.sim, SimSection()
+            )
+            if unused:
+                raise ValueError(
+                    f"{', '.join(unused)} set with real devices: [faults] and [sim] describe only "
+                    "the simulator and would have no effect here; remove them"
+                )
         if not simulated and self.calibration.source != "files":
             raise ValueError(
                 f"calibration.source = {self.calibration.source!r} needs simulated devices; real "
@@ -286,3 +295,15 @@ class RunConfig(Section):
                     + ", ".join(f"calibration.{k}" for k in missing)
                 )
         return self
+
+
+def _changed(prefix: str, section: Section, default: Section) -> list[str]:
+    """The keys of ``section`` (dotted under ``prefix``) whose values differ from ``default``'s."""
+    out: list[str] = []
+    for name in type(section).model_fields:
+        value, base = getattr(section, name), getattr(default, name)
+        if isinstance(value, Section):
+            out += _changed(f"{prefix}.{name}", value, base)
+        elif value != base:
+            out.append(f"{prefix}.{name} = {value!r}")
+    return out
