@@ -131,6 +131,16 @@ def test_report_has_the_table_and_the_figures(tmp_path, scene):
     assert main(["report", str(tmp_path), "--out", str(tmp_path / "again.html")]) == 0
 
 
+def test_a_trial_stopped_before_its_first_waypoint_is_reported_and_its_json_kept(tmp_path):
+    """Nothing scored (the arm stops at once): the report shows dashes, the JSON is written."""
+    out, summary = tmp_path / "out", tmp_path / "summary.json"
+    argv = ["experiment", "--path", "paper2", "--set", "faults.arm_error_at_s=0"]
+    assert main([*argv, "--out", str(out), "--json", str(summary)]) == 1  # not a clean run
+    page = (out / "report.html").read_text()
+    assert "Mean Error (mm)" in page and "<td>—</td>" in page
+    assert summary.exists() and (out / "results.json").exists()
+
+
 def test_the_3d_figures_drawn_alongside_are_the_ones_drawn_here(
     tmp_path, scene, monkeypatch, capfd
 ):

@@ -326,13 +326,13 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         res = out_dir / "results.json"
         res.write_text(json.dumps(record, indent=2) + "\n")
         written.append(res)
-        if not args.no_figures and campaign.directories:
-            from tandem.report import write_report
-
-            written += write_report(campaign.directories, out_dir / "report.html")
-    if json_file is not None:
+    if json_file is not None:  # before the report: the record is kept whatever the report does
         json_file.write_text(json.dumps(record, indent=2) + "\n")
         written.append(json_file)
+    if out_dir is not None and not args.no_figures and campaign.directories:
+        from tandem.report import write_report
+
+        written += write_report(campaign.directories, out_dir / "report.html")
     for w in written:
         console.print(f"wrote {w}")
     if out_dir is not None and not args.no_figures and campaign.directories:

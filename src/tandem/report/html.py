@@ -97,7 +97,10 @@ def _trace_plots(
     ax.axhline(1.0, color="k", ls="--", lw=0.8)
     ax.set_xlabel("time since the first waypoint [s]")
     ax.set_ylabel("tracked error [mm]")
-    ax.legend(fontsize=7)
+    if any(t.size for _, t, _, _ in data):
+        ax.legend(fontsize=7)
+    else:
+        ax.set_title("no tracked error: no run reached its first waypoint")
     p = stem.with_name(stem.name + "-error-time.png")
     out["Error over time"] = (png(fig, p), p)
 
@@ -160,12 +163,19 @@ def _table_one(logs: list[RunLog]) -> str:
         head = "".join(f"<th>Trial {i + 1}</th>" for i in range(len(rs)))
         body = ""
         for label, key, fmt in TABLE_I_ROWS:
-            cells = "".join(f"<td>{fmt.format(r[key]) if key in r else '—'}</td>" for r in rs)
+            cells = "".join(f"<td>{_cell(fmt, r.get(key))}</td>" for r in rs)
             body += f"<tr><th>{html.escape(label)}</th>{cells}</tr>"
         parts.append(
             f"<h3>Path {html.escape(path)}</h3><table><tr><th></th>{head}</tr>{body}</table>"
         )
     return "".join(parts)
+
+
+def _cell(fmt: str, value: object) -> str:
+    """A table cell: the value formatted, or a dash where a trial has none (never scored)."""
+    if value is None or (isinstance(value, float) and not np.isfinite(value)):
+        return "—"
+    return fmt.format(value)
 
 
 def page(title: str, body: str) -> str:
