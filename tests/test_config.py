@@ -383,3 +383,18 @@ def test_simulator_settings_with_real_devices_are_refused_naming_them(overrides,
     for key in named:
         assert key in str(info.value)
     assert load_config(SIM_TOML, overrides).faults is not None  # the simulator takes them
+
+
+@pytest.mark.parametrize("cable_max_mm", ["18", "4.5"])
+def test_a_cable_range_up_to_the_models_own_end_is_accepted(short_path, cable_max_mm):
+    """18 mm is the stand-in model's 0.018 m: the cable limit in mm converts to it exactly.
+
+    (18 * 1e-3 is 0.018000000000000002, which the position limits once refused after the
+    configuration check had passed it.)
+    """
+    path = f"run.path={json.dumps(str(short_path))}"
+    cfg = load_config(SIM_TOML, [path, f"fixtures.cable_max_mm={cable_max_mm}"])
+    session = Session.open(cfg)
+    limits = next(f for f in session.runner.controller.fixtures if f.name == "position_limits")
+    assert limits.upper[6] == float(cable_max_mm) / 1000.0
+    session.close()

@@ -63,7 +63,7 @@ def fixture_settings(cfg: RunConfig) -> FixtureSettings:
         rcm_planes=f.rcm_planes,
         theta_tol_rad=float(np.deg2rad(f.axis_tolerance_deg)),
         wall_depth_m=f.wall_depth_mm * 1e-3,
-        cable_range_m=(f.cable_min_mm * 1e-3, f.cable_max_mm * 1e-3),
+        cable_range_m=cable_range_m(cfg),
         cable_speed_mps=f.cable_speed_mm_s * 1e-3,
         arm_speed_scale=f.arm_speed_scale,
     )
@@ -147,13 +147,18 @@ def scene_for(cfg: RunConfig) -> Scene:
     return dataclasses.replace(default_scene(), anatomy=anatomy_for(cfg))
 
 
+def cable_range_m(cfg: RunConfig) -> tuple[float, float]:
+    """The configured cable range [m]; divided, so that 18 mm is the model's 0.018 m exactly."""
+    return cfg.fixtures.cable_min_mm / 1000.0, cfg.fixtures.cable_max_mm / 1000.0
+
+
 def load_cdm(cfg: RunConfig) -> CDMModel:
     """The controller's CDM model: the shipped stand-in or a parameter file."""
     name = cfg.calibration.cdm
     model = default_cdm() if name == "standin" else CDMModel(_load_cdm_file(name))
     p = model.params
-    lo, hi = cfg.fixtures.cable_min_mm * 1e-3, cfg.fixtures.cable_max_mm * 1e-3
-    if lo < p.cable_min_m - 1e-12 or hi > p.cable_max_m + 1e-12:
+    lo, hi = cable_range_m(cfg)
+    if lo < p.cable_min_m or hi > p.cable_max_m:  # the same test as the cable's position limits
         raise InvalidInputError(
             f"fixtures.cable_min_mm..cable_max_mm = {cfg.fixtures.cable_min_mm:g}.."
             f"{cfg.fixtures.cable_max_mm:g} mm lies outside the CDM model's valid range "

@@ -202,7 +202,7 @@ class TeleopSession(Session):
             q0 = start_configuration(believed, calibration.cdm, start)
         else:
             q0 = np.array(scene.q_home, dtype=np.float64)
-            q0[6] = t.start_cable_mm * 1e-3
+            q0[6] = t.start_cable_mm / 1000.0  # divided: the limit in mm is the limit in m
             lo, hi = cfg.fixtures.cable_min_mm, cfg.fixtures.cable_max_mm
             if not lo <= t.start_cable_mm <= hi:
                 raise InvalidInputError(
