@@ -398,3 +398,18 @@ def test_a_cable_range_up_to_the_models_own_end_is_accepted(short_path, cable_ma
     limits = next(f for f in session.runner.controller.fixtures if f.name == "position_limits")
     assert limits.upper[6] == float(cable_max_mm) / 1000.0
     session.close()
+
+
+@pytest.mark.parametrize(
+    ("value", "words"),
+    [
+        ("[]", "teleop.sample_fractions = []: List should have at least 1 item"),
+        ("[0.5, 1.5]", "teleop.sample_fractions[1] = 1.5: Input should be less than or equal to 1"),
+        ("[0]", "teleop.sample_fractions[0] = 0: Input should be greater than 0"),
+    ],
+)
+def test_lesion_sample_fractions_are_checked_naming_the_item(value, words):
+    """An empty list (once a traceback in the teleop session) or a fraction outside (0, 1]."""
+    with pytest.raises(ConfigError) as info:
+        load_config(SIM_TOML, [f"teleop.sample_fractions={value}"])
+    assert words in str(info.value)

@@ -43,8 +43,12 @@ def _walk(loc: Sequence[int | str]) -> tuple[list[str], list[type[BaseModel]]]:
     """The key path of an error location (union tags dropped) and the models at its end."""
     keys: list[str] = []
     models: list[type[BaseModel]] = [RunConfig]
-    for part in loc:
-        part = str(part)
+    for index in loc:
+        if isinstance(index, int) and keys:  # an item of a list: key[i]
+            keys[-1] += f"[{index}]"
+            models = []
+            continue
+        part = str(index)
         fields = {name: f for m in models for name, f in m.model_fields.items()}
         if part in fields:
             keys.append(part)

@@ -7,7 +7,7 @@ deg, Hz, s); :mod:`tandem.config.build` converts to the SI settings of the libra
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import Field, model_validator
 
@@ -168,9 +168,10 @@ class TeleopSection(Section):
             "stand-in model over 0-5 mm of cable, play included; docs/simulator.md)"
         ),
     )
-    sample_fractions: list[float] = Field(
+    sample_fractions: list[Annotated[float, Field(gt=0, le=1)]] = Field(
         default_factory=lambda: [0.5, 0.75, 1.0],
-        description="points along the CDM kept inside the lesion (fractions of its length)",
+        min_length=1,
+        description="points along the CDM kept inside the lesion (fractions of its length, (0, 1])",
     )
     reach_mm: float = Field(
         3.5, gt=0, le=10, description="coverage: wall within this of the tip centre counts"
