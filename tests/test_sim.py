@@ -431,3 +431,27 @@ def test_past_the_fold_the_witness_keeps_room_where_either_bend_branch_has_it(sc
         r.depth_m * np.cos(r.tilt_rad) - anatomy.wall_depth_m, anatomy.base_sphere_m - r.depth_m
     )
     assert np.all(room[ok] >= m - 1e-9), points[ok][room[ok] < m - 1e-9]
+
+
+def test_violations_are_judged_from_the_first_tick_not_the_first_waypoint(scene):
+    """A calibration 10 mm off: the true shaft lies outside the hole from the start.
+
+    The first waypoint lies out of reach, so the run never gets there and no error is scored;
+    the violations on true geometry must still be counted (they once were judged only from the first waypoint, and such
+    a run reported none).
+    """
+    from tandem.kinematics.transforms import make_transform
+    from tandem.sim.experiment import build_trial, true_calibration
+
+    cdm = default_cdm()
+    shifted = np.array(scene.T_base_cup) @ make_transform(np.eye(3), [0.010, 0.0, 0.0])
+    calibration = dataclasses.replace(true_calibration(scene, cdm), T_base_cup=shifted)
+    wp = np.array([[0.0, 0.0, 0.060], [0.0, 0.0, 0.061]])  # deeper than the CDM reaches
+    assert not reach(wp, cdm, scene.anatomy).reachable.any()
+    trial = build_trial(wp, seed=0, scene=scene, calibration=calibration)
+    trial.runner.time_limit_s = 1.0
+    outcome = trial.runner.run()
+    assert outcome.waypoints_reached == 0 and not trial.scorer.tracked.scored
+    kinds = trial.scorer.violation_kinds
+    assert kinds["rcm"] == outcome.ticks, kinds  # every tick, the approach included
+    assert trial.scorer.min_margins["rcm_mm"] < -5.0

@@ -5,6 +5,9 @@ It counts, from the moment the first waypoint is reached (as the paper scores a 
 * the tracked error as the paper measures it — every new, visible tracker frame of the marker,
   its distance to the path (in the cup as the system believes it lies);
 * the true error — the true tip at every tick, its distance to the path in the true cup;
+
+and from the first tick (the approach to the first waypoint moves the robot too):
+
 * constraint violations on true geometry — the paper's fixtures at the true setup, each tick, by
   their true margins, and the true joint and cable speeds against the velocity limits;
 * fixture activity — per fixture, the ticks on which it had an active row, and its smallest true
@@ -43,7 +46,7 @@ BATCH_TICKS = 1024
 class TrialScorer:
     """Runner observer that scores a simulated trial on the world's true state.
 
-    Each scored tick records the true joints, CDM base, shaft axis and speeds; the fixtures with a
+    Each tick records the true joints, CDM base, shaft axis and speeds; the fixtures with a
     batched margin (:mod:`tandem.sim.true_margins`: the paper's RCM, cone, wall and limits) judge
     them every :data:`BATCH_TICKS` ticks and at the end, any other fixture judges each tick on
     :attr:`SimWorld.true_state`, and a lesion on the true CDM's own points at its sample fractions
@@ -55,7 +58,8 @@ class TrialScorer:
         world: the simulated setup (its true state is read here, never by the controller).
         judge: the paper's fixtures at the true geometry.
         T_base_cup_true: the true cup frame.
-        from_start: score from the first tick (teleoperation has no first waypoint).
+        from_start: score the errors from the first tick (teleoperation has no first
+            waypoint); violations and fixture activity are always judged from the first tick.
 
     """
 
@@ -100,8 +104,6 @@ class TrialScorer:
         self.tracked.on_tick(tick)
         world = self.world
         self.true_tip_cup = self._R_cb @ world.true_tip_base() + self._t_cb
-        if not self.tracked.scored:
-            return
         arm = world.arm
         self._q_arm.append(arm.q)
         self._cable.append(world.cable.position)
@@ -121,13 +123,15 @@ class TrialScorer:
                 self._record(f.name, f.named_margins(st_true, margin))
         if len(self._T) >= BATCH_TICKS:
             self._judge_batch()
+        for name in tick.active:
+            if name in self.active_ticks:
+                self.active_ticks[name] += 1
+        if not self.tracked.scored:
+            return
         result = tick.step.result
         if tick.step.status.moves:
             self.iterations.append(result.iterations)
             self.solve_times.append(result.solve_time_s)
-        for name in tick.active:
-            if name in self.active_ticks:
-                self.active_ticks[name] += 1
         self.true_tips.append(self.true_tip_cup)
 
     def on_end(self, outcome: RunOutcome) -> None:
@@ -137,7 +141,7 @@ class TrialScorer:
 
     @property
     def violation_kinds(self) -> dict[str, int]:
-        """Per fixture, the scored ticks on which the true state violated it."""
+        """Per fixture, the ticks (from the first) on which the true state violated it."""
         self._judge_batch()
         return self._violations
 
