@@ -327,3 +327,30 @@ def test_cdm_fit_switches_form_past_the_fold():
     assert fit.rms_m < 1.5 * 0.00035
     near = fit_cdm(*cdm_samples(np.random.default_rng(1)))
     assert near.params.form.value == "paper"
+
+
+def test_a_handeye_fit_of_mispaired_poses_is_warned_about(scene, tmp_path, capsys):
+    """Tracker rows shifted by one against the robot's: a bad fit, warned on stderr (exit 0).
+
+    A good fit of the same poses gives no warning.
+    """
+    import io
+
+    from rich.console import Console
+
+    A, B = handeye_poses(scene, np.random.default_rng(4))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        good = hand_eye(A, B)
+    assert good.rms_m < 1e-3
+    shifted = np.roll(B, 1, axis=0)
+    with pytest.warns(PoorFitWarning, match=r"hand-eye calibration \(shah\): RMS residual"):
+        hand_eye(A, shifted)
+    robot, tracker = tmp_path / "robot.csv", tmp_path / "tracker.csv"
+    write_poses_csv(robot, A)
+    write_poses_csv(tracker, shifted)
+    argv = ["calibrate", "handeye", "--robot", str(robot), "--tracker", str(tracker)]
+    assert main(argv, console=Console(file=io.StringIO())) == 0
+    assert "a bad fit (are row i of the robot and tracker files the same pose" in " ".join(
+        capsys.readouterr().err.split()
+    )

@@ -8,11 +8,14 @@ A jig seated in the CDM channel is tracked while the robot moves through poses. 
 gives ``X = T_flange_jig`` (the paper's F_Base, up to the jig's offset along the CDM) and
 ``Y = T_ref_base`` (F_TR). OpenCV's closed-form solvers give a first estimate; a nonlinear least
 squares over all poses (scipy) refines both, weighting position and rotation residuals by their
-own scatter.
+own scatter. A fit whose RMS residual exceeds :data:`RMS_WARNING_M` or :data:`RMS_WARNING_RAD`
+raises a :class:`~tandem.calibration.exceptions.PoorFitWarning` (mispaired rows, a jig that
+slipped, poses in the wrong unit).
 """
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from enum import Enum
 
@@ -20,11 +23,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tandem._validate import parse_enum
-from tandem.calibration.exceptions import CalibrationInputError
+from tandem.calibration.exceptions import CalibrationInputError, PoorFitWarning
 from tandem.kinematics.transforms import invert, rotation_log, scipy_rotation
 
 FloatArray = NDArray[np.float64]
 MIN_POSES = 3
+
+#: RMS residuals above these [m, rad] mean a bad fit: a tracked jig on a UR5 (tracker noise
+#: ~0.25 mm, arm repeatability ~0.1 mm) fits within a few tenths of a millimetre and degree.
+RMS_WARNING_M = 0.002
+RMS_WARNING_RAD = float(np.deg2rad(1.0))
 
 
 class HandEyeMethod(Enum):
@@ -200,11 +208,22 @@ def hand_eye(
             sol = least_squares(residual, _pack(X, Y), method="lm", x_scale="jac")
             X, Y = _unpack(sol.x)
     dp, dr = _errors(A, B, X, Y)
+    rms_m = float(np.sqrt(np.mean(np.sum(dp**2, axis=1))))
+    rms_rad = float(np.sqrt(np.mean(np.sum(dr**2, axis=1))))
+    if rms_m > RMS_WARNING_M or rms_rad > RMS_WARNING_RAD:
+        warnings.warn(
+            f"hand-eye calibration ({method.value}): RMS residual {rms_m * 1e3:.3g} mm and "
+            f"{np.rad2deg(rms_rad):.3g} deg, above {RMS_WARNING_M * 1e3:g} mm or "
+            f"{np.rad2deg(RMS_WARNING_RAD):g} deg: a bad fit (are row i of the robot and tracker "
+            "files the same pose, did the jig slip, are both in mm?); check the poses",
+            PoorFitWarning,
+            stacklevel=2,
+        )
     return HandEyeResult(
         T_flange_jig=X,
         T_ref_base=Y,
-        rms_m=float(np.sqrt(np.mean(np.sum(dp**2, axis=1)))),
-        rms_rad=float(np.sqrt(np.mean(np.sum(dr**2, axis=1)))),
+        rms_m=rms_m,
+        rms_rad=rms_rad,
         n_poses=int(A.shape[0]),
         method=method,
         refined=refine,

@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tandem._validate import parse_enum
-from tandem.calibration.exceptions import CalibrationInputError
+from tandem.calibration.exceptions import CalibrationInputError, PoorFitWarning
 
 FloatArray = NDArray[np.float64]
 MIN_POSES = 3
@@ -36,10 +36,6 @@ _NOT_CONSTRAINED = (
     "pivot poses do not constrain the pivot: the tool must be pivoted about at least two "
     "different axes (the poses' rotations are (nearly) about a single axis, or the same)"
 )
-
-
-class PoorFitWarning(UserWarning):
-    """A calibration fitted its data badly (large residuals); the message says how badly."""
 
 
 def _rank_deficient(sv: NDArray[np.floating[Any]]) -> bool:

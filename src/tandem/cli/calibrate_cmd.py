@@ -4,16 +4,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import warnings
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any
 
 import numpy as np
 from rich.console import Console
-from rich.markup import escape
 from rich.table import Table
 
-from tandem.cli.common import non_negative_int, output_dir, output_file
+from tandem.cli.common import non_negative_int, output_dir, output_file, warnings_shown
 from tandem.errors import InvalidInputError
 
 EXIT_STATUS = (
@@ -160,22 +158,7 @@ def run_calibrate_command(
     args: argparse.Namespace, console: Console, err: Console | None = None
 ) -> int:
     """Dispatch to the calibration; warnings go to ``err`` (stderr) as they are raised."""
-    err = err or Console(stderr=True)
-
-    def show(
-        message: Warning | str,
-        category: type[Warning],
-        filename: str,
-        lineno: int,
-        file: TextIO | None = None,
-        line: str | None = None,
-    ) -> None:
-        del category, filename, lineno, file, line
-        err.print(f"[yellow]warning:[/] {escape(str(message))}", highlight=False)
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("always")
-        warnings.showwarning = show
+    with warnings_shown(err or Console(stderr=True), every=True):
         return _run(args, console)
 
 

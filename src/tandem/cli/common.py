@@ -5,10 +5,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
+
+from rich.console import Console
+from rich.markup import escape
 
 from tandem.errors import InvalidInputError, TandemError
 
@@ -170,3 +174,28 @@ def exit_status(summary: dict[str, Any]) -> int:
     if summary["status"] == "interrupted":
         return 130
     return 1
+
+
+@contextmanager
+def warnings_shown(err: Console, *, every: bool = False) -> Iterator[None]:
+    """Warnings raised meanwhile print as ``warning: ...`` lines on ``err`` (stderr).
+
+    ``every``: each one, not only the first from its place (the default filters otherwise).
+    """
+
+    def show(
+        message: Warning | str,
+        category: type[Warning],
+        filename: str,
+        lineno: int,
+        file: TextIO | None = None,
+        line: str | None = None,
+    ) -> None:
+        del category, filename, lineno, file, line
+        err.print(f"[yellow]warning:[/] {escape(str(message))}", highlight=False)
+
+    with warnings.catch_warnings():
+        if every:
+            warnings.simplefilter("always")
+        warnings.showwarning = show
+        yield

@@ -14,6 +14,7 @@ from rich.console import Console
 from rich.markup import escape
 
 from tandem import __version__
+from tandem.cli.common import warnings_shown
 from tandem.errors import TandemError
 
 EXIT_BAD_INPUT = 2
@@ -106,7 +107,8 @@ def main(argv: Sequence[str] | None = None, console: Console | None = None) -> i
     console = console or Console()
     err = Console(stderr=True)
     try:
-        return _dispatch(args, console)
+        with warnings_shown(err):
+            return _dispatch(args, console)
     except TandemError as exc:
         err.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False)
         return EXIT_BAD_INPUT
