@@ -308,9 +308,9 @@ def test_check_on_sim_toml_prints_the_table_and_moves_nothing(capsys):
     assert "tandem run --check (nothing moved)" in out
     for row in ("devices.arm (sim)", "devices.cable (sim)", "devices.tracker (sim)"):
         assert row in out
-    for row in ("fixture rcm", "fixture axis_cone", "fixture wall", "path paper2"):
+    for row in ("fixture rcm", "fixture axis_cone", "fixture wall", "tracked tip", "path paper2"):
         assert row in out
-    assert "OUTSIDE" not in out and "FAILED" not in out
+    assert "OUTSIDE" not in out and "FAILED" not in out and "DISAGREES" not in out
     session = Session.open(load_config(SIM_TOML))
     try:
         world = session.trial.world
@@ -320,6 +320,29 @@ def test_check_on_sim_toml_prints_the_table_and_moves_nothing(capsys):
         assert ("devices.tracker (sim)", "ok", "frame 3, tip visible") in rows
         assert np.array_equal(world.true_q(), q0)
         assert np.array_equal(world.arm.qd, np.zeros(6))
+    finally:
+        session.close()
+
+
+def test_check_flags_a_tracked_tip_far_from_the_model_tip():
+    """A hand-eye calibration 10 mm off (F_TR): --check's tracked tip disagrees, and fails."""
+    import dataclasses
+
+    from tandem.kinematics.transforms import make_transform
+
+    session = Session.open(load_config(SIM_TOML))
+    try:
+        rows, ok = session.check()
+        tip = next(r for r in rows if r[0] == "tracked tip")
+        assert ok and tip[1] == "ok"
+        shift = make_transform(np.eye(3), [0.0, 0.010, 0.0])
+        off = session.calibration.T_base_ref @ shift
+        session.calibration = dataclasses.replace(session.calibration, T_base_ref=off)
+        rows, ok = session.check()
+        tip = next(r for r in rows if r[0] == "tracked tip")
+        assert not ok and tip[1] == "DISAGREES"
+        assert 8.0 < float(tip[2].split()[0]) < 12.0  # 10 mm, less the model's own error
+        assert "check the hand-eye calibration" in tip[2]
     finally:
         session.close()
 

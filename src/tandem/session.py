@@ -58,6 +58,10 @@ FloatArray = NDArray[np.float64]
 
 #: How far outside a hard fixture the start pose may lie [m, rad] (encoder and rounding noise).
 START_POSE_TOLERANCE = 1e-5
+#: ``--check``: the tracked tip marker may lie this far from the model's tip [m]. The CDM model's
+#: own error (about 1.5 mm at full bend, docs/simulator.md) and a good calibration's (tenths of a
+#: millimetre) stay well inside; a mispaired or wrong-unit hand-eye calibration is far outside.
+CHECK_TIP_AGREEMENT_M = 0.003
 #: The configuration keys that set each of the paper's fixtures.
 _FIXTURE_KEYS = {
     "position_limits": "fixtures.cable_min_mm, fixtures.cable_max_mm and the arm's joint limits",
@@ -175,9 +179,13 @@ class Session:
                 (f"devices.cable ({kinds['cable']})", "ok", f"cable {cable.length_m * 1e3:.3f} mm")
             )
             q = np.concatenate([arm.q, [cable.length_m]])
+            tracked: FloatArray | None = None  # the tracked tip marker in the base frame [m]
             if dev.tracker is not None:
                 frame = dev.tracker.read()
                 tip = frame.tool(TIP_TOOL)
+                if tip.visible:
+                    T = self.calibration.T_base_ref @ tip.T_ref_tool
+                    tracked = np.asarray(T[:3, 3], dtype=np.float64)
                 detail = f"frame {frame.frame}, tip {'visible' if tip.visible else 'NOT visible'}"
                 rows.append((f"devices.tracker ({kinds['tracker']})", "ok", detail))
         except DeviceError as exc:
@@ -207,6 +215,20 @@ class Session:
             shown = ", ".join(f"{k} {v:.3f}" for k, v in margins.items())
             rows.append((f"fixture {f.name}", "ok" if not bad else "OUTSIDE", shown))
             ok &= not bad
+        if tracked is not None:
+            gap = float(np.linalg.norm(tracked - state.p_tip))
+            agrees = gap <= CHECK_TIP_AGREEMENT_M
+            rows.append(
+                (
+                    "tracked tip",
+                    "ok" if agrees else "DISAGREES",
+                    f"{gap * 1e3:.2f} mm from the model tip (at most "
+                    f"{CHECK_TIP_AGREEMENT_M * 1e3:g} mm"
+                    + ("" if agrees else "; check the hand-eye calibration and the tip tool")
+                    + ")",
+                )
+            )
+            ok &= agrees
         first = cal.base_from_cup(self.waypoints_cup[:1])[0]
         rows.append(
             (
