@@ -57,3 +57,34 @@ def test_a_setting_of_arm_b_that_cannot_run_is_refused_before_arm_a_runs(
     assert code == 2
     assert not out.exists()
     assert "cable 0-0.5 mm" in capsys.readouterr().err  # the allowed range, as configured
+
+
+@pytest.mark.parametrize(
+    ("argv", "words"),
+    [
+        (["--jacobian", "adaptive"], "controller.jacobian is set for both arms"),
+        (["--seed", "3", "--a", "run.seed=5", "--b", "run.seed=6"], "run.seed is set for both"),
+        (["--a", "run.path='paper2'", "--b", "controller.kp=0.5"], "run.path is set for both"),
+        (["--set", "calibration.source='simulated'"], "true calibration"),
+    ],
+)
+def test_a_setting_an_arm_would_silently_override_is_refused(tmp_path, capsys, argv, words):
+    """A setting an arm would silently override, or a calibration compare never runs: exit 2.
+
+    A shared option that an arm sets too (or its default does) is named in both places, before
+    anything runs.
+    """
+    out = tmp_path / "cmp"
+    assert main(["compare", "--path", SHORT, *argv, "--out", str(out)]) == 2
+    assert words in " ".join(capsys.readouterr().err.split())
+    assert not out.exists()
+
+
+def test_each_arm_runs_its_own_configured_seed(tmp_path: Path) -> None:
+    """--a run.seed=5 --b run.seed=6 without --seed: the arms run seeds 5 and 6 (both once ran 0)."""
+    js = tmp_path / "cmp.json"
+    argv = ["compare", "--path", SHORT, "--a", "run.seed=5", "--b", "run.seed=6"]
+    assert main([*argv, "--json", str(js)]) == 0
+    arms = json.loads(js.read_text())["arms"]
+    assert [t["seed"] for t in arms["A"]["trials"]] == [5]
+    assert [t["seed"] for t in arms["B"]["trials"]] == [6]

@@ -436,3 +436,14 @@ def test_lesion_sample_fractions_are_checked_naming_the_item(value, words):
     with pytest.raises(ConfigError) as info:
         load_config(SIM_TOML, [f"teleop.sample_fractions={value}"])
     assert words in str(info.value)
+
+
+def test_experiment_takes_its_seed_from_the_configuration_unless_given(tmp_path, short_path):
+    """run.seed = 3 in --config: the trial runs seed 3 (it once ran 0); --seed 4 wins."""
+    cfg = tmp_path / "my.toml"
+    cfg.write_text(f"[run]\nseed = 3\npath = {json.dumps(str(short_path))}\n")
+    for extra, seed in (([], 3), (["--seed", "4"], 4)):
+        js = tmp_path / f"r{seed}.json"
+        argv = ["experiment", "--config", str(cfg), "--json", str(js), *extra]
+        assert main(argv, console=Console(file=io.StringIO())) == 0
+        assert [t["seed"] for t in json.loads(js.read_text())["trials"]] == [seed]

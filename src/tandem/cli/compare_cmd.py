@@ -53,7 +53,12 @@ def add_parser(sub: Any) -> None:
         "--path", help="paper1, paper2, wide1, stress-*, or a CSV file (default paper1)"
     )
     cp.add_argument("--trials", type=int, help="trials of the path (default: 1)")
-    cp.add_argument("--seed", type=non_negative_int, default=0, help="first seed (default: 0)")
+    cp.add_argument(
+        "--seed",
+        type=non_negative_int,
+        default=None,
+        help="first seed (default: the configuration's run.seed, 0 without one)",
+    )
     cp.add_argument("--config", help="a run configuration (TOML) whose settings both arms use")
     cp.add_argument(
         "--a", action="append", default=None, metavar="KEY=VALUE", help="a setting of arm A"
@@ -68,6 +73,30 @@ def add_parser(sub: Any) -> None:
 
 def _label(items: list[str]) -> str:
     return ", ".join(i.replace("'", "").replace('"', "") for i in items)
+
+
+def _refuse_conflicts(
+    args: argparse.Namespace, common: list[str], arms: dict[str, list[str]]
+) -> None:
+    """A key both arms' shared options set and an arm sets too would be silently overridden."""
+    from tandem.config.loading import parse_override
+
+    shared = {".".join(parse_override(item)[0]): item for item in common}
+    if args.path is not None:
+        shared["run.path"] = f"--path {args.path}"
+    if args.seed is not None:
+        shared["run.seed"] = f"--seed {args.seed}"
+    for k, items in arms.items():
+        for item in items:
+            key = ".".join(parse_override(item)[0])
+            if key in shared:
+                flag = f"--{k.lower()}"
+                given = flag if getattr(args, k.lower()) is not None else f"{flag}'s default"
+                raise InvalidInputError(
+                    f"{key} is set for both arms ({_label([shared[key]])}) and for arm {k} "
+                    f"({given} {_label([item])}); set it in one place: per arm with --a/--b, or "
+                    "for both with the run options"
+                )
 
 
 def run_compare_command(args: argparse.Namespace, console: Console) -> int:
@@ -90,10 +119,17 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     if arms["A"] == arms["B"]:
         raise InvalidInputError(f"--a and --b are the same settings ({_label(arms['A'])})")
     common = run_overrides(args)
+    _refuse_conflicts(args, common, arms)
     configs = {k: load_config(args.config, common + v) for k, v in arms.items()}
     for k, cfg in configs.items():
         if not cfg.devices.simulated or cfg.calibration.source == "files":
             raise InvalidInputError(f"arm {k}: tandem compare runs on the simulator")
+        if cfg.calibration.source != "truth":
+            raise InvalidInputError(
+                f"arm {k}: calibration.source = {cfg.calibration.source!r}: tandem compare runs "
+                "both arms on the simulator's true calibration; for a calibrated run use tandem "
+                "experiment --calibrated with each setting"
+            )
     labels = {k: f"{k}: {_label(v)}" for k, v in arms.items()}
     results: dict[str, Any] = {}
     dirs: dict[str, list[Path]] = {}
@@ -106,7 +142,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
             paper=args.paper,
             path=args.path or cfg.run.path,
             trials=args.trials if args.trials is not None else 1,
-            seed=args.seed,
+            seed=args.seed if args.seed is not None else cfg.run.seed,
             cdm=cdm,
             scene=scene,
         )

@@ -56,8 +56,9 @@ def add_parser(sub: Any) -> None:
     ex.add_argument(
         "--seed",
         type=non_negative_int,
-        default=0,
-        help="seed of the first trial; each next trial adds 1 (default: 0)",
+        default=None,
+        help="seed of the first trial; each next trial adds 1 (default: the configuration's "
+        "run.seed, 0 without one)",
     )
     ex.add_argument("--config", help="a run configuration (TOML) whose settings to use")
     ex.add_argument(
@@ -215,11 +216,12 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     scene = scene_for(cfg)
     cdm = load_cdm(cfg)
     settings = experiment_settings(cfg)
+    seed = args.seed if args.seed is not None else cfg.run.seed
     specs = plan(
         paper=args.paper,
         path=args.path or cfg.run.path,
         trials=args.trials if args.trials is not None else 1,
-        seed=args.seed,
+        seed=seed,
         cdm=cdm,
         scene=scene,
     )
@@ -236,8 +238,8 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         from tandem.config.build import calibration_data
         from tandem.sim.calibrated import calibrate_setup
 
-        seed = cfg.calibration.seed if cfg.calibration.seed is not None else args.seed
-        setup = calibrate_setup(scene, seed=seed, data=calibration_data(cfg))
+        calib_seed = cfg.calibration.seed if cfg.calibration.seed is not None else seed
+        setup = calibrate_setup(scene, seed=calib_seed, data=calibration_data(cfg))
         calibration = setup.calibration
         calib_record = setup.summary()
         t = Table(title="Calibration in the simulator (errors against the truth)")
