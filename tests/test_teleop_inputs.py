@@ -1144,3 +1144,14 @@ def test_importing_teleop_loads_no_device_library() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+@pytest.mark.parametrize("option", [["--tip-speed-mm-s", "5"], ["--tracking", "path"]])
+def test_teleop_has_no_path_following_options(capsys, option):
+    """--tip-speed-mm-s and --tracking did nothing in teleoperation: they are not its options."""
+    from tandem.cli.main import main
+
+    with pytest.raises(SystemExit) as info:
+        main(["teleop", "--input", "keyboard", *option])
+    assert info.value.code == 2
+    assert f"unrecognized arguments: {' '.join(option)}" in capsys.readouterr().err

@@ -41,8 +41,12 @@ def non_negative_int(text: str) -> int:
     return value
 
 
-def add_run_options(p: argparse.ArgumentParser) -> None:
-    """The options every run command takes (each is a config key; ``--set`` reaches any key)."""
+def add_run_options(p: argparse.ArgumentParser, *, follows_paths: bool = True) -> None:
+    """The options every run command takes (each is a config key; ``--set`` reaches any key).
+
+    ``follows_paths=False`` (teleoperation) leaves out those of path following: --tracking and
+    --tip-speed-mm-s (the operator's speed is capped by ``teleop.max_speed_mm_s``).
+    """
     g = p.add_argument_group("controller and run settings")
     g.add_argument(
         "--controller",
@@ -56,19 +60,20 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
         help="the CDM Jacobian: the fitted model (static, the paper's) or updated online from "
         "the tracker (adaptive) (default: static) [controller.jacobian]",
     )
-    g.add_argument(
-        "--tracking",
-        choices=("auto", "waypoint", "path"),
-        help="follow the path by heading for the next waypoint (the paper's) or by tracking the "
-        "path's closest point and tangent; auto: waypoint with the static Jacobian, path with "
-        "the adaptive one (default: auto) [controller.tracking]",
-    )
-    g.add_argument(
-        "--tip-speed-mm-s",
-        type=float,
-        metavar="V",
-        help="tip speed limit in mm/s (default: 0.5, the paper's) [controller.tip_speed_mm_s]",
-    )
+    if follows_paths:
+        g.add_argument(
+            "--tracking",
+            choices=("auto", "waypoint", "path"),
+            help="follow the path by heading for the next waypoint (the paper's) or by tracking "
+            "the path's closest point and tangent; auto: waypoint with the static Jacobian, path "
+            "with the adaptive one (default: auto) [controller.tracking]",
+        )
+        g.add_argument(
+            "--tip-speed-mm-s",
+            type=float,
+            metavar="V",
+            help="tip speed limit in mm/s (default: 0.5, the paper's) [controller.tip_speed_mm_s]",
+        )
     g.add_argument(
         "--cable-max-mm",
         type=float,
@@ -92,10 +97,11 @@ def run_overrides(args: argparse.Namespace) -> list[str]:
         out.append(f"controller.mode='{args.controller}'")
     if args.jacobian is not None:
         out.append(f"controller.jacobian='{args.jacobian}'")
-    if args.tracking is not None:
-        out.append(f"controller.tracking='{args.tracking}'")
-    if args.tip_speed_mm_s is not None:
-        out.append(f"controller.tip_speed_mm_s={args.tip_speed_mm_s!r}")
+    tracking, tip_speed = getattr(args, "tracking", None), getattr(args, "tip_speed_mm_s", None)
+    if tracking is not None:
+        out.append(f"controller.tracking='{tracking}'")
+    if tip_speed is not None:
+        out.append(f"controller.tip_speed_mm_s={tip_speed!r}")
     if args.cable_max_mm is not None:
         out.append(f"fixtures.cable_max_mm={args.cable_max_mm!r}")
     return out + list(args.set)

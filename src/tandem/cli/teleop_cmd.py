@@ -86,7 +86,7 @@ def add_parser(sub: Any) -> None:
         help="stop after this long [teleop.time_limit_s] (default: a script's length + 30 s, "
         "else none)",
     )
-    add_run_options(tp)
+    add_run_options(tp, follows_paths=False)
 
 
 def _overrides(args: argparse.Namespace) -> list[str]:
