@@ -353,6 +353,28 @@ def test_a_rerun_runs_only_the_missing_trials(tmp_path, tiny_csv):
     assert EXECUTED == []
 
 
+def test_a_path_file_whose_waypoints_changed_is_run_again(tmp_path):
+    """The same file name with other waypoints: new trial ids, and a rerun runs them.
+
+    The records of the old waypoints are not reused (the rerun once said "nothing to run").
+    """
+    path = tmp_path / "p.csv"
+    save_path_csv(path, paper_path("paper2", default_cdm())[:4])
+    f = write(tmp_path, f'paths = ["{path}"]\nseeds = [0, 1]\n')
+    out = tmp_path / "out"
+    EXECUTED.clear()
+    first = run_sweep(load_sweep(f), out, backend=Backend.SERIAL, fn=counting_trial, report=False)
+    assert len(first.ran) == 2
+    EXECUTED.clear()
+    run_sweep(load_sweep(f), out, backend=Backend.SERIAL, fn=counting_trial, report=False)
+    assert EXECUTED == []  # unchanged: nothing to run
+    save_path_csv(path, paper_path("paper2", default_cdm())[2:6])
+    again = load_sweep(f)
+    assert not {t.trial_id for t in again.trials} & set(first.ran)
+    run_sweep(again, out, backend=Backend.SERIAL, fn=counting_trial, report=False)
+    assert sorted(EXECUTED) == sorted(t.trial_id for t in again.trials)
+
+
 def test_a_sweep_run_with_set_records_it_and_counts_the_trials_it_left_aside(tmp_path, tiny_csv):
     """--set is in sweep.json and on the page; an earlier sweep's trials in --out are counted."""
     f = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [0, 1]\n')

@@ -17,8 +17,9 @@ A sweep is a design over run-configuration keys, crossed with paths and seeds::
 Trials are the parameter points (the grid's product, or the random draws) × paths × seeds, in
 that order; every path and seed sees the same points. Each trial's whole run configuration is
 built and checked here, before anything runs, so that a typo in a key or a value out of range
-fails at once and names the key. A trial's id is a hash of that configuration: a rerun of the
-same sweep finds the trials it has already finished.
+fails at once and names the key. A trial's id is a hash of that configuration and of the
+contents of the files it reads (a path CSV, a CDM model): a rerun of the same sweep finds the
+trials it has already finished, and reruns those whose files have changed.
 """
 
 from __future__ import annotations
@@ -297,10 +298,42 @@ def toml_literal(value: Any) -> str:
     raise SweepError(f"the value {value!r} ({type(value).__name__}) cannot be a run setting")
 
 
-def trial_id(config: RunConfig) -> str:
-    """A stable id of a trial: the first 16 hex digits of the SHA-256 of its run configuration."""
-    text = json.dumps(config.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+def trial_id(config: RunConfig, inputs: dict[str, str] | None = None) -> str:
+    """A stable id of a trial: 16 hex digits of the SHA-256 of its configuration and inputs.
+
+    ``inputs``: the digests of the files it reads (:func:`input_digests`); without any, the hash
+    is the configuration's alone (the ids of sweeps on built-in paths stay what they were).
+    """
+    config_json = config.model_dump(mode="json")
+    record = {"config": config_json, "inputs": inputs} if inputs else config_json
+    text = json.dumps(record, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
+
+
+def input_digests(config: RunConfig, cache: dict[str, str] | None = None) -> dict[str, str]:
+    """Per configuration key naming a file the trial reads (path CSV, CDM model), its SHA-256.
+
+    Built-in names (``paper1``, ``standin``) read no file. ``cache`` holds digests by file name
+    (a sweep reads each file once).
+    """
+    from tandem.sim.paths import BUILTIN_PATHS
+
+    files = {
+        "run.path": None if config.run.path in BUILTIN_PATHS else config.run.path,
+        "calibration.cdm": None if config.calibration.cdm == "standin" else config.calibration.cdm,
+    }
+    memo = {} if cache is None else cache
+    out: dict[str, str] = {}
+    for key, name in files.items():
+        if name is None:
+            continue
+        if name not in memo:
+            try:
+                memo[name] = hashlib.sha256(Path(name).read_bytes()).hexdigest()
+            except OSError:
+                memo[name] = "unreadable"  # the trial's own check names the file and the error
+        out[key] = memo[name]
+    return out
 
 
 def _format(exc: ValidationError, source: str) -> str:
@@ -389,6 +422,7 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
     seen: set[str] = set()
     duplicates = 0
     checked: dict[tuple[Any, ...], str | None] = {}
+    digests: dict[str, str] = {}
     errors: list[list[str]] = [[] for _ in paths]  # per entry of paths, per trial
     for point, (entry, (name, resolved)), seed in itertools.product(
         points, enumerate(paths), seeds
@@ -400,7 +434,7 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
         error = _path_error(cfg, checked)
         if error is not None:
             errors[entry].append(f"({shown}; seed {seed}): {error}")
-        tid = trial_id(cfg)
+        tid = trial_id(cfg, input_digests(cfg, digests))
         if tid in seen:
             duplicates += 1
             continue
