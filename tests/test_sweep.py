@@ -375,6 +375,21 @@ def test_a_path_file_whose_waypoints_changed_is_run_again(tmp_path):
     assert sorted(EXECUTED) == sorted(t.trial_id for t in again.trials)
 
 
+def test_another_sweep_file_into_the_same_out_is_refused_before_it_runs(tmp_path, tiny_csv, capsys):
+    """Its table, page and manifest would replace the first sweep's: exit 2, nothing written."""
+    first = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [0]\n', "first.toml")
+    second = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [1]\n', "second.toml")
+    out = tmp_path / "out"
+    assert cli("--config", str(first), "--out", str(out), "--backend", "serial")[0] == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    code, _ = cli("--config", str(second), "--out", str(out), "--backend", "serial")
+    assert code == 2
+    assert "holds the results of another sweep file" in " ".join(capsys.readouterr().err.split())
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
+    assert len(list((out / "trials").iterdir())) == 1
+    assert cli("--config", str(first), "--out", str(out), "--backend", "serial")[0] == 0  # resumes
+
+
 def test_a_sweep_run_with_set_records_it_and_counts_the_trials_it_left_aside(tmp_path, tiny_csv):
     """--set is in sweep.json and on the page; an earlier sweep's trials in --out are counted."""
     f = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [0, 1]\n')

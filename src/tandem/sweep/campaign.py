@@ -99,7 +99,7 @@ def run_sweep(
     """
     wall0 = time.perf_counter()
     check_available(backend)
-    store = ResultStore.open(directory)
+    store = ResultStore.open(directory, sweep.source)
     ids = [t.trial_id for t in sweep.trials]
     done = store.finished(ids)
     if retry_failed:

@@ -64,12 +64,15 @@ class ResultStore:
         self.trials_dir = directory / TRIALS_DIR
 
     @classmethod
-    def open(cls, directory: str | Path) -> ResultStore:
+    def open(cls, directory: str | Path, sweep_file: Path | None = None) -> ResultStore:
         """Create the directory, or reopen a sweep directory to resume it.
 
+        ``sweep_file``: the sweep to run there; a directory holding another sweep file's table
+        and page is refused (they would be replaced).
+
         Raises:
-            SweepError: the path is a file, a non-empty folder that is not a sweep's, or cannot
-                be written.
+            SweepError: the path is a file, a non-empty folder that is not a sweep's, another
+                sweep's, or cannot be written.
 
         """
         d = Path(directory)
@@ -79,6 +82,12 @@ class ResultStore:
             raise SweepError(
                 f"--out {d} is not empty and is not a sweep directory (it has no {TRIALS_DIR}/); "
                 "choose a new directory, or the directory of an earlier run of this sweep"
+            )
+        earlier = _sweep_file_of(d / MANIFEST_FILE)
+        if sweep_file is not None and earlier is not None and earlier != str(sweep_file.resolve()):
+            raise SweepError(
+                f"--out {d} holds the results of another sweep file, {earlier} (its table and "
+                "page would be replaced); choose a new directory for this sweep"
             )
         try:
             (d / TRIALS_DIR).mkdir(parents=True, exist_ok=True)
@@ -241,3 +250,12 @@ def _write_csv(path: Path, columns: dict[str, list[Any]]) -> None:
         for i in range(n):
             writer.writerow([cell(columns[c][i]) for c in columns])
     _tmp(path).replace(path)
+
+
+def _sweep_file_of(manifest: Path) -> str | None:
+    """The sweep file an earlier run in this directory recorded (None: none, or unreadable)."""
+    try:
+        value = json.loads(manifest.read_text()).get("sweep_file")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return value if isinstance(value, str) else None
