@@ -354,3 +354,23 @@ def test_a_handeye_fit_of_mispaired_poses_is_warned_about(scene, tmp_path, capsy
     assert "a bad fit (are row i of the robot and tracker files the same pose" in " ".join(
         capsys.readouterr().err.split()
     )
+
+
+def test_a_pose_file_in_metres_is_refused_naming_the_unit(scene, tmp_path):
+    """Positions written in metres read as tenths of a millimetre: refused, not fitted."""
+    from tandem.calibration.poses import read_poses_csv
+
+    A, _ = handeye_poses(scene, np.random.default_rng(2))
+    mm = tmp_path / "mm.csv"
+    write_poses_csv(mm, A)
+    T, visible = read_poses_csv(mm)
+    assert visible.all() and np.allclose(T, A, atol=1e-9)
+    text = mm.read_text().splitlines()
+    rows = [
+        ",".join([*r.split(",")[:4], *(f"{float(v) / 1000:.9g}" for v in r.split(",")[4:])])
+        for r in text[1:]
+    ]
+    metres = tmp_path / "m.csv"
+    metres.write_text("\n".join([text[0], *rows]) + "\n")
+    with pytest.raises(CalibrationInputError, match="are these metres"):
+        read_poses_csv(metres)

@@ -447,3 +447,17 @@ def test_experiment_takes_its_seed_from_the_configuration_unless_given(tmp_path,
         argv = ["experiment", "--config", str(cfg), "--json", str(js), *extra]
         assert main(argv, console=Console(file=io.StringIO())) == 0
         assert [t["seed"] for t in json.loads(js.read_text())["trials"]] == [seed]
+
+
+@pytest.mark.parametrize(
+    ("item", "words"),
+    [
+        ("controller.tip_speed_mm_s=0.0005", "greater than or equal to 0.01"),
+        ("fixtures.rcm_radius_mm=0.002", "greater than or equal to 0.1"),
+        ("fixtures.cable_speed_mm_s=0.001", "greater than or equal to 0.01"),
+    ],
+)
+def test_speeds_and_radii_written_in_metres_are_refused(item, words):
+    """0.0005 "mm/s" (0.5 mm/s as m/s) ran for hours; a 0.002 "mm" RCM stopped infeasible."""
+    with pytest.raises(ConfigError, match=words):
+        load_config(SIM_TOML, [item])

@@ -86,6 +86,11 @@ def rows_from_transforms(T: FloatArray) -> FloatArray:
     return np.column_stack([q[:, 3], q[:, :3], T[:, :3, 3] * 1000.0])
 
 
+#: A pose file whose positions all lie this close to the origin [m] was written in metres: a
+#: robot's flange, or a tool seen by a tracker, is tens to thousands of millimetres away.
+METRES_SUSPECT_M = 0.005
+
+
 def read_poses_csv(path: str | Path) -> tuple[FloatArray, NDArray[np.bool_]]:
     """Read a pose file: (N, 4, 4) transforms [m] (NaN where not visible) and the visible mask."""
     try:
@@ -93,6 +98,14 @@ def read_poses_csv(path: str | Path) -> tuple[FloatArray, NDArray[np.bool_]]:
     except InvalidInputError as exc:
         raise CalibrationInputError(str(exc)) from None
     T, visible = transforms_from_rows(values, source=f"pose file {path}", lines=lines)
+    if visible.any():
+        farthest = float(np.linalg.norm(T[visible, :3, 3], axis=1).max())
+        if farthest < METRES_SUSPECT_M:
+            raise CalibrationInputError(
+                f"pose file {path}: every position lies within {METRES_SUSPECT_M * 1e3:g} mm of "
+                f"the origin (the farthest {farthest * 1e3:.3g} mm): are these metres? Positions "
+                "are in millimetres (x_mm, y_mm, z_mm)"
+            )
     hidden = int((~visible).sum())
     if hidden:
         warnings.warn(

@@ -41,7 +41,9 @@ class ControllerSection(Section):
     tracker_noise_mm: float = Field(
         0.35, gt=0, le=10, description="the tracker's 3-D RMS noise the adaptive filter assumes"
     )
-    tip_speed_mm_s: float = Field(0.5, gt=0, le=20)
+    tip_speed_mm_s: float = Field(
+        0.5, ge=0.01, le=20, description="the tip's speed limit (below 0.01: m/s given as mm/s?)"
+    )
     kp: float = Field(
         0.8,
         gt=0,
@@ -57,13 +59,15 @@ class ControllerSection(Section):
 class FixturesSection(Section):
     """The paper's fixtures (§V–VI)."""
 
-    rcm_radius_mm: float = Field(2.0, gt=0, le=20)
+    rcm_radius_mm: float = Field(
+        2.0, ge=0.1, le=20, description="below 0.1 mm no tracker holds it (metres given as mm?)"
+    )
     rcm_planes: int = Field(16, ge=3, le=64)
     axis_tolerance_deg: float = Field(12.0, gt=0, lt=90)
     wall_depth_mm: float = Field(2.0, ge=0, le=50)
     cable_min_mm: float = Field(0.0, ge=0)
     cable_max_mm: float = Field(5.0, gt=0)
-    cable_speed_mm_s: float = Field(1.0, gt=0, le=50)
+    cable_speed_mm_s: float = Field(1.0, ge=0.01, le=50)
     arm_speed_scale: float = Field(0.1, gt=0, le=1)
 
     @model_validator(mode="after")
