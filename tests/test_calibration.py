@@ -374,3 +374,24 @@ def test_a_pose_file_in_metres_is_refused_naming_the_unit(scene, tmp_path):
     metres.write_text("\n".join([text[0], *rows]) + "\n")
     with pytest.raises(CalibrationInputError, match="are these metres"):
         read_poses_csv(metres)
+
+
+def test_a_pose_row_only_partly_nan_is_refused_naming_its_line(scene, tmp_path):
+    """All nan: the tool was not visible (skipped, warned); one nan among numbers: a bad row."""
+    from tandem.calibration.poses import read_poses_csv
+
+    A, _ = handeye_poses(scene, np.random.default_rng(2))
+    f = tmp_path / "p.csv"
+    write_poses_csv(f, A)
+    lines = f.read_text().splitlines()
+    hidden = lines.copy()
+    hidden[3] = ",".join(["nan"] * 7)
+    f.write_text("\n".join(hidden) + "\n")
+    with pytest.warns(SkippedRowsWarning, match="line 4"):
+        _, visible = read_poses_csv(f)
+    assert visible.sum() == len(A) - 1
+    partial = lines.copy()
+    partial[3] = ",".join([*lines[3].split(",")[:6], "nan"])
+    f.write_text("\n".join(partial) + "\n")
+    with pytest.raises(CalibrationInputError, match="line 4: some values are nan and others not"):
+        read_poses_csv(f)

@@ -93,3 +93,16 @@ def test_bench_with_the_adaptive_jacobian_reports_what_the_estimator_adds(capsys
     assert data["tick_with_estimator_median_us"] == data["tick_median_us"] + added
     # The estimator really ran on its recorded inputs: tracker frames and bend reversals.
     assert 0.0 < data["estimator"]["frame_share"] < 1.0 and data["estimator"]["crossing_ticks"] > 0
+
+
+def test_the_path_help_names_every_built_in_path(capsys):
+    """experiment, run and compare list the same built-in paths as the simulator has."""
+    from tandem.cli.common import BUILTIN_PATH_NAMES
+    from tandem.sim.paths import BUILTIN_PATHS
+
+    assert BUILTIN_PATH_NAMES == BUILTIN_PATHS
+    for command in ("experiment", "run", "compare"):
+        with pytest.raises(SystemExit):
+            main([command, "--help"])
+        text = " ".join(capsys.readouterr().out.split())
+        assert ", ".join(BUILTIN_PATHS) + ", or a CSV file" in text, command

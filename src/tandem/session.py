@@ -68,7 +68,7 @@ _FIXTURE_KEYS = {
     "rcm": "fixtures.rcm_radius_mm",
     "axis_cone": "fixtures.axis_tolerance_deg",
     "wall": "fixtures.wall_depth_mm",
-    "lesion": "teleop.lesion (or --lesion) and teleop.margin_mm",
+    "lesion": "teleop.lesion (or --lesion), teleop.margin_mm and teleop.cdm_error_mm",
 }
 
 

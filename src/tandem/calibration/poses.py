@@ -32,7 +32,7 @@ def transforms_from_rows(
 ) -> tuple[FloatArray, NDArray[np.bool_]]:
     """(N, 7) rows → (N, 4, 4) transforms in metres and a mask of the visible rows.
 
-    Invisible rows (any NaN) give NaN transforms and ``False`` in the mask.
+    Invisible rows (all NaN) give NaN transforms and ``False`` in the mask.
 
     Args:
         rows: (N, 7) ``qw,qx,qy,qz,x_mm,y_mm,z_mm``.
@@ -44,8 +44,8 @@ def transforms_from_rows(
         (N, 4, 4) transforms [m] (NaN where not visible) and the (N,) visible mask.
 
     Raises:
-        CalibrationInputError: wrong shape, an infinite value, or a quaternion that is not a
-            rotation.
+        CalibrationInputError: wrong shape, an infinite value, a row only partly NaN, or a
+            quaternion that is not a rotation.
 
     """
     rows = np.asarray(rows, dtype=np.float64)
@@ -63,7 +63,15 @@ def transforms_from_rows(
             f"{where(int(infinite[0]))}: values must be finite numbers (or nan: tool not "
             f"visible); got {','.join(format_number(v) for v in rows[infinite[0]])}"
         )
-    visible = np.all(np.isfinite(rows), axis=1)
+    nan = np.isnan(rows)
+    partial = np.flatnonzero(nan.any(axis=1) & ~nan.all(axis=1))
+    if partial.size:
+        raise CalibrationInputError(
+            f"{where(int(partial[0]))}: some values are nan and others not "
+            f"({','.join(format_number(v) for v in rows[partial[0]])}); a row is all numbers, "
+            "or all nan (tool not visible)"
+        )
+    visible: NDArray[np.bool_] = np.logical_not(nan.any(axis=1))
     T = np.full((rows.shape[0], 4, 4), np.nan)
     for i in np.flatnonzero(visible):
         qw, qx, qy, qz = rows[i, :4]

@@ -16,6 +16,25 @@ from rich.markup import escape
 
 from tandem.errors import InvalidInputError, TandemError
 
+#: The built-in paths a ``--path`` names (tandem.sim.paths.BUILTIN_PATHS; a test keeps them
+#: equal without importing the simulator for ``--help``).
+BUILTIN_PATH_NAMES = (
+    "paper1",
+    "paper2",
+    "wide1",
+    "stress-cone",
+    "stress-wall",
+    "stress-cable",
+)
+
+
+def path_help(default: str) -> str:
+    """The help of a ``--path`` option: the built-in names or a CSV file; ``default`` said last."""
+    return (
+        f"{', '.join(BUILTIN_PATH_NAMES)}, or a CSV file x_mm,y_mm,z_mm in the cup frame "
+        f"(default: {default})"
+    )
+
 
 def port(text: str) -> int:
     """Argparse type: a TCP port, 0–65535 (0: any free port)."""
@@ -27,6 +46,16 @@ def port(text: str) -> int:
         ) from None
     if not 0 <= value <= 65535:
         raise argparse.ArgumentTypeError(f"a port must be in 0-65535; got {value}")
+    return value
+
+
+def igtl_port(text: str) -> int:
+    """Argparse type: the OpenIGTLink server's port, 1–65535 (3D Slicer connects to its number)."""
+    value = port(text)
+    if value == 0:
+        raise argparse.ArgumentTypeError(
+            "the OpenIGTLink port must be in 1-65535 (3D Slicer connects to it by number); got 0"
+        )
     return value
 
 
@@ -145,7 +174,9 @@ def output_dir(value: str | None, flag: str) -> Path | None:
 
 def add_igtl_options(p: argparse.ArgumentParser, what: str) -> None:
     """``--igtl PORT`` and ``--igtl-host`` (the ``[igtl]`` section of the configuration)."""
-    p.add_argument("--igtl", type=port, metavar="PORT", help=f"stream {what} to 3D Slicer")
+    p.add_argument(
+        "--igtl", type=igtl_port, metavar="PORT", help=f"stream {what} to 3D Slicer (1-65535)"
+    )
     p.add_argument("--igtl-host", help="address the OpenIGTLink server binds (default 127.0.0.1)")
 
 

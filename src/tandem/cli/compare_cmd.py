@@ -18,6 +18,7 @@ from tandem.cli.common import (
     non_negative_int,
     output_dir,
     output_file,
+    path_help,
     run_overrides,
 )
 from tandem.errors import InvalidInputError
@@ -49,9 +50,7 @@ def add_parser(sub: Any) -> None:
         "arms reached every waypoint with no violation, 1 otherwise, 2 bad input, 130 interrupted.",
     )
     cp.add_argument("--paper", action="store_true", help="the paper's 3 + 2 trials")
-    cp.add_argument(
-        "--path", help="paper1, paper2, wide1, stress-*, or a CSV file (default paper1)"
-    )
+    cp.add_argument("--path", help=path_help("paper1"))
     cp.add_argument("--trials", type=int, help="trials of the path (default: 1)")
     cp.add_argument(
         "--seed",

@@ -20,6 +20,7 @@ from tandem.cli.common import (
     non_negative_int,
     output_dir,
     output_file,
+    path_help,
     port,
     run_overrides,
 )
@@ -50,7 +51,7 @@ def add_parser(sub: Any) -> None:
     )
     ex.add_argument(
         "--path",
-        help="paper1, paper2, or a CSV file x_mm,y_mm,z_mm in the cup frame (default: paper1)",
+        help=path_help("paper1"),
     )
     ex.add_argument("--trials", type=int, help="trials of the path (default: 1)")
     ex.add_argument(

@@ -17,6 +17,7 @@ from tandem.cli.common import (
     igtl_overrides,
     output_dir,
     output_file,
+    path_help,
     removed_if_nothing_ran,
     run_overrides,
 )
@@ -34,9 +35,7 @@ def add_parser(sub: Any) -> None:
         "moved), 130 interrupted.",
     )
     rn.add_argument("--config", required=True, help="the run configuration (TOML)")
-    rn.add_argument(
-        "--path", help="paper1, paper2 or a CSV file x_mm,y_mm,z_mm (default: the config's)"
-    )
+    rn.add_argument("--path", help=path_help("the config's run.path"))
     rn.add_argument(
         "--check",
         action="store_true",

@@ -21,7 +21,7 @@ class RunSection(Section):
     """What to run."""
 
     path: str = Field("paper1", description="paper1 | paper2 | a CSV file x_mm,y_mm,z_mm")
-    seed: int = Field(0, ge=0, description="seed of the simulated devices' noise")
+    seed: int = Field(0, ge=0, strict=True, description="seed of the simulated devices' noise")
     rate_hz: float = Field(125.0, gt=0, le=1000, description="control rate")
     time_limit_s: float | None = Field(
         None,
@@ -88,7 +88,9 @@ class CalibrationSection(Section):
     """
 
     source: Literal["truth", "simulated", "files"] = "truth"
-    seed: int | None = Field(None, ge=0, description="seed of the simulated calibration data")
+    seed: int | None = Field(
+        None, ge=0, strict=True, description="seed of the simulated calibration data"
+    )
     cdm: str = Field("standin", description="'standin' or a CDM parameter file (JSON)")
     handeye: str | None = None
     pivot: str | None = None

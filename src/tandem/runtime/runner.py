@@ -208,7 +208,7 @@ class Runner:
                     t0 = t - dt
                 if self.time_limit_s is not None and t - t0 > self.time_limit_s:
                     status = RunStatus.STOPPED
-                    reason = f"time limit of {self.time_limit_s:.0f} s reached"
+                    reason = f"time limit of {self.time_limit_s:g} s reached"
                     self._hold_all(None, q_last if out_last is not None else None)
                     self._closing_tick(ticks, t, q_last, out_last, goal, tracking, reason)
                     ticks += 1
