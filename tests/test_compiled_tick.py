@@ -35,7 +35,7 @@ from tandem.control import (
     paper_fixtures,
 )
 from tandem.control.compiled import qp
-from tandem.control.solvers import solve_daqp
+from tandem.control.solvers import daqp_once, solve_daqp
 from tandem.errors import InvalidInputError
 from tandem.fixtures import (
     FixtureContext,
@@ -532,10 +532,11 @@ def test_direct_daqp_gives_daqp_solve_bits():
         f, A, b = rng.normal(size=n), rng.normal(size=(m, n)), rng.normal(size=m)
         call = qp.DaqpCall(H, f, A, b)
         flag, its = call.solve()
-        ref = solve_daqp(H, f, A, b, 0)
-        assert (flag in (1, 2)) == ref.ok and its == ref.iterations
-        if ref.ok:
-            assert np.array_equal(call.x, ref.x)
+        x, ref_flag, ref_its = daqp_once(H, f, A, b, 0)
+        assert flag == ref_flag and its == ref_its
+        if flag in (1, 2):
+            assert np.array_equal(call.x, x)
+            assert np.array_equal(solve_daqp(H, f, A, b, 0).x, x)  # the retry only on -1
 
 
 def test_compiled_needs_numba(monkeypatch):

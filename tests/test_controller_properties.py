@@ -138,3 +138,26 @@ def test_soft_rcm_is_reported_as_softened_only_when_used(kin, scene):
         assert r.slacks["rcm"] == pytest.approx(0.0, abs=1e-12)
     finally:
         rcm.hardness = Hardness.HARD
+
+
+def test_a_solver_that_misreports_infeasibility_is_named_not_the_fixtures(kin, scene):
+    """A back-end that says "infeasible" where the rows hold together: the hold says so.
+
+    It names no fixture (it once named every fixture, as if all of them conflicted).
+    """
+    from tandem.control.solvers import QPOutcome
+
+    state, reference = _state_and_controller(kin, scene, [0.0] * 6, 0.002)
+    ctrl = Controller(kin, reference.fixtures, ControllerSettings(compiled=False))
+    real = ctrl._backend
+
+    def misreporting(H, f, A, b, n_eq):
+        if H.shape[0] == N_Q and np.array_equal(H, np.eye(N_Q)):  # the feasibility check: real
+            return real(H, f, A, b, n_eq)
+        return QPOutcome(np.full(H.shape[0], np.nan), False, True, 1, "daqp: primal infeasible")
+
+    ctrl._backend = misreporting
+    r = ctrl.solve(state, np.array([1e-5, 0.0, 0.0]), dt=0.008)
+    assert r.status is Status.INFEASIBLE and np.all(r.dq == 0.0)
+    assert r.conflicting == ()
+    assert "a step satisfies every hard fixture (a numerical failure of the solver)" in r.message

@@ -406,3 +406,25 @@ def test_a_teleop_run_records_no_tracking_mode_in_effect(tmp_path: Path) -> None
         assert in_effect["controller"]["servo_lag"] > 0.0
     finally:
         session.close()
+
+
+def test_the_adaptive_jacobian_is_not_held_by_a_solver_that_misreads_a_feasible_step(
+    tmp_path: Path,
+) -> None:
+    """Pressing +x, +y, +z, then back in a large ellipsoidal cavity with the adaptive Jacobian.
+
+    Its nearly singular Hessian (eigenvalues down to 3e-10) made DAQP report feasible rows
+    "primal infeasible" 6 s in, and the run held until the supervisor stopped it. The answer is
+    now rechecked on a regularised Hessian: the run completes inside every fixture.
+    """
+    blob = trimesh.creation.icosphere(subdivisions=4)
+    blob.apply_scale([19.0, 19.0, 25.0])
+    blob.apply_translation([0.0, 0.0, 22.0])
+    cavity = LesionMesh(np.asarray(blob.vertices) * 1e-3, np.asarray(blob.faces))
+    rows = [(0, 2, 0, 0), (6, 0, 2, 0), (10, 0, 0, 2), (14, -2, 0, -2), (20, 0, 0, 0)]
+    summary, _ = run_script(
+        tmp_path, rows, lesion=cavity, overrides=("controller.jacobian='adaptive'",)
+    )
+    assert summary["status"] == "completed", summary["stop_reason"]
+    assert summary["constraint_violations"] == 0
+    assert summary["statuses"].get("infeasible", 0) == 0, summary["statuses"]

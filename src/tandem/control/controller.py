@@ -361,10 +361,16 @@ class Controller:
             solver_its += out.iterations
             if not out.ok:
                 if out.infeasible:
-                    conflict = self.conflicting_fixtures(ctx)
+                    conflict = self.conflicting_fixtures()
+                    why = (
+                        f"no step satisfies the hard fixtures together: {', '.join(conflict)}"
+                        if conflict
+                        else "the QP solver found no step, although a step satisfies every "
+                        "hard fixture (a numerical failure of the solver)"
+                    )
                     return TickResult.hold(
                         Status.INFEASIBLE,
-                        f"no step satisfies the hard fixtures together: {', '.join(conflict)}",
+                        why,
                         conflicting=conflict,
                         build_time_s=build,
                         solve_time_s=solve,
@@ -484,15 +490,22 @@ class Controller:
         return frozen_new(TickResult, common)
 
     # -- diagnosis ----------------------------------------------------------------------------
-    def conflicting_fixtures(self, ctx: FixtureContext) -> tuple[str, ...]:
+    def conflicting_fixtures(self) -> tuple[str, ...]:
         """Names of an irreducible set of hard fixtures whose rows cannot hold together.
 
-        Deletion filter: drop each fixture in turn and keep it dropped when the rest stay
-        infeasible; what remains is a minimal conflicting set.
+        The rows are those of the QP just solved (on the realised motion where a servo lag
+        carries the last command). Deletion filter: drop each fixture in turn and keep
+        it dropped when the rest stay infeasible; what remains is a minimal conflicting set.
+        Empty when all of them hold together (the solver failed, not the fixtures).
         """
-        hard = [f for f in self._on if f.hardness is Hardness.HARD]
-        rows = {f.name: f.rows(ctx) for f in hard}
-        keep = [f.name for f in hard]
+        rows = {
+            f.name: Rows(G.copy(), h.copy())
+            for f, G, h in self._views
+            if f.hardness is Hardness.HARD
+        }
+        if not rows or self._feasible(list(rows.values())):
+            return ()
+        keep = list(rows)
         for name in list(keep):
             trial = [n for n in keep if n != name]
             if trial and not self._feasible([rows[n] for n in trial]):

@@ -57,8 +57,16 @@ def _daqp_bounds(m: int, n_eq: int) -> tuple[FloatArray, NDArray[np.int32]]:
     return upper, sense
 
 
-def solve_daqp(H: FloatArray, f: FloatArray, A: FloatArray, b: FloatArray, n_eq: int) -> QPOutcome:
-    """Solve with DAQP."""
+#: On a "primal infeasible" answer, DAQP is asked again with ``H + ρ I``, ``ρ`` this fraction of
+#: H's largest diagonal entry: with a nearly singular H (an adaptive Jacobian's smallest singular
+#: values near 1e-5) its dual active set declared feasible rows infeasible and the robot held.
+INFEASIBLE_RETRY_REGULARISATION = 1e-6
+
+
+def daqp_once(
+    H: FloatArray, f: FloatArray, A: FloatArray, b: FloatArray, n_eq: int
+) -> tuple[FloatArray, int, int]:
+    """One ``daqp.solve`` call: (x, DAQP's exit flag, iterations)."""
     import daqp
 
     upper, sense = _daqp_bounds(b.shape[0], n_eq)
@@ -68,8 +76,24 @@ def solve_daqp(H: FloatArray, f: FloatArray, A: FloatArray, b: FloatArray, n_eq:
     # DAQP's default primal tolerance (1e-6) is larger than a whole tick's step here.
     x, _, flag, info = daqp.solve(H, f, A, upper, b, sense, primal_tol=PRIMAL_TOLERANCE)
     iterations = int(info.get("iterations", 0)) if isinstance(info, dict) else 0
+    return np.asarray(x, dtype=np.float64), int(flag), iterations
+
+
+def solve_daqp(H: FloatArray, f: FloatArray, A: FloatArray, b: FloatArray, n_eq: int) -> QPOutcome:
+    """Solve with DAQP; an infeasible answer is rechecked on a regularised Hessian.
+
+    The retry changes nothing where DAQP solves at once; where it succeeds the step is the
+    optimum of the slightly damped objective, and it satisfies every row like any other.
+    """
+    x, flag, iterations = daqp_once(H, f, A, b, n_eq)
+    message = "optimal"
+    if flag == -1:
+        rho = INFEASIBLE_RETRY_REGULARISATION * max(float(np.max(np.diag(H))), 1e-12)
+        x, flag, more = daqp_once(H + rho * np.eye(H.shape[0]), f, A, b, n_eq)
+        iterations += more
+        message = f"optimal (regularised by {rho:.2g}: H nearly singular)"
     if flag in (1, 2):
-        return QPOutcome(np.asarray(x, dtype=np.float64), True, False, iterations, "optimal")
+        return QPOutcome(np.asarray(x, dtype=np.float64), True, False, iterations, message)
     x_nan = np.full(H.shape[0], np.nan)
     if flag == -1:
         return QPOutcome(x_nan, False, True, iterations, "daqp: primal infeasible")

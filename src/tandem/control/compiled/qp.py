@@ -4,8 +4,9 @@
 memoryviews, output arrays, the info dict); DAQP itself, setup included, takes ≈ 2 µs on this
 problem. :class:`DaqpCall` calls DAQP's C entry point ``daqp_quadprog`` (the function the
 wrapper calls) from a numba kernel, on the controller's own preallocated arrays, with the same
-problem and settings as :func:`tandem.control.solvers.solve_daqp`, so its results are the same
-bits.
+problem and settings as one call of :func:`tandem.control.solvers.daqp_once`, so its results are
+the same bits (an infeasible answer goes back to :func:`~tandem.control.solvers.solve_daqp`,
+which rechecks it).
 
 The C structures are DAQP's (``DAQPProblem``, ``DAQPResult``; the settings are filled by DAQP's
 own ``daqp_default_settings``). Their layout is that of the DAQP releases checked here
@@ -258,7 +259,7 @@ def direct_available() -> bool:
 
 
 def _self_check() -> bool:
-    from tandem.control.solvers import solve_daqp
+    from tandem.control.solvers import daqp_once
 
     rng = np.random.default_rng(7)
     n, m = 7, 12
@@ -274,10 +275,10 @@ def _self_check() -> bool:
             bufs = [np.ascontiguousarray(a, dtype=np.float64) for a in (H_, f_, A_, b_)]
             call = DaqpCall(*bufs)
             flag, its = call.solve()
-            ref = solve_daqp(bufs[0], bufs[1], bufs[2], bufs[3], 0)
-            if ref.ok != (flag in (1, 2)) or ref.infeasible != (flag == -1):
+            x, ref_flag, ref_its = daqp_once(bufs[0], bufs[1], bufs[2], bufs[3], 0)
+            if ref_flag != flag or ref_its != its:
                 return False
-            if ref.iterations != its or (ref.ok and not np.array_equal(ref.x, call.x)):
+            if flag in (1, 2) and not np.array_equal(x, call.x):
                 return False
     except (RuntimeError, ValueError, OSError):
         return False
