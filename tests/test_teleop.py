@@ -428,3 +428,23 @@ def test_the_adaptive_jacobian_is_not_held_by_a_solver_that_misreads_a_feasible_
     assert summary["status"] == "completed", summary["stop_reason"]
     assert summary["constraint_violations"] == 0
     assert summary["statuses"].get("infeasible", 0) == 0, summary["statuses"]
+
+
+def test_a_lesion_file_of_two_pieces_is_warned_about(tmp_path: Path) -> None:
+    """Two closed surfaces in one file: loaded, with a warning naming the count; one: silent."""
+    import warnings
+
+    from tandem.fixtures.mesh import LesionPiecesWarning
+
+    one = trimesh.creation.icosphere(subdivisions=2, radius=5.0)
+    one.apply_translation([0.0, 0.0, 30.0])
+    other = one.copy()
+    other.apply_translation([15.0, 0.0, 0.0])
+    single, double = tmp_path / "one.stl", tmp_path / "two.stl"
+    one.export(str(single))
+    trimesh.util.concatenate([one, other]).export(str(double))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        LesionMesh.load(single)
+    with pytest.warns(LesionPiecesWarning, match="has 2 separate pieces"):
+        LesionMesh.load(double)

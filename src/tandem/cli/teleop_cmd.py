@@ -177,7 +177,7 @@ def _print_summary(console: Console, summary: dict[str, Any]) -> None:
         if key in ("status", "input"):  # in the title; the input was given
             continue
         value = summary.get(key)
-        text = f"{value:.3f}" if isinstance(value, float) else str(value)
+        text = f"{value:.3f}" if isinstance(value, float) else "—" if value is None else str(value)
         t.add_row(key, text)
     console.print(t)
     for key in ("json_file", "run_directory"):
