@@ -151,3 +151,17 @@ def test_live_view_follows_the_trials(scene):
             assert np.allclose(live._waypoints, waypoints)
     finally:
         live.view.stop()
+
+
+def test_a_run_that_never_read_the_joints_is_refused_naming_it(tmp_path):
+    """The arm fails at its first read: the log's one tick has no joints; a clear error, no server."""
+    from tandem.cli.main import main
+    from tandem.errors import InvalidInputError
+    from tandem.viz.viewer import RecordedRun
+
+    out = tmp_path / "out"
+    argv = ["experiment", "--path", "paper2", "--set", "faults.arm_error_at_s=0", "--no-figures"]
+    assert main([*argv, "--out", str(out)]) == 1
+    (run,) = [d for d in out.iterdir() if d.is_dir()]
+    with pytest.raises(InvalidInputError, match=f"{run}: no tick recorded the joints"):
+        RecordedRun.read(run)

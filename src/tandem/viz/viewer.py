@@ -89,16 +89,25 @@ class RecordedRun:
                 scored_tip_cup_m(log),
                 teleop.get("reach_mm"),
             )
+        q = log.q()
+        shown = np.all(np.isfinite(q), axis=1)  # a closing tick before any reading has none
+        if not shown.any():
+            raise InvalidInputError(
+                f"{run_dir}: no tick recorded the joints (q is nan in every row of ticks.csv): "
+                "nothing to replay"
+            )
+        active = [tuple(n for n in str(a).split(";") if n) for a in active_col]
+        status = [str(s) for s in log.ticks["status"]]
         return cls(
             name=log.directory.name,
             geometry=SceneGeometry.from_meta(log.meta, log.waypoints_mm / 1e3),
-            time_s=t,
-            q=log.q(),
-            tip_cup_m=tip,
-            force_n=force,
-            active=tuple(tuple(n for n in str(a).split(";") if n) for a in active_col),
-            goal_index=log.ticks["goal_index"].astype(np.int64),
-            status=tuple(str(s) for s in log.ticks["status"]),
+            time_s=t[shown],
+            q=q[shown],
+            tip_cup_m=tip[shown],
+            force_n=force[shown],
+            active=tuple(a for a, keep in zip(active, shown, strict=True) if keep),
+            goal_index=log.ticks["goal_index"].astype(np.int64)[shown],
+            status=tuple(s for s, keep in zip(status, shown, strict=True) if keep),
             waypoints=len(log.waypoints_mm),
             trace_time_s=tt,
             trace_cup_m=marker / 1e3,
