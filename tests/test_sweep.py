@@ -480,3 +480,14 @@ def test_the_sweep_benchmark_refuses_a_negative_waypoint_count(capsys):
         bench_main(["--waypoints", "-1"])
     assert exc.value.code == 2
     assert "--waypoints must be >= 0" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("item", ["run.seed=9", "run.path='paper1'"])
+def test_set_of_a_key_the_sweep_file_sets_for_every_trial_is_refused(tmp_path, tiny_csv, item):
+    """--set run.seed (or run.path beside a paths list) was silently overridden by the file."""
+    f = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [0, 1]\n')
+    with pytest.raises(SweepError, match="set it there"):
+        load_sweep(f, [item])
+    if item.startswith("run.path"):  # without a paths list, the trials take the base's path
+        (trial,) = load_sweep(write(tmp_path, "seeds = [0]\n", "no_paths.toml"), [item]).trials
+        assert trial.path == "paper1"

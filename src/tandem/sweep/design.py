@@ -392,6 +392,11 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
     swept = set(file.parameters)
     for item in overrides:
         key = ".".join(parse_override(item)[0])
+        if key == "run.seed" or (key == "run.path" and file.paths):
+            raise SweepError(
+                f"--set {item}: a sweep's trials take {key} from {label}'s "
+                f"{'seeds' if key == 'run.seed' else 'paths'} list; set it there"
+            )
         if key in swept:
             raise SweepError(
                 f"--set {item}: {key} is swept in {label} [parameters]; set it in one place"
