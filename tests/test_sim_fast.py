@@ -159,7 +159,7 @@ def judge_fixtures(kin_true, scene):
 
 
 class ReferenceScorer:
-    """The scorer as it was: every fixture's margin on the true state, every scored tick."""
+    """The scorer as it was: every fixture's margin on the true state, every tick."""
 
     def __init__(self, world, judge):
         self.world = world
@@ -179,8 +179,6 @@ class ReferenceScorer:
 
     def on_tick(self, tick):
         self.tracked.on_tick(tick)
-        if not self.tracked.scored:
-            return
         st = CoupledState.build(self.world.kin_true, self.world.true_q())
         for f in self.judged:
             m = f.margin(st)
