@@ -158,6 +158,28 @@ def test_a_solver_that_misreports_infeasibility_is_named_not_the_fixtures(kin, s
 
     ctrl._backend = misreporting
     r = ctrl.solve(state, np.array([1e-5, 0.0, 0.0]), dt=0.008)
-    assert r.status is Status.INFEASIBLE and np.all(r.dq == 0.0)
+    assert r.status is Status.SOLVER_FAILURE and np.all(r.dq == 0.0)
     assert r.conflicting == ()
-    assert "a step satisfies every hard fixture (a numerical failure of the solver)" in r.message
+    assert "although a step satisfies every hard fixture" in r.message
+    assert "a numerical failure of the solver" in r.message
+
+
+def test_the_infeasible_retry_regularises_the_joints_only(monkeypatch):
+    """A soft fixture's slack weight (1e6) must not size the retry's damping of the joint step."""
+    from tandem.control import solvers
+
+    H = np.diag([2.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.5, 1e6])
+    seen = []
+    real = solvers.daqp_once
+
+    def first_says_infeasible(H_, f, A, b, n_eq):
+        seen.append(H_.copy())
+        if len(seen) == 1:
+            return np.full(H_.shape[0], np.nan), -1, 3
+        return real(H_, f, A, b, n_eq)
+
+    monkeypatch.setattr(solvers, "daqp_once", first_says_infeasible)
+    out = solvers.solve_daqp(H, np.zeros(8), np.eye(8)[:1], np.array([-1.0]), 0)
+    assert out.ok and "regularised by 2e-06" in out.message
+    added = np.diag(seen[1] - H)
+    assert np.allclose(added[:7], 2e-6) and added[7] == 0.0

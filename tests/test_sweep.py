@@ -108,6 +108,35 @@ def test_trial_ids_are_stable_and_follow_the_settings(tmp_path, tiny_csv):
     assert not set(ids) & set(changed)
 
 
+def test_trial_ids_follow_the_scoring_rules_and_the_calibration_files(tmp_path, monkeypatch):
+    """Records scored by other rules, or with other calibration files, are not reused."""
+    from tandem.config import load_config
+    from tandem.sim import scoring
+    from tandem.sweep.design import input_digests
+
+    f = write(tmp_path, "paths = ['paper2']\n")
+    ids = {t.trial_id for t in load_sweep(f).trials}
+    monkeypatch.setattr(scoring, "SCORING_VERSION", scoring.SCORING_VERSION + 1)
+    assert not ids & {t.trial_id for t in load_sweep(f).trials}
+    monkeypatch.undo()
+    handeye, pivot = tmp_path / "he.json", tmp_path / "pv.json"
+    handeye.write_text("{}")
+    pivot.write_text("{}")
+    cfg = load_config(
+        None,
+        [
+            "calibration.source='files'",
+            f"calibration.handeye={json.dumps(str(handeye))}",
+            f"calibration.pivot={json.dumps(str(pivot))}",
+            "calibration.entry_axis_ref=[0, 0, 1]",
+        ],
+    )
+    before = input_digests(cfg)
+    assert set(before) == {"calibration.handeye", "calibration.pivot"}
+    handeye.write_text('{"changed": 1}')
+    assert input_digests(cfg)["calibration.handeye"] != before["calibration.handeye"]
+
+
 def test_random_design_is_reproducible_by_its_seed(tmp_path, tiny_csv):
     """The same random_seed draws the same points; ranges, log ranges, integers and choices hold."""
     text = f"""
@@ -376,7 +405,10 @@ def test_a_path_file_whose_waypoints_changed_is_run_again(tmp_path):
 
 
 def test_another_sweep_file_into_the_same_out_is_refused_before_it_runs(tmp_path, tiny_csv, capsys):
-    """Its table, page and manifest would replace the first sweep's: exit 2, nothing written."""
+    """Its table, page and manifest would replace the first sweep's: exit 2, nothing written.
+
+    A sweep file that shares trials with the first (a renamed or extended copy) resumes there.
+    """
     first = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [0]\n', "first.toml")
     second = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [1]\n', "second.toml")
     out = tmp_path / "out"
@@ -388,6 +420,12 @@ def test_another_sweep_file_into_the_same_out_is_refused_before_it_runs(tmp_path
     assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
     assert len(list((out / "trials").iterdir())) == 1
     assert cli("--config", str(first), "--out", str(out), "--backend", "serial")[0] == 0  # resumes
+    # A copy that extends the first (its seed 0 is the same trial) resumes there.
+    extended = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [0, 1]\n', "more.toml")
+    EXECUTED.clear()
+    sweep = load_sweep(extended)
+    run_sweep(sweep, out, backend=Backend.SERIAL, fn=counting_trial, report=False)
+    assert [sweep.trials[1].trial_id] == EXECUTED
 
 
 def test_a_sweep_run_with_set_records_it_and_counts_the_trials_it_left_aside(tmp_path, tiny_csv):

@@ -38,6 +38,7 @@ from tandem.sim.faults import FaultSchedule
 from tandem.sim.scene import Scene, default_scene
 from tandem.sim.truth_cdm import TruthCDMParameters
 from tandem.sim.world import SimDeviceSettings
+from tandem.units import m_from_mm
 
 FloatArray = NDArray[np.float64]
 
@@ -149,7 +150,7 @@ def scene_for(cfg: RunConfig) -> Scene:
 
 def cable_range_m(cfg: RunConfig) -> tuple[float, float]:
     """The configured cable range [m]; divided, so that 18 mm is the model's 0.018 m exactly."""
-    return cfg.fixtures.cable_min_mm / 1000.0, cfg.fixtures.cable_max_mm / 1000.0
+    return float(m_from_mm(cfg.fixtures.cable_min_mm)), float(m_from_mm(cfg.fixtures.cable_max_mm))
 
 
 def load_cdm(cfg: RunConfig) -> CDMModel:

@@ -360,24 +360,24 @@ class Controller:
             solve += time.perf_counter() - ts
             solver_its += out.iterations
             if not out.ok:
-                if out.infeasible:
-                    conflict = self.conflicting_fixtures()
-                    why = (
-                        f"no step satisfies the hard fixtures together: {', '.join(conflict)}"
-                        if conflict
-                        else "the QP solver found no step, although a step satisfies every "
-                        "hard fixture (a numerical failure of the solver)"
-                    )
+                conflict = self._conflicting_fixtures() if out.infeasible else ()
+                if conflict:
                     return TickResult.hold(
                         Status.INFEASIBLE,
-                        why,
+                        f"no step satisfies the hard fixtures together: {', '.join(conflict)}",
                         conflicting=conflict,
                         build_time_s=build,
                         solve_time_s=solve,
                         iterations=it,
                     )
+                why = (
+                    "the QP solver found no step, although a step satisfies every hard fixture "
+                    f"({out.message}: a numerical failure of the solver)"
+                    if out.infeasible
+                    else out.message
+                )
                 return TickResult.hold(
-                    Status.SOLVER_FAILURE, out.message, build_time_s=build, solve_time_s=solve
+                    Status.SOLVER_FAILURE, why, build_time_s=build, solve_time_s=solve
                 )
             delta = out.x[:N_Q]
             if not math.isfinite(float(out.x @ out.x)):
@@ -490,7 +490,7 @@ class Controller:
         return frozen_new(TickResult, common)
 
     # -- diagnosis ----------------------------------------------------------------------------
-    def conflicting_fixtures(self) -> tuple[str, ...]:
+    def _conflicting_fixtures(self) -> tuple[str, ...]:
         """Names of an irreducible set of hard fixtures whose rows cannot hold together.
 
         The rows are those of the QP just solved (on the realised motion where a servo lag

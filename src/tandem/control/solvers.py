@@ -57,10 +57,14 @@ def _daqp_bounds(m: int, n_eq: int) -> tuple[FloatArray, NDArray[np.int32]]:
     return upper, sense
 
 
-#: On a "primal infeasible" answer, DAQP is asked again with ``H + ρ I``, ``ρ`` this fraction of
-#: H's largest diagonal entry: with a nearly singular H (an adaptive Jacobian's smallest singular
-#: values near 1e-5) its dual active set declared feasible rows infeasible and the robot held.
+#: On a "primal infeasible" answer, DAQP is asked again with ``ρ`` added to the joints' diagonal
+#: (the first :data:`N_JOINT_VARIABLES` entries), ``ρ`` this fraction of the largest of them:
+#: with a nearly singular H (an adaptive Jacobian's smallest singular values near 1e-5) its dual
+#: active set declared feasible rows infeasible and the robot held. Slack columns (soft fixtures,
+#: weights of 1e6) are left alone: sized by them, ``ρ`` would damp the step to a fraction.
 INFEASIBLE_RETRY_REGULARISATION = 1e-6
+#: The joint step's variables (6 arm joints and the cable) lead every QP's unknowns.
+N_JOINT_VARIABLES = 7
 
 
 def daqp_once(
@@ -88,8 +92,12 @@ def solve_daqp(H: FloatArray, f: FloatArray, A: FloatArray, b: FloatArray, n_eq:
     x, flag, iterations = daqp_once(H, f, A, b, n_eq)
     message = "optimal"
     if flag == -1:
-        rho = INFEASIBLE_RETRY_REGULARISATION * max(float(np.max(np.diag(H))), 1e-12)
-        x, flag, more = daqp_once(H + rho * np.eye(H.shape[0]), f, A, b, n_eq)
+        n = min(N_JOINT_VARIABLES, H.shape[0])
+        diag = np.diag(H)[:n]
+        rho = INFEASIBLE_RETRY_REGULARISATION * max(float(np.max(diag)), 1e-12)
+        H_reg = H.copy()
+        H_reg[np.arange(n), np.arange(n)] += rho
+        x, flag, more = daqp_once(H_reg, f, A, b, n_eq)
         iterations += more
         message = f"optimal (regularised by {rho:.2g}: H nearly singular)"
     if flag in (1, 2):

@@ -39,6 +39,10 @@ FloatArray = NDArray[np.float64]
 VIOLATION_TOLERANCE = 1e-5
 
 
+#: The version of what a trial's scores mean; bumped when the rules change, so that a sweep does
+#: not reuse records scored by other rules (2: violations judged from the first tick).
+SCORING_VERSION = 2
+
 #: Scored ticks kept before they are judged together (bounds the scorer's memory).
 BATCH_TICKS = 1024
 
@@ -220,4 +224,4 @@ class TrialScorer:
         return self.tracked.duration_s
 
 
-__all__ = ["BATCH_TICKS", "VIOLATION_TOLERANCE", "TrialScorer"]
+__all__ = ["BATCH_TICKS", "SCORING_VERSION", "VIOLATION_TOLERANCE", "TrialScorer"]

@@ -99,8 +99,8 @@ def run_sweep(
     """
     wall0 = time.perf_counter()
     check_available(backend)
-    store = ResultStore.open(directory, sweep.source)
     ids = [t.trial_id for t in sweep.trials]
+    store = ResultStore.open(directory, sweep.source, ids)
     done = store.finished(ids)
     if retry_failed:
         done = {k: v for k, v in done.items() if v.get("status") != TrialStatus.FAILED.value}

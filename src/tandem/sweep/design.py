@@ -17,9 +17,10 @@ A sweep is a design over run-configuration keys, crossed with paths and seeds::
 Trials are the parameter points (the grid's product, or the random draws) × paths × seeds, in
 that order; every path and seed sees the same points. Each trial's whole run configuration is
 built and checked here, before anything runs, so that a typo in a key or a value out of range
-fails at once and names the key. A trial's id is a hash of that configuration and of the
-contents of the files it reads (a path CSV, a CDM model): a rerun of the same sweep finds the
-trials it has already finished, and reruns those whose files have changed.
+fails at once and names the key. A trial's id is a hash of that configuration, of the contents
+of the files it reads (a path CSV, a CDM model, calibration files) and of the scorer's version:
+a rerun of the same sweep finds the trials it has already finished, and reruns those whose
+files, or whose scoring rules, have changed.
 """
 
 from __future__ import annotations
@@ -301,26 +302,36 @@ def toml_literal(value: Any) -> str:
 def trial_id(config: RunConfig, inputs: dict[str, str] | None = None) -> str:
     """A stable id of a trial: 16 hex digits of the SHA-256 of its configuration and inputs.
 
-    ``inputs``: the digests of the files it reads (:func:`input_digests`); without any, the hash
-    is the configuration's alone (the ids of sweeps on built-in paths stay what they were).
+    ``inputs``: the digests of the files it reads (:func:`input_digests`). The scorer's version
+    (:data:`~tandem.sim.scoring.SCORING_VERSION`) is hashed too: records scored by other rules
+    are not reused.
     """
-    config_json = config.model_dump(mode="json")
-    record = {"config": config_json, "inputs": inputs} if inputs else config_json
+    from tandem.sim.scoring import SCORING_VERSION
+
+    record = {
+        "config": config.model_dump(mode="json"),
+        "inputs": inputs or {},
+        "scoring": SCORING_VERSION,
+    }
     text = json.dumps(record, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
 
 
 def input_digests(config: RunConfig, cache: dict[str, str] | None = None) -> dict[str, str]:
-    """Per configuration key naming a file the trial reads (path CSV, CDM model), its SHA-256.
+    """Per configuration key naming a file the trial reads, its SHA-256.
 
-    Built-in names (``paper1``, ``standin``) read no file. ``cache`` holds digests by file name
-    (a sweep reads each file once).
+    The path CSV, the CDM model and, with ``calibration.source = "files"``, the hand-eye and
+    pivot results. Built-in names (``paper1``, ``standin``) read no file. ``cache`` holds digests
+    by file name (a sweep reads each file once).
     """
     from tandem.sim.paths import BUILTIN_PATHS
 
+    cal = config.calibration
     files = {
         "run.path": None if config.run.path in BUILTIN_PATHS else config.run.path,
-        "calibration.cdm": None if config.calibration.cdm == "standin" else config.calibration.cdm,
+        "calibration.cdm": None if cal.cdm == "standin" else cal.cdm,
+        "calibration.handeye": cal.handeye if cal.source == "files" else None,
+        "calibration.pivot": cal.pivot if cal.source == "files" else None,
     }
     memo = {} if cache is None else cache
     out: dict[str, str] = {}

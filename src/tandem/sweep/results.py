@@ -64,11 +64,17 @@ class ResultStore:
         self.trials_dir = directory / TRIALS_DIR
 
     @classmethod
-    def open(cls, directory: str | Path, sweep_file: Path | None = None) -> ResultStore:
+    def open(
+        cls,
+        directory: str | Path,
+        sweep_file: Path | None = None,
+        trial_ids: Sequence[str] = (),
+    ) -> ResultStore:
         """Create the directory, or reopen a sweep directory to resume it.
 
-        ``sweep_file``: the sweep to run there; a directory holding another sweep file's table
-        and page is refused (they would be replaced).
+        ``sweep_file`` and ``trial_ids``: the sweep to run there. A directory holding the table
+        and page of another sweep file none of whose trials this one shares is refused (they
+        would be replaced); a renamed, moved or extended sweep file resumes there.
 
         Raises:
             SweepError: the path is a file, a non-empty folder that is not a sweep's, another
@@ -83,11 +89,17 @@ class ResultStore:
                 f"--out {d} is not empty and is not a sweep directory (it has no {TRIALS_DIR}/); "
                 "choose a new directory, or the directory of an earlier run of this sweep"
             )
-        earlier = _sweep_file_of(d / MANIFEST_FILE)
-        if sweep_file is not None and earlier is not None and earlier != str(sweep_file.resolve()):
+        earlier, earlier_ids = _manifest_of(d / MANIFEST_FILE)
+        if (
+            sweep_file is not None
+            and earlier is not None
+            and earlier != str(sweep_file.resolve())
+            and not earlier_ids & set(trial_ids)
+        ):
             raise SweepError(
-                f"--out {d} holds the results of another sweep file, {earlier} (its table and "
-                "page would be replaced); choose a new directory for this sweep"
+                f"--out {d} holds the results of another sweep file, {earlier}, with none of "
+                "this sweep's trials (its table and page would be replaced); choose a new "
+                "directory for this sweep"
             )
         try:
             (d / TRIALS_DIR).mkdir(parents=True, exist_ok=True)
@@ -252,10 +264,12 @@ def _write_csv(path: Path, columns: dict[str, list[Any]]) -> None:
     _tmp(path).replace(path)
 
 
-def _sweep_file_of(manifest: Path) -> str | None:
-    """The sweep file an earlier run in this directory recorded (None: none, or unreadable)."""
+def _manifest_of(manifest: Path) -> tuple[str | None, set[str]]:
+    """The sweep file and trial ids an earlier run here recorded (None, {}: none or unreadable)."""
     try:
-        value = json.loads(manifest.read_text()).get("sweep_file")
-    except (OSError, ValueError, AttributeError):
-        return None
-    return value if isinstance(value, str) else None
+        data = json.loads(manifest.read_text())
+        name = data.get("sweep_file")
+        ids = {str(t["trial_id"]) for t in data.get("trials", [])}
+    except (OSError, ValueError, AttributeError, KeyError, TypeError):
+        return None, set()
+    return (name if isinstance(name, str) else None), ids

@@ -54,6 +54,7 @@ from tandem.teleop.goal import TeleopSource
 from tandem.teleop.guidance import Guidance, GuidanceObserver, GuidanceSettings
 from tandem.teleop.inputs import InputDevice, InputKind, parse_input_spec
 from tandem.teleop.scoring import TeleopScorer
+from tandem.units import m_from_mm
 
 FloatArray = NDArray[np.float64]
 
@@ -202,7 +203,7 @@ class TeleopSession(Session):
             q0 = start_configuration(believed, calibration.cdm, start)
         else:
             q0 = np.array(scene.q_home, dtype=np.float64)
-            q0[6] = t.start_cable_mm / 1000.0  # divided: the limit in mm is the limit in m
+            q0[6] = float(m_from_mm(t.start_cable_mm))  # divided: the mm limit's own metres
             lo, hi = cfg.fixtures.cable_min_mm, cfg.fixtures.cable_max_mm
             if not lo <= t.start_cable_mm <= hi:
                 raise InvalidInputError(
