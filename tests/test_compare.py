@@ -66,6 +66,8 @@ def test_a_setting_of_arm_b_that_cannot_run_is_refused_before_arm_a_runs(
         (["--seed", "3", "--a", "run.seed=5", "--b", "run.seed=6"], "run.seed is set for both"),
         (["--a", "run.path='paper2'", "--b", "controller.kp=0.5"], "run.path is set for both"),
         (["--set", "calibration.source='simulated'"], "true calibration"),
+        (["--set", "controller={jacobian='adaptive'}"], "controller.jacobian is set for both"),
+        (["--a", "run.seed=5", "--b", "run.seed=6"], "the arms run different trials"),
     ],
 )
 def test_a_setting_an_arm_would_silently_override_is_refused(tmp_path, capsys, argv, words):
@@ -80,11 +82,23 @@ def test_a_setting_an_arm_would_silently_override_is_refused(tmp_path, capsys, a
     assert not out.exists()
 
 
-def test_each_arm_runs_its_own_configured_seed(tmp_path: Path) -> None:
-    """--a run.seed=5 --b run.seed=6 without --seed: the arms run seeds 5 and 6 (both once ran 0)."""
-    js = tmp_path / "cmp.json"
-    argv = ["compare", "--path", SHORT, "--a", "run.seed=5", "--b", "run.seed=6"]
+def test_both_arms_take_the_configurations_seed_and_a_default_arm_cannot_override_it(
+    tmp_path: Path, capsys
+) -> None:
+    """--config with run.seed = 5: both arms run seed 5 (they once ran 0).
+
+    A config that sets controller.jacobian, which the default arms set, is refused (it was
+    silently overridden); with explicit --a and --b it is the arms' shared setting.
+    """
+    cfg, js = tmp_path / "c.toml", tmp_path / "cmp.json"
+    cfg.write_text("[run]\nseed = 5\n")
+    argv = ["compare", "--path", SHORT, "--config", str(cfg)]
     assert main([*argv, "--json", str(js)]) == 0
     arms = json.loads(js.read_text())["arms"]
-    assert [t["seed"] for t in arms["A"]["trials"]] == [5]
-    assert [t["seed"] for t in arms["B"]["trials"]] == [6]
+    assert (
+        [t["seed"] for t in arms["A"]["trials"]] == [t["seed"] for t in arms["B"]["trials"]] == [5]
+    )
+    cfg.write_text("[controller]\njacobian = 'adaptive'\n")
+    assert main(argv) == 2
+    assert "--config" in capsys.readouterr().err
+    assert main([*argv, "--a", "controller.kp=0.6", "--b", "controller.kp=0.7"]) == 0  # explicit

@@ -74,28 +74,70 @@ def _label(items: list[str]) -> str:
     return ", ".join(i.replace("'", "").replace('"', "") for i in items)
 
 
+def _keys(item: str) -> list[str]:
+    """The dotted keys a ``KEY=VALUE`` item sets (a table value sets each of its keys)."""
+    from tandem.config.loading import parse_override
+
+    keys, value = parse_override(item)
+    return _dotted(".".join(keys), value)
+
+
+def _dotted(key: str, value: Any) -> list[str]:
+    if isinstance(value, dict):
+        return [k for name, v in value.items() for k in _dotted(f"{key}.{name}", v)]
+    return [key]
+
+
 def _refuse_conflicts(
     args: argparse.Namespace, common: list[str], arms: dict[str, list[str]]
 ) -> None:
-    """A key both arms' shared options set and an arm sets too would be silently overridden."""
-    from tandem.config.loading import parse_override
+    """A key set for both arms that an arm sets too would be silently overridden: refused.
 
-    shared = {".".join(parse_override(item)[0]): item for item in common}
+    For both arms: the run options and ``--set``, ``--path``, ``--seed``, ``--paper`` (the paths)
+    and, against the default arms only, the keys the ``--config`` file sets.
+    """
+    from tandem.config.loading import read_toml
+
+    shared = {key: item for item in common for key in _keys(item)}
     if args.path is not None:
         shared["run.path"] = f"--path {args.path}"
+    if args.paper:
+        shared["run.path"] = "--paper"
     if args.seed is not None:
         shared["run.seed"] = f"--seed {args.seed}"
+    defaults = [k for k in arms if getattr(args, k.lower()) is None]
+    in_file: dict[str, str] = {}  # what an arm's own --a/--b may override, but not its default
+    if args.config is not None and defaults:
+        for key in (k.lstrip(".") for k in _dotted("", read_toml(args.config))):
+            in_file[key] = f"--config {args.config}: {key}"
     for k, items in arms.items():
+        against = {**in_file, **shared} if k in defaults else shared
         for item in items:
-            key = ".".join(parse_override(item)[0])
-            if key in shared:
+            for key in _keys(item):
+                if key not in against:
+                    continue
                 flag = f"--{k.lower()}"
-                given = flag if getattr(args, k.lower()) is not None else f"{flag}'s default"
+                given = flag if k not in defaults else f"{flag}'s default"
                 raise InvalidInputError(
-                    f"{key} is set for both arms ({_label([shared[key]])}) and for arm {k} "
+                    f"{key} is set for both arms ({_label([against[key]])}) and for arm {k} "
                     f"({given} {_label([item])}); set it in one place: per arm with --a/--b, or "
                     "for both with the run options"
                 )
+
+
+def _refuse_unpaired(plans: dict[str, Any]) -> None:
+    """Both arms must run the same trials (paths, waypoints, seeds): B/A compares pairs."""
+    (_, _, a), (_, _, b) = plans["A"], plans["B"]
+    same = len(a) == len(b) and all(
+        x.path == y.path and x.seed == y.seed and np.array_equal(x.waypoints_cup, y.waypoints_cup)
+        for x, y in zip(a, b, strict=False)
+    )
+    if not same:
+        shown = {k: ", ".join(f"{s.path} seed {s.seed}" for s in p[2]) for k, p in plans.items()}
+        raise InvalidInputError(
+            f"the arms run different trials (A: {shown['A']}; B: {shown['B']}); tandem compare "
+            "runs both on the same paths and seeds: set run.path and run.seed for both"
+        )
 
 
 def run_compare_command(args: argparse.Namespace, console: Console) -> int:
@@ -121,7 +163,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     _refuse_conflicts(args, common, arms)
     configs = {k: load_config(args.config, common + v) for k, v in arms.items()}
     for k, cfg in configs.items():
-        if not cfg.devices.simulated or cfg.calibration.source == "files":
+        if not cfg.devices.simulated:
             raise InvalidInputError(f"arm {k}: tandem compare runs on the simulator")
         if cfg.calibration.source != "truth":
             raise InvalidInputError(
@@ -146,6 +188,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
             scene=scene,
         )
         plans[k] = (scene, cdm, specs)
+    _refuse_unpaired(plans)
     json_file = output_file(args.json_file, "--json")
     out_dir = output_dir(args.out, "--out")  # created once nothing more can be refused
     wall0 = time.perf_counter()
