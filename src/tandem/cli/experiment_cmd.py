@@ -251,12 +251,11 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         console.print(t)
     live = None
     if args.view:
-        from tandem.sim.experiment import believed_scene, start_configuration
+        from tandem.sim.experiment import start_pose
         from tandem.viz.viewer import LiveView, SceneGeometry
 
         geometry = SceneGeometry.for_scene(scene, calibration.cdm, specs[0].waypoints_cup)
-        believed = believed_scene(scene, calibration, settings.fixtures)
-        q0 = start_configuration(believed, calibration.cdm, specs[0].waypoints_cup[0])
+        q0 = start_pose(scene, calibration, settings.fixtures, specs[0].waypoints_cup[0])
         live = LiveView(geometry, q0, host=args.host, port=args.port)
         console.print(f"live view: {live.view.url}")
     from tandem.sim.pool import available_cores

@@ -61,6 +61,7 @@ __all__ = [
     "held_fixtures",
     "run_trial",
     "start_configuration",
+    "start_pose",
     "true_calibration",
 ]
 
@@ -174,6 +175,17 @@ def believed_scene(
     )
 
 
+def start_pose(
+    scene: Scene,
+    calibration: SystemCalibration,
+    fixtures: FixtureSettings,
+    first_waypoint_cup: FloatArray,
+) -> FloatArray:
+    """(7,) the start of a trial: :func:`start_configuration` in :func:`believed_scene`."""
+    believed = believed_scene(scene, calibration, fixtures)
+    return start_configuration(believed, calibration.cdm, first_waypoint_cup)
+
+
 def start_configuration(scene: Scene, cdm: CDMModel, first_waypoint_cup: FloatArray) -> FloatArray:
     """A configuration whose model tip is on the first waypoint (inside every fixture).
 
@@ -279,9 +291,7 @@ def build_trial(
     q0 = (
         np.asarray(extra.q0, dtype=np.float64)
         if extra.q0 is not None
-        else start_configuration(
-            believed_scene(scene, calib, cfg.fixtures), calib.cdm, waypoints_cup[0]
-        )
+        else start_pose(scene, calib, cfg.fixtures, waypoints_cup[0])
     )
     world = SimWorld(
         kin_true,

@@ -195,11 +195,15 @@ class TeleopSession(Session):
         t = cfg.teleop
         if t.start_mm is not None:
             start = np.asarray(t.start_mm, dtype=np.float64) * 1e-3
-            try:
-                check_reachable(start[None, :], calibration.cdm, scene.anatomy)
-            except InvalidInputError as exc:
-                raise InvalidInputError(f"teleop.start_mm = {list(t.start_mm)}: {exc}") from None
             believed = believed_scene(scene, calibration, settings.fixtures)
+            try:  # within the fixtures as the controller holds them (tightened by a calibration)
+                check_reachable(start[None, :], calibration.cdm, believed.anatomy)
+            except InvalidInputError as exc:
+                tightened = believed.anatomy != scene.anatomy
+                where = " (the fixtures tightened by the calibration's uncertainty)" * tightened
+                raise InvalidInputError(
+                    f"teleop.start_mm = {list(t.start_mm)}{where}: {exc}"
+                ) from None
             q0 = start_configuration(believed, calibration.cdm, start)
         else:
             q0 = np.array(scene.q_home, dtype=np.float64)
