@@ -461,3 +461,15 @@ def test_speeds_and_radii_written_in_metres_are_refused(item, words):
     """0.0005 "mm/s" (0.5 mm/s as m/s) ran for hours; a 0.002 "mm" RCM stopped infeasible."""
     with pytest.raises(ConfigError, match=words):
         load_config(SIM_TOML, [item])
+
+
+def test_check_fails_when_the_tip_marker_is_out_of_sight():
+    """The tip marker hidden from the start: the tracked-tip row is not checked, and --check fails."""
+    cfg = load_config(SIM_TOML, ["faults.tracker_dropout_at_s=0", "faults.tracker_dropout_s=1.0"])
+    session = Session.open(cfg)
+    try:
+        rows, ok = session.check()
+    finally:
+        session.close()
+    assert not ok
+    assert ("tracked tip", "NOT CHECKED", "the tip marker is not visible") in rows

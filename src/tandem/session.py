@@ -215,6 +215,9 @@ class Session:
             shown = ", ".join(f"{k} {v:.3f}" for k, v in margins.items())
             rows.append((f"fixture {f.name}", "ok" if not bad else "OUTSIDE", shown))
             ok &= not bad
+        if tracked is None and dev.tracker is not None:
+            rows.append(("tracked tip", "NOT CHECKED", "the tip marker is not visible"))
+            ok = False
         if tracked is not None:
             gap = float(np.linalg.norm(tracked - state.p_tip))
             agrees = gap <= CHECK_TIP_AGREEMENT_M
