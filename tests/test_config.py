@@ -452,13 +452,18 @@ def test_experiment_takes_its_seed_from_the_configuration_unless_given(tmp_path,
 @pytest.mark.parametrize(
     ("item", "words"),
     [
-        ("controller.tip_speed_mm_s=0.0005", "greater than or equal to 0.01"),
-        ("fixtures.rcm_radius_mm=0.002", "greater than or equal to 0.1"),
-        ("fixtures.cable_speed_mm_s=0.001", "greater than or equal to 0.01"),
+        ("controller.tip_speed_mm_s=0.0005", "at least 0.01 mm/s; .* a speed in m/s given as"),
+        ("fixtures.rcm_radius_mm=0.002", "at least 0.1 mm; .* a radius in metres given as mm"),
+        ("fixtures.cable_speed_mm_s=0.001", "at least 0.01 mm/s; .* a speed in m/s given as"),
+        ("teleop.max_speed_mm_s=0.002", "at least 0.01 mm/s; .* a speed in m/s given as"),
+        ("controller.kp=nan", "controller.kp = nan: Input should be a finite number"),
     ],
 )
 def test_speeds_and_radii_written_in_metres_are_refused(item, words):
-    """0.0005 "mm/s" (0.5 mm/s as m/s) ran for hours; a 0.002 "mm" RCM stopped infeasible."""
+    """0.0005 "mm/s" (0.5 mm/s as m/s) ran for hours; a 0.002 "mm" RCM stopped infeasible.
+
+    The refusal says which unit mistake it probably is; a nan is refused as not finite.
+    """
     with pytest.raises(ConfigError, match=words):
         load_config(SIM_TOML, [item])
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import Field, model_validator
+from pydantic import AfterValidator, Field, model_validator
 
 from tandem.config.devices import DevicesSection, Section
 from tandem.runtime.limits import MOST_WAIT_S
@@ -30,6 +30,22 @@ class RunSection(Section):
     )
 
 
+def _at_least(lowest: float, unit: str, smaller: str) -> AfterValidator:
+    """A lower bound whose refusal says which unit mistake a smaller value probably is."""
+
+    def check(value: float) -> float:
+        if value < lowest:
+            hint = f"; a smaller value is probably {smaller}" if value > 0 else ""
+            raise ValueError(f"must be at least {lowest:g} {unit}{hint}")
+        return value
+
+    return AfterValidator(check)
+
+
+#: A speed in mm/s (at least 0.01: below, a speed in m/s was probably given).
+SpeedMMs = Annotated[float, _at_least(0.01, "mm/s", "a speed in m/s given as mm/s")]
+
+
 class ControllerSection(Section):
     """The controller (defaults: the paper's §VI)."""
 
@@ -41,9 +57,7 @@ class ControllerSection(Section):
     tracker_noise_mm: float = Field(
         0.35, gt=0, le=10, description="the tracker's 3-D RMS noise the adaptive filter assumes"
     )
-    tip_speed_mm_s: float = Field(
-        0.5, ge=0.01, le=20, description="the tip's speed limit (below 0.01: m/s given as mm/s?)"
-    )
+    tip_speed_mm_s: SpeedMMs = Field(0.5, le=20, description="the tip's speed limit")
     kp: float = Field(
         0.8,
         gt=0,
@@ -59,15 +73,15 @@ class ControllerSection(Section):
 class FixturesSection(Section):
     """The paper's fixtures (§V–VI)."""
 
-    rcm_radius_mm: float = Field(
-        2.0, ge=0.1, le=20, description="below 0.1 mm no tracker holds it (metres given as mm?)"
-    )
+    rcm_radius_mm: Annotated[
+        float, _at_least(0.1, "mm", "a radius in metres given as mm (no tracker holds 0.1 mm)")
+    ] = Field(2.0, le=20)
     rcm_planes: int = Field(16, ge=3, le=64)
     axis_tolerance_deg: float = Field(12.0, gt=0, lt=90)
     wall_depth_mm: float = Field(2.0, ge=0, le=50)
     cable_min_mm: float = Field(0.0, ge=0)
     cable_max_mm: float = Field(5.0, gt=0)
-    cable_speed_mm_s: float = Field(1.0, ge=0.01, le=50)
+    cable_speed_mm_s: SpeedMMs = Field(1.0, le=50)
     arm_speed_scale: float = Field(0.1, gt=0, le=1)
 
     @model_validator(mode="after")
@@ -154,7 +168,7 @@ class IGTLSection(Section):
 class TeleopSection(Section):
     """The surgeon's mode (``tandem teleop``)."""
 
-    max_speed_mm_s: float = Field(2.0, gt=0, le=20, description="commanded speeds are clamped")
+    max_speed_mm_s: SpeedMMs = Field(2.0, le=20, description="commanded speeds are clamped")
     lesion: str | None = Field(
         None, description="a closed mesh (STL/PLY/OBJ, mm, cup frame), or synthetic[:SEED]"
     )
