@@ -448,3 +448,14 @@ def test_a_lesion_file_of_two_pieces_is_warned_about(tmp_path: Path) -> None:
         LesionMesh.load(single)
     with pytest.warns(LesionPiecesWarning, match="has 2 separate pieces"):
         LesionMesh.load(double)
+
+
+def test_path_following_settings_in_teleoperation_are_warned_about(tmp_path: Path) -> None:
+    """controller.tip_speed_mm_s has no effect here: the run goes on and says so."""
+    from tandem.teleop.session import IgnoredSettingWarning
+
+    with pytest.warns(IgnoredSettingWarning, match=r"controller.tip_speed_mm_s = 1.5 has no"):
+        summary, _ = run_script(
+            tmp_path, [(0, 0.5, 0, 0), (1, 0, 0, 0)], overrides=("controller.tip_speed_mm_s=1.5",)
+        )
+    assert summary["status"] == "completed"

@@ -19,6 +19,7 @@ any way.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -64,6 +65,26 @@ SYNTHETIC = "synthetic"
 LESION_FILE = "lesion.ply"
 #: A scripted run stops this long after its script should have ended [s].
 SCRIPT_GRACE_S = 30.0
+
+
+class IgnoredSettingWarning(UserWarning):
+    """A configuration key that has no effect in this mode (the message names it and why)."""
+
+
+def _warn_path_following_keys(cfg: RunConfig) -> None:
+    """Path following's keys do nothing here: say so rather than ignore them silently."""
+    from tandem.config.model import ControllerSection
+
+    default = ControllerSection()
+    c = cfg.controller
+    for key in ("tip_speed_mm_s", "tracking", "waypoint_tolerance_mm"):
+        if getattr(c, key) != getattr(default, key):
+            warnings.warn(
+                f"controller.{key} = {getattr(c, key)!r} has no effect in teleoperation (there "
+                "is no path; the operator's speed is capped by teleop.max_speed_mm_s)",
+                IgnoredSettingWarning,
+                stacklevel=3,
+            )
 
 
 def load_lesion(spec: str, cfg: RunConfig) -> LesionMesh:
@@ -171,6 +192,7 @@ class TeleopSession(Session):
             real_time: simulated devices run no faster than the wall clock (live inputs).
 
         """
+        _warn_path_following_keys(cfg)
         if lesion is None and cfg.teleop.lesion is not None:
             lesion = load_lesion(cfg.teleop.lesion, cfg)
         cdm = load_cdm(cfg)
