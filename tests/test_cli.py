@@ -106,3 +106,14 @@ def test_the_path_help_names_every_built_in_path(capsys):
             main([command, "--help"])
         text = " ".join(capsys.readouterr().out.split())
         assert ", ".join(BUILTIN_PATHS) + ", or a CSV file" in text, command
+
+
+def test_a_completed_simulated_run_with_true_violations_exits_1():
+    """As tandem experiment: the simulator saw a violation, so the run is not a clean one."""
+    from tandem.cli.common import exit_status
+
+    assert exit_status({"status": "completed", "constraint_violations": 0}) == 0
+    assert exit_status({"status": "completed"}) == 0  # hardware: no truth to judge on
+    assert exit_status({"status": "completed", "constraint_violations": 3}) == 1
+    assert exit_status({"status": "stopped", "constraint_violations": 0}) == 1
+    assert exit_status({"status": "interrupted", "constraint_violations": 3}) == 130

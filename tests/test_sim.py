@@ -455,3 +455,29 @@ def test_violations_are_judged_from_the_first_tick_not_the_first_waypoint(scene)
     kinds = trial.scorer.violation_kinds
     assert kinds["rcm"] == outcome.ticks, kinds  # every tick, the approach included
     assert trial.scorer.min_margins["rcm_mm"] < -5.0
+
+
+def test_a_calibration_whose_tracked_tip_disagrees_stops_the_run_before_it_moves(scene):
+    """F_TR 10 mm off: the first tracked tip is ~10 mm from the model's; stopped, nothing moved.
+
+    (A run on such a calibration once went to the end, or to its time limit, with the true
+    shaft outside the fixtures on every tick.) A good calibration is not stopped.
+    """
+    from tandem.kinematics.transforms import make_transform
+    from tandem.sim.experiment import build_trial, true_calibration
+
+    cdm = default_cdm()
+    good = true_calibration(scene, cdm)
+    off = np.array(scene.T_base_ref) @ make_transform(np.eye(3), [0.0, 0.010, 0.0])
+    wp = paper_path("paper2", cdm)[:6]
+    trial = build_trial(
+        wp, seed=0, scene=scene, calibration=dataclasses.replace(good, T_base_ref=off)
+    )
+    q0 = trial.world.true_q().copy()
+    outcome = trial.runner.run()
+    assert outcome.status.value == "stopped"
+    assert "from the model's tip at the start" in outcome.stop_reason
+    assert "supervisor.start_tip_agreement_mm" in outcome.stop_reason
+    assert np.array_equal(trial.world.true_q(), q0)  # held until the frame, then stopped
+    ok = build_trial(wp, seed=0, scene=scene, calibration=good).runner.run()
+    assert ok.status.value == "completed"

@@ -31,6 +31,7 @@ from tandem.config.build import (
     load_cdm,
     scene_for,
     step_settings,
+    supervisor_settings,
 )
 from tandem.control import (
     ControllerMode,
@@ -49,7 +50,7 @@ from tandem.kinematics.transforms import invert
 from tandem.runtime.events import Observer, RunOutcome, RunStatus
 from tandem.runtime.observers import IGTLObserver, TrackedError
 from tandem.runtime.runner import Devices, GoalSource, Runner
-from tandem.runtime.supervisor import Supervisor, SupervisorSettings
+from tandem.runtime.supervisor import Supervisor
 from tandem.sim.campaign import resolve_path
 from tandem.sim.experiment import SimTrial, build_trial, trial_result, true_calibration
 from tandem.sim.scene import Scene
@@ -58,10 +59,6 @@ FloatArray = NDArray[np.float64]
 
 #: How far outside a hard fixture the start pose may lie [m, rad] (encoder and rounding noise).
 START_POSE_TOLERANCE = 1e-5
-#: ``--check``: the tracked tip marker may lie this far from the model's tip [m]. The CDM model's
-#: own error (about 1.5 mm at full bend, docs/simulator.md) and a good calibration's (tenths of a
-#: millimetre) stay well inside; a mispaired or wrong-unit hand-eye calibration is far outside.
-CHECK_TIP_AGREEMENT_M = 0.003
 #: The configuration keys that set each of the paper's fixtures.
 _FIXTURE_KEYS = {
     "position_limits": "fixtures.cable_min_mm, fixtures.cable_max_mm and the arm's joint limits",
@@ -218,15 +215,16 @@ class Session:
         if tracked is None and dev.tracker is not None:
             rows.append(("tracked tip", "NOT CHECKED", "the tip marker is not visible"))
             ok = False
-        if tracked is not None:
+        limit = self.runner.supervisor.settings.start_tip_agreement_m
+        if tracked is not None and limit is not None:
             gap = float(np.linalg.norm(tracked - state.p_tip))
-            agrees = gap <= CHECK_TIP_AGREEMENT_M
+            agrees = gap <= limit
             rows.append(
                 (
                     "tracked tip",
                     "ok" if agrees else "DISAGREES",
-                    f"{gap * 1e3:.2f} mm from the model tip (at most "
-                    f"{CHECK_TIP_AGREEMENT_M * 1e3:g} mm"
+                    f"{gap * 1e3:.2f} mm from the model tip (at most {limit * 1e3:g} mm, "
+                    "supervisor.start_tip_agreement_mm"
                     + ("" if agrees else "; check the hand-eye calibration and the tip tool")
                     + ")",
                 )
@@ -434,22 +432,13 @@ def hardware_runner(
         ),
         extra_fixtures=extra_fixtures,
     )
-    s = cfg.supervisor
     return Runner(
         devices=open_devices(cfg),
         controller=controller,
         goals=goals,
         step_settings=steps,
         supervisor=Supervisor(
-            kin,
-            controller.fixtures,
-            steps.dt,
-            SupervisorSettings(
-                tracker_max_age_s=s.tracker_max_age_s,
-                tracker_loss_stop_s=s.tracker_loss_stop_s,
-                hold_stop_s=s.hold_stop_s,
-                servo_lag=_servo_lag(cfg),
-            ),
+            kin, controller.fixtures, steps.dt, supervisor_settings(cfg, _servo_lag(cfg))
         ),
         T_base_ref=calibration.T_base_ref,
         T_base_cup=calibration.T_base_cup,

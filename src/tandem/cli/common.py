@@ -205,11 +205,15 @@ def removed_if_nothing_ran(out_dir: Path | None, existed: bool) -> Iterator[None
 
 
 def exit_status(summary: dict[str, Any]) -> int:
-    """0 completed, 130 interrupted, 1 stopped (the commands' documented exit status)."""
-    if summary["status"] == "completed":
-        return 0
+    """0 completed, 130 interrupted, 1 stopped (the commands' documented exit status).
+
+    A simulated run that completed with a violation on the true geometry is 1 too (as
+    ``tandem experiment``): the simulator saw what hardware could not.
+    """
     if summary["status"] == "interrupted":
         return 130
+    if summary["status"] == "completed" and not summary.get("constraint_violations"):
+        return 0
     return 1
 
 

@@ -31,8 +31,8 @@ def add_parser(sub: Any) -> None:
         description="Run a path on the devices the configuration names: kind = 'sim' for the "
         "simulator, or a UR over RTDE, an NDI tracker and an EPOS cable motor, through the same "
         "runner and safety supervisor. See examples/sim.toml and examples/lab.toml. Exit status: "
-        "0 completed, 1 stopped (the JSON and the output say why), 2 bad configuration (nothing "
-        "moved), 130 interrupted.",
+        "0 completed, 1 stopped (the JSON and the output say why) or, in the simulator, a "
+        "violation of the true geometry, 2 bad configuration (nothing moved), 130 interrupted.",
     )
     rn.add_argument("--config", required=True, help="the run configuration (TOML)")
     rn.add_argument("--path", help=path_help("the config's run.path"))

@@ -34,8 +34,8 @@ def add_parser(sub: Any) -> None:
         "frame, clamped to teleop.max_speed_mm_s) is the goal of the same QP as path following, "
         "with every fixture hard; a lesion mesh keeps the tip and points along the CDM inside "
         "the cavity; the guidance force (what the fixtures blocked) goes back to a force-capable "
-        "device. Exit status: 0 completed, 1 stopped, 2 bad input (nothing moved), 130 "
-        "interrupted.",
+        "device. Exit status: 0 completed, 1 stopped or, in the simulator, a violation of the "
+        "true geometry, 2 bad input (nothing moved), 130 interrupted.",
     )
     tp.add_argument("--config", help="the run configuration (TOML); default: the simulator")
     tp.add_argument(

@@ -107,11 +107,19 @@ def experiment_settings(cfg: RunConfig) -> ExperimentSettings:
         tracking=None if c.tracking == "auto" else TrackingMode.parse(c.tracking),
         adaptive=adaptive_settings(cfg),
         devices=sim_device_settings(cfg),
-        supervisor=SupervisorSettings(
-            tracker_max_age_s=cfg.supervisor.tracker_max_age_s,
-            tracker_loss_stop_s=cfg.supervisor.tracker_loss_stop_s,
-            hold_stop_s=cfg.supervisor.hold_stop_s,
-        ),
+        supervisor=supervisor_settings(cfg),
+    )
+
+
+def supervisor_settings(cfg: RunConfig, servo_lag: float = 0.0) -> SupervisorSettings:
+    """The supervisor's limits (``servo_lag``: the arm servo's, as the controller knows it)."""
+    s = cfg.supervisor
+    return SupervisorSettings(
+        tracker_max_age_s=s.tracker_max_age_s,
+        tracker_loss_stop_s=s.tracker_loss_stop_s,
+        hold_stop_s=s.hold_stop_s,
+        servo_lag=servo_lag,
+        start_tip_agreement_m=s.start_tip_agreement_mm * 1e-3,
     )
 
 

@@ -143,6 +143,13 @@ class SupervisorSection(Section):
         le=MOST_WAIT_S["hold_stop_s"],
         description="no safe step found this long stops the run",
     )
+    start_tip_agreement_mm: float = Field(
+        3.0,
+        gt=0,
+        le=50,
+        description="the first tracked tip may lie this far from the model's (else: a "
+        "calibration that does not match stops the run before it moves; --check too)",
+    )
 
 
 class FaultsSection(Section):

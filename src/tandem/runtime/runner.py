@@ -231,7 +231,7 @@ class Runner:
                 q_last = q
                 marker = self._marker_base(frame)
                 c3 = clock()
-                verdict = self.supervisor.check_inputs(t, q, frame)
+                verdict = self.supervisor.check_inputs(t, q, frame, marker)
                 c4 = clock()
                 goal = self.goals.goal_for_tick(t, goal)
                 meas = frozen_new(

@@ -61,6 +61,11 @@ class SupervisorSettings:
             a step ``dq`` moves the arm ``(1 - c)·dq + c·qd·dt`` from its measured velocity
             ``qd``; the limits and fixtures are checked where the arm will be, the velocity
             limits on the command.
+        start_tip_agreement_m: at the first frame that sees the tip marker, its position may lie
+            this far from the model's tip [m]; farther, the calibration (hand-eye, CDM model)
+            does not match the robot and the run stops (before it moves: until that frame the
+            controller holds for want of the tracker). None: not checked. 3 mm: the simulated
+            starts of every built-in path measure 0.3–1.4 mm (the CDM model's own error).
 
     """
 
@@ -72,6 +77,7 @@ class SupervisorSettings:
     require_tracker: bool = True
     compiled: bool = NUMBA_AVAILABLE
     servo_lag: float = 0.0
+    start_tip_agreement_m: float | None = 0.003
 
     def __post_init__(self) -> None:
         for name in ("tracker_max_age_s", "tracker_loss_stop_s", "hold_stop_s"):
@@ -85,6 +91,8 @@ class SupervisorSettings:
         positive("supervisor.reading_speed_factor", self.reading_speed_factor)
         positive("supervisor.margin_tolerance", self.margin_tolerance)
         lag_fraction("supervisor.servo_lag", self.servo_lag)
+        if self.start_tip_agreement_m is not None:
+            positive("supervisor.start_tip_agreement_m", self.start_tip_agreement_m)
         if self.compiled and not NUMBA_AVAILABLE:
             raise InvalidInputError(
                 "supervisor.compiled needs numba (pip install 'numba>=0.60'); or set it to false"
@@ -131,10 +139,21 @@ class Supervisor:
         self._changes_seen = -1
         self._lost_since: float | None = None
         self._hold_since: float | None = None
+        self._agreement_checked = self.settings.start_tip_agreement_m is None
 
     # -- inputs ---------------------------------------------------------------------------------
-    def check_inputs(self, time_s: float, q: FloatArray, frame: TrackerFrame | None) -> Verdict:
-        """Plausible joint reading, fresh tracker data, tip marker in sight (or not for too long)."""
+    def check_inputs(
+        self,
+        time_s: float,
+        q: FloatArray,
+        frame: TrackerFrame | None,
+        marker_base: FloatArray | None = None,
+    ) -> Verdict:
+        """Plausible joint reading, fresh tracker data, tip marker in sight (or not for too long).
+
+        ``marker_base`` (3,): the frame's tip marker in the base frame [m]; the first one seen is
+        compared with the model's tip (:attr:`SupervisorSettings.start_tip_agreement_m`).
+        """
         s = self.settings
         values = q.tolist()  # plain floats: the same comparisons, without numpy's per-call cost
         if not all(map(math.isfinite, values)):
@@ -165,6 +184,8 @@ class Supervisor:
             self._frame_visible = frame.tool(TIP_TOOL).visible
         if self._frame_visible:
             self._lost_since = None
+            if not self._agreement_checked and marker_base is not None:
+                return self._check_agreement(q, marker_base)
             return RUN
         if self._lost_since is None:
             self._lost_since = time_s
@@ -174,6 +195,22 @@ class Supervisor:
                 f"tip marker not visible for {lost:.2f} s (limit {s.tracker_loss_stop_s:g} s)"
             )
         return Verdict(Supervision.HOLD, "tip marker not visible")
+
+    def _check_agreement(self, q: FloatArray, marker_base: FloatArray) -> Verdict:
+        """The first tracked tip against the model's: a calibration that does not match stops."""
+        if not np.all(np.isfinite(marker_base)):
+            return RUN
+        self._agreement_checked = True
+        limit = self.settings.start_tip_agreement_m
+        assert limit is not None
+        gap = float(np.linalg.norm(self.kinematics.state(q).p_tip - marker_base))
+        if gap <= limit:
+            return RUN
+        return _stop(
+            f"the tracked tip is {gap * 1e3:.2f} mm from the model's tip at the start (at most "
+            f"{limit * 1e3:g} mm, supervisor.start_tip_agreement_mm): the calibration (hand-eye, "
+            "CDM model) does not match the robot; check it with tandem run --check"
+        )
 
     # -- steps ----------------------------------------------------------------------------------
     def check_step(
