@@ -478,3 +478,49 @@ def test_check_fails_when_the_tip_marker_is_out_of_sight():
         session.close()
     assert not ok
     assert ("tracked tip", "NOT CHECKED", "the tip marker is not visible") in rows
+
+
+def test_calibration_files_tighten_the_fixtures_as_the_simulated_calibration_does(tmp_path):
+    """Calibration files carry their covariance, and a run on them tightens by it.
+
+    (The files once carried none, and a lab run used the configured fixtures untightened.) The
+    same data calibrated in the simulator tighten the RCM and the cone alike; files without a
+    covariance are used with a warning that says the fixtures are not tightened.
+    """
+    from tandem.calibration.system import SystemCalibration
+    from tandem.config.build import UntightenedWarning, calibration_from_files, load_cdm
+    from tandem.sim.scene import default_scene
+
+    quiet = Console(file=io.StringIO())
+    data = tmp_path / "sim"
+    assert main(["calibrate", "simulate", "--out", str(data)], console=quiet) == 0
+    he, pv = tmp_path / "he.json", tmp_path / "pv.json"
+    argv = ["calibrate", "handeye", "--robot", str(data / "flange_poses.csv")]
+    assert main([*argv, "--tracker", str(data / "jig_poses.csv"), "--json", str(he)]) == 0
+    argv = ["calibrate", "pivot", "--poses", str(data / "pivot_poses.csv"), "--json", str(pv)]
+    assert main(argv, console=quiet) == 0
+    scene = default_scene()  # the entry axis as planning gives it, in the reference frame
+    scene_axis = (np.linalg.inv(scene.T_base_ref) @ scene.T_base_cup)[:3, 2]
+    files = [
+        "calibration.source='files'",
+        f"calibration.handeye={json.dumps(str(he))}",
+        f"calibration.pivot={json.dumps(str(pv))}",
+        f"calibration.entry_axis_ref={json.dumps(scene_axis.tolist())}",
+    ]
+    cfg = load_config(SIM_TOML, files)
+    cal: SystemCalibration = calibration_from_files(cfg, load_cdm(cfg))
+    m = cal.margins(0.999)
+    sim_cfg = load_config(SIM_TOML, ["calibration.source='simulated'"])
+    simulated = Session.open(sim_cfg)
+    try:
+        ref = simulated.calibration.margins(0.999)
+    finally:
+        simulated.close()
+    assert m is not None and ref is not None
+    assert m.rcm_m == pytest.approx(ref.rcm_m, rel=0.05) and m.rcm_m > 5e-4
+    assert m.cone_rad == pytest.approx(ref.cone_rad, rel=0.05)
+    old = json.loads(he.read_text())
+    del old["covariance_rad_m"]
+    he.write_text(json.dumps(old))
+    with pytest.warns(UntightenedWarning, match="the fixtures are NOT tightened"):
+        assert calibration_from_files(cfg, load_cdm(cfg)).uncertainty is None

@@ -172,6 +172,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         read_poses_csv,
     )
     from tandem.calibration.cdm_fit import read_samples_csv
+    from tandem.calibration.uncertainty import handeye_covariance, pivot_covariance
 
     if args.what == "simulate":
         return _simulate(args, console)
@@ -188,14 +189,16 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         )
     if args.what == "pivot":
         pivot_method = PivotMethod.parse(args.method)
-        T, _ = read_poses_csv(args.poses)
+        T, visible = read_poses_csv(args.poses)
         r = pivot_calibration(T, pivot_method)
+        cov = pivot_covariance(T[visible][r.inliers], r.tip_offset, r.pivot_point)
         record = {
             "pivot_point_mm": (r.pivot_point * 1e3).tolist(),
             "tip_offset_mm": (r.tip_offset * 1e3).tolist(),
             "rms_mm": r.rms_m * 1e3,
             "method": r.method.value,
             "poses_used": r.n_poses,
+            "pivot_covariance_mm2": (cov * 1e6).tolist(),  # tightens the fixtures built from it
         }
         _summary(
             console,
@@ -211,6 +214,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         A, _ = read_poses_csv(args.robot)
         B, _ = read_poses_csv(args.tracker)
         he = hand_eye(A, B, handeye_method, refine=not args.no_refine)
+        cov = handeye_covariance(A, B, he.T_flange_jig, he.T_ref_base)
         record = {
             "T_flange_jig": _matrix_mm(he.T_flange_jig),
             "T_tracker_base": _matrix_mm(he.T_ref_base),
@@ -219,6 +223,9 @@ def _run(args: argparse.Namespace, console: Console) -> int:
             "method": he.method.value,
             "refined": he.refined,
             "poses_used": he.n_poses,
+            # (12, 12): perturbations of T_flange_jig then T_tracker_base, each (rotation [rad],
+            # translation [m]): SI, as tandem.calibration.uncertainty propagates it.
+            "covariance_rad_m": cov.tolist(),
         }
         _summary(
             console,

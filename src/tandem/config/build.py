@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +16,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tandem.anatomy import Anatomy
-from tandem.calibration.system import SystemCalibration, compose, cup_frame_ref
+from tandem.calibration.system import SystemCalibration, compose, cup_frame_ref, jig_to_cdmbase
+from tandem.calibration.uncertainty import fixture_uncertainty
 from tandem.config.model import RunConfig
 from tandem.control import (
     ControllerMode,
@@ -236,9 +238,53 @@ def calibration_from_files(cfg: RunConfig, cdm: CDMModel) -> SystemCalibration:
     if pivot_ref.shape != (3,) or not np.all(np.isfinite(pivot_ref)):
         raise InvalidInputError("calibration.pivot: pivot_point_mm must be 3 finite numbers")
     hint = np.asarray(c.cup_x_axis_ref) if c.cup_x_axis_ref is not None else None
+    X = _matrix_m("calibration.handeye", he, "T_flange_jig")
+    Y = _matrix_m("calibration.handeye", he, "T_tracker_base")
+    cov_he = _covariance("calibration.handeye", he, "covariance_rad_m", 12, 1.0)
+    cov_pv = _covariance("calibration.pivot", piv, "pivot_covariance_mm2", 3, 1e-6)
+    uncertainty = None
+    if cov_he is not None and cov_pv is not None:
+        uncertainty = fixture_uncertainty(
+            X=X,
+            Y=Y,
+            cov_handeye=cov_he,
+            pivot_ref=pivot_ref,
+            cov_pivot=cov_pv,
+            entry_axis_ref=np.asarray(c.entry_axis_ref, dtype=np.float64),
+            T_jig_cdmbase=jig_to_cdmbase(cdm),
+        )
+    else:
+        missing = [k for k, v in (("handeye", cov_he), ("pivot", cov_pv)) if v is None]
+        warnings.warn(
+            f"calibration.{' and calibration.'.join(missing)} carry no covariance (written by an "
+            "older tandem calibrate): the fixtures are NOT tightened by the calibration's "
+            "uncertainty; write them again with tandem calibrate",
+            UntightenedWarning,
+            stacklevel=2,
+        )
     return compose(
         cdm=cdm,
-        T_flange_jig=_matrix_m("calibration.handeye", he, "T_flange_jig"),
-        T_ref_base=_matrix_m("calibration.handeye", he, "T_tracker_base"),
+        T_flange_jig=X,
+        T_ref_base=Y,
         T_ref_cup=cup_frame_ref(pivot_ref, np.asarray(c.entry_axis_ref), hint),
+        uncertainty=uncertainty,
     )
+
+
+class UntightenedWarning(UserWarning):
+    """Calibration files without their covariance: the fixtures are used as configured."""
+
+
+def _covariance(
+    key: str, data: dict[str, Any], field: str, n: int, to_si: float
+) -> FloatArray | None:
+    """An (n, n) covariance from a calibration file, scaled to SI (None: the file has none)."""
+    if field not in data:
+        return None
+    try:
+        C = np.array(data[field], dtype=np.float64) * to_si
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"{key}: {field} must be a {n}x{n} matrix of numbers") from None
+    if C.shape != (n, n) or not np.all(np.isfinite(C)) or not np.allclose(C, C.T, atol=1e-18):
+        raise InvalidInputError(f"{key}: {field} must be a finite, symmetric {n}x{n} matrix")
+    return C
