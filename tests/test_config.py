@@ -524,3 +524,17 @@ def test_calibration_files_tighten_the_fixtures_as_the_simulated_calibration_doe
     he.write_text(json.dumps(old))
     with pytest.warns(UntightenedWarning, match="the fixtures are NOT tightened"):
         assert calibration_from_files(cfg, load_cdm(cfg)).uncertainty is None
+
+
+def test_experiment_honours_the_time_limit_and_counts_the_time_it_simulated(tmp_path, short_path):
+    """run.time_limit_s = 1: the experiment stops there (it once ran on), exit 1.
+
+    "Simulated" is the ticks' time, not the traversal's (which never began: it printed 0 s).
+    """
+    js = tmp_path / "r.json"
+    argv = ["experiment", "--path", str(short_path), "--set", "run.time_limit_s=1"]
+    assert main([*argv, "--json", str(js)], console=Console(file=io.StringIO())) == 1
+    record = json.loads(js.read_text())
+    (trial,) = record["trials"]
+    assert trial["stop_reason"] == "time limit of 1 s reached"
+    assert record["simulated_s"] == pytest.approx(1.0, abs=0.02)

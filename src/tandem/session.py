@@ -115,8 +115,6 @@ class Session:
             calibration=calibration,
             cdm=cdm,
         )
-        if cfg.run.time_limit_s is not None:
-            trial.runner.time_limit_s = cfg.run.time_limit_s
         from tandem.sim.campaign import TrialSpec, trial_meta
 
         meta = trial_meta(TrialSpec(name, waypoints, cfg.run.seed), scene, settings, trial)

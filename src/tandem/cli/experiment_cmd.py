@@ -235,7 +235,11 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     out_dir = output_dir(args.out, "--out")
     calibration = true_calibration(scene, cdm)
     calib_record: dict[str, float | int] = {}
-    if cfg.calibration.source == "simulated":
+    if cfg.calibration.source == "files":  # a lab's calibration results, on the simulated setup
+        from tandem.config.build import calibration_from_files
+
+        calibration = calibration_from_files(cfg, cdm)
+    elif cfg.calibration.source == "simulated":
         from tandem.config.build import calibration_data
         from tandem.sim.calibrated import calibrate_setup
 
@@ -302,7 +306,11 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         np.concatenate([r.errors_m for r in results]) * 1e3 if results else np.zeros(0)
     )
     console.print(test.describe())
-    simulated = sum(r.duration_s for r in results)
+    # Every tick's period (the approach to the first waypoint too, and a trial stopped early).
+    simulated = sum(
+        r.timing.ticks * settings.step.dt if r.timing is not None else r.duration_s
+        for r in results
+    )
     processes = f"{jobs} processes" if jobs > 1 else "1 process"
     console.print(
         f"Simulated {simulated:.0f} s in {wall:.1f} s of wall time "
@@ -319,7 +327,8 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         "simulated_s": simulated,
         "jobs": jobs,
         "tick_us": parts,
-        "calibrated": cfg.calibration.source == "simulated",
+        "calibrated": cfg.calibration.source != "truth",
+        "calibration_source": cfg.calibration.source,
         "calibration": calib_record,
         "interrupted": campaign.interrupted,
     }

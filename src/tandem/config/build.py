@@ -110,6 +110,7 @@ def experiment_settings(cfg: RunConfig) -> ExperimentSettings:
         adaptive=adaptive_settings(cfg),
         devices=sim_device_settings(cfg),
         supervisor=supervisor_settings(cfg),
+        time_limit_s=cfg.run.time_limit_s,
     )
 
 

@@ -79,7 +79,8 @@ class ExperimentSettings:
     adaptive: AdaptiveSettings = field(default_factory=AdaptiveSettings)
     devices: SimDeviceSettings = field(default_factory=SimDeviceSettings)
     supervisor: SupervisorSettings = field(default_factory=SupervisorSettings)
-    timeout_factor: float = 3.0
+    timeout_factor: float = 3.0  # the time limit: this times the path's length at the tip speed
+    time_limit_s: float | None = None  # or this [s] (``run.time_limit_s``)
 
 
 @dataclass
@@ -325,7 +326,11 @@ def build_trial(
         world, judge, np.asarray(scene.T_base_cup), from_start=extra.goals is not None
     )
     length = float(np.linalg.norm(np.diff(waypoints_cup, axis=0), axis=1).sum())
-    limit = cfg.timeout_factor * (length / cfg.step.tip_speed_mps) + 60.0
+    limit = (
+        cfg.time_limit_s
+        if cfg.time_limit_s is not None
+        else cfg.timeout_factor * (length / cfg.step.tip_speed_mps) + 60.0
+    )
     runner = Runner(
         devices=Devices(
             world.arm, world.cable, world.tracker, extra.pacer(world) if extra.pacer else world
