@@ -118,3 +118,27 @@ def test_unknown_arm_lists_known_ones():
     """An unknown arm name lists the arms that exist."""
     with pytest.raises(UnknownNameError, match="ur10, ur5, ur5e"):
         arm_model("ur3")
+
+
+def test_ik_unwinds_whole_turns_and_refuses_a_pose_only_outside_the_limits():
+    """A solution wound turns away from the seed comes back within half a turn of it.
+
+    It is the same pose; limits that exclude the solution give a clear IKError naming the joint.
+    """
+    import dataclasses
+
+    from tandem.kinematics import arm_model
+    from tandem.kinematics.ik import IKError, _within_limits, solve_flange_pose
+
+    arm = arm_model("ur5")
+    seed = np.array([0.3, -1.6, 1.7, -1.6, -1.5, 0.4])
+    wound = seed + np.array([4 * np.pi + 0.1, 0.0, -2 * np.pi, 0.0, 0.0, 0.0])
+    q = _within_limits(arm, seed, wound)
+    assert np.allclose(q, seed + [0.1, 0, 0, 0, 0, 0], atol=1e-12)
+    assert np.allclose(arm.forward(q), arm.forward(wound), atol=1e-9)
+    target = arm.forward(seed)
+    upper = arm.limits.upper.copy()
+    upper[0] = 0.1  # joint 1 may not reach 0.3 rad
+    narrow = dataclasses.replace(arm, limits=dataclasses.replace(arm.limits, upper=upper))
+    with pytest.raises(IKError, match=r"joint 1 at 0\.3 rad, outside its limits"):
+        solve_flange_pose(narrow, target, seed + 0.01)

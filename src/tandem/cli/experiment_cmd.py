@@ -308,8 +308,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     console.print(test.describe())
     # Every tick's period (the approach to the first waypoint too, and a trial stopped early).
     simulated = sum(
-        r.timing.ticks * settings.step.dt if r.timing is not None else r.duration_s
-        for r in results
+        r.timing.ticks * settings.step.dt if r.timing is not None else r.duration_s for r in results
     )
     processes = f"{jobs} processes" if jobs > 1 else "1 process"
     console.print(

@@ -33,17 +33,21 @@ def solve_flange_pose(
 ) -> FloatArray:
     """Joint angles (6,) near ``q_seed`` that put the flange at ``T_base_flange``.
 
+    A joint that wound more than half a turn from the seed is unwound by whole turns (the same
+    pose); the solution must lie within the arm's joint limits.
+
     Raises:
-        IKError: when the pose is not reached within the tolerances.
+        IKError: when the pose is not reached within the tolerances, or only outside the limits.
 
     """
     target = as_transform("T_base_flange", T_base_flange)
-    q = as_vector("q_seed", q_seed, 6).copy()
+    seed = as_vector("q_seed", q_seed, 6)
+    q = seed.copy()
     for _ in range(max_iterations):
         T = arm.forward(q)
         err = np.concatenate([target[:3, 3] - T[:3, 3], rotation_log(target[:3, :3] @ T[:3, :3].T)])
         if np.linalg.norm(err[:3]) < tol_m and np.linalg.norm(err[3:]) < tol_rad:
-            return q
+            return _within_limits(arm, seed, q)
         J = arm.jacobian(q)
         step = J.T @ np.linalg.solve(J @ J.T + damping * np.eye(6), err)
         q = q + step
@@ -52,3 +56,19 @@ def solve_flange_pose(
         f"(position error {np.linalg.norm(err[:3]):.3g} m, rotation error "
         f"{np.linalg.norm(err[3:]):.3g} rad)"
     )
+
+
+def _within_limits(arm: ArmModel, seed: FloatArray, q: FloatArray) -> FloatArray:
+    """``q`` unwound towards the seed by whole turns where it wound past half a turn; in limits."""
+    d = q - seed
+    if np.any(np.abs(d) > np.pi):
+        q = seed + (d + np.pi) % (2.0 * np.pi) - np.pi
+    lo, hi = arm.limits.lower, arm.limits.upper
+    bad = np.flatnonzero((q < lo) | (q > hi))
+    if bad.size:
+        j = int(bad[0])
+        raise IKError(
+            f"the flange pose is reached only with joint {j + 1} at {q[j]:.4g} rad, outside its "
+            f"limits [{lo[j]:.4g}, {hi[j]:.4g}] rad"
+        )
+    return q

@@ -35,10 +35,11 @@ from tandem.control import (
 )
 from tandem.control.estimation import AdaptiveFeedback, AdaptiveSettings
 from tandem.control.goals import PathTracker
+from tandem.errors import InvalidInputError
 from tandem.fixtures.base import Fixture
 from tandem.hardware.interfaces import Pacer
 from tandem.kinematics import CDMModel, CoupledKinematics, arm_model
-from tandem.kinematics.ik import solve_flange_pose
+from tandem.kinematics.ik import IKError, solve_flange_pose
 from tandem.kinematics.transforms import invert, make_transform
 from tandem.runtime.events import LoopTiming, Observer, RunOutcome
 from tandem.runtime.runner import Devices, GoalSource, Runner
@@ -213,7 +214,15 @@ def start_configuration(scene: Scene, cdm: CDMModel, first_waypoint_cup: FloatAr
     T_cup_cdmbase = make_transform(np.column_stack([x, np.cross(s, x), s]), depth * s)
     T_base_flange = scene.T_base_cup @ T_cup_cdmbase @ invert(scene.T_flange_cdmbase)
     arm = arm_model(scene.arm_name)
-    q_arm = solve_flange_pose(arm, T_base_flange, np.asarray(scene.q_home[:6]))
+    try:
+        q_arm = solve_flange_pose(arm, T_base_flange, np.asarray(scene.q_home[:6]))
+    except IKError as exc:
+        raise InvalidInputError(
+            f"no start pose: the arm cannot put the tip on the first waypoint in the cup frame "
+            f"the calibration gives ({exc}); check calibration.entry_axis_ref and "
+            "calibration.cup_x_axis_ref (the entry axis points into the cup, in the tracker's "
+            "reference frame)"
+        ) from None
     return np.concatenate([q_arm, [cable]])
 
 
