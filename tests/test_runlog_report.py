@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -139,6 +140,13 @@ def test_a_trial_stopped_before_its_first_waypoint_is_reported_and_its_json_kept
     page = (out / "report.html").read_text()
     assert "Mean Error (mm)" in page and "<td>—</td>" in page
     assert summary.exists() and (out / "results.json").exists()
+    for f in (summary, out / "results.json"):  # strict JSON: no bare NaN (other readers refuse it)
+        record = json.loads(f.read_text(), parse_constant=_refuse_constant)
+        assert record["trials"][0]["mean_error_mm"] is None
+
+
+def _refuse_constant(name):
+    raise ValueError(f"not JSON: {name}")
 
 
 def test_the_3d_figures_drawn_alongside_are_the_ones_drawn_here(

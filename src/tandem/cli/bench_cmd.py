@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from typing import Any
 
 from rich.console import Console
@@ -101,7 +100,9 @@ def run_bench_command(args: argparse.Namespace, console: Console) -> int:
         s["estimator_added_median_us"] = est["tick_median_us"]
         s["tick_with_estimator_median_us"] = s["tick_median_us"] + est["tick_median_us"]
     if args.json:
-        print(json.dumps(s))
+        from tandem.io.runlog import json_text
+
+        print(json_text(s, indent=None), end="")
         return 0 if s["violations"] == 0 else 1
     console.print(_table(s))
     m = s["machine"]

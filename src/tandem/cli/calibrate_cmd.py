@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Any
 
@@ -141,7 +140,9 @@ def _matrix_mm(T: np.ndarray) -> list[list[float]]:
 
 def _write(json_file: Path | None, record: dict[str, Any], console: Console) -> None:
     if json_file is not None:
-        json_file.write_text(json.dumps(record, indent=2) + "\n")
+        from tandem.io.runlog import json_text
+
+        json_file.write_text(json_text(record))
         console.print(f"wrote {json_file}")
 
 
@@ -298,7 +299,9 @@ def _simulate(args: argparse.Namespace, console: Console) -> int:
         "T_tracker_base": _matrix_mm(T_ref_base),
         "pivot_point_mm": ((T_ref_base[:3, :3] @ scene.p_rcm + T_ref_base[:3, 3]) * 1e3).tolist(),
     }
-    (out / "truth.json").write_text(json.dumps(truth, indent=2) + "\n")
+    from tandem.io.runlog import json_text
+
+    (out / "truth.json").write_text(json_text(truth))
     for name in (
         "flange_poses.csv",
         "jig_poses.csv",

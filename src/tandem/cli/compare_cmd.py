@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 from typing import Any
@@ -149,6 +148,7 @@ def run_compare_command(args: argparse.Namespace, console: Console) -> int:
 def _run(args: argparse.Namespace, console: Console) -> int:
     from tandem.config import load_config
     from tandem.config.build import experiment_settings, load_cdm, scene_for
+    from tandem.io.runlog import json_text
     from tandem.sim.campaign import plan, run_plan
     from tandem.sim.experiment import true_calibration
 
@@ -237,7 +237,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     if out_dir is not None:
         from tandem.report.compare import write_comparison
 
-        (out_dir / "compare.json").write_text(json.dumps(record, indent=2) + "\n")
+        (out_dir / "compare.json").write_text(json_text(record))
         written.append(out_dir / "compare.json")
         written += write_comparison(
             runs={labels[k]: v for k, v in dirs.items()},
@@ -246,7 +246,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
             out=out_dir / "compare.html",
         )
     if json_file is not None:
-        json_file.write_text(json.dumps(record, indent=2) + "\n")
+        json_file.write_text(json_text(record))
         written.append(json_file)
     for w in written:
         console.print(f"wrote {w}")

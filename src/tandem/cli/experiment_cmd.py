@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -202,6 +201,7 @@ def run_experiment_command(args: argparse.Namespace, console: Console) -> int:
 def _run(args: argparse.Namespace, console: Console) -> int:
     from tandem.config import load_config
     from tandem.config.build import experiment_settings, load_cdm, scene_for
+    from tandem.io.runlog import json_text
     from tandem.sim.campaign import plan, run_plan
     from tandem.sim.experiment import true_calibration
 
@@ -334,10 +334,11 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     written: list[Path] = []
     if out_dir is not None:
         res = out_dir / "results.json"
-        res.write_text(json.dumps(record, indent=2) + "\n")
+
+        res.write_text(json_text(record))
         written.append(res)
     if json_file is not None:  # before the report: the record is kept whatever the report does
-        json_file.write_text(json.dumps(record, indent=2) + "\n")
+        json_file.write_text(json_text(record))
         written.append(json_file)
     if out_dir is not None and not args.no_figures and campaign.directories:
         from tandem.report import write_report

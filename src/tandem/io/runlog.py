@@ -111,7 +111,8 @@ FLUSH_INTERVAL_S = 0.1
 FLUSH_ROWS = 512
 
 
-def _jsonable(value: Any) -> Any:
+def jsonable(value: Any) -> Any:
+    """``value`` as plain JSON data: enums by value, arrays as lists, nan as null, ±inf as text."""
     if isinstance(value, Enum):
         return value.value
     if isinstance(value, np.ndarray):
@@ -119,12 +120,17 @@ def _jsonable(value: Any) -> Any:
     if isinstance(value, np.floating | np.integer):
         return value.item()
     if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
+        return {k: jsonable(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
+        return [jsonable(v) for v in value]
     if isinstance(value, float) and not np.isfinite(value):
         return None if np.isnan(value) else ("inf" if value > 0 else "-inf")
     return value
+
+
+def json_text(data: Any, indent: int | None = 2) -> str:
+    """Strict JSON of ``data`` (:func:`jsonable`: no bare NaN, which other readers refuse)."""
+    return json.dumps(jsonable(data), indent=indent, allow_nan=False) + "\n"
 
 
 def write_json_atomic(path: Path, data: Any) -> None:
@@ -132,7 +138,7 @@ def write_json_atomic(path: Path, data: Any) -> None:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "w") as f:
-            f.write(json.dumps(_jsonable(data), indent=2) + "\n")
+            f.write(json_text(data))
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -162,7 +168,7 @@ class RunLogWriter:
             "tandem_version": __version__,
             "started": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
             "status": "running",
-            **_jsonable(meta),
+            **jsonable(meta),
         }
         self._waypoints = np.asarray(waypoints_cup_m, dtype=np.float64).reshape(-1, 3)
         self._write_meta()
@@ -331,7 +337,7 @@ class RunLogWriter:
         self.meta["stop_reason"] = stop_reason
         self.meta["ended"] = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
         if results is not None:
-            self.meta["results"] = _jsonable(results)
+            self.meta["results"] = jsonable(results)
         self._write_meta()
 
     @property

@@ -26,7 +26,6 @@ the README gives the figures for whole paper2 trials and for 30-waypoint ones.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile
@@ -34,6 +33,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from tandem.io.runlog import json_text
 from tandem.sweep.backends import Backend, available_cores
 from tandem.sweep.campaign import machine_info, run_sweep
 from tandem.sweep.design import SeedRange, Sweep, SweepFile, plan_sweep
@@ -210,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
         start_methods=tuple(m for m in args.start_methods.split(",") if m),
     )
     if args.json:
-        print(json.dumps(result, indent=2))
+        print(json_text(result), end="")
     else:
         _print(result)
     return 0
