@@ -395,3 +395,19 @@ def test_a_pose_row_only_partly_nan_is_refused_naming_its_line(scene, tmp_path):
     f.write_text("\n".join(partial) + "\n")
     with pytest.raises(CalibrationInputError, match="line 4: some values are nan and others not"):
         read_poses_csv(f)
+
+
+def test_cdm_fit_refuses_repeated_or_metre_samples_and_warns_of_a_bad_fit():
+    """Six cable lengths repeated thrice, tips in metres: refused. One outlier: a bad-fit warning."""
+    cable, tips = cdm_samples(np.random.default_rng(6))
+    with pytest.raises(CalibrationInputError, match="12 different cable lengths"):
+        fit_cdm(np.tile(cable[:6], 3), np.tile(tips[:6], (3, 1)))
+    with pytest.raises(CalibrationInputError, match="are these metres"):
+        fit_cdm(cable, tips / 1000.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        fit_cdm(cable, tips)  # the simulated samples fit well: no warning
+    bad = tips.copy()
+    bad[3, 2] += 0.5  # one tip 500 mm off
+    with pytest.warns(PoorFitWarning, match="CDM fit: RMS residual"):
+        fit_cdm(cable, bad)

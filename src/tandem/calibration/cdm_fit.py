@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from tandem.calibration.exceptions import CalibrationInputError
+from tandem.calibration.exceptions import CalibrationInputError, PoorFitWarning
 from tandem.calibration.poses import SkippedRowsWarning
 from tandem.errors import InvalidInputError
 from tandem.io.csvfile import format_number, read_numeric_csv, write_numeric_csv
@@ -35,6 +35,12 @@ from tandem.kinematics.cdm import CDMForm, CDMModel, CDMParameters
 FloatArray = NDArray[np.float64]
 SAMPLES_HEADER = ("cable_mm", "x_mm", "y_mm", "z_mm")
 MIN_SAMPLES = 12
+#: A CDM whose every sampled tip lies this close to its base [m] was sampled in metres (the
+#: paper's CDM is 35 mm long).
+SHORTEST_CDM_M = 0.005
+#: Residuals above these [m] mean a bad fit (a tracked tip of ~0.25 mm noise fits within tenths).
+RMS_WARNING_M = 0.001
+MAX_WARNING_M = 0.003
 
 
 @dataclass(frozen=True)
@@ -206,6 +212,18 @@ def fit_cdm(
         raise CalibrationInputError(
             f"CDM fit needs samples over a range of cable lengths; these span {np.ptp(l) * 1e3:.3g} mm"
         )
+    distinct = np.unique(l).size
+    if distinct < MIN_SAMPLES:
+        raise CalibrationInputError(
+            f"CDM fit needs at least {MIN_SAMPLES} different cable lengths; these {l.size} "
+            f"samples have {distinct} (repeated rows do not constrain the curve between them)"
+        )
+    reach = float(np.linalg.norm(P, axis=1).max())
+    if reach < SHORTEST_CDM_M:
+        raise CalibrationInputError(
+            f"CDM fit: every tip lies within {SHORTEST_CDM_M * 1e3:g} mm of the CDM base (the "
+            f"farthest {reach * 1e3:.3g} mm): are these metres? The tip columns are in mm"
+        )
     x, y, z = P[:, 0], P[:, 1], P[:, 2]
     phi = 0.5 * float(np.arctan2(2.0 * np.sum(x * y), np.sum(x * x - y * y)))
     if np.mean(np.cos(phi) * x + np.sin(phi) * y) < 0:
@@ -277,12 +295,21 @@ def fit_cdm(
     params = dataclasses.replace(params, bend_plane_rad=phi)
     result = CDMFitResult(params, degree, phi, 0.0, 0.0, 0.0, int(l.size))
     resid = np.linalg.norm(result.predict(l) - P, axis=1)
+    rms, worst = float(np.sqrt(np.mean(resid**2))), float(resid.max())
+    if rms > RMS_WARNING_M or worst > MAX_WARNING_M:
+        warnings.warn(
+            f"CDM fit: RMS residual {rms * 1e3:.3g} mm, largest {worst * 1e3:.3g} mm, above "
+            f"{RMS_WARNING_M * 1e3:g} mm or {MAX_WARNING_M * 1e3:g} mm: a bad fit (an outlier "
+            "sample, a tip marker that slipped, or samples from two CDMs?); check the samples",
+            PoorFitWarning,
+            stacklevel=2,
+        )
     return CDMFitResult(
         params=params,
         degree=degree,
         bend_plane_rad=phi,
-        rms_m=float(np.sqrt(np.mean(resid**2))),
-        max_m=float(resid.max()),
+        rms_m=rms,
+        max_m=worst,
         cv_rms_m=cv_rms,
         n_samples=int(l.size),
     )
