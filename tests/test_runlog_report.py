@@ -469,3 +469,18 @@ def test_a_folder_of_experiment_folders_is_reported_with_runs_told_apart(tmp_pat
     (tmp_path / "empty" / "x" / "y").mkdir(parents=True)
     with pytest.raises(InvalidInputError, match=r"no tandem run directory .*3 levels down"):
         list(run_directories([tmp_path / "empty"]))
+
+
+def test_a_run_named_twice_is_reported_once(tmp_path, scene):
+    """The same folder twice, or a run and its folder: one run (it was counted twice)."""
+    wp = paper_path("paper2", default_cdm())[:4]
+    run_plan(
+        [TrialSpec("short", wp, 1)],
+        scene=scene,
+        settings=ExperimentSettings(),
+        cdm=default_cdm(),
+        log_root=tmp_path,
+    )
+    (run,) = run_directories([tmp_path])
+    assert list(run_directories([tmp_path, tmp_path])) == [run]
+    assert list(run_directories([run, tmp_path, str(run) + "/"])) == [run]

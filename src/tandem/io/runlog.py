@@ -679,7 +679,17 @@ def run_directories(paths: list[str | Path]) -> Iterator[Path]:
 
     A folder's run directories are its children's, or where it has none, those found up to
     :data:`RUN_SEARCH_DEPTH` levels down (a folder of ``tandem experiment --out`` folders).
+    A run named twice (the same folder given twice, or inside a folder also given) is given once.
     """
+    seen: set[Path] = set()
+    for d in _run_directories(paths):
+        key = d.resolve()
+        if key not in seen:
+            seen.add(key)
+            yield d
+
+
+def _run_directories(paths: list[str | Path]) -> Iterator[Path]:
     for p in map(Path, paths):
         if (p / "meta.json").is_file():
             yield p
