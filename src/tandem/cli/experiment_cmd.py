@@ -255,11 +255,12 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         console.print(t)
     live = None
     if args.view:
-        from tandem.sim.experiment import start_pose
+        from tandem.sim.experiment import held_fixtures, start_pose
         from tandem.viz.viewer import LiveView, SceneGeometry
 
         geometry = SceneGeometry.for_scene(scene, calibration.cdm, specs[0].waypoints_cup)
-        q0 = start_pose(scene, calibration, settings.fixtures, specs[0].waypoints_cup[0])
+        held = held_fixtures(settings.fixtures, calibration)
+        q0 = start_pose(scene, calibration, held, specs[0].waypoints_cup[0])
         live = LiveView(geometry, q0, host=args.host, port=args.port)
         console.print(f"live view: {live.view.url}")
     from tandem.sim.pool import available_cores

@@ -160,12 +160,10 @@ def held_fixtures(fixtures: FixtureSettings, calibration: SystemCalibration) -> 
     return fixtures.tightened(calibration.margins(fixtures.calibration_confidence))
 
 
-def believed_scene(
-    scene: Scene, calibration: SystemCalibration, fixtures: FixtureSettings
-) -> Scene:
-    """``scene`` as the controller knows it: the calibration's frames, the held fixtures' workspace.
+def believed_scene(scene: Scene, calibration: SystemCalibration, held: FixtureSettings) -> Scene:
+    """``scene`` as the controller knows it: the calibration's frames, the workspace ``held`` leaves.
 
-    A start pose is placed with what the system knows (as a lab would place it), so it lies inside
+    ``held``: the fixtures as the controller holds them (:func:`held_fixtures`). A start pose is placed with what the system knows (as a lab would place it), so it lies inside
     the fixtures the controller and the supervisor hold, not only inside the true ones.
     """
     return dataclasses.replace(
@@ -173,18 +171,18 @@ def believed_scene(
         T_flange_cdmbase=np.array(calibration.T_flange_cdmbase),
         T_base_cup=np.array(calibration.T_base_cup),
         T_base_ref=np.array(calibration.T_base_ref),
-        anatomy=held_fixtures(fixtures, calibration).workspace(scene.anatomy),
+        anatomy=held.workspace(scene.anatomy),
     )
 
 
 def start_pose(
     scene: Scene,
     calibration: SystemCalibration,
-    fixtures: FixtureSettings,
+    held: FixtureSettings,
     first_waypoint_cup: FloatArray,
 ) -> FloatArray:
     """(7,) the start of a trial: :func:`start_configuration` in :func:`believed_scene`."""
-    believed = believed_scene(scene, calibration, fixtures)
+    believed = believed_scene(scene, calibration, held)
     return start_configuration(believed, calibration.cdm, first_waypoint_cup)
 
 
@@ -298,10 +296,11 @@ def build_trial(
     kin = CoupledKinematics(kin_true.arm, calib.cdm, calib.T_flange_cdmbase)
     dt = cfg.step.dt
     extra = parts or TrialParts()
+    fixtures = held_fixtures(cfg.fixtures, calib)
     q0 = (
         np.asarray(extra.q0, dtype=np.float64)
         if extra.q0 is not None
-        else start_pose(scene, calib, cfg.fixtures, waypoints_cup[0])
+        else start_pose(scene, calib, fixtures, waypoints_cup[0])
     )
     world = SimWorld(
         kin_true,
@@ -314,7 +313,6 @@ def build_trial(
     # The controller and the supervisor know the simulated servo's lag (an assumption: a lab
     # measures its arm's; docs/simulator.md).
     lag = world.arm.servo_lag
-    fixtures = held_fixtures(cfg.fixtures, calib)
     controller = build_controller(
         kin,
         p_rcm=calib.p_rcm,

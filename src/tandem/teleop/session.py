@@ -49,7 +49,13 @@ from tandem.session import (
     hardware_runner,
     sim_calibration,
 )
-from tandem.sim.experiment import TrialParts, believed_scene, build_trial, start_configuration
+from tandem.sim.experiment import (
+    TrialParts,
+    believed_scene,
+    build_trial,
+    held_fixtures,
+    start_configuration,
+)
 from tandem.sim.paths import check_reachable
 from tandem.teleop.goal import TeleopSource
 from tandem.teleop.guidance import Guidance, GuidanceObserver, GuidanceSettings
@@ -217,7 +223,8 @@ class TeleopSession(Session):
         t = cfg.teleop
         if t.start_mm is not None:
             start = np.asarray(t.start_mm, dtype=np.float64) * 1e-3
-            believed = believed_scene(scene, calibration, settings.fixtures)
+            held = held_fixtures(settings.fixtures, calibration)
+            believed = believed_scene(scene, calibration, held)
             try:  # within the fixtures as the controller holds them (tightened by a calibration)
                 check_reachable(start[None, :], calibration.cdm, believed.anatomy)
             except InvalidInputError as exc:
