@@ -75,16 +75,10 @@ def _label(items: list[str]) -> str:
 
 def _keys(item: str) -> list[str]:
     """The dotted keys a ``KEY=VALUE`` item sets (a table value sets each of its keys)."""
-    from tandem.config.loading import parse_override
+    from tandem.config.loading import flatten_keys, parse_override
 
     keys, value = parse_override(item)
-    return _dotted(".".join(keys), value)
-
-
-def _dotted(key: str, value: Any) -> list[str]:
-    if isinstance(value, dict):
-        return [k for name, v in value.items() for k in _dotted(f"{key}.{name}", v)]
-    return [key]
+    return list(flatten_keys(value, ".".join(keys)))
 
 
 def _refuse_conflicts(
@@ -95,7 +89,7 @@ def _refuse_conflicts(
     For both arms: the run options and ``--set``, ``--path``, ``--seed``, ``--paper`` (the paths)
     and, against the default arms only, the keys the ``--config`` file sets.
     """
-    from tandem.config.loading import read_toml
+    from tandem.config.loading import flatten_keys, read_toml
 
     shared = {key: item for item in common for key in _keys(item)}
     if args.path is not None:
@@ -107,7 +101,7 @@ def _refuse_conflicts(
     defaults = [k for k in arms if getattr(args, k.lower()) is None]
     in_file: dict[str, str] = {}  # what an arm's own --a/--b may override, but not its default
     if args.config is not None and defaults:
-        for key in (k.lstrip(".") for k in _dotted("", read_toml(args.config))):
+        for key in flatten_keys(read_toml(args.config)):
             in_file[key] = f"--config {args.config}: {key}"
     for k, items in arms.items():
         against = {**in_file, **shared} if k in defaults else shared

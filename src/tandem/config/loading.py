@@ -119,6 +119,16 @@ def parse_override(item: str) -> tuple[list[str], Any]:
     return keys, value
 
 
+def flatten_keys(value: Any, prefix: str = "") -> dict[str, Any]:
+    """``{"a": {"b": 1}}`` → ``{"a.b": 1}``: each leaf of nested tables under its dotted key."""
+    if not isinstance(value, dict):
+        return {prefix: value}
+    out: dict[str, Any] = {}
+    for k, v in value.items():
+        out.update(flatten_keys(v, f"{prefix}.{k}" if prefix else str(k)))
+    return out
+
+
 def apply_overrides(raw: dict[str, Any], overrides: Sequence[str]) -> dict[str, Any]:
     """A copy of ``raw`` with every ``--set KEY=VALUE`` written into it."""
     out = _copy(raw)

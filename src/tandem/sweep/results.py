@@ -26,6 +26,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from tandem.config.loading import flatten_keys
 from tandem.io.runlog import write_json_atomic
 from tandem.sweep.exceptions import SweepError
 from tandem.sweep.runner import TrialStatus
@@ -145,14 +146,6 @@ class ResultStore:
         return stored
 
 
-def _flatten(prefix: str, value: Any, out: dict[str, Any]) -> None:
-    if isinstance(value, dict):
-        for k, v in value.items():
-            _flatten(f"{prefix}.{k}" if prefix else str(k), v, out)
-    else:
-        out[prefix] = value
-
-
 def flatten_record(record: dict[str, Any], parameters: Sequence[str]) -> dict[str, Any]:
     """One table row: the leading columns, the swept keys, the status, the flattened summary."""
     row: dict[str, Any] = {k: record.get(k) for k in LEADING_COLUMNS}
@@ -163,9 +156,7 @@ def flatten_record(record: dict[str, Any], parameters: Sequence[str]) -> dict[st
     for k in STATUS_COLUMNS:
         row[k] = record.get(k)
     summary = {k: v for k, v in (record.get("summary") or {}).items() if k not in _DROPPED}
-    flat: dict[str, Any] = {}
-    _flatten("", summary, flat)
-    for k, v in flat.items():
+    for k, v in flatten_keys(summary).items():
         row.setdefault(k, json.dumps(v) if isinstance(v, list) else v)
     return row
 
