@@ -266,7 +266,9 @@ def test_cli_writes_the_documented_json(tmp_path, capsys):
     assert np.linalg.norm(np.array(p["pivot_point_mm"]) - truth["pivot_point_mm"]) < 1.0
     args = ["calibrate", "handeye", "--robot", str(tmp_path / "flange_poses.csv")]
     args += ["--tracker", str(tmp_path / "jig_poses.csv"), "--json", str(out)]
-    assert main(args) == 0
+    assert main(args) == 2  # the pivot's result is not overwritten without --force
+    assert json.loads(out.read_text()) == p
+    assert main([*args, "--force"]) == 0
     h = json.loads(out.read_text())
     assert set(h) >= {"T_flange_jig", "T_tracker_base", "rms_mm", "rms_deg"}
     assert np.abs(np.array(h["T_flange_jig"]) - truth["T_flange_jig"])[:3, 3].max() < 1.0
@@ -279,10 +281,40 @@ def test_cli_writes_the_documented_json(tmp_path, capsys):
         "--out",
         str(params),
     ]
-    assert main([*args, "--json", str(out)]) == 0
+    assert main([*args, "--json", str(out), "--force"]) == 0
     c = json.loads(out.read_text())
     assert set(c) >= {"degree", "rms_mm", "max_mm"}
     assert CDMParameters.load(params).form.value == "paper"
+
+
+@pytest.mark.parametrize(
+    ("what", "flag"),
+    [("pivot", "--json"), ("handeye", "--json"), ("cdm", "--out"), ("cdm", "--json")],
+)
+def test_a_calibration_result_is_not_overwritten_without_force(tmp_path, capsys, what, flag):
+    """An existing output file is refused before anything is read; --force replaces it."""
+    data = tmp_path / "data"
+    assert main(["calibrate", "simulate", "--out", str(data)]) == 0
+    inputs = {
+        "pivot": ["--poses", str(data / "pivot_poses.csv")],
+        "handeye": ["--robot", str(data / "flange_poses.csv")]
+        + ["--tracker", str(data / "jig_poses.csv")],
+        "cdm": ["--samples", str(data / "cdm_samples.csv")],
+    }[what]
+    outputs = {"--json": tmp_path / "result.json", "--out": tmp_path / "cdm.json"}
+    argv = ["calibrate", what, *inputs, "--json", str(outputs["--json"])]
+    if what == "cdm":
+        argv += ["--out", str(outputs["--out"])]
+    kept = outputs[flag]
+    kept.write_text("an earlier calibration\n")
+    capsys.readouterr()
+    assert main(argv) == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert f"{flag} {kept} exists already; give {flag} another file or --force" in err
+    assert kept.read_text() == "an earlier calibration\n"
+    assert not [f for f in outputs.values() if f != kept and f.exists()]  # nothing was written
+    assert main([*argv, "--force"]) == 0
+    assert json.loads(kept.read_text())
 
 
 def test_sample_file_round_trip(tmp_path):

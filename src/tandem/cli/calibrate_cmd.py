@@ -53,6 +53,7 @@ def add_parser(sub: Any) -> None:
     pv.add_argument(
         "--json", dest="json_file", metavar="FILE", help="write the result as JSON to this file"
     )
+    _add_force(pv)
 
     he = csub.add_parser(
         "handeye",
@@ -89,6 +90,7 @@ def add_parser(sub: Any) -> None:
     he.add_argument(
         "--json", dest="json_file", metavar="FILE", help="write the result as JSON to this file"
     )
+    _add_force(he)
 
     cd = csub.add_parser(
         "cdm",
@@ -110,6 +112,7 @@ def add_parser(sub: Any) -> None:
         metavar="FILE",
         help="write the fit summary as JSON to this file",
     )
+    _add_force(cd)
 
     sm = csub.add_parser(
         "simulate",
@@ -129,6 +132,14 @@ def add_parser(sub: Any) -> None:
         type=non_negative_int,
         default=0,
         help="seed of the simulated noise, an integer >= 0 (default: 0)",
+    )
+
+
+def _add_force(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="overwrite output files that exist already (default: refuse, nothing is computed)",
     )
 
 
@@ -178,8 +189,8 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     if args.what == "simulate":
         return _simulate(args, console)
     # Every output path is checked before any input is read or anything is computed.
-    json_file = output_file(args.json_file, "--json")
-    params_file = output_file(args.out, "--out") if args.what == "cdm" else None
+    json_file = output_file(args.json_file, "--json", force=args.force)
+    params_file = output_file(args.out, "--out", force=args.force) if args.what == "cdm" else None
     if (
         params_file is not None
         and json_file is not None

@@ -136,13 +136,21 @@ def run_overrides(args: argparse.Namespace) -> list[str]:
     return out + list(args.set)
 
 
-def output_file(value: str | None, flag: str) -> Path | None:
-    """A file the command will write: its folder must exist and it must not be a folder."""
+def output_file(value: str | None, flag: str, *, force: bool | None = None) -> Path | None:
+    """A file the command will write: its folder must exist and it must not be a folder.
+
+    With ``force=False`` an existing file is refused (the command has a ``--force`` to replace
+    it: a calibration result or a report is not overwritten by mistake); ``None`` replaces it.
+    """
     if value is None:
         return None
     p = Path(value)
     if p.is_dir():
         raise InvalidInputError(f"{flag} {value}: is a directory; give a file name")
+    if force is False and p.exists():
+        raise InvalidInputError(
+            f"{flag} {value} exists already; give {flag} another file or --force to overwrite it"
+        )
     parent = p.parent if str(p.parent) else Path(".")
     if not parent.is_dir():
         raise InvalidInputError(f"{flag} {value}: the folder {parent} does not exist")

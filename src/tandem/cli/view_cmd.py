@@ -9,7 +9,6 @@ from typing import Any
 from rich.console import Console
 
 from tandem.cli.common import output_file, port
-from tandem.errors import InvalidInputError
 
 
 def add_parsers(sub: Any) -> None:
@@ -74,12 +73,8 @@ def run_report_command(args: argparse.Namespace, console: Console) -> int:
     from tandem.report import write_report
 
     dirs = list(run_directories(args.runs))
-    out = output_file(args.out, "--out") if args.out else dirs[0].parent / "report.html"
+    out = output_file(args.out or str(dirs[0].parent / "report.html"), "--out", force=args.force)
     assert out is not None
-    if out.exists() and not args.force:
-        raise InvalidInputError(
-            f"{out} exists already; give --out another file or --force to overwrite it"
-        )
     for f in write_report(dirs, Path(out)):
         console.print(f"wrote {f}")
     return 0
