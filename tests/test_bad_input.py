@@ -980,3 +980,18 @@ def test_the_finite_check_finds_any_non_finite_element(shape, bad):
         broken.flat[flat] = bad
         assert not all_finite(broken)
         assert not all_finite(broken.T)  # a non-contiguous view too
+
+
+@pytest.mark.parametrize("command", ["run", "teleop"])
+def test_an_igtl_host_without_a_port_is_refused(tmp_path, capsys, command):
+    """--igtl-host alone would stream nothing: refused before anything runs, naming the option."""
+    argv = {
+        "run": ["run", "--config", REPO / "examples" / "sim.toml"],
+        "teleop": ["teleop", "--input", "script:" + str(REPO / "examples" / "teleop-scrape.csv")],
+    }[command]
+    out_dir = tmp_path / "o"
+    code, out, err = cli(capsys, *argv, "--igtl-host", "0.0.0.0", "--out", out_dir)
+    assert code == 2
+    assert "--igtl-host 0.0.0.0 has no effect without a port" in flat(err)
+    assert "give --igtl PORT (or igtl.port in the configuration)" in flat(err)
+    assert not out_dir.exists()

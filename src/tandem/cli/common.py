@@ -9,12 +9,15 @@ import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 from rich.console import Console
 from rich.markup import escape
 
 from tandem.errors import InvalidInputError, TandemError
+
+if TYPE_CHECKING:
+    from tandem.config.model import RunConfig
 
 #: The built-in paths a ``--path`` names (tandem.sim.paths.BUILTIN_PATHS; a test keeps them
 #: equal without importing the simulator for ``--help``).
@@ -185,7 +188,10 @@ def add_igtl_options(p: argparse.ArgumentParser, what: str) -> None:
     p.add_argument(
         "--igtl", type=igtl_port, metavar="PORT", help=f"stream {what} to 3D Slicer (1-65535)"
     )
-    p.add_argument("--igtl-host", help="address the OpenIGTLink server binds (default 127.0.0.1)")
+    p.add_argument(
+        "--igtl-host",
+        help="address the OpenIGTLink server binds, with a port (default 127.0.0.1)",
+    )
 
 
 def igtl_overrides(args: argparse.Namespace) -> list[str]:
@@ -196,6 +202,15 @@ def igtl_overrides(args: argparse.Namespace) -> list[str]:
     if args.igtl_host is not None:
         out.append(f"igtl.host={json.dumps(args.igtl_host)}")
     return out
+
+
+def refuse_host_without_port(args: argparse.Namespace, cfg: RunConfig) -> None:
+    """``--igtl-host`` streams nothing unless a port is set (``--igtl`` or ``igtl.port``)."""
+    if args.igtl_host is not None and cfg.igtl.port is None:
+        raise InvalidInputError(
+            f"--igtl-host {args.igtl_host} has no effect without a port: the stream is off; "
+            "give --igtl PORT (or igtl.port in the configuration)"
+        )
 
 
 @contextmanager

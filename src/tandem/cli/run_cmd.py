@@ -18,6 +18,7 @@ from tandem.cli.common import (
     output_dir,
     output_file,
     path_help,
+    refuse_host_without_port,
     removed_if_nothing_ran,
     run_overrides,
 )
@@ -68,6 +69,7 @@ def run_run_command(args: argparse.Namespace, console: Console) -> int:
     from tandem.session import Session
 
     cfg = load_config(args.config, _overrides(args))
+    refuse_host_without_port(args, cfg)
     json_file = output_file(args.json_file, "--json")
     existed = args.out is not None and Path(args.out).exists()
     out_dir = None if args.check else output_dir(args.out, "--out")

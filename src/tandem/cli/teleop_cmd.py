@@ -19,6 +19,7 @@ from tandem.cli.common import (
     output_dir,
     output_file,
     port,
+    refuse_host_without_port,
     removed_if_nothing_ran,
     run_overrides,
 )
@@ -106,6 +107,7 @@ def run_teleop_command(args: argparse.Namespace, console: Console) -> int:
     from tandem.teleop.session import TeleopSession, input_settings
 
     cfg = load_config(args.config, _overrides(args))
+    refuse_host_without_port(args, cfg)
     kind, _ = parse_input_spec(args.input)
     json_file = output_file(args.json_file, "--json")
     view = args.view or kind is InputKind.BROWSER
