@@ -83,6 +83,24 @@ def test_bench_refuses_more_peer_or_baseline_ticks_than_ticks(capsys, flag, valu
     assert f"{flag} must be in 0..--ticks (100)" in err and f"got {value}" in err
 
 
+@pytest.mark.parametrize("ticks", ["99", "1", "0"])
+def test_bench_refuses_fewer_ticks_than_a_p99_needs(capsys, ticks):
+    code = main(["bench", "--ticks", ticks, "--json"])
+    assert code == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert f"--ticks must be >= 100 (the p99 of fewer ticks is their largest); got {ticks}" in err
+
+
+def test_bench_table_says_which_figures_were_skipped(capsys):
+    """No nan in the table: a figure not measured says why (and no numpy warning)."""
+    argv = ["bench", "--ticks", "100", "--baseline-ticks", "0", "--peer-ticks", "0"]
+    assert main([*argv, "--compile-timing", "cached"]) == 0
+    out, err = capsys.readouterr()
+    assert "nan" not in out and "warning" not in err
+    assert out.count("skipped (--baseline-ticks 0)") == 3
+    assert "skipped: --compile-timing cached" in out
+
+
 def test_bench_with_the_adaptive_jacobian_reports_what_the_estimator_adds(capsys):
     argv = ["bench", "--ticks", "300", "--baseline-ticks", "0", "--peer-ticks", "0"]
     code = main([*argv, "--compile-timing", "cached", "--jacobian", "adaptive", "--json"])

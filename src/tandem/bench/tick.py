@@ -313,7 +313,7 @@ def _fresh_process(env: dict[str, str] | None = None) -> dict[str, Any]:
     return dict(json.loads(proc.stdout.strip().splitlines()[-1]))
 
 
-def compile_times(*, cold: bool) -> dict[str, Any]:
+def compile_times(*, cold: bool, why_not_cold: str = "") -> dict[str, Any]:
     """Start-up cost of the compiled kernels, each in a fresh process.
 
     ``cold_compile_s``: the first tick with an empty numba cache (a temporary folder): the
@@ -329,7 +329,7 @@ def compile_times(*, cold: bool) -> dict[str, Any]:
             out["cold_compile_error"] = first["error"]
     else:
         out["cold_compile_s"] = float("nan")
-        out["cold_compile_note"] = f"skipped: runs of under {COLD_COMPILE_MIN_TICKS} ticks"
+        out["cold_compile_note"] = f"skipped: {why_not_cold or 'not asked for'}"
     cached = _fresh_process()
     out["cached_load_s"] = cached.get("first_tick_s", float("nan"))
     out["import_s"] = cached.get("import_s", float("nan"))
@@ -395,7 +395,12 @@ def run(
     comp: dict[str, Any] = {"first_call_in_run_s": first_call_s}
     if compiled:
         cold = ticks >= COLD_COMPILE_MIN_TICKS if compile_timing is None else compile_timing
-        comp.update(compile_times(cold=cold))
+        why = (
+            f"runs of under {COLD_COMPILE_MIN_TICKS} ticks"
+            if compile_timing is None
+            else "--compile-timing cached"
+        )
+        comp.update(compile_times(cold=cold, why_not_cold=why))
     machine["load_average_1min_end"] = (
         os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 from typing import Any
 
 from rich.console import Console
@@ -10,6 +11,9 @@ from rich.table import Table
 
 from tandem.cli.common import non_negative_int
 from tandem.errors import InvalidInputError
+
+#: The fewest ticks ``tandem bench`` times: its p99 is a percentile only from 100 on.
+MIN_TICKS = 100
 
 
 def add_parser(sub: Any) -> None:
@@ -23,7 +27,12 @@ def add_parser(sub: Any) -> None:
         "each step and the compiled kernels' start-up (compile and cached load, each in a "
         "fresh process).",
     )
-    be.add_argument("--ticks", type=int, default=10_000, help="ticks to time (default: 10000)")
+    be.add_argument(
+        "--ticks",
+        type=int,
+        default=10_000,
+        help=f"ticks to time, at least {MIN_TICKS} (a p99) (default: 10000)",
+    )
     be.add_argument(
         "--baseline-ticks",
         type=int,
@@ -66,8 +75,11 @@ def run_bench_command(args: argparse.Namespace, console: Console) -> int:
     """Run the tick benchmark and print the figures."""
     from tandem.bench.tick import run
 
-    if args.ticks < 1:
-        raise InvalidInputError(f"--ticks must be >= 1; got {args.ticks}")
+    if args.ticks < MIN_TICKS:
+        raise InvalidInputError(
+            f"--ticks must be >= {MIN_TICKS} (the p99 of fewer ticks is their largest); "
+            f"got {args.ticks}"
+        )
     for flag in ("baseline_ticks", "peer_ticks"):
         given = getattr(args, flag)
         name = "--" + flag.replace("_", "-")
@@ -137,7 +149,8 @@ def _table(s: dict[str, Any]) -> Table:
         "supervisor_check_median_us",
         "supervisor_check_p99_us",
     ):
-        table.add_row(key, f"{s[key]:.1f}")
+        missing = "skipped (--baseline-ticks 0)" if "baseline" in key else "not measured"
+        table.add_row(key, _value(s[key], ".1f", missing))
     for name, value in s["solver_medians_us"].items():
         table.add_row(f"solve median, {name} (us)", f"{value:.1f}")
     peer = s["peer"]
@@ -151,7 +164,9 @@ def _table(s: dict[str, Any]) -> Table:
     comp = s["compile"]
     for key in ("first_call_in_run_s", "cold_compile_s", "cached_load_s", "import_s"):
         if key in comp:
-            table.add_row(f"compile: {key}", f"{comp[key]:.2f}")
+            stem = key.removesuffix("_s")
+            why = comp.get(f"{stem}_note", comp.get(f"{stem}_error", "not measured"))
+            table.add_row(f"compile: {key}", _value(comp[key], ".2f", why))
     if "cache" in comp:
         table.add_row("compile: numba cache", str(comp["cache"]))
     if "estimator" in s:
@@ -167,6 +182,11 @@ def _table(s: dict[str, Any]) -> Table:
     table.add_row("max step difference vs reference", f"{s['max_step_diff_vs_reference']:.2e}")
     table.add_row(
         "baseline tip motion difference (max, relative)",
-        f"{s['baseline_max_tip_motion_diff_rel']:.2e}",
+        _value(s["baseline_max_tip_motion_diff_rel"], ".2e", "skipped (--baseline-ticks 0)"),
     )
     return table
+
+
+def _value(value: float, spec: str, missing: str) -> str:
+    """``value`` formatted, or why it is missing (nan: the figure was not measured)."""
+    return missing if math.isnan(value) else format(value, spec)
