@@ -404,6 +404,29 @@ def test_a_path_file_whose_waypoints_changed_is_run_again(tmp_path):
     assert sorted(EXECUTED) == sorted(t.trial_id for t in again.trials)
 
 
+def test_an_out_that_cannot_hold_a_sweep_is_refused_before_anything_is_printed(
+    tmp_path, tiny_csv, capsys
+):
+    """A file, or a folder with other things in it: exit 2, no header, nothing created."""
+    f = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [0]\n', "s.toml")
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "notes.txt").write_text("mine")
+    for out, message in [
+        (a_file, "exists and is not a directory"),
+        (a_file / "sub", "is not a writable folder"),
+        (other, "is not empty and is not a sweep directory"),
+    ]:
+        code, printed = cli("--config", str(f), "--out", str(out), "--backend", "serial")
+        assert code == 2
+        assert message in " ".join(capsys.readouterr().err.split())
+        assert printed == ""
+    assert sorted(p.name for p in other.iterdir()) == ["notes.txt"]
+    assert a_file.read_text() == "x"
+
+
 def test_another_sweep_file_into_the_same_out_is_refused_before_it_runs(tmp_path, tiny_csv, capsys):
     """Its table, page and manifest would replace the first sweep's: exit 2, nothing written.
 
@@ -414,9 +437,10 @@ def test_another_sweep_file_into_the_same_out_is_refused_before_it_runs(tmp_path
     out = tmp_path / "out"
     assert cli("--config", str(first), "--out", str(out), "--backend", "serial")[0] == 0
     before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
-    code, _ = cli("--config", str(second), "--out", str(out), "--backend", "serial")
+    code, printed = cli("--config", str(second), "--out", str(out), "--backend", "serial")
     assert code == 2
     assert "holds the results of another sweep file" in " ".join(capsys.readouterr().err.split())
+    assert printed == ""  # refused before the plan's header and the progress bar
     assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
     assert len(list((out / "trials").iterdir())) == 1
     assert cli("--config", str(first), "--out", str(out), "--backend", "serial")[0] == 0  # resumes

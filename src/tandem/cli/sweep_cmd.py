@@ -101,8 +101,9 @@ def run_sweep_command(args: argparse.Namespace, console: Console) -> int:
 
 def _run(args: argparse.Namespace, console: Console) -> int:
     from tandem.sweep import Backend, load_sweep, run_sweep
-    from tandem.sweep.backends import DEFAULT_START_METHOD, available_cores
+    from tandem.sweep.backends import DEFAULT_START_METHOD, available_cores, check_available
     from tandem.sweep.exceptions import SweepError
+    from tandem.sweep.results import ResultStore
 
     sweep = load_sweep(args.config, args.set)
     if args.backend is not None:
@@ -114,6 +115,9 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     if args.start_method is not None and backend is not Backend.PROCESS:
         raise SweepError("--start-method is for --backend process")
     out = Path(args.out) if args.out else Path(f"sweep-{sweep.name}")
+    if not args.dry_run:  # refused before the plan is printed, as every other bad input
+        check_available(backend)
+        ResultStore.check(out, sweep.source, [t.trial_id for t in sweep.trials])
     n = len(sweep.trials)
     extra = f" ({sweep.duplicates} repeated draws run once)" if sweep.duplicates else ""
     console.print(

@@ -22,6 +22,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -71,7 +72,26 @@ class ResultStore:
         sweep_file: Path | None = None,
         trial_ids: Sequence[str] = (),
     ) -> ResultStore:
-        """Create the directory, or reopen a sweep directory to resume it.
+        """Create the directory, or reopen a sweep directory to resume it (:meth:`check` first).
+
+        Raises:
+            SweepError: as :meth:`check`, or the directory cannot be created.
+
+        """
+        d = cls.check(directory, sweep_file, trial_ids)
+        try:
+            (d / TRIALS_DIR).mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise SweepError(f"--out {d}: cannot create it: {exc.strerror}") from None
+        return cls(d)
+
+    @staticmethod
+    def check(
+        directory: str | Path,
+        sweep_file: Path | None = None,
+        trial_ids: Sequence[str] = (),
+    ) -> Path:
+        """Whether ``directory`` can hold this sweep's results; changes nothing.
 
         ``sweep_file`` and ``trial_ids``: the sweep to run there. A directory holding the table
         and page of another sweep file none of whose trials this one shares is refused (they
@@ -79,7 +99,7 @@ class ResultStore:
 
         Raises:
             SweepError: the path is a file, a non-empty folder that is not a sweep's, another
-                sweep's, or cannot be written.
+                sweep's, or in a folder that cannot be written.
 
         """
         d = Path(directory)
@@ -102,11 +122,10 @@ class ResultStore:
                 "this sweep's trials (its table and page would be replaced); choose a new "
                 "directory for this sweep"
             )
-        try:
-            (d / TRIALS_DIR).mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise SweepError(f"--out {d}: cannot create it: {exc.strerror}") from None
-        return cls(d)
+        existing = next(p for p in (d, *d.absolute().parents) if p.exists())
+        if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+            raise SweepError(f"--out {d}: cannot write there ({existing} is not a writable folder)")
+        return d
 
     def path_of(self, trial_id: str) -> Path:
         """The record file of a trial."""
