@@ -14,6 +14,7 @@ import pandas as pd
 import pytest
 
 from tandem.cli.main import main
+from tandem.control.setup import JacobianMode
 from tandem.errors import InvalidInputError
 from tandem.io.runlog import COLUMNS, RunLog, RunLogWriter, run_directories
 from tandem.kinematics import default_cdm
@@ -419,7 +420,6 @@ def test_meta_records_the_settings_in_effect_beside_the_inputs(tmp_path, scene):
     import dataclasses
     import math
 
-    from tandem.control.setup import JacobianMode
     from tandem.sim.devices import ArmSimParameters
     from tandem.sim.world import SimDeviceSettings
 
@@ -484,3 +484,34 @@ def test_a_run_named_twice_is_reported_once(tmp_path, scene):
     (run,) = run_directories([tmp_path])
     assert list(run_directories([tmp_path, tmp_path])) == [run]
     assert list(run_directories([run, tmp_path, str(run) + "/"])) == [run]
+
+
+def test_runs_of_different_controllers_are_tabled_and_tested_apart(tmp_path, scene):
+    """A compare's A/B folders: one Table I and one t-test per setup, titled by what differs."""
+    import re
+
+    wp = paper_path("paper2", default_cdm())[:3]
+    arms = {"A": ExperimentSettings(), "B": ExperimentSettings(jacobian=JacobianMode.ADAPTIVE)}
+    for arm, settings in arms.items():
+        run_plan(
+            [TrialSpec("short", wp, 3), TrialSpec("short", wp, 4)],
+            scene=scene,
+            settings=settings,
+            cdm=default_cdm(),
+            log_root=tmp_path / "runs" / arm,
+        )
+    out = tmp_path / "r.html"
+    assert main(["report", str(tmp_path / "runs"), "--out", str(out)]) == 0
+    page = out.read_text()
+    titles = re.findall(r"<h3>([^<]*)</h3>", page)
+    assert titles == [
+        "Path short (settings.jacobian = static)",
+        "Path short (settings.jacobian = adaptive)",
+    ]
+    for table in re.findall(r"<table>.*?</table>", page):
+        assert table.count("<th>Trial") == 2  # each setup's two trials, not four of one path
+    tests = re.findall(r"<p>(settings\.jacobian = \w+): One-sided t-test[^<]*n = (\d+)", page)
+    assert [w for w, _ in tests] == ["settings.jacobian = static", "settings.jacobian = adaptive"]
+    same = tmp_path / "same.html"  # one setup: the titles and the test as before
+    assert main(["report", str(tmp_path / "runs" / "A"), "--out", str(same)]) == 0
+    assert re.findall(r"<h3>([^<]*)</h3>", same.read_text()) == ["Path short"]

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import base64
 import html
+import json
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -18,6 +19,7 @@ from numpy.typing import NDArray
 
 from tandem.analysis.table import TABLE_I_ROWS, upper_bound_test
 from tandem.anatomy import Anatomy
+from tandem.config.loading import flatten_keys
 from tandem.errors import InvalidInputError
 from tandem.io.runlog import RunLog, unique_names
 from tandem.kinematics import CDMModel, CDMParameters
@@ -156,19 +158,61 @@ def activity_figure(logs: list[RunLog]) -> Any:
     return fig
 
 
+#: Settings that tell runs of different setups apart, named in a table's title (the rest: "…").
+_SHOWN_DIFFERENCES = 4
+
+
+def _setup(log: RunLog) -> str:
+    """What the run's controller was: its mode and settings (one string, to compare)."""
+    setup = {"controller": log.meta.get("controller"), "settings": log.meta.get("settings")}
+    return json.dumps(setup, sort_keys=True, default=str)
+
+
+def _by_setup(logs: list[RunLog]) -> dict[str, tuple[str, list[RunLog]]]:
+    """The runs of each setup with what sets it apart from the others ("" when only one)."""
+    groups: dict[str, list[RunLog]] = {}
+    for log in logs:
+        groups.setdefault(_setup(log), []).append(log)
+    flat = {key: flatten_keys(json.loads(key)) for key in groups}
+    keys = dict.fromkeys(k for f in flat.values() for k in f)
+    differing = [k for k in keys if len({json.dumps(f.get(k)) for f in flat.values()}) > 1]
+    out = {}
+    for key, members in groups.items():
+        shown = [f"{k} = {flat[key].get(k)}" for k in differing[:_SHOWN_DIFFERENCES]]
+        more = ", …" if len(differing) > _SHOWN_DIFFERENCES else ""
+        out[key] = (", ".join(shown) + more, members)
+    return out
+
+
 def _table_one(logs: list[RunLog]) -> str:
+    """Table I per path, and per setup where the runs' controllers differ (never pooled)."""
     parts = []
-    for path in dict.fromkeys(log.meta["path"] for log in logs):
-        rs = [log.meta.get("results", {}) for log in logs if log.meta["path"] == path]
-        head = "".join(f"<th>Trial {i + 1}</th>" for i in range(len(rs)))
-        body = ""
-        for label, key, fmt in TABLE_I_ROWS:
-            cells = "".join(f"<td>{_cell(fmt, r.get(key))}</td>" for r in rs)
-            body += f"<tr><th>{html.escape(label)}</th>{cells}</tr>"
-        parts.append(
-            f"<h3>Path {html.escape(path)}</h3><table><tr><th></th>{head}</tr>{body}</table>"
-        )
+    for what, members in _by_setup(logs).values():
+        for path in dict.fromkeys(log.meta["path"] for log in members):
+            rs = [log.meta.get("results", {}) for log in members if log.meta["path"] == path]
+            head = "".join(f"<th>Trial {i + 1}</th>" for i in range(len(rs)))
+            body = ""
+            for label, key, fmt in TABLE_I_ROWS:
+                cells = "".join(f"<td>{_cell(fmt, r.get(key))}</td>" for r in rs)
+                body += f"<tr><th>{html.escape(label)}</th>{cells}</tr>"
+            title = f"Path {path}" + (f" ({what})" if what else "")
+            parts.append(
+                f"<h3>{html.escape(title)}</h3><table><tr><th></th>{head}</tr>{body}</table>"
+            )
     return "".join(parts)
+
+
+def _t_tests(logs: list[RunLog], tracked: list[Tracked]) -> str:
+    """The one-sided t-test on the tracked errors of each setup's runs (pooled over paths)."""
+    errors = {id(log): e for log, (*_, e) in zip(logs, tracked, strict=True)}
+    lines = []
+    for what, members in _by_setup(logs).values():
+        pooled = np.concatenate([errors[id(log)] for log in members])
+        test = (
+            upper_bound_test(pooled).describe() if pooled.size > 1 else "Too few tracked samples."
+        )
+        lines.append(f"<p>{html.escape(f'{what}: {test}' if what else test)}</p>")
+    return "".join(lines)
 
 
 def _cell(fmt: str, value: object) -> str:
@@ -226,8 +270,6 @@ def write_report(run_dirs: list[Path], out: Path) -> list[Path]:
     stem = out.with_suffix("")
     tracked = [log.tracked_errors() for log in logs]
     plots = _plots(logs, tracked, stem)
-    pooled = np.concatenate([e for *_, e in tracked])
-    test = upper_bound_test(pooled).describe() if pooled.size > 1 else "Too few tracked samples."
     incomplete = [log.name for log in logs if log.meta.get("status") != "completed"]
     warn = (
         f"<p class='warn'>Runs that did not complete: {html.escape(', '.join(incomplete))}</p>"
@@ -243,7 +285,7 @@ def write_report(run_dirs: list[Path], out: Path) -> list[Path]:
 {warn}
 <h2>Summary of CDM tip errors (cf. paper Table I)</h2>
 {_table_one(logs)}
-<p>{html.escape(test)}</p>
+{_t_tests(logs, tracked)}
 {figures_html(plots)}
 <h2>Runs</h2><ul>{runs}</ul>
 <p>Made by tandem from {len(logs)} run director{"y" if len(logs) == 1 else "ies"}.</p>"""
