@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -111,6 +112,10 @@ def test_parameters_round_trip_through_json(tmp_path):
         assert q.z_coeffs.shape == p.z_coeffs.shape
         assert q.sine.shape == p.sine.shape
         assert CDMModel(q).position(0.003) == pytest.approx(CDMModel(p).position(0.003))
+        assert q.straight_length_sd_m is None and "straight_length_sd_m" not in p.to_dict()
+    fitted = dataclasses.replace(default_cdm().params, straight_length_sd_m=2.5e-5)
+    fitted.save(path)
+    assert CDMParameters.load(path).straight_length_sd_m == 2.5e-5
 
 
 def test_malformed_parameter_files_are_rejected(tmp_path):
@@ -122,6 +127,8 @@ def test_malformed_parameter_files_are_rejected(tmp_path):
         ({"x_bernstein_m": [0.0]}, "x_coeffs"),
         ({"bend_plane_rad": float("inf")}, r"bend_plane_rad must be a finite angle .*got inf"),
         ({"bend_plane_rad": 7.0}, r"bend_plane_rad .*\[-2π, 2π\] rad; got 7\.0"),
+        ({"straight_length_sd_m": -1e-5}, r"straight_length_sd_m .*\[0, length_m\) m; got -1e-05"),
+        ({"straight_length_sd_m": float("nan")}, r"straight_length_sd_m must be a finite length"),
     ]:
         path = tmp_path / "bad.json"
         path.write_text(json.dumps({**good, **change}))

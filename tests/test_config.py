@@ -519,6 +519,19 @@ def test_calibration_files_tighten_the_fixtures_as_the_simulated_calibration_doe
     assert m is not None and ref is not None
     assert m.rcm_m == pytest.approx(ref.rcm_m, rel=0.05) and m.rcm_m > 5e-4
     assert m.cone_rad == pytest.approx(ref.cone_rad, rel=0.05)
+    # The CDM fit's file carries its straight-length uncertainty: the wall is tightened alike.
+    cdm_file = tmp_path / "cdm.json"
+    argv = ["calibrate", "cdm", "--samples", str(data / "cdm_samples.csv"), "--out", str(cdm_file)]
+    assert main(argv, console=quiet) == 0
+    with_cdm = load_config(SIM_TOML, [*files, f"calibration.cdm={json.dumps(str(cdm_file))}"])
+    wall = calibration_from_files(with_cdm, load_cdm(with_cdm)).margins(0.999)
+    assert wall is not None and wall.wall_m == pytest.approx(ref.wall_m, rel=1e-3)
+    assert wall.wall_m > m.wall_m  # the stand-in CDM records no fit: the wall without it
+    recorded = json.loads(cdm_file.read_text())
+    del recorded["straight_length_sd_m"]  # a file of an older tandem calibrate cdm
+    cdm_file.write_text(json.dumps(recorded))
+    with pytest.warns(UntightenedWarning, match="the wall is tightened without the CDM fit"):
+        calibration_from_files(with_cdm, load_cdm(with_cdm))
     old = json.loads(he.read_text())
     del old["covariance_rad_m"]
     he.write_text(json.dumps(old))

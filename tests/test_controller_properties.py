@@ -181,5 +181,7 @@ def test_the_infeasible_retry_regularises_the_joints_only(monkeypatch):
     monkeypatch.setattr(solvers, "daqp_once", first_says_infeasible)
     out = solvers.solve_daqp(H, np.zeros(8), np.eye(8)[:1], np.array([-1.0]), 0)
     assert out.ok and "regularised by 2e-06" in out.message
+    assert out.regularised
+    assert not solvers.solve_daqp(H, np.zeros(8), np.eye(8)[:1], np.array([-1.0]), 0).regularised
     added = np.diag(seen[1] - H)
     assert np.allclose(added[:7], 2e-6) and added[7] == 0.0

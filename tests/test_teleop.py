@@ -428,6 +428,8 @@ def test_the_adaptive_jacobian_is_not_held_by_a_solver_that_misreads_a_feasible_
     assert summary["status"] == "completed", summary["stop_reason"]
     assert summary["constraint_violations"] == 0
     assert summary["statuses"].get("infeasible", 0) == 0, summary["statuses"]
+    # Every tick the retry solved is counted: the run says how often it was needed.
+    assert summary["regularised_ticks"] > 0
 
 
 def test_a_lesion_file_of_two_pieces_is_warned_about(tmp_path: Path) -> None:

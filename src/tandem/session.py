@@ -368,6 +368,7 @@ class Session:
             "wall_s": wall_s,
             "ticks": outcome.ticks,
             "statuses": outcome.statuses,
+            "regularised_ticks": outcome.regularised_ticks,
         }
         if self.trial is not None:
             result = trial_result(

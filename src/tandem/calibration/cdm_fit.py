@@ -178,6 +178,15 @@ def _sine_fit(px: FloatArray, z: FloatArray) -> FloatArray:
     return best.reshape(3, 3)
 
 
+def straight_length_sd(rms_m: float, degree: int, n_samples: int) -> float:
+    """Standard uncertainty [m] of a fitted model's value from its residuals.
+
+    ``σ/√3`` per coordinate (the residual RMS is 3-D) times ``√(parameters / samples)``, the usual
+    size of a least-squares prediction's error at a point well inside the data.
+    """
+    return float(rms_m / np.sqrt(3.0) * np.sqrt((degree + 1) / max(n_samples, 1)))
+
+
 def fit_cdm(
     cable_m: FloatArray,
     tip_m: FloatArray,
@@ -304,8 +313,10 @@ def fit_cdm(
             PoorFitWarning,
             stacklevel=2,
         )
+    # Recorded with the model: a run on this file tightens the wall by it (as the simulated setup).
+    sd = straight_length_sd(rms, degree, int(l.size))
     return CDMFitResult(
-        params=params,
+        params=dataclasses.replace(params, straight_length_sd_m=sd),
         degree=degree,
         bend_plane_rad=phi,
         rms_m=rms,

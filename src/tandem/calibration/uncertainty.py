@@ -219,15 +219,6 @@ def fixture_uncertainty(
     )
 
 
-def straight_length_sd(rms_m: float, degree: int, n_samples: int) -> float:
-    """Standard uncertainty [m] of a fitted model's value from its residuals.
-
-    ``σ/√3`` per coordinate (the residual RMS is 3-D) times ``√(parameters / samples)``, the usual
-    size of a least-squares prediction's error at a point well inside the data.
-    """
-    return float(rms_m / np.sqrt(3.0) * np.sqrt((degree + 1) / max(n_samples, 1)))
-
-
 def _frame_on_axis(origin: FloatArray, z: FloatArray) -> FloatArray:
     hint = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     x = hint - (hint @ z) * z

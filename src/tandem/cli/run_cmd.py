@@ -111,6 +111,7 @@ def _print_summary(console: Console, summary: dict[str, Any]) -> None:
         "mean_error_mm",
         "max_error_mm",
         "constraint_violations",
+        "regularised_ticks",
     ):
         value = summary.get(key)
         text = f"{value:.3f}" if isinstance(value, float) else str(value)

@@ -253,7 +253,16 @@ def calibration_from_files(cfg: RunConfig, cdm: CDMModel) -> SystemCalibration:
             cov_pivot=cov_pv,
             entry_axis_ref=np.asarray(c.entry_axis_ref, dtype=np.float64),
             T_jig_cdmbase=jig_to_cdmbase(cdm),
+            straight_length_sd_m=cdm.params.straight_length_sd_m or 0.0,
         )
+        if cdm.params.straight_length_sd_m is None and not cdm.params.stand_in:
+            warnings.warn(
+                "calibration.cdm carries no straight_length_sd_m (written by an older tandem "
+                "calibrate cdm): the wall is tightened without the CDM fit's uncertainty; write "
+                "it again with tandem calibrate cdm",
+                UntightenedWarning,
+                stacklevel=2,
+            )
     else:
         missing = [k for k, v in (("handeye", cov_he), ("pivot", cov_pv)) if v is None]
         warnings.warn(

@@ -320,6 +320,7 @@ class Controller:
         dq = ZERO_STEP
         build = solve = 0.0
         solver_its = 0
+        regularised = False
         it = 0
         x_last = dq
         st = state
@@ -359,6 +360,7 @@ class Controller:
             out = self._backend(self._H, self._f, self._A, self._b, 0)
             solve += time.perf_counter() - ts
             solver_its += out.iterations
+            regularised = regularised or out.regularised
             if not out.ok:
                 conflict = self._conflicting_fixtures() if out.infeasible else ()
                 if conflict:
@@ -391,7 +393,9 @@ class Controller:
         # already folded into the velocity and position rows).
         slack_all = self._A_fix @ x_last[:N_Q] - self._b_fix
         J0 = self._objective_jacobian(state, cdm_column)
-        return self._finish(J0, target, dq, x_last, slack_all, build, solve, it, solver_its)
+        return self._finish(
+            J0, target, dq, x_last, slack_all, build, solve, it, solver_its, regularised
+        )
 
     @staticmethod
     def _objective_jacobian(st: CoupledState, cdm_column: FloatArray | None) -> FloatArray:
@@ -413,6 +417,7 @@ class Controller:
         solve: float,
         iterations: int,
         solver_its: int,
+        regularised: bool,
     ) -> TickResult:
         if self._n_var > N_Q:  # soft fixtures: their rows hold with the slack added
             slack_all = slack_all + self._A[: self._n_fix_rows, N_Q:] @ x_last[N_Q:]
@@ -421,8 +426,9 @@ class Controller:
         err = achieved - target
         obj_res = math.sqrt(float(err @ err))
         return self._result(
-            worst, achieved, obj_res, target, dq, x_last, build, solve, iterations, solver_its
-        )
+            worst, achieved, obj_res, target, dq, x_last, build, solve, iterations, solver_its,
+            regularised=regularised,
+        )  # fmt: skip
 
     def _result(
         self,
@@ -440,6 +446,7 @@ class Controller:
         hard_min: float | None = None,
         t2: float | None = None,
         a2: float | None = None,
+        regularised: bool = False,
     ) -> TickResult:
         """The tick's result from the step's per-fixture worst rows and tip motion (both paths).
 
@@ -458,6 +465,7 @@ class Controller:
             "solve_time_s": solve,
             "iterations": iterations,
             "solver_iterations": solver_its,
+            "regularised": regularised,
         }
         if hard_min is None:
             hard_worst = worst if self._all_hard else worst[self._hard_idx]

@@ -47,6 +47,8 @@ class TickResult:
         objective_residual_m: ``‖J_p dq - dx_obj‖`` [m].
         build_time_s, solve_time_s: time to assemble and to solve (all iterations).
         iterations: re-linearisation iterations used; ``solver_iterations``: the solver's count.
+        regularised: the step was solved on a regularised Hessian, after the solver declared
+            the QP infeasible (:data:`~tandem.control.solvers.INFEASIBLE_RETRY_REGULARISATION`).
 
     """
 
@@ -63,6 +65,7 @@ class TickResult:
     solve_time_s: float = 0.0
     iterations: int = 0
     solver_iterations: int = 0
+    regularised: bool = False
 
     @property
     def residuals(self) -> dict[str, float]:

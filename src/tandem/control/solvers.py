@@ -43,6 +43,7 @@ class QPOutcome(NamedTuple):
     infeasible: bool
     iterations: int
     message: str
+    regularised: bool = False  # solved on the regularised Hessian of the infeasible retry
 
 
 @lru_cache(maxsize=16)
@@ -91,7 +92,8 @@ def solve_daqp(H: FloatArray, f: FloatArray, A: FloatArray, b: FloatArray, n_eq:
     """
     x, flag, iterations = daqp_once(H, f, A, b, n_eq)
     message = "optimal"
-    if flag == -1:
+    regularised = flag == -1
+    if regularised:
         n = min(N_JOINT_VARIABLES, H.shape[0])
         diag = np.diag(H)[:n]
         rho = INFEASIBLE_RETRY_REGULARISATION * max(float(np.max(diag)), 1e-12)
@@ -101,7 +103,8 @@ def solve_daqp(H: FloatArray, f: FloatArray, A: FloatArray, b: FloatArray, n_eq:
         iterations += more
         message = f"optimal (regularised by {rho:.2g}: H nearly singular)"
     if flag in (1, 2):
-        return QPOutcome(np.asarray(x, dtype=np.float64), True, False, iterations, message)
+        x = np.asarray(x, dtype=np.float64)
+        return QPOutcome(x, True, False, iterations, message, regularised)
     x_nan = np.full(H.shape[0], np.nan)
     if flag == -1:
         return QPOutcome(x_nan, False, True, iterations, "daqp: primal infeasible")

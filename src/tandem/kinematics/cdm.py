@@ -96,6 +96,8 @@ class CDMParameters:
         stand_in: True when the numbers are not a calibration of a real CDM.
         bend_plane_rad: angle about the CDM axis from the hand-eye jig's x to the bending
             direction, as the free-bending fit found it (0 when the frame is already aligned).
+        straight_length_sd_m: standard uncertainty [m] of the straight CDM's length, from the
+            fit's residuals (it tightens the wall); None where no fit recorded it.
 
     """
 
@@ -111,6 +113,7 @@ class CDMParameters:
     description: str = ""
     stand_in: bool = False
     bend_plane_rad: float = 0.0
+    straight_length_sd_m: float | None = None
 
     def __post_init__(self) -> None:
         x = np.asarray(self.x_coeffs, dtype=np.float64).reshape(-1)
@@ -131,6 +134,11 @@ class CDMParameters:
                 f"CDM bend_plane_rad must be a finite angle in [-2π, 2π] rad; "
                 f"got {self.bend_plane_rad!r}"
             )
+        sd = self.straight_length_sd_m
+        if sd is not None and not (math.isfinite(sd) and 0.0 <= sd < self.length_m):
+            raise InvalidInputError(
+                f"CDM straight_length_sd_m must be a finite length in [0, length_m) m; got {sd!r}"
+            )
         positive("cable_norm_m", self.cable_norm_m)
         positive("length_m", self.length_m)
         positive("outer_diameter_m", self.outer_diameter_m)
@@ -147,7 +155,7 @@ class CDMParameters:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dictionary (SI units, keys carry their unit)."""
-        return {
+        out = {
             "format": "tandem-cdm-v1",
             "description": self.description,
             "stand_in": self.stand_in,
@@ -162,6 +170,9 @@ class CDMParameters:
             "z_bernstein_m": self.z_coeffs.tolist(),
             "z_sine_a_m_b_per_m_c_rad": self.sine.tolist(),
         }
+        if self.straight_length_sd_m is not None:
+            out["straight_length_sd_m"] = self.straight_length_sd_m
+        return out
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> CDMParameters:
@@ -191,6 +202,9 @@ class CDMParameters:
                 description=str(data.get("description", "")),
                 stand_in=bool(data.get("stand_in", False)),
                 bend_plane_rad=float(data.get("bend_plane_rad", 0.0)),
+                straight_length_sd_m=(
+                    None if (sd := data.get("straight_length_sd_m")) is None else float(sd)
+                ),
             )
         except KeyError as exc:
             raise InvalidInputError(f"CDM parameter file lacks the key {exc.args[0]!r}") from None

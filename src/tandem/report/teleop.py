@@ -29,6 +29,7 @@ SUMMARY_KEYS = (
     "input",
     "duration_s",
     "constraint_violations",
+    "regularised_ticks",
     "lesion_max_penetration_mm",
     "lesion_contact_ticks",
     "mean_velocity_tracking_error_mm_s",
@@ -69,7 +70,7 @@ def _summary_table(log: RunLog) -> str:
     rows = []
     for key in SUMMARY_KEYS:
         value = results.get(key)
-        text = f"{value:.3f}" if isinstance(value, float) else str(value)
+        text = f"{value:.3f}" if isinstance(value, float) else "—" if value is None else str(value)
         rows.append(f"<tr><td>{html.escape(key)}</td><td>{html.escape(text)}</td></tr>")
     return f"<table><tr><th></th><th>{html.escape(log.name)}</th></tr>{''.join(rows)}</table>"
 

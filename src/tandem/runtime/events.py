@@ -187,6 +187,8 @@ class RunOutcome:
     statuses: dict[str, int]
     error: BaseException | None = None
     timing: LoopTiming | None = None
+    #: Ticks whose step was solved on a regularised Hessian (the solver's infeasible retry).
+    regularised_ticks: int = 0
 
 
 class Observer(Protocol):

@@ -179,6 +179,7 @@ class Runner:
         goal = self.goals.initial
         tracking = TipTracking()
         statuses: dict[str, int] = {}
+        regularised = 0
         status, reason = RunStatus.COMPLETED, ""
         error: BaseException | None = None
         ticks = 0
@@ -253,6 +254,7 @@ class Runner:
                 out_last = out
                 key = out.status.value
                 statuses[key] = statuses.get(key, 0) + 1
+                regularised += out.result.regularised
                 if verdict.action is Supervision.RUN:
                     verdict = self.supervisor.check_step(t, q, out, arm.qd)
                 c7 = clock()
@@ -324,6 +326,7 @@ class Runner:
             statuses=statuses,
             error=error,
             timing=timing,
+            regularised_ticks=regularised,
         )
         for obs in self.observers:
             obs.on_end(outcome)

@@ -32,7 +32,6 @@ from tandem.calibration.uncertainty import (
     fixture_uncertainty,
     handeye_covariance,
     pivot_covariance,
-    straight_length_sd,
 )
 from tandem.kinematics import CDMModel
 from tandem.kinematics.transforms import invert, make_transform, rotation_angle
@@ -135,9 +134,7 @@ def calibrate_setup(
         entry_axis_ref=T_ref_cup_true[:3, 2],
         T_jig_cdmbase=jig_to_cdmbase(model),
         insertion_m=scene.insertion_m,
-        straight_length_sd_m=(
-            straight_length_sd(fit.rms_m, fit.degree, fit.n_samples) if fit is not None else 0.0
-        ),
+        straight_length_sd_m=model.params.straight_length_sd_m or 0.0,
     )
     calibration = compose(
         cdm=model,

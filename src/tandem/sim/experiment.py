@@ -109,6 +109,7 @@ class TrialResult:
     fixture_min_true_margin: dict[str, float] = field(default_factory=dict)
     controller: str = ControllerMode.TANDEM.value
     timing: LoopTiming | None = field(default=None, compare=False)  # where the loop's time went
+    regularised_ticks: int = 0  # steps solved on the solver's regularised retry
 
     @property
     def waypoints_total(self) -> int:
@@ -142,6 +143,7 @@ class TrialResult:
             "mean_solve_ms": self.mean_solve_s * 1e3,
             "tracker_samples": int(e.size),
             "statuses": self.statuses,
+            "regularised_ticks": self.regularised_ticks,
         }
 
 
@@ -423,6 +425,7 @@ def trial_result(
         mean_iterations=float(np.mean(sc.iterations)) if sc.iterations else 0.0,
         mean_solve_s=float(np.mean(sc.solve_times)) if sc.solve_times else 0.0,
         statuses=outcome.statuses,
+        regularised_ticks=outcome.regularised_ticks,
         status=outcome.status.value,
         stop_reason=outcome.stop_reason,
         fixture_active_ticks=dict(sc.active_ticks),

@@ -413,6 +413,7 @@ class TeleopSession(Session):
             "wall_s": wall_s,
             "ticks": outcome.ticks,
             "statuses": outcome.statuses,
+            "regularised_ticks": outcome.regularised_ticks,
             "constraint_violations": None,
             "max_guidance_force_n": self.guidance.guidance.max_force_n,
         }

@@ -185,6 +185,7 @@ class CompiledProblem:
         dq: FloatArray = ZERO_STEP
         build = solve = 0.0
         solver_its = 0
+        regularised = False
         it = 0
         st: CoupledState = state
         packed = packed0
@@ -227,6 +228,7 @@ class CompiledProblem:
                     tick.run(*args, flags | lag, dt)
                 res = ctrl._backend(ctrl._H, ctrl._f, ctrl._A, ctrl._b, 0)
                 ok, its = res.ok, res.iterations
+                regularised = regularised or res.regularised
                 if ok:
                     ws.x[...] = res.x
                     out = tick.run(*args, flags | tick.CHECK, dt)
@@ -244,4 +246,5 @@ class CompiledProblem:
         return ctrl._result(
             ws.worst.copy(), None, fin[3], target, dq, ws.x,
             build, solve, it, solver_its, hard_min=out[4], t2=fin[5], a2=fin[6],
+            regularised=regularised,
         )  # fmt: skip
