@@ -995,3 +995,206 @@ def test_an_igtl_host_without_a_port_is_refused(tmp_path, capsys, command):
     assert "--igtl-host 0.0.0.0 has no effect without a port" in flat(err)
     assert "give --igtl PORT (or igtl.port in the configuration)" in flat(err)
     assert not out_dir.exists()
+
+
+# --- a new user's pass, 2026-12-24: outputs over inputs, conflicting options, options unused ---
+
+
+def _calibration_data(tmp_path: Path) -> Path:
+    data = tmp_path / "data"
+    assert main(["calibrate", "simulate", "--out", str(data)]) == 0
+    return data
+
+
+@pytest.mark.parametrize("force", [False, True])
+@pytest.mark.parametrize(
+    ("what", "output", "read"),
+    [
+        ("cdm", "--out", "--samples"),
+        ("cdm", "--json", "--samples"),
+        ("pivot", "--json", "--poses"),
+        ("handeye", "--json", "--robot"),
+        ("handeye", "--json", "--tracker"),
+    ],
+)
+def test_a_calibration_output_that_is_its_own_input_is_refused(
+    tmp_path, capsys, what, output, read, force
+):
+    """Even with --force: the measured data would be replaced by the result."""
+    data = _calibration_data(tmp_path)
+    files = {
+        "--samples": data / "cdm_samples.csv",
+        "--poses": data / "pivot_poses.csv",
+        "--robot": data / "flange_poses.csv",
+        "--tracker": data / "jig_poses.csv",
+    }
+    inputs = {"cdm": ["--samples"], "pivot": ["--poses"], "handeye": ["--robot", "--tracker"]}
+    argv = ["calibrate", what, *(a for flag in inputs[what] for a in (flag, files[flag]))]
+    if what == "cdm" and output == "--json":
+        argv += ["--out", tmp_path / "cdm.json"]
+    before = files[read].read_bytes()
+    argv += [output, files[read]] + (["--force"] if force else [])
+    code, _, err = cli(capsys, *argv)
+    assert code == 2
+    assert f"{output} {files[read]} is the file {read} reads; it would be overwritten" in flat(err)
+    assert files[read].read_bytes() == before
+
+
+@pytest.mark.parametrize("command", ["experiment-path", "experiment-config", "run", "teleop"])
+def test_a_json_summary_over_the_commands_own_input_is_refused(tmp_path, capsys, command):
+    config = tmp_path / "c.toml"
+    config.write_text((REPO / "examples" / "sim.toml").read_text())
+    path = write_path(tmp_path / "p.csv", 3)
+    script = tmp_path / "s.csv"
+    script.write_text((REPO / "examples" / "teleop-scrape.csv").read_text())
+    argv, victim, reader = {
+        "experiment-path": (["experiment", "--path", path], path, "--path"),
+        "experiment-config": (
+            ["experiment", "--config", config, "--path", path],
+            config,
+            "--config",
+        ),
+        "run": (["run", "--config", config], config, "--config"),
+        "teleop": (
+            ["teleop", "--input", f"script:{script}", "--lesion", "synthetic"],
+            script,
+            "--input",
+        ),
+    }[command]
+    before = victim.read_bytes()
+    code, out, err = cli(capsys, *argv, "--json", victim)
+    assert code == 2
+    assert f"--json {victim} is the file {reader} reads; it would be overwritten" in flat(err)
+    assert victim.read_bytes() == before
+
+
+def test_handeye_refuses_one_file_for_both_devices(tmp_path, capsys):
+    """The same file twice gave identity transforms and a 'perfect' RMS of 0."""
+    data = _calibration_data(tmp_path)
+    f = data / "flange_poses.csv"
+    copy = tmp_path / "copy.csv"
+    copy.write_bytes(f.read_bytes())
+    for tracker in (f, copy):
+        code, out, err = cli(capsys, "calibrate", "handeye", "--robot", f, "--tracker", tracker)
+        assert code == 2
+        assert "the robot's flange poses and the tracked jig's poses are the same" in flat(err)
+        assert "T_flange_jig" not in out
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (
+            [
+                "experiment",
+                "--path",
+                "{p}",
+                "--controller",
+                "paper",
+                "--set",
+                "controller.mode=tandem",
+            ],
+            "--controller paper and --set controller.mode=tandem set controller.mode differently",
+        ),
+        (
+            ["experiment", "--path", "{p}", "--set", "run.path=paper2"],
+            "--path {p} and --set run.path=paper2 set run.path differently",
+        ),
+        (
+            ["experiment", "--path", "{p}", "--seed", "3", "--set", "run.seed=5"],
+            "--seed 3 and --set run.seed=5 set run.seed differently",
+        ),
+        (
+            [
+                "experiment",
+                "--path",
+                "{p}",
+                "--set",
+                "controller.kp=0.5",
+                "--set",
+                "controller={{kp=0.6}}",
+            ],
+            "--set controller.kp=0.5 and --set controller={{kp=0.6}} set controller.kp differently",
+        ),
+        (
+            ["experiment", "--paper", "--set", "run.path=paper2"],
+            "--paper runs the paper's own paths; it cannot be combined with --set run.path",
+        ),
+        (
+            [
+                "teleop",
+                "--input",
+                "script:{s}",
+                "--lesion",
+                "synthetic:4",
+                "--set",
+                "teleop.lesion='synthetic:3'",
+            ],
+            "--lesion synthetic:4 and --set teleop.lesion='synthetic:3' set teleop.lesion",
+        ),
+        (
+            [
+                "teleop",
+                "--input",
+                "script:{s}",
+                "--time-limit-s",
+                "1",
+                "--set",
+                "teleop.time_limit_s=5",
+            ],
+            "--time-limit-s 1 and --set teleop.time_limit_s=5 set teleop.time_limit_s differently",
+        ),
+        (
+            [
+                "run",
+                "--config",
+                "{c}",
+                "--jacobian",
+                "adaptive",
+                "--set",
+                "controller.jacobian='static'",
+            ],
+            "--jacobian adaptive and --set controller.jacobian='static' set controller.jacobian",
+        ),
+        (
+            ["experiment", "--path", "{p}", "--port", "9000"],
+            "--port 9000 without a live view has no effect; add --view",
+        ),
+        (
+            ["teleop", "--input", "script:{s}", "--host", "0.0.0.0", "--port", "9999"],
+            "--host 0.0.0.0 and --port 9999 without a live view have no effect",
+        ),
+        (
+            ["run", "--config", "{c}", "--check", "--out", "{d}", "--json", "{d}.json"],
+            "--check connects, reads and prints a table: it writes no run and streams nothing, "
+            "so --out, --json would have no effect",
+        ),
+    ],
+)
+def test_options_that_conflict_or_do_nothing_are_refused(tmp_path, capsys, argv, message):
+    """Before, one of the two silently won (not always the same one), or the option was dropped."""
+    names = {
+        "p": write_path(tmp_path / "p.csv", 3),
+        "s": REPO / "examples" / "teleop-scrape.csv",
+        "c": REPO / "examples" / "sim.toml",
+        "d": tmp_path / "d",
+    }
+    code, out, err = cli(capsys, *(a.format(**names) for a in argv))
+    assert code == 2
+    assert message.format(**names) in flat(err)
+    assert not (tmp_path / "d").exists() and "waypoints" not in out
+
+
+def test_calibrated_is_refused_with_a_configuration_of_calibration_files(tmp_path, capsys):
+    """--calibrated once replaced the configured files by a simulated calibration, silently."""
+    config = tmp_path / "files.toml"
+    config.write_text(
+        "[calibration]\nsource = 'files'\nhandeye = 'he.json'\npivot = 'pv.json'\n"
+        "entry_axis_ref = [0.0, 0.0, 1.0]\n"
+    )
+    path = write_path(tmp_path / "p.csv", 3)
+    code, out, err = cli(capsys, "experiment", "--calibrated", "--config", config, "--path", path)
+    assert code == 2
+    assert f"--calibrated calibrates the simulated setup, but {config} sets" in flat(err)
+    assert "calibration.source = 'files' (the calibration files would not be used)" in flat(err)
+    assert "waypoints" not in out

@@ -39,12 +39,13 @@ def short_path(tmp_path_factory) -> Path:
 
 
 def tandem_run(capsys, tmp_path: Path, *args: str) -> tuple[int, str]:
-    """``tandem run ARGS --json J --out O``: (exit status, stderr); checks nothing was written."""
+    """``tandem run ARGS --json J --out O``: (exit status, stderr); checks nothing was written.
+
+    With ``--check`` (which writes nothing: both would be refused) without ``--json``/``--out``.
+    """
     summary, out = tmp_path / "summary.json", tmp_path / "out"
-    code = main(
-        ["run", *args, "--json", str(summary), "--out", str(out)],
-        console=Console(file=io.StringIO()),
-    )
+    outputs = [] if "--check" in args else ["--json", str(summary), "--out", str(out)]
+    code = main(["run", *args, *outputs], console=Console(file=io.StringIO()))
     err = capsys.readouterr().err
     if code == 2:
         assert not summary.exists()  # a bad configuration runs nothing and reports nothing

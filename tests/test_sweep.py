@@ -553,3 +553,38 @@ def test_set_of_a_key_the_sweep_file_sets_for_every_trial_is_refused(tmp_path, t
     if item.startswith("run.path"):  # without a paths list, the trials take the base's path
         (trial,) = load_sweep(write(tmp_path, "seeds = [0]\n", "no_paths.toml"), [item]).trials
         assert trial.path == "paper1"
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (
+            ["--backend", "serial", "--workers", "4"],
+            "--workers 4 has no effect with --backend serial",
+        ),
+        (
+            ["--set", "igtl.port=1234"],
+            "--set igtl.port=1234: it would have no effect: sweeps do not",
+        ),
+        (
+            ["--set", "teleop.max_speed_mm_s=3"],
+            "--set teleop.max_speed_mm_s=3: it would have no effect: sweeps run path-following",
+        ),
+    ],
+)
+def test_sweep_options_without_effect_are_refused(tmp_path, tiny_csv, capsys, extra, message):
+    f = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [0]\n')
+    out = tmp_path / "out"
+    code, printed = cli("--config", str(f), "--out", str(out), *extra)
+    assert code == 2
+    assert message in " ".join(capsys.readouterr().err.split())
+    assert printed == "" and not out.exists()
+
+
+def test_a_teleop_parameter_cannot_be_swept(tmp_path, tiny_csv):
+    f = write(
+        tmp_path,
+        f'paths = ["{tiny_csv}"]\nseeds = [0]\n[parameters]\n"teleop.max_speed_mm_s" = [1, 2]\n',
+    )
+    with pytest.raises(SweepError, match=r"parameters\.teleop\.max_speed_mm_s cannot be swept"):
+        load_sweep(f)

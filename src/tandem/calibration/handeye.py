@@ -189,6 +189,12 @@ def hand_eye(
     from scipy.optimize import least_squares  # on first use (SciPy start-up cost)
 
     A, B = _valid_pairs(T_base_flange, T_ref_jig)
+    if np.array_equal(A, B):
+        raise CalibrationInputError(
+            "the robot's flange poses and the tracked jig's poses are the same poses (one file "
+            "given for both?): they come from two devices; the fit would be the identity with "
+            "no residual"
+        )
     X, Y = _initial(A, B, method)
     if not (np.all(np.isfinite(X)) and np.all(np.isfinite(Y))):
         raise CalibrationInputError(f"OpenCV's {method.value} solver returned no solution")

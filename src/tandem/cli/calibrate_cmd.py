@@ -189,8 +189,20 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     if args.what == "simulate":
         return _simulate(args, console)
     # Every output path is checked before any input is read or anything is computed.
-    json_file = output_file(args.json_file, "--json", force=args.force)
-    params_file = output_file(args.out, "--out", force=args.force) if args.what == "cdm" else None
+    reads = {
+        "pivot": {"--poses": getattr(args, "poses", None)},
+        "handeye": {
+            "--robot": getattr(args, "robot", None),
+            "--tracker": getattr(args, "tracker", None),
+        },
+        "cdm": {"--samples": getattr(args, "samples", None)},
+    }[args.what]
+    json_file = output_file(args.json_file, "--json", force=args.force, reads=reads)
+    params_file = (
+        output_file(args.out, "--out", force=args.force, reads=reads)
+        if args.what == "cdm"
+        else None
+    )
     if (
         params_file is not None
         and json_file is not None

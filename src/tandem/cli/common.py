@@ -6,7 +6,7 @@ import argparse
 import json
 import os
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
@@ -122,34 +122,88 @@ def add_run_options(p: argparse.ArgumentParser, *, follows_paths: bool = True) -
     )
 
 
-def run_overrides(args: argparse.Namespace) -> list[str]:
-    """The ``--set`` items the run options stand for, then the user's own ``--set``."""
-    out = []
+#: An option and the ``--set`` item it stands for: ``("--controller paper", "controller.mode=…")``.
+OptionItem = tuple[str, str]
+
+
+def run_overrides(args: argparse.Namespace, extra: Sequence[OptionItem] = ()) -> list[str]:
+    """The ``--set`` items the run options (and ``extra``) stand for, then the user's own.
+
+    Two of them that set one key differently (``--controller paper --set controller.mode=
+    tandem``) are refused, naming both: neither would silently win.
+    """
+    options: list[OptionItem] = list(extra)
     if args.controller is not None:
-        out.append(f"controller.mode='{args.controller}'")
+        options.append((f"--controller {args.controller}", f"controller.mode='{args.controller}'"))
     if args.jacobian is not None:
-        out.append(f"controller.jacobian='{args.jacobian}'")
+        options.append((f"--jacobian {args.jacobian}", f"controller.jacobian='{args.jacobian}'"))
     tracking, tip_speed = getattr(args, "tracking", None), getattr(args, "tip_speed_mm_s", None)
     if tracking is not None:
-        out.append(f"controller.tracking='{tracking}'")
+        options.append((f"--tracking {tracking}", f"controller.tracking='{tracking}'"))
     if tip_speed is not None:
-        out.append(f"controller.tip_speed_mm_s={tip_speed!r}")
+        options.append(
+            (f"--tip-speed-mm-s {tip_speed:g}", f"controller.tip_speed_mm_s={tip_speed!r}")
+        )
     if args.cable_max_mm is not None:
-        out.append(f"fixtures.cable_max_mm={args.cable_max_mm!r}")
-    return out + list(args.set)
+        options.append(
+            (
+                f"--cable-max-mm {args.cable_max_mm:g}",
+                f"fixtures.cable_max_mm={args.cable_max_mm!r}",
+            )
+        )
+    refuse_conflicting([*options, *((f"--set {item}", item) for item in args.set)])
+    return [item for _, item in options] + list(args.set)
 
 
-def output_file(value: str | None, flag: str, *, force: bool | None = None) -> Path | None:
+def refuse_conflicting(items: Sequence[OptionItem]) -> None:
+    """Refuse two command-line items that set the same configuration key to different values."""
+    seen: dict[str, tuple[str, Any]] = {}
+    for source, item in items:
+        for key, v in _leaves(item).items():
+            if key in seen and seen[key][1] != v:
+                raise InvalidInputError(
+                    f"{seen[key][0]} and {source} set {key} differently; give only one of them"
+                )
+            seen.setdefault(key, (source, v))
+
+
+def set_keys(items: Sequence[str]) -> set[str]:
+    """The dotted keys that ``--set`` items set (a table-valued item sets each of its leaves)."""
+    return {key for item in items for key in _leaves(item)}
+
+
+def _leaves(item: str) -> dict[str, Any]:
+    from tandem.config.loading import flatten_keys, parse_override
+
+    keys, value = parse_override(item)
+    return flatten_keys(value, ".".join(keys))
+
+
+def output_file(
+    value: str | None,
+    flag: str,
+    *,
+    force: bool | None = None,
+    reads: Mapping[str, str | Path | None] | None = None,
+) -> Path | None:
     """A file the command will write: its folder must exist and it must not be a folder.
 
     With ``force=False`` an existing file is refused (the command has a ``--force`` to replace
     it: a calibration result or a report is not overwritten by mistake); ``None`` replaces it.
+    ``reads``: what the command reads, by the option or key that names it; the output may be
+    none of them, ``--force`` or not (it would replace its own input).
     """
     if value is None:
         return None
     p = Path(value)
     if p.is_dir():
         raise InvalidInputError(f"{flag} {value}: is a directory; give a file name")
+    for source, read in (reads or {}).items():
+        if read is not None and _same_file(p, Path(read)):
+            raise InvalidInputError(
+                f"{flag} {value} is the file {source} reads; it would be overwritten: give "
+                f"{flag} another file"
+            )
     if force is False and p.exists():
         raise InvalidInputError(
             f"{flag} {value} exists already; give {flag} another file or --force to overwrite it"
@@ -160,6 +214,20 @@ def output_file(value: str | None, flag: str, *, force: bool | None = None) -> P
     if not os.access(parent, os.W_OK) or (p.exists() and not os.access(p, os.W_OK)):
         raise InvalidInputError(f"{flag} {value}: cannot write there (permission denied)")
     return p
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return a.exists() and b.exists() and a.samefile(b)
+    except OSError:
+        return False
+
+
+def config_reads(config_file: str | None, cfg: RunConfig) -> dict[str, str | Path | None]:
+    """What a run of ``cfg`` reads: the configuration file and the files it names."""
+    from tandem.config.loading import files_read
+
+    return {"--config": config_file, **files_read(cfg)}
 
 
 def output_dir(value: str | None, flag: str) -> Path | None:
@@ -194,14 +262,37 @@ def add_igtl_options(p: argparse.ArgumentParser, what: str) -> None:
     )
 
 
-def igtl_overrides(args: argparse.Namespace) -> list[str]:
-    """The ``--set`` items ``--igtl`` and ``--igtl-host`` stand for."""
+def igtl_overrides(args: argparse.Namespace) -> list[OptionItem]:
+    """The ``--set`` items ``--igtl`` and ``--igtl-host`` stand for, with their options."""
     out = []
     if args.igtl is not None:
-        out.append(f"igtl.port={args.igtl}")
+        out.append((f"--igtl {args.igtl}", f"igtl.port={args.igtl}"))
     if args.igtl_host is not None:
-        out.append(f"igtl.host={json.dumps(args.igtl_host)}")
+        out.append((f"--igtl-host {args.igtl_host}", f"igtl.host={json.dumps(args.igtl_host)}"))
     return out
+
+
+#: The live view's address unless ``--host`` and ``--port`` say otherwise.
+VIEW_HOST, VIEW_PORT = "127.0.0.1", 8080
+
+
+def add_view_address(p: argparse.ArgumentParser) -> None:
+    """``--port`` and ``--host`` of a live view (given without the view, they are refused)."""
+    p.add_argument(
+        "--port", type=port, help=f"port of the live view (0-65535, default {VIEW_PORT})"
+    )
+    p.add_argument("--host", help=f"address of the live view (default {VIEW_HOST})")
+
+
+def view_address(args: argparse.Namespace, view: bool) -> tuple[str, int]:
+    """``(host, port)`` of the live view; ``--host`` or ``--port`` without a view is refused."""
+    given = [f"--{k} {v}" for k, v in (("host", args.host), ("port", args.port)) if v is not None]
+    if given and not view:
+        raise InvalidInputError(
+            f"{' and '.join(given)} without a live view {'has' if len(given) == 1 else 'have'} "
+            "no effect; add --view (or leave them out)"
+        )
+    return args.host or VIEW_HOST, VIEW_PORT if args.port is None else args.port
 
 
 def refuse_host_without_port(args: argparse.Namespace, cfg: RunConfig) -> None:

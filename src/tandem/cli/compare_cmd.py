@@ -14,6 +14,7 @@ from rich.table import Table
 from tandem.analysis.table import TABLE_I_ROWS, upper_bound_test
 from tandem.cli.common import (
     add_run_options,
+    config_reads,
     non_negative_int,
     output_dir,
     output_file,
@@ -183,7 +184,8 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         )
         plans[k] = (scene, cdm, specs)
     _refuse_unpaired(plans)
-    json_file = output_file(args.json_file, "--json")
+    reads = {"--path": args.path, **config_reads(args.config, configs["A"])}
+    json_file = output_file(args.json_file, "--json", reads=reads)
     out_dir = output_dir(args.out, "--out")  # created once nothing more can be refused
     wall0 = time.perf_counter()
     for k, cfg in configs.items():

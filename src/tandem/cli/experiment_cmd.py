@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -16,12 +17,16 @@ from rich.table import Table
 from tandem.analysis.table import TABLE_I_ROWS, upper_bound_test
 from tandem.cli.common import (
     add_run_options,
+    add_view_address,
+    config_reads,
     non_negative_int,
     output_dir,
     output_file,
     path_help,
-    port,
+    refuse_conflicting,
     run_overrides,
+    set_keys,
+    view_address,
 )
 from tandem.errors import InvalidInputError
 from tandem.runtime import signals
@@ -80,12 +85,7 @@ def add_parser(sub: Any) -> None:
         action="store_true",
         help="show the simulation live in the browser (runs the trials one after the other)",
     )
-    ex.add_argument(
-        "--port", type=port, default=8080, help="port of the live view (0-65535, default 8080)"
-    )
-    ex.add_argument(
-        "--host", default="127.0.0.1", help="address of the live view (default 127.0.0.1)"
-    )
+    add_view_address(ex)
     ex.add_argument(
         "--calibrated",
         action="store_true",
@@ -186,6 +186,17 @@ def _check_arguments(args: argparse.Namespace) -> None:
         raise InvalidInputError(
             f"--paper runs the paper's own paths and trials; it cannot be combined with {given}"
         )
+    sets = [(f"--set {item}", item) for item in args.set]
+    if args.paper and "run.path" in set_keys(args.set):
+        raise InvalidInputError(
+            "--paper runs the paper's own paths; it cannot be combined with --set run.path"
+        )
+    options: list[tuple[str, str]] = []
+    if args.path is not None:
+        options.append((f"--path {args.path}", f"run.path={json.dumps(args.path)}"))
+    if args.seed is not None:
+        options.append((f"--seed {args.seed}", f"run.seed={args.seed}"))
+    refuse_conflicting([*options, *sets])
     if args.view and args.jobs is not None and args.jobs > 1:
         raise InvalidInputError(
             f"--view shows one trial at a time; it cannot be combined with --jobs {args.jobs}"
@@ -206,9 +217,17 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     from tandem.sim.experiment import true_calibration
 
     _check_arguments(args)
-    overrides = run_overrides(args)
-    if args.calibrated:
-        overrides.append("calibration.source='simulated'")
+    host, view_port = view_address(args, args.view)
+    calibrated = [("--calibrated", "calibration.source='simulated'")] if args.calibrated else []
+    overrides = run_overrides(args, calibrated)
+    if args.calibrated and args.config is not None:
+        source = load_config(args.config, args.set).calibration.source
+        if source == "files":
+            raise InvalidInputError(
+                f"--calibrated calibrates the simulated setup, but {args.config} sets "
+                "calibration.source = 'files' (the calibration files would not be used); "
+                "leave out --calibrated, or set calibration.source = 'simulated'"
+            )
     cfg = load_config(args.config, overrides)
     if not cfg.devices.simulated:
         raise InvalidInputError(
@@ -227,11 +246,12 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         scene=scene,
     )
     # Everything that can be refused is checked before --out is created (nothing is written).
-    json_file = output_file(args.json_file, "--json")
+    reads = {"--path": args.path, **config_reads(args.config, cfg)}
+    json_file = output_file(args.json_file, "--json", reads=reads)
     if args.view:
         from tandem.viz.viewer import check_bindable
 
-        check_bindable(args.host, args.port)
+        check_bindable(host, view_port)
     out_dir = output_dir(args.out, "--out")
     calibration = true_calibration(scene, cdm)
     calib_record: dict[str, float | int] = {}
@@ -261,7 +281,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         geometry = SceneGeometry.for_scene(scene, calibration.cdm, specs[0].waypoints_cup)
         held = held_fixtures(settings.fixtures, calibration)
         q0 = start_pose(scene, calibration, held, specs[0].waypoints_cup[0])
-        live = LiveView(geometry, q0, host=args.host, port=args.port)
+        live = LiveView(geometry, q0, host=host, port=view_port)
         console.print(f"live view: {live.view.url}")
     from tandem.sim.pool import available_cores
 

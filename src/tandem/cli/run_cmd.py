@@ -13,6 +13,7 @@ from rich.table import Table
 from tandem.cli.common import (
     add_igtl_options,
     add_run_options,
+    config_reads,
     exit_status,
     igtl_overrides,
     output_dir,
@@ -22,6 +23,7 @@ from tandem.cli.common import (
     removed_if_nothing_ran,
     run_overrides,
 )
+from tandem.errors import InvalidInputError
 
 
 def add_parser(sub: Any) -> None:
@@ -58,8 +60,8 @@ def add_parser(sub: Any) -> None:
 def _overrides(args: argparse.Namespace) -> list[str]:
     out = []
     if args.path is not None:
-        out.append(f"run.path={json.dumps(args.path)}")
-    return out + igtl_overrides(args) + run_overrides(args)
+        out.append((f"--path {args.path}", f"run.path={json.dumps(args.path)}"))
+    return run_overrides(args, [*out, *igtl_overrides(args)])
 
 
 def run_run_command(args: argparse.Namespace, console: Console) -> int:
@@ -68,9 +70,17 @@ def run_run_command(args: argparse.Namespace, console: Console) -> int:
     from tandem.runtime import signals
     from tandem.session import Session
 
+    if args.check:
+        unused = [f for f, v in (("--out", args.out), ("--json", args.json_file)) if v is not None]
+        unused += ["--igtl"] if args.igtl is not None else []
+        if unused:
+            raise InvalidInputError(
+                f"--check connects, reads and prints a table: it writes no run and streams "
+                f"nothing, so {', '.join(unused)} would have no effect; leave them out"
+            )
     cfg = load_config(args.config, _overrides(args))
     refuse_host_without_port(args, cfg)
-    json_file = output_file(args.json_file, "--json")
+    json_file = output_file(args.json_file, "--json", reads=config_reads(args.config, cfg))
     existed = args.out is not None and Path(args.out).exists()
     out_dir = None if args.check else output_dir(args.out, "--out")
     with signals.catching():

@@ -114,6 +114,11 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         raise SweepError(f"--address {args.address} is a Ray cluster's; use it with --backend ray")
     if args.start_method is not None and backend is not Backend.PROCESS:
         raise SweepError("--start-method is for --backend process")
+    if args.workers is not None and backend is Backend.SERIAL:
+        raise SweepError(
+            f"--workers {args.workers} has no effect with --backend serial (one trial after "
+            "the other, in this process); use --backend process"
+        )
     out = Path(args.out) if args.out else Path(f"sweep-{sweep.name}")
     if not args.dry_run:  # refused before the plan is printed, as every other bad input
         check_available(backend)

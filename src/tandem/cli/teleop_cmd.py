@@ -14,14 +14,16 @@ from rich.table import Table
 from tandem.cli.common import (
     add_igtl_options,
     add_run_options,
+    add_view_address,
+    config_reads,
     exit_status,
     igtl_overrides,
     output_dir,
     output_file,
-    port,
     refuse_host_without_port,
     removed_if_nothing_ran,
     run_overrides,
+    view_address,
 )
 from tandem.errors import TandemError
 
@@ -72,8 +74,7 @@ def add_parser(sub: Any) -> None:
         action="store_true",
         help="show the run live in the browser (implied by --input browser)",
     )
-    tp.add_argument("--port", type=port, default=8080, help="port of the live view (default 8080)")
-    tp.add_argument("--host", default="127.0.0.1", help="address of the live view")
+    add_view_address(tp)
     tp.add_argument(
         "--real-time",
         action="store_true",
@@ -93,10 +94,14 @@ def add_parser(sub: Any) -> None:
 def _overrides(args: argparse.Namespace) -> list[str]:
     out = []
     if args.lesion is not None:
-        out.append(f"teleop.lesion={json.dumps(args.lesion)}")
+        out.append((f"--lesion {args.lesion}", f"teleop.lesion={json.dumps(args.lesion)}"))
     if args.time_limit_s is not None:
-        out.append(f"teleop.time_limit_s={args.time_limit_s!r}")
-    return out + igtl_overrides(args) + run_overrides(args)
+        limit = (
+            f"--time-limit-s {args.time_limit_s:g}",
+            f"teleop.time_limit_s={args.time_limit_s!r}",
+        )
+        out.append(limit)
+    return run_overrides(args, [*out, *igtl_overrides(args)])
 
 
 def run_teleop_command(args: argparse.Namespace, console: Console) -> int:
@@ -108,13 +113,15 @@ def run_teleop_command(args: argparse.Namespace, console: Console) -> int:
 
     cfg = load_config(args.config, _overrides(args))
     refuse_host_without_port(args, cfg)
-    kind, _ = parse_input_spec(args.input)
-    json_file = output_file(args.json_file, "--json")
+    kind, script = parse_input_spec(args.input)
+    reads = {"--input": script, **config_reads(args.config, cfg)}
+    json_file = output_file(args.json_file, "--json", reads=reads)
     view = args.view or kind is InputKind.BROWSER
+    host, view_port = view_address(args, view)
     if view:
         from tandem.viz.scene_view import check_bindable
 
-        check_bindable(args.host, args.port)
+        check_bindable(host, view_port)
     existed = args.out is not None and Path(args.out).exists()
     out_dir = output_dir(args.out, "--out")
     real_time = args.real_time or kind is not InputKind.SCRIPT
@@ -133,7 +140,7 @@ def run_teleop_command(args: argparse.Namespace, console: Console) -> int:
                 if view:
                     from tandem.teleop.live import open_live_view
 
-                    live, observer = open_live_view(session, host=args.host, port=args.port)
+                    live, observer = open_live_view(session, host=host, port=view_port)
                     console.print(f"live view: {live.view.url}")
                     observers.append(observer)
                 if kind is not InputKind.SCRIPT:

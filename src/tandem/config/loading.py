@@ -208,6 +208,30 @@ def resolve_paths(config: RunConfig, base: Path) -> RunConfig:
     return config.model_copy(update=updates)
 
 
+def files_read(config: RunConfig) -> dict[str, str]:
+    """Per configuration key naming a file that a run reads, the file (built-in names left out)."""
+    from tandem.sim.paths import BUILTIN_PATHS
+
+    cal, lesion = config.calibration, config.teleop.lesion
+    named = {
+        "run.path": None if config.run.path in BUILTIN_PATHS else config.run.path,
+        "calibration.cdm": None if cal.cdm == "standin" else cal.cdm,
+        "calibration.handeye": cal.handeye,
+        "calibration.pivot": cal.pivot,
+        "teleop.lesion": None
+        if lesion is None or lesion.strip().lower().startswith("synthetic")
+        else lesion,
+    }
+    if config.devices.tracker.kind == "ndi":
+        named.update(
+            {
+                f"devices.tracker.romfiles[{i}]": r
+                for i, r in enumerate(config.devices.tracker.romfiles)
+            }
+        )
+    return {k: v for k, v in named.items() if v is not None}
+
+
 def load_config(path: str | Path | None, overrides: Sequence[str] = ()) -> RunConfig:
     """The configuration of ``path`` (defaults when None) with the overrides applied.
 

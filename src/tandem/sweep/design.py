@@ -71,7 +71,10 @@ _RESERVED = {
     "run.seed": "list the seeds in `seeds = [...]` or `seeds = {start, count}`",
     "devices": "sweeps run on the simulator's devices",
     "igtl": "sweeps do not stream to 3D Slicer",
+    "teleop": "sweeps run path-following experiments, not teleoperation",
 }
+#: Of those, the keys a ``--set`` may not name either (run.path and run.seed: see plan_sweep).
+_NOT_SET = ("devices", "igtl", "teleop")
 
 
 #: Pydantic error types that only say a union's other member did not match.
@@ -412,6 +415,9 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
             raise SweepError(
                 f"--set {item}: {key} is swept in {label} [parameters]; set it in one place"
             )
+        reserved = next((r for r in _NOT_SET if key == r or key.startswith(r + ".")), None)
+        if reserved is not None:
+            raise SweepError(f"--set {item}: it would have no effect: {_RESERVED[reserved]}")
     try:
         base = load_config(base_path, overrides)
     except ConfigError as exc:
