@@ -1198,3 +1198,54 @@ def test_calibrated_is_refused_with_a_configuration_of_calibration_files(tmp_pat
     assert f"--calibrated calibrates the simulated setup, but {config} sets" in flat(err)
     assert "calibration.source = 'files' (the calibration files would not be used)" in flat(err)
     assert "waypoints" not in out
+
+
+@pytest.mark.parametrize(
+    ("item", "message"),
+    [
+        ("calibration.entry_axis_ref=[0.0, 1.0]", "entry_axis_ref = [0.0, 1.0]: needs 3 values"),
+        ("calibration.entry_axis_ref=[0, 0, 0]", "must be a direction, not the zero vector"),
+        ("calibration.cup_x_axis_ref=[0, 0, 0, 1]", "cup_x_axis_ref = [0, 0, 0, 1]: needs 3"),
+        ("run.rate_hz=0.001", "run.rate_hz = 0.001: Input should be greater than or equal to 10"),
+        ("fixtures.cable_max_mm=0.005", "probably a length in metres given as mm"),
+        ("sim.tracker.noise_rms_mm=0.00035", "probably a noise in metres given as mm"),
+        ("sim.calibration.tracker_noise_mm=0.00035", "probably a noise in metres given as mm"),
+        ("controller.tracker_noise_mm=0.00035", "probably a noise in metres given as mm"),
+    ],
+)
+def test_likely_unit_mistakes_and_malformed_vectors_are_refused(tmp_path, capsys, item, message):
+    """No numpy warning first, no 'Field required' for a short list, no one-tick 1000 s period."""
+    code, out, err = cli(
+        capsys, "experiment", "--path", write_path(tmp_path / "p.csv"), "--set", item
+    )
+    assert code == 2
+    assert message in flat(err)
+    assert "warning" not in err and "waypoints" not in out
+
+
+def test_a_noiseless_simulated_tracker_is_allowed():
+    from tandem.config import load_config
+
+    assert load_config(None, ["sim.tracker.noise_rms_mm=0"]).sim.tracker.noise_rms_mm == 0.0
+
+
+def test_cdm_samples_with_the_cable_in_metres_get_a_hint(tmp_path, capsys):
+    cable, tips = cdm_samples(np.random.default_rng(0))
+    f = tmp_path / "metres.csv"
+    write_samples_csv(f, cable * 1e-3, tips)  # the cable column 1000x too small
+    code, _, err = cli(capsys, "calibrate", "cdm", "--samples", f, "--out", tmp_path / "c.json")
+    assert code == 2
+    assert "(are these metres? The cable column is in mm)" in flat(err)
+
+
+def test_view_of_a_missing_folder_says_it_does_not_exist(tmp_path, capsys):
+    code, _, err = cli(capsys, "view", tmp_path / "nowhere")
+    assert code == 2
+    assert f"{tmp_path / 'nowhere'} does not exist" in flat(err)
+
+
+def test_a_path_named_like_markup_is_shown_as_named(tmp_path, capsys):
+    f = write_path(tmp_path / "[red]p.csv", 3)
+    code, out, _ = cli(capsys, "experiment", "--path", f, "--no-figures")
+    assert code == 0
+    assert "Path [red]p" in out and "[red]p trial 1" in out

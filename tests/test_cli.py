@@ -83,12 +83,13 @@ def test_bench_refuses_more_peer_or_baseline_ticks_than_ticks(capsys, flag, valu
     assert f"{flag} must be in 0..--ticks (100)" in err and f"got {value}" in err
 
 
-@pytest.mark.parametrize("ticks", ["99", "1", "0"])
-def test_bench_refuses_fewer_ticks_than_a_p99_needs(capsys, ticks):
+@pytest.mark.parametrize("ticks", ["99", "1", "0", "1000001"])
+def test_bench_refuses_fewer_ticks_than_a_p99_needs_or_hours_of_them(capsys, ticks):
     code = main(["bench", "--ticks", ticks, "--json"])
     assert code == 2
     err = " ".join(capsys.readouterr().err.split())
-    assert f"--ticks must be >= 100 (the p99 of fewer ticks is their largest); got {ticks}" in err
+    assert "--ticks must be in 100..1000000 (the p99 of fewer ticks is their largest" in err
+    assert f"got {ticks}" in err
 
 
 def test_bench_table_says_which_figures_were_skipped(capsys):

@@ -218,8 +218,10 @@ def fit_cdm(
     if l.size < MIN_SAMPLES:
         raise CalibrationInputError(f"CDM fit needs at least {MIN_SAMPLES} samples; got {l.size}")
     if np.ptp(l) < 1e-4:
+        metres = " (are these metres? The cable column is in mm)" if 0 < np.ptp(l) < 1e-5 else ""
         raise CalibrationInputError(
-            f"CDM fit needs samples over a range of cable lengths; these span {np.ptp(l) * 1e3:.3g} mm"
+            "CDM fit needs samples over a range of cable lengths; these span "
+            f"{np.ptp(l) * 1e3:.3g} mm{metres}"
         )
     distinct = np.unique(l).size
     if distinct < MIN_SAMPLES:

@@ -14,6 +14,8 @@ from tandem.errors import InvalidInputError
 
 #: The fewest ticks ``tandem bench`` times: its p99 is a percentile only from 100 on.
 MIN_TICKS = 100
+#: The most: the numpy reference tick times each of them too (about 0.3 ms each).
+MAX_TICKS = 1_000_000
 
 
 def add_parser(sub: Any) -> None:
@@ -31,7 +33,7 @@ def add_parser(sub: Any) -> None:
         "--ticks",
         type=int,
         default=10_000,
-        help=f"ticks to time, at least {MIN_TICKS} (a p99) (default: 10000)",
+        help=f"ticks to time, {MIN_TICKS}..{MAX_TICKS} (default: 10000)",
     )
     be.add_argument(
         "--baseline-ticks",
@@ -75,9 +77,10 @@ def run_bench_command(args: argparse.Namespace, console: Console) -> int:
     """Run the tick benchmark and print the figures."""
     from tandem.bench.tick import run
 
-    if args.ticks < MIN_TICKS:
+    if not MIN_TICKS <= args.ticks <= MAX_TICKS:
         raise InvalidInputError(
-            f"--ticks must be >= {MIN_TICKS} (the p99 of fewer ticks is their largest); "
+            f"--ticks must be in {MIN_TICKS}..{MAX_TICKS} (the p99 of fewer ticks is their "
+            f"largest; more would take hours, each is also timed on the numpy reference); "
             f"got {args.ticks}"
         )
     for flag in ("baseline_ticks", "peer_ticks"):

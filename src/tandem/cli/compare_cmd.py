@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from tandem.analysis.table import TABLE_I_ROWS, upper_bound_test
@@ -266,7 +267,7 @@ def _ratios(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> dict[str, float
 def _side_by_side(
     path: str, by_arm: dict[str, list[dict[str, Any]]], ratios: dict[str, float]
 ) -> Table:
-    t = Table(title=f"Path {path}")
+    t = Table(title=f"Path {escape(path)}")
     t.add_column("")
     for label, trials in by_arm.items():
         for i in range(len(trials)):

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
@@ -101,7 +102,7 @@ def table_one(results: Sequence[TrialResult], title: str = "Path") -> list[Table
     tables = []
     for path in dict.fromkeys(r.path for r in results):
         rs = [r for r in results if r.path == path]
-        t = Table(title=f"{title} {path}")
+        t = Table(title=f"{title} {escape(path)}")
         t.add_column("")
         for i in range(len(rs)):
             t.add_column(f"Trial {i + 1}", justify="right")
@@ -297,7 +298,9 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         auto_refresh=False,
     ) as progress:
         tasks = [
-            progress.add_task(f"{s.path} trial {i + 1} (seed {s.seed})", total=len(s.waypoints_cup))
+            progress.add_task(
+                f"{escape(s.path)} trial {i + 1} (seed {s.seed})", total=len(s.waypoints_cup)
+            )
             for i, s in enumerate(specs)
         ]
 
@@ -334,7 +337,8 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     processes = f"{jobs} processes" if jobs > 1 else "1 process"
     console.print(
         f"Simulated {simulated:.0f} s in {wall:.1f} s of wall time "
-        f"({simulated / max(wall, 1e-9):.0f}x real time, {len(results)} trial(s) on {processes})."
+        f"({_times(simulated / max(wall, 1e-9))} real time, {len(results)} trial(s) on "
+        f"{processes})."
     )
     line, parts = _timing_line(results)
     if line:
@@ -399,3 +403,8 @@ def _exit_status(results: Sequence[TrialResult], console: Console) -> int:
     for p in problems:
         console.print(f"[yellow]not a clean run:[/] {p}", markup=True, highlight=False)
     return 1 if problems else 0
+
+
+def _times(ratio: float) -> str:
+    """A speed-up as ``45x``, ``2.5x`` or ``0.12x`` (a short run that paid the compile is slow)."""
+    return f"{ratio:.0f}x" if ratio >= 10 else f"{ratio:.2g}x"

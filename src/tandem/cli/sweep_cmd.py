@@ -220,7 +220,7 @@ def _print_summary(console: Console, outcome: SweepOutcome, wall_s: float) -> No
         s: sum(r.get("status") == s for r in records) for s in ("completed", "stopped", "failed")
     }
     ran = [r["summary"] for r in records if r.get("summary")]
-    t = Table(title=f"Sweep {outcome.sweep.name}")
+    t = Table(title=f"Sweep {escape(outcome.sweep.name)}")
     t.add_column("")
     t.add_column("value", justify="right")
     t.add_row("trials in the sweep", str(len(outcome.sweep.trials)))

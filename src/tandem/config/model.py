@@ -7,14 +7,31 @@ deg, Hz, s); :mod:`tandem.config.build` converts to the SI settings of the libra
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Annotated, Literal
 
-from pydantic import AfterValidator, Field, model_validator
+from pydantic import AfterValidator, BeforeValidator, Field, model_validator
 
 from tandem.config.devices import DevicesSection, Section
 from tandem.runtime.limits import MOST_WAIT_S
 
-Vec3 = tuple[float, float, float]
+
+def _three(value: object) -> object:
+    if isinstance(value, list | tuple) and len(value) != 3:
+        raise ValueError(f"needs 3 values (x, y, z); got {len(value)}")
+    return value
+
+
+def _direction(value: tuple[float, float, float]) -> tuple[float, float, float]:
+    if sum(v * v for v in value) < 1e-18:
+        raise ValueError("must be a direction, not the zero vector")
+    return value
+
+
+#: Three numbers (x, y, z); a list of another length says how many it has.
+Vec3 = Annotated[tuple[float, float, float], BeforeValidator(_three)]
+#: A direction: three numbers, not all zero (normalised where it is used).
+Direction3 = Annotated[Vec3, AfterValidator(_direction)]
 
 
 class RunSection(Section):
@@ -22,7 +39,12 @@ class RunSection(Section):
 
     path: str = Field("paper1", description="paper1 | paper2 | a CSV file x_mm,y_mm,z_mm")
     seed: int = Field(0, ge=0, strict=True, description="seed of the simulated devices' noise")
-    rate_hz: float = Field(125.0, gt=0, le=1000, description="control rate")
+    rate_hz: float = Field(
+        125.0,
+        ge=10,
+        le=1000,
+        description="control rate (at least 10 Hz: the supervisor's limits are a fraction of a s)",
+    )
     time_limit_s: float | None = Field(
         None,
         gt=0,
@@ -30,7 +52,7 @@ class RunSection(Section):
     )
 
 
-def _at_least(lowest: float, unit: str, smaller: str) -> AfterValidator:
+def _lower_bound(lowest: float, unit: str, smaller: str) -> Callable[[float], float]:
     """A lower bound whose refusal says which unit mistake a smaller value probably is."""
 
     def check(value: float) -> float:
@@ -39,11 +61,33 @@ def _at_least(lowest: float, unit: str, smaller: str) -> AfterValidator:
             raise ValueError(f"must be at least {lowest:g} {unit}{hint}")
         return value
 
-    return AfterValidator(check)
+    return check
+
+
+def _at_least(lowest: float, unit: str, smaller: str) -> AfterValidator:
+    """:func:`_lower_bound` as a validator."""
+    return AfterValidator(_lower_bound(lowest, unit, smaller))
 
 
 #: A speed in mm/s (at least 0.01: below, a speed in m/s was probably given).
 SpeedMMs = Annotated[float, _at_least(0.01, "mm/s", "a speed in m/s given as mm/s")]
+
+
+def _zero_or_at_least(lowest: float, unit: str, smaller: str) -> AfterValidator:
+    """0 (off), or at least ``lowest``: a smaller positive value is probably a unit mistake."""
+    check = _lower_bound(lowest, unit, smaller)
+
+    def zero_or(value: float) -> float:
+        return value if value == 0.0 else check(value)
+
+    return AfterValidator(zero_or)
+
+
+_NOISE_HINT = "a noise in metres given as mm"
+#: A tracker's noise in mm: 0 (none), or at least 0.001 mm (1 µm: below, metres were given).
+NoiseMM = Annotated[float, _zero_or_at_least(0.001, "mm", _NOISE_HINT)]
+#: A noise a filter assumes [mm]: at least 0.001 mm.
+SensedNoiseMM = Annotated[float, _at_least(0.001, "mm", _NOISE_HINT)]
 
 
 class ControllerSection(Section):
@@ -54,8 +98,8 @@ class ControllerSection(Section):
     tracking: Literal["auto", "waypoint", "path"] = Field(
         "auto", description="auto: waypoint with the static Jacobian, path with the adaptive one"
     )
-    tracker_noise_mm: float = Field(
-        0.35, gt=0, le=10, description="the tracker's 3-D RMS noise the adaptive filter assumes"
+    tracker_noise_mm: SensedNoiseMM = Field(
+        0.35, le=10, description="the tracker's 3-D RMS noise the adaptive filter assumes"
     )
     tip_speed_mm_s: SpeedMMs = Field(0.5, le=20, description="the tip's speed limit")
     kp: float = Field(
@@ -80,7 +124,7 @@ class FixturesSection(Section):
     axis_tolerance_deg: float = Field(12.0, gt=0, lt=90)
     wall_depth_mm: float = Field(2.0, ge=0, le=50)
     cable_min_mm: float = Field(0.0, ge=0)
-    cable_max_mm: float = Field(5.0, gt=0)
+    cable_max_mm: Annotated[float, _at_least(0.1, "mm", "a length in metres given as mm")] = 5.0
     cable_speed_mm_s: SpeedMMs = Field(1.0, le=50)
     arm_speed_scale: float = Field(0.1, gt=0, le=1)
 
@@ -108,10 +152,10 @@ class CalibrationSection(Section):
     cdm: str = Field("standin", description="'standin' or a CDM parameter file (JSON)")
     handeye: str | None = None
     pivot: str | None = None
-    entry_axis_ref: Vec3 | None = Field(
+    entry_axis_ref: Direction3 | None = Field(
         None, description="the desired entry axis in the reference-body frame (into the cup)"
     )
-    cup_x_axis_ref: Vec3 | None = Field(
+    cup_x_axis_ref: Direction3 | None = Field(
         None, description="a direction in the reference frame that orients the cup frame's x"
     )
     confidence: float = Field(
@@ -231,7 +275,7 @@ class TeleopSection(Section):
 class SimTrackerSection(Section):
     """The simulated tracker (assumptions, docs/simulator.md)."""
 
-    noise_rms_mm: float = Field(0.35, ge=0, le=10)
+    noise_rms_mm: NoiseMM = Field(0.35, le=10)
     rate_hz: float = Field(60.0, gt=0, le=1000)
     latency_ms: float = Field(15.0, ge=0, le=1000)
     dropout_rate_hz: float = Field(0.02, ge=0, le=10)
@@ -250,7 +294,7 @@ class SimTruthSection(Section):
 class SimCalibrationSection(Section):
     """The simulated calibration data (used with ``calibration.source = "simulated"``)."""
 
-    tracker_noise_mm: float = Field(0.35, ge=0, le=10)
+    tracker_noise_mm: NoiseMM = Field(0.35, le=10)
     rotation_noise_deg: float = Field(0.05, ge=0, le=10)
     pivot_poses: int = Field(20, ge=4, le=1000)
     handeye_poses: int = Field(15, ge=3, le=1000)

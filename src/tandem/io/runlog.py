@@ -707,7 +707,10 @@ def _run_directories(paths: list[str | Path]) -> Iterator[Path]:
                 )
             yield from found
         else:
-            raise InvalidInputError(f"{p} is not a run directory or a folder of them")
+            what = (
+                "does not exist" if not p.exists() else "is not a run directory or a folder of them"
+            )
+            raise InvalidInputError(f"{p} {what}")
 
 
 def unique_names(directories: Sequence[Path]) -> list[str]:
