@@ -311,6 +311,8 @@ def test_check_on_sim_toml_prints_the_table_and_moves_nothing(capsys):
         assert row in out
     for row in ("fixture rcm", "fixture axis_cone", "fixture wall", "tracked tip", "path paper2"):
         assert row in out
+    for row in ("true rcm (simulator)", "true axis_cone (simulator)", "true wall (simulator)"):
+        assert row in out
     assert "OUTSIDE" not in out and "FAILED" not in out and "DISAGREES" not in out
     session = Session.open(load_config(SIM_TOML))
     try:
@@ -323,6 +325,44 @@ def test_check_on_sim_toml_prints_the_table_and_moves_nothing(capsys):
         assert np.array_equal(world.arm.qd, np.zeros(6))
     finally:
         session.close()
+
+
+def test_check_in_the_simulator_shows_the_true_fixtures_of_a_wrong_entry_axis(tmp_path):
+    """A wrong entry axis passes every believed row; the simulator's true rows show it.
+
+    Files from calibrate simulate with lab.toml's axis [0, 0, 1]: --check passed, and the run
+    then violated the true cone and wall from its first tick. --check now shows the true margins
+    (simulation only); with truth.json's entry_axis_ref it passes.
+    """
+    quiet = Console(file=io.StringIO())
+    data = tmp_path / "sim"
+    assert main(["calibrate", "simulate", "--out", str(data)], console=quiet) == 0
+    he, pv = tmp_path / "he.json", tmp_path / "pv.json"
+    argv = ["calibrate", "handeye", "--robot", str(data / "flange_poses.csv")]
+    assert main([*argv, "--tracker", str(data / "jig_poses.csv"), "--json", str(he)]) == 0
+    argv = ["calibrate", "pivot", "--poses", str(data / "pivot_poses.csv"), "--json", str(pv)]
+    assert main(argv, console=quiet) == 0
+    files = [
+        "calibration.source='files'",
+        f"calibration.handeye={json.dumps(str(he))}",
+        f"calibration.pivot={json.dumps(str(pv))}",
+    ]
+    true_axis = json.loads((data / "truth.json").read_text())["entry_axis_ref"]
+    for axis, expect_ok in (([0.0, 0.0, 1.0], False), (true_axis, True)):
+        cfg = load_config(SIM_TOML, [*files, f"calibration.entry_axis_ref={json.dumps(axis)}"])
+        session = Session.open(cfg)
+        try:
+            rows, ok = session.check()
+        finally:
+            session.close()
+        truth = {name: result for name, result, _ in rows if name.endswith("(simulator)")}
+        believed = {name: result for name, result, _ in rows if name.startswith("fixture ")}
+        assert set(believed.values()) == {"ok"}  # what the system believes looks fine either way
+        assert ok is expect_ok
+        if expect_ok:
+            assert set(truth.values()) == {"ok"}
+        else:
+            assert truth["true axis_cone (simulator)"] == "OUTSIDE"
 
 
 def test_check_flags_a_tracked_tip_far_from_the_model_tip():

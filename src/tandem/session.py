@@ -43,6 +43,7 @@ from tandem.control import (
 )
 from tandem.errors import InvalidInputError
 from tandem.fixtures.base import Fixture, Hardness
+from tandem.fixtures.lesion import LesionFixture
 from tandem.hardware.interfaces import TIP_TOOL, DeviceError
 from tandem.io.runlog import RunLogObserver, RunLogWriter, write_json_atomic
 from tandem.kinematics import CDMModel, arm_model
@@ -210,6 +211,8 @@ class Session:
             shown = ", ".join(f"{k} {v:.3f}" for k, v in margins.items())
             rows.append((f"fixture {f.name}", "ok" if not bad else "OUTSIDE", shown))
             ok &= not bad
+        if self.trial is not None:  # the simulator knows the truth: where the fixtures really are
+            ok &= self._check_truth(rows)
         if tracked is None and dev.tracker is not None:
             rows.append(("tracked tip", "NOT CHECKED", "the tip marker is not visible"))
             ok = False
@@ -238,6 +241,29 @@ class Session:
             )
         )
         return rows, ok
+
+    def _check_truth(self, rows: list[tuple[str, str, str]]) -> bool:
+        """Simulation only: the true fixtures' margins at the true pose, as the scorer judges them.
+
+        A calibration (or an entry axis) that puts the believed fixtures elsewhere passes the
+        believed checks above and shows here.
+        """
+        assert self.trial is not None
+        truth = self.trial.world.true_state
+        ok = True
+        for f in self.trial.scorer.judged:
+            if isinstance(f, LesionFixture):  # judged on the true CDM's points, in the run
+                continue
+            margins = f.named_margins(truth)
+            if not margins:
+                continue
+            bad = {k: v for k, v in margins.items() if v < 0.0}
+            shown = ", ".join(f"{k} {v:.3f}" for k, v in margins.items())
+            if bad:
+                shown += "; the calibration (or entry_axis_ref) puts the fixtures elsewhere"
+            rows.append((f"true {f.name} (simulator)", "ok" if not bad else "OUTSIDE", shown))
+            ok &= not bad
+        return ok
 
     def check_start_pose(self) -> None:
         """Refuse (before anything moves) to start from a pose outside a hard fixture.

@@ -321,6 +321,9 @@ def _simulate(args: argparse.Namespace, console: Console) -> int:
         ),
         "T_tracker_base": _matrix_mm(T_ref_base),
         "pivot_point_mm": ((T_ref_base[:3, :3] @ scene.p_rcm + T_ref_base[:3, 3]) * 1e3).tolist(),
+        # What planning gives a lab (calibration.entry_axis_ref): the entry axis, into the cup,
+        # in the tracker's reference frame.
+        "entry_axis_ref": (T_ref_base[:3, :3] @ scene.entry_axis).tolist(),
     }
     from tandem.io.runlog import json_text
 
