@@ -22,6 +22,7 @@ from tandem.report import write_report
 from tandem.sim.campaign import TrialSpec, run_plan
 from tandem.sim.experiment import ExperimentSettings
 from tandem.sim.paths import paper_path
+from tandem.viz.viewer import RecordedRun
 
 
 def test_round_trip(tmp_path):
@@ -515,3 +516,65 @@ def test_runs_of_different_controllers_are_tabled_and_tested_apart(tmp_path, sce
     same = tmp_path / "same.html"  # one setup: the titles and the test as before
     assert main(["report", str(tmp_path / "runs" / "A"), "--out", str(same)]) == 0
     assert re.findall(r"<h3>([^<]*)</h3>", same.read_text()) == ["Path short"]
+
+
+def test_damaged_logs_are_refused_or_warned_about_as_view_does(tmp_path, scene):
+    """Header-only ticks are refused by report as by view; a junk row is warned about.
+
+    All-nan ticks (a run stopped before its first reading logs one such) are reported without a
+    numpy warning, and not replayed.
+    """
+    import shutil
+    import warnings
+
+    from tandem.io.runlog import DamagedLogWarning
+
+    wp = paper_path("paper2", default_cdm())[:3]
+    run_plan(
+        [TrialSpec("short", wp, 1)],
+        scene=scene,
+        settings=ExperimentSettings(),
+        cdm=default_cdm(),
+        log_root=tmp_path / "e",
+    )
+    (run,) = run_directories([tmp_path / "e"])
+    lines = (run / "ticks.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    text_columns = {"status", "supervision", "active"}
+    cases = {
+        "header": [lines[0]],
+        "nan": [lines[0]]
+        + [
+            ",".join(
+                v if c in text_columns else "nan"
+                for c, v in zip(header, row.split(","), strict=True)
+            )
+            for row in lines[1:]
+        ],
+    }
+    for name, rows in cases.items():
+        damaged = tmp_path / name
+        shutil.copytree(run, damaged)
+        (damaged / "ticks.csv").write_text("\n".join(rows) + "\n")
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # no numpy warning
+            if name == "header":
+                with pytest.raises(InvalidInputError, match="has no ticks to report"):
+                    write_report([damaged], tmp_path / f"{name}.html")
+            else:
+                write_report([damaged], tmp_path / f"{name}.html")
+            with pytest.raises(InvalidInputError, match="to replay"):
+                RecordedRun.read(damaged)
+    junk = tmp_path / "junk"
+    shutil.copytree(run, junk)
+    middle = len(lines) // 2
+    (junk / "ticks.csv").write_text("\n".join([*lines[:middle], "x,y", *lines[middle:]]) + "\n")
+    with pytest.warns(DamagedLogWarning, match=rf"1 damaged row\(s\) skipped \(line {middle + 1}:"):
+        log = RunLog.read(junk)
+    assert len(log) == len(lines) - 1
+    torn = tmp_path / "torn"  # a crash's torn last line is expected: no warning
+    shutil.copytree(run, torn)
+    (torn / "ticks.csv").write_text("\n".join(lines) + "\n" + lines[-1][:10])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert len(RunLog.read(torn)) == len(lines) - 1

@@ -26,6 +26,7 @@ import os
 import sys
 import tempfile
 import time
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from enum import Enum
@@ -486,6 +487,21 @@ class RunLog:
     def __len__(self) -> int:
         return len(self.ticks["time_s"])
 
+    def check_recorded(self, what: str, *, joints: bool = False) -> None:
+        """Refuse a log with nothing to ``what`` (report, replay): no ticks at all.
+
+        A run always logs a closing tick, so an empty table is a damaged one. With ``joints``,
+        also a log none of whose ticks recorded the joints (a run stopped before its first
+        reading has only its closing tick: it can be reported, not replayed).
+        """
+        if not len(self):
+            raise InvalidInputError(f"{self.directory} has no ticks to {what}")
+        if joints and not np.all(np.isfinite(self.q()), axis=1).any():
+            raise InvalidInputError(
+                f"{self.directory}: no tick recorded the joints (q is nan in every row of "
+                f"ticks.csv): nothing to {what}"
+            )
+
     def xyz(self, prefix: str) -> FloatArray:
         """(T, 3) columns ``{prefix}_x_mm`` … ``{prefix}_z_mm`` (NaN when the log lacks them)."""
         if f"{prefix}_x_mm" not in self.ticks:
@@ -507,7 +523,8 @@ class RunLog:
         started = self.ticks["goal_index"].astype(np.float64) >= 1
         visible = np.all(np.isfinite(m), axis=1)
         if "frame" in self.ticks:
-            frames = self.ticks["frame"].astype(np.int64)
+            frame = self.ticks["frame"].astype(np.float64)
+            frames = np.where(np.isfinite(frame), frame, -1.0).astype(np.int64)
         else:  # tandem-run-v1 did not log the frame number: a new frame changes the reading
             frames = np.cumsum(np.concatenate([[True], np.any(m[1:] != m[:-1], axis=1)]))
         keep = tracked_sample_mask(frames, visible, started)
@@ -536,8 +553,30 @@ def _read_ticks(path: Path) -> dict[str, NDArray[Any]]:
         raise InvalidInputError(f"cannot read {path}: {exc.strerror}") from None
     except UnicodeDecodeError as exc:
         raise InvalidInputError(f"{path} is not a readable CSV file: {exc}") from None
+    _warn_damaged_rows(path, text)
     fast = _arrow_ticks(text) if _use_arrow(text) else _plain_ticks(text)
     return fast if fast is not None else _csv_ticks(path, text)
+
+
+class DamagedLogWarning(UserWarning):
+    """A run log has rows with the wrong number of fields before its last (they are skipped)."""
+
+
+def _warn_damaged_rows(path: Path, text: str) -> None:
+    """Warn of rows of the wrong width before the last line (a torn last line is a crash's)."""
+    if '"' in text:  # quoted fields may hold commas: the readers judge those rows themselves
+        return
+    lines = text.rstrip("\n").split("\n")
+    width = lines[0].count(",")
+    bad = [i + 2 for i, line in enumerate(lines[1:-1]) if line.count(",") != width]
+    if bad:
+        shown = ", ".join(map(str, bad[:5])) + (", …" if len(bad) > 5 else "")
+        warnings.warn(
+            f"{path}: {len(bad)} damaged row(s) skipped (line {shown}: not "
+            f"{width + 1} fields: was the file edited?)",
+            DamagedLogWarning,
+            stacklevel=3,
+        )
 
 
 #: A table this long (characters, about 8,000 ticks) is parsed by Arrow's CSV reader, which

@@ -255,6 +255,8 @@ def write_report(run_dirs: list[Path], out: Path) -> list[Path]:
     """
     labels = unique_names(run_dirs)  # runs of the same name from different folders
     logs = [replace(RunLog.read(d), label=n) for d, n in zip(run_dirs, labels, strict=True)]
+    for log in logs:
+        log.check_recorded("report")
     teleop = [log for log in logs if log.meta.get("teleop")]
     if teleop and len(teleop) < len(logs):
         names = ", ".join(log.name for log in teleop)

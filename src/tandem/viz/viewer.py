@@ -68,9 +68,8 @@ class RecordedRun:
     def read(cls, run_dir: str | Path) -> RecordedRun:
         """Read a run directory (a damaged one is a clear :class:`InvalidInputError`)."""
         log = RunLog.read(run_dir)
+        log.check_recorded("replay", joints=True)
         t = log.ticks["time_s"].astype(np.float64)
-        if not len(t):
-            raise InvalidInputError(f"{run_dir} has no ticks to replay")
         tip = log.xyz("true_tip") / 1e3  # the simulator's truth; on hardware the estimate
         lost = ~np.all(np.isfinite(tip), axis=1)
         tip[lost] = log.xyz("tip")[lost] / 1e3
@@ -91,11 +90,6 @@ class RecordedRun:
             )
         q = log.q()
         shown = np.all(np.isfinite(q), axis=1)  # a closing tick before any reading has none
-        if not shown.any():
-            raise InvalidInputError(
-                f"{run_dir}: no tick recorded the joints (q is nan in every row of ticks.csv): "
-                "nothing to replay"
-            )
         active = [tuple(n for n in str(a).split(";") if n) for a in active_col]
         status = [str(s) for s in log.ticks["status"]]
         return cls(
