@@ -20,7 +20,7 @@ from tandem.sim.lesion import synthetic_lesion
 from tandem.teleop.goal import TeleopSource
 from tandem.teleop.guidance import Guidance, GuidanceSettings
 from tandem.teleop.inputs import OperatorInput, open_input
-from tandem.teleop.session import TeleopSession
+from tandem.teleop.session import ClampedScriptWarning, TeleopSession
 
 REQUIRED_KEYS = (
     "status",
@@ -120,7 +120,8 @@ def test_push_into_the_lesion_wall_stays_inside_and_force_points_back(
 
 def test_sliding_along_the_wall(tmp_path: Path, lesion: LesionMesh) -> None:
     rows = [(0, 2.0, 0, 0), (8, 0.5, 2.0, 0), (14, 0, 0, 0)]
-    summary, rec = run_script(tmp_path, rows, lesion=lesion)
+    with pytest.warns(ClampedScriptWarning, match="2.06 mm/s at t_s = 8"):  # runs at 2 mm/s
+        summary, rec = run_script(tmp_path, rows, lesion=lesion)
     assert summary["constraint_violations"] == 0
     tips = np.array(rec.tips)
     contact = np.array(["lesion" in a for a in rec.active])
@@ -422,9 +423,10 @@ def test_the_adaptive_jacobian_is_not_held_by_a_solver_that_misreads_a_feasible_
     blob.apply_translation([0.0, 0.0, 22.0])
     cavity = LesionMesh(np.asarray(blob.vertices) * 1e-3, np.asarray(blob.faces))
     rows = [(0, 2, 0, 0), (6, 0, 2, 0), (10, 0, 0, 2), (14, -2, 0, -2), (20, 0, 0, 0)]
-    summary, _ = run_script(
-        tmp_path, rows, lesion=cavity, overrides=("controller.jacobian='adaptive'",)
-    )
+    with pytest.warns(ClampedScriptWarning, match="2.83 mm/s at t_s = 14"):  # runs at 2 mm/s
+        summary, _ = run_script(
+            tmp_path, rows, lesion=cavity, overrides=("controller.jacobian='adaptive'",)
+        )
     assert summary["status"] == "completed", summary["stop_reason"]
     assert summary["constraint_violations"] == 0
     assert summary["statuses"].get("infeasible", 0) == 0, summary["statuses"]
@@ -461,3 +463,19 @@ def test_path_following_settings_in_teleoperation_are_warned_about(tmp_path: Pat
             tmp_path, [(0, 0.5, 0, 0), (1, 0, 0, 0)], overrides=("controller.tip_speed_mm_s=1.5",)
         )
     assert summary["status"] == "completed"
+
+
+def test_a_script_faster_than_the_cap_is_warned_about_and_run_clamped(tmp_path: Path) -> None:
+    """50 mm/s asked of a 2 mm/s cap: a warning names the row; the tip moves at 2 mm/s at most."""
+    with pytest.warns(ClampedScriptWarning, match=r"1 row\(s\) ask more than .* = 2 mm/s "):
+        summary, rec = run_script(tmp_path, [(0, 0, 0, -50.0), (1, 0, 0, 0)])
+    assert summary["status"] == "completed"
+    speeds = [float(np.linalg.norm(c)) for c in rec.commands]
+    assert max(speeds) == pytest.approx(2e-3, rel=1e-9)
+
+
+def test_teleop_warns_that_a_path_has_no_effect(tmp_path: Path) -> None:
+    from tandem.teleop.session import IgnoredSettingWarning
+
+    with pytest.warns(IgnoredSettingWarning, match="run.path = 'paper2' has no effect"):
+        run_script(tmp_path, [(0, 0, 0, 0.5), (0.2, 0, 0, 0)], overrides=("run.path='paper2'",))

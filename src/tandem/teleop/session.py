@@ -79,8 +79,15 @@ class IgnoredSettingWarning(UserWarning):
 
 def _warn_path_following_keys(cfg: RunConfig) -> None:
     """Path following's keys do nothing here: say so rather than ignore them silently."""
-    from tandem.config.model import ControllerSection
+    from tandem.config.model import ControllerSection, RunSection
 
+    if cfg.run.path != RunSection().path:
+        warnings.warn(
+            f"run.path = {cfg.run.path!r} has no effect in teleoperation (the operator gives the "
+            "goal; there is no path to follow)",
+            IgnoredSettingWarning,
+            stacklevel=3,
+        )
     default = ControllerSection()
     c = cfg.controller
     for key in ("tip_speed_mm_s", "tracking", "waypoint_tolerance_mm"):
@@ -91,6 +98,28 @@ def _warn_path_following_keys(cfg: RunConfig) -> None:
                 IgnoredSettingWarning,
                 stacklevel=3,
             )
+
+
+class ClampedScriptWarning(UserWarning):
+    """A script asks for speeds above ``teleop.max_speed_mm_s``: they are clamped to it."""
+
+
+def _warn_script_above_the_cap(device: InputDevice, cap_mm_s: float) -> None:
+    """A scripted velocity above the cap is run at the cap: say so (a live device's is its use)."""
+    script = getattr(device, "script", None)
+    if script is None:
+        return
+    speeds = np.linalg.norm(script.velocities_mps, axis=1) * 1e3
+    over = np.flatnonzero(script.enabled & (speeds > cap_mm_s * (1 + 1e-9)))
+    if over.size:
+        i = int(over[np.argmax(speeds[over])])
+        warnings.warn(
+            f"{device.name}: {over.size} row(s) ask more than teleop.max_speed_mm_s = "
+            f"{cap_mm_s:g} mm/s (the fastest {speeds[i]:.3g} mm/s at t_s = "
+            f"{script.times_s[i]:g}); they run clamped to {cap_mm_s:g} mm/s",
+            ClampedScriptWarning,
+            stacklevel=3,
+        )
 
 
 def load_lesion(spec: str, cfg: RunConfig) -> LesionMesh:
@@ -199,6 +228,7 @@ class TeleopSession(Session):
 
         """
         _warn_path_following_keys(cfg)
+        _warn_script_above_the_cap(device, cfg.teleop.max_speed_mm_s)
         if lesion is None and cfg.teleop.lesion is not None:
             lesion = load_lesion(cfg.teleop.lesion, cfg)
         cdm = load_cdm(cfg)
