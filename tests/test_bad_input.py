@@ -1249,3 +1249,17 @@ def test_a_path_named_like_markup_is_shown_as_named(tmp_path, capsys):
     code, out, _ = cli(capsys, "experiment", "--path", f, "--no-figures")
     assert code == 0
     assert "Path [red]p" in out and "[red]p trial 1" in out
+
+
+def test_a_number_written_as_a_string_is_refused(tmp_path, capsys):
+    """kp = "0.5" (quoted) was read as 0.5; the file's author meant something else or erred."""
+    config = tmp_path / "c.toml"
+    config.write_text('[controller]\nkp = "0.5"\n')
+    code, out, err = cli(
+        capsys, "experiment", "--config", config, "--path", write_path(tmp_path / "p.csv")
+    )
+    assert code == 2
+    assert "controller.kp = '0.5': Input should be a valid number" in flat(err)
+    from tandem.config import load_config
+
+    assert load_config(None, ["controller.kp=1"]).controller.kp == 1.0  # an integer is a number

@@ -13,9 +13,13 @@ from pydantic import BaseModel, ConfigDict, Field
 
 
 class Section(BaseModel):
-    """A table of the configuration: unknown keys are errors, values are checked on load."""
+    """A table of the configuration: unknown keys are errors, values are checked on load.
 
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+    Strict: a value of another type is refused, not converted (``kp = "0.5"``, a string, is not
+    the number 0.5); an integer is a float where a float is asked for.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=True)
 
 
 class SimArmConfig(Section):

@@ -19,7 +19,7 @@ from tandem.runtime.limits import MOST_WAIT_S
 def _three(value: object) -> object:
     if isinstance(value, list | tuple) and len(value) != 3:
         raise ValueError(f"needs 3 values (x, y, z); got {len(value)}")
-    return value
+    return tuple(value) if isinstance(value, list) else value  # TOML arrays are lists
 
 
 def _direction(value: tuple[float, float, float]) -> tuple[float, float, float]:
