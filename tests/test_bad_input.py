@@ -1252,7 +1252,7 @@ def test_a_path_named_like_markup_is_shown_as_named(tmp_path, capsys):
 
 
 def test_a_number_written_as_a_string_is_refused(tmp_path, capsys):
-    """kp = "0.5" (quoted) was read as 0.5; the file's author meant something else or erred."""
+    """A quoted number (kp = "0.5") was read as the number 0.5; it is refused now."""
     config = tmp_path / "c.toml"
     config.write_text('[controller]\nkp = "0.5"\n')
     code, out, err = cli(
