@@ -1036,7 +1036,7 @@ def test_a_calibration_output_that_is_its_own_input_is_refused(
     argv += [output, files[read]] + (["--force"] if force else [])
     code, _, err = cli(capsys, *argv)
     assert code == 2
-    assert f"{output} {files[read]} is the file {read} reads; it would be overwritten" in flat(err)
+    assert f"{output} {files[read]} is an input of this command ({read}); it would be" in flat(err)
     assert files[read].read_bytes() == before
 
 
@@ -1064,7 +1064,7 @@ def test_a_json_summary_over_the_commands_own_input_is_refused(tmp_path, capsys,
     before = victim.read_bytes()
     code, out, err = cli(capsys, *argv, "--json", victim)
     assert code == 2
-    assert f"--json {victim} is the file {reader} reads; it would be overwritten" in flat(err)
+    assert f"--json {victim} is an input of this command ({reader}); it would be" in flat(err)
     assert victim.read_bytes() == before
 
 
@@ -1167,7 +1167,31 @@ def test_handeye_refuses_one_file_for_both_devices(tmp_path, capsys):
         (
             ["run", "--config", "{c}", "--check", "--out", "{d}", "--json", "{d}.json"],
             "--check connects, reads and prints a table: it writes no run and streams nothing, "
-            "so --out, --json would have no effect",
+            "so --out, --json would have no effect; leave them out",
+        ),
+        (
+            ["run", "--config", "{c}", "--check", "--igtl-host", "1.2.3.4"],
+            "so --igtl-host would have no effect; leave it out",
+        ),
+        (
+            ["compare", "--path", "{p}", "--set", "run.path=paper2"],
+            "--path {p} and --set run.path=paper2 set run.path differently",
+        ),
+        (
+            ["compare", "--path", "{p}", "--seed", "1", "--set", "run.seed=5"],
+            "--seed 1 and --set run.seed=5 set run.seed differently",
+        ),
+        (
+            [
+                "sweep",
+                "--config",
+                "{w}",
+                "--set",
+                "controller.kp=0.5",
+                "--set",
+                "controller.kp=0.6",
+            ],
+            "--set controller.kp=0.5 and --set controller.kp=0.6 set controller.kp differently",
         ),
     ],
 )
@@ -1178,6 +1202,7 @@ def test_options_that_conflict_or_do_nothing_are_refused(tmp_path, capsys, argv,
         "s": REPO / "examples" / "teleop-scrape.csv",
         "c": REPO / "examples" / "sim.toml",
         "d": tmp_path / "d",
+        "w": REPO / "examples" / "sweep-small.toml",
     }
     code, out, err = cli(capsys, *(a.format(**names) for a in argv))
     assert code == 2
@@ -1259,7 +1284,66 @@ def test_a_number_written_as_a_string_is_refused(tmp_path, capsys):
         capsys, "experiment", "--config", config, "--path", write_path(tmp_path / "p.csv")
     )
     assert code == 2
-    assert "controller.kp = '0.5': Input should be a valid number" in flat(err)
+    assert "controller: kp = '0.5' must be a number, not text: write it without quotes" in flat(err)
     from tandem.config import load_config
 
     assert load_config(None, ["controller.kp=1"]).controller.kp == 1.0  # an integer is a number
+    # What a shell user means is taken so, where TOML would not read it: .5, 1., True.
+    cfg = load_config(None, ["controller.kp=.5", "controller.kd=1.", "teleop.deadman=True"])
+    assert (cfg.controller.kp, cfg.controller.kd, cfg.teleop.deadman) == (0.5, 1.0, True)
+    assert load_config(None, ["fixtures.rcm_planes=16.0"]).fixtures.rcm_planes == 16
+    from tandem.config import ConfigError
+
+    with pytest.raises(ConfigError, match="deadman = 'yes' must be true or false"):
+        load_config(None, ["teleop.deadman='yes'"])
+
+
+def test_a_table_valued_set_changes_only_the_keys_it_names():
+    """--set controller={kp=0.5} once replaced the whole table: an option's mode was lost."""
+    from tandem.config import load_config
+
+    sim = REPO / "examples" / "sim.toml"
+    cfg = load_config(sim, ["controller.mode='paper'", "controller={kp=0.5}"])
+    assert cfg.controller.mode == "paper" and cfg.controller.kp == 0.5
+    assert cfg.controller.kd == load_config(sim).controller.kd
+
+
+def test_calibrated_is_judged_on_the_configuration_with_every_option(tmp_path, capsys):
+    """The run options that make the configuration valid count when --calibrated is checked."""
+    config = tmp_path / "plain.toml"
+    config.write_text("[run]\nseed = 0\n")
+    path = write_path(tmp_path / "p.csv", 3)
+    argv = ["experiment", "--calibrated", "--config", config, "--path", path, "--no-figures"]
+    argv += ["--set", "fixtures.cable_min_mm=6", "--cable-max-mm", "8"]
+    code, out, err = cli(capsys, *argv)
+    assert "cable_min_mm (6.0) must be below cable_max_mm (5.0)" not in flat(err)
+    # The configuration with both options was taken: the path's own check refuses it (its cable
+    # lies below 6 mm), a refusal that comes after the --calibrated check.
+    assert code == 2 and "lie outside the reachable workspace" in flat(err)
+    assert "cable 6-8 mm" in flat(err)
+
+
+def test_report_does_not_overwrite_the_runs_it_reports(tmp_path, capsys):
+    path = write_path(tmp_path / "p.csv", 3)
+    assert (
+        cli(capsys, "experiment", "--path", path, "--out", tmp_path / "e", "--no-figures")[0] == 0
+    )
+    (run,) = (tmp_path / "e").glob("trial-*")
+    before = (run / "meta.json").read_bytes()
+    code, _, err = cli(capsys, "report", run, "--out", run / "meta.json", "--force")
+    assert code == 2
+    assert f"--out {run / 'meta.json'} is an input of this command (run {run})" in flat(err)
+    assert (run / "meta.json").read_bytes() == before
+
+
+def test_compare_json_may_not_be_a_file_one_arm_reads(tmp_path, capsys):
+    """Arm B's CDM file: checked as arm A's files are."""
+    cdm = tmp_path / "cdm.json"
+    cdm.write_text(
+        (REPO / "src" / "tandem" / "kinematics" / "data" / "cdm_standin.json").read_text()
+    )
+    path = write_path(tmp_path / "p.csv", 3)
+    argv = ["compare", "--path", path, "--b", f"calibration.cdm={json.dumps(str(cdm))}"]
+    code, _, err = cli(capsys, *argv, "--json", cdm)
+    assert code == 2
+    assert f"--json {cdm} is an input of this command (calibration.cdm (arm B))" in flat(err)

@@ -511,8 +511,13 @@ def test_runs_of_different_controllers_are_tabled_and_tested_apart(tmp_path, sce
     ]
     for table in re.findall(r"<table>.*?</table>", page):
         assert table.count("<th>Trial") == 2  # each setup's two trials, not four of one path
-    tests = re.findall(r"<p>(settings\.jacobian = \w+): One-sided t-test[^<]*n = (\d+)", page)
+    tests = re.findall(
+        r"<p>(settings\.jacobian = \w+): One-sided t-test[^<]*? mm: n = (\d+),", page
+    )
     assert [w for w, _ in tests] == ["settings.jacobian = static", "settings.jacobian = adaptive"]
+    for (_, n), arm in zip(tests, arms, strict=True):  # each test pools its own arm's samples
+        runs = run_directories([tmp_path / "runs" / arm])
+        assert int(n) == sum(RunLog.read(d).tracked_errors()[2].size for d in runs)
     same = tmp_path / "same.html"  # one setup: the titles and the test as before
     assert main(["report", str(tmp_path / "runs" / "A"), "--out", str(same)]) == 0
     assert re.findall(r"<h3>([^<]*)</h3>", same.read_text()) == ["Path short"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -474,8 +475,19 @@ def test_a_script_faster_than_the_cap_is_warned_about_and_run_clamped(tmp_path: 
     assert max(speeds) == pytest.approx(2e-3, rel=1e-9)
 
 
-def test_teleop_warns_that_a_path_has_no_effect(tmp_path: Path) -> None:
-    from tandem.teleop.session import IgnoredSettingWarning
+def test_teleop_warns_that_a_path_set_on_the_command_line_has_no_effect(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--set run.path is warned about; sim.toml's own run.path (for tandem run) is not."""
+    from tandem.cli.main import main
 
-    with pytest.warns(IgnoredSettingWarning, match="run.path = 'paper2' has no effect"):
-        run_script(tmp_path, [(0, 0, 0, 0.5), (0.2, 0, 0, 0)], overrides=("run.path='paper2'",))
+    script = write_script(tmp_path / "s.csv", [(0, 0, 0, 0.5), (0.2, 0, 0, 0)])
+    sim = Path(__file__).resolve().parents[1] / "examples" / "sim.toml"
+    argv = ["teleop", "--input", f"script:{script}", "--config", str(sim)]
+    assert main(argv) == 0
+    assert "run.path" not in capsys.readouterr().err
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")  # shown as the command line shows it, on stderr
+        assert main([*argv, "--set", "run.path='paper1'"]) == 0
+    err = " ".join(capsys.readouterr().err.split())
+    assert "warning: --set run.path has no effect in teleoperation" in err

@@ -47,6 +47,7 @@ from tandem.fixtures.lesion import LesionFixture
 from tandem.hardware.interfaces import TIP_TOOL, DeviceError
 from tandem.io.runlog import RunLogObserver, RunLogWriter, write_json_atomic
 from tandem.kinematics import CDMModel, arm_model
+from tandem.kinematics.coupled import CoupledState
 from tandem.kinematics.transforms import invert
 from tandem.runtime.events import Observer, RunOutcome, RunStatus
 from tandem.runtime.observers import IGTLObserver, TrackedError
@@ -203,14 +204,7 @@ class Session:
         except InvalidInputError as exc:
             rows.append(("current pose", "FAILED", str(exc)))
             return rows, False
-        for f in self.runner.controller.fixtures:
-            margins = f.named_margins(state)
-            if not margins:
-                continue
-            bad = {k: v for k, v in margins.items() if v < 0.0}
-            shown = ", ".join(f"{k} {v:.3f}" for k, v in margins.items())
-            rows.append((f"fixture {f.name}", "ok" if not bad else "OUTSIDE", shown))
-            ok &= not bad
+        ok &= _margin_rows(rows, self.runner.controller.fixtures, state, "fixture {}")
         if self.trial is not None:  # the simulator knows the truth: where the fixtures really are
             ok &= self._check_truth(rows)
         if tracked is None and dev.tracker is not None:
@@ -249,21 +243,15 @@ class Session:
         believed checks above and shows here.
         """
         assert self.trial is not None
-        truth = self.trial.world.true_state
-        ok = True
-        for f in self.trial.scorer.judged:
-            if isinstance(f, LesionFixture):  # judged on the true CDM's points, in the run
-                continue
-            margins = f.named_margins(truth)
-            if not margins:
-                continue
-            bad = {k: v for k, v in margins.items() if v < 0.0}
-            shown = ", ".join(f"{k} {v:.3f}" for k, v in margins.items())
-            if bad:
-                shown += "; the calibration (or entry_axis_ref) puts the fixtures elsewhere"
-            rows.append((f"true {f.name} (simulator)", "ok" if not bad else "OUTSIDE", shown))
-            ok &= not bad
-        return ok
+        # A lesion is judged on the true CDM's points, in the run.
+        judged = [f for f in self.trial.scorer.judged if not isinstance(f, LesionFixture)]
+        return _margin_rows(
+            rows,
+            judged,
+            self.trial.world.true_state,
+            "true {} (simulator)",
+            "; the believed setup (calibration, entry_axis_ref) is not the true one",
+        )
 
     def check_start_pose(self) -> None:
         """Refuse (before anything moves) to start from a pose outside a hard fixture.
@@ -591,3 +579,29 @@ def _mm(p: FloatArray) -> str:
 
 
 __all__ = ["Session", "arm_model", "invert", "open_devices"]
+
+
+def _margin_rows(
+    rows: list[tuple[str, str, str]],
+    fixtures: Sequence[Fixture],
+    state: CoupledState,
+    label: str,
+    outside_note: str = "",
+) -> bool:
+    """A ``--check`` row per fixture with named margins at ``state``; whether all are >= 0."""
+    ok = True
+    for f in fixtures:
+        margins = f.named_margins(state)
+        if not margins:
+            continue
+        bad = {k: v for k, v in margins.items() if v < 0.0}
+        shown = ", ".join(f"{k} {v:.3f}" for k, v in margins.items())
+        rows.append(
+            (
+                label.format(f.name),
+                "ok" if not bad else "OUTSIDE",
+                shown + (outside_note if bad else ""),
+            )
+        )
+        ok &= not bad
+    return ok

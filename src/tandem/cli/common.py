@@ -155,28 +155,28 @@ def run_overrides(args: argparse.Namespace, extra: Sequence[OptionItem] = ()) ->
     return [item for _, item in options] + list(args.set)
 
 
+def path_seed_items(args: argparse.Namespace) -> list[OptionItem]:
+    """``--path`` and ``--seed`` (where the command has them) as the keys they stand for."""
+    items: list[OptionItem] = []
+    if getattr(args, "path", None) is not None:
+        items.append((f"--path {args.path}", f"run.path={json.dumps(args.path)}"))
+    if getattr(args, "seed", None) is not None:
+        items.append((f"--seed {args.seed}", f"run.seed={args.seed}"))
+    return items
+
+
 def refuse_conflicting(items: Sequence[OptionItem]) -> None:
-    """Refuse two command-line items that set the same configuration key to different values."""
-    seen: dict[str, tuple[str, Any]] = {}
-    for source, item in items:
-        for key, v in _leaves(item).items():
-            if key in seen and seen[key][1] != v:
-                raise InvalidInputError(
-                    f"{seen[key][0]} and {source} set {key} differently; give only one of them"
-                )
-            seen.setdefault(key, (source, v))
+    """Refuse two command-line items that set one key to different values (naming both)."""
+    from tandem.config.loading import refuse_conflicting as refuse
+
+    refuse(items)
 
 
 def set_keys(items: Sequence[str]) -> set[str]:
     """The dotted keys that ``--set`` items set (a table-valued item sets each of its leaves)."""
-    return {key for item in items for key in _leaves(item)}
+    from tandem.config.loading import override_leaves
 
-
-def _leaves(item: str) -> dict[str, Any]:
-    from tandem.config.loading import flatten_keys, parse_override
-
-    keys, value = parse_override(item)
-    return flatten_keys(value, ".".join(keys))
+    return {key for item in items for key in override_leaves(item)}
 
 
 def output_file(
@@ -201,7 +201,7 @@ def output_file(
     for source, read in (reads or {}).items():
         if read is not None and _same_file(p, Path(read)):
             raise InvalidInputError(
-                f"{flag} {value} is the file {source} reads; it would be overwritten: give "
+                f"{flag} {value} is an input of this command ({source}); it would be overwritten: give "
                 f"{flag} another file"
             )
     if force is False and p.exists():
@@ -258,7 +258,8 @@ def add_igtl_options(p: argparse.ArgumentParser, what: str) -> None:
     )
     p.add_argument(
         "--igtl-host",
-        help="address the OpenIGTLink server binds, with a port (default 127.0.0.1)",
+        help="address the OpenIGTLink server binds; needs --igtl PORT or igtl.port "
+        "(default 127.0.0.1)",
     )
 
 

@@ -20,7 +20,10 @@ from tandem.cli.common import (
     output_dir,
     output_file,
     path_help,
+    path_seed_items,
+    refuse_conflicting,
     run_overrides,
+    set_keys,
 )
 from tandem.errors import InvalidInputError
 from tandem.runtime import signals
@@ -75,14 +78,6 @@ def _label(items: list[str]) -> str:
     return ", ".join(i.replace("'", "").replace('"', "") for i in items)
 
 
-def _keys(item: str) -> list[str]:
-    """The dotted keys a ``KEY=VALUE`` item sets (a table value sets each of its keys)."""
-    from tandem.config.loading import flatten_keys, parse_override
-
-    keys, value = parse_override(item)
-    return list(flatten_keys(value, ".".join(keys)))
-
-
 def _refuse_conflicts(
     args: argparse.Namespace, common: list[str], arms: dict[str, list[str]]
 ) -> None:
@@ -93,7 +88,7 @@ def _refuse_conflicts(
     """
     from tandem.config.loading import flatten_keys, read_toml
 
-    shared = {key: item for item in common for key in _keys(item)}
+    shared = {key: item for item in common for key in set_keys([item])}
     if args.path is not None:
         shared["run.path"] = f"--path {args.path}"
     if args.paper:
@@ -108,7 +103,7 @@ def _refuse_conflicts(
     for k, items in arms.items():
         against = {**in_file, **shared} if k in defaults else shared
         for item in items:
-            for key in _keys(item):
+            for key in set_keys([item]):
                 if key not in against:
                     continue
                 flag = f"--{k.lower()}"
@@ -156,6 +151,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     if arms["A"] == arms["B"]:
         raise InvalidInputError(f"--a and --b are the same settings ({_label(arms['A'])})")
     common = run_overrides(args)
+    refuse_conflicting([*path_seed_items(args), *((f"--set {s}", s) for s in args.set)])
     _refuse_conflicts(args, common, arms)
     configs = {k: load_config(args.config, common + v) for k, v in arms.items()}
     for k, cfg in configs.items():
@@ -185,7 +181,9 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         )
         plans[k] = (scene, cdm, specs)
     _refuse_unpaired(plans)
-    reads = {"--path": args.path, **config_reads(args.config, configs["A"])}
+    reads = {"--path": args.path}
+    for k, cfg in configs.items():
+        reads.update({f"{name} (arm {k})": f for name, f in config_reads(args.config, cfg).items()})
     json_file = output_file(args.json_file, "--json", reads=reads)
     out_dir = output_dir(args.out, "--out")  # created once nothing more can be refused
     wall0 = time.perf_counter()

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -24,6 +23,7 @@ from tandem.cli.common import (
     output_dir,
     output_file,
     path_help,
+    path_seed_items,
     refuse_conflicting,
     run_overrides,
     set_keys,
@@ -192,12 +192,7 @@ def _check_arguments(args: argparse.Namespace) -> None:
         raise InvalidInputError(
             "--paper runs the paper's own paths; it cannot be combined with --set run.path"
         )
-    options: list[tuple[str, str]] = []
-    if args.path is not None:
-        options.append((f"--path {args.path}", f"run.path={json.dumps(args.path)}"))
-    if args.seed is not None:
-        options.append((f"--seed {args.seed}", f"run.seed={args.seed}"))
-    refuse_conflicting([*options, *sets])
+    refuse_conflicting([*path_seed_items(args), *sets])
     if args.view and args.jobs is not None and args.jobs > 1:
         raise InvalidInputError(
             f"--view shows one trial at a time; it cannot be combined with --jobs {args.jobs}"
@@ -221,8 +216,8 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     host, view_port = view_address(args, args.view)
     calibrated = [("--calibrated", "calibration.source='simulated'")] if args.calibrated else []
     overrides = run_overrides(args, calibrated)
-    if args.calibrated and args.config is not None:
-        source = load_config(args.config, args.set).calibration.source
+    if args.calibrated and args.config is not None:  # the source without --calibrated
+        source = load_config(args.config, overrides[len(calibrated) :]).calibration.source
         if source == "files":
             raise InvalidInputError(
                 f"--calibrated calibrates the simulated setup, but {args.config} sets "

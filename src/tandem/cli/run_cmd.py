@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +18,7 @@ from tandem.cli.common import (
     output_dir,
     output_file,
     path_help,
+    path_seed_items,
     refuse_host_without_port,
     removed_if_nothing_ran,
     run_overrides,
@@ -58,10 +58,7 @@ def add_parser(sub: Any) -> None:
 
 
 def _overrides(args: argparse.Namespace) -> list[str]:
-    out = []
-    if args.path is not None:
-        out.append((f"--path {args.path}", f"run.path={json.dumps(args.path)}"))
-    return run_overrides(args, [*out, *igtl_overrides(args)])
+    return run_overrides(args, [*path_seed_items(args), *igtl_overrides(args)])
 
 
 def run_run_command(args: argparse.Namespace, console: Console) -> int:
@@ -71,12 +68,13 @@ def run_run_command(args: argparse.Namespace, console: Console) -> int:
     from tandem.session import Session
 
     if args.check:
-        unused = [f for f, v in (("--out", args.out), ("--json", args.json_file)) if v is not None]
-        unused += ["--igtl"] if args.igtl is not None else []
+        given = (("--out", args.out), ("--json", args.json_file), ("--igtl", args.igtl))
+        unused = [f for f, v in (*given, ("--igtl-host", args.igtl_host)) if v is not None]
         if unused:
             raise InvalidInputError(
                 f"--check connects, reads and prints a table: it writes no run and streams "
-                f"nothing, so {', '.join(unused)} would have no effect; leave them out"
+                f"nothing, so {', '.join(unused)} would have no effect; leave "
+                f"{'it' if len(unused) == 1 else 'them'} out"
             )
     cfg = load_config(args.config, _overrides(args))
     refuse_host_without_port(args, cfg)

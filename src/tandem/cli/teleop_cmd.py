@@ -23,6 +23,7 @@ from tandem.cli.common import (
     refuse_host_without_port,
     removed_if_nothing_ran,
     run_overrides,
+    set_keys,
     view_address,
 )
 from tandem.errors import TandemError
@@ -113,6 +114,17 @@ def run_teleop_command(args: argparse.Namespace, console: Console) -> int:
 
     cfg = load_config(args.config, _overrides(args))
     refuse_host_without_port(args, cfg)
+    if "run.path" in set_keys(args.set):  # a configuration's own run.path is for tandem run
+        import warnings
+
+        from tandem.teleop.session import IgnoredSettingWarning
+
+        warnings.warn(
+            "--set run.path has no effect in teleoperation (the operator gives the goal; there "
+            "is no path to follow)",
+            IgnoredSettingWarning,
+            stacklevel=2,
+        )
     kind, script = parse_input_spec(args.input)
     reads = {"--input": script, **config_reads(args.config, cfg)}
     json_file = output_file(args.json_file, "--json", reads=reads)

@@ -73,7 +73,10 @@ def run_report_command(args: argparse.Namespace, console: Console) -> int:
     from tandem.report import write_report
 
     dirs = list(run_directories(args.runs))
-    out = output_file(args.out or str(dirs[0].parent / "report.html"), "--out", force=args.force)
+    reads = {f"run {d}": f for d in dirs for f in d.iterdir() if f.is_file()}
+    out = output_file(
+        args.out or str(dirs[0].parent / "report.html"), "--out", force=args.force, reads=reads
+    )
     assert out is not None
     for f in write_report(dirs, Path(out)):
         console.print(f"wrote {f}")

@@ -7,19 +7,46 @@ adapters' own settings classes (SI) are built from them.
 
 from __future__ import annotations
 
+import types
+import typing
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+def _numeric_or_flag(annotation: Any) -> type | None:
+    """``int``, ``float`` or ``bool`` where a field takes only such values (and None), else None."""
+    args = [a for a in typing.get_args(annotation) if a is not type(None)]
+    if typing.get_origin(annotation) is typing.Annotated:
+        return _numeric_or_flag(args[0])
+    if args and typing.get_origin(annotation) in (typing.Union, types.UnionType):
+        kinds = {_numeric_or_flag(a) for a in args}
+        return kinds.pop() if len(kinds) == 1 else None
+    return annotation if annotation in (int, float, bool) else None
 
 
 class Section(BaseModel):
     """A table of the configuration: unknown keys are errors, values are checked on load.
 
-    Strict: a value of another type is refused, not converted (``kp = "0.5"``, a string, is not
-    the number 0.5); an integer is a float where a float is asked for.
+    A number or a flag written as a string (``kp = "0.5"``) is refused, not converted; an
+    integer is a float where a float is asked for.
     """
 
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_quoted_numbers(cls, data: Any) -> Any:
+        if isinstance(data, dict):
+            for key, value in data.items():
+                field = cls.model_fields.get(key) if isinstance(value, str) else None
+                kind = _numeric_or_flag(field.annotation) if field is not None else None
+                if kind is not None:
+                    what = "true or false" if kind is bool else "a number"
+                    raise ValueError(
+                        f"{key} = {value!r} must be {what}, not text: write it without quotes"
+                    )
+        return data
 
 
 class SimArmConfig(Section):

@@ -7,6 +7,7 @@ and is a :class:`ConfigError` (exit code 2 on the command line, before anything 
 from __future__ import annotations
 
 import difflib
+import math
 import tomllib
 import types
 import typing
@@ -105,7 +106,11 @@ def format_validation_error(exc: ValidationError, source: str) -> str:
 
 
 def parse_override(item: str) -> tuple[list[str], Any]:
-    """``"a.b=value"`` → (["a", "b"], value); the value is read as TOML (else as a string)."""
+    """``"a.b=value"`` → (["a", "b"], value); the value is read as TOML (else as a string).
+
+    What TOML does not read but a shell user means as a number or a flag is taken so: ``.5``
+    and ``1.`` as numbers, ``True``/``False`` as booleans.
+    """
     if "=" not in item:
         raise ConfigError(f"--set takes KEY=VALUE (e.g. controller.kp=0.6); got {item!r}")
     key, text = item.split("=", 1)
@@ -115,8 +120,18 @@ def parse_override(item: str) -> tuple[list[str], Any]:
     try:
         value = tomllib.loads(f"v = {text.strip()}")["v"]
     except tomllib.TOMLDecodeError:
-        value = text.strip()
+        value = _loose_scalar(text.strip())
     return keys, value
+
+
+def _loose_scalar(text: str) -> Any:
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
+    try:
+        number = float(text)
+    except ValueError:
+        return text
+    return number if math.isfinite(number) else text  # nan/inf stay words: refused by name
 
 
 def flatten_keys(value: Any, prefix: str = "") -> dict[str, Any]:
@@ -129,18 +144,45 @@ def flatten_keys(value: Any, prefix: str = "") -> dict[str, Any]:
     return out
 
 
+def override_leaves(item: str) -> dict[str, Any]:
+    """The dotted keys a ``KEY=VALUE`` item sets, with their values (a table: each of its keys)."""
+    keys, value = parse_override(item)
+    return flatten_keys(value, ".".join(keys))
+
+
+def refuse_conflicting(items: Sequence[tuple[str, str]]) -> None:
+    """Refuse two ``(source, KEY=VALUE)`` items that set one key to different values.
+
+    ``source`` names where an item came from (``--controller paper``, ``--set …``): neither of
+    two such items would silently win.
+    """
+    seen: dict[str, tuple[str, Any]] = {}
+    for source, item in items:
+        for key, value in override_leaves(item).items():
+            if key in seen and seen[key][1] != value:
+                raise ConfigError(
+                    f"{seen[key][0]} and {source} set {key} differently; give only one of them"
+                )
+            seen.setdefault(key, (source, value))
+
+
 def apply_overrides(raw: dict[str, Any], overrides: Sequence[str]) -> dict[str, Any]:
-    """A copy of ``raw`` with every ``--set KEY=VALUE`` written into it."""
+    """A copy of ``raw`` with every ``--set KEY=VALUE`` written into it.
+
+    A table value is merged into the table it names (``--set controller={kp=0.5}`` changes
+    ``controller.kp`` and keeps the table's other keys), as each of its keys set on its own.
+    """
     out = _copy(raw)
     for item in overrides:
-        keys, value = parse_override(item)
-        node = out
-        for k in keys[:-1]:
-            child = node.setdefault(k, {})
-            if not isinstance(child, dict):
-                raise ConfigError(f"--set {item}: {k} is a value, not a table")
-            node = child
-        node[keys[-1]] = value
+        for dotted, leaf in override_leaves(item).items():
+            path = dotted.split(".")
+            node = out
+            for k in path[:-1]:
+                child = node.setdefault(k, {})
+                if not isinstance(child, dict):
+                    raise ConfigError(f"--set {item}: {k} is a value, not a table")
+                node = child
+            node[path[-1]] = leaf
     return out
 
 
@@ -182,23 +224,17 @@ def _resolve(value: str | None, base: Path) -> str | None:
 
 def resolve_paths(config: RunConfig, base: Path) -> RunConfig:
     """File names in the configuration, relative to ``base`` (the config file's folder)."""
+    named = files_read(config)  # built-in names (paper1, standin, synthetic) are left alone
     cal = config.calibration
+    keys = [k for k in ("handeye", "pivot", "cdm") if f"calibration.{k}" in named]
     updates: dict[str, Any] = {
-        "calibration": cal.model_copy(
-            update={
-                "handeye": _resolve(cal.handeye, base),
-                "pivot": _resolve(cal.pivot, base),
-                "cdm": cal.cdm if cal.cdm == "standin" else _resolve(cal.cdm, base),
-            }
-        )
+        "calibration": cal.model_copy(update={k: _resolve(getattr(cal, k), base) for k in keys})
     }
-    from tandem.sim.paths import BUILTIN_PATHS
-
-    if config.run.path not in BUILTIN_PATHS:
+    if "run.path" in named:
         updates["run"] = config.run.model_copy(update={"path": _resolve(config.run.path, base)})
-    lesion = config.teleop.lesion
-    if lesion is not None and not lesion.strip().lower().startswith("synthetic"):
-        updates["teleop"] = config.teleop.model_copy(update={"lesion": _resolve(lesion, base)})
+    if "teleop.lesion" in named:
+        lesion = _resolve(config.teleop.lesion, base)
+        updates["teleop"] = config.teleop.model_copy(update={"lesion": lesion})
     tracker = config.devices.tracker
     if tracker.kind == "ndi":
         romfiles = [str(_resolve(r, base)) for r in tracker.romfiles]

@@ -163,7 +163,7 @@ _SHOWN_DIFFERENCES = 4
 
 
 def _setup(log: RunLog) -> str:
-    """What the run's controller was: its mode and settings (one string, to compare)."""
+    """The run's setup: its controller mode and every setting it ran with (one string)."""
     setup = {"controller": log.meta.get("controller"), "settings": log.meta.get("settings")}
     return json.dumps(setup, sort_keys=True, default=str)
 
@@ -185,7 +185,7 @@ def _by_setup(logs: list[RunLog]) -> dict[str, tuple[str, list[RunLog]]]:
 
 
 def _table_one(logs: list[RunLog]) -> str:
-    """Table I per path, and per setup where the runs' controllers differ (never pooled)."""
+    """Table I per path, and per setup where the runs' settings differ (never pooled)."""
     parts = []
     for what, members in _by_setup(logs).values():
         for path in dict.fromkeys(log.meta["path"] for log in members):

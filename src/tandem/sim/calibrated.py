@@ -108,8 +108,8 @@ def calibrate_setup(
 ) -> SetupCalibration:
     """Simulate the three calibration runs with their noise and calibrate from them.
 
-    ``cdm`` skips the CDM calibration run and uses that model, with no uncertainty in its
-    straight length (``cdm_fit`` is then None).
+    ``cdm`` skips the CDM calibration run and uses that model, with the straight-length
+    uncertainty its file recorded (none for the stand-in; ``cdm_fit`` is then None).
     """
     rng = np.random.default_rng(seed)
     data = data or CalibrationDataParameters()

@@ -40,8 +40,10 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from tandem.config import ConfigError, RunConfig, load_config
 from tandem.config.loading import (
     apply_overrides,
+    files_read,
     parse_override,
     read_toml,
+    refuse_conflicting,
     resolve_paths,
     validate,
 )
@@ -327,15 +329,11 @@ def input_digests(config: RunConfig, cache: dict[str, str] | None = None) -> dic
     pivot results. Built-in names (``paper1``, ``standin``) read no file. ``cache`` holds digests
     by file name (a sweep reads each file once).
     """
-    from tandem.sim.paths import BUILTIN_PATHS
-
-    cal = config.calibration
-    files = {
-        "run.path": None if config.run.path in BUILTIN_PATHS else config.run.path,
-        "calibration.cdm": None if cal.cdm == "standin" else cal.cdm,
-        "calibration.handeye": cal.handeye if cal.source == "files" else None,
-        "calibration.pivot": cal.pivot if cal.source == "files" else None,
-    }
+    named = files_read(config)
+    keys = ["run.path", "calibration.cdm"]
+    if config.calibration.source == "files":
+        keys += ["calibration.handeye", "calibration.pivot"]
+    files = {k: named.get(k) for k in keys}
     memo = {} if cache is None else cache
     out: dict[str, str] = {}
     for key, name in files.items():
@@ -404,6 +402,10 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
     label = str(source)
     base_path = _file(folder, file.base, "base") if file.base is not None else None
     swept = set(file.parameters)
+    try:
+        refuse_conflicting([(f"--set {item}", item) for item in overrides])
+    except ConfigError as exc:
+        raise SweepError(str(exc)) from None
     for item in overrides:
         key = ".".join(parse_override(item)[0])
         if key == "run.seed" or (key == "run.path" and file.paths):

@@ -79,15 +79,8 @@ class IgnoredSettingWarning(UserWarning):
 
 def _warn_path_following_keys(cfg: RunConfig) -> None:
     """Path following's keys do nothing here: say so rather than ignore them silently."""
-    from tandem.config.model import ControllerSection, RunSection
+    from tandem.config.model import ControllerSection
 
-    if cfg.run.path != RunSection().path:
-        warnings.warn(
-            f"run.path = {cfg.run.path!r} has no effect in teleoperation (the operator gives the "
-            "goal; there is no path to follow)",
-            IgnoredSettingWarning,
-            stacklevel=3,
-        )
     default = ControllerSection()
     c = cfg.controller
     for key in ("tip_speed_mm_s", "tracking", "waypoint_tolerance_mm"):
