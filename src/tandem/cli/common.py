@@ -289,9 +289,10 @@ def view_address(args: argparse.Namespace, view: bool) -> tuple[str, int]:
     """``(host, port)`` of the live view; ``--host`` or ``--port`` without a view is refused."""
     given = [f"--{k} {v}" for k, v in (("host", args.host), ("port", args.port)) if v is not None]
     if given and not view:
+        one = len(given) == 1
         raise InvalidInputError(
-            f"{' and '.join(given)} without a live view {'has' if len(given) == 1 else 'have'} "
-            "no effect; add --view (or leave them out)"
+            f"{' and '.join(given)} without a live view {'has' if one else 'have'} no effect; "
+            f"add --view (or leave {'it' if one else 'them'} out)"
         )
     return args.host or VIEW_HOST, VIEW_PORT if args.port is None else args.port
 
