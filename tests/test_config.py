@@ -327,12 +327,11 @@ def test_check_on_sim_toml_prints_the_table_and_moves_nothing(capsys):
         session.close()
 
 
-def test_check_in_the_simulator_shows_the_true_fixtures_of_a_wrong_entry_axis(tmp_path):
-    """A wrong entry axis passes every believed row; the simulator's true rows show it.
+def _calibration_files(tmp_path: Path) -> tuple[Path, Path, Path, list[str]]:
+    """``calibrate simulate`` data, its hand-eye and pivot results, and the --set items for them.
 
-    Files from calibrate simulate with lab.toml's axis [0, 0, 1]: --check passed, and the run
-    then violated the true cone and wall from its first tick. --check now shows the true margins
-    (simulation only); with truth.json's entry_axis_ref it passes.
+    Returns the data folder, the hand-eye and pivot JSON files and the items of
+    ``calibration.source = 'files'`` (without an entry axis).
     """
     quiet = Console(file=io.StringIO())
     data = tmp_path / "sim"
@@ -347,6 +346,17 @@ def test_check_in_the_simulator_shows_the_true_fixtures_of_a_wrong_entry_axis(tm
         f"calibration.handeye={json.dumps(str(he))}",
         f"calibration.pivot={json.dumps(str(pv))}",
     ]
+    return data, he, pv, files
+
+
+def test_check_in_the_simulator_shows_the_true_fixtures_of_a_wrong_entry_axis(tmp_path):
+    """A wrong entry axis passes every believed row; the simulator's true rows show it.
+
+    Files from calibrate simulate with lab.toml's axis [0, 0, 1]: --check passed, and the run
+    then violated the true cone and wall from its first tick. --check now shows the true margins
+    (simulation only); with truth.json's entry_axis_ref it passes.
+    """
+    data, he, pv, files = _calibration_files(tmp_path)
     true_axis = json.loads((data / "truth.json").read_text())["entry_axis_ref"]
     for axis, expect_ok in (([0.0, 0.0, 1.0], False), (true_axis, True)):
         cfg = load_config(SIM_TOML, [*files, f"calibration.entry_axis_ref={json.dumps(axis)}"])
@@ -532,20 +542,11 @@ def test_calibration_files_tighten_the_fixtures_as_the_simulated_calibration_doe
     from tandem.config.build import UntightenedWarning, calibration_from_files, load_cdm
     from tandem.sim.scene import default_scene
 
-    quiet = Console(file=io.StringIO())
-    data = tmp_path / "sim"
-    assert main(["calibrate", "simulate", "--out", str(data)], console=quiet) == 0
-    he, pv = tmp_path / "he.json", tmp_path / "pv.json"
-    argv = ["calibrate", "handeye", "--robot", str(data / "flange_poses.csv")]
-    assert main([*argv, "--tracker", str(data / "jig_poses.csv"), "--json", str(he)]) == 0
-    argv = ["calibrate", "pivot", "--poses", str(data / "pivot_poses.csv"), "--json", str(pv)]
-    assert main(argv, console=quiet) == 0
+    data, he, pv, files = _calibration_files(tmp_path)
     scene = default_scene()  # the entry axis as planning gives it, in the reference frame
     scene_axis = (np.linalg.inv(scene.T_base_ref) @ scene.T_base_cup)[:3, 2]
     files = [
-        "calibration.source='files'",
-        f"calibration.handeye={json.dumps(str(he))}",
-        f"calibration.pivot={json.dumps(str(pv))}",
+        *files,
         f"calibration.entry_axis_ref={json.dumps(scene_axis.tolist())}",
     ]
     cfg = load_config(SIM_TOML, files)
@@ -563,7 +564,7 @@ def test_calibration_files_tighten_the_fixtures_as_the_simulated_calibration_doe
     # The CDM fit's file carries its straight-length uncertainty: the wall is tightened alike.
     cdm_file = tmp_path / "cdm.json"
     argv = ["calibrate", "cdm", "--samples", str(data / "cdm_samples.csv"), "--out", str(cdm_file)]
-    assert main(argv, console=quiet) == 0
+    assert main(argv, console=Console(file=io.StringIO())) == 0
     with_cdm = load_config(SIM_TOML, [*files, f"calibration.cdm={json.dumps(str(cdm_file))}"])
     wall = calibration_from_files(with_cdm, load_cdm(with_cdm)).margins(0.999)
     assert wall is not None and wall.wall_m == pytest.approx(ref.wall_m, rel=1e-3)

@@ -68,8 +68,13 @@ def run_run_command(args: argparse.Namespace, console: Console) -> int:
     from tandem.session import Session
 
     if args.check:
-        given = (("--out", args.out), ("--json", args.json_file), ("--igtl", args.igtl))
-        unused = [f for f, v in (*given, ("--igtl-host", args.igtl_host)) if v is not None]
+        given = {
+            "--out": args.out,
+            "--json": args.json_file,
+            "--igtl": args.igtl,
+            "--igtl-host": args.igtl_host,
+        }
+        unused = [flag for flag, value in given.items() if value is not None]
         if unused:
             raise InvalidInputError(
                 f"--check connects, reads and prints a table: it writes no run and streams "

@@ -162,13 +162,17 @@ def activity_figure(logs: list[RunLog]) -> Any:
 _SHOWN_DIFFERENCES = 4
 
 
+#: Per setup: what sets it apart from the others ("" when there is only one), and its runs.
+Setups = dict[str, tuple[str, list[RunLog]]]
+
+
 def _setup(log: RunLog) -> str:
     """The run's setup: its controller mode and every setting it ran with (one string)."""
     setup = {"controller": log.meta.get("controller"), "settings": log.meta.get("settings")}
     return json.dumps(setup, sort_keys=True, default=str)
 
 
-def _by_setup(logs: list[RunLog]) -> dict[str, tuple[str, list[RunLog]]]:
+def _by_setup(logs: list[RunLog]) -> Setups:
     """The runs of each setup with what sets it apart from the others ("" when only one)."""
     groups: dict[str, list[RunLog]] = {}
     for log in logs:
@@ -184,10 +188,10 @@ def _by_setup(logs: list[RunLog]) -> dict[str, tuple[str, list[RunLog]]]:
     return out
 
 
-def _table_one(logs: list[RunLog]) -> str:
+def _table_one(setups: Setups) -> str:
     """Table I per path, and per setup where the runs' settings differ (never pooled)."""
     parts = []
-    for what, members in _by_setup(logs).values():
+    for what, members in setups.values():
         for path in dict.fromkeys(log.meta["path"] for log in members):
             rs = [log.meta.get("results", {}) for log in members if log.meta["path"] == path]
             head = "".join(f"<th>Trial {i + 1}</th>" for i in range(len(rs)))
@@ -202,11 +206,11 @@ def _table_one(logs: list[RunLog]) -> str:
     return "".join(parts)
 
 
-def _t_tests(logs: list[RunLog], tracked: list[Tracked]) -> str:
+def _t_tests(setups: Setups, logs: list[RunLog], tracked: list[Tracked]) -> str:
     """The one-sided t-test on the tracked errors of each setup's runs (pooled over paths)."""
     errors = {id(log): e for log, (*_, e) in zip(logs, tracked, strict=True)}
     lines = []
-    for what, members in _by_setup(logs).values():
+    for what, members in setups.values():
         pooled = np.concatenate([errors[id(log)] for log in members])
         test = (
             upper_bound_test(pooled).describe() if pooled.size > 1 else "Too few tracked samples."
@@ -271,6 +275,7 @@ def write_report(run_dirs: list[Path], out: Path) -> list[Path]:
     out.parent.mkdir(parents=True, exist_ok=True)
     stem = out.with_suffix("")
     tracked = [log.tracked_errors() for log in logs]
+    setups = _by_setup(logs)
     plots = _plots(logs, tracked, stem)
     incomplete = [log.name for log in logs if log.meta.get("status") != "completed"]
     warn = (
@@ -286,8 +291,8 @@ def write_report(run_dirs: list[Path], out: Path) -> list[Path]:
     body = f"""<h1>tandem run report</h1>
 {warn}
 <h2>Summary of CDM tip errors (cf. paper Table I)</h2>
-{_table_one(logs)}
-{_t_tests(logs, tracked)}
+{_table_one(setups)}
+{_t_tests(setups, logs, tracked)}
 {figures_html(plots)}
 <h2>Runs</h2><ul>{runs}</ul>
 <p>Made by tandem from {len(logs)} run director{"y" if len(logs) == 1 else "ies"}.</p>"""
