@@ -593,3 +593,60 @@ def test_experiment_honours_the_time_limit_and_counts_the_time_it_simulated(tmp_
     (trial,) = record["trials"]
     assert trial["stop_reason"] == "time limit of 1 s reached"
     assert record["simulated_s"] == pytest.approx(1.0, abs=0.02)
+
+
+def test_real_devices_hold_the_fixtures_tightened_as_the_simulator_holds_them(
+    tmp_path, monkeypatch
+):
+    """The same calibration files: the hardware runner's RCM, cone and wall are the simulator's.
+
+    Before, a run on real devices used the configured fixtures untightened (the simulator
+    tightened them from the same files), and ``calibration.confidence`` changed nothing.
+    """
+    from tandem import session as session_module
+    from tandem.config.build import calibration_from_files, load_cdm, step_settings
+    from tandem.control import PathState
+    from tandem.runtime.runner import GoalSource
+
+    data, _, _, files = _calibration_files(tmp_path)
+    axis = json.loads((data / "truth.json").read_text())["entry_axis_ref"]
+    items = [*files, f"calibration.entry_axis_ref={json.dumps(axis)}"]
+
+    def held(fixtures):
+        by_name = {f.name: f for f in fixtures}
+        return (
+            by_name["rcm"].radius_m,
+            by_name["axis_cone"].theta_tol_rad,
+            float(by_name["wall"].point @ by_name["wall"].normal),
+        )
+
+    radii = []
+    for confidence in (0.9, 0.999999):
+        cfg = load_config(SIM_TOML, [*items, f"calibration.confidence={confidence}"])
+        sim = Session.open(cfg)
+        try:
+            monkeypatch.setattr(session_module, "open_devices", lambda cfg: sim.runner.devices)
+            calibration = calibration_from_files(cfg, load_cdm(cfg))
+            runner = session_module.hardware_runner(
+                cfg,
+                calibration,
+                GoalSource(PathState.start(np.zeros((1, 3)))),
+                steps=step_settings(cfg),
+                time_limit_s=None,
+            )
+            on_hardware, in_simulator = (
+                held(runner.controller.fixtures),
+                held(sim.runner.controller.fixtures),
+            )
+        finally:
+            sim.close()
+        assert on_hardware == in_simulator
+        assert held(runner.supervisor.fixtures) == on_hardware  # the supervisor checks the same
+        margins = calibration.margins(confidence)
+        assert margins is not None
+        assert on_hardware[0] == pytest.approx(cfg.fixtures.rcm_radius_mm * 1e-3 - margins.rcm_m)
+        assert on_hardware[1] == pytest.approx(
+            np.deg2rad(cfg.fixtures.axis_tolerance_deg) - margins.cone_rad
+        )
+        radii.append(on_hardware[0])
+    assert radii[0] > radii[1]  # a higher confidence tightens more

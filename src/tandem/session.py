@@ -40,6 +40,7 @@ from tandem.control import (
     SolverName,
     StepSettings,
     build_controller,
+    held_fixtures,
 )
 from tandem.errors import InvalidInputError
 from tandem.fixtures.base import Fixture, Hardness
@@ -439,7 +440,7 @@ def hardware_runner(
         p_rcm=calibration.p_rcm,
         entry_axis=calibration.entry_axis,
         mode=ControllerMode.parse(cfg.controller.mode),
-        fixtures=fixture_settings(cfg),
+        fixtures=held_fixtures(fixture_settings(cfg), calibration),
         settings=ControllerSettings(
             solver=SolverName.parse(cfg.controller.solver), servo_lag=_servo_lag(cfg)
         ),
@@ -484,6 +485,10 @@ def hardware_meta(cfg: RunConfig, calibration: SystemCalibration, name: str) -> 
             "T_base_cup": calibration.T_base_cup,
             "T_base_ref": calibration.T_base_ref,
             "cdm": calibration.cdm.params.to_dict(),
+        },
+        # The fixtures as the controller and the supervisor hold them (tightened).
+        "in_effect": {
+            "fixtures": dataclasses.asdict(held_fixtures(fixture_settings(cfg), calibration))
         },
     }
 

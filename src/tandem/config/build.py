@@ -69,6 +69,7 @@ def fixture_settings(cfg: RunConfig) -> FixtureSettings:
         cable_range_m=cable_range_m(cfg),
         cable_speed_mps=f.cable_speed_mm_s * 1e-3,
         arm_speed_scale=f.arm_speed_scale,
+        calibration_confidence=cfg.calibration.confidence,
     )
 
 

@@ -10,6 +10,7 @@ from tandem.control.setup import (
     JacobianMode,
     TrackingMode,
     build_controller,
+    held_fixtures,
     paper_fixtures,
 )
 from tandem.control.solvers import SolverName
@@ -48,6 +49,7 @@ __all__ = [
     "TrackingMode",
     "build_controller",
     "control_step",
+    "held_fixtures",
     "paper_fixtures",
     "track_tip",
 ]

@@ -12,6 +12,7 @@ import numpy.typing as npt
 
 from tandem._validate import parse_enum
 from tandem.anatomy import Anatomy
+from tandem.calibration.system import SystemCalibration
 from tandem.calibration.uncertainty import CalibrationMargins
 from tandem.control.controller import Controller, ControllerSettings
 from tandem.control.objectives import CenterShaftOnRCM, ObjectiveTerm
@@ -100,6 +101,16 @@ class FixtureSettings:
             theta_tol_rad=self.theta_tol_rad,
             cable_range_m=self.cable_range_m,
         )
+
+
+def held_fixtures(fixtures: FixtureSettings, calibration: SystemCalibration) -> FixtureSettings:
+    """The fixtures as the controller holds them: tightened by the calibration's uncertainty.
+
+    The same on real devices and in the simulator: the RCM, cone and wall are tightened at
+    ``fixtures.calibration_confidence`` by the margins of ``calibration`` (unchanged where the
+    calibration carries no uncertainty).
+    """
+    return fixtures.tightened(calibration.margins(fixtures.calibration_confidence))
 
 
 def paper_fixtures(

@@ -31,6 +31,7 @@ from tandem.control import (
     StepSettings,
     TrackingMode,
     build_controller,
+    held_fixtures,
     paper_fixtures,
 )
 from tandem.control.estimation import AdaptiveFeedback, AdaptiveSettings
@@ -155,11 +156,6 @@ def true_calibration(scene: Scene, cdm: CDMModel) -> SystemCalibration:
         T_base_ref=np.array(scene.T_base_ref),
         T_base_cup=np.array(scene.T_base_cup),
     )
-
-
-def held_fixtures(fixtures: FixtureSettings, calibration: SystemCalibration) -> FixtureSettings:
-    """The fixtures as the controller holds them: tightened by the calibration's uncertainty."""
-    return fixtures.tightened(calibration.margins(fixtures.calibration_confidence))
 
 
 def believed_scene(scene: Scene, calibration: SystemCalibration, held: FixtureSettings) -> Scene:
