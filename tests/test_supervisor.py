@@ -8,6 +8,7 @@ import pytest
 from tandem.control import paper_fixtures
 from tandem.control.result import Status, TickResult
 from tandem.control.step import PathState, StepOutput, TipTracking
+from tandem.fixtures import RawRows
 from tandem.hardware import TIP_TOOL
 from tandem.hardware.interfaces import ToolPose, TrackerFrame
 from tandem.kinematics import CoupledKinematics
@@ -180,6 +181,38 @@ def test_check_dq_allows_a_step_back_towards_a_fixture_it_is_outside_of(setup):
     state = kin.state(q)
     assert sup.check_dq(state, q, base_step(kin, q, -5e-6 * side)).action is Supervision.RUN
     assert sup.check_dq(state, q, base_step(kin, q, 5e-6 * side)).action is Supervision.STOP
+
+
+class _PythonRows(RawRows):
+    """Raw rows without the compiled kernel (a user's subclass): checked by the reference."""
+
+    def rows(self, ctx):
+        return super().rows(ctx)
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+@pytest.mark.parametrize("kind", [RawRows, _PythonRows])
+def test_hard_raw_rows_are_checked_on_the_step(setup, compiled, kind):
+    """``dq_1 >= 0`` as hard raw rows: -0.1 mrad is refused naming the rows, +0.1 mrad is sent.
+
+    Raw rows constrain the step, not a state: their margin at a state is a constant, so they
+    were never checked (a step breaking them was sent).
+    """
+    scene, kin = setup
+    q = inside(scene)
+    rows = kind(np.eye(7)[:1], [0.0], name="user_rows")
+    fixtures = [*paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis), rows]
+    sup = Supervisor(kin, fixtures, DT, SupervisorSettings(compiled=compiled))
+    back = np.array([-1e-4, 0, 0, 0, 0, 0, 0])
+    v = sup.check_dq(kin.state(q), q, back)
+    assert v.action is Supervision.STOP
+    assert "hard rows 'user_rows': row 1" in v.reason
+    assert sup.check_dq(kin.state(q), q, -back).action is Supervision.RUN
+    # With a servo lag the rows hold on the motion, as the controller plans them: a command
+    # forward whose motion goes back (the arm still moving back) is refused.
+    move = np.array([-1e-5, 0, 0, 0, 0, 0, 0])
+    v = sup.check_dq(kin.state(q), q, -back, move)
+    assert v.action is Supervision.STOP and "user_rows" in v.reason
 
 
 def test_check_dq_refuses_a_step_that_is_not_finite(setup):

@@ -28,7 +28,8 @@ from tandem._validate import lag_fraction, positive
 from tandem.control.result import Status
 from tandem.control.step import StepOutput
 from tandem.errors import InvalidInputError
-from tandem.fixtures.base import Fixture, Hardness
+from tandem.fixtures.base import Fixture, FixtureContext, Hardness
+from tandem.fixtures.halfspace import RawRows
 from tandem.fixtures.joint_limits import JointPositionLimits, JointVelocityLimits
 from tandem.hardware.interfaces import TIP_TOOL, TrackerFrame
 from tandem.kinematics.coupled import N_ARM, CoupledKinematics, CoupledState
@@ -313,6 +314,17 @@ class Supervisor:
             if not f.enabled or f.hardness is not Hardness.HARD:
                 continue
             if isinstance(f, JointVelocityLimits | JointPositionLimits):
+                continue
+            if isinstance(f, RawRows):  # rows on the step itself (the motion), not on a state
+                rows = f.rows(FixtureContext(state=state, dt=self.period_s, dq_prior=np.zeros(7)))
+                slack = rows.G @ dq - rows.h
+                bad_rows = ~(slack >= -tol)  # NaN refuses too
+                if bad_rows.any():
+                    i = int(np.argmax(bad_rows))
+                    return _stop(
+                        f"refused a step that would break the hard rows {f.name!r}: row {i + 1} "
+                        f"gives G·dq = {rows.G[i] @ dq:.4g}, at least {rows.h[i]:.4g} allowed"
+                    )
                 continue
             before = f.margin(state)
             after = f.margin(nxt_state)

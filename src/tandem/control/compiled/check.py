@@ -13,8 +13,9 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from tandem.control.compiled.rows import margins, step_limits
+from tandem.control.compiled.rows import COUNT, KIND, OFFSET, RAW_ROWS, margins, step_limits
 from tandem.fixtures.base import Fixture, Hardness
+from tandem.fixtures.halfspace import RawRows
 from tandem.fixtures.joint_limits import JointPositionLimits, JointVelocityLimits
 from tandem.kinematics.compiled import SIZE, PackedState, pack, state_into
 from tandem.kinematics.coupled import CoupledKinematics, CoupledState
@@ -72,7 +73,24 @@ def supervise(
     for i in range(k):
         if not after[i] >= min(before[i], 0.0) - tol:  # NaN refuses too
             return MARGIN
+        if fixtures[i, KIND] == RAW_ROWS and not _rows_hold(fixtures[i], params, move, tol):
+            return MARGIN
     return OK
+
+
+@njit
+def _rows_hold(
+    entry: IntArray, params: FloatArray, move: FloatArray, tol: float
+) -> bool:  # pragma: no cover
+    """Raw rows ``G @ move >= h - tol`` (their constraint is on the step, not on a state)."""
+    nr, o = entry[COUNT], entry[OFFSET]
+    for i in range(nr):
+        g = 0.0
+        for j in range(7):
+            g += params[o + 7 * i + j] * move[j]
+        if not g - params[o + 7 * nr + i] >= -tol:  # NaN refuses too
+            return False
+    return True
 
 
 class StepCheck:
@@ -93,7 +111,10 @@ class StepCheck:
         lims = [f for f in on if isinstance(f, limit_types)]
         geo = [f for f in on if f.hardness is Hardness.HARD and not isinstance(f, limit_types)]
         #: A limit fixture without a kernel (a user subclass): every step goes to the reference.
-        self.reference_only = any(f.kernel() is None for f in lims)
+        # So does a raw-rows fixture without one: the reference judges its rows on the step.
+        self.reference_only = any(
+            f.kernel() is None for f in [*lims, *(f for f in geo if isinstance(f, RawRows))]
+        )
         self.python = [f for f in geo if f.kernel() is None]
         rows: list[list[list[int]]] = [[], []]
         chunks: list[FloatArray] = []
