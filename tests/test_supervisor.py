@@ -112,6 +112,50 @@ def test_an_implausible_joint_jump_stops_naming_the_joint(setup):
     assert "implausible joint reading: joint 3 moved 0.5 rad" in v.reason
 
 
+def test_an_implausible_cable_jump_stops_naming_the_cable(setup):
+    """The cable reading jumping 3 mm in one period stops; 50 µm (a fast drive) does not.
+
+    The six joints were checked and the cable was not: a glitch went into the controller.
+    """
+    q = inside(setup[0])
+    sup = make_supervisor(setup)
+    assert sup.check_inputs(0.0, q, None).action is Supervision.RUN
+    pulled = q + np.array([0, 0, 0, 0, 0, 0, 50e-6])
+    assert sup.check_inputs(DT, pulled, None).action is Supervision.RUN
+    v = sup.check_inputs(2 * DT, pulled + np.array([0, 0, 0, 0, 0, 0, 0.003]), None)
+    assert v.action is Supervision.STOP
+    assert "implausible cable reading: it moved 3 mm" in v.reason
+    assert "at most 0.12 mm" in v.reason  # 1.5 x 10 mm/s x 8 ms
+    slow = make_supervisor(setup, cable_speed_mps=0.001)  # the fixtures' 1 mm/s: still 12 µm
+    slow.check_inputs(0.0, q, None)
+    v = slow.check_inputs(DT, q + np.array([0, 0, 0, 0, 0, 0, 13e-6]), None)
+    assert v.action is Supervision.STOP and "at most 0.012 mm" in v.reason
+
+
+@pytest.mark.parametrize(
+    ("stamp", "fine"),
+    [
+        (float("nan"), False),
+        (float("inf"), False),
+        (5.0, False),
+        (0.1 + DT / 2, True),
+        (0.09, True),
+    ],
+)
+def test_a_tracker_frame_stamped_in_the_future_or_not_finite_stops(setup, stamp, fine):
+    """A frame's capture time must be finite and at most one period after the tick's start.
+
+    A NaN stamp was never stale (NaN > limit is false), nor was one 5 s in the future.
+    """
+    q = inside(setup[0])
+    v = make_supervisor(setup).check_inputs(0.1, q, frame(stamp, number=3))
+    if fine:
+        assert v.action is Supervision.RUN
+    else:
+        assert v.action is Supervision.STOP
+        assert "implausible tracker time stamp: frame 3" in v.reason
+
+
 # -- steps --------------------------------------------------------------------------------------
 def test_check_dq_accepts_a_tiny_feasible_step(setup):
     """A micro-radian step from inside every fixture is sent (the checks are not always-stop)."""

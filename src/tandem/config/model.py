@@ -187,6 +187,12 @@ class SupervisorSection(Section):
         le=MOST_WAIT_S["hold_stop_s"],
         description="no safe step found this long stops the run",
     )
+    cable_speed_mm_s: SpeedMMs = Field(
+        10.0,
+        le=100,
+        description="the fastest the cable drive can move; a cable reading that jumps more "
+        "(1.5 times this, or the fixtures' cable speed where faster) in one period stops the run",
+    )
     start_tip_agreement_mm: float = Field(
         3.0,
         gt=0,

@@ -52,7 +52,10 @@ class SupervisorSettings:
         tracker_loss_stop_s: the tip marker may be out of sight this long (holding still).
         hold_stop_s: the controller may hold (infeasible, unsafe, invalid input) this long.
         reading_speed_factor: a joint reading may move at most this times the joint's rated
-            speed over one period from the previous reading.
+            speed over one period from the previous reading; the cable's at most this times
+            ``cable_speed_mps`` (or the velocity limits' cable speed, where faster).
+        cable_speed_mps: the fastest the cable drive can move [m/s] (10 mm/s: the EPOS's highest
+            profile velocity, 12,000 rpm through the 24:1 gear at 1 mm a turn, is 8.3 mm/s).
         margin_tolerance: numerical tolerance of the fixture and limit checks [m, rad].
         require_tracker: stop when a tracker frame carries no tip tool at all.
         compiled: check steps with the compiled kernels (numba; on where it is installed): the
@@ -74,6 +77,7 @@ class SupervisorSettings:
     tracker_loss_stop_s: float = 2.0
     hold_stop_s: float = 5.0
     reading_speed_factor: float = 1.5
+    cable_speed_mps: float = 0.01
     margin_tolerance: float = 1e-9
     require_tracker: bool = True
     compiled: bool = NUMBA_AVAILABLE
@@ -90,6 +94,7 @@ class SupervisorSettings:
                     f"({MOST_WAIT_WHY[name]})"
                 )
         positive("supervisor.reading_speed_factor", self.reading_speed_factor)
+        positive("supervisor.cable_speed_mps", self.cable_speed_mps)
         positive("supervisor.margin_tolerance", self.margin_tolerance)
         lag_fraction("supervisor.servo_lag", self.servo_lag)
         if self.start_tip_agreement_m is not None:
@@ -131,7 +136,17 @@ class Supervisor:
         self._max_reading_step = (
             kinematics.arm.limits.speed * self.period_s * self.settings.reading_speed_factor
         )
-        self._max_reading_list: list[float] = self._max_reading_step.tolist()
+        commanded = [
+            max(-float(f.lower_speed[N_ARM]), float(f.upper_speed[N_ARM]))
+            for f in self.fixtures
+            if isinstance(f, JointVelocityLimits)
+        ]
+        cable_speed = max([self.settings.cable_speed_mps, *commanded])
+        self._max_cable_step = cable_speed * self.period_s * self.settings.reading_speed_factor
+        self._max_reading_list: list[float] = [
+            *self._max_reading_step.tolist(),
+            self._max_cable_step,
+        ]
         # A command's motion with the servo lag: its arm part scaled by 1 - c.
         self._lag_scale = np.array([1.0 - self.settings.servo_lag] * 6 + [1.0])
         self._q_prev: list[float] | None = None  # the last reading, as plain floats
@@ -162,17 +177,19 @@ class Supervisor:
         prev, self._q_prev = self._q_prev, values
         if prev is not None:
             limit = self._max_reading_list
-            for j in range(N_ARM):
+            for j in range(N_ARM + 1):
                 jump = abs(values[j] - prev[j])
-                if jump > limit[j]:
-                    return _stop(
-                        f"implausible joint reading: joint {j + 1} moved {jump:.4g} rad in one "
-                        f"{self.period_s * 1e3:.3g} ms period (at most "
-                        f"{self._max_reading_step[j]:.3g} rad is possible)"
-                    )
+                if not jump <= limit[j]:
+                    return _stop(self._implausible(j, jump))
         if frame is None:
             return RUN
         age = time_s - frame.time_s
+        if not math.isfinite(frame.time_s) or age < -self.period_s:
+            return _stop(
+                f"implausible tracker time stamp: frame {frame.frame} was captured at "
+                f"{frame.time_s!r} s, read by the tick of {time_s:.3f} s (a frame must be stamped "
+                "on the runner's clock, at most one period after the tick started)"
+            )
         if age > s.tracker_max_age_s:
             return _stop(
                 f"tracker data stale: the newest frame ({frame.frame}) is {age:.3f} s old "
@@ -196,6 +213,18 @@ class Supervisor:
                 f"tip marker not visible for {lost:.2f} s (limit {s.tracker_loss_stop_s:g} s)"
             )
         return Verdict(Supervision.HOLD, "tip marker not visible")
+
+    def _implausible(self, j: int, jump: float) -> str:
+        period = f"one {self.period_s * 1e3:.3g} ms period"
+        if j == N_ARM:
+            return (
+                f"implausible cable reading: it moved {jump * 1e3:.4g} mm in {period} (at most "
+                f"{self._max_cable_step * 1e3:.3g} mm is possible, supervisor.cable_speed_mm_s)"
+            )
+        return (
+            f"implausible joint reading: joint {j + 1} moved {jump:.4g} rad in {period} (at most "
+            f"{self._max_reading_step[j]:.3g} rad is possible)"
+        )
 
     def _check_agreement(self, q: FloatArray, marker_base: FloatArray) -> Verdict:
         """The first tracked tip against the model's: a calibration that does not match stops."""
