@@ -8,13 +8,15 @@ import pytest
 from tandem.control import paper_fixtures
 from tandem.control.result import Status, TickResult
 from tandem.control.step import PathState, StepOutput, TipTracking
-from tandem.fixtures import RawRows
+from tandem.fixtures import HalfSpace, JointVelocityLimits, RawRows
+from tandem.fixtures.lesion import LesionFixture, LesionMesh
 from tandem.hardware import TIP_TOOL
 from tandem.hardware.interfaces import ToolPose, TrackerFrame
 from tandem.kinematics import CoupledKinematics
 from tandem.kinematics.ik import solve_flange_pose
 from tandem.kinematics.transforms import invert
 from tandem.runtime.events import Supervision
+from tandem.runtime.limits import MAX_SUBSTEPS
 from tandem.runtime.supervisor import Supervisor, SupervisorSettings
 from tandem.sim.scene import Scene, default_scene
 
@@ -257,6 +259,94 @@ def test_hard_raw_rows_are_checked_on_the_step(setup, compiled, kind):
     move = np.array([-1e-5, 0, 0, 0, 0, 0, 0])
     v = sup.check_dq(kin.state(q), q, -back, move)
     assert v.action is Supervision.STOP and "user_rows" in v.reason
+
+
+def _far_step(kin: CoupledKinematics, q: np.ndarray) -> np.ndarray:
+    """A step within 10 % of the rated joint speeds that moves the tip about 3 mm in 8 ms."""
+    vel = JointVelocityLimits.symmetric(kin, cable_speed_mps=0.001, arm_scale=0.1)
+    rng = np.random.default_rng(0)
+    steps = [rng.choice([-1.0, 1.0], 7) * vel.upper_speed * DT * 0.999 for _ in range(300)]
+    p0 = kin.state(q).p_tip
+    return max(steps, key=lambda dq: float(np.linalg.norm(kin.state(q + dq).p_tip - p0)))
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_a_step_whose_ends_are_inside_but_its_middle_is_not_is_refused(setup, compiled):
+    """A tip half-space the step's curved path leaves between two ends inside it.
+
+    Only the ends were checked: the step was sent. The step is now checked at points at most
+    ``step_resolution_m`` apart; with the resolution of the whole step it passes again.
+    """
+    scene, kin = setup
+    q = inside(scene)
+    dq = _far_step(kin, q)
+    path = np.array([kin.state(q + t * dq).p_tip for t in np.linspace(0.0, 1.0, 41)])
+    chord = path[-1] - path[0]
+    off = path - path[0] - np.outer(np.linspace(0.0, 1.0, 41), chord)
+    off -= np.outer(off @ chord / (chord @ chord), chord)  # away from the chord
+    bulge = off[int(np.argmax(np.linalg.norm(off, axis=1)))]
+    normal = -bulge / np.linalg.norm(bulge)
+    wall = HalfSpace(path[0] - 0.5 * np.linalg.norm(bulge) * normal, normal, name="tip_side")
+    assert wall.margin(kin.state(q)) > 1e-6 and wall.margin(kin.state(q + dq)) > 1e-6
+    vel = JointVelocityLimits.symmetric(kin, cable_speed_mps=0.001, arm_scale=0.1)
+    v = Supervisor(kin, [vel, wall], DT, SupervisorSettings(compiled=compiled)).check_dq(
+        kin.state(q), q, dq
+    )
+    assert v.action is Supervision.STOP
+    assert "cross the hard fixture 'tip_side' on its way" in v.reason
+    coarse = SupervisorSettings(compiled=compiled, step_resolution_m=1.0)
+    assert Supervisor(kin, [vel, wall], DT, coarse).check_dq(kin.state(q), q, dq).action is (
+        Supervision.RUN
+    )
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_a_step_cannot_carry_the_tip_through_bone_between_two_lobes_of_a_lesion(setup, compiled):
+    """A U-shaped cavity, its lobes 1.3 mm apart: one 3 mm step from one lobe into the other.
+
+    Both ends lie 0.8 mm inside the cavity; the middle of the step 0.9 mm inside the bone.
+    """
+    scene, kin = setup
+    q = inside(scene)
+    dq = _far_step(kin, q)
+    p0, p1 = kin.state(q).p_tip, kin.state(q + dq).p_tip
+    length = float(np.linalg.norm(p1 - p0)) * 1e3
+    ex = (p1 - p0) / np.linalg.norm(p1 - p0)
+    ey = np.cross(ex, [0.0, 0.0, 1.0])
+    ey /= np.linalg.norm(ey)
+    ez = np.cross(ex, ey)
+    outline = [(-1, -1), (1, -1), (1, 2), (length - 1, 2), (length - 1, -1), (length + 1, -1)]
+    outline += [(length + 1, 3), (-1, 3)]  # a U in the (x, y) plane, 2 mm thick along z
+    n = len(outline)
+    vertices = [p0 + 1e-3 * (x * ex + y * ey + z * ez) for z in (-1, 1) for x, y in outline]
+    faces = []
+    for a, b, c in [(0, 1, 2), (0, 2, 7), (3, 4, 5), (3, 5, 6), (2, 3, 6), (2, 6, 7)]:
+        faces += [(c, b, a), (n + a, n + b, n + c)]
+    for i in range(n):
+        j = (i + 1) % n
+        faces += [(i, j, n + j), (i, n + j, n + i)]
+    mesh = LesionMesh(np.array(vertices), np.array(faces))
+    lesion = LesionFixture(mesh, np.eye(4), cdm=kin.cdm, margin_m=2e-4, sample_fractions=(1.0,))
+    middle = lesion.margin(kin.state(q + 0.5 * dq))
+    assert lesion.margin(kin.state(q)) > 5e-4 and lesion.margin(kin.state(q + dq)) > 5e-4
+    assert middle < -5e-4
+    vel = JointVelocityLimits.symmetric(kin, cable_speed_mps=0.001, arm_scale=0.1)
+    sup = Supervisor(kin, [vel, lesion], DT, SupervisorSettings(compiled=compiled))
+    v = sup.check_dq(kin.state(q), q, dq)
+    assert v.action is Supervision.STOP and "on its way" in v.reason and "lesion" in v.reason
+
+
+def test_a_step_too_long_to_check_is_refused(setup):
+    """The same 3 mm step with a 10 µm resolution needs more than MAX_SUBSTEPS parts."""
+    scene, kin = setup
+    q = inside(scene)
+    dq = _far_step(kin, q)
+    vel = JointVelocityLimits.symmetric(kin, cable_speed_mps=0.001, arm_scale=0.1)
+    for compiled in (True, False):
+        fine = SupervisorSettings(compiled=compiled, step_resolution_m=1e-5)
+        v = Supervisor(kin, [vel], DT, fine).check_dq(kin.state(q), q, dq)
+        assert v.action is Supervision.STOP
+        assert f"at most {MAX_SUBSTEPS} x supervisor.step_resolution_mm = 0.64 mm" in v.reason
 
 
 def test_check_dq_refuses_a_step_that_is_not_finite(setup):

@@ -193,6 +193,13 @@ class SupervisorSection(Section):
         description="the fastest the cable drive can move; a cable reading that jumps more "
         "(1.5 times this, or the fixtures' cable speed where faster) in one period stops the run",
     )
+    step_resolution_mm: float = Field(
+        0.1,
+        ge=0.001,
+        le=1.0,
+        description="a step whose CDM tip or base moves farther in one period is also checked at "
+        "points this far apart along it (it may not pass through a thin wall)",
+    )
     start_tip_agreement_mm: float = Field(
         3.0,
         gt=0,

@@ -1,8 +1,10 @@
-"""The supervisor's wait limits, shared by its settings and the run configuration's fields."""
+"""The supervisor's limits shared by its settings, its compiled check and the run configuration."""
 
 from __future__ import annotations
 
-__all__ = ["MOST_WAIT_S", "MOST_WAIT_WHY"]
+import math
+
+__all__ = ["MAX_SUBSTEPS", "MOST_WAIT_S", "MOST_WAIT_WHY", "substeps"]
 
 #: The longest each wait may be [s]: beyond, a frozen tracker or a lost marker goes unnoticed.
 MOST_WAIT_S = {"tracker_max_age_s": 1.0, "tracker_loss_stop_s": 30.0, "hold_stop_s": 60.0}
@@ -14,3 +16,12 @@ MOST_WAIT_WHY = {
     "tracker_loss_stop_s": "the robot holds still while the marker is out of sight, this long",
     "hold_stop_s": "the robot holds still while no safe step is found, this long",
 }
+
+#: The most parts a step is checked in (its ends and the points between them); a step that
+#: would need more is refused.
+MAX_SUBSTEPS = 64
+
+
+def substeps(distance_m: float, resolution_m: float) -> int:
+    """Into how many parts a step whose tip or CDM base moves ``distance_m`` is checked."""
+    return max(1, math.ceil(distance_m / resolution_m))

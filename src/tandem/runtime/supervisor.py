@@ -35,7 +35,7 @@ from tandem.hardware.interfaces import TIP_TOOL, TrackerFrame
 from tandem.kinematics.coupled import N_ARM, CoupledKinematics, CoupledState
 from tandem.kinematics.jit import NUMBA_AVAILABLE
 from tandem.runtime.events import RUN, Supervision, Verdict
-from tandem.runtime.limits import MOST_WAIT_S, MOST_WAIT_WHY
+from tandem.runtime.limits import MAX_SUBSTEPS, MOST_WAIT_S, MOST_WAIT_WHY, substeps
 
 if TYPE_CHECKING:
     from tandem.control.compiled.check import StepCheck
@@ -56,6 +56,11 @@ class SupervisorSettings:
             ``cable_speed_mps`` (or the velocity limits' cable speed, where faster).
         cable_speed_mps: the fastest the cable drive can move [m/s] (10 mm/s: the EPOS's highest
             profile velocity, 12,000 rpm through the 24:1 gear at 1 mm a turn, is 8.3 mm/s).
+        step_resolution_m: a step whose CDM tip or base moves farther than this [m] is also
+            checked at points along it, no farther apart (a step between two states inside a
+            fixture may not pass outside it; at most ``MAX_SUBSTEPS`` points, beyond which the
+            step is refused). Between two points, a point of the CDM may lie about half of it
+            outside.
         margin_tolerance: numerical tolerance of the fixture and limit checks [m, rad].
         require_tracker: stop when a tracker frame carries no tip tool at all.
         compiled: check steps with the compiled kernels (numba; on where it is installed): the
@@ -78,6 +83,7 @@ class SupervisorSettings:
     hold_stop_s: float = 5.0
     reading_speed_factor: float = 1.5
     cable_speed_mps: float = 0.01
+    step_resolution_m: float = 1e-4
     margin_tolerance: float = 1e-9
     require_tracker: bool = True
     compiled: bool = NUMBA_AVAILABLE
@@ -95,6 +101,7 @@ class SupervisorSettings:
                 )
         positive("supervisor.reading_speed_factor", self.reading_speed_factor)
         positive("supervisor.cable_speed_mps", self.cable_speed_mps)
+        positive("supervisor.step_resolution_m", self.step_resolution_m)
         positive("supervisor.margin_tolerance", self.margin_tolerance)
         lag_fraction("supervisor.servo_lag", self.servo_lag)
         if self.start_tip_agreement_m is not None:
@@ -290,7 +297,9 @@ class Supervisor:
                 if revision != self._check_revision:
                     from tandem.control.compiled.check import StepCheck
 
-                    self._check = StepCheck(self.kinematics, self.fixtures)
+                    self._check = StepCheck(
+                        self.kinematics, self.fixtures, self.settings.step_resolution_m
+                    )
                     self._check_revision = revision
             if self._check is not None and self._check.run(state, q, dq, self.period_s, tol, move):
                 return RUN
@@ -362,6 +371,51 @@ class Supervisor:
                     f"refused a step that would violate the hard fixture {f.name!r}: its margin "
                     f"would go from {before:.4g} to {after:.4g} (model geometry)"
                 )
+        return self._check_on_the_way(state, nxt_state, q, dq)
+
+    def _check_on_the_way(
+        self, state: CoupledState, nxt_state: CoupledState, q: FloatArray, move: FloatArray
+    ) -> Verdict:
+        """The hard fixtures between the step's ends, at points no farther apart than the resolution.
+
+        The ends are checked; a step whose tip or CDM base moves more than
+        ``step_resolution_m`` is also checked at ``q + (k / n) move``, so that it cannot pass
+        through a thin wall (a lesion's bone) between two states that are both inside.
+        """
+        distance = max(
+            float(np.linalg.norm(nxt_state.p_tip - state.p_tip)),
+            float(np.linalg.norm(nxt_state.T_base_cdmbase[:3, 3] - state.T_base_cdmbase[:3, 3])),
+        )
+        n = substeps(distance, self.settings.step_resolution_m)
+        if n > MAX_SUBSTEPS:
+            return _stop(
+                f"refused a step that moves the CDM {distance * 1e3:.4g} mm in one "
+                f"{self.period_s * 1e3:.3g} ms period (at most {MAX_SUBSTEPS} x "
+                f"supervisor.step_resolution_mm = "
+                f"{MAX_SUBSTEPS * self.settings.step_resolution_m * 1e3:.3g} mm is checked)"
+            )
+        if n == 1:
+            return RUN
+        tol = self.settings.margin_tolerance
+        step_rows = JointVelocityLimits | JointPositionLimits | RawRows  # judged above, exactly
+        judged = [
+            (f, f.margin(state))
+            for f in self.fixtures
+            if f.enabled and f.hardness is Hardness.HARD and not isinstance(f, step_rows)
+        ]
+        for k in range(1, n):
+            try:
+                st = self.kinematics.state(q + (k / n) * move)
+            except InvalidInputError as exc:
+                return _stop(f"refused a step that leaves the kinematic model on its way: {exc}")
+            for f, before in judged:
+                m = f.margin(st)
+                if not m >= min(before, 0.0) - tol:
+                    return _stop(
+                        f"refused a step that would cross the hard fixture {f.name!r} on its "
+                        f"way: its margin would be {m:.4g} at {k}/{n} of the step, both ends "
+                        f"inside (the CDM moves {distance * 1e3:.3g} mm in one period)"
+                    )
         return RUN
 
     def _holding(self, time_s: float, out: StepOutput) -> Verdict:

@@ -8,6 +8,7 @@ kernel (the lesion, user fixtures) have their Python ``margin`` evaluated on bot
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -17,9 +18,10 @@ from tandem.control.compiled.rows import COUNT, KIND, OFFSET, RAW_ROWS, margins,
 from tandem.fixtures.base import Fixture, Hardness
 from tandem.fixtures.halfspace import RawRows
 from tandem.fixtures.joint_limits import JointPositionLimits, JointVelocityLimits
-from tandem.kinematics.compiled import SIZE, PackedState, pack, state_into
+from tandem.kinematics.compiled import P_TIP, SIZE, T_CDMBASE, PackedState, pack, state_into
 from tandem.kinematics.coupled import CoupledKinematics, CoupledState
 from tandem.kinematics.jit import njit
+from tandem.runtime.limits import MAX_SUBSTEPS
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -41,8 +43,14 @@ def supervise(
     params: FloatArray,
     period: float,
     tol: float,
+    resolution: float,
+    parts: IntArray,
 ) -> int:  # pragma: no cover
     """``OK`` or the first kind of failure: ``LIMIT``, ``OUTSIDE_MODEL`` or ``MARGIN``.
+
+    A step whose tip or CDM base moves farther than ``resolution`` is also checked at the
+    points between its ends (as ``Supervisor._check_on_the_way``); ``parts[0]`` receives the
+    number of parts (``MARGIN`` beyond ``MAX_SUBSTEPS``).
 
     ``limits`` and ``fixtures`` are kernel tables (:mod:`rows`) of the enabled limit fixtures and
     of the enabled hard geometric ones; ``st1`` receives the packed state at ``q + move``
@@ -75,7 +83,37 @@ def supervise(
             return MARGIN
         if fixtures[i, KIND] == RAW_ROWS and not _rows_hold(fixtures[i], params, move, tol):
             return MARGIN
+    n = _parts(st0, st1, resolution)
+    parts[0] = n
+    if n > MAX_SUBSTEPS:
+        return MARGIN
+    if n > 1:
+        st = np.empty(st1.shape[0])
+        between = np.empty(k)
+        for j in range(1, n):
+            f = j / n
+            for i in range(7):
+                nxt[i] = q[i] + f * move[i]
+            if not state_into(nxt, kin_params, st):
+                return OUTSIDE_MODEL
+            margins(st, fixtures, params, between)
+            for i in range(k):
+                if not between[i] >= min(before[i], 0.0) - tol:
+                    return MARGIN
     return OK
+
+
+@njit
+def _parts(st0: FloatArray, st1: FloatArray, resolution: float) -> int:  # pragma: no cover
+    """``substeps`` of the larger of the tip's and the CDM base's motion between two states."""
+    tip = 0.0
+    base = 0.0
+    for k in range(3):
+        d = st1[P_TIP + k] - st0[P_TIP + k]
+        tip += d * d
+        e = st1[T_CDMBASE + 4 * k + 3] - st0[T_CDMBASE + 4 * k + 3]
+        base += e * e
+    return max(1, math.ceil(math.sqrt(max(tip, base)) / resolution))  # limits.substeps
 
 
 @njit
@@ -100,7 +138,9 @@ class StepCheck:
     geometry).
     """
 
-    def __init__(self, kinematics: CoupledKinematics, fixtures: Sequence[Fixture]) -> None:
+    def __init__(
+        self, kinematics: CoupledKinematics, fixtures: Sequence[Fixture], resolution: float
+    ) -> None:
         states = kinematics._states
         if states is None:  # pragma: no cover - the supervisor holds a compiled kinematics
             raise ValueError("the compiled step check needs a compiled kinematics")
@@ -132,6 +172,8 @@ class StepCheck:
         self.fixtures = np.array(rows[1], dtype=np.int64).reshape(-1, 4)
         self.params = np.concatenate(chunks) if chunks else np.zeros(0)
         self.packed0 = np.empty(SIZE)
+        self.resolution = resolution
+        self.parts = np.zeros(1, dtype=np.int64)
 
     def run(
         self,
@@ -153,10 +195,13 @@ class StepCheck:
         code = supervise(
             pack(state, self.packed0), st1, q, dq, dq if move is None else move, move is not None,
             self.kin_params, self.limits, self.fixtures, self.params, period, tol,
+            self.resolution, self.parts,
         )  # fmt: skip
         if code != OK:
             return False
         if self.python:
+            if self.parts[0] > 1:  # their margins along the step: the reference's
+                return False
             nxt = PackedState.of(st1, self.cdm_bounds)
             for f in self.python:
                 before, after = f.margin(state), f.margin(nxt)
