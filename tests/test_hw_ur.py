@@ -55,6 +55,8 @@ class FakeControl:
         self.sent: list[tuple[list[float], float, float]] = []
         self.wait_starts: list[timedelta] = []
         self.wait_called_s: list[float] = []  # host monotonic time when waitPeriod was entered
+        self.watchdog_hz: float | None = None
+        self.kicked_s = 0.0
 
     def _call(self, name: str) -> None:
         self.robot.calls.append(name)
@@ -74,6 +76,21 @@ class FakeControl:
             return False
         self.robot.qd = np.array(qd)
         self.robot.q = self.robot.q + self.robot.qd * time
+        return True
+
+    def setWatchdog(self, min_frequency: float = 10.0) -> bool:
+        self._call("setWatchdog")
+        self.watchdog_hz = min_frequency
+        self.kicked_s = time.monotonic()
+        return self.robot.accepts
+
+    def kickWatchdog(self) -> bool:
+        """As the control script: no kick for 1 / min_frequency s has stopped the control."""
+        self._call("kickWatchdog")
+        now = time.monotonic()
+        if self.watchdog_hz is not None and now - self.kicked_s > 1.0 / self.watchdog_hz:
+            self.robot.script_running, self.robot.qd = False, np.zeros(6)
+        self.kicked_s = now
         return True
 
     def speedStop(self, a: float = 10.0) -> bool:
@@ -680,3 +697,39 @@ def test_unlock_refused_keeps_the_arm_latched(robot: Robot) -> None:
     with pytest.raises(DeviceError):
         arm.command_velocity(np.zeros(6))
     assert len(control.sent) == sent
+
+
+def test_the_watchdog_is_armed_at_the_first_command_and_kicked_by_every_one(robot: Robot) -> None:
+    """setWatchdog(20 Hz) once, before the first speedJ; kickWatchdog before each speedJ."""
+    arm, _ = make_arm(robot)
+    assert "setWatchdog" not in robot.calls  # not at connect: nothing streams yet
+    for _ in range(3):
+        arm.command_velocity(np.zeros(6))
+    calls = [c for c in robot.calls if c in ("setWatchdog", "kickWatchdog", "speedJ")]
+    assert calls == ["setWatchdog"] + ["kickWatchdog", "speedJ"] * 3
+    assert arm._control.watchdog_hz == 20.0  # type: ignore[attr-defined]
+
+
+def test_a_stalled_host_trips_the_watchdog_and_the_next_command_fails(robot: Robot) -> None:
+    """No command for 0.1 s with a 20 Hz watchdog: the next command raises.
+
+    The control script stopped the arm; without the watchdog the late command is taken.
+    """
+    arm, _ = make_arm(robot)
+    arm.command_velocity(np.full(6, 0.01))
+    time.sleep(0.1)
+    with pytest.raises(DeviceError) as info:
+        arm.command_velocity(np.full(6, 0.01))
+    assert info.value.fault is DeviceFault.COMMAND_REJECTED
+    assert np.array_equal(robot.qd, np.zeros(6))
+    off, _ = make_arm(Robot(), watchdog_hz=None)
+    off.command_velocity(np.full(6, 0.01))
+    time.sleep(0.1)
+    off.command_velocity(np.full(6, 0.01))  # no watchdog: the late command is taken
+
+
+def test_a_watchdog_slower_than_half_the_rate_is_refused() -> None:
+    """watchdog_hz above half the control rate would trip on one late tick: named and refused."""
+    with pytest.raises(InvalidInputError, match=r"watchdog_hz must be in \(0, 62.5\]"):
+        URSettings(host="ur5.test", watchdog_hz=100.0)
+    assert URSettings(host="ur5.test", series=URSeries.E_SERIES, watchdog_hz=100.0).watchdog_hz

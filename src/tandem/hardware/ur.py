@@ -115,6 +115,9 @@ class URSettings:
         max_speed_rad_s: joint speeds above this are refused, not clipped [rad/s], at most 3.14.
         check_robot_mode: refuse to connect unless the robot mode is RUNNING (7). The stop flags
             are checked either way.
+        watchdog_hz: ur_rtde's watchdog, armed at the first command: the control script stops
+            the arm when no command arrives for ``1 / watchdog_hz`` s (a stalled host must not
+            leave the last velocity in force); at most half the control rate. None: off.
 
     Raises:
         InvalidInputError: a field is outside what is allowed; the message names it.
@@ -127,6 +130,7 @@ class URSettings:
     acceleration_rad_s2: float = 0.5
     max_speed_rad_s: float = 3.14
     check_robot_mode: bool = True
+    watchdog_hz: float | None = 20.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.host, str) or not self.host.strip():
@@ -142,6 +146,9 @@ class URSettings:
         accel_max = UR_JOINT_ACCELERATION_MAX_RAD_S2
         _bounded("acceleration_rad_s2", self.acceleration_rad_s2, accel_max, "rad/s²")
         _bounded("max_speed_rad_s", self.max_speed_rad_s, UR_JOINT_SPEED_MAX_RAD_S, "rad/s")
+        if self.watchdog_hz is not None:
+            # Below half the rate: one late tick must not trip it.
+            _bounded("watchdog_hz", self.watchdog_hz, self.rate_hz / 2, "Hz (half the rate)")
 
     @property
     def rate_hz(self) -> float:
@@ -162,6 +169,12 @@ class RTDEControl(Protocol):
 
     def speedStop(self) -> bool:
         """Decelerate to rest; False when the control script is not running."""
+
+    def setWatchdog(self, min_frequency: float, /) -> bool:
+        """Stop the control when no input update arrives at ``min_frequency`` [Hz]."""
+
+    def kickWatchdog(self) -> bool:
+        """An input update for the watchdog."""
 
     def stopScript(self) -> None:
         """End the control script on the controller."""
@@ -322,6 +335,7 @@ class URArm:
         self._dashboard = dashboard
         self._latched: DeviceError | None = None
         self._phase = _Phase.READY
+        self._watchdog_armed = False
         opened = receive is None
         if receive is None:
             receive = self._open("rtde_receive", "RTDEReceiveInterface")
@@ -378,6 +392,7 @@ class URArm:
             raise
         accel, dt = self.settings.acceleration_rad_s2, self.settings.period_s
         try:
+            self._kick_watchdog()
             accepted = self._control.speedJ(qd_rad_s.tolist(), accel, dt)
         except (RuntimeError, ValueError) as exc:
             raise self._rejection(f"speedJ raised {exc!r}") from exc
@@ -433,6 +448,7 @@ class URArm:
             message = "could not re-upload the RTDE control script; check the teach pendant"
             raise DeviceError(NAME, DeviceFault.COMMAND_REJECTED, message)
         self._latched = None  # handled; _check_ready latches again if the arm is still not ready
+        self._watchdog_armed = False  # a new script: armed again at its first command
         self._check_ready()
         self._phase = _Phase.READY
 
@@ -519,6 +535,18 @@ class URArm:
                 f"{np.flatnonzero(too_fast).tolist()} ask for {v[too_fast].tolist()} rad/s"
             )
         return v
+
+    def _kick_watchdog(self) -> None:
+        """Arm the watchdog at the first command after the script started, then kick it."""
+        hz = self.settings.watchdog_hz
+        if hz is None:
+            return
+        if not self._watchdog_armed:
+            if not self._control.setWatchdog(hz):
+                raise self._rejection("setWatchdog returned False")
+            self._watchdog_armed = True
+        if not self._control.kickWatchdog():
+            raise self._rejection("kickWatchdog returned False")
 
     def _rejection(self, what: str) -> DeviceError:
         """The error for a refused command: the stop flag that explains it, else COMMAND_REJECTED."""
