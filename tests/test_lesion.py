@@ -424,6 +424,31 @@ def test_margin_is_the_smallest_distance_inside_less_the_margin(kin, scene, lesi
     assert lesion.sample_names == ("CDM at 50% of its length", "CDM at 75% of its length", "tip")
 
 
+def test_a_moved_cup_frame_moves_every_margin_and_a_bad_one_is_refused(kin, scene, mesh):
+    """Assigning ``T_base_cup`` later moves the judge of given points too (it kept the old frame).
+
+    ``margin_of_points`` of the state's own sample points equals ``margin`` before and after;
+    a margin below 0 or a frame that is not rigid is refused on assignment, as when built.
+    """
+    from tandem.errors import InvalidInputError
+    from tandem.kinematics.transforms import make_transform
+
+    fixture = LesionFixture(mesh, scene.T_base_cup, cdm=kin.cdm)
+    st = kin.state(home(scene))
+    points, _ = fixture.sample_points(st)
+    revision = fixture.revision
+    fixture.T_base_cup = make_transform(np.eye(3), [0.003, 0.0, 0.0]) @ scene.T_base_cup
+    assert fixture.revision > revision  # a compiled check is rebuilt
+    assert fixture.margin_of_points(points) == pytest.approx(fixture.margin(st), abs=1e-12)
+    assert fixture.margin(st) != pytest.approx(
+        LesionFixture(mesh, scene.T_base_cup, cdm=kin.cdm).margin(st)
+    )
+    with pytest.raises(InvalidInputError, match="margin_m"):
+        fixture.margin_m = -1e-3
+    with pytest.raises(InvalidInputError, match="T_base_cup"):
+        fixture.T_base_cup = np.diag([2.0, 1.0, 1.0, 1.0])
+
+
 def test_check_contains_names_the_point_outside(kin, scene):
     """A 6 mm ball around the tip holds the tip but not the CDM's middle: that point is named."""
     st = kin.state(home(scene))
