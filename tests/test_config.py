@@ -625,7 +625,8 @@ def test_real_devices_hold_the_fixtures_tightened_as_the_simulator_holds_them(
         cfg = load_config(SIM_TOML, [*items, f"calibration.confidence={confidence}"])
         sim = Session.open(cfg)
         try:
-            monkeypatch.setattr(session_module, "open_devices", lambda cfg: sim.runner.devices)
+            devices = sim.runner.devices
+            monkeypatch.setattr(session_module, "open_devices", lambda cfg, d=devices: d)
             calibration = calibration_from_files(cfg, load_cdm(cfg))
             runner = session_module.hardware_runner(
                 cfg,

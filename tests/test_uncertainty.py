@@ -18,6 +18,7 @@ from tandem.calibration.uncertainty import pivot_covariance
 from tandem.kinematics.transforms import invert
 from tandem.sim.calibrated import calibrate_setup
 from tandem.sim.calibration_data import pivot_poses
+from tandem.sim.lesion import synthetic_lesion
 from tandem.sim.scene import Scene
 
 CONFIDENCE = 0.9
@@ -46,7 +47,7 @@ def test_pivot_covariance_is_calibrated(scene: Scene) -> None:
 
 
 @pytest.fixture(scope="module")
-def setups(scene: Scene) -> list[tuple[np.ndarray, np.ndarray, object]]:
+def setups(scene: Scene) -> list[tuple[np.ndarray, np.ndarray, object, np.ndarray, float]]:
     """Per seed: the errors of p_RCM and of the entry axis in the CDM base frame, and margins.
 
     The CDM calibration run is skipped (the true CDM model is used), since it costs seconds per
@@ -63,36 +64,74 @@ def setups(scene: Scene) -> list[tuple[np.ndarray, np.ndarray, object]]:
             true[:3, :3] @ scene.p_rcm + true[:3, 3]
         )
         e_a = believed[:3, :3] @ cal.entry_axis - true[:3, :3] @ scene.entry_axis
-        out.append((e_p, e_a, cal.margins(CONFIDENCE)))
+        # A lesion's vertices (cup frame): where the controller believes them against the truth,
+        # relative to the CDM base, each within the calibration's 3-D point margin?
+        e_v = np.linalg.norm(
+            _in(believed, cal.base_from_cup(VERTICES)) - _in(true, _base_from(scene, VERTICES)),
+            axis=1,
+        )
+        margins = cal.margins(CONFIDENCE)
+        out.append((e_p, e_a, margins, e_v, margins.lesion_m))
     return out
 
 
-def test_rcm_margin_covers_the_true_offset(
-    setups: list[tuple[np.ndarray, np.ndarray, object]],
+#: Vertices of the synthetic lesion (cup frame [m], p_RCM its origin): the farthest one from
+#: p_RCM, the nearest and one between.
+_LESION = synthetic_lesion(0).vertices_m
+_ORDER = np.argsort(np.linalg.norm(_LESION, axis=1))
+VERTICES = _LESION[[_ORDER[-1], _ORDER[0], _ORDER[len(_ORDER) // 2]]]
+
+
+def _in(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+def _base_from(scene: Scene, points_cup: np.ndarray) -> np.ndarray:
+    return _in(np.asarray(scene.T_base_cup), points_cup)
+
+
+def test_lesion_margin_covers_each_vertex(
+    setups: list[tuple[np.ndarray, np.ndarray, object, np.ndarray, float]],
+    scene: Scene,
 ) -> None:
-    hits = sum(np.linalg.norm(e[:2]) <= m.rcm_m for e, _, m in setups)  # type: ignore[attr-defined]
+    """A lesion vertex's true error (relative to the CDM) lies within the lesion's margin.
+
+    The margin is the larger of the RCM and wall margins; the vertices farthest from p_RCM also
+    carry the entry axis' tilt (45 mm away here): each is covered at the stated rate.
+    """
+    for k in range(VERTICES.shape[0]):
+        hits = sum(e_v[k] <= m_v for *_, e_v, m_v in setups)
+        assert covered_at_least(int(hits), len(setups), CONFIDENCE), (k, hits)
+    thin = sum(e_v.max() <= m_v / 3.0 for *_, e_v, m_v in setups)
+    assert not covered_at_least(int(thin), len(setups), CONFIDENCE), thin  # the test has power
+
+
+def test_rcm_margin_covers_the_true_offset(
+    setups: list[tuple[np.ndarray, np.ndarray, object, np.ndarray, float]],
+) -> None:
+    hits = sum(np.linalg.norm(e[:2]) <= m.rcm_m for e, _, m, *_ in setups)  # type: ignore[attr-defined]
     assert covered_at_least(int(hits), len(setups), CONFIDENCE), hits
 
 
 def test_wall_margin_covers_the_true_depth(
-    setups: list[tuple[np.ndarray, np.ndarray, object]],
+    setups: list[tuple[np.ndarray, np.ndarray, object, np.ndarray, float]],
 ) -> None:
     # The base's depth past p_RCM is -z of p_RCM in the base frame; the wall is one-sided: the
     # danger is a true depth shallower than believed, i.e. -e_z > 0.
-    hits = sum(-e[2] <= m.wall_m for e, _, m in setups)  # type: ignore[attr-defined]
+    hits = sum(-e[2] <= m.wall_m for e, _, m, *_ in setups)  # type: ignore[attr-defined]
     assert covered_at_least(int(hits), len(setups), CONFIDENCE), hits
 
 
 def test_cone_margin_covers_the_true_tilt(
-    setups: list[tuple[np.ndarray, np.ndarray, object]],
+    setups: list[tuple[np.ndarray, np.ndarray, object, np.ndarray, float]],
 ) -> None:
-    hits = sum(np.linalg.norm(a[:2]) <= m.cone_rad for _, a, m in setups)  # type: ignore[attr-defined]
+    hits = sum(np.linalg.norm(a[:2]) <= m.cone_rad for _, a, m, *_ in setups)  # type: ignore[attr-defined]
     assert covered_at_least(int(hits), len(setups), CONFIDENCE), hits
 
 
 def test_thinner_margins_would_be_caught(
-    setups: list[tuple[np.ndarray, np.ndarray, object]],
+    setups: list[tuple[np.ndarray, np.ndarray, object, np.ndarray, float]],
 ) -> None:
     """The test has power: margins at a third of their size fail the same coverage check."""
-    hits = sum(np.linalg.norm(e[:2]) <= m.rcm_m / 3.0 for e, _, m in setups)  # type: ignore[attr-defined]
+    hits = sum(np.linalg.norm(e[:2]) <= m.rcm_m / 3.0 for e, _, m, *_ in setups)  # type: ignore[attr-defined]
     assert not covered_at_least(int(hits), len(setups), CONFIDENCE), hits

@@ -114,6 +114,15 @@ class CalibrationMargins:
     wall_m: float
     cone_rad: float
 
+    @property
+    def lesion_m(self) -> float:
+        """The lesion's tightening [m]: the larger of the RCM and wall margins.
+
+        A lesion's wall can face any way; ``tests/test_uncertainty.py`` checks that this covers
+        its vertices, the farthest from p_RCM included.
+        """
+        return max(self.rcm_m, self.wall_m)
+
 
 @dataclass(frozen=True)
 class CalibrationUncertainty:

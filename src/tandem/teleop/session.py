@@ -482,7 +482,7 @@ def _lesion_fixtures(
         margin += t.cdm_error_mm * 1e-3
         m = calibration.margins(cfg.calibration.confidence)
         if m is not None:
-            margin += max(m.rcm_m, m.wall_m)
+            margin += m.lesion_m
     if t.reach_mm * 1e-3 <= margin:
         raise InvalidInputError(
             f"teleop.reach_mm ({t.reach_mm:g}) must exceed the tip's standoff from the "
