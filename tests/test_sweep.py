@@ -174,6 +174,7 @@ BAD = {
     "swept device": ('"devices.arm.kind" = ["ur_rtde"]', ["devices.arm.kind", "simulator"]),
     "empty list": ('"controller.kp" = []', ["controller.kp", "empty"]),
     "value twice": ('"controller.kp" = [0.5, 0.5]', ["controller.kp", "twice"]),
+    "value twice, as int and float": ('"controller.kp" = [1, 1.0]', ["controller.kp", "twice"]),
     "a constant": ('"controller.kp" = 0.5', ["controller.kp", "list of values"]),
     "range without high": ('"controller.kp" = {low = 0.5}', ["controller.kp", "high"]),
     "typo in a range": ('"controller.kp" = {low = 0.5, hgh = 1.0}', ["controller.kp", "hgh"]),
@@ -213,6 +214,21 @@ def test_bad_sweep_files_are_refused_naming_the_key(tmp_path, text, words):
         load_sweep(write(tmp_path, text))
     for word in words:
         assert word in str(e.value)
+
+
+def test_a_path_listed_twice_is_refused(tiny_csv):
+    """The same file twice (once relative, once absolute) ran as one path's trials, merged."""
+    f = write(tiny_csv.parent, f'paths = ["{tiny_csv.name}", "{tiny_csv}"]\n', "twice.toml")
+    with pytest.raises(SweepError, match="listed twice"):
+        load_sweep(f)
+
+
+def test_the_default_out_is_under_runs_without_a_second_sweep_prefix():
+    """runs/ is where make demo writes (and git ignores); sweep-small.toml gave sweep-sweep-small."""
+    from tandem.cli.sweep_cmd import default_out
+
+    assert default_out("sweep-small") == Path("runs/sweep-small")
+    assert default_out("noise") == Path("runs/sweep-noise")
 
 
 def test_bad_input_exits_2_before_anything_runs(tmp_path, tiny_csv, capsys):

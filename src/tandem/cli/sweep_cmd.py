@@ -78,7 +78,10 @@ def add_parser(sub: Any) -> None:
         "each imports tandem once, about 1 s, in parallel)",
     )
     p.add_argument(
-        "--out", metavar="DIR", help="the sweep directory (default: sweep-NAME, NAME the file's)"
+        "--out",
+        metavar="DIR",
+        help="the sweep directory (default: runs/sweep-NAME, NAME the file's, without a second "
+        "'sweep-')",
     )
     p.add_argument("--retry-failed", action="store_true", help="run failed trials again")
     p.add_argument("--dry-run", action="store_true", help="check the file, list trials, run none")
@@ -119,7 +122,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
             f"--workers {args.workers} has no effect with --backend serial (one trial after "
             "the other, in this process); use --backend process"
         )
-    out = Path(args.out) if args.out else Path(f"sweep-{sweep.name}")
+    out = Path(args.out) if args.out else default_out(sweep.name)
     if not args.dry_run:  # refused before the plan is printed, as every other bad input
         check_available(backend)
         ResultStore.check(out, sweep.source, [t.trial_id for t in sweep.trials])
@@ -273,3 +276,8 @@ def _exit_status(console: Console, outcome: SweepOutcome) -> int:
     if len(problems) > _SHOWN_PROBLEMS:
         console.print(f"... and {len(problems) - _SHOWN_PROBLEMS} more (see sweep.html)")
     return 1 if problems else 0
+
+
+def default_out(name: str) -> Path:
+    """``runs/sweep-NAME`` (``runs/NAME`` when the name already starts with ``sweep``)."""
+    return Path("runs") / (name if name.startswith("sweep") else f"sweep-{name}")

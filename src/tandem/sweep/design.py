@@ -87,6 +87,17 @@ class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
+def _same(value: Any) -> Any:
+    """``value`` with its numbers as floats (bools kept), for telling repeated values apart."""
+    if isinstance(value, bool) or not isinstance(value, int | float | list | dict):
+        return value
+    if isinstance(value, list):
+        return [_same(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _same(v) for k, v in value.items()}
+    return float(value)
+
+
 class Parameter(_Model):
     """One swept key: a list of ``values``, or a range ``low``..``high`` (random designs)."""
 
@@ -103,7 +114,8 @@ class Parameter(_Model):
                 raise ValueError("give a list of values or a range {low, high}, not both")
             if not self.values:
                 raise ValueError("the list of values is empty")
-            seen = [json.dumps(v, sort_keys=True, default=str) for v in self.values]
+            # 1 and 1.0 are the same setting (a float key reads both as 1.0): compared as numbers.
+            seen = [json.dumps(_same(v), sort_keys=True, default=str) for v in self.values]
             twice = sorted({s for s in seen if seen.count(s) > 1})
             if twice:
                 raise ValueError(f"the value {twice[0]} is listed twice")
@@ -429,6 +441,10 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
     base_raw["devices"] = {}  # the simulator's devices, whatever the base names
     base_raw["igtl"] = {**base_raw["igtl"], "port": None}
     paths = [_path(folder, p) for p in (file.paths or [base.run.path])]
+    resolved = [str(Path(where).resolve()) if where != name else name for name, where in paths]
+    twice = [paths[i][0] for i, r in enumerate(resolved) if r in resolved[:i]]
+    if twice:
+        raise SweepError(f"{label}: paths: {twice[0]!r} is listed twice (the same path)")
     keys = tuple(file.parameters)
     for key, param in file.parameters.items():  # each key and value on its own: a clear message
         for value in param.corners():
