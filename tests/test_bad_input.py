@@ -275,6 +275,27 @@ def test_row_03_a_segment_leaving_the_workspace_is_refused(tmp_path, capsys):
     assert "Mean Error" not in out and not (tmp_path / "o").exists()
 
 
+@pytest.mark.parametrize(
+    ("setting", "words"),
+    [
+        (["--cable-max-mm", "1"], "needs 2.71 mm of cable (see --cable-max-mm)"),
+        (["--set", "fixtures.wall_depth_mm=10"], "mm outside"),
+    ],
+)
+def test_row_03_a_built_in_path_outside_the_workspace_is_refused(tmp_path, capsys, setting, words):
+    """paper2 with 1 mm of cable, or a wall 10 mm deep: refused before anything moves.
+
+    Built-in paths were not checked: the run moved, into the wall (4 true violations) or until
+    the time limit; the same waypoints as a CSV file were refused.
+    """
+    code, out, err = cli(
+        capsys, "experiment", "--path", "paper2", *setting, "--out", tmp_path / "o"
+    )
+    assert code == 2
+    assert "outside the reachable workspace" in flat(err) and words in flat(err)
+    assert not (tmp_path / "o").exists()
+
+
 def test_row_03_exit_1_says_why(tmp_path, capsys):
     """A run that does not reach every waypoint exits 1 with a line saying which and why."""
     f = write_path(tmp_path / "short5.csv", 5)

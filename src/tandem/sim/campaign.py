@@ -65,9 +65,7 @@ def resolve_path(
     anything moves.
     """
     anatomy = scene if isinstance(scene, Anatomy) else scene.anatomy
-    if name_or_file in PAPER_PATHS:
-        return name_or_file, paper_path(name_or_file, cdm)
-    if name_or_file in WIDE_PATHS:
+    if name_or_file in PAPER_PATHS or name_or_file in WIDE_PATHS:  # in this workspace too
         points = paper_path(name_or_file, cdm)
         check_path(points, cdm, anatomy)
         return name_or_file, points
