@@ -651,3 +651,24 @@ def test_real_devices_hold_the_fixtures_tightened_as_the_simulator_holds_them(
         )
         radii.append(on_hardware[0])
     assert radii[0] > radii[1]  # a higher confidence tightens more
+
+
+def test_check_reads_a_pose_on_a_fixtures_edge_as_inside():
+    """A margin of -1e-12 (a pose placed on the edge, shown -0.000) is ok; -1 µm is OUTSIDE.
+
+    --check compared the margin with 0 exactly and exited 2 for a start the tool had placed
+    itself, while the run (which allows the start pose's tolerance) accepted it.
+    """
+    from tandem.fixtures import HalfSpace
+    from tandem.session import START_POSE_TOLERANCE, _margin_rows
+    from tandem.sim.scene import default_scene
+
+    scene = default_scene()
+    kin = scene.kinematics()
+    state = kin.state(np.append(np.asarray(scene.q_home)[:6], 0.002))
+    n = np.array([0.0, 0.0, 1.0])
+    for depth, expected in ((1e-12, "ok"), (10 * START_POSE_TOLERANCE, "OUTSIDE")):
+        wall = HalfSpace(state.p_tip + depth * n, n, name="edge")
+        rows: list[tuple[str, str, str]] = []
+        assert _margin_rows(rows, [wall], state, "fixture {}") is (expected == "ok")
+        assert rows[0][:2] == ("fixture edge", expected)

@@ -593,13 +593,17 @@ def _margin_rows(
     label: str,
     outside_note: str = "",
 ) -> bool:
-    """A ``--check`` row per fixture with named margins at ``state``; whether all are >= 0."""
+    """A ``--check`` row per fixture with named margins at ``state``; whether all hold.
+
+    A fixture holds as a run's start judges it: its margin at least ``-START_POSE_TOLERANCE``
+    (a pose the tool placed on a fixture's edge reads ``-0.000`` and holds).
+    """
     ok = True
     for f in fixtures:
         margins = f.named_margins(state)
         if not margins:
             continue
-        bad = {k: v for k, v in margins.items() if v < 0.0}
+        bad = not f.margin(state) >= -START_POSE_TOLERANCE
         shown = ", ".join(f"{k} {v:.3f}" for k, v in margins.items())
         rows.append(
             (
