@@ -1344,17 +1344,22 @@ def test_calibrated_is_judged_on_the_configuration_with_every_option(tmp_path, c
     assert "cable 6-8 mm" in flat(err)
 
 
-def test_report_does_not_overwrite_the_runs_it_reports(tmp_path, capsys):
+@pytest.mark.parametrize("name", ["meta.json", "ticks.csv", "waypoints.csv"])
+def test_report_does_not_overwrite_the_runs_it_reports(tmp_path, capsys, name):
+    """Any file of a reported run is an input, and is not overwritten.
+
+    Only the last file of each run was one: ticks.csv became the report with --force.
+    """
     path = write_path(tmp_path / "p.csv", 3)
     assert (
         cli(capsys, "experiment", "--path", path, "--out", tmp_path / "e", "--no-figures")[0] == 0
     )
     (run,) = (tmp_path / "e").glob("trial-*")
-    before = (run / "meta.json").read_bytes()
-    code, _, err = cli(capsys, "report", run, "--out", run / "meta.json", "--force")
+    before = (run / name).read_bytes()
+    code, _, err = cli(capsys, "report", tmp_path / "e", "--out", run / name, "--force")
     assert code == 2
-    assert f"--out {run / 'meta.json'} is an input of this command (run {run})" in flat(err)
-    assert (run / "meta.json").read_bytes() == before
+    assert f"--out {run / name} is an input of this command (run {run}, {name})" in flat(err)
+    assert (run / name).read_bytes() == before
 
 
 def test_compare_json_may_not_be_a_file_one_arm_reads(tmp_path, capsys):

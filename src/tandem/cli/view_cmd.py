@@ -73,7 +73,8 @@ def run_report_command(args: argparse.Namespace, console: Console) -> int:
     from tandem.report import write_report
 
     dirs = list(run_directories(args.runs))
-    reads = {f"run {d}": f for d in dirs for f in d.iterdir() if f.is_file()}
+    # Every file of every run reported (keyed by file: one key per run kept only its last file).
+    reads = {f"run {d}, {f.name}": f for d in dirs for f in d.iterdir() if f.is_file()}
     out = output_file(
         args.out or str(dirs[0].parent / "report.html"), "--out", force=args.force, reads=reads
     )
