@@ -504,6 +504,15 @@ def _damage(run: Path, kind: str) -> None:
         (run / "ticks.csv").write_text("")
     elif kind == "noticks":
         (run / "ticks.csv").unlink()
+    elif kind in ("noscene", "nopath", "nocdm"):
+        meta = json.loads((run / "meta.json").read_text())
+        if kind == "nocdm":
+            del meta["controller_calibration"]["cdm"]
+        else:
+            del meta[kind[2:]]
+        (run / "meta.json").write_text(json.dumps(meta))
+    elif kind == "hugefield":
+        (run / "waypoints.csv").write_text("x_mm,y_mm,z_mm\n" + "a" * 200_000 + "\n")
     else:
         (run / "waypoints.csv").unlink()
 
@@ -515,13 +524,21 @@ def _damage(run: Path, kind: str) -> None:
         ("zeroticks", "ticks.csv is empty: it has no header line"),
         ("noticks", "cannot read {run}/ticks.csv: No such file or directory"),
         ("nowp", "cannot read run waypoints {run}/waypoints.csv: No such file or directory"),
+        ("noscene", "{run}/meta.json is damaged: it has no 'scene'"),
+        ("nopath", "{run}/meta.json is damaged: it has no 'path'"),
+        ("nocdm", "{run}/meta.json is damaged: it has no 'controller_calibration.cdm'"),
+        ("hugefield", "waypoints.csv is not a CSV file of numbers: field larger than field"),
     ],
 )
 @pytest.mark.parametrize("command", ["view", "report"])
 def test_row_09_a_damaged_run_directory_is_a_clear_error(
     tmp_path, recorded_run, capsys, monkeypatch, command, kind, message
 ):
-    """Invalid meta.json, empty or missing ticks.csv, missing waypoints.csv: one line, exit 2."""
+    """Invalid or incomplete meta.json, bad ticks.csv or waypoints.csv: one line, exit 2.
+
+    A meta.json without a key the readers need, and a field over the csv module's limit, gave
+    tracebacks (KeyError, _csv.Error).
+    """
     import shutil
 
     run = tmp_path / f"{kind}_run"

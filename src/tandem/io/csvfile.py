@@ -25,7 +25,10 @@ def read_numeric_csv(
     """
     p = Path(path)
     text = read_text_file(p, what)
-    rows = list(csv.reader(text.splitlines()))
+    try:
+        rows = list(csv.reader(text.splitlines()))
+    except csv.Error as exc:  # e.g. a field over the csv module's 128 KiB limit: not such a file
+        raise InvalidInputError(f"{what} {p} is not a CSV file of numbers: {exc}") from None
     expected = ",".join(header)
     if not rows:
         raise InvalidInputError(f"{what} {p} is empty; expected the header {expected}")

@@ -452,6 +452,24 @@ def _read_json(path: Path) -> Any:
         ) from None
 
 
+#: What every run directory's meta.json records, and readers (report, view) use.
+_META_KEYS = (("path",), ("scene", "anatomy"), ("controller_calibration", "cdm"))
+
+
+def _check_meta(meta_file: Path, meta: dict[str, Any]) -> None:
+    """A damaged meta.json (a key the readers need missing) is a clear error, not a KeyError."""
+    for keys in _META_KEYS:
+        node: Any = meta
+        for depth, key in enumerate(keys):
+            if not isinstance(node, dict) or key not in node:
+                name = ".".join(keys[: depth + 1])
+                raise InvalidInputError(
+                    f"{meta_file} is damaged: it has no {name!r}, which every run directory's "
+                    "meta.json records"
+                )
+            node = node[key]
+
+
 @dataclass(frozen=True)
 class RunLog:
     """A run directory read back: ``meta``, ``waypoints_mm`` (N, 3) and ``ticks`` by column."""
@@ -490,10 +508,13 @@ class RunLog:
     def check_recorded(self, what: str, *, joints: bool = False) -> None:
         """Refuse a log with nothing to ``what`` (report, replay): no ticks at all.
 
+        Also one whose meta.json lacks what the readers use (the path, the scene, the CDM).
+
         A run always logs a closing tick, so an empty table is a damaged one. With ``joints``,
         also a log none of whose ticks recorded the joints (a run stopped before its first
         reading has only its closing tick: it can be reported, not replayed).
         """
+        _check_meta(self.directory / "meta.json", self.meta)
         if not len(self):
             raise InvalidInputError(f"{self.directory} has no ticks to {what}")
         if joints and not np.all(np.isfinite(self.q()), axis=1).any():
