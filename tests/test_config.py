@@ -672,3 +672,15 @@ def test_check_reads_a_pose_on_a_fixtures_edge_as_inside():
         rows: list[tuple[str, str, str]] = []
         assert _margin_rows(rows, [wall], state, "fixture {}") is (expected == "ok")
         assert rows[0][:2] == ("fixture edge", expected)
+
+
+def test_a_control_rate_too_fast_for_the_simulated_servo_is_refused_naming_the_rate():
+    """500 Hz in the simulator: run.rate_hz named with the simulator's highest rate (313 Hz).
+
+    It was refused as 'servo_lag must be in [0, 0.5)', a key the user never set.
+    """
+    with pytest.raises(ConfigError, match=r"run\.rate_hz = 500 .* at most 313 Hz in the simulator"):
+        load_config(SIM_TOML, ["run.rate_hz=500"])
+    assert load_config(SIM_TOML, ["run.rate_hz=300"]).run.rate_hz == 300
+    lab = load_config(LAB_TOML, ["devices.arm.series='e_series'", "run.rate_hz=500"])
+    assert lab.run.rate_hz == 500  # a real arm's lag is measured, not the simulator's

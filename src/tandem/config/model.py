@@ -7,6 +7,7 @@ deg, Hz, s); :mod:`tandem.config.build` converts to the SI settings of the libra
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Annotated, Literal
 
@@ -356,6 +357,19 @@ class RunConfig(Section):
                 f"most {MOST_WAIT_S['tracker_max_age_s']:g}): the supervisor would stop the run "
                 "as soon as it starts; a faster or less delayed tracker, or a longer age limit"
             )
+        if simulated:
+            from tandem.sim.devices import ArmSimParameters
+
+            arm = ArmSimParameters()
+            lag = arm.servo_lag_at(self.run.rate_hz)
+            if not lag < 0.5:
+                raise ValueError(
+                    f"run.rate_hz = {self.run.rate_hz:g} is too fast for the simulated arm: its "
+                    f"servo ({arm.velocity_time_constant_s * 1e3:g} ms time constant) would carry "
+                    f"{lag:.2f} of each period's motion into the next, and the controller plans "
+                    f"stably below 0.5; at most {math.floor(arm.highest_rate_hz()):g} Hz in the "
+                    "simulator"
+                )
         if not simulated:
             unused = _changed("faults", self.faults, FaultsSection()) + _changed(
                 "sim", self.sim, SimSection()

@@ -76,6 +76,19 @@ class ArmSimParameters:
     encoder_resolution_rad: float = 2.0 * np.pi / 2**20
     speed_limit_rad_s: float = np.pi
 
+    def servo_lag_at(self, rate_hz: float) -> float:
+        """The servo's lag ``c = τ(1 - e^(-dt/τ)) / dt`` at a control rate (as :attr:`SimulatedArm.servo_lag`)."""
+        tau, dt = self.velocity_time_constant_s, 1.0 / rate_hz
+        return tau * -math.expm1(-dt / tau) / dt
+
+    def highest_rate_hz(self) -> float:
+        """The fastest control rate whose lag stays below ½ (the controller's plan is stable)."""
+        low, high = 1.0, 1e6  # the lag grows with the rate
+        for _ in range(100):
+            mid = 0.5 * (low + high)
+            low, high = (mid, high) if self.servo_lag_at(mid) < 0.5 else (low, mid)
+        return low
+
 
 class SimulatedArm(_Faultable):
     """Joints follow commanded velocities (``speedJ`` semantics), re-sent every period."""
