@@ -443,3 +443,35 @@ def test_cdm_fit_refuses_repeated_or_metre_samples_and_warns_of_a_bad_fit():
     bad[3, 2] += 0.5  # one tip 500 mm off
     with pytest.warns(PoorFitWarning, match="CDM fit: RMS residual"):
         fit_cdm(cable, bad)
+
+
+def test_cdm_fit_refuses_a_tip_that_does_not_bend_and_warns_of_swapped_columns():
+    """A tip that does not move is refused; x and z swapped (the straight CDM along x) warns.
+
+    The first fitted with RMS 0 into a file every run refused; the second fitted silently.
+    """
+    cable, tips = cdm_samples(np.random.default_rng(6))
+    with pytest.raises(CalibrationInputError, match="the tip does not bend with the cable"):
+        fit_cdm(cable, np.tile([0.0, 0.0, 0.035], (cable.size, 1)))
+    with pytest.warns(PoorFitWarning, match="the x and z columns may be swapped"):
+        fit_cdm(cable, tips[:, ::-1])
+
+
+def test_a_cdm_sample_row_only_partly_nan_is_refused_naming_its_line(tmp_path):
+    """A tip not visible is nan in x, y and z (skipped); one nan among numbers is a bad row.
+
+    So is a nan cable. Both were skipped as 'tip not visible'.
+    """
+    cable, tips = cdm_samples(np.random.default_rng(6))
+    f = tmp_path / "s.csv"
+    write_samples_csv(f, cable, tips)
+    lines = f.read_text().splitlines()
+    for bad in ([lines[3].split(",")[0], "nan", "1.0", "35.0"], ["nan", "nan", "nan", "nan"]):
+        lines_bad = [*lines[:3], ",".join(bad), *lines[4:]]
+        f.write_text("\n".join(lines_bad) + "\n")
+        with pytest.raises(CalibrationInputError, match="line 4: some values are nan and others"):
+            read_samples_csv(f)
+    hidden = [*lines[:3], ",".join([lines[3].split(",")[0], "nan", "nan", "nan"]), *lines[4:]]
+    f.write_text("\n".join(hidden) + "\n")
+    with pytest.warns(SkippedRowsWarning):
+        assert read_samples_csv(f)[0].size == cable.size - 1

@@ -35,6 +35,8 @@ from tandem.kinematics.cdm import CDMForm, CDMModel, CDMParameters
 FloatArray = NDArray[np.float64]
 SAMPLES_HEADER = ("cable_mm", "x_mm", "y_mm", "z_mm")
 MIN_SAMPLES = 12
+#: The least sideways motion of the tip over the samples' cable range [m]: less is no bend.
+MIN_BEND_M = 5e-4
 #: A CDM whose every sampled tip lies this close to its base [m] was sampled in metres (the
 #: paper's CDM is 35 mm long).
 SHORTEST_CDM_M = 0.005
@@ -92,6 +94,15 @@ def read_samples_csv(path: str | Path) -> tuple[FloatArray, FloatArray]:
         raise CalibrationInputError(
             f"CDM sample file {path} line {lines[i]}: cable_mm must be >= 0 (the cable length "
             f"pulled from the straight CDM); got {data[i, 0]:g}{more}"
+        )
+    tip_nan = np.isnan(data[:, 1:])
+    partial = np.flatnonzero(tip_nan.any(axis=1) & ~tip_nan.all(axis=1) | np.isnan(data[:, 0]))
+    if partial.size:  # a tip not visible is nan in x, y and z, and its cable is known
+        i = int(partial[0])
+        raise CalibrationInputError(
+            f"CDM sample file {path} line {lines[i]}: some values are nan and others not (a tip "
+            f"not visible is nan in x_mm, y_mm and z_mm, with its cable_mm); got "
+            f"{','.join(format_number(v) for v in data[i])}"
         )
     ok = np.all(np.isfinite(data), axis=1)
     if (~ok).any():
@@ -240,6 +251,21 @@ def fit_cdm(
     if np.mean(np.cos(phi) * x + np.sin(phi) * y) < 0:
         phi += np.pi
     xb = np.cos(phi) * x + np.sin(phi) * y
+    if float(np.ptp(xb)) < MIN_BEND_M:
+        raise CalibrationInputError(
+            f"CDM fit: the tip does not bend with the cable: over {np.ptp(l) * 1e3:.3g} mm of "
+            f"cable it moves {np.ptp(xb) * 1e3:.3g} mm sideways (at least {MIN_BEND_M * 1e3:g} "
+            "mm expected); are these samples of the bending CDM, its tip marker tracked?"
+        )
+    first = int(np.argmin(l))
+    if z[first] <= abs(xb[first]):
+        warnings.warn(
+            f"CDM fit: at the shortest cable ({l[first] * 1e3:.3g} mm) the tip lies "
+            f"{abs(xb[first]) * 1e3:.3g} mm sideways and {z[first] * 1e3:.3g} mm along z: the "
+            "straight CDM points along its base's z axis, so the x and z columns may be swapped",
+            PoorFitWarning,
+            stacklevel=2,
+        )
     norm = float(l.max())
     fold = np.random.default_rng(seed).permutation(l.size) % folds
 
