@@ -684,3 +684,28 @@ def test_a_control_rate_too_fast_for_the_simulated_servo_is_refused_naming_the_r
     assert load_config(SIM_TOML, ["run.rate_hz=300"]).run.rate_hz == 300
     lab = load_config(LAB_TOML, ["devices.arm.series='e_series'", "run.rate_hz=500"])
     assert lab.run.rate_hz == 500  # a real arm's lag is measured, not the simulator's
+
+
+@pytest.mark.parametrize(
+    ("items", "named"),
+    [
+        (
+            ["calibration.handeye='x.json'"],
+            "calibration.handeye = 'x.json' set with calibration.source = 'truth'",
+        ),
+        (
+            ["calibration.confidence=0.6"],
+            "calibration.confidence = 0.6 set with calibration.source = 'truth'",
+        ),
+        (
+            ["calibration.source='simulated'", "calibration.entry_axis_ref=[0, 0, 1]"],
+            "calibration.entry_axis_ref = [0.0, 0.0, 1.0] set with calibration.source = 'simulated'",
+        ),
+    ],
+)
+def test_calibration_keys_the_source_does_not_read_are_refused(items, named):
+    """A hand-eye file that does not exist, with the truth source, passed --check silently."""
+    with pytest.raises(ConfigError) as info:
+        load_config(SIM_TOML, items)
+    assert named in str(info.value) and "would have no effect" in str(info.value)
+    assert load_config(SIM_TOML, ["calibration.source='simulated'", "calibration.seed=3"])

@@ -393,7 +393,39 @@ class RunConfig(Section):
                     "calibration.source = 'files' needs "
                     + ", ".join(f"calibration.{k}" for k in missing)
                 )
+        source = self.calibration.source
+        default = CalibrationSection()
+        unused = [
+            f"calibration.{k} = {_shown(getattr(self.calibration, k))!r}"
+            for k in _UNUSED_CALIBRATION[source]
+            if getattr(self.calibration, k) != getattr(default, k)
+        ]
+        if unused:
+            them = "it" if len(unused) == 1 else "them"
+            raise ValueError(
+                f"{', '.join(unused)} set with calibration.source = {source!r}, which does not use "
+                f"{them} ({_CALIBRATION_USES[source]}): {them} would have no effect; remove "
+                f"{them}, or set calibration.source"
+            )
         return self
+
+
+#: Per calibration source, the calibration keys it does not read.
+_UNUSED_CALIBRATION = {
+    "truth": ("handeye", "pivot", "entry_axis_ref", "cup_x_axis_ref", "seed", "confidence"),
+    "simulated": ("handeye", "pivot", "entry_axis_ref", "cup_x_axis_ref"),
+    "files": ("seed",),
+}
+_CALIBRATION_USES = {
+    "truth": "the simulator's own frames, with calibration.cdm",
+    "simulated": "simulated calibrations, with seed and confidence",
+    "files": "the files handeye, pivot and cdm, with the axes and confidence",
+}
+
+
+def _shown(value: object) -> object:
+    """A value as the configuration writes it (a vector as a list)."""
+    return list(value) if isinstance(value, tuple) else value
 
 
 def _changed(prefix: str, section: Section, default: Section) -> list[str]:
