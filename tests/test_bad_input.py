@@ -333,6 +333,31 @@ def test_row_04_an_output_file_is_checked_before_anything_runs(
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.parametrize("command", ["experiment", "run", "teleop", "compare"])
+def test_row_04_an_existing_json_file_is_not_replaced_without_force(
+    tmp_path, short3, capsys, command
+):
+    """--json over an existing file: refused before anything runs, as calibrate refuses it.
+
+    Every run command replaced it silently; --force replaces it (experiment, run here).
+    """
+    victim = tmp_path / "keep.json"
+    victim.write_text("keep")
+    argv = {
+        "experiment": ["experiment", "--path", short3, "--no-figures"],
+        "run": ["run", "--config", REPO / "examples" / "sim.toml", "--path", short3],
+        "teleop": ["teleop", "--input", "script:" + str(REPO / "examples" / "teleop-scrape.csv")],
+        "compare": ["compare", "--path", short3],
+    }[command]
+    code, out, err = cli(capsys, *argv, "--json", victim)
+    assert code == 2
+    assert f"--json {victim} exists already; give --json another file or --force" in flat(err)
+    assert victim.read_text() == "keep" and "waypoints" not in out
+    if command in ("experiment", "run"):
+        assert cli(capsys, *argv, "--json", victim, "--force")[0] == 0
+        assert json.loads(victim.read_text())
+
+
 # --- 5 ------------------------------------------------------------------------------------------
 
 

@@ -73,6 +73,17 @@ def non_negative_int(text: str) -> int:
     return value
 
 
+def add_json_option(p: argparse.ArgumentParser, what: str) -> None:
+    """``--json FILE`` (``what`` says what it holds) and the ``--force`` that lets it replace a file."""
+    p.add_argument("--json", dest="json_file", metavar="FILE", help=what)
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="overwrite the --json file if it exists already (default: refuse before anything "
+        "runs; an --out directory is never overwritten)",
+    )
+
+
 def add_run_options(p: argparse.ArgumentParser, *, follows_paths: bool = True) -> None:
     """The options every run command takes (each is a config key; ``--set`` reaches any key).
 

@@ -14,6 +14,7 @@ from rich.table import Table
 
 from tandem.analysis.table import TABLE_I_ROWS, upper_bound_test
 from tandem.cli.common import (
+    add_json_option,
     add_run_options,
     config_reads,
     non_negative_int,
@@ -70,7 +71,7 @@ def add_parser(sub: Any) -> None:
         "--b", action="append", default=None, metavar="KEY=VALUE", help="a setting of arm B"
     )
     cp.add_argument("--out", help="a new directory for both arms' run directories and the page")
-    cp.add_argument("--json", dest="json_file", help="write both arms' results as JSON")
+    add_json_option(cp, "write both arms' results as JSON")
     add_run_options(cp)
 
 
@@ -184,7 +185,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     reads = {"--path": args.path}
     for k, cfg in configs.items():
         reads.update({f"{name} (arm {k})": f for name, f in config_reads(args.config, cfg).items()})
-    json_file = output_file(args.json_file, "--json", reads=reads)
+    json_file = output_file(args.json_file, "--json", force=args.force, reads=reads)
     out_dir = output_dir(args.out, "--out")  # created once nothing more can be refused
     wall0 = time.perf_counter()
     for k, cfg in configs.items():

@@ -16,6 +16,7 @@ from rich.table import Table
 
 from tandem.analysis.table import TABLE_I_ROWS, upper_bound_test
 from tandem.cli.common import (
+    add_json_option,
     add_run_options,
     add_view_address,
     config_reads,
@@ -70,7 +71,7 @@ def add_parser(sub: Any) -> None:
     ex.add_argument(
         "--out", help="a new directory for one run directory per trial, results.json and the report"
     )
-    ex.add_argument("--json", dest="json_file", help="write the results as JSON to this file")
+    add_json_option(ex, "write the results as JSON to this file")
     ex.add_argument(
         "--no-figures", action="store_true", help="do not write the report and its PNG figures"
     )
@@ -243,7 +244,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     )
     # Everything that can be refused is checked before --out is created (nothing is written).
     reads = {"--path": args.path, **config_reads(args.config, cfg)}
-    json_file = output_file(args.json_file, "--json", reads=reads)
+    json_file = output_file(args.json_file, "--json", force=args.force, reads=reads)
     if args.view:
         from tandem.viz.viewer import check_bindable
 

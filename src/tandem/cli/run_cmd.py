@@ -11,6 +11,7 @@ from rich.table import Table
 
 from tandem.cli.common import (
     add_igtl_options,
+    add_json_option,
     add_run_options,
     config_reads,
     exit_status,
@@ -46,10 +47,9 @@ def add_parser(sub: Any) -> None:
         "against the current pose, print a table; moves nothing",
     )
     rn.add_argument("--out", help="a new directory for the run directory (meta, waypoints, ticks)")
-    rn.add_argument(
-        "--json",
-        dest="json_file",
-        help="write a summary (status, stop_reason, waypoints, violations, errors) to this file; "
+    add_json_option(
+        rn,
+        "write a summary (status, stop_reason, waypoints, violations, errors) to this file; "
         "written however a started run ends; a refusal before anything moves (exit 2) writes "
         "nothing",
     )
@@ -71,6 +71,7 @@ def run_run_command(args: argparse.Namespace, console: Console) -> int:
         given = {
             "--out": args.out,
             "--json": args.json_file,
+            "--force": args.force or None,
             "--igtl": args.igtl,
             "--igtl-host": args.igtl_host,
         }
@@ -83,7 +84,9 @@ def run_run_command(args: argparse.Namespace, console: Console) -> int:
             )
     cfg = load_config(args.config, _overrides(args))
     refuse_host_without_port(args, cfg)
-    json_file = output_file(args.json_file, "--json", reads=config_reads(args.config, cfg))
+    json_file = output_file(
+        args.json_file, "--json", force=args.force, reads=config_reads(args.config, cfg)
+    )
     existed = args.out is not None and Path(args.out).exists()
     out_dir = None if args.check else output_dir(args.out, "--out")
     with signals.catching():

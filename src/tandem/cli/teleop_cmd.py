@@ -13,6 +13,7 @@ from rich.table import Table
 
 from tandem.cli.common import (
     add_igtl_options,
+    add_json_option,
     add_run_options,
     add_view_address,
     config_reads,
@@ -57,10 +58,9 @@ def add_parser(sub: Any) -> None:
         "lesion_transform_mm and teleop.lesion_lps for CT coordinates) or synthetic[:SEED]",
     )
     tp.add_argument("--out", help="a new directory for the run directory (meta, ticks, lesion)")
-    tp.add_argument(
-        "--json",
-        dest="json_file",
-        help="write the summary (status, stop_reason, violations, lesion penetration and "
+    add_json_option(
+        tp,
+        "write the summary (status, stop_reason, violations, lesion penetration and "
         "contact, velocity tracking, guidance force, coverage); written however a started run "
         "ends; a refusal before anything moves (exit 2) writes nothing",
     )
@@ -127,7 +127,7 @@ def run_teleop_command(args: argparse.Namespace, console: Console) -> int:
         )
     kind, script = parse_input_spec(args.input)
     reads = {"--input": script, **config_reads(args.config, cfg)}
-    json_file = output_file(args.json_file, "--json", reads=reads)
+    json_file = output_file(args.json_file, "--json", force=args.force, reads=reads)
     view = args.view or kind is InputKind.BROWSER
     host, view_port = view_address(args, view)
     if view:
