@@ -475,3 +475,26 @@ def test_a_cdm_sample_row_only_partly_nan_is_refused_naming_its_line(tmp_path):
     f.write_text("\n".join(hidden) + "\n")
     with pytest.warns(SkippedRowsWarning):
         assert read_samples_csv(f)[0].size == cable.size - 1
+
+
+def test_a_pivot_from_poses_tilted_too_little_is_warned_about(scene, tmp_path, capsys):
+    """Poses within 1° of each other: the pivot point is known to millimetres only; warned.
+
+    It fitted with RMS 0.5 mm and no word, 6.6 mm off the truth; a run then needed 23.8 mm of
+    the 2 mm RCM radius. The simulated calibration's poses (30° of spread) give no warning.
+    """
+    from tandem.sim.calibration_data import CalibrationDataParameters
+
+    narrow = pivot_poses(
+        scene, np.random.default_rng(3), CalibrationDataParameters(pivot_spread_rad=np.deg2rad(1.0))
+    )
+    f = tmp_path / "narrow.csv"
+    write_poses_csv(f, narrow)
+    code = main(["calibrate", "pivot", "--poses", str(f)])
+    assert code == 0  # a warning, not a refusal: the data are what they are
+    err = " ".join(capsys.readouterr().err.split())
+    assert "the pivot point is poorly determined, 1σ" in err and "wider cone" in err
+    wide = tmp_path / "wide.csv"
+    write_poses_csv(wide, pivot_poses(scene, np.random.default_rng(3)))
+    assert main(["calibrate", "pivot", "--poses", str(wide)]) == 0
+    assert "poorly determined" not in capsys.readouterr().err

@@ -30,6 +30,9 @@ MIN_SPHERE_POSES = 4
 #: An RMS residual above this [m] means a bad fit (a seated 5 mm ball on a tracker of ~0.25 mm
 #: RMS noise fits within a few tenths of a millimetre): it is reported with a warning.
 RMS_WARNING_M = 0.001
+#: A pivot point whose standard uncertainty (its worst direction) exceeds this is warned about
+#: [m]: twice a well-tilted calibration's (0.2-0.3 mm in the simulator, 22-28° of tilt).
+PIVOT_SD_WARNING_M = 0.0005
 #: Relative (and, for a zero matrix, absolute) floor of the smallest singular value.
 _RANK_TOLERANCE = 1e-9
 _NOT_CONSTRAINED = (
@@ -218,3 +221,27 @@ def pivot_calibration(
             stacklevel=2,
         )
     return PivotResult(pivot, tip, rms, res, inliers, method)
+
+
+def warn_if_ill_conditioned(T_tracker_tool: FloatArray, covariance_m2: FloatArray) -> float:
+    """Warn when the pivot point is poorly determined (the tool tilted too little); its 1σ [m].
+
+    ``covariance_m2``: the pivot point's (3, 3) covariance
+    (:func:`tandem.calibration.uncertainty.pivot_covariance`); the fixtures are tightened by it,
+    so a pivot known to millimetres leaves no RCM.
+    """
+    sd = float(np.sqrt(max(float(np.linalg.eigvalsh(covariance_m2).max()), 0.0)))
+    if sd > PIVOT_SD_WARNING_M:
+        T = np.asarray(T_tracker_tool, dtype=np.float64)
+        z = T[np.all(np.isfinite(T.reshape(len(T), -1)), axis=1)][:, :3, 2]
+        mean = z.mean(axis=0)
+        tilt = float(np.degrees(np.arccos(np.clip(z @ (mean / np.linalg.norm(mean)), -1, 1))).max())
+        warnings.warn(
+            f"pivot calibration: the pivot point is poorly determined, 1σ {sd * 1e3:.3g} mm in its "
+            f"worst direction (above {PIVOT_SD_WARNING_M * 1e3:g} mm): the tool was tilted at most "
+            f"{tilt:.3g}° from its mean; pivot it over a wider cone (20° or more), or the fixtures "
+            "tightened by this uncertainty leave little or no RCM",
+            PoorFitWarning,
+            stacklevel=2,
+        )
+    return sd

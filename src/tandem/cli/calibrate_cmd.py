@@ -184,6 +184,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         read_poses_csv,
     )
     from tandem.calibration.cdm_fit import read_samples_csv
+    from tandem.calibration.pivot import warn_if_ill_conditioned
     from tandem.calibration.uncertainty import handeye_covariance, pivot_covariance
 
     if args.what == "simulate":
@@ -216,6 +217,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         T, visible = read_poses_csv(args.poses)
         r = pivot_calibration(T, pivot_method)
         cov = pivot_covariance(T[visible][r.inliers], r.tip_offset, r.pivot_point)
+        sd = warn_if_ill_conditioned(T[visible][r.inliers], cov)
         record = {
             "pivot_point_mm": (r.pivot_point * 1e3).tolist(),
             "tip_offset_mm": (r.tip_offset * 1e3).tolist(),
@@ -231,6 +233,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
                 ("pivot point (mm)", ", ".join(f"{v:.3f}" for v in record["pivot_point_mm"])),
                 ("tip offset (mm)", ", ".join(f"{v:.3f}" for v in record["tip_offset_mm"])),
                 ("RMS residual (mm)", f"{record['rms_mm']:.3f}"),
+                ("pivot point 1σ, worst direction (mm)", f"{sd * 1e3:.3f}"),
             ],
         )
     elif args.what == "handeye":
