@@ -1299,6 +1299,8 @@ def test_calibrated_is_refused_with_a_configuration_of_calibration_files(tmp_pat
         ("sim.tracker.noise_rms_mm=0.00035", "probably a noise in metres given as mm"),
         ("sim.calibration.tracker_noise_mm=0.00035", "probably a noise in metres given as mm"),
         ("controller.tracker_noise_mm=0.00035", "probably a noise in metres given as mm"),
+        ("controller.waypoint_tolerance_mm=0.001", "probably a tolerance in metres given as mm"),
+        ("fixtures.axis_tolerance_deg=0.21", "probably an angle in radians given as degrees"),
     ],
 )
 def test_likely_unit_mistakes_and_malformed_vectors_are_refused(tmp_path, capsys, item, message):

@@ -110,7 +110,9 @@ class ControllerSection(Section):
         description="path gain; the tip speed limit binds unless kp x tolerance < speed x period",
     )
     kd: float = Field(0.2, ge=0, le=2, description="path damping gain, on the change of dx a tick")
-    waypoint_tolerance_mm: float = Field(1.0, gt=0, le=10)
+    waypoint_tolerance_mm: Annotated[
+        float, _at_least(0.01, "mm", "a tolerance in metres given as mm")
+    ] = Field(1.0, le=10)
     solver: Literal["daqp", "quadprog"] = "daqp"
     on_tracker_loss: Literal["hold", "model"] = "hold"
 
@@ -122,7 +124,9 @@ class FixturesSection(Section):
         float, _at_least(0.1, "mm", "a radius in metres given as mm (no tracker holds 0.1 mm)")
     ] = Field(2.0, le=20)
     rcm_planes: int = Field(16, ge=3, le=64)
-    axis_tolerance_deg: float = Field(12.0, gt=0, lt=90)
+    axis_tolerance_deg: Annotated[
+        float, _at_least(0.5, "deg", "an angle in radians given as degrees")
+    ] = Field(12.0, lt=90)
     wall_depth_mm: float = Field(2.0, ge=0, le=50)
     cable_min_mm: float = Field(0.0, ge=0)
     cable_max_mm: Annotated[float, _at_least(0.1, "mm", "a length in metres given as mm")] = 5.0
