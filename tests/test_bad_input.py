@@ -1001,7 +1001,9 @@ def test_row_26_the_sphere_fit_needs_four_poses(tmp_path, pivot_T, capsys):
     )
     assert out == ""
     code, out, err = cli(capsys, "calibrate", "pivot", "--poses", f, "--method", "aos")
-    assert code == 0 and "warning" not in err
+    assert code == 0 and "bad fit" not in err
+    # Three poses determine the pivot, poorly: the warning says so (1σ of millimetres).
+    assert "the pivot point is poorly determined" in flat(err)
 
 
 def test_row_26_a_bad_fit_is_warned_about(tmp_path, pivot_T, capsys):
@@ -1311,6 +1313,26 @@ def test_likely_unit_mistakes_and_malformed_vectors_are_refused(tmp_path, capsys
     assert code == 2
     assert message in flat(err)
     assert "warning" not in err and "waypoints" not in out
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (
+            ["experiment", "--set", "igtl.port=18944"],
+            "--set igtl.port=18944: it would have no effect",
+        ),
+        (["experiment", "--set", "teleop.margin_mm=1"], "--set teleop.margin_mm=1: it would have"),
+        (
+            ["compare", "--b", "teleop.margin_mm=1"],
+            "--b teleop.margin_mm=1: it would have no effect",
+        ),
+    ],
+)
+def test_experiment_settings_without_effect_are_refused(tmp_path, capsys, argv, message):
+    """igtl.* and teleop.* on an experiment were accepted and ignored (a sweep refused them)."""
+    code, out, err = cli(capsys, *argv, "--path", write_path(tmp_path / "p.csv"))
+    assert code == 2 and message in flat(err) and "waypoints" not in out
 
 
 def test_a_noiseless_simulated_tracker_is_allowed():

@@ -137,6 +137,24 @@ def add_run_options(p: argparse.ArgumentParser, *, follows_paths: bool = True) -
 OptionItem = tuple[str, str]
 
 
+#: Configuration tables a simulated experiment (``experiment``, ``compare``) does not read.
+EXPERIMENT_UNUSED = {
+    "igtl": "experiments do not stream to 3D Slicer (tandem run and teleop do)",
+    "teleop": "experiments follow paths (tandem teleop reads it)",
+}
+
+
+def refuse_unused_sets(
+    items: Sequence[str], unused: Mapping[str, str], flag: str = "--set"
+) -> None:
+    """Refuse a ``--set`` of a table the command does not read (it would have no effect)."""
+    for item in items:
+        key = item.split("=", 1)[0].strip()
+        table = key.split(".", 1)[0]
+        if table in unused:
+            raise InvalidInputError(f"{flag} {item}: it would have no effect: {unused[table]}")
+
+
 def run_overrides(args: argparse.Namespace, extra: Sequence[OptionItem] = ()) -> list[str]:
     """The ``--set`` items the run options (and ``extra``) stand for, then the user's own.
 

@@ -14,6 +14,7 @@ from rich.table import Table
 
 from tandem.analysis.table import TABLE_I_ROWS, upper_bound_test
 from tandem.cli.common import (
+    EXPERIMENT_UNUSED,
     add_json_option,
     add_run_options,
     config_reads,
@@ -23,6 +24,7 @@ from tandem.cli.common import (
     path_help,
     path_seed_items,
     refuse_conflicting,
+    refuse_unused_sets,
     run_overrides,
     set_keys,
 )
@@ -151,6 +153,9 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     arms = {"A": args.a or DEFAULT_A, "B": args.b or DEFAULT_B}
     if arms["A"] == arms["B"]:
         raise InvalidInputError(f"--a and --b are the same settings ({_label(arms['A'])})")
+    refuse_unused_sets(args.set, EXPERIMENT_UNUSED)
+    for name, items in arms.items():
+        refuse_unused_sets(items, EXPERIMENT_UNUSED, f"--{name.lower()}")
     common = run_overrides(args)
     refuse_conflicting([*path_seed_items(args), *((f"--set {s}", s) for s in args.set)])
     _refuse_conflicts(args, common, arms)

@@ -16,6 +16,7 @@ from rich.table import Table
 
 from tandem.analysis.table import TABLE_I_ROWS, upper_bound_test
 from tandem.cli.common import (
+    EXPERIMENT_UNUSED,
     add_json_option,
     add_run_options,
     add_view_address,
@@ -26,6 +27,7 @@ from tandem.cli.common import (
     path_help,
     path_seed_items,
     refuse_conflicting,
+    refuse_unused_sets,
     run_overrides,
     set_keys,
     view_address,
@@ -216,6 +218,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     _check_arguments(args)
     host, view_port = view_address(args, args.view)
     calibrated = [("--calibrated", "calibration.source='simulated'")] if args.calibrated else []
+    refuse_unused_sets(args.set, EXPERIMENT_UNUSED)
     overrides = run_overrides(args, calibrated)
     if args.calibrated and args.config is not None:  # the source without --calibrated
         source = load_config(args.config, overrides[len(calibrated) :]).calibration.source
