@@ -358,6 +358,24 @@ def test_row_04_an_existing_json_file_is_not_replaced_without_force(
         assert json.loads(victim.read_text())
 
 
+@pytest.mark.parametrize("command", ["experiment", "run"])
+def test_row_04_a_json_file_inside_out_is_refused(tmp_path, short3, capsys, command):
+    """--json OUT/results.json: refused naming both, before --out is made.
+
+    It said 'the folder OUT does not exist' (--out would create it) and would have collided
+    with the command's own results.json there.
+    """
+    argv = {
+        "experiment": ["experiment", "--path", short3, "--no-figures"],
+        "run": ["run", "--config", REPO / "examples" / "sim.toml", "--path", short3],
+    }[command]
+    out = tmp_path / "od"
+    code, _, err = cli(capsys, *argv, "--out", out, "--json", out / "results.json")
+    assert code == 2
+    assert f"--json {out / 'results.json'} lies inside --out {out}" in flat(err)
+    assert not out.exists()
+
+
 # --- 5 ------------------------------------------------------------------------------------------
 
 

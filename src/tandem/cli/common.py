@@ -214,19 +214,27 @@ def output_file(
     *,
     force: bool | None = None,
     reads: Mapping[str, str | Path | None] | None = None,
+    outside: Mapping[str, str | None] | None = None,
 ) -> Path | None:
     """A file the command will write: its folder must exist and it must not be a folder.
 
     With ``force=False`` an existing file is refused (the command has a ``--force`` to replace
     it: a calibration result or a report is not overwritten by mistake); ``None`` replaces it.
     ``reads``: what the command reads, by the option or key that names it; the output may be
-    none of them, ``--force`` or not (it would replace its own input).
+    none of them, ``--force`` or not (it would replace its own input). ``outside``: the new
+    directories the command fills (``--out``), which the file may not lie in.
     """
     if value is None:
         return None
     p = Path(value)
     if p.is_dir():
         raise InvalidInputError(f"{flag} {value}: is a directory; give a file name")
+    for option, folder in (outside or {}).items():
+        if folder is not None and p.resolve().is_relative_to(Path(folder).resolve()):
+            raise InvalidInputError(
+                f"{flag} {value} lies inside {option} {folder}, a new directory the command "
+                f"fills with its own files: give {flag} a file elsewhere"
+            )
     for source, read in (reads or {}).items():
         if read is not None and _same_file(p, Path(read)):
             raise InvalidInputError(

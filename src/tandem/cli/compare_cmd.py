@@ -190,7 +190,9 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     reads = {"--path": args.path}
     for k, cfg in configs.items():
         reads.update({f"{name} (arm {k})": f for name, f in config_reads(args.config, cfg).items()})
-    json_file = output_file(args.json_file, "--json", force=args.force, reads=reads)
+    json_file = output_file(
+        args.json_file, "--json", force=args.force, reads=reads, outside={"--out": args.out}
+    )
     out_dir = output_dir(args.out, "--out")  # created once nothing more can be refused
     wall0 = time.perf_counter()
     for k, cfg in configs.items():

@@ -247,7 +247,9 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     )
     # Everything that can be refused is checked before --out is created (nothing is written).
     reads = {"--path": args.path, **config_reads(args.config, cfg)}
-    json_file = output_file(args.json_file, "--json", force=args.force, reads=reads)
+    json_file = output_file(
+        args.json_file, "--json", force=args.force, reads=reads, outside={"--out": args.out}
+    )
     if args.view:
         from tandem.viz.viewer import check_bindable
 

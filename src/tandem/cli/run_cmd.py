@@ -85,7 +85,11 @@ def run_run_command(args: argparse.Namespace, console: Console) -> int:
     cfg = load_config(args.config, _overrides(args))
     refuse_host_without_port(args, cfg)
     json_file = output_file(
-        args.json_file, "--json", force=args.force, reads=config_reads(args.config, cfg)
+        args.json_file,
+        "--json",
+        force=args.force,
+        reads=config_reads(args.config, cfg),
+        outside={"--out": args.out},
     )
     existed = args.out is not None and Path(args.out).exists()
     out_dir = None if args.check else output_dir(args.out, "--out")

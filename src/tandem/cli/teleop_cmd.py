@@ -127,7 +127,9 @@ def run_teleop_command(args: argparse.Namespace, console: Console) -> int:
         )
     kind, script = parse_input_spec(args.input)
     reads = {"--input": script, **config_reads(args.config, cfg)}
-    json_file = output_file(args.json_file, "--json", force=args.force, reads=reads)
+    json_file = output_file(
+        args.json_file, "--json", force=args.force, reads=reads, outside={"--out": args.out}
+    )
     view = args.view or kind is InputKind.BROWSER
     host, view_port = view_address(args, view)
     if view:
