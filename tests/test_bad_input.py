@@ -279,11 +279,11 @@ def test_row_03_a_segment_leaving_the_workspace_is_refused(tmp_path, capsys):
     ("setting", "words"),
     [
         (["--cable-max-mm", "1"], "needs 2.71 mm of cable (see --cable-max-mm)"),
-        (["--set", "fixtures.wall_depth_mm=10"], "mm outside"),
+        (["--set", "fixtures.wall_depth_mm=9.5"], "mm outside"),
     ],
 )
 def test_row_03_a_built_in_path_outside_the_workspace_is_refused(tmp_path, capsys, setting, words):
-    """paper2 with 1 mm of cable, or a wall 10 mm deep: refused before anything moves.
+    """paper2 with 1 mm of cable, or a wall 9.5 mm deep: refused before anything moves.
 
     Built-in paths were not checked: the run moved, into the wall (4 true violations) or until
     the time limit; the same waypoints as a CSV file were refused.
@@ -1321,6 +1321,7 @@ def test_calibrated_is_refused_with_a_configuration_of_calibration_files(tmp_pat
         ("controller.tracker_noise_mm=0.00035", "probably a noise in metres given as mm"),
         ("controller.waypoint_tolerance_mm=0.001", "probably a tolerance in metres given as mm"),
         ("fixtures.axis_tolerance_deg=0.21", "probably an angle in radians given as degrees"),
+        ("fixtures.wall_depth_mm=12", "fixtures.wall_depth_mm = 12: Input should be less than 10"),
     ],
 )
 def test_likely_unit_mistakes_and_malformed_vectors_are_refused(tmp_path, capsys, item, message):

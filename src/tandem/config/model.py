@@ -13,6 +13,7 @@ from typing import Annotated, Literal
 
 from pydantic import AfterValidator, BeforeValidator, Field, model_validator
 
+from tandem.anatomy import Anatomy
 from tandem.config.devices import DevicesSection, Section
 from tandem.runtime.limits import MOST_WAIT_S
 
@@ -127,7 +128,12 @@ class FixturesSection(Section):
     axis_tolerance_deg: Annotated[
         float, _at_least(0.5, "deg", "an angle in radians given as degrees")
     ] = Field(12.0, lt=90)
-    wall_depth_mm: float = Field(2.0, ge=0, le=50)
+    wall_depth_mm: float = Field(
+        2.0,
+        ge=0,
+        lt=Anatomy().base_sphere_m * 1e3,
+        description="below the CDM base's reach past the hole (its sphere's radius, 10 mm)",
+    )
     cable_min_mm: float = Field(0.0, ge=0)
     cable_max_mm: Annotated[float, _at_least(0.1, "mm", "a length in metres given as mm")] = 5.0
     cable_speed_mm_s: SpeedMMs = Field(1.0, le=50)
