@@ -709,3 +709,14 @@ def test_calibration_keys_the_source_does_not_read_are_refused(items, named):
         load_config(SIM_TOML, items)
     assert named in str(info.value) and "would have no effect" in str(info.value)
     assert load_config(SIM_TOML, ["calibration.source='simulated'", "calibration.seed=3"])
+
+
+def test_a_step_resolution_too_fine_for_the_speeds_is_refused():
+    """64 parts of 1 µm check 0.064 mm a period: refused with a 20 mm/s teleop, named.
+
+    A teleop at 20 mm/s (0.16 mm a period) was stopped at once. At 2 mm/s it is enough.
+    """
+    items = ["supervisor.step_resolution_mm=0.001"]
+    with pytest.raises(ConfigError, match=r"step_resolution_mm = 0\.001 checks steps of at most"):
+        load_config(SIM_TOML, [*items, "teleop.max_speed_mm_s=20"])
+    assert load_config(SIM_TOML, items).supervisor.step_resolution_mm == 0.001

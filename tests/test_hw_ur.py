@@ -57,6 +57,7 @@ class FakeControl:
         self.wait_called_s: list[float] = []  # host monotonic time when waitPeriod was entered
         self.watchdog_hz: float | None = None
         self.kicked_s = 0.0
+        self.enforce_watchdog = False  # trip on a late kick (only where a test stalls on purpose)
 
     def _call(self, name: str) -> None:
         self.robot.calls.append(name)
@@ -88,7 +89,8 @@ class FakeControl:
         """As the control script: no kick for 1 / min_frequency s has stopped the control."""
         self._call("kickWatchdog")
         now = time.monotonic()
-        if self.watchdog_hz is not None and now - self.kicked_s > 1.0 / self.watchdog_hz:
+        late = self.watchdog_hz is not None and now - self.kicked_s > 1.0 / self.watchdog_hz
+        if late and self.enforce_watchdog:
             self.robot.script_running, self.robot.qd = False, np.zeros(6)
         self.kicked_s = now
         return True
@@ -715,14 +717,16 @@ def test_a_stalled_host_trips_the_watchdog_and_the_next_command_fails(robot: Rob
 
     The control script stopped the arm; without the watchdog the late command is taken.
     """
-    arm, _ = make_arm(robot)
+    arm, control = make_arm(robot)
+    control.enforce_watchdog = True
     arm.command_velocity(np.full(6, 0.01))
     time.sleep(0.1)
     with pytest.raises(DeviceError) as info:
         arm.command_velocity(np.full(6, 0.01))
     assert info.value.fault is DeviceFault.COMMAND_REJECTED
     assert np.array_equal(robot.qd, np.zeros(6))
-    off, _ = make_arm(Robot(), watchdog_hz=None)
+    off, off_control = make_arm(Robot(), watchdog_hz=0)
+    off_control.enforce_watchdog = True
     off.command_velocity(np.full(6, 0.01))
     time.sleep(0.1)
     off.command_velocity(np.full(6, 0.01))  # no watchdog: the late command is taken
@@ -733,3 +737,7 @@ def test_a_watchdog_slower_than_half_the_rate_is_refused() -> None:
     with pytest.raises(InvalidInputError, match=r"watchdog_hz must be in \(0, 62.5\]"):
         URSettings(host="ur5.test", watchdog_hz=100.0)
     assert URSettings(host="ur5.test", series=URSeries.E_SERIES, watchdog_hz=100.0).watchdog_hz
+    # The default: 20 Hz, or half a rate below 40 Hz (a slow loop is not refused for it).
+    assert URSettings(host="ur5.test").watchdog_rate_hz == 20.0
+    assert URSettings(host="ur5.test", frequency_hz=30.0).watchdog_rate_hz == 15.0
+    assert URSettings(host="ur5.test", watchdog_hz=0).watchdog_rate_hz is None

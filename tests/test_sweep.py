@@ -216,6 +216,21 @@ def test_bad_sweep_files_are_refused_naming_the_key(tmp_path, text, words):
         assert word in str(e.value)
 
 
+def test_a_sweep_may_cross_the_calibration_source_with_a_key_one_source_reads(tmp_path, tiny_csv):
+    """A sweep may cross calibration.source with calibration.confidence.
+
+    The confidence matters only with a simulated calibration; one configuration that sets it
+    with the truth source is refused, but a sweep's trials may differ in both.
+    """
+    f = write(
+        tmp_path,
+        f'paths = ["{tiny_csv}"]\n[parameters]\n"calibration.source" = ["truth", "simulated"]\n'
+        '"calibration.confidence" = [0.99, 0.999]\n',
+        "cross.toml",
+    )
+    assert len(load_sweep(f).trials) == 4
+
+
 def test_a_path_listed_twice_is_refused(tiny_csv):
     """The same file twice (once relative, once absolute) ran as one path's trials, merged."""
     f = write(tiny_csv.parent, f'paths = ["{tiny_csv.name}", "{tiny_csv}"]\n', "twice.toml")
@@ -303,7 +318,7 @@ def three(tmp_path_factory, tiny_csv):
 paths = ["{tiny_csv}"]
 seeds = [0]
 [parameters]
-"fixtures.wall_depth_mm" = [2.0, 3.0, 40.0]   # 40 mm: every waypoint is out of reach
+"fixtures.wall_depth_mm" = [2.0, 3.0, 9.5]   # 9.5 mm: every waypoint is out of reach
 """,
     )
     out = folder / "out"
@@ -314,7 +329,7 @@ seeds = [0]
 def test_a_failing_trial_is_recorded_and_the_others_complete(three):
     """The failure is a record with its error; the sweep goes on; exit status 1 names the trial."""
     assert three["code"] == 1
-    bad = next(t for t in three["sweep"].trials if t.parameters["fixtures.wall_depth_mm"] == 40.0)
+    bad = next(t for t in three["sweep"].trials if t.parameters["fixtures.wall_depth_mm"] == 9.5)
     assert f"failed: {bad.trial_id}" in three["text"]
     records = {
         t.trial_id: json.loads((three["out"] / "trials" / f"{t.trial_id}.json").read_text())

@@ -64,11 +64,11 @@ class URArmConfig(Section):
     frequency_hz: float | None = Field(None, gt=0, le=500)
     acceleration_rad_s2: float = Field(0.5, gt=0, le=40)
     model: Literal["ur5", "ur5e", "ur10"] = "ur5"
-    watchdog_hz: float = Field(
-        20.0,
+    watchdog_hz: float | None = Field(
+        None,
         ge=0,
         description="the robot stops when no command arrives at this rate (a stalled host); "
-        "at most half the rate; 0: off",
+        "default 20 Hz, or half the rate below 40 Hz; at most half the rate; 0: off",
     )
     servo_lag: float = Field(
         0.0,
@@ -89,7 +89,7 @@ class URArmConfig(Section):
             series=URSeries(self.series),
             frequency_hz=self.frequency_hz,
             acceleration_rad_s2=self.acceleration_rad_s2,
-            watchdog_hz=self.watchdog_hz or None,
+            watchdog_hz=self.watchdog_hz,
         )
 
 

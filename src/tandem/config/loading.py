@@ -282,4 +282,8 @@ def load_config(path: str | Path | None, overrides: Sequence[str] = ()) -> RunCo
     if overrides:
         source += " with --set " + " ".join(overrides)
         raw = apply_overrides(raw, overrides)
-    return validate(raw, source)
+    config = validate(raw, source)
+    unused = config.unused_calibration()
+    if unused is not None:
+        raise ConfigError(f"{source}: {unused}")
+    return config

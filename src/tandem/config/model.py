@@ -15,7 +15,7 @@ from pydantic import AfterValidator, BeforeValidator, Field, model_validator
 
 from tandem.anatomy import Anatomy
 from tandem.config.devices import DevicesSection, Section
-from tandem.runtime.limits import MOST_WAIT_S
+from tandem.runtime.limits import MAX_SUBSTEPS, MOST_WAIT_S
 
 
 def _three(value: object) -> object:
@@ -380,6 +380,16 @@ class RunConfig(Section):
                     f"stably below 0.5; at most {math.floor(arm.highest_rate_hz()):g} Hz in the "
                     "simulator"
                 )
+        fastest = max(self.controller.tip_speed_mm_s, self.teleop.max_speed_mm_s)
+        reach = MAX_SUBSTEPS * self.supervisor.step_resolution_mm  # the longest step checked
+        if reach < 2.0 * fastest / self.run.rate_hz:
+            raise ValueError(
+                f"supervisor.step_resolution_mm = {self.supervisor.step_resolution_mm:g} checks "
+                f"steps of at most {MAX_SUBSTEPS} x that = {reach:.3g} mm, less than twice a "
+                f"period's motion at {fastest:g} mm/s (controller.tip_speed_mm_s, "
+                f"teleop.max_speed_mm_s) and run.rate_hz = {self.run.rate_hz:g}: the supervisor "
+                "would refuse ordinary steps; a coarser resolution"
+            )
         if not simulated:
             unused = _changed("faults", self.faults, FaultsSection()) + _changed(
                 "sim", self.sim, SimSection()
@@ -403,6 +413,14 @@ class RunConfig(Section):
                     "calibration.source = 'files' needs "
                     + ", ".join(f"calibration.{k}" for k in missing)
                 )
+        return self
+
+    def unused_calibration(self) -> str | None:
+        """Why calibration keys set here have no effect with this calibration.source, or None.
+
+        Checked where one configuration is loaded (:func:`tandem.config.load_config`), not by
+        the model: a sweep may cross ``calibration.source`` with a key only one source reads.
+        """
         source = self.calibration.source
         default = CalibrationSection()
         unused = [
@@ -410,14 +428,14 @@ class RunConfig(Section):
             for k in _UNUSED_CALIBRATION[source]
             if getattr(self.calibration, k) != getattr(default, k)
         ]
-        if unused:
-            them = "it" if len(unused) == 1 else "them"
-            raise ValueError(
-                f"{', '.join(unused)} set with calibration.source = {source!r}, which does not use "
-                f"{them} ({_CALIBRATION_USES[source]}): {them} would have no effect; remove "
-                f"{them}, or set calibration.source"
-            )
-        return self
+        if not unused:
+            return None
+        them = "it" if len(unused) == 1 else "them"
+        return (
+            f"{', '.join(unused)} set with calibration.source = {source!r}, which does not use "
+            f"{them} ({_CALIBRATION_USES[source]}): {them} would have no effect; remove "
+            f"{them}, or set calibration.source"
+        )
 
 
 #: Per calibration source, the calibration keys it does not read.

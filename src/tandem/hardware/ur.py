@@ -43,6 +43,8 @@ NAME = "ur"
 #: ur_rtde's hard limits (``rtde_control_interface.h``).
 UR_JOINT_SPEED_MAX_RAD_S = 3.14
 UR_JOINT_ACCELERATION_MAX_RAD_S2 = 40.0
+#: The watchdog's default rate [Hz]: no command for 50 ms stops the arm.
+DEFAULT_WATCHDOG_HZ = 20.0
 _INSTALL_HINT = "install it with pip install 'tandem[hardware]'"
 
 
@@ -117,7 +119,8 @@ class URSettings:
             are checked either way.
         watchdog_hz: ur_rtde's watchdog, armed at the first command: the control script stops
             the arm when no command arrives for ``1 / watchdog_hz`` s (a stalled host must not
-            leave the last velocity in force); at most half the control rate. None: off.
+            leave the last velocity in force); at most half the control rate. None (default):
+            20 Hz, or half the rate below 40 Hz; 0: off.
 
     Raises:
         InvalidInputError: a field is outside what is allowed; the message names it.
@@ -130,7 +133,7 @@ class URSettings:
     acceleration_rad_s2: float = 0.5
     max_speed_rad_s: float = 3.14
     check_robot_mode: bool = True
-    watchdog_hz: float | None = 20.0
+    watchdog_hz: float | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.host, str) or not self.host.strip():
@@ -146,7 +149,7 @@ class URSettings:
         accel_max = UR_JOINT_ACCELERATION_MAX_RAD_S2
         _bounded("acceleration_rad_s2", self.acceleration_rad_s2, accel_max, "rad/s²")
         _bounded("max_speed_rad_s", self.max_speed_rad_s, UR_JOINT_SPEED_MAX_RAD_S, "rad/s")
-        if self.watchdog_hz is not None:
+        if self.watchdog_hz is not None and self.watchdog_hz != 0:
             # Below half the rate: one late tick must not trip it.
             _bounded("watchdog_hz", self.watchdog_hz, self.rate_hz / 2, "Hz (half the rate)")
 
@@ -159,6 +162,13 @@ class URSettings:
     def period_s(self) -> float:
         """One control period [s]."""
         return 1.0 / self.rate_hz
+
+    @property
+    def watchdog_rate_hz(self) -> float | None:
+        """The watchdog's minimum command rate in use [Hz]; None when it is off."""
+        if self.watchdog_hz is None:
+            return min(DEFAULT_WATCHDOG_HZ, self.rate_hz / 2)
+        return None if self.watchdog_hz == 0 else float(self.watchdog_hz)
 
 
 class RTDEControl(Protocol):
@@ -391,8 +401,8 @@ class URArm:
             _quietly("speedStop", self._control.speedStop)
             raise
         accel, dt = self.settings.acceleration_rad_s2, self.settings.period_s
+        self._kick_watchdog()
         try:
-            self._kick_watchdog()
             accepted = self._control.speedJ(qd_rad_s.tolist(), accel, dt)
         except (RuntimeError, ValueError) as exc:
             raise self._rejection(f"speedJ raised {exc!r}") from exc
@@ -538,14 +548,18 @@ class URArm:
 
     def _kick_watchdog(self) -> None:
         """Arm the watchdog at the first command after the script started, then kick it."""
-        hz = self.settings.watchdog_hz
+        hz = self.settings.watchdog_rate_hz
         if hz is None:
             return
-        if not self._watchdog_armed:
-            if not self._control.setWatchdog(hz):
-                raise self._rejection("setWatchdog returned False")
-            self._watchdog_armed = True
-        if not self._control.kickWatchdog():
+        try:
+            if not self._watchdog_armed:
+                if not self._control.setWatchdog(hz):
+                    raise self._rejection("setWatchdog returned False")
+                self._watchdog_armed = True
+            kicked = self._control.kickWatchdog()
+        except (RuntimeError, ValueError) as exc:
+            raise self._rejection(f"the watchdog call raised {exc!r}") from exc
+        if not kicked:
             raise self._rejection("kickWatchdog returned False")
 
     def _rejection(self, what: str) -> DeviceError:
