@@ -56,7 +56,7 @@ class SupervisorSettings:
             ``cable_speed_mps`` (or the velocity limits' cable speed, where faster).
         cable_speed_mps: the fastest the cable drive can move [m/s] (10 mm/s: the EPOS's highest
             profile velocity, 12,000 rpm through the 24:1 gear at 1 mm a turn, is 8.3 mm/s).
-        step_resolution_m: a step whose CDM tip or base moves farther than this [m] is also
+        step_resolution_m: a step whose CDM tip or base or flange moves farther than this [m] is also
             checked at points along it, no farther apart (a step between two states inside a
             fixture may not pass outside it; at most ``MAX_SUBSTEPS`` points, beyond which the
             step is refused). Between two points, a point of the CDM may lie about half of it
@@ -378,13 +378,14 @@ class Supervisor:
     ) -> Verdict:
         """The hard fixtures between the step's ends, at points no farther apart than the resolution.
 
-        The ends are checked; a step whose tip or CDM base moves more than
-        ``step_resolution_m`` is also checked at ``q + (k / n) move``, so that it cannot pass
-        through a thin wall (a lesion's bone) between two states that are both inside.
+        The ends are checked; a step whose tip, CDM base or flange (the points a fixture tracks)
+        moves more than ``step_resolution_m`` is also checked at ``q + (k / n) move``, so that it
+        cannot pass through a thin wall (a lesion's bone) between two states that are both inside.
         """
         distance = max(
             float(np.linalg.norm(nxt_state.p_tip - state.p_tip)),
             float(np.linalg.norm(nxt_state.T_base_cdmbase[:3, 3] - state.T_base_cdmbase[:3, 3])),
+            float(np.linalg.norm(nxt_state.T_base_flange[:3, 3] - state.T_base_flange[:3, 3])),
         )
         n = substeps(distance, self.settings.step_resolution_m)
         if n > MAX_SUBSTEPS:

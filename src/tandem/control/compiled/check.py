@@ -18,7 +18,15 @@ from tandem.control.compiled.rows import COUNT, KIND, OFFSET, RAW_ROWS, margins,
 from tandem.fixtures.base import Fixture, Hardness
 from tandem.fixtures.halfspace import RawRows
 from tandem.fixtures.joint_limits import JointPositionLimits, JointVelocityLimits
-from tandem.kinematics.compiled import P_TIP, SIZE, T_CDMBASE, PackedState, pack, state_into
+from tandem.kinematics.compiled import (
+    P_TIP,
+    SIZE,
+    T_CDMBASE,
+    T_FLANGE,
+    PackedState,
+    pack,
+    state_into,
+)
 from tandem.kinematics.coupled import CoupledKinematics, CoupledState
 from tandem.kinematics.jit import njit
 from tandem.runtime.limits import MAX_SUBSTEPS
@@ -48,7 +56,7 @@ def supervise(
 ) -> int:  # pragma: no cover
     """``OK`` or the first kind of failure: ``LIMIT``, ``OUTSIDE_MODEL`` or ``MARGIN``.
 
-    A step whose tip or CDM base moves farther than ``resolution`` is also checked at the
+    A step whose tip, CDM base or flange moves farther than ``resolution`` is also checked at the
     points between its ends (as ``Supervisor._check_on_the_way``); ``parts[0]`` receives the
     number of parts (``MARGIN`` beyond ``MAX_SUBSTEPS``).
 
@@ -105,15 +113,18 @@ def supervise(
 
 @njit
 def _parts(st0: FloatArray, st1: FloatArray, resolution: float) -> int:  # pragma: no cover
-    """``substeps`` of the larger of the tip's and the CDM base's motion between two states."""
+    """``substeps`` of the largest motion of the tip, the CDM base and the flange between two states."""
     tip = 0.0
     base = 0.0
+    flange = 0.0
     for k in range(3):
         d = st1[P_TIP + k] - st0[P_TIP + k]
         tip += d * d
         e = st1[T_CDMBASE + 4 * k + 3] - st0[T_CDMBASE + 4 * k + 3]
         base += e * e
-    return max(1, math.ceil(math.sqrt(max(tip, base)) / resolution))  # limits.substeps
+        f = st1[T_FLANGE + 4 * k + 3] - st0[T_FLANGE + 4 * k + 3]
+        flange += f * f
+    return max(1, math.ceil(math.sqrt(max(tip, base, flange)) / resolution))  # limits.substeps
 
 
 @njit
