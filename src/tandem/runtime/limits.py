@@ -23,5 +23,5 @@ MAX_SUBSTEPS = 64
 
 
 def substeps(distance_m: float, resolution_m: float) -> int:
-    """Into how many parts a step whose tip or CDM base moves ``distance_m`` is checked."""
+    """Into how many parts a step is checked whose tip, CDM base or flange moves ``distance_m``."""
     return max(1, math.ceil(distance_m / resolution_m))

@@ -56,10 +56,10 @@ class SupervisorSettings:
             ``cable_speed_mps`` (or the velocity limits' cable speed, where faster).
         cable_speed_mps: the fastest the cable drive can move [m/s] (10 mm/s: the EPOS's highest
             profile velocity, 12,000 rpm through the 24:1 gear at 1 mm a turn, is 8.3 mm/s).
-        step_resolution_m: a step whose CDM tip or base or flange moves farther than this [m] is also
-            checked at points along it, no farther apart (a step between two states inside a
-            fixture may not pass outside it; at most ``MAX_SUBSTEPS`` points, beyond which the
-            step is refused). Between two points, a point of the CDM may lie about half of it
+        step_resolution_m: a step whose tip, CDM base or flange moves farther than this [m] is
+            also checked at points along it, no farther apart (a step between two states inside
+            a fixture may not pass outside it; at most ``MAX_SUBSTEPS`` parts, beyond which the
+            step is refused). Between two points, a tracked point may lie about half of it
             outside.
         margin_tolerance: numerical tolerance of the fixture and limit checks [m, rad].
         require_tracker: stop when a tracker frame carries no tip tool at all.
