@@ -209,8 +209,7 @@ class SupervisorSection(Section):
         ge=0.001,
         le=1.0,
         description="a step whose tip, CDM base or flange moves farther in one period is also "
-        "checked at "
-        "points this far apart along it (it may not pass through a thin wall)",
+        "checked at points this far apart along it (it may not pass through a thin wall)",
     )
     start_tip_agreement_mm: float = Field(
         3.0,
