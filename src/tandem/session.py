@@ -600,10 +600,11 @@ def _margin_rows(
     """
     ok = True
     for f in fixtures:
-        margins = f.named_margins(state)
+        margin = f.margin(state)
+        margins = f.named_margins(state, margin)
         if not margins:
             continue
-        bad = not f.margin(state) >= -START_POSE_TOLERANCE
+        bad = not margin >= -START_POSE_TOLERANCE
         shown = ", ".join(f"{k} {v:.3f}" for k, v in margins.items())
         rows.append(
             (

@@ -148,11 +148,11 @@ def refuse_unused_sets(
     items: Sequence[str], unused: Mapping[str, str], flag: str = "--set"
 ) -> None:
     """Refuse a ``--set`` of a table the command does not read (it would have no effect)."""
-    for item in items:
-        key = item.split("=", 1)[0].strip()
-        table = key.split(".", 1)[0]
-        if table in unused:
-            raise InvalidInputError(f"{flag} {item}: it would have no effect: {unused[table]}")
+    from tandem.config.loading import override_without_effect
+
+    why = override_without_effect(items, unused)
+    if why is not None:
+        raise InvalidInputError(f"{flag} {why}")
 
 
 def run_overrides(args: argparse.Namespace, extra: Sequence[OptionItem] = ()) -> list[str]:

@@ -11,7 +11,7 @@ import math
 import tomllib
 import types
 import typing
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -266,6 +266,15 @@ def files_read(config: RunConfig) -> dict[str, str]:
             }
         )
     return {k: v for k, v in named.items() if v is not None}
+
+
+def override_without_effect(items: Sequence[str], unused: Mapping[str, str]) -> str | None:
+    """Why the first ``--set`` item of a table in ``unused`` (table → why) has no effect, or None."""
+    for item in items:
+        table = item.split("=", 1)[0].strip().split(".", 1)[0]
+        if table in unused:
+            return f"{item}: it would have no effect: {unused[table]}"
+    return None
 
 
 def load_config(path: str | Path | None, overrides: Sequence[str] = ()) -> RunConfig:

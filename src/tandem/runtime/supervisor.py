@@ -348,6 +348,7 @@ class Supervisor:
             nxt_state = self.kinematics.state(q + dq)
         except InvalidInputError as exc:
             return _stop(f"refused a step outside the kinematic model: {exc}")
+        judged: list[tuple[Fixture, float]] = []  # the state fixtures and their margins now
         for f in self.fixtures:
             if not f.enabled or f.hardness is not Hardness.HARD:
                 continue
@@ -371,16 +372,24 @@ class Supervisor:
                     f"refused a step that would violate the hard fixture {f.name!r}: its margin "
                     f"would go from {before:.4g} to {after:.4g} (model geometry)"
                 )
-        return self._check_on_the_way(state, nxt_state, q, dq)
+            judged.append((f, before))
+        return self._check_on_the_way(state, nxt_state, q, dq, judged)
 
     def _check_on_the_way(
-        self, state: CoupledState, nxt_state: CoupledState, q: FloatArray, move: FloatArray
+        self,
+        state: CoupledState,
+        nxt_state: CoupledState,
+        q: FloatArray,
+        move: FloatArray,
+        judged: Sequence[tuple[Fixture, float]],
     ) -> Verdict:
         """The hard fixtures between the step's ends, at points no farther apart than the resolution.
 
         The ends are checked; a step whose tip, CDM base or flange (the points a fixture tracks)
         moves more than ``step_resolution_m`` is also checked at ``q + (k / n) move``, so that it
         cannot pass through a thin wall (a lesion's bone) between two states that are both inside.
+        ``judged``: the hard state fixtures the ends were checked on, with their margins at
+        ``state``.
         """
         distance = max(
             float(np.linalg.norm(nxt_state.p_tip - state.p_tip)),
@@ -398,12 +407,6 @@ class Supervisor:
         if n == 1:
             return RUN
         tol = self.settings.margin_tolerance
-        step_rows = JointVelocityLimits | JointPositionLimits | RawRows  # judged above, exactly
-        judged = [
-            (f, f.margin(state))
-            for f in self.fixtures
-            if f.enabled and f.hardness is Hardness.HARD and not isinstance(f, step_rows)
-        ]
         for k in range(1, n):
             try:
                 st = self.kinematics.state(q + (k / n) * move)

@@ -76,10 +76,13 @@ class ArmSimParameters:
     encoder_resolution_rad: float = 2.0 * np.pi / 2**20
     speed_limit_rad_s: float = np.pi
 
+    def velocity_step(self, rate_hz: float) -> float:
+        """``α = 1 - e^(-dt/τ)``: the share of the command the velocity reaches in one period."""
+        return float(1.0 - np.exp(-(1.0 / rate_hz) / self.velocity_time_constant_s))
+
     def servo_lag_at(self, rate_hz: float) -> float:
-        """The servo's lag ``c = τ(1 - e^(-dt/τ)) / dt`` at a control rate (as :attr:`SimulatedArm.servo_lag`)."""
-        tau, dt = self.velocity_time_constant_s, 1.0 / rate_hz
-        return tau * -math.expm1(-dt / tau) / dt
+        """The servo's lag ``c = τ α / dt`` at a control rate (:attr:`SimulatedArm.servo_lag`)."""
+        return self.velocity_time_constant_s * self.velocity_step(rate_hz) / (1.0 / rate_hz)
 
     def highest_rate_hz(self) -> float:
         """The fastest control rate whose lag stays below ½ (the controller's plan is stable)."""
@@ -103,7 +106,7 @@ class SimulatedArm(_Faultable):
         self.qd = np.zeros_like(self.q)
         self._qd_cmd = np.zeros_like(self.q)
         self._dt = 1.0 / self.params.rate_hz
-        self._alpha = float(1.0 - np.exp(-self._dt / self.params.velocity_time_constant_s))
+        self._alpha = self.params.velocity_step(self.params.rate_hz)
         self._lag_s = self.params.velocity_time_constant_s * self._alpha  # τ(1 - e^(-dt/τ))
         self._clock = clock
         self._glitch: FloatArray | None = None

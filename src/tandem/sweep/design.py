@@ -41,6 +41,7 @@ from tandem.config import ConfigError, RunConfig, load_config
 from tandem.config.loading import (
     apply_overrides,
     files_read,
+    override_without_effect,
     parse_override,
     read_toml,
     refuse_conflicting,
@@ -429,9 +430,9 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
             raise SweepError(
                 f"--set {item}: {key} is swept in {label} [parameters]; set it in one place"
             )
-        reserved = next((r for r in _NOT_SET if key == r or key.startswith(r + ".")), None)
-        if reserved is not None:
-            raise SweepError(f"--set {item}: it would have no effect: {_RESERVED[reserved]}")
+        why = override_without_effect([item], {table: _RESERVED[table] for table in _NOT_SET})
+        if why is not None:
+            raise SweepError(f"--set {why}")
     try:
         base = load_config(base_path, overrides)
     except ConfigError as exc:
