@@ -42,6 +42,7 @@ from tandem.cli.main import main
 from tandem.errors import InvalidInputError
 from tandem.io.runlog import COLUMNS, RunLog, RunLogWriter
 from tandem.kinematics import default_cdm
+from tandem.kinematics.jit import NUMBA_AVAILABLE
 from tandem.sim.calibration_data import cdm_samples, pivot_poses
 from tandem.sim.campaign import TrialSpec, run_plan
 from tandem.sim.experiment import ExperimentSettings
@@ -194,8 +195,15 @@ def test_row_02_a_path_over_10000_waypoints_is_refused_quickly(tmp_path, capsys)
     assert not (tmp_path / "o").exists()
 
 
+COMPILED = [
+    False,
+    pytest.param(True, marks=pytest.mark.skipif(not NUMBA_AVAILABLE, reason="needs numba")),
+]
+
+
+@pytest.mark.parametrize("compiled", COMPILED, ids=["numpy", "compiled"])
 @pytest.mark.parametrize(("n_points", "n_waypoints"), [(100_000, 100), (1_000, 10_000)])
-def test_row_02_scoring_memory_stays_bounded(n_points, n_waypoints):
+def test_row_02_scoring_memory_stays_bounded(n_points, n_waypoints, compiled):
     """10^5 markers, or 10^4 waypoints: peak memory stays far below one markers × segments array."""
     rng = np.random.default_rng(0)
     P = rng.normal(size=(n_points, 3))
@@ -204,7 +212,7 @@ def test_row_02_scoring_memory_stays_bounded(n_points, n_waypoints):
     assert unchunked > 200e6
     tracemalloc.start()
     try:
-        d = distance_to_polyline(P, W)
+        d = distance_to_polyline(P, W, compiled=compiled)
         _, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
@@ -212,7 +220,8 @@ def test_row_02_scoring_memory_stays_bounded(n_points, n_waypoints):
     assert peak < 100e6
 
 
-def test_row_02_scoring_memory_grows_linearly_with_the_run():
+@pytest.mark.parametrize("compiled", COMPILED, ids=["numpy", "compiled"])
+def test_row_02_scoring_memory_grows_linearly_with_the_run(compiled):
     """Ten times the markers adds memory per marker, not per marker × waypoint."""
     rng = np.random.default_rng(1)
     W = np.cumsum(rng.normal(size=(200, 3)), axis=0)
@@ -221,7 +230,7 @@ def test_row_02_scoring_memory_grows_linearly_with_the_run():
         P = rng.normal(size=(n, 3))
         tracemalloc.start()
         try:
-            distance_to_polyline(P, W)
+            distance_to_polyline(P, W, compiled=compiled)
             peaks.append(tracemalloc.get_traced_memory()[1])
         finally:
             tracemalloc.stop()
@@ -237,12 +246,35 @@ def test_row_02_chunked_distance_agrees_with_brute_force(monkeypatch):
     s = np.linspace(0.0, 1.0, 20_001)[:, None]
     dense = np.vstack([W[i] + s * (W[i + 1] - W[i]) for i in range(len(W) - 1)])
     brute = np.array([np.min(np.linalg.norm(dense - p, axis=1)) for p in P])
-    whole = distance_to_polyline(P, W)
+    whole = distance_to_polyline(P, W, compiled=False)
     monkeypatch.setattr("tandem.analysis.tracking._CHUNK_ELEMENTS", 5)
-    chunked = distance_to_polyline(P, W)
+    chunked = distance_to_polyline(P, W, compiled=False)
     step = np.max(np.linalg.norm(np.diff(W, axis=0), axis=1)) / 20_000
     assert whole == pytest.approx(brute, abs=step)
     assert chunked == pytest.approx(whole, abs=1e-12)
+
+
+@pytest.mark.skipif(not NUMBA_AVAILABLE, reason="the compiled distance needs numba")
+def test_row_02_the_compiled_distance_is_the_numpy_reference():
+    """Random polylines (repeated waypoints, one segment, far points, NaN): the reference's values.
+
+    To rounding (numpy may sum a dot product's three terms in another order elsewhere), and NaN
+    exactly where the reference gives NaN.
+    """
+    rng = np.random.default_rng(3)
+    for case in range(60):
+        W = np.cumsum(rng.normal(size=(int(rng.integers(2, 40)), 3)), axis=0) * 1e-3
+        if case % 3 == 0:
+            W[1:3] = W[1]  # a zero-length segment
+        P = W[rng.integers(0, len(W), 300)] + rng.normal(size=(300, 3)) * 10.0 ** rng.uniform(-6, 0)
+        if case % 4 == 0:
+            P[rng.integers(0, 300, 5), rng.integers(0, 3, 5)] = np.nan
+        if case % 10 == 0:
+            W[-1, 0] = np.nan  # a waypoint that is NaN: every distance is NaN
+        want = distance_to_polyline(P, W, compiled=False)
+        got = distance_to_polyline(P, W, compiled=True)
+        assert np.array_equal(np.isnan(got), np.isnan(want))
+        assert got == pytest.approx(want, rel=1e-14, abs=0.0, nan_ok=True)
 
 
 def test_row_02_reach_works_in_chunks(scene):

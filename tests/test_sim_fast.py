@@ -126,9 +126,14 @@ def test_the_worlds_true_state_is_built_as_before(scene):
         got = world.true_state
         assert np.array_equal(got.T_base_cdmbase, want.T_base_cdmbase)
         assert np.array_equal(got.q, want.q)
-        assert np.array_equal(world.T_base_cdmbase, want.T_base_cdmbase)
+        # The world's own pose: numba's BLAS product where numpy's is used above, so to
+        # rounding (the same bits on the 2-core VM; tests/test_sim_speed_kernels.py).
+        atol = 1e-15
+        np.testing.assert_allclose(world.T_base_cdmbase, want.T_base_cdmbase, rtol=0, atol=atol)
         R, p = want.T_base_cdmbase[:3, :3], want.T_base_cdmbase[:3, 3]
-        assert np.array_equal(world.true_tip_base(), R @ world.truth.tip() + p)
+        np.testing.assert_allclose(
+            world.true_tip_base(), R @ world.truth.tip() + p, rtol=0, atol=atol
+        )
 
 
 def judge_fixtures(kin_true, scene):

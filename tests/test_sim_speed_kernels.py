@@ -2,7 +2,11 @@
 
 The flange pose, the arm servo's period, its encoder reading and speed clamp, and the true CDM's
 tip run compiled where numba is installed; each is checked here against the same arithmetic in
-Python or numpy (the reference it replaced), bit for bit.
+Python or numpy (the reference it replaced), bit for bit. The CDM's pose on the flange and the
+tracker's marker pose use matrix products, which numba and numpy both hand to BLAS (scipy's
+OpenBLAS and numpy's): they are checked to rounding, since the two libraries may pick different
+kernels on another CPU (on the 2-core VM they give the same bits, and ``make demo``'s trials are
+unchanged by them).
 """
 
 from __future__ import annotations
@@ -10,9 +14,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from tandem.hardware.interfaces import TIP_TOOL
 from tandem.kinematics.arm import UR5, ArmModel, DHParameters
 from tandem.kinematics.jit import NUMBA_AVAILABLE
-from tandem.sim.devices import ArmSimParameters, SimulatedArm
+from tandem.sim.devices import (
+    ArmSimParameters,
+    SimulatedArm,
+    SimulatedTracker,
+    TrackerSimParameters,
+)
 from tandem.sim.true_arm import FlangePose
 from tandem.sim.truth_cdm import TruthCDM, TruthCDMParameters
 
@@ -142,3 +152,61 @@ def test_the_compiled_true_tip_is_the_python_one_to_the_last_bit(n_joints):
         assert np.array_equal(tip, want_tip) and np.array_equal(rotation, want_rotation)
         assert np.array_equal(np.signbit(rotation), np.signbit(want_rotation))
     assert TruthCDM(TruthCDMParameters(n_joints=200))._kernel is None  # numpy sums past 128
+
+
+def same_to_rounding(got: np.ndarray, want: np.ndarray) -> None:
+    """Equal to a few units in the last place of values of order 1 (a BLAS product's rounding)."""
+    np.testing.assert_allclose(got, want, rtol=0.0, atol=1e-15)
+
+
+@pytest.mark.parametrize("make_arm", [UR5, skewed_arm], ids=["UR5", "skewed"])
+def test_the_compiled_pose_on_the_flange_is_numpys(make_arm):
+    """FlangePose.mounted compiled and in numpy: the tool's pose and its point, new arrays each call."""
+    arm = make_arm()
+    compiled, python = FlangePose(arm), FlangePose(arm, compiled=False)
+    assert compiled._mounted_kernel is not None
+    rng = np.random.default_rng(6)
+    T_flange_tool = np.eye(4)
+    T_flange_tool[:3, :3] = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    T_flange_tool[:3, 3] = rng.normal(scale=0.1, size=3)
+    for q in rng.uniform(-2 * np.pi, 2 * np.pi, size=(1000, 6)):
+        p_tool = rng.normal(scale=0.05, size=3)
+        T, p = compiled.mounted(q, T_flange_tool, p_tool)
+        T_want, p_want = python.mounted(q, T_flange_tool, p_tool)
+        same_to_rounding(T, T_want)
+        same_to_rounding(p, p_want)
+        assert T[3].tolist() == [0.0, 0.0, 0.0, 1.0]
+        same_to_rounding(p, T[:3, :3] @ p_tool + T[:3, 3])
+        again = compiled.mounted(q, T_flange_tool, p_tool)
+        assert again[0] is not T and again[1] is not p
+    # A non-contiguous tool pose takes the numpy path: the same pose.
+    T_f = np.asfortranarray(T_flange_tool)
+    same_to_rounding(compiled.mounted(q, T_f, p_tool)[0], T_want)
+
+
+def test_the_compiled_marker_pose_is_numpys():
+    """SimulatedTracker's published pose, compiled and in numpy, from the same noise."""
+    rng = np.random.default_rng(8)
+    T_ref_base = np.eye(4)
+    T_ref_base[:3, :3] = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    T_ref_base[:3, 3] = rng.normal(size=3)
+    poses = []
+    for compiled in (True, False):
+        tracker = SimulatedTracker(T_ref_base, np.random.default_rng(1), TrackerSimParameters())
+        if not compiled:
+            tracker._pose_kernel = None
+        assert (tracker._pose_kernel is not None) == compiled
+        states = np.random.default_rng(2)
+        frames = []
+        for k in range(600):
+            T_bc = np.eye(4)
+            T_bc[:3, :3] = np.linalg.qr(states.normal(size=(3, 3)))[0]
+            R_ct = np.linalg.qr(states.normal(size=(3, 3)))[0]
+            tracker.observe(k * 0.008, states.normal(scale=0.3, size=3), T_bc[:3, :3], R_ct)
+            tool = tracker.read().tool(TIP_TOOL)
+            frames.append(tool.T_ref_tool if tool.visible else np.full((4, 4), np.nan))
+        poses.append(np.array(frames))
+    fast, ref = poses
+    assert np.isfinite(ref).all(axis=(1, 2)).sum() > 300  # most frames visible
+    assert np.array_equal(np.isnan(fast), np.isnan(ref))
+    same_to_rounding(np.nan_to_num(fast), np.nan_to_num(ref))

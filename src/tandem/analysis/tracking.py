@@ -12,6 +12,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from tandem.kinematics.jit import NUMBA_AVAILABLE
+
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
@@ -36,10 +38,14 @@ def tracked_sample_mask(
     return np.asarray(started & visible & (frames != previous), dtype=bool)
 
 
-def distance_to_polyline(points: FloatArray, polyline: FloatArray) -> FloatArray:
+def distance_to_polyline(
+    points: FloatArray, polyline: FloatArray, *, compiled: bool = NUMBA_AVAILABLE
+) -> FloatArray:
     """Distance of each of (N, 3) ``points`` to the closest point on a (M, 3) polyline.
 
-    Computed in chunks, so memory stays bounded (linear in N + M) whatever the sizes.
+    Compiled where numba is installed (:mod:`tandem.analysis.tracking_kernels`, the same
+    arithmetic); the numpy reference computes in chunks, so memory stays bounded (linear in N + M)
+    whatever the sizes.
     """
     P = np.atleast_2d(np.asarray(points, dtype=np.float64))
     W = np.atleast_2d(np.asarray(polyline, dtype=np.float64))
@@ -48,6 +54,13 @@ def distance_to_polyline(points: FloatArray, polyline: FloatArray) -> FloatArray
     A = W[:-1]
     AB = W[1:] - A
     L2 = np.maximum(np.einsum("ij,ij->i", AB, AB), 1e-30)
+    if compiled and P.ndim == 2 and P.shape[1] == 3 == A.shape[1]:
+        from tandem.analysis.tracking_kernels import polyline_distances
+
+        out = np.empty(P.shape[0])
+        c = np.ascontiguousarray
+        polyline_distances(c(P), c(A), c(AB), c(L2), out)
+        return out
     out = np.full(P.shape[0], np.inf)
     seg_chunk = max(1, min(A.shape[0], _CHUNK_ELEMENTS))
     pt_chunk = max(1, _CHUNK_ELEMENTS // seg_chunk)

@@ -302,6 +302,11 @@ class SimulatedTracker(_Faultable):
         self._lost_until = -1.0
         self._blocked: tuple[float, float] | None = None
         self._frozen = False
+        self._pose_kernel = None
+        if NUMBA_AVAILABLE:
+            from tandem.sim.kernels import tracker_pose
+
+            self._pose_kernel = tracker_pose
 
     # -- TrackerDevice --------------------------------------------------------------------------
     def read(self) -> TrackerFrame:
@@ -351,9 +356,13 @@ class SimulatedTracker(_Faultable):
         else:
             noise = self._rng.normal(scale=self._axis_sigma_m, size=3)
             _, tip, R_bc, R_ct = sample
-            T = _EYE4.copy()  # np.eye(4), then the pose
-            T[:3, :3] = self._R @ (R_bc @ R_ct)
-            T[:3, 3] = self._R @ tip + self._t + noise
+            if self._pose_kernel is not None:  # the arithmetic below, compiled (the same bits)
+                T = np.empty((4, 4))
+                self._pose_kernel(self._R, self._t, R_bc, R_ct, tip, noise, T)
+            else:
+                T = _EYE4.copy()  # np.eye(4), then the pose
+                T[:3, :3] = self._R @ (R_bc @ R_ct)
+                T[:3, 3] = self._R @ tip + self._t + noise
             # ToolPose(T, rms) and TrackerFrame(...) without their per-field __init__ (a frame
             # per tracker period).
             tool = frozen_new(ToolPose, {"T_ref_tool": T, "quality": p.noise_rms_m})

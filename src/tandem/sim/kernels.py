@@ -3,8 +3,11 @@
 Each kernel does the plain floating-point arithmetic of the Python code it replaces, operation
 by operation in the same order (numba contracts no multiply-add and calls the same libm ``sin``
 and ``cos``), so the simulated world is the same to the last bit with or without them
-(``tests/test_sim_speed_kernels.py`` checks each against its Python twin). They only save the
-Python interpreter's per-operation cost on six-element arithmetic, once per control period.
+(``tests/test_sim_speed_kernels.py`` checks each against its Python twin). The matrix products
+of :func:`mounted_pose` and :func:`tracker_pose` are numba's ``@``, which calls BLAS as numpy's
+does (scipy's OpenBLAS, numpy's OpenBLAS): the same bits on the 2-core VM, to rounding wherever
+the two libraries pick different kernels. They only save the Python interpreter's per-operation
+cost on small arrays, once per control period.
 
 Importing this module imports numba; :mod:`tandem.sim.true_arm`, :mod:`tandem.sim.devices` and
 :mod:`tandem.sim.truth_cdm` do so only where numba is installed.
@@ -22,7 +25,15 @@ from tandem.kinematics.jit import njit
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["arm_step", "encoder_reading", "flange_pose", "truth_tip", "velocity_clamp"]
+__all__ = [
+    "arm_step",
+    "encoder_reading",
+    "flange_pose",
+    "mounted_pose",
+    "tracker_pose",
+    "truth_tip",
+    "velocity_clamp",
+]
 
 
 @njit
@@ -42,6 +53,55 @@ def flange_pose(q: FloatArray, dh: FloatArray, out: FloatArray) -> None:  # prag
     out[1, 0], out[1, 1], out[1, 2], out[1, 3] = x1, y1, z1, py
     out[2, 0], out[2, 1], out[2, 2], out[2, 3] = x2, y2, z2, pz
     out[3, 0], out[3, 1], out[3, 2], out[3, 3] = 0.0, 0.0, 0.0, 1.0
+
+
+@njit
+def mounted_pose(
+    q: FloatArray,
+    dh: FloatArray,
+    T_flange_tool: FloatArray,
+    p_tool: FloatArray,
+    T_out: FloatArray,
+    p_out: FloatArray,
+) -> None:  # pragma: no cover - compiled
+    """``FlangePose.mounted``: ``T_out = T_base_flange(q) @ T_flange_tool`` (4, 4), ``p_out`` (3,).
+
+    ``p_out = T_out[:3, :3] @ p_tool + T_out[:3, 3]``. The two products are numba's ``@``, which
+    calls BLAS (``dgemm``, ``dgemv``) as numpy's does; ``T_flange_tool`` is C-contiguous.
+    """
+    F = np.empty((4, 4))
+    flange_pose(q, dh, F)
+    T = F @ T_flange_tool
+    T_out[:, :] = T
+    p = np.ascontiguousarray(T[:3, :3]) @ p_tool
+    for i in range(3):
+        p_out[i] = p[i] + T[i, 3]
+
+
+@njit
+def tracker_pose(
+    R_ref_base: FloatArray,
+    t_ref_base: FloatArray,
+    R_base_cdmbase: FloatArray,
+    R_cdm_tip: FloatArray,
+    tip_base: FloatArray,
+    noise: FloatArray,
+    T_out: FloatArray,
+) -> None:  # pragma: no cover - compiled
+    """``SimulatedTracker``'s marker pose in the reference frame: ``T_out`` (4, 4).
+
+    Rotation ``R_ref_base @ (R_base_cdmbase @ R_cdm_tip)``, position
+    ``R_ref_base @ tip_base + t_ref_base + noise`` (numba's ``@``: BLAS, as numpy's).
+    """
+    R = np.ascontiguousarray(R_ref_base)
+    rotation = R @ (np.ascontiguousarray(R_base_cdmbase) @ np.ascontiguousarray(R_cdm_tip))
+    p = R @ np.ascontiguousarray(tip_base)
+    for i in range(3):
+        for j in range(3):
+            T_out[i, j] = rotation[i, j]
+        T_out[i, 3] = (p[i] + t_ref_base[i]) + noise[i]
+        T_out[3, i] = 0.0
+    T_out[3, 3] = 1.0
 
 
 @njit

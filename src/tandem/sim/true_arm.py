@@ -28,11 +28,11 @@ class FlangePose:
     def __init__(self, arm: ArmModel, *, compiled: bool = NUMBA_AVAILABLE) -> None:
         self._dh = arm.dh_rows
         self._dh_array = np.array(self._dh, dtype=np.float64)
-        self._kernel = None
+        self._kernel = self._mounted_kernel = None
         if compiled:
-            from tandem.sim.kernels import flange_pose
+            from tandem.sim.kernels import flange_pose, mounted_pose
 
-            self._kernel = flange_pose
+            self._kernel, self._mounted_kernel = flange_pose, mounted_pose
 
     def __call__(self, q: list[float] | FloatArray) -> FloatArray:
         """(4, 4) ``T_base_flange`` at the six joint angles ``q`` [rad] (floats or an array)."""
@@ -53,3 +53,30 @@ class FlangePose:
         return np.array(
             [[x0, y0, z0, px], [x1, y1, z1, py], [x2, y2, z2, pz], [0.0, 0.0, 0.0, 1.0]]
         )
+
+    def mounted(
+        self, q: FloatArray, T_flange_tool: FloatArray, p_tool: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """The pose (4, 4) of a frame fixed on the flange, and a point of it (3,), in the base [m].
+
+        ``T = T_base_flange(q) @ T_flange_tool`` and ``T[:3, :3] @ p_tool + T[:3, 3]``: new
+        arrays, computed by one compiled call where numba is installed (the same products as
+        numpy's: ``tests/test_sim_speed_kernels.py``).
+        """
+        kernel = self._mounted_kernel
+        q = np.asarray(q, dtype=np.float64)
+        tool, p = T_flange_tool, p_tool
+        if (
+            kernel is not None
+            and q.shape == (len(self._dh),)
+            and tool.shape == (4, 4)
+            and p.shape == (3,)
+            and tool.dtype == p.dtype == np.float64
+            and tool.flags.c_contiguous
+            and p.flags.c_contiguous
+        ):
+            T, point = np.empty((4, 4)), np.empty(3)
+            kernel(q, self._dh_array, tool, p, T, point)
+            return T, point
+        T = self(q) @ T_flange_tool
+        return T, np.asarray(T[:3, :3] @ p_tool + T[:3, 3], dtype=np.float64)

@@ -17,6 +17,7 @@ Assumptions (docs/simulator.md lists them with their values):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from itertools import accumulate
 
@@ -63,7 +64,7 @@ class TruthCDM:
         self._share = share / share.sum()
         self._share_list: list[float] = self._share.tolist()
         self._tau = p.tau_m * (1.0 + p.manufacturing)
-        self._scale = 1.0 - np.exp(-p.cable_max_m / self._tau)
+        self._scale = float(1.0 - np.exp(-p.cable_max_m / self._tau))
         self._half_segment = 0.5 * p.length_m / p.n_joints
         self._effective = 0.0  # cable length after the play [m]
         self._cos_twist, self._sin_twist = np.cos(p.twist_rad), np.sin(p.twist_rad)
@@ -96,8 +97,8 @@ class TruthCDM:
         """Total bend Θ [rad] at the current effective cable length."""
         tau, scale = self._tau, self._scale
 
-        def law(l: float) -> float:
-            return float(np.pi * (1.0 - np.exp(-max(l, 0.0) / tau)) / scale)
+        def law(l: float) -> float:  # math.exp: libm's exp, as np.exp on a float here
+            return float(math.pi * (1.0 - math.exp(-max(l, 0.0) / tau)) / scale)
 
         th = law(self._effective)
         return law(self._effective - self.params.plastic_per_rad2 * th * th)

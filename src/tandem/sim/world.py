@@ -94,6 +94,7 @@ class SimWorld:
         self._glitch_done = False
         self._fault_started: set[str] = set()
         self._flange_pose = FlangePose(kin_true.arm)
+        self._T_flange_cdmbase = np.ascontiguousarray(kin_true.T_flange_cdmbase, dtype=np.float64)
         self._settle()
 
     def now(self) -> float:
@@ -145,13 +146,13 @@ class SimWorld:
     def _settle(self) -> None:
         """The true CDM base and tip at the devices' new positions.
 
-        Only the arm's flange pose is evaluated each period (:class:`FlangePose`: the same
-        arithmetic as :meth:`CoupledState.build`, so the values are identical); the full true
-        state, with its Jacobians, is built only when something asks for :attr:`true_state`.
+        Only the arm's flange pose is evaluated each period (:meth:`FlangePose.mounted`: the
+        same arithmetic as :meth:`CoupledState.build`, so the values are identical, to rounding
+        where numba's BLAS and numpy's differ); the full true state, with its Jacobians, is built
+        only when something asks for :attr:`true_state`.
         """
-        T = self._flange_pose(self.arm.q) @ self.kin_true.T_flange_cdmbase
+        T, tip = self._flange_pose.mounted(self.arm.q, self._T_flange_cdmbase, self.truth.tip())
         self.T_base_cdmbase = T
-        tip = np.asarray(T[:3, :3] @ self.truth.tip() + T[:3, 3], dtype=np.float64)
         tip.flags.writeable = False
         self._true_tip = tip
         self._true_state = None
