@@ -59,8 +59,8 @@ class ReferenceLesionFixture(LesionFixture):
 
     def sample_points(self, state: CoupledState) -> tuple[FloatArray, FloatArray]:
         """(k, 3) sample points and their (k, 3, 7) Jacobians, robot base frame."""
-        P = np.empty((self.n_rows, 3))
-        J = np.empty((self.n_rows, 3, N_Q))
+        P = np.empty((self.n_points, 3))
+        J = np.empty((self.n_points, 3, N_Q))
         R = state.T_base_cdmbase[:3, :3]
         rel = R.T @ (state.p_tip - state.p_base)
         dp = R.T @ state.cdm_column[:3]
@@ -89,13 +89,21 @@ class ReferenceLesionFixture(LesionFixture):
         G = -np.einsum("ki,kij->kj", n, J)
         h = s + self.margin_m
         d = ctx.step_bound
+        limit = None if self.point_speed_mps is None else self.point_speed_mps * ctx.dt
         if d is not None:
             b_kin = np.array(
-                [self._kinematic_bound(st, i, P[i], d, ctx.cdm_bounds) for i in range(self.n_rows)]
+                [
+                    self._kinematic_bound(st, i, P[i], d, ctx.cdm_bounds)
+                    for i in range(self.n_points)
+                ]
             )
-            # Each point moves at most the largest |J_p dq| over the step box, plus B_kin.
+            # Each point moves at most the largest |J_p dq| over the step box (and at most
+            # √3 times its step limit, which LesionStepLimits keeps), plus B_kin.
             moves = np.einsum("kij,cj->kic", J * d, _CORNERS)
-            reach = np.sqrt(np.max(np.einsum("kic,kic->kc", moves, moves), axis=1)) + b_kin
+            reach = np.sqrt(np.max(np.einsum("kic,kic->kc", moves, moves), axis=1))
+            if limit is not None:
+                reach = np.minimum(reach, np.sqrt(3.0) * limit)
+            reach += b_kin
             h += b_kin + self._surface_bounds(P_cup, n_cup, s, reach)
         return Rows(G, h)
 

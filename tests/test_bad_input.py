@@ -755,7 +755,9 @@ def test_row_14_messages_with_brackets_are_printed_verbatim(tmp_path, capsys):
     )
     code, _, err = cli(capsys, "experiment", "--path", nan)
     assert code == 2
-    assert f"path file {nan} line 3: values must be finite; got (nan, -3.59, 37.61)" in flat(err)
+    assert f"path file {nan} line 3: values must be finite; got (nan, -3.5886, 37.6061)" in flat(
+        err
+    )
     odd = tmp_path / "[bold]x[/bold].csv"
     code, _, err = cli(capsys, "experiment", "--path", odd)
     assert code == 2
@@ -889,7 +891,7 @@ def test_row_20_huge_values_are_refused_compactly_without_warnings(tmp_path, cap
         code, _, err = cli(capsys, "experiment", "--path", f)
     assert code == 2
     assert f"path file {f} line 3: each coordinate must lie within 1000 mm" in flat(err)
-    assert "got (1e+308, 0.00, 37.90) mm" in flat(err)
+    assert "got (1e+308, 0.0, 37.9) mm" in flat(err)
     assert not re.search(r"\d{20}", err)
     assert not caught and "RuntimeWarning" not in err
 
@@ -1490,3 +1492,19 @@ def test_compare_json_may_not_be_a_file_one_arm_reads(tmp_path, capsys):
     code, _, err = cli(capsys, *argv, "--json", cdm)
     assert code == 2
     assert f"--json {cdm} is an input of this command (calibration.cdm (arm B))" in flat(err)
+
+
+@pytest.mark.parametrize(
+    "setting", ["fixtures.arm_speed_scale=0.5", "run.rate_hz=20"], ids=["fast arm", "slow loop"]
+)
+def test_a_step_too_large_for_the_rcm_is_refused_before_anything_moves(capsys, setting):
+    """Allowed settings whose one-period step outgrows the RCM's room: refused, naming the keys.
+
+    They made every tick infeasible, and the run stopped after 5 s blaming the RCM.
+    """
+    code, _, err = cli(capsys, "experiment", "--path", "paper1", "--set", setting)
+    assert code == 2
+    text = flat(err)
+    assert "holding still already breaks the hard fixture 'rcm'" in text
+    assert "lower fixtures.arm_speed_scale or raise run.rate_hz" in text
+    assert "nothing moved" in text

@@ -17,6 +17,7 @@ from tandem.fixtures import (
     JointPositionLimits,
     JointVelocityLimits,
     LesionFixture,
+    LesionStepLimits,
     RawRows,
     RemoteCenterOfMotion,
     TrackedPoint,
@@ -40,6 +41,9 @@ def build(cls, kin, scene) -> Fixture:
         ),
         RawRows: lambda: RawRows(np.eye(7)[:2], [-1.0, -1.0]),
         LesionFixture: lambda: LesionFixture(synthetic_lesion(0), scene.T_base_cup, cdm=kin.cdm),
+        LesionStepLimits: lambda: LesionStepLimits(  # teleop's: 8 mm/s a point
+            LesionFixture(synthetic_lesion(0), scene.T_base_cup, cdm=kin.cdm, point_speed_mps=0.008)
+        ),
     }
     return builders[cls]()
 
@@ -64,7 +68,7 @@ def test_fixture_contract(cls, kin, scene):
     # Inside the fixture at home, holding still is allowed.
     assert np.all(h <= 1e-12)
     margins = f.named_margins(ctx.state)
-    if isinstance(f, JointVelocityLimits):  # judged on motion, not on a pose
+    if isinstance(f, JointVelocityLimits | LesionStepLimits):  # judged on motion, not a pose
         assert margins == {}
     else:  # strictly inside at home, reported in mm or degrees as the key says
         assert f.margin(ctx.state) > 0.0
@@ -411,7 +415,7 @@ def test_a_fixtures_arrays_cannot_be_edited_in_place(cls, kin, scene):
         value = getattr(f, name)
         if isinstance(value, np.ndarray) and value.dtype.kind == "f":
             arrays[name] = value
-    if cls is not LesionFixture:  # the lesion's arrays live in its mesh (tested in test_lesion)
+    if cls not in (LesionFixture, LesionStepLimits):  # the lesion's arrays live in its mesh
         assert arrays, "every geometric fixture holds some float array"
     for name, value in arrays.items():
         assert not value.flags.writeable, f"{cls.__name__}.{name} is writable"

@@ -36,6 +36,12 @@ def lesion(mesh, kin, scene) -> LesionFixture:
     return LesionFixture(mesh, scene.T_base_cup, cdm=kin.cdm)
 
 
+@pytest.fixture(scope="module", params=[None, 0.05], ids=["no-step-limit", "step-limited"])
+def guarded(request, mesh, kin, scene) -> LesionFixture:
+    """The fixture as is, and with its sample points' step limits (0.4 mm a tick)."""
+    return LesionFixture(mesh, scene.T_base_cup, cdm=kin.cdm, point_speed_mps=request.param)
+
+
 def home(scene, cable=0.002):
     q = np.array(scene.q_home)
     q[6] = cable
@@ -252,6 +258,21 @@ def _missing(tmp_path):
     return tmp_path / "missing.stl"
 
 
+def _nan_vertex(tmp_path):
+    s = sphere_mm(15.0)
+    v = np.array(s.vertices)
+    v[5] = np.nan
+    return write(tmp_path / "nanvert.ply", v, s.faces)
+
+
+def _ply_named_stl(tmp_path):
+    s = sphere_mm(15.0)
+    ply = write(tmp_path / "lesion.ply", s.vertices, s.faces)
+    stl = tmp_path / "lesion.stl"
+    stl.write_bytes(ply.read_bytes())
+    return stl
+
+
 def _wrong_type(tmp_path):
     path = tmp_path / "lesion.vtk"
     path.write_text("# vtk DataFile Version 3.0\n")
@@ -261,7 +282,9 @@ def _wrong_type(tmp_path):
 @pytest.mark.parametrize(
     ("make", "message"),
     [
-        (_open, r"open: 3 edges belong to one face only.*closed \(watertight\)"),
+        (_open, r"open: 3 edges belong to one face only.*closed \(watertight\).*in .*open\.stl"),
+        (_nan_vertex, r"nanvert\.ply: vertex 5 is not finite"),
+        (_ply_named_stl, r"lesion\.stl holds no triangles when read as STL.*another format"),
         (_duplicated_face, r"non-manifold: 3 edges are shared by more than two faces"),
         (_touching_spheres, r"non-manifold: 1 vertices join surfaces that touch only there"),
         (_flipped_face, r"winding: inconsistent"),
@@ -458,7 +481,7 @@ def test_check_contains_names_the_point_outside(kin, scene):
     f = LesionFixture(ball, scene.T_base_cup, cdm=kin.cdm)
     d = f.signed_distances(st)
     assert d[2] < -0.005 and d[0] > 0.0
-    expected = rf"CDM at 50% of its length is {d[0] * 1e3:.3f} mm outside"
+    expected = rf"CDM at 50% of its length \(at \(.*\) mm in the cup frame\) is {d[0] * 1e3:.3f} mm outside"
     with pytest.raises(InvalidInputError, match=expected) as err:
         f.check_contains(st)
     assert "tip" not in str(err.value)  # the tip is well inside
@@ -480,7 +503,10 @@ def test_check_contains_names_a_point_within_the_margin(kin, scene, mesh, lesion
     lesion.check_contains(st)  # the default 0.5 mm margin holds at home
     s_tip = lesion.signed_distances(st)[-1]
     wide = LesionFixture(mesh, scene.T_base_cup, cdm=kin.cdm, margin_m=-s_tip + 1e-4)
-    with pytest.raises(InvalidInputError, match=rf"the tip is only {-s_tip * 1e3:.3f} mm inside"):
+    with pytest.raises(
+        InvalidInputError,
+        match=rf"the tip \(at .* mm in the cup frame\) is only {-s_tip * 1e3:.3f} mm inside",
+    ):
         wide.check_contains(st)
 
 
@@ -498,7 +524,11 @@ def _push(kin, scene, lesion, q, direction_base, ticks, *, second_order=True):
     active, the first of them, and the worst of ``s + margin - B`` (B: the rows' remainder bound
     for the step the velocity limits allow, whether or not the controller adds it).
     """
-    fixtures = [*paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis), lesion]
+    fixtures = [
+        *paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis),
+        lesion,
+        *lesion.relies_on(),
+    ]
     ctrl = Controller(kin, fixtures, ControllerSettings(second_order_margins=second_order))
     vel = fixtures[0]
     step_bound = np.maximum(-vel.lower_speed, vel.upper_speed) * 0.008
@@ -508,7 +538,7 @@ def _push(kin, scene, lesion, q, direction_base, ticks, *, second_order=True):
         bound = (
             lesion.rows(FixtureContext(st, 0.008, np.zeros(N_Q), step_bound)).h
             - lesion.rows(FixtureContext(st, 0.008, np.zeros(N_Q))).h
-        )
+        )[: lesion.n_points]  # the wall rows (the step limits' do not depend on the bound)
         r = ctrl.solve(st, 0.05 * direction_base, dt=0.008)  # far more than a tick allows
         if second_order:  # inside by more than a tick's remainder: holding still is allowed
             assert r.status.moves or r.status is Status.STUCK, r.message
@@ -522,7 +552,7 @@ def _push(kin, scene, lesion, q, direction_base, ticks, *, second_order=True):
     return q, worst, active, first_contact, excess
 
 
-def test_pushing_straight_into_the_wall_holds_on_true_geometry(kin, scene, lesion, mesh):
+def test_pushing_straight_into_the_wall_holds_on_true_geometry(kin, scene, guarded, mesh):
     """200 ticks at full speed into the far wall: true s ≤ -margin every tick, contact counted.
 
     The tip starts 4 mm from the wall, reaches it in a few free ticks, and then rests against
@@ -530,28 +560,28 @@ def test_pushing_straight_into_the_wall_holds_on_true_geometry(kin, scene, lesio
     """
     q = home(scene, 0.0)
     axis = np.asarray(scene.T_base_cup)[:3, 2]  # straight ahead, deeper into the lesion
-    start = lesion.signed_distances(kin.state(q))[-1]
+    start = guarded.signed_distances(kin.state(q))[-1]
     assert -0.006 < start < -0.003
-    q, worst, active, first, _ = _push(kin, scene, lesion, q, axis, 200)
-    assert worst <= -lesion.margin_m + SLACK
+    q, worst, active, first, _ = _push(kin, scene, guarded, q, axis, 200)
+    assert worst <= -guarded.margin_m + SLACK
     assert first is not None and first >= 1  # some free motion first
     assert active >= 150
-    assert lesion.signed_distances(kin.state(q))[-1] > -lesion.margin_m - 0.001  # at the wall
+    assert guarded.signed_distances(kin.state(q))[-1] > -guarded.margin_m - 0.001  # at the wall
 
 
-def test_without_second_order_margins_the_overshoot_stays_within_the_bound(kin, scene, lesion):
+def test_without_second_order_margins_the_overshoot_stays_within_the_bound(kin, scene, guarded):
     """Along the curved side wall: first-order rows overshoot, but never past their bound B."""
     q = home(scene, 0.002)
     st = kin.state(q)
-    P, _ = lesion.sample_points(st)
-    _, n, _ = lesion.mesh.closest((P - lesion._t) @ lesion._R)
+    P, _ = guarded.sample_points(st)
+    _, n, _ = guarded.mesh.closest((P - guarded._t) @ guarded._R)
     R = np.asarray(scene.T_base_cup)[:3, :3]
     tangent = np.cross(R @ n[-1], R[:, 1])
     direction = R @ n[-1] + 0.7 * tangent / np.linalg.norm(tangent)  # into and along the wall
-    _, worst_2nd, active, _, _ = _push(kin, scene, lesion, q, direction, 60)
-    assert worst_2nd <= -lesion.margin_m + SLACK and active > 0
-    _, worst_1st, _, _, excess = _push(kin, scene, lesion, q, direction, 60, second_order=False)
-    assert worst_1st > -lesion.margin_m + 1e-7  # the linear rows alone let it through
+    _, worst_2nd, active, _, _ = _push(kin, scene, guarded, q, direction, 60)
+    assert worst_2nd <= -guarded.margin_m + SLACK and active > 0
+    _, worst_1st, _, _, excess = _push(kin, scene, guarded, q, direction, 60, second_order=False)
+    assert worst_1st > -guarded.margin_m + 1e-7  # the linear rows alone let it through
     assert excess <= SLACK  # but by less than the bound the second-order rows add
 
 
@@ -574,7 +604,7 @@ def _tip_normal(lesion, state):
     size=st.floats(min_value=1e-4, max_value=0.01),
 )
 def test_a_step_with_the_fixture_active_keeps_every_sample_point_inside(
-    kin, scene, lesion, cable, warmup, ticks, command, size
+    kin, scene, guarded, cable, warmup, ticks, command, size
 ):
     """A step the lesion cuts keeps every sample point inside, on the true mesh.
 
@@ -582,7 +612,12 @@ def test_a_step_with_the_fixture_active_keeps_every_sample_point_inside(
     (where the re-evaluated bounds may ask it back a little: ``0 < h < margin``); the tested step
     pushes at a random angle into that wall.
     """
-    fixtures = [*paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis), lesion]
+    lesion = guarded
+    fixtures = [
+        *paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis),
+        lesion,
+        *lesion.relies_on(),
+    ]
     ctrl = Controller(kin, fixtures)
     q = home(scene, cable)
     towards = _tip_normal(lesion, kin.state(q)) + 0.8 * np.asarray(warmup)

@@ -137,17 +137,31 @@ def _states(kin, scene, n: int, seed: int, spread: float):
 
 
 @pytest.mark.parametrize(
-    ("seed", "fractions"), [(0, (0.5, 0.75, 1.0)), (1, (0.25, 1.0)), (7, (0.1, 0.4, 0.6, 0.9, 1.0))]
+    ("seed", "fractions", "point_speed"),
+    [
+        (0, (0.5, 0.75, 1.0), None),
+        (1, (0.25, 1.0), None),
+        (7, (0.1, 0.4, 0.6, 0.9, 1.0), None),
+        (0, (0.5, 0.75, 1.0), 0.008),
+        (3, (0.3, 1.0), 0.05),
+    ],
 )
-def test_rows_and_sample_points_equal_the_numpy_reference(kin, scene, seed, fractions):
+def test_rows_and_sample_points_equal_the_numpy_reference(kin, scene, seed, fractions, point_speed):
     """The compiled rows equal the numpy ones, with and without a step bound, near the wall too.
 
     Poses spread around home with step bounds up to 0.02 rad: many rows get a surface bound
     B_surf > 0 (points within reach of the wall), which the reference is checked to compute.
+    With a point speed, the reach the step limits allow (√3 of 0.064 or 0.4 mm a tick) is below
+    the step box's for most states.
     """
     mesh = synthetic_lesion(seed)
-    fast = LesionFixture(mesh, scene.T_base_cup, cdm=kin.cdm, sample_fractions=fractions)
-    ref = ReferenceLesionFixture(mesh, scene.T_base_cup, cdm=kin.cdm, sample_fractions=fractions)
+    options = {"cdm": kin.cdm, "sample_fractions": fractions, "point_speed_mps": point_speed}
+    fast = LesionFixture(mesh, scene.T_base_cup, **options)
+    ref = ReferenceLesionFixture(mesh, scene.T_base_cup, **options)
+    rows = len(fractions)
+    # B_surf's √(2 - 2 n_f·n) δ turns n_f·n's rounding (1e-16, summed in another order) into up
+    # to √(4e-16) δ where n_f ≈ n: 2e-8 of the reach, which the step limit caps at √3 v dt.
+    tol_h = TOL if point_speed is None else TOL + 2e-8 * np.sqrt(3.0) * point_speed * 0.008
     surface_bounds = []
     reference_bound = ref._surface_bounds
 
@@ -166,7 +180,8 @@ def test_rows_and_sample_points_equal_the_numpy_reference(kin, scene, seed, frac
             ctx = FixtureContext(st, 0.008, np.zeros(N_Q), bound)
             G, h = fast.rows(ctx)
             Gr, hr = ref.rows(ctx)
-            assert G.shape == Gr.shape == (len(fractions), N_Q) and h.shape == hr.shape
-            assert np.abs(G - Gr).max() <= TOL and np.abs(h - hr).max() <= TOL
+            assert G.shape == Gr.shape == (rows, N_Q) and h.shape == hr.shape
+            assert np.abs(G - Gr).max() <= TOL and np.abs(h - hr).max() <= tol_h
     b = np.concatenate(surface_bounds)
-    assert np.mean(b > 0.0) > 0.2 and np.mean(b == 0.0) > 0.05  # both branches were compared
+    # Both branches were compared (fewer points reach the wall under a step limit).
+    assert np.mean(b > 0.0) > (0.2 if point_speed is None else 0.1) and np.mean(b == 0.0) > 0.05

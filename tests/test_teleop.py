@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,7 +22,7 @@ from tandem.sim.lesion import synthetic_lesion
 from tandem.teleop.goal import TeleopSource
 from tandem.teleop.guidance import Guidance, GuidanceSettings
 from tandem.teleop.inputs import OperatorInput, open_input
-from tandem.teleop.session import ClampedScriptWarning, TeleopSession
+from tandem.teleop.session import ClampedScriptWarning, TeleopSession, load_lesion
 
 REQUIRED_KEYS = (
     "status",
@@ -337,6 +338,10 @@ def test_a_start_outside_the_lesion_names_the_points_outside(tmp_path: Path) -> 
     with pytest.raises(InvalidInputError, match=r"mm outside the surface") as err:
         run_script(tmp_path, [(0, 1.0, 0, 0), (1, 0, 0, 0)], lesion=shifted)
     assert "CDM at 50% of its length" in str(err.value)
+    # Where each point is, so that the user knows which way the mesh is off.
+    number = r"-?\d+\.\d\d"
+    where = rf"\(at \({number}, {number}, {number}\) mm in the cup frame\)"
+    assert re.search(r"CDM at 50% of its length " + where, str(err.value))
 
 
 #: A random operator's script (cup frame, mm/s) that presses the RCM, the cone and the lesion.
@@ -417,7 +422,8 @@ def test_the_adaptive_jacobian_is_not_held_by_a_solver_that_misreads_a_feasible_
 
     Its nearly singular Hessian (eigenvalues down to 3e-10) made DAQP report feasible rows
     "primal infeasible" 6 s in, and the run held until the supervisor stopped it. The answer is
-    now rechecked on a regularised Hessian: the run completes inside every fixture.
+    now rechecked on a regularised Hessian: the run completes inside every fixture. (Without
+    the lesion's step limits, as then: with them this script never meets that Hessian.)
     """
     blob = trimesh.creation.icosphere(subdivisions=4)
     blob.apply_scale([19.0, 19.0, 25.0])
@@ -426,7 +432,10 @@ def test_the_adaptive_jacobian_is_not_held_by_a_solver_that_misreads_a_feasible_
     rows = [(0, 2, 0, 0), (6, 0, 2, 0), (10, 0, 0, 2), (14, -2, 0, -2), (20, 0, 0, 0)]
     with pytest.warns(ClampedScriptWarning, match="2.83 mm/s at t_s = 14"):  # runs at 2 mm/s
         summary, _ = run_script(
-            tmp_path, rows, lesion=cavity, overrides=("controller.jacobian='adaptive'",)
+            tmp_path,
+            rows,
+            lesion=cavity,
+            overrides=("controller.jacobian='adaptive'", "teleop.point_speed_factor=0"),
         )
     assert summary["status"] == "completed", summary["stop_reason"]
     assert summary["constraint_violations"] == 0
@@ -491,3 +500,66 @@ def test_teleop_warns_that_a_path_set_on_the_command_line_has_no_effect(
         assert main([*argv, "--set", "run.path='paper1'"]) == 0
     err = " ".join(capsys.readouterr().err.split())
     assert "warning: --set run.path has no effect in teleoperation" in err
+
+
+def _rough_sphere(seed: int) -> LesionMesh:
+    """A sphere of radius 20 mm about (0, 0, 25) mm, ±0.3 mm of noise on each vertex (cup frame).
+
+    The roughness of a CT segmentation.
+    """
+    s = trimesh.creation.icosphere(subdivisions=5)
+    u = np.asarray(s.vertices)
+    r = 20.0 + np.random.default_rng(seed).uniform(-0.3, 0.3, len(u))
+    return LesionMesh((np.array([0.0, 0.0, 25.0]) + u * r[:, None]) * 1e-3, np.asarray(s.faces))
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_the_step_limits_let_the_tip_move_against_a_rough_wall(tmp_path: Path, seed: int) -> None:
+    """Pushing +x at 2 mm/s inside a rough lesion: the tip moves towards the wall, inside it.
+
+    Without the lesion's step limits (``teleop.point_speed_factor = 0``) the wall's bound is
+    sized for the 5 mm a tick the joint speed limits allow: on the rough wall it asks the tip,
+    3 mm from it at the start, to move inward by millimetres, and the start is refused. With
+    them the tip travels towards the wall.
+    """
+    cavity = _rough_sphere(seed)
+    rows = [(0, 2, 0, 0), (1.5, 0, 0, 0)]
+    summary, _ = run_script(tmp_path, rows, lesion=cavity)
+    assert summary["constraint_violations"] == 0
+    assert summary["lesion_max_penetration_mm"] == 0.0
+    travel, path = summary["tip_travel_mm"], summary["tip_path_mm"]
+    assert isinstance(travel, float) and travel > 1.0, summary  # most of the 3 mm commanded
+    assert isinstance(path, float) and travel <= path < 3.5  # its way, at most the command's
+    with pytest.raises(InvalidInputError, match=r"holding still already breaks .*'lesion'"):
+        run_script(tmp_path, rows, lesion=cavity, overrides=("teleop.point_speed_factor=0",))
+
+
+@pytest.mark.parametrize(
+    ("rotation", "expected"),
+    [
+        (  # a rotation rounded to 5 decimals: off by 8e-6
+            [
+                [0.78644, 0.48461, 0.38297],
+                [-0.5566, 0.82483, 0.09924],
+                [-0.26779, -0.29121, 0.91841],
+            ],
+            r"\|RᵀR - I\| = 8\.\d+e-06, det = 0\.99999\d; give it to more decimals",
+        ),
+        (  # a mirror, as an LPS file's flip would be
+            [[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+            r"det = -1 \(a mirror: a left-handed frame\); for Slicer's LPS files set "
+            r"teleop\.lesion_lps = true",
+        ),
+    ],
+    ids=["rounded", "mirror"],
+)
+def test_a_bad_lesion_transform_names_its_key_and_how_far_off_it_is(tmp_path, rotation, expected):
+    """teleop.lesion_transform_mm refused with its own name, the deviation and the determinant."""
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=10.0)
+    sphere.apply_translation([0.0, 0.0, 30.0])
+    path = tmp_path / "lesion.stl"
+    sphere.export(str(path))
+    T = [[*row, t] for row, t in zip(rotation, [120.0, -40.0, 300.0], strict=True)]
+    cfg = load_config(None, [f"teleop.lesion_transform_mm={[*T, [0, 0, 0, 1]]}"])
+    with pytest.raises(InvalidInputError, match=r"^teleop\.lesion_transform_mm: .*" + expected):
+        load_lesion(str(path), cfg)

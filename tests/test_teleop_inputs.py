@@ -195,10 +195,10 @@ BAD_SCRIPTS = {
     "short row": (H4 + "0,1,0\n1,0,0,0\n", ["line 2", "expected 4 values; got 3"]),
     "not a number": (H4 + "0,0,0,0\n1,fast,0,0\n2,0,0,0\n", ["line 3", "must be numbers"]),
     "nan": (H4 + "0,0,nan,0\n1,0,0,0\n", ["line 2", "vy_mm_s must be finite", "nan"]),
-    "negative time": (H4 + "-1,0,0,1\n1,0,0,0\n", ["line 2", "t_s must be >= 0", "-1.00"]),
+    "negative time": (H4 + "-1,0,0,1\n1,0,0,0\n", ["line 2", "t_s must be >= 0", "got -1.0"]),
     "time going back": (
         H4 + "0,0,0,1\n2,0,0,1\n1.5,0,0,0\n",
-        ["line 4", "t_s must increase", "1.50 s after 2.00 s"],
+        ["line 4", "t_s must increase", "1.5 s after 2.0 s"],
     ),
     "repeated time": (H4 + "0,0,0,1\n0,0,0,0\n", ["line 3", "t_s must increase"]),
     "milliseconds": (
@@ -207,7 +207,7 @@ BAD_SCRIPTS = {
     ),
     "too fast": (
         H4 + "0,0,0,1\n1,300,400,0\n2,0,0,0\n",
-        ["line 3", "[0, 100] mm/s", "500.00 mm/s", "µm/s"],
+        ["line 3", "[0, 100] mm/s", "500.0 mm/s", "µm/s"],
     ),
     "metres per second": (
         H4 + "0,0,0,0.002\n1,0.001,0,0\n2,0,0,0\n",
@@ -215,15 +215,24 @@ BAD_SCRIPTS = {
     ),
     "enabled not 0 or 1": (
         H5 + "0,0,0,1,1\n1,0,0,1,0.5\n2,0,0,0,1\n",
-        ["line 3", "enabled must be 0 or 1", "0.50"],
+        ["line 3", "enabled must be 0 or 1", "0.5"],
     ),
+    "last row barely moving": (
+        H4 + "0,0,0,1\n5,0,0,0.001\n",
+        ["line 3", "must be zero", "(0.0, 0.0, 0.001)"],
+    ),
+    "time barely going back": (
+        H4 + "0,0,0,1\n5.004,0,0,1\n5.001,0,0,0\n",
+        ["line 4", "5.001 s after 5.004 s"],
+    ),
+    "underscore in a number": (H4 + "0,1_5,0,0\n1,0,0,0\n", ["line 2", "must be numbers", "1_5"]),
     "last row moving": (
         H4 + "0,0,0,1\n2,0,1,0\n",
         [
             "line 3",
-            "last row ends the script at t_s = 2.00 s",
+            "last row ends the script at t_s = 2.0 s",
             "must be zero",
-            "(0.00, 1.00, 0.00)",
+            "(0.0, 1.0, 0.0)",
         ],
     ),
 }

@@ -75,8 +75,15 @@ def as_transform(name: str, value: npt.ArrayLike, tol: float = 1e-6) -> FloatArr
     R = T[:3, :3]
     if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=tol):
         raise InvalidInputError(f"{name} last row must be [0, 0, 0, 1]; got {T[3].tolist()}")
-    if not np.allclose(R.T @ R, np.eye(3), atol=tol) or np.linalg.det(R) < 0:
-        raise InvalidInputError(f"{name} rotation part must be orthonormal with det +1")
+    deviation = float(np.max(np.abs(R.T @ R - np.eye(3))))
+    det = float(np.linalg.det(R))
+    if not deviation <= tol or det < 0:
+        raise InvalidInputError(
+            f"{name} rotation part must be orthonormal with det +1 (|RᵀR - I| at most {tol:g}); "
+            f"got |RᵀR - I| = {deviation:.3g}, det = {det:.6g}"
+            + (" (a mirror: a left-handed frame)" if det < 0 else "")
+            + ("; give it to more decimals" if tol < deviation < 1e-2 and det > 0 else "")
+        )
     return T
 
 

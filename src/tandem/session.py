@@ -40,6 +40,7 @@ from tandem.control import (
     SolverName,
     StepSettings,
     build_controller,
+    check_holdable,
     held_fixtures,
 )
 from tandem.errors import InvalidInputError
@@ -291,6 +292,8 @@ class Session:
                 + ": nothing moved. Bring the robot inside (tandem run --check shows every "
                 "margin) or change the limits"
             )
+        cfg = self.cfg
+        check_holdable(self.runner.controller, state, cfg.run.rate_hz, cfg.fixtures.arm_speed_scale)
 
     # -- running --------------------------------------------------------------------------------
     def run(

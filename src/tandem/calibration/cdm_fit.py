@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 from tandem.calibration.exceptions import CalibrationInputError, PoorFitWarning
 from tandem.calibration.poses import SkippedRowsWarning
 from tandem.errors import InvalidInputError
-from tandem.io.csvfile import format_number, read_numeric_csv, write_numeric_csv
+from tandem.io.csvfile import format_value, read_numeric_csv, write_numeric_csv
 from tandem.kinematics.cdm import CDMForm, CDMModel, CDMParameters
 
 FloatArray = NDArray[np.float64]
@@ -85,7 +85,7 @@ def read_samples_csv(path: str | Path) -> tuple[FloatArray, FloatArray]:
         i = int(infinite[0])
         raise CalibrationInputError(
             f"CDM sample file {path} line {lines[i]}: values must be finite numbers (or nan: tip "
-            f"not visible); got {','.join(format_number(v) for v in data[i])}"
+            f"not visible); got {','.join(format_value(v) for v in data[i])}"
         )
     negative = np.flatnonzero(data[:, 0] < 0.0)
     if negative.size:
@@ -102,7 +102,7 @@ def read_samples_csv(path: str | Path) -> tuple[FloatArray, FloatArray]:
         raise CalibrationInputError(
             f"CDM sample file {path} line {lines[i]}: some values are nan and others not (a tip "
             f"not visible is nan in x_mm, y_mm and z_mm, with its cable_mm); got "
-            f"{','.join(format_number(v) for v in data[i])}"
+            f"{','.join(format_value(v) for v in data[i])}"
         )
     ok = np.all(np.isfinite(data), axis=1)
     if (~ok).any():

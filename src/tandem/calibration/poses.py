@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 
 from tandem.calibration.exceptions import CalibrationInputError
 from tandem.errors import InvalidInputError
-from tandem.io.csvfile import format_number, read_numeric_csv, write_numeric_csv
+from tandem.io.csvfile import format_value, read_numeric_csv, write_numeric_csv
 from tandem.kinematics.transforms import scipy_rotation
 
 FloatArray = NDArray[np.float64]
@@ -61,14 +61,14 @@ def transforms_from_rows(
     if infinite.size:
         raise CalibrationInputError(
             f"{where(int(infinite[0]))}: values must be finite numbers (or nan: tool not "
-            f"visible); got {','.join(format_number(v) for v in rows[infinite[0]])}"
+            f"visible); got {','.join(format_value(v) for v in rows[infinite[0]])}"
         )
     nan = np.isnan(rows)
     partial = np.flatnonzero(nan.any(axis=1) & ~nan.all(axis=1))
     if partial.size:
         raise CalibrationInputError(
             f"{where(int(partial[0]))}: some values are nan and others not "
-            f"({','.join(format_number(v) for v in rows[partial[0]])}); a row is all numbers, "
+            f"({','.join(format_value(v) for v in rows[partial[0]])}); a row is all numbers, "
             "or all nan (tool not visible)"
         )
     visible: NDArray[np.bool_] = np.logical_not(nan.any(axis=1))

@@ -57,7 +57,9 @@ def add_parser(sub: Any) -> None:
         "arms reached every waypoint with no violation, 1 otherwise, 2 bad input, 130 interrupted.",
     )
     cp.add_argument("--paper", action="store_true", help="the paper's 3 + 2 trials")
-    cp.add_argument("--path", help=path_help("paper1"))
+    cp.add_argument(
+        "--path", help=path_help("the configuration's run.path: paper1 without --config")
+    )
     cp.add_argument("--trials", type=int, help="trials of the path (default: 1)")
     cp.add_argument(
         "--seed",

@@ -59,7 +59,7 @@ def add_parser(sub: Any) -> None:
     )
     ex.add_argument(
         "--path",
-        help=path_help("paper1"),
+        help=path_help("the configuration's run.path: paper1 without --config"),
     )
     ex.add_argument("--trials", type=int, help="trials of the path (default: 1)")
     ex.add_argument(

@@ -271,6 +271,16 @@ class TeleopSection(Section):
     reach_mm: float = Field(
         3.5, gt=0, le=10, description="coverage: wall within this of the tip centre counts"
     )
+    point_speed_factor: float = Field(
+        4.0,
+        ge=0,
+        le=100,
+        description=(
+            "the lesion fixture keeps each sample point below this times max_speed_mm_s, which "
+            "bounds how far a point can move in a tick, and so how far a faceted or rough wall "
+            "holds it off (tandem.fixtures.lesion, 'Step limits'); 0: no such limit"
+        ),
+    )
     start_mm: Vec3 | None = Field(
         None, description="simulation: the tip's start in the cup frame (default: the home pose)"
     )

@@ -10,6 +10,7 @@ from tandem.control.setup import (
     JacobianMode,
     TrackingMode,
     build_controller,
+    check_holdable,
     held_fixtures,
     paper_fixtures,
 )
@@ -48,6 +49,7 @@ __all__ = [
     "TrackerLossPolicy",
     "TrackingMode",
     "build_controller",
+    "check_holdable",
     "control_step",
     "held_fixtures",
     "paper_fixtures",

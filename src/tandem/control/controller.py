@@ -141,6 +141,7 @@ class Controller:
             return
         self._layout_revision = revision
         on = [f for f in self.fixtures if f.enabled]
+        _check_reliance(on)
         self._on = on
         soft = [f for f in on if f.hardness is Hardness.SOFT]
         self._n_var = N_Q + len(soft)
@@ -207,6 +208,29 @@ class Controller:
         return FixtureContext(
             state=state, dt=dt, dq_prior=ZERO_STEP, step_bound=self._step_bound(dt, ZERO_STEP)
         )
+
+    def unholdable(self, state: CoupledState, dt: float) -> list[tuple[Fixture, float]]:
+        """The enabled hard fixtures whose rows at ``state`` forbid holding still, by their bound.
+
+        Those whose rows allow holding still without the second-order bounds for the step the
+        velocity limits allow in ``dt``, but not with them (``max h > 0``): each with that
+        ``max h`` [its row unit]. Unless some other step satisfies the rows
+        (:func:`~tandem.control.setup.check_holdable` asks the QP), a start there is infeasible
+        on every tick.
+        """
+        self._layout()
+        ctx = self.context(state, dt)
+        if ctx.step_bound is None:
+            return []
+        plain = FixtureContext(state=state, dt=dt, dq_prior=ZERO_STEP)
+        out = []
+        for f in self._on:
+            if f.hardness is not Hardness.HARD or isinstance(f, JointVelocityLimits):
+                continue
+            worst = float(np.max(f.rows(ctx).h, initial=-math.inf))
+            if worst > _HOLD_TOLERANCE and np.max(f.rows(plain).h, initial=-math.inf) <= 0.0:
+                out.append((f, worst))
+        return out
 
     def _step_bound(self, dt: float, dq_prior: FloatArray) -> FloatArray | None:
         """(7,) bound on ``|dq|`` this iteration from the velocity limits (None: unbounded)."""
@@ -535,3 +559,22 @@ def _as_step_target(dx_obj: npt.ArrayLike) -> FloatArray:
     ):
         return dx_obj
     return as_vector("dx_obj", dx_obj, 3)
+
+
+#: How far a row may ask the point back at rest before holding still counts as broken [m, rad].
+_HOLD_TOLERANCE = 1e-9
+
+
+def _check_reliance(on: Sequence[Fixture]) -> None:
+    """Each enabled hard fixture's :meth:`~Fixture.relies_on` is enabled and hard beside it."""
+    hard = {id(f) for f in on if f.hardness is Hardness.HARD}
+    for f in on:
+        if id(f) not in hard:
+            continue
+        for needed in f.relies_on():
+            if id(needed) not in hard:
+                raise InvalidInputError(
+                    f"fixture {f.name!r} needs {needed.name!r} enabled and hard in the same "
+                    f"controller (its bound assumes {needed.name!r}'s rows); add it, or switch "
+                    f"{f.name!r} off"
+                )

@@ -30,8 +30,16 @@ from tandem.errors import InvalidInputError
 
 FloatArray = NDArray[np.float64]
 
-#: How far ahead of the current progress the closest point is searched [m] (a few waypoints).
+#: How far ahead of the current progress the closest point is searched at most [m] (a few
+#: waypoints); a tick searches no farther than the waypoint tolerance plus four ticks' motion, so
+#: that progress never jumps to a later part of the path that passes close by (a hairpin, an
+#: out-and-back), skipping the waypoints between.
 SEARCH_AHEAD_M = 0.004
+#: The largest share of a tick's speed budget the cross-track correction takes: the rest (at
+#: least 44 %) moves along the path, so that a noisy tip estimate (the static Jacobian's: raw
+#: tracker noise) cannot stall the progress. 0.9 keeps the adaptive Jacobian's errors as they
+#: were (0.8 raised its true maxima by a third).
+CROSS_TRACK_SHARE = 0.9
 
 
 @dataclass(frozen=True)
@@ -77,19 +85,29 @@ class PathTracker:
         """The next waypoint ahead, or None when done."""
         return None if self.done else self.waypoints[self.index]
 
-    def closest(self, tip: FloatArray) -> tuple[float, FloatArray, FloatArray]:
-        """Arc length, point and unit tangent of the path's closest point near the progress."""
+    def closest(
+        self, tip: FloatArray, ahead_m: float = SEARCH_AHEAD_M
+    ) -> tuple[float, FloatArray, FloatArray]:
+        """Arc length, point and unit tangent of the path's closest point near the progress.
+
+        Only the path within ``ahead_m`` of arc length past the progress is searched.
+        """
         wp, arc = self.waypoints, self.arc
         lo = max(int(np.searchsorted(arc, self.progress_m, side="right")) - 1, 0)
-        hi = min(int(np.searchsorted(arc, self.progress_m + SEARCH_AHEAD_M)) + 1, len(wp) - 1)
+        # The segments that start within the window (the last one cut at its end, below).
+        starts = int(np.searchsorted(arc, self.progress_m + ahead_m, side="right"))
+        hi = min(max(starts, lo + 1), len(wp) - 1)
         a = wp[lo:hi]
         ab = wp[lo + 1 : hi + 1] - a
         l2 = np.einsum("ij,ij->i", ab, ab)
-        t = np.clip(np.einsum("ij,ij->i", tip - a, ab) / np.maximum(l2, 1e-30), 0.0, 1.0)
+        # Each segment up to the window's end (the last one may reach past it).
+        length = np.sqrt(l2)
+        end = np.clip((self.progress_m + ahead_m - arc[lo:hi]) / np.maximum(length, 1e-30), 0, 1)
+        t = np.clip(np.einsum("ij,ij->i", tip - a, ab) / np.maximum(l2, 1e-30), 0.0, end)
         pts = a + t[:, None] * ab
         d2 = np.einsum("ij,ij->i", tip - pts, tip - pts)
         k = int(np.argmin(d2))
-        s = float(arc[lo + k] + t[k] * math.sqrt(l2[k]))
+        s = float(arc[lo + k] + t[k] * length[k])
         tangent = ab[k] / max(math.sqrt(l2[k]), 1e-30)
         return s, pts[k], tangent
 
@@ -102,20 +120,24 @@ class PathTracker:
             if float(d @ d) >= self.start_tolerance_m**2:
                 return self, settings.kp * d
             return replace(self, index=1), settings.kp * d
-        s, p_close, tangent = self.closest(tip)
+        tol = settings.waypoint_tolerance_m
+        budget = settings.tip_speed_mps * settings.dt
+        s, p_close, tangent = self.closest(tip, min(SEARCH_AHEAD_M, tol + 4.0 * budget))
         progress = max(self.progress_m, s)
         index = max(int(np.searchsorted(self.arc, progress + 1e-12, side="right")), 1)
         n = self.waypoints.shape[0]
         last = self.waypoints[-1]
-        tol = settings.waypoint_tolerance_m
         if index >= n - 1:
             index = n - 1
             if float((last - tip) @ (last - tip)) < tol * tol:
                 return replace(self, progress_m=progress, index=n), None
         error = p_close - tip
         correction = (settings.dt / self.cross_track_time_s) * error
-        budget = settings.tip_speed_mps * settings.dt
         c2 = float(correction @ correction)
+        cap = CROSS_TRACK_SHARE * budget
+        if c2 > cap * cap:
+            correction = correction * (cap / math.sqrt(c2))
+            c2 = cap * cap
         along = math.sqrt(budget * budget - c2) if c2 < budget * budget else 0.0
         remaining = float(self.arc[-1] - progress)
         # Near the end, head for the last waypoint itself.

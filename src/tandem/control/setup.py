@@ -16,16 +16,19 @@ from tandem.calibration.system import SystemCalibration
 from tandem.calibration.uncertainty import CalibrationMargins
 from tandem.control.controller import Controller, ControllerSettings
 from tandem.control.objectives import CenterShaftOnRCM, ObjectiveTerm
+from tandem.control.result import Status
 from tandem.errors import InvalidInputError
 from tandem.fixtures import (
     Fixture,
     InsertionCone,
     JointPositionLimits,
     JointVelocityLimits,
+    LesionFixture,
     RemoteCenterOfMotion,
     VirtualWall,
 )
-from tandem.kinematics.coupled import CoupledKinematics
+from tandem.fixtures.base import MarginUnit
+from tandem.kinematics.coupled import CoupledKinematics, CoupledState
 
 
 class ControllerMode(Enum):
@@ -101,6 +104,42 @@ class FixtureSettings:
             theta_tol_rad=self.theta_tol_rad,
             cable_range_m=self.cable_range_m,
         )
+
+
+def check_holdable(
+    controller: Controller, state: CoupledState, rate_hz: float, arm_speed_scale: float
+) -> None:
+    """Refuse a start where the fixtures' second-order bounds leave no step at all.
+
+    The bounds cover the largest step the joint speed limits allow in one period; where that step
+    is too large for a fixture (a high ``fixtures.arm_speed_scale``, a low ``run.rate_hz``),
+    holding still breaks its rows, and if no other step satisfies them either, every tick at the
+    start is infeasible (the robot never moves). Raises :class:`InvalidInputError` naming the
+    fixtures and the keys.
+    """
+    dt = 1.0 / rate_hz
+    broken = controller.unholdable(state, dt)
+    if not broken or controller.solve(state, np.zeros(3), dt=dt).status is not Status.INFEASIBLE:
+        return
+    shown = ", ".join(
+        f"{f.name!r} (by {h * 1e3:.3g} mm)"
+        if f.margin_unit is MarginUnit.METRE
+        else f"{f.name!r} (by {np.degrees(h):.3g} deg)"
+        for f, h in broken
+    )
+    raise InvalidInputError(
+        f"at the start pose, holding still already breaks the hard fixture{'s' * (len(broken) > 1)} "
+        f"{shown} once its second-order margin is added: that margin covers the largest step the "
+        f"speed limits allow in one period (fixtures.arm_speed_scale = {arm_speed_scale:g} of the "
+        f"arm's rated joint speeds, at run.rate_hz = {rate_hz:g} Hz), which is too large for it; "
+        "lower fixtures.arm_speed_scale or raise run.rate_hz"
+        + (
+            " (a lesion's points: teleop.point_speed_factor > 0 limits their steps instead)"
+            if any(isinstance(f, LesionFixture) for f, _ in broken)
+            else ""
+        )
+        + "; nothing moved"
+    )
 
 
 def held_fixtures(fixtures: FixtureSettings, calibration: SystemCalibration) -> FixtureSettings:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import re
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -12,6 +13,14 @@ from numpy.typing import NDArray
 from tandem.errors import InvalidInputError
 
 FloatArray = NDArray[np.float64]
+
+
+#: A number as a CSV file writes one: decimal digits 0-9, an optional point and exponent (nan and
+#: inf too, which callers refuse with their own reasons); whitespace around it is allowed.
+_NUMBER = re.compile(
+    r"\s*[+-]?(?:(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?|nan|inf|infinity)\s*\Z",
+    re.IGNORECASE,
+)
 
 
 def read_numeric_csv(
@@ -30,7 +39,7 @@ def read_numeric_csv(
     except csv.Error as exc:  # e.g. a field over the csv module's 128 KiB limit: not such a file
         raise InvalidInputError(f"{what} {p} is not a CSV file of numbers: {exc}") from None
     expected = ",".join(header)
-    if not rows:
+    if not any("".join(row).strip() for row in rows):  # nothing, or only blank lines
         raise InvalidInputError(f"{what} {p} is empty; expected the header {expected}")
     got = [h.strip() for h in rows[0]]
     if got != list(header):
@@ -44,12 +53,12 @@ def read_numeric_csv(
             raise InvalidInputError(
                 f"{what} {p} line {lineno}: expected {len(header)} values; got {len(row)}"
             )
-        try:
-            values.append([float(c) for c in row])
-        except ValueError:
+        if not all(_NUMBER.match(c) for c in row):  # float() also takes 1_0 and other digits
             raise InvalidInputError(
-                f"{what} {p} line {lineno}: values must be numbers; got {','.join(row)}"
-            ) from None
+                f"{what} {p} line {lineno}: values must be numbers (digits 0-9, a point, an "
+                f"exponent); got {','.join(row)}"
+            )
+        values.append([float(c) for c in row])
         lines.append(lineno)
     if not values:
         raise InvalidInputError(f"{what} {p} has a header but no rows")
@@ -83,10 +92,20 @@ def read_text_file(path: Path, what: str) -> str:
 
 
 def format_number(value: float) -> str:
-    """A compact number for messages: ``12.35``, ``1e+308``, ``nan``."""
+    """A computed number for messages, to 10 µm in mm: ``12.35``, ``1e+308``, ``nan``."""
     if value != value or abs(value) == float("inf"):
         return str(value)
     return f"{value:.2f}" if abs(value) < 1e6 else f"{value:.3g}"
+
+
+def format_value(value: float) -> str:
+    """A value read from a file, for messages: as written where short, else to 6 digits.
+
+    ``5.004``, ``1e+308``, ``nan``: a message never rounds a value onto the bound it breaks
+    (``5.004 s after 5.001 s``, not ``5.00 s after 5.00 s``).
+    """
+    text = repr(float(value))
+    return text if len(text) <= 12 else f"{value:.6g}"
 
 
 def write_numeric_csv(

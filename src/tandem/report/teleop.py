@@ -36,6 +36,7 @@ SUMMARY_KEYS = (
     "max_guidance_force_n",
     "coverage_fraction",
     "tip_travel_mm",
+    "tip_path_mm",
 )
 
 

@@ -31,6 +31,7 @@ from tandem.control import (
     StepSettings,
     TrackingMode,
     build_controller,
+    check_holdable,
     held_fixtures,
     paper_fixtures,
 )
@@ -319,6 +320,10 @@ def build_trial(
         fixtures=fixtures,
         settings=dataclasses.replace(cfg.controller, servo_lag=lag),
         extra_fixtures=extra.fixtures,
+    )
+    # Refused before anything runs where holding still at the start breaks a fixture's bound.
+    check_holdable(
+        controller, controller.kinematics.state(q0), 1.0 / dt, cfg.fixtures.arm_speed_scale
     )
     # The true fixtures, on true geometry, score violations.
     judge = [

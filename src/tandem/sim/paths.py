@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 
 from tandem.anatomy import Anatomy
 from tandem.errors import InvalidInputError, UnknownNameError
-from tandem.io.csvfile import format_number, read_numeric_csv, write_numeric_csv
+from tandem.io.csvfile import format_number, format_value, read_numeric_csv, write_numeric_csv
 from tandem.kinematics import CDMModel
 from tandem.sim.workspace import reach
 
@@ -149,13 +149,13 @@ def load_path_csv(path: str | Path, *, builtins: tuple[str, ...] = ()) -> FloatA
     values, lines = read_numeric_csv(path, PATH_HEADER, what="path file")
     bad = ~np.all(np.isfinite(values), axis=1)
     if bad.any():
-        shown = ", ".join(format_number(v) for v in values[bad][0])
+        shown = ", ".join(format_value(v) for v in values[bad][0])
         raise InvalidInputError(
             f"path file {path} line {lines[bad][0]}: values must be finite; got ({shown})"
         )
     far = np.any(np.abs(values) > MAX_COORDINATE_MM, axis=1)
     if far.any():
-        shown = ", ".join(format_number(v) for v in values[far][0])
+        shown = ", ".join(format_value(v) for v in values[far][0])
         raise InvalidInputError(
             f"path file {path} line {lines[far][0]}: each coordinate must lie within "
             f"{MAX_COORDINATE_MM:g} mm of the hole centre (the reachable workspace spans a few "
@@ -270,7 +270,8 @@ def check_segments(points_cup: FloatArray, cdm: CDMModel, anatomy: Anatomy) -> N
     )
     more = f" and {len(items) - 5} more" if len(items) > 5 else ""
     raise InvalidInputError(
-        f"{len(items)} path segments leave the reachable workspace between reachable waypoints "
+        f"{len(items)} path segment{'s' * (len(items) > 1)} "
+        f"leave{'s' * (len(items) == 1)} the reachable workspace between reachable waypoints "
         f"({_workspace_text(anatomy)}): {shown}{more}; add waypoints along the way"
     )
 

@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 
 from tandem._validate import FloatArray, readonly
 from tandem.errors import InvalidInputError
-from tandem.io.csvfile import format_number, read_numeric_csv, read_text_file
+from tandem.io.csvfile import format_value, read_numeric_csv, read_text_file
 from tandem.teleop.inputs import OperatorInput
 from tandem.units import m_from_mm
 
@@ -114,30 +114,30 @@ def _check(
     if t[0] < 0.0:
         raise InvalidInputError(
             f"{where} line {lines[0]}: t_s must be >= 0 (seconds from the script's start); "
-            f"got {format_number(t[0])}"
+            f"got {format_value(t[0])}"
         )
     back = np.flatnonzero(np.diff(t) <= 0.0)
     if back.size:
         k = int(back[0]) + 1
         raise InvalidInputError(
             f"{where} line {lines[k]}: t_s must increase from row to row (each row holds until "
-            f"the next row's time); got {format_number(t[k])} s after {format_number(t[k - 1])} s"
+            f"the next row's time); got {format_value(t[k])} s after {format_value(t[k - 1])} s"
         )
     if t[-1] > MAX_SCRIPT_DURATION_S:
         k = int(np.argmax(t > MAX_SCRIPT_DURATION_S))
         raise InvalidInputError(
             f"{where} line {lines[k]}: t_s must lie within [0, {MAX_SCRIPT_DURATION_S:g}] s; got "
-            f"{format_number(t[k])} s; are these milliseconds? t_s is in seconds"
+            f"{format_value(t[k])} s; are these milliseconds? t_s is in seconds"
         )
     speed = np.linalg.norm(values[:, 1:4], axis=1)
     fast = np.flatnonzero(speed > MAX_SCRIPT_SPEED_MM_S)
     if fast.size:
         k = int(fast[0])
-        shown = ", ".join(format_number(v) for v in values[k, 1:4])
+        shown = ", ".join(format_value(v) for v in values[k, 1:4])
         raise InvalidInputError(
             f"{where} line {lines[k]}: the speed |(vx_mm_s, vy_mm_s, vz_mm_s)| must lie within "
             f"[0, {MAX_SCRIPT_SPEED_MM_S:g}] mm/s (the tip moves a few mm/s); got "
-            f"{format_number(speed[k])} mm/s from ({shown}); are these µm/s? Velocities are in "
+            f"{format_value(speed[k])} mm/s from ({shown}); are these µm/s? Velocities are in "
             "mm/s"
         )
     if 0.0 < speed.max() < MIN_SCRIPT_SPEED_MM_S:
@@ -152,13 +152,13 @@ def _check(
         if odd.size:
             k = int(odd[0])
             raise InvalidInputError(
-                f"{where} line {lines[k]}: enabled must be 0 or 1; got {format_number(values[k, 4])}"
+                f"{where} line {lines[k]}: enabled must be 0 or 1; got {format_value(values[k, 4])}"
             )
     if speed[-1] > 0.0:
-        shown = ", ".join(format_number(v) for v in values[-1, 1:4])
+        shown = ", ".join(format_value(v) for v in values[-1, 1:4])
         raise InvalidInputError(
             f"{where} line {lines[-1]}: the last row ends the script at t_s = "
-            f"{format_number(t[-1])} s, so its velocity must be zero; got ({shown}) mm/s; add a "
+            f"{format_value(t[-1])} s, so its velocity must be zero; got ({shown}) mm/s; add a "
             "final row with zero velocity at the time the motion should stop"
         )
 

@@ -12,7 +12,10 @@
   both averaged over ``window_s``, over windows in which no fixture was active and the command was
   steady (free-space tracking). The achieved velocity is the true tip's in simulation and the
   tracked marker's (in the believed cup frame) on real devices;
-* the coverage of the lesion wall by the same tip.
+* the coverage of the lesion wall by the same tip;
+* ``tip_travel_mm`` — the straight-line distance from the tip's first position to its last;
+  ``tip_path_mm`` — the length of the way the true tip went (simulated devices only: a tracked
+  marker's path length would be mostly its noise; None on real devices).
 """
 
 from __future__ import annotations
@@ -75,6 +78,7 @@ class TeleopScorer:
         self.coverage = CoverageMap(lesion.vertices_m, lesion.faces, reach_m) if lesion else None
         self.start_tip_cup: FloatArray | None = None
         self.last_tip_cup: FloatArray | None = None
+        self.path_m = 0.0
         self._hist: deque[tuple[float, FloatArray, FloatArray, bool]] = deque()
         self._errors: list[float] = []
 
@@ -93,6 +97,8 @@ class TeleopScorer:
         if visible:
             if self.start_tip_cup is None:
                 self.start_tip_cup = tip
+            elif self.last_tip_cup is not None:
+                self.path_m += float(np.linalg.norm(tip - self.last_tip_cup))
             self.last_tip_cup = tip
         if "lesion" in tick.step.result.active:
             self.contact_ticks += 1
@@ -142,4 +148,5 @@ class TeleopScorer:
             "tip_travel_mm": (
                 None if start is None or last is None else float(np.linalg.norm(last - start)) * 1e3
             ),
+            "tip_path_mm": self.path_m * 1e3 if self.world is not None else None,
         }

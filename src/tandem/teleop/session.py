@@ -138,9 +138,19 @@ def load_lesion(spec: str, cfg: RunConfig) -> LesionMesh:
             )
         return synthetic_lesion(seed)
     t = cfg.teleop
-    return LesionMesh.load(
-        text, T_cup_file=t.lesion_transform_mm, lps=t.lesion_lps, units=t.lesion_units
-    )
+    try:
+        return LesionMesh.load(
+            text, T_cup_file=t.lesion_transform_mm, lps=t.lesion_lps, units=t.lesion_units
+        )
+    except InvalidInputError as exc:
+        if str(exc).startswith("T_cup_file"):  # the configuration's name for it
+            hint = (
+                "; for Slicer's LPS files set teleop.lesion_lps = true"
+                if "mirror" in str(exc)
+                else ""
+            )
+            raise InvalidInputError(f"teleop.lesion_transform_mm: {exc}{hint}") from None
+        raise
 
 
 def input_settings(spec: str, cfg: RunConfig) -> dict[str, Any]:
@@ -473,7 +483,11 @@ def _lesion_fixtures(
     *,
     tighten: bool,
 ) -> list[Fixture]:
-    """The lesion fixture in ``calibration``'s cup frame (tightened by its margins: the controller's)."""
+    """The lesion fixture in ``calibration``'s cup frame.
+
+    ``tighten``: the controller's, tightened by the margins, with its points' step limits
+    (``teleop.point_speed_factor``) as a second fixture; else the judge's.
+    """
     if lesion is None:
         return []
     t = cfg.teleop
@@ -490,15 +504,16 @@ def _lesion_fixtures(
             f"teleop.cdm_error_mm {t.cdm_error_mm:g} plus the calibration's margin): the tip "
             "never comes that close, so no wall would count as covered"
         )
-    return [
-        LesionFixture(
-            lesion,
-            calibration.T_base_cup,
-            cdm=cdm,
-            margin_m=margin,
-            sample_fractions=cfg.teleop.sample_fractions,
-        )
-    ]
+    speed = t.point_speed_factor * t.max_speed_mm_s * 1e-3 if tighten else 0.0
+    fixture = LesionFixture(
+        lesion,
+        calibration.T_base_cup,
+        cdm=cdm,
+        margin_m=margin,
+        sample_fractions=cfg.teleop.sample_fractions,
+        point_speed_mps=speed or None,
+    )
+    return [fixture, *fixture.relies_on()]
 
 
 def _time_limit(cfg: RunConfig, device: InputDevice) -> float | None:
