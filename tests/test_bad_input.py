@@ -39,6 +39,7 @@ from tandem.calibration.cdm_fit import write_samples_csv
 from tandem.calibration.exceptions import CalibrationInputError
 from tandem.calibration.pivot import PoorFitWarning
 from tandem.cli.main import main
+from tandem.control import Status, TickResult
 from tandem.errors import InvalidInputError
 from tandem.io.runlog import COLUMNS, RunLog, RunLogWriter
 from tandem.kinematics import default_cdm
@@ -1508,3 +1509,25 @@ def test_a_step_too_large_for_the_rcm_is_refused_before_anything_moves(capsys, s
     assert "holding still already breaks the hard fixture 'rcm'" in text
     assert "lower fixtures.arm_speed_scale or raise run.rate_hz" in text
     assert "nothing moved" in text
+
+
+def test_a_start_with_a_step_left_is_not_refused(monkeypatch, scene):
+    """Holding still may break a bound's row while another step satisfies them all: it runs.
+
+    check_holdable refuses only when the QP, too, finds no step (the first tick would be
+    infeasible); here the rows are said to forbid holding still, but the QP solves.
+    """
+    from tandem.control import check_holdable
+    from tandem.sim.experiment import build_trial
+
+    trial = build_trial(paper_path("paper1", default_cdm())[:3], seed=0, scene=scene)
+    controller = trial.runner.controller
+    state = controller.kinematics.state(trial.world.true_q())
+    rcm = controller.fixture("rcm")
+    monkeypatch.setattr(type(controller), "unholdable", lambda self, st, dt: [(rcm, 1e-4)])
+    check_holdable(controller, state, 125.0, 0.1)  # the QP solves: not refused
+    monkeypatch.setattr(
+        type(controller), "solve", lambda self, *a, **k: TickResult.hold(Status.INFEASIBLE, "x")
+    )
+    with pytest.raises(InvalidInputError, match=r"breaks the hard fixture 'rcm' \(by 0.1 mm\)"):
+        check_holdable(controller, state, 125.0, 0.1)

@@ -139,3 +139,15 @@ def test_the_search_never_reaches_past_its_window():
         s, point, _ = tracker.closest(tip, ahead)
         assert s <= tracker.progress_m + ahead + 1e-12
         assert np.linalg.norm(point - wp[0]) <= ahead + 1e-12
+
+
+def test_a_tip_beyond_the_last_waypoint_is_tracked_back_to_it():
+    """Progress at the path's end with the tip outside the tolerance: no empty search window."""
+    wp = np.array([[0.0, 0.0, 0.0], [0.003, 0.0, 0.0]])
+    tracker = PathTracker.start(wp)
+    tracker = PathTracker(waypoints=tracker.waypoints, arc=tracker.arc, progress_m=0.0029, index=1)
+    tip = np.array([0.0035, 0.0015, 0.0])
+    for _ in range(3):
+        tracker, request = tracker.advance(tip, SETTINGS)
+        assert request is not None and np.all(np.isfinite(request))
+    assert tracker.progress_m == pytest.approx(wp[-1, 0])

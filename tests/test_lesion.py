@@ -630,3 +630,35 @@ def test_a_step_with_the_fixture_active_keeps_every_sample_point_inside(
     assume(r.status.moves or r.status is Status.STUCK)  # other fixtures may hold it
     assume("lesion" in r.active)
     assert np.all(lesion.signed_distances(kin.state(q + r.dq)) <= -lesion.margin_m + SLACK)
+
+
+def test_a_step_limited_lesion_needs_its_step_limits_in_the_controller(kin, scene, mesh):
+    """Refused without its companion, and again on every solve while it is off; fixed speed."""
+    lesion = LesionFixture(mesh, scene.T_base_cup, cdm=kin.cdm, point_speed_mps=0.008)
+    (limits,) = lesion.relies_on()
+    fixtures = [*paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis), lesion]
+    st = kin.state(home(scene, 0.002))
+    with pytest.raises(InvalidInputError, match=r"'lesion' needs 'lesion_speed' enabled and hard"):
+        Controller(kin, fixtures).solve(st, np.zeros(3), dt=0.008)
+    ctrl = Controller(kin, [*fixtures, limits])
+    assert ctrl.solve(st, np.zeros(3), dt=0.008).status.moves
+    limits.enabled = False
+    for _ in range(2):  # a refused layout is not taken as done
+        with pytest.raises(InvalidInputError, match="needs 'lesion_speed'"):
+            ctrl.solve(st, np.zeros(3), dt=0.008)
+    limits.enabled = True
+    assert ctrl.solve(st, np.zeros(3), dt=0.008).status.moves
+    lesion.enabled = False  # a lesion switched off needs nothing
+    limits.enabled = False
+    assert ctrl.solve(st, np.zeros(3), dt=0.008).status.moves
+    with pytest.raises(InvalidInputError, match="point_speed_mps is fixed"):
+        lesion.point_speed_mps = 0.02
+    assert lesion.point_speed_mps == 0.008
+
+
+def test_an_unused_vertex_that_is_not_finite_is_dropped_not_refused(tmp_path):
+    """Only the vertices the faces use must be finite (trimesh drops the others)."""
+    s = sphere_mm(15.0)
+    v = np.vstack([s.vertices, [[np.nan, 0.0, 0.0]]])
+    mesh = LesionMesh.load(write(tmp_path / "spare.ply", v, s.faces))
+    assert len(mesh.vertices_m) == len(s.vertices)

@@ -135,13 +135,14 @@ class Controller:
         changes = Fixture.changes
         if changes == self._changes_seen:  # no fixture anywhere changed since the last check
             return
-        self._changes_seen = changes
         revision = sum(f.revision for f in self.fixtures)  # each change raises one fixture's
         if revision == self._layout_revision:
+            self._changes_seen = changes
             return
-        self._layout_revision = revision
         on = [f for f in self.fixtures if f.enabled]
-        _check_reliance(on)
+        _check_reliance(on)  # before the counters: a refused layout is refused again next time
+        self._changes_seen = changes
+        self._layout_revision = revision
         self._on = on
         soft = [f for f in on if f.hardness is Hardness.SOFT]
         self._n_var = N_Q + len(soft)

@@ -93,7 +93,8 @@ class PathTracker:
         Only the path within ``ahead_m`` of arc length past the progress is searched.
         """
         wp, arc = self.waypoints, self.arc
-        lo = max(int(np.searchsorted(arc, self.progress_m, side="right")) - 1, 0)
+        # The segment holding the progress (the last one at the path's end).
+        lo = min(max(int(np.searchsorted(arc, self.progress_m, side="right")) - 1, 0), len(wp) - 2)
         # The segments that start within the window (the last one cut at its end, below).
         starts = int(np.searchsorted(arc, self.progress_m + ahead_m, side="right"))
         hi = min(max(starts, lo + 1), len(wp) - 1)

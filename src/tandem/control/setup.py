@@ -121,10 +121,8 @@ def check_holdable(
     broken = controller.unholdable(state, dt)
     if not broken or controller.solve(state, np.zeros(3), dt=dt).status is not Status.INFEASIBLE:
         return
-    shown = ", ".join(
-        f"{f.name!r} (by {h * 1e3:.3g} mm)"
-        if f.margin_unit is MarginUnit.METRE
-        else f"{f.name!r} (by {np.degrees(h):.3g} deg)"
+    shown = ", ".join(  # rows in metres say by how much; others (a cone's cosines) do not
+        f"{f.name!r} (by {h * 1e3:.3g} mm)" if f.margin_unit is MarginUnit.METRE else repr(f.name)
         for f, h in broken
     )
     raise InvalidInputError(
@@ -135,7 +133,7 @@ def check_holdable(
         "lower fixtures.arm_speed_scale or raise run.rate_hz"
         + (
             " (a lesion's points: teleop.point_speed_factor > 0 limits their steps instead)"
-            if any(isinstance(f, LesionFixture) for f, _ in broken)
+            if any(isinstance(f, LesionFixture) and f.point_speed_mps is None for f, _ in broken)
             else ""
         )
         + "; nothing moved"

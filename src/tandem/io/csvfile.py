@@ -99,13 +99,12 @@ def format_number(value: float) -> str:
 
 
 def format_value(value: float) -> str:
-    """A value read from a file, for messages: as written where short, else to 6 digits.
+    """A value read from a file, for messages: as written (the shortest form that reads back).
 
-    ``5.004``, ``1e+308``, ``nan``: a message never rounds a value onto the bound it breaks
-    (``5.004 s after 5.001 s``, not ``5.00 s after 5.00 s``).
+    ``5.004``, ``80.00000001``, ``1e+308``, ``nan``: a message never rounds a value onto the
+    bound it breaks (``5.004 s after 5.001 s``, not ``5.00 s after 5.00 s``).
     """
-    text = repr(float(value))
-    return text if len(text) <= 12 else f"{value:.6g}"
+    return repr(float(value))
 
 
 def write_numeric_csv(
