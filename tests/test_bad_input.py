@@ -825,9 +825,14 @@ def test_row_16_sigint_ends_the_experiment_with_partial_results(tmp_path):
 
 def test_row_16_a_run_shorter_than_a_second_still_gets_its_report(tmp_path, capsys):
     """A trial with under a second of tracked samples (interrupted early, or a tiny path)."""
+    from tandem.sim.paths import ShortPathWarning
+
     f = write_rows(tmp_path / "tiny.csv", "x_mm,y_mm,z_mm", PATH_TEXT.splitlines()[1:])
-    code, _, _ = cli(capsys, "experiment", "--path", f, "--out", tmp_path / "o")
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", ShortPathWarning)  # it is within the 1 mm tolerance
+        code, _, err = cli(capsys, "experiment", "--path", f, "--out", tmp_path / "o")
     assert code == 0
+    assert "warning: path tiny: every waypoint lies within the waypoint tolerance" in flat(err)
     assert (tmp_path / "o" / "report.html").is_file()
 
 
@@ -1531,3 +1536,25 @@ def test_a_start_with_a_step_left_is_not_refused(monkeypatch, scene):
     )
     with pytest.raises(InvalidInputError, match=r"breaks the hard fixture 'rcm' \(by 0.1 mm\)"):
         check_holdable(controller, state, 125.0, 0.1)
+
+
+def test_a_path_within_the_waypoint_tolerance_is_warned_about(tmp_path, capsys):
+    """0.5 mm of path under a 1 mm tolerance: every waypoint counts at once; the run says so."""
+    from tandem.sim.paths import ShortPathWarning
+
+    rows = [
+        f"{10.68 + 0.01 * k:.4f},{6.17 + 0.0095 * k:.4f},{37.9 - 0.0058 * k:.4f}" for k in range(40)
+    ]
+    short = write_rows(tmp_path / "short.csv", "x_mm,y_mm,z_mm", rows)
+    for tolerance, warned in ((None, True), ("0.1", False)):
+        extra = (
+            [] if tolerance is None else ["--set", f"controller.waypoint_tolerance_mm={tolerance}"]
+        )
+        with warnings.catch_warnings():
+            warnings.simplefilter("always", ShortPathWarning)  # shown by the CLI, on stderr
+            code, _, err = cli(capsys, "experiment", "--path", short, "--no-figures", *extra)
+        assert code == 0
+        text = flat(err)
+        assert (
+            "warning: path short: every waypoint lies within the waypoint tolerance" in text
+        ) == warned

@@ -36,6 +36,7 @@ from tandem.sim.paths import (
     check_path,
     load_path_csv,
     paper_path,
+    warn_if_within_tolerance,
 )
 from tandem.sim.pool import report_progress, run_in_pool, stop_requested
 from tandem.sim.scene import Scene
@@ -276,6 +277,9 @@ def run_plan(
 
     """
     calib = calibration or true_calibration(scene, cdm)
+    for name in dict.fromkeys(spec.path for spec in specs):  # each path once, in order
+        first = next(spec for spec in specs if spec.path == name)
+        warn_if_within_tolerance(first.waypoints_cup, settings.step.waypoint_tolerance_m, name)
     trials = [
         _Trial(i, spec, scene, settings, cdm, calib, log_root) for i, spec in enumerate(specs)
     ]

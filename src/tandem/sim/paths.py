@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -280,3 +281,26 @@ def check_path(points_cup: FloatArray, cdm: CDMModel, anatomy: Anatomy) -> None:
     """Every waypoint and every straight segment between them within reach, else a clear error."""
     check_reachable(points_cup, cdm, anatomy)
     check_segments(points_cup, cdm, anatomy)
+
+
+class ShortPathWarning(UserWarning):
+    """A path whose every waypoint lies within the waypoint tolerance of its first one."""
+
+
+def warn_if_within_tolerance(points_cup: FloatArray, tolerance_m: float, name: str) -> None:
+    """Warn when the whole path lies within ``tolerance_m`` of its first waypoint.
+
+    The run then counts every waypoint as reached at once, without moving, and its Table I rests
+    on a tracker sample or two.
+    """
+    P = np.asarray(points_cup, dtype=np.float64).reshape(-1, 3)
+    far = float(np.max(np.linalg.norm(P - P[0], axis=1))) if len(P) else 0.0
+    if far < tolerance_m:
+        warnings.warn(
+            f"path {name}: every waypoint lies within the waypoint tolerance "
+            f"(controller.waypoint_tolerance_mm = {tolerance_m * 1e3:g}) of the first, at most "
+            f"{far * 1e3:.3g} mm away: the run counts them all as reached at once, without "
+            "moving; lower the tolerance or give a longer path",
+            ShortPathWarning,
+            stacklevel=2,
+        )
