@@ -3,7 +3,9 @@
 The tests' oracle for :class:`tandem.fixtures.lesion.LesionFixture` (tests/test_lesion.py):
 :class:`ReferenceLesionFixture` is the fixture with its numpy ``sample_points``,
 ``signed_distances`` and ``rows`` (the surface's numpy reference search
-:meth:`LesionMesh._closest_reference` underneath), copied unchanged but for those names.
+:meth:`LesionMesh._closest_reference` underneath), copied unchanged but for those names, and
+for one later addition that the compiled rows made too: with ``point_speed_mps`` a point's reach
+is capped at √3 times its step limit.
 """
 
 from __future__ import annotations

@@ -109,7 +109,7 @@ class PathTracker:
         d2 = np.einsum("ij,ij->i", tip - pts, tip - pts)
         k = int(np.argmin(d2))
         s = float(arc[lo + k] + t[k] * length[k])
-        tangent = ab[k] / max(math.sqrt(l2[k]), 1e-30)
+        tangent = ab[k] / max(float(length[k]), 1e-30)
         return s, pts[k], tangent
 
     def advance(
