@@ -1538,14 +1538,19 @@ def test_a_start_with_a_step_left_is_not_refused(monkeypatch, scene):
         check_holdable(controller, state, 125.0, 0.1)
 
 
+def _short_path(folder: Path) -> Path:
+    """40 waypoints along 0.5 mm (under the default 1 mm waypoint tolerance)."""
+    rows = [
+        f"{10.68 + 0.01 * k:.4f},{6.17 + 0.0095 * k:.4f},{37.9 - 0.0058 * k:.4f}" for k in range(40)
+    ]
+    return write_rows(folder / "short.csv", "x_mm,y_mm,z_mm", rows)
+
+
 def test_a_path_within_the_waypoint_tolerance_is_warned_about(tmp_path, capsys):
     """0.5 mm of path under a 1 mm tolerance: every waypoint counts at once; the run says so."""
     from tandem.sim.paths import ShortPathWarning
 
-    rows = [
-        f"{10.68 + 0.01 * k:.4f},{6.17 + 0.0095 * k:.4f},{37.9 - 0.0058 * k:.4f}" for k in range(40)
-    ]
-    short = write_rows(tmp_path / "short.csv", "x_mm,y_mm,z_mm", rows)
+    short = _short_path(tmp_path)
     for tolerance, warned in ((None, True), ("0.1", False)):
         extra = (
             [] if tolerance is None else ["--set", f"controller.waypoint_tolerance_mm={tolerance}"]
@@ -1558,3 +1563,28 @@ def test_a_path_within_the_waypoint_tolerance_is_warned_about(tmp_path, capsys):
         assert (
             "warning: path short: every waypoint lies within the waypoint tolerance" in text
         ) == warned
+
+
+@pytest.mark.parametrize("command", ["run", "sweep"])
+def test_run_and_sweep_warn_of_a_path_within_the_waypoint_tolerance(tmp_path, capsys, command):
+    """The same warning as the experiment's, before anything runs (run --check moves nothing)."""
+    from tandem.sim.paths import ShortPathWarning
+
+    short = _short_path(tmp_path)
+    if command == "run":
+        args = ["run", "--config", REPO / "examples" / "sim.toml", "--path", short, "--check"]
+    else:
+        sweep = tmp_path / "s.toml"
+        sweep.write_text(
+            f'paths = ["{short}"]\nseeds = [0]\n[parameters]\n'
+            '"controller.waypoint_tolerance_mm" = [1.0, 0.1]\n'
+        )
+        args = ["sweep", "--config", sweep, "--out", tmp_path / "out", "--backend", "serial"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", ShortPathWarning)  # shown by the CLI, on stderr
+        code, _, err = cli(capsys, *args)
+    assert code == 0, err
+    text = flat(err)
+    warned = "warning: path short: every waypoint lies within the waypoint tolerance"
+    assert text.count(warned) == 1  # the sweep's 0.1 mm trial is not warned about
+    assert "controller.waypoint_tolerance_mm = 1)" in text

@@ -57,6 +57,7 @@ from tandem.runtime.runner import Devices, GoalSource, Runner
 from tandem.runtime.supervisor import Supervisor
 from tandem.sim.campaign import resolve_path
 from tandem.sim.experiment import SimTrial, build_trial, trial_result, true_calibration
+from tandem.sim.paths import warn_if_within_tolerance
 from tandem.sim.scene import Scene
 
 FloatArray = NDArray[np.float64]
@@ -111,6 +112,7 @@ class Session:
         name, waypoints = resolve_path(cfg.run.path, cdm, scene)
         calibration = sim_calibration(cfg, scene, cdm)
         settings = experiment_settings(cfg)
+        warn_if_within_tolerance(waypoints, settings.step.waypoint_tolerance_m, name)
         trial = build_trial(
             waypoints,
             seed=cfg.run.seed,
@@ -139,6 +141,7 @@ class Session:
         anatomy = anatomy_for(cfg)
         name, waypoints = resolve_path(cfg.run.path, cdm, anatomy)
         steps = step_settings(cfg)
+        warn_if_within_tolerance(waypoints, steps.waypoint_tolerance_m, name)
         length = float(np.linalg.norm(np.diff(waypoints, axis=0), axis=1).sum())
         runner = hardware_runner(
             cfg,

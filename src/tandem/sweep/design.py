@@ -499,19 +499,24 @@ def _path_error(cfg: RunConfig, checked: dict[tuple[Any, ...], str | None]) -> s
 
     Malformed, unreachable, or a CDM model that does not cover the cable range: the check a
     trial makes before it moves (the file, every waypoint and segment in the workspace of its
-    fixtures and CDM model), made here once per path, model and workspace.
+    fixtures and CDM model), made here once per path, model, workspace and waypoint tolerance,
+    with the trial's warning of a path that lies within that tolerance of its first waypoint.
     """
-    from tandem.config.build import anatomy_for, load_cdm
+    from tandem.config.build import anatomy_for, load_cdm, step_settings
     from tandem.sim.campaign import resolve_path
+    from tandem.sim.paths import warn_if_within_tolerance
 
     anatomy = anatomy_for(cfg)  # the workspace: what reachability depends on, and nothing else
-    key = (cfg.run.path, cfg.calibration.cdm, anatomy)
+    tolerance_m = step_settings(cfg).waypoint_tolerance_m  # and a too short path, on this
+    key = (cfg.run.path, cfg.calibration.cdm, anatomy, tolerance_m)
     if key not in checked:
         try:
-            resolve_path(cfg.run.path, load_cdm(cfg), anatomy)
+            name, points = resolve_path(cfg.run.path, load_cdm(cfg), anatomy)
             checked[key] = None
         except InvalidInputError as exc:
             checked[key] = str(exc)
+        else:
+            warn_if_within_tolerance(points, tolerance_m, name)
     return checked[key]
 
 

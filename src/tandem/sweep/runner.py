@@ -13,6 +13,7 @@ import os
 import platform
 import time
 import traceback
+import warnings
 from enum import Enum
 from typing import Any
 
@@ -58,12 +59,15 @@ def run_trial(spec: TrialSpec) -> dict[str, Any]:
     """Run one trial on the simulator and return its record (never raises for a bad trial)."""
     from tandem.config import RunConfig
     from tandem.session import Session
+    from tandem.sim.paths import ShortPathWarning
 
     wall0, cpu0 = time.perf_counter(), time.process_time()
     record = _record(spec)
     try:
         cfg = RunConfig.model_validate(spec.config)
-        session = Session.open(cfg)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ShortPathWarning)  # the plan warned, once per path
+            session = Session.open(cfg)
         try:
             summary = session.run()
         finally:
