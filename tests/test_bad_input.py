@@ -486,11 +486,21 @@ def test_row_06_a_negative_seed_is_refused_up_front(tmp_path, short3, capsys, mo
     assert not (tmp_path / "seedm1").exists()
 
 
-def test_row_06_a_huge_seed_works(tmp_path, capsys):
-    """--seed 2**70 is a valid seed for calibrate simulate."""
-    code, out, _ = cli(capsys, "calibrate", "simulate", "--out", tmp_path / "s", "--seed", 2**70)
+def test_row_06_a_huge_seed_works_up_to_64_bits(tmp_path, capsys):
+    """--seed 2**63 - 1 is a valid seed for calibrate simulate; 2**70 is refused, naming the bound.
+
+    Seeds are 64-bit integers wherever they are stored: a sweep with a larger one ran every trial
+    and then failed writing its table.
+    """
+    code, out, _ = cli(
+        capsys, "calibrate", "simulate", "--out", tmp_path / "s", "--seed", 2**63 - 1
+    )
     assert code == 0
     assert (tmp_path / "s" / "truth.json").is_file() and "wrote" in out
+    code, _, err = cli(capsys, "calibrate", "simulate", "--out", tmp_path / "t", "--seed", 2**70)
+    assert code == 2
+    assert "--seed: must be at most 9223372036854775807" in flat(err)
+    assert not (tmp_path / "t").exists()
 
 
 # --- 7 ------------------------------------------------------------------------------------------

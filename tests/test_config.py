@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import re
 import shutil
 import socket
 from pathlib import Path
@@ -354,12 +355,15 @@ def test_check_in_the_simulator_shows_the_true_fixtures_of_a_wrong_entry_axis(tm
 
     Files from calibrate simulate with lab.toml's axis [0, 0, 1]: --check passed, and the run
     then violated the true cone and wall from its first tick. --check now shows the true margins
-    (simulation only); with truth.json's entry_axis_ref it passes.
+    (simulation only); with truth.json's entry_axis_ref and cup_x_axis_ref it passes.
     """
     data, he, pv, files = _calibration_files(tmp_path)
-    true_axis = json.loads((data / "truth.json").read_text())["entry_axis_ref"]
+    truth_file = json.loads((data / "truth.json").read_text())
+    true_axis, true_x = truth_file["entry_axis_ref"], truth_file["cup_x_axis_ref"]
     for axis, expect_ok in (([0.0, 0.0, 1.0], False), (true_axis, True)):
-        cfg = load_config(SIM_TOML, [*files, f"calibration.entry_axis_ref={json.dumps(axis)}"])
+        items = [f"calibration.entry_axis_ref={json.dumps(axis)}"]
+        items.append(f"calibration.cup_x_axis_ref={json.dumps(true_x)}")
+        cfg = load_config(SIM_TOML, [*files, *items])
         session = Session.open(cfg)
         try:
             rows, ok = session.check()
@@ -373,6 +377,30 @@ def test_check_in_the_simulator_shows_the_true_fixtures_of_a_wrong_entry_axis(tm
             assert set(truth.values()) == {"ok"}
         else:
             assert truth["true axis_cone (simulator)"] == "OUTSIDE"
+
+
+def test_check_in_the_simulator_shows_a_path_turned_about_the_entry_axis(tmp_path):
+    """A cup frame turned about the entry axis shows in --check's true path row.
+
+    The true entry axis without truth.json's cup_x_axis_ref: every fixture row passed, and the
+    run followed a path turned 40 degrees about the axis (true mean error 7 mm). With the cup's
+    x direction it passes.
+    """
+    data, _, _, files = _calibration_files(tmp_path)
+    truth_file = json.loads((data / "truth.json").read_text())
+    items = [*files, f"calibration.entry_axis_ref={json.dumps(truth_file['entry_axis_ref'])}"]
+    with_x = f"calibration.cup_x_axis_ref={json.dumps(truth_file['cup_x_axis_ref'])}"
+    for extra, expect_ok in (([], False), ([with_x], True)):
+        session = Session.open(load_config(SIM_TOML, [*items, *extra]))
+        try:
+            rows, ok = session.check()
+        finally:
+            session.close()
+        path = next(r for r in rows if r[0] == "true path (simulator)")
+        assert ok is expect_ok
+        assert path[1] == ("ok" if expect_ok else "MISPLACED")
+        offset_mm = float(path[2].split()[2])
+        assert (offset_mm < 1.0) if expect_ok else (offset_mm > 3.0)
 
 
 def test_check_flags_a_tracked_tip_far_from_the_model_tip():
@@ -720,3 +748,58 @@ def test_a_step_resolution_too_fine_for_the_speeds_is_refused():
     with pytest.raises(ConfigError, match=r"step_resolution_mm = 0\.001 checks steps of at most"):
         load_config(SIM_TOML, [*items, "teleop.max_speed_mm_s=20"])
     assert load_config(SIM_TOML, items).supervisor.step_resolution_mm == 0.001
+
+
+def test_calibration_files_in_metres_or_of_the_wrong_kind_are_refused_naming_key_and_file(
+    tmp_path,
+):
+    """Calibration inputs that cannot be right are refused, naming the key and the file.
+
+    A pivot in metres ran to 'completed' with 1,800 RCM violations; a pivot file given as the
+    CDM model said only "format must be 'tandem-cdm-v1'"; a cup x direction along the entry axis
+    was replaced by the reference frame's x without a word.
+    """
+    data, he, pv, files = _calibration_files(tmp_path)
+    truth_file = json.loads((data / "truth.json").read_text())
+    axis = f"calibration.entry_axis_ref={json.dumps(truth_file['entry_axis_ref'])}"
+    pivot = json.loads(pv.read_text())
+    pivot["pivot_point_mm"] = [v * 1e-3 for v in pivot["pivot_point_mm"]]
+    metres = tmp_path / "pivot_m.json"
+    metres.write_text(json.dumps(pivot))
+    cases = [
+        (
+            f"calibration.pivot={json.dumps(str(metres))}",
+            [f"calibration.pivot = {str(metres)!r}", "pivot_point_mm", "are these metres?"],
+        ),
+        (
+            f"calibration.cdm={json.dumps(str(pv))}",
+            [f"calibration.cdm = {str(pv)!r}", "tandem-cdm-v1", "tandem calibrate cdm"],
+        ),
+        (
+            f"calibration.cup_x_axis_ref={json.dumps(truth_file['entry_axis_ref'])}",
+            ["calibration.cup_x_axis_ref", "is parallel to the entry axis"],
+        ),
+    ]
+    for item, words in cases:
+        cfg = load_config(SIM_TOML, [*files, axis, item])
+        with pytest.raises(InvalidInputError) as caught:
+            Session.open(cfg)
+        for w in words:
+            assert w in str(caught.value)
+    Session.open(load_config(SIM_TOML, [*files, axis])).close()  # the files themselves are good
+
+
+@pytest.mark.parametrize(
+    ("item", "words"),
+    [
+        ("controller.kp=true", "kp = true must be a number, not true or false"),
+        ("fixtures.cable_max_mm=false", "cable_max_mm = false must be a number"),
+        ("run.seed=true", "seed = true must be a number"),
+        ("run.seed=9223372036854775808", "less than or equal to 9223372036854775807"),
+    ],
+)
+def test_a_flag_is_not_a_number_and_a_seed_fits_64_bits(item, words):
+    """``kp = true`` ran with kp = 1 (pydantic's lax mode); a seed of 2^63 crashed a sweep's table."""
+    with pytest.raises(ConfigError, match=re.escape(words)):
+        load_config(None, [item])
+    assert load_config(None, ["run.seed=9223372036854775807"]).run.seed == 2**63 - 1

@@ -199,6 +199,12 @@ def test_bad_parameters_are_refused_naming_the_key(tmp_path, tiny_csv, case):
         ("samples = 3\n", ["samples", "random"]),
         ("seeds = {count = 0}\n", ["seeds.count"]),
         ("seeds = [1, 1]\n", ["seeds", "twice"]),
+        # A seed beyond 64 bits ran every trial, then crashed writing the table (no resume).
+        ("seeds = [9223372036854775808]\n", ["seeds", "0..9223372036854775807"]),
+        (
+            "seeds = {start = 9223372036854775807, count = 2}\n",
+            ["seeds", "the last seed", "above 9223372036854775807"],
+        ),
         ('paths = ["nowhere.csv"]\n', ["nowhere.csv", "built-in"]),
         ('base = "missing.toml"\n', ["base", "missing.toml"]),
         ("sample = 3\n", ["sample", "unknown key"]),

@@ -12,6 +12,9 @@ from numpy.typing import NDArray
 
 from tandem.errors import InvalidInputError, UnknownNameError
 
+#: The largest seed [-]: seeds are stored as 64-bit integers (run tables, sweep tables).
+MAX_SEED = 2**63 - 1
+
 T = TypeVar("T")
 E = TypeVar("E", bound=Enum)
 FloatArray = NDArray[np.float64]

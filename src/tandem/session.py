@@ -250,13 +250,34 @@ class Session:
         assert self.trial is not None
         # A lesion is judged on the true CDM's points, in the run.
         judged = [f for f in self.trial.scorer.judged if not isinstance(f, LesionFixture)]
-        return _margin_rows(
+        ok = _margin_rows(
             rows,
             judged,
             self.trial.world.true_state,
             "true {} (simulator)",
             "; the believed setup (calibration, entry_axis_ref) is not the true one",
         )
+        # Where the path really lies: the believed cup frame against the true one.
+        believed = self.calibration.base_from_cup(self.waypoints_cup)
+        T = self.trial.scorer.T_base_cup_true
+        true = self.waypoints_cup @ T[:3, :3].T + T[:3, 3]
+        offset = float(np.linalg.norm(believed - true, axis=1).max())
+        placed = offset <= PATH_PLACEMENT_LIMIT_M
+        rows.append(
+            (
+                "true path (simulator)",
+                "ok" if placed else "MISPLACED",
+                f"at most {offset * 1e3:.3f} mm from where the true cup puts it (at most "
+                f"{PATH_PLACEMENT_LIMIT_M * 1e3:g} mm)"
+                + (
+                    ""
+                    if placed
+                    else "; the believed cup frame (calibration, entry_axis_ref, "
+                    "cup_x_axis_ref) is not the true one"
+                ),
+            )
+        )
+        return ok and placed
 
     def check_start_pose(self) -> None:
         """Refuse (before anything moves) to start from a pose outside a hard fixture.
@@ -590,6 +611,12 @@ def _mm(p: FloatArray) -> str:
 
 
 __all__ = ["Session", "arm_model", "invert", "open_devices"]
+
+
+#: ``--check`` on simulated devices: the believed path may lie this far from the true one [m]
+#: (the simulated calibrations place it within about 0.5 mm; a cup frame turned about the entry
+#: axis, a missing ``cup_x_axis_ref``, puts it millimetres off).
+PATH_PLACEMENT_LIMIT_M = 0.002
 
 
 def _margin_rows(

@@ -70,21 +70,26 @@ def cup_frame_ref(
     """``T_ref_cup``: origin at the pivot (p_RCM), z along the entry axis, x from ``x_hint_ref``.
 
     ``x_hint_ref`` (default: the reference frame's x, or y when that is nearly the axis) is made
-    perpendicular to the axis.
+    perpendicular to the axis; a given hint within 1e-3 rad of the axis is refused (it would
+    leave x to chance), never replaced.
     """
     z = np.asarray(entry_axis_ref, dtype=np.float64)
     norm = float(np.linalg.norm(z))
     if not np.isfinite(norm) or norm < 1e-9:
         raise InvalidInputError(f"the entry axis must be a non-zero direction; got {z.tolist()}")
     z = z / norm
-    hints = [np.asarray(x_hint_ref, dtype=np.float64)] if x_hint_ref is not None else []
-    hints += [np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])]
+    given = x_hint_ref is not None
+    hints = [np.asarray(x_hint_ref, dtype=np.float64)] if given else []
+    hints += [] if given else [np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])]
     for h in hints:
         x = h - (h @ z) * z
         if np.linalg.norm(x) > 1e-3 * max(float(np.linalg.norm(h)), 1e-12):
             x = x / np.linalg.norm(x)
             return make_transform(np.column_stack([x, np.cross(z, x), z]), pivot_ref)
-    raise InvalidInputError("the cup's x direction must not be parallel to the entry axis")
+    raise InvalidInputError(
+        f"the cup's x direction {hints[0].tolist()} is parallel to the entry axis "
+        f"{z.tolist()}: give a direction across the axis"
+    )
 
 
 def jig_to_cdmbase(cdm: CDMModel) -> FloatArray:

@@ -327,6 +327,9 @@ def _simulate(args: argparse.Namespace, console: Console) -> int:
         # What planning gives a lab (calibration.entry_axis_ref): the entry axis, into the cup,
         # in the tracker's reference frame.
         "entry_axis_ref": (T_ref_base[:3, :3] @ scene.entry_axis).tolist(),
+        # ... and the cup's x direction (calibration.cup_x_axis_ref): without it the cup frame's
+        # x follows the reference frame's, and a path in the cup frame turns about the axis.
+        "cup_x_axis_ref": (T_ref_base[:3, :3] @ scene.T_base_cup[:3, 0]).tolist(),
     }
     from tandem.io.runlog import json_text
 

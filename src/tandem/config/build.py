@@ -189,6 +189,8 @@ def _load_cdm_file(name: str) -> CDMParameters:
         raise InvalidInputError(
             f"calibration.cdm = {name!r}: cannot read it: {exc.strerror}"
         ) from None
+    except InvalidInputError as exc:  # the file's own message, with the key that named it
+        raise InvalidInputError(f"calibration.cdm = {name!r}: {exc}") from None
 
 
 def _read_json(key: str, name: str) -> dict[str, Any]:
@@ -217,6 +219,22 @@ def _matrix_m(key: str, data: dict[str, Any], field: str) -> FloatArray:
     return as_transform(f"{key} {field}", T)
 
 
+def _refuse_metres(key: str, field: str, position_m: FloatArray) -> None:
+    """A calibrated position this close to its frame's origin was written in metres.
+
+    The screw hole lies tens of millimetres or more from the reference body, the jig (the CDM's
+    tip) from the flange, the robot's base from the tracker (the pose files' own check).
+    """
+    from tandem.calibration.poses import METRES_SUSPECT_M
+
+    distance = float(np.linalg.norm(position_m))
+    if distance < METRES_SUSPECT_M:
+        raise InvalidInputError(
+            f"{key}: {field} lies {distance * 1e3:.3g} mm from its frame's origin (under "
+            f"{METRES_SUSPECT_M * 1e3:g} mm): are these metres? The file is in millimetres"
+        )
+
+
 def _mm_to_m(T: FloatArray) -> FloatArray:
     out = T.copy()
     out[:3, 3] *= 1e-3
@@ -233,17 +251,27 @@ def calibration_from_files(cfg: RunConfig, cdm: CDMModel) -> SystemCalibration:
         )
     he = _read_json("calibration.handeye", c.handeye)
     piv = _read_json("calibration.pivot", c.pivot)
+    pivot_key = f"calibration.pivot = {c.pivot!r}"
     if "pivot_point_mm" not in piv:
         raise InvalidInputError(
-            f"calibration.pivot = {c.pivot!r}: the file lacks 'pivot_point_mm' "
+            f"{pivot_key}: the file lacks 'pivot_point_mm' "
             "(write it with tandem calibrate pivot --json)"
         )
-    pivot_ref = np.asarray(piv["pivot_point_mm"], dtype=np.float64) * 1e-3
+    try:
+        pivot_ref = np.asarray(piv["pivot_point_mm"], dtype=np.float64) * 1e-3
+    except (TypeError, ValueError):
+        pivot_ref = np.zeros(0)
     if pivot_ref.shape != (3,) or not np.all(np.isfinite(pivot_ref)):
-        raise InvalidInputError("calibration.pivot: pivot_point_mm must be 3 finite numbers")
+        raise InvalidInputError(
+            f"{pivot_key}: pivot_point_mm must be 3 finite numbers; got {piv['pivot_point_mm']!r}"
+        )
+    _refuse_metres(pivot_key, "pivot_point_mm", pivot_ref)
     hint = np.asarray(c.cup_x_axis_ref) if c.cup_x_axis_ref is not None else None
-    X = _matrix_m("calibration.handeye", he, "T_flange_jig")
-    Y = _matrix_m("calibration.handeye", he, "T_tracker_base")
+    he_key = f"calibration.handeye = {c.handeye!r}"
+    X = _matrix_m(he_key, he, "T_flange_jig")
+    Y = _matrix_m(he_key, he, "T_tracker_base")
+    _refuse_metres(he_key, "T_flange_jig", X[:3, 3])
+    _refuse_metres(he_key, "T_tracker_base", Y[:3, 3])
     cov_he = _covariance("calibration.handeye", he, "covariance_rad_m", 12, 1.0)
     cov_pv = _covariance("calibration.pivot", piv, "pivot_covariance_mm2", 3, 1e-6)
     uncertainty = None
@@ -279,9 +307,18 @@ def calibration_from_files(cfg: RunConfig, cdm: CDMModel) -> SystemCalibration:
         cdm=cdm,
         T_flange_jig=X,
         T_ref_base=Y,
-        T_ref_cup=cup_frame_ref(pivot_ref, np.asarray(c.entry_axis_ref), hint),
+        T_ref_cup=_cup_frame(pivot_ref, np.asarray(c.entry_axis_ref), hint),
         uncertainty=uncertainty,
     )
+
+
+def _cup_frame(pivot_ref: FloatArray, axis_ref: FloatArray, hint: FloatArray | None) -> FloatArray:
+    """:func:`cup_frame_ref`, its refusal naming the key that gave the direction."""
+    try:
+        return cup_frame_ref(pivot_ref, axis_ref, hint)
+    except InvalidInputError as exc:
+        key = "calibration.cup_x_axis_ref" if hint is not None else "calibration.entry_axis_ref"
+        raise InvalidInputError(f"{key}: {exc}") from None
 
 
 class UntightenedWarning(UserWarning):

@@ -28,8 +28,9 @@ def _numeric_or_flag(annotation: Any) -> type | None:
 class Section(BaseModel):
     """A table of the configuration: unknown keys are errors, values are checked on load.
 
-    A number or a flag written as a string (``kp = "0.5"``) is refused, not converted; an
-    integer is a float where a float is asked for.
+    A number or a flag written as a string (``kp = "0.5"``) is refused, not converted, and so is
+    a flag where a number is asked for (``kp = true`` is not 1); an integer is a float where a
+    float is asked for.
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
@@ -39,12 +40,18 @@ class Section(BaseModel):
     def _no_quoted_numbers(cls, data: Any) -> Any:
         if isinstance(data, dict):
             for key, value in data.items():
-                field = cls.model_fields.get(key) if isinstance(value, str) else None
+                field = cls.model_fields.get(key) if isinstance(value, str | bool) else None
                 kind = _numeric_or_flag(field.annotation) if field is not None else None
-                if kind is not None:
+                if kind is None:
+                    continue
+                if isinstance(value, str):
                     what = "true or false" if kind is bool else "a number"
                     raise ValueError(
                         f"{key} = {value!r} must be {what}, not text: write it without quotes"
+                    )
+                if kind is not bool:
+                    raise ValueError(
+                        f"{key} = {str(value).lower()} must be a number, not true or false"
                     )
         return data
 

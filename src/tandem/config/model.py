@@ -13,6 +13,7 @@ from typing import Annotated, Literal
 
 from pydantic import AfterValidator, BeforeValidator, Field, model_validator
 
+from tandem._validate import MAX_SEED
 from tandem.anatomy import Anatomy
 from tandem.config.devices import DevicesSection, Section
 from tandem.runtime.limits import MAX_SUBSTEPS, MOST_WAIT_S
@@ -40,7 +41,9 @@ class RunSection(Section):
     """What to run."""
 
     path: str = Field("paper1", description="paper1 | paper2 | a CSV file x_mm,y_mm,z_mm")
-    seed: int = Field(0, ge=0, strict=True, description="seed of the simulated devices' noise")
+    seed: int = Field(
+        0, ge=0, le=MAX_SEED, strict=True, description="seed of the simulated devices' noise"
+    )
     rate_hz: float = Field(
         125.0,
         ge=10,
@@ -158,7 +161,7 @@ class CalibrationSection(Section):
 
     source: Literal["truth", "simulated", "files"] = "truth"
     seed: int | None = Field(
-        None, ge=0, strict=True, description="seed of the simulated calibration data"
+        None, ge=0, le=MAX_SEED, strict=True, description="seed of the simulated calibration data"
     )
     cdm: str = Field("standin", description="'standin' or a CDM parameter file (JSON)")
     handeye: str | None = None

@@ -177,9 +177,14 @@ class CDMParameters:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> CDMParameters:
         """Inverse of :meth:`to_dict`; a missing or malformed key raises ``InvalidInputError``."""
+        if not isinstance(data, dict):
+            raise InvalidInputError(
+                f"a CDM parameter file holds a JSON object; got {type(data).__name__}"
+            )
         if data.get("format") != "tandem-cdm-v1":
             raise InvalidInputError(
-                f"CDM parameter file format must be 'tandem-cdm-v1'; got {data.get('format')!r}"
+                f"CDM parameter file format must be 'tandem-cdm-v1'; got {data.get('format')!r} "
+                "(write it with tandem calibrate cdm --out)"
             )
         try:
             form = CDMForm(data["form"])

@@ -80,6 +80,7 @@ class TrialScorer:
         self.speed_limits = next((f for f in judge if isinstance(f, JointVelocityLimits)), None)
         self._batched = [(f, batch_margin(f)) for f in self.judged]
         self._each_tick = [f for f, b in self._batched if b is None]
+        self.T_base_cup_true = np.asarray(T_base_cup_true, dtype=np.float64)
         T_cup_base = invert(T_base_cup_true)
         self._R_cb, self._t_cb = T_cup_base[:3, :3], T_cup_base[:3, 3]
         self._violations = {f.name: 0 for f in judge}

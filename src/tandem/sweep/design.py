@@ -37,6 +37,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from tandem._validate import MAX_SEED
 from tandem.config import ConfigError, RunConfig, load_config
 from tandem.config.loading import (
     apply_overrides,
@@ -171,7 +172,7 @@ class Parameter(_Model):
 class SeedRange(_Model):
     """``seeds = {start, count}``: the seeds start, start + 1, ... (count of them)."""
 
-    start: int = Field(0, ge=0)
+    start: int = Field(0, ge=0, le=MAX_SEED)
     count: int = Field(ge=1)
 
     def seeds(self) -> list[int]:
@@ -189,7 +190,9 @@ class SweepFile(_Model):
     seeds: list[int] | SeedRange = Field(default_factory=lambda: [0])
     design: Literal["grid", "random"] = "grid"
     samples: int | None = Field(None, ge=1, description="random designs: the parameter points")
-    random_seed: int = Field(0, ge=0, description="random designs: the seed of the draws")
+    random_seed: int = Field(
+        0, ge=0, le=MAX_SEED, description="random designs: the seed of the draws"
+    )
     parameters: dict[str, Parameter] = Field(default_factory=dict)
 
     @field_validator("parameters", mode="before")
@@ -205,10 +208,15 @@ class SweepFile(_Model):
         if isinstance(value, list):
             if not value:
                 raise ValueError("give at least one seed")
-            if any(s < 0 for s in value):
-                raise ValueError("seeds must be >= 0")
+            if any(s < 0 or s > MAX_SEED for s in value):
+                bad = next(s for s in value if s < 0 or s > MAX_SEED)
+                raise ValueError(f"seeds must be in 0..{MAX_SEED} (2^63 - 1); got {bad}")
             if len(set(value)) != len(value):
                 raise ValueError("a seed is listed twice")
+        elif value.start + value.count - 1 > MAX_SEED:
+            raise ValueError(
+                f"the last seed, {value.start} + {value.count} - 1, is above {MAX_SEED} (2^63 - 1)"
+            )
         return value
 
     @model_validator(mode="after")
