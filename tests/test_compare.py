@@ -102,3 +102,29 @@ def test_both_arms_take_the_configurations_seed_and_a_default_arm_cannot_overrid
     assert main(argv) == 2
     assert "--config" in capsys.readouterr().err
     assert main([*argv, "--a", "controller.kp=0.6", "--b", "controller.kp=0.7"]) == 0  # explicit
+
+
+@pytest.mark.parametrize(
+    ("a", "b"),
+    [
+        ("controller.kp=0.8", "controller.kp=0.80"),
+        ("controller.jacobian=static", "controller.kp=0.8"),  # both are the defaults
+    ],
+)
+def test_arms_that_give_the_same_settings_in_other_words_are_refused(tmp_path, capsys, a, b):
+    """Both arms ran the same trials (B/A 1.00) when only the words differed."""
+    out = tmp_path / "cmp"
+    assert main(["compare", "--path", SHORT, "--a", a, "--b", b, "--out", str(out)]) == 2
+    assert "give the same settings" in " ".join(capsys.readouterr().err.split())
+    assert not out.exists()
+
+
+def test_compare_says_why_a_run_is_not_clean(tmp_path, capsys):
+    """Exit 1 came with the table only; it now names the arm, the trial and the stop."""
+    code = main(
+        ["compare", "--path", SHORT, "--b", "run.time_limit_s=3", "--out", str(tmp_path / "c")]
+    )
+    assert code == 1
+    err_out = " ".join(capsys.readouterr().out.split())
+    assert "not a clean run: B: run.time_limit_s=3: short-path seed 0: reached" in err_out
+    assert "time limit of 3 s reached" in err_out

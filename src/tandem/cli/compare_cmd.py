@@ -162,6 +162,11 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     refuse_conflicting([*path_seed_items(args), *((f"--set {s}", s) for s in args.set)])
     _refuse_conflicts(args, common, arms)
     configs = {k: load_config(args.config, common + v) for k, v in arms.items()}
+    if configs["A"] == configs["B"]:  # different words, the same settings (kp=0.8, kp=0.80)
+        raise InvalidInputError(
+            f"--a ({_label(arms['A'])}) and --b ({_label(arms['B'])}) give the same settings: "
+            "the arms would run the same trials"
+        )
     for k, cfg in configs.items():
         if not cfg.devices.simulated:
             raise InvalidInputError(f"arm {k}: tandem compare runs on the simulator")
@@ -255,12 +260,12 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         written.append(json_file)
     for w in written:
         console.print(f"wrote {w}")
-    clean = all(
-        r.constraint_violations == 0 and r.waypoints_reached == r.waypoints_total
-        for rs in results.values()
-        for r in rs
-    )
-    return 0 if clean else 1
+    from tandem.cli.experiment_cmd import unclean_trials
+
+    problems = [p for k, rs in results.items() for p in unclean_trials(rs, labels[k])]
+    for p in problems:
+        console.print(f"[yellow]not a clean run:[/] {p}", markup=True, highlight=False)
+    return 1 if problems else 0
 
 
 def _ratios(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> dict[str, float]:

@@ -388,22 +388,32 @@ def _run(args: argparse.Namespace, console: Console) -> int:
 
 
 def _exit_status(results: Sequence[TrialResult], console: Console) -> int:
-    problems = []
-    for r in results:
-        s = r.summary()
-        if r.constraint_violations:
-            kinds = ", ".join(f"{k} {v}" for k, v in r.violation_kinds.items() if v)
-            problems.append(
-                f"{r.path} seed {r.seed}: {r.constraint_violations} violations ({kinds})"
-            )
-        if r.waypoints_reached < r.waypoints_total:
-            problems.append(
-                f"{r.path} seed {r.seed}: reached {r.waypoints_reached} of {r.waypoints_total} "
-                f"waypoints ({s['status']}: {s['stop_reason'] or 'incomplete'})"
-            )
+    problems = unclean_trials(results)
     for p in problems:
         console.print(f"[yellow]not a clean run:[/] {p}", markup=True, highlight=False)
     return 1 if problems else 0
+
+
+def unclean_trials(results: Sequence[TrialResult], arm: str = "") -> list[str]:
+    """What keeps each trial from a clean run (violations, waypoints not reached), one line each.
+
+    ``arm``: the comparison arm's label, put before each line.
+    """
+    problems = []
+    for r in results:
+        s = r.summary()
+        who = f"{arm}: " if arm else ""
+        if r.constraint_violations:
+            kinds = ", ".join(f"{k} {v}" for k, v in r.violation_kinds.items() if v)
+            problems.append(
+                f"{who}{r.path} seed {r.seed}: {r.constraint_violations} violations ({kinds})"
+            )
+        if r.waypoints_reached < r.waypoints_total:
+            problems.append(
+                f"{who}{r.path} seed {r.seed}: reached {r.waypoints_reached} of "
+                f"{r.waypoints_total} waypoints ({s['status']}: {s['stop_reason'] or 'incomplete'})"
+            )
+    return problems
 
 
 def _times(ratio: float) -> str:
