@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -521,6 +522,39 @@ def test_runs_of_different_controllers_are_tabled_and_tested_apart(tmp_path, sce
     same = tmp_path / "same.html"  # one setup: the titles and the test as before
     assert main(["report", str(tmp_path / "runs" / "A"), "--out", str(same)]) == 0
     assert re.findall(r"<h3>([^<]*)</h3>", same.read_text()) == ["Path short"]
+
+
+def test_runs_of_two_paths_of_one_name_or_two_calibrations_are_tabled_apart(tmp_path, scene):
+    """Same file name, other waypoints (or another calibration): they were pooled in one table."""
+    import re
+
+    from tandem.sim.experiment import true_calibration
+
+    wp = paper_path("paper2", default_cdm())
+    believed = true_calibration(scene, default_cdm())
+    T_moved = believed.T_base_cup.copy()
+    T_moved[0, 3] += 1e-4  # the screw hole believed 0.1 mm away
+    shifted = dataclasses.replace(believed, T_base_cup=T_moved)
+    runs = [("one", wp[:3], believed), ("two", wp[5:8], believed), ("three", wp[:3], shifted)]
+    for folder, points, calibration in runs:
+        run_plan(
+            [TrialSpec("short", points, 1)],
+            scene=scene,
+            settings=ExperimentSettings(),
+            cdm=default_cdm(),
+            calibration=calibration,
+            log_root=tmp_path / folder,
+        )
+    out = tmp_path / "r.html"
+    assert main(["report", str(tmp_path / "one"), str(tmp_path / "two"), "--out", str(out)]) == 0
+    titles = re.findall(r"<h3>([^<]*)</h3>", out.read_text())
+    assert len(titles) == 2 and all(
+        t.startswith("Path short (waypoints = 3, sha256 ") for t in titles
+    )
+    out = tmp_path / "r2.html"
+    assert main(["report", str(tmp_path / "one"), str(tmp_path / "three"), "--out", str(out)]) == 0
+    titles = re.findall(r"<h3>([^<]*)</h3>", out.read_text())
+    assert len(titles) == 2 and all("controller_calibration" in t for t in titles)
 
 
 def test_damaged_logs_are_refused_or_warned_about_as_view_does(tmp_path, scene):

@@ -8,6 +8,7 @@ is also written as a PNG next to the HTML file.
 from __future__ import annotations
 
 import base64
+import hashlib
 import html
 import json
 from dataclasses import replace
@@ -167,8 +168,18 @@ Setups = dict[str, tuple[str, list[RunLog]]]
 
 
 def _setup(log: RunLog) -> str:
-    """The run's setup: its controller mode and every setting it ran with (one string)."""
-    setup = {"controller": log.meta.get("controller"), "settings": log.meta.get("settings")}
+    """The run's setup, as one string.
+
+    Its controller mode, every setting it ran with, what its controller believed of the setup
+    (the calibration) and its path's waypoints (two files of one name may hold other paths).
+    """
+    wp = np.ascontiguousarray(log.waypoints_mm, dtype=np.float64)
+    setup = {
+        "controller": log.meta.get("controller"),
+        "settings": log.meta.get("settings"),
+        "controller_calibration": log.meta.get("controller_calibration"),
+        "waypoints": f"{len(wp)}, sha256 {hashlib.sha256(wp.tobytes()).hexdigest()[:8]}",
+    }
     return json.dumps(setup, sort_keys=True, default=str)
 
 
