@@ -43,6 +43,7 @@ from tandem.control import (
     check_holdable,
     held_fixtures,
 )
+from tandem.control.roll import check_roll, wrist_limits
 from tandem.errors import InvalidInputError
 from tandem.fixtures.base import Fixture, Hardness
 from tandem.fixtures.lesion import LesionFixture
@@ -120,6 +121,7 @@ class Session:
             settings=settings,
             calibration=calibration,
             cdm=cdm,
+            path_name=name,
         )
         from tandem.sim.campaign import TrialSpec, trial_meta
 
@@ -318,6 +320,18 @@ class Session:
             )
         cfg = self.cfg
         check_holdable(self.runner.controller, state, cfg.run.rate_hz, cfg.fixtures.arm_speed_scale)
+        if self.trial is None:  # the simulator checked its own start (build_trial)
+            kin = self.runner.controller.kinematics
+            arm = (float(kin.arm.limits.lower[5]), float(kin.arm.limits.upper[5]))
+            check_roll(
+                kin,
+                q,
+                self.waypoints_cup,
+                self.calibration.T_base_cup,
+                *wrist_limits(self.runner.controller.fixtures, arm),
+                path=self.path_name,
+                hardware=True,
+            )
 
     # -- running --------------------------------------------------------------------------------
     def run(
@@ -342,13 +356,7 @@ class Session:
         if self.trial is None:
             tracked = TrackedError()
             extra.append(tracked)
-        log: RunLogObserver | None = None
-        if out_dir is not None:
-            writer = RunLogWriter(out_dir / f"run-{self.path_name}", self.meta, self.waypoints_cup)
-            self._log_opened(writer.directory)
-            truth = self.trial.scorer.true_tip if self.trial is not None else None
-            log = RunLogObserver(writer, true_tip_cup=truth, extra=self._log_extra(), close=False)
-            extra.append(log)
+        # The server first: a port it cannot bind refuses the run before its directory exists.
         streamer = None
         if self.cfg.igtl.port is not None:
             from tandem.hardware.igtl import IGTLSettings, IGTLStreamer
@@ -364,6 +372,20 @@ class Session:
                     f"OpenIGTLink: streaming on {self.cfg.igtl.host}:{self.cfg.igtl.port}"
                 )
             extra.append(IGTLObserver(streamer))
+        log: RunLogObserver | None = None
+        if out_dir is not None:
+            try:
+                writer = RunLogWriter(
+                    out_dir / f"run-{self.path_name}", self.meta, self.waypoints_cup
+                )
+            except BaseException:
+                if streamer is not None:
+                    streamer.stop()
+                raise
+            self._log_opened(writer.directory)
+            truth = self.trial.scorer.true_tip if self.trial is not None else None
+            log = RunLogObserver(writer, true_tip_cup=truth, extra=self._log_extra(), close=False)
+            extra.append(log)
         runner.observers.extend(extra)
         wall0 = time.perf_counter()
         outcome: RunOutcome | None = None

@@ -7,7 +7,7 @@ import json
 import os
 import warnings
 from collections.abc import Iterator, Mapping, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
@@ -270,11 +270,18 @@ def config_reads(config_file: str | None, cfg: RunConfig) -> dict[str, str | Pat
     return {"--config": config_file, **files_read(cfg)}
 
 
+#: The folders :func:`output_dir` created in this command (removed again if still empty when
+#: the command is refused: :func:`remove_unused_output_dirs`).
+_created: list[Path] = []
+
+
 def output_dir(value: str | None, flag: str) -> Path | None:
     """A new or empty folder the command will fill; created now."""
     if value is None:
         return None
     p = Path(value)
+    if not p.exists():
+        _created.append(p)
     if p.exists() and not p.is_dir():
         raise InvalidInputError(f"{flag} {value}: exists and is not a directory")
     if p.is_dir() and any(p.iterdir()):
@@ -289,6 +296,18 @@ def output_dir(value: str | None, flag: str) -> Path | None:
     if not os.access(p, os.W_OK):
         raise InvalidInputError(f"{flag} {value}: cannot write there (permission denied)")
     return p
+
+
+def forget_output_dirs() -> None:
+    """A new command starts: the folders made before are not its own."""
+    _created.clear()
+
+
+def remove_unused_output_dirs() -> None:
+    """Remove the folders this command created and left empty (a refusal after they were made)."""
+    while _created:
+        with suppress(OSError):  # not empty (something was written), or gone
+            _created.pop().rmdir()
 
 
 def add_igtl_options(p: argparse.ArgumentParser, what: str) -> None:

@@ -282,7 +282,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
 
         geometry = SceneGeometry.for_scene(scene, calibration.cdm, specs[0].waypoints_cup)
         held = held_fixtures(settings.fixtures, calibration)
-        q0 = start_pose(scene, calibration, held, specs[0].waypoints_cup[0])
+        q0 = start_pose(scene, calibration, held, specs[0].waypoints_cup[0], specs[0].waypoints_cup)
         live = LiveView(geometry, q0, host=host, port=view_port)
         console.print(f"live view: {live.view.url}")
     from tandem.sim.pool import available_cores

@@ -14,7 +14,7 @@ from rich.console import Console
 from rich.markup import escape
 
 from tandem import __version__
-from tandem.cli.common import warnings_shown
+from tandem.cli.common import forget_output_dirs, remove_unused_output_dirs, warnings_shown
 from tandem.errors import TandemError
 
 EXIT_BAD_INPUT = 2
@@ -106,10 +106,12 @@ def main(argv: Sequence[str] | None = None, console: Console | None = None) -> i
         return EXIT_BAD_INPUT
     console = console or Console()
     err = Console(stderr=True)
+    forget_output_dirs()
     try:
         with warnings_shown(err):
             return _dispatch(args, console)
     except TandemError as exc:
+        remove_unused_output_dirs()  # an --out made for a run that was refused: not left behind
         err.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:

@@ -211,6 +211,7 @@ def _run_one(
         calibration=job.calibration,
         cdm=job.cdm,
         observers=extra,
+        path_name=spec.path,
     )
     log: RunLogObserver | None = None
     directory: Path | None = None

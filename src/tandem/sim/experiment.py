@@ -37,6 +37,7 @@ from tandem.control import (
 )
 from tandem.control.estimation import AdaptiveFeedback, AdaptiveSettings
 from tandem.control.goals import PathTracker
+from tandem.control.roll import check_roll, unwound_start, wrist_limits
 from tandem.errors import InvalidInputError
 from tandem.fixtures.base import Fixture
 from tandem.hardware.interfaces import Pacer
@@ -179,20 +180,28 @@ def start_pose(
     calibration: SystemCalibration,
     held: FixtureSettings,
     first_waypoint_cup: FloatArray,
+    path_cup: FloatArray | None = None,
 ) -> FloatArray:
     """(7,) the start of a trial: :func:`start_configuration` in :func:`believed_scene`."""
     believed = believed_scene(scene, calibration, held)
-    return start_configuration(believed, calibration.cdm, first_waypoint_cup)
+    return start_configuration(believed, calibration.cdm, first_waypoint_cup, path_cup)
 
 
-def start_configuration(scene: Scene, cdm: CDMModel, first_waypoint_cup: FloatArray) -> FloatArray:
+def start_configuration(
+    scene: Scene,
+    cdm: CDMModel,
+    first_waypoint_cup: FloatArray,
+    path_cup: FloatArray | None = None,
+) -> FloatArray:
     """A configuration whose model tip is on the first waypoint (inside every fixture).
 
     The workspace witness gives the shaft tilt, the CDM-base depth and the cable length; the roll
     turns the bending plane towards the waypoint; the arm reaches that CDM-base pose by IK. A
     waypoint outside ``scene.anatomy`` gets the witness's pose with its CDM base moved inside the
     wall and the base sphere: the start stays inside the fixtures, the tip as near as they allow
-    along the shaft (the run then approaches the waypoint under the fixtures).
+    along the shaft (the run then approaches the waypoint under the fixtures). With the whole
+    path (``path_cup``), wrist 3 starts on the branch (``q6 ± 2π``) that leaves the path's roll
+    about the axis within its limits (:func:`~tandem.control.roll.unwound_start`).
     """
     P = np.asarray(first_waypoint_cup, dtype=np.float64)
     a = scene.anatomy
@@ -220,7 +229,18 @@ def start_configuration(scene: Scene, cdm: CDMModel, first_waypoint_cup: FloatAr
             "calibration.cup_x_axis_ref (the entry axis points into the cup, in the tracker's "
             "reference frame)"
         ) from None
-    return np.concatenate([q_arm, [cable]])
+    q = np.concatenate([q_arm, [cable]])
+    if path_cup is None:
+        return q
+    limits = arm.limits
+    return unwound_start(
+        scene.kinematics(cdm),
+        q,
+        path_cup,
+        scene.T_base_cup,
+        float(limits.lower[5]),
+        float(limits.upper[5]),
+    )
 
 
 @dataclass(frozen=True)
@@ -282,11 +302,12 @@ def build_trial(
     cdm: CDMModel | None = None,
     observers: Sequence[Observer] = (),
     parts: TrialParts | None = None,
+    path_name: str = "given",
 ) -> SimTrial:
     """The runner, the simulated world and the scorer of one trial (nothing runs yet).
 
     ``parts`` replaces the path's goal, start pose and time limit and adds fixtures (the surgeon's
-    mode: an operator's goal source and a lesion).
+    mode: an operator's goal source and a lesion). ``path_name`` names the path in a refusal.
     """
     scene = scene or default_scene()
     cfg = settings or ExperimentSettings()
@@ -299,7 +320,7 @@ def build_trial(
     q0 = (
         np.asarray(extra.q0, dtype=np.float64)
         if extra.q0 is not None
-        else start_pose(scene, calib, fixtures, waypoints_cup[0])
+        else start_pose(scene, calib, fixtures, waypoints_cup[0], waypoints_cup)
     )
     world = SimWorld(
         kin_true,
@@ -321,6 +342,15 @@ def build_trial(
         settings=dataclasses.replace(cfg.controller, servo_lag=lag),
         extra_fixtures=extra.fixtures,
     )
+    if extra.goals is None:  # a path: its roll about the axis within wrist 3's range
+        check_roll(
+            kin,
+            q0,
+            waypoints_cup,
+            calib.T_base_cup,
+            *wrist_limits(controller.fixtures, (kin.arm.limits.lower[5], kin.arm.limits.upper[5])),
+            path=path_name,
+        )
     # Refused before anything runs where holding still at the start breaks a fixture's bound.
     check_holdable(
         controller, controller.kinematics.state(q0), 1.0 / dt, cfg.fixtures.arm_speed_scale
