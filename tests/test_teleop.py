@@ -423,7 +423,9 @@ def test_the_adaptive_jacobian_is_not_held_by_a_solver_that_misreads_a_feasible_
     Its nearly singular Hessian (eigenvalues down to 3e-10) made DAQP report feasible rows
     "primal infeasible" 6 s in, and the run held until the supervisor stopped it. The answer is
     now rechecked on a regularised Hessian: the run completes inside every fixture. (Without
-    the lesion's step limits, as then: with them this script never meets that Hessian.)
+    the lesion's step limits, as then: with them this script never meets that Hessian. Since
+    the objective is asked of the motion the lagging arm realises, the run no longer meets it
+    either; the retry itself is tested in test_controller_properties.)
     """
     blob = trimesh.creation.icosphere(subdivisions=4)
     blob.apply_scale([19.0, 19.0, 25.0])
@@ -440,8 +442,7 @@ def test_the_adaptive_jacobian_is_not_held_by_a_solver_that_misreads_a_feasible_
     assert summary["status"] == "completed", summary["stop_reason"]
     assert summary["constraint_violations"] == 0
     assert summary["statuses"].get("infeasible", 0) == 0, summary["statuses"]
-    # Every tick the retry solved is counted: the run says how often it was needed.
-    assert summary["regularised_ticks"] > 0
+    assert summary["statuses"].get("solver_failure", 0) == 0, summary["statuses"]
 
 
 def test_a_lesion_file_of_two_pieces_is_warned_about(tmp_path: Path) -> None:
@@ -563,3 +564,25 @@ def test_a_bad_lesion_transform_names_its_key_and_how_far_off_it_is(tmp_path, ro
     cfg = load_config(None, [f"teleop.lesion_transform_mm={[*T, [0, 0, 0, 1]]}"])
     with pytest.raises(InvalidInputError, match=r"^teleop\.lesion_transform_mm: .*" + expected):
         load_lesion(str(path), cfg)
+
+
+def test_the_tip_does_not_lurch_when_the_lesion_wall_engages(tmp_path: Path) -> None:
+    """0.5 mm/s towards an ellipsoid's wall: the true tip moved 6 mm/s for 51 ticks.
+
+    With the arm's servo lag the rows constrain the motion the arm realises, and the objective
+    asked for the command: the QP moved the arm and the cable against each other along a
+    direction the objective could not see and the rows could, which the lagging arm turned into
+    a lurch of the tip (5.9 mm of travel for at most 4 commanded). The objective is now asked of
+    the realised motion too.
+    """
+    blob = trimesh.creation.icosphere(subdivisions=4)
+    blob.apply_scale([10.0, 10.0, 14.0])
+    blob.apply_translation([4.0, 0.0, 32.0])
+    cavity = LesionMesh(np.asarray(blob.vertices) * 1e-3, np.asarray(blob.faces))
+    summary, rec = run_script(tmp_path, [(0, 0.5, 0, 0), (8, 0, 0, 0)], lesion=cavity)
+    assert summary["constraint_violations"] == 0
+    assert summary["lesion_contact_ticks"] > 100  # the wall was met
+    tips = np.array(rec.tips)
+    speed = np.linalg.norm(np.diff(tips, axis=0), axis=1) / 0.008
+    assert speed.max() < 1.5 * 0.5e-3, speed.max()  # the command's 0.5 mm/s, and noise
+    assert summary["tip_travel_mm"] < 4.0 + 0.2

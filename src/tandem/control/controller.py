@@ -65,7 +65,9 @@ class ControllerSettings:
             velocity limits constrains that realised motion, not the command: a row
             ``G dq ≥ h`` becomes ``G (D dq + carry) ≥ h`` (``D`` scales the arm's columns by
             ``1 - c``, ``carry = c·qd·dt``), so a reversal is planned for the motion the arm
-            will still make. The velocity limits stay on the command.
+            will still make. The velocity limits stay on the command. The objective (the tip's
+            request and the secondary terms) is asked of the same realised motion, so that the
+            QP cannot trade the two against each other (:meth:`_objective_on_motion`).
 
     """
 
@@ -329,6 +331,28 @@ class Controller:
         self._b_fix[rows] -= G @ carry
         self._A_fix[rows, :6] = G * (1.0 - self.settings.servo_lag)
 
+    def _objective_on_motion(self, carry: FloatArray | None) -> None:
+        """Turn the objective on the command into one on the realised motion (servo lag).
+
+        The objective ``Σ ‖A dq - b‖²`` (``H = Q + D``, ``f = -Σ Aᵀb``) becomes
+        ``Σ ‖A m - b‖²`` on the motion ``m = S dq + (carry, 0)`` that the rows constrain (``S``
+        scales the arm's entries by ``1 - c``): ``Q → S Q S`` and ``f → S (f + Q (carry, 0))``;
+        the Tikhonov term ``D`` stays on the command. Without it the QP could move the arm and the
+        cable against each other along a direction the objective cannot see (the null space of
+        ``J``) but the rows can (that of ``J S``): a step the model calls still, which the lagging
+        arm turns into a lurch of the tip.
+        """
+        if carry is None:
+            return
+        H, f = self._Hq, self._fq
+        Q = H - self._D
+        f += Q[:, :6] @ carry
+        s = 1.0 - self.settings.servo_lag
+        f[:6] *= s
+        Q[:6, :] *= s
+        Q[:, :6] *= s
+        np.add(Q, self._D, out=H)
+
     def _solve_reference(
         self,
         state: CoupledState,
@@ -380,6 +404,7 @@ class Controller:
                 M, v = term.terms(ctx)
                 H += term.weight * (M.T @ M)
                 f -= term.weight * (M.T @ v)
+            self._objective_on_motion(carry)
             ts = time.perf_counter()
             build += ts - tb
             out = self._backend(self._H, self._f, self._A, self._b, 0)
@@ -419,8 +444,17 @@ class Controller:
         slack_all = self._A_fix @ x_last[:N_Q] - self._b_fix
         J0 = self._objective_jacobian(state, cdm_column)
         return self._finish(
-            J0, target, dq, x_last, slack_all, build, solve, it, solver_its, regularised
-        )
+            J0, target, self._motion(dq, carry), dq, x_last, slack_all, build, solve, it,
+            solver_its, regularised,
+        )  # fmt: skip
+
+    def _motion(self, dq: FloatArray, carry: FloatArray | None) -> FloatArray:
+        """(7,) the motion the command ``dq`` makes this period (itself without a servo lag)."""
+        if carry is None:
+            return dq
+        m = np.array(dq, dtype=np.float64)
+        m[:6] = (1.0 - self.settings.servo_lag) * dq[:6] + carry
+        return m
 
     @staticmethod
     def _objective_jacobian(st: CoupledState, cdm_column: FloatArray | None) -> FloatArray:
@@ -435,6 +469,7 @@ class Controller:
         self,
         J0: FloatArray,
         target: FloatArray,
+        motion: FloatArray,
         dq: FloatArray,
         x_last: FloatArray,
         slack_all: FloatArray,
@@ -447,7 +482,7 @@ class Controller:
         if self._n_var > N_Q:  # soft fixtures: their rows hold with the slack added
             slack_all = slack_all + self._A[: self._n_fix_rows, N_Q:] @ x_last[N_Q:]
         worst = np.minimum.reduceat(slack_all, self._starts) if self._starts.size else slack_all
-        achieved = J0 @ dq
+        achieved = J0 @ motion
         err = achieved - target
         obj_res = math.sqrt(float(err @ err))
         return self._result(
@@ -491,6 +526,7 @@ class Controller:
             "iterations": iterations,
             "solver_iterations": solver_its,
             "regularised": regularised,
+            "achieved_m": achieved,
         }
         if hard_min is None:
             hard_worst = worst if self._all_hard else worst[self._hard_idx]

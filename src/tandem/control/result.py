@@ -44,7 +44,10 @@ class TickResult:
             for soft fixtures) in the fixture's row units; None when nothing was solved.
         slacks: per soft fixture, the slack used.
         active_tolerance: a fixture whose worst row is below this counts as active.
-        objective_residual_m: ``‖J_p dq - dx_obj‖`` [m].
+        objective_residual_m: ``‖J_p m - dx_obj‖`` [m], ``m`` the motion the step makes (the
+            command ``dq``; with a servo lag, what the lagging arm realises of it this period).
+        achieved_m: (3,) ``J_p m``, the tip's motion under the step this period, base frame [m]
+            (None: nothing was solved).
         build_time_s, solve_time_s: time to assemble and to solve (all iterations).
         iterations: re-linearisation iterations used; ``solver_iterations``: the solver's count.
         regularised: the step was solved on a regularised Hessian, after the solver declared
@@ -66,6 +69,7 @@ class TickResult:
     iterations: int = 0
     solver_iterations: int = 0
     regularised: bool = False
+    achieved_m: FloatArray | None = None
 
     @property
     def residuals(self) -> dict[str, float]:

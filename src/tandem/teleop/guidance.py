@@ -3,7 +3,8 @@
 The QP follows the commanded tip motion as far as every hard fixture lets it. What it could *not*
 do is the blocked part of the command, as a velocity (cup frame):
 
-    u = (dx_requested - dx_achieved) / dt,   dx_achieved = J_p dq   (the QP's own tip motion).
+    u = (dx_requested - dx_achieved) / dt,   dx_achieved = J_p m   (the QP's own tip motion,
+                                                                m the motion its step makes).
 
 In free motion (no fixture active) ``u`` is zero to solver precision and so is the force. While a
 fixture is active, the blocked command accumulates into a virtual penetration ``x`` (how far the
@@ -103,8 +104,9 @@ class GuidanceObserver:
     """Runner observer: each tick's guidance force from its QP, rendered on the input device.
 
     The requested tip motion is the operator's (``v dt``, the goal's ``commanded_m``; else the
-    step's objective); the achieved one is the QP's own ``J_p dq`` at the believed state (zero
-    when the step was held).
+    step's objective); the achieved one is the QP's own tip motion at the believed state
+    (:attr:`~tandem.control.result.TickResult.achieved_m`: with a servo lag, what the arm realises
+    of the command this period; zero when the step was held).
     A fixture counts as pushing back when one is active, or when a requested motion was held.
 
     Args:
@@ -142,11 +144,13 @@ class GuidanceObserver:
         if requested is None:
             requested = np.zeros(3)
         state = step.state
-        achieved = (
-            state.tip_position_jacobian @ tick.dq_sent
-            if state is not None and tick.sent
-            else np.zeros(3)
-        )
+        motion = step.result.achieved_m  # the tip's motion under the step (a servo lag's too)
+        if not tick.sent or state is None:
+            achieved = np.zeros(3)
+        elif motion is not None:
+            achieved = motion
+        else:
+            achieved = state.tip_position_jacobian @ tick.dq_sent
         held = not tick.sent and float(np.linalg.norm(requested)) > 0.0
         force = self.guidance.update(
             self._R_cup_base @ requested,

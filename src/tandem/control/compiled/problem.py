@@ -151,13 +151,15 @@ class CompiledProblem:
         if not self.fused or prior is not None or ctrl.settings.max_iterations != 1:
             return self._solve_general(state, packed0, target, dt, cdm_column, column, prior, lag)
         flags = tick.ALL | tick.FIRST | lag | (0 if cdm_column is None else tick.USE_COLUMN)
+        if lag:
+            flags |= tick.ACHIEVED_ON_MOTION
         t0 = time.perf_counter()
         out = tick.run(packed0, packed0, ws.work, ws.ints, target, column, _NO_STEP, flags, dt)
         total = time.perf_counter() - t0
         if (out[0] != 1 and out[0] != 2) or not math.isfinite(out[2]):
             return None
         return ctrl._result(
-            ws.worst.copy(), None, out[3], target, ws.dq.copy(), ws.x,
+            ws.worst.copy(), ws.achieved.copy(), out[3], target, ws.dq.copy(), ws.x,
             total - out[7], out[7], 1, out[1], hard_min=out[4], t2=out[5], a2=out[6],
         )  # fmt: skip
 
@@ -240,11 +242,20 @@ class CompiledProblem:
             dq = ws.dq.copy()
             if cfg.max_iterations > 1 and math.sqrt(float(delta @ delta)) <= cfg.convergence_m:
                 break
+        on_motion = tick.ACHIEVED_ON_MOTION if lag else 0
         fin = tick.run(
-            packed0, packed, ws.work, ws.ints, target, column, dq, use | tick.ACHIEVED, dt
+            packed0,
+            packed,
+            ws.work,
+            ws.ints,
+            target,
+            column,
+            dq,
+            use | tick.ACHIEVED | on_motion,
+            dt,
         )
         return ctrl._result(
-            ws.worst.copy(), None, fin[3], target, dq, ws.x,
+            ws.worst.copy(), ws.achieved.copy(), fin[3], target, dq, ws.x,
             build, solve, it, solver_its, hard_min=out[4], t2=fin[5], a2=fin[6],
             regularised=regularised,
         )  # fmt: skip

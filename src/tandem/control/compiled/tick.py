@@ -32,8 +32,11 @@ ALL = ROWS | OBJECTIVE | QP | CHECK | ACHIEVED
 #: (``AFTER_PRIOR``) or re-linearised (``RELINEARISED``), else the request itself.
 USE_COLUMN, PRIOR_NONZERO, FIRST, AFTER_PRIOR, RELINEARISED = 32, 64, 128, 256, 512
 #: The servo lag's phase: the fixture rows (all but the velocity limits') become rows on the
-#: realised motion, before the QP (``Controller._apply_carry``; the lag and the carry in ``lag``).
+#: realised motion, and the objective with them, before the QP (``Controller._apply_carry``,
+#: ``Controller._objective_on_motion``; the lag and the carry in ``lag``).
 LAG = 1024
+#: ``ACHIEVED`` on the realised motion (``(1 - c) dq + carry`` for the arm) rather than the command.
+ACHIEVED_ON_MOTION = 2048
 #: :func:`run`'s exit flag when the request is not finite (DAQP's own flags are small).
 NOT_FINITE = -1000
 
@@ -135,6 +138,7 @@ class Workspace:
         self.x = self.view(F_X, n_var)
         self.worst = self.view(F_WORST, k)
         self.dq = self.view(F_DQ, 7)
+        self.achieved = self.view(F_ACH, 3)  # the step's tip motion (the ACHIEVED phase)
         self.d = self.view(F_D, 7)
         if speed is not None:
             self.view(F_SPEED, 7)[...] = speed
@@ -267,6 +271,23 @@ def run(
             b[i] -= acc
             for j in range(6):
                 A[i, j] = A[i, j] * scale
+        # The objective on the realised motion too (Controller._objective_on_motion).
+        D = work[ints[F_DMAT] : ints[F_DMAT] + 49].reshape((7, 7))
+        for i in range(7):
+            acc = 0.0
+            for j in range(6):
+                acc += (H[i, j] - D[i, j]) * lag[1 + j]
+            f[i] += acc
+        for i in range(6):
+            f[i] *= scale
+        for i in range(7):
+            for j in range(7):
+                qij = H[i, j] - D[i, j]
+                if i < 6:
+                    qij *= scale
+                if j < 6:
+                    qij *= scale
+                H[i, j] = qij + D[i, j]
     flag, its, seconds = 0, 0, nan
     if flags & QP:
         res = ints[ints[I_RES] : ints[I_RES] + qp.RESULT_WORDS]
@@ -301,11 +322,18 @@ def run(
         ach = work[ints[F_ACH] : ints[F_ACH] + 3]
         J = np.empty((3, 7))
         assemble.tip_jacobian(st0, column, use_column, J)
+        motion = np.empty(7)
+        for j in range(7):
+            motion[j] = dq[j]
+        if flags & ACHIEVED_ON_MOTION:  # Controller._motion
+            lag = work[ints[F_LAG] : ints[F_LAG] + 7]
+            for j in range(6):
+                motion[j] = (1.0 - lag[0]) * dq[j] + lag[1 + j]
         e2 = t2 = a2 = 0.0
         for k in range(3):
             acc = 0.0
             for j in range(7):
-                acc += J[k, j] * dq[j]
+                acc += J[k, j] * motion[j]
             ach[k] = acc
             e = acc - target[k]
             e2 += e * e
