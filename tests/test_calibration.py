@@ -466,10 +466,15 @@ def test_a_cdm_sample_row_only_partly_nan_is_refused_naming_its_line(tmp_path):
     f = tmp_path / "s.csv"
     write_samples_csv(f, cable, tips)
     lines = f.read_text().splitlines()
-    for bad in ([lines[3].split(",")[0], "nan", "1.0", "35.0"], ["nan", "nan", "nan", "nan"]):
+    cases = [
+        ([lines[3].split(",")[0], "nan", "1.0", "35.0"], "some values are nan and others"),
+        # every value nan: it said "some values are nan and others not"
+        (["nan", "nan", "nan", "nan"], "cable_mm must be a number .*even when the tip is not"),
+    ]
+    for bad, words in cases:
         lines_bad = [*lines[:3], ",".join(bad), *lines[4:]]
         f.write_text("\n".join(lines_bad) + "\n")
-        with pytest.raises(CalibrationInputError, match="line 4: some values are nan and others"):
+        with pytest.raises(CalibrationInputError, match=f"line 4: {words}"):
             read_samples_csv(f)
     hidden = [*lines[:3], ",".join([lines[3].split(",")[0], "nan", "nan", "nan"]), *lines[4:]]
     f.write_text("\n".join(hidden) + "\n")

@@ -803,3 +803,30 @@ def test_a_flag_is_not_a_number_and_a_seed_fits_64_bits(item, words):
     with pytest.raises(ConfigError, match=re.escape(words)):
         load_config(None, [item])
     assert load_config(None, ["run.seed=9223372036854775807"]).run.seed == 2**63 - 1
+
+
+@pytest.mark.parametrize(
+    ("item", "words"),
+    [
+        ("fixtures.wall_depth_mm=0.002", "probably a depth in metres given as mm"),
+        ("fixtures.cable_min_mm=0.001", "probably a length in metres given as mm"),
+        ("sim.truth.backlash_mm=0.0004", "probably a play in metres given as mm"),
+        ("sim.tracker.latency_ms=0.015", "probably a latency in seconds given as ms"),
+        ("faults.tracker_dropout_s=3", "no effect without tracker_dropout_at_s"),
+    ],
+)
+def test_values_in_the_wrong_unit_or_without_effect_are_refused(item, words):
+    """Each ran with no word (a 2 µm wall, a 0.4 µm play, a dropout length without a dropout)."""
+    with pytest.raises(ConfigError, match=re.escape(words)):
+        load_config(SIM_TOML, [item])
+    key = item.split("=")[0]
+    if key != "faults.tracker_dropout_s":  # zero is a value of its own: off, or at the hole
+        load_config(SIM_TOML, [f"{key}=0"])
+
+
+def test_run_refuses_a_teleop_key_that_would_have_no_effect(capsys):
+    code = main(["run", "--config", str(SIM_TOML), "--check", "--set", "teleop.margin_mm=1"])
+    assert code == 2
+    assert "it would have no effect: tandem run follows a path" in " ".join(
+        capsys.readouterr().err.split()
+    )

@@ -617,3 +617,27 @@ def test_damaged_logs_are_refused_or_warned_about_as_view_does(tmp_path, scene):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert len(RunLog.read(torn)) == len(lines) - 1
+
+
+def test_a_table_cut_short_is_warned_about(tmp_path, scene):
+    """58 of 1,654 rows: the report showed meta's Table I beside a t-test on 23 samples, silently."""
+    import shutil
+
+    from tandem.io.runlog import DamagedLogWarning
+
+    wp = paper_path("paper2", default_cdm())[:3]
+    run_plan(
+        [TrialSpec("short", wp, 1)],
+        scene=scene,
+        settings=ExperimentSettings(),
+        cdm=default_cdm(),
+        log_root=tmp_path / "runs",
+    )
+    (run,) = run_directories([tmp_path / "runs"])
+    RunLog.read(run)  # whole: no warning (warnings are errors here)
+    cut = tmp_path / "cut"
+    shutil.copytree(run, cut)
+    lines = (cut / "ticks.csv").read_text().splitlines()
+    (cut / "ticks.csv").write_text("\n".join(lines[:60]) + "\n")
+    with pytest.warns(DamagedLogWarning, match=r"59 rows, but meta.json's results count \d+ ticks"):
+        RunLog.read(cut)

@@ -95,8 +95,16 @@ def read_samples_csv(path: str | Path) -> tuple[FloatArray, FloatArray]:
             f"CDM sample file {path} line {lines[i]}: cable_mm must be >= 0 (the cable length "
             f"pulled from the straight CDM); got {data[i, 0]:g}{more}"
         )
+    no_cable = np.flatnonzero(np.isnan(data[:, 0]))
+    if no_cable.size:  # the motor's encoder always gives the cable, tip seen or not
+        i = int(no_cable[0])
+        raise CalibrationInputError(
+            f"CDM sample file {path} line {lines[i]}: cable_mm must be a number (the motor's "
+            f"encoder gives it even when the tip is not visible: then x_mm, y_mm and z_mm are "
+            f"nan); got {','.join(format_value(v) for v in data[i])}"
+        )
     tip_nan = np.isnan(data[:, 1:])
-    partial = np.flatnonzero(tip_nan.any(axis=1) & ~tip_nan.all(axis=1) | np.isnan(data[:, 0]))
+    partial = np.flatnonzero(tip_nan.any(axis=1) & ~tip_nan.all(axis=1))
     if partial.size:  # a tip not visible is nan in x, y and z, and its cable is known
         i = int(partial[0])
         raise CalibrationInputError(

@@ -15,7 +15,7 @@ from rich.console import Console
 from rich.markup import escape
 
 from tandem._validate import MAX_SEED
-from tandem.errors import InvalidInputError, TandemError
+from tandem.errors import InvalidInputError
 
 if TYPE_CHECKING:
     from tandem.config.model import RunConfig
@@ -141,6 +141,8 @@ OptionItem = tuple[str, str]
 
 
 #: Configuration tables a simulated experiment (``experiment``, ``compare``) does not read.
+#: What ``tandem run`` does not read (``--set`` of it would have no effect).
+RUN_UNUSED = {"teleop": "tandem run follows a path (tandem teleop reads it)"}
 EXPERIMENT_UNUSED = {
     "igtl": "experiments do not stream to 3D Slicer (tandem run and teleop do)",
     "teleop": "experiments follow paths (tandem teleop reads it)",
@@ -363,20 +365,6 @@ def refuse_host_without_port(args: argparse.Namespace, cfg: RunConfig) -> None:
             f"--igtl-host {args.igtl_host} has no effect without a port: the stream is off; "
             "give --igtl PORT (or igtl.port in the configuration)"
         )
-
-
-@contextmanager
-def removed_if_nothing_ran(out_dir: Path | None, existed: bool) -> Iterator[None]:
-    """On bad input (a :class:`TandemError`), remove an ``out_dir`` this command made, if empty.
-
-    Nothing ran, so no empty directory is left behind.
-    """
-    try:
-        yield
-    except TandemError:
-        if out_dir is not None and not existed and not any(out_dir.iterdir()):
-            out_dir.rmdir()
-        raise
 
 
 def exit_status(summary: dict[str, Any]) -> int:

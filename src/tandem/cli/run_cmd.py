@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import Any
 
 from rich.console import Console
 from rich.table import Table
 
 from tandem.cli.common import (
+    RUN_UNUSED,
     add_igtl_options,
     add_json_option,
     add_run_options,
@@ -21,7 +21,7 @@ from tandem.cli.common import (
     path_help,
     path_seed_items,
     refuse_host_without_port,
-    removed_if_nothing_ran,
+    refuse_unused_sets,
     run_overrides,
 )
 from tandem.errors import InvalidInputError
@@ -82,6 +82,7 @@ def run_run_command(args: argparse.Namespace, console: Console) -> int:
                 f"nothing, so {', '.join(unused)} would have no effect; leave "
                 f"{'it' if len(unused) == 1 else 'them'} out"
             )
+    refuse_unused_sets(args.set, RUN_UNUSED)
     cfg = load_config(args.config, _overrides(args))
     refuse_host_without_port(args, cfg)
     json_file = output_file(
@@ -91,11 +92,9 @@ def run_run_command(args: argparse.Namespace, console: Console) -> int:
         reads=config_reads(args.config, cfg),
         outside={"--out": args.out},
     )
-    existed = args.out is not None and Path(args.out).exists()
     out_dir = None if args.check else output_dir(args.out, "--out")
     with signals.catching():
-        with removed_if_nothing_ran(out_dir, existed):
-            session = Session.open(cfg)
+        session = Session.open(cfg)
         try:
             if args.check:
                 rows, ok = session.check()

@@ -22,7 +22,6 @@ from tandem.cli.common import (
     output_dir,
     output_file,
     refuse_host_without_port,
-    removed_if_nothing_ran,
     run_overrides,
     set_keys,
     view_address,
@@ -136,32 +135,30 @@ def run_teleop_command(args: argparse.Namespace, console: Console) -> int:
         from tandem.viz.scene_view import check_bindable
 
         check_bindable(host, view_port)
-    existed = args.out is not None and Path(args.out).exists()
     out_dir = output_dir(args.out, "--out")
     real_time = args.real_time or kind is not InputKind.SCRIPT
     with signals.catching():
         session: TeleopSession | None = None
         live = None
         try:
-            with removed_if_nothing_ran(out_dir, existed):
-                device = open_input(args.input, **input_settings(args.input, cfg))
-                try:
-                    session = TeleopSession.open_teleop(cfg, device, real_time=real_time)
-                except BaseException:
-                    device.close()
-                    raise
-                observers = []
-                if view:
-                    from tandem.teleop.live import open_live_view
+            device = open_input(args.input, **input_settings(args.input, cfg))
+            try:
+                session = TeleopSession.open_teleop(cfg, device, real_time=real_time)
+            except BaseException:
+                device.close()
+                raise
+            observers = []
+            if view:
+                from tandem.teleop.live import open_live_view
 
-                    live, observer = open_live_view(session, host=host, port=view_port)
-                    console.print(f"live view: {live.view.url}")
-                    observers.append(observer)
-                if kind is not InputKind.SCRIPT:
-                    console.print(_hint(kind))
-                summary = session.run(
-                    out_dir=out_dir, json_file=json_file, console=console, observers=observers
-                )
+                live, observer = open_live_view(session, host=host, port=view_port)
+                console.print(f"live view: {live.view.url}")
+                observers.append(observer)
+            if kind is not InputKind.SCRIPT:
+                console.print(_hint(kind))
+            summary = session.run(
+                out_dir=out_dir, json_file=json_file, console=console, observers=observers
+            )
         finally:
             if session is not None:
                 session.close()

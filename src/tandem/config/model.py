@@ -131,13 +131,17 @@ class FixturesSection(Section):
     axis_tolerance_deg: Annotated[
         float, _at_least(0.5, "deg", "an angle in radians given as degrees")
     ] = Field(12.0, lt=90)
-    wall_depth_mm: float = Field(
+    wall_depth_mm: Annotated[
+        float, _zero_or_at_least(0.01, "mm", "a depth in metres given as mm")
+    ] = Field(
         2.0,
         ge=0,
         lt=Anatomy().base_sphere_m * 1e3,
         description="below the CDM base's reach past the hole (its sphere's radius, 10 mm)",
     )
-    cable_min_mm: float = Field(0.0, ge=0)
+    cable_min_mm: Annotated[
+        float, _zero_or_at_least(0.01, "mm", "a length in metres given as mm")
+    ] = Field(0.0, ge=0)
     cable_max_mm: Annotated[float, _at_least(0.1, "mm", "a length in metres given as mm")] = 5.0
     cable_speed_mm_s: SpeedMMs = Field(1.0, le=50)
     arm_speed_scale: float = Field(0.1, gt=0, le=1)
@@ -234,6 +238,16 @@ class FaultsSection(Section):
     deadline_overrun_at_s: float | None = Field(None, ge=0)
     encoder_glitch_at_s: float | None = Field(None, ge=0)
 
+    @model_validator(mode="after")
+    def _dropout_needs_its_start(self) -> FaultsSection:
+        default = type(self).model_fields["tracker_dropout_s"].default
+        if self.tracker_dropout_s != default and self.tracker_dropout_at_s is None:
+            raise ValueError(
+                f"tracker_dropout_s = {self.tracker_dropout_s:g} has no effect without "
+                "tracker_dropout_at_s (when the dropout starts)"
+            )
+        return self
+
 
 class IGTLSection(Section):
     """Streaming to 3D Slicer over OpenIGTLink."""
@@ -314,14 +328,18 @@ class SimTrackerSection(Section):
 
     noise_rms_mm: NoiseMM = Field(0.35, le=10)
     rate_hz: float = Field(60.0, gt=0, le=1000)
-    latency_ms: float = Field(15.0, ge=0, le=1000)
+    latency_ms: Annotated[
+        float, _zero_or_at_least(0.1, "ms", "a latency in seconds given as ms")
+    ] = Field(15.0, ge=0, le=1000)
     dropout_rate_hz: float = Field(0.02, ge=0, le=10)
 
 
 class SimTruthSection(Section):
     """The simulated true CDM (assumptions, docs/simulator.md)."""
 
-    backlash_mm: float = Field(0.4, ge=0, le=5)
+    backlash_mm: Annotated[
+        float, _zero_or_at_least(0.001, "mm", "a play in metres given as mm")
+    ] = Field(0.4, ge=0, le=5)
     manufacturing: float = Field(0.06, gt=-0.5, lt=0.5)
     friction: float = Field(0.5, ge=0, le=5)
     plastic_mm_per_rad2: float = Field(0.12, ge=0, le=5)

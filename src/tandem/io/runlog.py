@@ -500,6 +500,7 @@ class RunLog:
             )
         wp = _read_waypoints(d / "waypoints.csv")
         ticks = _read_ticks(d / "ticks.csv")
+        _warn_if_cut_short(d / "ticks.csv", meta, ticks)
         return cls(d, meta, wp, ticks)
 
     def __len__(self) -> int:
@@ -577,6 +578,30 @@ def _read_ticks(path: Path) -> dict[str, NDArray[Any]]:
     _warn_damaged_rows(path, text)
     fast = _arrow_ticks(text) if _use_arrow(text) else _plain_ticks(text)
     return fast if fast is not None else _csv_ticks(path, text)
+
+
+def _warn_if_cut_short(path: Path, meta: dict[str, Any], ticks: dict[str, Any]) -> None:
+    """Warn when the table holds fewer control ticks than the finished run's results count.
+
+    The results count the ticks the controller stepped (``ticks``, or the statuses' sum); the
+    table has one row for each, and one more for a stop no tick's verdict carried.
+    """
+    results = meta.get("results")
+    if meta.get("status") == "running" or not isinstance(results, dict):
+        return
+    counted = results.get("ticks")
+    statuses = results.get("statuses")
+    if not isinstance(counted, int) and isinstance(statuses, dict):
+        counted = sum(v for v in statuses.values() if isinstance(v, int))
+    rows = len(next(iter(ticks.values()), ()))
+    if isinstance(counted, int) and 0 < rows < counted:  # no row at all is refused where read
+        warnings.warn(
+            f"{path}: {rows} rows, but meta.json's results count {counted} ticks: the table is "
+            "cut short (copied or written in part?); its figures are of the rows it holds, "
+            "Table I is meta.json's",
+            DamagedLogWarning,
+            stacklevel=3,
+        )
 
 
 class DamagedLogWarning(UserWarning):
