@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from tandem.cli.main import main
-from tandem.control.roll import AXIS_RADIUS_M, check_roll, path_roll, wrist_range
+from tandem.control.roll import AXIS_RADIUS_M, WristRoll, path_roll
 from tandem.errors import InvalidInputError
 from tandem.kinematics import default_cdm
 from tandem.sim.experiment import build_trial, start_configuration
@@ -51,7 +51,7 @@ def test_the_simulator_starts_wrist_3_on_the_branch_that_leaves_the_roll(turns_d
     q0 = start_configuration(scene, cdm, P[0], P)
     assert q0[5] == pytest.approx(plain[5] + turn * 2 * math.pi)
     np.testing.assert_allclose(kin.state(q0).p_tip, kin.state(plain).p_tip, atol=1e-12)
-    lo, hi = wrist_range(kin, q0, P, scene.T_base_cup)
+    lo, hi = WristRoll.of(kin, scene.T_base_cup).needed(q0, P)
     assert lower <= lo and hi <= upper
     assert hi - lo == pytest.approx(math.radians(abs(turns_deg)), rel=0.02)
     build_trial(P, seed=0, scene=scene, cdm=cdm)  # not refused
@@ -85,12 +85,12 @@ def test_on_hardware_the_current_pose_is_the_start_and_the_message_says_to_unwin
     kin = scene.kinematics(cdm)
     P = loop(540.0, 28)
     q = start_configuration(scene, cdm, P[0])  # wrist 3 at +23°: 1.5 turns on would pass +360°
-    lower, upper = kin.arm.limits.lower[5], kin.arm.limits.upper[5]
+    wrist = WristRoll.of(kin, scene.T_base_cup)
     with pytest.raises(InvalidInputError, match="unwind wrist 3 by a turn before the run"):
-        check_roll(kin, q, P, scene.T_base_cup, lower, upper, path="p", hardware=True)
+        wrist.check(q, P, path="p", hardware=True)
     unwound = q.copy()
     unwound[5] -= 2 * math.pi
-    check_roll(kin, unwound, P, scene.T_base_cup, lower, upper, path="p", hardware=True)
+    wrist.check(unwound, P, path="p", hardware=True)
 
 
 def test_an_igtl_port_in_use_leaves_no_run_directory(tmp_path, capsys):

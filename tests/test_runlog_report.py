@@ -26,6 +26,20 @@ from tandem.sim.paths import paper_path
 from tandem.viz.viewer import RecordedRun
 
 
+def short_trial(scene, root, points, seed=1, calibration=None):
+    """Record one trial of ``points`` under ``root`` (a short path: a second or two); its folder."""
+    run_plan(
+        [TrialSpec("short", points, seed)],
+        scene=scene,
+        settings=ExperimentSettings(),
+        cdm=default_cdm(),
+        calibration=calibration,
+        log_root=root,
+    )
+    (run,) = run_directories([root])
+    return run
+
+
 def test_round_trip(tmp_path):
     """What is written is read back: meta, waypoints and every tick, in the file's units."""
     rng = np.random.default_rng(0)
@@ -453,13 +467,7 @@ def test_a_folder_of_experiment_folders_is_reported_with_runs_told_apart(tmp_pat
 
     wp = paper_path("paper2", default_cdm())[:3]
     for arm in ("a", "b"):
-        run_plan(
-            [TrialSpec("short", wp, 3)],
-            scene=scene,
-            settings=ExperimentSettings(),
-            cdm=default_cdm(),
-            log_root=tmp_path / "runs" / arm,
-        )
+        short_trial(scene, tmp_path / "runs" / arm, wp, seed=3)
     found = list(run_directories([tmp_path / "runs"]))
     assert [d.parent.name for d in found] == ["a", "b"] and found[0].name == found[1].name
     assert unique_names(found) == [f"a/{found[0].name}", f"b/{found[1].name}"]
@@ -475,15 +483,7 @@ def test_a_folder_of_experiment_folders_is_reported_with_runs_told_apart(tmp_pat
 
 def test_a_run_named_twice_is_reported_once(tmp_path, scene):
     """The same folder twice, or a run and its folder: one run (it was counted twice)."""
-    wp = paper_path("paper2", default_cdm())[:4]
-    run_plan(
-        [TrialSpec("short", wp, 1)],
-        scene=scene,
-        settings=ExperimentSettings(),
-        cdm=default_cdm(),
-        log_root=tmp_path,
-    )
-    (run,) = run_directories([tmp_path])
+    run = short_trial(scene, tmp_path, paper_path("paper2", default_cdm())[:4])
     assert list(run_directories([tmp_path, tmp_path])) == [run]
     assert list(run_directories([run, tmp_path, str(run) + "/"])) == [run]
 
@@ -537,14 +537,7 @@ def test_runs_of_two_paths_of_one_name_or_two_calibrations_are_tabled_apart(tmp_
     shifted = dataclasses.replace(believed, T_base_cup=T_moved)
     runs = [("one", wp[:3], believed), ("two", wp[5:8], believed), ("three", wp[:3], shifted)]
     for folder, points, calibration in runs:
-        run_plan(
-            [TrialSpec("short", points, 1)],
-            scene=scene,
-            settings=ExperimentSettings(),
-            cdm=default_cdm(),
-            calibration=calibration,
-            log_root=tmp_path / folder,
-        )
+        short_trial(scene, tmp_path / folder, points, calibration=calibration)
     out = tmp_path / "r.html"
     assert main(["report", str(tmp_path / "one"), str(tmp_path / "two"), "--out", str(out)]) == 0
     titles = re.findall(r"<h3>([^<]*)</h3>", out.read_text())
@@ -568,15 +561,7 @@ def test_damaged_logs_are_refused_or_warned_about_as_view_does(tmp_path, scene):
 
     from tandem.io.runlog import DamagedLogWarning
 
-    wp = paper_path("paper2", default_cdm())[:3]
-    run_plan(
-        [TrialSpec("short", wp, 1)],
-        scene=scene,
-        settings=ExperimentSettings(),
-        cdm=default_cdm(),
-        log_root=tmp_path / "e",
-    )
-    (run,) = run_directories([tmp_path / "e"])
+    run = short_trial(scene, tmp_path / "e", paper_path("paper2", default_cdm())[:3])
     lines = (run / "ticks.csv").read_text().splitlines()
     header = lines[0].split(",")
     text_columns = {"status", "supervision", "active"}
@@ -625,15 +610,7 @@ def test_a_table_cut_short_is_warned_about(tmp_path, scene):
 
     from tandem.io.runlog import DamagedLogWarning
 
-    wp = paper_path("paper2", default_cdm())[:3]
-    run_plan(
-        [TrialSpec("short", wp, 1)],
-        scene=scene,
-        settings=ExperimentSettings(),
-        cdm=default_cdm(),
-        log_root=tmp_path / "runs",
-    )
-    (run,) = run_directories([tmp_path / "runs"])
+    run = short_trial(scene, tmp_path / "runs", paper_path("paper2", default_cdm())[:3])
     RunLog.read(run)  # whole: no warning (warnings are errors here)
     cut = tmp_path / "cut"
     shutil.copytree(run, cut)

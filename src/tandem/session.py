@@ -43,7 +43,7 @@ from tandem.control import (
     check_holdable,
     held_fixtures,
 )
-from tandem.control.roll import check_roll, wrist_limits
+from tandem.control.roll import WristRoll
 from tandem.errors import InvalidInputError
 from tandem.fixtures.base import Fixture, Hardness
 from tandem.fixtures.lesion import LesionFixture
@@ -321,17 +321,9 @@ class Session:
         cfg = self.cfg
         check_holdable(self.runner.controller, state, cfg.run.rate_hz, cfg.fixtures.arm_speed_scale)
         if self.trial is None:  # the simulator checked its own start (build_trial)
-            kin = self.runner.controller.kinematics
-            arm = (float(kin.arm.limits.lower[5]), float(kin.arm.limits.upper[5]))
-            check_roll(
-                kin,
-                q,
-                self.waypoints_cup,
-                self.calibration.T_base_cup,
-                *wrist_limits(self.runner.controller.fixtures, arm),
-                path=self.path_name,
-                hardware=True,
-            )
+            ctrl = self.runner.controller
+            wrist = WristRoll.of(ctrl.kinematics, self.calibration.T_base_cup, ctrl.fixtures)
+            wrist.check(q, self.waypoints_cup, path=self.path_name, hardware=True)
 
     # -- running --------------------------------------------------------------------------------
     def run(

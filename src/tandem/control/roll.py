@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -61,106 +62,111 @@ def path_roll(points_cup: FloatArray, start_azimuth_rad: float | None) -> FloatA
     return np.asarray(unwrapped[1:] - unwrapped[0], dtype=np.float64)
 
 
-def wrist_range(
-    kinematics: CoupledKinematics, q: FloatArray, points_cup: FloatArray, T_base_cup: FloatArray
-) -> tuple[float, float] | None:
-    """``(lowest, highest)`` wrist 3 angle [rad] the path needs from the start ``q`` (7,).
+@dataclass(frozen=True)
+class WristRoll:
+    """Wrist 3 against a path's roll, for one controller model and cup frame.
 
-    None where the check cannot judge: no waypoint off the axis, or wrist 3 barely turns the
-    tip's azimuth at ``q``.
+    Attributes:
+        kinematics: the model the start is judged on.
+        T_base_cup: (4, 4) the cup frame (its z the entry axis) [m].
+        lower, upper: wrist 3's limits [rad].
+
     """
-    q = np.asarray(q, dtype=np.float64)
-    phi0, r0 = _azimuth_cup(kinematics.state(q).p_tip, T_base_cup)
-    dq = np.zeros(7)
-    dq[_WRIST] = _STEP_RAD
-    up, _ = _azimuth_cup(kinematics.state(q + dq).p_tip, T_base_cup)
-    down, _ = _azimuth_cup(kinematics.state(q - dq).p_tip, T_base_cup)
-    rate = math.remainder(up - down, 2.0 * math.pi) / (2.0 * _STEP_RAD)
-    roll = path_roll(points_cup, phi0 if r0 > AXIS_RADIUS_M else None)
-    if roll.size == 0 or not abs(rate) >= MIN_ROLL_RATE:
-        return None
-    needed = q[_WRIST] + roll / rate
-    return float(needed.min()), float(needed.max())
 
+    kinematics: CoupledKinematics
+    T_base_cup: FloatArray
+    lower: float
+    upper: float
 
-def unwound_start(
-    kinematics: CoupledKinematics,
-    q: FloatArray,
-    points_cup: FloatArray,
-    T_base_cup: FloatArray,
-    lower: float,
-    upper: float,
-) -> FloatArray:
-    """``q`` (7,) with wrist 3 on the branch (``q6``, ``q6 ± 2π``) that best leaves the path its roll.
+    @classmethod
+    def of(
+        cls, kinematics: CoupledKinematics, T_base_cup: FloatArray, fixtures: Sequence[Fixture] = ()
+    ) -> WristRoll:
+        """Wrist 3's limits from the enabled joint position limits, else from the arm model."""
+        limits = kinematics.arm.limits
+        lower, upper = float(limits.lower[_WRIST]), float(limits.upper[_WRIST])
+        for f in fixtures:
+            if f.enabled and isinstance(f, JointPositionLimits):
+                lower, upper = float(f.lower[_WRIST]), float(f.upper[_WRIST])
+                break
+        return cls(kinematics, np.asarray(T_base_cup, dtype=np.float64), lower, upper)
 
-    The same flange pose either way. ``q`` itself where it leaves the roll already (or where the
-    roll cannot be judged), so that a path that fits starts as before.
-    """
-    needed = wrist_range(kinematics, q, points_cup, T_base_cup)
-    if needed is None or (needed[0] >= lower and needed[1] <= upper):
-        return q
+    def needed(self, q: FloatArray, points_cup: FloatArray) -> tuple[float, float] | None:
+        """``(lowest, highest)`` wrist 3 angle [rad] the path needs from the start ``q`` (7,).
 
-    def room(shift: float) -> float:
-        assert needed is not None
-        return min(needed[0] + shift - lower, upper - (needed[1] + shift))
+        None where the check cannot judge: no waypoint off the axis, or wrist 3 barely turns the
+        tip's azimuth at ``q``.
+        """
+        q = np.asarray(q, dtype=np.float64)
+        kin, T = self.kinematics, self.T_base_cup
+        phi0, r0 = _azimuth_cup(kin.state(q).p_tip, T)
+        dq = np.zeros(7)
+        dq[_WRIST] = _STEP_RAD
+        up, _ = _azimuth_cup(kin.state(q + dq).p_tip, T)
+        down, _ = _azimuth_cup(kin.state(q - dq).p_tip, T)
+        rate = math.remainder(up - down, 2.0 * math.pi) / (2.0 * _STEP_RAD)
+        roll = path_roll(points_cup, phi0 if r0 > AXIS_RADIUS_M else None)
+        if roll.size == 0 or not abs(rate) >= MIN_ROLL_RATE:
+            return None
+        needed = q[_WRIST] + roll / rate
+        return float(needed.min()), float(needed.max())
 
-    shifts = [s for s in (-2.0 * math.pi, 2.0 * math.pi) if lower <= q[_WRIST] + s <= upper]
-    best = max(shifts, key=room, default=None)
-    if best is None or room(best) <= room(0.0):
-        return q
-    out = np.array(q, dtype=np.float64)
-    out[_WRIST] += best
-    return out
+    def unwound(self, q: FloatArray, points_cup: FloatArray) -> FloatArray:
+        """``q`` (7,) with wrist 3 on the branch (``q6``, ``q6 ± 2π``) that best leaves the roll.
 
+        The same flange pose either way. ``q`` itself where it leaves the roll already (or where
+        the roll cannot be judged), so that a path that fits starts as before.
+        """
+        needed = self.needed(q, points_cup)
+        lower, upper = self.lower, self.upper
+        if needed is None or (needed[0] >= lower and needed[1] <= upper):
+            return q
+        lo, hi = needed
 
-def wrist_limits(fixtures: Sequence[Fixture], default: tuple[float, float]) -> tuple[float, float]:
-    """Wrist 3's ``(lower, upper)`` [rad]: the enabled joint position limits, else ``default``."""
-    for f in fixtures:
-        if f.enabled and isinstance(f, JointPositionLimits):
-            return float(f.lower[_WRIST]), float(f.upper[_WRIST])
-    return default
+        def room(shift: float) -> float:
+            return min(lo + shift - lower, upper - (hi + shift))
 
+        shifts = [s for s in (-2.0 * math.pi, 2.0 * math.pi) if lower <= q[_WRIST] + s <= upper]
+        best = max(shifts, key=room, default=None)
+        if best is None or room(best) <= room(0.0):
+            return q
+        out = np.array(q, dtype=np.float64)
+        out[_WRIST] += best
+        return out
 
-def check_roll(
-    kinematics: CoupledKinematics,
-    q: FloatArray,
-    points_cup: FloatArray,
-    T_base_cup: FloatArray,
-    lower: float,
-    upper: float,
-    *,
-    path: str,
-    hardware: bool = False,
-) -> None:
-    """Refuse a path whose roll about the entry axis wrist 3 cannot give from ``q`` (7,).
+    def check(
+        self, q: FloatArray, points_cup: FloatArray, *, path: str, hardware: bool = False
+    ) -> None:
+        """Refuse a path whose roll about the entry axis wrist 3 cannot give from ``q`` (7,).
 
-    ``lower``, ``upper``: wrist 3's limits [rad]. ``hardware``: the start is the arm's current pose
-    (the message says to unwind the wrist); otherwise the simulator chose it.
-    """
-    needed = wrist_range(kinematics, q, points_cup, T_base_cup)
-    if needed is None:
-        return
-    lo, hi = needed
-    if lo >= lower - ROLL_SLACK_RAD and hi <= upper + ROLL_SLACK_RAD:
-        return
-    turns = (hi - lo) / (2.0 * math.pi)
-    deg = math.degrees
-    q6 = float(q[_WRIST])
-    if hi - lo > upper - lower + ROLL_SLACK_RAD:
-        fix = f"split the path into parts of less than {deg(upper - lower):.0f}° of roll"
-    elif hardware:
-        fix = "unwind wrist 3 by a turn before the run (the same pose, 360° the other way)"
-    else:  # the start is fixed up to whole turns of wrist 3: say how far each way it goes
-        branches = [q6 + k * 2.0 * math.pi for k in (-1, 0, 1)]
-        branches = [b for b in branches if lower <= b <= upper]
-        fix = (
-            f"from the first waypoint the path may turn at most {deg(upper - min(branches)):.0f}° "
-            f"one way and {deg(max(branches) - lower):.0f}° the other; reverse the loop, or "
-            "split the path"
+        ``hardware``: the start is the arm's current pose (the message says to unwind the
+        wrist); otherwise the simulator chose it.
+        """
+        needed = self.needed(q, points_cup)
+        if needed is None:
+            return
+        lo, hi = needed
+        lower, upper = self.lower, self.upper
+        if lo >= lower - ROLL_SLACK_RAD and hi <= upper + ROLL_SLACK_RAD:
+            return
+        turns = (hi - lo) / (2.0 * math.pi)
+        deg = math.degrees
+        q6 = float(q[_WRIST])
+        if hi - lo > upper - lower + ROLL_SLACK_RAD:
+            fix = f"split the path into parts of less than {deg(upper - lower):.0f}° of roll"
+        elif hardware:
+            fix = "unwind wrist 3 by a turn before the run (the same pose, 360° the other way)"
+        else:  # the start is fixed up to whole turns of wrist 3: say how far each way it goes
+            branches = [q6 + k * 2.0 * math.pi for k in (-1, 0, 1)]
+            branches = [b for b in branches if lower <= b <= upper]
+            fix = (
+                f"from the first waypoint the path may turn at most "
+                f"{deg(upper - min(branches)):.0f}° one way and {deg(max(branches) - lower):.0f}° "
+                "the other; reverse the loop, or split the path"
+            )
+        raise InvalidInputError(
+            f"path {path} turns the tip {deg(hi - lo):.0f}° about the entry axis ({turns:.2f} "
+            f"turns), and the CDM's bending plane turns with it: wrist 3 would have to go from "
+            f"{deg(lo):.0f}° to {deg(hi):.0f}°, starting at {deg(q6):.0f}°, beyond its limits "
+            f"[{deg(lower):.0f}°, {deg(upper):.0f}°]; {fix}; nothing moved"
         )
-    raise InvalidInputError(
-        f"path {path} turns the tip {deg(hi - lo):.0f}° about the entry axis ({turns:.2f} turns), "
-        f"and the CDM's bending plane turns with it: wrist 3 would have to go from "
-        f"{deg(lo):.0f}° to {deg(hi):.0f}°, starting at {deg(q6):.0f}°, beyond its limits "
-        f"[{deg(lower):.0f}°, {deg(upper):.0f}°]; {fix}; nothing moved"
-    )

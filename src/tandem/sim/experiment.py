@@ -37,7 +37,7 @@ from tandem.control import (
 )
 from tandem.control.estimation import AdaptiveFeedback, AdaptiveSettings
 from tandem.control.goals import PathTracker
-from tandem.control.roll import check_roll, unwound_start, wrist_limits
+from tandem.control.roll import WristRoll
 from tandem.errors import InvalidInputError
 from tandem.fixtures.base import Fixture
 from tandem.hardware.interfaces import Pacer
@@ -201,7 +201,7 @@ def start_configuration(
     wall and the base sphere: the start stays inside the fixtures, the tip as near as they allow
     along the shaft (the run then approaches the waypoint under the fixtures). With the whole
     path (``path_cup``), wrist 3 starts on the branch (``q6 ± 2π``) that leaves the path's roll
-    about the axis within its limits (:func:`~tandem.control.roll.unwound_start`).
+    about the axis within its limits (:meth:`~tandem.control.roll.WristRoll.unwound`).
     """
     P = np.asarray(first_waypoint_cup, dtype=np.float64)
     a = scene.anatomy
@@ -232,15 +232,7 @@ def start_configuration(
     q = np.concatenate([q_arm, [cable]])
     if path_cup is None:
         return q
-    limits = arm.limits
-    return unwound_start(
-        scene.kinematics(cdm),
-        q,
-        path_cup,
-        scene.T_base_cup,
-        float(limits.lower[5]),
-        float(limits.upper[5]),
-    )
+    return WristRoll.of(scene.kinematics(cdm), scene.T_base_cup).unwound(q, path_cup)
 
 
 @dataclass(frozen=True)
@@ -343,14 +335,8 @@ def build_trial(
         extra_fixtures=extra.fixtures,
     )
     if extra.goals is None:  # a path: its roll about the axis within wrist 3's range
-        check_roll(
-            kin,
-            q0,
-            waypoints_cup,
-            calib.T_base_cup,
-            *wrist_limits(controller.fixtures, (kin.arm.limits.lower[5], kin.arm.limits.upper[5])),
-            path=path_name,
-        )
+        wrist = WristRoll.of(kin, calib.T_base_cup, controller.fixtures)
+        wrist.check(q0, waypoints_cup, path=path_name)
     # Refused before anything runs where holding still at the start breaks a fixture's bound.
     check_holdable(
         controller, controller.kinematics.state(q0), 1.0 / dt, cfg.fixtures.arm_speed_scale
