@@ -1598,3 +1598,12 @@ def test_run_and_sweep_warn_of_a_path_within_the_waypoint_tolerance(tmp_path, ca
     warned = "warning: path short: every waypoint lies within the waypoint tolerance"
     assert text.count(warned) == 1  # the sweep's 0.1 mm trial is not warned about
     assert "controller.waypoint_tolerance_mm = 1)" in text
+
+
+@pytest.mark.parametrize("value", ["70000", "0", "x"])
+def test_an_igtl_port_out_of_range_names_its_own_range(capsys, value):
+    """--igtl 70000 said "a port must be in 0-65535" while --igtl 0 was refused: 1-65535."""
+    with pytest.raises(SystemExit) as e:
+        main(["run", "--config", str(REPO / "examples" / "sim.toml"), "--igtl", value])
+    assert e.value.code == 2
+    assert "the OpenIGTLink port must be in 1-65535" in flat(capsys.readouterr().err)

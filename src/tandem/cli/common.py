@@ -55,11 +55,13 @@ def port(text: str) -> int:
 
 def igtl_port(text: str) -> int:
     """Argparse type: the OpenIGTLink server's port, 1–65535 (3D Slicer connects to its number)."""
-    value = port(text)
-    if value == 0:
-        raise argparse.ArgumentTypeError(
-            "the OpenIGTLink port must be in 1-65535 (3D Slicer connects to it by number); got 0"
-        )
+    why = "the OpenIGTLink port must be in 1-65535 (3D Slicer connects to it by number)"
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{why}; got {text!r}") from None
+    if not 1 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"{why}; got {value}")
     return value
 
 
