@@ -303,6 +303,18 @@ def test_bad_meshes_are_refused_with_a_clear_error(tmp_path, make, message):
         LesionMesh.load(make(tmp_path))
 
 
+def test_a_millimetre_mesh_declared_in_metres_is_told_so(tmp_path):
+    """A 28 mm lesion read with units='m' spans 28,000 mm: the hint said "micrometres?"."""
+    mm_file = tmp_path / "mm.stl"
+    blob = trimesh.creation.icosphere(subdivisions=2)
+    blob.apply_scale(14.0)
+    blob.export(mm_file)
+    with pytest.raises(InvalidInputError, match=r"are these millimetres\? pass units='mm'"):
+        LesionMesh.load(mm_file, units="m")
+    with pytest.raises(InvalidInputError, match=r"is the file in millimetres .* the lesion alone"):
+        LesionMesh.load(_huge(tmp_path))
+
+
 def test_a_mesh_in_metres_loads_with_units_m(tmp_path):
     """The refused metre file is accepted when its unit is declared."""
     mesh = LesionMesh.load(_metres(tmp_path), units="m")

@@ -586,3 +586,27 @@ def test_the_tip_does_not_lurch_when_the_lesion_wall_engages(tmp_path: Path) -> 
     speed = np.linalg.norm(np.diff(tips, axis=0), axis=1) / 0.008
     assert speed.max() < 1.5 * 0.5e-3, speed.max()  # the command's 0.5 mm/s, and noise
     assert summary["tip_travel_mm"] < 4.0 + 0.2
+
+
+def test_the_tick_that_stops_the_run_sends_no_force(tmp_path: Path, lesion: LesionMesh) -> None:
+    """A time limit's stop tick held the command and rendered 0.5 N: the run's only force."""
+    summary, rec = run_script(
+        tmp_path,
+        [(0, 0.5, 0, 0), (8, 0, 0, 0)],
+        lesion=lesion,
+        overrides=("teleop.time_limit_s=1",),
+    )
+    assert summary["status"] == "stopped" and "time limit" in str(summary["stop_reason"])
+    assert summary["max_guidance_force_n"] == 0.0
+    assert np.all(np.array(rec.forces) == 0.0)
+
+
+def test_run_time_limit_is_said_to_have_no_effect_in_teleoperation(tmp_path: Path) -> None:
+    """run.time_limit_s ran silently to the script's end: teleop.time_limit_s is its key."""
+    from tandem.teleop.session import IgnoredSettingWarning
+
+    with pytest.warns(IgnoredSettingWarning, match="teleop.time_limit_s"):
+        summary, _ = run_script(
+            tmp_path, [(0, 0.5, 0, 0), (1, 0, 0, 0)], overrides=("run.time_limit_s=0.5",)
+        )
+    assert summary["status"] == "completed"

@@ -29,7 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tandem._validate import positive
-from tandem.runtime.events import RunContext, RunOutcome, TickEvent
+from tandem.runtime.events import RunContext, RunOutcome, Supervision, TickEvent
 from tandem.teleop.inputs import InputDevice
 
 FloatArray = NDArray[np.float64]
@@ -137,7 +137,11 @@ class GuidanceObserver:
         self.device.render_force(np.zeros(3))
 
     def on_tick(self, tick: TickEvent) -> None:
-        """Compute and render the tick's force."""
+        """Compute and render the tick's force (none on the tick that stops the run)."""
+        if tick.verdict.action is Supervision.STOP:  # the run ends: nothing pushes back now
+            self.guidance.force_n = np.zeros(3)
+            self.device.render_force(self.guidance.force_n)
+            return
         step = tick.step
         commanded = getattr(step.goal, "commanded_m", None)
         requested = commanded if commanded is not None else step.request

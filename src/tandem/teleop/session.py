@@ -91,6 +91,13 @@ def _warn_path_following_keys(cfg: RunConfig) -> None:
                 IgnoredSettingWarning,
                 stacklevel=3,
             )
+    if cfg.run.time_limit_s is not None:
+        warnings.warn(
+            f"run.time_limit_s = {cfg.run.time_limit_s:g} has no effect in teleoperation: "
+            "teleop.time_limit_s (--time-limit-s) limits it",
+            IgnoredSettingWarning,
+            stacklevel=3,
+        )
 
 
 class ClampedScriptWarning(UserWarning):
