@@ -1607,3 +1607,33 @@ def test_an_igtl_port_out_of_range_names_its_own_range(capsys, value):
         main(["run", "--config", str(REPO / "examples" / "sim.toml"), "--igtl", value])
     assert e.value.code == 2
     assert "the OpenIGTLink port must be in 1-65535" in flat(capsys.readouterr().err)
+
+
+def test_an_interrupted_compare_keeps_its_json(tmp_path):
+    """Ctrl-C in a compare printed "interrupted" and wrote no --json (the experiment keeps its)."""
+    out, js = tmp_path / "cmp", tmp_path / "cmp.json"
+    proc = subprocess.Popen(
+        [*TANDEM, "compare", "--path", "paper2", "--out", str(out), "--json", str(js)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, **WIDE},
+    )
+    ticks = out / "A" / "trial-01-paper2-seed0" / "ticks.csv"
+    deadline = time.monotonic() + TIMEOUT_S
+    while time.monotonic() < deadline and proc.poll() is None:
+        if ticks.exists() and ticks.read_bytes().count(b"\n") > 500:
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, "the compare ended before the signal"
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=TIMEOUT_S)
+    assert proc.returncode == 130, stderr
+    assert "Traceback" not in stderr
+    record = json.loads(js.read_text())
+    assert record["interrupted"] is True
+    assert [t["status"] for t in record["arms"]["A"]["trials"]] == ["interrupted"]
+    assert record["arms"]["B"]["trials"] == [] and record["ratio_b_over_a"] == {}
+    assert json.loads((out / "compare.json").read_text()) == record
+    assert not (out / "compare.html").exists()  # a page compares both arms
+    assert f"wrote {js}" in flat(stdout) and "interrupted" in stdout

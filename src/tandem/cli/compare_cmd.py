@@ -202,6 +202,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     )
     out_dir = output_dir(args.out, "--out")  # created once nothing more can be refused
     wall0 = time.perf_counter()
+    interrupted = False
     for k, cfg in configs.items():
         scene, cdm, specs = plans[k]
         console.print(f"[bold]{labels[k]}[/]: {len(specs)} trial(s)")
@@ -215,33 +216,38 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         )
         results[k] = campaign.results
         dirs[k] = campaign.directories
-        if campaign.interrupted:
-            console.print("interrupted")
-            return 130
+        if campaign.interrupted:  # the trials so far are kept, marked so (as the experiment's)
+            interrupted = True
+            break
     summaries: dict[str, dict[str, list[dict[str, Any]]]] = {}
     for k, rs in results.items():
         for r in rs:
             summaries.setdefault(r.path, {}).setdefault(labels[k], []).append(r.summary())
-    ratios = {
+    ratios = {  # the paths both arms ran (an interrupted compare may lack some)
         path: _ratios(by_arm[labels["A"]], by_arm[labels["B"]])
         for path, by_arm in summaries.items()
+        if labels["A"] in by_arm and labels["B"] in by_arm
     }
     for path, by_arm in summaries.items():
-        console.print(_side_by_side(path, by_arm, ratios[path]))
+        if path in ratios:
+            console.print(_side_by_side(path, by_arm, ratios[path]))
     record = {
         "wall_s": time.perf_counter() - wall0,
         "arms": {
             k: {
                 "label": labels[k],
                 "settings": arms[k],
-                "trials": [r.summary() for r in results[k]],
+                "trials": [r.summary() for r in results.get(k, [])],
                 "t_test": upper_bound_test(
                     np.concatenate([r.errors_m for r in results[k]]) * 1e3
+                    if results.get(k)
+                    else np.zeros(0)
                 ).to_dict(),
             }
             for k in arms
         },
         "ratio_b_over_a": ratios,
+        "interrupted": interrupted,
     }
     written: list[Path] = []
     if out_dir is not None:
@@ -249,6 +255,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
 
         (out_dir / "compare.json").write_text(json_text(record))
         written.append(out_dir / "compare.json")
+    if out_dir is not None and not interrupted:  # the page compares the arms: both are needed
         written += write_comparison(
             runs={labels[k]: v for k, v in dirs.items()},
             summaries=summaries,
@@ -260,6 +267,9 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         written.append(json_file)
     for w in written:
         console.print(f"wrote {w}")
+    if interrupted:
+        console.print("interrupted")
+        return 130
     from tandem.cli.experiment_cmd import unclean_trials
 
     problems = [p for k, rs in results.items() for p in unclean_trials(rs, labels[k])]
