@@ -792,25 +792,31 @@ def test_row_15_a_path_in_metres_gets_a_units_hint(tmp_path, capsys):
 # --- 16, 17 -------------------------------------------------------------------------------------
 
 
-def _interrupt(tmp_path: Path, sig: signal.Signals, *extra: str) -> tuple[int, str, str, Path]:
-    out = tmp_path / "sig"
+def _signal_mid_run(argv: list[str], ticks: Path, sig: signal.Signals) -> tuple[int, str, str]:
+    """Run ``tandem argv``; send ``sig`` once ``ticks`` holds 500 rows (4 s of a 90 s path)."""
     proc = subprocess.Popen(
-        [*TANDEM, "experiment", "--path", "paper2", "--out", str(out), *extra],
+        [*TANDEM, *argv],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
         env={**os.environ, **WIDE},
     )
-    ticks = out / "trial-01-paper2-seed0" / "ticks.csv"
     deadline = time.monotonic() + TIMEOUT_S
     while time.monotonic() < deadline and proc.poll() is None:
-        if ticks.exists() and ticks.read_bytes().count(b"\n") > 500:  # 4 s of a 90 s path
+        if ticks.exists() and ticks.read_bytes().count(b"\n") > 500:
             break
         time.sleep(0.05)
     assert proc.poll() is None, "the run ended before the signal"
     proc.send_signal(sig)
     stdout, stderr = proc.communicate(timeout=TIMEOUT_S)
-    return proc.returncode, stdout, stderr, out
+    return proc.returncode, stdout, stderr
+
+
+def _interrupt(tmp_path: Path, sig: signal.Signals, *extra: str) -> tuple[int, str, str, Path]:
+    out = tmp_path / "sig"
+    argv = ["experiment", "--path", "paper2", "--out", str(out), *extra]
+    code, stdout, stderr = _signal_mid_run(argv, out / "trial-01-paper2-seed0" / "ticks.csv", sig)
+    return code, stdout, stderr, out
 
 
 def _check_interrupted(code: int, stdout: str, stderr: str, out: Path, name: str) -> None:
@@ -1612,23 +1618,10 @@ def test_an_igtl_port_out_of_range_names_its_own_range(capsys, value):
 def test_an_interrupted_compare_keeps_its_json(tmp_path):
     """Ctrl-C in a compare printed "interrupted" and wrote no --json (the experiment keeps its)."""
     out, js = tmp_path / "cmp", tmp_path / "cmp.json"
-    proc = subprocess.Popen(
-        [*TANDEM, "compare", "--path", "paper2", "--out", str(out), "--json", str(js)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env={**os.environ, **WIDE},
-    )
+    argv = ["compare", "--path", "paper2", "--out", str(out), "--json", str(js)]
     ticks = out / "A" / "trial-01-paper2-seed0" / "ticks.csv"
-    deadline = time.monotonic() + TIMEOUT_S
-    while time.monotonic() < deadline and proc.poll() is None:
-        if ticks.exists() and ticks.read_bytes().count(b"\n") > 500:
-            break
-        time.sleep(0.05)
-    assert proc.poll() is None, "the compare ended before the signal"
-    proc.send_signal(signal.SIGINT)
-    stdout, stderr = proc.communicate(timeout=TIMEOUT_S)
-    assert proc.returncode == 130, stderr
+    code, stdout, stderr = _signal_mid_run(argv, ticks, signal.SIGINT)
+    assert code == 130, stderr
     assert "Traceback" not in stderr
     record = json.loads(js.read_text())
     assert record["interrupted"] is True
