@@ -40,29 +40,27 @@ def path_help(default: str) -> str:
     )
 
 
-def port(text: str) -> int:
-    """Argparse type: a TCP port, 0–65535 (0: any free port)."""
+def _port_number(text: str, lowest: int, what: str) -> int:
+    """``text`` as a port number in ``lowest``..65535, else an argparse error saying ``what``."""
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"a port must be an integer 0-65535; got {text!r}"
-        ) from None
-    if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"a port must be in 0-65535; got {value}")
+        raise argparse.ArgumentTypeError(f"{what}; got {text!r}") from None
+    if not lowest <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"{what}; got {value}")
     return value
+
+
+def port(text: str) -> int:
+    """Argparse type: a TCP port, 0–65535 (0: any free port)."""
+    return _port_number(text, 0, "a port must be in 0-65535")
 
 
 def igtl_port(text: str) -> int:
     """Argparse type: the OpenIGTLink server's port, 1–65535 (3D Slicer connects to its number)."""
-    why = "the OpenIGTLink port must be in 1-65535 (3D Slicer connects to it by number)"
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{why}; got {text!r}") from None
-    if not 1 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"{why}; got {value}")
-    return value
+    return _port_number(
+        text, 1, "the OpenIGTLink port must be in 1-65535 (3D Slicer connects to it by number)"
+    )
 
 
 def non_negative_int(text: str) -> int:
@@ -142,9 +140,9 @@ def add_run_options(p: argparse.ArgumentParser, *, follows_paths: bool = True) -
 OptionItem = tuple[str, str]
 
 
-#: Configuration tables a simulated experiment (``experiment``, ``compare``) does not read.
 #: What ``tandem run`` does not read (``--set`` of it would have no effect).
 RUN_UNUSED = {"teleop": "tandem run follows a path (tandem teleop reads it)"}
+#: Configuration tables a simulated experiment (``experiment``, ``compare``) does not read.
 EXPERIMENT_UNUSED = {
     "igtl": "experiments do not stream to 3D Slicer (tandem run and teleop do)",
     "teleop": "experiments follow paths (tandem teleop reads it)",
@@ -284,8 +282,7 @@ def output_dir(value: str | None, flag: str) -> Path | None:
     if value is None:
         return None
     p = Path(value)
-    if not p.exists():
-        _created.append(p)
+    made = not p.exists()
     if p.exists() and not p.is_dir():
         raise InvalidInputError(f"{flag} {value}: exists and is not a directory")
     if p.is_dir() and any(p.iterdir()):
@@ -297,6 +294,8 @@ def output_dir(value: str | None, flag: str) -> Path | None:
         p.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise InvalidInputError(f"{flag} {value}: cannot create it: {exc.strerror}") from None
+    if made:
+        _created.append(p)
     if not os.access(p, os.W_OK):
         raise InvalidInputError(f"{flag} {value}: cannot write there (permission denied)")
     return p

@@ -208,9 +208,9 @@ class SweepFile(_Model):
         if isinstance(value, list):
             if not value:
                 raise ValueError("give at least one seed")
-            if any(s < 0 or s > MAX_SEED for s in value):
-                bad = next(s for s in value if s < 0 or s > MAX_SEED)
-                raise ValueError(f"seeds must be in 0..{MAX_SEED} (2^63 - 1); got {bad}")
+            bad = [s for s in value if not 0 <= s <= MAX_SEED]
+            if bad:
+                raise ValueError(f"seeds must be in 0..{MAX_SEED} (2^63 - 1); got {bad[0]}")
             if len(set(value)) != len(value):
                 raise ValueError("a seed is listed twice")
         elif value.start + value.count - 1 > MAX_SEED:
