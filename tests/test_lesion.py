@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from tandem.control import Controller, ControllerSettings, Status, paper_fixtures
 from tandem.errors import InvalidInputError
 from tandem.fixtures import FixtureContext, Hardness, LesionFixture, LesionMesh
+from tandem.fixtures.mesh import LesionPiecesWarning
 from tandem.kinematics.coupled import N_Q
 from tandem.kinematics.transforms import invert, make_transform, rot_z
 from tandem.sim.experiment import start_configuration
@@ -358,6 +359,135 @@ def test_faceted_obj_with_per_face_normals_is_one_closed_surface(tmp_path):
     mesh = LesionMesh.load(path)
     assert len(mesh.vertices_m) == len(s.vertices)
     assert mesh.volume_m3 == pytest.approx(s.volume * 1e-9, rel=1e-6)
+
+
+def _pieces(tmp_path, *parts: trimesh.Trimesh, name="pieces.ply"):
+    return write(tmp_path / name, *_concatenate(parts))
+
+
+def _concatenate(parts):
+    joined = trimesh.util.concatenate(list(parts))
+    return np.asarray(joined.vertices), np.asarray(joined.faces)
+
+
+def _inverted(m: trimesh.Trimesh) -> trimesh.Trimesh:
+    out = m.copy()
+    out.invert()
+    return out
+
+
+@pytest.mark.parametrize("inner_inward", [False, True], ids=["both-outward", "island-inward"])
+def test_a_piece_inside_another_is_an_island_the_tip_keeps_out_of(tmp_path, inner_inward):
+    """Nested surfaces: the gap between them is inside the lesion, the island is not."""
+    outer = sphere_mm(10.0, subdivisions=3)
+    inner = sphere_mm(4.0, centre_mm=(1.0, 0.5, -0.3), subdivisions=2)
+    path = _pieces(tmp_path, outer, _inverted(inner) if inner_inward else inner)
+    with pytest.warns(LesionPiecesWarning, match=r"2 separate pieces \(1 cavity and 1 island"):
+        mesh = LesionMesh.load(path)
+    assert list(mesh.pieces.depth) == [0, 1]
+    assert list(mesh.pieces.turned) == [False, not inner_inward]
+    gap, island, outside = [7.0, 0.0, 0.0], [1.0, 0.5, -0.3], [0.0, 12.0, 0.0]
+    assert list(mesh.contains(np.array([gap, island, outside]) * 1e-3)) == [True, False, False]
+    expected = (outer.volume - inner.volume) * 1e-9
+    assert mesh.volume_m3 == pytest.approx(expected, rel=1e-9)
+    p = np.array([gap, island, [0.0, 0.0, 9.0], [5.0, 0.5, -0.3]]) * 1e-3
+    assert mesh.closest(p)[2] == pytest.approx(mesh._closest_reference(p)[2], abs=1e-15)
+
+
+def test_a_separate_piece_wound_inward_is_turned_outward(tmp_path):
+    a = sphere_mm(5.0)
+    b = _inverted(sphere_mm(6.0, centre_mm=(20.0, 1.0, 0.0)))
+    with pytest.warns(LesionPiecesWarning, match=r"2 separate pieces \(2 separate cavities\)"):
+        mesh = LesionMesh.load(_pieces(tmp_path, a, b))
+    assert list(mesh.pieces.turned) == [False, True]
+    assert list(mesh.contains(np.array([[0.0, 0.0, 0.0], [20e-3, 1e-3, 0.0]]))) == [True, True]
+    assert mesh.volume_m3 == pytest.approx((a.volume - b.volume) * 1e-9, rel=1e-9)  # b: < 0
+
+
+def _poked(tmp_path):
+    """One vertex of a sphere pushed out through the far side: the surface crosses itself."""
+    s = sphere_mm(10.0, subdivisions=3)
+    v = np.array(s.vertices)
+    v[7] = -1.3 * v[7]
+    return write(tmp_path / "poked.stl", v, s.faces)
+
+
+def _overlapping(tmp_path):
+    return _pieces(
+        tmp_path, sphere_mm(10.0, subdivisions=3), sphere_mm(7.0, (9.0, 1.3, -0.7)), name="o.obj"
+    )
+
+
+def _flat_piece(tmp_path):
+    """A sphere and, apart from it, two triangles back to back: a piece enclosing nothing."""
+    s = sphere_mm(10.0)
+    v = np.vstack([s.vertices, [[30.0, 0.0, 0.0], [40.0, 0.0, 0.0], [30.0, 10.0, 0.0]]])
+    n = len(s.vertices)
+    faces = np.vstack([s.faces, [[n, n + 1, n + 2], [n, n + 2, n + 1]]])
+    return write(tmp_path / "flat_piece.ply", v, faces)
+
+
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        (_poked, r"surface: it crosses itself: \d+ edges pass through faces.*mm in the cup frame"),
+        (_overlapping, r"surface: pieces 1 and 2 cross each other.*has no inside.*in .*o\.obj"),
+        (_flat_piece, r"volume: piece 2 of 2 encloses 0 mm³.*degenerate"),
+    ],
+    ids=["poked", "overlapping", "flat-piece"],
+)
+def test_surfaces_that_cross_or_enclose_nothing_are_refused(tmp_path, make, message):
+    with pytest.raises(InvalidInputError, match=message):
+        LesionMesh.load(make(tmp_path))
+
+
+@pytest.mark.parametrize(
+    "shape",
+    [
+        trimesh.creation.torus(10.0, 3.0),
+        trimesh.creation.box((10.0, 20.0, 5.0)),
+        trimesh.creation.capsule(20.0, 4.0),
+        trimesh.creation.annulus(4.0, 9.0, 6.0),
+    ],
+    ids=["torus", "box", "capsule", "annulus"],
+)
+def test_concave_and_faceted_single_surfaces_are_not_taken_for_crossing_ones(tmp_path, shape):
+    mesh = LesionMesh.load(write(tmp_path / "shape.ply", shape.vertices, shape.faces))
+    assert mesh.pieces.count == 1
+    assert mesh.volume_m3 == pytest.approx(shape.volume * 1e-9, rel=1e-9)
+
+
+@settings(
+    max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    r1=st.floats(3.0, 12.0),
+    r2=st.floats(2.0, 12.0),
+    direction=st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1)),
+    distance=st.floats(0.0, 30.0),
+)
+def test_two_spheres_are_separate_nested_or_refused_as_their_geometry_says(
+    tmp_path, r1, r2, direction, distance
+):
+    """Apart: two cavities; one inside the other: an island; surfaces meeting: refused."""
+    u = np.asarray(direction)
+    assume(np.linalg.norm(u) > 0.1)
+    centre = u / np.linalg.norm(u) * distance
+    # The faceted spheres lie between r cos(θ) and r (θ: the widest face's half-angle, < 0.1 rad).
+    inner = 0.99
+    apart = distance > (r1 + r2) * 1.001
+    nested = distance < abs(r1 - r2) * inner - 1e-3
+    meeting = abs(r1 - r2) * 1.001 < distance < (r1 + r2) * inner
+    assume(apart or nested or meeting)
+    path = _pieces(tmp_path, sphere_mm(r1, subdivisions=3), sphere_mm(r2, centre, subdivisions=3))
+    if meeting:
+        with pytest.raises(InvalidInputError, match="cross each other"):
+            LesionMesh.load(path)
+        return
+    with pytest.warns(LesionPiecesWarning):
+        mesh = LesionMesh.load(path)
+    expected = [0, 0] if apart else ([0, 1] if r1 > r2 else [1, 0])
+    assert list(mesh.pieces.depth) == expected
 
 
 # -- the synthetic lesion -------------------------------------------------------------------------
