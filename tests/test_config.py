@@ -830,3 +830,53 @@ def test_run_refuses_a_teleop_key_that_would_have_no_effect(capsys):
     assert "it would have no effect: tandem run follows a path" in " ".join(
         capsys.readouterr().err.split()
     )
+
+
+def test_a_session_on_real_devices_builds_its_compiled_tick_before_the_first_tick(
+    tmp_path, monkeypatch
+):
+    """On real devices every hardware run stopped at its first tick: "missed the control deadline".
+
+    The controller's compiled problem and the supervisor's step check were built (and their
+    kernels loaded) on first use, inside the first tick: 40-120 ms of an 8 ms period. A session on
+    real devices now builds both before the loop; nothing is built inside it.
+    """
+    from tandem import session as session_module
+    from tandem.config.build import load_cdm
+    from tandem.control.compiled.check import StepCheck
+    from tandem.control.compiled.problem import CompiledProblem
+
+    data, _, _, files = _calibration_files(tmp_path)
+    truth = json.loads((data / "truth.json").read_text())
+    axes = [f"calibration.{k}={json.dumps(truth[k])}" for k in ("entry_axis_ref", "cup_x_axis_ref")]
+    cfg = load_config(SIM_TOML, [*files, *axes, "run.path='paper2'", "run.time_limit_s=0.1"])
+    sim = Session.open(cfg)
+    looping = []
+    built: list[tuple[str, bool]] = []
+    try:
+        devices = sim.runner.devices
+        pacer_begin = devices.pacer.begin
+
+        def begin() -> float:
+            looping.append(True)
+            return pacer_begin()
+
+        monkeypatch.setattr(devices.pacer, "begin", begin)
+        monkeypatch.setattr(session_module, "open_devices", lambda cfg, d=devices: d)
+        for cls in (CompiledProblem, StepCheck):
+            init = cls.__init__
+
+            def recording(self, *args, _init=init, _name=cls.__name__, **kwargs):
+                built.append((_name, bool(looping)))
+                _init(self, *args, **kwargs)
+
+            monkeypatch.setattr(cls, "__init__", recording)
+        on_devices = Session._open_hardware(cfg, load_cdm(cfg))
+        built.clear()  # what opening built (the controller's problem, at its first layout)
+        summary = on_devices.run()
+    finally:
+        sim.close()
+    assert summary["ticks"] > 10
+    assert looping
+    assert ("StepCheck", False) in built
+    assert all(not inside for _, inside in built), built

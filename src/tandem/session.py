@@ -324,6 +324,7 @@ class Session:
             ctrl = self.runner.controller
             wrist = WristRoll.of(ctrl.kinematics, self.calibration.T_base_cup, ctrl.fixtures)
             wrist.check(q, self.waypoints_cup, path=self.path_name, hardware=True)
+            self.runner.warm_up(state, q)  # real devices keep time: the first tick must too
 
     # -- running --------------------------------------------------------------------------------
     def run(

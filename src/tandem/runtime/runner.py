@@ -46,6 +46,7 @@ from tandem.hardware.interfaces import (
     TrackerDevice,
     TrackerFrame,
 )
+from tandem.kinematics.coupled import CoupledState
 from tandem.runtime import signals
 from tandem.runtime.events import (
     LoopTiming,
@@ -166,6 +167,20 @@ class Runner:
         self.timing: LoopTiming | None = None  # the last run's, once it has ended
         self._marker_frame: TrackerFrame | None = None
         self._marker = _NO_MARKER
+
+    def warm_up(self, state: CoupledState, q: FloatArray) -> None:
+        """Pay the first tick's one-off costs at ``state`` (``q`` (7,)) before the loop.
+
+        The controller's compiled problem and the supervisor's step check are built, and their
+        kernels loaded, on first use: tens of milliseconds, several periods of a real arm, so
+        that the first tick would miss its deadline. One solve towards no motion and one check of
+        the zero step do it here; neither keeps anything from them, and nothing is commanded.
+        """
+        dt = self.settings.dt
+        self.controller.solve(state, np.zeros(3), dt=dt)
+        zero = np.zeros(7)
+        lagging = self.supervisor.settings.servo_lag != 0.0
+        self.supervisor.check_dq(state, q, zero, zero if lagging else None)
 
     def run(self) -> RunOutcome:
         """Run until the goal is reached or something stops it; always stops every device."""
