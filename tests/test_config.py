@@ -467,6 +467,20 @@ def test_a_simulated_tracker_slower_than_the_age_limit_is_refused():
     assert cfg.sim.tracker.latency_ms == 150
 
 
+def test_a_tracker_too_noisy_for_the_jump_check_is_refused():
+    """A frame's noise must not trip supervisor.tip_jump_mm: at least 4 times the RMS noise."""
+    with pytest.raises(
+        ConfigError, match=r"sim\.tracker\.noise_rms_mm = 1\.5 mm would trip .*6 mm"
+    ):
+        load_config(SIM_TOML, ["sim.tracker.noise_rms_mm=1.5"])
+    with pytest.raises(ConfigError, match=r"controller\.tracker_noise_mm = 2 mm would trip"):
+        load_config(LAB_TOML, ["controller.tracker_noise_mm=2"])
+    cfg = load_config(SIM_TOML, ["sim.tracker.noise_rms_mm=1.5", "supervisor.tip_jump_mm=8"])
+    assert cfg.supervisor.tip_jump_mm == 8
+    with pytest.raises(ConfigError, match=r"tracker_jump_mm = 3 mm has no effect without"):
+        load_config(SIM_TOML, ["faults.tracker_jump_mm=3"])
+
+
 @pytest.mark.parametrize(
     ("overrides", "named"),
     [

@@ -106,6 +106,13 @@ STOPPING_FAULTS = [
         0.0,
         id="encoder_glitch",
     ),
+    # A bumped reference body: held from the first shifted frame, stopped after the loss limit.
+    pytest.param(
+        ["faults.tracker_jump_at_s=1.5"],
+        "the tracked tip jumped 10.",
+        2.0,
+        id="tracker_jump",
+    ),
 ]
 
 

@@ -101,6 +101,63 @@ def test_the_marker_back_in_sight_resets_the_loss_timer(setup):
     assert sup.check_inputs(4.8, q, frame(4.8, visible=False)).action is Supervision.STOP
 
 
+def _tracked(sup, kin, q, offsets_m, t0=1.0, number0=1):
+    """Verdicts on new frames whose tracked tip is the model's tip plus each offset (n, 3)."""
+    tip = kin.state(q).p_tip
+    return [
+        sup.check_inputs(t0 + i * DT, q, frame(t0 + i * DT, number=number0 + i), tip + off)
+        for i, off in enumerate(np.asarray(offsets_m))
+    ]
+
+
+def test_a_tracked_tip_that_jumps_away_from_the_model_is_held_then_stopped(setup):
+    """A bumped reference body: the marker jumps 10 mm; the robot holds, then the run stops.
+
+    Before, only the first frame was compared with the model: a mid-run jump was followed.
+    """
+    scene, kin = setup
+    q = inside(scene)
+    sup = make_supervisor(setup, tracker_loss_stop_s=0.5)
+    steady = np.tile([0.0015, -0.0007, 0.0004], (20, 1))  # the model's usual error: believed
+    assert all(v.action is Supervision.RUN for v in _tracked(sup, kin, q, steady))
+    bumped = steady[:1] + [0.01, 0.0, 0.0]
+    held = _tracked(sup, kin, q, np.repeat(bumped, 80, axis=0), t0=2.0, number0=100)
+    assert held[0].action is Supervision.HOLD
+    assert "jumped 10.00 mm away from the model's tip" in held[0].reason
+    assert "supervisor.tip_jump_mm" in held[0].reason
+    stop = next(v for v in held if v.action is Supervision.STOP)
+    assert held.index(stop) == pytest.approx(0.5 / DT, abs=2)
+    assert "jumped 10.00 mm" in stop.reason and "limit 0.5 s" in stop.reason
+
+
+def test_a_jump_below_the_limit_and_a_slow_drift_are_believed_and_a_return_resumes(setup):
+    """4.9 mm of a 5 mm limit runs; a slow drift is followed; the robot runs once the marker is back.
+
+    0.05 mm a frame adds up to 15 mm without a hold: the offset's running mean follows it.
+    """
+    scene, kin = setup
+    q = inside(scene)
+    sup = make_supervisor(setup)
+    start = np.zeros((5, 3))
+    assert all(v.action is Supervision.RUN for v in _tracked(sup, kin, q, start))
+    (v,) = _tracked(sup, kin, q, [[0.0049, 0.0, 0.0]], t0=1.1, number0=10)
+    assert v.action is Supervision.RUN
+    sup = make_supervisor(setup)
+    drift = np.outer(np.arange(300) * 5e-5, [0.0, 0.6, 0.8])
+    assert all(v.action is Supervision.RUN for v in _tracked(sup, kin, q, drift))
+    last = drift[-1]
+    jump, back = _tracked(sup, kin, q, [last + [0.0, 0.0, 0.006], last], t0=4.0, number0=400)
+    assert (jump.action, back.action) == (Supervision.HOLD, Supervision.RUN)
+
+
+def test_the_jump_check_can_be_switched_off(setup):
+    scene, kin = setup
+    q = inside(scene)
+    sup = make_supervisor(setup, tip_jump_m=None)
+    verdicts = _tracked(sup, kin, q, [[0.0, 0.0, 0.0], [0.02, 0.0, 0.0]])
+    assert [v.action for v in verdicts] == [Supervision.RUN, Supervision.RUN]
+
+
 def test_an_implausible_joint_jump_stops_naming_the_joint(setup):
     """Joint 3 jumping 0.5 rad in one period stops the run; a 1 mrad move is plausible."""
     q = inside(setup[0])

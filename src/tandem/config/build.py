@@ -76,7 +76,9 @@ def fixture_settings(cfg: RunConfig) -> FixtureSettings:
 def sim_device_settings(cfg: RunConfig) -> SimDeviceSettings:
     """The simulated devices' assumptions and the injected faults."""
     s = cfg.sim
-    faults = FaultSchedule(**cfg.faults.model_dump())
+    given = cfg.faults.model_dump()
+    given["tracker_jump_m"] = given.pop("tracker_jump_mm") * 1e-3
+    faults = FaultSchedule(**given)
     return SimDeviceSettings(
         truth=dataclasses.replace(
             TruthCDMParameters(),
@@ -126,6 +128,7 @@ def supervisor_settings(cfg: RunConfig, servo_lag: float = 0.0) -> SupervisorSet
         step_resolution_m=s.step_resolution_mm * 1e-3,
         servo_lag=servo_lag,
         start_tip_agreement_m=s.start_tip_agreement_mm * 1e-3,
+        tip_jump_m=s.tip_jump_mm * 1e-3,
     )
 
 

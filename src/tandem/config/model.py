@@ -225,6 +225,20 @@ class SupervisorSection(Section):
         description="the first tracked tip may lie this far from the model's (else: a "
         "calibration that does not match stops the run before it moves; --check too)",
     )
+    tip_jump_mm: float = Field(
+        5.0,
+        gt=0,
+        le=1000,
+        description="a new frame's tracked tip may jump this far from the model's, beyond their "
+        "usual offset (else: held as not visible: a reflection, a swapped tool, a bumped "
+        "reference body)",
+    )
+
+
+#: supervisor.tip_jump_mm must be at least this times the tracker's 3-D RMS noise: a frame's noise
+#: (less the running mean's) exceeds 4 times the RMS about once in 10^9 frames (3 times: 10^-5, a
+#: frame held in most runs).
+TIP_JUMP_NOISE_RATIO = 4.0
 
 
 class FaultsSection(Section):
@@ -237,15 +251,20 @@ class FaultsSection(Section):
     cable_error_at_s: float | None = Field(None, ge=0)
     deadline_overrun_at_s: float | None = Field(None, ge=0)
     encoder_glitch_at_s: float | None = Field(None, ge=0)
+    tracker_jump_at_s: float | None = Field(None, ge=0)
+    tracker_jump_mm: float = Field(10.0, gt=0, le=1000)
 
     @model_validator(mode="after")
-    def _dropout_needs_its_start(self) -> FaultsSection:
-        default = type(self).model_fields["tracker_dropout_s"].default
-        if self.tracker_dropout_s != default and self.tracker_dropout_at_s is None:
-            raise ValueError(
-                f"tracker_dropout_s = {self.tracker_dropout_s:g} has no effect without "
-                "tracker_dropout_at_s (when the dropout starts)"
-            )
+    def _lengths_need_their_start(self) -> FaultsSection:
+        for name, unit, start, when in (
+            ("tracker_dropout_s", "", "tracker_dropout_at_s", "the dropout starts"),
+            ("tracker_jump_mm", " mm", "tracker_jump_at_s", "the reference body is bumped"),
+        ):
+            value = getattr(self, name)
+            if value != type(self).model_fields[name].default and getattr(self, start) is None:
+                raise ValueError(
+                    f"{name} = {value:g}{unit} has no effect without {start} (when {when})"
+                )
         return self
 
 
@@ -420,6 +439,17 @@ class RunConfig(Section):
                 f"period's motion at {fastest:g} mm/s (controller.tip_speed_mm_s, "
                 f"teleop.max_speed_mm_s) and run.rate_hz = {self.run.rate_hz:g}: the supervisor "
                 "would refuse ordinary steps; a coarser resolution"
+            )
+        noises = [("controller.tracker_noise_mm", self.controller.tracker_noise_mm)]
+        if simulated:
+            noises.append(("sim.tracker.noise_rms_mm", tracker.noise_rms_mm))
+        key, noise = max(noises, key=lambda kv: kv[1])
+        if noise * TIP_JUMP_NOISE_RATIO > self.supervisor.tip_jump_mm:
+            raise ValueError(
+                f"{key} = {noise:g} mm would trip the supervisor's jump check on ordinary "
+                f"frames: supervisor.tip_jump_mm = {self.supervisor.tip_jump_mm:g} must be at "
+                f"least {TIP_JUMP_NOISE_RATIO:g} times the tracker's noise "
+                f"({noise * TIP_JUMP_NOISE_RATIO:g} mm here); raise it"
             )
         if not simulated:
             unused = _changed("faults", self.faults, FaultsSection()) + _changed(

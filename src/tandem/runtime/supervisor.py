@@ -5,6 +5,8 @@ It watches what comes in and what goes out, independently of the controller:
 * **inputs** — a joint reading that jumps further than the joints can move in a period is
   implausible (stop); tracker data older than ``tracker_max_age_s`` are stale (stop); a tip marker
   out of sight holds the robot until it is back, and stops the run after ``tracker_loss_stop_s``;
+  so does a tracked tip that jumps away from the model's by more than ``tip_jump_m`` (a
+  reflection, a swapped tool, a bumped reference body);
 * **every step before it is sent** — within the velocity and position limits, and, on the
   kinematic model at the configuration it leads to (not on the controller's linear rows), no hard
   fixture violated or, where the robot is already outside one, not violated further;
@@ -75,6 +77,13 @@ class SupervisorSettings:
             does not match the robot and the run stops (before it moves: until that frame the
             controller holds for want of the tracker). None: not checked. 3 mm: the simulated
             starts of every built-in path measure 0.3–1.4 mm (the CDM model's own error).
+        tip_jump_m: each new frame's tracked tip, less the model's tip, may lie this far from
+            that difference's running mean (over about ten frames: the calibration and CDM
+            model error, which change slowly) [m]; farther, the frame is not believed: the
+            robot holds as if the marker were out of sight (and the run stops after
+            ``tracker_loss_stop_s``). A reflection, a swapped tool or a bumped reference body
+            moves the marker so. None: not checked. 5 mm: more than 14 times the Polaris's
+            noise (0.25-0.35 mm RMS).
 
     """
 
@@ -89,6 +98,7 @@ class SupervisorSettings:
     compiled: bool = NUMBA_AVAILABLE
     servo_lag: float = 0.0
     start_tip_agreement_m: float | None = 0.003
+    tip_jump_m: float | None = 0.005
 
     def __post_init__(self) -> None:
         for name in ("tracker_max_age_s", "tracker_loss_stop_s", "hold_stop_s"):
@@ -104,12 +114,17 @@ class SupervisorSettings:
         positive("supervisor.step_resolution_m", self.step_resolution_m)
         positive("supervisor.margin_tolerance", self.margin_tolerance)
         lag_fraction("supervisor.servo_lag", self.servo_lag)
-        if self.start_tip_agreement_m is not None:
-            positive("supervisor.start_tip_agreement_m", self.start_tip_agreement_m)
+        for name in ("start_tip_agreement_m", "tip_jump_m"):
+            if getattr(self, name) is not None:
+                positive(f"supervisor.{name}", getattr(self, name))
         if self.compiled and not NUMBA_AVAILABLE:
             raise InvalidInputError(
                 "supervisor.compiled needs numba (pip install 'numba>=0.60'); or set it to false"
             )
+
+
+#: Share of each believed frame's offset (tracked less model tip) taken into the running mean.
+_OFFSET_MEAN_GAIN = 0.1
 
 
 def _stop(reason: str) -> Verdict:
@@ -161,8 +176,11 @@ class Supervisor:
         self._frame_visible = False
         self._changes_seen = -1
         self._lost_since: float | None = None
+        self._lost_why: str | None = None  # what started the loss (None: the marker out of sight)
         self._hold_since: float | None = None
         self._agreement_checked = self.settings.start_tip_agreement_m is None
+        self._offset_mean: FloatArray | None = None  # tracked less model tip, running mean
+        self._frame_doubt: str | None = None  # why the last frame's marker is not believed
 
     # -- inputs ---------------------------------------------------------------------------------
     def check_inputs(
@@ -207,19 +225,46 @@ class Supervisor:
         if frame is not self._frame_seen:  # a frame is immutable: its tool's visibility too
             self._frame_seen = frame
             self._frame_visible = frame.tool(TIP_TOOL).visible
-        if self._frame_visible:
+            self._frame_doubt = None
+            if self._frame_visible and s.tip_jump_m is not None and marker_base is not None:
+                self._frame_doubt = self._judge_jump(q, marker_base, s.tip_jump_m)
+        if self._frame_visible and self._frame_doubt is None:
             self._lost_since = None
             if not self._agreement_checked and marker_base is not None:
                 return self._check_agreement(q, marker_base)
             return RUN
+        doubt = self._frame_doubt
         if self._lost_since is None:
-            self._lost_since = time_s
+            self._lost_since, self._lost_why = time_s, doubt
         lost = time_s - self._lost_since
         if lost > s.tracker_loss_stop_s:
+            how_long = f"for {lost:.2f} s (limit {s.tracker_loss_stop_s:g} s)"
+            if self._lost_why is None and doubt is None:
+                return _stop(f"tip marker not visible {how_long}")
             return _stop(
-                f"tip marker not visible for {lost:.2f} s (limit {s.tracker_loss_stop_s:g} s)"
+                f"{self._lost_why or doubt} Not seen or believed since, {how_long}, "
+                "supervisor.tracker_loss_stop_s"
             )
-        return Verdict(Supervision.HOLD, "tip marker not visible")
+        return Verdict(Supervision.HOLD, "tip marker not visible" if doubt is None else doubt)
+
+    def _judge_jump(self, q: FloatArray, marker_base: FloatArray, limit: float) -> str | None:
+        """Why a new frame's tracked tip is not believed (None: it is); updates the mean."""
+        offset = marker_base - self.kinematics.state(q).p_tip
+        if not np.all(np.isfinite(offset)):
+            return None  # (a pose the tracker marks visible but gives no position: not judged)
+        mean = self._offset_mean
+        if mean is None:
+            self._offset_mean = offset
+            return None
+        jump = float(np.linalg.norm(offset - mean))
+        if jump > limit:
+            return (
+                f"the tracked tip jumped {jump * 1e3:.2f} mm away from the model's tip, beyond "
+                f"their usual offset (at most {limit * 1e3:g} mm, supervisor.tip_jump_mm): a "
+                "reflection, a swapped tool or a bumped reference body?"
+            )
+        mean += _OFFSET_MEAN_GAIN * (offset - mean)
+        return None
 
     def _implausible(self, j: int, jump: float) -> str:
         period = f"one {self.period_s * 1e3:.3g} ms period"

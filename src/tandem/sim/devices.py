@@ -301,6 +301,7 @@ class SimulatedTracker(_Faultable):
         self._next_time = 0.0
         self._lost_until = -1.0
         self._blocked: tuple[float, float] | None = None
+        self._shift: tuple[float, FloatArray] | None = None
         self._frozen = False
         self._pose_kernel = None
         if NUMBA_AVAILABLE:
@@ -330,6 +331,13 @@ class SimulatedTracker(_Faultable):
     def block(self, start_s: float, duration_s: float) -> None:
         """The marker is out of sight for frames captured in ``[start_s, start_s + duration_s)``."""
         self._blocked = (start_s, start_s + duration_s)
+
+    def shift(self, start_s: float, offset_ref_m: FloatArray) -> None:
+        """Frames captured from ``start_s`` on report the marker ``offset_ref_m`` (3,) off [m].
+
+        In the tracker's reference frame: as when the reference body is bumped.
+        """
+        self._shift = (start_s, np.asarray(offset_ref_m, dtype=np.float64))
 
     def observe(
         self, time_s: float, tip_base: FloatArray, R_base_cdmbase: FloatArray, R_cdm_tip: FloatArray
@@ -363,6 +371,8 @@ class SimulatedTracker(_Faultable):
                 T = _EYE4.copy()  # np.eye(4), then the pose
                 T[:3, :3] = self._R @ (R_bc @ R_ct)
                 T[:3, 3] = self._R @ tip + self._t + noise
+            if self._shift is not None and capture_s >= self._shift[0]:
+                T[:3, 3] += self._shift[1]
             # ToolPose(T, rms) and TrackerFrame(...) without their per-field __init__ (a frame
             # per tracker period).
             tool = frozen_new(ToolPose, {"T_ref_tool": T, "quality": p.noise_rms_m})

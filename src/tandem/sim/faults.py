@@ -11,6 +11,9 @@ configuration (and so with ``--set faults.KEY=VALUE``):
   the arm, a drive fault of the cable motor) on every call from then on.
 * ``deadline_overrun_at_s``: the first tick at or after that time takes 1.5 control periods.
 * ``encoder_glitch_at_s``: one arm reading at or after that time has joint 3 off by 0.5 rad.
+* ``tracker_jump_at_s`` with ``tracker_jump_m``: every frame captured from then on has the tip
+  marker that far off along the tracker reference's x axis, as when the reference body is
+  bumped (the model and the tracker no longer agree).
 """
 
 from __future__ import annotations
@@ -37,16 +40,17 @@ class FaultSchedule:
     cable_error_at_s: float | None = None
     deadline_overrun_at_s: float | None = None
     encoder_glitch_at_s: float | None = None
+    tracker_jump_at_s: float | None = None
+    tracker_jump_m: float = 0.01
 
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
             if value is None:
                 continue
+            what = "length >= 0 m" if f.name.endswith("_m") else "time >= 0 s"
             if not isinstance(value, int | float) or not value >= 0.0 or value == float("inf"):
-                raise InvalidInputError(
-                    f"faults.{f.name} must be a finite time >= 0 s; got {value!r}"
-                )
+                raise InvalidInputError(f"faults.{f.name} must be a finite {what}; got {value!r}")
 
     @property
     def any(self) -> bool:
