@@ -7,6 +7,7 @@ import json
 import re
 import shutil
 import socket
+import time
 from pathlib import Path
 
 import numpy as np
@@ -846,8 +847,24 @@ def test_run_refuses_a_teleop_key_that_would_have_no_effect(capsys):
     )
 
 
+@pytest.fixture
+def on_devices(tmp_path, monkeypatch):
+    """A session opened as on real devices (``Session._open_hardware``), on simulated ones."""
+    from tandem import session as session_module
+    from tandem.config.build import load_cdm
+
+    data, _, _, files = _calibration_files(tmp_path)
+    truth = json.loads((data / "truth.json").read_text())
+    axes = [f"calibration.{k}={json.dumps(truth[k])}" for k in ("entry_axis_ref", "cup_x_axis_ref")]
+    cfg = load_config(SIM_TOML, [*files, *axes, "run.path='paper2'", "run.time_limit_s=0.1"])
+    sim = Session.open(cfg)
+    monkeypatch.setattr(session_module, "open_devices", lambda cfg, d=sim.runner.devices: d)
+    yield Session._open_hardware(cfg, load_cdm(cfg))
+    sim.close()
+
+
 def test_a_session_on_real_devices_builds_its_compiled_tick_before_the_first_tick(
-    tmp_path, monkeypatch
+    on_devices, monkeypatch
 ):
     """On real devices every hardware run stopped at its first tick: "missed the control deadline".
 
@@ -855,42 +872,59 @@ def test_a_session_on_real_devices_builds_its_compiled_tick_before_the_first_tic
     kernels loaded) on first use, inside the first tick: 40-120 ms of an 8 ms period. A session on
     real devices now builds both before the loop; nothing is built inside it.
     """
-    from tandem import session as session_module
-    from tandem.config.build import load_cdm
     from tandem.control.compiled.check import StepCheck
     from tandem.control.compiled.problem import CompiledProblem
 
-    data, _, _, files = _calibration_files(tmp_path)
-    truth = json.loads((data / "truth.json").read_text())
-    axes = [f"calibration.{k}={json.dumps(truth[k])}" for k in ("entry_axis_ref", "cup_x_axis_ref")]
-    cfg = load_config(SIM_TOML, [*files, *axes, "run.path='paper2'", "run.time_limit_s=0.1"])
-    sim = Session.open(cfg)
     looping = []
     built: list[tuple[str, bool]] = []
-    try:
-        devices = sim.runner.devices
-        pacer_begin = devices.pacer.begin
+    devices = on_devices.runner.devices
+    pacer_begin = devices.pacer.begin
 
-        def begin() -> float:
-            looping.append(True)
-            return pacer_begin()
+    def begin() -> float:
+        looping.append(True)
+        return pacer_begin()
 
-        monkeypatch.setattr(devices.pacer, "begin", begin)
-        monkeypatch.setattr(session_module, "open_devices", lambda cfg, d=devices: d)
-        for cls in (CompiledProblem, StepCheck):
-            init = cls.__init__
+    monkeypatch.setattr(devices.pacer, "begin", begin)
+    for cls in (CompiledProblem, StepCheck):
+        init = cls.__init__
 
-            def recording(self, *args, _init=init, _name=cls.__name__, **kwargs):
-                built.append((_name, bool(looping)))
-                _init(self, *args, **kwargs)
+        def recording(self, *args, _init=init, _name=cls.__name__, **kwargs):
+            built.append((_name, bool(looping)))
+            _init(self, *args, **kwargs)
 
-            monkeypatch.setattr(cls, "__init__", recording)
-        on_devices = Session._open_hardware(cfg, load_cdm(cfg))
-        built.clear()  # what opening built (the controller's problem, at its first layout)
-        summary = on_devices.run()
-    finally:
-        sim.close()
+        monkeypatch.setattr(cls, "__init__", recording)
+    summary = on_devices.run()
     assert summary["ticks"] > 10
     assert looping
     assert ("StepCheck", False) in built
     assert all(not inside for _, inside in built), built
+
+
+def test_devices_too_slow_for_the_rate_are_refused_before_anything_moves(on_devices, monkeypatch):
+    """A cable drive whose reads take 6 ms leaves the 8 ms loop no time: refused, with the rate.
+
+    (The EPOS over SDO, on a busy bus, could: every tick then missed its deadline.) --check shows
+    the traffic too; fast devices pass it.
+    """
+    rows, ok = on_devices.check()
+    (row,) = [r for r in rows if r[0] == "device traffic"]
+    assert row[1] == "ok" and "of the 8 ms period" in row[2]  # (the sim tracker: no frame yet)
+    cable = on_devices.runner.devices.cable
+    read = cable.read
+    commands: list[float] = []
+
+    def slow_read():
+        time.sleep(0.006)
+        return read()
+
+    monkeypatch.setattr(cable, "read", slow_read)
+    rows, ok = on_devices.check()
+    (row,) = [r for r in rows if r[0] == "device traffic"]
+    assert not ok and row[1] == "TOO SLOW" and "devices.cable the slowest" in row[2]
+    arm = on_devices.runner.devices.arm
+    monkeypatch.setattr(arm, "command_velocity", lambda v: commands.append(float(np.abs(v).max())))
+    with pytest.raises(
+        InvalidInputError, match=r"lower run\.rate_hz to at most \d+ Hz; nothing moved"
+    ):
+        on_devices.run()
+    assert commands and max(commands) == 0.0  # only the holding ticks' zero velocity was sent

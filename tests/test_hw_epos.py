@@ -162,7 +162,7 @@ def test_connect_enables_profile_position_and_writes_profile(
     assert cable.node.state == "OPERATION ENABLED"  # read over the bus by canopen
     assert cable.node.op_mode == "PROFILED POSITION"
     assert drive.mode is OperationMode.PROFILE_POSITION
-    assert drive.profile_velocity_rpm == 1000
+    assert drive.profile_velocity_rpm == DEFAULTS.profile_velocity_rpm
     assert drive.software_limits_counts == (0, 5 * COUNTS_PER_MM)
     assert cable.latched_error is None
 
@@ -321,10 +321,12 @@ def test_command_writes_target_and_the_position_follows(
     assert drive.controlwords[-2:] == (Controlword.NEW_SETPOINT_ABSOLUTE, 0x000F)
     assert drive.position_counts == 0  # nothing moves until simulated time passes
 
-    drive.advance(0.1)  # 1000 rpm · 2048 counts/rev / 60 s · 0.1 s
+    drive.advance(0.1)  # rpm · 2048 counts/rev / 60 s · 0.1 s
     before = time.monotonic()
     reading = cable.read()
-    assert reading.length_m == pytest.approx(mm(1000 * 2048 / 60 * 0.1 / COUNTS_PER_MM), abs=2e-8)
+    moved = DEFAULTS.profile_velocity_rpm * 2048 / 60 * 0.1 / COUNTS_PER_MM
+    assert moved < 2.5
+    assert reading.length_m == pytest.approx(mm(moved), abs=2e-8)
     assert before <= reading.time_s <= time.monotonic()
 
     drive.advance(10.0)

@@ -197,14 +197,18 @@ def test_an_implausible_cable_jump_stops_naming_the_cable(setup):
         (float("nan"), False),
         (float("inf"), False),
         (5.0, False),
+        (0.1 + 0.051, False),
         (0.1 + DT / 2, True),
+        (0.1 + 0.049, True),
         (0.09, True),
     ],
 )
 def test_a_tracker_frame_stamped_in_the_future_or_not_finite_stops(setup, stamp, fine):
-    """A frame's capture time must be finite and at most one period after the tick's start.
+    """A frame's capture time must be finite and at most 50 ms (or a period) after the tick's start.
 
-    A NaN stamp was never stale (NaN > limit is false), nor was one 5 s in the future.
+    A NaN stamp was never stale (NaN > limit is false), nor was one 5 s in the future. A frame
+    read after slow arm and cable reads (9 ms, a period at 125 Hz) is stamped that late: it was
+    blamed on the tracker.
     """
     q = inside(setup[0])
     v = make_supervisor(setup).check_inputs(0.1, q, frame(stamp, number=3))

@@ -195,6 +195,11 @@ class Session:
         except DeviceError as exc:
             rows.append(("devices", "FAILED", str(exc)))
             return rows, False
+        if self.trial is None:
+            result, detail, too_slow = self._device_traffic()
+            rows.append(("device traffic", result, too_slow or detail))
+            if result != "ok":
+                return rows, False
         cal = self.calibration
         rows.append(
             (
@@ -242,6 +247,41 @@ class Session:
             )
         )
         return rows, ok
+
+    def _device_traffic(self) -> tuple[str, str, str | None]:
+        """Real devices: one tick's traffic with them against the period.
+
+        Returns a table row's result and detail, and why it is too slow (None: it is not). Measured over holding ticks (:meth:`~tandem.runtime.runner.Runner.time_devices`); more
+        than :data:`DEVICE_SHARE` of the period leaves the loop too little to meet its deadline.
+        """
+        rate = self.cfg.run.rate_hz
+        period = 1.0 / rate
+        try:
+            t = self.runner.time_devices()
+        except DeviceError as exc:
+            return "FAILED", str(exc), None  # the run itself reports the device (and stops it)
+        detail = (
+            f"{t.total_s * 1e3:.2f} ms of the {period * 1e3:.3g} ms period (arm "
+            f"{t.arm_s * 1e3:.2f}, cable {t.cable_s * 1e3:.2f}, tracker {t.tracker_s * 1e3:.2f} "
+            "ms: a holding tick's reads and commands)"
+        )
+        if t.total_s <= DEVICE_SHARE * period:
+            return "ok", detail, None
+        slowest = max(
+            (
+                ("devices.arm", t.arm_s),
+                ("devices.cable", t.cable_s),
+                ("devices.tracker", t.tracker_s),
+            ),
+            key=lambda kv: kv[1],
+        )[0]
+        why = (
+            f"one tick's traffic with the devices takes {detail}, more than "
+            f"{DEVICE_SHARE:.0%} of it at run.rate_hz = {rate:g}: the loop would miss its "
+            f"deadlines ({slowest} the slowest); lower run.rate_hz to at most "
+            f"{math.floor(DEVICE_SHARE / t.total_s):g} Hz"
+        )
+        return "TOO SLOW", detail, why
 
     def _check_truth(self, rows: list[tuple[str, str, str]]) -> bool:
         """Simulation only: the true fixtures' margins at the true pose, as the scorer judges them.
@@ -325,6 +365,9 @@ class Session:
             wrist = WristRoll.of(ctrl.kinematics, self.calibration.T_base_cup, ctrl.fixtures)
             wrist.check(q, self.waypoints_cup, path=self.path_name, hardware=True)
             self.runner.warm_up(state, q)  # real devices keep time: the first tick must too
+            too_slow = self._device_traffic()[2]
+            if too_slow:
+                raise InvalidInputError(f"{too_slow}; nothing moved")
 
     # -- running --------------------------------------------------------------------------------
     def run(
@@ -453,6 +496,10 @@ class Session:
                 continue
 
 
+#: One tick's traffic with real devices may take at most this share of the control period.
+DEVICE_SHARE = 0.6
+
+
 def sim_calibration(cfg: RunConfig, scene: Scene, cdm: CDMModel) -> SystemCalibration:
     """The controller's calibration of a simulated setup (``calibration.source``)."""
     source = cfg.calibration.source
@@ -573,6 +620,23 @@ def open_devices(cfg: RunConfig) -> Devices:
         cable_cfg = d.cable
         assert cable_cfg.kind == "epos"
         cable_settings = cable_cfg.settings(cfg.fixtures.cable_min_mm, cfg.fixtures.cable_max_mm)
+        drive_mm_s = (
+            cable_cfg.profile_velocity_rpm
+            / 60.0
+            / cable_cfg.gear_ratio
+            * cable_cfg.cable_mm_per_rev
+        )
+        if drive_mm_s < cfg.fixtures.cable_speed_mm_s:
+            raise InvalidInputError(
+                f"devices.cable.profile_velocity_rpm = {cable_cfg.profile_velocity_rpm} moves the "
+                f"cable at {drive_mm_s:.3g} mm/s (through gear_ratio = {cable_cfg.gear_ratio:g} "
+                f"at cable_mm_per_rev = {cable_cfg.cable_mm_per_rev:g}), slower than "
+                f"fixtures.cable_speed_mm_s = {cfg.fixtures.cable_speed_mm_s:g} that the "
+                "controller plans with: the drive would lag every cable step; raise the profile "
+                f"velocity to at least "
+                f"{math.ceil(cfg.fixtures.cable_speed_mm_s * 60.0 * cable_cfg.gear_ratio / cable_cfg.cable_mm_per_rev)}"
+                " rpm or lower fixtures.cable_speed_mm_s"
+            )
         key = "devices.tracker"
         tracker_cfg = d.tracker
         assert tracker_cfg.kind == "ndi"

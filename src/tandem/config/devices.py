@@ -117,7 +117,7 @@ class EPOSCableConfig(Section):
     encoder_counts_per_rev: int = Field(2048, gt=0)
     gear_ratio: float = Field(24.0, gt=0)
     cable_mm_per_rev: float = Field(1.0, gt=0)
-    profile_velocity_rpm: int = Field(1000, gt=0)
+    profile_velocity_rpm: int = Field(3000, gt=0)
     profile_acceleration_rpm_s: int = Field(10000, gt=0)
     homing: Literal["current_position", "none"] = "current_position"
     eds_file: str | None = None

@@ -235,12 +235,18 @@ def resolve_paths(config: RunConfig, base: Path) -> RunConfig:
     if "teleop.lesion" in named:
         lesion = _resolve(config.teleop.lesion, base)
         updates["teleop"] = config.teleop.model_copy(update={"lesion": lesion})
+    devices: dict[str, Any] = {}
     tracker = config.devices.tracker
     if tracker.kind == "ndi":
         romfiles = [str(_resolve(r, base)) for r in tracker.romfiles]
-        updates["devices"] = config.devices.model_copy(
-            update={"tracker": tracker.model_copy(update={"romfiles": romfiles})}
+        devices["tracker"] = tracker.model_copy(update={"romfiles": romfiles})
+    cable = config.devices.cable
+    if cable.kind == "epos" and cable.eds_file is not None:
+        devices["cable"] = cable.model_copy(
+            update={"eds_file": str(_resolve(cable.eds_file, base))}
         )
+    if devices:
+        updates["devices"] = config.devices.model_copy(update=devices)
     return config.model_copy(update=updates)
 
 
@@ -258,6 +264,8 @@ def files_read(config: RunConfig) -> dict[str, str]:
         if lesion is None or lesion.strip().lower().startswith("synthetic")
         else lesion,
     }
+    if config.devices.cable.kind == "epos":
+        named["devices.cable.eds_file"] = config.devices.cable.eds_file
     if config.devices.tracker.kind == "ndi":
         named.update(
             {

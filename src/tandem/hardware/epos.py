@@ -144,7 +144,7 @@ class EPOSSettings:
     cable_mm_per_rev: float = 1.0
     cable_min_mm: float = 0.0
     cable_max_mm: float = 5.0
-    profile_velocity_rpm: int = 1000
+    profile_velocity_rpm: int = 3000
     profile_acceleration_rpm_s: int = 10_000
     homing: HomingMode = HomingMode.CURRENT_POSITION
     eds_file: str | None = None

@@ -109,6 +109,20 @@ class GoalSource:
         return np.zeros((0, 3)) if waypoints is None else np.asarray(waypoints)
 
 
+@dataclass(frozen=True)
+class DeviceTiming:
+    """One tick's traffic with each device [s] (:meth:`Runner.time_devices`)."""
+
+    arm_s: float
+    cable_s: float
+    tracker_s: float
+
+    @property
+    def total_s(self) -> float:
+        """All three."""
+        return self.arm_s + self.cable_s + self.tracker_s
+
+
 class Runner:
     """Drives a controller on a set of devices under a supervisor.
 
@@ -181,6 +195,32 @@ class Runner:
         zero = np.zeros(7)
         lagging = self.supervisor.settings.servo_lag != 0.0
         self.supervisor.check_dq(state, q, zero, zero if lagging else None)
+
+    def time_devices(self, ticks: int = 5) -> DeviceTiming:
+        """The median time of one tick's traffic with each device, over ``ticks`` holding ticks.
+
+        Each: the arm read and commanded zero velocity, the cable read and commanded to the
+        length it reads, the tracker read: what a holding tick sends, so that nothing moves.
+
+        Raises:
+            DeviceError: a device failed (nothing more is sent to any).
+
+        """
+        dev = self.devices
+        clock = time.perf_counter
+        samples: list[tuple[float, float, float]] = []
+        for _ in range(ticks):
+            c0 = clock()
+            dev.arm.read()
+            dev.arm.command_velocity(np.zeros(6))
+            c1 = clock()
+            dev.cable.command_length(dev.cable.read().length_m)
+            c2 = clock()
+            if dev.tracker is not None:
+                dev.tracker.read()
+            samples.append((c1 - c0, c2 - c1, clock() - c2))
+        arm, cable, tracker = (float(np.median(column)) for column in zip(*samples, strict=True))
+        return DeviceTiming(arm_s=arm, cable_s=cable, tracker_s=tracker)
 
     def run(self) -> RunOutcome:
         """Run until the goal is reached or something stops it; always stops every device."""

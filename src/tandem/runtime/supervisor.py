@@ -123,6 +123,10 @@ class SupervisorSettings:
             )
 
 
+#: A tracker frame is stamped when it is read, after the tick started and the arm and cable were
+#: read: it may lie this far [s] (or a period, where longer) after the tick's start. Farther, the
+#: stamp is on another clock; a slow read short of it is the deadline check's to judge.
+FUTURE_STAMP_S = 0.05
 #: Share of each believed frame's offset (tracked less model tip) taken into the running mean.
 _OFFSET_MEAN_GAIN = 0.1
 
@@ -209,11 +213,13 @@ class Supervisor:
         if frame is None:
             return RUN
         age = time_s - frame.time_s
-        if not math.isfinite(frame.time_s) or age < -self.period_s:
+        ahead = max(self.period_s, FUTURE_STAMP_S)
+        if not math.isfinite(frame.time_s) or age < -ahead:
             return _stop(
                 f"implausible tracker time stamp: frame {frame.frame} was captured at "
                 f"{frame.time_s!r} s, read by the tick of {time_s:.3f} s (a frame must be stamped "
-                "on the runner's clock, at most one period after the tick started)"
+                f"on the runner's clock, at most {ahead:g} s after the tick started: is the "
+                "tracker's clock another one, or did the devices take that long to read?)"
             )
         if age > s.tracker_max_age_s:
             return _stop(
