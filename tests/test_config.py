@@ -928,3 +928,21 @@ def test_devices_too_slow_for_the_rate_are_refused_before_anything_moves(on_devi
     ):
         on_devices.run()
     assert commands and max(commands) == 0.0  # only the holding ticks' zero velocity was sent
+
+
+def test_a_run_log_on_real_devices_counts_time_from_the_start(on_devices, monkeypatch, tmp_path):
+    """ticks.csv's time_s on real devices was the host's monotonic clock (46982.998 s)."""
+    import dataclasses
+
+    import pandas as pd
+
+    devices = on_devices.runner.devices
+    begin, read = devices.pacer.begin, devices.tracker.read
+    monkeypatch.setattr(devices.pacer, "begin", lambda: begin() + 46_982.0)  # the host's clock
+    shifted = lambda: dataclasses.replace(read(), time_s=read().time_s + 46_982.0)  # noqa: E731
+    monkeypatch.setattr(devices.tracker, "read", shifted)
+    summary = on_devices.run(out_dir=tmp_path / "out")
+    table = pd.read_csv(Path(summary["run_directory"]) / "ticks.csv")
+    assert table["time_s"].iloc[0] == pytest.approx(0.008, abs=1e-9)
+    assert np.diff(table["time_s"]).min() > 0.0
+    assert table["time_s"].iloc[-1] == pytest.approx(summary["duration_s"], abs=0.01)

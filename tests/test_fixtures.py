@@ -302,6 +302,62 @@ def test_invalid_target_is_a_status_not_a_crash(kin, scene):
         assert np.all(r.dq == 0.0) and r.message
 
 
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "reference"])
+@pytest.mark.parametrize(
+    ("given", "words"),
+    [
+        ({"cdm_column": np.array([0.0, 0.0, 5e-3, 7e-3])[:2]}, "cdm_column must have shape (3,)"),
+        ({"cdm_column": np.ones((3, 1))}, "cdm_column must have shape (3,)"),
+        ({"cdm_column": np.array([0.0, np.nan, 0.0])}, "cdm_column must be finite"),
+        ({"prior": np.full(6, 1e-5)}, "prior must have shape (7,)"),
+        ({"prior": ["a"] * 7}, "prior must be numeric"),
+        ({"prior": np.full(7, np.inf)}, "prior must be finite"),
+        ({"dt": 8.0}, "milliseconds given as seconds?"),
+    ],
+    ids=["short-view", "column-matrix", "nan-column", "short-prior", "text", "inf-prior", "dt-ms"],
+)
+def test_a_bad_column_prior_or_period_is_invalid_input_naming_it(
+    kin, scene, compiled, given, words
+):
+    """The compiled tick read a (2,) view's third value from the memory after it; now refused.
+
+    A wrong prior raised numpy's broadcast error or an AttributeError; a period in milliseconds
+    was "infeasible".
+    """
+    fixtures = paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis)
+    ctrl = Controller(kin, fixtures, ControllerSettings(compiled=compiled))
+    st = kin.state(home(scene))
+    kwargs = {"dt": 0.008, **given}
+    r = ctrl.solve(st, np.array([3e-6, 0.0, 0.0]), **kwargs)
+    assert r.status is Status.INVALID_INPUT
+    assert words in r.message and np.all(r.dq == 0.0)
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "reference"])
+def test_a_column_or_prior_given_as_a_list_or_strided_view_is_the_same_tick(kin, scene, compiled):
+    fixtures = paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis)
+    ctrl = Controller(kin, fixtures, ControllerSettings(compiled=compiled))
+    st = kin.state(home(scene))
+    dx = np.array([3e-6, 0.0, 0.0])
+    column = np.array([1e-3, -2e-3, 5e-3])
+    prior = np.full(7, 1e-6)
+    want = ctrl.solve(st, dx, dt=0.008, cdm_column=column, prior=prior)
+    assert want.status is Status.SOLVED
+    strided = np.repeat(column, 2)[::2]
+    for c, pr in [(column.tolist(), prior.tolist()), (strided, np.repeat(prior, 2)[::2])]:
+        got = ctrl.solve(st, dx, dt=0.008, cdm_column=c, prior=pr)
+        np.testing.assert_array_equal(got.dq, want.dq)
+
+
+def test_an_rcm_in_millimetres_and_joint_angles_in_degrees_are_refused(kin, scene):
+    with pytest.raises(InvalidInputError, match=r"p_rcm .* m from the arm's base.*millimetres"):
+        paper_fixtures(kin, p_rcm=np.asarray(scene.p_rcm) * 1e3, entry_axis=scene.entry_axis)
+    degrees = np.degrees(np.asarray(scene.q_home)[:6])
+    with pytest.raises(InvalidInputError, match=r"joint 1 angle 14.32.* two turns.*degrees"):
+        kin.arm.forward(degrees)
+    kin.arm.forward(np.asarray(scene.q_home)[:6] + 2.0 * np.pi)  # a turn on: still an angle
+
+
 def test_paper_setup_has_46_rows(kin, scene):
     """14 velocity + 14 position + 16 RCM + 1 cone + 1 wall = 46 inequality rows."""
     fixtures = paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis)

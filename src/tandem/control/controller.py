@@ -280,6 +280,10 @@ class Controller:
         compiled = self._compiled
         try:
             carry = self._carry(arm_velocity, dt)
+            if cdm_column is not None:
+                cdm_column = _vector("cdm_column", cdm_column, 3)
+            if prior is not None:
+                prior = _vector("prior", prior, N_Q)
         except InvalidInputError as exc:
             return TickResult.hold(Status.INVALID_INPUT, str(exc))
         tried = (
@@ -287,8 +291,7 @@ class Controller:
             and type(dx_obj) is np.ndarray
             and dx_obj.shape == (3,)
             and dx_obj.dtype == np.float64
-            and dt > 0.0
-            and math.isfinite(dt)
+            and 0.0 < dt <= MAX_DT_S
             and Fixture.changes == self._changes_seen
         )
         if tried:
@@ -304,6 +307,11 @@ class Controller:
             target = _as_step_target(dx_obj)
             if not dt > 0.0 or not math.isfinite(dt):
                 positive("dt", dt)
+            if dt > MAX_DT_S:
+                raise InvalidInputError(
+                    f"dt must be a control period of at most {MAX_DT_S:g} s; got {dt!r} s "
+                    "(milliseconds given as seconds?)"
+                )
         except InvalidInputError as exc:
             return TickResult.hold(Status.INVALID_INPUT, str(exc))
         self._layout()
@@ -585,6 +593,27 @@ class Controller:
         G = np.vstack([r.G for r in rows])
         h = np.concatenate([r.h for r in rows])
         return self._backend(np.eye(N_Q), np.zeros(N_Q), G, h, 0).ok
+
+
+#: The longest control period a tick accepts [s] (the configuration's rates are at least 10 Hz).
+MAX_DT_S = 1.0
+
+
+def _vector(name: str, value: Any, size: int) -> FloatArray:
+    """``value`` as a finite float64 vector of ``size`` (the array itself when it is one).
+
+    The compiled tick reads ``size`` values from its memory: a shorter or strided array must not
+    get there.
+    """
+    if (
+        type(value) is np.ndarray
+        and value.shape == (size,)
+        and value.dtype == np.float64
+        and value.flags.c_contiguous
+        and all(map(math.isfinite, value.tolist()))
+    ):
+        return value
+    return np.ascontiguousarray(as_vector(name, value, size))
 
 
 def _as_step_target(dx_obj: npt.ArrayLike) -> FloatArray:

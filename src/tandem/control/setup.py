@@ -10,7 +10,7 @@ from enum import Enum
 import numpy as np
 import numpy.typing as npt
 
-from tandem._validate import parse_enum
+from tandem._validate import as_vector, parse_enum
 from tandem.anatomy import Anatomy
 from tandem.calibration.system import SystemCalibration
 from tandem.calibration.uncertainty import CalibrationMargins
@@ -150,6 +150,10 @@ def held_fixtures(fixtures: FixtureSettings, calibration: SystemCalibration) -> 
     return fixtures.tightened(calibration.margins(fixtures.calibration_confidence))
 
 
+#: No arm tandem drives reaches farther from its base [m] (UR5 0.85, UR10 1.3).
+REACH_M = 2.0
+
+
 def paper_fixtures(
     kin: CoupledKinematics,
     *,
@@ -167,6 +171,13 @@ def paper_fixtures(
 
     """
     cfg = settings or FixtureSettings()
+    p = as_vector("p_rcm", p_rcm, 3)
+    if float(np.linalg.norm(p)) > REACH_M:
+        raise InvalidInputError(
+            f"p_rcm = {p.tolist()} m lies {float(np.linalg.norm(p)):.4g} m from the arm's base, "
+            f"beyond the reach of any arm tandem drives ({REACH_M:g} m): millimetres given as "
+            "metres?"
+        )
     return [
         JointVelocityLimits.symmetric(
             kin, cable_speed_mps=cfg.cable_speed_mps, arm_scale=cfg.arm_speed_scale

@@ -392,14 +392,20 @@ class RunLogObserver:
         self._marker_cup = np.full(3, np.nan)
         self._marker_frame = -1
         self._marker_text = ""
+        self._period_s = 0.0
+        self._origin_s: float | None = None  # the time a row's time_s counts from [s]
 
     def on_start(self, context: RunContext) -> None:
         """Remember the believed cup frame."""
         T = invert(context.T_base_cup)
         self._R, self._t = T[:3, :3], T[:3, 3]
+        self._period_s = context.period_s
+        self._origin_s = None
 
     def on_tick(self, tick: TickEvent) -> None:
-        """Write one row."""
+        """Write one row (its time from the run's start: the first tick at one period)."""
+        if self._origin_s is None:  # 0 in the simulator; the runner's clock on real devices
+            self._origin_s = tick.time_s - self._period_s
         step = tick.step
         result = step.result
         tip = step.tip_estimate
@@ -413,7 +419,7 @@ class RunLogObserver:
             self._marker_frame = frame
             self._marker_text = self.writer._marker_piece(frame, self._marker_cup)
         self.writer._append(
-            tick.time_s,
+            tick.time_s - self._origin_s,
             tick.q,
             step.dq if tick.sent else _ZERO_STEP,
             self._marker_text,
