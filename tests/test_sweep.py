@@ -6,6 +6,8 @@ import json
 import math
 import os
 import signal
+import socket
+import time
 from pathlib import Path
 
 import pytest
@@ -267,6 +269,24 @@ def test_bad_input_exits_2_before_anything_runs(tmp_path, tiny_csv, capsys):
         ]
         == 2
     )
+    assert not out.exists()
+
+
+def test_a_ray_address_nothing_answers_at_is_refused_at_once(tmp_path, tiny_csv, capsys):
+    """No head at --address: exit 2 naming it, and no --out.
+
+    ray.init retried it for ever, deaf to Ctrl-C and SIGTERM (the usual "forgot ray start").
+    """
+    with socket.socket() as s:  # a port nothing listens on: bound, then closed
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    good = write(tmp_path, f'paths = ["{tiny_csv}"]\n', "good.toml")
+    out = tmp_path / "out"
+    started = time.monotonic()
+    code, _ = cli("--config", str(good), "--out", str(out), "--address", f"127.0.0.1:{port}")
+    assert code == 2 and time.monotonic() - started < 30
+    err = " ".join(capsys.readouterr().err.split())
+    assert f"nothing answers at 127.0.0.1:{port}" in err and "ray start --head" in err
     assert not out.exists()
 
 

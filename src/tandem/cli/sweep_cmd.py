@@ -104,7 +104,12 @@ def run_sweep_command(args: argparse.Namespace, console: Console) -> int:
 
 def _run(args: argparse.Namespace, console: Console) -> int:
     from tandem.sweep import Backend, load_sweep, run_sweep
-    from tandem.sweep.backends import DEFAULT_START_METHOD, available_cores, check_available
+    from tandem.sweep.backends import (
+        DEFAULT_START_METHOD,
+        available_cores,
+        check_available,
+        check_reachable,
+    )
     from tandem.sweep.exceptions import SweepError
     from tandem.sweep.results import ResultStore
 
@@ -115,6 +120,8 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         backend = Backend.RAY if args.address else Backend.PROCESS
     if args.address and backend is not Backend.RAY:
         raise SweepError(f"--address {args.address} is a Ray cluster's; use it with --backend ray")
+    if args.address:
+        check_reachable(args.address)  # before --out is made (ray.init would wait for ever)
     if args.start_method is not None and backend is not Backend.PROCESS:
         raise SweepError("--start-method is for --backend process")
     if args.workers is not None and backend is Backend.SERIAL:

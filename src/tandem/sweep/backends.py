@@ -23,6 +23,7 @@ import logging
 import multiprocessing
 import os
 import signal
+import socket
 import threading
 import time
 from collections.abc import Callable, Generator, Sequence
@@ -44,6 +45,7 @@ __all__ = [
     "TrialFunction",
     "available_cores",
     "check_available",
+    "check_reachable",
     "execute",
 ]
 
@@ -52,6 +54,8 @@ TrialFunction = Callable[[TrialSpec], dict[str, Any]]
 Records = Generator[dict[str, Any], None, None]
 #: The process pool's default start method (see the module docstring and ``tandem.sweep.bench``).
 DEFAULT_START_METHOD = "spawn"
+#: How long a Ray address may take to accept a connection [s].
+_CONNECT_TIMEOUT_S = 5.0
 #: How often a waiting backend checks for a stop request [s].
 _POLL_S = 0.2
 _STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
@@ -239,6 +243,8 @@ def _start_ray(ray: Any, workers: int | None, address: str | None) -> bool:
     """Connect to ``address`` or start a local Ray; returns whether tandem started (owns) it."""
     if ray.is_initialized():
         return False
+    if address is not None:
+        check_reachable(address)
     try:
         if address is not None:
             ray.init(address=address, logging_level=logging.WARNING, log_to_driver=True)
@@ -255,6 +261,25 @@ def _start_ray(ray: Any, workers: int | None, address: str | None) -> bool:
             + ("" if address else "; try --backend process")
         ) from None
     return True
+
+
+def check_reachable(address: str) -> None:
+    """Refuse a ``host:port`` (or ``ray://host:port``) address where nothing accepts a connection.
+
+    ``ray.init`` retries such an address for ever, deaf to Ctrl-C. Other forms (``auto``) are
+    left to Ray.
+    """
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not host or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=_CONNECT_TIMEOUT_S).close()
+    except OSError as exc:
+        raise BackendUnavailableError(
+            f"cannot connect to the Ray cluster at {address}: nothing answers at {host}:{port} "
+            f"({exc.strerror or exc}); start the cluster's head first (ray start --head "
+            f"--port {port}), or leave out --address for a local Ray"
+        ) from None
 
 
 def _ray(
