@@ -645,3 +645,22 @@ def test_a_teleop_parameter_cannot_be_swept(tmp_path, tiny_csv):
     )
     with pytest.raises(SweepError, match=r"parameters\.teleop\.max_speed_mm_s cannot be swept"):
         load_sweep(f)
+
+
+def test_a_table_swept_whole_keeps_the_summary_key_of_its_name():
+    """Sweeping "controller" = [{kp = 0.5}, ...] overwrote the summary's controller (the mode)."""
+    from tandem.sweep.results import flatten_record
+
+    record = {
+        "trial_id": "t1",
+        "path": "paper1",
+        "seed": 0,
+        "parameters": {"controller": {"kp": 0.5, "kd": 0.1}},
+        "status": "completed",
+        "summary": {"controller": "paper", "mean_error_mm": 0.3, "statuses": {"solved": 9}},
+    }
+    row = flatten_record(record, ["controller"])
+    assert row["controller"] == '{"kp": 0.5, "kd": 0.1}'
+    assert row["result.controller"] == "paper"
+    assert row["mean_error_mm"] == 0.3 and row["statuses.solved"] == 9
+    assert "result.mean_error_mm" not in row

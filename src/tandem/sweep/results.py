@@ -13,7 +13,8 @@ its run configuration, so a changed setting is a new trial). Table columns: ``tr
 ``path``, ``seed``, each swept key (e.g. ``sim.truth.backlash_mm``), ``status``
 (completed / stopped / failed), ``error_type``, ``error``, ``trial_wall_s``, ``trial_cpu_s``,
 ``worker``, then the
-run summary's keys, nested ones flattened with dots (``fixture_active_ticks.rcm``). Missing
+run summary's keys, nested ones flattened with dots (``fixture_active_ticks.rcm``; one whose name
+a swept key has, as a table swept whole, ``controller``, is ``result.controller``). Missing
 values (a failed trial's summary, an empty ``stop_reason``) are nulls, empty cells in the CSV.
 """
 
@@ -54,6 +55,8 @@ LEADING_COLUMNS = ("trial_id", "path", "seed")
 STATUS_COLUMNS = ("status", "error_type", "error", "trial_wall_s", "trial_cpu_s", "worker")
 #: Summary keys the leading columns already hold (the summary's ``path`` is the file's stem).
 _DROPPED = frozenset({"path", "seed", "status"})
+#: The prefix of a summary key whose name a swept key has (``result.controller``).
+RESULT_PREFIX = "result."
 _NON_FINITE = {"inf": math.inf, "-inf": -math.inf, "nan": math.nan}
 _FINISHED = {s.value for s in TrialStatus if s.finished}
 
@@ -176,7 +179,10 @@ def flatten_record(record: dict[str, Any], parameters: Sequence[str]) -> dict[st
         row[k] = record.get(k)
     summary = {k: v for k, v in (record.get("summary") or {}).items() if k not in _DROPPED}
     for k, v in flatten_keys(summary).items():
-        row.setdefault(k, json.dumps(v) if isinstance(v, list) else v)
+        # A summary key that a swept key took (a table swept whole: "controller") keeps a prefix.
+        row[k if k not in row else f"{RESULT_PREFIX}{k}"] = (
+            json.dumps(v) if isinstance(v, list) else v
+        )
     return row
 
 
