@@ -149,6 +149,32 @@ def test_report_has_the_table_and_the_figures(tmp_path, scene):
     assert main(["report", str(tmp_path), "--out", str(tmp_path / "again.html")]) == 0
 
 
+def test_a_run_never_closed_is_left_out_of_the_pooled_t_test(tmp_path, scene):
+    """Table I shows a killed run (no results) as dashes: its partial ticks were still pooled."""
+    import re
+
+    wp = paper_path("paper2", default_cdm())[:4]
+    run_plan(
+        [TrialSpec("short", wp, 1), TrialSpec("short", wp, 2)],
+        scene=scene,
+        settings=ExperimentSettings(),
+        cdm=default_cdm(),
+        log_root=tmp_path / "runs",
+    )
+    dirs = list(run_directories([tmp_path / "runs"]))
+    meta_file = dirs[1] / "meta.json"
+    meta = json.loads(meta_file.read_text())
+    del meta["results"]  # as a run killed mid-way leaves it (status "running")
+    meta["status"] = "running"
+    meta_file.write_text(json.dumps(meta))
+    out = tmp_path / "r.html"
+    assert main(["report", str(tmp_path / "runs"), "--out", str(out)]) == 0
+    page = out.read_text()
+    (n,) = re.findall(r"One-sided t-test[^<]*? mm: n = (\d+),", page)
+    assert int(n) == RunLog.read(dirs[0]).tracked_errors()[2].size
+    assert f"Left out, never closed (no results): {dirs[1].name}" in page
+
+
 def test_a_trial_stopped_before_its_first_waypoint_is_reported_and_its_json_kept(tmp_path):
     """Nothing scored (the arm stops at once): the report shows dashes, the JSON is written."""
     out, summary = tmp_path / "out", tmp_path / "summary.json"

@@ -447,8 +447,6 @@ def test_the_adaptive_jacobian_is_not_held_by_a_solver_that_misreads_a_feasible_
 
 def test_a_lesion_file_of_two_pieces_is_warned_about(tmp_path: Path) -> None:
     """Two closed surfaces in one file: loaded, with a warning naming the count; one: silent."""
-    import warnings
-
     from tandem.fixtures.mesh import LesionPiecesWarning
 
     one = trimesh.creation.icosphere(subdivisions=2, radius=5.0)
@@ -485,22 +483,30 @@ def test_a_script_faster_than_the_cap_is_warned_about_and_run_clamped(tmp_path: 
     assert max(speeds) == pytest.approx(2e-3, rel=1e-9)
 
 
-def test_teleop_warns_that_a_path_set_on_the_command_line_has_no_effect(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+@pytest.mark.parametrize(
+    "item",
+    ["run.path='paper1'", "controller.tip_speed_mm_s=1", "run.time_limit_s=3"],
+)
+def test_teleop_refuses_a_path_following_key_set_on_the_command_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], item: str
 ) -> None:
-    """--set run.path is warned about; sim.toml's own run.path (for tandem run) is not."""
+    """--set of a key teleoperation does not read is refused (exit 2), as run and experiment do.
+
+    It was only warned about, and the run went on. sim.toml's own run.path (for tandem run) is
+    not a word.
+    """
     from tandem.cli.main import main
 
     script = write_script(tmp_path / "s.csv", [(0, 0, 0, 0.5), (0.2, 0, 0, 0)])
     sim = Path(__file__).resolve().parents[1] / "examples" / "sim.toml"
     argv = ["teleop", "--input", f"script:{script}", "--config", str(sim)]
-    assert main(argv) == 0
-    assert "run.path" not in capsys.readouterr().err
-    with warnings.catch_warnings():
-        warnings.simplefilter("always")  # shown as the command line shows it, on stderr
-        assert main([*argv, "--set", "run.path='paper1'"]) == 0
+    assert main([*argv, "--set", item]) == 2
     err = " ".join(capsys.readouterr().err.split())
-    assert "warning: --set run.path has no effect in teleoperation" in err
+    assert f"--set {item}: it would have no effect" in err
+    assert not (Path.cwd() / "runs" / "teleop-never").exists()
+    if item.startswith("run.path"):
+        assert main(argv) == 0
+        assert "run.path" not in capsys.readouterr().err
 
 
 def _rough_sphere(seed: int) -> LesionMesh:

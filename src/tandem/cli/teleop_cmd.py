@@ -12,6 +12,7 @@ from rich.markup import escape as rich_escape
 from rich.table import Table
 
 from tandem.cli.common import (
+    TELEOP_UNUSED,
     add_igtl_options,
     add_json_option,
     add_run_options,
@@ -22,8 +23,8 @@ from tandem.cli.common import (
     output_dir,
     output_file,
     refuse_host_without_port,
+    refuse_unused_sets,
     run_overrides,
-    set_keys,
     view_address,
 )
 from tandem.errors import TandemError
@@ -111,19 +112,10 @@ def run_teleop_command(args: argparse.Namespace, console: Console) -> int:
     from tandem.teleop.inputs import InputKind, open_input, parse_input_spec
     from tandem.teleop.session import TeleopSession, input_settings
 
+    # A configuration's own path-following keys (for tandem run) are warned about, as is.
+    refuse_unused_sets(args.set, TELEOP_UNUSED)
     cfg = load_config(args.config, _overrides(args))
     refuse_host_without_port(args, cfg)
-    if "run.path" in set_keys(args.set):  # a configuration's own run.path is for tandem run
-        import warnings
-
-        from tandem.teleop.session import IgnoredSettingWarning
-
-        warnings.warn(
-            "--set run.path has no effect in teleoperation (the operator gives the goal; there "
-            "is no path to follow)",
-            IgnoredSettingWarning,
-            stacklevel=2,
-        )
     kind, script = parse_input_spec(args.input)
     reads = {"--input": script, **config_reads(args.config, cfg)}
     json_file = output_file(

@@ -277,11 +277,12 @@ def files_read(config: RunConfig) -> dict[str, str]:
 
 
 def override_without_effect(items: Sequence[str], unused: Mapping[str, str]) -> str | None:
-    """Why the first ``--set`` item of a table in ``unused`` (table → why) has no effect, or None."""
+    """Why the first ``--set`` item of a key or table in ``unused`` (→ why) has no effect, or None."""
     for item in items:
-        table = item.split("=", 1)[0].strip().split(".", 1)[0]
-        if table in unused:
-            return f"{item}: it would have no effect: {unused[table]}"
+        key = item.split("=", 1)[0].strip()
+        for name in (key, key.split(".", 1)[0]):
+            if name in unused:
+                return f"{item}: it would have no effect: {unused[name]}"
     return None
 
 

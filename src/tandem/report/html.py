@@ -221,11 +221,16 @@ def _t_tests(setups: Setups, logs: list[RunLog], tracked: list[Tracked]) -> str:
     """The one-sided t-test on the tracked errors of each setup's runs (pooled over paths)."""
     errors = {id(log): e for log, (*_, e) in zip(logs, tracked, strict=True)}
     lines = []
-    for what, members in setups.values():
-        pooled = np.concatenate([errors[id(log)] for log in members])
+    for what, all_members in setups.values():
+        # As Table I: a run never closed (killed: no results) is left out, not pooled in part.
+        members = [log for log in all_members if log.meta.get("results")]
+        pooled = np.concatenate([errors[id(log)] for log in members] or [np.empty(0)])
         test = (
             upper_bound_test(pooled).describe() if pooled.size > 1 else "Too few tracked samples."
         )
+        left_out = [log.name for log in all_members if not log.meta.get("results")]
+        if left_out:
+            test += f" Left out, never closed (no results): {', '.join(left_out)}."
         lines.append(f"<p>{html.escape(f'{what}: {test}' if what else test)}</p>")
     return "".join(lines)
 
