@@ -87,6 +87,20 @@ def test_round_trip(tmp_path):
     assert frame["solve_time_us"].iloc[0] == pytest.approx(10.0)
 
 
+def test_json_written_atomically_gets_the_mode_of_any_other_file(tmp_path):
+    """meta.json, results.json, sweep.json...: mkstemp's private 0600, unlike every other output."""
+    import os
+
+    from tandem.io.runlog import write_json_atomic
+
+    plain = tmp_path / "plain.txt"
+    plain.write_text("x")
+    written = tmp_path / "data.json"
+    write_json_atomic(written, {"a": 1})
+    assert os.stat(written).st_mode & 0o777 == os.stat(plain).st_mode & 0o777
+    assert json.loads(written.read_text()) == {"a": 1}
+
+
 def test_an_interrupted_run_leaves_a_readable_log(tmp_path):
     """Kill the writer (SIGKILL) mid-run: the ticks so far read back, meta says 'running'."""
     out = tmp_path / "runs"

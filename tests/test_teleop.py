@@ -616,3 +616,27 @@ def test_run_time_limit_is_said_to_have_no_effect_in_teleoperation(tmp_path: Pat
             tmp_path, [(0, 0.5, 0, 0), (1, 0, 0, 0)], overrides=("run.time_limit_s=0.5",)
         )
     assert summary["status"] == "completed"
+
+
+@pytest.mark.parametrize(
+    ("start", "words"),
+    [
+        (
+            "[0, 30, 40]",
+            r"teleop\.start_mm = \[0\.0, 30\.0, 40\.0\]: the point lies 7\.\d+ mm outside",
+        ),
+        ("[0.001, 0, 0.04]", r"the point lies .* mm outside .*are these metres\?"),
+    ],
+)
+def test_an_unreachable_start_is_refused_naming_the_point(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], start: str, words: str
+) -> None:
+    """The message spoke of "1 of 1 waypoints" and of path files."""
+    from tandem.cli.main import main
+
+    script = write_script(tmp_path / "s.csv", [(0, 0, 0, 0.5), (0.2, 0, 0, 0)])
+    argv = ["teleop", "--input", f"script:{script}", "--set", f"teleop.start_mm={start}"]
+    assert main([*argv, "--out", str(tmp_path / "out")]) == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert re.search(words, err), err
+    assert "waypoint" not in err and "Path files" not in err

@@ -134,10 +134,22 @@ def json_text(data: Any, indent: int | None = 2) -> str:
     return json.dumps(jsonable(data), indent=indent, allow_nan=False) + "\n"
 
 
+def _file_mode() -> int:
+    """The mode ``open()`` gives a new file: 0666 less the process's umask."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
+_FILE_MODE = _file_mode()  # read once, at import: os.umask cannot be read without setting it
+
+
 def write_json_atomic(path: Path, data: Any) -> None:
     """Write JSON to ``path`` through a private temporary file and a rename (never half-written)."""
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        if hasattr(os, "fchmod"):  # mkstemp's mode is private (0600): as other files written here
+            os.fchmod(fd, _FILE_MODE)
         with os.fdopen(fd, "w") as f:
             f.write(json_text(data))
         os.replace(tmp, path)

@@ -199,8 +199,14 @@ def _point_text(p: FloatArray) -> str:
     return f"({', '.join(format_number(v * 1e3) for v in p)}) mm"
 
 
-def check_reachable(points_cup: FloatArray, cdm: CDMModel, anatomy: Anatomy) -> None:
-    """Raise ``InvalidInputError`` naming the waypoints the CDM cannot reach."""
+def check_reachable(
+    points_cup: FloatArray, cdm: CDMModel, anatomy: Anatomy, *, path: bool = True
+) -> None:
+    """Raise ``InvalidInputError`` naming the waypoints the CDM cannot reach.
+
+    ``path=False``: the points are not a path's (a teleoperation's start): the message says
+    "point" and gives no hint about path files.
+    """
     r = reach(points_cup, cdm, anatomy)
     bad = np.flatnonzero(~r.reachable)
     if not bad.size:
@@ -221,9 +227,17 @@ def check_reachable(points_cup: FloatArray, cdm: CDMModel, anatomy: Anatomy) -> 
         for k, i in enumerate(bad[:5])
     )
     more = f" and {bad.size - 5} more" if bad.size > 5 else ""
+    if not path and len(points_cup) == 1:
+        near = float(np.linalg.norm(points_cup[0])) < 1e-3
+        raise InvalidInputError(
+            f"the point lies {format_number(r.violation_m[0] * 1e3)} mm outside the reachable "
+            f"workspace ({_workspace_text(anatomy)}){needs(0)}"
+            + ("; it lies within 1 mm of the hole centre: are these metres?" if near else "")
+        )
+    hint = _metres_hint(points_cup * 1e3) if path else ""
     raise InvalidInputError(
-        f"{bad.size} of {len(points_cup)} waypoints lie outside the reachable workspace "
-        f"({_workspace_text(anatomy)}): {shown}{more}{_metres_hint(points_cup * 1e3)}"
+        f"{bad.size} of {len(points_cup)} {'waypoints' if path else 'points'} lie outside the "
+        f"reachable workspace ({_workspace_text(anatomy)}): {shown}{more}{hint}"
     )
 
 

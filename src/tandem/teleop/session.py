@@ -266,7 +266,7 @@ class TeleopSession(Session):
             held = held_fixtures(settings.fixtures, calibration)
             believed = believed_scene(scene, calibration, held)
             try:  # within the fixtures as the controller holds them (tightened by a calibration)
-                check_reachable(start[None, :], calibration.cdm, believed.anatomy)
+                check_reachable(start[None, :], calibration.cdm, believed.anatomy, path=False)
             except InvalidInputError as exc:
                 tightened = believed.anatomy != scene.anatomy
                 where = " (the fixtures tightened by the calibration's uncertainty)" * tightened
