@@ -504,3 +504,24 @@ def test_a_halfspace_and_raw_rows_keep_their_own_copies(kin, scene):
         raw.G = np.eye(7)[:3]
     with pytest.raises(InvalidInputError, match="h"):
         raw.h = [1.0]
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "reference"])
+def test_a_user_fixture_with_rows_of_the_wrong_shape_is_named(kin, scene, compiled):
+    """The error was numpy's "could not broadcast (1,6) into (1,7)", naming no fixture."""
+    from tandem.fixtures.base import Rows
+
+    class Floor(Fixture):
+        n_rows = 1
+
+        def rows(self, ctx):
+            J = ctx.state.tip_position_jacobian
+            return Rows(J[2:3, :6].copy(), np.array([-1.0]))  # the cable's column left out
+
+    fixtures = [
+        *paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis),
+        Floor("floor"),
+    ]
+    ctrl = Controller(kin, fixtures, ControllerSettings(compiled=compiled))
+    with pytest.raises(InvalidInputError, match=r"fixture 'floor' \(Floor\)\.rows returned G of "):
+        ctrl.solve(kin.state(home(scene)), np.array([3e-6, 0.0, 0.0]), dt=0.008)

@@ -167,6 +167,17 @@ def test_connect_enables_profile_position_and_writes_profile(
     assert cable.latched_error is None
 
 
+def test_canopen_s_sdo_fallback_warnings_are_not_shown(
+    master: canopen.Network, drive: SimulatedCiA402Drive, caplog: pytest.LogCaptureFixture
+) -> None:
+    """SDO is the adapter's design: --check printed 46 "fallback to SDO" warnings at connect."""
+    with caplog.at_level(logging.WARNING, logger="canopen"):
+        device = EPOSCable(DEFAULTS, network=master)
+        device.read()
+        device.close()
+    assert not [r for r in caplog.records if "fallback to SDO" in r.getMessage()]
+
+
 def test_homing_at_current_position_zeroes_the_position(
     master: canopen.Network, drive_net: canopen.Network
 ) -> None:

@@ -741,3 +741,6 @@ def test_a_watchdog_slower_than_half_the_rate_is_refused() -> None:
     assert URSettings(host="ur5.test").watchdog_rate_hz == 20.0
     assert URSettings(host="ur5.test", frequency_hz=30.0).watchdog_rate_hz == 15.0
     assert URSettings(host="ur5.test", watchdog_hz=0).watchdog_rate_hz is None
+    # A watchdog of 0.001 Hz (1,000 s) is no watchdog: refused, with 0 to switch it off.
+    with pytest.raises(InvalidInputError, match=r"watchdog_hz must be at least 1 Hz.*or 0"):
+        URSettings(host="ur5.test", watchdog_hz=0.001)

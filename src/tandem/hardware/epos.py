@@ -54,6 +54,21 @@ from tandem.units import MM_PER_M
 
 logger = logging.getLogger(__name__)
 
+
+class _SdoFallback(logging.Filter):
+    """Drops canopen's "not a configured TPDO, fallback to SDO": SDO is this adapter's design."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "fallback to SDO" not in record.getMessage()
+
+
+def _quiet_sdo_fallback() -> None:
+    """Install :class:`_SdoFallback` on canopen's CiA 402 logger (once)."""
+    p402 = logging.getLogger("canopen.profiles.p402")
+    if not any(isinstance(f, _SdoFallback) for f in p402.filters):
+        p402.addFilter(_SdoFallback())
+
+
 #: The bit rates CiA 301 defines [bit/s].
 CAN_BITRATES = (10_000, 20_000, 50_000, 125_000, 250_000, 500_000, 800_000, 1_000_000)
 #: The highest profile velocity accepted [motor rpm]: the group's bend motor configuration
@@ -466,6 +481,7 @@ class EPOSCable:
             setattr(node, attr, s.state_timeout_s)
         self._network.add_node(node)
         node.setup_402_state_machine(read_pdos=False)  # no PDOs: every access goes by SDO
+        _quiet_sdo_fallback()
         return node
 
     def _bring_up(self) -> None:

@@ -97,6 +97,10 @@ def _mode_message(mode: int) -> str:
     return f"the robot mode is {known.name} ({mode}), not RUNNING (7): {_MODE_ADVICE[known]}"
 
 
+#: The slowest watchdog accepted [Hz]: the arm stops within a second of the last command.
+MIN_WATCHDOG_HZ = 1.0
+
+
 def _bounded(name: str, value: float, high: float, unit: str) -> float:
     """``value`` if it is finite and in (0, ``high``]; else an error naming ``name``."""
     v = positive(name, value)
@@ -152,6 +156,12 @@ class URSettings:
         if self.watchdog_hz is not None and self.watchdog_hz != 0:
             # Below half the rate: one late tick must not trip it.
             _bounded("watchdog_hz", self.watchdog_hz, self.rate_hz / 2, "Hz (half the rate)")
+            if self.watchdog_hz < MIN_WATCHDOG_HZ:
+                raise InvalidInputError(
+                    f"watchdog_hz must be at least {MIN_WATCHDOG_HZ:g} Hz (a stalled host may "
+                    f"leave the arm moving 1 / watchdog_hz s), or 0 to switch it off; got "
+                    f"{self.watchdog_hz!r}"
+                )
 
     @property
     def rate_hz(self) -> float:
