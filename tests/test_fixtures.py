@@ -349,13 +349,9 @@ def test_a_column_or_prior_given_as_a_list_or_strided_view_is_the_same_tick(kin,
         np.testing.assert_array_equal(got.dq, want.dq)
 
 
-def test_an_rcm_in_millimetres_and_joint_angles_in_degrees_are_refused(kin, scene):
+def test_an_rcm_in_millimetres_is_refused(kin, scene):
     with pytest.raises(InvalidInputError, match=r"p_rcm .* m from the arm's base.*millimetres"):
         paper_fixtures(kin, p_rcm=np.asarray(scene.p_rcm) * 1e3, entry_axis=scene.entry_axis)
-    degrees = np.degrees(np.asarray(scene.q_home)[:6])
-    with pytest.raises(InvalidInputError, match=r"joint 1 angle 14.32.* two turns.*degrees"):
-        kin.arm.forward(degrees)
-    kin.arm.forward(np.asarray(scene.q_home)[:6] + 2.0 * np.pi)  # a turn on: still an angle
 
 
 def test_paper_setup_has_46_rows(kin, scene):

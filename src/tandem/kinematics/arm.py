@@ -18,8 +18,6 @@ from tandem.errors import InvalidInputError, UnknownNameError
 
 FloatArray = NDArray[np.float64]
 
-#: A joint angle beyond this [rad] (two turns) is refused: no arm joint goes past one turn.
-MOST_TURNS_RAD = 4.0 * math.pi
 # Link twist classes for the forward-kinematics fast paths.
 _GENERIC, _ALPHA_ZERO, _ALPHA_PLUS, _ALPHA_MINUS = 0, 1, 2, 3
 
@@ -162,15 +160,7 @@ class ArmModel:
         Geometry is defined at any angle; limits are checked by :meth:`check_q` (and enforced by
         the position-limit fixture).
         """
-        angles = as_vector(f"{self.name} joint angles q", q, 6)
-        far = np.flatnonzero(np.abs(angles) > MOST_TURNS_RAD)
-        if far.size:
-            j = int(far[0])
-            raise InvalidInputError(
-                f"{self.name} joint {j + 1} angle {angles[j]:g} rad is more than two turns (no "
-                "arm joint goes beyond one): degrees given as radians?"
-            )
-        return angles
+        return as_vector(f"{self.name} joint angles q", q, 6)
 
     def frames(self, q: npt.ArrayLike) -> FloatArray:
         """(7, 4, 4) poses ``T_base_i`` of frames 0 (base) to 6 (flange), any finite angles."""
