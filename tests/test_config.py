@@ -927,7 +927,7 @@ def test_devices_too_slow_for_the_rate_are_refused_before_anything_moves(on_devi
         InvalidInputError, match=r"lower run\.rate_hz to at most \d+ Hz; nothing moved"
     ):
         on_devices.run()
-    assert commands and max(commands) == 0.0  # only the holding ticks' zero velocity was sent
+    assert commands == []  # the arm was sent nothing (its first command arms its watchdog)
 
 
 def test_a_run_log_on_real_devices_counts_time_from_the_start(on_devices, monkeypatch, tmp_path):

@@ -137,6 +137,28 @@ def test_an_injected_fault_stops_the_run_cleanly(tmp_path, short_path, sets, rea
     assert (table["supervision"].iloc[:-1] != "stop").all()
 
 
+@pytest.mark.parametrize("jacobian", ["static", "adaptive"])
+def test_a_reflection_is_held_through_and_never_reaches_the_controller(
+    tmp_path, short_path, jacobian
+):
+    """0.3 s of a marker 10 mm off: held still, the controller sees the marker as out of sight.
+
+    The supervisor held, but the controller took the jumped marker in: its tracking offset, its
+    tip filter and its waypoints moved on a tip 10 mm away (status "solved" while held).
+    """
+    sets = ["faults.tracker_jump_at_s=1.5", "faults.tracker_jump_s=0.3"]
+    code, s, run_dir = run(tmp_path, short_path, *sets, f"controller.jacobian='{jacobian}'")
+    assert code == 0 and s["status"] == "completed", s["stop_reason"]
+    assert s["constraint_violations"] == 0
+    table = pd.read_csv(run_dir / "ticks.csv")
+    during = table[(table["time_s"] > 1.56) & (table["time_s"] < 1.78)]
+    assert len(during) > 20
+    assert (during["supervision"] == "hold").all()
+    assert (during["status"] == "tracker_lost").all()
+    assert (during[DQ_COLUMNS] == 0.0).all(axis=None)
+    assert during["goal_index"].nunique() == 1  # no waypoint passed on the jumped tip
+
+
 def test_a_dropout_shorter_than_the_hold_limit_holds_then_completes(tmp_path, short_path):
     """0.8 s out of sight (limit 2 s): held still meanwhile (tracker_lost), then completed."""
     code, s, run_dir = run(

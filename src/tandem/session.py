@@ -53,6 +53,7 @@ from tandem.kinematics import CDMModel, arm_model
 from tandem.kinematics.coupled import CoupledState
 from tandem.kinematics.transforms import invert
 from tandem.runtime.events import Observer, RunOutcome, RunStatus
+from tandem.runtime.limits import MIN_RATE_HZ
 from tandem.runtime.observers import IGTLObserver, TrackedError
 from tandem.runtime.runner import Devices, GoalSource, Runner
 from tandem.runtime.supervisor import Supervisor
@@ -198,8 +199,11 @@ class Session:
         if self.trial is None:
             result, detail, too_slow = self._device_traffic()
             rows.append(("device traffic", result, too_slow or detail))
-            if result != "ok":
+            if result == "FAILED":
                 return rows, False
+            ok_traffic = result == "ok"
+        else:
+            ok_traffic = True
         cal = self.calibration
         rows.append(
             (
@@ -209,7 +213,7 @@ class Session:
                 f" ({self.cfg.calibration.source})",
             )
         )
-        ok = True
+        ok = ok_traffic
         kin = self.runner.controller.kinematics
         try:
             state = kin.state(q)
@@ -263,7 +267,7 @@ class Session:
         detail = (
             f"{t.total_s * 1e3:.2f} ms of the {period * 1e3:.3g} ms period (arm "
             f"{t.arm_s * 1e3:.2f}, cable {t.cable_s * 1e3:.2f}, tracker {t.tracker_s * 1e3:.2f} "
-            "ms: a holding tick's reads and commands)"
+            "ms: a holding tick's reads, and the cable's command)"
         )
         if t.total_s <= DEVICE_SHARE * period:
             return "ok", detail, None
@@ -275,11 +279,16 @@ class Session:
             ),
             key=lambda kv: kv[1],
         )[0]
+        highest = math.floor(DEVICE_SHARE / t.total_s)
+        lower = (
+            f"lower run.rate_hz to at most {highest:g} Hz"
+            if highest >= MIN_RATE_HZ
+            else f"even {MIN_RATE_HZ:g} Hz, the lowest rate, is too fast for them"
+        )
         why = (
             f"one tick's traffic with the devices takes {detail}, more than "
             f"{DEVICE_SHARE:.0%} of it at run.rate_hz = {rate:g}: the loop would miss its "
-            f"deadlines ({slowest} the slowest); lower run.rate_hz to at most "
-            f"{math.floor(DEVICE_SHARE / t.total_s):g} Hz"
+            f"deadlines ({slowest} the slowest); {lower}"
         )
         return "TOO SLOW", detail, why
 

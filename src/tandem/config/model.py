@@ -16,7 +16,7 @@ from pydantic import AfterValidator, BeforeValidator, Field, model_validator
 from tandem._validate import MAX_SEED
 from tandem.anatomy import Anatomy
 from tandem.config.devices import DevicesSection, Section
-from tandem.runtime.limits import MAX_SUBSTEPS, MOST_WAIT_S
+from tandem.runtime.limits import MAX_SUBSTEPS, MIN_RATE_HZ, MOST_WAIT_S
 
 
 def _three(value: object) -> object:
@@ -46,7 +46,7 @@ class RunSection(Section):
     )
     rate_hz: float = Field(
         125.0,
-        ge=10,
+        ge=MIN_RATE_HZ,
         le=1000,
         description="control rate (at least 10 Hz: the supervisor's limits are a fraction of a s)",
     )
@@ -253,12 +253,14 @@ class FaultsSection(Section):
     encoder_glitch_at_s: float | None = Field(None, ge=0)
     tracker_jump_at_s: float | None = Field(None, ge=0)
     tracker_jump_mm: float = Field(10.0, gt=0, le=1000)
+    tracker_jump_s: float | None = Field(None, gt=0)
 
     @model_validator(mode="after")
     def _lengths_need_their_start(self) -> FaultsSection:
         for name, unit, start, when in (
             ("tracker_dropout_s", "", "tracker_dropout_at_s", "the dropout starts"),
             ("tracker_jump_mm", " mm", "tracker_jump_at_s", "the reference body is bumped"),
+            ("tracker_jump_s", " s", "tracker_jump_at_s", "the marker jumps"),
         ):
             value = getattr(self, name)
             if value != type(self).model_fields[name].default and getattr(self, start) is None:

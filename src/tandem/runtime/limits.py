@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["MAX_SUBSTEPS", "MOST_WAIT_S", "MOST_WAIT_WHY", "substeps"]
+__all__ = ["MAX_SUBSTEPS", "MIN_RATE_HZ", "MOST_WAIT_S", "MOST_WAIT_WHY", "substeps"]
 
 #: The longest each wait may be [s]: beyond, a frozen tracker or a lost marker goes unnoticed.
 MOST_WAIT_S = {"tracker_max_age_s": 1.0, "tracker_loss_stop_s": 30.0, "hold_stop_s": 60.0}
@@ -25,3 +25,8 @@ MAX_SUBSTEPS = 64
 def substeps(distance_m: float, resolution_m: float) -> int:
     """Into how many parts a step is checked whose tip, CDM base or flange moves ``distance_m``."""
     return max(1, math.ceil(distance_m / resolution_m))
+
+
+#: The lowest control rate a run configuration accepts [Hz]: the supervisor's limits are a
+#: fraction of a second.
+MIN_RATE_HZ = 10.0

@@ -199,8 +199,9 @@ class Runner:
     def time_devices(self, ticks: int = 5) -> DeviceTiming:
         """The median time of one tick's traffic with each device, over ``ticks`` holding ticks.
 
-        Each: the arm read and commanded zero velocity, the cable read and commanded to the
-        length it reads, the tracker read: what a holding tick sends, so that nothing moves.
+        Each: the arm read, the cable read and commanded to the length it reads (what a holding
+        tick sends it: nothing moves), the tracker read. The arm is sent nothing: its first
+        command arms its watchdog, which the setup before the loop must not have to feed.
 
         Raises:
             DeviceError: a device failed (nothing more is sent to any).
@@ -212,7 +213,6 @@ class Runner:
         for _ in range(ticks):
             c0 = clock()
             dev.arm.read()
-            dev.arm.command_velocity(np.zeros(6))
             c1 = clock()
             dev.cable.command_length(dev.cable.read().length_m)
             c2 = clock()
@@ -294,7 +294,10 @@ class Runner:
                     Measurement,
                     {
                         "q": q,
-                        "marker_base": marker,
+                        # A marker the supervisor does not believe (it jumped) reaches the
+                        # controller as out of sight: no tracking offset, filter or waypoint
+                        # is updated from it.
+                        "marker_base": marker if self.supervisor.marker_believed else _NO_MARKER,
                         "frame": frame.frame if frame is not None else 0,
                         "time_s": t,
                         "marker_time_s": frame.time_s if frame is not None else t,

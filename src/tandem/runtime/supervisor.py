@@ -183,7 +183,7 @@ class Supervisor:
         self._lost_why: str | None = None  # what started the loss (None: the marker out of sight)
         self._hold_since: float | None = None
         self._agreement_checked = self.settings.start_tip_agreement_m is None
-        self._offset_mean: FloatArray | None = None  # tracked less model tip, running mean
+        self._offset_mean: list[float] | None = None  # tracked less model tip, running mean
         self._frame_doubt: str | None = None  # why the last frame's marker is not believed
 
     # -- inputs ---------------------------------------------------------------------------------
@@ -253,23 +253,37 @@ class Supervisor:
             )
         return Verdict(Supervision.HOLD, "tip marker not visible" if doubt is None else doubt)
 
+    @property
+    def marker_believed(self) -> bool:
+        """False while the newest frame's tip marker is not believed (it jumped).
+
+        The runner then gives the controller no marker.
+        """
+        return self._frame_doubt is None
+
     def _judge_jump(self, q: FloatArray, marker_base: FloatArray, limit: float) -> str | None:
         """Why a new frame's tracked tip is not believed (None: it is); updates the mean."""
-        offset = marker_base - self.kinematics.state(q).p_tip
-        if not np.all(np.isfinite(offset)):
+        # Plain floats: a handful of numpy calls on 3-vectors cost five times as much.
+        try:
+            tip = self.kinematics.state(q).p_tip.tolist()
+        except InvalidInputError:
+            return None  # a reading outside the model: the controller holds and names it
+        offset = [m - t for m, t in zip(marker_base.tolist(), tip, strict=True)]
+        if not all(map(math.isfinite, offset)):
             return None  # (a pose the tracker marks visible but gives no position: not judged)
         mean = self._offset_mean
         if mean is None:
             self._offset_mean = offset
             return None
-        jump = float(np.linalg.norm(offset - mean))
+        jump = math.dist(offset, mean)
         if jump > limit:
             return (
                 f"the tracked tip jumped {jump * 1e3:.2f} mm away from the model's tip, beyond "
                 f"their usual offset (at most {limit * 1e3:g} mm, supervisor.tip_jump_mm): a "
                 "reflection, a swapped tool or a bumped reference body?"
             )
-        mean += _OFFSET_MEAN_GAIN * (offset - mean)
+        for k in range(3):
+            mean[k] += _OFFSET_MEAN_GAIN * (offset[k] - mean[k])
         return None
 
     def _implausible(self, j: int, jump: float) -> str:

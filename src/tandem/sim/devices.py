@@ -301,7 +301,7 @@ class SimulatedTracker(_Faultable):
         self._next_time = 0.0
         self._lost_until = -1.0
         self._blocked: tuple[float, float] | None = None
-        self._shift: tuple[float, FloatArray] | None = None
+        self._shift: tuple[float, float, FloatArray] | None = None  # start, end, offset
         self._frozen = False
         self._pose_kernel = None
         if NUMBA_AVAILABLE:
@@ -332,12 +332,16 @@ class SimulatedTracker(_Faultable):
         """The marker is out of sight for frames captured in ``[start_s, start_s + duration_s)``."""
         self._blocked = (start_s, start_s + duration_s)
 
-    def shift(self, start_s: float, offset_ref_m: FloatArray) -> None:
+    def shift(
+        self, start_s: float, offset_ref_m: FloatArray, duration_s: float | None = None
+    ) -> None:
         """Frames captured from ``start_s`` on report the marker ``offset_ref_m`` (3,) off [m].
 
-        In the tracker's reference frame: as when the reference body is bumped.
+        In the tracker's reference frame: as when the reference body is bumped (for good), or,
+        for ``duration_s``, a reflection.
         """
-        self._shift = (start_s, np.asarray(offset_ref_m, dtype=np.float64))
+        end = math.inf if duration_s is None else start_s + duration_s
+        self._shift = (start_s, end, np.asarray(offset_ref_m, dtype=np.float64))
 
     def observe(
         self, time_s: float, tip_base: FloatArray, R_base_cdmbase: FloatArray, R_cdm_tip: FloatArray
@@ -371,8 +375,8 @@ class SimulatedTracker(_Faultable):
                 T = _EYE4.copy()  # np.eye(4), then the pose
                 T[:3, :3] = self._R @ (R_bc @ R_ct)
                 T[:3, 3] = self._R @ tip + self._t + noise
-            if self._shift is not None and capture_s >= self._shift[0]:
-                T[:3, 3] += self._shift[1]
+            if self._shift is not None and self._shift[0] <= capture_s < self._shift[1]:
+                T[:3, 3] += self._shift[2]
             # ToolPose(T, rms) and TrackerFrame(...) without their per-field __init__ (a frame
             # per tracker period).
             tool = frozen_new(ToolPose, {"T_ref_tool": T, "quality": p.noise_rms_m})

@@ -1,7 +1,7 @@
 """Faults the simulated devices can be told to show, at times from the start of a run [s].
 
-Each is ``None`` (off) by default. They are set from the ``[faults]`` table of a run
-configuration (and so with ``--set faults.KEY=VALUE``):
+They are set from the ``[faults]`` table of a run configuration (and so with ``--set
+faults.KEY=VALUE``):
 
 * ``tracker_freeze_at_s``: from then on the tracker keeps delivering its last frame (same frame
   number, same capture time): data arrive but are no longer new.
@@ -11,9 +11,12 @@ configuration (and so with ``--set faults.KEY=VALUE``):
   the arm, a drive fault of the cable motor) on every call from then on.
 * ``deadline_overrun_at_s``: the first tick at or after that time takes 1.5 control periods.
 * ``encoder_glitch_at_s``: one arm reading at or after that time has joint 3 off by 0.5 rad.
-* ``tracker_jump_at_s`` with ``tracker_jump_m``: every frame captured from then on has the tip
-  marker that far off along the tracker reference's x axis, as when the reference body is
-  bumped (the model and the tracker no longer agree).
+* ``tracker_jump_at_s`` with ``tracker_jump_m`` (``faults.tracker_jump_mm``): every frame
+  captured from then on has the tip marker that far off along the tracker reference's x axis,
+  as when the reference body is bumped (the model and the tracker no longer agree); for
+  ``tracker_jump_s`` only, when set (a reflection).
+
+The times are ``None`` (off) by default.
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ class FaultSchedule:
     encoder_glitch_at_s: float | None = None
     tracker_jump_at_s: float | None = None
     tracker_jump_m: float = 0.01
+    tracker_jump_s: float | None = None
 
     def __post_init__(self) -> None:
         for f in fields(self):

@@ -176,7 +176,7 @@ class SimWorld:
         if due(f.cable_error_at_s, t) and self._start("cable"):
             self.cable.fail(DeviceFault.DRIVE_FAULT, "injected fault: drive fault")
         if due(f.tracker_jump_at_s, t) and self._start("jump"):
-            self.tracker.shift(t, np.array([f.tracker_jump_m, 0.0, 0.0]))
+            self.tracker.shift(t, np.array([f.tracker_jump_m, 0.0, 0.0]), f.tracker_jump_s)
         if not self._glitch_done and due(f.encoder_glitch_at_s, t):
             self._glitch_done = True
             offset = np.zeros(6)
