@@ -404,6 +404,19 @@ def test_a_separate_piece_wound_inward_is_turned_outward(tmp_path):
     assert mesh.volume_m3 == pytest.approx((a.volume - b.volume) * 1e-9, rel=1e-9)  # b: < 0
 
 
+def test_specks_of_bone_inside_a_large_cavity_are_islands_not_flat_pieces(tmp_path):
+    """0.4 mm specks in a 40 mm cavity: each piece is judged flat against its own size.
+
+    Against the whole mesh's, a speck's 0.03 mm³ was "a degenerate (flat) surface" and refused.
+    """
+    specks = [sphere_mm(0.2, (x, 0.3 * x + 0.1, 0.2), subdivisions=1) for x in (-6.0, 0.0, 6.0)]
+    path = _pieces(tmp_path, sphere_mm(20.0, subdivisions=3), *specks)
+    with pytest.warns(LesionPiecesWarning, match=r"4 separate pieces \(1 cavity and 3 islands"):
+        mesh = LesionMesh.load(path)
+    assert list(mesh.pieces.depth) == [0, 1, 1, 1]
+    assert not mesh.contains(np.array([[0.0, 0.1, 0.2]]) * 1e-3)[0]  # inside a speck: bone
+
+
 def _poked(tmp_path):
     """One vertex of a sphere pushed out through the far side: the surface crosses itself."""
     s = sphere_mm(10.0, subdivisions=3)

@@ -11,8 +11,9 @@ the median time of one call [µs] (the median over ``R`` runs of the median over
 * :meth:`LesionFixture.rows` with and without a step bound, :meth:`~LesionFixture.sample_points`
   and :meth:`~LesionFixture.margin` (what the supervisor asks twice per tick);
 
-with the time the first query took in this process (numba's import, the kernels loaded from its
-disk cache or compiled, the mesh's hierarchy built) and the host's load. Targets (the lesion
+with the time the surface's construction and first query took in this process (numba's import,
+the kernels loaded from its disk cache or compiled, the mesh's checks and hierarchy) and the
+host's load. Targets (the lesion
 speed-up): ``closest`` of up to 16 points ≤ 30 µs, ``rows`` ≤ 40 µs at the median.
 """
 
@@ -56,12 +57,12 @@ def run(seed: int = 0, subdivisions: int = 4, repeats: int = 5) -> dict[str, Any
     """Time the queries (module docstring) and return the figures."""
     scene = default_scene()
     kin = scene.kinematics()
-    mesh = synthetic_lesion(seed, subdivisions=subdivisions)
-    fixture = LesionFixture(mesh, scene.T_base_cup, cdm=kin.cdm)
     q = np.array(scene.q_home, dtype=np.float64)
     q[N_Q - 1] = 0.002
     state = kin.state(q)
     t0 = time.perf_counter()
+    mesh = synthetic_lesion(seed, subdivisions=subdivisions)  # its checks compile or load too
+    fixture = LesionFixture(mesh, scene.T_base_cup, cdm=kin.cdm)
     mesh.closest(np.zeros(3))
     fixture.rows(FixtureContext(state, 0.008, np.zeros(N_Q)))
     first_s = time.perf_counter() - t0

@@ -142,15 +142,6 @@ OptionItem = tuple[str, str]
 
 #: What ``tandem run`` does not read (``--set`` of it would have no effect).
 RUN_UNUSED = {"teleop": "tandem run follows a path (tandem teleop reads it)"}
-#: What ``tandem teleop`` does not read: path following's keys.
-_NO_PATH = "there is no path in teleoperation (the operator gives the goal"
-TELEOP_UNUSED = {
-    "run.path": f"{_NO_PATH})",
-    "controller.tip_speed_mm_s": f"{_NO_PATH}; teleop.max_speed_mm_s caps its speed)",
-    "controller.tracking": f"{_NO_PATH})",
-    "controller.waypoint_tolerance_mm": f"{_NO_PATH})",
-    "run.time_limit_s": "teleop.time_limit_s (--time-limit-s) limits a teleoperation",
-}
 #: Configuration tables a simulated experiment (``experiment``, ``compare``) does not read.
 EXPERIMENT_UNUSED = {
     "igtl": "experiments do not stream to 3D Slicer (tandem run and teleop do)",

@@ -12,7 +12,6 @@ from rich.markup import escape as rich_escape
 from rich.table import Table
 
 from tandem.cli.common import (
-    TELEOP_UNUSED,
     add_igtl_options,
     add_json_option,
     add_run_options,
@@ -27,6 +26,7 @@ from tandem.cli.common import (
     run_overrides,
     view_address,
 )
+from tandem.config.model import TELEOP_UNUSED_KEYS
 from tandem.errors import TandemError
 
 
@@ -113,7 +113,7 @@ def run_teleop_command(args: argparse.Namespace, console: Console) -> int:
     from tandem.teleop.session import TeleopSession, input_settings
 
     # A configuration's own path-following keys (for tandem run) are warned about, as is.
-    refuse_unused_sets(args.set, TELEOP_UNUSED)
+    refuse_unused_sets(args.set, TELEOP_UNUSED_KEYS)
     cfg = load_config(args.config, _overrides(args))
     refuse_host_without_port(args, cfg)
     kind, script = parse_input_spec(args.input)

@@ -278,6 +278,18 @@ class IGTLSection(Section):
     rate_hz: float | None = Field(None, gt=0)
 
 
+#: Keys that teleoperation does not read, and why: ``tandem teleop`` refuses them with --set and
+#: warns about them from a configuration file (shared with ``tandem run``).
+_NO_PATH = "there is no path (the operator gives the goal"
+TELEOP_UNUSED_KEYS = {
+    "run.path": f"{_NO_PATH})",
+    "controller.tip_speed_mm_s": f"{_NO_PATH}; teleop.max_speed_mm_s caps its speed)",
+    "controller.tracking": f"{_NO_PATH})",
+    "controller.waypoint_tolerance_mm": f"{_NO_PATH})",
+    "run.time_limit_s": "teleop.time_limit_s (--time-limit-s) limits a teleoperation",
+}
+
+
 class TeleopSection(Section):
     """The surgeon's mode (``tandem teleop``)."""
 

@@ -135,13 +135,23 @@ def json_text(data: Any, indent: int | None = 2) -> str:
 
 
 def _file_mode() -> int:
-    """The mode ``open()`` gives a new file: 0666 less the process's umask."""
-    umask = os.umask(0)
-    os.umask(umask)
+    """The mode ``open()`` gives a new file: 0666 less the process's umask.
+
+    Linux says the umask in /proc; elsewhere it is read by setting it (for an instant, at
+    import: a thread creating a file then would get mode 0666).
+    """
+    try:
+        status = Path("/proc/self/status").read_text()
+        umask = next(
+            int(line.split()[1], 8) for line in status.splitlines() if line.startswith("Umask:")
+        )
+    except (OSError, StopIteration, ValueError, IndexError):
+        umask = os.umask(0)
+        os.umask(umask)
     return 0o666 & ~umask
 
 
-_FILE_MODE = _file_mode()  # read once, at import: os.umask cannot be read without setting it
+_FILE_MODE = _file_mode()
 
 
 def write_json_atomic(path: Path, data: Any) -> None:

@@ -82,8 +82,10 @@ class SupervisorSettings:
             model error, which change slowly) [m]; farther, the frame is not believed: the
             robot holds as if the marker were out of sight (and the run stops after
             ``tracker_loss_stop_s``). A reflection, a swapped tool or a bumped reference body
-            moves the marker so. None: not checked. 5 mm: more than 14 times the Polaris's
-            noise (0.25-0.35 mm RMS).
+            moves the marker so. The mean starts at the first frame seen (which
+            ``start_tip_agreement_m`` checks against the model); a marker the supervisor does
+            not believe reaches the controller as out of sight. None: not checked. 5 mm: more
+            than 14 times the Polaris's noise (0.25-0.35 mm RMS).
 
     """
 

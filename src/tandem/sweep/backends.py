@@ -275,10 +275,15 @@ def check_reachable(address: str) -> None:
     try:
         socket.create_connection((host.strip("[]"), int(port)), timeout=_CONNECT_TIMEOUT_S).close()
     except OSError as exc:
+        start = (
+            "ray start --head: its client server listens on port 10001"
+            if address.startswith("ray://")
+            else f"ray start --head --port {port}"
+        )
         raise BackendUnavailableError(
             f"cannot connect to the Ray cluster at {address}: nothing answers at {host}:{port} "
-            f"({exc.strerror or exc}); start the cluster's head first (ray start --head "
-            f"--port {port}), or leave out --address for a local Ray"
+            f"({exc.strerror or exc}); start the cluster's head first ({start}), or leave out "
+            "--address for a local Ray"
         ) from None
 
 

@@ -78,26 +78,22 @@ class IgnoredSettingWarning(UserWarning):
 
 
 def _warn_path_following_keys(cfg: RunConfig) -> None:
-    """Path following's keys do nothing here: say so rather than ignore them silently."""
-    from tandem.config.model import ControllerSection
+    """Path following's keys do nothing here: say so rather than ignore them silently.
 
-    default = ControllerSection()
-    c = cfg.controller
-    for key in ("tip_speed_mm_s", "tracking", "waypoint_tolerance_mm"):
-        if getattr(c, key) != getattr(default, key):
+    (A configuration's own ``run.path`` is for ``tandem run``: not a word about it.)
+    """
+    from tandem.config.model import TELEOP_UNUSED_KEYS, RunConfig
+
+    default = RunConfig()
+    for key, why in TELEOP_UNUSED_KEYS.items():
+        table, name = key.split(".")
+        value = getattr(getattr(cfg, table), name)
+        if key != "run.path" and value != getattr(getattr(default, table), name):
             warnings.warn(
-                f"controller.{key} = {getattr(c, key)!r} has no effect in teleoperation (there "
-                "is no path; the operator's speed is capped by teleop.max_speed_mm_s)",
+                f"{key} = {value!r} has no effect in teleoperation: {why}",
                 IgnoredSettingWarning,
                 stacklevel=3,
             )
-    if cfg.run.time_limit_s is not None:
-        warnings.warn(
-            f"run.time_limit_s = {cfg.run.time_limit_s:g} has no effect in teleoperation: "
-            "teleop.time_limit_s (--time-limit-s) limits it",
-            IgnoredSettingWarning,
-            stacklevel=3,
-        )
 
 
 class ClampedScriptWarning(UserWarning):
