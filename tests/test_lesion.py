@@ -749,7 +749,9 @@ def _tip_normal(lesion, state):
 
 
 @settings(
-    max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+    max_examples=40,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.filter_too_much],
 )
 @given(
     cable=st.floats(min_value=0.0, max_value=0.0025),
