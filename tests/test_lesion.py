@@ -489,8 +489,8 @@ def test_two_spheres_are_separate_nested_or_refused_as_their_geometry_says(
     # The faceted spheres lie between r cos(θ) and r (θ: the widest face's half-angle, < 0.1 rad).
     inner = 0.99
     apart = distance > (r1 + r2) * 1.001
-    nested = distance < abs(r1 - r2) * inner - 1e-3
-    meeting = abs(r1 - r2) * 1.001 < distance < (r1 + r2) * inner
+    nested = distance < max(r1, r2) * inner - min(r1, r2) - 1e-3
+    meeting = abs(r1 - r2) * 1.001 + 0.05 < distance < (r1 + r2) * inner  # (not coincident)
     assume(apart or nested or meeting)
     path = _pieces(tmp_path, sphere_mm(r1, subdivisions=3), sphere_mm(r2, centre, subdivisions=3))
     if meeting:
