@@ -434,10 +434,16 @@ def test_check_flags_a_tracked_tip_far_from_the_model_tip():
         ('devices.tracker.tool_names=["reference"]', "devices.tracker.tool_names = ['reference']"),
         ("run.rate_hz=250", "run.rate_hz = 250 is above the CB3 controller's 125 Hz"),
         ('devices.tracker.romfiles=["nowhere/a.rom", "nowhere/b.rom"]', "romfiles[0]"),
+        (  # 1000 rpm through 24:1 at 1 mm a turn: 0.694 mm/s of the 1 mm/s the controller plans
+            "devices.cable.profile_velocity_rpm=1000",
+            "moves the cable at 0.694 mm/s (through gear_ratio = 24 at cable_mm_per_rev = 1), "
+            "slower than fixtures.cable_speed_mm_s = 1 that the controller plans with: the drive "
+            "would lag every cable step; raise the profile velocity to at least 1440 rpm",
+        ),
     ],
 )
 def test_every_device_setting_is_checked_before_any_device_connects(monkeypatch, override, words):
-    """A wrong tracker or rate setting is named before the arm is even tried (no connection)."""
+    """A wrong device or rate setting is named before the arm is even tried (no connection)."""
     from tandem import session as session_module
     from tandem.hardware import ur
 
