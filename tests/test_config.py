@@ -952,3 +952,16 @@ def test_a_run_log_on_real_devices_counts_time_from_the_start(on_devices, monkey
     assert table["time_s"].iloc[0] == pytest.approx(0.008, abs=1e-9)
     assert np.diff(table["time_s"]).min() > 0.0
     assert table["time_s"].iloc[-1] == pytest.approx(summary["duration_s"], abs=0.01)
+
+
+def test_a_number_beyond_a_float_s_range_is_shown_as_written(tmp_path):
+    """1e400 reads as inf: the refusal said "controller.kp = inf", which nobody wrote."""
+    with pytest.raises(ConfigError, match=r"controller\.kp = 1e400 \(beyond a float's range"):
+        load_config(None, ["controller.kp=1e400"])
+    f = tmp_path / "big.toml"
+    f.write_text("[controller]\nkp = -1e999\n")
+    with pytest.raises(ConfigError, match=r"controller\.kp = -1e999 \(beyond a float's range"):
+        load_config(f)
+    with pytest.raises(ConfigError, match=r"controller\.kp = inf: "):  # written as inf: as is
+        load_config(None, ["controller.kp=inf"])
+    assert load_config(None, ["controller.kp=0.7"]).controller.kp == 0.7

@@ -105,6 +105,25 @@ def format_validation_error(exc: ValidationError, source: str) -> str:
     return f"{source}: " + "; ".join(lines)
 
 
+class _Overflow(float):
+    """A TOML number beyond a float's range (``1e400``): inf, shown as written."""
+
+    text = ""
+
+    def __repr__(self) -> str:
+        return f"{self.text} (beyond a float's range: read as {float(self)!r})"
+
+
+def _toml_float(text: str) -> float:
+    """TOML's float, remembering the text of one that overflows to inf."""
+    value = float(text)
+    if math.isinf(value) and "inf" not in text.lower():
+        big = _Overflow(value)
+        big.text = text
+        return big
+    return value
+
+
 def parse_override(item: str) -> tuple[list[str], Any]:
     """``"a.b=value"`` → (["a", "b"], value); the value is read as TOML (else as a string).
 
@@ -118,7 +137,7 @@ def parse_override(item: str) -> tuple[list[str], Any]:
     if not all(keys):
         raise ConfigError(f"--set key {key!r} is not a dotted key such as controller.kp")
     try:
-        value = tomllib.loads(f"v = {text.strip()}")["v"]
+        value = tomllib.loads(f"v = {text.strip()}", parse_float=_toml_float)["v"]
     except tomllib.TOMLDecodeError:
         value = _loose_scalar(text.strip())
     return keys, value
@@ -200,7 +219,7 @@ def read_toml(path: str | Path) -> dict[str, Any]:
     except OSError as exc:
         raise ConfigError(f"cannot read config {p}: {exc.strerror}") from None
     try:
-        return tomllib.loads(data.decode("utf-8-sig"))
+        return tomllib.loads(data.decode("utf-8-sig"), parse_float=_toml_float)
     except UnicodeDecodeError:
         raise ConfigError(f"config {p} is not UTF-8 text") from None
     except tomllib.TOMLDecodeError as exc:
