@@ -255,7 +255,8 @@ class Session:
     def _device_traffic(self) -> tuple[str, str, str | None]:
         """Real devices: one tick's traffic with them against the period.
 
-        Returns a table row's result and detail, and why it is too slow (None: it is not). Measured over holding ticks (:meth:`~tandem.runtime.runner.Runner.time_devices`); more
+        Returns a table row's result and detail, and why it is too slow (None: it is not).
+        Measured over holding ticks (:meth:`~tandem.runtime.runner.Runner.time_devices`); more
         than :data:`DEVICE_SHARE` of the period leaves the loop too little to meet its deadline.
         """
         rate = self.cfg.run.rate_hz
@@ -636,15 +637,19 @@ def open_devices(cfg: RunConfig) -> Devices:
             * cable_cfg.cable_mm_per_rev
         )
         if drive_mm_s < cfg.fixtures.cable_speed_mm_s:
+            needed_rpm = math.ceil(
+                cfg.fixtures.cable_speed_mm_s
+                * 60.0
+                * cable_cfg.gear_ratio
+                / cable_cfg.cable_mm_per_rev
+            )
             raise InvalidInputError(
                 f"devices.cable.profile_velocity_rpm = {cable_cfg.profile_velocity_rpm} moves the "
                 f"cable at {drive_mm_s:.3g} mm/s (through gear_ratio = {cable_cfg.gear_ratio:g} "
                 f"at cable_mm_per_rev = {cable_cfg.cable_mm_per_rev:g}), slower than "
                 f"fixtures.cable_speed_mm_s = {cfg.fixtures.cable_speed_mm_s:g} that the "
                 "controller plans with: the drive would lag every cable step; raise the profile "
-                f"velocity to at least "
-                f"{math.ceil(cfg.fixtures.cable_speed_mm_s * 60.0 * cable_cfg.gear_ratio / cable_cfg.cable_mm_per_rev)}"
-                " rpm or lower fixtures.cable_speed_mm_s"
+                f"velocity to at least {needed_rpm} rpm or lower fixtures.cable_speed_mm_s"
             )
         key = "devices.tracker"
         tracker_cfg = d.tracker

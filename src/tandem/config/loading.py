@@ -296,7 +296,7 @@ def files_read(config: RunConfig) -> dict[str, str]:
 
 
 def override_without_effect(items: Sequence[str], unused: Mapping[str, str]) -> str | None:
-    """Why the first ``--set`` item of a key or table in ``unused`` (→ why) has no effect, or None."""
+    """Why the first ``--set`` item of a key or table in ``unused`` (→ why) does nothing, or None."""
     for item in items:
         key = item.split("=", 1)[0].strip()
         for name in (key, key.split(".", 1)[0]):
