@@ -3,11 +3,18 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+import types
 
 import pytest
 from rich.console import Console
 
+import tandem
+import tandem.cli.main as cli_main
 from tandem import __version__
+from tandem.cli import launch
+from tandem.cli.launch import EXIT_INTERRUPTED
 from tandem.cli.main import main
 from tandem.kinematics import default_cdm
 from tandem.sim.paths import paper_path, save_path_csv
@@ -24,6 +31,45 @@ def test_version(capsys):
         main(["--version"])
     assert e.value.code == 0
     assert __version__ in capsys.readouterr().out
+
+
+def test_import_tandem_loads_nothing_heavy():
+    """``import tandem`` imports no numpy (its names load on use), so the launcher guards early."""
+    code = (
+        "import sys, tandem; heavy = sorted(m for m in ('numpy', 'numba', 'tandem.kinematics') "
+        "if m in sys.modules); print(heavy); print(tandem.UR5.__name__)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split("\n")[:2] == ["[]", "UR5"]
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        tandem.nope  # noqa: B018
+
+
+def test_ctrl_c_while_the_command_line_loads_exits_130_without_a_traceback(monkeypatch, capsys):
+    """An interrupt during the launcher's import of the commands, or while the parser is built."""
+
+    class Loading(types.ModuleType):
+        def __getattr__(self, name):
+            raise KeyboardInterrupt
+
+    monkeypatch.setitem(sys.modules, "tandem.cli.main", Loading("tandem.cli.main"))
+    assert launch.main() == EXIT_INTERRUPTED
+    monkeypatch.undo()
+
+    def parser():
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli_main, "_parser", parser)
+    assert main(["--version"]) == EXIT_INTERRUPTED
+    err = capsys.readouterr().err
+    assert err == "interrupted\ninterrupted\n"
+
+
+def test_python_m_tandem_is_the_command():
+    out = subprocess.run(
+        [sys.executable, "-m", "tandem", "--version"], capture_output=True, text=True, check=True
+    )
+    assert out.stdout.strip() == f"tandem {__version__}"
 
 
 def test_experiment_on_a_csv_path_writes_json(tmp_path):

@@ -5,24 +5,71 @@ Quick use::
     import tandem
     arm = tandem.UR5()
     T_base_flange = arm.forward([0, -1.57, 1.57, -1.57, -1.57, 0])
+
+The names below are imported on first use (PEP 562), so that ``import tandem`` alone costs
+nothing: the ``tandem`` command's launcher (:mod:`tandem.cli.launch`) can then catch a Ctrl-C
+from the very start.
 """
 
-from tandem.errors import InvalidInputError, TandemError, UnknownNameError
-from tandem.kinematics import (
-    UR5,
-    UR5E,
-    UR10,
-    ArmModel,
-    CDMForm,
-    CDMModel,
-    CDMParameters,
-    CoupledKinematics,
-    CoupledState,
-    arm_model,
-    default_cdm,
-)
+from __future__ import annotations
+
+from importlib import import_module
+
+TYPE_CHECKING = False  # typing.TYPE_CHECKING, without importing typing (10 ms)
+if TYPE_CHECKING:
+    from tandem.errors import InvalidInputError, TandemError, UnknownNameError
+    from tandem.kinematics import (
+        UR5,
+        UR5E,
+        UR10,
+        ArmModel,
+        CDMForm,
+        CDMModel,
+        CDMParameters,
+        CoupledKinematics,
+        CoupledState,
+        arm_model,
+        default_cdm,
+    )
 
 __version__ = "0.1.0"
+
+#: Each public name, by the module that defines it.
+_HOMES = {
+    "InvalidInputError": "tandem.errors",
+    "TandemError": "tandem.errors",
+    "UnknownNameError": "tandem.errors",
+    **dict.fromkeys(
+        (
+            "UR5",
+            "UR5E",
+            "UR10",
+            "ArmModel",
+            "CDMForm",
+            "CDMModel",
+            "CDMParameters",
+            "CoupledKinematics",
+            "CoupledState",
+            "arm_model",
+            "default_cdm",
+        ),
+        "tandem.kinematics",
+    ),
+}
+
+
+def __getattr__(name: str) -> object:
+    home = _HOMES.get(name)
+    if home is None:
+        raise AttributeError(f"module 'tandem' has no attribute {name!r}")
+    value = getattr(import_module(home), name)
+    globals()[name] = value  # found once
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_HOMES])
+
 
 __all__ = [
     "UR5",

@@ -32,13 +32,11 @@ from tandem.cli.common import (
     set_keys,
     view_address,
 )
+from tandem.cli.launch import EXIT_INTERRUPTED
 from tandem.errors import InvalidInputError
 from tandem.runtime import signals
 from tandem.runtime.events import LoopTiming, Observer
 from tandem.sim.experiment import TrialResult
-
-#: Exit status when a run was interrupted by SIGINT/SIGTERM (128 + SIGINT, as shells do).
-EXIT_INTERRUPTED = 130
 
 
 def add_parser(sub: Any) -> None:

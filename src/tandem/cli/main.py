@@ -15,10 +15,10 @@ from rich.markup import escape
 
 from tandem import __version__
 from tandem.cli.common import forget_output_dirs, remove_unused_output_dirs, warnings_shown
+from tandem.cli.launch import EXIT_INTERRUPTED
 from tandem.errors import TandemError
 
 EXIT_BAD_INPUT = 2
-EXIT_INTERRUPTED = 130
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -98,7 +98,11 @@ def _dispatch(args: argparse.Namespace, console: Console) -> int:
 
 def main(argv: Sequence[str] | None = None, console: Console | None = None) -> int:
     """Entry point; returns the exit status."""
-    parser = _parser()
+    try:
+        parser = _parser()  # imports every command's module: a Ctrl-C may come meanwhile
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_usage(sys.stderr)

@@ -19,11 +19,11 @@ from rich.progress import (
 )
 from rich.table import Table
 
+from tandem.cli.launch import EXIT_INTERRUPTED
+
 if TYPE_CHECKING:
     from tandem.sweep import Sweep, SweepOutcome
 
-#: Exit status when SIGINT/SIGTERM stopped the sweep (finished trials kept).
-EXIT_INTERRUPTED = 130
 #: Problem lines printed in full (the rest are counted; the report lists every one).
 _SHOWN_PROBLEMS = 20
 
