@@ -34,32 +34,9 @@ if TYPE_CHECKING:
 
 __version__ = "0.1.0"
 
-#: Each public name, by the module that defines it.
-_HOMES = {
-    "InvalidInputError": "tandem.errors",
-    "TandemError": "tandem.errors",
-    "UnknownNameError": "tandem.errors",
-    **dict.fromkeys(
-        (
-            "UR5",
-            "UR5E",
-            "UR10",
-            "ArmModel",
-            "CDMForm",
-            "CDMModel",
-            "CDMParameters",
-            "CoupledKinematics",
-            "CoupledState",
-            "arm_model",
-            "default_cdm",
-        ),
-        "tandem.kinematics",
-    ),
-}
-
 
 def __getattr__(name: str) -> object:
-    home = _HOMES.get(name)
+    home = _HOMES.get(name)  # (defined below, with __all__)
     if home is None:
         raise AttributeError(f"module 'tandem' has no attribute {name!r}")
     value = getattr(import_module(home), name)
@@ -88,3 +65,10 @@ __all__ = [
     "arm_model",
     "default_cdm",
 ]
+
+#: Each public name, by the module that defines it (the errors in tandem.errors).
+_HOMES = {
+    name: "tandem.errors" if name.endswith("Error") else "tandem.kinematics"
+    for name in __all__
+    if name != "__version__"
+}
