@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import signal
@@ -236,6 +237,43 @@ def test_after_a_device_error_the_failed_device_gets_no_command_and_the_others_s
     for _ in range(5):  # the simulated arm comes to rest once stopped
         world.begin()
     assert world.arm.qd == pytest.approx(np.zeros(6), abs=1e-9)
+
+
+class _GlitchingCable(Recording):
+    """The cable proxy, whose ``at``-th reading is ``offset_m`` off (a glitch on the bus)."""
+
+    def __init__(self, device, calls: list, at: int, offset_m: float) -> None:
+        super().__init__(device, calls)
+        self._reads, self._at, self._offset = 0, at, offset_m
+
+    def read(self):
+        reading = self._device.read()
+        self._reads += 1
+        if self._reads == self._at:
+            reading = dataclasses.replace(reading, length_m=reading.length_m + self._offset)
+        self._calls.append((self.name, "read", (), False, reading))
+        return reading
+
+
+def test_an_implausible_reading_stops_without_a_new_set_point_from_it():
+    """The glitched length stops the run; no cable length is sent after it, only the halt."""
+    trial = build_trial(paper_path("paper2", default_cdm())[:8], seed=0)
+    world = trial.world
+    calls: list = []
+    arm, tracker = (Recording(d, calls) for d in (world.arm, world.tracker))
+    cable = _GlitchingCable(world.cable, calls, at=150, offset_m=3e-3)
+    trial.runner.devices = Devices(arm, cable, tracker, world)
+    outcome = trial.runner.run()
+    assert outcome.status is RunStatus.STOPPED
+    assert outcome.stop_reason.startswith("implausible cable reading")
+    reads = [i for i, c in enumerate(calls) if c[:2] == ("sim_cable", "read")]
+    glitch = reads[149]
+    assert any(c[1] == "command_length" for c in calls[:glitch])  # it was moving before
+    after = calls[glitch + 1 :]
+    assert [c[1] for c in after if c[0] == "sim_cable"] == ["stop", "stop"]  # held, then stopped
+    for c in after:
+        if c[1] == "command_velocity":
+            assert np.array_equal(c[2][0], np.zeros(6))
 
 
 class _FailingObserver:

@@ -265,7 +265,7 @@ class Runner:
                 if self.time_limit_s is not None and t - t0 > self.time_limit_s:
                     status = RunStatus.STOPPED
                     reason = f"time limit of {self.time_limit_s:g} s reached"
-                    self._hold_all(None, q_last if out_last is not None else None)
+                    self._hold_all(None)
                     self._closing_tick(ticks, t, q_last, out_last, goal, tracking, reason)
                     ticks += 1
                     break
@@ -320,7 +320,7 @@ class Runner:
                 sent = False
                 if verdict.action is Supervision.STOP:
                     status, reason = RunStatus.STOPPED, verdict.reason
-                    self._hold_all(None, q)
+                    self._hold_all(None)
                 else:
                     try:
                         if verdict.action is Supervision.RUN:
@@ -334,7 +334,7 @@ class Runner:
                         status, reason = RunStatus.STOPPED, f"device error: {exc}"
                         verdict = Verdict(Supervision.STOP, reason)
                         sent = False
-                        self._hold_all(exc.device, q)
+                        self._hold_all(exc.device)
                 c8 = clock()
                 devices_s += c8 - c7
                 event = _tick_event(ticks, t, q, frame, marker, out, verdict, sent)
@@ -355,7 +355,7 @@ class Runner:
                 supervisor_s += clock() - c10
                 if deadline.action is Supervision.STOP:
                     status, reason = RunStatus.STOPPED, deadline.reason
-                    self._hold_all(None, q)
+                    self._hold_all(None)
                     self._closing_tick(ticks, t + work_s, q, out, goal, tracking, reason)
                     ticks += 1
                     break
@@ -422,13 +422,16 @@ class Runner:
         self._marker_frame, self._marker = frame, marker
         return marker
 
-    def _hold_all(self, failed: str | None, q: FloatArray | None = None) -> None:
-        """Best-effort hold on every device that has not failed (before stopping them)."""
+    def _hold_all(self, failed: str | None) -> None:
+        """Best-effort hold on every device that has not failed (before stopping them).
+
+        The arm gets zero velocity; the cable is halted where it is (its ``stop``), never sent a
+        new length: this tick's reading may be the implausible one that stops the run, and a
+        step already sent for this tick must not be taken back by a set-point nobody checked.
+        """
         dev = self.devices
         _quietly(lambda: dev.arm.command_velocity(np.zeros(6)), dev.arm.name != failed)
-        if q is not None:
-            length = float(q[6])
-            _quietly(lambda: dev.cable.command_length(length), dev.cable.name != failed)
+        _quietly(dev.cable.stop, dev.cable.name != failed)
 
     def _stop_all(self) -> None:
         for device in self.devices.all():
