@@ -29,10 +29,13 @@ def setup() -> tuple[Scene, CoupledKinematics]:
     return scene, scene.kinematics()
 
 
-def make_supervisor(setup, **settings) -> Supervisor:
+def setup_fixtures(setup) -> list:
     scene, kin = setup
-    fixtures = paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis)
-    return Supervisor(kin, fixtures, DT, SupervisorSettings(**settings))
+    return paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis)
+
+
+def make_supervisor(setup, **settings) -> Supervisor:
+    return Supervisor(setup[1], setup_fixtures(setup), DT, SupervisorSettings(**settings))
 
 
 def inside(scene: Scene) -> np.ndarray:
@@ -169,6 +172,31 @@ def test_an_implausible_joint_jump_stops_naming_the_joint(setup):
     v = sup.check_inputs(2 * DT, jumped, None)
     assert v.action is Supervision.STOP
     assert "implausible joint reading: joint 3 moved 0.5 rad" in v.reason
+
+
+def test_a_joint_reading_faster_than_any_command_stops_even_below_the_rated_speed(setup):
+    """The bound is the joints' velocity limit (the fastest the controller moves them).
+
+    Bounded by the rated speed (3.14 rad/s, 38 mrad a period) a 36 mrad glitch on joint 3 passed,
+    and the controller planned and checked its step on a false state. A late reading may have
+    moved as much farther as it is late.
+    """
+    q = inside(setup[0])
+    limit = next(f for f in setup_fixtures(setup) if isinstance(f, JointVelocityLimits))
+    bound = 1.5 * float(limit.upper_speed[2]) * DT  # 3.8 mrad a period
+    sup = make_supervisor(setup)
+    assert sup.check_inputs(0.0, q, None).action is Supervision.RUN
+    moved = q + np.array([0, 0, 0.9 * bound, 0, 0, 0, 0])
+    assert sup.check_inputs(DT, moved, None).action is Supervision.RUN
+    late = moved + np.array([0, 0, 1.8 * bound, 0, 0, 0, 0])  # two periods later: plausible
+    assert sup.check_inputs(3 * DT, late, None).action is Supervision.RUN
+    v = sup.check_inputs(4 * DT, late + np.array([0, 0, 0.036, 0, 0, 0, 0]), None)
+    assert v.action is Supervision.STOP
+    assert "joint 3 moved 0.036 rad in one 8 ms period (at most 0.00377 rad" in v.reason
+    assert "supervisor.reading_speed_factor" in v.reason
+    rated = Supervisor(setup[1], [], DT)  # no velocity limits: the rated speed bounds it
+    rated.check_inputs(0.0, q, None)
+    assert rated.check_inputs(DT, q + [0, 0, 0.036, 0, 0, 0, 0], None).action is Supervision.RUN
 
 
 def test_an_implausible_cable_jump_stops_naming_the_cable(setup):

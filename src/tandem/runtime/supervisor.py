@@ -53,9 +53,12 @@ class SupervisorSettings:
         tracker_max_age_s: tracker data older than this stop the run (a frozen tracker).
         tracker_loss_stop_s: the tip marker may be out of sight this long (holding still).
         hold_stop_s: the controller may hold (infeasible, unsafe, invalid input) this long.
-        reading_speed_factor: a joint reading may move at most this times the joint's rated
-            speed over one period from the previous reading; the cable's at most this times
-            ``cable_speed_mps`` (or the velocity limits' cable speed, where faster).
+        reading_speed_factor: a joint reading may move at most this times the fastest the
+            controller may move the joint (its velocity limit fixture's speed, at most the rated
+            speed; the rated speed without one) over the time since the previous reading (at
+            least one period); the cable's at most this times ``cable_speed_mps`` (or the
+            velocity limits' cable speed, where faster), likewise. A glitch smaller than
+            the rated speed's would otherwise reach the controller as a true state.
         cable_speed_mps: the fastest the cable drive can move [m/s] (10 mm/s: the EPOS's highest
             profile velocity, 12,000 rpm through the 24:1 gear at 1 mm a turn, is 8.3 mm/s).
         step_resolution_m: a step whose tip, CDM base or flange moves farther than this [m] is
@@ -161,13 +164,20 @@ class Supervisor:
         self.fixtures = list(fixtures)
         self._check: StepCheck | None = None
         self._check_revision = -1
-        self._max_reading_step = (
-            kinematics.arm.limits.speed * self.period_s * self.settings.reading_speed_factor
-        )
+        velocity_limits = [f for f in self.fixtures if isinstance(f, JointVelocityLimits)]
+        arm_speed = np.asarray(kinematics.arm.limits.speed, dtype=np.float64)
+        if velocity_limits:  # the arm moves no faster than it is commanded
+            commanded_arm = np.max(
+                [
+                    np.maximum(-f.lower_speed[:N_ARM], f.upper_speed[:N_ARM])
+                    for f in velocity_limits
+                ],
+                axis=0,
+            )
+            arm_speed = np.minimum(arm_speed, commanded_arm)
+        self._max_reading_step = arm_speed * self.period_s * self.settings.reading_speed_factor
         commanded = [
-            max(-float(f.lower_speed[N_ARM]), float(f.upper_speed[N_ARM]))
-            for f in self.fixtures
-            if isinstance(f, JointVelocityLimits)
+            max(-float(f.lower_speed[N_ARM]), float(f.upper_speed[N_ARM])) for f in velocity_limits
         ]
         cable_speed = max([self.settings.cable_speed_mps, *commanded])
         self._max_cable_step = cable_speed * self.period_s * self.settings.reading_speed_factor
@@ -178,6 +188,7 @@ class Supervisor:
         # A command's motion with the servo lag: its arm part scaled by 1 - c.
         self._lag_scale = np.array([1.0 - self.settings.servo_lag] * 6 + [1.0])
         self._q_prev: list[float] | None = None  # the last reading, as plain floats
+        self._t_prev = math.nan  # its time [s]
         self._frame_seen: TrackerFrame | None = None  # the last frame, and its tip's visibility
         self._frame_visible = False
         self._changes_seen = -1
@@ -206,12 +217,15 @@ class Supervisor:
         if not all(map(math.isfinite, values)):
             return _stop(f"implausible reading: non-finite joint or cable value {values}")
         prev, self._q_prev = self._q_prev, values
+        t_prev, self._t_prev = self._t_prev, time_s
         if prev is not None:
+            periods = (time_s - t_prev) / self.period_s  # a late reading may have moved farther
+            scale = periods if periods > 1.0 else 1.0
             limit = self._max_reading_list
             for j in range(N_ARM + 1):
                 jump = abs(values[j] - prev[j])
-                if not jump <= limit[j]:
-                    return _stop(self._implausible(j, jump))
+                if not jump <= limit[j] * scale:
+                    return _stop(self._implausible(j, jump, scale))
         if frame is None:
             return RUN
         age = time_s - frame.time_s
@@ -288,16 +302,23 @@ class Supervisor:
             mean[k] += _OFFSET_MEAN_GAIN * (offset[k] - mean[k])
         return None
 
-    def _implausible(self, j: int, jump: float) -> str:
-        period = f"one {self.period_s * 1e3:.3g} ms period"
+    def _implausible(self, j: int, jump: float, periods: float) -> str:
+        since = (
+            f"one {self.period_s * 1e3:.3g} ms period"
+            if periods == 1.0
+            else f"{periods * self.period_s * 1e3:.4g} ms"
+        )
         if j == N_ARM:
             return (
-                f"implausible cable reading: it moved {jump * 1e3:.4g} mm in {period} (at most "
-                f"{self._max_cable_step * 1e3:.3g} mm is possible, supervisor.cable_speed_mm_s)"
+                f"implausible cable reading: it moved {jump * 1e3:.4g} mm in {since} (at most "
+                f"{self._max_cable_step * periods * 1e3:.3g} mm is possible, "
+                "supervisor.cable_speed_mm_s)"
             )
         return (
-            f"implausible joint reading: joint {j + 1} moved {jump:.4g} rad in {period} (at most "
-            f"{self._max_reading_step[j]:.3g} rad is possible)"
+            f"implausible joint reading: joint {j + 1} moved {jump:.4g} rad in {since} (at most "
+            f"{self._max_reading_step[j] * periods:.3g} rad is possible: "
+            f"{self.settings.reading_speed_factor:g} times its velocity limit, "
+            "supervisor.reading_speed_factor)"
         )
 
     def _check_agreement(self, q: FloatArray, marker_base: FloatArray) -> Verdict:
