@@ -630,6 +630,28 @@ def test_calibration_files_tighten_the_fixtures_as_the_simulated_calibration_doe
         assert calibration_from_files(cfg, load_cdm(cfg)).uncertainty is None
 
 
+@pytest.mark.parametrize(
+    ("which", "field", "n"),
+    [("he", "covariance_rad_m", 12), ("pv", "pivot_covariance_mm2", 3)],
+)
+def test_a_covariance_with_a_negative_variance_is_refused(tmp_path, which, field, n):
+    """-I was accepted: the margins clip variances at 0, so the fixtures were not tightened."""
+    from tandem.config.build import calibration_from_files, load_cdm
+
+    _, he, pv, files = _calibration_files(tmp_path)
+    f = {"he": he, "pv": pv}[which]
+    data = json.loads(f.read_text())
+    good = np.array(data[field])
+    data[field] = (-np.eye(n)).tolist()
+    f.write_text(json.dumps(data))
+    cfg = load_config(SIM_TOML, [*files, "calibration.entry_axis_ref=[0.0, 0.0, 1.0]"])
+    with pytest.raises(InvalidInputError, match=f"{field} must be positive semi-definite.*-1"):
+        calibration_from_files(cfg, load_cdm(cfg))
+    data[field] = (good + 0.0).tolist()  # the file's own covariance (rounded) still loads
+    f.write_text(json.dumps(data))
+    assert calibration_from_files(cfg, load_cdm(cfg)).uncertainty is not None
+
+
 def test_experiment_honours_the_time_limit_and_counts_the_time_it_simulated(tmp_path, short_path):
     """run.time_limit_s = 1: the experiment stops there (it once ran on), exit 1.
 

@@ -340,4 +340,12 @@ def _covariance(
         raise InvalidInputError(f"{key}: {field} must be a {n}x{n} matrix of numbers") from None
     if C.shape != (n, n) or not np.all(np.isfinite(C)) or not np.allclose(C, C.T, atol=1e-18):
         raise InvalidInputError(f"{key}: {field} must be a finite, symmetric {n}x{n} matrix")
+    eig = np.linalg.eigvalsh(C)
+    if eig[0] < -1e-9 * max(float(np.abs(eig).max()), 1e-300):
+        # A negative variance would loosen nothing: the margins take max(variance, 0), so the
+        # fixtures would silently not be tightened along it.
+        raise InvalidInputError(
+            f"{key}: {field} must be positive semi-definite (a covariance has no negative "
+            f"variance); its smallest eigenvalue is {eig[0] / to_si:.4g} in the file's units"
+        )
     return C
