@@ -150,3 +150,30 @@ def test_bernstein_fit_recovers_a_polynomial():
     assert fit_bernstein_weights(l, y, degree=4, cable_norm_m=0.01) == pytest.approx(w, abs=1e-12)
     pinned = fit_bernstein_weights(l, y, degree=4, cable_norm_m=0.01, value_at_zero=0.0)
     assert pinned == pytest.approx(w, abs=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("field", "scale", "words"),
+    [
+        ("length_m", 1e3, "length_m must be at most 0.5 m"),
+        ("outer_diameter_m", 1e3, "outer_diameter_m must be at most 0.5 m"),
+        ("cable_max_m", 1e3, "cable_max_m must be at most 0.1 m"),
+        ("cable_norm_m", 1e3, "cable_norm_m must be at most 0.1 m"),
+        ("x_coeffs", 1e3, r"x_coeffs/z_coeffs must be at most 0.175 m \(5 x length_m\)"),
+        ("z_coeffs", 1e3, r"x_coeffs/z_coeffs must be at most"),
+    ],
+)
+def test_a_parameter_in_millimetres_is_refused_naming_it(field, scale, words):
+    """A file's 35.0 for a 35 mm CDM, or 5.0 for a 5 mm cable, ran (a 1 m cable joint limit)."""
+    params = default_cdm().params
+    value = getattr(params, field)
+    wrong = np.asarray(value) * scale if isinstance(value, np.ndarray) else value * scale
+    with pytest.raises(InvalidInputError, match=words + r".*millimetres where metres"):
+        dataclasses.replace(params, **{field: wrong})
+
+
+def test_every_shipped_and_fitted_cdm_is_plausible():
+    """The bounds leave the default and a fitted stand-in alone (a 35 mm CDM, 0-18 mm cable)."""
+    params = default_cdm().params
+    assert params.length_m < 0.5 and params.cable_max_m < 0.1
+    dataclasses.replace(params, length_m=0.3, cable_max_m=0.05)  # a long CDM: accepted

@@ -80,6 +80,23 @@ def bernstein_basis(s: float, degree: int) -> FloatArray:
     return np.asarray(binom * s**k * (1.0 - s) ** rest, dtype=np.float64)
 
 
+#: The longest plausible CDM (and outer diameter) [m]: the osteolysis CDM is 35 mm long.
+MAX_LENGTH_M = 0.5
+#: The largest plausible cable length (and its normaliser) [m]: the CDM's cable pulls 0-5 mm.
+MAX_CABLE_M = 0.1
+#: A Bernstein weight is a tip coordinate [m]: at most this many CDM lengths.
+MAX_WEIGHT_LENGTHS = 5.0
+
+
+def _plausible(name: str, value: float, most: float, of: str = "") -> None:
+    if value > most:
+        bound = f"{most:g} m" + (f" ({MAX_WEIGHT_LENGTHS:g} x {of})" if of else "")
+        raise InvalidInputError(
+            f"CDM {name} must be at most {bound}; got {value!r}: millimetres where metres are "
+            "meant (the keys ending _m, and the weights, are in metres)?"
+        )
+
+
 @dataclass(frozen=True)
 class CDMParameters:
     """Parameters of the fitted CDM model (SI units).
@@ -149,6 +166,17 @@ class CDMParameters:
                 f"CDM cable range must satisfy min < max; got "
                 f"[{self.cable_min_m!r}, {self.cable_max_m!r}] m"
             )
+        # Millimetres in a file of metres: 35.0 for a 35 mm CDM, 5.0 for a 5 mm cable.
+        for name, value, most in (
+            ("length_m", self.length_m, MAX_LENGTH_M),
+            ("outer_diameter_m", self.outer_diameter_m, MAX_LENGTH_M),
+            ("cable_norm_m", self.cable_norm_m, MAX_CABLE_M),
+            ("cable_min_m", abs(self.cable_min_m), MAX_CABLE_M),
+            ("cable_max_m", abs(self.cable_max_m), MAX_CABLE_M),
+        ):
+            _plausible(name, value, most)
+        weights = max(float(np.abs(x).max()), float(np.abs(z).max()) if z.size else 0.0)
+        _plausible("x_coeffs/z_coeffs", weights, MAX_WEIGHT_LENGTHS * self.length_m, "length_m")
         object.__setattr__(self, "x_coeffs", readonly(x))
         object.__setattr__(self, "z_coeffs", readonly(z))
         object.__setattr__(self, "sine", readonly(sine.reshape(-1, 3) if sine.size else sine))
