@@ -652,6 +652,21 @@ def test_a_covariance_with_a_negative_variance_is_refused(tmp_path, which, field
     assert calibration_from_files(cfg, load_cdm(cfg)).uncertainty is not None
 
 
+def test_too_few_poses_to_estimate_the_uncertainty_are_refused(tmp_path):
+    """Three hand-eye pairs (6 residual dofs) gave margins a simulated cone error exceeded."""
+    from tandem.config.build import calibration_from_files, load_cdm
+
+    _, he, _, files = _calibration_files(tmp_path)
+    data = json.loads(he.read_text())
+    data["poses_used"] = 3
+    he.write_text(json.dumps(data))
+    cfg = load_config(SIM_TOML, [*files, "calibration.entry_axis_ref=[0.0, 0.0, 1.0]"])
+    with pytest.raises(InvalidInputError, match=r"handeye.*poses_used must be.*at least 4 pose"):
+        calibration_from_files(cfg, load_cdm(cfg))
+    with pytest.raises(ConfigError, match="handeye_poses"):
+        load_config(SIM_TOML, ["sim.calibration.handeye_poses=3"])
+
+
 def test_experiment_honours_the_time_limit_and_counts_the_time_it_simulated(tmp_path, short_path):
     """run.time_limit_s = 1: the experiment stops there (it once ran on), exit 1.
 

@@ -11,13 +11,22 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.stats import binomtest, chi2
+from scipy.stats import binomtest, chi2, f, t
 
 from tandem.calibration import pivot_calibration
-from tandem.calibration.uncertainty import pivot_covariance
+from tandem.calibration.uncertainty import (
+    MIN_DOF,
+    MIN_HANDEYE_POSES,
+    MIN_PIVOT_POSES,
+    CalibrationUncertainty,
+    handeye_dof,
+    pivot_covariance,
+    pivot_dof,
+)
+from tandem.errors import InvalidInputError
 from tandem.kinematics.transforms import invert
 from tandem.sim.calibrated import calibrate_setup
-from tandem.sim.calibration_data import pivot_poses
+from tandem.sim.calibration_data import CalibrationDataParameters, pivot_poses
 from tandem.sim.lesion import synthetic_lesion
 from tandem.sim.scene import Scene
 
@@ -135,3 +144,50 @@ def test_thinner_margins_would_be_caught(
     """The test has power: margins at a third of their size fail the same coverage check."""
     hits = sum(np.linalg.norm(e[:2]) <= m.rcm_m / 3.0 for e, _, m, *_ in setups)  # type: ignore[attr-defined]
     assert not covered_at_least(int(hits), len(setups), CONFIDENCE), hits
+
+
+def test_with_an_estimated_variance_the_margins_still_cover_at_the_stated_rate() -> None:
+    """A 2-D error whose variance is estimated from ν residuals: Hotelling's radius covers.
+
+    The Gaussian radius √χ²₂(c) takes the estimate for the truth, so with ν = 12 (four hand-eye
+    pose pairs) it covers measurably less than c; the margins use √(2 F₂,ν(c)).
+    """
+    rng = np.random.default_rng(7)
+    n, nu, sigma = 20_000, 12, 1e-4
+    errors = rng.normal(0.0, sigma, size=(n, 2))
+    s2 = sigma**2 * rng.chisquare(nu, size=n) / nu  # each draw's estimated variance
+    radius = np.linalg.norm(errors, axis=1)
+    hits, gaussian_hits = 0, 0
+    for i in range(0, n, 2000):  # the margins as CalibrationUncertainty states them
+        for j in range(i, i + 2000):
+            cov = np.eye(2) * s2[j]
+            u = CalibrationUncertainty(cov, float(np.sqrt(s2[j])), cov, dof=nu)
+            g = CalibrationUncertainty(cov, float(np.sqrt(s2[j])), cov)
+            hits += radius[j] <= u.margins(CONFIDENCE).rcm_m
+            gaussian_hits += radius[j] <= g.margins(CONFIDENCE).rcm_m
+    assert binomtest(hits, n, CONFIDENCE).pvalue >= ALPHA, hits
+    assert binomtest(gaussian_hits, n, CONFIDENCE, alternative="less").pvalue < ALPHA
+
+
+def test_the_margins_quantiles_and_the_fewest_poses() -> None:
+    """Student and F quantiles with ν; Gaussian ones without (and in the limit); too few is refused."""
+    cov = np.diag([4e-8, 1e-8])
+    u = CalibrationUncertainty(cov, 1e-4, cov, dof=12)
+    m = u.margins(0.999)
+    assert m.rcm_m == pytest.approx(np.sqrt(2 * f.ppf(0.999, 2, 12)) * 2e-4, rel=1e-12)
+    assert m.wall_m == pytest.approx(t.ppf(0.999, 12) * 1e-4, rel=1e-12)
+    known = CalibrationUncertainty(cov, 1e-4, cov).margins(0.999)
+    assert known.rcm_m == pytest.approx(np.sqrt(chi2.ppf(0.999, 2)) * 2e-4, rel=1e-12)
+    many = CalibrationUncertainty(cov, 1e-4, cov, dof=1e7).margins(0.999)
+    assert many.rcm_m == pytest.approx(known.rcm_m, rel=1e-5)
+    assert handeye_dof(MIN_HANDEYE_POSES) == pivot_dof(MIN_PIVOT_POSES) == MIN_DOF
+    with pytest.raises(InvalidInputError, match=r"6 degrees of freedom, too few.*4 hand-eye pose"):
+        CalibrationUncertainty(cov, 1e-4, cov, dof=handeye_dof(3))
+
+
+def test_a_simulated_calibration_counts_its_poses(scene: Scene) -> None:
+    """The simulated calibration's margins use the smaller of its two residual dofs."""
+    model = scene.kinematics(None).cdm
+    data = CalibrationDataParameters(handeye_poses=5)
+    u = calibrate_setup(scene, seed=3, cdm=model, data=data).calibration.uncertainty
+    assert u is not None and u.dof == handeye_dof(5)  # 18, below the pivot's 20 poses' 54

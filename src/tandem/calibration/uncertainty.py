@@ -16,11 +16,16 @@ and tightens them by a documented multiple of it:
 * **margins** — the RCM radius is reduced by ``k₂ √λ_max(Cov_xy)``, the cone by
   ``k₂ √λ_max(Cov_tilt)``, the wall moved in by ``k₁ σ_z``, with ``k₂ = √χ²₂(c)`` (a 2-D radius
   that holds with confidence c) and ``k₁ = Φ⁻¹(c)`` (one-sided), c = 0.999 by default: each fixture
-  holds on the true setup with probability c under the Gaussian error model.
+  holds on the true setup with probability c under the Gaussian error model. The variances are
+  estimated from residuals, so with few poses the quantiles are those of an estimated variance
+  with ν degrees of freedom: ``k₂ = √(2 F₂,ν(c))`` and ``k₁ = t_ν⁻¹(c)``, ν the smaller of the
+  hand-eye's ``6n − 12`` and the pivot's ``3n − 6`` (three hand-eye poses, ν = 6: ``k₂`` 7.4
+  against 3.7; fifteen, ν = 78: 3.9).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,6 +35,14 @@ from tandem.errors import InvalidInputError
 from tandem.kinematics.transforms import invert, make_transform, scipy_rotation
 
 FloatArray = NDArray[np.float64]
+
+#: The fewest residual degrees of freedom whose variance estimate tightens the fixtures: with
+#: three hand-eye pose pairs (6) the linearised covariance missed a cone error 1.65 times the
+#: 99.9 % margin in 1 of 193 simulated calibrations (none in 200 with four or six).
+MIN_DOF = 12
+#: The fewest hand-eye pose pairs and pivot poses that give :data:`MIN_DOF`.
+MIN_HANDEYE_POSES = 4
+MIN_PIVOT_POSES = 6
 
 #: Finite-difference step of the numerical Jacobians [rad or m].
 _H = 1e-7
@@ -91,6 +104,16 @@ def handeye_covariance(
     return np.asarray(np.linalg.pinv(J.T @ J) * s2, dtype=np.float64)
 
 
+def handeye_dof(n_poses: int) -> int:
+    """Degrees of freedom of the hand-eye residuals: 6 per pose pair less the 12 unknowns."""
+    return 6 * int(n_poses) - 12
+
+
+def pivot_dof(n_poses: int) -> int:
+    """Degrees of freedom of the pivot residuals: 3 per pose less the 6 unknowns."""
+    return 3 * int(n_poses) - 6
+
+
 def pivot_covariance(T_tracker_tool: FloatArray, tip: FloatArray, pivot: FloatArray) -> FloatArray:
     """(3, 3) covariance of the pivot point [m²] from the one-step least squares' residuals."""
     T = np.asarray(T_tracker_tool, dtype=np.float64)
@@ -132,12 +155,23 @@ class CalibrationUncertainty:
         offset_cov_m2: (2, 2) p_RCM's offset from the shaft axis (x, y).
         depth_sd_m: standard deviation of p_RCM's position along the shaft.
         tilt_cov_rad2: (2, 2) the entry axis' tilt from the shaft axis.
+        dof: degrees of freedom of the residuals the variances were estimated from (the
+            smallest of the calibrations'); None: taken as known (Gaussian quantiles).
 
     """
 
     offset_cov_m2: FloatArray
     depth_sd_m: float
     tilt_cov_rad2: FloatArray
+    dof: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.dof is not None and not (math.isfinite(self.dof) and self.dof >= MIN_DOF):
+            raise InvalidInputError(
+                f"the calibration's residuals have {self.dof!r} degrees of freedom, too few to "
+                f"estimate its uncertainty (at least {MIN_DOF}: {MIN_HANDEYE_POSES} hand-eye pose "
+                f"pairs and {MIN_PIVOT_POSES} pivot poses); calibrate with more poses"
+            )
 
     def margins(self, confidence: float) -> CalibrationMargins:
         """The tightening that keeps each fixture with probability ``confidence``."""
@@ -145,10 +179,14 @@ class CalibrationUncertainty:
             raise InvalidInputError(
                 f"calibration.confidence must be in (0.5, 1); got {confidence!r}"
             )
-        from scipy.stats import chi2, norm  # on first use: SciPy's stats take half a second
+        from scipy.stats import chi2, f, norm, t  # on first use: SciPy's stats take half a second
 
-        k2 = float(np.sqrt(chi2.ppf(confidence, 2)))
-        k1 = float(norm.ppf(confidence))
+        if self.dof is None:
+            k2 = float(np.sqrt(chi2.ppf(confidence, 2)))
+            k1 = float(norm.ppf(confidence))
+        else:  # the variances are estimates: Hotelling's radius and Student's quantile
+            k2 = float(np.sqrt(2.0 * f.ppf(confidence, 2, self.dof)))
+            k1 = float(t.ppf(confidence, self.dof))
         return CalibrationMargins(
             confidence=confidence,
             rcm_m=k2 * float(np.sqrt(max(np.linalg.eigvalsh(self.offset_cov_m2).max(), 0.0))),
@@ -177,6 +215,7 @@ def fixture_uncertainty(
     insertion_m: float = 0.006,
     entry_axis_sd_rad: float = 0.0,
     straight_length_sd_m: float = 0.0,
+    dof: float | None = None,
 ) -> CalibrationUncertainty:
     """Propagate the calibrations' covariances to what the fixtures use.
 
@@ -193,6 +232,8 @@ def fixture_uncertainty(
         entry_axis_sd_rad: standard uncertainty of the planned entry axis itself (per axis).
         straight_length_sd_m: standard uncertainty of the straight CDM's length (from the CDM
             fit), which places the CDM base along the shaft.
+        dof: the residuals' degrees of freedom (:func:`handeye_dof`, :func:`pivot_dof`: the
+            smaller); None takes the covariances as known.
 
     """
     a_ref = np.asarray(entry_axis_ref, dtype=np.float64)
@@ -225,6 +266,7 @@ def fixture_uncertainty(
         offset_cov_m2=cov[:2, :2],
         depth_sd_m=float(np.sqrt(max(cov[2, 2], 0.0) + straight_length_sd_m**2)),
         tilt_cov_rad2=tilt,
+        dof=dof,
     )
 
 

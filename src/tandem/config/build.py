@@ -17,7 +17,14 @@ from numpy.typing import NDArray
 
 from tandem.anatomy import Anatomy
 from tandem.calibration.system import SystemCalibration, compose, cup_frame_ref, jig_to_cdmbase
-from tandem.calibration.uncertainty import fixture_uncertainty
+from tandem.calibration.uncertainty import (
+    MIN_DOF,
+    MIN_HANDEYE_POSES,
+    MIN_PIVOT_POSES,
+    fixture_uncertainty,
+    handeye_dof,
+    pivot_dof,
+)
 from tandem.config.model import RunConfig
 from tandem.control import (
     ControllerMode,
@@ -288,6 +295,7 @@ def calibration_from_files(cfg: RunConfig, cdm: CDMModel) -> SystemCalibration:
             entry_axis_ref=np.asarray(c.entry_axis_ref, dtype=np.float64),
             T_jig_cdmbase=jig_to_cdmbase(cdm),
             straight_length_sd_m=cdm.params.straight_length_sd_m or 0.0,
+            dof=_residual_dof(he, piv),
         )
         if cdm.params.straight_length_sd_m is None and not cdm.params.stand_in:
             warnings.warn(
@@ -326,6 +334,31 @@ def _cup_frame(pivot_ref: FloatArray, axis_ref: FloatArray, hint: FloatArray | N
 
 class UntightenedWarning(UserWarning):
     """Calibration files without their covariance: the fixtures are used as configured."""
+
+
+def _residual_dof(he: dict[str, Any], piv: dict[str, Any]) -> float | None:
+    """The smaller residual degrees of freedom of the two files (None: a file has no count)."""
+    counts = []
+    for key, data, dof in (
+        ("calibration.handeye", he, handeye_dof),
+        ("calibration.pivot", piv, pivot_dof),
+    ):
+        if "poses_used" not in data:
+            return None
+        n = data["poses_used"]
+        if isinstance(n, bool) or not isinstance(n, int) or dof(n) < MIN_DOF:
+            least = (
+                f"{MIN_HANDEYE_POSES} pose pairs"
+                if dof is handeye_dof
+                else f"{MIN_PIVOT_POSES} poses"
+            )
+            raise InvalidInputError(
+                f"{key}: poses_used must be the number of poses the calibration used, at least "
+                f"{least} to estimate its uncertainty (which tightens the fixtures); got {n!r}: "
+                "calibrate with more poses"
+            )
+        counts.append(dof(n))
+    return float(min(counts))
 
 
 def _covariance(

@@ -384,8 +384,9 @@ class SimCalibrationSection(Section):
 
     tracker_noise_mm: NoiseMM = Field(0.35, le=10)
     rotation_noise_deg: float = Field(0.05, ge=0, le=10)
-    pivot_poses: int = Field(20, ge=4, le=1000)
-    handeye_poses: int = Field(15, ge=3, le=1000)
+    # At least uncertainty.MIN_PIVOT_POSES / MIN_HANDEYE_POSES: enough residuals to tighten by.
+    pivot_poses: int = Field(20, ge=6, le=1000)
+    handeye_poses: int = Field(15, ge=4, le=1000)
     handeye_rotation_deg: float = Field(40.0, gt=0, le=90)
 
 

@@ -31,7 +31,9 @@ from tandem.calibration.system import SystemCalibration, compose, jig_to_cdmbase
 from tandem.calibration.uncertainty import (
     fixture_uncertainty,
     handeye_covariance,
+    handeye_dof,
     pivot_covariance,
+    pivot_dof,
 )
 from tandem.kinematics import CDMModel
 from tandem.kinematics.transforms import invert, make_transform, rotation_angle
@@ -135,6 +137,7 @@ def calibrate_setup(
         T_jig_cdmbase=jig_to_cdmbase(model),
         insertion_m=scene.insertion_m,
         straight_length_sd_m=model.params.straight_length_sd_m or 0.0,
+        dof=min(handeye_dof(he.n_poses), pivot_dof(piv.n_poses)),
     )
     calibration = compose(
         cdm=model,
