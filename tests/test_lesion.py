@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from tandem.control import Controller, ControllerSettings, Status, paper_fixtures
 from tandem.errors import InvalidInputError
 from tandem.fixtures import FixtureContext, Hardness, LesionFixture, LesionMesh
+from tandem.fixtures.lesion import BODY_SPACING_M
 from tandem.fixtures.mesh import LesionPiecesWarning
 from tandem.kinematics.coupled import N_Q
 from tandem.kinematics.transforms import invert, make_transform, rot_z
@@ -627,6 +628,52 @@ def test_a_moved_cup_frame_moves_every_margin_and_a_bad_one_is_refused(kin, scen
         fixture.T_base_cup = np.diag([2.0, 1.0, 1.0, 1.0])
 
 
+def _fin_mesh_mm(z_lo: float, z_hi: float) -> trimesh.Trimesh:
+    """A box cavity (cup frame, mm) with a thin bone blade, z in [z_lo, z_hi], from its +y wall.
+
+    The profile in (y, z) is extruded along x; the blade reaches y = -2.5 mm, past the CDM's
+    bending plane (y = 0).
+    """
+    profile = [(-15, 3), (15, 3), (15, z_lo), (-2.5, z_lo), (-2.5, z_hi), (15, z_hi), (15, 50)]
+    profile.append((-15, 50))
+    tris = [(0, 1, 2), (0, 2, 3), (0, 3, 7), (3, 4, 7), (4, 6, 7), (4, 5, 6)]
+    n = len(profile)
+    V = [[x, y, z] for x in (-15.0, 25.0) for y, z in profile]
+    F = [f for a, b, c in tris for f in ([a, c, b], [a + n, b + n, c + n])]
+    for i in range(n):
+        j = (i + 1) % n
+        F += [[i, j, j + n], [i, j + n, i + n]]
+    m = trimesh.Trimesh(np.array(V, dtype=float), np.array(F), process=True)
+    trimesh.repair.fix_normals(m)
+    assert m.is_watertight and m.volume > 0
+    return m
+
+
+def test_the_centre_line_between_sample_points_counts_a_blade_it_crosses(kin, scene):
+    """A 1 mm blade between the 75 % point and the tip: every sample point is well inside.
+
+    The rows keep only the sample points, and the margin (so the supervisor's check and the
+    scorer) judged only them: the CDM cut through the blade with 0 violations. The centre line
+    between them (1 mm apart) now counts, without the curette's margin.
+    """
+    st = kin.state(home(scene))
+    m = _fin_mesh_mm(33.0, 34.0)
+    blade = LesionMesh(np.asarray(m.vertices) * 1e-3, np.asarray(m.faces))
+    f = LesionFixture(blade, scene.T_base_cup, cdm=kin.cdm)
+    assert f.sample_fractions == (0.5, 0.75, 1.0)
+    assert np.all(f.signed_distances(st) < -f.margin_m)  # the sample points: inside, with margin
+    body = f.body_distances(st)
+    assert np.diff(f.body_fractions).max() * kin.cdm.params.length_m <= BODY_SPACING_M + 1e-12
+    assert 0.2e-3 < body.max() <= 0.5e-3 + 1e-9  # in the blade: at most half its width deep
+    assert f.margin(st) == pytest.approx(-body.max(), rel=1e-12)
+    dense = LesionFixture(blade, scene.T_base_cup, cdm=kin.cdm, sample_fractions=f.body_fractions)
+    points = [f.sample_points(st)[0], dense.sample_points(st)[0]]
+    assert f.margin_of_points(points[0]) > 0.0
+    assert f.margin_of_points(*points) == pytest.approx(f.margin(st), abs=1e-9)
+    with pytest.raises(InvalidInputError, match=r"centre line at 8\d% of its length is 0\.\d+ mm"):
+        f.check_contains(st)
+
+
 def test_check_contains_names_the_point_outside(kin, scene):
     """A 6 mm ball around the tip holds the tip but not the CDM's middle: that point is named."""
     st = kin.state(home(scene))
@@ -640,7 +687,7 @@ def test_check_contains_names_the_point_outside(kin, scene):
     with pytest.raises(InvalidInputError, match=expected) as err:
         f.check_contains(st)
     assert "tip" not in str(err.value)  # the tip is well inside
-    assert "0.5 mm inside the lesion before motion" in str(err.value)
+    assert "before motion each sample point must be at least 0.5 mm inside" in str(err.value)
     # Hard, it holds the robot; soft, it yields with slack.
     fixtures = paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis)
     r = Controller(kin, [*fixtures, f]).solve(st, np.zeros(3), dt=0.008)

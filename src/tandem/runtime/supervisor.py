@@ -458,7 +458,8 @@ class Supervisor:
             if not after >= min(before, 0.0) - tol:  # NaN (an undefined margin) refuses too
                 return _stop(
                     f"refused a step that would violate the hard fixture {f.name!r}: its margin "
-                    f"would go from {before:.4g} to {after:.4g} (model geometry)"
+                    f"would go from {before:.4g} to {after:.4g} (model geometry; after the step "
+                    f"{f.describe_margin(nxt_state, after)})"
                 )
             judged.append((f, before))
         return self._check_on_the_way(state, nxt_state, q, dq, judged)

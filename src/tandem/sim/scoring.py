@@ -119,7 +119,10 @@ class TrialScorer:
             st_true = world.true_state
             for f in self._each_tick:
                 margin = (
-                    f.margin_of_points(world.true_points_base(f.sample_fractions))
+                    f.margin_of_points(
+                        world.true_points_base(f.sample_fractions),
+                        world.true_points_base(f.body_fractions),
+                    )
                     if isinstance(f, LesionFixture)
                     else f.margin(st_true)
                 )
