@@ -96,6 +96,31 @@ def _warn_path_following_keys(cfg: RunConfig) -> None:
             )
 
 
+class UncoveredModelErrorWarning(UserWarning):
+    """``teleop.cdm_error_mm`` left at its default, which covers only 0-5 mm of cable."""
+
+
+#: The cable range the default ``teleop.cdm_error_mm`` was measured over [mm] (docs/simulator.md).
+CDM_ERROR_COVERED_CABLE_MM = 5.0
+
+
+def _warn_uncovered_model_error(cfg: RunConfig) -> None:
+    """A longer cable than the default model error covers, with that default: say so."""
+    t, cable_mm = cfg.teleop, cfg.fixtures.cable_max_mm
+    if "cdm_error_mm" in t.model_fields_set or cable_mm <= CDM_ERROR_COVERED_CABLE_MM:
+        return
+    warnings.warn(
+        f"fixtures.cable_max_mm = {cable_mm:g} mm, but teleop.cdm_error_mm (the CDM model's "
+        f"error the lesion is kept inside by) is its default, {t.cdm_error_mm:g} mm, which covers "
+        f"the simulated CDM against its model over 0-{CDM_ERROR_COVERED_CABLE_MM:g} mm of cable "
+        "only (docs/simulator.md): more bend, more error, and the true CDM may leave the lesion. "
+        "Set teleop.cdm_error_mm from tandem calibrate cdm's largest residual over your cable "
+        "range plus the cable's play",
+        UncoveredModelErrorWarning,
+        stacklevel=3,
+    )
+
+
 class ClampedScriptWarning(UserWarning):
     """A script asks for speeds above ``teleop.max_speed_mm_s``: they are clamped to it."""
 
@@ -496,6 +521,7 @@ def _lesion_fixtures(
     t = cfg.teleop
     margin = t.margin_mm * 1e-3
     if tighten:
+        _warn_uncovered_model_error(cfg)
         margin += t.cdm_error_mm * 1e-3
         m = calibration.margins(cfg.calibration.confidence)
         if m is not None:
