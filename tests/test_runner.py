@@ -158,6 +158,12 @@ def test_a_reflection_is_held_through_and_never_reaches_the_controller(
     assert (during["status"] == "tracker_lost").all()
     assert (during[DQ_COLUMNS] == 0.0).all(axis=None)
     assert during["goal_index"].nunique() == 1  # no waypoint passed on the jumped tip
+    # meta.json says why it held, and when (ticks.csv says only tracker_lost / hold).
+    holds = RunLog.read(run_dir).meta["holds"]
+    jumped = [h for h in holds if "the tracked tip jumped" in h["reason"]]
+    assert jumped and all(h["supervision"] == "hold" for h in jumped)
+    assert 1.5 <= jumped[0]["from_s"] < 1.56 and 1.78 < jumped[-1]["to_s"] <= 1.85
+    assert sum(h["ticks"] for h in holds) == int((table["supervision"] != "run").sum())
 
 
 def test_a_dropout_shorter_than_the_hold_limit_holds_then_completes(tmp_path, short_path):

@@ -71,6 +71,9 @@ COLUMNS: tuple[str, ...] = (
     "iterations",
 )
 TEXT_COLUMNS = ("status", "supervision", "active")
+#: meta.json's ``holds`` keeps at most this many episodes (the ticks of later ones are counted in
+#: ``holds_left_out``): a message that changes every tick (a number in it) makes one each.
+MAX_HOLD_EPISODES = 500
 # One row is ``_ROW_FORMAT % values`` (text columns hold no commas: statuses are enum values,
 # fixture names are separated by ";"). The writer formats it in pieces, the same bytes: the
 # columns that change every tick, and cached pieces for those that repeat from tick to tick (the
@@ -416,6 +419,10 @@ class RunLogObserver:
         self._marker_text = ""
         self._period_s = 0.0
         self._origin_s: float | None = None  # the time a row's time_s counts from [s]
+        # The ticks that sent nothing, as episodes of one reason each (meta.json "holds").
+        self.holds: list[dict[str, Any]] = []
+        self._hold: dict[str, Any] | None = None
+        self._holds_left_out = 0
 
     def on_start(self, context: RunContext) -> None:
         """Remember the believed cup frame."""
@@ -423,6 +430,7 @@ class RunLogObserver:
         self._R, self._t = T[:3, :3], T[:3, 3]
         self._period_s = context.period_s
         self._origin_s = None
+        self.holds, self._hold, self._holds_left_out = [], None, 0
 
     def on_tick(self, tick: TickEvent) -> None:
         """Write one row (its time from the run's start: the first tick at one period)."""
@@ -432,6 +440,10 @@ class RunLogObserver:
         result = step.result
         tip = step.tip_estimate
         command, force = self._extra() if self._extra is not None else (None, None)
+        if tick.sent:
+            self._hold = None
+        else:
+            self._held(tick.time_s - self._origin_s, tick)
         frame = tick.frame.frame if tick.frame is not None else 0
         marker = tick.marker_base
         if marker is not self._marker_base or frame != self._marker_frame:
@@ -457,8 +469,39 @@ class RunLogObserver:
             force,
         )
 
+    def _held(self, time_s: float, tick: TickEvent) -> None:
+        """A tick that sent nothing: extend the hold episode of its reason, or start one."""
+        time_s = round(time_s, 6)  # (a sum of periods: 2.0320000000000014)
+        verdict = tick.verdict
+        reason = (
+            verdict.reason
+            if verdict.action.value != "run" and verdict.reason  # (no import of the runtime)
+            else tick.step.result.message
+        )
+        hold = self._hold
+        if hold is not None and hold["reason"] == reason:
+            hold["to_s"] = time_s
+            hold["ticks"] += 1
+            return
+        if len(self.holds) >= MAX_HOLD_EPISODES:
+            self._holds_left_out += 1
+            self._hold = None
+            return
+        self._hold = {
+            "from_s": time_s,
+            "to_s": time_s,
+            "ticks": 1,
+            "status": tick.step.result.status.value,
+            "supervision": verdict.action.value,
+            "reason": reason,
+        }
+        self.holds.append(self._hold)
+
     def on_end(self, outcome: RunOutcome) -> None:
-        """Close the run directory with the outcome (unless the caller closes it)."""
+        """Record the holds in meta.json; close the run directory (unless the caller closes it)."""
+        self.writer.meta["holds"] = self.holds
+        if self._holds_left_out:
+            self.writer.meta["holds_left_out"] = self._holds_left_out
         if self._close:
             self.writer.close(
                 self.results, status=outcome.status.value, stop_reason=outcome.stop_reason
