@@ -597,6 +597,10 @@ def _damage(run: Path, kind: str) -> None:
         else:
             del meta[kind[2:]]
         (run / "meta.json").write_text(json.dumps(meta))
+    elif kind == "resultslist":
+        meta = json.loads((run / "meta.json").read_text())
+        meta["results"] = []
+        (run / "meta.json").write_text(json.dumps(meta))
     elif kind == "hugefield":
         (run / "waypoints.csv").write_text("x_mm,y_mm,z_mm\n" + "a" * 200_000 + "\n")
     else:
@@ -614,6 +618,7 @@ def _damage(run: Path, kind: str) -> None:
         ("nopath", "{run}/meta.json is damaged: it has no 'path'"),
         ("nocdm", "{run}/meta.json is damaged: it has no 'controller_calibration.cdm'"),
         ("hugefield", "waypoints.csv is not a CSV file of numbers: field larger than field"),
+        ("resultslist", "{run}/meta.json is damaged: its 'results' must be the run's record"),
     ],
 )
 @pytest.mark.parametrize("command", ["view", "report"])
@@ -645,6 +650,23 @@ def test_row_09_a_damaged_run_directory_is_a_clear_error(
     assert message.format(run=run) in flat(err)
     assert "http://" not in out
     assert not (tmp_path / "r.html").exists()
+
+
+def test_row_09_a_result_the_report_cannot_show_is_refused_before_anything_is_written(
+    tmp_path, recorded_run, capsys
+):
+    """A text where Table I wants a number: a traceback, after the PNG figures were written."""
+    import shutil
+
+    run = tmp_path / "texted"
+    shutil.copytree(recorded_run, run)
+    meta = json.loads((run / "meta.json").read_text())
+    meta["results"]["mean_error_mm"] = "x"
+    (run / "meta.json").write_text(json.dumps(meta))
+    code, _, err = cli(capsys, "report", run, "--out", tmp_path / "r.html")
+    assert code == 2
+    assert "results.mean_error_mm must be a number or null; got 'x'" in flat(err)
+    assert not list(tmp_path.glob("r*"))
 
 
 # --- 10 -----------------------------------------------------------------------------------------

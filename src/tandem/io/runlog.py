@@ -539,6 +539,12 @@ def _check_meta(meta_file: Path, meta: dict[str, Any]) -> None:
                     "meta.json records"
                 )
             node = node[key]
+    results = meta.get("results")
+    if results is not None and not isinstance(results, dict):
+        raise InvalidInputError(
+            f"{meta_file} is damaged: its 'results' must be the run's record (a JSON object, or "
+            f"null for a run that never closed); got a {type(results).__name__}"
+        )
 
 
 @dataclass(frozen=True)

@@ -235,6 +235,18 @@ def _t_tests(setups: Setups, logs: list[RunLog], tracked: list[Tracked]) -> str:
     return "".join(lines)
 
 
+def _check_table_values(log: RunLog) -> None:
+    """Table I's values in meta.json are numbers (or null), before anything is written."""
+    results = log.meta.get("results") or {}
+    for _, key, _ in TABLE_I_ROWS:
+        value = results.get(key)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int | float)):
+            raise InvalidInputError(
+                f"{log.directory / 'meta.json'} is damaged: results.{key} must be a number or "
+                f"null; got {value!r}"
+            )
+
+
 def _cell(fmt: str, value: object) -> str:
     """A table cell: the value formatted, or a dash where a trial has none (never scored)."""
     if value is None or (isinstance(value, float) and not np.isfinite(value)):
@@ -278,6 +290,9 @@ def write_report(run_dirs: list[Path], out: Path) -> list[Path]:
     for log in logs:
         log.check_recorded("report")
     teleop = [log for log in logs if log.meta.get("teleop")]
+    for log in logs:
+        if not log.meta.get("teleop"):
+            _check_table_values(log)
     if teleop and len(teleop) < len(logs):
         names = ", ".join(log.name for log in teleop)
         raise InvalidInputError(
