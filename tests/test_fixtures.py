@@ -334,6 +334,19 @@ def test_a_bad_column_prior_or_period_is_invalid_input_naming_it(
 
 
 @pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "reference"])
+@pytest.mark.parametrize("dx", [np.array([1e300, 0.0, 0.0]), [0.0, 3.0, 0.0]], ids=["huge", "list"])
+def test_a_request_beyond_any_reach_is_invalid_input_not_a_solver_failure(kin, scene, compiled, dx):
+    """1e300 m "failed although a step satisfies every hard fixture": its square overflowed."""
+    fixtures = paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis)
+    ctrl = Controller(kin, fixtures, ControllerSettings(compiled=compiled))
+    r = ctrl.solve(kin.state(home(scene)), dx, dt=0.008)
+    assert r.status is Status.INVALID_INPUT and np.all(r.dq == 0.0)
+    assert "more than any arm reaches (2 m): millimetres given as metres?" in r.message
+    near = ctrl.solve(kin.state(home(scene)), np.array([0.0, 1.9, 0.0]), dt=0.008)
+    assert near.status.moves  # far, yet within reach: the speed limits bound the step
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "reference"])
 def test_a_column_or_prior_given_as_a_list_or_strided_view_is_the_same_tick(kin, scene, compiled):
     fixtures = paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis)
     ctrl = Controller(kin, fixtures, ControllerSettings(compiled=compiled))

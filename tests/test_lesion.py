@@ -275,6 +275,12 @@ def _ply_named_stl(tmp_path):
     return stl
 
 
+def _speck(tmp_path):
+    """A 0.8 mm ball in millimetres: too small as millimetres, and as metres (800 mm)."""
+    s = sphere_mm(0.4)
+    return write(tmp_path / "speck.stl", s.vertices, s.faces)
+
+
 def _wrong_type(tmp_path):
     path = tmp_path / "lesion.vtk"
     path.write_text("# vtk DataFile Version 3.0\n")
@@ -294,6 +300,7 @@ def _wrong_type(tmp_path):
         (_garbage_ply, r"cannot read .*garbage\.ply|holds no triangles"),
         (_metres, r"extent: 0\.03 mm read as 'mm'.*are these metres\? pass units='m'"),
         (_huge, r"extent: 3e\+04 mm.*a lesion spans 1-200 mm"),
+        (_speck, r"extent: 0\.8 mm read as 'mm'.*spans 1-200 mm: is the file in millimetres"),
         (_flat, r"volume: 0 mm³.*degenerate"),
         (_wrong_type, r"has type '\.vtk'; allowed: \.stl, \.ply, \.obj"),
         (_missing, r"missing\.stl does not exist"),

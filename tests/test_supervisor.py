@@ -89,7 +89,7 @@ def test_a_lost_tip_marker_holds_then_stops_after_the_loss_limit(setup):
     assert "not visible" in verdicts[0].reason
     v = sup.check_inputs(3.05, q, frame(3.05, visible=False))
     assert v.action is Supervision.STOP
-    assert "2.05 s" in v.reason and "limit 2 s" in v.reason
+    assert "2.050 s" in v.reason and "limit 2 s" in v.reason  # (2.00 read as within the limit)
 
 
 def test_the_marker_back_in_sight_resets_the_loss_timer(setup):
@@ -473,7 +473,7 @@ def test_a_controller_holding_longer_than_hold_stop_s_stops_with_its_message(set
         assert message in v.reason
     v = sup.check_step(5.1, q, out)
     assert v.action is Supervision.STOP
-    assert "5.10 s (limit 5 s)" in v.reason and f"infeasible: {message}" in v.reason
+    assert "5.100 s (limit 5 s)" in v.reason and f"infeasible: {message}" in v.reason
 
 
 def test_a_moving_step_resets_the_hold_timer(setup):

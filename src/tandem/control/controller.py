@@ -284,6 +284,8 @@ class Controller:
                 cdm_column = _vector("cdm_column", cdm_column, 3)
             if prior is not None:
                 prior = _vector("prior", prior, N_Q)
+            if type(dx_obj) is np.ndarray and dx_obj.shape == (3,):
+                _within_reach(math.hypot(*dx_obj.tolist()))  # (hypot: no overflow at 1e300)
         except InvalidInputError as exc:
             return TickResult.hold(Status.INVALID_INPUT, str(exc))
         tried = (
@@ -597,6 +599,9 @@ class Controller:
 
 #: The longest control period a tick accepts [s] (the configuration's rates are at least 10 Hz).
 MAX_DT_S = 1.0
+#: No arm tandem drives reaches farther from its base [m] (UR5 0.85, UR10 1.3); nor does a
+#: tick's requested tip displacement.
+REACH_M = 2.0
 
 
 def _vector(name: str, value: Any, size: int) -> FloatArray:
@@ -624,7 +629,18 @@ def _as_step_target(dx_obj: npt.ArrayLike) -> FloatArray:
         and math.isfinite(float(dx_obj.sum()))
     ):
         return dx_obj
-    return as_vector("dx_obj", dx_obj, 3)
+    target = as_vector("dx_obj", dx_obj, 3)
+    _within_reach(math.hypot(*target.tolist()))  # (a list or another dtype: not checked before)
+    return target
+
+
+def _within_reach(norm_m: float) -> None:
+    """Refuse a requested tip displacement longer than any arm's reach (NaN, inf: elsewhere)."""
+    if math.isfinite(norm_m) and norm_m > REACH_M:
+        raise InvalidInputError(
+            f"dx_obj asks the tip to move {norm_m:.4g} m in one tick, more than any arm reaches "
+            f"({REACH_M:g} m): millimetres given as metres?"
+        )
 
 
 #: How far a row may ask the point back at rest before holding still counts as broken [m, rad].

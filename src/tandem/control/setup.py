@@ -14,7 +14,7 @@ from tandem._validate import as_vector, parse_enum
 from tandem.anatomy import Anatomy
 from tandem.calibration.system import SystemCalibration
 from tandem.calibration.uncertainty import CalibrationMargins
-from tandem.control.controller import Controller, ControllerSettings
+from tandem.control.controller import REACH_M, Controller, ControllerSettings
 from tandem.control.objectives import CenterShaftOnRCM, ObjectiveTerm
 from tandem.control.result import Status
 from tandem.errors import InvalidInputError
@@ -148,10 +148,6 @@ def held_fixtures(fixtures: FixtureSettings, calibration: SystemCalibration) -> 
     calibration carries no uncertainty).
     """
     return fixtures.tightened(calibration.margins(fixtures.calibration_confidence))
-
-
-#: No arm tandem drives reaches farther from its base [m] (UR5 0.85, UR10 1.3).
-REACH_M = 2.0
 
 
 def paper_fixtures(

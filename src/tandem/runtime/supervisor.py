@@ -260,7 +260,7 @@ class Supervisor:
             self._lost_since, self._lost_why = time_s, doubt
         lost = time_s - self._lost_since
         if lost > s.tracker_loss_stop_s:
-            how_long = f"for {lost:.2f} s (limit {s.tracker_loss_stop_s:g} s)"
+            how_long = f"for {lost:.3f} s (limit {s.tracker_loss_stop_s:g} s)"
             if self._lost_why is None and doubt is None:
                 return _stop(f"tip marker not visible {how_long}")
             return _stop(
@@ -521,7 +521,7 @@ class Supervisor:
         held = time_s - self._hold_since
         if held > self.settings.hold_stop_s:
             return _stop(
-                f"the controller found no safe step for {held:.2f} s "
+                f"the controller found no safe step for {held:.3f} s "
                 f"(limit {self.settings.hold_stop_s:g} s): {status.value}: {out.result.message}"
             )
         return Verdict(Supervision.HOLD, f"{status.value}: {out.result.message}")
