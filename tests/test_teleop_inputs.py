@@ -209,6 +209,10 @@ BAD_SCRIPTS = {
         H4 + "0,0,0,1\n1,300,400,0\n2,0,0,0\n",
         ["line 3", "[0, 100] mm/s", "500.0 mm/s", "µm/s"],
     ),
+    "overflowing speed": (  # its norm overflowed: "got inf mm/s", with numpy's warning
+        H4 + "0,1e308,1e308,0\n1,0,0,0\n",
+        ["line 2", "[0, 100] mm/s", "e+308 mm/s from (1e+308, 1e+308, 0.0)"],
+    ),
     "metres per second": (
         H4 + "0,0,0,0.002\n1,0.001,0,0\n2,0,0,0\n",
         ["line 2", "0.002 mm/s", "are these m/s?"],

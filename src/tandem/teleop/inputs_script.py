@@ -129,7 +129,8 @@ def _check(
             f"{where} line {lines[k]}: t_s must lie within [0, {MAX_SCRIPT_DURATION_S:g}] s; got "
             f"{format_value(t[k])} s; are these milliseconds? t_s is in seconds"
         )
-    speed = np.linalg.norm(values[:, 1:4], axis=1)
+    with np.errstate(over="ignore"):  # hypot: 1e308 mm/s is shown as such, not as inf
+        speed = np.hypot(np.hypot(values[:, 1], values[:, 2]), values[:, 3])
     fast = np.flatnonzero(speed > MAX_SCRIPT_SPEED_MM_S)
     if fast.size:
         k = int(fast[0])
