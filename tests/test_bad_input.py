@@ -1482,6 +1482,39 @@ def test_a_number_written_as_a_string_is_refused(tmp_path, capsys):
         load_config(None, ["teleop.deadman='yes'"])
 
 
+@pytest.mark.parametrize(
+    ("given", "words"),
+    [
+        (
+            "controller.kp=0,5",
+            "kp = '0,5' must be a number, not text: write decimals with a point: 0.5",
+        ),
+        ("controller.kp=fast", "kp = 'fast' must be a number: that text is not one"),
+    ],
+)
+def test_text_that_is_no_quoted_number_is_not_told_to_drop_its_quotes(given, words):
+    """--set kp=0,5 (nothing quoted) was told "write it without quotes"."""
+    from tandem.config import load_config
+    from tandem.config.loading import ConfigError
+
+    with pytest.raises(ConfigError) as info:
+        load_config(None, [given])
+    assert words in str(info.value) and "without quotes" not in str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("argv", "words"),
+    [
+        (["experiment", "--tip-speed-mm-s", "nan"], "configuration with --tip-speed-mm-s nan:"),
+        (["compare", "--a", "foo.bar=1"], "configuration with --a foo.bar=1: unknown key foo"),
+    ],
+)
+def test_a_refused_option_is_named_as_given_not_as_a_set_never_typed(tmp_path, capsys, argv, words):
+    code, _, err = cli(capsys, *argv, "--path", write_path(tmp_path / "p.csv"))
+    assert code == 2
+    assert words in flat(err) and "--set" not in flat(err)
+
+
 def test_a_table_valued_set_changes_only_the_keys_it_names():
     """--set controller={kp=0.5} once replaced the whole table: an option's mode was lost."""
     from tandem.config import load_config
@@ -1652,3 +1685,13 @@ def test_an_interrupted_compare_keeps_its_json(tmp_path):
     assert json.loads((out / "compare.json").read_text()) == record
     assert not (out / "compare.html").exists()  # a page compares both arms
     assert f"wrote {js}" in flat(stdout) and "interrupted" in stdout
+
+
+@pytest.mark.parametrize(
+    ("flag", "what"), [("--json", "a file name"), ("--out", "a new directory")]
+)
+def test_an_empty_output_name_is_refused_as_empty(tmp_path, capsys, flag, what):
+    """--json '' said "is a directory", --out '' "is not empty": both meant the current one."""
+    code, _, err = cli(capsys, "experiment", "--path", write_path(tmp_path / "p.csv"), flag, "")
+    assert code == 2
+    assert f"{flag} is empty (''); give {what}" in flat(err)

@@ -160,11 +160,13 @@ def refuse_unused_sets(
         raise InvalidInputError(f"{flag} {why}")
 
 
-def run_overrides(args: argparse.Namespace, extra: Sequence[OptionItem] = ()) -> list[str]:
-    """The ``--set`` items the run options (and ``extra``) stand for, then the user's own.
+def run_overrides(args: argparse.Namespace, extra: Sequence[OptionItem] = ()) -> list[OptionItem]:
+    """The run options (and ``extra``), then the user's own ``--set``: (as given, the item).
 
-    Two of them that set one key differently (``--controller paper --set controller.mode=
-    tandem``) are refused, naming both: neither would silently win.
+    Each is ``(what the user typed, the --set item it stands for)``, so that a refusal names
+    the option given (``--tip-speed-mm-s nan``), not an item the user never wrote. Two of them
+    that set one key differently (``--controller paper --set controller.mode=tandem``) are
+    refused, naming both: neither would silently win.
     """
     options: list[OptionItem] = list(extra)
     if args.controller is not None:
@@ -176,17 +178,18 @@ def run_overrides(args: argparse.Namespace, extra: Sequence[OptionItem] = ()) ->
         options.append((f"--tracking {tracking}", f"controller.tracking='{tracking}'"))
     if tip_speed is not None:
         options.append(
-            (f"--tip-speed-mm-s {tip_speed:g}", f"controller.tip_speed_mm_s={tip_speed!r}")
+            (f"--tip-speed-mm-s {tip_speed!r}", f"controller.tip_speed_mm_s={tip_speed!r}")
         )
     if args.cable_max_mm is not None:
         options.append(
             (
-                f"--cable-max-mm {args.cable_max_mm:g}",
+                f"--cable-max-mm {args.cable_max_mm!r}",
                 f"fixtures.cable_max_mm={args.cable_max_mm!r}",
             )
         )
-    refuse_conflicting([*options, *((f"--set {item}", item) for item in args.set)])
-    return [item for _, item in options] + list(args.set)
+    given = [*options, *((f"--set {item}", item) for item in args.set)]
+    refuse_conflicting(given)
+    return given
 
 
 def path_seed_items(args: argparse.Namespace) -> list[OptionItem]:
@@ -213,6 +216,12 @@ def set_keys(items: Sequence[str]) -> set[str]:
     return {key for item in items for key in override_leaves(item)}
 
 
+def _not_empty(value: str, flag: str, what: str) -> None:
+    """An empty name (``--out ''``) would be the current directory: refused as empty."""
+    if not value.strip():
+        raise InvalidInputError(f"{flag} is empty ({value!r}); give {what}")
+
+
 def output_file(
     value: str | None,
     flag: str,
@@ -231,6 +240,7 @@ def output_file(
     """
     if value is None:
         return None
+    _not_empty(value, flag, "a file name")
     p = Path(value)
     if p.is_dir():
         raise InvalidInputError(f"{flag} {value}: is a directory; give a file name")
@@ -281,6 +291,7 @@ def output_dir(value: str | None, flag: str) -> Path | None:
     """A new or empty folder the command will fill; created now."""
     if value is None:
         return None
+    _not_empty(value, flag, "a new directory")
     p = Path(value)
     made = not p.exists()
     if p.exists() and not p.is_dir():

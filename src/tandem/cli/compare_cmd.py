@@ -15,6 +15,7 @@ from rich.table import Table
 from tandem.analysis.table import TABLE_I_ROWS, upper_bound_test
 from tandem.cli.common import (
     EXPERIMENT_UNUSED,
+    OptionItem,
     add_json_option,
     add_run_options,
     config_reads,
@@ -84,7 +85,7 @@ def _label(items: list[str]) -> str:
 
 
 def _refuse_conflicts(
-    args: argparse.Namespace, common: list[str], arms: dict[str, list[str]]
+    args: argparse.Namespace, common: list[OptionItem], arms: dict[str, list[str]]
 ) -> None:
     """A key set for both arms that an arm sets too would be silently overridden: refused.
 
@@ -93,7 +94,7 @@ def _refuse_conflicts(
     """
     from tandem.config.loading import flatten_keys, read_toml
 
-    shared = {key: item for item in common for key in set_keys([item])}
+    shared = {key: item for _, item in common for key in set_keys([item])}
     if args.path is not None:
         shared["run.path"] = f"--path {args.path}"
     if args.paper:
@@ -161,7 +162,10 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     common = run_overrides(args)
     refuse_conflicting([*path_seed_items(args), *((f"--set {s}", s) for s in args.set)])
     _refuse_conflicts(args, common, arms)
-    configs = {k: load_config(args.config, common + v) for k, v in arms.items()}
+    configs = {
+        k: load_config(args.config, [*common, *((f"--{k.lower()} {s}", s) for s in v)])
+        for k, v in arms.items()
+    }
     if configs["A"] == configs["B"]:  # different words, the same settings (kp=0.8, kp=0.80)
         raise InvalidInputError(
             f"--a ({_label(arms['A'])}) and --b ({_label(arms['B'])}) give the same settings: "

@@ -10,6 +10,7 @@ from rich.table import Table
 
 from tandem.cli.common import (
     RUN_UNUSED,
+    OptionItem,
     add_igtl_options,
     add_json_option,
     add_run_options,
@@ -57,7 +58,7 @@ def add_parser(sub: Any) -> None:
     add_run_options(rn)
 
 
-def _overrides(args: argparse.Namespace) -> list[str]:
+def _overrides(args: argparse.Namespace) -> list[OptionItem]:
     return run_overrides(args, [*path_seed_items(args), *igtl_overrides(args)])
 
 

@@ -12,6 +12,7 @@ from rich.markup import escape as rich_escape
 from rich.table import Table
 
 from tandem.cli.common import (
+    OptionItem,
     add_igtl_options,
     add_json_option,
     add_run_options,
@@ -92,7 +93,7 @@ def add_parser(sub: Any) -> None:
     add_run_options(tp, follows_paths=False)
 
 
-def _overrides(args: argparse.Namespace) -> list[str]:
+def _overrides(args: argparse.Namespace) -> list[OptionItem]:
     out = []
     if args.lesion is not None:
         out.append((f"--lesion {args.lesion}", f"teleop.lesion={json.dumps(args.lesion)}"))

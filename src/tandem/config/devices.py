@@ -45,15 +45,34 @@ class Section(BaseModel):
                 if kind is None:
                     continue
                 if isinstance(value, str):
-                    what = "true or false" if kind is bool else "a number"
-                    raise ValueError(
-                        f"{key} = {value!r} must be {what}, not text: write it without quotes"
-                    )
+                    raise ValueError(_text_for(key, value, kind))
                 if kind is not bool:
                     raise ValueError(
                         f"{key} = {str(value).lower()} must be a number, not true or false"
                     )
         return data
+
+
+def _text_for(key: str, value: str, kind: type) -> str:
+    """Why text where a number (or a flag) is asked for is refused, and what to write."""
+    what = "true or false" if kind is bool else "a number"
+    stripped = value.strip()
+    quoted = stripped.lower() in ("true", "false") if kind is bool else _is_number(stripped)
+    if quoted:
+        hint = "write it without quotes"
+    elif kind is not bool and _is_number(stripped.replace(",", ".", 1)):
+        hint = f"write decimals with a point: {stripped.replace(',', '.', 1)}"
+    else:
+        return f"{key} = {value!r} must be {what}: that text is not one"
+    return f"{key} = {value!r} must be {what}, not text: {hint}"
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 class SimArmConfig(Section):

@@ -305,11 +305,15 @@ def override_without_effect(items: Sequence[str], unused: Mapping[str, str]) -> 
     return None
 
 
-def load_config(path: str | Path | None, overrides: Sequence[str] = ()) -> RunConfig:
+def load_config(
+    path: str | Path | None, overrides: Sequence[str | tuple[str, str]] = ()
+) -> RunConfig:
     """The configuration of ``path`` (defaults when None) with the overrides applied.
 
-    Relative file names in the file are taken from the file's folder; in overrides and without
-    a file, from the current directory.
+    Each override is a ``--set`` item, or ``(as the user gave it, the item)`` for an option that
+    stands for one (``("--tip-speed-mm-s 0.5", "controller.tip_speed_mm_s=0.5")``): a refusal
+    names what the user gave. Relative file names in the file are taken from the file's folder;
+    in overrides and without a file, from the current directory.
     """
     raw = read_toml(path) if path is not None else {}
     source = str(path) if path is not None else "the default configuration"
@@ -317,8 +321,9 @@ def load_config(path: str | Path | None, overrides: Sequence[str] = ()) -> RunCo
         config = resolve_paths(validate(raw, source), Path(path).resolve().parent)
         raw = config.model_dump(mode="python", exclude_unset=False)
     if overrides:
-        source += " with --set " + " ".join(overrides)
-        raw = apply_overrides(raw, overrides)
+        given = [(f"--set {o}", o) if isinstance(o, str) else o for o in overrides]
+        source += " with " + " ".join(shown for shown, _ in given)
+        raw = apply_overrides(raw, [item for _, item in given])
     config = validate(raw, source)
     unused = config.unused_calibration()
     if unused is not None:
