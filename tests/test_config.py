@@ -1002,3 +1002,12 @@ def test_a_number_beyond_a_float_s_range_is_shown_as_written(tmp_path):
     with pytest.raises(ConfigError, match=r"controller\.kp = inf: "):  # written as inf: as is
         load_config(None, ["controller.kp=inf"])
     assert load_config(None, ["controller.kp=0.7"]).controller.kp == 0.7
+
+
+def test_an_rcm_wider_than_the_simulated_hole_leaves_room_is_warned_about():
+    """15 mm in a 10 mm hole around a 6 mm CDM: the shaft could press on bone, judged by nobody."""
+    from tandem.config.build import BoneNotJudgedWarning, scene_for
+
+    with pytest.warns(BoneNotJudgedWarning, match=r"rcm_radius_mm = 15.*leaves the 6 mm CDM 2 mm"):
+        scene_for(load_config(None, ["fixtures.rcm_radius_mm=15"]))
+    scene_for(load_config(None, ["fixtures.rcm_radius_mm=2"]))  # the paper's: quiet (as errors)

@@ -168,8 +168,26 @@ def anatomy_for(cfg: RunConfig) -> Anatomy:
 
 
 def scene_for(cfg: RunConfig) -> Scene:
-    """The simulated setup, with the workspace limits of the configured fixtures."""
-    return dataclasses.replace(default_scene(), anatomy=anatomy_for(cfg))
+    """The simulated setup, with the workspace limits of the configured fixtures.
+
+    An RCM wider than the simulated screw hole leaves room for is warned about
+    (:class:`BoneNotJudgedWarning`).
+    """
+    scene = dataclasses.replace(default_scene(), anatomy=anatomy_for(cfg))
+    hole = scene.anatomy.hole_diameter_m
+    shaft = default_cdm().params.outer_diameter_m
+    room = (hole - shaft) / 2.0
+    if cfg.fixtures.rcm_radius_mm * 1e-3 > room + 1e-12:
+        warnings.warn(
+            f"fixtures.rcm_radius_mm = {cfg.fixtures.rcm_radius_mm:g} lets the shaft's axis that "
+            f"far from the screw hole's centre, but the simulated hole ({hole * 1e3:g} mm) "
+            f"leaves the {shaft * 1e3:g} mm CDM {room * 1e3:g} mm: the shaft may press on the "
+            "bone around the hole, which the simulator does not judge (it judges the RCM as "
+            "configured)",
+            BoneNotJudgedWarning,
+            stacklevel=2,
+        )
+    return scene
 
 
 def cable_range_m(cfg: RunConfig) -> tuple[float, float]:
@@ -330,6 +348,10 @@ def _cup_frame(pivot_ref: FloatArray, axis_ref: FloatArray, hint: FloatArray | N
     except InvalidInputError as exc:
         key = "calibration.cup_x_axis_ref" if hint is not None else "calibration.entry_axis_ref"
         raise InvalidInputError(f"{key}: {exc}") from None
+
+
+class BoneNotJudgedWarning(UserWarning):
+    """The configured RCM lets the simulated shaft reach the bone around the screw hole."""
 
 
 class UntightenedWarning(UserWarning):
