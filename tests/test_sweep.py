@@ -562,6 +562,32 @@ def test_the_process_backend_gives_the_serial_records(tmp_path, three):
     assert all(r["worker"] != serial[0]["worker"] for r in outcome.records)
 
 
+def dying_trial(spec):
+    """run_trial, but seed 1's worker is killed as the out-of-memory killer would (SIGKILL)."""
+    if spec.seed == 1:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return run_trial(spec)
+
+
+def test_a_killed_worker_fails_only_its_own_trial_and_the_sweep_ends(tmp_path, tiny_csv):
+    """A worker killed mid-trial failed every queued trial, then the driver hung for ever.
+
+    The others (running in the other worker, or queued) run in a new pool; the trial whose
+    worker died is failed, naming the signal.
+    """
+    f = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [0, 1, 2, 3]\n')
+    sweep = load_sweep(f)
+    outcome = run_sweep(
+        sweep, tmp_path / "out", backend=Backend.PROCESS, workers=2, fn=dying_trial, report=False
+    )
+    by_seed = {r["seed"]: r for r in outcome.records}
+    assert sorted(by_seed) == [0, 1, 2, 3] and not outcome.not_run
+    others = [by_seed[s]["status"] for s in (0, 2, 3)]
+    assert all(status != "failed" for status in others), others
+    assert by_seed[1]["status"] == "failed"
+    assert "the worker process running this trial died (killed by SIGKILL" in by_seed[1]["error"]
+
+
 def test_a_ray_sweep_on_a_local_two_cpu_ray(tmp_path, three):
     """A local Ray (2 CPUs, started and stopped by tandem) runs the trials like the serial run."""
     ray = pytest.importorskip("ray", reason="ray is not installed (pip install 'ray>=2.11,<3')")

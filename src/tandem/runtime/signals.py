@@ -47,3 +47,34 @@ def requested() -> str | None:
     """The name of the signal received inside :func:`catching` (None if none)."""
     name = _state["name"]
     return str(name) if name is not None else None
+
+
+#: How often a worker looks at its campaign's stop flag [s].
+STOP_FLAG_POLL_S = 0.1
+
+
+def new_stop_flag(ctx: Any) -> Any:
+    """A stop request shared with worker processes: one byte, 0 until the driver sets it to 1.
+
+    Lock-free on purpose: a multiprocessing ``Event`` is a condition variable, and a worker killed
+    while waiting on it (the out-of-memory killer) leaves it so that the driver's ``set()``
+    waits for ever. A byte in shared memory has nothing to leave behind.
+    """
+    return ctx.RawValue("b", 0)
+
+
+def watch_stop_flag(flag: Any, signum: Any = None) -> None:
+    """In a worker: once ``flag`` is set, send this process SIGINT (or ``signum.value``).
+
+    The handler of :func:`catching` then stops the running trial at its next tick. A daemon
+    thread polls the flag every :data:`STOP_FLAG_POLL_S`.
+    """
+    import os
+    import time
+
+    def watch() -> None:
+        while not flag.value:
+            time.sleep(STOP_FLAG_POLL_S)
+        os.kill(os.getpid(), signum.value if signum is not None else signal.SIGINT)
+
+    threading.Thread(target=watch, name="tandem-stop-flag", daemon=True).start()

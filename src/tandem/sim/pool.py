@@ -63,26 +63,21 @@ def start_method() -> str:
     return "spawn"
 
 
-def _init_worker(event: Any, signum: Any, queue: Any) -> None:
-    """In each worker: SIGINT/SIGTERM and the campaign's stop event end the running trial cleanly."""
+def _init_worker(flag: Any, signum: Any, queue: Any) -> None:
+    """In each worker: SIGINT/SIGTERM and the campaign's stop flag end the running trial cleanly."""
     catching: AbstractContextManager[None] = signals.catching()
     catching.__enter__()  # for the worker's whole life (a signal never raises mid-trial)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)  # blocked while it started
-    _worker.update(event=event, queue=queue, catching=catching)
-
-    def watch() -> None:
-        event.wait()
-        # The handler above: the runner stops at its next tick, saying which signal stopped
-        # the campaign (SIGINT when a trial's failure did).
-        os.kill(os.getpid(), signum.value)
-
-    threading.Thread(target=watch, name="tandem-campaign-stop", daemon=True).start()
+    _worker.update(flag=flag, queue=queue, catching=catching)
+    # The handler above: the runner stops at its next tick, saying which signal stopped the
+    # campaign (SIGINT when a trial's failure did).
+    signals.watch_stop_flag(flag, signum)
 
 
 def stop_requested() -> bool:
     """In a worker: whether the campaign is stopping (a trial not started should not start)."""
-    event = _worker.get("event")
-    return (event is not None and event.is_set()) or signals.requested() is not None
+    flag = _worker.get("flag")
+    return (flag is not None and bool(flag.value)) or signals.requested() is not None
 
 
 def report_progress(index: int, reached: int) -> None:
@@ -117,14 +112,14 @@ def run_in_pool(
     """
     method = start_method()
     ctx = multiprocessing.get_context(method)
-    event = ctx.Event()
+    flag = signals.new_stop_flag(ctx)
     signum = ctx.Value("i", int(signal.SIGINT), lock=False)
     queue = ctx.SimpleQueue()
     pool = ProcessPoolExecutor(
         max_workers=max(1, min(jobs, len(calls))),
         mp_context=ctx,
         initializer=_init_worker,
-        initargs=(event, signum, queue),
+        initargs=(flag, signum, queue),
     )
     results: dict[int, T] = {}
     error: BaseException | None = None
@@ -156,13 +151,13 @@ def run_in_pool(
                         stopping = stopping or stops(value)
                 received = signals.requested()
                 if error is not None or stopping or received is not None:
-                    if received is not None and not event.is_set():
+                    if received is not None and not flag.value:
                         signum.value = int(signal.Signals[received])
-                    event.set()
+                    flag.value = 1
                     for f in pending:
                         f.cancel()
         finally:
-            event.set()
+            flag.value = 1
             pool.shutdown(wait=True, cancel_futures=True)
             drain()
     if error is not None:

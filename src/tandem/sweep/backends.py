@@ -24,7 +24,6 @@ import multiprocessing
 import os
 import signal
 import socket
-import threading
 import time
 from collections.abc import Callable, Generator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -148,24 +147,26 @@ def _serial(specs: Sequence[TrialSpec], fn: TrialFunction, stop: Callable[[], bo
 _worker: dict[str, Any] = {}
 
 
-def _init_worker(event: Any) -> None:
-    """In each worker: SIGINT/SIGTERM and the driver's stop event end the running trial cleanly."""
+#: How often a sweep starts a new pool after a worker died (the trials it had not started).
+POOL_RESTARTS = 3
+
+
+def _init_worker(flag: Any, started: Any) -> None:
+    """In each worker: SIGINT/SIGTERM and the driver's stop flag end the running trial cleanly."""
     catching: AbstractContextManager[None] = signals.catching()
     catching.__enter__()  # for the worker's whole life (a signal never raises mid-trial)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)  # blocked while it started
-    _worker.update(event=event, catching=catching)
-
-    def watch() -> None:
-        event.wait()
-        os.kill(os.getpid(), signal.SIGINT)  # the handler above: the runner stops at its next tick
-
-    threading.Thread(target=watch, name="tandem-sweep-stop", daemon=True).start()
+    _worker.update(flag=flag, started=started, catching=catching)
+    signals.watch_stop_flag(flag)  # the handler above: the runner stops at its next tick
 
 
 def _call(fn: TrialFunction, spec: TrialSpec) -> dict[str, Any]:
-    event = _worker.get("event")
-    if (event is not None and event.is_set()) or signals.requested() is not None:
+    flag = _worker.get("flag")
+    if (flag is not None and flag.value) or signals.requested() is not None:
         return not_run_record(spec)
+    started = _worker.get("started")
+    if started is not None:
+        started[spec.index] = os.getpid()  # if this process dies now, it dies running this trial
     return fn(spec)
 
 
@@ -176,11 +177,41 @@ def _process(
     n: int,
     start_method: str,
 ) -> Records:
+    """The pool's records; a worker that dies fails its own trial only.
+
+    When a worker process dies (killed for memory), the pool breaks and every trial it holds
+    fails with it, the other workers' running ones included. Only the trial of the worker that
+    died is recorded as failed (its process ended with a signal or an error code); the others,
+    started or not, run again in a new pool (at most :data:`POOL_RESTARTS` new pools).
+    """
     ctx = multiprocessing.get_context(start_method)
-    event = ctx.Event()
+    flag = signals.new_stop_flag(ctx)
+    started = ctx.RawArray("i", max(spec.index for spec in specs) + 1)  # the pid running each
+    remaining = list(specs)
+    for restart in range(POOL_RESTARTS + 1):
+        last = restart == POOL_RESTARTS
+        remaining = yield from _pool_round(remaining, fn, stop, n, (ctx, flag, started), last)
+        if not remaining:
+            return
+
+
+def _pool_round(
+    specs: Sequence[TrialSpec],
+    fn: TrialFunction,
+    stop: Callable[[], bool],
+    n: int,
+    shared: tuple[Any, Any, Any],
+    last: bool,
+) -> Generator[dict[str, Any], None, list[TrialSpec]]:
+    """One pool's records; returns the trials to run again in a new one (its pool broke)."""
+    ctx, flag, started = shared
     pool = ProcessPoolExecutor(
-        max_workers=n, mp_context=ctx, initializer=_init_worker, initargs=(event,)
+        max_workers=min(n, len(specs)),
+        mp_context=ctx,
+        initializer=_init_worker,
+        initargs=(flag, started),
     )
+    again: list[TrialSpec] = []
     try:
         # Workers start while submitting: with SIGINT/SIGTERM blocked they inherit the block, so
         # a Ctrl-C while one imports cannot kill it (its initializer unblocks them, handled).
@@ -193,34 +224,66 @@ def _process(
         finally:
             signal.pthread_sigmask(signal.SIG_SETMASK, mask)
         pending = set(futures)
-        stopping = False
+        stopping = bool(flag.value)
         while pending:
             done, pending = wait(pending, timeout=_POLL_S, return_when=FIRST_COMPLETED)
             if not stopping and stop():
                 stopping = True
-                event.set()
+                flag.value = 1
                 for f in pending:
                     f.cancel()
             for f in sorted(done, key=lambda f: futures[f].index):
                 if f.cancelled():
                     continue
                 exc = f.exception()
+                spec = futures[f]
                 if exc is None:
                     yield f.result()
                 elif stopping:  # a worker ended by the stop request: run again next time
-                    yield not_run_record(futures[f])
+                    yield not_run_record(spec)
                 elif isinstance(exc, BrokenProcessPool):
-                    yield failed_record(
-                        futures[f],
-                        exc,
-                        "a worker process died while this trial was queued or "
-                        "running (killed for memory?): ",
-                    )
+                    code = _exit_code(pool, started[spec.index])
+                    started[spec.index] = 0
+                    if code is not None:
+                        yield failed_record(
+                            spec,
+                            exc,
+                            f"the worker process running this trial died ({_ended(code)}: "
+                            "killed for memory?): ",
+                        )
+                    elif last:
+                        yield failed_record(
+                            spec, exc, f"worker processes died in {POOL_RESTARTS + 1} pools: "
+                        )
+                    else:
+                        again.append(spec)  # another worker died: run it in a new pool
                 else:  # pragma: no cover - run_trial catches its own errors
-                    yield failed_record(futures[f], exc)
+                    yield failed_record(spec, exc)
     finally:
-        event.set()
+        if not again:
+            flag.value = 1
         pool.shutdown(wait=True, cancel_futures=True)
+    return again
+
+
+def _exit_code(pool: ProcessPoolExecutor, pid: int) -> int | None:
+    """How worker ``pid`` of a broken pool ended: its exit code, or None (alive, or exited 0).
+
+    ``pid`` 0 (the trial never started) is None. The pool's processes are read from its
+    ``_processes`` (CPython's, kept after the pool broke); without them, None.
+    """
+    process = getattr(pool, "_processes", {}).get(pid) if pid else None
+    code = process.exitcode if process is not None else None
+    return code if code else None
+
+
+def _ended(code: int) -> str:
+    if code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit status {code}"
 
 
 # -- Ray ----------------------------------------------------------------------------------------
