@@ -180,6 +180,21 @@ BAD = {
     "a constant": ('"controller.kp" = 0.5', ["controller.kp", "list of values"]),
     "range without high": ('"controller.kp" = {low = 0.5}', ["controller.kp", "high"]),
     "typo in a range": ('"controller.kp" = {low = 0.5, hgh = 1.0}', ["controller.kp", "hgh"]),
+    # A table and a key inside it: one trial's value silently replaced the other's.
+    "overlapping keys": (
+        '"sim.truth" = [{backlash_mm = 0.8}, {backlash_mm = 0.2}]\n"sim.truth.backlash_mm" = [0.0]',
+        ["parameters.sim.truth and parameters.sim.truth.backlash_mm", "sweep one of them"],
+    ),
+    # run = [{seed, path}] ran the base's path and seed, labelled with the table's.
+    "the run table": (
+        '"run" = [{seed = 11, path = "paper1"}]',
+        ["parameters.run cannot be swept as a whole table", "run.path"],
+    ),
+    # Two grid points that are the same settings: one vanished, reported as "repeated draws".
+    "the same point twice": (
+        '"sim.truth" = [{backlash_mm = 0.4}, {}]',
+        ["(sim.truth = {}) gives the same trial as", "list each once"],
+    ),
 }
 
 
@@ -288,6 +303,43 @@ def test_a_ray_address_nothing_answers_at_is_refused_at_once(tmp_path, tiny_csv,
     err = " ".join(capsys.readouterr().err.split())
     assert f"nothing answers at 127.0.0.1:{port}" in err and "ray start --head" in err
     assert not out.exists()
+
+
+def test_a_ray_address_where_a_web_server_answers_is_refused_at_once(tmp_path, tiny_csv, capsys):
+    """A live port that is not Ray's: ray.init retried it for ever, deaf to Ctrl-C."""
+    import http.server
+    import threading
+
+    server = http.server.HTTPServer(("127.0.0.1", 0), http.server.BaseHTTPRequestHandler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    port = server.server_address[1]
+    try:
+        good = write(tmp_path, f'paths = ["{tiny_csv}"]\n', "good.toml")
+        out = tmp_path / "out"
+        started = time.monotonic()
+        code, _ = cli("--config", str(good), "--out", str(out), "--address", f"127.0.0.1:{port}")
+    finally:
+        server.shutdown()
+        server.server_close()
+    assert code == 2 and time.monotonic() - started < 30
+    err = " ".join(capsys.readouterr().err.split())
+    assert f"something answers at 127.0.0.1:{port}, but not a Ray cluster" in err
+    assert not out.exists()
+
+
+def test_the_grpc_probe_knows_an_http2_server_from_a_silent_one():
+    """SETTINGS in answer to the preface (as Ray's gRPC servers send) passes; silence does not."""
+    from tandem.sweep.backends import _speaks_http2
+
+    for reply, expected in ((b"\x00\x00\x18\x04\x00\x00\x00\x00\x00", True), (b"", False)):
+        a, b = socket.socketpair()
+        b.settimeout(1.0)
+        with a, b:
+            if reply:
+                a.sendall(reply)
+            else:
+                a.shutdown(socket.SHUT_WR)
+            assert _speaks_http2(b) is expected
 
 
 @pytest.mark.parametrize(
@@ -618,6 +670,49 @@ def test_the_sweep_benchmark_runs_whole_or_shortened_paper2_trials(tmp_path, way
     assert points == pytest.approx(whole[:n], abs=1e-7)  # the file holds tenths of a µm
 
 
+def test_a_set_table_holding_a_swept_key_is_refused(tmp_path, tiny_csv):
+    """--set sim.truth={...} was silently replaced by the swept sim.truth.backlash_mm."""
+    f = write(tmp_path, f'paths = ["{tiny_csv}"]\n[parameters]\n"sim.truth.backlash_mm" = [0.1]\n')
+    with pytest.raises(SweepError, match=r"sim\.truth\.backlash_mm is swept.*set it in one place"):
+        load_sweep(f, ["sim.truth={backlash_mm=0.2}"])
+
+
+def test_without_seeds_the_trials_take_the_base_configurations_seed(tmp_path, tiny_csv):
+    """The base's path was used, its run.seed dropped for 0."""
+    base = write(tmp_path, f'[run]\nseed = 5\npath = "{tiny_csv}"\n', "base.toml")
+    (trial,) = load_sweep(write(tmp_path, f'base = "{base}"\n', "s.toml")).trials
+    assert trial.seed == 5
+    (listed,) = load_sweep(write(tmp_path, f'base = "{base}"\nseeds = [2]\n', "t.toml")).trials
+    assert listed.seed == 2
+
+
+def test_a_huge_random_design_is_refused_before_anything_is_drawn(tmp_path, tiny_csv):
+    """A random design of 1e8 samples drew for minutes, took 18 GB and ignored Ctrl-C."""
+    f = write(
+        tmp_path,
+        f'paths = ["{tiny_csv}"]\ndesign = "random"\nsamples = 100000000\n'
+        '[parameters]\n"controller.kp" = {low = 0.1, high = 1.0}\n',
+    )
+    started = time.monotonic()
+    with pytest.raises(SweepError, match=r"100000000 trials .* is more than 100000"):
+        load_sweep(f)
+    assert time.monotonic() - started < 10
+
+
+def test_a_backend_that_cannot_start_leaves_no_out_behind(tmp_path, tiny_csv, monkeypatch):
+    """A Ray that cannot start (or connect) left --out/trials/ behind, empty."""
+    import tandem.sweep.campaign as campaign
+
+    def cannot(*args, **kwargs):
+        raise BackendUnavailableError("cannot start a local Ray: it is not there")
+
+    monkeypatch.setattr(campaign, "execute", cannot)
+    sweep = load_sweep(write(tmp_path, f'paths = ["{tiny_csv}"]\n'))
+    with pytest.raises(BackendUnavailableError):
+        run_sweep(sweep, tmp_path / "out", backend=Backend.SERIAL, report=False)
+    assert not (tmp_path / "out").exists()
+
+
 def test_the_sweep_benchmark_refuses_a_negative_waypoint_count(capsys):
     from tandem.sweep.bench import main as bench_main
 
@@ -627,7 +722,7 @@ def test_the_sweep_benchmark_refuses_a_negative_waypoint_count(capsys):
     assert "--waypoints must be >= 0" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("item", ["run.seed=9", "run.path='paper1'"])
+@pytest.mark.parametrize("item", ["run.seed=9", "run.path='paper1'", 'run={seed=9, path="p"}'])
 def test_set_of_a_key_the_sweep_file_sets_for_every_trial_is_refused(tmp_path, tiny_csv, item):
     """--set run.seed (or run.path beside a paths list) was silently overridden by the file."""
     f = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [0, 1]\n')

@@ -22,7 +22,7 @@ from rich.table import Table
 from tandem.cli.launch import EXIT_INTERRUPTED
 
 if TYPE_CHECKING:
-    from tandem.sweep import Sweep, SweepOutcome
+    from tandem.sweep import Backend, Sweep, SweepOutcome
 
 #: Problem lines printed in full (the rest are counted; the report lists every one).
 _SHOWN_PROBLEMS = 20
@@ -98,18 +98,17 @@ def run_sweep_command(args: argparse.Namespace, console: Console) -> int:
     """Check the sweep, run it with a progress bar, print the summary and where it wrote."""
     from tandem.runtime import signals
 
-    with signals.catching():
-        return _run(args, console)
+    planned = _plan(args, console)  # a Ctrl-C while planning interrupts it (exit 130)
+    if planned is None:  # --dry-run
+        return 0
+    with signals.catching():  # from here on a signal stops the trials cleanly
+        return _run(args, console, *planned)
 
 
-def _run(args: argparse.Namespace, console: Console) -> int:
-    from tandem.sweep import Backend, load_sweep, run_sweep
-    from tandem.sweep.backends import (
-        DEFAULT_START_METHOD,
-        available_cores,
-        check_available,
-        check_reachable,
-    )
+def _plan(args: argparse.Namespace, console: Console) -> tuple[Sweep, Backend, Path] | None:
+    """The checked sweep, its backend and its --out; None after --dry-run printed the plan."""
+    from tandem.sweep import Backend, load_sweep
+    from tandem.sweep.backends import check_available, check_reachable
     from tandem.sweep.exceptions import SweepError
     from tandem.sweep.results import ResultStore
 
@@ -142,7 +141,16 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     )
     if args.dry_run:
         _print_plan(console, sweep)
-        return 0
+        return None
+    return sweep, backend, out
+
+
+def _run(
+    args: argparse.Namespace, console: Console, sweep: Sweep, backend: Backend, out: Path
+) -> int:
+    from tandem.sweep import Backend, run_sweep
+    from tandem.sweep.backends import DEFAULT_START_METHOD, available_cores
+
     where = {Backend.PROCESS: "workers", Backend.RAY: "CPUs"}
     cores = args.workers or available_cores()
     wall0 = time.perf_counter()

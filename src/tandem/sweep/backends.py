@@ -55,6 +55,8 @@ Records = Generator[dict[str, Any], None, None]
 DEFAULT_START_METHOD = "spawn"
 #: How long a Ray address may take to accept a connection [s].
 _CONNECT_TIMEOUT_S = 5.0
+#: HTTP/2's client connection preface (RFC 9113, 3.4), which a gRPC server answers.
+_HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n"
 #: How often a waiting backend checks for a stop request [s].
 _POLL_S = 0.2
 _STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
@@ -335,19 +337,46 @@ def check_reachable(address: str) -> None:
     host, sep, port = address.removeprefix("ray://").rpartition(":")
     if not sep or not host or not port.isdigit():
         return
+    start = (
+        "ray start --head: its client server listens on port 10001"
+        if address.startswith("ray://")
+        else f"ray start --head --port {port}"
+    )
     try:
-        socket.create_connection((host.strip("[]"), int(port)), timeout=_CONNECT_TIMEOUT_S).close()
+        with socket.create_connection(
+            (host.strip("[]"), int(port)), timeout=_CONNECT_TIMEOUT_S
+        ) as conn:
+            grpc = _speaks_http2(conn)
     except OSError as exc:
-        start = (
-            "ray start --head: its client server listens on port 10001"
-            if address.startswith("ray://")
-            else f"ray start --head --port {port}"
-        )
         raise BackendUnavailableError(
             f"cannot connect to the Ray cluster at {address}: nothing answers at {host}:{port} "
             f"({exc.strerror or exc}); start the cluster's head first ({start}), or leave out "
             "--address for a local Ray"
         ) from None
+    if not grpc:  # ray.init would retry it for ever
+        raise BackendUnavailableError(
+            f"cannot connect to the Ray cluster at {address}: something answers at {host}:{port}, "
+            f"but not a Ray cluster (it does not speak gRPC); give the head's address ({start})"
+        )
+
+
+def _speaks_http2(conn: socket.socket) -> bool:
+    """Whether the server on ``conn`` answers HTTP/2's preface with a SETTINGS frame (gRPC does).
+
+    Ray's GCS and its client server are gRPC servers; a web server, a database or anything else
+    on the port answers otherwise, or not at all (within the connection's timeout).
+    """
+    conn.sendall(_HTTP2_PREFACE + b"\x00\x00\x00\x04\x00\x00\x00\x00\x00")  # + SETTINGS
+    head = b""
+    try:
+        while len(head) < 9:
+            chunk = conn.recv(9 - len(head))
+            if not chunk:
+                break
+            head += chunk
+    except OSError:  # a timeout: no answer
+        return False
+    return len(head) == 9 and head[3] == 0x04  # the frame header's type byte: SETTINGS
 
 
 def _ray(

@@ -8,6 +8,7 @@ others on a backend, stores each record as it arrives, and writes the table, the
 from __future__ import annotations
 
 import platform
+import shutil
 import sys
 import time
 from collections.abc import Callable
@@ -27,6 +28,7 @@ from tandem.sweep.backends import (
     execute,
 )
 from tandem.sweep.design import Sweep
+from tandem.sweep.exceptions import BackendUnavailableError
 from tandem.sweep.report import write_report
 from tandem.sweep.results import MANIFEST_FILE, REPORT_FILE, ResultStore, write_tables
 from tandem.sweep.runner import TrialStatus, run_trial
@@ -100,6 +102,7 @@ def run_sweep(
     wall0 = time.perf_counter()
     check_available(backend)
     ids = [t.trial_id for t in sweep.trials]
+    made = not Path(directory).exists()
     store = ResultStore.open(directory, sweep.source, ids)
     done = store.finished(ids)
     if retry_failed:
@@ -112,15 +115,20 @@ def run_sweep(
     new: dict[str, dict[str, Any]] = {}
     with signals.catching():
         run0 = time.perf_counter()
-        records = execute(
-            todo,
-            backend=backend,
-            workers=workers,
-            address=address,
-            start_method=start_method,
-            fn=fn,
-            stop=lambda: signals.requested() is not None,
-        )
+        try:
+            records = execute(
+                todo,
+                backend=backend,
+                workers=workers,
+                address=address,
+                start_method=start_method,
+                fn=fn,
+                stop=lambda: signals.requested() is not None,
+            )
+        except BackendUnavailableError:
+            if made:  # nothing ran: the --out this call made is not left behind
+                shutil.rmtree(store.directory, ignore_errors=True)
+            raise
         try:
             if on_start is not None:
                 on_start(len(todo), len(done))

@@ -187,7 +187,9 @@ class SweepFile(_Model):
     paths: list[str] | None = Field(
         None, min_length=1, description="built-in paths or CSV files (default: the base's path)"
     )
-    seeds: list[int] | SeedRange = Field(default_factory=lambda: [0])
+    seeds: list[int] | SeedRange = Field(
+        default_factory=lambda: [0], description="default: the base configuration's run.seed"
+    )
     design: Literal["grid", "random"] = "grid"
     samples: int | None = Field(None, ge=1, description="random designs: the parameter points")
     random_seed: int = Field(
@@ -236,11 +238,29 @@ class SweepFile(_Model):
             for reserved, hint in _RESERVED.items():
                 if key == reserved or key.startswith(reserved + "."):
                     raise ValueError(f"parameters.{key} cannot be swept: {hint}")
+                if reserved.startswith(key + "."):  # a table holding it: run = [{seed = 1}]
+                    raise ValueError(
+                        f"parameters.{key} cannot be swept as a whole table: it holds {reserved} "
+                        f"({hint}); sweep its other keys one by one"
+                    )
+        keys = list(self.parameters)
+        for i, a in enumerate(keys):
+            for b in keys[i + 1 :]:
+                if overlap(a, b):
+                    raise ValueError(
+                        f"parameters.{a} and parameters.{b} both set {b if len(b) > len(a) else a}:"
+                        " one trial's value would silently replace the other's; sweep one of them"
+                    )
         return self
 
     def seed_list(self) -> list[int]:
         """The seeds, as a list."""
         return self.seeds.seeds() if isinstance(self.seeds, SeedRange) else list(self.seeds)
+
+
+def overlap(a: str, b: str) -> bool:
+    """Whether dotted keys ``a`` and ``b`` name the same setting, or one a table of the other."""
+    return a == b or a.startswith(b + ".") or b.startswith(a + ".")
 
 
 def _flatten_parameters(table: dict[str, Any], prefix: str) -> dict[str, Any]:
@@ -429,14 +449,16 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
         raise SweepError(str(exc)) from None
     for item in overrides:
         key = ".".join(parse_override(item)[0])
-        if key == "run.seed" or (key == "run.path" and file.paths):
+        for taken in ("run.seed", *(["run.path"] if file.paths else [])):
+            if overlap(key, taken):
+                raise SweepError(
+                    f"--set {item}: a sweep's trials take {taken} from {label}'s "
+                    f"{'seeds' if taken == 'run.seed' else 'paths'} list; set it there"
+                )
+        clash = next((k for k in swept if overlap(key, k)), None)
+        if clash is not None:
             raise SweepError(
-                f"--set {item}: a sweep's trials take {key} from {label}'s "
-                f"{'seeds' if key == 'run.seed' else 'paths'} list; set it there"
-            )
-        if key in swept:
-            raise SweepError(
-                f"--set {item}: {key} is swept in {label} [parameters]; set it in one place"
+                f"--set {item}: {clash} is swept in {label} [parameters]; set it in one place"
             )
         why = override_without_effect([item], {table: _RESERVED[table] for table in _NOT_SET})
         if why is not None:
@@ -459,16 +481,22 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
         for value in param.corners():
             item = f"{key}={toml_literal(value)}"
             _config(base_raw, [item], f"{label} [parameters]", folder)
-    points = _points(file)
-    seeds = file.seed_list()
-    total = len(points) * len(paths) * len(seeds)
-    if total > MAX_TRIALS:
+    # The base's own seed where the file lists none (as its path where the file lists none).
+    seeds = file.seed_list() if "seeds" in file.model_fields_set else [base.run.seed]
+    n_points = (
+        file.samples
+        if file.design == "random" and file.samples is not None
+        else math.prod(len(p.values or ()) for p in file.parameters.values())
+    )
+    total = n_points * len(paths) * len(seeds)
+    if total > MAX_TRIALS:  # before anything is drawn: samples = 1e8 took 18 GB
         raise SweepError(
-            f"{label}: {total} trials ({len(points)} points x {len(paths)} paths x {len(seeds)} "
+            f"{label}: {total} trials ({n_points} points x {len(paths)} paths x {len(seeds)} "
             f"seeds) is more than {MAX_TRIALS}; split the sweep"
         )
+    points = _points(file)
     trials: list[TrialSpec] = []
-    seen: set[str] = set()
+    seen: dict[str, str] = {}  # trial id -> the point that gave it first
     duplicates = 0
     checked: dict[tuple[Any, ...], str | None] = {}
     digests: dict[str, str] = {}
@@ -485,9 +513,14 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
             errors[entry].append(f"({shown}; seed {seed}): {error}")
         tid = trial_id(cfg, input_digests(cfg, digests))
         if tid in seen:
+            if file.design == "grid":  # a grid's points are the user's: none may vanish
+                raise SweepError(
+                    f"{label} [parameters]: ({shown}) gives the same trial as ({seen[tid]}) "
+                    f"(path {name}, seed {seed}): the same settings written twice; list each once"
+                )
             duplicates += 1
             continue
-        seen.add(tid)
+        seen[tid] = shown
         config = cfg.model_dump(mode="json")
         trials.append(TrialSpec(tid, len(trials), name, seed, dict(point), config))
     # A path no trial can run is a bad file, refused now; one that only some settings cannot
