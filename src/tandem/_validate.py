@@ -24,6 +24,15 @@ FloatArray = NDArray[np.float64]
 _SMALL = 32
 
 
+def is_number(text: str) -> bool:
+    """Whether ``float(text)`` reads ``text`` (``"0.5"``, ``"1e3"``, ``"nan"``; not ``"0,5"``)."""
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
 def all_finite(arr: FloatArray) -> bool:
     """Whether every element of the float array ``arr`` is finite (``np.isfinite(arr).all()``).
 

@@ -13,6 +13,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from tandem._validate import is_number
+
 
 def _numeric_or_flag(annotation: Any) -> type | None:
     """``int``, ``float`` or ``bool`` where a field takes only such values (and None), else None."""
@@ -57,22 +59,14 @@ def _text_for(key: str, value: str, kind: type) -> str:
     """Why text where a number (or a flag) is asked for is refused, and what to write."""
     what = "true or false" if kind is bool else "a number"
     stripped = value.strip()
-    quoted = stripped.lower() in ("true", "false") if kind is bool else _is_number(stripped)
+    quoted = stripped.lower() in ("true", "false") if kind is bool else is_number(stripped)
     if quoted:
         hint = "write it without quotes"
-    elif kind is not bool and _is_number(stripped.replace(",", ".", 1)):
+    elif kind is not bool and is_number(stripped.replace(",", ".", 1)):
         hint = f"write decimals with a point: {stripped.replace(',', '.', 1)}"
     else:
         return f"{key} = {value!r} must be {what}: that text is not one"
     return f"{key} = {value!r} must be {what}, not text: {hint}"
-
-
-def _is_number(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
 
 
 class SimArmConfig(Section):

@@ -38,6 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tandem import __version__
+from tandem._validate import is_number
 from tandem.analysis.tracking import distance_to_polyline, tracked_sample_mask
 from tandem.errors import InvalidInputError
 from tandem.kinematics.transforms import invert
@@ -817,19 +818,11 @@ def _csv_ticks(path: Path, text: str) -> dict[str, NDArray[Any]]:
         try:
             ticks[name] = np.array(col, dtype=np.float64)
         except ValueError:
-            bad = next(i for i, v in enumerate(col) if not _is_number(v))
+            bad = next(i for i, v in enumerate(col) if not is_number(v))
             raise InvalidInputError(
                 f"{path} line {bad + 2}: column {name} must be a number; got {col[bad]!r}"
             ) from None
     return ticks
-
-
-def _is_number(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
 
 
 #: How deep below a given folder run directories are looked for (runs/paper/trial-01-...: 2).
