@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import faulthandler
 import json
 import math
 import os
@@ -629,9 +630,18 @@ def test_a_killed_worker_fails_only_its_own_trial_and_the_sweep_ends(tmp_path, t
     """
     f = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [0, 1, 2, 3]\n')
     sweep = load_sweep(f)
-    outcome = run_sweep(
-        sweep, tmp_path / "out", backend=Backend.PROCESS, workers=2, fn=dying_trial, report=False
-    )
+    faulthandler.dump_traceback_later(300, exit=True)  # a hang ends the suite, with a traceback
+    try:
+        outcome = run_sweep(
+            sweep,
+            tmp_path / "out",
+            backend=Backend.PROCESS,
+            workers=2,
+            fn=dying_trial,
+            report=False,
+        )
+    finally:
+        faulthandler.cancel_dump_traceback_later()
     by_seed = {r["seed"]: r for r in outcome.records}
     assert sorted(by_seed) == [0, 1, 2, 3] and not outcome.not_run
     others = [by_seed[s]["status"] for s in (0, 2, 3)]

@@ -18,6 +18,7 @@ progress that ``tandem experiment`` shows.
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 import signal
@@ -25,6 +26,7 @@ import threading
 import warnings
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from contextlib import AbstractContextManager
 from typing import Any, TypeVar
 
@@ -32,6 +34,7 @@ from tandem.runtime import signals
 
 __all__ = [
     "available_cores",
+    "end_broken",
     "report_progress",
     "run_in_pool",
     "start_method",
@@ -143,6 +146,8 @@ def run_in_pool(
                         continue
                     exc = f.exception()
                     if exc is not None:
+                        if isinstance(exc, BrokenProcessPool):
+                            end_broken(pool)  # (3.12+ would wait for ever on the live workers)
                         error = error or exc
                         continue
                     value = f.result()
@@ -163,6 +168,23 @@ def run_in_pool(
     if error is not None:
         raise error
     return [results[i] for i in sorted(results)]
+
+
+def end_broken(pool: ProcessPoolExecutor) -> dict[int, int | None]:
+    """A broken pool's workers: how each had ended (None: alive, or exited 0); then kill the rest.
+
+    The exits are read before anything is killed, so only the worker that died by itself has a
+    code. The live ones are then killed: Python 3.12 and later send them SIGTERM and wait, and a
+    worker handles SIGTERM as a stop request (it would finish its trial, or never exit). The
+    processes are CPython's ``ProcessPoolExecutor._processes``; without them, nothing is known.
+    """
+    processes = dict(getattr(pool, "_processes", None) or {})
+    ended = {pid: (p.exitcode or None) for pid, p in processes.items()}
+    for p in processes.values():
+        if p.exitcode is None:
+            with contextlib.suppress(Exception):  # (it may have ended meanwhile)
+                p.kill()
+    return ended
 
 
 def _submit(

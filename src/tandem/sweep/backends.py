@@ -33,6 +33,7 @@ from enum import Enum
 from typing import Any
 
 from tandem.runtime import signals
+from tandem.sim.pool import end_broken
 from tandem.sweep.design import TrialSpec
 from tandem.sweep.exceptions import BackendUnavailableError, SweepError
 from tandem.sweep.runner import failed_record, not_run_record, run_trial
@@ -214,6 +215,7 @@ def _pool_round(
         initargs=(flag, started),
     )
     again: list[TrialSpec] = []
+    ended: dict[int, int | None] | None = None  # once broken: each worker's exit, then killed
     try:
         # Workers start while submitting: with SIGINT/SIGTERM blocked they inherit the block, so
         # a Ctrl-C while one imports cannot kill it (its initializer unblocks them, handled).
@@ -244,7 +246,9 @@ def _pool_round(
                 elif stopping:  # a worker ended by the stop request: run again next time
                     yield not_run_record(spec)
                 elif isinstance(exc, BrokenProcessPool):
-                    code = _exit_code(pool, started[spec.index])
+                    if ended is None:
+                        ended = end_broken(pool)
+                    code = ended.get(started[spec.index]) if started[spec.index] else None
                     started[spec.index] = 0
                     if code is not None:
                         yield failed_record(
@@ -266,17 +270,6 @@ def _pool_round(
             flag.value = 1
         pool.shutdown(wait=True, cancel_futures=True)
     return again
-
-
-def _exit_code(pool: ProcessPoolExecutor, pid: int) -> int | None:
-    """How worker ``pid`` of a broken pool ended: its exit code, or None (alive, or exited 0).
-
-    ``pid`` 0 (the trial never started) is None. The pool's processes are read from its
-    ``_processes`` (CPython's, kept after the pool broke); without them, None.
-    """
-    process = getattr(pool, "_processes", {}).get(pid) if pid else None
-    code = process.exitcode if process is not None else None
-    return code if code else None
 
 
 def _ended(code: int) -> str:
