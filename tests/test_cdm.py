@@ -172,8 +172,17 @@ def test_a_parameter_in_millimetres_is_refused_naming_it(field, scale, words):
         dataclasses.replace(params, **{field: wrong})
 
 
-def test_every_shipped_and_fitted_cdm_is_plausible():
-    """The bounds leave the default and a fitted stand-in alone (a 35 mm CDM, 0-18 mm cable)."""
-    params = default_cdm().params
-    assert params.length_m < 0.5 and params.cable_max_m < 0.1
-    dataclasses.replace(params, length_m=0.3, cable_max_m=0.05)  # a long CDM: accepted
+@pytest.mark.parametrize("seed", [1, 3])
+def test_a_fit_from_a_pretensioned_cable_is_plausible_whatever_its_weights(seed):
+    """Samples from 4 mm of cable on: weights up to 2.4 m extrapolate, the curves do not.
+
+    The bound on the weights themselves refused these sound fits as "millimetres".
+    """
+    from tandem.calibration import fit_cdm
+    from tandem.sim.calibration_data import cdm_samples
+
+    cable, tips = cdm_samples(np.random.default_rng(seed))
+    keep = cable >= 0.004  # [m]
+    params = fit_cdm(cable[keep], tips[keep]).params  # (refused here before)
+    assert params.cable_min_m >= 0.004
+    dataclasses.replace(default_cdm().params, length_m=0.3)  # a long CDM: accepted

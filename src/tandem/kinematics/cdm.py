@@ -84,13 +84,13 @@ def bernstein_basis(s: float, degree: int) -> FloatArray:
 MAX_LENGTH_M = 0.5
 #: The largest plausible cable length (and its normaliser) [m]: the CDM's cable pulls 0-5 mm.
 MAX_CABLE_M = 0.1
-#: A Bernstein weight is a tip coordinate [m]: at most this many CDM lengths.
-MAX_WEIGHT_LENGTHS = 5.0
+#: The tip's coordinates the curves give over the cable range [m]: at most this many CDM lengths.
+MAX_TIP_LENGTHS = 5.0
 
 
 def _plausible(name: str, value: float, most: float, of: str = "") -> None:
     if value > most:
-        bound = f"{most:g} m" + (f" ({MAX_WEIGHT_LENGTHS:g} x {of})" if of else "")
+        bound = f"{most:g} m" + (f" ({MAX_TIP_LENGTHS:g} x {of})" if of else "")
         raise InvalidInputError(
             f"CDM {name} must be at most {bound}; got {value!r}: millimetres where metres are "
             "meant (the keys ending _m, and the weights, are in metres)?"
@@ -175,8 +175,14 @@ class CDMParameters:
             ("cable_max_m", abs(self.cable_max_m), MAX_CABLE_M),
         ):
             _plausible(name, value, most)
-        weights = max(float(np.abs(x).max()), float(np.abs(z).max()) if z.size else 0.0)
-        _plausible("x_coeffs/z_coeffs", weights, MAX_WEIGHT_LENGTHS * self.length_m, "length_m")
+        # The curves over the valid cable range (not the weights: outside the range a fit's
+        # weights extrapolate freely, 2.4 m for samples from 4 mm of cable on).
+        grid = np.linspace(self.cable_min_m, self.cable_max_m, 21) / self.cable_norm_m
+        reach = 0.0
+        for w in (x, z) if self.form is CDMForm.BERNSTEIN else (x,):
+            values = [float(bernstein_basis(float(u), w.size - 1) @ w) for u in grid]
+            reach = max(reach, max(abs(v) for v in values))
+        _plausible("x_coeffs/z_coeffs", reach, MAX_TIP_LENGTHS * self.length_m, "length_m")
         object.__setattr__(self, "x_coeffs", readonly(x))
         object.__setattr__(self, "z_coeffs", readonly(z))
         object.__setattr__(self, "sine", readonly(sine.reshape(-1, 3) if sine.size else sine))
