@@ -646,9 +646,11 @@ def test_a_cable_longer_than_the_default_model_error_covers_is_warned_about():
     """18 mm of cable with cdm_error_mm left at 1.5 mm (measured over 0-5 mm): true violations."""
     from tandem.teleop.session import UncoveredModelErrorWarning, _warn_uncovered_model_error
 
-    long = load_config(None, ["fixtures.cable_max_mm=18"])
-    with pytest.warns(UncoveredModelErrorWarning, match="cable_max_mm = 18 mm.*0-5 mm"):
-        _warn_uncovered_model_error(long)
+    sim_toml = Path(__file__).resolve().parents[1] / "examples" / "sim.toml"
+    for config in (None, sim_toml):  # from a file too (it once counted every key as set)
+        long = load_config(config, ["fixtures.cable_max_mm=18"])
+        with pytest.warns(UncoveredModelErrorWarning, match="cable_max_mm = 18 mm.*0-5 mm"):
+            _warn_uncovered_model_error(long)
     for sets in (["fixtures.cable_max_mm=18", "teleop.cdm_error_mm=1.5"], []):
         with warnings.catch_warnings():
             warnings.simplefilter("error", UncoveredModelErrorWarning)

@@ -319,7 +319,7 @@ def load_config(
     source = str(path) if path is not None else "the default configuration"
     if path is not None:
         config = resolve_paths(validate(raw, source), Path(path).resolve().parent)
-        raw = config.model_dump(mode="python", exclude_unset=False)
+        raw = config.model_dump(mode="python", exclude_unset=True)  # what the file set stays set
     if overrides:
         given = [(f"--set {o}", o) if isinstance(o, str) else o for o in overrides]
         source += " with " + " ".join(shown for shown, _ in given)
