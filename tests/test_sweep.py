@@ -189,7 +189,7 @@ BAD = {
     # run = [{seed, path}] ran the base's path and seed, labelled with the table's.
     "the run table": (
         '"run" = [{seed = 11, path = "paper1"}]',
-        ["parameters.run cannot be swept as a whole table", "run.path"],
+        ["parameters.run sets run.", "which cannot be swept"],
     ),
     # Two grid points that are the same settings: one vanished, reported as "repeated draws".
     "the same point twice": (
@@ -678,6 +678,23 @@ def test_the_sweep_benchmark_runs_whole_or_shortened_paper2_trials(tmp_path, way
     points = load_path_csv(tmp_path / "bench-path.csv")
     assert points.shape == (n, 3)
     assert points == pytest.approx(whole[:n], abs=1e-7)  # the file holds tenths of a µm
+
+
+def test_tables_that_set_other_keys_than_the_swept_ones_are_accepted(tmp_path, tiny_csv):
+    """A table beside a key inside it is refused only where both set the same key.
+
+    Comparing key prefixes refused run = [{time_limit_s}], and sim.truth = [{twist_deg}] beside
+    sim.truth.backlash_mm, which set nothing twice (nor run.seed or run.path).
+    """
+    f = write(
+        tmp_path,
+        f'paths = ["{tiny_csv}"]\n[parameters]\n"sim.truth.backlash_mm" = [0.1, 0.2]\n'
+        '"sim.truth" = [{twist_deg = 0.0}, {twist_deg = 1.0}]\n'
+        '"run" = [{time_limit_s = 30.0}]\n',
+    )
+    sweep = load_sweep(f, ["run={rate_hz=125.0}", "sim={tracker={noise_rms_mm=0.3}}"])
+    assert len(sweep.trials) == 4
+    assert {t.config["sim"]["truth"]["twist_deg"] for t in sweep.trials} == {0.0, 1.0}
 
 
 def test_a_set_table_holding_a_swept_key_is_refused(tmp_path, tiny_csv):

@@ -42,8 +42,8 @@ from tandem.config import ConfigError, RunConfig, load_config
 from tandem.config.loading import (
     apply_overrides,
     files_read,
+    override_leaves,
     override_without_effect,
-    parse_override,
     read_toml,
     refuse_conflicting,
     resolve_paths,
@@ -144,6 +144,15 @@ class Parameter(_Model):
             raise SweepError("a range needs both low and high")
         return self.low, self.high
 
+    def leaves(self, key: str) -> set[str]:
+        """The settings this parameter's values set: ``key``, or the keys inside its tables."""
+        if self.values is None:
+            return {key}
+        out: set[str] = set()
+        for value in self.values:
+            out |= _leaves(key, value)
+        return out
+
     def corners(self) -> list[Any]:
         """The values worth checking on their own: every listed value, or both ends of the range."""
         if self.values is not None:
@@ -234,28 +243,38 @@ class SweepFile(_Model):
                 raise ValueError("samples is for design = 'random'; a grid runs every combination")
         elif self.samples is None:
             raise ValueError("design = 'random' needs samples = N (the parameter points to draw)")
-        for key in self.parameters:
+        leaves = {key: param.leaves(key) for key, param in self.parameters.items()}
+        for key, set_here in leaves.items():
             for reserved, hint in _RESERVED.items():
                 if key == reserved or key.startswith(reserved + "."):
                     raise ValueError(f"parameters.{key} cannot be swept: {hint}")
-                if reserved.startswith(key + "."):  # a table holding it: run = [{seed = 1}]
-                    raise ValueError(
-                        f"parameters.{key} cannot be swept as a whole table: it holds {reserved} "
-                        f"({hint}); sweep its other keys one by one"
-                    )
+                hit = next((leaf for leaf in set_here if overlap(leaf, reserved)), None)
+                if hit is not None:  # a table that sets it: run = [{seed = 1}]
+                    raise ValueError(f"parameters.{key} sets {hit}, which cannot be swept: {hint}")
         keys = list(self.parameters)
         for i, a in enumerate(keys):
             for b in keys[i + 1 :]:
-                if overlap(a, b):
+                both = next((x for x in leaves[a] for y in leaves[b] if overlap(x, y)), None)
+                if both is not None:
                     raise ValueError(
-                        f"parameters.{a} and parameters.{b} both set {b if len(b) > len(a) else a}:"
-                        " one trial's value would silently replace the other's; sweep one of them"
+                        f"parameters.{a} and parameters.{b} both set {both}: one trial's value "
+                        "would silently replace the other's; sweep one of them"
                     )
         return self
 
     def seed_list(self) -> list[int]:
         """The seeds, as a list."""
         return self.seeds.seeds() if isinstance(self.seeds, SeedRange) else list(self.seeds)
+
+
+def _leaves(key: str, value: Any) -> set[str]:
+    """The dotted keys a value set at ``key`` sets: a table's own keys, recursively."""
+    if not isinstance(value, dict):
+        return {key}
+    out: set[str] = set()
+    for k, v in value.items():
+        out |= _leaves(f"{key}.{k}", v)
+    return out
 
 
 def overlap(a: str, b: str) -> bool:
@@ -447,15 +466,19 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
         refuse_conflicting([(f"--set {item}", item) for item in overrides])
     except ConfigError as exc:
         raise SweepError(str(exc)) from None
+    swept_leaves = {k: file.parameters[k].leaves(k) for k in swept}
     for item in overrides:
-        key = ".".join(parse_override(item)[0])
+        set_here = set(override_leaves(item))  # a table sets its own keys only
         for taken in ("run.seed", *(["run.path"] if file.paths else [])):
-            if overlap(key, taken):
+            if any(overlap(leaf, taken) for leaf in set_here):
                 raise SweepError(
                     f"--set {item}: a sweep's trials take {taken} from {label}'s "
                     f"{'seeds' if taken == 'run.seed' else 'paths'} list; set it there"
                 )
-        clash = next((k for k in swept if overlap(key, k)), None)
+        clash = next(
+            (k for k, ls in swept_leaves.items() for x in set_here for y in ls if overlap(x, y)),
+            None,
+        )
         if clash is not None:
             raise SweepError(
                 f"--set {item}: {clash} is swept in {label} [parameters]; set it in one place"
