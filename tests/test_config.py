@@ -654,7 +654,7 @@ def test_a_covariance_with_a_negative_variance_is_refused(tmp_path, which, field
 
 def test_too_few_poses_to_estimate_the_uncertainty_are_refused(tmp_path):
     """Three hand-eye pairs (6 residual dofs) gave margins a simulated cone error exceeded."""
-    from tandem.config.build import calibration_from_files, load_cdm
+    from tandem.config.build import UntightenedWarning, calibration_from_files, load_cdm
 
     _, he, _, files = _calibration_files(tmp_path)
     data = json.loads(he.read_text())
@@ -665,6 +665,10 @@ def test_too_few_poses_to_estimate_the_uncertainty_are_refused(tmp_path):
         calibration_from_files(cfg, load_cdm(cfg))
     with pytest.raises(ConfigError, match="handeye_poses"):
         load_config(SIM_TOML, ["sim.calibration.handeye_poses=3"])
+    del data["poses_used"]  # a hand-made file: tightened, with a warning that says how
+    he.write_text(json.dumps(data))
+    with pytest.warns(UntightenedWarning, match="handeye.*carries no poses_used.*Gaussian"):
+        assert calibration_from_files(cfg, load_cdm(cfg)).uncertainty.dof is None
 
 
 def test_experiment_honours_the_time_limit_and_counts_the_time_it_simulated(tmp_path, short_path):

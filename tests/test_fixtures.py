@@ -296,7 +296,14 @@ def test_invalid_target_is_a_status_not_a_crash(kin, scene):
     """NaN in the objective or a bad period gives INVALID_INPUT and a zero step."""
     st = kin.state(home(scene))
     ctrl = _controller(kin, [JointVelocityLimits.symmetric(kin, cable_speed_mps=0.001)])
-    for target, dt in [(np.array([np.nan, 0, 0]), 0.008), (np.zeros(3), 0.0), (np.zeros(2), 0.008)]:
+    targets = [
+        (np.array([np.nan, 0, 0]), 0.008),
+        (np.zeros(3), 0.0),
+        (np.zeros(2), 0.008),
+        (np.array(["a", "b", "c"]), 0.008),  # (the reach check raised TypeError on text)
+        (np.zeros(3, dtype=complex), 0.008),
+    ]
+    for target, dt in targets:
         r = ctrl.solve(st, target, dt=dt)
         assert r.status is Status.INVALID_INPUT
         assert np.all(r.dq == 0.0) and r.message

@@ -194,6 +194,11 @@ def test_a_joint_reading_faster_than_any_command_stops_even_below_the_rated_spee
     assert v.action is Supervision.STOP
     assert "joint 3 moved 0.036 rad in one 8 ms period (at most 0.00377 rad" in v.reason
     assert "supervisor.reading_speed_factor" in v.reason
+    off = [f for f in setup_fixtures(setup) if isinstance(f, JointVelocityLimits)]
+    off[0].enabled = False  # a disabled limit bounds nothing: the rated speed does
+    for rated in (Supervisor(setup[1], [], DT), Supervisor(setup[1], off, DT)):
+        rated.check_inputs(0.0, q, None)
+        assert rated.check_inputs(DT, q + [0, 0, 0.036, 0, 0, 0, 0], None).action is Supervision.RUN
     rated = Supervisor(setup[1], [], DT)  # no velocity limits: the rated speed bounds it
     rated.check_inputs(0.0, q, None)
     assert rated.check_inputs(DT, q + [0, 0, 0.036, 0, 0, 0, 0], None).action is Supervision.RUN

@@ -53,6 +53,8 @@ def as_vector(name: str, value: npt.ArrayLike, size: int) -> FloatArray:
         size: required length.
 
     """
+    if np.iscomplexobj(value):  # (numpy would drop the imaginary part, with only a warning)
+        raise InvalidInputError(f"{name} must be real numbers with shape ({size},); got {value!r}")
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:

@@ -366,6 +366,13 @@ def _residual_dof(he: dict[str, Any], piv: dict[str, Any]) -> float | None:
         ("calibration.pivot", piv, pivot_dof),
     ):
         if "poses_used" not in data:
+            warnings.warn(
+                f"{key} carries no poses_used (a file not written by tandem calibrate): the "
+                "fixtures are tightened with Gaussian quantiles, as if its variance were known "
+                "exactly; write it again with tandem calibrate",
+                UntightenedWarning,
+                stacklevel=3,
+            )
             return None
         n = data["poses_used"]
         if isinstance(n, bool) or not isinstance(n, int) or dof(n) < MIN_DOF:

@@ -284,7 +284,7 @@ class Controller:
                 cdm_column = _vector("cdm_column", cdm_column, 3)
             if prior is not None:
                 prior = _vector("prior", prior, N_Q)
-            if type(dx_obj) is np.ndarray and dx_obj.shape == (3,):
+            if type(dx_obj) is np.ndarray and dx_obj.shape == (3,) and dx_obj.dtype == np.float64:
                 _within_reach(math.hypot(*dx_obj.tolist()))  # (hypot: no overflow at 1e300)
         except InvalidInputError as exc:
             return TickResult.hold(Status.INVALID_INPUT, str(exc))

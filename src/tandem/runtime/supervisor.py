@@ -164,7 +164,10 @@ class Supervisor:
         self.fixtures = list(fixtures)
         self._check: StepCheck | None = None
         self._check_revision = -1
-        velocity_limits = [f for f in self.fixtures if isinstance(f, JointVelocityLimits)]
+        velocity_limits = [
+            f for f in self.fixtures if isinstance(f, JointVelocityLimits) and f.enabled
+        ]
+        self._bound_by = "its velocity limit" if velocity_limits else "its rated speed"
         arm_speed = np.asarray(kinematics.arm.limits.speed, dtype=np.float64)
         if velocity_limits:  # the arm moves no faster than it is commanded
             commanded_arm = np.max(
@@ -317,7 +320,7 @@ class Supervisor:
         return (
             f"implausible joint reading: joint {j + 1} moved {jump:.4g} rad in {since} (at most "
             f"{self._max_reading_step[j] * periods:.3g} rad is possible: "
-            f"{self.settings.reading_speed_factor:g} times its velocity limit, "
+            f"{self.settings.reading_speed_factor:g} times {self._bound_by}, "
             "supervisor.reading_speed_factor)"
         )
 

@@ -346,11 +346,16 @@ def check_reachable(address: str) -> None:
             f"({exc.strerror or exc}); start the cluster's head first ({start}), or leave out "
             "--address for a local Ray"
         ) from None
-    if not grpc:  # ray.init would retry it for ever
+    if not grpc and not _ray_tls():  # ray.init would retry it for ever
         raise BackendUnavailableError(
             f"cannot connect to the Ray cluster at {address}: something answers at {host}:{port}, "
             f"but not a Ray cluster (it does not speak gRPC); give the head's address ({start})"
         )
+
+
+def _ray_tls() -> bool:
+    """Whether Ray is told to use TLS (``RAY_USE_TLS``): its servers then refuse plain HTTP/2."""
+    return os.environ.get("RAY_USE_TLS", "").strip().lower() in ("1", "true")
 
 
 def _speaks_http2(conn: socket.socket) -> bool:
