@@ -541,3 +541,36 @@ def test_a_user_fixture_with_rows_of_the_wrong_shape_is_named(kin, scene, compil
     ctrl = Controller(kin, fixtures, ControllerSettings(compiled=compiled))
     with pytest.raises(InvalidInputError, match=r"fixture 'floor' \(Floor\)\.rows returned G of "):
         ctrl.solve(kin.state(home(scene)), np.array([3e-6, 0.0, 0.0]), dt=0.008)
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "reference"])
+def test_velocity_limits_assigned_between_ticks_bind_the_next_step(kin, scene, compiled):
+    """The reference tick kept its cached rows: steps 100 times the new limits were SOLVED.
+
+    An assignment is checked as the constructor checks (lower <= 0 <= upper).
+    """
+    fixtures = paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis)
+    vl = next(f for f in fixtures if isinstance(f, JointVelocityLimits))
+    ctrl = Controller(kin, fixtures, ControllerSettings(compiled=compiled))
+    st = kin.state(home(scene))
+    dx = np.array([2e-4, 1e-4, 0.0])
+    assert ctrl.solve(st, dx, dt=0.008).status.moves
+    vl.upper_speed = vl.upper_speed * 0.01
+    vl.lower_speed = vl.lower_speed * 0.01
+    r = ctrl.solve(st, dx, dt=0.008)
+    assert r.status.moves
+    assert np.all(np.abs(r.dq) <= vl.upper_speed * 0.008 * (1 + 1e-9) + 1e-12)
+    with pytest.raises(InvalidInputError, match=r"lower <= 0 <= upper.*lower_speed=\[0\.1"):
+        vl.lower_speed = np.full(7, 0.1)
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "reference"])
+def test_a_state_keeps_its_configuration_when_the_caller_reuses_the_array(kin, scene, compiled):
+    """The reference kinematics kept the caller's array: a later q[6] = ... moved the state."""
+    k = kin.with_compiled(compiled)
+    q = home(scene)
+    st = k.state(q)
+    q[6] = 0.001
+    assert st.q[6] == 0.002
+    with pytest.raises(InvalidInputError, match="must be numeric with shape"):
+        k.state("abc")

@@ -72,15 +72,19 @@ class CoupledKinematics:
         return dataclasses.replace(self, compiled=compiled)
 
     def check_q(self, q: npt.ArrayLike) -> FloatArray:
-        """Validate a (7,) configuration: arm joints within limits, cable within the CDM model."""
-        arr = np.asarray(q, dtype=np.float64) if not isinstance(q, np.ndarray) else q
+        """Validate a (7,) configuration: arm joints within limits, cable within the CDM model.
+
+        Returns a copy: a caller that reuses its array must not change a state built from it
+        (the compiled kinematics copy it too).
+        """
         if (
-            arr.shape == (N_Q,)
-            and arr.dtype == np.float64
-            and (arr >= self._lower).all()
-            and (arr <= self._upper).all()
+            isinstance(q, np.ndarray)
+            and q.shape == (N_Q,)
+            and q.dtype == np.float64
+            and (q >= self._lower).all()
+            and (q <= self._upper).all()
         ):
-            return arr  # fast path: NaN fails the comparisons and takes the slow path
+            return q.copy()  # fast path: NaN fails the comparisons and takes the slow path
         arr = as_vector("q (6 arm joints [rad] + cable length [m])", q, N_Q)
         self.arm.check_q(arr[:N_ARM])
         self.cdm.check_cable(arr[N_ARM])
