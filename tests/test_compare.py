@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -128,3 +129,18 @@ def test_compare_says_why_a_run_is_not_clean(tmp_path, capsys):
     err_out = " ".join(capsys.readouterr().out.split())
     assert "not a clean run: B: run.time_limit_s=3: short-path seed 0: reached" in err_out
     assert "time limit of 3 s reached" in err_out
+
+
+def test_the_ratios_pair_the_seeds_both_arms_completed() -> None:
+    """A stopped or interrupted trial was averaged in: a traversal ratio of 0.82 for 1.6."""
+    from tandem.cli.compare_cmd import RATIO_KEYS, _ratios
+
+    def trial(seed: int, status: str, duration: float) -> dict:
+        return {"seed": seed, "status": status, **dict.fromkeys(RATIO_KEYS, duration)}
+
+    a = [trial(4, "completed", 14.0), trial(5, "completed", 15.0), trial(6, "completed", 16.0)]
+    b = [trial(4, "stopped", 0.0), trial(5, "completed", 24.0), trial(6, "interrupted", 4.7)]
+    r = _ratios(a, b)
+    assert r["pairs"] == 1 and r["duration_s"] == pytest.approx(24.0 / 15.0)
+    none = _ratios(a[:1], b[:1])
+    assert none["pairs"] == 0 and math.isnan(none["duration_s"])

@@ -235,6 +235,12 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     for path, by_arm in summaries.items():
         if path in ratios:
             console.print(_side_by_side(path, by_arm, ratios[path]))
+            pairs, trials = int(ratios[path]["pairs"]), len(by_arm[labels["A"]])
+            if pairs < trials:
+                console.print(
+                    f"B/A of path {escape(path)}: over the {pairs} of {trials} seeds both arms "
+                    "completed (a trial that stopped or was interrupted is left out of them)"
+                )
     record = {
         "wall_s": time.perf_counter() - wall0,
         "arms": {
@@ -283,10 +289,22 @@ def _run(args: argparse.Namespace, console: Console) -> int:
 
 
 def _ratios(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> dict[str, float]:
-    out = {}
+    """B/A of each key's mean over the seeds both arms completed (paired; the others left out).
+
+    A trial that stopped or was interrupted has a shorter traversal and fewer (or no) samples:
+    averaged in, it made the ratios of the trials that did complete say something else. No
+    such pair: every ratio is NaN.
+    """
+    done_a = {s["seed"]: s for s in a if s["status"] == "completed"}
+    done_b = {s["seed"]: s for s in b if s["status"] == "completed"}
+    seeds = [seed for seed in done_a if seed in done_b]
+    out: dict[str, float] = {"pairs": float(len(seeds))}
     for key in RATIO_KEYS:
-        ma = float(np.mean([s[key] for s in a]))
-        mb = float(np.mean([s[key] for s in b]))
+        if not seeds:
+            out[key] = float("nan")
+            continue
+        ma = float(np.mean([done_a[seed][key] for seed in seeds]))
+        mb = float(np.mean([done_b[seed][key] for seed in seeds]))
         out[key] = mb / ma if ma > 0 else float("nan")
     return out
 
