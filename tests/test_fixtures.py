@@ -20,6 +20,7 @@ from tandem.fixtures import (
     LesionStepLimits,
     RawRows,
     RemoteCenterOfMotion,
+    Rows,
     TrackedPoint,
     VirtualWall,
 )
@@ -574,3 +575,52 @@ def test_a_state_keeps_its_configuration_when_the_caller_reuses_the_array(kin, s
     assert st.q[6] == 0.002
     with pytest.raises(InvalidInputError, match="must be numeric with shape"):
         k.state("abc")
+
+
+class _NoRows(Fixture):
+    """A user fixture with no rows (its constructor's checks are what is tested)."""
+
+    n_rows = 0
+
+    def rows(self, ctx):
+        return Rows(np.zeros((0, 7)), np.zeros(0))
+
+
+@pytest.mark.parametrize(
+    ("make", "words"),
+    [
+        (
+            lambda: HalfSpace([0, 0, 0], [0, 0, 1], tracked="tip"),
+            "tracked must be one of TrackedPoint.TIP.*the text 'tip' is TrackedPoint.TIP",
+        ),
+        (
+            lambda: RawRows(np.zeros((1, 7)), np.zeros(1), hardness="hard"),
+            "hardness must be one of Hardness.HARD, Hardness.SOFT.*'hard' is Hardness.HARD",
+        ),
+        (
+            lambda: _NoRows("mine", slack_weight=-1.0),
+            "mine: slack_weight must be finite",
+        ),
+        (lambda: ControllerSettings(solver="daqp"), "solver must be one of SolverName.DAQP"),
+        (lambda: ControllerSettings(max_iterations=2.5), "max_iterations must be an integer"),
+        (
+            lambda: ControllerSettings(violation_tolerance=1.0),
+            r"violation_tolerance must be a number in \[-0.001, 0.001\]",
+        ),
+    ],
+    ids=["tracked-text", "hardness-text", "slack", "solver-text", "iterations", "tolerance"],
+)
+def test_settings_given_as_text_or_out_of_range_are_refused_naming_them(make, words):
+    """tracked="tip" constrained the flange; hardness="hard" was neither; "daqp" a KeyError."""
+    with pytest.raises(InvalidInputError, match=words):
+        make()
+
+
+def test_an_experiment_mode_given_as_text_is_refused_before_the_trial():
+    """mode="paper" ran a whole trial, then failed on its last line (AttributeError)."""
+    from tandem.sim.experiment import ExperimentSettings
+
+    with pytest.raises(InvalidInputError, match="mode must be one of ControllerMode"):
+        ExperimentSettings(mode="paper")
+    with pytest.raises(InvalidInputError, match="time_limit_s"):
+        ExperimentSettings(time_limit_s=-1.0)

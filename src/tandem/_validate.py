@@ -151,6 +151,23 @@ def frozen_new(cls: type[T], values: dict[str, object]) -> T:
     return obj
 
 
+def check_enum(name: str, value: object, cls: type[E]) -> E:
+    """``value`` itself if it is a member of ``cls``; a text or anything else is refused.
+
+    Enums, not mode strings (docs/conventions.md): ``tracked="tip"`` silently meant another
+    point, and ``hardness="hard"`` was neither hard nor soft.
+    """
+    if isinstance(value, cls):
+        return value
+    members = ", ".join(f"{cls.__name__}.{m.name}" for m in cls)
+    hint = ""
+    if isinstance(value, str):
+        match = next((m for m in cls if str(m.value).lower() == value.lower()), None)
+        if match is not None:
+            hint = f": the text {value!r} is {cls.__name__}.{match.name}"
+    raise InvalidInputError(f"{name} must be one of {members}; got {value!r}{hint}")
+
+
 def parse_enum(cls: type[E], name: str, what: str) -> E:
     """The member of ``cls`` whose value is ``name`` (case-insensitive); else list the known ones."""
     for member in cls:

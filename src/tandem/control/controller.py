@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any, cast
 import numpy as np
 import numpy.typing as npt
 
-from tandem._validate import as_vector, frozen_new, lag_fraction, positive
+from tandem._validate import as_vector, check_enum, frozen_new, lag_fraction, positive
 from tandem.control.objectives import ObjectiveTerm
 from tandem.control.result import FloatArray, Status, TickResult
 from tandem.control.solvers import BACKENDS, SolverName
@@ -84,12 +84,24 @@ class ControllerSettings:
     servo_lag: float = 0.0
 
     def __post_init__(self) -> None:
+        check_enum("solver", self.solver, SolverName)
         positive("regularization", self.regularization)
         w = as_vector("joint_weights", self.joint_weights, N_Q)
         if np.any(w <= 0.0):
             raise InvalidInputError(f"joint_weights must all be > 0; got {w.tolist()}")
-        if self.max_iterations < 1:
-            raise InvalidInputError(f"max_iterations must be >= 1; got {self.max_iterations!r}")
+        n = self.max_iterations
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise InvalidInputError(f"max_iterations must be an integer >= 1; got {n!r}")
+        for name in ("convergence_m", "violation_tolerance", "active_tolerance"):
+            value = getattr(self, name)
+            # (a negative violation tolerance asks every hard row to hold with that to spare)
+            lowest = -MAX_TOLERANCE if name == "violation_tolerance" else 0.0
+            if not (math.isfinite(value) and lowest <= value <= MAX_TOLERANCE):
+                raise InvalidInputError(  # a tolerance of 1 passed steps 1 m (1 rad) outside
+                    f"{name} must be a number in [{lowest:g}, {MAX_TOLERANCE:g}] [m, rad]; "
+                    f"got {value!r}"
+                )
+        positive("stuck_ratio", self.stuck_ratio, allow_zero=True)
         lag_fraction("servo_lag", self.servo_lag)
         if self.compiled and not NUMBA_AVAILABLE:
             raise InvalidInputError(
@@ -597,6 +609,8 @@ class Controller:
         return self._backend(np.eye(N_Q), np.zeros(N_Q), G, h, 0).ok
 
 
+#: The largest numerical tolerance a controller accepts [m, rad] (the defaults: 1e-9 to 1e-10).
+MAX_TOLERANCE = 1e-3
 #: The longest control period a tick accepts [s] (the configuration's rates are at least 10 Hz).
 MAX_DT_S = 1.0
 #: No arm tandem drives reaches farther from its base [m] (UR5 0.85, UR10 1.3); nor does a

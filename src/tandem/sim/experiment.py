@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from tandem._validate import check_enum, positive
 from tandem.analysis.tracking import distance_to_polyline
 from tandem.calibration.system import SystemCalibration
 from tandem.control import (
@@ -85,6 +86,15 @@ class ExperimentSettings:
     supervisor: SupervisorSettings = field(default_factory=SupervisorSettings)
     timeout_factor: float = 3.0  # the time limit: this times the path's length at the tip speed
     time_limit_s: float | None = None  # or this [s] (``run.time_limit_s``)
+
+    def __post_init__(self) -> None:
+        check_enum("mode", self.mode, ControllerMode)
+        check_enum("jacobian", self.jacobian, JacobianMode)
+        if self.tracking is not None:
+            check_enum("tracking", self.tracking, TrackingMode)
+        positive("timeout_factor", self.timeout_factor)
+        if self.time_limit_s is not None:
+            positive("time_limit_s", self.time_limit_s)
 
 
 @dataclass
