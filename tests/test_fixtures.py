@@ -321,8 +321,24 @@ def test_invalid_target_is_a_status_not_a_crash(kin, scene):
         ({"prior": ["a"] * 7}, "prior must be numeric"),
         ({"prior": np.full(7, np.inf)}, "prior must be finite"),
         ({"dt": 8.0}, "milliseconds given as seconds?"),
+        ({"dt": "0.008"}, "dt must be a number of seconds; got '0.008'"),
+        ({"dt": None}, "dt must be a number of seconds; got None"),
+        ({"dt": np.array([0.008])}, "dt must be a number of seconds"),
+        ({"dt": True}, "dt must be a number of seconds; got True"),
     ],
-    ids=["short-view", "column-matrix", "nan-column", "short-prior", "text", "inf-prior", "dt-ms"],
+    ids=[
+        "short-view",
+        "column-matrix",
+        "nan-column",
+        "short-prior",
+        "text",
+        "inf-prior",
+        "dt-ms",
+        "dt-text",
+        "dt-none",
+        "dt-array",
+        "dt-flag",
+    ],
 )
 def test_a_bad_column_prior_or_period_is_invalid_input_naming_it(
     kin, scene, compiled, given, words
@@ -624,3 +640,12 @@ def test_an_experiment_mode_given_as_text_is_refused_before_the_trial():
         ExperimentSettings(mode="paper")
     with pytest.raises(InvalidInputError, match="time_limit_s"):
         ExperimentSettings(time_limit_s=-1.0)
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "reference"])
+def test_a_configuration_given_as_the_state_is_invalid_input(kin, scene, compiled):
+    """solve(q, ...) raised AttributeError deep in the kinematics."""
+    ctrl = Controller(kin, [], ControllerSettings(compiled=compiled))
+    r = ctrl.solve(home(scene), np.zeros(3), dt=0.008)
+    assert r.status is Status.INVALID_INPUT
+    assert "state must be a CoupledState (kinematics.state(q)); got ndarray" in r.message

@@ -291,6 +291,13 @@ class Controller:
         """
         compiled = self._compiled
         try:
+            if type(dt) is not float:  # an int is a period too; text, None, an array are not
+                dt = _period(dt)
+            if not isinstance(state, CoupledState):
+                raise InvalidInputError(
+                    f"state must be a CoupledState (kinematics.state(q)); got "
+                    f"{type(state).__name__}"
+                )
             carry = self._carry(arm_velocity, dt)
             if cdm_column is not None:
                 cdm_column = _vector("cdm_column", cdm_column, 3)
@@ -646,6 +653,13 @@ def _as_step_target(dx_obj: npt.ArrayLike) -> FloatArray:
     target = as_vector("dx_obj", dx_obj, 3)
     _within_reach(math.hypot(*target.tolist()))  # (a list or another dtype: not checked before)
     return target
+
+
+def _period(dt: object) -> float:
+    """``dt`` as a float [s]: a number (an int too); text, a flag or an array are refused."""
+    if isinstance(dt, bool) or not isinstance(dt, int | float | np.floating | np.integer):
+        raise InvalidInputError(f"dt must be a number of seconds; got {dt!r}")
+    return float(dt)
 
 
 def _within_reach(norm_m: float) -> None:
