@@ -448,7 +448,7 @@ def test_violations_are_judged_from_the_first_tick_not_the_first_waypoint(scene)
     calibration = dataclasses.replace(true_calibration(scene, cdm), T_base_cup=shifted)
     wp = np.array([[0.0, 0.0, 0.060], [0.0, 0.0, 0.061]])  # deeper than the CDM reaches
     assert not reach(wp, cdm, scene.anatomy).reachable.any()
-    trial = build_trial(wp, seed=0, scene=scene, calibration=calibration)
+    trial = build_trial(wp, seed=0, scene=scene, calibration=calibration, check_reach=False)
     trial.runner.time_limit_s = 1.0
     outcome = trial.runner.run()
     assert outcome.waypoints_reached == 0 and not trial.scorer.tracked.scored
@@ -481,3 +481,26 @@ def test_a_calibration_whose_tracked_tip_disagrees_stops_the_run_before_it_moves
     assert np.array_equal(trial.world.true_q(), q0)  # held until the frame, then stopped
     ok = build_trial(wp, seed=0, scene=scene, calibration=good).runner.run()
     assert ok.status.value == "completed"
+
+
+@pytest.mark.parametrize(
+    ("waypoints", "seed", "words"),
+    [
+        ("mm", 0, "lie outside the reachable workspace"),  # millimetres: 12 m away
+        (np.zeros((4, 2)), 0, r"waypoints_cup must be \(N, 3\) points in metres.*\(4, 2\)"),
+        (np.zeros(3), 0, r"must be \(N, 3\).*got shape \(3,\)"),
+        (np.zeros((0, 3)), 0, r"N >= 1; got shape \(0, 3\)"),
+        ("ok", -1, "seed must be an integer >= 0; got -1"),
+        ("ok", 1.5, "seed must be an integer >= 0; got 1.5"),
+    ],
+    ids=["mm", "2d", "1d", "empty", "negative-seed", "float-seed"],
+)
+def test_build_trial_checks_its_path_and_seed_as_the_command_does(waypoints, seed, words):
+    """The API ran waypoints in mm until the time limit, and broadcast or index errors for shapes."""
+    from tandem.sim.experiment import build_trial
+
+    good = paper_path("paper2", default_cdm())[:4]
+    wp = good * 1e3 if isinstance(waypoints, str) and waypoints == "mm" else waypoints
+    wp = good if isinstance(wp, str) else wp
+    with pytest.raises(InvalidInputError, match=words):
+        build_trial(wp, seed=seed)

@@ -17,9 +17,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 from numpy.typing import NDArray
 
-from tandem._validate import check_enum, positive
+from tandem._validate import as_matrix, check_enum, positive
 from tandem.analysis.tracking import distance_to_polyline
 from tandem.calibration.system import SystemCalibration
 from tandem.control import (
@@ -48,6 +49,7 @@ from tandem.kinematics.transforms import invert, make_transform
 from tandem.runtime.events import LoopTiming, Observer, RunOutcome
 from tandem.runtime.runner import Devices, GoalSource, Runner
 from tandem.runtime.supervisor import Supervisor, SupervisorSettings
+from tandem.sim.paths import check_path
 from tandem.sim.scene import Scene, default_scene
 from tandem.sim.scoring import VIOLATION_TOLERANCE, TrialScorer
 from tandem.sim.workspace import PREFERRED_MARGIN_M, reach
@@ -294,6 +296,28 @@ class SimTrial:
         }
 
 
+def _checked_path(
+    waypoints_cup: npt.ArrayLike, cdm: CDMModel, scene: Scene, name: str, reachable: bool
+) -> FloatArray:
+    """(N, 3) finite waypoints [m]; with ``reachable``, each and every segment within reach."""
+    try:
+        arr = None if isinstance(waypoints_cup, str) else np.asarray(waypoints_cup, dtype=float)
+    except (TypeError, ValueError):
+        arr = None
+    if arr is None or arr.ndim != 2 or arr.shape[1:] != (3,) or arr.shape[0] == 0:
+        shape = None if arr is None else arr.shape
+        raise InvalidInputError(
+            f"path {name}: waypoints_cup must be (N, 3) points in metres, N >= 1; got shape {shape}"
+        )
+    points = as_matrix(f"path {name}: waypoints_cup", arr, arr.shape)
+    try:
+        if reachable:
+            check_path(points, cdm, scene.anatomy)
+    except InvalidInputError as exc:
+        raise InvalidInputError(f"path {name}: {exc}") from None
+    return points
+
+
 def build_trial(
     waypoints_cup: FloatArray,
     *,
@@ -305,16 +329,24 @@ def build_trial(
     observers: Sequence[Observer] = (),
     parts: TrialParts | None = None,
     path_name: str = "given",
+    check_reach: bool = True,
 ) -> SimTrial:
     """The runner, the simulated world and the scorer of one trial (nothing runs yet).
 
     ``parts`` replaces the path's goal, start pose and time limit and adds fixtures (the surgeon's
     mode: an operator's goal source and a lesion). ``path_name`` names the path in a refusal.
+    The waypoints (N, 3) [m] are checked as ``tandem experiment`` checks a path file: finite,
+    and (``check_reach``) each waypoint and segment within the workspace; False runs towards
+    waypoints out of reach (a study of what a run does then).
     """
     scene = scene or default_scene()
     cfg = settings or ExperimentSettings()
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise InvalidInputError(f"seed must be an integer >= 0; got {seed!r}")
     kin_true = scene.kinematics(cdm)
     calib = calibration or true_calibration(scene, kin_true.cdm)
+    if parts is None or parts.goals is None:  # a path: the checks tandem experiment makes
+        waypoints_cup = _checked_path(waypoints_cup, calib.cdm, scene, path_name, check_reach)
     kin = CoupledKinematics(kin_true.arm, calib.cdm, calib.T_flange_cdmbase)
     dt = cfg.step.dt
     extra = parts or TrialParts()
