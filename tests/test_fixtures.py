@@ -649,3 +649,24 @@ def test_a_configuration_given_as_the_state_is_invalid_input(kin, scene, compile
     r = ctrl.solve(home(scene), np.zeros(3), dt=0.008)
     assert r.status is Status.INVALID_INPUT
     assert "state must be a CoupledState (kinematics.state(q)); got ndarray" in r.message
+
+
+@pytest.mark.parametrize(
+    ("given", "words"),
+    [
+        ({"rcm_radius_m": 2.0}, "rcm_radius_m must be > 0 and at most 0.05 .* millimetres"),
+        ({"wall_depth_m": 2.0}, "wall_depth_m must be at least 0 and at most 0.1"),
+        ({"arm_speed_scale": 50.0}, r"arm_speed_scale must be in \(0, 1\]"),
+        ({"arm_speed_scale": 0.0}, r"arm_speed_scale must be in \(0, 1\]"),
+        ({"calibration_confidence": 5.0}, r"calibration_confidence must be in \(0.5, 1\)"),
+        ({"theta_tol_rad": 12.0}, r"theta_tol_rad must be in \(0, pi/2\) rad.*degrees"),
+        ({"cable_range_m": (0.005, 0.0)}, "cable_range_m must be"),
+    ],
+    ids=["rcm-mm", "wall-mm", "speed-scale", "zero-scale", "confidence", "theta-deg", "cable"],
+)
+def test_fixture_settings_out_of_range_are_refused_naming_them(given, words):
+    """FixtureSettings had no checks: a 2 m RCM radius, a 50x speed scale, confidence 5 ran."""
+    from tandem.control.setup import FixtureSettings
+
+    with pytest.raises(InvalidInputError, match=words):
+        FixtureSettings(**given)

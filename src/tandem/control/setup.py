@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import Enum
@@ -75,6 +76,48 @@ class FixtureSettings:
     cable_speed_mps: float = 0.001
     arm_speed_scale: float = 0.1
     calibration_confidence: float = 0.999
+
+    def __post_init__(self) -> None:
+        # Bounds a little wider than the run configuration's: metres, not millimetres.
+        for name, most in (
+            ("rcm_radius_m", 0.05),
+            ("wall_depth_m", 0.1),
+            ("cable_speed_mps", 0.1),
+        ):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and 0.0 <= value <= most) or (
+                name != "wall_depth_m" and value == 0.0
+            ):
+                raise InvalidInputError(
+                    f"FixtureSettings.{name} must be {'at least 0' if name == 'wall_depth_m' else '> 0'}"
+                    f" and at most {most:g} (SI: metres, m/s); got {value!r}: millimetres?"
+                )
+        n = self.rcm_planes
+        if isinstance(n, bool) or not isinstance(n, int) or not 3 <= n <= 64:
+            raise InvalidInputError(
+                f"FixtureSettings.rcm_planes must be an integer in 3..64; got {n!r}"
+            )
+        if not (math.isfinite(self.theta_tol_rad) and 0.0 < self.theta_tol_rad < math.pi / 2):
+            raise InvalidInputError(
+                f"FixtureSettings.theta_tol_rad must be in (0, pi/2) rad; got {self.theta_tol_rad!r}"
+                " (degrees?)"
+            )
+        lo, hi = (float(v) for v in self.cable_range_m)
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi and abs(hi) <= 0.1):
+            raise InvalidInputError(
+                f"FixtureSettings.cable_range_m must be (low, high) m with low < high <= 0.1; got "
+                f"{self.cable_range_m!r}"
+            )
+        if not (math.isfinite(self.arm_speed_scale) and 0.0 < self.arm_speed_scale <= 1.0):
+            raise InvalidInputError(
+                f"FixtureSettings.arm_speed_scale must be in (0, 1] (a fraction of the rated "
+                f"speed); got {self.arm_speed_scale!r}"
+            )
+        if not 0.5 < self.calibration_confidence < 1.0:
+            raise InvalidInputError(
+                "FixtureSettings.calibration_confidence must be in (0.5, 1); got "
+                f"{self.calibration_confidence!r}"
+            )
 
     def tightened(self, margins: CalibrationMargins | None) -> FixtureSettings:
         """These settings with the RCM, cone and wall tightened by calibration margins."""
