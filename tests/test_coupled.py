@@ -64,3 +64,12 @@ def test_bad_configurations(kin, q, fragment):
     """Wrong length, cable outside the model, or inf joints raise clear errors."""
     with pytest.raises(InvalidInputError, match=fragment):
         kin.state(q)
+
+
+def test_a_mount_offset_in_millimetres_is_refused():
+    """F_Base's translation 0.15 given as 150 (mm): the model tip lay 150 m from the robot."""
+    from tandem.kinematics import CoupledKinematics, arm_model, default_cdm
+    from tandem.kinematics.transforms import make_transform
+
+    with pytest.raises(InvalidInputError, match=r"CDM base 150 m from the flange.*millimetres"):
+        CoupledKinematics(arm_model("ur5"), default_cdm(), make_transform(np.eye(3), [0, 0, 150]))

@@ -18,6 +18,7 @@ import numpy.typing as npt
 from numpy.typing import NDArray
 
 from tandem._validate import as_transform, as_vector, frozen_new, readonly
+from tandem.errors import InvalidInputError
 from tandem.kinematics.arm import ArmModel
 from tandem.kinematics.cdm import RANGE_TOLERANCE_M, CDMModel
 
@@ -28,6 +29,8 @@ FloatArray = NDArray[np.float64]
 
 N_ARM = 6
 N_Q = 7
+#: The farthest a CDM base may be mounted from the flange [m] (a tool on a robot's flange).
+MAX_MOUNT_OFFSET_M = 1.0
 
 
 @dataclass(frozen=True)
@@ -51,6 +54,13 @@ class CoupledKinematics:
 
     def __post_init__(self) -> None:
         T = as_transform("T_flange_cdmbase", self.T_flange_cdmbase)
+        offset = float(np.linalg.norm(T[:3, 3]))
+        if offset > MAX_MOUNT_OFFSET_M:  # 0.15 given as 150: the model tip 150 m away
+            raise InvalidInputError(
+                f"T_flange_cdmbase puts the CDM base {offset:.4g} m from the flange (at most "
+                f"{MAX_MOUNT_OFFSET_M:g} m: a tool on a robot flange); a translation in "
+                "millimetres? It is in metres"
+            )
         object.__setattr__(self, "T_flange_cdmbase", readonly(T))
         tol = RANGE_TOLERANCE_M
         p = self.cdm.params
