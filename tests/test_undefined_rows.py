@@ -58,6 +58,7 @@ def test_a_nan_row_is_an_unsafe_step_not_a_solved_one(scene, inserted, compiled)
     ctrl = Controller(kin, fixtures, ControllerSettings(compiled=compiled))
     result = ctrl.solve(state, np.array([2e-6, 0.0, 0.0]), dt=0.008)
     assert result.status is Status.UNSAFE_STEP, result.message
+    assert "undefined (a row of it is not finite: NaN)" in result.message  # (it said "by nan")
     assert not result.status.moves and np.array_equal(result.dq, np.zeros(7))
     assert "undefined" in result.message
 

@@ -562,7 +562,7 @@ class Controller:
             hard_min = float(hard_worst.min()) if hard_worst.size else math.inf
         if not hard_min >= -cfg.violation_tolerance:  # NaN (an undefined row) is unsafe too
             unsafe = [
-                f"{n} by {-w:.3g}"
+                f"{n} by {-w:.3g}" if math.isfinite(w) else f"{n} (a row of it is not finite: NaN)"
                 for n, w, hard in zip(self._names, worst.tolist(), self._hard, strict=True)
                 if hard and not w >= -cfg.violation_tolerance
             ]
