@@ -144,3 +144,20 @@ def test_the_ratios_pair_the_seeds_both_arms_completed() -> None:
     assert r["pairs"] == 1 and r["duration_s"] == pytest.approx(24.0 / 15.0)
     none = _ratios(a[:1], b[:1])
     assert none["pairs"] == 0 and math.isnan(none["duration_s"])
+
+
+@pytest.mark.parametrize(
+    "arms",
+    [
+        ["--a", "controller.tracker_noise_mm=0.2", "--b", "controller.tracker_noise_mm=0.5"],
+        ["--a", "sim.calibration.pivot_poses=10", "--b", "sim.calibration.pivot_poses=20"],
+        ["--a", "controller.tracking=waypoint", "--b", "controller.tracking=auto"],
+    ],
+    ids=["adaptive-key-static", "calibration-key-truth", "auto-is-waypoint"],
+)
+def test_arms_that_differ_only_in_what_has_no_effect_are_refused(tmp_path: Path, capsys, arms):
+    """Every ratio printed 1.00, exit 0: the arms ran the same trials."""
+    code = main(["compare", "--path", SHORT, *arms])
+    assert code == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert "differ only in settings that have no effect here" in err

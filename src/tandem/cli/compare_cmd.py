@@ -180,6 +180,13 @@ def _run(args: argparse.Namespace, console: Console) -> int:
                 "both arms on the simulator's true calibration; for a calibrated run use tandem "
                 "experiment --calibrated with each setting"
             )
+    if _in_effect(configs["A"]) == _in_effect(configs["B"]):
+        raise InvalidInputError(
+            f"--a ({_label(arms['A'])}) and --b ({_label(arms['B'])}) differ only in settings "
+            "that have no effect here (an adaptive filter's key with the static Jacobian, a "
+            "tracking mode the Jacobian mode already chose, a calibration's with the true one): "
+            "the arms would run the same trials"
+        )
     labels = {k: f"{k}: {_label(v)}" for k, v in arms.items()}
     results: dict[str, Any] = {}
     dirs: dict[str, list[Path]] = {}
@@ -286,6 +293,37 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     for p in problems:
         console.print(f"[yellow]not a clean run:[/] {p}", markup=True, highlight=False)
     return 1 if problems else 0
+
+
+def _in_effect(cfg: Any) -> str:
+    """What a simulated trial of ``cfg`` runs with, as JSON, less what has no effect in it.
+
+    The adaptive filter's settings with the static Jacobian, the tracking mode as the Jacobian
+    mode chooses it (``auto``), and the calibration's settings (compare runs the true one).
+    """
+    import dataclasses
+
+    from tandem.config.build import experiment_settings, scene_for
+    from tandem.control.estimation import AdaptiveSettings
+    from tandem.control.setup import JacobianMode
+    from tandem.io.runlog import json_text, jsonable
+    from tandem.sim.experiment import tracking_mode
+
+    settings = experiment_settings(cfg)
+    settings = dataclasses.replace(settings, tracking=tracking_mode(settings))
+    if settings.jacobian is JacobianMode.STATIC:
+        settings = dataclasses.replace(settings, adaptive=AdaptiveSettings())
+    used = cfg.model_dump(mode="json", exclude={"calibration", "devices", "igtl", "teleop"})
+    used["sim"].pop("calibration", None)
+    used.pop("controller", None)  # as experiment_settings reads it (above)
+    return json_text(
+        {
+            "settings": jsonable(dataclasses.asdict(settings)),
+            "scene": jsonable(dataclasses.asdict(scene_for(cfg))),
+            "config": used,
+            "cdm": cfg.calibration.cdm,
+        }
+    )
 
 
 def _ratios(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> dict[str, float]:
