@@ -812,3 +812,17 @@ def test_a_table_swept_whole_keeps_the_summary_key_of_its_name():
     assert row["result.controller"] == "paper"
     assert row["mean_error_mm"] == 0.3 and row["statuses.solved"] == 9
     assert "result.mean_error_mm" not in row
+
+
+def test_a_second_sweep_into_a_running_sweeps_out_is_refused(tmp_path, tiny_csv):
+    """Both passed the manifest's check (written at the end); the last replaced the table."""
+    from tandem.sweep.results import ResultStore
+
+    f = write(tmp_path, f'paths = ["{tiny_csv}"]\n')
+    sweep = load_sweep(f)
+    out = tmp_path / "out"
+    store = ResultStore.open(out, sweep.source, [t.trial_id for t in sweep.trials])
+    with store.lock(), pytest.raises(SweepError, match="another tandem sweep is running there"):
+        run_sweep(sweep, out, backend=Backend.SERIAL, report=False)
+    outcome = run_sweep(sweep, out, backend=Backend.SERIAL, report=False)  # free again: runs
+    assert len(outcome.records) == 1 and not (out / "trials" / ".lock").exists()

@@ -104,70 +104,71 @@ def run_sweep(
     ids = [t.trial_id for t in sweep.trials]
     made = not Path(directory).exists()
     store = ResultStore.open(directory, sweep.source, ids)
-    done = store.finished(ids)
-    if retry_failed:
-        done = {k: v for k, v in done.items() if v.get("status") != TrialStatus.FAILED.value}
-    todo = [t for t in sweep.trials if t.trial_id not in done]
-    n_workers = (
-        1 if backend is Backend.SERIAL else min(workers or available_cores(), max(len(todo), 1))
-    )
-    outcome = SweepOutcome(sweep, store.directory, backend, n_workers, [], skipped=list(done))
-    new: dict[str, dict[str, Any]] = {}
-    with signals.catching():
-        run0 = time.perf_counter()
-        try:
-            records = execute(
-                todo,
-                backend=backend,
-                workers=workers,
-                address=address,
-                start_method=start_method,
-                fn=fn,
-                stop=lambda: signals.requested() is not None,
-            )
-        except BackendUnavailableError:
-            if made:  # nothing ran: the --out this call made is not left behind
-                shutil.rmtree(store.directory, ignore_errors=True)
-            raise
-        try:
-            if on_start is not None:
-                on_start(len(todo), len(done))
-            for record in records:
-                if not TrialStatus(record["status"]).finished:
-                    continue
-                stored = store.write(record)
-                new[stored["trial_id"]] = stored
-                outcome.ran.append(stored["trial_id"])
-                if on_record is not None:
-                    on_record(stored)
-        finally:
-            records.close()  # on an error too: stop the workers and the backend now
-        outcome.run_wall_s = time.perf_counter() - run0
-        outcome.interrupted = signals.requested()
-    outcome.not_run = [t.trial_id for t in todo if t.trial_id not in new]
-    outcome.records = [new.get(tid) or done[tid] for tid in ids if tid in new or tid in done]
-    outcome.files = write_tables(outcome.records, sweep.parameters, store.directory)
-    info = _run_info(outcome, start_method)
-    outcome.others = store.others(ids)
-    info["--set (every trial)"] = "; ".join(sweep.overrides) or "-"
-    info["other trials in this folder (not this sweep's; not in the table)"] = outcome.others
-    if report:
-        orders = {k: list(p.values) for k, p in sweep.file.parameters.items() if p.values}
-        outcome.files.append(
-            write_report(
-                store.directory / REPORT_FILE,
-                title=f"tandem sweep {sweep.name}",
-                records=outcome.records,
-                parameters=sweep.parameters,
-                orders=orders,
-                run_info=list(info.items()),
-            )
+    with store.lock():  # one sweep at a time in a directory
+        done = store.finished(ids)
+        if retry_failed:
+            done = {k: v for k, v in done.items() if v.get("status") != TrialStatus.FAILED.value}
+        todo = [t for t in sweep.trials if t.trial_id not in done]
+        n_workers = (
+            1 if backend is Backend.SERIAL else min(workers or available_cores(), max(len(todo), 1))
         )
-    outcome.wall_s = time.perf_counter() - wall0
-    manifest = store.directory / MANIFEST_FILE
-    write_json_atomic(manifest, _manifest(outcome, info))
-    outcome.files.append(manifest)
-    return outcome
+        outcome = SweepOutcome(sweep, store.directory, backend, n_workers, [], skipped=list(done))
+        new: dict[str, dict[str, Any]] = {}
+        with signals.catching():
+            run0 = time.perf_counter()
+            try:
+                records = execute(
+                    todo,
+                    backend=backend,
+                    workers=workers,
+                    address=address,
+                    start_method=start_method,
+                    fn=fn,
+                    stop=lambda: signals.requested() is not None,
+                )
+            except BackendUnavailableError:
+                if made:  # nothing ran: the --out this call made is not left behind
+                    shutil.rmtree(store.directory, ignore_errors=True)
+                raise
+            try:
+                if on_start is not None:
+                    on_start(len(todo), len(done))
+                for record in records:
+                    if not TrialStatus(record["status"]).finished:
+                        continue
+                    stored = store.write(record)
+                    new[stored["trial_id"]] = stored
+                    outcome.ran.append(stored["trial_id"])
+                    if on_record is not None:
+                        on_record(stored)
+            finally:
+                records.close()  # on an error too: stop the workers and the backend now
+            outcome.run_wall_s = time.perf_counter() - run0
+            outcome.interrupted = signals.requested()
+        outcome.not_run = [t.trial_id for t in todo if t.trial_id not in new]
+        outcome.records = [new.get(tid) or done[tid] for tid in ids if tid in new or tid in done]
+        outcome.files = write_tables(outcome.records, sweep.parameters, store.directory)
+        info = _run_info(outcome, start_method)
+        outcome.others = store.others(ids)
+        info["--set (every trial)"] = "; ".join(sweep.overrides) or "-"
+        info["other trials in this folder (not this sweep's; not in the table)"] = outcome.others
+        if report:
+            orders = {k: list(p.values) for k, p in sweep.file.parameters.items() if p.values}
+            outcome.files.append(
+                write_report(
+                    store.directory / REPORT_FILE,
+                    title=f"tandem sweep {sweep.name}",
+                    records=outcome.records,
+                    parameters=sweep.parameters,
+                    orders=orders,
+                    run_info=list(info.items()),
+                )
+            )
+        outcome.wall_s = time.perf_counter() - wall0
+        manifest = store.directory / MANIFEST_FILE
+        write_json_atomic(manifest, _manifest(outcome, info))
+        outcome.files.append(manifest)
+        return outcome
 
 
 def _run_info(outcome: SweepOutcome, start_method: str) -> dict[str, Any]:

@@ -21,10 +21,12 @@ values (a failed trial's summary, an empty ``stop_reason``) are nulls, empty cel
 from __future__ import annotations
 
 import csv
+import fcntl
 import json
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +52,8 @@ CSV_FILE = "results.csv"
 REPORT_FILE = "sweep.html"
 MANIFEST_FILE = "sweep.json"
 TRIALS_DIR = "trials"
+#: The lock a running sweep holds in its trials folder (:meth:`ResultStore.lock`).
+LOCK_FILE = ".lock"
 #: The columns before the swept keys, and those after them (then the summary's keys).
 LEADING_COLUMNS = ("trial_id", "path", "seed")
 STATUS_COLUMNS = ("status", "error_type", "error", "trial_wall_s", "trial_cpu_s", "worker")
@@ -129,6 +133,31 @@ class ResultStore:
         if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
             raise SweepError(f"--out {d}: cannot write there ({existing} is not a writable folder)")
         return d
+
+    @contextmanager
+    def lock(self) -> Iterator[None]:
+        """Hold the directory for one sweep (an advisory lock on ``trials/.lock``).
+
+        Two sweeps into one --out passed the manifest's check (it is written at the end) and the
+        last to finish replaced the other's table.
+
+        Raises:
+            SweepError: another tandem sweep holds it.
+
+        """
+        path = self.trials_dir / LOCK_FILE
+        with open(path, "w") as handle:
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                raise SweepError(
+                    f"--out {self.directory}: another tandem sweep is running there; wait for it "
+                    "to finish (a rerun then resumes), or choose another --out"
+                ) from None
+            try:
+                yield
+            finally:
+                path.unlink(missing_ok=True)  # (then released, as the file closes)
 
     def path_of(self, trial_id: str) -> Path:
         """The record file of a trial."""
