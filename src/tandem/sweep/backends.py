@@ -150,7 +150,7 @@ def _serial(specs: Sequence[TrialSpec], fn: TrialFunction, stop: Callable[[], bo
 _worker: dict[str, Any] = {}
 
 
-#: How often a sweep starts a new pool after a worker died (the trials it had not started).
+#: How many new pools a sweep starts after workers died (for the trials the dead ones did not run).
 POOL_RESTARTS = 3
 
 
