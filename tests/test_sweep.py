@@ -826,3 +826,17 @@ def test_a_second_sweep_into_a_running_sweeps_out_is_refused(tmp_path, tiny_csv)
         run_sweep(sweep, out, backend=Backend.SERIAL, report=False)
     outcome = run_sweep(sweep, out, backend=Backend.SERIAL, report=False)  # free again: runs
     assert len(outcome.records) == 1 and not (out / "trials" / ".lock").exists()
+
+
+def test_an_empty_table_keeps_the_fixed_columns_types(tmp_path):
+    """A sweep stopped before any trial wrote a table whose seed and times were strings."""
+    pa = pytest.importorskip("pyarrow", reason="pyarrow is not installed")
+    import pyarrow.parquet as pq
+
+    from tandem.sweep.results import TABLE_FILE, write_tables
+
+    write_tables([], ["controller.kp"], tmp_path)
+    schema = pq.read_schema(tmp_path / TABLE_FILE)
+    assert schema.field("seed").type == pa.int64()
+    assert schema.field("trial_wall_s").type == pa.float64()
+    assert schema.field("trial_id").type == pa.string()

@@ -57,6 +57,8 @@ LOCK_FILE = ".lock"
 #: The columns before the swept keys, and those after them (then the summary's keys).
 LEADING_COLUMNS = ("trial_id", "path", "seed")
 STATUS_COLUMNS = ("status", "error_type", "error", "trial_wall_s", "trial_cpu_s", "worker")
+#: The types of the fixed columns when no trial gives a value (a sweep stopped before any).
+_EMPTY_KINDS = {"seed": "int", "trial_wall_s": "float", "trial_cpu_s": "float"}
 #: Summary keys the leading columns already hold (the summary's ``path`` is the file's stem).
 _DROPPED = frozenset({"path", "seed", "status"})
 #: The prefix of a summary key whose name a swept key has (``result.controller``).
@@ -256,7 +258,9 @@ def table_columns(
     kinds: dict[str, str] = {}
     for name in names:
         values = [row.get(name) for row in rows]
-        kinds[name] = _kind(values)
+        kinds[name] = (
+            _kind(values) if any(v is not None for v in values) else _EMPTY_KINDS.get(name, "str")
+        )
         columns[name] = [_cast(v, kinds[name]) for v in values]
     return columns, kinds
 
