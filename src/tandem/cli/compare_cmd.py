@@ -180,7 +180,8 @@ def _run(args: argparse.Namespace, console: Console) -> int:
                 "both arms on the simulator's true calibration; for a calibrated run use tandem "
                 "experiment --calibrated with each setting"
             )
-    if _in_effect(configs["A"]) == _in_effect(configs["B"]):
+    scenes = {k: scene_for(cfg) for k, cfg in configs.items()}  # (each warns once, here)
+    if _in_effect(configs["A"], scenes["A"]) == _in_effect(configs["B"], scenes["B"]):
         raise InvalidInputError(
             f"--a ({_label(arms['A'])}) and --b ({_label(arms['B'])}) differ only in settings "
             "that have no effect here (an adaptive filter's key with the static Jacobian, a "
@@ -193,7 +194,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     # Both arms' plans first: a setting of arm B that cannot run is refused before arm A runs.
     plans = {}
     for k, cfg in configs.items():
-        scene = scene_for(cfg)
+        scene = scenes[k]
         cdm = load_cdm(cfg)
         specs = plan(
             paper=args.paper,
@@ -295,15 +296,15 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     return 1 if problems else 0
 
 
-def _in_effect(cfg: Any) -> str:
-    """What a simulated trial of ``cfg`` runs with, as JSON, less what has no effect in it.
+def _in_effect(cfg: Any, scene: Any) -> str:
+    """What a simulated trial of ``cfg`` (in ``scene``) runs with, as JSON, less what has no effect.
 
     The adaptive filter's settings with the static Jacobian, the tracking mode as the Jacobian
     mode chooses it (``auto``), and the calibration's settings (compare runs the true one).
     """
     import dataclasses
 
-    from tandem.config.build import experiment_settings, scene_for
+    from tandem.config.build import experiment_settings
     from tandem.control.estimation import AdaptiveSettings
     from tandem.control.setup import JacobianMode
     from tandem.io.runlog import json_text, jsonable
@@ -319,7 +320,7 @@ def _in_effect(cfg: Any) -> str:
     return json_text(
         {
             "settings": jsonable(dataclasses.asdict(settings)),
-            "scene": jsonable(dataclasses.asdict(scene_for(cfg))),
+            "scene": jsonable(dataclasses.asdict(scene)),
             "config": used,
             "cdm": cfg.calibration.cdm,
         }
