@@ -79,18 +79,17 @@ class FixtureSettings:
 
     def __post_init__(self) -> None:
         # Bounds a little wider than the run configuration's: metres, not millimetres.
-        for name, most in (
-            ("rcm_radius_m", 0.05),
-            ("wall_depth_m", 0.1),
-            ("cable_speed_mps", 0.1),
+        for name, most, zero in (
+            ("rcm_radius_m", 0.05, False),
+            ("wall_depth_m", 0.1, True),  # (a wall at p_RCM itself)
+            ("cable_speed_mps", 0.1, False),
         ):
             value = getattr(self, name)
-            if not (math.isfinite(value) and 0.0 <= value <= most) or (
-                name != "wall_depth_m" and value == 0.0
-            ):
+            low_ok = value >= 0.0 if zero else value > 0.0
+            if not (math.isfinite(value) and low_ok and value <= most):
                 raise InvalidInputError(
-                    f"FixtureSettings.{name} must be {'at least 0' if name == 'wall_depth_m' else '> 0'}"
-                    f" and at most {most:g} (SI: metres, m/s); got {value!r}: millimetres?"
+                    f"FixtureSettings.{name} must be {'at least 0' if zero else '> 0'} and at most "
+                    f"{most:g} (SI: metres, m/s); got {value!r}: millimetres?"
                 )
         n = self.rcm_planes
         if isinstance(n, bool) or not isinstance(n, int) or not 3 <= n <= 64:
