@@ -13,13 +13,18 @@ import sys
 EXIT_INTERRUPTED = 130
 
 
+def interrupted() -> int:
+    """Say that the command was interrupted; returns its exit status."""
+    print("interrupted", file=sys.stderr)
+    return EXIT_INTERRUPTED
+
+
 def main() -> int:
     """Load the command line and run it; returns the exit status."""
     try:
         from tandem.cli.main import main as run
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        return interrupted()
     return run()
 
 

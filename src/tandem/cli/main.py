@@ -15,7 +15,7 @@ from rich.markup import escape
 
 from tandem import __version__
 from tandem.cli.common import forget_output_dirs, remove_unused_output_dirs, warnings_shown
-from tandem.cli.launch import EXIT_INTERRUPTED
+from tandem.cli.launch import interrupted
 from tandem.errors import TandemError
 
 EXIT_BAD_INPUT = 2
@@ -101,8 +101,7 @@ def main(argv: Sequence[str] | None = None, console: Console | None = None) -> i
     try:
         parser = _parser()  # imports every command's module: a Ctrl-C may come meanwhile
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        return interrupted()
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_usage(sys.stderr)
@@ -119,8 +118,7 @@ def main(argv: Sequence[str] | None = None, console: Console | None = None) -> i
         err.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
-        err.print("interrupted")
-        return EXIT_INTERRUPTED
+        return interrupted()
 
 
 if __name__ == "__main__":  # pragma: no cover
