@@ -105,7 +105,7 @@ def test_the_commit_recorded_is_tandems_not_the_current_folders(tmp_path, monkey
     import subprocess
     from pathlib import Path
 
-    from tandem.bench.tick import tandem_commit
+    from tandem.provenance import tandem_commit
 
     if shutil.which("git") is None:
         pytest.skip("git is not installed: no commit to record")

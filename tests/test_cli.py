@@ -85,6 +85,9 @@ def test_experiment_on_a_csv_path_writes_json(tmp_path):
     assert trial["path"] == "mine"
     assert trial["waypoints_reached"] == trial["waypoints_total"] == 6
     assert trial["constraint_violations"] == 0
+    from tandem import __version__
+
+    assert data["machine"]["tandem"] == __version__  # what produced the figures
 
 
 def test_bad_path_file_is_an_error_before_anything_runs(tmp_path, capsys):

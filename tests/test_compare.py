@@ -37,6 +37,11 @@ def test_compare_runs_both_arms_on_the_same_seeds_and_writes_one_json_and_one_pa
     }
     assert ratio == pytest.approx(mean["B"] / mean["A"])
     assert ratio < 0.8  # twice the tip speed: a shorter traversal
+    from tandem import __version__
+
+    machine = data["machine"]  # what produced the figures
+    assert machine["tandem"] == __version__ and machine["cores"] >= 1
+    assert {"python", "numpy", "numba", "daqp", "commit", "cpu"} <= machine.keys()
     page = (out / "compare.html").read_text()
     assert page.count("data:image/png;base64,") == 1 and "short-path" in page
     assert len(list((out / "A").iterdir())) == len(list((out / "B").iterdir())) == 2

@@ -454,6 +454,9 @@ def test_the_table_has_one_row_per_trial_and_parquet_and_csv_agree(three):
     assert [r["trial_id"] for r in rows] == [t.trial_id for t in three["sweep"].trials]
     assert [r["status"] for r in rows] == ["completed", "completed", "failed"]
     assert rows[2]["error_type"] == "InvalidInputError" and rows[2]["true_mean_error_mm"] is None
+    from tandem import __version__
+
+    assert {r["tandem_version"] for r in rows} == {__version__}  # the failed trial's too
     assert table.schema.field("fixtures.wall_depth_mm").type == "double"
     csv = pacsv.read_csv(
         three["out"] / CSV_FILE,

@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 
 from tandem.control.estimation import AdaptiveFeedback, AdaptiveSettings, FeedbackEstimate
 from tandem.kinematics.coupled import CoupledState
+from tandem.provenance import machine_info
 from tandem.sim.scene import Scene, default_scene
 
 FloatArray = NDArray[np.float64]
@@ -136,7 +137,7 @@ def run(
         source = f"closed-loop trial {trial}[:{waypoints}], {len(inputs)} ticks"
     frames = new_frames(inputs)
     time_ticks(settings, inputs[:500])  # warm-up
-    load_before = os.getloadavg()
+    machine = machine_info()  # (its load average: at the start)
     runs = [time_ticks(settings, inputs) for _ in range(repeats)]
     medians = np.array([[np.median(t), np.median(t[frames]), np.median(t[~frames])] for t in runs])
     probe = AdaptiveFeedback(settings)
@@ -154,8 +155,7 @@ def run(
         "crossing_ticks": probe.crossing_ticks,
         "column_updates": probe.jacobian.updates,
         "play_width_mm": probe.play.width_m * 1e3,
-        "load_average_1m": [load_before[0], os.getloadavg()[0]],
-        "cores": os.cpu_count(),
+        "machine": {**machine, "load_average_1min_end": os.getloadavg()[0]},
     }
 
 

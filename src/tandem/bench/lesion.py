@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from collections.abc import Callable, Sequence
 from functools import partial
@@ -33,6 +32,7 @@ from numpy.typing import NDArray
 from tandem.fixtures import FixtureContext, LesionFixture
 from tandem.kinematics.coupled import N_Q
 from tandem.kinematics.transforms import invert
+from tandem.provenance import machine_info
 from tandem.sim.lesion import synthetic_lesion
 from tandem.sim.scene import default_scene
 
@@ -104,8 +104,7 @@ def run(seed: int = 0, subdivisions: int = 4, repeats: int = 5) -> dict[str, Any
         "closest": closest,
         "fixture_us": fixture_us,
         "repeats": repeats,
-        "load_average_1m": os.getloadavg()[0],
-        "cores": os.cpu_count(),
+        "machine": machine_info(),
     }
 
 

@@ -19,13 +19,11 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -36,6 +34,7 @@ from tandem.control.step import Measurement, PathState, StepSettings, TipTrackin
 from tandem.fixtures import FixtureContext
 from tandem.kinematics.coupled import N_Q
 from tandem.kinematics.jit import NUMBA_AVAILABLE
+from tandem.provenance import machine_info
 from tandem.runtime.supervisor import Supervisor, SupervisorSettings
 from tandem.sim.scene import Scene, default_scene
 
@@ -131,54 +130,6 @@ class BenchResult:
             "peer": peer,
             "machine": self.machine,
         }
-
-
-def tandem_commit() -> str:
-    """The short commit of the tandem checkout this code runs from ("" when not a checkout).
-
-    Asked of git in tandem's own folder, not the current one, and only believed when that folder
-    is the checkout's ``src/tandem`` (an installed copy in some other repository is not).
-    """
-    package = Path(__file__).resolve().parents[1]
-
-    def git(*args: str) -> str:
-        try:
-            done = subprocess.run(
-                ["git", *args], cwd=package, capture_output=True, text=True, check=False
-            )
-        except OSError:
-            return ""
-        return done.stdout.strip() if done.returncode == 0 else ""
-
-    top = git("rev-parse", "--show-toplevel")
-    if not top or Path(top).resolve() / "src" / "tandem" != package:
-        return ""
-    return git("rev-parse", "--short", "HEAD")
-
-
-def machine_info() -> dict[str, Any]:
-    """Where the figures were measured."""
-    commit = tandem_commit()
-    return {
-        "cpu": platform.processor() or platform.machine(),
-        "cores": os.cpu_count(),
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "platform": platform.platform(),
-        "commit": commit,
-        "numba": _version("numba"),
-        "daqp": _version("daqp"),
-        "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan"),
-    }
-
-
-def _version(package: str) -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version(package)
-    except PackageNotFoundError:
-        return "not installed"
 
 
 def _states(scene: Scene, n: int, seed: int) -> tuple[list[FloatArray], list[FloatArray]]:

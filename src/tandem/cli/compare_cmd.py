@@ -30,6 +30,7 @@ from tandem.cli.common import (
     set_keys,
 )
 from tandem.errors import InvalidInputError
+from tandem.provenance import machine_info
 from tandem.runtime import signals
 
 DEFAULT_A = ["controller.jacobian='static'"]
@@ -266,6 +267,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         },
         "ratio_b_over_a": ratios,
         "interrupted": interrupted,
+        "machine": machine_info(),
     }
     written: list[Path] = []
     if out_dir is not None:

@@ -34,6 +34,7 @@ from tandem.cli.common import (
 )
 from tandem.cli.launch import EXIT_INTERRUPTED
 from tandem.errors import InvalidInputError
+from tandem.provenance import machine_info
 from tandem.runtime import signals
 from tandem.runtime.events import LoopTiming, Observer
 from tandem.sim.experiment import TrialResult
@@ -354,6 +355,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         "calibration_source": cfg.calibration.source,
         "calibration": calib_record,
         "interrupted": campaign.interrupted,
+        "machine": machine_info(),
     }
     written: list[Path] = []
     if out_dir is not None:

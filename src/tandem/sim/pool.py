@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing
-import os
 import signal
 import threading
 import warnings
@@ -30,6 +29,7 @@ from concurrent.futures.process import BrokenProcessPool
 from contextlib import AbstractContextManager
 from typing import Any, TypeVar
 
+from tandem.provenance import available_cores
 from tandem.runtime import signals
 
 __all__ = [
@@ -49,14 +49,6 @@ _STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
 #: How often the waiting process looks at progress and stop requests [s].
 _POLL_S = 0.05
 _worker: dict[str, Any] = {}
-
-
-def available_cores() -> int:
-    """The cores this process may run on."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        return os.cpu_count() or 1
 
 
 def start_method() -> str:

@@ -32,6 +32,7 @@ from contextlib import AbstractContextManager
 from enum import Enum
 from typing import Any
 
+from tandem.provenance import available_cores
 from tandem.runtime import signals
 from tandem.sim.pool import end_broken
 from tandem.sweep.design import TrialSpec
@@ -79,14 +80,6 @@ class Backend(Enum):
         except ValueError:
             known = ", ".join(b.value for b in cls)
             raise SweepError(f"unknown backend {name!r}; use one of {known}") from None
-
-
-def available_cores() -> int:
-    """The cores this process may run on."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        return os.cpu_count() or 1
 
 
 def check_available(backend: Backend) -> None:

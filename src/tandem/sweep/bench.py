@@ -34,8 +34,9 @@ from pathlib import Path
 from typing import Any
 
 from tandem.io.runlog import json_text
+from tandem.provenance import machine_info
 from tandem.sweep.backends import Backend, available_cores
-from tandem.sweep.campaign import machine_info, run_sweep
+from tandem.sweep.campaign import run_sweep
 from tandem.sweep.design import SeedRange, Sweep, SweepFile, plan_sweep
 
 __all__ = ["bench", "main"]

@@ -7,17 +7,15 @@ others on a backend, stores each record as it arrives, and writes the table, the
 
 from __future__ import annotations
 
-import platform
 import shutil
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tandem import __version__
 from tandem.io.runlog import write_json_atomic
+from tandem.provenance import machine_info
 from tandem.runtime import signals
 from tandem.sweep.backends import (
     DEFAULT_START_METHOD,
@@ -57,21 +55,6 @@ class SweepOutcome:
     def with_status(self, status: TrialStatus) -> list[dict[str, Any]]:
         """The records of one status."""
         return [r for r in self.records if r.get("status") == status.value]
-
-
-def machine_info() -> dict[str, Any]:
-    """The machine a sweep ran on (driver side)."""
-    import numpy as np
-
-    return {
-        "host": platform.node(),
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "cores": available_cores(),
-        "python": sys.version.split()[0],
-        "numpy": np.__version__,
-        "tandem": __version__,
-    }
 
 
 def run_sweep(

@@ -12,8 +12,7 @@ A rerun into the same directory skips the trials whose JSON is there (a trial id
 its run configuration, so a changed setting is a new trial). Table columns: ``trial_id``,
 ``path``, ``seed``, each swept key (e.g. ``sim.truth.backlash_mm``), ``status``
 (completed / stopped / failed), ``error_type``, ``error``, ``trial_wall_s``, ``trial_cpu_s``,
-``worker``, then the
-run summary's keys, nested ones flattened with dots (``fixture_active_ticks.rcm``; one whose name
+``worker``, ``tandem_version`` (the release that ran the trial), then the run summary's keys, nested ones flattened with dots (``fixture_active_ticks.rcm``; one whose name
 a swept key has, as a table swept whole, ``controller``, is ``result.controller``). Missing
 values (a failed trial's summary, an empty ``stop_reason``) are nulls, empty cells in the CSV.
 """
@@ -56,7 +55,15 @@ TRIALS_DIR = "trials"
 LOCK_FILE = ".lock"
 #: The columns before the swept keys, and those after them (then the summary's keys).
 LEADING_COLUMNS = ("trial_id", "path", "seed")
-STATUS_COLUMNS = ("status", "error_type", "error", "trial_wall_s", "trial_cpu_s", "worker")
+STATUS_COLUMNS = (
+    "status",
+    "error_type",
+    "error",
+    "trial_wall_s",
+    "trial_cpu_s",
+    "worker",
+    "tandem_version",
+)
 #: The types of the fixed columns when no trial gives a value (a sweep stopped before any).
 _EMPTY_KINDS = {"seed": "int", "trial_wall_s": "float", "trial_cpu_s": "float"}
 #: Summary keys the leading columns already hold (the summary's ``path`` is the file's stem).

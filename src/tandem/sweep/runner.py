@@ -17,6 +17,7 @@ import warnings
 from enum import Enum
 from typing import Any
 
+from tandem import __version__
 from tandem.sweep.design import TrialSpec
 
 __all__ = ["TrialStatus", "failed_record", "not_run_record", "run_trial"]
@@ -51,6 +52,7 @@ def _record(spec: TrialSpec) -> dict[str, Any]:
         "trial_wall_s": 0.0,  # the trial's wall time where it ran, building included [s]
         "trial_cpu_s": 0.0,  # its CPU time (the same on every backend, unlike the wall time)
         "worker": f"{platform.node()}:{os.getpid()}",
+        "tandem_version": __version__,  # records of another release may share the folder
         "config": spec.config,  # the whole run configuration: `tandem run` can repeat the trial
     }
 
