@@ -977,6 +977,43 @@ def test_devices_too_slow_for_the_rate_are_refused_before_anything_moves(on_devi
     assert commands == []  # the arm was sent nothing (its first command arms its watchdog)
 
 
+def test_a_device_that_fails_while_its_traffic_is_timed_is_refused_before_anything_moves(
+    on_devices, monkeypatch
+):
+    """A device failing while the traffic is timed is refused: nothing is sent to the arm.
+
+    An EPOS whose set-point acknowledge timed out once latched its error, the run started, and
+    its first tick sent the arm a velocity before the cable's command failed.
+    """
+    from tandem.hardware.interfaces import DeviceError, DeviceFault
+
+    cable = on_devices.runner.devices.cable
+
+    def failing(length_m: float) -> None:
+        raise DeviceError("epos", DeviceFault.TIMEOUT, "no set-point acknowledge in 0.5 s")
+
+    monkeypatch.setattr(cable, "command_length", failing)
+    commands: list[float] = []
+    arm = on_devices.runner.devices.arm
+    monkeypatch.setattr(arm, "command_velocity", lambda v: commands.append(float(np.abs(v).max())))
+    with pytest.raises(InvalidInputError, match=r"no set-point acknowledge.*nothing moved"):
+        on_devices.run()
+    assert commands == []
+
+
+def test_a_stop_request_before_the_start_moves_nothing(on_devices, monkeypatch):
+    """Ctrl-C while the devices connect: the run does not start (KeyboardInterrupt: exit 130)."""
+    from tandem.runtime import signals
+
+    commands: list[float] = []
+    arm = on_devices.runner.devices.arm
+    monkeypatch.setattr(arm, "command_velocity", lambda v: commands.append(float(np.abs(v).max())))
+    monkeypatch.setattr(signals, "requested", lambda: "SIGINT")
+    with pytest.raises(KeyboardInterrupt, match="SIGINT received"):
+        on_devices.run()
+    assert commands == []
+
+
 def test_a_run_log_on_real_devices_counts_time_from_the_start(on_devices, monkeypatch, tmp_path):
     """ticks.csv's time_s on real devices was the host's monotonic clock (46982.998 s)."""
     import dataclasses
@@ -1015,3 +1052,42 @@ def test_an_rcm_wider_than_the_simulated_hole_leaves_room_is_warned_about():
     with pytest.warns(BoneNotJudgedWarning, match=r"rcm_radius_mm = 15.*leaves the 6 mm CDM 2 mm"):
         scene_for(load_config(None, ["fixtures.rcm_radius_mm=15"]))
     scene_for(load_config(None, ["fixtures.rcm_radius_mm=2"]))  # the paper's: quiet (as errors)
+
+
+def test_a_cable_minimum_above_zero_with_homing_names_both_keys():
+    """The refusal named devices.cable's EPOSSettings.cable_min_mm, a key no file has."""
+    with pytest.raises(ConfigError) as info:
+        load_config(LAB_TOML, ["fixtures.cable_min_mm=1.0"])
+    message = str(info.value)
+    assert "fixtures.cable_min_mm = 1 must be 0" in message
+    assert "devices.cable.homing = 'current_position'" in message
+    cfg = load_config(LAB_TOML, ["fixtures.cable_min_mm=1.0", "devices.cable.homing='none'"])
+    assert cfg.fixtures.cable_min_mm == 1.0
+
+
+@pytest.mark.parametrize(
+    ("overrides", "shown"),
+    [
+        (["controller.kd=0", "controller.jacobian='adaptive'"], "kd = 0 has no effect with path"),
+        (["controller.kd=2", "controller.tracking='path'"], "kd = 2 has no effect with path"),
+        (["controller.on_tracker_loss='model'"], "on_tracker_loss = 'model' has no effect"),
+    ],
+)
+def test_controller_settings_that_a_run_never_uses_are_refused(overrides, shown):
+    """Kd under path tracking and on_tracker_loss = 'model' changed nothing (compare ran twins)."""
+    with pytest.raises(ConfigError, match=shown):
+        load_config(None, overrides)
+    assert load_config(None, ["controller.kd=0"]).controller.kd == 0.0  # waypoint tracking uses it
+
+
+def test_a_simulated_tracker_noisier_than_the_filter_assumes_is_warned_about():
+    """2 mm of noise against the filter's 0.35 mm: most frames outliers, the approach took 231 s."""
+    from tandem.config.build import NoiseMismatchWarning, experiment_settings
+
+    noisy = ["controller.jacobian='adaptive'", "sim.tracker.noise_rms_mm=2.0"]
+    noisy.append("supervisor.tip_jump_mm=10")
+    with pytest.warns(NoiseMismatchWarning, match="controller.tracker_noise_mm = 2"):
+        experiment_settings(load_config(None, noisy))
+    told = experiment_settings(load_config(None, [*noisy, "controller.tracker_noise_mm=2.0"]))
+    assert told.adaptive.tip.measurement_noise_m == 0.002  # (and no warning: errors here)
+    experiment_settings(load_config(None, noisy[1:]))  # the static Jacobian has no filter

@@ -670,3 +670,163 @@ def test_fixture_settings_out_of_range_are_refused_naming_them(given, words):
 
     with pytest.raises(InvalidInputError, match=words):
         FixtureSettings(**given)
+
+
+# -- the contract after construction -------------------------------------------------------------
+@pytest.mark.parametrize("compiled", [False, True])
+def test_a_controllers_fixtures_are_replaced_whole_and_the_new_ones_enforced(kin, scene, compiled):
+    """An in-place edit of the list was never seen (the layout's revision sum stayed the same)."""
+    from tandem.runtime.supervisor import Supervisor
+
+    fixtures = paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis)
+    ctrl = Controller(kin, fixtures, ControllerSettings(compiled=compiled))
+    st = kin.state(home(scene))
+    dx = np.array([1e-4, 0.0, 0.0])
+    assert ctrl.solve(st, dx, dt=0.008).status is Status.SOLVED
+    assert isinstance(ctrl.fixtures, tuple) and isinstance(ctrl.objectives, tuple)
+    with pytest.raises(AttributeError):
+        ctrl.fixtures.append(RawRows(np.eye(7), np.zeros(7)))  # type: ignore[attr-defined]
+    frozen = RawRows(np.vstack([np.eye(7), -np.eye(7)]), np.zeros(14), name="frozen")
+    ctrl.fixtures = [*ctrl.fixtures, frozen]  # only dq = 0 is allowed now
+    r = ctrl.solve(st, dx, dt=0.008)
+    assert "frozen" in r.fixture_names and np.abs(r.dq).max() <= 1e-9
+    with pytest.raises(InvalidInputError, match="unique"):
+        ctrl.fixtures = [*ctrl.fixtures, RawRows(np.eye(7), np.zeros(7), name="frozen")]
+    sup = Supervisor(kin, fixtures, 0.008)
+    assert isinstance(sup.fixtures, tuple)
+
+
+def test_a_renamed_fixture_that_shares_a_name_is_refused_at_the_next_tick(kin, scene):
+    fixtures = paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis)
+    ctrl = _controller(kin, fixtures)
+    st = kin.state(home(scene))
+    ctrl.solve(st, np.zeros(3), dt=0.008)
+    ctrl.fixture("rcm").name = "wall"
+    with pytest.raises(InvalidInputError, match="unique"):
+        ctrl.solve(st, np.zeros(3), dt=0.008)
+
+
+@pytest.mark.parametrize("cls", [JointVelocityLimits, JointPositionLimits])
+def test_the_limits_cannot_be_made_soft(kin, scene, cls):
+    """Soft velocity limits let a SOFTENED step 230x their bound break the hard fixtures by cm."""
+    f = build(cls, kin, scene)
+    with pytest.raises(InvalidInputError, match="must stay hard"):
+        f.hardness = Hardness.SOFT
+    assert f.hardness is Hardness.HARD
+
+
+@pytest.mark.parametrize(
+    ("attribute", "value", "shown"),
+    [
+        ("hardness", "soft", "the text 'soft' is Hardness.SOFT"),
+        ("slack_weight", -1.0, "slack_weight must be finite and > 0"),
+        ("slack_weight", "1e6", "slack_weight must be a number"),
+        ("enabled", "no", "enabled must be True or False"),
+        ("name", "", "non-empty text"),
+        ("n_rows", 4, "n_rows is fixed once set"),
+    ],
+)
+def test_assignments_are_checked_as_at_construction(kin, scene, attribute, value, shown):
+    """``rcm.hardness = "soft"`` was taken and the fixture silently stayed hard."""
+    f = build(RemoteCenterOfMotion, kin, scene)
+    revision = f.revision
+    with pytest.raises(InvalidInputError, match=shown):
+        setattr(f, attribute, value)
+    assert f.revision == revision + 1 or attribute == "n_rows"  # (counted before the check)
+
+
+def test_a_halfspaces_tracked_point_is_checked_and_sets_its_columns(kin, scene):
+    """``tracked = "tip"`` was taken: the reference then kept the flange, the compiled tick raised."""
+    hs = build(HalfSpace, kin, scene)
+    with pytest.raises(InvalidInputError, match=r"TrackedPoint\.TIP"):
+        hs.tracked = "tip"  # type: ignore[assignment]
+    hs.tracked = TrackedPoint.FLANGE
+    assert not hs.columns[6]
+    hs.tracked = TrackedPoint.TIP
+    assert hs.columns.all()
+
+
+def test_position_limits_assigned_are_checked_against_each_other(kin, scene):
+    f = build(JointPositionLimits, kin, scene)
+    with pytest.raises(InvalidInputError, match=r"shape \(7,\)"):
+        f.lower = [0.0, 0.0, 0.0]
+    with pytest.raises(InvalidInputError, match="exceeds its upper bound"):
+        f.lower = f.upper + 0.1
+    f.upper = f.upper + 0.1
+    assert f.margin(kin.state(home(scene))) > 0.0
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_an_objective_terms_new_weight_is_used_by_the_next_tick(kin, scene, compiled):
+    """The compiled tick copied weight and gain at layout time and kept them."""
+    from tandem.control.objectives import CenterShaftOnRCM
+
+    fixtures = paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis)
+    term = CenterShaftOnRCM(scene.p_rcm + [0.0005, 0.0, 0.0])
+    ctrl = Controller(kin, fixtures, ControllerSettings(compiled=compiled), objectives=[term])
+    st = kin.state(home(scene))
+    dx = np.array([1e-4, 0.0, 0.0])
+    before = ctrl.solve(st, dx, dt=0.008).dq
+    term.weight, term.gain = 50.0, 0.9
+    after = ctrl.solve(st, dx, dt=0.008).dq
+    fresh = Controller(kin, fixtures, ControllerSettings(compiled=not compiled), objectives=[term])
+    assert np.abs(after - before).max() > 1e-6
+    np.testing.assert_allclose(after, fresh.solve(st, dx, dt=0.008).dq, atol=1e-12)
+    with pytest.raises(InvalidInputError, match=r"in \(0, 1\]"):
+        term.gain = 50.0
+    with pytest.raises(ValueError, match="read-only"):
+        term.p_rcm[0] = 1.0
+
+
+class _NoRows(Fixture):
+    """A user fixture that forgot ``n_rows``."""
+
+    def rows(self, ctx: FixtureContext) -> Rows:
+        return Rows(np.zeros((1, 7)), np.zeros(1))
+
+
+class _PairRows(Fixture):
+    """A user fixture whose rows() returns a plain (G, h) pair; or something else."""
+
+    n_rows = 1
+
+    def __init__(self, out: object) -> None:
+        super().__init__("pair")
+        self._out = out
+
+    def rows(self, ctx: FixtureContext) -> Rows:
+        return self._out  # type: ignore[return-value]
+
+
+def test_a_user_fixture_that_breaks_the_contract_gets_a_clear_error(kin, scene):
+    with pytest.raises(InvalidInputError, match="must set n_rows"):
+        _controller(kin, [_NoRows("mine")])
+    st = kin.state(home(scene))
+    pair = _controller(kin, [_PairRows((np.zeros((1, 7)), np.array([-1.0])))])
+    assert pair.solve(st, np.zeros(3), dt=0.008).status is Status.SOLVED  # a pair is accepted
+    bad = _controller(kin, [_PairRows("G and h")])
+    with pytest.raises(InvalidInputError, match=r"must return Rows\(G, h\)"):
+        bad.solve(st, np.zeros(3), dt=0.008)
+
+
+@pytest.mark.parametrize(
+    ("make", "shown"),
+    [
+        (lambda s: RemoteCenterOfMotion(s.p_rcm, radius_m=2.0), "radius_m must be at most 0.05"),
+        (lambda s: RemoteCenterOfMotion([400.0, 100.0, 200.0]), "millimetres given as metres"),
+        (lambda s: RemoteCenterOfMotion(s.p_rcm, n_planes=10**7), r"n_planes must be .* 3\.\.64"),
+        (lambda s: VirtualWall([400.0, 100.0, 200.0], s.entry_axis), "point = .* lies"),
+        (
+            lambda s: JointVelocityLimits(np.zeros(7), [0.3] * 6 + [1.0]),
+            r"upper_speed\[6\] = 1\.0 m/s is faster than any cable drive",
+        ),
+        (
+            lambda s: JointVelocityLimits(np.zeros(7), [180.0] * 6 + [0.001]),
+            r"upper_speed\[0\] = 180\.0 rad/s",
+        ),
+    ],
+)
+def test_fixture_values_in_a_wrong_unit_are_refused(scene, make, shown):
+    """As FixtureSettings refuses them: millimetres given as metres, degrees as radians."""
+    with pytest.raises(InvalidInputError, match=shown):
+        make(scene)

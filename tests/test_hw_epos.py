@@ -366,6 +366,25 @@ def test_out_of_limit_command_is_refused_and_nothing_written(
     assert drive.target_writes == (5 * COUNTS_PER_MM,)
 
 
+def test_a_command_within_a_count_of_a_limit_is_sent_as_the_limits_count(
+    cable: EPOSCable, drive: SimulatedCiA402Drive
+) -> None:
+    """Within a count of a limit is the limit; two counts beyond are refused.
+
+    A solver's -1e-32 m at 0, and a holding tick's set-point one count beyond a limit (the
+    encoder's standstill jitter read back).
+    """
+    count = 1.0 / (COUNTS_PER_MM * 1e3)  # [m]
+    top = 5 * COUNTS_PER_MM
+    for length_m in (-1.6e-32, -count, mm(5.0) + count, mm(5.0) + 0.4 * count):
+        cable.command_length(length_m)
+    assert drive.target_writes == (0, 0, top, top)
+    for length_m in (-2 * count, mm(5.0) + 2 * count):
+        with pytest.raises(DeviceError, match="outside the software limits"):
+            cable.command_length(length_m)
+    assert drive.target_writes == (0, 0, top, top)
+
+
 def test_nan_command_is_refused(cable: EPOSCable, drive: SimulatedCiA402Drive) -> None:
     with pytest.raises(DeviceError, match="outside the software limits"):
         cable.command_length(float("nan"))

@@ -331,6 +331,25 @@ def test_a_repeated_frame_number_keeps_its_first_seen_time(settings: NDISettings
     assert isinstance(new.frame, int)
 
 
+def test_older_frame_numbers_replayed_are_not_new(settings: NDISettings) -> None:
+    """160, 161, 160, 161, ...: only 161 was new; the frames age from when it was first seen.
+
+    Before, every change of number counted as new: a tracker replaying two frozen frames was
+    never stale, and the robot moved on a tracked tip that did not move.
+    """
+    clock = Clock(100.0)
+    dev, fake = make_device(settings, clock=clock)
+    ref, tip = T_mm([0, 0, 0], [0, 0, 0]), T_mm([0, 0, 0], [1, 1, 1])
+    times = []
+    for i, number in enumerate([160, 161, 160, 161, 160, 3]):  # (3: the count restarted)
+        clock.now = 100.0 + 0.01 * i
+        script(fake, number, ref, tip)
+        times.append(dev.read().time_s)
+    assert times == [100.0, 100.01, 100.01, 100.01, 100.01, 100.01]
+    script(fake, 162, ref, tip)
+    assert dev.read().time_s == clock.now
+
+
 def test_the_newest_tool_frame_number_is_the_frame(settings: NDISettings) -> None:
     """Tools may carry different frame numbers; the frame is the newest of them."""
     dev, fake = make_device(settings)
@@ -496,6 +515,24 @@ def test_a_malformed_reply_is_disconnected(settings: NDISettings) -> None:
     dev, fake = make_device(settings)
     fake.reply = Scripted([1], [T_mm([0, 0, 0], [0, 0, 0])], [0.1])
     with pytest.raises(DeviceError, match="fewer than the 2 tools") as info:
+        dev.read()
+    assert info.value.fault is DeviceFault.DISCONNECTED
+
+
+@pytest.mark.parametrize(
+    "pose_mm",
+    [
+        np.zeros((4, 4)),  # (broke the reference's inverse: LinAlgError mid-run)
+        np.diag([2.0, 1.0, 1.0, 1.0]),  # a scaled rotation
+        np.diag([-1.0, 1.0, 1.0, 1.0]),  # a reflection
+        np.vstack([np.eye(4)[:3], [0.0, 0.0, 1.0, 1.0]]),  # a projective last row
+    ],
+)
+def test_a_pose_that_is_not_rigid_is_a_malformed_reply(settings: NDISettings, pose_mm) -> None:
+    """A finite pose that is no rigid transform is refused rather than used (or inverted)."""
+    dev, fake = make_device(settings)
+    fake.reply = Scripted([1, 1], [T_mm([0, 0, 0], [0, 0, 0]), pose_mm], [0.1, 0.1])
+    with pytest.raises(DeviceError, match="not a rigid transform") as info:
         dev.read()
     assert info.value.fault is DeviceFault.DISCONNECTED
 

@@ -666,6 +666,34 @@ def test_pacer_brackets_the_tick_with_init_and_wait_period(robot: Robot) -> None
     assert control.wait_starts[0].total_seconds() <= t_s
 
 
+@pytest.mark.parametrize("error", [ConnectionResetError(104, "reset by peer"), TimeoutError()])
+def test_a_socket_error_of_the_library_is_disconnected(robot: Robot, error: OSError) -> None:
+    """An OSError from ur_rtde (not only its RuntimeError) is the controller gone, latched."""
+    arm, _ = make_arm(robot)
+
+    def broken() -> object:
+        raise error
+
+    arm._receive.getActualQ = broken  # type: ignore[attr-defined]
+    with pytest.raises(DeviceError) as info:
+        arm.read()
+    assert info.value.fault is DeviceFault.DISCONNECTED and "lost the UR controller" in str(
+        info.value
+    )
+
+
+@pytest.mark.parametrize("method", ["initPeriod", "waitPeriod"])
+def test_a_failing_period_clock_is_a_device_error(robot: Robot, method: str) -> None:
+    """initPeriod/waitPeriod raising: DISCONNECTED (the runner stops as for any device error)."""
+    pacer = URPacer(FakeControl(robot, raising=frozenset({method})), 0.008)
+    tick = pacer.end if method == "waitPeriod" else pacer.begin
+    if method == "waitPeriod":
+        pacer.begin()
+    with pytest.raises(DeviceError, match="period clock failed") as info:
+        tick()
+    assert info.value.fault is DeviceFault.DISCONNECTED
+
+
 def test_pacer_end_without_begin_is_an_error(robot: Robot) -> None:
     """end() before begin() is a programming error, not a silent zero wait."""
     with pytest.raises(TandemError, match="before begin"):

@@ -163,3 +163,30 @@ def test_the_server_binds_the_loopback_address_only_by_default(streamed):
     if listening is None:
         pytest.skip("no /proc/net/tcp on this system: cannot read the listening addresses")
     assert listening == {"127.0.0.1"}
+
+
+def test_the_tick_that_stops_the_run_streams_nothing():
+    """A wild marker that stops the run (20 m off) is not streamed.
+
+    The streamer refuses such a pose, and the run ended as an internal error (exit 2) instead
+    of the supervisor's stop.
+    """
+    from types import SimpleNamespace
+
+    from tandem.runtime.events import Supervision, Verdict
+    from tandem.runtime.observers import IGTLObserver
+
+    sent: list[np.ndarray] = []
+    streamer = SimpleNamespace(send_poses=lambda t, flange, base, tip: sent.append(tip))
+    observer = IGTLObserver(streamer)
+    state = SimpleNamespace(T_base_tip=np.eye(4), T_base_flange=np.eye(4), T_base_cdmbase=np.eye(4))
+    far = np.array([20.0, 0.0, 0.0])
+    for action in (Supervision.RUN, Supervision.HOLD, Supervision.STOP):
+        tick = SimpleNamespace(
+            state=state,
+            step=SimpleNamespace(tip_estimate=far),
+            verdict=Verdict(action, ""),
+            time_s=1.0,
+        )
+        observer.on_tick(tick)
+    assert len(sent) == 2  # the running and the held tick, not the stopping one

@@ -17,7 +17,7 @@ import pytest
 from rich.console import Console
 
 from tandem.cli.main import main
-from tandem.hardware import DeviceError
+from tandem.hardware import DeviceError, DeviceFault
 from tandem.io.runlog import RunLog
 from tandem.kinematics import default_cdm
 from tandem.runtime.events import RunStatus
@@ -243,6 +243,32 @@ def test_after_a_device_error_the_failed_device_gets_no_command_and_the_others_s
     for _ in range(5):  # the simulated arm comes to rest once stopped
         world.begin()
     assert world.arm.qd == pytest.approx(np.zeros(6), abs=1e-9)
+
+
+@pytest.mark.parametrize("method", ["begin", "end"])
+def test_a_pacer_that_fails_stops_the_run_as_a_device_error(method, monkeypatch):
+    """A pacer on the arm's clock (ur_rtde's initPeriod/waitPeriod) that fails: a device error.
+
+    Before, it was an internal error with a traceback.
+    """
+    trial = build_trial(paper_path("paper2", default_cdm())[:8], seed=0)
+    world = trial.world
+    calls = {"n": 0}
+    real = getattr(world, method)
+
+    def failing():
+        calls["n"] += 1
+        if calls["n"] == 50:
+            raise DeviceError("ur_rtde", DeviceFault.DISCONNECTED, "the UR's period clock failed")
+        return real()
+
+    monkeypatch.setattr(world, method, failing)
+    outcome = trial.runner.run()
+    assert outcome.status is RunStatus.STOPPED and outcome.error is None
+    assert (
+        outcome.stop_reason == "device error: ur_rtde: disconnected: the UR's period clock failed"
+    )
+    assert world.arm._stopped and world.cable._stopped  # every device stopped
 
 
 class _GlitchingCable(Recording):

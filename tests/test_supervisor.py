@@ -136,7 +136,8 @@ def test_a_tracked_tip_that_jumps_away_from_the_model_is_held_then_stopped(setup
 def test_a_jump_below_the_limit_and_a_slow_drift_are_believed_and_a_return_resumes(setup):
     """4.9 mm of a 5 mm limit runs; a slow drift is followed; the robot runs once the marker is back.
 
-    0.05 mm a frame adds up to 15 mm without a hold: the offset's running mean follows it.
+    0.05 mm a frame adds up to 15 mm without a hold (with the drift check off): the offset's
+    running mean follows it.
     """
     scene, kin = setup
     q = inside(scene)
@@ -145,12 +146,36 @@ def test_a_jump_below_the_limit_and_a_slow_drift_are_believed_and_a_return_resum
     assert all(v.action is Supervision.RUN for v in _tracked(sup, kin, q, start))
     (v,) = _tracked(sup, kin, q, [[0.0049, 0.0, 0.0]], t0=1.1, number0=10)
     assert v.action is Supervision.RUN
-    sup = make_supervisor(setup)
+    sup = make_supervisor(setup, tip_drift_m=None)
     drift = np.outer(np.arange(300) * 5e-5, [0.0, 0.6, 0.8])
     assert all(v.action is Supervision.RUN for v in _tracked(sup, kin, q, drift))
     last = drift[-1]
     jump, back = _tracked(sup, kin, q, [last + [0.0, 0.0, 0.006], last], t0=4.0, number0=400)
     assert (jump.action, back.action) == (Supervision.HOLD, Supervision.RUN)
+
+
+@pytest.mark.parametrize("limit_m", [0.004, 0.006])
+def test_a_slow_drift_from_the_first_offset_stops_the_run_past_tip_drift(setup, limit_m):
+    """A reference body slipping 0.05 mm a frame: no frame jumps, but the run stops past the limit.
+
+    The offset's running mean lags the drift by about (1 - gain) / gain frames: the stop comes
+    when the mean, not the last frame, is ``limit_m`` from the first offset.
+    """
+    scene, kin = setup
+    q = inside(scene)
+    sup = make_supervisor(setup, tip_drift_m=limit_m)
+    first = np.array([0.0012, -0.0004, 0.0003])  # the model's error at the start: believed
+    direction = np.array([0.0, 0.6, 0.8])
+    drift = first + np.outer(np.arange(400) * 5e-5, direction)
+    verdicts = _tracked(sup, kin, q, drift)
+    stop = next(i for i, v in enumerate(verdicts) if v.action is not Supervision.RUN)
+    assert verdicts[stop].action is Supervision.STOP
+    assert "drifted" in verdicts[stop].reason and "supervisor.tip_drift_mm" in verdicts[stop].reason
+    assert f"at most {limit_m * 1e3:g} mm" in verdicts[stop].reason
+    lag = 9  # frames: (1 - 0.1) / 0.1
+    assert stop == pytest.approx(limit_m / 5e-5 + lag, abs=2)
+    drifted = float(verdicts[stop].reason.split("drifted ")[1].split(" mm")[0])
+    assert limit_m * 1e3 <= drifted <= limit_m * 1e3 + 0.06  # just past it (shown to 0.01 mm)
 
 
 def test_the_jump_check_can_be_switched_off(setup):

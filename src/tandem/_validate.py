@@ -44,6 +44,23 @@ def all_finite(arr: FloatArray) -> bool:
     return bool(np.isfinite(arr).all())
 
 
+#: No arm tandem drives reaches farther from its base [m] (UR5 0.85, UR10 1.3): a point of the
+#: workspace (a fixture's, a requested displacement) farther away is in the wrong unit.
+REACH_M = 2.0
+
+
+def point_in_reach(name: str, value: npt.ArrayLike) -> FloatArray:
+    """``value`` as a finite (3,) point [m] no farther from the robot base than :data:`REACH_M`."""
+    p = as_vector(name, value, 3)
+    distance = math.sqrt(float(p @ p))
+    if distance > REACH_M:
+        raise InvalidInputError(
+            f"{name} = {p.tolist()} m lies {distance:.4g} m from the arm's base, beyond the "
+            f"reach of any arm tandem drives ({REACH_M:g} m): millimetres given as metres?"
+        )
+    return p
+
+
 def as_vector(name: str, value: npt.ArrayLike, size: int) -> FloatArray:
     """Return ``value`` as a finite float vector of shape ``(size,)`` or raise.
 
@@ -112,6 +129,10 @@ def unit_vector(name: str, value: npt.ArrayLike) -> FloatArray:
 
 def positive(name: str, value: float, *, allow_zero: bool = False) -> float:
     """Return ``value`` as a float if it is finite and positive (or zero when allowed)."""
+    if isinstance(value, bool | str | bytes) or np.asarray(value).dtype.kind not in "fiu":
+        raise InvalidInputError(f"{name} must be a number; got {value!r}")
+    if np.ndim(value) != 0:
+        raise InvalidInputError(f"{name} must be one number; got {value!r}")
     v = float(value)
     ok = np.isfinite(v) and (v >= 0.0 if allow_zero else v > 0.0)
     if not ok:

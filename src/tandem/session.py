@@ -52,6 +52,7 @@ from tandem.io.runlog import RunLogObserver, RunLogWriter, write_json_atomic
 from tandem.kinematics import CDMModel, arm_model
 from tandem.kinematics.coupled import CoupledState
 from tandem.kinematics.transforms import invert
+from tandem.runtime import signals
 from tandem.runtime.events import Observer, RunOutcome, RunStatus
 from tandem.runtime.limits import MIN_RATE_HZ
 from tandem.runtime.observers import IGTLObserver, TrackedError
@@ -339,11 +340,12 @@ class Session:
                 model; the message names the fixtures, their margins and the keys that set them.
 
         """
+        _stop_if_requested()  # (a Ctrl-C while connecting: nothing is read or sent)
         dev = self.runner.devices
         try:
             q = np.concatenate([dev.arm.read().q, [dev.cable.read().length_m]])
         except DeviceError:
-            return  # the run itself reports the device (and stops it)
+            return  # the run itself reports the device (its first read fails: nothing moves)
         try:
             state = self.runner.controller.kinematics.state(q)
         except InvalidInputError as exc:
@@ -375,9 +377,14 @@ class Session:
             wrist = WristRoll.of(ctrl.kinematics, self.calibration.T_base_cup, ctrl.fixtures)
             wrist.check(q, self.waypoints_cup, path=self.path_name, hardware=True)
             self.runner.warm_up(state, q)  # real devices keep time: the first tick must too
-            too_slow = self._device_traffic()[2]
+            result, detail, too_slow = self._device_traffic()
+            if result == "FAILED":  # (a latched drive error would stop the first tick, moving)
+                raise InvalidInputError(
+                    f"the devices failed while their traffic was timed ({detail}); nothing moved"
+                )
             if too_slow:
                 raise InvalidInputError(f"{too_slow}; nothing moved")
+            _stop_if_requested()
 
     # -- running --------------------------------------------------------------------------------
     def run(
@@ -671,12 +678,15 @@ def open_devices(cfg: RunConfig) -> Devices:
         key = "devices.arm"
         arm = URArm(arm_settings)
         opened.append(arm)
+        _stop_if_requested()
         key = "devices.cable"
         cable = EPOSCable(cable_settings)
         opened.append(cable)
+        _stop_if_requested()
         key = "devices.tracker"
         tracker = NDITrackerDevice(tracker_settings)
         opened.append(tracker)
+        _stop_if_requested()
         pacer = arm.pacer() if hasattr(arm, "pacer") else RealTimePacer(period)
         return Devices(arm=arm, cable=cable, tracker=tracker, pacer=pacer)
     except DeviceError as exc:
@@ -685,6 +695,17 @@ def open_devices(cfg: RunConfig) -> Devices:
     except BaseException:
         _close_all(opened)
         raise
+
+
+def _stop_if_requested() -> None:
+    """Raise :class:`KeyboardInterrupt` if Ctrl-C or SIGTERM came (connecting goes no further).
+
+    Inside :func:`tandem.runtime.signals.catching` a signal only sets a flag; a connect in
+    progress finishes, then what was opened is closed and nothing more is done.
+    """
+    received = signals.requested()
+    if received is not None:
+        raise KeyboardInterrupt(f"{received} received while connecting")
 
 
 def _close_all(devices: list[Any]) -> None:

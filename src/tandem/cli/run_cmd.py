@@ -25,6 +25,7 @@ from tandem.cli.common import (
     refuse_unused_sets,
     run_overrides,
 )
+from tandem.cli.launch import interrupted
 from tandem.errors import InvalidInputError
 
 
@@ -100,6 +101,8 @@ def run_run_command(args: argparse.Namespace, console: Console) -> int:
             if args.check:
                 rows, ok = session.check()
                 _print_check(console, rows)
+                if signals.requested() is not None:  # (the check itself moves nothing)
+                    return interrupted()
                 return 0 if ok else 2
             summary = session.run(out_dir=out_dir, json_file=json_file, console=console)
         finally:

@@ -107,9 +107,29 @@ def sim_device_settings(cfg: RunConfig) -> SimDeviceSettings:
     )
 
 
+#: The simulated tracker may be this much noisier than the adaptive filter assumes before it is
+#: warned about: the filter takes a frame farther than 4 of its assumed sigmas for an outlier.
+NOISE_MISMATCH = 1.5
+
+
 def experiment_settings(cfg: RunConfig) -> ExperimentSettings:
-    """Everything a simulated trial needs besides the path and the seed."""
+    """Everything a simulated trial needs besides the path and the seed.
+
+    A simulated tracker noisier than the adaptive filter assumes is warned about
+    (:class:`NoiseMismatchWarning`).
+    """
     c = cfg.controller
+    simulated = cfg.sim.tracker.noise_rms_mm
+    if c.jacobian == "adaptive" and simulated > NOISE_MISMATCH * c.tracker_noise_mm:
+        warnings.warn(
+            f"sim.tracker.noise_rms_mm = {simulated:g} is more than {NOISE_MISMATCH:g} times "
+            f"the controller.tracker_noise_mm = {c.tracker_noise_mm:g} that the adaptive filter "
+            "assumes: it takes most frames for outliers and restarts on the raw marker, and the "
+            f"run is slower and less accurate than it can be; set controller.tracker_noise_mm = "
+            f"{simulated:g}",
+            NoiseMismatchWarning,
+            stacklevel=2,
+        )
     return ExperimentSettings(
         step=step_settings(cfg),
         fixtures=fixture_settings(cfg),
@@ -136,6 +156,7 @@ def supervisor_settings(cfg: RunConfig, servo_lag: float = 0.0) -> SupervisorSet
         servo_lag=servo_lag,
         start_tip_agreement_m=s.start_tip_agreement_mm * 1e-3,
         tip_jump_m=s.tip_jump_mm * 1e-3,
+        tip_drift_m=s.tip_drift_mm * 1e-3,
     )
 
 
@@ -348,6 +369,10 @@ def _cup_frame(pivot_ref: FloatArray, axis_ref: FloatArray, hint: FloatArray | N
     except InvalidInputError as exc:
         key = "calibration.cup_x_axis_ref" if hint is not None else "calibration.entry_axis_ref"
         raise InvalidInputError(f"{key}: {exc}") from None
+
+
+class NoiseMismatchWarning(UserWarning):
+    """The simulated tracker is noisier than the adaptive filter is told."""
 
 
 class BoneNotJudgedWarning(UserWarning):

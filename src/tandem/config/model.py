@@ -118,7 +118,35 @@ class ControllerSection(Section):
         float, _at_least(0.01, "mm", "a tolerance in metres given as mm")
     ] = Field(1.0, le=10)
     solver: Literal["daqp", "quadprog"] = "daqp"
-    on_tracker_loss: Literal["hold", "model"] = "hold"
+    on_tracker_loss: Literal["hold", "model"] = Field(
+        "hold",
+        description="hold: the only policy a run carries out (the supervisor holds the robot "
+        "while the tip marker is out of sight)",
+    )
+
+    @property
+    def path_tracking(self) -> bool:
+        """Whether the path tracker follows the goal (``tracking``, or ``auto`` with adaptive)."""
+        return self.tracking == "path" or (self.tracking == "auto" and self.jacobian == "adaptive")
+
+    @model_validator(mode="after")
+    def _settings_in_effect(self) -> ControllerSection:
+        if self.on_tracker_loss == "model":
+            raise ValueError(
+                "on_tracker_loss = 'model' has no effect: the supervisor holds the "
+                "robot while the tip marker is out of sight (and stops the run after "
+                "supervisor.tracker_loss_stop_s), so no step on the model alone is sent; use "
+                "'hold'"
+            )
+        default_kd = type(self).model_fields["kd"].default
+        if self.path_tracking and self.kd != default_kd:
+            raise ValueError(
+                f"kd = {self.kd:g} has no effect with path tracking (tracking = "
+                f"{self.tracking!r}, jacobian = {self.jacobian!r}): the path tracker "
+                "feeds back the distance to the path, without a damping term; leave kd out, "
+                "or set tracking = 'waypoint'"
+            )
+        return self
 
 
 class FixturesSection(Section):
@@ -232,6 +260,14 @@ class SupervisorSection(Section):
         description="a new frame's tracked tip may jump this far from the model's, beyond their "
         "usual offset (else: held as not visible: a reflection, a swapped tool, a bumped "
         "reference body)",
+    )
+    tip_drift_mm: float = Field(
+        6.0,
+        gt=0,
+        le=50,
+        description="the tracked tip's usual offset from the model's tip may move this far from "
+        "its value at the start over the run (else: a reference body or marker that slipped "
+        "stops the run)",
     )
 
 
@@ -415,6 +451,15 @@ class RunConfig(Section):
     @model_validator(mode="after")
     def _consistent(self) -> RunConfig:
         kinds = self.devices.kinds()
+        cable = self.devices.cable
+        homing = getattr(cable, "homing", "none")
+        if homing != "none" and self.fixtures.cable_min_mm > 0.0:
+            raise ValueError(
+                f"fixtures.cable_min_mm = {self.fixtures.cable_min_mm:g} must be 0 with "
+                f"devices.cable.homing = {homing!r}: homing sets the cable's present length to 0 "
+                "mm, and the EPOS's software limits are the fixtures' cable range; home at the "
+                "cable's shortest length, or set devices.cable.homing = 'none'"
+            )
         simulated = [k for k, v in kinds.items() if v == "sim"]
         if simulated and len(simulated) != len(kinds):
             real = ", ".join(f"devices.{k}.kind = {v!r}" for k, v in kinds.items() if v != "sim")

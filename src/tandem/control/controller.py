@@ -19,12 +19,27 @@ from typing import TYPE_CHECKING, Any, cast
 import numpy as np
 import numpy.typing as npt
 
-from tandem._validate import as_vector, check_enum, frozen_new, lag_fraction, positive
+from tandem._validate import (
+    REACH_M,
+    as_vector,
+    check_enum,
+    frozen_new,
+    lag_fraction,
+    positive,
+)
 from tandem.control.objectives import ObjectiveTerm
 from tandem.control.result import FloatArray, Status, TickResult
 from tandem.control.solvers import BACKENDS, SolverName
 from tandem.errors import InvalidInputError
-from tandem.fixtures.base import ZERO_STEP, Fixture, FixtureContext, Hardness, Rows
+from tandem.fixtures.base import (
+    ZERO_STEP,
+    Fixture,
+    FixtureContext,
+    Hardness,
+    Revised,
+    Rows,
+    check_fixtures,
+)
 from tandem.fixtures.joint_limits import JointVelocityLimits
 from tandem.kinematics.coupled import N_Q, CoupledKinematics, CoupledState
 from tandem.kinematics.jit import NUMBA_AVAILABLE
@@ -124,16 +139,46 @@ class Controller:
         # The compiled tick evaluates its states with the compiled kernel too: a twin of
         # ``kinematics`` (equal to it) whose ``state`` is compiled, used by ``control_step``.
         self.kinematics = kinematics.with_compiled(self.settings.compiled)
-        self.fixtures = list(fixtures)
-        self.objectives = list(objectives)
-        names = [f.name for f in self.fixtures]
-        if len(set(names)) != len(names):
-            raise InvalidInputError(f"fixture names must be unique; got {names}")
         self._compiled: CompiledProblem | None = None
         self._backend = BACKENDS[self.settings.solver]
+        self.fixtures = fixtures  # (a sequence in, a tuple out)
+        self.objectives = objectives
+        self._D = np.diag(self.settings.joint_weights) * self.settings.regularization
+
+    # A tuple each, replaced whole: the layout is rebuilt for a new one. (A list edited in place
+    # was never seen: its revisions' sum stayed the same.)
+    @property
+    def fixtures(self) -> tuple[Fixture, ...]:
+        """The fixtures, in the order of their rows; assign a new sequence to change them."""
+        return self._fixtures
+
+    @fixtures.setter
+    def fixtures(self, value: Sequence[Fixture]) -> None:
+        fixtures = tuple(value)
+        check_fixtures(fixtures)
+        self._fixtures = fixtures
+        self._relayout()
+
+    @property
+    def objectives(self) -> tuple[ObjectiveTerm, ...]:
+        """The secondary objective terms; assign a new sequence to change them."""
+        return self._objectives
+
+    @objectives.setter
+    def objectives(self, value: Sequence[ObjectiveTerm]) -> None:
+        objectives = tuple(value)
+        for term in objectives:
+            if not isinstance(term, ObjectiveTerm):
+                raise InvalidInputError(
+                    f"objectives must be ObjectiveTerm objects; got {type(term).__name__}"
+                )
+        self._objectives = objectives
+        self._relayout()
+
+    def _relayout(self) -> None:
+        """Lay the problem out again before the next tick."""
         self._layout_revision = -1
         self._changes_seen = -1
-        self._D = np.diag(self.settings.joint_weights) * self.settings.regularization
 
     def fixture(self, name: str) -> Fixture:
         """The fixture called ``name``."""
@@ -146,15 +191,18 @@ class Controller:
 
     # -- layout -------------------------------------------------------------------------------
     def _layout(self) -> None:
-        changes = Fixture.changes
+        changes = Revised.changes
         if changes == self._changes_seen:  # no fixture anywhere changed since the last check
             return
-        revision = sum(f.revision for f in self.fixtures)  # each change raises one fixture's
+        # Each change raises one fixture's or term's revision.
+        revision = sum(f.revision for f in self.fixtures) + sum(t.revision for t in self.objectives)
         if revision == self._layout_revision:
             self._changes_seen = changes
             return
+        # Before the counters: a refused layout is refused again next time.
+        check_fixtures(self.fixtures)  # (a renamed fixture may now share a name)
         on = [f for f in self.fixtures if f.enabled]
-        _check_reliance(on)  # before the counters: a refused layout is refused again next time
+        _check_reliance(on)
         self._changes_seen = changes
         self._layout_revision = revision
         self._on = on
@@ -313,7 +361,7 @@ class Controller:
             and dx_obj.shape == (3,)
             and dx_obj.dtype == np.float64
             and 0.0 < dt <= MAX_DT_S
-            and Fixture.changes == self._changes_seen
+            and Revised.changes == self._changes_seen
         )
         if tried:
             assert compiled is not None
@@ -620,9 +668,6 @@ class Controller:
 MAX_TOLERANCE = 1e-3
 #: The longest control period a tick accepts [s] (the configuration's rates are at least 10 Hz).
 MAX_DT_S = 1.0
-#: No arm tandem drives reaches farther from its base [m] (UR5 0.85, UR10 1.3); nor does a
-#: tick's requested tip displacement.
-REACH_M = 2.0
 
 
 def _vector(name: str, value: Any, size: int) -> FloatArray:

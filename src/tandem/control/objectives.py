@@ -14,8 +14,9 @@ from typing import NamedTuple
 import numpy as np
 import numpy.typing as npt
 
-from tandem._validate import as_vector, positive
-from tandem.fixtures.base import FixtureContext, FloatArray
+from tandem._validate import point_in_reach, positive, readonly
+from tandem.errors import InvalidInputError
+from tandem.fixtures.base import FixtureContext, FloatArray, Revised
 from tandem.kinematics.coupled import N_ARM, N_Q
 
 
@@ -26,12 +27,25 @@ class Terms(NamedTuple):
     v: FloatArray
 
 
-class ObjectiveTerm(ABC):
-    """A weighted least-squares term (units: the term's residual, squared, times ``weight``)."""
+class ObjectiveTerm(Revised, ABC):
+    """A weighted least-squares term (units: the term's residual, squared, times ``weight``).
+
+    Its public attributes are counted as a fixture's are (:class:`~tandem.fixtures.base.Revised`):
+    a controller lays its problem out again after an assignment to one.
+    """
 
     def __init__(self, name: str, weight: float) -> None:
         self.name = name
-        self.weight = positive(f"{name} weight", weight)
+        self.weight = weight
+
+    @property
+    def weight(self) -> float:
+        """The term's weight (> 0)."""
+        return self._weight
+
+    @weight.setter
+    def weight(self, value: float) -> None:
+        self._weight = positive(f"{self.name} weight", value)
 
     @abstractmethod
     def terms(self, ctx: FixtureContext) -> Terms:
@@ -54,8 +68,32 @@ class CenterShaftOnRCM(ObjectiveTerm):
         name: str = "center_shaft",
     ) -> None:
         super().__init__(name, weight)
-        self.p_rcm = as_vector("p_rcm", p_rcm, 3)
-        self.gain = positive("gain", gain)
+        self.p_rcm = p_rcm
+        self.gain = gain
+
+    @property
+    def p_rcm(self) -> FloatArray:
+        """(3,) the remote centre of motion (base frame [m]); a read-only copy."""
+        return self._p_rcm
+
+    @p_rcm.setter
+    def p_rcm(self, value: npt.ArrayLike) -> None:
+        self._p_rcm = readonly(point_in_reach("p_rcm", value))
+
+    @property
+    def gain(self) -> float:
+        """The fraction of the offset taken back per tick, in (0, 1]."""
+        return self._gain
+
+    @gain.setter
+    def gain(self, value: float) -> None:
+        gain = positive("gain", value)
+        if gain > 1.0:
+            raise InvalidInputError(
+                f"{self.name}: gain is the fraction of the offset taken back per tick, in (0, 1]; "
+                f"got {value!r} (more than 1 overshoots)"
+            )
+        self._gain = gain
 
     def terms(self, ctx: FixtureContext) -> Terms:
         """Three rows on the arm columns."""

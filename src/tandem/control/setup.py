@@ -11,11 +11,11 @@ from enum import Enum
 import numpy as np
 import numpy.typing as npt
 
-from tandem._validate import as_vector, parse_enum
+from tandem._validate import parse_enum
 from tandem.anatomy import Anatomy
 from tandem.calibration.system import SystemCalibration
 from tandem.calibration.uncertainty import CalibrationMargins
-from tandem.control.controller import REACH_M, Controller, ControllerSettings
+from tandem.control.controller import Controller, ControllerSettings
 from tandem.control.objectives import CenterShaftOnRCM, ObjectiveTerm
 from tandem.control.result import Status
 from tandem.errors import InvalidInputError
@@ -29,6 +29,8 @@ from tandem.fixtures import (
     VirtualWall,
 )
 from tandem.fixtures.base import MarginUnit
+from tandem.fixtures.joint_limits import MAX_CABLE_SPEED_MPS
+from tandem.fixtures.rcm import MAX_PLANES, MAX_RADIUS_M
 from tandem.kinematics.coupled import CoupledKinematics, CoupledState
 
 
@@ -80,9 +82,9 @@ class FixtureSettings:
     def __post_init__(self) -> None:
         # Bounds a little wider than the run configuration's: metres, not millimetres.
         for name, most, zero in (
-            ("rcm_radius_m", 0.05, False),
+            ("rcm_radius_m", MAX_RADIUS_M, False),
             ("wall_depth_m", 0.1, True),  # (a wall at p_RCM itself)
-            ("cable_speed_mps", 0.1, False),
+            ("cable_speed_mps", MAX_CABLE_SPEED_MPS, False),
         ):
             value = getattr(self, name)
             low_ok = value >= 0.0 if zero else value > 0.0
@@ -92,9 +94,9 @@ class FixtureSettings:
                     f"{most:g} (SI: metres, m/s); got {value!r}: millimetres?"
                 )
         n = self.rcm_planes
-        if isinstance(n, bool) or not isinstance(n, int) or not 3 <= n <= 64:
+        if isinstance(n, bool) or not isinstance(n, int) or not 3 <= n <= MAX_PLANES:
             raise InvalidInputError(
-                f"FixtureSettings.rcm_planes must be an integer in 3..64; got {n!r}"
+                f"FixtureSettings.rcm_planes must be an integer in 3..{MAX_PLANES}; got {n!r}"
             )
         if not (math.isfinite(self.theta_tol_rad) and 0.0 < self.theta_tol_rad < math.pi / 2):
             raise InvalidInputError(
@@ -209,13 +211,6 @@ def paper_fixtures(
 
     """
     cfg = settings or FixtureSettings()
-    p = as_vector("p_rcm", p_rcm, 3)
-    if float(np.linalg.norm(p)) > REACH_M:
-        raise InvalidInputError(
-            f"p_rcm = {p.tolist()} m lies {float(np.linalg.norm(p)):.4g} m from the arm's base, "
-            f"beyond the reach of any arm tandem drives ({REACH_M:g} m): millimetres given as "
-            "metres?"
-        )
     return [
         JointVelocityLimits.symmetric(
             kin, cable_speed_mps=cfg.cable_speed_mps, arm_scale=cfg.arm_speed_scale

@@ -138,7 +138,8 @@ class EPOSSettings:
         gear_ratio: motor revolutions per gearbox output revolution.
         cable_mm_per_rev: cable pulled per gearbox output revolution [mm].
         cable_min_mm, cable_max_mm: software limits of the cable length [mm]; commands outside
-            are refused, and the drive's 0x607D (if in the object dictionary) gets them too.
+            are refused (judged in counts: one within a count of a limit is sent as the limit's
+            count), and the drive's 0x607D (if in the object dictionary) gets them too.
         profile_velocity_rpm: profile velocity 0x6081 [motor rpm].
         profile_acceleration_rpm_s: profile acceleration and deceleration 0x6083/0x6084
             [motor rpm/s].
@@ -337,7 +338,14 @@ class EPOSCable:
             )
         s = self.settings
         value = float(length_m)
-        if not (math.isfinite(value) and s.cable_min_m <= value <= s.cable_max_m):
+        # Judged in counts, what the drive is sent: a length a rounding below a limit is the
+        # limit's own count (a solver's -1e-32 m at 0), and a set-point one count beyond it is
+        # the limit (the encoder's standstill jitter, read back as a holding tick's set-point).
+        counts = s.counts_from_m(value) if math.isfinite(value) else None
+        low, high = s.counts_from_m(s.cable_min_m), s.counts_from_m(s.cable_max_m)
+        if counts is not None and low - 1 <= counts <= high + 1:
+            counts = min(max(counts, low), high)
+        else:
             raise DeviceError(
                 self.name,
                 DeviceFault.COMMAND_REJECTED,
@@ -348,7 +356,7 @@ class EPOSCable:
         action = f"command_length({value * MM_PER_M:.4f} mm)"
         # Check first: 0x003F would itself enable a drive in SWITCHED ON or QUICK STOP ACTIVE.
         self._require_enabled(self._read(ObjectIndex.STATUSWORD, action), action)
-        self._write(ObjectIndex.TARGET_POSITION, s.counts_from_m(value), action)
+        self._write(ObjectIndex.TARGET_POSITION, counts, action)
         self._controlword(Controlword.NEW_SETPOINT_ABSOLUTE, action)
         self._await_setpoint_ack(action)
         self._controlword(Controlword.ENABLE_OPERATION, action)

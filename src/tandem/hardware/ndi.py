@@ -64,6 +64,9 @@ class NDIModel(Enum):
     AURORA = "aurora"
 
 
+#: How far a tool pose's rotation may be from orthonormal (and its last row from 0 0 0 1): the
+#: library's poses come from unit quaternions, rigid to float rounding.
+RIGID_TOLERANCE = 1e-3
 #: Models whose tools are defined by ROM files loaded from the host.
 _ROM_MODELS = frozenset({NDIModel.POLARIS, NDIModel.VEGA})
 
@@ -410,8 +413,13 @@ class NDITrackerDevice:
         return round(max(finite))
 
     def _first_seen_time(self, frame: int) -> float:
-        """``clock()`` at the first read that returned ``frame`` [s]."""
-        if frame != self._last_frame:
+        """``clock()`` at the first read that returned ``frame`` [s], or a higher number.
+
+        Only a frame number above every one seen is new: a tracker that replays older frames
+        (160, 161, 160, ...) or restarts its count gives data as old as the newest it gave,
+        which the supervisor stops on once older than ``tracker_max_age_s``.
+        """
+        if self._last_frame is None or frame > self._last_frame:
             self._last_frame = frame
             self._last_frame_time_s = float(self._clock())
         return self._last_frame_time_s
@@ -448,6 +456,17 @@ class NDITrackerDevice:
         quality_m = float(m_from_mm(self._as_float(quality_mm, "tracking quality")))
         if not (np.all(np.isfinite(T)) and math.isfinite(quality_m)):
             return ToolPose.missing()
+        R = T[:3, :3]
+        rigid = (
+            np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=RIGID_TOLERANCE)
+            and np.allclose(R.T @ R, np.eye(3), atol=RIGID_TOLERANCE)
+            and np.linalg.det(R) > 0.0
+        )
+        if not rigid:  # (an all-zero pose broke the reference's inverse mid-run)
+            raise self._malformed(
+                f"a tool pose that is not a rigid transform (rotation not orthonormal, or last "
+                f"row not 0 0 0 1): {T.tolist()}"
+            )
         T[:3, 3] = m_from_mm(T[:3, 3])
         T.flags.writeable = False
         return ToolPose(T, quality_m)

@@ -307,8 +307,13 @@ class URPacer:
         self._begin_s = 0.0
 
     def begin(self) -> float:
-        """Start a tick; returns its start on the host ``time.monotonic()`` clock [s]."""
-        self._cycle_start = self._control.initPeriod()
+        """Start a tick; returns its start on the host ``time.monotonic()`` clock [s].
+
+        Raises:
+            DeviceError: DISCONNECTED, the library failed (as :meth:`URArm._ask` maps it).
+
+        """
+        self._cycle_start = _paced(self._control.initPeriod)
         self._begin_s = time.monotonic()
         return self._begin_s
 
@@ -317,9 +322,19 @@ class URPacer:
         if self._cycle_start is None:
             raise TandemError("URPacer.end() called before begin()")
         work_s = time.monotonic() - self._begin_s
-        self._control.waitPeriod(self._cycle_start)
+        start = self._cycle_start
+        _paced(lambda: self._control.waitPeriod(start))
         self._cycle_start = None
         return work_s
+
+
+def _paced(call: Callable[[], _T]) -> _T:
+    try:
+        return call()
+    except (RuntimeError, OSError) as exc:
+        raise DeviceError(
+            NAME, DeviceFault.DISCONNECTED, f"the UR's period clock failed: {exc}"
+        ) from exc
 
 
 class URArm:
@@ -500,10 +515,13 @@ class URArm:
         raise self._latch(DeviceError(NAME, fault, message))
 
     def _ask(self, call: Callable[[], _T]) -> _T:
-        """Call the library; its RuntimeError means the controller is gone (DISCONNECTED)."""
+        """Call the library; its RuntimeError or OSError means the controller is gone (DISCONNECTED).
+
+        (A socket's ConnectionResetError or TimeoutError comes through as an OSError.)
+        """
         try:
             return call()
-        except RuntimeError as exc:
+        except (RuntimeError, OSError) as exc:
             message = f"lost the UR controller at {self.settings.host}: {exc}"
             raise self._latch(DeviceError(NAME, DeviceFault.DISCONNECTED, message)) from exc
 

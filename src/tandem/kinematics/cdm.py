@@ -35,8 +35,9 @@ from tandem.errors import InvalidInputError
 
 FloatArray = NDArray[np.float64]
 
-#: Cable lengths this far outside the valid range are still accepted (rounding of a solver step).
-RANGE_TOLERANCE_M = 1e-9
+#: Cable lengths this far outside the valid range are still accepted [m]: the rounding of a solver
+#: step, and a drive's standstill jitter at a limit (five counts of the EPOS's encoder, 20 nm each).
+RANGE_TOLERANCE_M = 1e-7
 
 
 class CDMForm(Enum):

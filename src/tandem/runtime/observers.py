@@ -10,7 +10,7 @@ from numpy.typing import NDArray
 from tandem.analysis.tracking import distance_to_polyline, is_tracked_sample
 from tandem.hardware.interfaces import TIP_TOOL
 from tandem.kinematics.transforms import invert
-from tandem.runtime.events import RunContext, RunOutcome, TickEvent
+from tandem.runtime.events import RunContext, RunOutcome, Supervision, TickEvent
 
 FloatArray = NDArray[np.float64]
 
@@ -91,7 +91,8 @@ class IGTLObserver:
     the model's tip frame with its position replaced by the controller's tip estimate (the marker
     where the tracker sees it), as the run log records it. A tick without an estimate (the marker
     out of sight, an invalid reading) sends nothing: the robot is held still then, so the last
-    poses sent stay right.
+    poses sent stay right; nor does the tick that stops the run (its marker may be the wild one
+    that stopped it, which the streamer would refuse).
     """
 
     def __init__(self, streamer: Any) -> None:
@@ -106,7 +107,7 @@ class IGTLObserver:
         """Send the three poses."""
         st = tick.state
         estimate = tick.step.tip_estimate
-        if st is None or estimate is None:
+        if st is None or estimate is None or tick.verdict.action is Supervision.STOP:
             return
         T_tip = np.array(st.T_base_tip)
         T_tip[:3, 3] = estimate

@@ -257,7 +257,14 @@ class Runner:
                     self._hold_all(None)
                     break
                 c0 = clock()
-                t = dev.pacer.begin()
+                try:
+                    t = dev.pacer.begin()
+                except DeviceError as exc:  # (a pacer on the arm's own clock)
+                    status, reason = RunStatus.STOPPED, f"device error: {exc}"
+                    self._hold_all(exc.device)
+                    self._closing_tick(ticks, t, q_last, out_last, goal, tracking, reason)
+                    ticks += 1
+                    break
                 c1 = clock()
                 pacer_s += c1 - c0
                 if ticks == 0:
@@ -348,7 +355,14 @@ class Runner:
                     break
                 if out.status is Status.PATH_COMPLETE:
                     break
-                work_s = dev.pacer.end()
+                try:
+                    work_s = dev.pacer.end()
+                except DeviceError as exc:
+                    status, reason = RunStatus.STOPPED, f"device error: {exc}"
+                    self._hold_all(exc.device)
+                    self._closing_tick(ticks, t, q, out, goal, tracking, reason)
+                    ticks += 1
+                    break
                 c10 = clock()
                 pacer_s += c10 - c8
                 deadline = self.supervisor.check_deadline(work_s)

@@ -30,7 +30,7 @@ from tandem._validate import lag_fraction, positive
 from tandem.control.result import Status
 from tandem.control.step import StepOutput
 from tandem.errors import InvalidInputError
-from tandem.fixtures.base import Fixture, FixtureContext, Hardness
+from tandem.fixtures.base import Fixture, FixtureContext, Hardness, Revised, check_fixtures
 from tandem.fixtures.halfspace import RawRows
 from tandem.fixtures.joint_limits import JointPositionLimits, JointVelocityLimits
 from tandem.hardware.interfaces import TIP_TOOL, TrackerFrame
@@ -89,6 +89,13 @@ class SupervisorSettings:
             ``start_tip_agreement_m`` checks against the model); a marker the supervisor does
             not believe reaches the controller as out of sight. None: not checked. 5 mm: more
             than 14 times the Polaris's noise (0.25-0.35 mm RMS).
+        tip_drift_m: that running mean may move this far from the first frame's offset over
+            the whole run [m]; farther, the run stops. A reference body or marker that slips
+            slowly (or jumps by less than ``tip_jump_m``) moves the tracked tip by as much,
+            which the running mean follows and the controller would follow too. None: not
+            checked. 6 mm: the offset holds the CDM model's own error, which changes with the
+            cable; over the built-in paths it moves 0.6-2.8 mm, 3.0 mm on paper1 with 0.8 mm of
+            backlash (measured 2026-12-24).
 
     """
 
@@ -104,6 +111,7 @@ class SupervisorSettings:
     servo_lag: float = 0.0
     start_tip_agreement_m: float | None = 0.003
     tip_jump_m: float | None = 0.005
+    tip_drift_m: float | None = 0.006
 
     def __post_init__(self) -> None:
         for name in ("tracker_max_age_s", "tracker_loss_stop_s", "hold_stop_s"):
@@ -119,7 +127,7 @@ class SupervisorSettings:
         positive("supervisor.step_resolution_m", self.step_resolution_m)
         positive("supervisor.margin_tolerance", self.margin_tolerance)
         lag_fraction("supervisor.servo_lag", self.servo_lag)
-        for name in ("start_tip_agreement_m", "tip_jump_m"):
+        for name in ("start_tip_agreement_m", "tip_jump_m", "tip_drift_m"):
             if getattr(self, name) is not None:
                 positive(f"supervisor.{name}", getattr(self, name))
         if self.compiled and not NUMBA_AVAILABLE:
@@ -161,14 +169,44 @@ class Supervisor:
         self.period_s = positive("period_s", period_s)
         self.settings = settings or SupervisorSettings()
         self.kinematics = kinematics.with_compiled(self.settings.compiled)
-        self.fixtures = list(fixtures)
+        check_fixtures(fixtures)
+        #: The fixtures checked (a tuple: a supervisor is made for one set of fixtures).
+        self.fixtures: tuple[Fixture, ...] = tuple(fixtures)
         self._check: StepCheck | None = None
         self._check_revision = -1
+        self._limits_revision = -1
+        self._reading_bounds()
+        # A command's motion with the servo lag: its arm part scaled by 1 - c.
+        self._lag_scale = np.array([1.0 - self.settings.servo_lag] * 6 + [1.0])
+        self._q_prev: list[float] | None = None  # the last reading, as plain floats
+        self._t_prev = math.nan  # its time [s]
+        self._frame_seen: TrackerFrame | None = None  # the last frame, and its tip's visibility
+        self._frame_visible = False
+        self._changes_seen = -1
+        self._lost_since: float | None = None
+        self._lost_why: str | None = None  # what started the loss (None: the marker out of sight)
+        self._hold_since: float | None = None
+        self._agreement_checked = self.settings.start_tip_agreement_m is None
+        self._offset_mean: list[float] | None = None  # tracked less model tip, running mean
+        self._offset_start: list[float] = []  # its first value
+        self.offset_drift_m = 0.0  # how far the mean has moved from it [m] (the largest so far)
+        self._frame_doubt: str | None = None  # why the last frame's marker is not believed
+
+    def _reading_bounds(self) -> None:
+        """How far a reading may move per period: 1.5 × the speed each joint may be commanded.
+
+        Computed again when the velocity limits change (:meth:`check_inputs` looks each tick).
+        """
+        self._limits_seen = Revised.changes
+        revision = sum(f.revision for f in self.fixtures if isinstance(f, JointVelocityLimits))
+        if revision == self._limits_revision:
+            return
+        self._limits_revision = revision
         velocity_limits = [
             f for f in self.fixtures if isinstance(f, JointVelocityLimits) and f.enabled
         ]
         self._bound_by = "its velocity limit" if velocity_limits else "its rated speed"
-        arm_speed = np.asarray(kinematics.arm.limits.speed, dtype=np.float64)
+        arm_speed = np.asarray(self.kinematics.arm.limits.speed, dtype=np.float64)
         if velocity_limits:  # the arm moves no faster than it is commanded
             commanded_arm = np.max(
                 [
@@ -188,19 +226,6 @@ class Supervisor:
             *self._max_reading_step.tolist(),
             self._max_cable_step,
         ]
-        # A command's motion with the servo lag: its arm part scaled by 1 - c.
-        self._lag_scale = np.array([1.0 - self.settings.servo_lag] * 6 + [1.0])
-        self._q_prev: list[float] | None = None  # the last reading, as plain floats
-        self._t_prev = math.nan  # its time [s]
-        self._frame_seen: TrackerFrame | None = None  # the last frame, and its tip's visibility
-        self._frame_visible = False
-        self._changes_seen = -1
-        self._lost_since: float | None = None
-        self._lost_why: str | None = None  # what started the loss (None: the marker out of sight)
-        self._hold_since: float | None = None
-        self._agreement_checked = self.settings.start_tip_agreement_m is None
-        self._offset_mean: list[float] | None = None  # tracked less model tip, running mean
-        self._frame_doubt: str | None = None  # why the last frame's marker is not believed
 
     # -- inputs ---------------------------------------------------------------------------------
     def check_inputs(
@@ -216,6 +241,8 @@ class Supervisor:
         compared with the model's tip (:attr:`SupervisorSettings.start_tip_agreement_m`).
         """
         s = self.settings
+        if Revised.changes != self._limits_seen:  # some fixture changed: maybe the limits
+            self._reading_bounds()
         values = q.tolist()  # plain floats: the same comparisons, without numpy's per-call cost
         if not all(map(math.isfinite, values)):
             return _stop(f"implausible reading: non-finite joint or cable value {values}")
@@ -253,6 +280,10 @@ class Supervisor:
             self._frame_doubt = None
             if self._frame_visible and s.tip_jump_m is not None and marker_base is not None:
                 self._frame_doubt = self._judge_jump(q, marker_base, s.tip_jump_m)
+                if s.tip_drift_m is not None and self._frame_doubt is None:
+                    drift = self._judge_drift(s.tip_drift_m)
+                    if drift is not None:
+                        return _stop(drift)
         if self._frame_visible and self._frame_doubt is None:
             self._lost_since = None
             if not self._agreement_checked and marker_base is not None:
@@ -292,7 +323,7 @@ class Supervisor:
             return None  # (a pose the tracker marks visible but gives no position: not judged)
         mean = self._offset_mean
         if mean is None:
-            self._offset_mean = offset
+            self._offset_mean, self._offset_start = offset, list(offset)
             return None
         jump = math.dist(offset, mean)
         if jump > limit:
@@ -304,6 +335,20 @@ class Supervisor:
         for k in range(3):
             mean[k] += _OFFSET_MEAN_GAIN * (offset[k] - mean[k])
         return None
+
+    def _judge_drift(self, limit: float) -> str | None:
+        """Why the run must stop: the offset's running mean has left its start (None: it has not)."""
+        assert self._offset_mean is not None
+        drift = math.dist(self._offset_mean, self._offset_start)
+        self.offset_drift_m = max(self.offset_drift_m, drift)
+        if drift <= limit:
+            return None
+        return (
+            f"the tracked tip has drifted {drift * 1e3:.2f} mm from the model's tip since the "
+            f"start, beyond their first offset (at most {limit * 1e3:g} mm, "
+            "supervisor.tip_drift_mm): a reference body or marker that slipped, or a CDM model "
+            "that does not hold this far? Check the calibration with tandem run --check"
+        )
 
     def _implausible(self, j: int, jump: float, periods: float) -> str:
         since = (
@@ -381,7 +426,7 @@ class Supervisor:
         if move is not None and (move.shape != (7,) or not all(map(math.isfinite, move.tolist()))):
             return _stop(f"refused a step whose motion is not 7 finite values: {move!r}")
         if self.settings.compiled:
-            changes = Fixture.changes
+            changes = Revised.changes
             if changes != self._changes_seen:  # some fixture changed since the last check
                 self._changes_seen = changes
                 revision = sum(f.revision for f in self.fixtures)
