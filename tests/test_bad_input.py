@@ -21,6 +21,7 @@ import time
 import tracemalloc
 import urllib.request
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -583,6 +584,18 @@ def test_row_08_port_0_prints_the_url_actually_bound(recorded_run):
 # --- 9 ------------------------------------------------------------------------------------------
 
 
+#: Damage to meta.json's values that crashed report or view (TypeError, KeyError, ...).
+_META_DAMAGE: dict[str, Callable[[dict], object]] = {
+    "anatomyextra": lambda m: m["scene"]["anatomy"].update(bogus=1),
+    "cablerangetext": lambda m: m["scene"]["anatomy"].update(cable_range_m="abc"),
+    "pathlist": lambda m: m.update(path=[1]),
+    "teleoptext": lambda m: m.update(teleop="yes"),
+    "posetext": lambda m: m["scene"].update(T_base_cup="x"),
+    "cdmtext": lambda m: m["controller_calibration"].update(cdm="hello"),
+    "seedhtml": lambda m: m.update(seed="<b>x</b>"),
+}
+
+
 def _damage(run: Path, kind: str) -> None:
     if kind == "badmeta":
         (run / "meta.json").write_text('{\n"format": ,\n}\n')
@@ -603,6 +616,17 @@ def _damage(run: Path, kind: str) -> None:
         (run / "meta.json").write_text(json.dumps(meta))
     elif kind == "hugefield":
         (run / "waypoints.csv").write_text("x_mm,y_mm,z_mm\n" + "a" * 200_000 + "\n")
+    elif kind in _META_DAMAGE:
+        meta = json.loads((run / "meta.json").read_text())
+        _META_DAMAGE[kind](meta)
+        (run / "meta.json").write_text(json.dumps(meta))
+    elif kind == "nosolvetime":
+        text = (run / "ticks.csv").read_text().split("\n")
+        j = text[0].split(",").index("solve_time_us")
+        rows = [",".join(v for i, v in enumerate(line.split(",")) if i != j) for line in text]
+        (run / "ticks.csv").write_text("\n".join(rows))
+    elif kind == "nanwaypoint":
+        (run / "waypoints.csv").write_text("x_mm,y_mm,z_mm\nnan,nan,nan\n1,2,3\n")
     else:
         (run / "waypoints.csv").unlink()
 
@@ -619,6 +643,15 @@ def _damage(run: Path, kind: str) -> None:
         ("nocdm", "{run}/meta.json is damaged: it has no 'controller_calibration.cdm'"),
         ("hugefield", "waypoints.csv is not a CSV file of numbers: field larger than field"),
         ("resultslist", "{run}/meta.json is damaged: its 'results' must be the run's record"),
+        ("anatomyextra", "unexpected keyword argument 'bogus'"),
+        ("cablerangetext", "its cable_range_m must be two numbers [m]; got 'abc'"),
+        ("pathlist", "{run}/meta.json is damaged: path = [1]: a path's name is a text"),
+        ("teleoptext", "teleop = 'yes': a teleoperation's settings are a JSON object"),
+        ("posetext", "scene.T_base_cup = 'x': a pose is a finite 4x4 matrix"),
+        ("cdmtext", "controller_calibration.cdm = 'hello'"),
+        ("seedhtml", "seed = '<b>x</b>': a seed is a whole number"),
+        ("nosolvetime", "{run}/ticks.csv is damaged: its header lacks the column solve_time_us"),
+        ("nanwaypoint", "{run}/waypoints.csv is damaged: a waypoint is not finite"),
     ],
 )
 @pytest.mark.parametrize("command", ["view", "report"])

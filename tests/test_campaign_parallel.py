@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import multiprocessing
@@ -10,6 +11,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -152,3 +154,48 @@ def test_a_signal_stops_parallel_trials_cleanly(tmp_path, sig, group):
         assert log.meta["results"]["waypoints_reached"] < 100
     assert [t["status"] for t in record["trials"]] == ["interrupted", "interrupted"]
     assert {t["stop_reason"] for t in record["trials"]} == {f"{sig.name} received"}
+
+
+@pytest.mark.slow
+def test_workers_whose_driver_was_killed_close_their_logs_and_exit(tmp_path):
+    """Kill -9 of the command: each worker stops its trial and exits.
+
+    They ran their trials out, then waited for ever (200 MB each) on the pipes to a driver that
+    was gone.
+    """
+    out = tmp_path / "runs"
+    argv = ["experiment", "--path", "paper1", "--trials", "2", "--jobs", "2", "--out", str(out)]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tandem.cli.main", *argv, "--no-figures"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    workers: list[int] = []
+    try:
+        first = out / "trial-01-paper1-seed0" / "ticks.csv"
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and (
+            not first.is_file() or first.read_text().count("\n") < 300
+        ):
+            assert proc.poll() is None
+            time.sleep(0.05)
+        children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
+        workers = [int(pid) for pid in children.read_text().split()]
+        assert len(workers) == 2
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and any(os.path.exists(f"/proc/{p}") for p in workers):
+            time.sleep(0.1)
+        alive = [p for p in workers if os.path.exists(f"/proc/{p}")]
+        assert not alive, "the orphaned workers did not exit"
+    finally:
+        for pid in workers:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        if proc.poll() is None:
+            proc.kill()
+    for run in sorted(p for p in out.iterdir() if p.is_dir()):
+        meta = json.loads((run / "meta.json").read_text())
+        assert meta["status"] == "interrupted", (run.name, meta["status"])

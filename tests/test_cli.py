@@ -90,6 +90,16 @@ def test_experiment_on_a_csv_path_writes_json(tmp_path):
     assert data["machine"]["tandem"] == __version__  # what produced the figures
 
 
+def test_a_path_named_with_dollars_gets_its_report(tmp_path):
+    """Matplotlib read 'cost $x$' in a legend as a formula: the report failed after the run."""
+    f = tmp_path / "cost $\\frac$ x.csv"
+    save_path_csv(f, paper_path("paper1", default_cdm())[40:44])
+    out = tmp_path / "out"
+    code, _ = run(["experiment", "--path", str(f), "--out", str(out)])
+    assert code == 0
+    assert "cost $\\frac$ x" in (out / "report.html").read_text()
+
+
 def test_bad_path_file_is_an_error_before_anything_runs(tmp_path, capsys):
     """A malformed CSV exits with status 2 and names the problem."""
     f = tmp_path / "bad.csv"

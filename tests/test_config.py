@@ -1091,3 +1091,19 @@ def test_a_simulated_tracker_noisier_than_the_filter_assumes_is_warned_about():
     told = experiment_settings(load_config(None, [*noisy, "controller.tracker_noise_mm=2.0"]))
     assert told.adaptive.tip.measurement_noise_m == 0.002  # (and no warning: errors here)
     experiment_settings(load_config(None, noisy[1:]))  # the static Jacobian has no filter
+
+
+def test_a_speedj_acceleration_too_low_for_the_allowed_speed_is_refused_before_connecting():
+    """0.5 rad/s² (ur_rtde's default) is refused before any device connects.
+
+    It takes 0.63 s to stop from 0.31 rad/s: the arm coasted 0.1 rad after a hold, where no
+    fixture was checked.
+    """
+    from tandem.session import open_devices
+
+    low = ["devices.arm.acceleration_rad_s2=0.5"]
+    with pytest.raises(InvalidInputError, match=r"at least 39\.3 \(at most 40\)"):
+        open_devices(load_config(LAB_TOML, low))
+    gentle = load_config(LAB_TOML, [*low, "run.rate_hz=10", "fixtures.arm_speed_scale=0.01"])
+    with pytest.raises(InvalidInputError, match=r"devices\.tracker"):  # past the arm: the ROMs
+        open_devices(gentle)

@@ -206,6 +206,12 @@ def test_adaptive_beats_static_on_the_same_seed(scene):
     assert b["constraint_violations"] == 0 and b["waypoints_reached"] == b["waypoints_total"]
     assert b["true_mean_error_mm"] < 0.5 * a["true_mean_error_mm"]
     assert b["true_max_error_mm"] < a["true_max_error_mm"]
+    # Each record says what the estimators found (static: none) and how far the offset moved.
+    assert a["adaptive"] is None
+    found = b["adaptive"]
+    assert 0.0 < found["play_width_mm"] < 1.0 and not found["play_at_bound"]
+    assert found["filter_updates"] > 10 * max(found["filter_rejected"], 1)
+    assert 0.0 < b["max_tip_drift_mm"] < 6.0 and 0.0 < a["max_tip_drift_mm"] < 6.0
 
 
 def test_a_smaller_play_is_identified_in_closed_loop(scene):

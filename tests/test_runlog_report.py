@@ -521,6 +521,37 @@ def test_a_folder_of_experiment_folders_is_reported_with_runs_told_apart(tmp_pat
         list(run_directories([tmp_path / "empty"]))
 
 
+def test_runs_beside_a_campaign_folder_are_all_found(tmp_path, scene):
+    """A run one level down beside a campaign's two levels down: both are found.
+
+    The search stopped at the first depth that had a run, and the report silently left the
+    campaign's runs out.
+    """
+    wp = paper_path("paper2", default_cdm())[:3]
+    alone = short_trial(scene, tmp_path / "runs", wp, seed=1)
+    nested = short_trial(scene, tmp_path / "runs" / "paper", wp, seed=2)
+    assert list(run_directories([tmp_path / "runs"])) == [alone, nested]
+
+
+def test_a_last_row_torn_after_a_comma_is_dropped_not_refused(tmp_path):
+    """A row without its end of line is torn, however many fields it has.
+
+    Cut after its last comma, the torn row has every field (the last one empty): it was read as
+    a row, and its empty number refused the whole log.
+    """
+    rng = np.random.default_rng(3)
+    with RunLogWriter(tmp_path / "run", {}, np.zeros((2, 3))) as w:
+        for rec in random_ticks(rng, 40):
+            w.write(**rec)
+    path = tmp_path / "run" / "ticks.csv"
+    text = path.read_text()
+    last = text.rstrip("\n").rsplit("\n", 1)[1]
+    for cut in (last[: last.rindex(",") + 1], last[:-1]):  # the empty field; "125" cut to "12"
+        path.write_text(text.rstrip("\n")[: -len(last)] + cut)
+        log = RunLog.read(tmp_path / "run")
+        assert len(log) == 39
+
+
 def test_a_run_named_twice_is_reported_once(tmp_path, scene):
     """The same folder twice, or a run and its folder: one run (it was counted twice)."""
     run = short_trial(scene, tmp_path, paper_path("paper2", default_cdm())[:4])
@@ -658,3 +689,21 @@ def test_a_table_cut_short_is_warned_about(tmp_path, scene):
     (cut / "ticks.csv").write_text("\n".join(lines[:60]) + "\n")
     with pytest.warns(DamagedLogWarning, match=r"59 rows, but meta.json's results count \d+ ticks"):
         RunLog.read(cut)
+
+
+def test_two_paths_of_one_name_are_both_drawn_with_their_digests(tmp_path):
+    """Keyed by the name alone, run A's trace was drawn against run B's path (Fig. 7, Fig. 9)."""
+    from tandem.report.html import _goal_paths
+
+    wp = np.array([[0.0, 0.0, 5.0], [1.0, 0.0, 5.0]])
+
+    def log(name: str, waypoints_mm: np.ndarray, path: str = "p") -> RunLog:
+        return RunLog(tmp_path / name, {"path": path}, waypoints_mm, {})
+
+    same = _goal_paths([log("a", wp), log("b", wp.copy())])
+    assert list(same) == ["p"]  # one path, twice
+    goals = _goal_paths([log("a", wp), log("b", wp + [0.0, 0.0, 1.0]), log("c", wp, "q")])
+    assert len(goals) == 3 and "q" in goals
+    shifted = [k for k in goals if k.startswith("p (sha256 ")]
+    assert len(shifted) == 2
+    np.testing.assert_allclose(goals[shifted[1]] - goals[shifted[0]], [[0.0, 0.0, 0.001]] * 2)

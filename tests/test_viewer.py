@@ -165,3 +165,16 @@ def test_a_run_that_never_read_the_joints_is_refused_naming_it(tmp_path):
     (run,) = [d for d in out.iterdir() if d.is_dir()]
     with pytest.raises(InvalidInputError, match=f"{run}: no tick recorded the joints"):
         RecordedRun.read(run)
+
+
+def test_names_in_the_status_panel_are_shown_as_written():
+    """A run named from a path file '<img src=x onerror=alert(1)>.csv' was rendered as HTML."""
+    import html
+
+    import markdown_it  # (rich's dependency)
+
+    from tandem.viz.scene_view import literal
+
+    for name in ("<img src=x onerror=alert(1)>", "trial-01-*bold*-seed0", "a_b [x](y) #1 `c`"):
+        rendered = markdown_it.MarkdownIt().renderInline(f"**{literal(name)}**")
+        assert rendered == f"<strong>{html.escape(name, quote=False)}</strong>", rendered

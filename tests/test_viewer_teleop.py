@@ -500,3 +500,22 @@ def _answers(port: int) -> bool:
 
     with socket.socket() as s:
         return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+def test_a_killed_teleop_run_is_reported_as_not_completed(campaign, tmp_path):
+    """A teleop run killed mid-way (meta.json 'running', no results) showed '—' for its status."""
+    import json
+
+    from tandem.report import write_report
+
+    run = tmp_path / "killed-teleop"
+    shutil.copytree(sorted(campaign.iterdir())[0], run)
+    meta = json.loads((run / "meta.json").read_text())
+    meta.update(status="running", results=None, stop_reason="")
+    meta["teleop"] = {"input": "script", "reach_mm": 4.0}
+    (run / "meta.json").write_text(json.dumps(meta))
+    out = tmp_path / "r.html"
+    write_report([run], out)
+    page = out.read_text()
+    assert "This run did not complete (running: its log ends where it was killed)" in page
+    assert "<td>status</td><td>running</td>" in page and "<td>input</td><td>script</td>" in page

@@ -633,6 +633,7 @@ def open_devices(cfg: RunConfig) -> Devices:
                 f"{arm_cfg.series!r}): the loop runs at the arm's rate"
             )
         arm_settings = dataclasses.replace(arm_settings, frequency_hz=cfg.run.rate_hz)
+        _check_acceleration(cfg, arm_settings.acceleration_rad_s2)
         key = "devices.cable"
         cable_cfg = d.cable
         assert cable_cfg.kind == "epos"
@@ -695,6 +696,32 @@ def open_devices(cfg: RunConfig) -> Devices:
     except BaseException:
         _close_all(opened)
         raise
+
+
+def _check_acceleration(cfg: RunConfig, acceleration: float) -> None:
+    """Refuse a ``speedJ`` acceleration too low to reach (or leave) the allowed speed in a period.
+
+    The controller and the supervisor plan each step as the arm's motion within its period
+    (with ``servo_lag`` of the last velocity): an arm that takes longer to change its speed
+    goes on moving after a hold, where nothing checked it (0.5 rad/s² coasts 0.1 rad from
+    0.31 rad/s).
+    """
+    rate = cfg.run.rate_hz
+    rated = float(np.max(arm_model(_arm_name(cfg)).limits.speed))
+    speed = rated * cfg.fixtures.arm_speed_scale
+    needed = speed * rate
+    if acceleration >= needed:
+        return
+    most_scale = acceleration / (rated * rate)
+    raise InvalidInputError(
+        f"devices.arm.acceleration_rad_s2 = {acceleration:g} takes {speed / acceleration:.3g} s to "
+        f"reach or leave the fastest joint speed the fixtures allow ({speed:.3g} rad/s, "
+        f"fixtures.arm_speed_scale = {cfg.fixtures.arm_speed_scale:g}), not one "
+        f"{1e3 / rate:.3g} ms period as the controller and the supervisor plan: the arm would "
+        f"coast up to {speed**2 / (2 * acceleration):.3g} rad after a hold. Set it to at least "
+        f"{math.ceil(needed * 10) / 10:g} (at most 40), or lower fixtures.arm_speed_scale to "
+        f"{most_scale:.3g} or run.rate_hz"
+    )
 
 
 def _stop_if_requested() -> None:

@@ -82,7 +82,13 @@ class URArmConfig(Section):
     host: str = Field(min_length=1, description="the robot controller's address")
     series: Literal["cb3", "e_series"] = "cb3"
     frequency_hz: float | None = Field(None, gt=0, le=500)
-    acceleration_rad_s2: float = Field(0.5, gt=0, le=40)
+    acceleration_rad_s2: float = Field(
+        40.0,
+        gt=0,
+        le=40,
+        description="speedJ's acceleration: at least the fastest allowed joint speed times the "
+        "rate (the arm reaches and leaves it within a period, as the controller plans)",
+    )
     model: Literal["ur5", "ur5e", "ur10"] = "ur5"
     watchdog_hz: float | None = Field(
         None,

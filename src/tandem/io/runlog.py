@@ -526,6 +526,8 @@ def _read_json(path: Path) -> Any:
 
 #: What every run directory's meta.json records, and readers (report, view) use.
 _META_KEYS = (("path",), ("scene", "anatomy"), ("controller_calibration", "cdm"))
+#: The columns of ticks.csv the reports and the viewer read (besides the key columns).
+_READ_COLUMNS = ("solve_time_us", *(f"q{i}_rad" for i in range(1, 7)), "cable_mm")
 
 
 def _check_meta(meta_file: Path, meta: dict[str, Any]) -> None:
@@ -546,6 +548,63 @@ def _check_meta(meta_file: Path, meta: dict[str, Any]) -> None:
             f"{meta_file} is damaged: its 'results' must be the run's record (a JSON object, or "
             f"null for a run that never closed); got a {type(results).__name__}"
         )
+    _check_meta_values(meta_file, meta)
+
+
+def _is_real(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _check_meta_values(meta_file: Path, meta: dict[str, Any]) -> None:
+    """The values the readers build from: each as the writer records it, or a clear error."""
+    from tandem.anatomy import Anatomy
+    from tandem.kinematics import CDMParameters
+    from tandem.kinematics.arm import arm_model
+
+    def damaged(key: str, value: Any, why: object) -> InvalidInputError:
+        shown = repr(value) if len(repr(value)) <= 80 else repr(value)[:77] + "..."
+        return InvalidInputError(f"{meta_file} is damaged: {key} = {shown}: {why}")
+
+    if not isinstance(meta["path"], str):
+        raise damaged("path", meta["path"], "a path's name is a text")
+    for key in ("seed",):
+        value = meta.get(key)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
+            raise damaged(key, value, "a seed is a whole number (or null on real devices)")
+    teleop = meta.get("teleop")
+    if teleop is not None and not isinstance(teleop, dict):
+        raise damaged("teleop", teleop, "a teleoperation's settings are a JSON object")
+    scene = meta["scene"]
+    anatomy = scene["anatomy"]
+    try:
+        if not isinstance(anatomy, dict):
+            raise TypeError("a JSON object of the anatomy's sizes")
+        cable = anatomy.get("cable_range_m")
+        if not (isinstance(cable, list) and len(cable) == 2 and all(map(_is_real, cable))):
+            raise TypeError(f"its cable_range_m must be two numbers [m]; got {cable!r}")
+        Anatomy(**{**anatomy, "cable_range_m": tuple(cable)})
+    except (TypeError, ValueError, InvalidInputError) as exc:
+        raise damaged("scene.anatomy", anatomy, exc) from None
+    if "arm" in scene:
+        try:
+            arm_model(scene["arm"])
+        except (TypeError, InvalidInputError) as exc:
+            raise damaged("scene.arm", scene["arm"], exc) from None
+    for key in ("T_flange_cdmbase", "T_base_cup", "T_base_ref"):
+        if key in scene:
+            try:
+                T = np.asarray(scene[key], dtype=np.float64)
+            except (TypeError, ValueError):
+                T = np.zeros(0)
+            if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+                raise damaged(f"scene.{key}", scene[key], "a pose is a finite 4x4 matrix")
+    cdm = meta["controller_calibration"]["cdm"]
+    try:
+        if not isinstance(cdm, dict):
+            raise TypeError("the CDM parameter file's content, a JSON object")
+        CDMParameters.from_dict(cdm)
+    except (TypeError, ValueError, KeyError, InvalidInputError) as exc:
+        raise damaged("controller_calibration.cdm", cdm, exc) from None
 
 
 @dataclass(frozen=True)
@@ -594,8 +653,23 @@ class RunLog:
         reading has only its closing tick: it can be reported, not replayed).
         """
         _check_meta(self.directory / "meta.json", self.meta)
+        missing = [c for c in _READ_COLUMNS if c not in self.ticks]
+        if missing:
+            raise InvalidInputError(
+                f"{self.directory / 'ticks.csv'} is damaged: its header lacks the column"
+                f"{'s' if len(missing) > 1 else ''} {', '.join(missing)}"
+            )
+        if not np.all(np.isfinite(self.waypoints_mm)):
+            raise InvalidInputError(
+                f"{self.directory / 'waypoints.csv'} is damaged: a waypoint is not finite"
+            )
         if not len(self):
             raise InvalidInputError(f"{self.directory} has no ticks to {what}")
+        if joints and "arm" not in self.meta["scene"]:
+            raise InvalidInputError(
+                f"{self.directory / 'meta.json'} is damaged: it has no 'scene.arm', the arm to "
+                f"draw: nothing to {what}"
+            )
         if joints and not np.all(np.isfinite(self.q()), axis=1).any():
             raise InvalidInputError(
                 f"{self.directory}: no tick recorded the joints (q is nan in every row of "
@@ -653,9 +727,26 @@ def _read_ticks(path: Path) -> dict[str, NDArray[Any]]:
         raise InvalidInputError(f"cannot read {path}: {exc.strerror}") from None
     except UnicodeDecodeError as exc:
         raise InvalidInputError(f"{path} is not a readable CSV file: {exc}") from None
+    if not text.endswith("\n") and "\n" in text:
+        # Every row the writer writes ends its line: one that does not is torn (a kill, a full
+        # disk), however many fields it has; its last value may be cut short ("12" of "125").
+        text = text[: text.rindex("\n") + 1]
+    header = text.split("\n", 1)[0].rstrip("\r").split(",")
+    twice = sorted({name for name in header if header.count(name) > 1})
+    if twice:  # (one of the two would silently win)
+        raise InvalidInputError(f"{path} is damaged: its header names {', '.join(twice)} twice")
     _warn_damaged_rows(path, text)
     fast = _arrow_ticks(text) if _use_arrow(text) else _plain_ticks(text)
-    return fast if fast is not None else _csv_ticks(path, text)
+    ticks = fast if fast is not None else _csv_ticks(path, text)
+    t = np.asarray(ticks["time_s"], dtype=np.float64)
+    if np.any(np.diff(t[np.isfinite(t)]) < 0.0):
+        warnings.warn(
+            f"{path}: time_s goes back between rows (was the file edited or reordered?); its "
+            "figures are of the rows as they stand",
+            DamagedLogWarning,
+            stacklevel=3,
+        )
+    return ticks
 
 
 def _warn_if_cut_short(path: Path, meta: dict[str, Any], ticks: dict[str, Any]) -> None:
@@ -850,11 +941,13 @@ def _run_directories(paths: list[str | Path]) -> Iterator[Path]:
             yield p
         elif p.is_dir():
             found: list[Path] = []
-            for depth in range(1, RUN_SEARCH_DEPTH + 1):
+            for depth in range(1, RUN_SEARCH_DEPTH + 1):  # every depth: runs beside campaigns
                 pattern = "/".join(["*"] * depth + ["meta.json"])
-                found = sorted(m.parent for m in p.glob(pattern) if m.is_file())
-                if found:
-                    break
+                found += sorted(
+                    m.parent
+                    for m in p.glob(pattern)
+                    if m.is_file() and not any(m.parent.is_relative_to(r) for r in found)
+                )
             if not found:
                 raise InvalidInputError(
                     f"{p} holds no tandem run directory (no meta.json up to {RUN_SEARCH_DEPTH} "

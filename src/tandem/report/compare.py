@@ -15,6 +15,7 @@ from tandem.analysis.table import TABLE_I_ROWS
 from tandem.analysis.tracking import distance_to_polyline
 from tandem.io.runlog import RunLog
 from tandem.report.html import page
+from tandem.viz.headless import pyplot
 
 FloatArray = NDArray[np.float64]
 
@@ -38,10 +39,7 @@ def _smooth(e: FloatArray, k: int) -> FloatArray:
 def _error_figure(
     runs: dict[str, list[RunLog]], colors: dict[str, str], out: Path, title: str
 ) -> str:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(9, 3.4))
     for label, logs in runs.items():

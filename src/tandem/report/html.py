@@ -25,6 +25,7 @@ from tandem.errors import InvalidInputError
 from tandem.io.runlog import RunLog, unique_names
 from tandem.kinematics import CDMModel, CDMParameters
 from tandem.report.alongside import Alongside
+from tandem.viz.headless import pyplot
 
 FloatArray = NDArray[np.float64]
 
@@ -42,9 +43,7 @@ Tracked = tuple[FloatArray, FloatArray, FloatArray]
 
 
 def _plots(logs: list[RunLog], tracked: list[Tracked], stem: Path) -> dict[str, tuple[str, Path]]:
-    import matplotlib
-
-    matplotlib.use("Agg")
+    pyplot()  # (the Agg backend; names drawn as text)
 
     from tandem.viz.figures import figure7_workspace, figure9_paths
 
@@ -59,7 +58,7 @@ def _plots(logs: list[RunLog], tracked: list[Tracked], stem: Path) -> dict[str, 
         }
     )
     cdm = CDMModel(CDMParameters.from_dict(meta["controller_calibration"]["cdm"]))
-    goals = {log.meta["path"]: log.waypoints_mm / 1e3 for log in logs}
+    goals = _goal_paths(logs)
     traces = [(log.name, m / 1e3, e / 1e3) for log, _, m, e in data]
     p7 = stem.with_name(stem.name + "-fig7-workspace.png")
     p9 = stem.with_name(stem.name + "-fig9-paths.png")
@@ -167,18 +166,40 @@ _SHOWN_DIFFERENCES = 4
 Setups = dict[str, tuple[str, list[RunLog]]]
 
 
+def _waypoints_digest(log: RunLog) -> str:
+    """The first 8 hex digits of the sha256 of the run's waypoints (float64, mm)."""
+    wp = np.ascontiguousarray(log.waypoints_mm, dtype=np.float64)
+    return hashlib.sha256(wp.tobytes()).hexdigest()[:8]
+
+
+def _goal_paths(logs: list[RunLog]) -> dict[str, FloatArray]:
+    """Each distinct goal path [m] by its name; a name two different paths share gets its digest.
+
+    Keyed by the name alone, a run was drawn against the other run's path of the same name.
+    """
+    digests: dict[str, set[str]] = {}
+    for log in logs:
+        digests.setdefault(str(log.meta["path"]), set()).add(_waypoints_digest(log))
+    goals: dict[str, FloatArray] = {}
+    for log in logs:
+        name = str(log.meta["path"])
+        if len(digests[name]) > 1:
+            name = f"{name} (sha256 {_waypoints_digest(log)})"
+        goals.setdefault(name, log.waypoints_mm / 1e3)
+    return goals
+
+
 def _setup(log: RunLog) -> str:
     """The run's setup, as one string.
 
     Its controller mode, every setting it ran with, what its controller believed of the setup
     (the calibration) and its path's waypoints (two files of one name may hold other paths).
     """
-    wp = np.ascontiguousarray(log.waypoints_mm, dtype=np.float64)
     setup = {
         "controller": log.meta.get("controller"),
         "settings": log.meta.get("settings"),
         "controller_calibration": log.meta.get("controller_calibration"),
-        "waypoints": f"{len(wp)}, sha256 {hashlib.sha256(wp.tobytes()).hexdigest()[:8]}",
+        "waypoints": f"{len(log.waypoints_mm)}, sha256 {_waypoints_digest(log)}",
     }
     return json.dumps(setup, sort_keys=True, default=str)
 
@@ -204,7 +225,7 @@ def _table_one(setups: Setups) -> str:
     parts = []
     for what, members in setups.values():
         for path in dict.fromkeys(log.meta["path"] for log in members):
-            rs = [log.meta.get("results", {}) for log in members if log.meta["path"] == path]
+            rs = [log.meta.get("results") or {} for log in members if log.meta["path"] == path]
             head = "".join(f"<th>Trial {i + 1}</th>" for i in range(len(rs)))
             body = ""
             for label, key, fmt in TABLE_I_ROWS:
@@ -316,7 +337,7 @@ def write_report(run_dirs: list[Path], out: Path) -> list[Path]:
     )
     runs = "".join(
         f"<li>{html.escape(log.name)}: {html.escape(str(log.meta.get('status')))}, "
-        f"{len(log)} ticks, seed {log.meta.get('seed')}</li>"
+        f"{len(log)} ticks, seed {html.escape(str(log.meta.get('seed')))}</li>"
         for log in logs
     )
     body = f"""<h1>tandem run report</h1>

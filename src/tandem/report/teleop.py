@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 
 from tandem.io.runlog import RunLog
 from tandem.report.html import activity_figure, figures_html, page, png
+from tandem.viz.headless import pyplot
 
 FloatArray = NDArray[np.float64]
 
@@ -67,7 +68,15 @@ def _motion_figure(log: RunLog) -> Any:
 
 
 def _summary_table(log: RunLog) -> str:
-    results = log.meta.get("results") or {}
+    """The run's record; a run that never closed (killed) shows its meta.json's own keys."""
+    meta = log.meta
+    teleop = meta.get("teleop") or {}
+    results = {
+        "status": meta.get("status"),
+        "stop_reason": meta.get("stop_reason") or None,
+        "input": teleop.get("input"),
+        **(meta.get("results") or {}),
+    }
     rows = []
     for key in SUMMARY_KEYS:
         value = results.get(key)
@@ -78,9 +87,7 @@ def _summary_table(log: RunLog) -> str:
 
 def write_teleop_report(logs: list[RunLog], out: Path) -> list[Path]:
     """Write the teleoperation report of ``logs`` to ``out``; returns the files written."""
-    import matplotlib
-
-    matplotlib.use("Agg")
+    pyplot()  # (the Agg backend; names drawn as text)
 
     from tandem.viz.figures import figure_lesion_coverage
     from tandem.viz.viewer import RecordedLesion, scored_tip_cup_m
@@ -115,8 +122,16 @@ def write_teleop_report(logs: list[RunLog], out: Path) -> list[Path]:
         p = stem.with_name(f"{stem.name}{tag}-fixtures.png")
         plots["Active fixtures over time"] = (png(activity_figure([log]), p), p)
         written.extend(path for _, path in plots.values())
+        status = log.meta.get("status")
+        warn = (
+            ""
+            if status == "completed"
+            else f"<p class='warn'>This run did not complete ({html.escape(str(status))}"
+            + (": its log ends where it was killed" if status == "running" else "")
+            + ").</p>"
+        )
         sections.append(
-            f"<h2>Run {html.escape(log.name)}</h2>"
+            f"<h2>Run {html.escape(log.name)}</h2>{warn}"
             f"{_summary_table(log)}{figures_html(plots, level=3)}"
         )
     body = (

@@ -63,18 +63,34 @@ def new_stop_flag(ctx: Any) -> Any:
     return ctx.RawValue("b", 0)
 
 
+#: How long a worker whose driver died may take to close its trial's log before it exits [s].
+ORPHAN_GRACE_S = 5.0
+
+
 def watch_stop_flag(flag: Any, signum: Any = None) -> None:
     """In a worker: once ``flag`` is set, send this process SIGINT (or ``signum.value``).
 
     The handler of :func:`catching` then stops the running trial at its next tick. A daemon
-    thread polls the flag every :data:`STOP_FLAG_POLL_S`.
+    thread polls the flag every :data:`STOP_FLAG_POLL_S`. A driver that died (``kill -9``)
+    sets no flag: the worker sees its parent change, stops its trial the same way, and exits
+    after :data:`ORPHAN_GRACE_S` (it could never hand its result over; it waited for ever on
+    the pipes the other workers hold open).
     """
     import os
     import time
 
+    parent = os.getppid()
+
     def watch() -> None:
+        orphaned = False
         while not flag.value:
+            if os.getppid() != parent:
+                orphaned = True
+                break
             time.sleep(STOP_FLAG_POLL_S)
         os.kill(os.getpid(), signum.value if signum is not None else signal.SIGINT)
+        if orphaned:
+            time.sleep(ORPHAN_GRACE_S)
+            os._exit(1)
 
     threading.Thread(target=watch, name="tandem-stop-flag", daemon=True).start()

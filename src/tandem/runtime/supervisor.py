@@ -95,7 +95,8 @@ class SupervisorSettings:
             which the running mean follows and the controller would follow too. None: not
             checked. 6 mm: the offset holds the CDM model's own error, which changes with the
             cable; over the built-in paths it moves 0.6-2.8 mm, 3.0 mm on paper1 with 0.8 mm of
-            backlash (measured 2026-12-24).
+            backlash, 5.3-6.0 mm on paper2 with 1.2 mm (where ``start_tip_agreement_m`` stops
+            most starts already; measured 2026-12-24).
 
     """
 
@@ -347,7 +348,8 @@ class Supervisor:
             f"the tracked tip has drifted {drift * 1e3:.2f} mm from the model's tip since the "
             f"start, beyond their first offset (at most {limit * 1e3:g} mm, "
             "supervisor.tip_drift_mm): a reference body or marker that slipped, or a CDM model "
-            "that does not hold this far? Check the calibration with tandem run --check"
+            "that does not hold this far (a cable play over about 1 mm moves it as far: raise "
+            "the limit)? Check the calibration with tandem run --check"
         )
 
     def _implausible(self, j: int, jump: float, periods: float) -> str:

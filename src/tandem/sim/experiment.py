@@ -125,6 +125,10 @@ class TrialResult:
     controller: str = ControllerMode.TANDEM.value
     timing: LoopTiming | None = field(default=None, compare=False)  # where the loop's time went
     regularised_ticks: int = 0  # steps solved on the solver's regularised retry
+    #: The adaptive estimators' findings (:meth:`AdaptiveFeedback.report`; None: static).
+    adaptive: dict[str, float | int | bool] | None = None
+    #: How far the tracked-minus-model offset moved from its first value [m] (the supervisor's).
+    tip_drift_m: float = 0.0
 
     @property
     def waypoints_total(self) -> int:
@@ -159,6 +163,8 @@ class TrialResult:
             "tracker_samples": int(e.size),
             "statuses": self.statuses,
             "regularised_ticks": self.regularised_ticks,
+            "max_tip_drift_mm": self.tip_drift_m * 1e3,
+            "adaptive": self.adaptive,
         }
 
 
@@ -491,6 +497,8 @@ def trial_result(
         fixture_min_true_margin=dict(sc.min_margins),
         controller=mode.value,
         timing=outcome.timing,
+        adaptive=trial.runner.feedback.report() if trial.runner.feedback is not None else None,
+        tip_drift_m=trial.runner.supervisor.offset_drift_m,
     )
 
 

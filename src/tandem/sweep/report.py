@@ -16,6 +16,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from tandem.viz.headless import pyplot
+
 __all__ = ["METRICS", "write_report"]
 
 #: The summary keys plotted against each parameter, with their axis labels.
@@ -47,10 +49,7 @@ def _metric(record: dict[str, Any], key: str) -> float | None:
 
 
 def _figure(records: Sequence[dict[str, Any]], key: str, order: Sequence[Any]) -> str:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     import numpy as np
 
     ran = [r for r in records if r.get("summary")]

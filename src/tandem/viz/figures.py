@@ -16,15 +16,13 @@ from numpy.typing import NDArray
 from tandem.anatomy import Anatomy
 from tandem.errors import InvalidInputError
 from tandem.kinematics import CDMModel
+from tandem.viz.headless import pyplot
 
 FloatArray = NDArray[np.float64]
 
 
 def _axes3d() -> tuple[Any, Any]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig = plt.figure(figsize=(7.5, 6.5), dpi=110)
     ax = fig.add_subplot(projection="3d")

@@ -13,7 +13,7 @@ from tandem.analysis.tracking import distance_to_polyline, is_tracked_sample
 from tandem.kinematics.transforms import invert
 from tandem.runtime.events import RunContext, RunOutcome, TickEvent
 from tandem.viz.geometry import SceneGeometry
-from tandem.viz.scene_view import DEFAULT_HOST, SceneView
+from tandem.viz.scene_view import DEFAULT_HOST, SceneView, literal
 
 FloatArray = NDArray[np.float64]
 
@@ -118,9 +118,9 @@ class LiveView:
             tip_cup,
             trace,
             np.array(self._err[::3]),
-            f"**{label}** (live)  \nt = {time_s:.1f} s"
+            f"**{literal(label)}** (live)  \nt = {time_s:.1f} s"
             + ("" if goal_index is None else f", waypoint {goal_index} of {len(self._waypoints)}")
-            + f"  \nstatus: {status}",
+            + f"  \nstatus: {literal(status)}",
         )
         view.highlight(active)
         view.show_force(tip_cup, np.zeros(3) if force_n is None else force_n)

@@ -8,6 +8,8 @@ moved or re-coloured through its handle (``position``, ``wxyz``, ``color``…); 
 from __future__ import annotations
 
 import errno
+import html
+import re
 import socket
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
@@ -76,6 +78,19 @@ def _arm_key(geometry: SceneGeometry) -> tuple[float, ...]:
     return tuple(np.concatenate([dh.a, dh.d, dh.alpha, kin.T_flange_cdmbase.ravel()]).tolist())
 
 
+def literal(text: object) -> str:
+    """``text`` shown as it is in the status panel's markdown: HTML and markdown escaped.
+
+    A run named ``<img src=x onerror=...>`` (a path file's name) was rendered as HTML.
+    """
+    escaped = html.escape(" ".join(str(text).split("\n")), quote=False)  # (one line: no headings)
+    return _MARKDOWN_SPECIAL.sub(r"\\\1", escaped)
+
+
+#: Characters markdown reads as markup inside a line (``*`` emphasis, ``[`` links, ``|`` tables).
+_MARKDOWN_SPECIAL = re.compile(r"([\\`*_\[\]~|])")
+
+
 class SceneView:
     """The viser scene of one setup; :meth:`show` moves the robot and the trace.
 
@@ -113,7 +128,8 @@ class SceneView:
         if port != 0 and bound != port:  # viser moves to the next free port without a word
             self.server.stop()
             raise InvalidInputError(f"port {port} on {host} is in use; choose another --port")
-        self.url = f"http://{host}:{bound}"
+        shown = f"[{host}]" if ":" in host else host  # (an IPv6 address, as a URL writes it)
+        self.url = f"http://{shown}:{bound}"
         s = self.server.scene
         s.set_up_direction("-z")
         # No environment map and no shadows: both cost a software renderer (a laptop without GPU
@@ -178,7 +194,7 @@ class SceneView:
             self._active = frozenset()
 
     def set_status(self, text: str) -> None:
-        """Replace the status text (markdown) of the GUI panel."""
+        """Replace the status text (markdown) of the GUI panel; names in it go through :func:`literal`."""
         self._status.content = text
 
     def _add_anatomy(self, a: dict[str, Any]) -> None:

@@ -28,7 +28,7 @@ from tandem.io.runlog import RunLog, run_directories, unique_names
 from tandem.runtime import signals
 from tandem.viz.geometry import SceneGeometry
 from tandem.viz.live import LiveTrialObserver, LiveView
-from tandem.viz.scene_view import DEFAULT_HOST, SceneView, check_bindable
+from tandem.viz.scene_view import DEFAULT_HOST, SceneView, check_bindable, literal
 
 __all__ = [
     "DEFAULT_HOST",
@@ -120,10 +120,10 @@ class RecordedRun:
             self.tip_cup_m[k],
             self.trace_cup_m[:j:3],
             self.trace_err_mm[:j:3],
-            f"**{self.name}**  \nt = {t[k]:.1f} s"
+            f"**{literal(self.name)}**  \nt = {t[k]:.1f} s"
             + (f", waypoint {int(self.goal_index[k])} of {self.waypoints}" if self.has_path else "")
-            + f"  \nstatus: {self.status[k]}"
-            + (f"  \nactive: {', '.join(self.active[k])}" if self.active[k] else ""),
+            + f"  \nstatus: {literal(self.status[k])}"
+            + (f"  \nactive: {literal(', '.join(self.active[k]))}" if self.active[k] else ""),
         )
         view.highlight(self.active[k])
         view.show_force(self.tip_cup_m[k], self.force_n[k])
@@ -286,7 +286,7 @@ def _switch(
     try:
         run = RecordedRun.read(runs[name])
     except TandemError as exc:
-        view.set_status(f"**cannot replay {name}**: {exc}")
+        view.set_status(f"**cannot replay {literal(name)}**: {literal(exc)}")
         return current
     view.set_geometry(run.geometry)
     view.set_path(run.geometry.waypoints_cup_m)

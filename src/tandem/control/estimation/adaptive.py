@@ -105,6 +105,27 @@ class AdaptiveFeedback:
         self.crossing_ticks = 0
         self.crossing_ticks_now = False
 
+    def report(self) -> dict[str, float | int | bool]:
+        """What the estimators found and how often their safeguards acted (a run's record).
+
+        ``play_width_mm`` is the identified play; ``play_at_bound`` says it reached
+        ``PlaySettings.max_width_m`` (the true play may be wider). The tip filter's frames used,
+        rejected as outliers and its restarts on the raw marker; the column's updates, its
+        scalings back onto ``max_fraction`` and its falls back to the model; the crossings.
+        """
+        width = self.play.width_m
+        return {
+            "play_width_mm": width * 1e3,
+            "play_at_bound": width >= self.settings.play.max_width_m * (1.0 - 1e-9),
+            "filter_updates": self.filter.updates,
+            "filter_rejected": self.filter.rejected,
+            "filter_restarts": self.filter.restarts,
+            "column_updates": self.jacobian.updates,
+            "column_bounded": self.jacobian.bounded,
+            "column_fallbacks": self.jacobian.fallbacks,
+            "crossing_ticks": self.crossing_ticks,
+        }
+
     # -- one tick ---------------------------------------------------------------------------------
     def estimate(
         self,

@@ -86,6 +86,7 @@ class TipFilter:
         self._time = -math.inf
         self.rejected = 0
         self.rejected_in_a_row = 0
+        self.restarts = 0  # re-initialisations on the raw marker (three outliers in a row)
         self.updates = 0
 
     @property
@@ -172,6 +173,7 @@ class TipFilter:
                 self._b = (zx - cx, zy - cy, zz - cz)
                 self.P = self.R + q_since
                 self.rejected_in_a_row = 0
+                self.restarts += 1
                 return True
             return False
         K = P_c / S
