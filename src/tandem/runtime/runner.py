@@ -260,9 +260,9 @@ class Runner:
                 try:
                     t = dev.pacer.begin()
                 except DeviceError as exc:  # (a pacer on the arm's own clock)
-                    status, reason = RunStatus.STOPPED, f"device error: {exc}"
-                    self._hold_all(exc.device)
-                    self._closing_tick(ticks, t, q_last, out_last, goal, tracking, reason)
+                    status, reason = self._device_stop(
+                        exc, ticks, t, q_last, out_last, goal, tracking
+                    )
                     ticks += 1
                     break
                 c1 = clock()
@@ -281,9 +281,9 @@ class Runner:
                     cable = dev.cable.read()
                     frame = dev.tracker.read() if dev.tracker is not None else None
                 except DeviceError as exc:
-                    status, reason = RunStatus.STOPPED, f"device error: {exc}"
-                    self._hold_all(exc.device)
-                    self._closing_tick(ticks, t, q_last, out_last, goal, tracking, reason)
+                    status, reason = self._device_stop(
+                        exc, ticks, t, q_last, out_last, goal, tracking
+                    )
                     ticks += 1
                     break
                 c2 = clock()
@@ -358,9 +358,7 @@ class Runner:
                 try:
                     work_s = dev.pacer.end()
                 except DeviceError as exc:
-                    status, reason = RunStatus.STOPPED, f"device error: {exc}"
-                    self._hold_all(exc.device)
-                    self._closing_tick(ticks, t, q, out, goal, tracking, reason)
+                    status, reason = self._device_stop(exc, ticks, t, q, out, goal, tracking)
                     ticks += 1
                     break
                 c10 = clock()
@@ -403,6 +401,22 @@ class Runner:
         for obs in self.observers:
             obs.on_end(outcome)
         return outcome
+
+    def _device_stop(
+        self,
+        exc: DeviceError,
+        index: int,
+        time_s: float,
+        q: FloatArray,
+        out: StepOutput | None,
+        goal: Goal,
+        tracking: TipTracking,
+    ) -> tuple[RunStatus, str]:
+        """Stop on a device's error: hold the others still, and tell the observers why."""
+        reason = f"device error: {exc}"
+        self._hold_all(exc.device)
+        self._closing_tick(index, time_s, q, out, goal, tracking, reason)
+        return RunStatus.STOPPED, reason
 
     def _closing_tick(
         self,
