@@ -519,3 +519,26 @@ def test_a_killed_teleop_run_is_reported_as_not_completed(campaign, tmp_path):
     page = out.read_text()
     assert "This run did not complete (running: its log ends where it was killed)" in page
     assert "<td>status</td><td>running</td>" in page and "<td>input</td><td>script</td>" in page
+
+
+def test_a_teleop_report_whose_second_lesion_cannot_be_read_writes_nothing(campaign, tmp_path):
+    """The first run's figures were written before the second run's lesion was refused."""
+    import json
+
+    from tandem.report import write_report
+
+    runs = []
+    for i, source in enumerate(sorted(campaign.iterdir())[:2]):
+        run = tmp_path / f"teleop-{i}"
+        shutil.copytree(source, run)
+        meta = json.loads((run / "meta.json").read_text())
+        meta["teleop"] = {"input": "script", "reach_mm": 4.0}
+        if i == 1:
+            meta["teleop"]["lesion_file"] = "lesion.ply"
+            (run / "lesion.ply").write_text("ply garbage")
+        (run / "meta.json").write_text(json.dumps(meta))
+        runs.append(run)
+    out = tmp_path / "report" / "r.html"
+    with pytest.raises(InvalidInputError, match="cannot read the run's lesion"):
+        write_report(runs, out)
+    assert not out.parent.exists() or not any(out.parent.iterdir())

@@ -92,13 +92,10 @@ def write_teleop_report(logs: list[RunLog], out: Path) -> list[Path]:
     from tandem.viz.figures import figure_lesion_coverage
     from tandem.viz.viewer import RecordedLesion, scored_tip_cup_m
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    stem = out.with_suffix("")
-    sections: list[str] = []
-    written: list[Path] = [out]
-    for i, log in enumerate(logs):
-        tag = "" if len(logs) == 1 else f"-{i + 1}"
-        plots: dict[str, tuple[str, Path]] = {}
+    # Every run's lesion is read before anything is written: one that cannot be read is refused
+    # with no figure of the runs before it left behind.
+    read: list[tuple[FloatArray, RecordedLesion | None]] = []
+    for log in logs:
         teleop = log.meta.get("teleop") or {}
         tip = scored_tip_cup_m(log)
         lesion = None
@@ -106,6 +103,14 @@ def write_teleop_report(logs: list[RunLog], out: Path) -> list[Path]:
             lesion = RecordedLesion.read(
                 log.directory / str(teleop["lesion_file"]), tip, teleop.get("reach_mm")
             )
+        read.append((tip, lesion))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    stem = out.with_suffix("")
+    sections: list[str] = []
+    written: list[Path] = [out]
+    for i, (log, (tip, lesion)) in enumerate(zip(logs, read, strict=True)):
+        tag = "" if len(logs) == 1 else f"-{i + 1}"
+        plots: dict[str, tuple[str, Path]] = {}
         if lesion is not None and lesion.coverage is not None:  # without a reach: unknown
             p = stem.with_name(f"{stem.name}{tag}-coverage.png")
             figure_lesion_coverage(

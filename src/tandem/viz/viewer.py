@@ -157,8 +157,11 @@ class RecordedLesion:
 
         try:
             mesh = trimesh.load(str(path), process=False, force="mesh")
-        except (OSError, ValueError) as exc:
-            raise InvalidInputError(f"cannot read the run's lesion {path}: {exc}") from None
+        except (
+            Exception
+        ) as exc:  # any reader failure (trimesh's PLY parser: IndexError) is a bad file
+            why = str(exc) or type(exc).__name__
+            raise InvalidInputError(f"cannot read the run's lesion {path}: {why}") from None
         if not isinstance(mesh, trimesh.Trimesh) or not len(mesh.faces):
             raise InvalidInputError(f"the run's lesion {path} holds no triangle mesh")
         vertices = np.asarray(mesh.vertices, dtype=np.float64) / 1e3
