@@ -1065,18 +1065,22 @@ def test_a_cable_minimum_above_zero_with_homing_names_both_keys():
     assert cfg.fixtures.cable_min_mm == 1.0
 
 
-@pytest.mark.parametrize(
-    ("overrides", "shown"),
-    [
-        (["controller.kd=0", "controller.jacobian='adaptive'"], "kd = 0 has no effect with path"),
-        (["controller.kd=2", "controller.tracking='path'"], "kd = 2 has no effect with path"),
-        (["controller.on_tracker_loss='model'"], "on_tracker_loss = 'model' has no effect"),
-    ],
-)
-def test_controller_settings_that_a_run_never_uses_are_refused(overrides, shown):
-    """Kd under path tracking and on_tracker_loss = 'model' changed nothing (compare ran twins)."""
-    with pytest.raises(ConfigError, match=shown):
-        load_config(None, overrides)
+def test_controller_settings_that_a_run_never_uses_are_refused_or_warned_about():
+    """Settings a run never uses: kd under path tracking is warned about, a model policy refused.
+
+    kd, because one file may serve both Jacobians; on_tracker_loss = 'model', because no run
+    uses it. Both changed nothing, and compare ran twins.
+    """
+    from tandem.config.model import NoEffectWarning
+
+    for overrides in (
+        ["controller.kd=0", "controller.jacobian='adaptive'"],
+        ["controller.kd=2", "controller.tracking='path'"],
+    ):
+        with pytest.warns(NoEffectWarning, match="kd = .* has no effect with path tracking"):
+            load_config(None, overrides)
+    with pytest.raises(ConfigError, match="on_tracker_loss = 'model' has no effect"):
+        load_config(None, ["controller.on_tracker_loss='model'"])
     assert load_config(None, ["controller.kd=0"]).controller.kd == 0.0  # waypoint tracking uses it
 
 
@@ -1102,7 +1106,7 @@ def test_a_speedj_acceleration_too_low_for_the_allowed_speed_is_refused_before_c
     from tandem.session import open_devices
 
     low = ["devices.arm.acceleration_rad_s2=0.5"]
-    with pytest.raises(InvalidInputError, match=r"at least 39\.3 \(at most 40\)"):
+    with pytest.raises(InvalidInputError, match=r"at least 39\.3 \(speedJ takes at most 40\)"):
         open_devices(load_config(LAB_TOML, low))
     gentle = load_config(LAB_TOML, [*low, "run.rate_hz=10", "fixtures.arm_speed_scale=0.01"])
     with pytest.raises(InvalidInputError, match=r"devices\.tracker"):  # past the arm: the ROMs

@@ -694,6 +694,8 @@ def test_a_controllers_fixtures_are_replaced_whole_and_the_new_ones_enforced(kin
         ctrl.fixtures = [*ctrl.fixtures, RawRows(np.eye(7), np.zeros(7), name="frozen")]
     sup = Supervisor(kin, fixtures, 0.008)
     assert isinstance(sup.fixtures, tuple)
+    with pytest.raises(AttributeError):  # a supervisor is made for one set of fixtures
+        sup.fixtures = ()  # type: ignore[misc]
 
 
 def test_a_renamed_fixture_that_shares_a_name_is_refused_at_the_next_tick(kin, scene):
@@ -732,7 +734,7 @@ def test_assignments_are_checked_as_at_construction(kin, scene, attribute, value
     revision = f.revision
     with pytest.raises(InvalidInputError, match=shown):
         setattr(f, attribute, value)
-    assert f.revision == revision + 1 or attribute == "n_rows"  # (counted before the check)
+    assert f.revision == revision  # a refused value changes nothing (no layout again)
 
 
 def test_a_halfspaces_tracked_point_is_checked_and_sets_its_columns(kin, scene):
@@ -796,6 +798,42 @@ class _PairRows(Fixture):
 
     def rows(self, ctx: FixtureContext) -> Rows:
         return self._out  # type: ignore[return-value]
+
+
+class _Strip(Fixture):
+    """A user fixture: k rows, set in ``__init__`` over a class default; ``rows`` gives a pair."""
+
+    n_rows = 1
+
+    def __init__(self, k: int) -> None:
+        super().__init__("strip")
+        self.n_rows = k
+
+    def rows(self, ctx: FixtureContext) -> Rows:
+        G = np.zeros((self.n_rows, 7))
+        G[:, 0] = 1.0
+        return (G, np.full(self.n_rows, -1.0))  # type: ignore[return-value]
+
+
+def test_a_user_fixtures_pair_is_read_by_the_controller_the_supervisor_and_its_margin(kin, scene):
+    """Only the controller's buffers took a (G, h) pair: margin() and the supervisor raised."""
+    from tandem.runtime.events import Supervision
+    from tandem.runtime.supervisor import Supervisor, SupervisorSettings
+
+    f = _Strip(3)
+    assert f.n_rows == 3
+    with pytest.raises(InvalidInputError, match="fixed once set"):
+        f.n_rows = 4
+    st = kin.state(home(scene))
+    assert f.margin(st) == pytest.approx(1.0)
+    fixtures = [*paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis), f]
+    r = _controller(kin, fixtures).solve(st, np.array([1e-5, 0.0, 0.0]), dt=0.008)
+    assert r.status is Status.SOLVED
+    for compiled in (False, True):
+        sup = Supervisor(kin, fixtures, 0.008, SupervisorSettings(compiled=compiled))
+        assert sup.check_dq(st, home(scene), r.dq).action is Supervision.RUN
+    with pytest.raises(InvalidInputError, match="may_be_soft"):
+        fixtures[0].may_be_soft = True
 
 
 def test_a_user_fixture_that_breaks_the_contract_gets_a_clear_error(kin, scene):

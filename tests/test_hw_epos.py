@@ -366,23 +366,23 @@ def test_out_of_limit_command_is_refused_and_nothing_written(
     assert drive.target_writes == (5 * COUNTS_PER_MM,)
 
 
-def test_a_command_within_a_count_of_a_limit_is_sent_as_the_limits_count(
+def test_a_command_within_the_models_tolerance_of_a_limit_is_sent_as_the_limits_count(
     cable: EPOSCable, drive: SimulatedCiA402Drive
 ) -> None:
-    """Within a count of a limit is the limit; two counts beyond are refused.
+    """Within 100 nm (five counts) of a limit is the limit; farther is refused.
 
-    A solver's -1e-32 m at 0, and a holding tick's set-point one count beyond a limit (the
-    encoder's standstill jitter read back).
+    A solver's -1e-32 m at 0, and a holding tick's set-point a few counts beyond a limit (the
+    encoder's standstill jitter read back, which the CDM model accepts as a reading).
     """
     count = 1.0 / (COUNTS_PER_MM * 1e3)  # [m]
     top = 5 * COUNTS_PER_MM
-    for length_m in (-1.6e-32, -count, mm(5.0) + count, mm(5.0) + 0.4 * count):
+    for length_m in (-1.6e-32, -count, -4.9 * count, mm(5.0) + count, mm(5.0) + 0.4 * count):
         cable.command_length(length_m)
-    assert drive.target_writes == (0, 0, top, top)
-    for length_m in (-2 * count, mm(5.0) + 2 * count):
+    assert drive.target_writes == (0, 0, 0, top, top)
+    for length_m in (-6 * count, mm(5.0) + 6 * count, 1e305, -1e305, float("inf")):
         with pytest.raises(DeviceError, match="outside the software limits"):
             cable.command_length(length_m)
-    assert drive.target_writes == (0, 0, top, top)
+    assert drive.target_writes == (0, 0, 0, top, top)
 
 
 def test_nan_command_is_refused(cable: EPOSCable, drive: SimulatedCiA402Drive) -> None:

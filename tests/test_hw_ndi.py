@@ -340,12 +340,15 @@ def test_older_frame_numbers_replayed_are_not_new(settings: NDISettings) -> None
     clock = Clock(100.0)
     dev, fake = make_device(settings, clock=clock)
     ref, tip = T_mm([0, 0, 0], [0, 0, 0]), T_mm([0, 0, 0], [1, 1, 1])
-    times = []
+    times, numbers = [], []
     for i, number in enumerate([160, 161, 160, 161, 160, 3]):  # (3: the count restarted)
         clock.now = 100.0 + 0.01 * i
         script(fake, number, ref, tip)
-        times.append(dev.read().time_s)
+        frame = dev.read()
+        times.append(frame.time_s)
+        numbers.append(frame.frame)
     assert times == [100.0, 100.01, 100.01, 100.01, 100.01, 100.01]
+    assert numbers == [160, 161, 161, 161, 161, 161]  # not a new measurement to the controller
     script(fake, 162, ref, tip)
     assert dev.read().time_s == clock.now
 

@@ -17,7 +17,7 @@ from tandem.kinematics.ik import solve_flange_pose
 from tandem.kinematics.transforms import invert
 from tandem.runtime.events import Supervision
 from tandem.runtime.limits import MAX_SUBSTEPS
-from tandem.runtime.supervisor import Supervisor, SupervisorSettings
+from tandem.runtime.supervisor import DRIFT_REFERENCE_FRAMES, Supervisor, SupervisorSettings
 from tandem.sim.scene import Scene, default_scene
 
 DT = 0.008
@@ -166,16 +166,37 @@ def test_a_slow_drift_from_the_first_offset_stops_the_run_past_tip_drift(setup, 
     sup = make_supervisor(setup, tip_drift_m=limit_m)
     first = np.array([0.0012, -0.0004, 0.0003])  # the model's error at the start: believed
     direction = np.array([0.0, 0.6, 0.8])
-    drift = first + np.outer(np.arange(400) * 5e-5, direction)
-    verdicts = _tracked(sup, kin, q, drift)
+    settle = DRIFT_REFERENCE_FRAMES  # the reference: the mean of the first frames' offsets
+    noise = np.random.default_rng(5).normal(scale=2e-4, size=(settle, 3))
+    still = first + noise - noise.mean(axis=0)  # (their mean: the first offset itself)
+    steps = np.outer(np.arange(1, 401) * 5e-5, direction)
+    verdicts = _tracked(sup, kin, q, np.vstack([still, first + steps]))
     stop = next(i for i, v in enumerate(verdicts) if v.action is not Supervision.RUN)
     assert verdicts[stop].action is Supervision.STOP
     assert "drifted" in verdicts[stop].reason and "supervisor.tip_drift_mm" in verdicts[stop].reason
     assert f"at most {limit_m * 1e3:g} mm" in verdicts[stop].reason
     lag = 9  # frames: (1 - 0.1) / 0.1
-    assert stop == pytest.approx(limit_m / 5e-5 + lag, abs=2)
+    assert stop == pytest.approx(settle + limit_m / 5e-5 + lag, abs=3)
     drifted = float(verdicts[stop].reason.split("drifted ")[1].split(" mm")[0])
     assert limit_m * 1e3 <= drifted <= limit_m * 1e3 + 0.06  # just past it (shown to 0.01 mm)
+
+
+def test_the_drift_check_needs_neither_the_jump_check_nor_a_first_frame_in_the_model(setup):
+    """Drift on, jump off: still judged; a first frame the model cannot place is no reference.
+
+    A cable reading outside the model or a marker without a position raised an AssertionError.
+    """
+    scene, kin = setup
+    q = inside(scene)
+    sup = make_supervisor(setup, tip_jump_m=None, tip_drift_m=0.004)
+    tip = kin.state(q).p_tip
+    assert sup.check_inputs(1.0, q, frame(1.0, number=1), np.full(3, np.nan)) is not None
+    bad = q.copy()
+    bad[6] = 1.0
+    sup.check_inputs(1.0 + DT, bad, frame(1.0 + DT, number=2), tip)
+    drift = np.outer(np.arange(400) * 1e-4, [1.0, 0.0, 0.0])
+    verdicts = _tracked(sup, kin, q, drift, t0=1.1, number0=3)
+    assert any(v.action is Supervision.STOP and "drifted" in v.reason for v in verdicts)
 
 
 def test_the_jump_check_can_be_switched_off(setup):

@@ -265,7 +265,7 @@ class Session:
         try:
             t = self.runner.time_devices()
         except DeviceError as exc:
-            return "FAILED", str(exc), None  # the run itself reports the device (and stops it)
+            return "FAILED", str(exc), None  # (--check shows it; a run is refused before it moves)
         detail = (
             f"{t.total_s * 1e3:.2f} ms of the {period * 1e3:.3g} ms period (arm "
             f"{t.arm_s * 1e3:.2f}, cable {t.cable_s * 1e3:.2f}, tracker {t.tracker_s * 1e3:.2f} "
@@ -706,21 +706,34 @@ def _check_acceleration(cfg: RunConfig, acceleration: float) -> None:
     goes on moving after a hold, where nothing checked it (0.5 rad/s² coasts 0.1 rad from
     0.31 rad/s).
     """
+    from tandem.hardware.ur import UR_JOINT_ACCELERATION_MAX_RAD_S2 as UR_ACCELERATION_MAX
+
     rate = cfg.run.rate_hz
     rated = float(np.max(arm_model(_arm_name(cfg)).limits.speed))
     speed = rated * cfg.fixtures.arm_speed_scale
     needed = speed * rate
     if acceleration >= needed:
         return
-    most_scale = acceleration / (rated * rate)
+    # Only the remedies that exist: speedJ's acceleration is at most the UR's 40 rad/s².
+    top = UR_ACCELERATION_MAX
+    if needed <= top:
+        remedy = (
+            f"set it to at least {math.ceil(needed * 10) / 10:g} (speedJ takes at most {top:g}), "
+            f"or lower fixtures.arm_speed_scale to at most "
+            f"{math.floor(acceleration / (rated * rate) * 1e4) / 1e4:g}"
+        )
+    else:
+        remedy = (
+            f"even speedJ's most, {top:g} rad/s², is too little: lower fixtures.arm_speed_scale to "
+            f"at most {math.floor(top / (rated * rate) * 1e4) / 1e4:g} or run.rate_hz to at most "
+            f"{math.floor(top / speed):g} (with acceleration_rad_s2 = {top:g})"
+        )
     raise InvalidInputError(
         f"devices.arm.acceleration_rad_s2 = {acceleration:g} takes {speed / acceleration:.3g} s to "
         f"reach or leave the fastest joint speed the fixtures allow ({speed:.3g} rad/s, "
         f"fixtures.arm_speed_scale = {cfg.fixtures.arm_speed_scale:g}), not one "
         f"{1e3 / rate:.3g} ms period as the controller and the supervisor plan: the arm would "
-        f"coast up to {speed**2 / (2 * acceleration):.3g} rad after a hold. Set it to at least "
-        f"{math.ceil(needed * 10) / 10:g} (at most 40), or lower fixtures.arm_speed_scale to "
-        f"{most_scale:.3g} or run.rate_hz"
+        f"coast up to {speed**2 / (2 * acceleration):.3g} rad after a hold; {remedy}"
     )
 
 

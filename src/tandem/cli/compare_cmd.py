@@ -301,14 +301,16 @@ def _run(args: argparse.Namespace, console: Console) -> int:
 def _in_effect(cfg: Any, scene: Any) -> str:
     """What a simulated trial of ``cfg`` (in ``scene``) runs with, as JSON, less what has no effect.
 
-    The adaptive filter's settings with the static Jacobian, the tracking mode as the Jacobian
-    mode chooses it (``auto``), and the calibration's settings (compare runs the true one).
+    The adaptive filter's settings with the static Jacobian, ``kd`` with path tracking, the
+    tracking mode as the Jacobian mode chooses it (``auto``), and the calibration's settings
+    (compare runs the true one).
     """
     import dataclasses
 
     from tandem.config.build import experiment_settings
     from tandem.control.estimation import AdaptiveSettings
-    from tandem.control.setup import JacobianMode
+    from tandem.control.setup import JacobianMode, TrackingMode
+    from tandem.control.step import StepSettings
     from tandem.io.runlog import json_text, jsonable
     from tandem.sim.experiment import tracking_mode
 
@@ -316,6 +318,10 @@ def _in_effect(cfg: Any, scene: Any) -> str:
     settings = dataclasses.replace(settings, tracking=tracking_mode(settings))
     if settings.jacobian is JacobianMode.STATIC:
         settings = dataclasses.replace(settings, adaptive=AdaptiveSettings())
+    if settings.tracking is TrackingMode.PATH:  # the path tracker has no damping term
+        settings = dataclasses.replace(
+            settings, step=dataclasses.replace(settings.step, kd=StepSettings().kd)
+        )
     used = cfg.model_dump(mode="json", exclude={"calibration", "devices", "igtl", "teleop"})
     used["sim"].pop("calibration", None)
     used.pop("controller", None)  # as experiment_settings reads it (above)

@@ -8,6 +8,7 @@ deg, Hz, s); :mod:`tandem.config.build` converts to the SI settings of the libra
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable
 from typing import Annotated, Literal
 
@@ -95,6 +96,10 @@ NoiseMM = Annotated[float, _zero_or_at_least(0.001, "mm", _NOISE_HINT)]
 SensedNoiseMM = Annotated[float, _at_least(0.001, "mm", _NOISE_HINT)]
 
 
+class NoEffectWarning(UserWarning):
+    """A setting that has no effect with the others given (it is kept, and unused)."""
+
+
 class ControllerSection(Section):
     """The controller (defaults: the paper's §VI)."""
 
@@ -140,11 +145,14 @@ class ControllerSection(Section):
             )
         default_kd = type(self).model_fields["kd"].default
         if self.path_tracking and self.kd != default_kd:
-            raise ValueError(
-                f"kd = {self.kd:g} has no effect with path tracking (tracking = "
-                f"{self.tracking!r}, jacobian = {self.jacobian!r}): the path tracker "
-                "feeds back the distance to the path, without a damping term; leave kd out, "
-                "or set tracking = 'waypoint'"
+            # A warning, not a refusal: one configuration may serve both Jacobians (compare,
+            # a sweep over controller.jacobian), and kd is the static one's.
+            warnings.warn(
+                f"controller.kd = {self.kd:g} has no effect with path tracking (tracking = "
+                f"{self.tracking!r}, jacobian = {self.jacobian!r}): the path tracker feeds back "
+                "the distance to the path, without a damping term",
+                NoEffectWarning,
+                stacklevel=2,
             )
         return self
 
@@ -262,7 +270,7 @@ class SupervisorSection(Section):
         "reference body)",
     )
     tip_drift_mm: float = Field(
-        6.0,
+        8.0,
         gt=0,
         le=50,
         description="the tracked tip's usual offset from the model's tip may move this far from "

@@ -290,8 +290,8 @@ class Controller:
         for f in self._on:
             if f.hardness is not Hardness.HARD or isinstance(f, JointVelocityLimits):
                 continue
-            worst = float(np.max(f.rows(ctx).h, initial=-math.inf))
-            if worst > _HOLD_TOLERANCE and np.max(f.rows(plain).h, initial=-math.inf) <= 0.0:
+            worst = float(np.max(f.rows_at(ctx).h, initial=-math.inf))
+            if worst > _HOLD_TOLERANCE and np.max(f.rows_at(plain).h, initial=-math.inf) <= 0.0:
                 out.append((f, worst))
         return out
 

@@ -50,6 +50,7 @@ from tandem.hardware.cia402_od import (
     state_from_statusword,
 )
 from tandem.hardware.interfaces import CableReading, DeviceError, DeviceFault
+from tandem.kinematics.cdm import RANGE_TOLERANCE_M
 from tandem.units import MM_PER_M
 
 logger = logging.getLogger(__name__)
@@ -138,8 +139,9 @@ class EPOSSettings:
         gear_ratio: motor revolutions per gearbox output revolution.
         cable_mm_per_rev: cable pulled per gearbox output revolution [mm].
         cable_min_mm, cable_max_mm: software limits of the cable length [mm]; commands outside
-            are refused (judged in counts: one within a count of a limit is sent as the limit's
-            count), and the drive's 0x607D (if in the object dictionary) gets them too.
+            are refused (one within 100 nm, five counts, of a limit is sent as the limit's count,
+            as the CDM model accepts such readings), and the drive's 0x607D (if in the object
+            dictionary) gets them too.
         profile_velocity_rpm: profile velocity 0x6081 [motor rpm].
         profile_acceleration_rpm_s: profile acceleration and deceleration 0x6083/0x6084
             [motor rpm/s].
@@ -323,8 +325,10 @@ class EPOSCable:
         then writes 0x000F so the next set-point is a new rising edge of bit 4.
 
         Raises:
-            DeviceError: COMMAND_REJECTED for a length outside the software limits (nothing is
-                sent, never clipped); the latched error after an earlier failure; DRIVE_FAULT,
+            DeviceError: COMMAND_REJECTED for a length outside the software limits by more than
+                :data:`~tandem.kinematics.cdm.RANGE_TOLERANCE_M` (nothing is sent; within it, the
+                limit's count is sent);
+                the latched error after an earlier failure; DRIVE_FAULT,
                 TIMEOUT or DISCONNECTED from the exchange.
 
         """
@@ -338,13 +342,13 @@ class EPOSCable:
             )
         s = self.settings
         value = float(length_m)
-        # Judged in counts, what the drive is sent: a length a rounding below a limit is the
-        # limit's own count (a solver's -1e-32 m at 0), and a set-point one count beyond it is
-        # the limit (the encoder's standstill jitter, read back as a holding tick's set-point).
-        counts = s.counts_from_m(value) if math.isfinite(value) else None
-        low, high = s.counts_from_m(s.cable_min_m), s.counts_from_m(s.cable_max_m)
-        if counts is not None and low - 1 <= counts <= high + 1:
-            counts = min(max(counts, low), high)
+        # A set-point within the CDM model's range tolerance of a limit (100 nm: a solver's
+        # -1e-32 m at 0, or the encoder's standstill jitter read back as a holding tick's
+        # set-point) is the limit's own count; the model accepts such readings as well.
+        tol = RANGE_TOLERANCE_M
+        if s.cable_min_m - tol <= value <= s.cable_max_m + tol:  # (NaN and 1e305 m: refused)
+            low, high = s.counts_from_m(s.cable_min_m), s.counts_from_m(s.cable_max_m)
+            counts = min(max(s.counts_from_m(value), low), high)
         else:
             raise DeviceError(
                 self.name,

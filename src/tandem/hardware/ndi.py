@@ -378,9 +378,12 @@ class NDITrackerDevice:
                 self.name, DeviceFault.DISCONNECTED, f"get_frame() failed: {exc!r}"
             ) from exc
         frame_numbers, tracking, quality = self._unpack(reply)
-        frame = self._newest_frame_number(frame_numbers)
+        time_s = self._first_seen_time(self._newest_frame_number(frame_numbers))
         tools = self._tool_poses(tracking, quality)
-        return TrackerFrame(tools=tools, frame=frame, time_s=self._first_seen_time(frame))
+        # The newest number seen, as its time: a replayed older frame is that frame again to
+        # the controller and the log (which take a new number for a new measurement).
+        assert self._last_frame is not None
+        return TrackerFrame(tools=tools, frame=self._last_frame, time_s=time_s)
 
     def _malformed(self, what: str) -> DeviceError:
         return DeviceError(self.name, DeviceFault.DISCONNECTED, f"get_frame() returned {what}")
@@ -456,13 +459,7 @@ class NDITrackerDevice:
         quality_m = float(m_from_mm(self._as_float(quality_mm, "tracking quality")))
         if not (np.all(np.isfinite(T)) and math.isfinite(quality_m)):
             return ToolPose.missing()
-        R = T[:3, :3]
-        rigid = (
-            np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=RIGID_TOLERANCE)
-            and np.allclose(R.T @ R, np.eye(3), atol=RIGID_TOLERANCE)
-            and np.linalg.det(R) > 0.0
-        )
-        if not rigid:  # (an all-zero pose broke the reference's inverse mid-run)
+        if not _rigid(T.tolist()):  # (an all-zero pose broke the reference's inverse mid-run)
             raise self._malformed(
                 f"a tool pose that is not a rigid transform (rotation not orthonormal, or last "
                 f"row not 0 0 0 1): {T.tolist()}"
@@ -503,6 +500,29 @@ def _matrix_from_quaternion_row(row: FloatArray) -> FloatArray:
     T[:3, 3] = row[4:7]
     T[3] = [0.0, 0.0, 0.0, 1.0]
     return T
+
+
+def _rigid(T: list[list[float]]) -> bool:
+    """Whether the (4, 4) ``T`` is a rigid transform to :data:`RIGID_TOLERANCE`.
+
+    Plain floats: numpy's small-array calls cost ten times as much, on every read of every tool.
+    """
+    tol = RIGID_TOLERANCE
+    r0, r1, r2, last = T[0][:3], T[1][:3], T[2][:3], T[3]
+    if abs(last[0]) > tol or abs(last[1]) > tol or abs(last[2]) > tol or abs(last[3] - 1.0) > tol:
+        return False
+    for a, b, want in ((r0, r0, 1.0), (r1, r1, 1.0), (r2, r2, 1.0), (r0, r1, 0.0), (r0, r2, 0.0)):
+        if abs(a[0] * b[0] + a[1] * b[1] + a[2] * b[2] - want) > tol:
+            return False
+    if abs(r1[0] * r2[0] + r1[1] * r2[1] + r1[2] * r2[2]) > tol:
+        return False
+    # Rows orthonormal: the determinant is +1 (a rotation) or -1 (a reflection).
+    det = (
+        r0[0] * (r1[1] * r2[2] - r1[2] * r2[1])
+        - r0[1] * (r1[0] * r2[2] - r1[2] * r2[0])
+        + r0[2] * (r1[0] * r2[1] - r1[1] * r2[0])
+    )
+    return det > 0.0
 
 
 def _relative_to(ref: ToolPose, tool: ToolPose) -> ToolPose:

@@ -93,10 +93,12 @@ class SupervisorSettings:
             the whole run [m]; farther, the run stops. A reference body or marker that slips
             slowly (or jumps by less than ``tip_jump_m``) moves the tracked tip by as much,
             which the running mean follows and the controller would follow too. None: not
-            checked. 6 mm: the offset holds the CDM model's own error, which changes with the
-            cable; over the built-in paths it moves 0.6-2.8 mm, 3.0 mm on paper1 with 0.8 mm of
-            backlash, 5.3-6.0 mm on paper2 with 1.2 mm (where ``start_tip_agreement_m`` stops
-            most starts already; measured 2026-12-24).
+            checked. 8 mm: the offset holds the CDM model's own error and the cable's play,
+            which change with the cable; over the built-in paths the mean moves 0.6-2.8 mm with
+            the simulator's 0.4 mm of play, 3.5-4.9 mm with 0.8 mm (tracker noise 0.35-0.7 mm,
+            either Jacobian), 5.3-6.0 mm with 1.2 mm (where ``start_tip_agreement_m`` stops most
+            starts already; measured 2026-12-24). Its reference is the mean offset of the first
+            :data:`DRIFT_REFERENCE_FRAMES` believed frames.
 
     """
 
@@ -112,7 +114,7 @@ class SupervisorSettings:
     servo_lag: float = 0.0
     start_tip_agreement_m: float | None = 0.003
     tip_jump_m: float | None = 0.005
-    tip_drift_m: float | None = 0.006
+    tip_drift_m: float | None = 0.008
 
     def __post_init__(self) -> None:
         for name in ("tracker_max_age_s", "tracker_loss_stop_s", "hold_stop_s"):
@@ -143,6 +145,9 @@ class SupervisorSettings:
 FUTURE_STAMP_S = 0.05
 #: Share of each believed frame's offset (tracked less model tip) taken into the running mean.
 _OFFSET_MEAN_GAIN = 0.1
+#: Believed frames whose mean offset is the reference of ``tip_drift_m`` (a third of a second at
+#: 60 Hz: the tip moves 0.2 mm meanwhile at the paper's speed).
+DRIFT_REFERENCE_FRAMES = 20
 
 
 def _stop(reason: str) -> Verdict:
@@ -171,8 +176,7 @@ class Supervisor:
         self.settings = settings or SupervisorSettings()
         self.kinematics = kinematics.with_compiled(self.settings.compiled)
         check_fixtures(fixtures)
-        #: The fixtures checked (a tuple: a supervisor is made for one set of fixtures).
-        self.fixtures: tuple[Fixture, ...] = tuple(fixtures)
+        self._fixtures: tuple[Fixture, ...] = tuple(fixtures)
         self._check: StepCheck | None = None
         self._check_revision = -1
         self._limits_revision = -1
@@ -189,9 +193,16 @@ class Supervisor:
         self._hold_since: float | None = None
         self._agreement_checked = self.settings.start_tip_agreement_m is None
         self._offset_mean: list[float] | None = None  # tracked less model tip, running mean
-        self._offset_start: list[float] = []  # its first value
+        self._offset_start: list[float] = []  # its reference: the first frames' mean
+        self._offset_sum: list[float] = []  # (the sum of those frames' offsets, while counted)
+        self._offset_frames = 0
         self.offset_drift_m = 0.0  # how far the mean has moved from it [m] (the largest so far)
         self._frame_doubt: str | None = None  # why the last frame's marker is not believed
+
+    @property
+    def fixtures(self) -> tuple[Fixture, ...]:
+        """The fixtures checked: read-only (a supervisor is made for one set; make a new one)."""
+        return self._fixtures
 
     def _reading_bounds(self) -> None:
         """How far a reading may move per period: 1.5 × the speed each joint may be commanded.
@@ -279,7 +290,8 @@ class Supervisor:
             self._frame_seen = frame
             self._frame_visible = frame.tool(TIP_TOOL).visible
             self._frame_doubt = None
-            if self._frame_visible and s.tip_jump_m is not None and marker_base is not None:
+            judged = s.tip_jump_m is not None or s.tip_drift_m is not None
+            if self._frame_visible and judged and marker_base is not None:
                 self._frame_doubt = self._judge_jump(q, marker_base, s.tip_jump_m)
                 if s.tip_drift_m is not None and self._frame_doubt is None:
                     drift = self._judge_drift(s.tip_drift_m)
@@ -312,8 +324,14 @@ class Supervisor:
         """
         return self._frame_doubt is None
 
-    def _judge_jump(self, q: FloatArray, marker_base: FloatArray, limit: float) -> str | None:
-        """Why a new frame's tracked tip is not believed (None: it is); updates the mean."""
+    def _judge_jump(
+        self, q: FloatArray, marker_base: FloatArray, limit: float | None
+    ) -> str | None:
+        """Why a new frame's tracked tip is not believed (None: it is); updates the mean.
+
+        The mean of the first :data:`DRIFT_REFERENCE_FRAMES` believed offsets is the drift's
+        reference (one frame's would carry that frame's noise).
+        """
         # Plain floats: a handful of numpy calls on 3-vectors cost five times as much.
         try:
             tip = self.kinematics.state(q).p_tip.tolist()
@@ -324,10 +342,10 @@ class Supervisor:
             return None  # (a pose the tracker marks visible but gives no position: not judged)
         mean = self._offset_mean
         if mean is None:
-            self._offset_mean, self._offset_start = offset, list(offset)
+            self._offset_mean, self._offset_sum, self._offset_frames = offset, list(offset), 1
             return None
         jump = math.dist(offset, mean)
-        if jump > limit:
+        if limit is not None and jump > limit:
             return (
                 f"the tracked tip jumped {jump * 1e3:.2f} mm away from the model's tip, beyond "
                 f"their usual offset (at most {limit * 1e3:g} mm, supervisor.tip_jump_mm): a "
@@ -335,11 +353,18 @@ class Supervisor:
             )
         for k in range(3):
             mean[k] += _OFFSET_MEAN_GAIN * (offset[k] - mean[k])
+        if self._offset_frames < DRIFT_REFERENCE_FRAMES:
+            self._offset_frames += 1
+            for k in range(3):
+                self._offset_sum[k] += offset[k]
+            if self._offset_frames == DRIFT_REFERENCE_FRAMES:
+                self._offset_start = [v / DRIFT_REFERENCE_FRAMES for v in self._offset_sum]
         return None
 
     def _judge_drift(self, limit: float) -> str | None:
         """Why the run must stop: the offset's running mean has left its start (None: it has not)."""
-        assert self._offset_mean is not None
+        if self._offset_mean is None or not self._offset_start:  # (no reference yet)
+            return None
         drift = math.dist(self._offset_mean, self._offset_start)
         self.offset_drift_m = max(self.offset_drift_m, drift)
         if drift <= limit:
@@ -493,7 +518,9 @@ class Supervisor:
             if isinstance(f, JointVelocityLimits | JointPositionLimits):
                 continue
             if isinstance(f, RawRows):  # rows on the step itself (the motion), not on a state
-                rows = f.rows(FixtureContext(state=state, dt=self.period_s, dq_prior=np.zeros(7)))
+                rows = f.rows_at(
+                    FixtureContext(state=state, dt=self.period_s, dq_prior=np.zeros(7))
+                )
                 slack = rows.G @ dq - rows.h
                 bad_rows = ~(slack >= -tol)  # NaN refuses too
                 if bad_rows.any():

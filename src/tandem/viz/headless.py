@@ -10,7 +10,11 @@ from typing import Any
 
 
 def pyplot() -> Any:
-    """``matplotlib.pyplot`` on the Agg backend, with ``$`` plain text (no mathtext)."""
+    """``matplotlib.pyplot`` on the Agg backend, with ``$`` plain text (no mathtext).
+
+    Both are process-wide settings of matplotlib: a program that draws its own figures after
+    tandem's reports gets them too (``matplotlib.rcParams["text.parse_math"] = True`` undoes it).
+    """
     import matplotlib
 
     matplotlib.use("Agg")

@@ -157,9 +157,7 @@ class RecordedLesion:
 
         try:
             mesh = trimesh.load(str(path), process=False, force="mesh")
-        except (
-            Exception
-        ) as exc:  # any reader failure (trimesh's PLY parser: IndexError) is a bad file
+        except Exception as exc:  # any reader failure (trimesh's PLY: IndexError) is a bad file
             why = str(exc) or type(exc).__name__
             raise InvalidInputError(f"cannot read the run's lesion {path}: {why}") from None
         if not isinstance(mesh, trimesh.Trimesh) or not len(mesh.faces):
