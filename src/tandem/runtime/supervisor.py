@@ -89,8 +89,8 @@ class SupervisorSettings:
             ``start_tip_agreement_m`` checks against the model); a marker the supervisor does
             not believe reaches the controller as out of sight. None: not checked. 5 mm: more
             than 14 times the Polaris's noise (0.25-0.35 mm RMS).
-        tip_drift_m: that running mean may move this far from the first frame's offset over
-            the whole run [m]; farther, the run stops. A reference body or marker that slips
+        tip_drift_m: that running mean may move this far from its reference (below) over the
+            whole run [m]; farther, the run stops. A reference body or marker that slips
             slowly (or jumps by less than ``tip_jump_m``) moves the tracked tip by as much,
             which the running mean follows and the controller would follow too. None: not
             checked. 8 mm: the offset holds the CDM model's own error and the cable's play,
