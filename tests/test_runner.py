@@ -391,3 +391,30 @@ def test_a_signal_interrupts_the_run_cleanly(tmp_path, sig):
     assert log.meta["status"] == "interrupted" and "ended" in log.meta
     table = pd.read_csv(run_dir / "ticks.csv")
     assert len(table) == len(log) == s["ticks"] > 200
+
+
+def test_a_second_signal_ends_a_wait_that_cannot_look_at_the_stop_request():
+    """A connect that hangs: the first Ctrl-C only asks, the second raises KeyboardInterrupt.
+
+    Outside ``escalating`` (the run loop) a second signal still only sets the flag.
+    """
+    import os
+    import signal as sig
+
+    from tandem.runtime import signals
+
+    with signals.catching():
+        os.kill(os.getpid(), sig.SIGINT)
+        os.kill(os.getpid(), sig.SIGINT)  # not escalating: a flag, twice
+        assert signals.requested() == "SIGINT"
+
+    def connect_that_hangs() -> None:
+        with signals.escalating():
+            os.kill(os.getpid(), sig.SIGINT)
+            assert signals.requested() == "SIGINT"
+            os.kill(os.getpid(), sig.SIGINT)
+            for _ in range(1000):  # (the handler runs between bytecodes)
+                pass
+
+    with signals.catching(), pytest.raises(KeyboardInterrupt, match="received twice"):
+        connect_that_hangs()

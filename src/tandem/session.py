@@ -676,18 +676,19 @@ def open_devices(cfg: RunConfig) -> Devices:
         ) from None
     opened: list[Any] = []
     try:
-        key = "devices.arm"
-        arm = URArm(arm_settings)
-        opened.append(arm)
-        _stop_if_requested()
-        key = "devices.cable"
-        cable = EPOSCable(cable_settings)
-        opened.append(cable)
-        _stop_if_requested()
-        key = "devices.tracker"
-        tracker = NDITrackerDevice(tracker_settings)
-        opened.append(tracker)
-        _stop_if_requested()
+        with signals.escalating():  # a connect that hangs: a second Ctrl-C ends it
+            key = "devices.arm"
+            arm = URArm(arm_settings)
+            opened.append(arm)
+            _stop_if_requested()
+            key = "devices.cable"
+            cable = EPOSCable(cable_settings)
+            opened.append(cable)
+            _stop_if_requested()
+            key = "devices.tracker"
+            tracker = NDITrackerDevice(tracker_settings)
+            opened.append(tracker)
+            _stop_if_requested()
         pacer = arm.pacer() if hasattr(arm, "pacer") else RealTimePacer(period)
         return Devices(arm=arm, cable=cable, tracker=tracker, pacer=pacer)
     except DeviceError as exc:

@@ -14,12 +14,28 @@ from contextlib import contextmanager
 from types import FrameType
 from typing import Any
 
-_state: dict[str, Any] = {"name": None, "depth": 0, "previous": {}}
+_state: dict[str, Any] = {"name": None, "depth": 0, "previous": {}, "escalating": 0}
 
 
 def _handler(signum: int, frame: FrameType | None) -> None:
     del frame
+    if _state["escalating"] and _state["name"] is not None:  # a second one: give up waiting
+        raise KeyboardInterrupt(f"{signal.Signals(signum).name} received twice")
     _state["name"] = signal.Signals(signum).name
+
+
+@contextmanager
+def escalating() -> Iterator[None]:
+    """Inside :func:`catching`: a second SIGINT/SIGTERM raises :class:`KeyboardInterrupt`.
+
+    For a wait that cannot look at :func:`requested` (a device's connect that hangs): the first
+    signal asks, the second one ends it. Outside, a signal only sets the flag.
+    """
+    _state["escalating"] += 1
+    try:
+        yield
+    finally:
+        _state["escalating"] -= 1
 
 
 @contextmanager
