@@ -386,9 +386,9 @@ class UntightenedWarning(UserWarning):
 def _residual_dof(he: dict[str, Any], piv: dict[str, Any]) -> float | None:
     """The smaller residual degrees of freedom of the two files (None: a file has no count)."""
     counts = []
-    for key, data, dof in (
-        ("calibration.handeye", he, handeye_dof),
-        ("calibration.pivot", piv, pivot_dof),
+    for key, data, dof, least in (
+        ("calibration.handeye", he, handeye_dof, f"{MIN_HANDEYE_POSES} pose pairs"),
+        ("calibration.pivot", piv, pivot_dof, f"{MIN_PIVOT_POSES} poses"),
     ):
         if "poses_used" not in data:
             warnings.warn(
@@ -401,11 +401,6 @@ def _residual_dof(he: dict[str, Any], piv: dict[str, Any]) -> float | None:
             return None
         n = data["poses_used"]
         if isinstance(n, bool) or not isinstance(n, int) or dof(n) < MIN_DOF:
-            least = (
-                f"{MIN_HANDEYE_POSES} pose pairs"
-                if dof is handeye_dof
-                else f"{MIN_PIVOT_POSES} poses"
-            )
             raise InvalidInputError(
                 f"{key}: poses_used must be the number of poses the calibration used, at least "
                 f"{least} to estimate its uncertainty (which tightens the fixtures); got {n!r}: "

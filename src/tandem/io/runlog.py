@@ -567,10 +567,9 @@ def _check_meta_values(meta_file: Path, meta: dict[str, Any]) -> None:
 
     if not isinstance(meta["path"], str):
         raise damaged("path", meta["path"], "a path's name is a text")
-    for key in ("seed",):
-        value = meta.get(key)
-        if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
-            raise damaged(key, value, "a seed is a whole number (or null on real devices)")
+    seed = meta.get("seed")
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
+        raise damaged("seed", seed, "a seed is a whole number (or null on real devices)")
     teleop = meta.get("teleop")
     if teleop is not None and not isinstance(teleop, dict):
         raise damaged("teleop", teleop, "a teleoperation's settings are a JSON object")

@@ -10,11 +10,13 @@ from __future__ import annotations
 import signal
 import threading
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from types import FrameType
 from typing import Any
 
 _state: dict[str, Any] = {"name": None, "depth": 0, "previous": {}, "escalating": 0}
+#: The signals that ask a run to stop.
+STOP_SIGNALS = frozenset({signal.SIGINT, signal.SIGTERM})
 
 
 def _handler(signum: int, frame: FrameType | None) -> None:
@@ -46,9 +48,7 @@ def catching() -> Iterator[None]:
         return
     if _state["depth"] == 0:
         _state["name"] = None
-        _state["previous"] = {
-            s: signal.signal(s, _handler) for s in (signal.SIGINT, signal.SIGTERM)
-        }
+        _state["previous"] = {s: signal.signal(s, _handler) for s in STOP_SIGNALS}
     _state["depth"] += 1
     try:
         yield
@@ -77,6 +77,34 @@ def new_stop_flag(ctx: Any) -> Any:
     waits for ever. A byte in shared memory has nothing to leave behind.
     """
     return ctx.RawValue("b", 0)
+
+
+@contextmanager
+def blocked() -> Iterator[None]:
+    """SIGINT/SIGTERM held back while inside (one received is delivered on leaving).
+
+    Worker processes started inside inherit the block, so a Ctrl-C while one imports cannot kill
+    it; :func:`enter_worker` lifts it once the worker handles them.
+    """
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+
+
+def enter_worker(flag: Any, signum: Any = None) -> AbstractContextManager[None]:
+    """In a pool worker's initializer: stop requests end its running trial cleanly.
+
+    For the worker's whole life a signal never raises mid-trial (:func:`catching`, entered here
+    and returned: keep it), the block it was started under (:func:`blocked`) is lifted, and the
+    driver's ``flag`` is watched (:func:`watch_stop_flag`).
+    """
+    entered = catching()
+    entered.__enter__()
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
+    watch_stop_flag(flag, signum)
+    return entered
 
 
 #: How long a worker whose driver died may take to close its trial's log before it exits [s].

@@ -26,7 +26,6 @@ import warnings
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from contextlib import AbstractContextManager
 from typing import Any, TypeVar
 
 from tandem.provenance import available_cores
@@ -45,7 +44,6 @@ A = TypeVar("A")
 T = TypeVar("T")
 #: ``(trial index, waypoints reached)``, as the workers report their progress.
 Progress = Callable[[int, int], None]
-_STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
 #: How often the waiting process looks at progress and stop requests [s].
 _POLL_S = 0.05
 _worker: dict[str, Any] = {}
@@ -59,14 +57,13 @@ def start_method() -> str:
 
 
 def _init_worker(flag: Any, signum: Any, queue: Any) -> None:
-    """In each worker: SIGINT/SIGTERM and the campaign's stop flag end the running trial cleanly."""
-    catching: AbstractContextManager[None] = signals.catching()
-    catching.__enter__()  # for the worker's whole life (a signal never raises mid-trial)
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)  # blocked while it started
+    """In each worker: SIGINT/SIGTERM and the campaign's stop flag end the running trial cleanly.
+
+    The runner stops at its next tick, saying which signal stopped the campaign (``signum``:
+    SIGINT when a trial's failure did).
+    """
+    catching = signals.enter_worker(flag, signum)
     _worker.update(flag=flag, queue=queue, catching=catching)
-    # The handler above: the runner stops at its next tick, saying which signal stopped the
-    # campaign (SIGINT when a trial's failure did).
-    signals.watch_stop_flag(flag, signum)
 
 
 def stop_requested() -> bool:
@@ -183,18 +180,14 @@ def _submit(
     pool: ProcessPoolExecutor, fn: Callable[[A], T | None], calls: Sequence[A], method: str
 ) -> dict[Future[T | None], int]:
     """Submit every call; the workers start now, with SIGINT/SIGTERM blocked until they handle them."""
-    mask = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
-    try:
-        with warnings.catch_warnings():
-            if method == "fork":
-                # Python >= 3.12 warns when forking a process with other OS threads. The only
-                # ones here are the BLAS libraries' native pools (start_method checked that no
-                # other Python thread runs), which re-initialise in the child at fork.
-                warnings.filterwarnings(
-                    "ignore",
-                    message=r".*use of fork\(\) may lead to deadlocks",
-                    category=DeprecationWarning,
-                )
-            return {pool.submit(fn, a): i for i, a in enumerate(calls)}
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+    with signals.blocked(), warnings.catch_warnings():
+        if method == "fork":
+            # Python >= 3.12 warns when forking a process with other OS threads. The only ones
+            # here are the BLAS libraries' native pools (start_method checked that no other
+            # Python thread runs), which re-initialise in the child at fork.
+            warnings.filterwarnings(
+                "ignore",
+                message=r".*use of fork\(\) may lead to deadlocks",
+                category=DeprecationWarning,
+            )
+        return {pool.submit(fn, a): i for i, a in enumerate(calls)}

@@ -28,7 +28,6 @@ import time
 from collections.abc import Callable, Generator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from contextlib import AbstractContextManager
 from enum import Enum
 from typing import Any
 
@@ -61,7 +60,6 @@ _CONNECT_TIMEOUT_S = 5.0
 _HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n"
 #: How often a waiting backend checks for a stop request [s].
 _POLL_S = 0.2
-_STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
 _RAY_HINT = 'pip install "ray>=2.11,<3" (into the environment tandem runs in)'
 
 
@@ -149,11 +147,8 @@ POOL_RESTARTS = 3
 
 def _init_worker(flag: Any, started: Any) -> None:
     """In each worker: SIGINT/SIGTERM and the driver's stop flag end the running trial cleanly."""
-    catching: AbstractContextManager[None] = signals.catching()
-    catching.__enter__()  # for the worker's whole life (a signal never raises mid-trial)
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)  # blocked while it started
+    catching = signals.enter_worker(flag)  # the runner stops at its next tick
     _worker.update(flag=flag, started=started, catching=catching)
-    signals.watch_stop_flag(flag)  # the handler above: the runner stops at its next tick
 
 
 def _call(fn: TrialFunction, spec: TrialSpec) -> dict[str, Any]:
@@ -213,13 +208,10 @@ def _pool_round(
         # Workers start while submitting: with SIGINT/SIGTERM blocked they inherit the block, so
         # a Ctrl-C while one imports cannot kill it (its initializer unblocks them, handled).
         # Here, a signal received meanwhile is delivered when the block is lifted.
-        mask = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
-        try:
+        with signals.blocked():
             futures: dict[Future[dict[str, Any]], TrialSpec] = {
                 pool.submit(_call, fn, spec): spec for spec in specs
             }
-        finally:
-            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
         pending = set(futures)
         stopping = bool(flag.value)
         while pending:
