@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import re
@@ -16,6 +17,7 @@ from rich.console import Console
 
 from tandem.cli.main import main
 from tandem.config import ConfigError, RunConfig, load_config
+from tandem.config.build import supervisor_settings
 from tandem.config.loading import apply_overrides, parse_override
 from tandem.errors import InvalidInputError
 from tandem.kinematics import default_cdm
@@ -322,9 +324,17 @@ def test_check_on_sim_toml_prints_the_table_and_moves_nothing(capsys):
         q0 = world.true_q()
         rows, ok = session.check()
         assert ok
-        assert ("devices.tracker (sim)", "ok", "frame 3, tip visible") in rows
+        tracker_row = ("devices.tracker (sim)", "ok", "frame 3, tip visible, RMS fit error 0.35 mm")
+        assert tracker_row in rows
         assert np.array_equal(world.true_q(), q0)
         assert np.array_equal(world.arm.qd, np.zeros(6))
+        # A marker the supervisor would not believe fails the check, naming the limit.
+        sup = session.runner.supervisor
+        sup.settings = dataclasses.replace(sup.settings, tracker_max_fit_error_m=0.0002)
+        rows, ok = session.check()
+        assert not ok
+        (row,) = [r for r in rows if r[0] == "devices.tracker (sim)"]
+        assert row[1] == "POOR FIT" and "tracker_max_fit_error_mm = 0.2 mm" in row[2]
     finally:
         session.close()
 
@@ -482,10 +492,24 @@ def test_a_tracker_too_noisy_for_the_jump_check_is_refused():
         load_config(SIM_TOML, ["sim.tracker.noise_rms_mm=1.5"])
     with pytest.raises(ConfigError, match=r"controller\.tracker_noise_mm = 2 mm would trip"):
         load_config(LAB_TOML, ["controller.tracker_noise_mm=2"])
-    cfg = load_config(SIM_TOML, ["sim.tracker.noise_rms_mm=1.5", "supervisor.tip_jump_mm=8"])
+    fits = "supervisor.tracker_max_fit_error_mm=2"  # (the simulated fit error is the noise)
+    cfg = load_config(SIM_TOML, ["sim.tracker.noise_rms_mm=1.5", "supervisor.tip_jump_mm=8", fits])
     assert cfg.supervisor.tip_jump_mm == 8
     with pytest.raises(ConfigError, match=r"tracker_jump_mm = 3 mm has no effect without"):
         load_config(SIM_TOML, ["faults.tracker_jump_mm=3"])
+
+
+def test_a_simulated_tracker_noisier_than_the_fit_error_limit_is_refused():
+    """The simulated tracker reports its noise as the fit error: above the limit, no frame counts."""
+    over = ["sim.tracker.noise_rms_mm=1.2", "supervisor.tip_jump_mm=6"]
+    with pytest.raises(
+        ConfigError, match=r"noise_rms_mm = 1\.2 mm.*supervisor\.tracker_max_fit_error_mm = 1 mm"
+    ):
+        load_config(SIM_TOML, over)
+    raised = load_config(SIM_TOML, [*over, "supervisor.tracker_max_fit_error_mm=1.5"])
+    settings = supervisor_settings(raised)
+    assert settings.tracker_max_fit_error_m == pytest.approx(0.0015)
+    assert load_config(LAB_TOML, []).supervisor.tracker_max_fit_error_mm == 1.0  # real: no noise
 
 
 @pytest.mark.parametrize(
@@ -1089,7 +1113,7 @@ def test_a_simulated_tracker_noisier_than_the_filter_assumes_is_warned_about():
     from tandem.config.build import NoiseMismatchWarning, experiment_settings
 
     noisy = ["controller.jacobian='adaptive'", "sim.tracker.noise_rms_mm=2.0"]
-    noisy.append("supervisor.tip_jump_mm=10")
+    noisy += ["supervisor.tip_jump_mm=10", "supervisor.tracker_max_fit_error_mm=3"]
     with pytest.warns(NoiseMismatchWarning, match="controller.tracker_noise_mm = 2"):
         experiment_settings(load_config(None, noisy))
     told = experiment_settings(load_config(None, [*noisy, "controller.tracker_noise_mm=2.0"]))

@@ -256,6 +256,19 @@ def test_tip_is_expressed_in_the_rotated_and_translated_reference(settings: NDIS
     assert ref.quality == pytest.approx(0.0003)
 
 
+def test_a_tool_in_the_reference_frame_is_as_poor_as_the_worse_fit(settings: NDISettings) -> None:
+    """The reference body fitted at 1.2 mm RMS, the tip at 0.2: the tip's pose reads 1.2 mm.
+
+    The tip's own fit error used to be all it carried, so a soiled reference body went unseen.
+    """
+    dev, fake = make_device(settings)
+    ref, tip = T_mm([0, 0, 0], [0, 0, 0]), T_mm([0, 0, 0], [10, 0, 0])
+    script(fake, 1, ref, tip, (1.2, 0.2))
+    assert dev.read().tool(TIP_TOOL).quality == pytest.approx(0.0012)
+    script(fake, 2, ref, tip, (0.1, 0.7))
+    assert dev.read().tool(TIP_TOOL).quality == pytest.approx(0.0007)
+
+
 def test_quaternion_rows_give_the_same_pose(roms: tuple[str, str]) -> None:
     """With ``use quaternions`` the library's [qw, qx, qy, qz, x, y, z] rows parse the same."""
     s = NDISettings(romfiles=roms, tool_names=(REF, TIP_TOOL))

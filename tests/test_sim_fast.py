@@ -299,3 +299,18 @@ def test_batched_margins_agree_with_each_fixtures_own(scene, kin, seed):
                     want[key] = min(want.get(key, math.inf), value)
             assert b.named(batch) == want
     assert kinds == {"RemoteCenterOfMotion", "InsertionCone", "VirtualWall", "JointPositionLimits"}
+
+
+def test_a_simulated_tracker_noisier_than_the_fit_error_limit_is_refused_in_the_api():
+    """No frame of a 1.5 mm tracker would be believed at a 1 mm limit: refused, naming both."""
+    from tandem.errors import InvalidInputError
+    from tandem.runtime.supervisor import SupervisorSettings
+    from tandem.sim.devices import TrackerSimParameters
+    from tandem.sim.experiment import ExperimentSettings
+    from tandem.sim.world import SimDeviceSettings
+
+    noisy = SimDeviceSettings(tracker=TrackerSimParameters(noise_rms_m=0.0015))
+    with pytest.raises(InvalidInputError, match=r"noise_rms_m = 0\.0015 m.*fit_error_m = 0\.001"):
+        ExperimentSettings(devices=noisy)
+    unchecked = SupervisorSettings(tracker_max_fit_error_m=None, tip_jump_m=0.008)
+    assert ExperimentSettings(devices=noisy, supervisor=unchecked).devices is noisy

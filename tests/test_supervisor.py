@@ -59,8 +59,10 @@ def base_step(kin: CoupledKinematics, q: np.ndarray, v_m: np.ndarray) -> np.ndar
     return np.append(np.linalg.solve(J, np.concatenate([v_m, np.zeros(3)])), 0.0)
 
 
-def frame(time_s: float, visible: bool = True, number: int = 1) -> TrackerFrame:
-    pose = ToolPose(np.eye(4), 0.0003) if visible else ToolPose.missing()
+def frame(
+    time_s: float, visible: bool = True, number: int = 1, fit_error_m: float = 0.0003
+) -> TrackerFrame:
+    pose = ToolPose(np.eye(4), fit_error_m) if visible else ToolPose.missing()
     return TrackerFrame({TIP_TOOL: pose}, number, time_s)
 
 
@@ -197,6 +199,38 @@ def test_the_drift_check_needs_neither_the_jump_check_nor_a_first_frame_in_the_m
     drift = np.outer(np.arange(400) * 1e-4, [1.0, 0.0, 0.0])
     verdicts = _tracked(sup, kin, q, drift, t0=1.1, number0=3)
     assert any(v.action is Supervision.STOP and "drifted" in v.reason for v in verdicts)
+
+
+def test_a_poorly_fitted_marker_is_not_believed_held_then_stopped(setup):
+    """A 1.5 mm RMS fit error against a 1 mm limit: held as not visible, the mean untouched.
+
+    The tracker's fit error (ToolPose.quality) used to be read and never looked at.
+    """
+    scene, kin = setup
+    q = inside(scene)
+    sup = make_supervisor(setup, tracker_loss_stop_s=0.5)
+    tip = kin.state(q).p_tip
+    assert sup.check_inputs(1.0, q, frame(1.0, number=1), tip).action is Supervision.RUN
+    poor = [
+        sup.check_inputs(t, q, frame(t, number=n, fit_error_m=0.0015), tip + [0.004, 0.0, 0.0])
+        for n, t in enumerate(np.arange(1.01, 1.6, DT), start=2)
+    ]
+    assert poor[0].action is Supervision.HOLD and not sup.marker_believed
+    assert "RMS fit error of 1.5 mm" in poor[0].reason
+    assert "supervisor.tracker_max_fit_error_mm" in poor[0].reason
+    stop = next(v for v in poor if v.action is Supervision.STOP)
+    assert poor.index(stop) == pytest.approx(0.5 / DT, abs=2) and "fit error" in stop.reason
+    # A fit at the limit is believed; the poor frames did not move the offset's mean (a 4 mm
+    # offset believed would have): the next good frame is judged against the first one.
+    sup = make_supervisor(setup, tracker_loss_stop_s=0.5)
+    sup.check_inputs(1.0, q, frame(1.0, number=1), tip)
+    for n in range(2, 30):  # 4 mm the other way: believed, they would move the mean to it
+        poorly = frame(1.0 + n * DT, number=n, fit_error_m=0.002)
+        sup.check_inputs(1.0 + n * DT, q, poorly, tip - [0.004, 0.0, 0.0])
+    at_limit = frame(1.3, number=40, fit_error_m=0.001)
+    assert sup.check_inputs(1.3, q, at_limit, tip + [0.0049, 0, 0]).action is Supervision.RUN
+    off = make_supervisor(setup, tracker_max_fit_error_m=None)
+    assert off.check_inputs(1.0, q, frame(1.0, fit_error_m=0.05), tip).action is Supervision.RUN
 
 
 def test_the_jump_check_can_be_switched_off(setup):

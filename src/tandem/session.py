@@ -186,14 +186,24 @@ class Session:
             )
             q = np.concatenate([arm.q, [cable.length_m]])
             tracked: FloatArray | None = None  # the tracked tip marker in the base frame [m]
+            fits = True  # the tip's fit error within the supervisor's limit
             if dev.tracker is not None:
                 frame = dev.tracker.read()
                 tip = frame.tool(TIP_TOOL)
+                detail = f"frame {frame.frame}, tip {'visible' if tip.visible else 'NOT visible'}"
                 if tip.visible:
                     T = self.calibration.T_base_ref @ tip.T_ref_tool
                     tracked = np.asarray(T[:3, 3], dtype=np.float64)
-                detail = f"frame {frame.frame}, tip {'visible' if tip.visible else 'NOT visible'}"
-                rows.append((f"devices.tracker ({kinds['tracker']})", "ok", detail))
+                    fit_limit = self.runner.supervisor.settings.tracker_max_fit_error_m
+                    detail += f", RMS fit error {tip.quality * 1e3:.3g} mm"
+                    if fit_limit is not None and not tip.quality <= fit_limit:
+                        fits = False
+                        detail += (
+                            f" (over supervisor.tracker_max_fit_error_mm = {fit_limit * 1e3:g} "
+                            "mm: its frames are not believed)"
+                        )
+                result = "ok" if fits else "POOR FIT"
+                rows.append((f"devices.tracker ({kinds['tracker']})", result, detail))
         except DeviceError as exc:
             rows.append(("devices", "FAILED", str(exc)))
             return rows, False
@@ -214,7 +224,7 @@ class Session:
                 f" ({self.cfg.calibration.source})",
             )
         )
-        ok = ok_traffic
+        ok = ok_traffic and fits
         kin = self.runner.controller.kinematics
         try:
             state = kin.state(q)

@@ -157,6 +157,7 @@ def supervisor_settings(cfg: RunConfig, servo_lag: float = 0.0) -> SupervisorSet
         start_tip_agreement_m=s.start_tip_agreement_mm * 1e-3,
         tip_jump_m=s.tip_jump_mm * 1e-3,
         tip_drift_m=s.tip_drift_mm * 1e-3,
+        tracker_max_fit_error_m=s.tracker_max_fit_error_mm * 1e-3,
     )
 
 

@@ -277,6 +277,14 @@ class SupervisorSection(Section):
         "its value at the start over the run (else: a reference body or marker that slipped "
         "stops the run)",
     )
+    tracker_max_fit_error_mm: float = Field(
+        1.0,
+        gt=0,
+        le=10,
+        description="a new frame whose tip marker (or reference body) the tracker fits with a "
+        "larger RMS error is not believed (held as not visible: a marker partly hidden, soiled "
+        "or loose); the simulated tracker reports its noise as the fit error",
+    )
 
 
 #: supervisor.tip_jump_mm must be at least this times the tracker's 3-D RMS noise: a frame's noise
@@ -518,6 +526,14 @@ class RunConfig(Section):
                 f"frames: supervisor.tip_jump_mm = {self.supervisor.tip_jump_mm:g} must be at "
                 f"least {TIP_JUMP_NOISE_RATIO:g} times the tracker's noise "
                 f"({noise * TIP_JUMP_NOISE_RATIO:g} mm here); raise it"
+            )
+        fit_limit = self.supervisor.tracker_max_fit_error_mm
+        if simulated and tracker.noise_rms_mm > fit_limit:
+            raise ValueError(
+                f"sim.tracker.noise_rms_mm = {tracker.noise_rms_mm:g} mm: the simulated tracker "
+                "reports its noise as the markers' fit error, which the supervisor refuses above "
+                f"supervisor.tracker_max_fit_error_mm = {fit_limit:g} mm, so no frame would be "
+                "believed; raise that limit"
             )
         if not simulated:
             unused = _changed("faults", self.faults, FaultsSection()) + _changed(

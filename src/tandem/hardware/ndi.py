@@ -526,11 +526,15 @@ def _rigid(T: list[list[float]]) -> bool:
 
 
 def _relative_to(ref: ToolPose, tool: ToolPose) -> ToolPose:
-    """``T_ref_tool = inv(T_tracker_ref) @ T_tracker_tool`` with the tool's quality."""
+    """``T_ref_tool = inv(T_tracker_ref) @ T_tracker_tool``; its quality the larger fit error.
+
+    The relative pose is as poor as the worse fit of the two (a soiled reference body spoils
+    every tool's pose in its frame).
+    """
     T: FloatArray = np.linalg.solve(ref.T_ref_tool, tool.T_ref_tool).astype(np.float64)
     T[3] = [0.0, 0.0, 0.0, 1.0]
     T.flags.writeable = False
-    return ToolPose(T, tool.quality)
+    return ToolPose(T, max(ref.quality, tool.quality))
 
 
 def _library_factory() -> TrackerFactory:

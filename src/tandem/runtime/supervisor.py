@@ -99,6 +99,14 @@ class SupervisorSettings:
             either Jacobian), 5.3-6.0 mm with 1.2 mm (where ``start_tip_agreement_m`` stops most
             starts already; measured 2026-12-24). Its reference is the mean offset of the first
             :data:`DRIFT_REFERENCE_FRAMES` believed frames.
+        tracker_max_fit_error_m: a new frame whose tip marker the tracker fits with a larger
+            RMS error [m] (:attr:`~tandem.hardware.interfaces.ToolPose.quality`: the larger of
+            the tip tool's and the reference body's) is not believed, as a jump: the robot holds
+            as if the marker were out of sight, and the run stops after ``tracker_loss_stop_s``.
+            A marker partly hidden, soiled or knocked loose on its tool fits so. None: not
+            checked. 1 mm: about three times the Polaris's 0.35 mm RMS (paper §IV); an
+            assumption, not NDI's figure. The simulated tracker reports its noise as the fit
+            error.
 
     """
 
@@ -115,6 +123,7 @@ class SupervisorSettings:
     start_tip_agreement_m: float | None = 0.003
     tip_jump_m: float | None = 0.005
     tip_drift_m: float | None = 0.008
+    tracker_max_fit_error_m: float | None = 0.001
 
     def __post_init__(self) -> None:
         for name in ("tracker_max_age_s", "tracker_loss_stop_s", "hold_stop_s"):
@@ -130,7 +139,12 @@ class SupervisorSettings:
         positive("supervisor.step_resolution_m", self.step_resolution_m)
         positive("supervisor.margin_tolerance", self.margin_tolerance)
         lag_fraction("supervisor.servo_lag", self.servo_lag)
-        for name in ("start_tip_agreement_m", "tip_jump_m", "tip_drift_m"):
+        for name in (
+            "start_tip_agreement_m",
+            "tip_jump_m",
+            "tip_drift_m",
+            "tracker_max_fit_error_m",
+        ):
             if getattr(self, name) is not None:
                 positive(f"supervisor.{name}", getattr(self, name))
         if self.compiled and not NUMBA_AVAILABLE:
@@ -152,6 +166,17 @@ DRIFT_REFERENCE_FRAMES = 20
 
 def _stop(reason: str) -> Verdict:
     return Verdict(Supervision.STOP, reason)
+
+
+def _poor_fit(fit_error_m: float, limit_m: float) -> str | None:
+    """Why a visible tip marker's frame is not believed for its fit error (None: it is)."""
+    if fit_error_m <= limit_m:
+        return None
+    return (
+        f"the tracker fits the tip marker poorly: an RMS fit error of {fit_error_m * 1e3:.3g} mm "
+        f"(at most {limit_m * 1e3:g} mm, supervisor.tracker_max_fit_error_mm): a marker partly "
+        "hidden, soiled or loose on its tool, on the tip tool or on the reference body?"
+    )
 
 
 class Supervisor:
@@ -288,10 +313,18 @@ class Supervisor:
             return _stop(f"the tracker does not report the tip tool {TIP_TOOL!r}")
         if frame is not self._frame_seen:  # a frame is immutable: its tool's visibility too
             self._frame_seen = frame
-            self._frame_visible = frame.tool(TIP_TOOL).visible
+            tool = frame.tool(TIP_TOOL)
+            self._frame_visible = tool.visible
             self._frame_doubt = None
+            if self._frame_visible and s.tracker_max_fit_error_m is not None:
+                self._frame_doubt = _poor_fit(tool.quality, s.tracker_max_fit_error_m)
             judged = s.tip_jump_m is not None or s.tip_drift_m is not None
-            if self._frame_visible and judged and marker_base is not None:
+            if (
+                self._frame_visible
+                and self._frame_doubt is None
+                and judged
+                and marker_base is not None
+            ):
                 self._frame_doubt = self._judge_jump(q, marker_base, s.tip_jump_m)
                 if s.tip_drift_m is not None and self._frame_doubt is None:
                     drift = self._judge_drift(s.tip_drift_m)

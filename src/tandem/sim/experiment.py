@@ -97,6 +97,15 @@ class ExperimentSettings:
         positive("timeout_factor", self.timeout_factor)
         if self.time_limit_s is not None:
             positive("time_limit_s", self.time_limit_s)
+        fit_limit = self.supervisor.tracker_max_fit_error_m
+        noise = self.devices.tracker.noise_rms_m
+        if fit_limit is not None and noise > fit_limit:
+            raise InvalidInputError(
+                f"devices.tracker.noise_rms_m = {noise:g} m: the simulated tracker reports its "
+                "noise as the markers' fit error, which the supervisor refuses above "
+                f"supervisor.tracker_max_fit_error_m = {fit_limit:g} m, so no frame would be "
+                "believed; raise that limit (or None: not checked)"
+            )
 
 
 @dataclass
