@@ -1121,6 +1121,21 @@ def test_a_simulated_tracker_noisier_than_the_filter_assumes_is_warned_about():
     experiment_settings(load_config(None, noisy[1:]))  # the static Jacobian has no filter
 
 
+def test_the_adaptive_jacobians_play_bound_is_a_key_and_warned_about_with_the_static_one():
+    """controller.max_play_mm bounds the play estimate; the static Jacobian has no estimate."""
+    from tandem.config.build import experiment_settings
+    from tandem.config.model import NoEffectWarning
+
+    wide = ["controller.jacobian='adaptive'", "controller.max_play_mm=1.6"]
+    assert experiment_settings(load_config(None, wide)).adaptive.play.max_width_m == 0.0016
+    default = experiment_settings(load_config(None, wide[:1]))
+    assert default.adaptive.play.max_width_m == 0.001
+    with pytest.warns(NoEffectWarning, match=r"controller\.max_play_mm = 1\.6 has no effect"):
+        load_config(None, wide[1:])
+    with pytest.raises(ConfigError, match="max_play_mm"):
+        load_config(None, ["controller.max_play_mm=0"])
+
+
 def test_a_speedj_acceleration_too_low_for_the_allowed_speed_is_refused_before_connecting():
     """0.5 rad/s² (ur_rtde's default) is refused before any device connects.
 

@@ -36,7 +36,7 @@ from tandem.control import (
     TrackerLossPolicy,
     TrackingMode,
 )
-from tandem.control.estimation import AdaptiveSettings, TipFilterSettings
+from tandem.control.estimation import AdaptiveSettings, PlaySettings, TipFilterSettings
 from tandem.errors import InvalidInputError
 from tandem.kinematics import CDMModel, CDMParameters, default_cdm
 from tandem.runtime.supervisor import SupervisorSettings
@@ -166,6 +166,7 @@ def adaptive_settings(cfg: RunConfig) -> AdaptiveSettings:
     f = fixture_settings(cfg)
     return AdaptiveSettings(
         tip=TipFilterSettings(measurement_noise_m=cfg.controller.tracker_noise_mm * 1e-3),
+        play=PlaySettings(max_width_m=cfg.controller.max_play_mm * 1e-3),
         cable_speed_mps=f.cable_speed_mps,
         cable_range_m=f.cable_range_m,
     )

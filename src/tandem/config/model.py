@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Callable
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BeforeValidator, Field, model_validator
 
@@ -100,6 +100,11 @@ class NoEffectWarning(UserWarning):
     """A setting that has no effect with the others given (it is kept, and unused)."""
 
 
+def _default(section: Section, name: str) -> Any:
+    """The default of the field ``name`` of ``section``'s class."""
+    return type(section).model_fields[name].default
+
+
 class ControllerSection(Section):
     """The controller (defaults: the paper's §VI)."""
 
@@ -110,6 +115,13 @@ class ControllerSection(Section):
     )
     tracker_noise_mm: SensedNoiseMM = Field(
         0.35, le=10, description="the tracker's 3-D RMS noise the adaptive filter assumes"
+    )
+    max_play_mm: float = Field(
+        1.0,
+        gt=0,
+        le=5,
+        description="the widest cable play the adaptive Jacobian believes possible: the bound "
+        "of its estimate (a trial's record says when the estimate reached it)",
     )
     tip_speed_mm_s: SpeedMMs = Field(0.5, le=20, description="the tip's speed limit")
     kp: float = Field(
@@ -143,8 +155,14 @@ class ControllerSection(Section):
                 "supervisor.tracker_loss_stop_s), so no step on the model alone is sent; use "
                 "'hold'"
             )
-        default_kd = type(self).model_fields["kd"].default
-        if self.path_tracking and self.kd != default_kd:
+        if self.jacobian == "static" and self.max_play_mm != _default(self, "max_play_mm"):
+            warnings.warn(  # (a warning, as for kd below)
+                f"controller.max_play_mm = {self.max_play_mm:g} has no effect with the static "
+                "Jacobian: only the adaptive one estimates the cable's play",
+                NoEffectWarning,
+                stacklevel=2,
+            )
+        if self.path_tracking and self.kd != _default(self, "kd"):
             # A warning, not a refusal: one configuration may serve both Jacobians (compare,
             # a sweep over controller.jacobian), and kd is the static one's.
             warnings.warn(
