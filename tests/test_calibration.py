@@ -503,3 +503,23 @@ def test_a_pivot_from_poses_tilted_too_little_is_warned_about(scene, tmp_path, c
     write_poses_csv(wide, pivot_poses(scene, np.random.default_rng(3)))
     assert main(["calibrate", "pivot", "--poses", str(wide)]) == 0
     assert "poorly determined" not in capsys.readouterr().err
+
+
+def test_the_sphere_methods_file_carries_the_sphere_fits_covariance(scene, tmp_path):
+    """--method sphere wrote the one-step fit's covariance, several times too small for it."""
+    from tandem.calibration.uncertainty import pivot_covariance
+
+    poses = pivot_poses(scene, np.random.default_rng(0))
+    f = tmp_path / "p.csv"
+    write_poses_csv(f, poses)
+    worst = {}
+    for method in ("aos", "sphere"):
+        out = tmp_path / f"{method}.json"
+        argv = ["calibrate", "pivot", "--poses", str(f), "--method", method, "--json", str(out)]
+        assert main(argv) == 0
+        record = json.loads(out.read_text())
+        worst[method] = float(np.linalg.eigvalsh(np.array(record["pivot_covariance_mm2"])).max())
+    r = pivot_calibration(poses, PivotMethod.SPHERE)
+    own = pivot_covariance(poses, r.tip_offset, r.pivot_point, PivotMethod.SPHERE)
+    assert worst["sphere"] == pytest.approx(float(np.linalg.eigvalsh(own).max()) * 1e6, rel=1e-6)
+    assert worst["sphere"] > 4 * worst["aos"]

@@ -695,6 +695,30 @@ def test_too_few_poses_to_estimate_the_uncertainty_are_refused(tmp_path):
         assert calibration_from_files(cfg, load_cdm(cfg)).uncertainty.dof is None
 
 
+def test_a_sphere_pivot_file_counts_its_residuals_as_the_sphere_fit_has_them(tmp_path):
+    """A sphere fit has one residual per pose: 10 poses (6 dofs) are too few, as 3 pairs are.
+
+    They were counted as the one-step fit's 3n - 6 = 24 and accepted; an unknown method is
+    refused, naming the known ones.
+    """
+    from tandem.config.build import calibration_from_files, load_cdm
+
+    _, _, pv, files = _calibration_files(tmp_path)
+    data = json.loads(pv.read_text())
+    data["method"], data["poses_used"] = "sphere", 10
+    pv.write_text(json.dumps(data))
+    cfg = load_config(SIM_TOML, [*files, "calibration.entry_axis_ref=[0.0, 0.0, 1.0]"])
+    with pytest.raises(InvalidInputError, match=r"pivot.*at least 16 poses \(sphere\).*got 10"):
+        calibration_from_files(cfg, load_cdm(cfg))
+    data["poses_used"] = 16
+    pv.write_text(json.dumps(data))
+    assert calibration_from_files(cfg, load_cdm(cfg)).uncertainty.dof == 12
+    data["method"] = "spherical"
+    pv.write_text(json.dumps(data))
+    with pytest.raises(InvalidInputError, match=r"calibration.pivot: unknown pivot method.*aos"):
+        calibration_from_files(cfg, load_cdm(cfg))
+
+
 def test_experiment_honours_the_time_limit_and_counts_the_time_it_simulated(tmp_path, short_path):
     """run.time_limit_s = 1: the experiment stops there (it once ran on), exit 1.
 

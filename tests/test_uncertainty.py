@@ -13,11 +13,12 @@ import numpy as np
 import pytest
 from scipy.stats import binomtest, chi2, f, t
 
-from tandem.calibration import pivot_calibration
+from tandem.calibration import PivotMethod, pivot_calibration
 from tandem.calibration.uncertainty import (
     MIN_DOF,
     MIN_HANDEYE_POSES,
     MIN_PIVOT_POSES,
+    MIN_SPHERE_PIVOT_POSES,
     CalibrationUncertainty,
     handeye_dof,
     pivot_covariance,
@@ -53,6 +54,29 @@ def test_pivot_covariance_is_calibrated(scene: Scene) -> None:
     hits = int(np.sum(np.array(d2) <= chi2.ppf(CONFIDENCE, 3)))
     assert binomtest(hits, n, CONFIDENCE).pvalue >= ALPHA, hits  # two-sided: neither too wide
     assert np.mean(d2) == pytest.approx(3.0, rel=0.25)  # E[χ²₃] = 3
+
+
+@pytest.mark.filterwarnings("ignore::tandem.calibration.exceptions.PoorFitWarning")
+def test_the_sphere_fits_covariance_is_its_own(scene: Scene) -> None:
+    """The sphere fit's covariance holds its true pivot at the stated rate.
+
+    ``--method sphere`` once wrote the one-step fit's covariance: the true pivot lay outside the
+    stated 90 % region on 83 % of seeds (the sphere's centre is several times less certain along
+    the tool's mean direction), and the fixtures tightened by it were too loose. With an estimated variance (ν = n − 4) the region is Hotelling's; it holds at the stated rate.
+    """
+    T = invert(scene.T_base_ref)
+    truth = T[:3, :3] @ scene.p_rcm + T[:3, 3]
+    n, hits = 200, 0
+    nu = pivot_dof(20, PivotMethod.SPHERE)
+    bound = 3 * nu / (nu - 2) * f.ppf(CONFIDENCE, 3, nu - 2)
+    for seed in range(n):
+        poses = pivot_poses(scene, np.random.default_rng(seed))
+        r = pivot_calibration(poses, PivotMethod.SPHERE)
+        C = pivot_covariance(poses, r.tip_offset, r.pivot_point, PivotMethod.SPHERE)
+        e = r.pivot_point - truth
+        hits += int(e @ np.linalg.solve(C, e) <= bound)
+    assert covered_at_least(hits, n, CONFIDENCE), hits
+    assert pivot_dof(MIN_SPHERE_PIVOT_POSES, PivotMethod.SPHERE) == MIN_DOF
 
 
 @pytest.fixture(scope="module")

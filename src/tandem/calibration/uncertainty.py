@@ -19,7 +19,7 @@ and tightens them by a documented multiple of it:
   holds on the true setup with probability c under the Gaussian error model. The variances are
   estimated from residuals, so with few poses the quantiles are those of an estimated variance
   with ν degrees of freedom: ``k₂ = √(2 F₂,ν(c))`` and ``k₁ = t_ν⁻¹(c)``, ν the smaller of the
-  hand-eye's ``6n − 12`` and the pivot's ``3n − 6`` (three hand-eye poses, ν = 6: ``k₂`` 7.4
+  hand-eye's ``6n − 12`` and the pivot's ``3n − 6`` (``n − 4`` for its sphere fit; three hand-eye poses, ν = 6: ``k₂`` 7.4
   against 3.7; fifteen, ν = 78: 3.9).
 """
 
@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from tandem.calibration.pivot import PivotMethod
 from tandem.errors import InvalidInputError
 from tandem.kinematics.transforms import invert, make_transform, scipy_rotation
 
@@ -43,6 +44,8 @@ MIN_DOF = 12
 #: The fewest hand-eye pose pairs and pivot poses that give :data:`MIN_DOF`.
 MIN_HANDEYE_POSES = 4
 MIN_PIVOT_POSES = 6
+#: ... and the fewest pivot poses for the sphere fit, whose residuals are one per pose.
+MIN_SPHERE_PIVOT_POSES = 16
 
 #: Finite-difference step of the numerical Jacobians [rad or m].
 _H = 1e-7
@@ -109,16 +112,39 @@ def handeye_dof(n_poses: int) -> int:
     return 6 * int(n_poses) - 12
 
 
-def pivot_dof(n_poses: int) -> int:
-    """Degrees of freedom of the pivot residuals: 3 per pose less the 6 unknowns."""
+def pivot_dof(n_poses: int, method: PivotMethod = PivotMethod.AOS) -> int:
+    """Degrees of freedom of the pivot residuals: 3 per pose less the 6 unknowns.
+
+    The sphere fit has one residual per pose (its distance from the sphere) and 4 unknowns.
+    """
+    if method is PivotMethod.SPHERE:
+        return int(n_poses) - 4
     return 3 * int(n_poses) - 6
 
 
-def pivot_covariance(T_tracker_tool: FloatArray, tip: FloatArray, pivot: FloatArray) -> FloatArray:
-    """(3, 3) covariance of the pivot point [m²] from the one-step least squares' residuals."""
+def pivot_covariance(
+    T_tracker_tool: FloatArray,
+    tip: FloatArray,
+    pivot: FloatArray,
+    method: PivotMethod = PivotMethod.AOS,
+) -> FloatArray:
+    """(3, 3) covariance of the pivot point [m²] from the residuals of ``method``'s fit.
+
+    The one-step least squares' (aos, two-step and ransac give the same estimate), or, for the
+    sphere fit of the tool origins, the sphere's: that fit ignores the rotations, so its centre
+    is several times less certain along the tool's mean direction than the one-step's.
+    """
     T = np.asarray(T_tracker_tool, dtype=np.float64)
     T = T[np.all(np.isfinite(T.reshape(len(T), -1)), axis=1)]
     n = T.shape[0]
+    if method is PivotMethod.SPHERE:
+        d = T[:, :3, 3] - np.asarray(pivot, dtype=np.float64)
+        radii = np.linalg.norm(d, axis=1)
+        res = radii - radii.mean()
+        # Gauss-Newton on |t_i - c| - r: the centre's and the radius' covariance.
+        J = np.column_stack([-d / radii[:, None], -np.ones(n)])
+        s2_sphere = float(res @ res) / max(n - 4, 1)
+        return np.asarray((np.linalg.pinv(J.T @ J) * s2_sphere)[:3, :3], dtype=np.float64)
     A = np.zeros((3 * n, 6))
     A[:, :3] = T[:, :3, :3].reshape(3 * n, 3)
     A[:, 3:] = -np.tile(np.eye(3), (n, 1))

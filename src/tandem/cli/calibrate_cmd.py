@@ -38,8 +38,10 @@ def add_parser(sub: Any) -> None:
         "tool pivoted about it. Gives the pivot point in the tracker frame, which is p_RCM, the "
         "origin of the cup frame (the centre of the screw hole; the cup frame's z is the entry "
         "axis into the cup), and the tip offset in the tool frame. At least 3 poses (4 for "
-        "sphere), rotated about at least two different axes; an RMS residual above 1 mm is "
-        f"warned about as a bad fit. {EXIT_STATUS}",
+        "sphere), rotated about at least two different axes; a run's fixtures, tightened by "
+        "the result's uncertainty, need at least 6 (16 for sphere, whose fit has one residual "
+        "per pose); an RMS residual above 1 mm is warned about as a bad fit. "
+        f"{EXIT_STATUS}",
     )
     pv.add_argument(
         "--poses", required=True, metavar="FILE", help="poses CSV qw,qx,qy,qz,x_mm,y_mm,z_mm"
@@ -216,7 +218,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         pivot_method = PivotMethod.parse(args.method)
         T, visible = read_poses_csv(args.poses)
         r = pivot_calibration(T, pivot_method)
-        cov = pivot_covariance(T[visible][r.inliers], r.tip_offset, r.pivot_point)
+        cov = pivot_covariance(T[visible][r.inliers], r.tip_offset, r.pivot_point, r.method)
         sd = warn_if_ill_conditioned(T[visible][r.inliers], cov)
         record = {
             "pivot_point_mm": (r.pivot_point * 1e3).tolist(),

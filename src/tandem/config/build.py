@@ -16,11 +16,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tandem.anatomy import Anatomy
+from tandem.calibration.pivot import PivotMethod
 from tandem.calibration.system import SystemCalibration, compose, cup_frame_ref, jig_to_cdmbase
 from tandem.calibration.uncertainty import (
     MIN_DOF,
     MIN_HANDEYE_POSES,
     MIN_PIVOT_POSES,
+    MIN_SPHERE_PIVOT_POSES,
     fixture_uncertainty,
     handeye_dof,
     pivot_dof,
@@ -37,7 +39,7 @@ from tandem.control import (
     TrackingMode,
 )
 from tandem.control.estimation import AdaptiveSettings, PlaySettings, TipFilterSettings
-from tandem.errors import InvalidInputError
+from tandem.errors import InvalidInputError, UnknownNameError
 from tandem.kinematics import CDMModel, CDMParameters, default_cdm
 from tandem.runtime.supervisor import SupervisorSettings
 from tandem.sim.calibration_data import CalibrationDataParameters
@@ -388,9 +390,16 @@ class UntightenedWarning(UserWarning):
 def _residual_dof(he: dict[str, Any], piv: dict[str, Any]) -> float | None:
     """The smaller residual degrees of freedom of the two files (None: a file has no count)."""
     counts = []
+    method = _pivot_method(piv)
+    least_pivot = MIN_SPHERE_PIVOT_POSES if method is PivotMethod.SPHERE else MIN_PIVOT_POSES
     for key, data, dof, least in (
         ("calibration.handeye", he, handeye_dof, f"{MIN_HANDEYE_POSES} pose pairs"),
-        ("calibration.pivot", piv, pivot_dof, f"{MIN_PIVOT_POSES} poses"),
+        (
+            "calibration.pivot",
+            piv,
+            lambda n: pivot_dof(n, method),
+            f"{least_pivot} poses ({method.value})",
+        ),
     ):
         if "poses_used" not in data:
             warnings.warn(
@@ -410,6 +419,20 @@ def _residual_dof(he: dict[str, Any], piv: dict[str, Any]) -> float | None:
             )
         counts.append(dof(n))
     return float(min(counts))
+
+
+def _pivot_method(piv: dict[str, Any]) -> PivotMethod:
+    """The pivot file's method (its covariance and residual count follow it); aos if absent."""
+    name = piv.get("method", PivotMethod.AOS.value)
+    if not isinstance(name, str):
+        raise InvalidInputError(
+            f"calibration.pivot: method must be one of "
+            f"{', '.join(m.value for m in PivotMethod)}; got {name!r}"
+        )
+    try:
+        return PivotMethod.parse(name)
+    except UnknownNameError as exc:
+        raise InvalidInputError(f"calibration.pivot: {exc}") from None
 
 
 def _covariance(
