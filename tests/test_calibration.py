@@ -457,6 +457,22 @@ def test_cdm_fit_refuses_a_tip_that_does_not_bend_and_warns_of_swapped_columns()
         fit_cdm(cable, tips[:, ::-1])
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_cdm_fit_refuses_a_straight_tip_seen_through_the_trackers_noise(seed):
+    """A CDM that does not bend, its tip tracked with the simulator's 0.35 mm RMS noise.
+
+    The noise alone spread the samples over more than 0.5 mm sideways, so the "does not bend"
+    refusal passed: the fit wrote a model whose tip moved 0.00-0.07 mm over 5 mm of cable, with
+    no warning (RMS 0.34 mm).
+    """
+    rng = np.random.default_rng(seed)
+    cable = np.linspace(0.0, 0.005, 80)
+    tips = np.tile([0.0, 0.0, 0.035], (cable.size, 1))
+    tips = tips + rng.normal(scale=0.00035 / np.sqrt(3.0), size=tips.shape)
+    with pytest.raises(CalibrationInputError, match=r"does not bend.*the fitted tip moves"):
+        fit_cdm(cable, tips)
+
+
 def test_a_cdm_sample_row_only_partly_nan_is_refused_naming_its_line(tmp_path):
     """A tip not visible is nan in x, y and z (skipped); one nan among numbers is a bad row.
 

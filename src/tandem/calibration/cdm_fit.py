@@ -339,6 +339,17 @@ def fit_cdm(
         params, degree, cv_rms = alt, dx, cvx
     params = dataclasses.replace(params, bend_plane_rad=phi)
     result = CDMFitResult(params, degree, phi, 0.0, 0.0, 0.0, int(l.size))
+    # The samples' spread sideways is also the tracker's noise (0.35 mm RMS spreads 80 samples
+    # over more than MIN_BEND_M): the fitted model's own bend is what tells a bending CDM.
+    grid = np.linspace(float(l.min()), float(l.max()), 51)
+    bend = float(np.ptp(result.predict(grid) @ np.array([np.cos(phi), np.sin(phi), 0.0])))
+    if bend < MIN_BEND_M:
+        raise CalibrationInputError(
+            f"CDM fit: the tip does not bend with the cable: over {np.ptp(l) * 1e3:.3g} mm of "
+            f"cable the fitted tip moves {bend * 1e3:.3g} mm sideways (at least "
+            f"{MIN_BEND_M * 1e3:g} mm expected; the samples scatter {np.ptp(xb) * 1e3:.3g} mm, "
+            "the tracker's noise); are these samples of the bending CDM, its cable pulling?"
+        )
     resid = np.linalg.norm(result.predict(l) - P, axis=1)
     rms, worst = float(np.sqrt(np.mean(resid**2))), float(resid.max())
     if rms > RMS_WARNING_M or worst > MAX_WARNING_M:
