@@ -689,6 +689,10 @@ def test_too_few_poses_to_estimate_the_uncertainty_are_refused(tmp_path):
         calibration_from_files(cfg, load_cdm(cfg))
     with pytest.raises(ConfigError, match="handeye_poses"):
         load_config(SIM_TOML, ["sim.calibration.handeye_poses=3"])
+    data["poses_used"] = 15.0  # enough poses, but not a count: it said "calibrate with more"
+    he.write_text(json.dumps(data))
+    with pytest.raises(InvalidInputError, match=r"poses_used must be a whole number.*got 15.0$"):
+        calibration_from_files(cfg, load_cdm(cfg))
     del data["poses_used"]  # a hand-made file: tightened, with a warning that says how
     he.write_text(json.dumps(data))
     with pytest.warns(UntightenedWarning, match="handeye.*carries no poses_used.*Gaussian"):

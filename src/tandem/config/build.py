@@ -411,7 +411,12 @@ def _residual_dof(he: dict[str, Any], piv: dict[str, Any]) -> float | None:
             )
             return None
         n = data["poses_used"]
-        if isinstance(n, bool) or not isinstance(n, int) or dof(n) < MIN_DOF:
+        if isinstance(n, bool) or not isinstance(n, int):
+            raise InvalidInputError(
+                f"{key}: poses_used must be a whole number (the poses the calibration used, "
+                f"as tandem calibrate writes it); got {n!r}"
+            )
+        if dof(n) < MIN_DOF:
             raise InvalidInputError(
                 f"{key}: poses_used must be the number of poses the calibration used, at least "
                 f"{least} to estimate its uncertainty (which tightens the fixtures); got {n!r}: "
