@@ -539,3 +539,19 @@ def test_the_sphere_methods_file_carries_the_sphere_fits_covariance(scene, tmp_p
     own = pivot_covariance(poses, r.tip_offset, r.pivot_point, PivotMethod.SPHERE)
     assert worst["sphere"] == pytest.approx(float(np.linalg.eigvalsh(own).max()) * 1e6, rel=1e-6)
     assert worst["sphere"] > 4 * worst["aos"]
+
+
+@pytest.mark.parametrize("axis", [None, (0.0, 0.0, 1.0), (1.0, 0.0, 0.0)])
+def test_the_sphere_fit_refuses_poses_that_do_not_rotate_about_two_axes(axis):
+    """Identical poses, or rotations about one axis, with 0.2 mm of noise on the positions.
+
+    aos and two-step refused them; sphere fitted a pivot 65-160 mm off with RMS 0.2-0.4 mm.
+    """
+    rng = np.random.default_rng(0)
+    tip, pivot = np.array([0.0, 0.0, -0.16]), np.array([0.1, 0.2, 0.3])
+    poses = []
+    for a in np.linspace(-0.5, 0.5, 10):
+        R = Rotation.from_rotvec(np.zeros(3) if axis is None else np.array(axis) * a).as_matrix()
+        poses.append(make_transform(R, pivot - R @ tip + rng.normal(scale=2e-4, size=3)))
+    with pytest.raises(CalibrationInputError, match="pivoted about at least two different axes"):
+        pivot_calibration(np.array(poses), PivotMethod.SPHERE)

@@ -97,15 +97,20 @@ def _residuals(T: FloatArray, tip: FloatArray, pivot: FloatArray) -> FloatArray:
     return np.asarray(np.linalg.norm(T[:, :3, :3] @ tip + T[:, :3, 3] - pivot, axis=1))
 
 
-def _aos(T: FloatArray) -> tuple[FloatArray, FloatArray]:
+def _one_step_system(T: FloatArray) -> FloatArray:
+    """The one-step system's matrix; refused when the rotations leave it under-determined."""
     n = T.shape[0]
     A = np.zeros((3 * n, 6))
     A[:, :3] = T[:, :3, :3].reshape(3 * n, 3)
     A[:, 3:] = -np.tile(np.eye(3), (n, 1))
-    b = -T[:, :3, 3].reshape(3 * n)
-    sv = np.linalg.svd(A, compute_uv=False)
-    if _rank_deficient(sv):
+    if _rank_deficient(np.linalg.svd(A, compute_uv=False)):
         raise CalibrationInputError(_NOT_CONSTRAINED)
+    return A
+
+
+def _aos(T: FloatArray) -> tuple[FloatArray, FloatArray]:
+    A = _one_step_system(T)
+    b = -T[:, :3, 3].reshape(3 * T.shape[0])
     x, *_ = np.linalg.lstsq(A, b, rcond=None)
     return x[:3], x[3:]
 
@@ -130,6 +135,9 @@ def _sphere(T: FloatArray) -> tuple[FloatArray, FloatArray]:
             f"the sphere fit needs at least {MIN_SPHERE_POSES} visible poses (a sphere has four "
             f"unknowns); got {T.shape[0]}; take more poses or use --method aos"
         )
+    # The tool origins of poses that do not rotate about two axes lie on a circle or at a point,
+    # which noise turns into a sphere anywhere (a pivot 160 mm off, RMS 0.3 mm): refused as aos.
+    _one_step_system(T)
     t = T[:, :3, 3]
     # |t|² = 2 c·t + k with k = r² - |c|²: linear in (c, k).
     A = np.column_stack([2.0 * t, np.ones(t.shape[0])])
