@@ -655,3 +655,27 @@ def test_a_cable_longer_than_the_default_model_error_covers_is_warned_about():
         with warnings.catch_warnings():
             warnings.simplefilter("error", UncoveredModelErrorWarning)
             _warn_uncovered_model_error(load_config(None, sets))  # chosen, or covered: quiet
+
+
+def test_a_browser_target_in_free_space_gets_no_guidance_force() -> None:
+    """A target 4 mm off, reached in free motion: the speed cap is no fixture pushing back.
+
+    (The handle's request, k_p times the distance, was compared unclamped with the capped motion:
+    3 N on the ticks where a velocity limit was active, with nothing in the way.)
+    """
+    from tandem.teleop.inputs import BrowserTargetInput
+
+    cfg = load_config(None, ["teleop.time_limit_s=3"])
+    device = BrowserTargetInput()
+    session = TeleopSession.open_teleop(cfg, device, lesion=synthetic_lesion(0, subdivisions=3))
+    rec = Recorder(session)
+    start = np.array(session.waypoints_cup[0])
+    target = start + [-0.003, 0.0, -0.003]
+    device.set_target(target)
+    try:
+        summary = session.run(observers=[rec])
+    finally:
+        session.close()
+    assert np.linalg.norm(np.array(summary["final_tip_cup_mm"]) * 1e-3 - target) < 0.5e-3
+    assert summary["constraint_violations"] == 0
+    assert summary["max_guidance_force_n"] == 0.0

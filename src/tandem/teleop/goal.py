@@ -9,8 +9,8 @@ on the tracker: in rate control the operator closes the position loop, and a loo
 tip would put the tracker's noise into the velocity (``σ / τ``: 1 mm/s for 0.25 mm of noise and a
 0.25 s correction, measured 0.46 mm/s of velocity error against 0.03 mm/s without it, free space,
 simulator defaults). A target (the browser handle) is a position goal and is followed in closed
-loop, ``dx_obj = k_p (target - tip)``. A released dead-man asks for no motion: the QP then holds
-the robot still. When a scripted input ends, the goal is complete and the run ends.
+loop, ``dx_obj = k_p (target - tip)``, at most the speed cap's motion in a tick. A released
+dead-man asks for no motion: the QP then holds the robot still. When a scripted input ends, the goal is complete and the run ends.
 """
 
 from __future__ import annotations
@@ -40,8 +40,8 @@ class TeleopGoal:
         target_m: (3,) a tip target [m], or None.
         enabled: the dead-man is held.
         done: the input has ended (the goal is complete).
-        commanded_m: (3,) the operator's own motion request this tick [m] (set by
-            :meth:`advance`; guidance compares it with what the QP did).
+        commanded_m: (3,) the operator's own motion request this tick [m], within the speed cap
+            (set by :meth:`advance`; guidance compares it with what the QP did).
 
     """
 
@@ -65,7 +65,13 @@ class TeleopGoal:
         if not self.enabled:
             request = _ZERO
         elif self.target_m is not None:
+            # At most a tick's speed, as the step takes it: the guidance compares the request
+            # with what the QP did, and the speed cap is no fixture pushing back.
             request = settings.kp * (self.target_m - tip)
+            limit = settings.tip_speed_mps * settings.dt
+            norm = math.sqrt(float(request @ request))
+            if norm > limit:
+                request = request * (limit / norm)
         else:
             request = self.velocity_mps * settings.dt
         return replace(self, commanded_m=request), request
