@@ -22,7 +22,12 @@ from tandem.sim.lesion import synthetic_lesion
 from tandem.teleop.goal import TeleopSource
 from tandem.teleop.guidance import Guidance, GuidanceSettings
 from tandem.teleop.inputs import OperatorInput, open_input
-from tandem.teleop.session import ClampedScriptWarning, TeleopSession, load_lesion
+from tandem.teleop.session import (
+    ClampedScriptWarning,
+    ShortScriptRowWarning,
+    TeleopSession,
+    load_lesion,
+)
 
 REQUIRED_KEYS = (
     "status",
@@ -679,3 +684,18 @@ def test_a_browser_target_in_free_space_gets_no_guidance_force() -> None:
     assert np.linalg.norm(np.array(summary["final_tip_cup_mm"]) * 1e-3 - target) < 0.5e-3
     assert summary["constraint_violations"] == 0
     assert summary["max_guidance_force_n"] == 0.0
+
+
+def test_a_script_row_shorter_than_a_tick_is_warned_about(tmp_path: Path) -> None:
+    """A 4 ms row at 125 Hz may fall between two reads: a warning names it, not silence."""
+    rows = [(0, 0, 0, 1.0), (0.2, 0, 0, -1.0), (0.204, 0, 0, 1.0), (0.4, 0, 0, 0)]
+    with pytest.warns(
+        ShortScriptRowWarning,
+        match=r"1 row\(s\) last less than the control "
+        r"period, 8 ms .*the shortest 4 ms at t_s = 0.2\)",
+    ):
+        summary, _ = run_script(tmp_path, rows)
+    assert summary["status"] == "completed"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ShortScriptRowWarning)
+        run_script(tmp_path, [(0, 0, 0, 1.0), (0.2, 0, 0, 0)])  # 25 ticks: no word

@@ -143,6 +143,29 @@ def _warn_script_above_the_cap(device: InputDevice, cap_mm_s: float) -> None:
         )
 
 
+class ShortScriptRowWarning(UserWarning):
+    """A script row lasts less than the control period: it may never be read."""
+
+
+def _warn_rows_shorter_than_a_tick(device: InputDevice, period_s: float) -> None:
+    """A row shorter than a tick may fall between two reads of the script: say so."""
+    script = getattr(device, "script", None)
+    if script is None or len(script.times_s) < 2:
+        return
+    lengths = np.diff(script.times_s)
+    short = np.flatnonzero(lengths < period_s * (1 - 1e-9))
+    if short.size:
+        i = int(short[np.argmin(lengths[short])])
+        warnings.warn(
+            f"{device.name}: {short.size} row(s) last less than the control period, "
+            f"{period_s * 1e3:g} ms (1 / run.rate_hz; the shortest {lengths[i] * 1e3:.3g} ms at "
+            f"t_s = {script.times_s[i]:g}); the script is read once a tick, so such a row runs "
+            "for a whole tick or not at all",
+            ShortScriptRowWarning,
+            stacklevel=3,
+        )
+
+
 def load_lesion(spec: str, cfg: RunConfig) -> LesionMesh:
     """The lesion ``spec`` names: ``synthetic[:SEED]``, or a mesh file read with ``cfg.teleop``.
 
@@ -260,6 +283,7 @@ class TeleopSession(Session):
         """
         _warn_path_following_keys(cfg)
         _warn_script_above_the_cap(device, cfg.teleop.max_speed_mm_s)
+        _warn_rows_shorter_than_a_tick(device, 1.0 / cfg.run.rate_hz)
         if lesion is None and cfg.teleop.lesion is not None:
             lesion = load_lesion(cfg.teleop.lesion, cfg)
         cdm = load_cdm(cfg)
