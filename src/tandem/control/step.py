@@ -228,6 +228,13 @@ def _tracking(offset: FloatArray | None, last_frame: int, lost: bool) -> TipTrac
     return frozen_new(TipTracking, {"offset": offset, "last_frame": last_frame, "lost": lost})
 
 
+def speed_capped(dx: FloatArray, settings: StepSettings) -> FloatArray:
+    """(3,) ``dx`` [m] scaled down to at most a period's motion at the tip speed limit."""
+    limit = settings.tip_speed_mps * settings.dt
+    norm = math.sqrt(float(dx @ dx))
+    return dx * (limit / norm) if norm > limit else dx
+
+
 def control_step(
     controller: Controller,
     measurement: Measurement,
@@ -278,10 +285,7 @@ def control_step(
     goal, dx_obj = goal.advance(tip, settings)
     if dx_obj is None:
         return _hold(goal, tracking, Status.PATH_COMPLETE, "the goal is complete", tip, state)
-    limit = settings.tip_speed_mps * settings.dt
-    norm = math.sqrt(float(dx_obj @ dx_obj))
-    if norm > limit:
-        dx_obj = dx_obj * (limit / norm)
+    dx_obj = speed_capped(dx_obj, settings)
     result = controller.solve(
         state,
         dx_obj,

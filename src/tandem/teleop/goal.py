@@ -10,7 +10,8 @@ tip would put the tracker's noise into the velocity (``σ / τ``: 1 mm/s for 0.2
 0.25 s correction, measured 0.46 mm/s of velocity error against 0.03 mm/s without it, free space,
 simulator defaults). A target (the browser handle) is a position goal and is followed in closed
 loop, ``dx_obj = k_p (target - tip)``, at most the speed cap's motion in a tick. A released
-dead-man asks for no motion: the QP then holds the robot still. When a scripted input ends, the goal is complete and the run ends.
+dead-man asks for no motion: the QP then holds the robot still. When a scripted input ends, the
+goal is complete and the run ends.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tandem._validate import positive
-from tandem.control.step import Goal, StepSettings
+from tandem.control.step import Goal, StepSettings, speed_capped
 from tandem.runtime.runner import GoalSource
 from tandem.teleop.inputs import InputDevice, OperatorInput
 
@@ -67,11 +68,7 @@ class TeleopGoal:
         elif self.target_m is not None:
             # At most a tick's speed, as the step takes it: the guidance compares the request
             # with what the QP did, and the speed cap is no fixture pushing back.
-            request = settings.kp * (self.target_m - tip)
-            limit = settings.tip_speed_mps * settings.dt
-            norm = math.sqrt(float(request @ request))
-            if norm > limit:
-                request = request * (limit / norm)
+            request = speed_capped(settings.kp * (self.target_m - tip), settings)
         else:
             request = self.velocity_mps * settings.dt
         return replace(self, commanded_m=request), request
