@@ -255,6 +255,90 @@ def test_a_sweep_may_cross_the_calibration_source_with_a_key_one_source_reads(tm
     assert len(load_sweep(f).trials) == 4
 
 
+@pytest.mark.parametrize(
+    ("text", "words"),
+    [
+        ('seeds = ["1", 2]\n', ["seeds.0 = '1'", "integer"]),
+        ("seeds = [1.0]\n", ["seeds.0 = 1.0", "integer"]),
+        ('seeds = {start = "1", count = 2}\n', ["seeds.start = '1'", "integer"]),
+        ("seeds = {count = 2.0}\n", ["seeds.count = 2.0", "integer"]),
+        ('design = "random"\nsamples = "5"\n', ["samples = '5'", "integer"]),
+        ('design = "random"\nsamples = 2\nrandom_seed = "3"\n', ["random_seed = '3'"]),
+        (
+            'design = "random"\nsamples = 2\n[parameters]\n'
+            '"controller.kp" = {low = 0.5, high = 1.0, log = "yes"}\n',
+            ["controller.kp.log = 'yes'", "boolean"],
+        ),
+        (
+            'design = "random"\nsamples = 2\n[parameters]\n'
+            '"fixtures.rcm_planes" = {low = 8, high = 32, integer = 1}\n',
+            ["fixtures.rcm_planes.integer = 1", "boolean"],
+        ),
+    ],
+)
+def test_sweep_file_numbers_and_flags_are_not_coerced_from_text(tmp_path, tiny_csv, text, words):
+    """A sweep file's seeds = ["1", 2.0], samples = "5" or log = "yes" ran as 1, 2, 5 and true.
+
+    The run configuration refuses run.seed = "1" ("not text: write it without quotes"); the
+    sweep file's own numbers and flags are taken as written too.
+    """
+    f = write(tmp_path, f'paths = ["{tiny_csv}"]\n{text}')
+    with pytest.raises(SweepError) as e:
+        load_sweep(f)
+    for word in words:
+        assert word in str(e.value)
+
+
+@pytest.mark.parametrize(
+    ("parameters", "overrides", "words"),
+    [
+        ('"calibration.seed" = [1, 2]', [], ["calibration.seed = 1", "'truth'"]),
+        # the default value in one trial: still no trial reads it
+        ('"calibration.confidence" = [0.999, 0.99]', [], ["calibration.confidence = 0.99"]),
+        ('"controller.kp" = [0.5, 1.0]', ["calibration.seed=3"], ["calibration.seed = 3"]),
+        (
+            '"calibration.source" = ["truth", "files"]\n"calibration.seed" = [1, 2]',
+            ["calibration.handeye=h.json", "calibration.pivot=p.json"]
+            + ["calibration.entry_axis_ref=[0, 0, 1]"],
+            ["calibration.seed = 1", "'files' or 'truth'"],
+        ),
+    ],
+)
+def test_a_calibration_key_no_trial_reads_is_refused(
+    tmp_path, tiny_csv, parameters, overrides, words
+):
+    """Swept calibration.seed with the truth source ran identical trials under other names.
+
+    One configuration that sets it so is refused; a sweep, when no trial's source reads it.
+    """
+    for name in ("h.json", "p.json"):
+        (tmp_path / name).write_text("{}")
+    f = write(tmp_path, f'paths = ["{tiny_csv}"]\n[parameters]\n{parameters}\n', "unread.toml")
+    cwd = Path.cwd()
+    os.chdir(tmp_path)
+    try:
+        with pytest.raises(SweepError) as e:
+            load_sweep(f, overrides)
+    finally:
+        os.chdir(cwd)
+    for word in [*words, "has no effect in any trial"]:
+        assert word in str(e.value)
+
+
+def test_a_set_calibration_key_that_every_swept_source_reads_is_accepted(tmp_path, tiny_csv):
+    """--set calibration.seed=3 with every trial's source swept to simulated was refused.
+
+    The base configuration (source truth) does not read the seed; the trials do.
+    """
+    f = write(
+        tmp_path,
+        f'paths = ["{tiny_csv}"]\n[parameters]\n"calibration.source" = ["simulated"]\n',
+        "sim.toml",
+    )
+    sweep = load_sweep(f, ["calibration.seed=3"])
+    assert [t.config["calibration"]["seed"] for t in sweep.trials] == [3]
+
+
 def test_a_path_listed_twice_is_refused(tiny_csv):
     """The same file twice (once relative, once absolute) ran as one path's trials, merged."""
     f = write(tiny_csv.parent, f'paths = ["{tiny_csv.name}", "{tiny_csv}"]\n', "twice.toml")

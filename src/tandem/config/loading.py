@@ -306,14 +306,19 @@ def override_without_effect(items: Sequence[str], unused: Mapping[str, str]) -> 
 
 
 def load_config(
-    path: str | Path | None, overrides: Sequence[str | tuple[str, str]] = ()
+    path: str | Path | None,
+    overrides: Sequence[str | tuple[str, str]] = (),
+    *,
+    check_unused: bool = True,
 ) -> RunConfig:
     """The configuration of ``path`` (defaults when None) with the overrides applied.
 
     Each override is a ``--set`` item, or ``(as the user gave it, the item)`` for an option that
     stands for one (``("--tip-speed-mm-s 0.5", "controller.tip_speed_mm_s=0.5")``): a refusal
     names what the user gave. Relative file names in the file are taken from the file's folder;
-    in overrides and without a file, from the current directory.
+    in overrides and without a file, from the current directory. ``check_unused``: refuse
+    calibration keys that the configuration's calibration.source does not read (a sweep that
+    varies the source checks its trials instead).
     """
     raw = read_toml(path) if path is not None else {}
     source = str(path) if path is not None else "the default configuration"
@@ -325,7 +330,7 @@ def load_config(
         source += " with " + " ".join(shown for shown, _ in given)
         raw = apply_overrides(raw, [item for _, item in given])
     config = validate(raw, source)
-    unused = config.unused_calibration()
+    unused = config.unused_calibration() if check_unused else None
     if unused is not None:
         raise ConfigError(f"{source}: {unused}")
     return config

@@ -578,6 +578,15 @@ class RunConfig(Section):
                 )
         return self
 
+    def unused_calibration_keys(self) -> list[str]:
+        """The calibration keys set here (not their defaults) that this calibration.source ignores."""
+        default = CalibrationSection()
+        return [
+            k
+            for k in _UNUSED_CALIBRATION[self.calibration.source]
+            if getattr(self.calibration, k) != getattr(default, k)
+        ]
+
     def unused_calibration(self) -> str | None:
         """Why calibration keys set here have no effect with this calibration.source, or None.
 
@@ -585,11 +594,9 @@ class RunConfig(Section):
         the model: a sweep may cross ``calibration.source`` with a key only one source reads.
         """
         source = self.calibration.source
-        default = CalibrationSection()
         unused = [
             f"calibration.{k} = {_shown(getattr(self.calibration, k))!r}"
-            for k in _UNUSED_CALIBRATION[source]
-            if getattr(self.calibration, k) != getattr(default, k)
+            for k in self.unused_calibration_keys()
         ]
         if not unused:
             return None

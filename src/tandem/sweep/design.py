@@ -32,10 +32,18 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    Strict,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from tandem._validate import MAX_SEED
 from tandem.config import ConfigError, RunConfig, load_config
@@ -49,6 +57,7 @@ from tandem.config.loading import (
     resolve_paths,
     validate,
 )
+from tandem.config.model import CalibrationSection
 from tandem.errors import InvalidInputError
 from tandem.sweep.exceptions import SweepError
 
@@ -81,6 +90,10 @@ _RESERVED = {
 _NOT_SET = ("devices", "igtl", "teleop")
 
 
+#: A whole number or a flag as written (no "5" for 5, no "yes" or 1 for true), as run.seed is.
+_StrictInt = Annotated[int, Strict()]
+_StrictBool = Annotated[bool, Strict()]
+
 #: Pydantic error types that only say a union's other member did not match.
 _UNION_MISMATCH = frozenset({"list_type", "model_type", "model_attributes_type", "dict_type"})
 
@@ -106,8 +119,8 @@ class Parameter(_Model):
     values: tuple[Any, ...] | None = None
     low: float | None = None
     high: float | None = None
-    log: bool = False
-    integer: bool = False
+    log: _StrictBool = False
+    integer: _StrictBool = False
 
     @model_validator(mode="after")
     def _one_kind(self) -> Parameter:
@@ -181,8 +194,8 @@ class Parameter(_Model):
 class SeedRange(_Model):
     """``seeds = {start, count}``: the seeds start, start + 1, ... (count of them)."""
 
-    start: int = Field(0, ge=0, le=MAX_SEED)
-    count: int = Field(ge=1)
+    start: _StrictInt = Field(0, ge=0, le=MAX_SEED)
+    count: _StrictInt = Field(ge=1)
 
     def seeds(self) -> list[int]:
         """The seeds."""
@@ -196,12 +209,14 @@ class SweepFile(_Model):
     paths: list[str] | None = Field(
         None, min_length=1, description="built-in paths or CSV files (default: the base's path)"
     )
-    seeds: list[int] | SeedRange = Field(
+    seeds: list[_StrictInt] | SeedRange = Field(
         default_factory=lambda: [0], description="default: the base configuration's run.seed"
     )
     design: Literal["grid", "random"] = "grid"
-    samples: int | None = Field(None, ge=1, description="random designs: the parameter points")
-    random_seed: int = Field(
+    samples: _StrictInt | None = Field(
+        None, ge=1, description="random designs: the parameter points"
+    )
+    random_seed: _StrictInt = Field(
         0, ge=0, le=MAX_SEED, description="random designs: the seed of the draws"
     )
     parameters: dict[str, Parameter] = Field(default_factory=dict)
@@ -486,8 +501,8 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
         why = override_without_effect([item], {table: _RESERVED[table] for table in _NOT_SET})
         if why is not None:
             raise SweepError(f"--set {why}")
-    try:
-        base = load_config(base_path, overrides)
+    try:  # calibration keys that a trial's source does not read: checked over the trials, below
+        base = load_config(base_path, overrides, check_unused=False)
     except ConfigError as exc:
         raise SweepError(f"{label}: base: {exc}") from None
     base = resolve_paths(base, Path.cwd())  # --set file names are the current folder's
@@ -523,6 +538,7 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
     duplicates = 0
     checked: dict[tuple[Any, ...], str | None] = {}
     digests: dict[str, str] = {}
+    unread: dict[str, tuple[Any, set[str]] | None] = {}  # see _note_unread
     errors: list[list[str]] = [[] for _ in paths]  # per entry of paths, per trial
     for point, (entry, (name, resolved)), seed in itertools.product(
         points, enumerate(paths), seeds
@@ -531,6 +547,7 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
         items += [f"run.path={toml_literal(resolved)}", f"run.seed={seed}"]
         shown = ", ".join(f"{k} = {v!r}" for k, v in point.items()) or "no parameters"
         cfg = _config(base_raw, items, f"{label} trial ({shown}; path {name}, seed {seed})", folder)
+        _note_unread(cfg, unread)
         error = _path_error(cfg, checked)
         if error is not None:
             errors[entry].append(f"({shown}; seed {seed}): {error}")
@@ -546,6 +563,16 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
         seen[tid] = shown
         config = cfg.model_dump(mode="json")
         trials.append(TrialSpec(tid, len(trials), name, seed, dict(point), config))
+    # One configuration is refused for a calibration key its source does not read (load_config);
+    # a sweep, when no trial's source reads it: it may cross calibration.source with the key.
+    key, never = next(((k, v) for k, v in unread.items() if v is not None), ("", None))
+    if never is not None:
+        value, sources = never
+        raise SweepError(
+            f"{label}: calibration.{key} = {value!r} has no effect in any trial: it is set only "
+            f"where calibration.source is {' or '.join(map(repr, sorted(sources)))}, which does "
+            "not read it; remove it, or set (or sweep) calibration.source"
+        )
     # A path no trial can run is a bad file, refused now; one that only some settings cannot
     # reach is a result, and those trials run (and are recorded as failed, with the reason).
     bad = [k for k in range(len(paths)) if len(errors[k]) == len(points) * len(seeds)]
@@ -556,6 +583,25 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
             f"{errors[bad[0]][0]}" + (f"; nor of paths {others}" if others else "")
         )
     return Sweep(source, file, keys, tuple(trials), duplicates, tuple(overrides))
+
+
+def _note_unread(cfg: RunConfig, unread: dict[str, tuple[Any, set[str]] | None]) -> None:
+    """Note the calibration keys a trial sets, in ``unread``.
+
+    Per key: None once a trial's calibration.source reads it; until then its first value and
+    the sources that ignored it.
+    """
+    unused = cfg.unused_calibration_keys()
+    default = CalibrationSection()
+    for key in CalibrationSection.model_fields:
+        value = getattr(cfg.calibration, key)
+        if value == getattr(default, key) or (key in unread and unread[key] is None):
+            continue
+        if key not in unused:
+            unread[key] = None
+        else:
+            first, sources = unread.get(key) or (value, set())
+            unread[key] = (first, {*sources, cfg.calibration.source})
 
 
 def _path_error(cfg: RunConfig, checked: dict[tuple[Any, ...], str | None]) -> str | None:
