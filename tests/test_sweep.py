@@ -339,6 +339,32 @@ def test_a_set_calibration_key_that_every_swept_source_reads_is_accepted(tmp_pat
     assert [t.config["calibration"]["seed"] for t in sweep.trials] == [3]
 
 
+@pytest.mark.parametrize(
+    ("line", "words"),
+    [
+        ('"controller.kp.x" = [1]', ["sweep.toml [parameters]: controller.kp.x=1", "not a table"]),
+        ('"controller..kp" = [1]', ["sweep.toml [parameters]: key 'controller..kp'"]),
+    ],
+)
+def test_a_bad_swept_key_is_named_as_the_sweep_file_s(tmp_path, tiny_csv, line, words):
+    """A bad key in [parameters] was reported as "--set ...", an option the user never gave."""
+    f = write(tmp_path, f'paths = ["{tiny_csv}"]\n[parameters]\n{line}\n')
+    with pytest.raises(SweepError) as e:
+        load_sweep(f)
+    assert "--set" not in str(e.value)
+    for word in words:
+        assert word in str(e.value)
+
+
+def test_a_values_table_is_a_list_of_values(tmp_path, tiny_csv):
+    """{values = [...]} (a parameter's key, listed as known) was read as a key named values."""
+    f = write(
+        tmp_path,
+        f'paths = ["{tiny_csv}"]\n[parameters]\n"controller.kp" = {{values = [0.5, 1.0]}}\n',
+    )
+    assert [t.parameters["controller.kp"] for t in load_sweep(f).trials] == [0.5, 1.0]
+
+
 def test_a_path_listed_twice_is_refused(tiny_csv):
     """The same file twice (once relative, once absolute) ran as one path's trials, merged."""
     f = write(tiny_csv.parent, f'paths = ["{tiny_csv.name}", "{tiny_csv}"]\n', "twice.toml")

@@ -76,8 +76,8 @@ __all__ = [
 
 #: The most trials one sweep file may stand for (a guard against a runaway grid).
 MAX_TRIALS = 100_000
-#: Keys of a ``{low, high}`` range table.
-_RANGE_KEYS = frozenset({"low", "high", "log", "integer"})
+#: Keys of a parameter's table: a ``{low, high}`` range, or ``{values = [...]}``.
+_RANGE_KEYS = frozenset({"low", "high", "log", "integer", "values"})
 #: Keys a sweep may not vary, and what to use instead.
 _RESERVED = {
     "run.path": "list the paths in `paths = [...]`",
@@ -632,7 +632,11 @@ def _path_error(cfg: RunConfig, checked: dict[tuple[Any, ...], str | None]) -> s
 
 def _config(base_raw: dict[str, Any], items: list[str], source: str, folder: Path) -> RunConfig:
     try:
-        cfg = validate(apply_overrides(base_raw, items), source)
+        raw = apply_overrides(base_raw, items)
+    except ConfigError as exc:  # the items are the sweep file's, not the command's --set
+        raise SweepError(f"{source}: {str(exc).removeprefix('--set ')}") from None
+    try:
+        cfg = validate(raw, source)
     except ConfigError as exc:
         raise SweepError(str(exc)) from None
     return resolve_paths(cfg, folder)
