@@ -477,6 +477,17 @@ def test_a_path_no_trial_can_run_is_refused_before_anything_runs(tmp_path, tiny_
     assert not out.exists()
 
 
+def test_a_dry_run_refuses_an_out_the_run_would_refuse(tmp_path, tiny_csv, capsys):
+    """--dry-run --out FILE used to exit 0, and the run then refused the file."""
+    f = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [0]\n')
+    a_file = tmp_path / "afile"
+    a_file.write_text("x")
+    assert cli("--config", str(f), "--dry-run", "--out", str(a_file))[0] == 2
+    assert "exists and is not a directory" in " ".join(capsys.readouterr().err.split())
+    code, _ = cli("--config", str(f), "--dry-run", "--out", str(tmp_path / "new"))
+    assert code == 0 and not (tmp_path / "new").exists()  # (checked; nothing made)
+
+
 def test_the_shipped_examples_plan():
     """sweep-small.toml is at most 8 trials of the short path; sweep-backlash.toml is 72."""
     small = load_sweep(ROOT / "examples" / "sweep-small.toml")

@@ -129,9 +129,10 @@ def _plan(args: argparse.Namespace, console: Console) -> tuple[Sweep, Backend, P
             "the other, in this process); use --backend process"
         )
     out = Path(args.out) if args.out else default_out(sweep.name)
-    if not args.dry_run:  # refused before the plan is printed, as every other bad input
-        check_available(backend)
-        ResultStore.check(out, sweep.source, [t.trial_id for t in sweep.trials])
+    # Refused before the plan is printed, as every other bad input (--dry-run too: a plan it
+    # passes must be one the run takes).
+    check_available(backend)
+    ResultStore.check(out, sweep.source, [t.trial_id for t in sweep.trials])
     n = len(sweep.trials)
     extra = f" ({sweep.duplicates} repeated draws run once)" if sweep.duplicates else ""
     console.print(
