@@ -488,6 +488,24 @@ def test_a_dry_run_refuses_an_out_the_run_would_refuse(tmp_path, tiny_csv, capsy
     assert code == 0 and not (tmp_path / "new").exists()  # (checked; nothing made)
 
 
+def test_the_summarys_errors_are_averaged_over_the_completed_trials_only(tmp_path, tiny_csv):
+    """A trial stopped by its time limit scored part of the path: it is not averaged in."""
+    f = write(
+        tmp_path,
+        f'paths = ["{tiny_csv}"]\nseeds = [0]\n[parameters]\n"run.time_limit_s" = [3.0, 60.0]\n',
+    )
+    out = tmp_path / "out"
+    code, text = cli("--config", str(f), "--out", str(out), "--backend", "serial")
+    assert code == 1  # (one trial stopped)
+    trials = [json.loads(p.read_text()) for p in (out / "trials").glob("*.json")]
+    records = {r["status"]: r["summary"] for r in trials}
+    assert set(records) == {"completed", "stopped"}
+    done = records["completed"]["true_mean_error_mm"]
+    assert done != pytest.approx(records["stopped"]["true_mean_error_mm"], abs=5e-4)
+    (row,) = [line for line in text.splitlines() if "true mean error" in line]
+    assert "mean over completed trials" in row and f"{done:.3f}" in row
+
+
 def test_the_shipped_examples_plan():
     """sweep-small.toml is at most 8 trials of the short path; sweep-backlash.toml is 72."""
     small = load_sweep(ROOT / "examples" / "sweep-small.toml")

@@ -250,12 +250,16 @@ def _print_summary(console: Console, outcome: SweepOutcome, wall_s: float) -> No
     t.add_row("run now / finished earlier", f"{len(outcome.ran)} / {len(outcome.skipped)}")
     for status, count in counts.items():
         t.add_row(status, str(count))
+    # A stopped trial scored only part of its path: its errors would say something else.
+    completed = [
+        r["summary"] for r in records if r.get("status") == "completed" and r.get("summary")
+    ]
     for key, label in (
-        ("true_mean_error_mm", "true mean error (mean over trials, mm)"),
-        ("true_max_error_mm", "true max error (mean over trials, mm)"),
-        ("mean_error_mm", "tracked mean error (mean over trials, mm)"),
+        ("true_mean_error_mm", "true mean error (mean over completed trials, mm)"),
+        ("true_max_error_mm", "true max error (mean over completed trials, mm)"),
+        ("mean_error_mm", "tracked mean error (mean over completed trials, mm)"),
     ):
-        values = [float(s[key]) for s in ran if isinstance(s.get(key), int | float)]
+        values = [float(s[key]) for s in completed if isinstance(s.get(key), int | float)]
         t.add_row(label, _fmt(values, "{:.3f}"))
     violations = sum(int(s.get("constraint_violations") or 0) for s in ran)
     t.add_row("constraint violations (all trials)", str(violations))
