@@ -843,6 +843,10 @@ def test_a_control_rate_too_fast_for_the_simulated_servo_is_refused_naming_the_r
             ["calibration.source='simulated'", "calibration.entry_axis_ref=[0, 0, 1]"],
             "calibration.entry_axis_ref = [0.0, 0.0, 1.0] set with calibration.source = 'simulated'",
         ),
+        (  # the simulated calibrations fit their own CDM: the file reached only the path check
+            ["calibration.source='simulated'", "calibration.cdm='my_cdm.json'"],
+            "calibration.cdm = 'my_cdm.json' set with calibration.source = 'simulated'",
+        ),
     ],
 )
 def test_calibration_keys_the_source_does_not_read_are_refused(items, named):

@@ -611,12 +611,13 @@ class RunConfig(Section):
 #: Per calibration source, the calibration keys it does not read.
 _UNUSED_CALIBRATION = {
     "truth": ("handeye", "pivot", "entry_axis_ref", "cup_x_axis_ref", "seed", "confidence"),
-    "simulated": ("handeye", "pivot", "entry_axis_ref", "cup_x_axis_ref"),
+    # The simulated calibrations fit the CDM too: a CDM file would not reach the controller.
+    "simulated": ("cdm", "handeye", "pivot", "entry_axis_ref", "cup_x_axis_ref"),
     "files": ("seed",),
 }
 _CALIBRATION_USES = {
     "truth": "the simulator's own frames, with calibration.cdm",
-    "simulated": "simulated calibrations, with seed and confidence",
+    "simulated": "simulated calibrations, the CDM fit among them, with seed and confidence",
     "files": "the files handeye, pivot and cdm, with the axes and confidence",
 }
 
