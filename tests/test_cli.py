@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 import types
+import warnings
 
 import pytest
 from rich.console import Console
@@ -195,3 +196,19 @@ def test_a_completed_simulated_run_with_true_violations_exits_1():
     assert exit_status({"status": "completed", "constraint_violations": 3}) == 1
     assert exit_status({"status": "stopped", "constraint_violations": 0}) == 1
     assert exit_status({"status": "interrupted", "constraint_violations": 3}) == 130
+
+
+def test_a_configuration_table_the_experiment_does_not_read_is_warned_about(tmp_path, capsys):
+    """``[igtl] port`` in a --config streamed nothing in ``tandem experiment``, without a word."""
+    from tandem.cli.common import UnreadSettingWarning
+
+    f = tmp_path / "mine.csv"
+    save_path_csv(f, paper_path("paper1", default_cdm())[40:46])
+    config = tmp_path / "run.toml"
+    config.write_text("[igtl]\nport = 18944\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", UnreadSettingWarning)  # shown, not raised
+        code, _ = run(["experiment", "--config", str(config), "--path", str(f), "--jobs", "1"])
+    assert code == 0
+    err = " ".join(capsys.readouterr().err.split())
+    assert "warning: igtl.port = 18944 has no effect in tandem experiment" in err

@@ -160,6 +160,24 @@ def refuse_unused_sets(
         raise InvalidInputError(f"{flag} {why}")
 
 
+class UnreadSettingWarning(UserWarning):
+    """A configuration file's setting that the command does not read (it has no effect)."""
+
+
+def warn_unread_tables(cfg: RunConfig, unused: Mapping[str, str], command: str) -> None:
+    """Warn about each key of a table in ``unused`` (→ why) that ``cfg`` sets to a non-default.
+
+    A configuration file may serve several commands (``tandem run`` streams ``[igtl]``); one
+    that reaches a command which does not read it is said, not silently dropped.
+    """
+    from tandem.config.model import RunConfig, changed_keys
+
+    default = RunConfig()
+    for table, why in unused.items():
+        for key in changed_keys(table, getattr(cfg, table), getattr(default, table)):
+            warnings.warn(f"{key} has no effect in {command}: {why}", UnreadSettingWarning, 2)
+
+
 def run_overrides(args: argparse.Namespace, extra: Sequence[OptionItem] = ()) -> list[OptionItem]:
     """The run options (and ``extra``), then the user's own ``--set``: (as given, the item).
 

@@ -28,6 +28,7 @@ from tandem.cli.common import (
     refuse_unused_sets,
     run_overrides,
     set_keys,
+    warn_unread_tables,
 )
 from tandem.errors import InvalidInputError
 from tandem.provenance import machine_info
@@ -172,6 +173,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
             f"--a ({_label(arms['A'])}) and --b ({_label(arms['B'])}) give the same settings: "
             "the arms would run the same trials"
         )
+    warn_unread_tables(configs["A"], EXPERIMENT_UNUSED, "tandem compare")  # (the file's, both)
     for k, cfg in configs.items():
         if not cfg.devices.simulated:
             raise InvalidInputError(f"arm {k}: tandem compare runs on the simulator")

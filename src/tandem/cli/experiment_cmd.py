@@ -31,6 +31,7 @@ from tandem.cli.common import (
     run_overrides,
     set_keys,
     view_address,
+    warn_unread_tables,
 )
 from tandem.cli.launch import EXIT_INTERRUPTED
 from tandem.errors import InvalidInputError
@@ -228,6 +229,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
                 "leave out --calibrated, or set calibration.source = 'simulated'"
             )
     cfg = load_config(args.config, overrides)
+    warn_unread_tables(cfg, EXPERIMENT_UNUSED, "tandem experiment")
     if not cfg.devices.simulated:
         raise InvalidInputError(
             "tandem experiment runs on the simulator; for real devices use tandem run --config"

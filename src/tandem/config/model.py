@@ -554,7 +554,7 @@ class RunConfig(Section):
                 "believed; raise that limit"
             )
         if not simulated:
-            unused = _changed("faults", self.faults, FaultsSection()) + _changed(
+            unused = changed_keys("faults", self.faults, FaultsSection()) + changed_keys(
                 "sim", self.sim, SimSection()
             )
             if unused:
@@ -627,13 +627,13 @@ def _shown(value: object) -> object:
     return list(value) if isinstance(value, tuple) else value
 
 
-def _changed(prefix: str, section: Section, default: Section) -> list[str]:
+def changed_keys(prefix: str, section: Section, default: Section) -> list[str]:
     """The keys of ``section`` (dotted under ``prefix``) whose values differ from ``default``'s."""
     out: list[str] = []
     for name in type(section).model_fields:
         value, base = getattr(section, name), getattr(default, name)
         if isinstance(value, Section):
-            out += _changed(f"{prefix}.{name}", value, base)
+            out += changed_keys(f"{prefix}.{name}", value, base)
         elif value != base:
             out.append(f"{prefix}.{name} = {value!r}")
     return out
