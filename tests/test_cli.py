@@ -212,3 +212,10 @@ def test_a_configuration_table_the_experiment_does_not_read_is_warned_about(tmp_
     assert code == 0
     err = " ".join(capsys.readouterr().err.split())
     assert "warning: igtl.port = 18944 has no effect in tandem experiment" in err
+
+
+@pytest.mark.parametrize("command", ["experiment", "compare"])
+def test_an_empty_path_is_refused_not_replaced_by_the_default(command, capsys):
+    """``--path ''`` (an unset shell variable) ran the default path, paper1, without a word."""
+    assert main([command, "--path", ""]) == 2
+    assert "--path is empty ('')" in " ".join(capsys.readouterr().err.split())

@@ -1182,3 +1182,11 @@ def test_a_speedj_acceleration_too_low_for_the_allowed_speed_is_refused_before_c
     gentle = load_config(LAB_TOML, [*low, "run.rate_hz=10", "fixtures.arm_speed_scale=0.01"])
     with pytest.raises(InvalidInputError, match=r"devices\.tracker"):  # past the arm: the ROMs
         open_devices(gentle)
+
+
+def test_an_empty_run_path_is_refused_by_name(tmp_path):
+    """run.path = "" was taken as the configuration's folder: "cannot read ...: a directory"."""
+    config = tmp_path / "c.toml"
+    config.write_text('[run]\npath = ""\n')
+    with pytest.raises(ConfigError, match=r"run\.path = '': is empty"):
+        load_config(config)

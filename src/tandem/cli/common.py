@@ -213,7 +213,12 @@ def run_overrides(args: argparse.Namespace, extra: Sequence[OptionItem] = ()) ->
 def path_seed_items(args: argparse.Namespace) -> list[OptionItem]:
     """``--path`` and ``--seed`` (where the command has them) as the keys they stand for."""
     items: list[OptionItem] = []
-    if getattr(args, "path", None) is not None:
+    path = getattr(args, "path", None)
+    if path is not None and not path.strip():  # it once ran the default path, paper1, silently
+        raise InvalidInputError(
+            f"--path is empty ({path!r}); give {', '.join(BUILTIN_PATH_NAMES)} or a CSV file"
+        )
+    if path is not None:
         items.append((f"--path {args.path}", f"run.path={json.dumps(args.path)}"))
     if getattr(args, "seed", None) is not None:
         items.append((f"--seed {args.seed}", f"run.seed={args.seed}"))

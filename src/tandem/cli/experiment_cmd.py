@@ -240,7 +240,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     seed = args.seed if args.seed is not None else cfg.run.seed
     specs = plan(
         paper=args.paper,
-        path=args.path or cfg.run.path,
+        path=args.path if args.path is not None else cfg.run.path,
         trials=args.trials if args.trials is not None else 1,
         seed=seed,
         cdm=cdm,

@@ -12,7 +12,7 @@ import warnings
 from collections.abc import Callable
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, BeforeValidator, Field, model_validator
+from pydantic import AfterValidator, BeforeValidator, Field, field_validator, model_validator
 
 from tandem._validate import MAX_SEED
 from tandem.anatomy import Anatomy
@@ -56,6 +56,13 @@ class RunSection(Section):
         gt=0,
         description="stop after this long (default: 3x the path at the tip speed + 60 s)",
     )
+
+    @field_validator("path")
+    @classmethod
+    def _named(cls, value: str) -> str:
+        if not value.strip():  # a file name taken from the folder: "cannot read ... a directory"
+            raise ValueError("is empty; give paper1, paper2, another built-in path or a CSV file")
+        return value
 
 
 def _lower_bound(lowest: float, unit: str, smaller: str) -> Callable[[float], float]:
