@@ -219,3 +219,11 @@ def test_an_empty_path_is_refused_not_replaced_by_the_default(command, capsys):
     """``--path ''`` (an unset shell variable) ran the default path, paper1, without a word."""
     assert main([command, "--path", ""]) == 2
     assert "--path is empty ('')" in " ".join(capsys.readouterr().err.split())
+
+
+def test_seeds_past_the_largest_are_refused_before_anything_runs(capsys):
+    """--seed 2^63-1 --trials 2 ran a trial of seed 2^63, which no later --seed can give."""
+    top = 2**63 - 1
+    assert main(["experiment", "--path", "paper1", "--trials", "2", "--seed", str(top)]) == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert f"gives seeds up to {top + 1}" in err and f"at most {top - 1}" in err

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from tandem._validate import MAX_SEED
 from tandem.anatomy import Anatomy
 from tandem.calibration.system import SystemCalibration
 from tandem.errors import InvalidInputError
@@ -91,6 +92,12 @@ def plan(
         if not 1 <= trials <= MAX_TRIALS:
             raise InvalidInputError(f"--trials must be in 1..{MAX_TRIALS}; got {trials}")
         runs = [(path, trials)]
+    count = sum(n for _, n in runs)
+    if seed + count - 1 > MAX_SEED:  # each trial's seed must be one a later --seed can give
+        raise InvalidInputError(
+            f"--seed {seed} with {count} trials gives seeds up to {seed + count - 1}, above the "
+            f"largest seed {MAX_SEED} (2^63 - 1); give --seed at most {MAX_SEED - count + 1}"
+        )
     out: list[TrialSpec] = []
     k = 0
     for name, n in runs:
