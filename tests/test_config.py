@@ -92,6 +92,23 @@ def test_a_typo_in_a_key_suggests_the_key_meant(capsys, tmp_path):
     assert "devices.arm.host: Field required" in err
 
 
+def test_a_key_in_the_wrong_table_names_the_table_it_belongs_to():
+    """[run] cable_max_mm is fixtures.cable_max_mm; a close name in the table wins the hint."""
+    with pytest.raises(ConfigError, match=r"it is a key of another table: fixtures\.cable_max_mm"):
+        load_config(None, ["run.cable_max_mm=4"])
+    with pytest.raises(ConfigError, match=r"controller\.tracker_noise_mm or sim\.calibration\."):
+        load_config(None, ["fixtures.tracker_noise_mm=0.3"])
+    with pytest.raises(ConfigError, match=r"did you mean 'rate_hz'\?$"):
+        load_config(None, ["run.rate_hx=100"])
+
+
+def test_a_confidence_given_as_a_percentage_says_so():
+    with pytest.raises(ConfigError, match=r"99\.9: must be a fraction.*0\.999 for 99\.9 %"):
+        load_config(None, ["calibration.confidence=99.9"])
+    with pytest.raises(ConfigError, match=r"confidence = 1\.0: Input should be less than 1"):
+        load_config(None, ["calibration.confidence=1.0"])
+
+
 def test_a_value_out_of_range_names_the_key_the_value_and_the_bound(capsys, tmp_path, short_path):
     """controller.kp = -1: the key, the value and 'greater than 0'."""
     code, err = tandem_run(capsys, tmp_path, *sim(short_path, "controller.kp=-1"))

@@ -64,6 +64,19 @@ def _walk(loc: Sequence[int | str]) -> tuple[list[str], list[type[BaseModel]]]:
     return keys, models
 
 
+def _all_keys(model: type[BaseModel], prefix: str = "") -> list[str]:
+    """Every dotted key of ``model``'s tables (each kind of a device table once)."""
+    out: list[str] = []
+    for name, f in model.model_fields.items():
+        key = f"{prefix}{name}"
+        sections = _section_models(f.annotation)
+        if not sections:
+            out.append(key)
+        for section in sections:
+            out += [k for k in _all_keys(section, key + ".") if k not in out]
+    return out
+
+
 def _tag(model: type[BaseModel]) -> str | None:
     field = model.model_fields.get("kind")
     if field is None:
@@ -82,6 +95,9 @@ def _describe(error: Any) -> str:
         known = sorted({name for m in models for name in m.model_fields})
         close = difflib.get_close_matches(keys[-1], known, n=1)
         hint = f"; did you mean {close[0]!r}?" if close else ""
+        elsewhere = [k for k in _all_keys(RunConfig) if k.rsplit(".", 1)[-1] == keys[-1]]
+        if elsewhere and not close:  # a key of another table (run.cable_max_mm)
+            hint = f"; it is a key of another table: {' or '.join(elsewhere)}"
         where = ".".join(parent) or "the top level"
         return f"unknown key {key} (known keys in {where}: {', '.join(known)}){hint}"
     if kind in ("union_tag_invalid", "union_tag_not_found"):  # a table's ``kind``

@@ -244,6 +244,16 @@ class CalibrationSection(Section):
         description="the fixtures hold on the true setup with this confidence",
     )
 
+    @field_validator("confidence", mode="before")
+    @classmethod
+    def _a_fraction(cls, value: Any) -> Any:
+        if isinstance(value, int | float) and not isinstance(value, bool) and 1 < value < 100:
+            raise ValueError(
+                f"must be a fraction, less than 1; got {value!r}, a percentage? "
+                f"({value / 100:g} for {value:g} %)"
+            )
+        return value
+
 
 class SupervisorSection(Section):
     """The safety supervisor."""
