@@ -1312,7 +1312,8 @@ def test_handeye_refuses_one_file_for_both_devices(tmp_path, capsys):
         ),
         (
             ["experiment", "--paper", "--set", "run.path=paper2"],
-            "--paper runs the paper's own paths; it cannot be combined with --set run.path",
+            "--paper runs the paper's own paths and trials; it cannot be combined with --set "
+            "run.path",
         ),
         (
             [

@@ -227,3 +227,21 @@ def test_seeds_past_the_largest_are_refused_before_anything_runs(capsys):
     assert main(["experiment", "--path", "paper1", "--trials", "2", "--seed", str(top)]) == 2
     err = " ".join(capsys.readouterr().err.split())
     assert f"gives seeds up to {top + 1}" in err and f"at most {top - 1}" in err
+
+
+def test_paper_runs_its_own_paths_in_compare_too_and_a_files_path_is_warned_about(capsys):
+    """``compare --paper --set run.path=...`` is refused; a config's run.path is warned about.
+
+    compare ran paper1 and paper2 without a word; a file may serve other commands, so its
+    run.path is said to have no effect, not refused.
+    """
+    from tandem.cli.common import UnreadSettingWarning, warn_path_under_paper
+    from tandem.config import load_config
+
+    assert main(["compare", "--paper", "--set", "run.path=paper2"]) == 2
+    assert "cannot be combined with --set run.path" in " ".join(capsys.readouterr().err.split())
+    with pytest.warns(UnreadSettingWarning, match=r"run\.path = 'paper2' has no effect in x --"):
+        warn_path_under_paper(load_config(None, ["run.path='paper2'"]), "x")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        warn_path_under_paper(load_config(None), "x")  # the default path: nothing to say

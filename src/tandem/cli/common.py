@@ -178,6 +178,36 @@ def warn_unread_tables(cfg: RunConfig, unused: Mapping[str, str], command: str) 
             warnings.warn(f"{key} has no effect in {command}: {why}", UnreadSettingWarning, 2)
 
 
+def refuse_path_with_paper(args: argparse.Namespace) -> None:
+    """Refuse ``--path``, ``--trials`` or ``--set run.path`` beside ``--paper`` (no effect).
+
+    ``--paper`` runs the paper's own paths and trials.
+    """
+    if not args.paper:
+        return
+    given = [f for f, v in (("--path", args.path), ("--trials", args.trials)) if v is not None]
+    if "run.path" in set_keys(args.set):
+        given.append("--set run.path")
+    if given:
+        raise InvalidInputError(
+            "--paper runs the paper's own paths and trials; it cannot be combined with "
+            + ", ".join(given)
+        )
+
+
+def warn_path_under_paper(cfg: RunConfig, command: str) -> None:
+    """A configuration's ``run.path`` has no effect with ``--paper``: said, not dropped."""
+    from tandem.config.model import RunSection
+
+    if cfg.run.path != RunSection().path:
+        warnings.warn(
+            f"run.path = {cfg.run.path!r} has no effect in {command} --paper: it runs the "
+            "paper's own paths, paper1 and paper2",
+            UnreadSettingWarning,
+            2,
+        )
+
+
 def run_overrides(args: argparse.Namespace, extra: Sequence[OptionItem] = ()) -> list[OptionItem]:
     """The run options (and ``extra``), then the user's own ``--set``: (as given, the item).
 

@@ -25,9 +25,11 @@ from tandem.cli.common import (
     path_help,
     path_seed_items,
     refuse_conflicting,
+    refuse_path_with_paper,
     refuse_unused_sets,
     run_overrides,
     set_keys,
+    warn_path_under_paper,
     warn_unread_tables,
 )
 from tandem.errors import InvalidInputError
@@ -151,10 +153,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     from tandem.sim.campaign import plan, run_plan
     from tandem.sim.experiment import true_calibration
 
-    if args.paper and (args.path is not None or args.trials is not None):
-        raise InvalidInputError(
-            "--paper runs the paper's own paths and trials; drop --path/--trials"
-        )
+    refuse_path_with_paper(args)
     arms = {"A": args.a or DEFAULT_A, "B": args.b or DEFAULT_B}
     if arms["A"] == arms["B"]:
         raise InvalidInputError(f"--a and --b are the same settings ({_label(arms['A'])})")
@@ -174,6 +173,8 @@ def _run(args: argparse.Namespace, console: Console) -> int:
             "the arms would run the same trials"
         )
     warn_unread_tables(configs["A"], EXPERIMENT_UNUSED, "tandem compare")  # (the file's, both)
+    if args.paper:
+        warn_path_under_paper(configs["A"], "tandem compare")
     for k, cfg in configs.items():
         if not cfg.devices.simulated:
             raise InvalidInputError(f"arm {k}: tandem compare runs on the simulator")

@@ -27,10 +27,11 @@ from tandem.cli.common import (
     path_help,
     path_seed_items,
     refuse_conflicting,
+    refuse_path_with_paper,
     refuse_unused_sets,
     run_overrides,
-    set_keys,
     view_address,
+    warn_path_under_paper,
     warn_unread_tables,
 )
 from tandem.cli.launch import EXIT_INTERRUPTED
@@ -185,16 +186,8 @@ def _timing_line(results: Sequence[TrialResult]) -> tuple[str, dict[str, float]]
 
 
 def _check_arguments(args: argparse.Namespace) -> None:
-    if args.paper and (args.path is not None or args.trials is not None):
-        given = ", ".join(f for f, v in (("--path", args.path), ("--trials", args.trials)) if v)
-        raise InvalidInputError(
-            f"--paper runs the paper's own paths and trials; it cannot be combined with {given}"
-        )
+    refuse_path_with_paper(args)
     sets = [(f"--set {item}", item) for item in args.set]
-    if args.paper and "run.path" in set_keys(args.set):
-        raise InvalidInputError(
-            "--paper runs the paper's own paths; it cannot be combined with --set run.path"
-        )
     refuse_conflicting([*path_seed_items(args), *sets])
     if args.view and args.jobs is not None and args.jobs > 1:
         raise InvalidInputError(
@@ -230,6 +223,8 @@ def _run(args: argparse.Namespace, console: Console) -> int:
             )
     cfg = load_config(args.config, overrides)
     warn_unread_tables(cfg, EXPERIMENT_UNUSED, "tandem experiment")
+    if args.paper:
+        warn_path_under_paper(cfg, "tandem experiment")
     if not cfg.devices.simulated:
         raise InvalidInputError(
             "tandem experiment runs on the simulator; for real devices use tandem run --config"
