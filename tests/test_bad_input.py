@@ -876,7 +876,11 @@ def _interrupt(tmp_path: Path, sig: signal.Signals, *extra: str) -> tuple[int, s
 
 def _check_interrupted(code: int, stdout: str, stderr: str, out: Path, name: str) -> None:
     assert code == 130
-    assert f"interrupted ({name}) after 1 trial(s); partial run in {out}" in flat(stdout)
+    # (The trial cut short is no finished one: it was counted as one.)
+    assert (
+        f"interrupted ({name}) after 0 finished trial(s) and 1 not finished (in the table as far "
+        f"as it ran); partial run in {out}"
+    ) in flat(stdout)
     assert "Traceback" not in stderr
     run = out / "trial-01-paper2-seed0"
     log = RunLog.read(run)

@@ -374,7 +374,13 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     received = signals.requested()
     if campaign.interrupted or received is not None:
         where = f"; partial run in {out_dir}" if out_dir is not None else ""
-        console.print(f"interrupted ({received or 'signal'}) after {len(results)} trial(s){where}")
+        finished = sum(r.status == "completed" for r in results)
+        others = len(results) - finished  # the trial the signal cut short, or one that stopped
+        console.print(
+            f"interrupted ({received or 'signal'}) after {finished} finished trial(s)"
+            + (f" and {others} not finished (in the table as far as it ran)" if others else "")
+            + where
+        )
         return EXIT_INTERRUPTED
     if live is not None:
         console.print("live view stays open; Ctrl-C to stop")
