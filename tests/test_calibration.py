@@ -408,6 +408,26 @@ def test_a_pose_file_in_metres_is_refused_naming_the_unit(scene, tmp_path):
         read_poses_csv(metres)
 
 
+def test_a_row_of_empty_fields_is_a_pose_not_seen_and_a_blank_line_no_row(scene, tmp_path):
+    """``,,,,,,`` (a spreadsheet's empty cells) is a pose not seen; a blank line is no row.
+
+    The empty fields were skipped as a blank line, without a word: in a hand-eye pair the
+    robot's and the tracker's rows then no longer matched.
+    """
+    from tandem.calibration.poses import read_poses_csv
+
+    A, _ = handeye_poses(scene, np.random.default_rng(2))
+    f = tmp_path / "p.csv"
+    write_poses_csv(f, A)
+    lines = f.read_text().splitlines()
+    lines[3] = ",,,,,,"
+    lines.insert(5, "")  # a blank line: no row at all
+    f.write_text("\n".join(lines) + "\n")
+    with pytest.warns(SkippedRowsWarning, match=rf"1 of {len(A)} rows are NaN .*\(line 4\)"):
+        T, visible = read_poses_csv(f)
+    assert len(T) == len(A) and visible.tolist() == [i != 2 for i in range(len(A))]
+
+
 def test_a_pose_row_only_partly_nan_is_refused_naming_its_line(scene, tmp_path):
     """All nan: the tool was not visible (skipped, warned); one nan among numbers: a bad row."""
     from tandem.calibration.poses import read_poses_csv

@@ -29,8 +29,9 @@ def read_numeric_csv(
     """Rows of numbers under exactly ``header``: (N, len(header)) values and their line numbers.
 
     ``nan`` is accepted (a tracker's "not visible"); callers decide what else is allowed. Blank
-    lines are skipped. A missing file, another header, a short row or a non-number raises
-    :class:`InvalidInputError` naming ``what``, the file and the line.
+    lines are skipped; a row of empty fields (``,,,``: a spreadsheet's empty cells) reads as
+    NaN, as missing values, not as no row. A missing file, another header, a short row or a
+    non-number raises :class:`InvalidInputError` naming ``what``, the file and the line.
     """
     p = Path(path)
     text = read_text_file(p, what)
@@ -47,8 +48,11 @@ def read_numeric_csv(
     values: list[list[float]] = []
     lines: list[int] = []
     for lineno, row in enumerate(rows[1:], start=2):
-        if not row or all(not c.strip() for c in row):
+        empty = all(not c.strip() for c in row)
+        if empty and len(row) != len(header):  # a blank line (or blanks)
             continue
+        if empty:  # every field empty: missing values (a tool not seen), which the caller judges
+            row = ["nan"] * len(header)
         if len(row) != len(header):
             raise InvalidInputError(
                 f"{what} {p} line {lineno}: expected {len(header)} values; got {len(row)}"
