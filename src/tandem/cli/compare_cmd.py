@@ -148,7 +148,7 @@ def run_compare_command(args: argparse.Namespace, console: Console) -> int:
 
 def _run(args: argparse.Namespace, console: Console) -> int:
     from tandem.config import load_config
-    from tandem.config.build import experiment_settings, load_cdm, scene_for
+    from tandem.config.build import experiment_settings, load_cdm, scene_for, settings_in_effect
     from tandem.io.runlog import json_text
     from tandem.sim.campaign import plan, run_plan
     from tandem.sim.experiment import true_calibration
@@ -185,7 +185,9 @@ def _run(args: argparse.Namespace, console: Console) -> int:
                 "experiment --calibrated with each setting"
             )
     scenes = {k: scene_for(cfg) for k, cfg in configs.items()}  # (each warns once, here)
-    if _in_effect(configs["A"], scenes["A"]) == _in_effect(configs["B"], scenes["B"]):
+    if settings_in_effect(configs["A"], scenes["A"]) == settings_in_effect(
+        configs["B"], scenes["B"]
+    ):
         raise InvalidInputError(
             f"--a ({_label(arms['A'])}) and --b ({_label(arms['B'])}) differ only in settings "
             "that have no effect here (an adaptive filter's key with the static Jacobian, a "
@@ -299,43 +301,6 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     for p in problems:
         console.print(f"[yellow]not a clean run:[/] {p}", markup=True, highlight=False)
     return 1 if problems else 0
-
-
-def _in_effect(cfg: Any, scene: Any) -> str:
-    """What a simulated trial of ``cfg`` (in ``scene``) runs with, as JSON, less what has no effect.
-
-    The adaptive filter's settings with the static Jacobian, ``kd`` with path tracking, the
-    tracking mode as the Jacobian mode chooses it (``auto``), and the calibration's settings
-    (compare runs the true one).
-    """
-    import dataclasses
-
-    from tandem.config.build import experiment_settings
-    from tandem.control.estimation import AdaptiveSettings
-    from tandem.control.setup import JacobianMode, TrackingMode
-    from tandem.control.step import StepSettings
-    from tandem.io.runlog import json_text, jsonable
-    from tandem.sim.experiment import tracking_mode
-
-    settings = experiment_settings(cfg)
-    settings = dataclasses.replace(settings, tracking=tracking_mode(settings))
-    if settings.jacobian is JacobianMode.STATIC:
-        settings = dataclasses.replace(settings, adaptive=AdaptiveSettings())
-    if settings.tracking is TrackingMode.PATH:  # the path tracker has no damping term
-        settings = dataclasses.replace(
-            settings, step=dataclasses.replace(settings.step, kd=StepSettings().kd)
-        )
-    used = cfg.model_dump(mode="json", exclude={"calibration", "devices", "igtl", "teleop"})
-    used["sim"].pop("calibration", None)
-    used.pop("controller", None)  # as experiment_settings reads it (above)
-    return json_text(
-        {
-            "settings": jsonable(dataclasses.asdict(settings)),
-            "scene": jsonable(dataclasses.asdict(scene)),
-            "config": used,
-            "cdm": cfg.calibration.cdm,
-        }
-    )
 
 
 def _ratios(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> dict[str, float]:

@@ -146,6 +146,42 @@ def experiment_settings(cfg: RunConfig) -> ExperimentSettings:
     )
 
 
+def settings_in_effect(cfg: RunConfig, scene: Scene | None = None) -> str:
+    """What a simulated trial of ``cfg`` (in ``scene``) runs with, as JSON, less what has no effect.
+
+    Two configurations with the same text run the same trial. Left out: the adaptive
+    estimators' settings with the static Jacobian, ``kd`` with path tracking, the tracking mode
+    as the Jacobian mode chooses it (``auto``), the devices, streaming and teleoperation tables,
+    and, with ``calibration.source = 'truth'``, the calibration's keys but its CDM.
+    """
+    from tandem.io.runlog import json_text, jsonable
+    from tandem.sim.experiment import tracking_mode
+
+    settings = experiment_settings(cfg)
+    settings = dataclasses.replace(settings, tracking=tracking_mode(settings))
+    if settings.jacobian is JacobianMode.STATIC:
+        settings = dataclasses.replace(settings, adaptive=AdaptiveSettings())
+    if settings.tracking is TrackingMode.PATH:  # the path tracker has no damping term
+        settings = dataclasses.replace(
+            settings, step=dataclasses.replace(settings.step, kd=StepSettings().kd)
+        )
+    used = cfg.model_dump(mode="json", exclude={"calibration", "devices", "igtl", "teleop"})
+    used.pop("controller", None)  # as experiment_settings reads it (above)
+    if cfg.calibration.source == "truth":
+        used["sim"].pop("calibration", None)
+        calibration: Any = {"cdm": cfg.calibration.cdm}
+    else:
+        calibration = cfg.calibration.model_dump(mode="json")
+    return json_text(
+        {
+            "settings": jsonable(dataclasses.asdict(settings)),
+            "scene": jsonable(dataclasses.asdict(scene or scene_for(cfg))),
+            "config": used,
+            "calibration": calibration,
+        }
+    )
+
+
 def supervisor_settings(cfg: RunConfig, servo_lag: float = 0.0) -> SupervisorSettings:
     """The supervisor's limits (``servo_lag``: the arm servo's, as the controller knows it)."""
     s = cfg.supervisor
