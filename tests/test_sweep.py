@@ -6,15 +6,18 @@ import faulthandler
 import json
 import math
 import os
+import re
 import signal
 import socket
 import time
+import warnings
 from pathlib import Path
 
 import pytest
 from rich.console import Console
 
 from tandem.cli.main import main
+from tandem.config.model import NoEffectWarning
 from tandem.kinematics import default_cdm
 from tandem.sim.paths import paper_path, save_path_csv
 from tandem.sweep import (
@@ -926,6 +929,35 @@ def test_sweep_options_without_effect_are_refused(tmp_path, tiny_csv, capsys, ex
     assert code == 2
     assert message in " ".join(capsys.readouterr().err.split())
     assert printed == "" and not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("parameters", "idle"),
+    [
+        ('"controller.tracker_noise_mm" = [0.2, 0.5]', "controller.tracker_noise_mm"),
+        ('"controller.max_play_mm" = {low = 0.5, high = 2.0}', "controller.max_play_mm"),
+        (
+            '"controller.jacobian" = ["adaptive"]\n"controller.kd" = [0.1, 0.3]',
+            "controller.kd",
+        ),
+    ],
+)
+def test_a_swept_key_without_effect_in_any_trial_is_refused(tmp_path, tiny_csv, parameters, idle):
+    """Sweeping the adaptive filter's noise with the static Jacobian ran identical trials.
+
+    They had different ids, so neither the grid's duplicate check nor a resume caught them.
+    """
+    design = 'design = "random"\nsamples = 3\n' if "low" in parameters else ""
+    head = f'paths = ["{tiny_csv}"]\nseeds = [0]\n{design}[parameters]\n'
+    f = write(tmp_path, f"{head}{parameters}\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NoEffectWarning)  # (the key's own, where there is one)
+        with pytest.raises(SweepError, match=rf"{re.escape(idle)} has no effect in these trials"):
+            load_sweep(f)
+        # Where it has an effect at some points (the adaptive Jacobian's), the sweep is planned.
+        if "max_play" in parameters or "noise" in parameters:
+            f.write_text(f.read_text() + '"controller.jacobian" = ["static", "adaptive"]\n')
+            assert len(load_sweep(f).trials) == (4 if "noise" in parameters else 3)
 
 
 def test_a_teleop_parameter_cannot_be_swept(tmp_path, tiny_csv):

@@ -29,6 +29,7 @@ import hashlib
 import itertools
 import json
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -573,6 +574,7 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
             f"where calibration.source is {' or '.join(map(repr, sorted(sources)))}, which does "
             "not read it; remove it, or set (or sweep) calibration.source"
         )
+    _refuse_keys_without_effect(file, label, base_raw, folder, points, paths[0][1], seeds[0])
     # A path no trial can run is a bad file, refused now; one that only some settings cannot
     # reach is a result, and those trials run (and are recorded as failed, with the reason).
     bad = [k for k in range(len(paths)) if len(errors[k]) == len(points) * len(seeds)]
@@ -583,6 +585,54 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
             f"{errors[bad[0]][0]}" + (f"; nor of paths {others}" if others else "")
         )
     return Sweep(source, file, keys, tuple(trials), duplicates, tuple(overrides))
+
+
+#: The points on which a swept key is tried for an effect (the first ones of the design).
+EFFECT_POINTS = 32
+
+
+def _refuse_keys_without_effect(
+    file: SweepFile,
+    label: str,
+    base_raw: dict[str, Any],
+    folder: Path,
+    points: list[dict[str, Any]],
+    path: str,
+    seed: int,
+) -> None:
+    """Refuse a swept key none of whose values changes what a trial runs with.
+
+    Each key's values (a range's bounds) are tried at the first :data:`EFFECT_POINTS` points,
+    the other keys as there; where no point's trials differ in
+    :func:`~tandem.config.build.settings_in_effect`, the key's trials would all be the same
+    (``controller.tracker_noise_mm`` with the static Jacobian): refused, as a duplicate point.
+    """
+    from tandem.config.build import settings_in_effect
+
+    fixed = [f"run.path={toml_literal(path)}", f"run.seed={seed}"]
+    for key, param in file.parameters.items():
+        values = param.corners()
+        if len(values) < 2:
+            continue
+        for point in points[:EFFECT_POINTS]:
+            seen = set()
+            for value in values:
+                tried = {**point, key: value}
+                items = [f"{k}={toml_literal(v)}" for k, v in tried.items()] + fixed
+                with warnings.catch_warnings():  # (a trial's own warnings are its run's)
+                    warnings.simplefilter("ignore")
+                    seen.add(settings_in_effect(_config(base_raw, items, label, folder)))
+                if len(seen) > 1:
+                    break
+            if len(seen) > 1:
+                break
+        else:
+            raise SweepError(
+                f"{label} [parameters]: {key} has no effect in these trials: every value of it "
+                f"({', '.join(map(repr, values))}) runs the same settings, all else equal (an "
+                "adaptive Jacobian's key with the static one, controller.kd with path "
+                "tracking, ...); remove it, or sweep what it depends on"
+            )
 
 
 def _note_unread(cfg: RunConfig, unread: dict[str, tuple[Any, set[str]] | None]) -> None:
