@@ -221,12 +221,17 @@ def test_an_empty_path_is_refused_not_replaced_by_the_default(command, capsys):
     assert "--path is empty ('')" in " ".join(capsys.readouterr().err.split())
 
 
-def test_seeds_past_the_largest_are_refused_before_anything_runs(capsys):
+def test_seeds_past_the_largest_are_refused_before_anything_runs(tmp_path, capsys):
     """--seed 2^63-1 --trials 2 ran a trial of seed 2^63, which no later --seed can give."""
     top = 2**63 - 1
     assert main(["experiment", "--path", "paper1", "--trials", "2", "--seed", str(top)]) == 2
     err = " ".join(capsys.readouterr().err.split())
     assert f"gives seeds up to {top + 1}" in err and f"at most {top - 1}" in err
+    config = tmp_path / "top.toml"  # the configuration's seed: not named as --seed
+    config.write_text(f"[run]\nseed = {top}\n")
+    assert main(["experiment", "--config", str(config), "--trials", "2"]) == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert f"(--seed, or run.seed) {top} with 2 trials" in err
 
 
 def test_paper_runs_its_own_paths_in_compare_too_and_a_files_path_is_warned_about(capsys):

@@ -292,6 +292,14 @@ def test_sweep_file_numbers_and_flags_are_not_coerced_from_text(tmp_path, tiny_c
         assert word in str(e.value)
 
 
+@pytest.mark.parametrize("text", ["seeds = 3", 'seeds = "3"', "seeds = true"])
+def test_seeds_neither_a_list_nor_a_range_are_refused_saying_what_they_take(tmp_path, text):
+    """A file's seeds = 3 was refused with an empty message: both members of the union were left out."""
+    f = write(tmp_path, f'paths = ["paper1"]\n{text}\n')
+    with pytest.raises(SweepError, match=r"seeds = .*: give a list of seeds.*\{start = 0"):
+        load_sweep(f)
+
+
 @pytest.mark.parametrize(
     ("parameters", "overrides", "words"),
     [

@@ -95,8 +95,9 @@ def plan(
     count = sum(n for _, n in runs)
     if seed + count - 1 > MAX_SEED:  # each trial's seed must be one a later --seed can give
         raise InvalidInputError(
-            f"--seed {seed} with {count} trials gives seeds up to {seed + count - 1}, above the "
-            f"largest seed {MAX_SEED} (2^63 - 1); give --seed at most {MAX_SEED - count + 1}"
+            f"the first seed (--seed, or run.seed) {seed} with {count} trials gives seeds up to "
+            f"{seed + count - 1}, above the largest seed {MAX_SEED} (2^63 - 1); give a first "
+            f"seed of at most {MAX_SEED - count + 1}"
         )
     out: list[TrialSpec] = []
     k = 0

@@ -97,6 +97,8 @@ _StrictBool = Annotated[bool, Strict()]
 
 #: Pydantic error types that only say a union's other member did not match.
 _UNION_MISMATCH = frozenset({"list_type", "model_type", "model_attributes_type", "dict_type"})
+#: What a union key takes, where neither of its members matched.
+_UNION_HINTS = {"seeds": "give a list of seeds, e.g. [0, 1], or a range {start = 0, count = 2}"}
 
 
 class _Model(BaseModel):
@@ -429,7 +431,13 @@ def _format(exc: ValidationError, source: str) -> str:
     errors = exc.errors()
     tops = [e["loc"][:1] for e in errors]
     for e in errors:
-        if e["type"] in _UNION_MISMATCH and tops.count(e["loc"][:1]) > 1:
+        top = e["loc"][:1]
+        if e["type"] in _UNION_MISMATCH and tops.count(top) > 1:
+            if all(x["type"] in _UNION_MISMATCH for x in errors if x["loc"][:1] == top):
+                # Neither member matched (``seeds = 3``): say what the key takes.
+                name = str(top[0])
+                hint = _UNION_HINTS.get(name, "of the wrong type")
+                lines.append(f"{name} = {e.get('input')!r}: {hint}")
             continue  # the other member of a union (``seeds``: a list or a table) says more
         loc = [str(p) for p in e["loc"] if p not in ("list[int]", "SeedRange")]
         key = ".".join(loc) or "(the whole file)"
