@@ -541,6 +541,21 @@ def test_a_pivot_from_poses_tilted_too_little_is_warned_about(scene, tmp_path, c
     assert "poorly determined" not in capsys.readouterr().err
 
 
+def test_a_sphere_pivot_poorly_determined_from_a_wide_cone_is_pointed_to_aos(
+    scene, tmp_path, capsys
+):
+    """A sphere fit's 1σ of 1.1 mm from 25° of tilt: the hint names aos, not just the cone.
+
+    "Pivot it over a wider cone (20° or more)" was all it said: the cone was wide, the method
+    is what lost the pivot.
+    """
+    wide = tmp_path / "wide.csv"
+    write_poses_csv(wide, pivot_poses(scene, np.random.default_rng(3)))
+    assert main(["calibrate", "pivot", "--poses", str(wide), "--method", "sphere"]) == 0
+    err = " ".join(capsys.readouterr().err.split())
+    assert "poorly determined" in err and "or use --method aos" in err
+
+
 def test_the_sphere_methods_file_carries_the_sphere_fits_covariance(scene, tmp_path):
     """--method sphere wrote the one-step fit's covariance, several times too small for it."""
     from tandem.calibration.uncertainty import pivot_covariance

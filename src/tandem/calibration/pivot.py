@@ -231,12 +231,14 @@ def pivot_calibration(
     return PivotResult(pivot, tip, rms, res, inliers, method)
 
 
-def warn_if_ill_conditioned(T_tracker_tool: FloatArray, covariance_m2: FloatArray) -> float:
+def warn_if_ill_conditioned(
+    T_tracker_tool: FloatArray, covariance_m2: FloatArray, method: PivotMethod = PivotMethod.AOS
+) -> float:
     """Warn when the pivot point is poorly determined (the tool tilted too little); its 1σ [m].
 
     ``covariance_m2``: the pivot point's (3, 3) covariance
-    (:func:`tandem.calibration.uncertainty.pivot_covariance`); the fixtures are tightened by it,
-    so a pivot known to millimetres leaves no RCM.
+    (:func:`tandem.calibration.uncertainty.pivot_covariance`) from ``method``'s fit; the
+    fixtures are tightened by it, so a pivot known to millimetres leaves no RCM.
     """
     sd = float(np.sqrt(max(float(np.linalg.eigvalsh(covariance_m2).max()), 0.0)))
     if sd > PIVOT_SD_WARNING_M:
@@ -244,11 +246,17 @@ def warn_if_ill_conditioned(T_tracker_tool: FloatArray, covariance_m2: FloatArra
         z = T[np.all(np.isfinite(T.reshape(len(T), -1)), axis=1)][:, :3, 2]
         mean = z.mean(axis=0)
         tilt = float(np.degrees(np.arccos(np.clip(z @ (mean / np.linalg.norm(mean)), -1, 1))).max())
+        sphere = (
+            " or use --method aos (the sphere fit ignores the rotations: its pivot is several "
+            "times less certain from the same poses)"
+            if method is PivotMethod.SPHERE
+            else ""
+        )
         warnings.warn(
             f"pivot calibration: the pivot point is poorly determined, 1σ {sd * 1e3:.3g} mm in its "
             f"worst direction (above {PIVOT_SD_WARNING_M * 1e3:g} mm): the tool was tilted at most "
-            f"{tilt:.3g}° from its mean; pivot it over a wider cone (20° or more), or the fixtures "
-            "tightened by this uncertainty leave little or no RCM",
+            f"{tilt:.3g}° from its mean; pivot it over a wider cone (20° or more){sphere}, or the "
+            "fixtures tightened by this uncertainty leave little or no RCM",
             PoorFitWarning,
             stacklevel=2,
         )

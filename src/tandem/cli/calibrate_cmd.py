@@ -219,7 +219,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         T, visible = read_poses_csv(args.poses)
         r = pivot_calibration(T, pivot_method)
         cov = pivot_covariance(T[visible][r.inliers], r.tip_offset, r.pivot_point, r.method)
-        sd = warn_if_ill_conditioned(T[visible][r.inliers], cov)
+        sd = warn_if_ill_conditioned(T[visible][r.inliers], cov, r.method)
         record = {
             "pivot_point_mm": (r.pivot_point * 1e3).tolist(),
             "tip_offset_mm": (r.tip_offset * 1e3).tolist(),
