@@ -376,6 +376,16 @@ def test_a_values_table_is_a_list_of_values(tmp_path, tiny_csv):
     assert [t.parameters["controller.kp"] for t in load_sweep(f).trials] == [0.5, 1.0]
 
 
+@pytest.mark.parametrize("name", ["", "."])
+def test_a_path_naming_a_folder_says_so(tmp_path, name):
+    """A sweep file's paths = [""] named its folder, and the refusal said it did not exist."""
+    f = write(tmp_path, f'paths = ["{name}"]\n')
+    with pytest.raises(
+        SweepError, match=rf"nor a file \({re.escape(str(tmp_path))}.* is a directory"
+    ):
+        load_sweep(f)
+
+
 def test_a_path_listed_twice_is_refused(tiny_csv):
     """The same file twice (once relative, once absolute) ran as one path's trials, merged."""
     f = write(tiny_csv.parent, f'paths = ["{tiny_csv.name}", "{tiny_csv}"]\n', "twice.toml")

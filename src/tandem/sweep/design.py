@@ -731,8 +731,9 @@ def _path(folder: Path, name: str) -> tuple[str, str]:
     p = Path(name).expanduser()
     p = p if p.is_absolute() else folder / p
     if not p.is_file():
+        why = "is a directory" if p.is_dir() else "does not exist"  # ("" names the folder)
         raise SweepError(
             f"paths: {name!r} is neither a built-in path ({', '.join(BUILTIN_PATHS)}) nor a file "
-            f"({p} does not exist)"
+            f"({p} {why})"
         )
     return name, str(p)
