@@ -132,22 +132,42 @@ def pivot_covariance(
 
     The one-step least squares' (aos, two-step and ransac give the same estimate), or, for the
     sphere fit of the tool origins, the sphere's: that fit ignores the rotations, so its centre
-    is several times less certain along the tool's mean direction than the one-step's.
+    is several times less certain along the tool's mean direction than the one-step's. It is
+    never taken as more certain than the one-step fit of the same poses (worst direction): a
+    tool turned about its own axis leaves its origins in a cluster that a small sphere fits
+    closely, 160 mm from the pivot, which only the rotations show undetermined.
     """
     T = np.asarray(T_tracker_tool, dtype=np.float64)
     T = T[np.all(np.isfinite(T.reshape(len(T), -1)), axis=1)]
     n = T.shape[0]
-    if method is PivotMethod.SPHERE:
-        d = T[:, :3, 3] - np.asarray(pivot, dtype=np.float64)
-        radii = np.linalg.norm(d, axis=1)
-        res = radii - radii.mean()
-        # Gauss-Newton on |t_i - c| - r: the centre's and the radius' covariance.
-        J = np.column_stack([-d / radii[:, None], -np.ones(n)])
-        s2_sphere = float(res @ res) / max(n - 4, 1)
-        return np.asarray((np.linalg.pinv(J.T @ J) * s2_sphere)[:3, :3], dtype=np.float64)
+    if method is not PivotMethod.SPHERE:
+        return _one_step_covariance(T, tip, pivot)
+    d = T[:, :3, 3] - np.asarray(pivot, dtype=np.float64)
+    radii = np.linalg.norm(d, axis=1)
+    res = radii - radii.mean()
+    # Gauss-Newton on |t_i - c| - r: the centre's and the radius' covariance.
+    J = np.column_stack([-d / radii[:, None], -np.ones(n)])
+    s2_sphere = float(res @ res) / max(n - 4, 1)
+    sphere = np.asarray((np.linalg.pinv(J.T @ J) * s2_sphere)[:3, :3], dtype=np.float64)
+    x, *_ = np.linalg.lstsq(_one_step_matrix(T), -T[:, :3, 3].reshape(3 * n), rcond=None)
+    one_step = _one_step_covariance(T, x[:3], x[3:])
+    worse = np.linalg.eigvalsh(one_step)[-1] > np.linalg.eigvalsh(sphere)[-1]
+    return one_step if worse else sphere
+
+
+def _one_step_matrix(T: FloatArray) -> FloatArray:
+    """The one-step system's (3n, 6) matrix: ``R_i tip - pivot = -t_i``."""
+    n = T.shape[0]
     A = np.zeros((3 * n, 6))
     A[:, :3] = T[:, :3, :3].reshape(3 * n, 3)
     A[:, 3:] = -np.tile(np.eye(3), (n, 1))
+    return A
+
+
+def _one_step_covariance(T: FloatArray, tip: FloatArray, pivot: FloatArray) -> FloatArray:
+    """(3, 3) covariance of the one-step fit's pivot point [m²] from its residuals."""
+    n = T.shape[0]
+    A = _one_step_matrix(T)
     resid = (T[:, :3, :3] @ tip + T[:, :3, 3] - pivot).ravel()
     s2 = float(resid @ resid) / max(3 * n - 6, 1)
     cov = np.linalg.pinv(A.T @ A) * s2
