@@ -162,6 +162,20 @@ def test_bench_table_says_which_figures_were_skipped(capsys):
     assert "skipped: --compile-timing cached" in out
 
 
+def test_bench_without_cvxpy_says_so_instead_of_a_traceback(capsys, monkeypatch):
+    """The cvxpy baseline is optional (the bench extra), like mink: its figures say why not."""
+    monkeypatch.setitem(sys.modules, "cvxpy", None)  # import cvxpy: ImportError
+    argv = ["bench", "--ticks", "100", "--peer-ticks", "0", "--compile-timing", "cached"]
+    assert main([*argv, "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["baseline_ticks"] == 0 and data["baseline_solve_median_us"] is None
+    assert "cvxpy baseline unavailable" in data["baseline_note"]
+    assert "pip install 'cvxpy>=1.5,<2'" in data["baseline_note"]
+    assert main(argv) == 0
+    out = " ".join(capsys.readouterr().out.split())
+    assert "0 cvxpy solves" in out and "cvxpy baseline unavailable" in out
+
+
 def test_bench_with_the_adaptive_jacobian_reports_what_the_estimator_adds(capsys):
     argv = ["bench", "--ticks", "300", "--baseline-ticks", "0", "--peer-ticks", "0"]
     code = main([*argv, "--compile-timing", "cached", "--jacobian", "adaptive", "--json"])

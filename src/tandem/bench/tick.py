@@ -40,6 +40,8 @@ from tandem.sim.scene import Scene, default_scene
 
 #: Runs with fewer ticks (smoke tests) skip the cold compile, which takes seconds.
 COLD_COMPILE_MIN_TICKS = 1000
+#: What the cvxpy baseline is (the ``baseline`` key of the JSON record).
+BASELINE_NAME = "cvxpy (parametrised, built once)"
 
 FloatArray = NDArray[np.float64]
 
@@ -80,6 +82,7 @@ class BenchResult:
     step_us: FloatArray = field(default_factory=lambda: np.zeros(0))
     compile: dict[str, Any] = field(default_factory=dict)
     peer: dict[str, Any] = field(default_factory=dict)
+    baseline_note: str = ""
 
     def summary(self) -> dict[str, Any]:
         """The JSON record (the ``tick_*`` figures are the tick named by ``tick``)."""
@@ -104,7 +107,9 @@ class BenchResult:
             ),
             "solve_median_us": float(np.median(self.solve_us)),
             "solver_medians_us": self.solver_medians_us,
-            "baseline": "cvxpy (parametrised, built once)",
+            "baseline": BASELINE_NAME,
+            # Why the baseline was not timed ("" when it was, or --baseline-ticks 0 skipped it).
+            "baseline_note": self.baseline_note,
             "baseline_ticks": int(self.baseline_us.size),
             "baseline_solve_median_us": float(np.median(self.baseline_us))
             if self.baseline_us.size
@@ -130,6 +135,15 @@ class BenchResult:
             "peer": peer,
             "machine": self.machine,
         }
+
+
+def cvxpy_missing() -> str:
+    """Why the cvxpy baseline cannot run here ("" when it can): cvxpy is optional (``bench``)."""
+    try:
+        import cvxpy  # noqa: F401
+    except ImportError as exc:
+        return f"cvxpy baseline unavailable ({exc}); install it with pip install 'cvxpy>=1.5,<2'"
+    return ""
 
 
 def _states(scene: Scene, n: int, seed: int) -> tuple[list[FloatArray], list[FloatArray]]:
@@ -300,13 +314,17 @@ def run(
 
     Args:
         ticks: ticks timed on each tick.
-        baseline_ticks: cvxpy solves of the same QPs.
+        baseline_ticks: cvxpy solves of the same QPs (none where cvxpy is not installed: the
+            record's ``baseline_note`` says so).
         seed: seed of the random states.
         peer_ticks: mink ticks (at most ``ticks``; 0 skips the peer).
         compile_timing: measure the cold compile in a fresh process (None: when ``ticks`` is at
             least :data:`COLD_COMPILE_MIN_TICKS`); the cached load is always measured.
 
     """
+    baseline_note = cvxpy_missing() if baseline_ticks > 0 else ""
+    if baseline_note:
+        baseline_ticks = 0
     scene = default_scene()
     dt = 0.008
     qs, cmds = _states(scene, ticks, seed)
@@ -373,6 +391,7 @@ def run(
         step_us=step_us,
         compile=comp,
         peer=peer,
+        baseline_note=baseline_note,
     )
 
 

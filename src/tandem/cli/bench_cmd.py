@@ -25,9 +25,11 @@ def add_parser(sub: Any) -> None:
         help="time the whole control tick against a cvxpy baseline and a mink peer",
         description="Time kinematics + all fixture rows + QP solve + safety check over random "
         "feasible states, compiled and reference, the same QPs through parametrised cvxpy, a "
-        "mink tick on a UR5 position task (when mink is installed), the supervisor's check of "
+        "mink tick on a UR5 position task (cvxpy and mink when installed: pip install "
+        "'tandem[bench]'), the supervisor's check of "
         "each step and the compiled kernels' start-up (compile and cached load, each in a "
-        "fresh process).",
+        "fresh process). Exit status: 0 no step broke a fixture, 1 a step did, 2 bad input, "
+        "130 interrupted.",
     )
     be.add_argument(
         "--ticks",
@@ -75,7 +77,7 @@ def add_parser(sub: Any) -> None:
 
 def run_bench_command(args: argparse.Namespace, console: Console) -> int:
     """Run the tick benchmark and print the figures."""
-    from tandem.bench.tick import run
+    from tandem.bench.tick import cvxpy_missing, run
 
     if not MIN_TICKS <= args.ticks <= MAX_TICKS:
         raise InvalidInputError(
@@ -94,9 +96,10 @@ def run_bench_command(args: argparse.Namespace, console: Console) -> int:
                 f"got {given}"
             )
     if not args.json:
+        solves = 0 if args.baseline_ticks and cvxpy_missing() else args.baseline_ticks
         console.print(
-            f"timing {args.ticks} ticks (compiled and reference), {args.baseline_ticks} cvxpy "
-            f"solves and {args.peer_ticks} mink ticks ..."
+            f"timing {args.ticks} ticks (compiled and reference), {solves} cvxpy solves and "
+            f"{args.peer_ticks} mink ticks ..."
         )
     cold = {"auto": None, "cold": True, "cached": False}[args.compile_timing]
     result = run(
@@ -152,7 +155,8 @@ def _table(s: dict[str, Any]) -> Table:
         "supervisor_check_median_us",
         "supervisor_check_p99_us",
     ):
-        missing = "skipped (--baseline-ticks 0)" if "baseline" in key else "not measured"
+        skipped = s["baseline_note"] or "skipped (--baseline-ticks 0)"
+        missing = skipped if "baseline" in key else "not measured"
         table.add_row(key, _value(s[key], ".1f", missing))
     for name, value in s["solver_medians_us"].items():
         table.add_row(f"solve median, {name} (us)", f"{value:.1f}")
@@ -185,7 +189,11 @@ def _table(s: dict[str, Any]) -> Table:
     table.add_row("max step difference vs reference", f"{s['max_step_diff_vs_reference']:.2e}")
     table.add_row(
         "baseline tip motion difference (max, relative)",
-        _value(s["baseline_max_tip_motion_diff_rel"], ".2e", "skipped (--baseline-ticks 0)"),
+        _value(
+            s["baseline_max_tip_motion_diff_rel"],
+            ".2e",
+            s["baseline_note"] or "skipped (--baseline-ticks 0)",
+        ),
     )
     return table
 
