@@ -909,7 +909,41 @@ def test_the_sweep_benchmark_refuses_a_negative_waypoint_count(capsys):
     with pytest.raises(SystemExit) as exc:
         bench_main(["--waypoints", "-1"])
     assert exc.value.code == 2
-    assert "--waypoints must be >= 0" in capsys.readouterr().err
+    assert "--waypoints must be 0 (the whole path) or 2..66" in capsys.readouterr().err
+
+
+def test_the_sweep_benchmarks_waypoint_count_is_paper2s(tmp_path):
+    """--waypoints 100 timed 66 waypoints without a word; the count is the path's."""
+    from tandem.sweep.bench import PAPER2_WAYPOINTS
+
+    assert len(paper_path("paper2", default_cdm())) == PAPER2_WAYPOINTS
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--waypoints", "1"], "--waypoints must be 0 (the whole path) or 2..66"),
+        (["--waypoints", "67"], "--waypoints must be 0 (the whole path) or 2..66"),
+        (["--trials", "0"], "--trials must be >= 1; got 0"),
+        (["--workers", "0"], "--workers must be >= 1 (default: every core); got 0"),
+        (["--workers", "-1"], "--workers must be >= 1"),
+        (["--start-methods", "spawn,bogus"], "--start-methods: 'bogus' is not one of"),
+    ],
+)
+def test_the_sweep_benchmark_refuses_bad_arguments_before_it_runs(
+    capsys, monkeypatch, argv, message
+):
+    """They failed with a traceback, after the serial run (or --workers 0 meant every core)."""
+    import tandem.sweep.bench as sweep_bench
+
+    def ran(**kwargs):
+        raise AssertionError("the benchmark ran")
+
+    monkeypatch.setattr(sweep_bench, "bench", ran)
+    with pytest.raises(SystemExit) as exc:
+        sweep_bench.main(argv)
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("item", ["run.seed=9", "run.path='paper1'", 'run={seed=9, path="p"}'])

@@ -26,6 +26,7 @@ the README gives the figures for whole paper2 trials and for 30-waypoint ones.
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import os
 import sys
 import tempfile
@@ -40,6 +41,9 @@ from tandem.sweep.campaign import run_sweep
 from tandem.sweep.design import SeedRange, Sweep, SweepFile, plan_sweep
 
 __all__ = ["bench", "main"]
+
+#: paper2's waypoints: ``--waypoints`` keeps the first N of them.
+PAPER2_WAYPOINTS = 66
 
 
 def _sweep(folder: Path, trials: int, waypoints: int) -> tuple[Sweep, int]:
@@ -201,14 +205,28 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--start-methods", default="spawn,fork", help="default: spawn,fork")
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
     args = p.parse_args(argv)
-    if args.waypoints < 0:
-        p.error(f"--waypoints must be >= 0 (0: the whole path); got {args.waypoints}")
+    # Refused before the serial run (minutes), not after it, and not quietly changed.
+    whole = PAPER2_WAYPOINTS
+    if args.waypoints < 0 or args.waypoints == 1 or args.waypoints > whole:
+        p.error(
+            f"--waypoints must be 0 (the whole path) or 2..{whole} (paper2 has {whole}); "
+            f"got {args.waypoints}"
+        )
+    if args.trials < 1:
+        p.error(f"--trials must be >= 1; got {args.trials}")
+    if args.workers is not None and args.workers < 1:
+        p.error(f"--workers must be >= 1 (default: every core); got {args.workers}")
+    methods = tuple(m for m in args.start_methods.split(",") if m)
+    known = multiprocessing.get_all_start_methods()
+    for method in methods:
+        if method not in known:
+            p.error(f"--start-methods: {method!r} is not one of {', '.join(known)} here")
     result = bench(
         trials=args.trials,
         waypoints=args.waypoints,
         workers=args.workers,
         ray=not args.no_ray,
-        start_methods=tuple(m for m in args.start_methods.split(",") if m),
+        start_methods=methods,
     )
     if args.json:
         print(json_text(result), end="")
