@@ -188,6 +188,54 @@ def test_bench_with_the_adaptive_jacobian_reports_what_the_estimator_adds(capsys
     assert 0.0 < data["estimator"]["frame_share"] < 1.0 and data["estimator"]["crossing_ticks"] > 0
 
 
+def test_bench_with_the_adaptive_jacobian_times_the_estimator_on_the_seed_given(monkeypatch):
+    """--seed changed the tick's random states but not the estimator's inputs (always 0)."""
+    from tandem.bench import estimator
+
+    seeds = []
+
+    def recorded(*args, **kwargs):
+        seeds.append(kwargs.get("seed", 0))
+        return {"tick_median_us": 1.0}
+
+    monkeypatch.setattr(estimator, "run", recorded)
+    argv = ["bench", "--ticks", "100", "--baseline-ticks", "0", "--peer-ticks", "0"]
+    argv += ["--compile-timing", "cached", "--jacobian", "adaptive", "--seed", "3", "--json"]
+    assert main(argv) == 0
+    assert seeds == [3]
+
+
+@pytest.mark.parametrize(
+    ("module", "argv", "message"),
+    [
+        ("estimator", ["--ticks", "1"], "--ticks must be at least 2; got 1"),
+        ("estimator", ["--ticks", "-5"], "--ticks must be at least 2; got -5"),
+        ("estimator", ["--repeats", "0"], "--repeats must be at least 1; got 0"),
+        ("estimator", ["--trial", "paper1", "--waypoints", "0"], "--waypoints must be at least 2"),
+        ("estimator", ["--trial", "stress-cone"], "invalid choice: 'stress-cone'"),
+        ("lesion", ["--repeats", "0"], "--repeats must be in 1..2147483647; got 0"),
+        ("lesion", ["--subdivisions", "7"], "--subdivisions must be in 1..6; got 7"),
+        ("lesion", ["--seed", "-1"], "--seed must be in 0..9223372036854775807; got -1"),
+    ],
+)
+def test_the_bench_modules_refuse_bad_arguments_before_they_run(
+    capsys, monkeypatch, module, argv, message
+):
+    """They failed with a traceback, or printed NaN (not JSON) with numpy's warnings."""
+    import importlib
+
+    bench_module = importlib.import_module(f"tandem.bench.{module}")
+
+    def ran(*args, **kwargs):
+        raise AssertionError("the benchmark ran")
+
+    monkeypatch.setattr(bench_module, "run", ran)
+    with pytest.raises(SystemExit) as exc:
+        bench_module.main(argv)
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err
+
+
 def test_the_path_help_names_every_built_in_path(capsys):
     """experiment, run and compare list the same built-in paths as the simulator has."""
     from tandem.cli.common import BUILTIN_PATH_NAMES

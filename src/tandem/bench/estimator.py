@@ -29,9 +29,12 @@ from numpy.typing import NDArray
 from tandem.control.estimation import AdaptiveFeedback, AdaptiveSettings, FeedbackEstimate
 from tandem.kinematics.coupled import CoupledState
 from tandem.provenance import machine_info
+from tandem.sim.paths import PAPER_PATHS, WIDE_PATHS
 from tandem.sim.scene import Scene, default_scene
 
 FloatArray = NDArray[np.float64]
+#: The paths ``--trial`` records (those :func:`~tandem.sim.paths.paper_path` builds).
+TRIAL_PATHS: tuple[str, ...] = (*PAPER_PATHS, *WIDE_PATHS)
 #: One call's arguments: state, time, marker (or None), frame, capture time, dt.
 Inputs = tuple[CoupledState, float, FloatArray | None, int, float, float]
 
@@ -125,12 +128,20 @@ def new_frames(inputs: Sequence[Inputs]) -> NDArray[np.bool_]:
 
 
 def run(
-    ticks: int = 5000, repeats: int = 7, trial: str | None = None, waypoints: int = 30
+    ticks: int = 5000,
+    repeats: int = 7,
+    trial: str | None = None,
+    waypoints: int = 30,
+    *,
+    seed: int = 0,
 ) -> dict[str, Any]:
-    """Record the inputs, replay them ``repeats`` times, and return the figures [µs]."""
+    """Record the inputs, replay them ``repeats`` times, and return the figures [µs].
+
+    ``seed``: of the synthetic inputs' sway and tracker noise (a ``trial`` has its own).
+    """
     scene = default_scene()
     if trial is None:
-        settings, inputs = AdaptiveSettings(), synthetic_inputs(scene, ticks)
+        settings, inputs = AdaptiveSettings(), synthetic_inputs(scene, ticks, seed)
         source = f"synthetic, {ticks} ticks"
     else:
         settings, inputs = trial_inputs(scene, trial, waypoints)
@@ -162,11 +173,28 @@ def run(
 def main(argv: Sequence[str] | None = None) -> None:
     """Print the figures as JSON."""
     parser = argparse.ArgumentParser(prog="python -m tandem.bench.estimator", description=__doc__)
-    parser.add_argument("--ticks", type=int, default=5000, help="synthetic ticks (default 5000)")
-    parser.add_argument("--repeats", type=int, default=7, help="replays (default 7)")
-    parser.add_argument("--trial", default=None, help="record a closed-loop trial of this path")
-    parser.add_argument("--waypoints", type=int, default=30, help="of the trial's path")
+    parser.add_argument(
+        "--ticks", type=int, default=5000, help="synthetic ticks, at least 2 (default 5000)"
+    )
+    parser.add_argument("--repeats", type=int, default=7, help="replays, at least 1 (default 7)")
+    parser.add_argument(
+        "--trial",
+        default=None,
+        choices=TRIAL_PATHS,
+        help="record a closed-loop trial of this built-in path instead",
+    )
+    parser.add_argument(
+        "--waypoints", type=int, default=30, help="of the trial's path, at least 2 (default 30)"
+    )
     args = parser.parse_args(argv)
+    # Refused here, not with a traceback (or NaN in the JSON) after the recording.
+    for flag, value, least in (
+        ("--ticks", args.ticks, 2),  # a new tracker frame and a tick without one
+        ("--repeats", args.repeats, 1),
+        ("--waypoints", args.waypoints, 2),
+    ):
+        if value < least:
+            parser.error(f"{flag} must be at least {least}; got {value}")
     print(json.dumps(run(args.ticks, args.repeats, args.trial, args.waypoints), indent=2))
 
 

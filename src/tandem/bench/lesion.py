@@ -115,6 +115,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--subdivisions", type=int, default=4, help="3: 1,280 faces; 4: 5,120")
     parser.add_argument("--repeats", type=int, default=5, help="runs per figure (default 5)")
     args = parser.parse_args(argv)
+    # Refused here, not with a traceback (or NaN in the JSON) after the first figures.
+    for flag, value, allowed in (
+        ("--seed", args.seed, range(0, 2**63)),
+        ("--subdivisions", args.subdivisions, range(1, 7)),
+        ("--repeats", args.repeats, range(1, 2**31)),
+    ):
+        if value not in allowed:
+            parser.error(f"{flag} must be in {allowed.start}..{allowed.stop - 1}; got {value}")
     print(json.dumps(run(args.seed, args.subdivisions, args.repeats), indent=2))
 
 

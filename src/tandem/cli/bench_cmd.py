@@ -113,7 +113,7 @@ def run_bench_command(args: argparse.Namespace, console: Console) -> int:
     if args.jacobian == "adaptive":
         from tandem.bench import estimator
 
-        est = estimator.run(ticks=min(args.ticks, 5000), repeats=5)
+        est = estimator.run(ticks=min(args.ticks, 5000), repeats=5, seed=args.seed)
         s["estimator"] = est
         s["estimator_added_median_us"] = est["tick_median_us"]
         s["tick_with_estimator_median_us"] = s["tick_median_us"] + est["tick_median_us"]
