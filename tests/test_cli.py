@@ -216,6 +216,13 @@ def test_bench_with_the_adaptive_jacobian_times_the_estimator_on_the_seed_given(
         ("lesion", ["--repeats", "0"], "--repeats must be in 1..2147483647; got 0"),
         ("lesion", ["--subdivisions", "7"], "--subdivisions must be in 1..6; got 7"),
         ("lesion", ["--seed", "-1"], "--seed must be in 0..9223372036854775807; got -1"),
+        # The sweep benchmark (they failed after the serial run; --workers 0 meant every core).
+        ("sweep", ["--waypoints", "1"], "--waypoints must be 0 (the whole path) or 2..66"),
+        ("sweep", ["--waypoints", "67"], "--waypoints must be 0 (the whole path) or 2..66"),
+        ("sweep", ["--trials", "0"], "--trials must be >= 1; got 0"),
+        ("sweep", ["--workers", "0"], "--workers must be >= 1 (default: every core); got 0"),
+        ("sweep", ["--workers", "-1"], "--workers must be >= 1"),
+        ("sweep", ["--start-methods", "spawn,bogus"], "--start-methods: 'bogus' is not one of"),
     ],
 )
 def test_the_bench_modules_refuse_bad_arguments_before_they_run(
@@ -224,12 +231,14 @@ def test_the_bench_modules_refuse_bad_arguments_before_they_run(
     """They failed with a traceback, or printed NaN (not JSON) with numpy's warnings."""
     import importlib
 
-    bench_module = importlib.import_module(f"tandem.bench.{module}")
+    sweep = module == "sweep"
+    name, runs = ("tandem.sweep.bench", "bench") if sweep else (f"tandem.bench.{module}", "run")
+    bench_module = importlib.import_module(name)
 
     def ran(*args, **kwargs):
         raise AssertionError("the benchmark ran")
 
-    monkeypatch.setattr(bench_module, "run", ran)
+    monkeypatch.setattr(bench_module, runs, ran)
     with pytest.raises(SystemExit) as exc:
         bench_module.main(argv)
     assert exc.value.code == 2

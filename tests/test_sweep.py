@@ -919,33 +919,6 @@ def test_the_sweep_benchmarks_waypoint_count_is_paper2s(tmp_path):
     assert len(paper_path("paper2", default_cdm())) == PAPER2_WAYPOINTS
 
 
-@pytest.mark.parametrize(
-    ("argv", "message"),
-    [
-        (["--waypoints", "1"], "--waypoints must be 0 (the whole path) or 2..66"),
-        (["--waypoints", "67"], "--waypoints must be 0 (the whole path) or 2..66"),
-        (["--trials", "0"], "--trials must be >= 1; got 0"),
-        (["--workers", "0"], "--workers must be >= 1 (default: every core); got 0"),
-        (["--workers", "-1"], "--workers must be >= 1"),
-        (["--start-methods", "spawn,bogus"], "--start-methods: 'bogus' is not one of"),
-    ],
-)
-def test_the_sweep_benchmark_refuses_bad_arguments_before_it_runs(
-    capsys, monkeypatch, argv, message
-):
-    """They failed with a traceback, after the serial run (or --workers 0 meant every core)."""
-    import tandem.sweep.bench as sweep_bench
-
-    def ran(**kwargs):
-        raise AssertionError("the benchmark ran")
-
-    monkeypatch.setattr(sweep_bench, "bench", ran)
-    with pytest.raises(SystemExit) as exc:
-        sweep_bench.main(argv)
-    assert exc.value.code == 2
-    assert message in capsys.readouterr().err
-
-
 @pytest.mark.parametrize("item", ["run.seed=9", "run.path='paper1'", 'run={seed=9, path="p"}'])
 def test_set_of_a_key_the_sweep_file_sets_for_every_trial_is_refused(tmp_path, tiny_csv, item):
     """--set run.seed (or run.path beside a paths list) was silently overridden by the file."""
