@@ -271,7 +271,7 @@ def test_a_completed_simulated_run_with_true_violations_exits_1():
 
 def test_a_configuration_table_the_experiment_does_not_read_is_warned_about(tmp_path, capsys):
     """``[igtl] port`` in a --config streamed nothing in ``tandem experiment``, without a word."""
-    from tandem.cli.common import UnreadSettingWarning
+    from tandem.config.loading import UnreadSettingWarning
 
     f = tmp_path / "mine.csv"
     save_path_csv(f, paper_path("paper1", default_cdm())[40:46])
@@ -311,8 +311,9 @@ def test_paper_runs_its_own_paths_in_compare_too_and_a_files_path_is_warned_abou
     compare ran paper1 and paper2 without a word; a file may serve other commands, so its
     run.path is said to have no effect, not refused.
     """
-    from tandem.cli.common import UnreadSettingWarning, warn_path_under_paper
+    from tandem.cli.common import warn_path_under_paper
     from tandem.config import load_config
+    from tandem.config.loading import UnreadSettingWarning
 
     assert main(["compare", "--paper", "--set", "run.path=paper2"]) == 2
     assert "cannot be combined with --set run.path" in " ".join(capsys.readouterr().err.split())

@@ -985,6 +985,16 @@ def test_a_swept_key_without_effect_in_any_trial_is_refused(tmp_path, tiny_csv, 
             assert len(load_sweep(f).trials) == (4 if "noise" in parameters else 3)
 
 
+def test_a_bases_streaming_and_teleoperation_settings_are_warned_about(tmp_path, tiny_csv):
+    """A base's [igtl] and [teleop] were dropped without a word (experiment warns of them)."""
+    from tandem.config.loading import UnreadSettingWarning
+
+    base = write(tmp_path, "[igtl]\nport = 18000\n", "base.toml")
+    f = write(tmp_path, f'base = "{base}"\npaths = ["{tiny_csv}"]\nseeds = [0]\n')
+    with pytest.warns(UnreadSettingWarning, match=r"igtl\.port = 18000 has no effect in tandem sw"):
+        assert len(load_sweep(f).trials) == 1
+
+
 def test_a_teleop_parameter_cannot_be_swept(tmp_path, tiny_csv):
     f = write(
         tmp_path,

@@ -15,6 +15,7 @@ from rich.console import Console
 from rich.markup import escape
 
 from tandem._validate import MAX_SEED
+from tandem.config.loading import UnreadSettingWarning
 from tandem.errors import InvalidInputError
 
 if TYPE_CHECKING:
@@ -158,24 +159,6 @@ def refuse_unused_sets(
     why = override_without_effect(items, unused)
     if why is not None:
         raise InvalidInputError(f"{flag} {why}")
-
-
-class UnreadSettingWarning(UserWarning):
-    """A configuration file's setting that the command does not read (it has no effect)."""
-
-
-def warn_unread_tables(cfg: RunConfig, unused: Mapping[str, str], command: str) -> None:
-    """Warn about each key of a table in ``unused`` (→ why) that ``cfg`` sets to a non-default.
-
-    A configuration file may serve several commands (``tandem run`` streams ``[igtl]``); one
-    that reaches a command which does not read it is said, not silently dropped.
-    """
-    from tandem.config.model import RunConfig, changed_keys
-
-    default = RunConfig()
-    for table, why in unused.items():
-        for key in changed_keys(table, getattr(cfg, table), getattr(default, table)):
-            warnings.warn(f"{key} has no effect in {command}: {why}", UnreadSettingWarning, 2)
 
 
 def refuse_path_with_paper(args: argparse.Namespace) -> None:

@@ -30,8 +30,8 @@ from tandem.cli.common import (
     run_overrides,
     set_keys,
     warn_path_under_paper,
-    warn_unread_tables,
 )
+from tandem.config.loading import warn_unread_tables
 from tandem.errors import InvalidInputError
 from tandem.provenance import machine_info
 from tandem.runtime import signals

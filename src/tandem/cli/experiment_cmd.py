@@ -32,9 +32,9 @@ from tandem.cli.common import (
     run_overrides,
     view_address,
     warn_path_under_paper,
-    warn_unread_tables,
 )
 from tandem.cli.launch import EXIT_INTERRUPTED
+from tandem.config.loading import warn_unread_tables
 from tandem.errors import InvalidInputError
 from tandem.provenance import machine_info
 from tandem.runtime import signals

@@ -11,6 +11,7 @@ import math
 import tomllib
 import types
 import typing
+import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -350,3 +351,25 @@ def load_config(
     if unused is not None:
         raise ConfigError(f"{source}: {unused}")
     return config
+
+
+class UnreadSettingWarning(UserWarning):
+    """A configuration file's setting that the command does not read (it has no effect)."""
+
+
+def warn_unread_tables(
+    cfg: RunConfig, unused: Mapping[str, str], command: str, stacklevel: int = 2
+) -> None:
+    """Warn about each key of a table in ``unused`` (→ why) that ``cfg`` sets to a non-default.
+
+    A configuration file may serve several commands (``tandem run`` streams ``[igtl]``); one
+    that reaches a command which does not read it is said, not silently dropped.
+    """
+    from tandem.config.model import changed_keys
+
+    default = RunConfig()
+    for table, why in unused.items():
+        for key in changed_keys(table, getattr(cfg, table), getattr(default, table)):
+            warnings.warn(
+                f"{key} has no effect in {command}: {why}", UnreadSettingWarning, stacklevel
+            )

@@ -57,6 +57,7 @@ from tandem.config.loading import (
     refuse_conflicting,
     resolve_paths,
     validate,
+    warn_unread_tables,
 )
 from tandem.config.model import CalibrationSection
 from tandem.errors import InvalidInputError
@@ -514,6 +515,8 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
         base = load_config(base_path, overrides, check_unused=False)
     except ConfigError as exc:
         raise SweepError(f"{label}: base: {exc}") from None
+    # The base's [igtl] and [teleop] are dropped (a base may be a lab's run file): said so.
+    warn_unread_tables(base, {t: _RESERVED[t] for t in ("igtl", "teleop")}, "tandem sweep", 3)
     base = resolve_paths(base, Path.cwd())  # --set file names are the current folder's
     base_raw = base.model_dump(mode="python")
     base_raw["devices"] = {}  # the simulator's devices, whatever the base names
