@@ -234,10 +234,11 @@ def _fmt(values: list[float], fmt: str) -> str:
 
 
 def _print_summary(console: Console, outcome: SweepOutcome, wall_s: float) -> None:
+    from tandem.sweep.runner import TrialStatus
+
     records = outcome.records
-    counts = {
-        s: sum(r.get("status") == s for r in records) for s in ("completed", "stopped", "failed")
-    }
+    kept = (TrialStatus.COMPLETED, TrialStatus.STOPPED, TrialStatus.FAILED)
+    counts = {s.value: sum(r.get("status") == s.value for r in records) for s in kept}
     ran = [r["summary"] for r in records if r.get("summary")]
     t = Table(title=f"Sweep {escape(outcome.sweep.name)}")
     t.add_column("")
@@ -252,7 +253,9 @@ def _print_summary(console: Console, outcome: SweepOutcome, wall_s: float) -> No
         t.add_row(status, str(count))
     # A stopped trial scored only part of its path: its errors would say something else.
     completed = [
-        r["summary"] for r in records if r.get("status") == "completed" and r.get("summary")
+        r["summary"]
+        for r in records
+        if r.get("status") == TrialStatus.COMPLETED.value and r.get("summary")
     ]
     for key, label in (
         ("true_mean_error_mm", "true mean error (mean over completed trials, mm)"),
