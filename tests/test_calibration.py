@@ -590,3 +590,25 @@ def test_the_sphere_fit_refuses_poses_that_do_not_rotate_about_two_axes(axis):
         poses.append(make_transform(R, pivot - R @ tip + rng.normal(scale=2e-4, size=3)))
     with pytest.raises(CalibrationInputError, match="pivoted about at least two different axes"):
         pivot_calibration(np.array(poses), PivotMethod.SPHERE)
+
+
+def test_the_straight_lengths_uncertainty_covers_its_error():
+    """The fitted straight length's stated SD is its error's: z-scores of RMS about 1.
+
+    It tightens the wall. The straight length is the model at the smallest cable, the end of the
+    samples, where a fit is least certain; the SD of a point well inside the data
+    (``σ √(parameters / samples)``) was half the error there (z-scores of RMS 2.0 over 60 seeds),
+    so the wall's margin was thinner than its confidence said.
+    """
+    from scipy.stats import chi2
+
+    from tandem.kinematics import CDMModel
+
+    z = []
+    for seed in range(20):
+        fit = fit_cdm(*cdm_samples(np.random.default_rng(300 + seed)))
+        p = fit.params
+        length = float(CDMModel(p).position(p.cable_min_m)[2])
+        z.append((length - 0.035) / p.straight_length_sd_m)  # the calibrated CDM is 35 mm straight
+    stat = float(np.sum(np.square(z)))  # χ²₂₀ if the SDs are right
+    assert chi2.ppf(0.001, 20) < stat < chi2.ppf(0.999, 20), z

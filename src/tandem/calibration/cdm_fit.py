@@ -197,13 +197,42 @@ def _sine_fit(px: FloatArray, z: FloatArray) -> FloatArray:
     return best.reshape(3, 3)
 
 
-def straight_length_sd(rms_m: float, degree: int, n_samples: int) -> float:
-    """Standard uncertainty [m] of a fitted model's value from its residuals.
+def straight_length_sd(
+    params: CDMParameters, l: FloatArray, xb: FloatArray, z: FloatArray, degree: int
+) -> float:
+    """Standard uncertainty [m] of the fitted straight length (``p_z`` at the smallest cable).
 
-    ``σ/√3`` per coordinate (the residual RMS is 3-D) times ``√(parameters / samples)``, the usual
-    size of a least-squares prediction's error at a point well inside the data.
+    First order, from the fit's own residuals: ``s² gᵀ (JᵀJ)⁺ g`` with ``J`` the Jacobian of
+    ``p_z`` in its parameters at the samples, ``g`` the same at the smallest cable, ``s²`` the
+    residual variance per degree of freedom; in the paper's form, plus ``(dp_z/dp_x)²`` times
+    ``p_x``'s own variance there. The straight length lies at the end of the samples, where a
+    fit is least certain: the usual ``σ √(parameters / samples)`` of a point well inside the
+    data understated the simulated fits' error by half (0.06 against 0.12 mm).
     """
-    return float(rms_m / np.sqrt(3.0) * np.sqrt((degree + 1) / max(n_samples, 1)))
+    norm = params.cable_norm_m
+    first = int(np.argmin(l))
+
+    def prediction_var(J: FloatArray, resid: FloatArray) -> float:
+        s2 = float(resid @ resid) / max(resid.size - J.shape[1], 1)
+        g = J[first]
+        return max(float(s2 * g @ np.linalg.pinv(J.T @ J) @ g), 0.0)
+
+    if params.form is CDMForm.BERNSTEIN:
+        B = _bernstein_design(l, params.z_coeffs.size - 1, norm)
+        return float(np.sqrt(prediction_var(B, z - B @ params.z_coeffs)))
+    B = _bernstein_design(l, degree, norm)
+    px = B @ params.x_coeffs
+    theta = params.sine.reshape(-1)
+    a, b, c = theta[0::3], theta[1::3], theta[2::3]
+    arg = b[:, None] * px[None, :] + c[:, None]
+    J = np.empty((px.size, 9))
+    J[:, 0::3] = np.sin(arg).T
+    J[:, 1::3] = (a[:, None] * px[None, :] * np.cos(arg)).T
+    J[:, 2::3] = (a[:, None] * np.cos(arg)).T
+    var_z = prediction_var(J, z - np.sum(a[:, None] * np.sin(arg), axis=0))
+    slope = float(np.sum(a * b * np.cos(arg[:, first])))  # dp_z/dp_x at the smallest cable
+    var_x = prediction_var(B, xb - px)
+    return float(np.sqrt(var_z + slope**2 * var_x))
 
 
 def fit_cdm(
@@ -361,7 +390,7 @@ def fit_cdm(
             stacklevel=2,
         )
     # Recorded with the model: a run on this file tightens the wall by it (as the simulated setup).
-    sd = straight_length_sd(rms, degree, int(l.size))
+    sd = straight_length_sd(params, l, xb, z, degree)
     return CDMFitResult(
         params=dataclasses.replace(params, straight_length_sd_m=sd),
         degree=degree,
