@@ -9,6 +9,8 @@ too thin) fails.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.stats import binomtest, chi2, f, t
@@ -242,3 +244,28 @@ def test_a_simulated_calibration_counts_its_poses(scene: Scene) -> None:
     data = CalibrationDataParameters(handeye_poses=5)
     u = calibrate_setup(scene, seed=3, cdm=model, data=data).calibration.uncertainty
     assert u is not None and u.dof == handeye_dof(5)  # 18, below the pivot's 20 poses' 54
+
+
+@pytest.mark.parametrize(
+    ("offset_sd_m", "depth_sd_m", "tilt_sd_rad"),
+    [(6e-4, 1e-4, 1e-4), (1e-4, 1e-4, 0.06), (1e-4, 3e-3, 1e-4)],
+    ids=["rcm", "cone", "wall"],
+)
+def test_a_too_uncertain_calibration_is_refused_before_anything_moves(
+    scene: Scene, offset_sd_m: float, depth_sd_m: float, tilt_sd_rad: float
+) -> None:
+    """Margins that leave no RCM, no cone, or no room between the wall and the base's reach.
+
+    A wall moved in past the CDM base's 10 mm reach (3 mm SD of depth: 9.6 mm of margin) was
+    not refused: the start pose broke it, and the refusal blamed fixtures.arm_speed_scale.
+    """
+    from tandem.sim.experiment import build_trial, true_calibration
+    from tandem.sim.paths import paper_path
+
+    cdm = scene.kinematics(None).cdm
+    u = CalibrationUncertainty(
+        np.eye(2) * offset_sd_m**2, depth_sd_m, np.eye(2) * tilt_sd_rad**2, dof=54
+    )
+    cal = dataclasses.replace(true_calibration(scene, cdm), uncertainty=u)
+    with pytest.raises(InvalidInputError, match=r"too uncertain for the fixtures.*recalibrate"):
+        build_trial(paper_path("paper2", cdm)[:3], seed=0, scene=scene, calibration=cal)

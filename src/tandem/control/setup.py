@@ -126,18 +126,20 @@ class FixtureSettings:
             return self
         radius = self.rcm_radius_m - margins.rcm_m
         theta = self.theta_tol_rad - margins.cone_rad
-        if radius <= 0.0 or theta <= 0.0:
+        wall = self.wall_depth_m + margins.wall_m
+        # The wall moved in past the CDM base's reach leaves it nowhere to be.
+        reach = Anatomy().base_sphere_m
+        if radius <= 0.0 or theta <= 0.0 or wall >= reach:
             raise InvalidInputError(
                 f"the calibration is too uncertain for the fixtures: at {margins.confidence:g} "
                 f"confidence it needs {margins.rcm_m * 1e3:.3f} mm of the {self.rcm_radius_m * 1e3:g}"
-                f" mm RCM radius and {np.rad2deg(margins.cone_rad):.3f} deg of the "
-                f"{np.rad2deg(self.theta_tol_rad):g} deg cone; recalibrate with more poses"
+                f" mm RCM radius, {np.rad2deg(margins.cone_rad):.3f} deg of the "
+                f"{np.rad2deg(self.theta_tol_rad):g} deg cone and {margins.wall_m * 1e3:.3f} mm of "
+                f"the {(reach - self.wall_depth_m) * 1e3:g} mm between the wall and the CDM base's "
+                f"reach ({reach * 1e3:g} mm past the hole); recalibrate with more poses"
             )
         return dataclasses.replace(
-            self,
-            rcm_radius_m=radius,
-            theta_tol_rad=theta,
-            wall_depth_m=self.wall_depth_m + margins.wall_m,
+            self, rcm_radius_m=radius, theta_tol_rad=theta, wall_depth_m=wall
         )
 
     def workspace(self, anatomy: Anatomy) -> Anatomy:
