@@ -269,3 +269,26 @@ def test_a_too_uncertain_calibration_is_refused_before_anything_moves(
     cal = dataclasses.replace(true_calibration(scene, cdm), uncertainty=u)
     with pytest.raises(InvalidInputError, match=r"too uncertain for the fixtures.*recalibrate"):
         build_trial(paper_path("paper2", cdm)[:3], seed=0, scene=scene, calibration=cal)
+
+
+def test_a_calibration_that_leaves_too_little_rcm_is_named_in_the_refusal(scene: Scene) -> None:
+    """An RCM margin that leaves 0.03 mm of the 2 mm: no step holds it, and the refusal says so.
+
+    It was refused as a matter of fixtures.arm_speed_scale and run.rate_hz alone (a simulated
+    calibration with 0.7 mm of tracker noise, seed 40, left 0.035 mm), which no change of theirs
+    within reason fixes; the calibration's share is named now.
+    """
+    from tandem.sim.experiment import build_trial, true_calibration
+    from tandem.sim.paths import paper_path
+
+    cdm = scene.kinematics(None).cdm
+    unit = CalibrationUncertainty(np.eye(2) * 1e-8, 1e-4, np.eye(2) * 1e-8, dof=54)
+    sd = 1e-4 * 1.97e-3 / unit.margins(0.999).rcm_m  # the RCM margin: 1.97 of its 2 mm
+    u = CalibrationUncertainty(np.eye(2) * sd**2, 1e-4, np.eye(2) * 1e-8, dof=54)
+    cal = dataclasses.replace(true_calibration(scene, cdm), uncertainty=u)
+    with pytest.raises(
+        InvalidInputError,
+        match=r"arm_speed_scale.*calibration's uncertainty took too much.*"
+        r"leaves 0\.030 mm of the 2 mm RCM radius.*recalibrate with more poses; nothing moved",
+    ):
+        build_trial(paper_path("paper2", cdm)[:3], seed=0, scene=scene, calibration=cal)

@@ -381,7 +381,15 @@ class Session:
                 "margin) or change the limits"
             )
         cfg = self.cfg
-        check_holdable(self.runner.controller, state, cfg.run.rate_hz, cfg.fixtures.arm_speed_scale)
+        configured = fixture_settings(cfg)
+        check_holdable(
+            self.runner.controller,
+            state,
+            cfg.run.rate_hz,
+            cfg.fixtures.arm_speed_scale,
+            configured=configured,
+            held=held_fixtures(configured, self.calibration),
+        )
         if self.trial is None:  # the simulator checked its own start (build_trial)
             ctrl = self.runner.controller
             wrist = WristRoll.of(ctrl.kinematics, self.calibration.T_base_cup, ctrl.fixtures)

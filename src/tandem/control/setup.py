@@ -153,7 +153,13 @@ class FixtureSettings:
 
 
 def check_holdable(
-    controller: Controller, state: CoupledState, rate_hz: float, arm_speed_scale: float
+    controller: Controller,
+    state: CoupledState,
+    rate_hz: float,
+    arm_speed_scale: float,
+    *,
+    configured: FixtureSettings | None = None,
+    held: FixtureSettings | None = None,
 ) -> None:
     """Refuse a start where the fixtures' second-order bounds leave no step at all.
 
@@ -161,7 +167,8 @@ def check_holdable(
     is too large for a fixture (a high ``fixtures.arm_speed_scale``, a low ``run.rate_hz``),
     holding still breaks its rows, and if no other step satisfies them either, every tick at the
     start is infeasible (the robot never moves). Raises :class:`InvalidInputError` naming the
-    fixtures and the keys.
+    fixtures and the keys; with the fixtures as ``configured`` and as ``held`` (tightened by the
+    calibration's uncertainty, :func:`held_fixtures`), also how much of them the calibration took.
     """
     dt = 1.0 / rate_hz
     broken = controller.unholdable(state, dt)
@@ -182,7 +189,23 @@ def check_holdable(
             if any(isinstance(f, LesionFixture) and f.point_speed_mps is None for f, _ in broken)
             else ""
         )
+        + _tightening_note(configured, held)
         + "; nothing moved"
+    )
+
+
+def _tightening_note(configured: FixtureSettings | None, held: FixtureSettings | None) -> str:
+    """What the calibration's margins left of the configured RCM, cone and wall ('' if nothing)."""
+    if configured is None or held is None or held == configured:
+        return ""
+    return (
+        f"; or the calibration's uncertainty took too much of the fixtures: it leaves "
+        f"{held.rcm_radius_m * 1e3:.3f} mm of the {configured.rcm_radius_m * 1e3:g} mm RCM radius "
+        f"and {np.rad2deg(held.theta_tol_rad):.3f} deg of the "
+        f"{np.rad2deg(configured.theta_tol_rad):g} deg cone, and moves the wall from "
+        f"{configured.wall_depth_m * 1e3:g} to {held.wall_depth_m * 1e3:.3f} mm past the hole "
+        f"(calibration.confidence = {configured.calibration_confidence:g}): recalibrate with "
+        "more poses"
     )
 
 

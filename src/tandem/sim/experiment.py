@@ -396,7 +396,12 @@ def build_trial(
         wrist.check(q0, waypoints_cup, path=path_name)
     # Refused before anything runs where holding still at the start breaks a fixture's bound.
     check_holdable(
-        controller, controller.kinematics.state(q0), 1.0 / dt, cfg.fixtures.arm_speed_scale
+        controller,
+        controller.kinematics.state(q0),
+        1.0 / dt,
+        cfg.fixtures.arm_speed_scale,
+        configured=cfg.fixtures,
+        held=fixtures,
     )
     # The true fixtures, on true geometry, score violations.
     judge = [
