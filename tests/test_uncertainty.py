@@ -289,6 +289,21 @@ def test_a_calibration_that_leaves_too_little_rcm_is_named_in_the_refusal(scene:
     with pytest.raises(
         InvalidInputError,
         match=r"arm_speed_scale.*calibration's uncertainty took too much.*"
-        r"leaves 0\.030 mm of the 2 mm RCM radius.*recalibrate with more poses; nothing moved",
+        r"leaves 0\.030 mm of the 2 mm RCM radius.*recalibrate with more poses or lower "
+        r"calibration\.confidence; nothing moved",
     ):
         build_trial(paper_path("paper2", cdm)[:3], seed=0, scene=scene, calibration=cal)
+
+
+def test_the_too_uncertain_refusal_shows_the_confidence_as_given() -> None:
+    """A confidence of 0.99999999999 read "at 1 confidence", and blamed the poses alone."""
+    from tandem.control import FixtureSettings
+
+    cov = np.eye(2) * 9e-8  # 0.3 mm: 1.2 mm of margin at 0.999, 2.8 mm at 0.99999999999
+    margins = CalibrationUncertainty(cov, 1e-4, cov * 1e-2, dof=54).margins(0.99999999999)
+    with pytest.raises(
+        InvalidInputError,
+        match=r"at calibration\.confidence = 0\.99999999999 it needs .*more poses or lower "
+        r"calibration\.confidence",
+    ):
+        FixtureSettings(calibration_confidence=0.99999999999).tightened(margins)

@@ -131,12 +131,13 @@ class FixtureSettings:
         reach = Anatomy().base_sphere_m
         if radius <= 0.0 or theta <= 0.0 or wall >= reach:
             raise InvalidInputError(
-                f"the calibration is too uncertain for the fixtures: at {margins.confidence:g} "
-                f"confidence it needs {margins.rcm_m * 1e3:.3f} mm of the {self.rcm_radius_m * 1e3:g}"
+                "the calibration is too uncertain for the fixtures: at calibration.confidence = "
+                f"{margins.confidence!r} it needs {margins.rcm_m * 1e3:.3f} mm of the {self.rcm_radius_m * 1e3:g}"
                 f" mm RCM radius, {np.rad2deg(margins.cone_rad):.3f} deg of the "
                 f"{np.rad2deg(self.theta_tol_rad):g} deg cone and {margins.wall_m * 1e3:.3f} mm of "
                 f"the {(reach - self.wall_depth_m) * 1e3:g} mm between the wall and the CDM base's "
-                f"reach ({reach * 1e3:g} mm past the hole); recalibrate with more poses"
+                f"reach ({reach * 1e3:g} mm past the hole); recalibrate with more poses or lower "
+                "calibration.confidence"
             )
         return dataclasses.replace(
             self, rcm_radius_m=radius, theta_tol_rad=theta, wall_depth_m=wall
@@ -204,8 +205,8 @@ def _tightening_note(configured: FixtureSettings | None, held: FixtureSettings |
         f"and {np.rad2deg(held.theta_tol_rad):.3f} deg of the "
         f"{np.rad2deg(configured.theta_tol_rad):g} deg cone, and moves the wall from "
         f"{configured.wall_depth_m * 1e3:g} to {held.wall_depth_m * 1e3:.3f} mm past the hole "
-        f"(calibration.confidence = {configured.calibration_confidence:g}): recalibrate with "
-        "more poses"
+        f"(calibration.confidence = {configured.calibration_confidence!r}): recalibrate with "
+        "more poses or lower calibration.confidence"
     )
 
 
