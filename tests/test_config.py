@@ -693,6 +693,28 @@ def test_a_covariance_with_a_negative_variance_is_refused(tmp_path, which, field
     assert calibration_from_files(cfg, load_cdm(cfg)).uncertainty is not None
 
 
+@pytest.mark.parametrize(
+    ("which", "field", "n"),
+    [("he", "covariance_rad_m", 12), ("pv", "pivot_covariance_mm2", 3)],
+)
+def test_a_covariance_that_claims_an_exact_calibration_is_refused(tmp_path, which, field, n):
+    """All zeros: refused, naming the field.
+
+    It was accepted without a word, and the fixtures were used untightened (the RCM's 2 mm against
+    0.97 mm from the file's own covariance), while a file with no covariance is warned about.
+    """
+    from tandem.config.build import calibration_from_files, load_cdm
+
+    _, he, pv, files = _calibration_files(tmp_path)
+    f = {"he": he, "pv": pv}[which]
+    data = json.loads(f.read_text())
+    data[field] = np.zeros((n, n)).tolist()
+    f.write_text(json.dumps(data))
+    cfg = load_config(SIM_TOML, [*files, "calibration.entry_axis_ref=[0.0, 0.0, 1.0]"])
+    with pytest.raises(InvalidInputError, match=rf"{field} must give every parameter a variance"):
+        calibration_from_files(cfg, load_cdm(cfg))
+
+
 def test_too_few_poses_to_estimate_the_uncertainty_are_refused(tmp_path):
     """Three hand-eye pairs (6 residual dofs) gave margins a simulated cone error exceeded."""
     from tandem.config.build import UntightenedWarning, calibration_from_files, load_cdm

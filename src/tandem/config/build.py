@@ -488,6 +488,15 @@ def _covariance(
         raise InvalidInputError(f"{key}: {field} must be a {n}x{n} matrix of numbers") from None
     if C.shape != (n, n) or not np.all(np.isfinite(C)) or not np.allclose(C, C.T, atol=1e-18):
         raise InvalidInputError(f"{key}: {field} must be a finite, symmetric {n}x{n} matrix")
+    zero = np.flatnonzero(np.diag(C) == 0.0)
+    if zero.size:
+        # A fit of noisy poses leaves every parameter some variance: a zero one claims a
+        # certainty no calibration has, and the fixtures would not be tightened along it.
+        raise InvalidInputError(
+            f"{key}: {field} must give every parameter a variance above 0 (a calibration from "
+            f"noisy poses is never exact); entries {', '.join(f'[{i}][{i}]' for i in zero)} of "
+            "its diagonal are 0: write it again with tandem calibrate"
+        )
     eig = np.linalg.eigvalsh(C)
     if eig[0] < -1e-9 * max(float(np.abs(eig).max()), 1e-300):
         # A negative variance would loosen nothing: the margins take max(variance, 0), so the
