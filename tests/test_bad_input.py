@@ -1578,6 +1578,29 @@ def test_calibrated_is_judged_on_the_configuration_with_every_option(tmp_path, c
     assert "cable 6-8 mm" in flat(err)
 
 
+@pytest.mark.parametrize(
+    "item", ["calibration.confidence=0.9", "sim.calibration.tracker_noise_mm=0.5"]
+)
+def test_calibrated_with_a_configuration_takes_the_calibration_keys_it_reads(
+    tmp_path, capsys, item
+):
+    """--calibrated --config sim.toml --set calibration.confidence=0.9 was refused.
+
+    The check of the configuration's own source (files would not be used) judged the key
+    against that source, truth, which does not read it; --calibrated's simulated source does.
+    """
+    config = tmp_path / "plain.toml"
+    config.write_text("[run]\nseed = 0\n")
+    path = write_path(tmp_path / "p.csv", 3)
+    taken = tmp_path / "taken.json"
+    taken.write_text("{}")
+    argv = ["experiment", "--calibrated", "--config", config, "--path", path, "--set", item]
+    code, _, err = cli(capsys, *argv, "--json", taken)
+    # The configuration was taken: the refusal is the next check's, of the existing --json.
+    assert code == 2 and "would have no effect" not in flat(err)
+    assert f"--json {taken} exists already" in flat(err)
+
+
 @pytest.mark.parametrize("name", ["meta.json", "ticks.csv", "waypoints.csv"])
 def test_report_does_not_overwrite_the_runs_it_reports(tmp_path, capsys, name):
     """Any file of a reported run is an input, and is not overwritten.

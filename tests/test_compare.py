@@ -165,4 +165,7 @@ def test_arms_that_differ_only_in_what_has_no_effect_are_refused(tmp_path: Path,
     code = main(["compare", "--path", SHORT, *arms])
     assert code == 2
     err = " ".join(capsys.readouterr().err.split())
+    if arms[1].startswith("sim.calibration."):  # refused in each arm already: truth reads none
+        assert "sim.calibration.pivot_poses = 10 set with calibration.source = 'truth'" in err
+        return
     assert "differ only in settings that have no effect here" in err

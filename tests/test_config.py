@@ -886,6 +886,10 @@ def test_a_control_rate_too_fast_for_the_simulated_servo_is_refused_naming_the_r
             ["calibration.source='simulated'", "calibration.cdm='my_cdm.json'"],
             "calibration.cdm = 'my_cdm.json' set with calibration.source = 'simulated'",
         ),
+        (  # the simulated calibration runs' data, without them: ran as if not set
+            ["sim.calibration.tracker_noise_mm=1.0"],
+            "sim.calibration.tracker_noise_mm = 1.0 set with calibration.source = 'truth'",
+        ),
     ],
 )
 def test_calibration_keys_the_source_does_not_read_are_refused(items, named):
@@ -894,6 +898,9 @@ def test_calibration_keys_the_source_does_not_read_are_refused(items, named):
         load_config(SIM_TOML, items)
     assert named in str(info.value) and "would have no effect" in str(info.value)
     assert load_config(SIM_TOML, ["calibration.source='simulated'", "calibration.seed=3"])
+    assert load_config(
+        SIM_TOML, ["calibration.source='simulated'", "sim.calibration.pivot_poses=9"]
+    )
 
 
 def test_a_step_resolution_too_fine_for_the_speeds_is_refused():

@@ -307,6 +307,11 @@ def test_seeds_neither_a_list_nor_a_range_are_refused_saying_what_they_take(tmp_
         # the default value in one trial: still no trial reads it
         ('"calibration.confidence" = [0.999, 0.99]', [], ["calibration.confidence = 0.99 has"]),
         ('"controller.kp" = [0.5, 1.0]', ["calibration.seed=3"], ["calibration.seed = 3"]),
+        (  # read by the simulated calibrations only
+            '"sim.calibration.tracker_noise_mm" = [0.5, 0.7]',
+            [],
+            ["sim.calibration.tracker_noise_mm = 0.5", "'truth'"],
+        ),
         (
             '"calibration.source" = ["truth", "files"]\n"calibration.seed" = [1, 2]',
             ["calibration.handeye=h.json", "calibration.pivot=p.json"]

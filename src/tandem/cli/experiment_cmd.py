@@ -214,7 +214,9 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     refuse_unused_sets(args.set, EXPERIMENT_UNUSED)
     overrides = run_overrides(args, calibrated)
     if args.calibrated and args.config is not None:  # the source without --calibrated
-        source = load_config(args.config, overrides[len(calibrated) :]).calibration.source
+        # (its calibration keys are checked below, against the source --calibrated sets)
+        given = load_config(args.config, overrides[len(calibrated) :], check_unused=False)
+        source = given.calibration.source
         if source == "files":
             raise InvalidInputError(
                 f"--calibrated calibrates the simulated setup, but {args.config} sets "

@@ -615,6 +615,8 @@ class RunConfig(Section):
             f"calibration.{k} = {_shown(getattr(self.calibration, k))!r}"
             for k in self.unused_calibration_keys()
         ]
+        if source != "simulated":  # the simulated calibration runs' data: read by no other source
+            unused += changed_keys("sim.calibration", self.sim.calibration, SimCalibrationSection())
         if not unused:
             return None
         them = "it" if len(unused) == 1 else "them"

@@ -48,6 +48,7 @@ from pydantic import (
 
 from tandem._validate import MAX_SEED
 from tandem.config import ConfigError, RunConfig, load_config
+from tandem.config.devices import Section
 from tandem.config.loading import (
     apply_overrides,
     files_read,
@@ -59,7 +60,7 @@ from tandem.config.loading import (
     validate,
     warn_unread_tables,
 )
-from tandem.config.model import CalibrationSection
+from tandem.config.model import CalibrationSection, SimCalibrationSection
 from tandem.errors import InvalidInputError
 from tandem.sweep.exceptions import SweepError
 
@@ -581,7 +582,7 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
     if never is not None:
         value, sources = never
         raise SweepError(
-            f"{label}: calibration.{key} = {value!r} has no effect in any trial: it is set only "
+            f"{label}: {key} = {value!r} has no effect in any trial: it is set only "
             f"where calibration.source is {' or '.join(map(repr, sorted(sources)))}, which does "
             "not read it; remove it, or set (or sweep) calibration.source"
         )
@@ -647,22 +648,28 @@ def _refuse_keys_without_effect(
 
 
 def _note_unread(cfg: RunConfig, unread: dict[str, tuple[Any, set[str]] | None]) -> None:
-    """Note the calibration keys a trial sets, in ``unread``.
+    """Note the calibration keys a trial sets, in ``unread`` (dotted names).
 
     Per key: None once a trial's calibration.source reads it; until then its first value and
-    the sources that ignored it.
+    the sources that ignored it. The ``sim.calibration`` keys are read by ``simulated`` alone.
     """
-    unused = cfg.unused_calibration_keys()
-    default = CalibrationSection()
-    for key in CalibrationSection.model_fields:
-        value = getattr(cfg.calibration, key)
-        if value == getattr(default, key) or (key in unread and unread[key] is None):
-            continue
-        if key not in unused:
-            unread[key] = None
-        else:
-            first, sources = unread.get(key) or (value, set())
-            unread[key] = (first, {*sources, cfg.calibration.source})
+    unused = [f"calibration.{k}" for k in cfg.unused_calibration_keys()]
+    if cfg.calibration.source != "simulated":
+        unused += [f"sim.calibration.{k}" for k in SimCalibrationSection.model_fields]
+    sections: tuple[tuple[str, Section, Section], ...] = (
+        ("calibration", cfg.calibration, CalibrationSection()),
+        ("sim.calibration", cfg.sim.calibration, SimCalibrationSection()),
+    )
+    for prefix, section, default in sections:
+        for name in type(section).model_fields:
+            key, value = f"{prefix}.{name}", getattr(section, name)
+            if value == getattr(default, name) or (key in unread and unread[key] is None):
+                continue
+            if key not in unused:
+                unread[key] = None
+            else:
+                first, sources = unread.get(key) or (value, set())
+                unread[key] = (first, {*sources, cfg.calibration.source})
 
 
 def _path_error(cfg: RunConfig, checked: dict[tuple[Any, ...], str | None]) -> str | None:
