@@ -715,6 +715,25 @@ def test_a_covariance_that_claims_an_exact_calibration_is_refused(tmp_path, whic
         calibration_from_files(cfg, load_cdm(cfg))
 
 
+def test_a_cdm_fit_that_claims_an_exact_straight_length_is_refused(tmp_path):
+    """straight_length_sd_m = 0 in a fitted CDM file left the wall untightened without a word."""
+    from tandem.config.build import calibration_from_files, load_cdm
+
+    data, _, _, files = _calibration_files(tmp_path)
+    cdm = tmp_path / "cdm.json"
+    argv = ["calibrate", "cdm", "--samples", str(data / "cdm_samples.csv"), "--out", str(cdm)]
+    assert main(argv, console=Console(file=io.StringIO())) == 0
+    items = [*files, f"calibration.cdm={json.dumps(str(cdm))}"]
+    items.append("calibration.entry_axis_ref=[0.0, 0.0, 1.0]")
+    cfg = load_config(SIM_TOML, items)
+    assert calibration_from_files(cfg, load_cdm(cfg)).uncertainty is not None  # as written
+    record = json.loads(cdm.read_text())
+    record["straight_length_sd_m"] = 0.0
+    cdm.write_text(json.dumps(record))
+    with pytest.raises(InvalidInputError, match=r"straight_length_sd_m must be above 0"):
+        calibration_from_files(cfg, load_cdm(cfg))
+
+
 def test_too_few_poses_to_estimate_the_uncertainty_are_refused(tmp_path):
     """Three hand-eye pairs (6 residual dofs) gave margins a simulated cone error exceeded."""
     from tandem.config.build import UntightenedWarning, calibration_from_files, load_cdm

@@ -364,6 +364,13 @@ def calibration_from_files(cfg: RunConfig, cdm: CDMModel) -> SystemCalibration:
     cov_he = _covariance("calibration.handeye", he, "covariance_rad_m", 12, 1.0)
     cov_pv = _covariance("calibration.pivot", piv, "pivot_covariance_mm2", 3, 1e-6)
     uncertainty = None
+    if cdm.params.straight_length_sd_m == 0.0 and not cdm.params.stand_in:
+        # As a zero variance in the files above: no fit of noisy samples is exact.
+        raise InvalidInputError(
+            "calibration.cdm: straight_length_sd_m must be above 0 (a fit of noisy samples is "
+            "never exact); got 0, which would leave the wall untightened by the CDM's "
+            "uncertainty: write it again with tandem calibrate cdm"
+        )
     if cov_he is not None and cov_pv is not None:
         uncertainty = fixture_uncertainty(
             X=X,
