@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import time
+import types
 from pathlib import Path
 
 import numpy as np
@@ -199,3 +200,47 @@ def test_workers_whose_driver_was_killed_close_their_logs_and_exit(tmp_path):
     for run in sorted(p for p in out.iterdir() if p.is_dir()):
         meta = json.loads((run / "meta.json").read_text())
         assert meta["status"] == "interrupted", (run.name, meta["status"])
+
+
+class _Worker:
+    """A pool worker as ``end_broken`` sees it: its sentinel, its exit code, whether it was killed.
+
+    ``codes`` are what successive reads of ``exitcode`` give: None first, for a worker the pool's
+    own thread is reaping at that moment (it read None and broke the sweep's attribution).
+    """
+
+    def __init__(self, ended: bool, codes: list[int | None]) -> None:
+        read, write = os.pipe()
+        if ended:
+            os.close(write)  # a sentinel is ready once its process has ended
+        self._fds = [read] if ended else [read, write]
+        self.sentinel = read
+        self._codes = codes
+        self.killed = False
+
+    @property
+    def exitcode(self) -> int | None:
+        return self._codes.pop(0) if len(self._codes) > 1 else self._codes[0]
+
+    def kill(self) -> None:
+        self.killed = True
+
+    def close(self) -> None:
+        for fd in self._fds:
+            os.close(fd)
+
+
+def test_a_broken_pools_dead_worker_is_named_even_while_the_pool_reaps_it():
+    """The killed worker's code is read again until the pool's own thread has reaped it.
+
+    It read None once: not attributed, its trial ran again in every new pool and the whole
+    sweep failed (seen once in CI).
+    """
+    dead, alive = _Worker(True, [None, None, -9]), _Worker(False, [None])
+    broken = types.SimpleNamespace(_processes={101: dead, 102: alive})
+    try:
+        assert pool.end_broken(broken) == {101: -9, 102: None}  # type: ignore[arg-type]
+        assert alive.killed and not dead.killed
+    finally:
+        dead.close()
+        alive.close()

@@ -22,10 +22,12 @@ import contextlib
 import multiprocessing
 import signal
 import threading
+import time
 import warnings
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
+from multiprocessing.connection import wait as wait_for_ended
 from typing import Any, TypeVar
 
 from tandem.provenance import available_cores
@@ -159,6 +161,11 @@ def run_in_pool(
     return [results[i] for i in sorted(results)]
 
 
+#: How long a worker that has ended may take to have its exit code read [s] (the pool's own
+#: thread reaps it at the same time).
+EXIT_CODE_WAIT_S = 2.0
+
+
 def end_broken(pool: ProcessPoolExecutor) -> dict[int, int | None]:
     """A broken pool's workers: how each had ended (None: alive, or exited 0); then kill the rest.
 
@@ -168,7 +175,22 @@ def end_broken(pool: ProcessPoolExecutor) -> dict[int, int | None]:
     processes are CPython's ``ProcessPoolExecutor._processes``; without them, nothing is known.
     """
     processes = dict(getattr(pool, "_processes", None) or {})
-    ended = {pid: (p.exitcode or None) for pid, p in processes.items()}
+    # Which had ended at this moment (a sentinel is ready once its process has ended). The
+    # pool's own thread reaps them meanwhile (joins them): a code read while it waits may come
+    # back None once (two waitpid calls, one of them too late), so an ended process's code is
+    # read again until the join has stored it.
+    try:
+        gone = set(wait_for_ended([p.sentinel for p in processes.values()], timeout=0))
+    except (ValueError, OSError):  # (a process object closed: its code is all there is)
+        gone = set()
+    deadline = time.monotonic() + EXIT_CODE_WAIT_S
+    ended: dict[int, int | None] = {}
+    for pid, p in processes.items():
+        code = p.exitcode
+        while code is None and p.sentinel in gone and time.monotonic() < deadline:
+            time.sleep(0.005)
+            code = p.exitcode
+        ended[pid] = code or None
     for p in processes.values():
         if p.exitcode is None:
             with contextlib.suppress(Exception):  # (it may have ended meanwhile)
