@@ -990,6 +990,47 @@ def test_a_swept_key_without_effect_in_any_trial_is_refused(tmp_path, tiny_csv, 
             assert len(load_sweep(f).trials) == (4 if "noise" in parameters else 3)
 
 
+@pytest.mark.parametrize("backlash", [16, 40])  # 32 and 80 settings of the other keys
+def test_a_key_with_an_effect_after_a_grids_first_points_is_not_refused(
+    tmp_path, tiny_csv, backlash
+):
+    """The Jacobian listed first, static first: its first 32 points were all static.
+
+    The adaptive filter's noise was tried there alone and refused as without effect, though
+    the adaptive half of the grid reads it.
+    """
+    values = ", ".join(f"{0.05 * i:.2f}" for i in range(backlash))
+    f = write(
+        tmp_path,
+        f'paths = ["{tiny_csv}"]\nseeds = [0]\n[parameters]\n'
+        '"controller.jacobian" = ["static", "adaptive"]\n'
+        '"controller.tracker_noise_mm" = [0.2, 0.5]\n'
+        f'"sim.truth.backlash_mm" = [{values}]\n',
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NoEffectWarning)
+        assert len(load_sweep(f).trials) == 4 * backlash
+
+
+def test_a_random_designs_bound_beside_anothers_draw_is_no_trial(tmp_path, tiny_csv):
+    """A bound the design never drew beside another key's draw may be refused as settings.
+
+    cable_max_mm's low bound (1.5 mm) beside the drawn cable_min_mm (above 1.5 mm at both
+    points) was no configuration at all: the key was refused as without effect (or, before,
+    the sweep as a bad configuration), though the two points differ in it.
+    """
+    f = write(
+        tmp_path,
+        f'paths = ["{tiny_csv}"]\nseeds = [0]\ndesign = "random"\nsamples = 2\n'
+        "random_seed = 1\n[parameters]\n"
+        '"fixtures.cable_min_mm" = {low = 0.0, high = 2.0}\n'
+        '"fixtures.cable_max_mm" = {low = 1.5, high = 5.0}\n',
+    )
+    trials = load_sweep(f).trials
+    assert len(trials) == 2
+    assert all(t.parameters["fixtures.cable_min_mm"] > 1.5 for t in trials)  # as described
+
+
 def test_a_bases_streaming_and_teleoperation_settings_are_warned_about(tmp_path, tiny_csv):
     """A base's [igtl] and [teleop] were dropped without a word (experiment warns of them)."""
     from tandem.config.loading import UnreadSettingWarning

@@ -599,8 +599,52 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
     return Sweep(source, file, keys, tuple(trials), duplicates, tuple(overrides))
 
 
-#: The points on which a swept key is tried for an effect (the first ones of the design).
+#: The most settings of the other keys at which a swept key is tried for an effect.
 EFFECT_POINTS = 32
+
+
+def _contexts(file: SweepFile, key: str, points: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The other keys' settings at which ``key``'s values are tried for an effect.
+
+    A grid's: every combination of the other keys' values where there are at most
+    :data:`EFFECT_POINTS` (so a key refused has no effect in any trial), else that many: ones
+    that give each of their values once (their first EFFECT_POINTS) and others spread over the
+    grid. A grid's first
+    points share its first keys' first values (``controller.jacobian = ["static", ...]``
+    first: its static points alone). A random design's: its first points' (each drawn alike).
+    """
+    others = [k for k in file.parameters if k != key]
+    if file.design != "grid":
+        out: list[dict[str, Any]] = []
+        for point in points:
+            context = {k: point[k] for k in others}
+            if context not in out:
+                out.append(context)
+            if len(out) == EFFECT_POINTS:
+                break
+        return out
+    lists = [file.parameters[k].values or () for k in others]
+    shape = [len(v) for v in lists]
+    total = math.prod(shape)
+    if total <= EFFECT_POINTS:
+        picked = list(range(total))
+    else:
+        # Each value of each other key once (the j-th combination takes value j mod its count;
+        # a key of more values than EFFECT_POINTS, its first ones) ...
+        picked = [
+            int(np.ravel_multi_index([j % n for n in shape], shape))
+            for j in range(min(max(shape), EFFECT_POINTS))
+        ]
+        # ... then combinations spread evenly over the grid.
+        for i in np.linspace(0, total - 1, EFFECT_POINTS).round().astype(int):
+            if len(picked) >= EFFECT_POINTS:
+                break
+            if int(i) not in picked:
+                picked.append(int(i))
+    return [
+        {k: v[i] for k, v, i in zip(others, lists, np.unravel_index(c, shape), strict=True)}
+        for c in picked
+    ]
 
 
 def _refuse_keys_without_effect(
@@ -614,10 +658,12 @@ def _refuse_keys_without_effect(
 ) -> None:
     """Refuse a swept key none of whose values changes what a trial runs with.
 
-    Each key's values (a range's bounds) are tried at the first :data:`EFFECT_POINTS` points,
-    the other keys as there; where no point's trials differ in
+    Each key's values (a range's bounds) are tried at the other keys' settings of
+    :func:`_contexts`; where none gives trials that differ in
     :func:`~tandem.config.build.settings_in_effect`, the key's trials would all be the same
     (``controller.tracker_noise_mm`` with the static Jacobian): refused, as a duplicate point.
+    A combination the configuration refuses (a random design's bound beside another key's
+    draw) is no trial, and is passed over.
     """
     from tandem.config.build import settings_in_effect
 
@@ -626,19 +672,26 @@ def _refuse_keys_without_effect(
         values = param.corners()
         if len(values) < 2:
             continue
-        for point in points[:EFFECT_POINTS]:
-            seen = set()
+        compared = differs = False  # (compared: two of its values side by side somewhere)
+        for context in _contexts(file, key, points):
+            seen = []
             for value in values:
-                tried = {**point, key: value}
+                tried = {k: value if k == key else context[k] for k in file.parameters}
                 items = [f"{k}={toml_literal(v)}" for k, v in tried.items()] + fixed
                 with warnings.catch_warnings():  # (a trial's own warnings are its run's)
                     warnings.simplefilter("ignore")
-                    seen.add(settings_in_effect(_config(base_raw, items, label, folder)))
-                if len(seen) > 1:
+                    try:
+                        cfg = _config(base_raw, items, label, folder)
+                    except SweepError:
+                        continue
+                    seen.append(settings_in_effect(cfg))
+                if len(set(seen)) > 1:
                     break
-            if len(seen) > 1:
+            compared = compared or len(seen) > 1
+            differs = len(set(seen)) > 1
+            if differs:
                 break
-        else:
+        if compared and not differs:
             raise SweepError(
                 f"{label} [parameters]: {key} has no effect in these trials: every value of it "
                 f"({', '.join(map(repr, values))}) runs the same settings, all else equal (an "
