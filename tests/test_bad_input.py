@@ -814,6 +814,32 @@ def test_row_13_a_non_empty_out_is_refused_and_a_report_is_not_overwritten(tmp_p
 # --- 14 -----------------------------------------------------------------------------------------
 
 
+@pytest.mark.parametrize(
+    ("header", "rows", "words"),
+    [
+        ("x_mm,y_mm,z_mm", ["-11.9,-3.19,37.9", "-12.3,-3.58,37.6", ",,"], "a waypoint needs"),
+        ("t_s,vx_mm_s,vy_mm_s,vz_mm_s", ["0,2.0,0,0", "10,0,0,0", ",,,"], "a row needs t_s"),
+    ],
+    ids=["path", "teleop script"],
+)
+def test_a_row_of_empty_fields_in_a_path_or_script_is_named_so(
+    tmp_path, capsys, header, rows, words
+):
+    """A spreadsheet's empty cells (``,,``) read as NaN: the refusal said ``got (nan, nan, nan)``.
+
+    It now says the row holds no values and what to do.
+    """
+    from tandem.teleop.inputs_script import InputScript
+
+    f = write_rows(tmp_path / "rows.csv", header, rows)
+    read = load_path_csv if header.startswith("x_mm") else InputScript.load
+    with pytest.raises(InvalidInputError) as exc:
+        read(f)
+    message = str(exc.value)
+    assert "line 4: no values (empty fields or nan)" in message and words in message
+    assert "delete the row" in message and "got" not in message
+
+
 def test_row_14_messages_with_brackets_are_printed_verbatim(tmp_path, capsys):
     """Rich markup in a message ([nan, …], a file named [bold]x[/bold].csv) is printed as is."""
     nan = write_rows(

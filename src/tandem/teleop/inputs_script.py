@@ -107,6 +107,11 @@ def _check(
     bad = ~np.isfinite(values)
     if bad.any():
         row, col = (int(i) for i in np.argwhere(bad)[0])
+        if np.all(np.isnan(values[row])):  # ",,,": a spreadsheet's empty cells, or nan
+            raise InvalidInputError(
+                f"{where} line {lines[row]}: no values (empty fields or nan); a row needs "
+                f"{', '.join(header)}: fill them in or delete the row"
+            )
         raise InvalidInputError(
             f"{where} line {lines[row]}: {header[col]} must be finite; got {values[row, col]}"
         )
