@@ -553,7 +553,37 @@ def test_a_sphere_pivot_poorly_determined_from_a_wide_cone_is_pointed_to_aos(
     write_poses_csv(wide, pivot_poses(scene, np.random.default_rng(3)))
     assert main(["calibrate", "pivot", "--poses", str(wide), "--method", "sphere"]) == 0
     err = " ".join(capsys.readouterr().err.split())
-    assert "poorly determined" in err and "or use --method aos" in err
+    assert "poorly determined" in err and "use --method aos (1σ 0." in err
+    assert "wider cone" not in err and "fan" not in err  # (tilted 20° or more, around a cone)
+
+
+@pytest.mark.parametrize(
+    ("axis", "advice"),
+    [
+        ((1.0, 0.0, 0.0), "tilt it in every direction (a cone, not a fan)"),
+        ((0.0, 0.0, 1.0), "wider"),
+    ],
+    ids=["a fan", "the tool's own axis"],
+)
+@pytest.mark.parametrize("method", ["sphere", "aos"])
+def test_poses_turned_about_one_axis_get_advice_that_helps(tmp_path, capsys, axis, advice, method):
+    """Poses turned about one axis get advice that would determine the pivot.
+
+    A fan of poses (28.7° of tilt, in one plane) was told to pivot over a wider cone (20° or
+    more); the sphere fit of them, to use --method aos, whose pivot is as undetermined (36 mm).
+    """
+    rng = np.random.default_rng(0)
+    tip, pivot = np.array([0.0, 0.0, -0.16]), np.array([0.1, 0.2, 0.3])
+    poses = []
+    for a in np.linspace(-0.5, 0.5, 20):
+        noise = Rotation.from_rotvec(rng.normal(scale=np.deg2rad(0.05), size=3))
+        R = (Rotation.from_rotvec(np.array(axis) * a) * noise).as_matrix()
+        poses.append(make_transform(R, pivot - R @ tip + rng.normal(scale=2e-4, size=3)))
+    f = tmp_path / "fan.csv"
+    write_poses_csv(f, np.array(poses))
+    assert main(["calibrate", "pivot", "--poses", str(f), "--method", method]) == 0
+    err = " ".join(capsys.readouterr().err.split())
+    assert "poorly determined" in err and advice in err and "--method aos" not in err
 
 
 def test_the_sphere_methods_file_carries_the_sphere_fits_covariance(scene, tmp_path):

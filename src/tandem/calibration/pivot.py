@@ -246,17 +246,24 @@ def warn_if_ill_conditioned(
         z = T[np.all(np.isfinite(T.reshape(len(T), -1)), axis=1)][:, :3, 2]
         mean = z.mean(axis=0)
         tilt = float(np.degrees(np.arccos(np.clip(z @ (mean / np.linalg.norm(mean)), -1, 1))).max())
-        sphere = (
-            " or use --method aos (the sphere fit ignores the rotations: its pivot is several "
-            "times less certain from the same poses)"
-            if method is PivotMethod.SPHERE
-            else ""
-        )
+        wider = "pivot it over a wider cone (20° or more)"
+        # Tilted far, yet undetermined: the tilts lie in one plane (a fan), not around a cone.
+        advice = wider if tilt < 20.0 else "tilt it in every direction (a cone, not a fan)"
+        if method is PivotMethod.SPHERE:
+            from tandem.calibration.uncertainty import one_step_covariance
+
+            # aos is the cure only where the rotations determine the pivot.
+            aos = float(np.sqrt(max(float(np.linalg.eigvalsh(one_step_covariance(T)).max()), 0)))
+            if aos <= PIVOT_SD_WARNING_M:
+                advice = (f"{wider} or " if tilt < 20.0 else "") + (
+                    f"use --method aos (1σ {aos * 1e3:.3g} mm from these poses: the sphere fit "
+                    "ignores the rotations)"
+                )
         warnings.warn(
             f"pivot calibration: the pivot point is poorly determined, 1σ {sd * 1e3:.3g} mm in its "
             f"worst direction (above {PIVOT_SD_WARNING_M * 1e3:g} mm): the tool was tilted at most "
-            f"{tilt:.3g}° from its mean; pivot it over a wider cone (20° or more){sphere}, or the "
-            "fixtures tightened by this uncertainty leave little or no RCM",
+            f"{tilt:.3g}° from its mean; {advice}, or the fixtures tightened by this "
+            "uncertainty leave little or no RCM",
             PoorFitWarning,
             stacklevel=2,
         )

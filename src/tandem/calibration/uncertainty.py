@@ -149,10 +149,18 @@ def pivot_covariance(
     J = np.column_stack([-d / radii[:, None], -np.ones(n)])
     s2_sphere = float(res @ res) / max(n - 4, 1)
     sphere = np.asarray((np.linalg.pinv(J.T @ J) * s2_sphere)[:3, :3], dtype=np.float64)
-    x, *_ = np.linalg.lstsq(_one_step_matrix(T), -T[:, :3, 3].reshape(3 * n), rcond=None)
-    one_step = _one_step_covariance(T, x[:3], x[3:])
+    one_step = one_step_covariance(T)
     worse = np.linalg.eigvalsh(one_step)[-1] > np.linalg.eigvalsh(sphere)[-1]
     return one_step if worse else sphere
+
+
+def one_step_covariance(T_tracker_tool: FloatArray) -> FloatArray:
+    """(3, 3) covariance [m²] of the pivot point the one-step fit finds from these poses."""
+    T = np.asarray(T_tracker_tool, dtype=np.float64)
+    T = T[np.all(np.isfinite(T.reshape(len(T), -1)), axis=1)]
+    x, *_ = np.linalg.lstsq(_one_step_matrix(T), -T[:, :3, 3].reshape(3 * len(T)), rcond=None)
+    x = np.asarray(x, dtype=np.float64)
+    return _one_step_covariance(T, x[:3], x[3:])
 
 
 def _one_step_matrix(T: FloatArray) -> FloatArray:
