@@ -107,6 +107,10 @@ def test_a_confidence_given_as_a_percentage_says_so():
         load_config(None, ["calibration.confidence=99.9"])
     with pytest.raises(ConfigError, match=r"confidence = 1\.0: Input should be less than 1"):
         load_config(None, ["calibration.confidence=1.0"])
+    # 1.5 and 50 as percentages are 0.015 and 0.5, no allowed confidence either: not suggested
+    for value in ("1.5", "50"):
+        with pytest.raises(ConfigError, match=r"Input should be less than 1$"):
+            load_config(None, [f"calibration.confidence={value}"])
 
 
 def test_a_value_out_of_range_names_the_key_the_value_and_the_bound(capsys, tmp_path, short_path):

@@ -247,9 +247,10 @@ class CalibrationSection(Section):
     @field_validator("confidence", mode="before")
     @classmethod
     def _a_fraction(cls, value: Any) -> Any:
-        if isinstance(value, int | float) and not isinstance(value, bool) and 1 < value < 100:
+        # (A percentage of 50 or less is no allowed confidence as a fraction either.)
+        if isinstance(value, int | float) and not isinstance(value, bool) and 50 < value < 100:
             raise ValueError(
-                f"must be a fraction, less than 1; got {value!r}, a percentage? "
+                f"must be a fraction in (0.5, 1); got {value!r}, a percentage? "
                 f"({value / 100:g} for {value:g} %)"
             )
         return value
