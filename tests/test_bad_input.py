@@ -819,8 +819,9 @@ def test_row_13_a_non_empty_out_is_refused_and_a_report_is_not_overwritten(tmp_p
     [
         ("x_mm,y_mm,z_mm", ["-11.9,-3.19,37.9", "-12.3,-3.58,37.6", ",,"], "a waypoint needs"),
         ("t_s,vx_mm_s,vy_mm_s,vz_mm_s", ["0,2.0,0,0", "10,0,0,0", ",,,"], "a row needs t_s"),
+        ("cable_mm,x_mm,y_mm,z_mm", ["0,0,0,35", "1,0.5,0,34.9", ",,,"], "needs its cable_mm"),
     ],
-    ids=["path", "teleop script"],
+    ids=["path", "teleop script", "CDM samples"],
 )
 def test_a_row_of_empty_fields_in_a_path_or_script_is_named_so(
     tmp_path, capsys, header, rows, words
@@ -829,10 +830,11 @@ def test_a_row_of_empty_fields_in_a_path_or_script_is_named_so(
 
     It now says the row holds no values and what to do.
     """
+    from tandem.calibration.cdm_fit import read_samples_csv
     from tandem.teleop.inputs_script import InputScript
 
     f = write_rows(tmp_path / "rows.csv", header, rows)
-    read = load_path_csv if header.startswith("x_mm") else InputScript.load
+    read = {"x": load_path_csv, "t": InputScript.load, "c": read_samples_csv}[header[0]]
     with pytest.raises(InvalidInputError) as exc:
         read(f)
     message = str(exc.value)

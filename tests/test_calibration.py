@@ -505,7 +505,7 @@ def test_a_cdm_sample_row_only_partly_nan_is_refused_naming_its_line(tmp_path):
     cases = [
         ([lines[3].split(",")[0], "nan", "1.0", "35.0"], "some values are nan and others"),
         # every value nan: it said "some values are nan and others not"
-        (["nan", "nan", "nan", "nan"], "cable_mm must be a number .*even when the tip is not"),
+        (["nan", "nan", "nan", "nan"], "no values .*needs its cable_mm .*tip was not visible"),
     ]
     for bad, words in cases:
         lines_bad = [*lines[:3], ",".join(bad), *lines[4:]]
