@@ -609,9 +609,9 @@ def _contexts(file: SweepFile, key: str, points: list[dict[str, Any]]) -> list[d
     A grid's: every combination of the other keys' values where there are at most
     :data:`EFFECT_POINTS` (so a key refused has no effect in any trial), else that many: ones
     that give each of their values once (their first EFFECT_POINTS) and others spread over the
-    grid. A grid's first
-    points share its first keys' first values (``controller.jacobian = ["static", ...]``
-    first: its static points alone). A random design's: its first points' (each drawn alike).
+    grid (its first points share its first keys' first values: ``controller.jacobian =
+    ["static", ...]`` first, its static points alone). A random design's: its first points'
+    (each drawn alike).
     """
     others = [k for k in file.parameters if k != key]
     if file.design != "grid":
