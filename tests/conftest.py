@@ -43,3 +43,27 @@ def inserted_configs(scene: Scene, n: int, seed: int) -> list[np.ndarray]:
         q[6] = rng.uniform(0.0, 0.005)
         out.append(q)
     return out
+
+
+#: The pivot point of :func:`one_axis_pivot_poses` [m].
+ONE_AXIS_PIVOT = np.array([0.1, 0.2, 0.3])
+
+
+def one_axis_pivot_poses(axis: tuple[float, float, float], seed: int = 0) -> np.ndarray:
+    """(20, 4, 4) poses of a tool pivoted ±0.5 rad about one ``axis`` [m].
+
+    With a tracker's noise: 0.05° RMS on each rotation, 0.2 mm on each position. The tip is
+    160 mm down the tool's z; the pivot is :data:`ONE_AXIS_PIVOT`.
+    """
+    from scipy.spatial.transform import Rotation
+
+    from tandem.kinematics.transforms import make_transform
+
+    rng = np.random.default_rng(seed)
+    tip, pivot = np.array([0.0, 0.0, -0.16]), ONE_AXIS_PIVOT
+    poses = []
+    for a in np.linspace(-0.5, 0.5, 20):
+        noise = Rotation.from_rotvec(rng.normal(scale=np.deg2rad(0.05), size=3))
+        R = (Rotation.from_rotvec(np.array(axis) * a) * noise).as_matrix()
+        poses.append(make_transform(R, pivot - R @ tip + rng.normal(scale=2e-4, size=3)))
+    return np.array(poses)

@@ -10,6 +10,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 from scipy.stats import binomtest
 
+from conftest import one_axis_pivot_poses
 from tandem.calibration import (
     HandEyeMethod,
     PivotMethod,
@@ -572,15 +573,8 @@ def test_poses_turned_about_one_axis_get_advice_that_helps(tmp_path, capsys, axi
     A fan of poses (28.7° of tilt, in one plane) was told to pivot over a wider cone (20° or
     more); the sphere fit of them, to use --method aos, whose pivot is as undetermined (36 mm).
     """
-    rng = np.random.default_rng(0)
-    tip, pivot = np.array([0.0, 0.0, -0.16]), np.array([0.1, 0.2, 0.3])
-    poses = []
-    for a in np.linspace(-0.5, 0.5, 20):
-        noise = Rotation.from_rotvec(rng.normal(scale=np.deg2rad(0.05), size=3))
-        R = (Rotation.from_rotvec(np.array(axis) * a) * noise).as_matrix()
-        poses.append(make_transform(R, pivot - R @ tip + rng.normal(scale=2e-4, size=3)))
     f = tmp_path / "fan.csv"
-    write_poses_csv(f, np.array(poses))
+    write_poses_csv(f, one_axis_pivot_poses(axis))
     assert main(["calibrate", "pivot", "--poses", str(f), "--method", method]) == 0
     err = " ".join(capsys.readouterr().err.split())
     assert "poorly determined" in err and advice in err and "--method aos" not in err

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from scipy.stats import binomtest, chi2, f, t
 
+from conftest import ONE_AXIS_PIVOT, one_axis_pivot_poses
 from tandem.calibration import PivotMethod, pivot_calibration
 from tandem.calibration.uncertainty import (
     MIN_DOF,
@@ -89,22 +90,11 @@ def test_a_sphere_fit_of_one_axis_poses_is_not_taken_as_certain(axis) -> None:
     0.05 mm, 160 mm off, with no warning. Its covariance is never below the one-step fit's of the same poses (which finds them
     undetermined: tens of millimetres).
     """
-    from scipy.spatial.transform import Rotation
-
-    from tandem.kinematics.transforms import make_transform
-
-    rng = np.random.default_rng(0)
-    tip, pivot = np.array([0.0, 0.0, -0.16]), np.array([0.1, 0.2, 0.3])
-    poses = []
-    for a in np.linspace(-0.5, 0.5, 20):
-        noise = Rotation.from_rotvec(rng.normal(scale=np.deg2rad(0.05), size=3))
-        R = (Rotation.from_rotvec(np.array(axis) * a) * noise).as_matrix()
-        poses.append(make_transform(R, pivot - R @ tip + rng.normal(scale=2e-4, size=3)))
-    T = np.array(poses)
+    T = one_axis_pivot_poses(axis)
     r = pivot_calibration(T, PivotMethod.SPHERE)
     C = pivot_covariance(T, r.tip_offset, r.pivot_point, PivotMethod.SPHERE)
     assert np.sqrt(np.linalg.eigvalsh(C)[-1]) > 0.01
-    e = r.pivot_point - pivot
+    e = r.pivot_point - ONE_AXIS_PIVOT
     assert e @ np.linalg.solve(C, e) < 100  # within 10σ (it was 3,000σ)
 
 

@@ -184,13 +184,7 @@ def _sine_fit(px: FloatArray, z: FloatArray) -> FloatArray:
         )
 
     def jac(theta: FloatArray) -> FloatArray:
-        a, b, c = theta[0::3], theta[1::3], theta[2::3]
-        arg = b[:, None] * px[None, :] + c[:, None]
-        J = np.empty((px.size, 9))
-        J[:, 0::3] = np.sin(arg).T
-        J[:, 1::3] = (a[:, None] * px[None, :] * np.cos(arg)).T
-        J[:, 2::3] = (a[:, None] * np.cos(arg)).T
-        return J
+        return _sine_jacobian(theta, px)
 
     amp = float(np.max(np.abs(z)))
     for k in (0.5, 1.0, 1.5, 2.0, 3.0):
@@ -201,6 +195,17 @@ def _sine_fit(px: FloatArray, z: FloatArray) -> FloatArray:
             best, best_cost = sol.x, sol.cost
     assert best is not None
     return best.reshape(3, 3)
+
+
+def _sine_jacobian(theta: FloatArray, px: FloatArray) -> FloatArray:
+    """(n, 9) the three-sine model's ``∂p_z/∂θ`` at ``px`` (n,) [m]; ``θ`` is (a, b, c) per term."""
+    a, b, c = theta[0::3], theta[1::3], theta[2::3]
+    arg = b[:, None] * px[None, :] + c[:, None]
+    J = np.empty((px.size, 9))
+    J[:, 0::3] = np.sin(arg).T
+    J[:, 1::3] = (a[:, None] * px[None, :] * np.cos(arg)).T
+    J[:, 2::3] = (a[:, None] * np.cos(arg)).T
+    return J
 
 
 def straight_length_sd(
@@ -231,10 +236,7 @@ def straight_length_sd(
     theta = params.sine.reshape(-1)
     a, b, c = theta[0::3], theta[1::3], theta[2::3]
     arg = b[:, None] * px[None, :] + c[:, None]
-    J = np.empty((px.size, 9))
-    J[:, 0::3] = np.sin(arg).T
-    J[:, 1::3] = (a[:, None] * px[None, :] * np.cos(arg)).T
-    J[:, 2::3] = (a[:, None] * np.cos(arg)).T
+    J = _sine_jacobian(theta, px)
     var_z = prediction_var(J, z - np.sum(a[:, None] * np.sin(arg), axis=0))
     slope = float(np.sum(a * b * np.cos(arg[:, first])))  # dp_z/dp_x at the smallest cable
     var_x = prediction_var(B, xb - px)
