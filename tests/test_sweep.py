@@ -1031,6 +1031,24 @@ def test_a_random_designs_bound_beside_anothers_draw_is_no_trial(tmp_path, tiny_
     assert all(t.parameters["fixtures.cable_min_mm"] > 1.5 for t in trials)  # as described
 
 
+def test_a_key_checked_on_its_own_warns_only_where_a_trial_has_no_use_for_it(tmp_path, tiny_csv):
+    """A swept key warns of having no effect only where a trial runs without its use.
+
+    controller.max_play_mm with only the adaptive Jacobian swept warned "no effect with the
+    static Jacobian": each value's own check was taken for a trial. A static trial still warns.
+    """
+    params = '"controller.max_play_mm" = [0.8, 1.4]\n"controller.jacobian" = ["adaptive"]\n'
+    f = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [0]\n[parameters]\n{params}')
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", NoEffectWarning)
+        assert len(load_sweep(f).trials) == 2
+    f.write_text(f.read_text().replace('["adaptive"]', '["adaptive", "static"]'))
+    with pytest.warns(
+        NoEffectWarning, match=r"max_play_mm = [0-9.]+ has no effect with the static"
+    ):
+        assert len(load_sweep(f).trials) == 4
+
+
 def test_a_bases_streaming_and_teleoperation_settings_are_warned_about(tmp_path, tiny_csv):
     """A base's [igtl] and [teleop] were dropped without a word (experiment warns of them)."""
     from tandem.config.loading import UnreadSettingWarning

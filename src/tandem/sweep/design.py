@@ -60,7 +60,7 @@ from tandem.config.loading import (
     validate,
     warn_unread_tables,
 )
-from tandem.config.model import CalibrationSection, SimCalibrationSection
+from tandem.config.model import CalibrationSection, NoEffectWarning, SimCalibrationSection
 from tandem.errors import InvalidInputError
 from tandem.sweep.exceptions import SweepError
 
@@ -531,7 +531,9 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
     for key, param in file.parameters.items():  # each key and value on its own: a clear message
         for value in param.corners():
             item = f"{key}={toml_literal(value)}"
-            _config(base_raw, [item], f"{label} [parameters]", folder)
+            with warnings.catch_warnings():  # (no trial: its settings' warnings are the trials')
+                warnings.simplefilter("ignore", NoEffectWarning)
+                _config(base_raw, [item], f"{label} [parameters]", folder)
     # The base's own seed where the file lists none (as its path where the file lists none).
     seeds = file.seed_list() if "seeds" in file.model_fields_set else [base.run.seed]
     n_points = (
