@@ -67,3 +67,27 @@ def one_axis_pivot_poses(axis: tuple[float, float, float], seed: int = 0) -> np.
         R = (Rotation.from_rotvec(np.array(axis) * a) * noise).as_matrix()
         poses.append(make_transform(R, pivot - R @ tip + rng.normal(scale=2e-4, size=3)))
     return np.array(poses)
+
+
+#: A convex island (cup frame [m]) 3.5 mm from the tip at ``q_home`` with 1 mm of cable, in the
+#: synthetic lesion of seed 0, about 3.5 mm from its wall on the other side.
+ISLAND_CENTRE_M = (1.75e-3, 0.3e-3, 40.3e-3)
+ISLAND_RADIUS_M = 1.5e-3
+
+
+def with_island(mesh, centre_m=ISLAND_CENTRE_M, radius_m=ISLAND_RADIUS_M, *, dent=0.0):
+    """``mesh`` (a :class:`LesionMesh`) with an icosphere island.
+
+    ``dent`` > 0 pushes one of its vertices that share of the radius inward (then the island is
+    not convex).
+    """
+    import trimesh
+
+    from tandem.fixtures import LesionMesh
+
+    ball = trimesh.creation.icosphere(subdivisions=2, radius=radius_m)
+    v = np.array(ball.vertices)
+    v[0] *= 1.0 - dent
+    V = np.vstack([mesh.vertices_m, v + np.asarray(centre_m)])
+    F = np.vstack([mesh.faces, np.asarray(ball.faces) + len(mesh.vertices_m)])
+    return LesionMesh(V, F)

@@ -19,6 +19,7 @@ import numpy as np
 from tandem.fixtures.base import FixtureContext, FloatArray, Rows
 from tandem.fixtures.curvature import point_bound, tip_bound
 from tandem.fixtures.lesion import LesionFixture
+from tandem.fixtures.mesh import IntArray
 from tandem.kinematics.cdm import CDMModel
 from tandem.kinematics.coupled import N_ARM, N_Q, CoupledState
 
@@ -86,7 +87,7 @@ class ReferenceLesionFixture(LesionFixture):
         st = ctx.state
         P, J = self.sample_points(st)
         P_cup = (P - self._t) @ self._R
-        _, n_cup, s = self.mesh._closest_reference(P_cup)
+        _, n_cup, s, face = self.mesh._nearest_reference(P_cup)
         n = n_cup @ self._R.T
         G = -np.einsum("ki,kij->kj", n, J)
         h = s + self.margin_m
@@ -106,7 +107,7 @@ class ReferenceLesionFixture(LesionFixture):
             if limit is not None:
                 reach = np.minimum(reach, np.sqrt(3.0) * limit)
             reach += b_kin
-            h += b_kin + self._surface_bounds(P_cup, n_cup, s, reach)
+            h += b_kin + self._surface_bounds(P_cup, n_cup, s, reach, face)
         return Rows(G, h)
 
     def _kinematic_bound(
@@ -126,9 +127,13 @@ class ReferenceLesionFixture(LesionFixture):
         )
 
     def _surface_bounds(
-        self, P: FloatArray, n: FloatArray, s: FloatArray, delta: FloatArray
+        self, P: FloatArray, n: FloatArray, s: FloatArray, delta: FloatArray, face: IntArray
     ) -> FloatArray:
-        """``B_surf`` (module docstring) of points ``P`` (cup frame) that move at most ``delta``."""
+        """``B_surf`` (module docstring) of points ``P`` (cup frame) that move at most ``delta``.
+
+        ``face`` (k,): each point's nearest face; the faces of a convex island that holds it
+        (the point outside) are left out.
+        """
         out = np.zeros(len(s))
         near = np.flatnonzero(-s - delta < self.margin_m)  # the others cannot reach the wall
         if near.size == 0:
@@ -143,7 +148,10 @@ class ReferenceLesionFixture(LesionFixture):
             fp[:, :k] - g.plane[:, None] - sn + np.sqrt(np.maximum(2.0 - 2.0 * fp[:, k:], 0.0)) * dn
         )
         t2 = 2.0 * dn - lower - sn
-        out[near] = np.maximum(0.0, np.max(np.minimum(t1, t2), axis=0))
+        own = np.where(sn < 0.0, g.convex_piece[face[near]], -1)  # (k,)
+        left_out = (g.convex_piece[:, None] == own) & (own >= 0)  # (F, k)
+        bound = np.where(left_out, -np.inf, np.minimum(t1, t2))
+        out[near] = np.maximum(0.0, np.max(bound, axis=0))
         return out
 
 

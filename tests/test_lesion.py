@@ -8,6 +8,7 @@ import trimesh
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
+from conftest import ISLAND_CENTRE_M, ISLAND_RADIUS_M, with_island
 from tandem.control import Controller, ControllerSettings, Status, paper_fixtures
 from tandem.errors import InvalidInputError
 from tandem.fixtures import FixtureContext, Hardness, LesionFixture, LesionMesh
@@ -42,6 +43,16 @@ def lesion(mesh, kin, scene) -> LesionFixture:
 def guarded(request, mesh, kin, scene) -> LesionFixture:
     """The fixture as is, and with its sample points' step limits (0.4 mm a tick)."""
     return LesionFixture(mesh, scene.T_base_cup, cdm=kin.cdm, point_speed_mps=request.param)
+
+
+@pytest.fixture(scope="module")
+def guarded_island(mesh, kin, scene) -> LesionFixture:
+    """The step-limited fixture in the lesion with a convex island 3.5 mm from the tip at home.
+
+    (Without step limits a tick's reach, about 5 mm, takes in the island and the cavity's wall
+    beyond it at once: the one row of the tip cannot keep it off both, and holds it still.)
+    """
+    return LesionFixture(with_island(mesh), scene.T_base_cup, cdm=kin.cdm, point_speed_mps=0.05)
 
 
 def home(scene, cable=0.002):
@@ -425,6 +436,22 @@ def test_specks_of_bone_inside_a_large_cavity_are_islands_not_flat_pieces(tmp_pa
     assert not mesh.contains(np.array([[0.0, 0.1, 0.2]]) * 1e-3)[0]  # inside a speck: bone
 
 
+def test_an_island_is_convex_when_each_face_plane_has_all_of_it_on_one_side(mesh):
+    """A ball and a box (coplanar faces) are; a dented ball is not; a cavity never counts.
+
+    (Inside a cavity, convex or not, its faces bound the signed distance only together.)
+    """
+    assert list(with_island(mesh).pieces.convex_island) == [False, True]
+    assert list(with_island(mesh, dent=0.2).pieces.convex_island) == [False, False]
+    box = trimesh.creation.box(extents=(2e-3, 2.5e-3, 3e-3))
+    box.apply_translation(ISLAND_CENTRE_M)
+    V = np.vstack([mesh.vertices_m, box.vertices])
+    boxed = LesionMesh(V, np.vstack([mesh.faces, np.asarray(box.faces) + len(mesh.vertices_m)]))
+    assert list(boxed.pieces.convex_island) == [False, True]
+    ball = sphere_mm(10.0)
+    assert list(LesionMesh(ball.vertices * 1e-3, ball.faces).pieces.convex_island) == [False]
+
+
 def _poked(tmp_path):
     """One vertex of a sphere pushed out through the far side: the surface crosses itself."""
     s = sphere_mm(10.0, subdivisions=3)
@@ -778,6 +805,42 @@ def test_pushing_straight_into_the_wall_holds_on_true_geometry(kin, scene, guard
     assert guarded.signed_distances(kin.state(q))[-1] > -guarded.margin_m - 0.001  # at the wall
 
 
+def _towards_island(lesion, state):
+    """(3,) base-frame unit direction from the model tip to the island's centre."""
+    d = np.asarray(ISLAND_CENTRE_M) - (state.p_tip - lesion._t) @ lesion._R
+    return lesion._R @ d / np.linalg.norm(d)
+
+
+def _island_gap(lesion, state) -> float:
+    """The model tip's distance to the island's surface [m] (a ball: to its centre less r)."""
+    d = np.asarray(ISLAND_CENTRE_M) - (state.p_tip - lesion._t) @ lesion._R
+    return float(np.linalg.norm(d)) - ISLAND_RADIUS_M
+
+
+def test_pushing_into_a_convex_island_rests_against_it_without_running_out_of_steps(
+    kin, scene, guarded_island
+):
+    """200 full-speed ticks into the island: a step every tick, true s ≤ -margin, contact.
+
+    The tip comes to the island, at the margin, and stays near it. Outside a convex island the signed distance to it is concave, so its own faces add nothing
+    to the surface bound of a point nearest it. With them in, the neighbouring faces' planes
+    asked the point back by more than a tick allows: no safe step, and a teleoperation stopped.
+    """
+    lesion = guarded_island
+    q = home(scene, 0.001)
+    assert 0.003 < _island_gap(lesion, kin.state(q)) < 0.004
+    gaps, contact = [], 0
+    for _ in range(20):  # aimed at the centre again every 10 ticks: it does not slide off
+        towards = _towards_island(lesion, kin.state(q))
+        q, worst, active, _, _ = _push(kin, scene, lesion, q, towards, 10)  # a step every tick
+        assert worst <= -lesion.margin_m + SLACK
+        gaps.append(_island_gap(lesion, kin.state(q)))
+        contact += active
+    assert contact > 0 and lesion.margin_m < min(gaps) < lesion.margin_m + 2e-4
+    # Then held off it by no more than the tip's kinematic remainder bound for a full-speed tick.
+    assert max(gaps[gaps.index(min(gaps)) :]) < lesion.margin_m + 0.0025
+
+
 def test_without_second_order_margins_the_overshoot_stays_within_the_bound(kin, scene, guarded):
     """Along the curved side wall: first-order rows overshoot, but never past their bound B."""
     q = home(scene, 0.002)
@@ -819,11 +882,47 @@ def test_a_step_with_the_fixture_active_keeps_every_sample_point_inside(
 ):
     """A step the lesion cuts keeps every sample point inside, on the true mesh.
 
-    From any state whose rows ask less than the margin back. A few ticks towards (and along) the wall nearest the tip first bring the CDM against it
-    (where the re-evaluated bounds may ask it back a little: ``0 < h < margin``); the tested step
-    pushes at a random angle into that wall.
+    From any state whose rows ask less than the margin back. A few ticks towards (and along) the
+    wall nearest the tip first bring the CDM against it (where the re-evaluated bounds may ask it
+    back a little: ``0 < h < margin``); the tested step pushes at a random angle into that wall.
     """
-    lesion = guarded
+    _check_a_cut_step(kin, scene, guarded, cable, warmup, ticks, command, size, _tip_normal)
+
+
+@settings(
+    max_examples=25,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.filter_too_much],
+)
+@given(
+    cable=st.floats(min_value=0.0008, max_value=0.0012),
+    warmup=st.lists(unit, min_size=3, max_size=3),
+    ticks=st.integers(min_value=15, max_value=40),
+    command=st.lists(unit, min_size=3, max_size=3),
+    size=st.floats(min_value=1e-4, max_value=0.01),
+)
+def test_a_step_against_a_convex_island_keeps_every_sample_point_outside_it(
+    kin, scene, guarded_island, cable, warmup, ticks, command, size
+):
+    """As above, against a convex island, whose own faces add nothing to the surface bound.
+
+    The warm-up aims at the island's centre afresh every tick (else the tip slides off it).
+    """
+    lesion = guarded_island
+    _check_a_cut_step(
+        kin, scene, lesion, cable, warmup, ticks, command, size, _towards_island, re_aim=True
+    )
+
+
+def _check_a_cut_step(
+    kin, scene, lesion, cable, warmup, ticks, command, size, aim, *, re_aim=False
+):
+    """Warm up towards a wall, push into it once: every sample point ends inside.
+
+    The warm-up ticks go along ``aim(lesion, state)`` (a base direction; taken at the start, or
+    every tick with ``re_aim``) tilted by ``warmup``; the step pushes along it tilted by
+    ``command``.
+    """
     fixtures = [
         *paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis),
         lesion,
@@ -831,12 +930,14 @@ def test_a_step_with_the_fixture_active_keeps_every_sample_point_inside(
     ]
     ctrl = Controller(kin, fixtures)
     q = home(scene, cable)
-    towards = _tip_normal(lesion, kin.state(q)) + 0.8 * np.asarray(warmup)
+    towards = aim(lesion, kin.state(q)) + 0.8 * np.asarray(warmup)
     for _ in range(ticks):
-        q = q + ctrl.solve(kin.state(q), 0.01 * towards, dt=0.008).dq
+        if re_aim:
+            towards = aim(lesion, kin.state(q)) + 0.8 * np.asarray(warmup)
+        q = q + ctrl.solve(kin.state(q), (0.05 if re_aim else 0.01) * towards, dt=0.008).dq
     state = kin.state(q)
     assume(np.all(lesion.rows(ctrl.context(state, 0.008)).h < lesion.margin_m))
-    push = size * (_tip_normal(lesion, state) + 0.8 * np.asarray(command))
+    push = size * (aim(lesion, state) + 0.8 * np.asarray(command))
     r = ctrl.solve(state, push, dt=0.008)
     assume(r.status.moves or r.status is Status.STUCK)  # other fixtures may hold it
     assume("lesion" in r.active)

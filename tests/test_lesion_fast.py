@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from conftest import with_island
 from lesion_reference import ReferenceLesionFixture
 from tandem.errors import InvalidInputError
 from tandem.fixtures import FixtureContext, LesionFixture, LesionMesh
@@ -59,6 +60,7 @@ MESHES = {
     "wound inwards": lambda: LesionMesh(
         synthetic_lesion(2).vertices_m, synthetic_lesion(2).faces[:, ::-1]
     ),
+    "convex island": lambda: with_island(synthetic_lesion(0)),
 }
 
 
@@ -137,24 +139,28 @@ def _states(kin, scene, n: int, seed: int, spread: float):
 
 
 @pytest.mark.parametrize(
-    ("seed", "fractions", "point_speed"),
+    ("seed", "fractions", "point_speed", "island"),
     [
-        (0, (0.5, 0.75, 1.0), None),
-        (1, (0.25, 1.0), None),
-        (7, (0.1, 0.4, 0.6, 0.9, 1.0), None),
-        (0, (0.5, 0.75, 1.0), 0.008),
-        (3, (0.3, 1.0), 0.05),
+        (0, (0.5, 0.75, 1.0), None, False),
+        (1, (0.25, 1.0), None, False),
+        (7, (0.1, 0.4, 0.6, 0.9, 1.0), None, False),
+        (0, (0.5, 0.75, 1.0), 0.008, False),
+        (3, (0.3, 1.0), 0.05, False),
+        (0, (0.5, 0.75, 1.0), None, True),
     ],
 )
-def test_rows_and_sample_points_equal_the_numpy_reference(kin, scene, seed, fractions, point_speed):
+def test_rows_and_sample_points_equal_the_numpy_reference(
+    kin, scene, seed, fractions, point_speed, island
+):
     """The compiled rows equal the numpy ones, with and without a step bound, near the wall too.
 
     Poses spread around home with step bounds up to 0.02 rad: many rows get a surface bound
     B_surf > 0 (points within reach of the wall), which the reference is checked to compute.
     With a point speed, the reach the step limits allow (√3 of 0.064 or 0.4 mm a tick) is below
-    the step box's for most states.
+    the step box's for most states. With a convex island near the tip, the island's faces are
+    left out of the bound of a point nearest it: the bound is lower there, never higher.
     """
-    mesh = synthetic_lesion(seed)
+    mesh = with_island(synthetic_lesion(seed)) if island else synthetic_lesion(seed)
     options = {"cdm": kin.cdm, "sample_fractions": fractions, "point_speed_mps": point_speed}
     fast = LesionFixture(mesh, scene.T_base_cup, **options)
     ref = ReferenceLesionFixture(mesh, scene.T_base_cup, **options)
@@ -162,12 +168,14 @@ def test_rows_and_sample_points_equal_the_numpy_reference(kin, scene, seed, frac
     # B_surf's √(2 - 2 n_f·n) δ turns n_f·n's rounding (1e-16, summed in another order) into up
     # to √(4e-16) δ where n_f ≈ n: 2e-8 of the reach, which the step limit caps at √3 v dt.
     tol_h = TOL if point_speed is None else TOL + 2e-8 * np.sqrt(3.0) * point_speed * 0.008
-    surface_bounds = []
+    surface_bounds, every_face = [], []
     reference_bound = ref._surface_bounds
 
-    def record(*args):
-        out = reference_bound(*args)
+    def record(P, n, s, delta, face):
+        out = reference_bound(P, n, s, delta, face)
         surface_bounds.append(out)
+        # Nearest face 0 (the cavity's): no island's faces left out.
+        every_face.append(reference_bound(P, n, s, delta, np.zeros_like(face)))
         return out
 
     ref._surface_bounds = record
@@ -182,6 +190,8 @@ def test_rows_and_sample_points_equal_the_numpy_reference(kin, scene, seed, frac
             Gr, hr = ref.rows(ctx)
             assert G.shape == Gr.shape == (rows, N_Q) and h.shape == hr.shape
             assert np.abs(G - Gr).max() <= TOL and np.abs(h - hr).max() <= tol_h
-    b = np.concatenate(surface_bounds)
+    b, full = np.concatenate(surface_bounds), np.concatenate(every_face)
     # Both branches were compared (fewer points reach the wall under a step limit).
     assert np.mean(b > 0.0) > (0.2 if point_speed is None else 0.1) and np.mean(b == 0.0) > 0.05
+    assert np.all(b <= full)
+    assert (np.mean(b < full - 1e-6) > 0.02) if island else np.array_equal(b, full)

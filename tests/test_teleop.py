@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from conftest import ISLAND_CENTRE_M, ISLAND_RADIUS_M, with_island
 from tandem.analysis.coverage import CoverageMap
 from tandem.cli.main import main
 from tandem.config.loading import load_config
@@ -544,6 +545,25 @@ def test_the_step_limits_let_the_tip_move_against_a_rough_wall(tmp_path: Path, s
     assert isinstance(path, float) and travel <= path < 3.5  # its way, at most the command's
     with pytest.raises(InvalidInputError, match=r"holding still already breaks .*'lesion'"):
         run_script(tmp_path, rows, lesion=cavity, overrides=("teleop.point_speed_factor=0",))
+
+
+def test_the_tip_pushed_into_a_convex_island_slides_around_it_to_the_script_s_end(
+    tmp_path: Path,
+) -> None:
+    """Into an island 3.5 mm off the start, then along it: the run goes on to the end.
+
+    The tip is held at its standoff from the island (the curette's margin plus the CDM's error).
+    Before, the island's own faces raised the surface bound as soon as the tip came within reach
+    of it, asking the tip back by more than a tick allows: no safe step, stopped after 5 s.
+    """
+    rows = [(0, -1.0, 0, 0), (6, -0.3, 1.0, 0), (12, -0.3, 0, 1.0), (18, 0, 0, 0)]
+    summary, rec = run_script(tmp_path, rows, lesion=with_island(synthetic_lesion(0)))
+    assert summary["status"] == "completed", summary["stop_reason"]
+    assert summary["constraint_violations"] == 0
+    assert summary["lesion_max_penetration_mm"] == 0.0
+    gaps = np.linalg.norm(np.array(rec.tips) - ISLAND_CENTRE_M, axis=1) - ISLAND_RADIUS_M
+    assert 0.5e-3 < gaps.min() < 2.5e-3  # the margin kept; against the island (2 mm standoff)
+    assert summary["lesion_contact_ticks"] > 300
 
 
 @pytest.mark.parametrize(
