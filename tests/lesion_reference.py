@@ -4,13 +4,16 @@ The tests' oracle for :class:`tandem.fixtures.lesion.LesionFixture` (tests/test_
 :class:`ReferenceLesionFixture` is the fixture with its numpy ``sample_points``,
 ``signed_distances`` and ``rows`` (the surface's numpy reference search
 :meth:`LesionMesh._closest_reference` underneath), copied unchanged but for those names, and
-for one later addition that the compiled rows made too: with ``point_speed_mps`` a point's reach
-is capped at √3 times its step limit.
+for the later changes that the compiled rows made too: with ``point_speed_mps`` a point's reach
+is capped at √3 times its step limit, and the wall rows (one per group of nearby faces) took the
+place of the one row with a surface bound.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from itertools import product
 from typing import Any
 
@@ -18,8 +21,8 @@ import numpy as np
 
 from tandem.fixtures.base import FixtureContext, FloatArray, Rows
 from tandem.fixtures.curvature import point_bound, tip_bound
-from tandem.fixtures.lesion import LesionFixture
-from tandem.fixtures.mesh import IntArray
+from tandem.fixtures.lesion import ROWS_PER_POINT, LesionFixture
+from tandem.fixtures.lesion_kernels import GROUP_SLACK, UNUSED_H
 from tandem.kinematics.cdm import CDMModel
 from tandem.kinematics.coupled import N_ARM, N_Q, CoupledState
 
@@ -83,31 +86,36 @@ class ReferenceLesionFixture(LesionFixture):
         return self.mesh._closest_reference((P - self._t) @ self._R)[2]
 
     def rows(self, ctx: FixtureContext) -> Rows:
-        """One row per sample point: ``-nᵀ J_p dq ≥ s + margin (+ B)``."""
+        """``ROWS_PER_POINT`` rows a point: the nearest face's, then the wall's groups of faces."""
         st = ctx.state
         P, J = self.sample_points(st)
         P_cup = (P - self._t) @ self._R
-        _, n_cup, s, face = self.mesh._nearest_reference(P_cup)
+        _, n_cup, s = self.mesh._closest_reference(P_cup)
         n = n_cup @ self._R.T
-        G = -np.einsum("ki,kij->kj", n, J)
-        h = s + self.margin_m
+        per = ROWS_PER_POINT
+        G, h = np.zeros((self.n_rows, N_Q)), np.full(self.n_rows, UNUSED_H)
+        G[::per] = -np.einsum("ki,kij->kj", n, J)
+        h[::per] = s + self.margin_m
         d = ctx.step_bound
+        if d is None:
+            return Rows(G, h)
         limit = None if self.point_speed_mps is None else self.point_speed_mps * ctx.dt
-        if d is not None:
-            b_kin = np.array(
-                [
-                    self._kinematic_bound(st, i, P[i], d, ctx.cdm_bounds)
-                    for i in range(self.n_points)
-                ]
-            )
-            # Each point moves at most the largest |J_p dq| over the step box (and at most
-            # √3 times its step limit, which LesionStepLimits keeps), plus B_kin.
-            moves = np.einsum("kij,cj->kic", J * d, _CORNERS)
-            reach = np.sqrt(np.max(np.einsum("kic,kic->kc", moves, moves), axis=1))
+        for i in range(self.n_points):
+            b_kin = self._kinematic_bound(st, i, P[i], d, ctx.cdm_bounds)
+            # The point moves at most the largest |J_p dq| over the step box (and at most √3
+            # times its step limit, which LesionStepLimits keeps).
+            moves = (J[i] * d) @ _CORNERS.T
+            move = float(np.sqrt(np.max(np.einsum("ic,ic->c", moves, moves))))
             if limit is not None:
-                reach = np.minimum(reach, np.sqrt(3.0) * limit)
-            reach += b_kin
-            h += b_kin + self._surface_bounds(P_cup, n_cup, s, reach, face)
+                move = min(move, float(np.sqrt(3.0) * limit))
+            h[i * per] += b_kin
+            radius = self.margin_m + move + b_kin
+            if s[i] >= 0.0 or -s[i] >= radius:
+                continue
+            need0 = self.margin_m + b_kin
+            for r, (g, need) in enumerate(self._wall_groups(P_cup[i], need0, radius, move)):
+                G[i * per + r] = (self._R @ g) @ J[i]
+                h[i * per + r] = need
         return Rows(G, h)
 
     def _kinematic_bound(
@@ -126,33 +134,93 @@ class ReferenceLesionFixture(LesionFixture):
             point_bound(st.O, p, d[:N_ARM]) + dl * d1 * float(d[:N_ARM].sum()) + 0.5 * dl * dl * d2
         )
 
-    def _surface_bounds(
-        self, P: FloatArray, n: FloatArray, s: FloatArray, delta: FloatArray, face: IntArray
-    ) -> FloatArray:
-        """``B_surf`` (module docstring) of points ``P`` (cup frame) that move at most ``delta``.
+    def _wall_groups(
+        self, p: FloatArray, need0: float, radius: float, move: float
+    ) -> list[tuple[FloatArray, float]]:
+        """Each wall row's direction (cup frame) and need (module docstring, "Wall rows").
 
-        ``face`` (k,): each point's nearest face; the faces of a convex island that holds it
-        (the point outside) are left out.
+        Every face's nearest point in numpy, then the kernel's rule in plain Python, operation
+        for operation. The rule depends only on each face's numbers and slot
+        (the BVH's order breaks ties), not on the order the faces are visited in.
         """
-        out = np.zeros(len(s))
-        near = np.flatnonzero(-s - delta < self.margin_m)  # the others cannot reach the wall
-        if near.size == 0:
-            return out
-        g = self.mesh._geo
-        p, sn, dn, k = P[near], s[near], delta[near], near.size
-        fp = g.fn @ np.column_stack([p.T, n[near].T])  # (F, 2k): n_f·p, then n_f·n
-        rel = p - g.origin
-        sq = g.centroid_sq[:, None] - 2.0 * (g.centroid_rel @ rel.T) + np.sum(rel * rel, axis=1)
-        lower = np.sqrt(np.maximum(sq, 0.0)) - g.r[:, None]  # ≤ dist(p, face)
-        t1 = (
-            fp[:, :k] - g.plane[:, None] - sn + np.sqrt(np.maximum(2.0 - 2.0 * fp[:, k:], 0.0)) * dn
-        )
-        t2 = 2.0 * dn - lower - sn
-        own = np.where(sn < 0.0, g.convex_piece[face[near]], -1)  # (k,)
-        left_out = (g.convex_piece[:, None] == own) & (own >= 0)  # (F, k)
-        bound = np.where(left_out, -np.inf, np.minimum(t1, t2))
-        out[near] = np.maximum(0.0, np.max(bound, axis=0))
+        mesh = self.mesh
+        F = len(mesh.faces)
+        c, feat, d2 = mesh._exact(np.repeat(p[None], F, axis=0), np.arange(F))
+        near = np.flatnonzero(d2 < radius * radius)
+        dist = np.sqrt(d2[near])
+        normal = mesh.face_normals[near]
+        geo = mesh._geo  # the plane as the kernel's face table has it: n_f·p - n_f·centroid
+        plane = normal[:, 0] * p[0] + normal[:, 1] * p[1] + normal[:, 2] * p[2] - geo.plane[near]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            g = (p - c[near]) / dist[:, None]
+        square = (feat[near] == 0) | (dist <= 1e-12)  # the face's normal, exactly
+        g[square] = np.where(plane[square, None] <= 0.0, -1.0, 1.0) * normal[square]
+        faces = [
+            _Face(need0 - dk, gk, need0 + pk if pk < 0.0 else math.inf, -nk, sk)
+            for dk, gk, pk, nk, sk in zip(
+                dist.tolist(),
+                g,
+                plane.tolist(),
+                normal,
+                np.argsort(mesh.bvh.order)[near].tolist(),
+                strict=True,
+            )
+        ]
+        out: list[tuple[FloatArray, float]] = []
+        free = list(faces)
+        while len(out) < ROWS_PER_POINT and free:
+            first = max(free, key=lambda f: (f.c_a, -f.slot))
+            free.remove(first)
+            own = first.c_a
+            costs = [f.cost(first.g, move) for f in free]
+            joined = [t for t in costs if t <= own + GROUP_SLACK * move]
+            free = [f for f, t in zip(free, costs, strict=True) if t > own + GROUP_SLACK * move]
+            out.append((first.g, max([own, *joined])))
+        for f in free:  # every row taken: to the one it costs least (ties to the first)
+            costs = [f.cost(rep, move) for rep, _ in out]
+            r = int(np.argmin(costs))
+            out[r] = (out[r][0], max(out[r][1], costs[r]))
         return out
+
+
+@dataclass(frozen=True, eq=False)
+class _Face:
+    """A face near the point: its two sufficient rows' needs and directions, and its slot."""
+
+    c_a: float
+    g: FloatArray
+    c_b: float
+    w: FloatArray
+    slot: int
+
+    def cost(self, rep: FloatArray, move: float) -> float:
+        """The least need of row ``rep`` that keeps this face's distance (either of its rows)."""
+        t = _implied(self.c_a, *_angle(self.g, rep), move)
+        if self.c_b < math.inf:
+            t = min(t, _implied(self.c_b, *_angle(self.w, rep), move))
+        return t
+
+
+def _angle(a: FloatArray, r: FloatArray) -> tuple[float, float, float]:
+    """``cos θ``, ``sin θ`` and ``|a - r|`` in the kernel's order of operations."""
+    ax, ay, az = (float(v) for v in a)
+    rx, ry, rz = (float(v) for v in r)
+    cx, cy, cz = ay * rz - az * ry, az * rx - ax * rz, ax * ry - ay * rx
+    dx, dy, dz = ax - rx, ay - ry, az - rz
+    return (
+        (ax * rx + az * rz) + ay * ry,
+        math.sqrt((cx * cx + cz * cz) + cy * cy),
+        math.sqrt((dx * dx + dz * dz) + dy * dy),
+    )
+
+
+def _implied(c: float, cos_t: float, sin_t: float, chord: float, move: float) -> float:
+    """The least ``t`` with ``g_rᵀv ≥ t`` ⇒ ``wᵀv ≥ c`` on ``|v| ≤ move`` (the kernel's)."""
+    if c <= -move:
+        return -math.inf
+    if c <= move * cos_t:
+        return c * cos_t + math.sqrt(max(move * move - c * c, 0.0)) * sin_t
+    return c + chord * move
 
 
 def _arc_bounds(cdm: CDMModel, fractions: Sequence[float]) -> list[tuple[float, float]]:

@@ -12,7 +12,8 @@ from conftest import ISLAND_CENTRE_M, ISLAND_RADIUS_M, with_island
 from tandem.control import Controller, ControllerSettings, Status, paper_fixtures
 from tandem.errors import InvalidInputError
 from tandem.fixtures import FixtureContext, Hardness, LesionFixture, LesionMesh
-from tandem.fixtures.lesion import BODY_SPACING_M
+from tandem.fixtures.lesion import BODY_SPACING_M, ROWS_PER_POINT
+from tandem.fixtures.lesion_kernels import UNUSED_H
 from tandem.fixtures.mesh import LesionPiecesWarning
 from tandem.kinematics.coupled import N_Q
 from tandem.kinematics.transforms import invert, make_transform, rot_z
@@ -45,14 +46,20 @@ def guarded(request, mesh, kin, scene) -> LesionFixture:
     return LesionFixture(mesh, scene.T_base_cup, cdm=kin.cdm, point_speed_mps=request.param)
 
 
-@pytest.fixture(scope="module")
-def guarded_island(mesh, kin, scene) -> LesionFixture:
-    """The step-limited fixture in the lesion with a convex island 3.5 mm from the tip at home.
+@pytest.fixture(
+    scope="module",
+    params=[0.0, 0.3],
+    ids=["ball", "dented"],
+)
+def guarded_island(request, mesh, kin, scene) -> LesionFixture:
+    """The fixture in the lesion with an island 3.5 mm from the tip at home (1 mm of cable).
 
-    (Without step limits a tick's reach, about 5 mm, takes in the island and the cavity's wall
-    beyond it at once: the one row of the tip cannot keep it off both, and holds it still.)
+    The island a ball, or a ball with a dent (not convex); with step limits (0.4 mm a tick).
+    Without them a tick's reach, about 5 mm, takes in the island and the cavity's wall beyond it
+    at once, and the rows ask more than any step gives: the tip is held still there.
     """
-    return LesionFixture(with_island(mesh), scene.T_base_cup, cdm=kin.cdm, point_speed_mps=0.05)
+    island = with_island(mesh, dent=request.param)
+    return LesionFixture(island, scene.T_base_cup, cdm=kin.cdm, point_speed_mps=0.05)
 
 
 def home(scene, cable=0.002):
@@ -436,22 +443,6 @@ def test_specks_of_bone_inside_a_large_cavity_are_islands_not_flat_pieces(tmp_pa
     assert not mesh.contains(np.array([[0.0, 0.1, 0.2]]) * 1e-3)[0]  # inside a speck: bone
 
 
-def test_an_island_is_convex_when_each_face_plane_has_all_of_it_on_one_side(mesh):
-    """A ball and a box (coplanar faces) are; a dented ball is not; a cavity never counts.
-
-    (Inside a cavity, convex or not, its faces bound the signed distance only together.)
-    """
-    assert list(with_island(mesh).pieces.convex_island) == [False, True]
-    assert list(with_island(mesh, dent=0.2).pieces.convex_island) == [False, False]
-    box = trimesh.creation.box(extents=(2e-3, 2.5e-3, 3e-3))
-    box.apply_translation(ISLAND_CENTRE_M)
-    V = np.vstack([mesh.vertices_m, box.vertices])
-    boxed = LesionMesh(V, np.vstack([mesh.faces, np.asarray(box.faces) + len(mesh.vertices_m)]))
-    assert list(boxed.pieces.convex_island) == [False, True]
-    ball = sphere_mm(10.0)
-    assert list(LesionMesh(ball.vertices * 1e-3, ball.faces).pieces.convex_island) == [False]
-
-
 def _poked(tmp_path):
     """One vertex of a sphere pushed out through the far side: the surface crosses itself."""
     s = sphere_mm(10.0, subdivisions=3)
@@ -528,8 +519,8 @@ def test_two_spheres_are_separate_nested_or_refused_as_their_geometry_says(
     meeting = abs(r1 - r2) * 1.001 + 0.05 < distance < (r1 + r2) * inner  # (not coincident)
     assume(apart or nested or meeting)
     path = _pieces(tmp_path, sphere_mm(r1, subdivisions=3), sphere_mm(r2, centre, subdivisions=3))
-    if meeting:
-        with pytest.raises(InvalidInputError, match="cross each other"):
+    if meeting:  # (where vertices of the two coincide, they meet there: non-manifold)
+        with pytest.raises(InvalidInputError, match=r"cross each other|non-manifold"):
             LesionMesh.load(path)
         return
     with pytest.warns(LesionPiecesWarning):
@@ -614,7 +605,11 @@ def test_rows_are_the_derivative_of_the_signed_distance(kin, scene, lesion, mesh
     def normals(state):
         return mesh.closest((lesion.sample_points(state)[0] - lesion._t) @ lesion._R)[1]
 
-    assert np.allclose(-h, -lesion.signed_distances(kin.state(q)) - lesion.margin_m)
+    first = slice(None, None, ROWS_PER_POINT)  # each point's; without a step bound the others
+    unused = np.ones(len(h), dtype=bool)  # are unused (zero rows that always hold)
+    unused[first] = False
+    assert np.all(G[unused] == 0.0) and np.all(h[unused] == UNUSED_H)
+    assert np.allclose(-h[first], -lesion.signed_distances(kin.state(q)) - lesion.margin_m)
     eps = 1e-7
     fd = np.zeros_like(G)
     for i in range(N_Q):
@@ -748,7 +743,7 @@ def test_check_contains_names_a_point_within_the_margin(kin, scene, mesh, lesion
 
 def test_sample_fractions_always_include_the_tip(kin, scene, mesh):
     f = LesionFixture(mesh, scene.T_base_cup, cdm=kin.cdm, sample_fractions=(0.25,))
-    assert f.sample_fractions == (0.25, 1.0) and f.n_rows == 2
+    assert f.sample_fractions == (0.25, 1.0) and f.n_rows == 2 * ROWS_PER_POINT
     with pytest.raises(InvalidInputError, match=r"sample_fractions must lie in \(0, 1\]"):
         LesionFixture(mesh, scene.T_base_cup, cdm=kin.cdm, sample_fractions=(0.0, 0.5))
 
@@ -774,7 +769,7 @@ def _push(kin, scene, lesion, q, direction_base, ticks, *, second_order=True):
         bound = (
             lesion.rows(FixtureContext(st, 0.008, np.zeros(N_Q), step_bound)).h
             - lesion.rows(FixtureContext(st, 0.008, np.zeros(N_Q))).h
-        )[: lesion.n_points]  # the wall rows (the step limits' do not depend on the bound)
+        )[::ROWS_PER_POINT]  # each point's first row (the step limits' do not use the bound)
         r = ctrl.solve(st, 0.05 * direction_base, dt=0.008)  # far more than a tick allows
         if second_order:  # inside by more than a tick's remainder: holding still is allowed
             assert r.status.moves or r.status is Status.STUCK, r.message
@@ -817,14 +812,15 @@ def _island_gap(lesion, state) -> float:
     return float(np.linalg.norm(d)) - ISLAND_RADIUS_M
 
 
-def test_pushing_into_a_convex_island_rests_against_it_without_running_out_of_steps(
+def test_pushing_into_an_island_rests_against_it_without_running_out_of_steps(
     kin, scene, guarded_island
 ):
     """200 full-speed ticks into the island: a step every tick, true s ≤ -margin, contact.
 
-    The tip comes to the island, at the margin, and stays near it. Outside a convex island the signed distance to it is concave, so its own faces add nothing
-    to the surface bound of a point nearest it. With them in, the neighbouring faces' planes
-    asked the point back by more than a tick allows: no safe step, and a teleoperation stopped.
+    The tip comes to the island, at the margin, and stays near it. With one row a point, the
+    nearest face's plane with a bound on how far the wall curves into it, the island's
+    neighbouring faces asked the tip back by more than a tick allows: no safe step, and a
+    teleoperation stopped. Each face's own row, grouped, asks only what the face needs.
     """
     lesion = guarded_island
     q = home(scene, 0.001)
@@ -901,10 +897,10 @@ def test_a_step_with_the_fixture_active_keeps_every_sample_point_inside(
     command=st.lists(unit, min_size=3, max_size=3),
     size=st.floats(min_value=1e-4, max_value=0.01),
 )
-def test_a_step_against_a_convex_island_keeps_every_sample_point_outside_it(
+def test_a_step_against_an_island_keeps_every_sample_point_outside_it(
     kin, scene, guarded_island, cable, warmup, ticks, command, size
 ):
-    """As above, against a convex island, whose own faces add nothing to the surface bound.
+    """As above, against an island (a ball, a dented ball), a wall that curves away from the tip.
 
     The warm-up aims at the island's centre afresh every tick (else the tip slides off it).
     """

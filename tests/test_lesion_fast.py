@@ -10,6 +10,7 @@ from conftest import with_island
 from lesion_reference import ReferenceLesionFixture
 from tandem.errors import InvalidInputError
 from tandem.fixtures import FixtureContext, LesionFixture, LesionMesh
+from tandem.fixtures.lesion import ROWS_PER_POINT
 from tandem.kinematics.coupled import N_Q
 from tandem.sim.lesion import synthetic_lesion
 
@@ -138,48 +139,54 @@ def _states(kin, scene, n: int, seed: int, spread: float):
         yield kin.state(q), d
 
 
+def rough_sphere(seed: int = 0) -> LesionMesh:
+    """A 20 mm sphere about (0, 0, 25) mm with ±0.3 mm on each vertex: a CT segmentation's wall."""
+    s = trimesh.creation.icosphere(subdivisions=4)
+    u = np.asarray(s.vertices)
+    r = 20.0 + np.random.default_rng(seed).uniform(-0.3, 0.3, len(u))
+    return LesionMesh((np.array([0.0, 0.0, 25.0]) + u * r[:, None]) * 1e-3, np.asarray(s.faces))
+
+
 @pytest.mark.parametrize(
-    ("seed", "fractions", "point_speed", "island"),
+    ("kind", "seed", "fractions", "point_speed"),
     [
-        (0, (0.5, 0.75, 1.0), None, False),
-        (1, (0.25, 1.0), None, False),
-        (7, (0.1, 0.4, 0.6, 0.9, 1.0), None, False),
-        (0, (0.5, 0.75, 1.0), 0.008, False),
-        (3, (0.3, 1.0), 0.05, False),
-        (0, (0.5, 0.75, 1.0), None, True),
+        ("synthetic", 0, (0.5, 0.75, 1.0), None),
+        ("synthetic", 1, (0.25, 1.0), None),
+        ("synthetic", 7, (0.1, 0.4, 0.6, 0.9, 1.0), None),
+        ("synthetic", 0, (0.5, 0.75, 1.0), 0.008),
+        ("synthetic", 3, (0.3, 1.0), 0.05),
+        ("island", 0, (0.5, 0.75, 1.0), None),
+        ("island", 0, (0.5, 1.0), 0.05),
+        ("rough", 0, (0.5, 1.0), 0.008),
+        ("rough", 1, (0.5, 1.0), None),
     ],
 )
 def test_rows_and_sample_points_equal_the_numpy_reference(
-    kin, scene, seed, fractions, point_speed, island
+    kin, scene, kind, seed, fractions, point_speed
 ):
     """The compiled rows equal the numpy ones, with and without a step bound, near the wall too.
 
-    Poses spread around home with step bounds up to 0.02 rad: many rows get a surface bound
-    B_surf > 0 (points within reach of the wall), which the reference is checked to compute.
-    With a point speed, the reach the step limits allow (√3 of 0.064 or 0.4 mm a tick) is below
-    the step box's for most states. With a convex island near the tip, the island's faces are
-    left out of the bound of a point nearest it: the bound is lower there, never higher.
+    Poses spread around home with step bounds up to 0.02 rad: many points get wall rows (faces
+    within reach), often more than one, which the reference is checked to compute. With a point
+    speed the reach the step limits allow (√3 of 0.064 or 0.4 mm a tick) is below the step box's
+    for most states, and the margin is set for each state so that the tip is within reach of the
+    wall. The lesion with an island has points between two walls; the rough one, faces that
+    face every way.
     """
-    mesh = with_island(synthetic_lesion(seed)) if island else synthetic_lesion(seed)
+    rng = np.random.default_rng(seed)
+    mesh = {
+        "synthetic": synthetic_lesion,
+        "island": lambda k: with_island(synthetic_lesion(k)),
+    }.get(kind, rough_sphere)(seed)
     options = {"cdm": kin.cdm, "sample_fractions": fractions, "point_speed_mps": point_speed}
     fast = LesionFixture(mesh, scene.T_base_cup, **options)
     ref = ReferenceLesionFixture(mesh, scene.T_base_cup, **options)
-    rows = len(fractions)
-    # B_surf's √(2 - 2 n_f·n) δ turns n_f·n's rounding (1e-16, summed in another order) into up
-    # to √(4e-16) δ where n_f ≈ n: 2e-8 of the reach, which the step limit caps at √3 v dt.
-    tol_h = TOL if point_speed is None else TOL + 2e-8 * np.sqrt(3.0) * point_speed * 0.008
-    surface_bounds, every_face = [], []
-    reference_bound = ref._surface_bounds
-
-    def record(P, n, s, delta, face):
-        out = reference_bound(P, n, s, delta, face)
-        surface_bounds.append(out)
-        # Nearest face 0 (the cavity's): no island's faces left out.
-        every_face.append(reference_bound(P, n, s, delta, np.zeros_like(face)))
-        return out
-
-    ref._surface_bounds = record
+    rows = ROWS_PER_POINT * len(fractions)
+    used = []
     for st, d in _states(kin, scene, 120, seed, spread=0.02):
+        tip = fast.signed_distances(st)[-1]
+        if point_speed is not None and tip < 0.0:  # the tip within the step limit's reach
+            fast.margin_m = ref.margin_m = max(0.0, -tip - rng.uniform(0.0, 0.5e-3))
         P, J = fast.sample_points(st)
         Pr, Jr = ref.sample_points(st)
         assert np.abs(P - Pr).max() <= TOL and np.abs(J - Jr).max() <= TOL
@@ -189,9 +196,14 @@ def test_rows_and_sample_points_equal_the_numpy_reference(
             G, h = fast.rows(ctx)
             Gr, hr = ref.rows(ctx)
             assert G.shape == Gr.shape == (rows, N_Q) and h.shape == hr.shape
-            assert np.abs(G - Gr).max() <= TOL and np.abs(h - hr).max() <= tol_h
-    b, full = np.concatenate(surface_bounds), np.concatenate(every_face)
-    # Both branches were compared (fewer points reach the wall under a step limit).
-    assert np.mean(b > 0.0) > (0.2 if point_speed is None else 0.1) and np.mean(b == 0.0) > 0.05
-    assert np.all(b <= full)
-    assert (np.mean(b < full - 1e-6) > 0.02) if island else np.array_equal(b, full)
+            assert np.abs(G - Gr).max() <= TOL and np.abs(h - hr).max() <= TOL
+            if bound is not None:  # each point's rows in use (a zero row is unused)
+                used.append(np.any(G != 0.0, axis=1).reshape(-1, ROWS_PER_POINT).sum(axis=1))
+    n_used = np.concatenate(used)
+    # Points deep inside (their first row only), and points with two or more wall rows.
+    # Points with one row (deep inside, or a wall one row serves) and with more.
+    assert np.mean(n_used == 1) > 0.05 and np.all(n_used >= 1), np.bincount(n_used)
+    if point_speed is None:
+        assert np.mean(n_used >= 2) > 0.2, np.bincount(n_used)
+    elif kind != "synthetic":
+        assert np.sum(n_used >= 2) >= 2, np.bincount(n_used)

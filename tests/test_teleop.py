@@ -530,10 +530,10 @@ def _rough_sphere(seed: int) -> LesionMesh:
 def test_the_step_limits_let_the_tip_move_against_a_rough_wall(tmp_path: Path, seed: int) -> None:
     """Pushing +x at 2 mm/s inside a rough lesion: the tip moves towards the wall, inside it.
 
-    Without the lesion's step limits (``teleop.point_speed_factor = 0``) the wall's bound is
-    sized for the 5 mm a tick the joint speed limits allow: on the rough wall it asks the tip,
-    3 mm from it at the start, to move inward by millimetres, and the start is refused. With
-    them the tip travels towards the wall.
+    Without the lesion's step limits (``teleop.point_speed_factor = 0``) the wall rows are sized
+    for the 5 mm a tick the joint speed limits allow, and take in faces that face every way: the
+    run is still safe, but the tip's path wanders (before the wall rows, with one row and a
+    bound on the wall's curvature, the start was refused). With them it goes straight.
     """
     cavity = _rough_sphere(seed)
     rows = [(0, 2, 0, 0), (1.5, 0, 0, 0)]
@@ -542,28 +542,50 @@ def test_the_step_limits_let_the_tip_move_against_a_rough_wall(tmp_path: Path, s
     assert summary["lesion_max_penetration_mm"] == 0.0
     travel, path = summary["tip_travel_mm"], summary["tip_path_mm"]
     assert isinstance(travel, float) and travel > 1.0, summary  # most of the 3 mm commanded
-    assert isinstance(path, float) and travel <= path < 3.5  # its way, at most the command's
-    with pytest.raises(InvalidInputError, match=r"holding still already breaks .*'lesion'"):
-        run_script(tmp_path, rows, lesion=cavity, overrides=("teleop.point_speed_factor=0",))
+    assert isinstance(path, float) and travel <= path < 1.1 * travel  # straight
+    loose, _ = run_script(tmp_path, rows, lesion=cavity, overrides=("teleop.point_speed_factor=0",))
+    assert loose["status"] == "completed" and loose["constraint_violations"] == 0
+    assert loose["lesion_max_penetration_mm"] == 0.0
 
 
-def test_the_tip_pushed_into_a_convex_island_slides_around_it_to_the_script_s_end(
-    tmp_path: Path,
+@pytest.mark.parametrize("dent", [0.0, 0.3], ids=["ball", "dented"])
+def test_the_tip_pushed_into_an_island_slides_around_it_to_the_script_s_end(
+    tmp_path: Path, dent: float
 ) -> None:
     """Into an island 3.5 mm off the start, then along it: the run goes on to the end.
 
     The tip is held at its standoff from the island (the curette's margin plus the CDM's error).
-    Before, the island's own faces raised the surface bound as soon as the tip came within reach
-    of it, asking the tip back by more than a tick allows: no safe step, stopped after 5 s.
+    With one row a point (the nearest face's plane and a bound on how far the wall curves into
+    it) the island's neighbouring faces asked the tip back by more than a tick allows as soon as
+    it came within reach: no safe step, stopped after 5 s.
     """
     rows = [(0, -1.0, 0, 0), (6, -0.3, 1.0, 0), (12, -0.3, 0, 1.0), (18, 0, 0, 0)]
-    summary, rec = run_script(tmp_path, rows, lesion=with_island(synthetic_lesion(0)))
+    lesion = with_island(synthetic_lesion(0), dent=dent)
+    summary, rec = run_script(tmp_path, rows, lesion=lesion)
     assert summary["status"] == "completed", summary["stop_reason"]
     assert summary["constraint_violations"] == 0
     assert summary["lesion_max_penetration_mm"] == 0.0
     gaps = np.linalg.norm(np.array(rec.tips) - ISLAND_CENTRE_M, axis=1) - ISLAND_RADIUS_M
     assert 0.5e-3 < gaps.min() < 2.5e-3  # the margin kept; against the island (2 mm standoff)
     assert summary["lesion_contact_ticks"] > 300
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_the_tip_scrapes_a_rough_wall_to_the_script_s_end(tmp_path: Path, seed: int) -> None:
+    """Into a wall with ±0.3 mm of noise on each vertex, then along it for 12 s: it goes on.
+
+    Each face within reach has its own row, grouped by direction: the tip rests against the
+    rough wall and slides. With one row a point the neighbouring faces' tilted planes asked it
+    back by more than a tick allows at the first contact: no safe step, stopped after 5 s.
+    """
+    rows = [(0, 2.0, 0, 0), (4, 0.5, 1.9, 0), (10, 0.5, 0, 1.9), (16, 0, 0, 0)]
+    summary, _ = run_script(tmp_path, rows, lesion=_rough_sphere(seed))
+    assert summary["status"] == "completed", summary["stop_reason"]
+    assert summary["constraint_violations"] == 0
+    assert summary["lesion_max_penetration_mm"] == 0.0
+    assert summary["lesion_contact_ticks"] > 1000  # of 2,000: against the wall most of the way
+    travel = summary["tip_path_mm"]
+    assert isinstance(travel, float) and travel > 15.0  # of the 25 mm commanded
 
 
 @pytest.mark.parametrize(
