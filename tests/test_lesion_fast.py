@@ -207,3 +207,21 @@ def test_rows_and_sample_points_equal_the_numpy_reference(
         assert np.mean(n_used >= 2) > 0.2, np.bincount(n_used)
     elif kind != "synthetic":
         assert np.sum(n_used >= 2) >= 2, np.bincount(n_used)
+
+
+def test_a_mesh_put_on_the_fixture_later_gets_rows_of_its_own(kin, scene):
+    """The wall rows' room for every face is made again for a mesh of more faces."""
+    small, large = synthetic_lesion(0, subdivisions=3), rough_sphere(2)
+    fixture = LesionFixture(small, scene.T_base_cup, cdm=kin.cdm, point_speed_mps=0.05)
+    st, d = next(_states(kin, scene, 1, 4, spread=0.0))
+    ctx = FixtureContext(st, 0.008, np.zeros(N_Q), d)
+    fixture.rows(ctx)
+    fixture.mesh = large
+    fresh = LesionFixture(large, scene.T_base_cup, cdm=kin.cdm, point_speed_mps=0.05)
+    G, h = fixture.rows(ctx)
+    Gf, hf = fresh.rows(ctx)
+    assert np.array_equal(G, Gf) and np.array_equal(h, hf)
+    # (the kernel writes one entry a face within reach, unchecked: the room must hold them all)
+    assert fixture._room is not None and len(fixture._room[0]) == len(large.faces) > len(
+        small.faces
+    )
