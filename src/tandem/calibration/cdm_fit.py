@@ -77,7 +77,13 @@ def read_samples_csv(path: str | Path) -> tuple[FloatArray, FloatArray]:
 
     """
     try:
-        data, lines = read_numeric_csv(path, SAMPLES_HEADER, what="CDM sample file")
+        needs = (
+            "a sample needs its cable_mm (and x_mm, y_mm, z_mm, or nan where the tip was not "
+            "visible)"
+        )
+        data, lines = read_numeric_csv(
+            path, SAMPLES_HEADER, what="CDM sample file", row_needs=needs
+        )
     except InvalidInputError as exc:
         raise CalibrationInputError(str(exc)) from None
     infinite = np.flatnonzero(np.any(np.isinf(data), axis=1))
@@ -98,12 +104,6 @@ def read_samples_csv(path: str | Path) -> tuple[FloatArray, FloatArray]:
     no_cable = np.flatnonzero(np.isnan(data[:, 0]))
     if no_cable.size:  # the motor's encoder always gives the cable, tip seen or not
         i = int(no_cable[0])
-        if np.all(np.isnan(data[i])):  # ",,,": a spreadsheet's empty cells, or nan
-            raise CalibrationInputError(
-                f"CDM sample file {path} line {lines[i]}: no values (empty fields or nan); a "
-                "sample needs its cable_mm (and x_mm, y_mm, z_mm, or nan where the tip was not "
-                "visible): fill them in or delete the row"
-            )
         raise CalibrationInputError(
             f"CDM sample file {path} line {lines[i]}: cable_mm must be a number (the motor's "
             f"encoder gives it even when the tip is not visible: then x_mm, y_mm and z_mm are "

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import math
 import re
 from collections.abc import Sequence
 from pathlib import Path
@@ -24,14 +25,16 @@ _NUMBER = re.compile(
 
 
 def read_numeric_csv(
-    path: str | Path, header: Sequence[str], *, what: str
+    path: str | Path, header: Sequence[str], *, what: str, row_needs: str | None = None
 ) -> tuple[FloatArray, NDArray[np.int64]]:
     """Rows of numbers under exactly ``header``: (N, len(header)) values and their line numbers.
 
     ``nan`` is accepted (a tracker's "not visible"); callers decide what else is allowed. Blank
     lines are skipped; a row of empty fields (``,,,``: a spreadsheet's empty cells) reads as
     NaN, as missing values, not as no row. A missing file, another header, a short row or a
-    non-number raises :class:`InvalidInputError` naming ``what``, the file and the line.
+    non-number raises :class:`InvalidInputError` naming ``what``, the file and the line; so does
+    a row with no values at all (empty or nan) where ``row_needs`` says what a row needs (e.g.
+    ``"a waypoint needs x_mm, y_mm and z_mm"``).
     """
     p = Path(path)
     text = read_text_file(p, what)
@@ -62,7 +65,13 @@ def read_numeric_csv(
                 f"{what} {p} line {lineno}: values must be numbers (digits 0-9, a point, an "
                 f"exponent); got {','.join(row)}"
             )
-        values.append([float(c) for c in row])
+        numbers = [float(c) for c in row]
+        if row_needs is not None and all(math.isnan(v) for v in numbers):
+            raise InvalidInputError(
+                f"{what} {p} line {lineno}: no values (empty fields or nan); {row_needs}: fill "
+                "them in or delete the row"
+            )
+        values.append(numbers)
         lines.append(lineno)
     if not values:
         raise InvalidInputError(f"{what} {p} has a header but no rows")

@@ -147,14 +147,11 @@ def load_path_csv(path: str | Path, *, builtins: tuple[str, ...] = ()) -> FloatA
             f"cannot read path file {path}: no such file; built-in paths are "
             f"{', '.join(builtins)}{hint}"
         )
-    values, lines = read_numeric_csv(path, PATH_HEADER, what="path file")
+    values, lines = read_numeric_csv(
+        path, PATH_HEADER, what="path file", row_needs="a waypoint needs x_mm, y_mm and z_mm"
+    )
     bad = ~np.all(np.isfinite(values), axis=1)
     if bad.any():
-        if np.all(np.isnan(values[bad][0])):  # ",,": a spreadsheet's empty cells, or nan
-            raise InvalidInputError(
-                f"path file {path} line {lines[bad][0]}: no values (empty fields or nan); a "
-                "waypoint needs x_mm, y_mm and z_mm: fill them in or delete the row"
-            )
         shown = ", ".join(format_value(v) for v in values[bad][0])
         raise InvalidInputError(
             f"path file {path} line {lines[bad][0]}: values must be finite; got ({shown})"

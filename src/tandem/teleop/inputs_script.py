@@ -81,7 +81,8 @@ class InputScript:
                 f"{_WHAT} {p}: header must be {','.join(SCRIPT_HEADER)} (optionally followed "
                 f"by ,enabled); got {lines[0].strip()}"
             )
-        values, line_numbers = read_numeric_csv(p, header, what=_WHAT)
+        needs = f"a row needs {', '.join(header)}"
+        values, line_numbers = read_numeric_csv(p, header, what=_WHAT, row_needs=needs)
         _check(p, values, line_numbers, header)
         enabled = values[:, 4] == 1.0 if len(header) == 5 else np.ones(len(values), dtype=bool)
         enabled.flags.writeable = False
@@ -107,11 +108,6 @@ def _check(
     bad = ~np.isfinite(values)
     if bad.any():
         row, col = (int(i) for i in np.argwhere(bad)[0])
-        if np.all(np.isnan(values[row])):  # ",,,": a spreadsheet's empty cells, or nan
-            raise InvalidInputError(
-                f"{where} line {lines[row]}: no values (empty fields or nan); a row needs "
-                f"{', '.join(header)}: fill them in or delete the row"
-            )
         raise InvalidInputError(
             f"{where} line {lines[row]}: {header[col]} must be finite; got {values[row, col]}"
         )
