@@ -861,18 +861,22 @@ def _tip_normal(lesion, state):
     return lesion.T_base_cup[:3, :3] @ lesion.mesh.closest((P - lesion._t) @ lesion._R)[1][-1]
 
 
-@settings(
-    max_examples=40,
-    deadline=None,
-    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.filter_too_much],
-)
-@given(
-    cable=st.floats(min_value=0.0, max_value=0.0025),
-    warmup=st.lists(unit, min_size=3, max_size=3),
-    ticks=st.integers(min_value=0, max_value=8),
-    command=st.lists(unit, min_size=3, max_size=3),
-    size=st.floats(min_value=1e-4, max_value=0.01),
-)
+def _cut_steps(examples, cable_m, ticks):
+    """Hypothesis cases of :func:`_check_a_cut_step`: cable, warm-up and push (ranges given)."""
+    cases = given(
+        cable=st.floats(min_value=cable_m[0], max_value=cable_m[1]),
+        warmup=st.lists(unit, min_size=3, max_size=3),
+        ticks=st.integers(min_value=ticks[0], max_value=ticks[1]),
+        command=st.lists(unit, min_size=3, max_size=3),
+        size=st.floats(min_value=1e-4, max_value=0.01),
+    )
+    health = [HealthCheck.function_scoped_fixture, HealthCheck.filter_too_much]
+    return lambda test: settings(
+        max_examples=examples, deadline=None, suppress_health_check=health
+    )(cases(test))
+
+
+@_cut_steps(40, cable_m=(0.0, 0.0025), ticks=(0, 8))
 def test_a_step_with_the_fixture_active_keeps_every_sample_point_inside(
     kin, scene, guarded, cable, warmup, ticks, command, size
 ):
@@ -885,18 +889,7 @@ def test_a_step_with_the_fixture_active_keeps_every_sample_point_inside(
     _check_a_cut_step(kin, scene, guarded, cable, warmup, ticks, command, size, _tip_normal)
 
 
-@settings(
-    max_examples=25,
-    deadline=None,
-    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.filter_too_much],
-)
-@given(
-    cable=st.floats(min_value=0.0008, max_value=0.0012),
-    warmup=st.lists(unit, min_size=3, max_size=3),
-    ticks=st.integers(min_value=15, max_value=40),
-    command=st.lists(unit, min_size=3, max_size=3),
-    size=st.floats(min_value=1e-4, max_value=0.01),
-)
+@_cut_steps(25, cable_m=(0.0008, 0.0012), ticks=(15, 40))
 def test_a_step_against_an_island_keeps_every_sample_point_outside_it(
     kin, scene, guarded_island, cable, warmup, ticks, command, size
 ):
