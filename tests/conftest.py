@@ -91,3 +91,15 @@ def with_island(mesh, centre_m=ISLAND_CENTRE_M, radius_m=ISLAND_RADIUS_M, *, den
     V = np.vstack([mesh.vertices_m, v + np.asarray(centre_m)])
     F = np.vstack([mesh.faces, np.asarray(ball.faces) + len(mesh.vertices_m)])
     return LesionMesh(V, F)
+
+
+def rough_sphere(seed=0):
+    """A 20 mm sphere about (0, 0, 25) mm with ±0.3 mm on each vertex: a CT segmentation's wall."""
+    import trimesh
+
+    from tandem.fixtures import LesionMesh
+
+    s = trimesh.creation.icosphere(subdivisions=4)
+    u = np.asarray(s.vertices)
+    r = 20.0 + np.random.default_rng(seed).uniform(-0.3, 0.3, len(u))
+    return LesionMesh((np.array([0.0, 0.0, 25.0]) + u * r[:, None]) * 1e-3, np.asarray(s.faces))

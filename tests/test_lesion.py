@@ -8,7 +8,8 @@ import trimesh
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from conftest import ISLAND_CENTRE_M, ISLAND_RADIUS_M, with_island
+from conftest import ISLAND_CENTRE_M, ISLAND_RADIUS_M, rough_sphere, with_island
+from lesion_reference import ReferenceLesionFixture
 from tandem.control import Controller, ControllerSettings, Status, paper_fixtures
 from tandem.errors import InvalidInputError
 from tandem.fixtures import FixtureContext, Hardness, LesionFixture, LesionMesh
@@ -963,3 +964,89 @@ def test_an_unused_vertex_that_is_not_finite_is_dropped_not_refused(tmp_path):
     v = np.vstack([s.vertices, [[np.nan, 0.0, 0.0]]])
     mesh = LesionMesh.load(write(tmp_path / "spare.ply", v, s.faces))
     assert len(mesh.vertices_m) == len(s.vertices)
+
+
+def _closest_step(lesion, ctrl, state, faces_per_point=60):
+    """The smallest of ``dist(p + J_p dq, f) - margin - B_kin`` over every step the rows allow.
+
+    An oracle independent of the rows' construction: for each sample point inside and each face
+    within its reach, a convex QP (cvxpy, Clarabel; millimetres) over the tick's step box, the
+    lesion's rows and its step limits minimises the distance from the point's linearised new
+    position to the face. None: no step is allowed at all.
+    """
+    cp = pytest.importorskip("cvxpy", reason="cvxpy (tandem[bench]) solves the oracle's QPs")
+    ctx = ctrl.context(state, 0.008)
+    d = np.asarray(ctx.step_bound)
+    G, h = lesion.rows(ctx)
+    P, J = lesion.sample_points(state)
+    ref = ReferenceLesionFixture(
+        lesion.mesh,
+        lesion.T_base_cup,
+        cdm=ctrl.kinematics.cdm,
+        margin_m=lesion.margin_m,
+        sample_fractions=lesion.sample_fractions,
+        point_speed_mps=lesion.point_speed_mps,
+    )
+    x = cp.Variable(N_Q)  # dq / d
+    rows = [cp.abs(x) <= 1, (G * d * 1e3) @ x >= h * 1e3]
+    if lesion.point_speed_mps is not None:
+        limit = lesion.point_speed_mps * 0.008 * 1e3
+        rows += [cp.abs((Ji * d * 1e3) @ x) <= limit for Ji in J]
+    if cp.Problem(cp.Minimize(0), rows).solve(solver=cp.CLARABEL) == np.inf:
+        return None
+    bary = cp.Variable(3, nonneg=True)
+    tri, Jp, p = cp.Parameter((3, 3)), cp.Parameter((3, N_Q)), cp.Parameter(3)
+    gap = cp.Problem(
+        cp.Minimize(cp.sum_squares(p + Jp @ x - tri @ bary)), [*rows, cp.sum(bary) == 1]
+    )
+    mesh, worst = lesion.mesh, np.inf
+    P_cup, J_cup = (P - lesion._t) @ lesion._R, np.einsum("ab,kbj->kaj", lesion._R.T, J)
+    for i, s in enumerate(lesion.signed_distances(state)):
+        if s >= 0.0:
+            continue
+        b_kin = ref._kinematic_bound(state, i, P[i], d, state.cdm_bounds)
+        dist = np.linalg.norm(mesh.closest(P_cup[i])[0][0] - P_cup[i])
+        faces = mesh._exact(
+            np.repeat(P_cup[i][None], len(mesh.faces), 0), np.arange(len(mesh.faces))
+        )
+        near = np.argsort(faces[2])[:faces_per_point]
+        assert np.sqrt(faces[2][near[0]]) == pytest.approx(dist)
+        Jp.value, p.value = J_cup[i] * d * 1e3, P_cup[i] * 1e3
+        for f in near:
+            tri.value = mesh.vertices_m[mesh.faces[f]].T * 1e3
+            gap.solve(solver=cp.CLARABEL)
+            worst = min(worst, np.sqrt(max(gap.value, 0.0)) * 1e-3 - lesion.margin_m - b_kin)
+    return worst
+
+
+@pytest.mark.parametrize("kind", ["rough", "island", "synthetic"])
+def test_no_step_the_rows_allow_brings_a_point_within_its_margin_of_any_face(kin, scene, kind):
+    """Every linear step the rows allow keeps each face within reach margin + B_kin away.
+
+    Checked by the oracle (:func:`_closest_step`) at states against the wall, where the
+    controller pushed the tip: a rough wall, an island, the synthetic lesion.
+    """
+    mesh = {"rough": rough_sphere(5), "island": with_island(synthetic_lesion(0))}.get(
+        kind, synthetic_lesion(0)
+    )
+    lesion = LesionFixture(mesh, scene.T_base_cup, cdm=kin.cdm, point_speed_mps=0.05)
+    fixtures = [
+        *paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis),
+        lesion,
+        *lesion.relies_on(),
+    ]
+    ctrl = Controller(kin, fixtures)
+    rng = np.random.default_rng(len(kind))
+    checked = 0
+    for _ in range(4):
+        q = home(scene, 0.001)
+        aim = _towards_island if kind == "island" else _tip_normal
+        tilt = rng.uniform(-0.5, 0.5, 3)
+        for _ in range(40):
+            q = q + ctrl.solve(kin.state(q), 0.05 * (aim(lesion, kin.state(q)) + tilt), dt=0.008).dq
+        worst = _closest_step(lesion, ctrl, kin.state(q))
+        if worst is None:
+            continue
+        assert worst >= -1e-9
+        checked += 1
+    assert checked >= 2

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from conftest import with_island
+from conftest import rough_sphere, with_island
 from lesion_reference import ReferenceLesionFixture
 from tandem.errors import InvalidInputError
 from tandem.fixtures import FixtureContext, LesionFixture, LesionMesh
@@ -137,14 +137,6 @@ def _states(kin, scene, n: int, seed: int, spread: float):
         d = np.full(N_Q, rng.uniform(0.0005, 0.02))
         d[6] = rng.uniform(1e-5, 5e-4)
         yield kin.state(q), d
-
-
-def rough_sphere(seed: int = 0) -> LesionMesh:
-    """A 20 mm sphere about (0, 0, 25) mm with ±0.3 mm on each vertex: a CT segmentation's wall."""
-    s = trimesh.creation.icosphere(subdivisions=4)
-    u = np.asarray(s.vertices)
-    r = 20.0 + np.random.default_rng(seed).uniform(-0.3, 0.3, len(u))
-    return LesionMesh((np.array([0.0, 0.0, 25.0]) + u * r[:, None]) * 1e-3, np.asarray(s.faces))
 
 
 @pytest.mark.parametrize(
