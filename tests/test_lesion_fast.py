@@ -175,7 +175,8 @@ def test_rows_and_sample_points_equal_the_numpy_reference(
     ref = ReferenceLesionFixture(mesh, scene.T_base_cup, **options)
     rows = ROWS_PER_POINT * len(fractions)
     used = []
-    for st, d in _states(kin, scene, 120, seed, spread=0.02):
+    # (without step limits many faces are in reach: the reference's Python loop over them is slow)
+    for st, d in _states(kin, scene, 120 if point_speed else 40, seed, spread=0.02):
         tip = fast.signed_distances(st)[-1]
         if point_speed is not None and tip < 0.0:  # the tip within the step limit's reach
             fast.margin_m = ref.margin_m = max(0.0, -tip - rng.uniform(0.0, 0.5e-3))
