@@ -168,12 +168,18 @@ class ReferenceLesionFixture(LesionFixture):
         ]
         out: list[tuple[FloatArray, float]] = []
         free = list(faces)
+        served = {id(f): math.inf for f in faces}  # each face's least cost under the rows so far
         while len(out) < ROWS_PER_POINT and free:
-            first = max(free, key=lambda f: (f.c_a, -f.slot))
+            if out:  # the face the rows so far serve worst
+                first = max(free, key=lambda f: (served[id(f)], -f.slot))
+            else:  # the nearest face
+                first = max(free, key=lambda f: (f.c_a, -f.slot))
             free.remove(first)
             own = first.c_a
             costs = [f.cost(first.g, move) for f in free]
             joined = [t for t in costs if t <= own + GROUP_SLACK * move]
+            for f, t in zip(free, costs, strict=True):
+                served[id(f)] = min(served[id(f)], t)
             free = [f for f, t in zip(free, costs, strict=True) if t > own + GROUP_SLACK * move]
             out.append((first.g, max([own, *joined])))
         for f in free:  # every row taken: to the one it costs least (ties to the first)

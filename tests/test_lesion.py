@@ -833,7 +833,7 @@ def test_pushing_into_an_island_rests_against_it_without_running_out_of_steps(
         assert worst <= -lesion.margin_m + SLACK
         gaps.append(_island_gap(lesion, kin.state(q)))
         contact += active
-    assert contact > 0 and lesion.margin_m < min(gaps) < lesion.margin_m + 2e-4
+    assert contact > 0 and lesion.margin_m < min(gaps) < lesion.margin_m + 5e-4  # + B_kin
     # Then held off it by no more than the tip's kinematic remainder bound for a full-speed tick.
     assert max(gaps[gaps.index(min(gaps)) :]) < lesion.margin_m + 0.0025
 
@@ -1050,3 +1050,54 @@ def test_no_step_the_rows_allow_brings_a_point_within_its_margin_of_any_face(kin
         assert worst >= -1e-9
         checked += 1
     assert checked >= 2
+
+
+def _cone_ahead(kin, scene, q, half_angle_deg, clearance_m):
+    """A conical cavity (96 sides) along the CDM's tip tangent, the tip ``clearance_m`` off its side.
+
+    Its apex lies just ahead of the tip at ``q``; it opens backwards past the CDM's base.
+    """
+    st = kin.state(q)
+    T_cup = invert(np.asarray(scene.T_base_cup)) @ st.T_base_cdmbase
+    body = kin.cdm.shape(q[6], 200) @ T_cup[:3, :3].T + T_cup[:3, 3]
+    tip, tangent = body[-1], (body[-1] - body[-2]) / np.linalg.norm(body[-1] - body[-2])
+    angle = np.radians(half_angle_deg)
+    apex = tip + tangent * clearance_m / np.sin(angle)
+    cone = trimesh.creation.cone(radius=0.045 * np.tan(angle), height=0.045, sections=96)
+    V = np.asarray(cone.vertices) - [0.0, 0.0, 0.045]  # apex at the origin, opening to -z
+    z = np.array([0.0, 0.0, 1.0])
+    v = np.cross(z, tangent)
+    K = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    turn = np.eye(3) + K + K @ K * ((1.0 - z @ tangent) / (v @ v))  # z onto the tangent
+    return LesionMesh(V @ turn.T + apex, np.asarray(cone.faces)), tangent
+
+
+@pytest.mark.parametrize("half_angle_deg", [15.0, 25.0])
+def test_pushed_into_a_narrow_cone_s_apex_the_tip_always_has_a_step(kin, scene, half_angle_deg):
+    """400 ticks towards the apex at teleoperation's step limit: never a tick with no step.
+
+    At the apex the faces within reach face every way round; rows grouped by need alone (three
+    of them, the next taking the face that asked most) asked more than any step gives, although
+    holding still kept every face: no safe step. Rows placed at the faces served worst, six of
+    them, keep a step.
+    """
+    q = home(scene, 0.001)
+    mesh, tangent = _cone_ahead(kin, scene, q, half_angle_deg, 0.9e-3)
+    lesion = LesionFixture(mesh, scene.T_base_cup, cdm=kin.cdm, point_speed_mps=0.008)
+    lesion.check_contains(kin.state(q))
+    fixtures = [
+        *paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis),
+        lesion,
+        *lesion.relies_on(),
+    ]
+    ctrl = Controller(kin, fixtures)
+    towards = np.asarray(scene.T_base_cup)[:3, :3] @ tangent
+    worst, contact = -np.inf, 0
+    for k in range(400):
+        r = ctrl.solve(kin.state(q), (0.0005 if k % 2 else 0.02) * towards, dt=0.008)
+        assert r.status.moves or r.status is Status.STUCK, (k, r.message)
+        q = q + r.dq
+        worst = max(worst, float(lesion.signed_distances(kin.state(q)).max()))
+        contact += "lesion" in r.active
+    assert worst <= -lesion.margin_m + SLACK
+    assert contact > 100  # against the cone's sides, near its apex
