@@ -177,12 +177,6 @@ def _sine_fit(px: FloatArray, z: FloatArray) -> FloatArray:
     best: FloatArray | None = None
     best_cost = np.inf
 
-    def model(theta: FloatArray) -> FloatArray:
-        a, b, c = theta[0::3], theta[1::3], theta[2::3]
-        return np.asarray(
-            np.sum(a[:, None] * np.sin(b[:, None] * px[None, :] + c[:, None]), axis=0)
-        )
-
     def jac(theta: FloatArray) -> FloatArray:
         return _sine_jacobian(theta, px)
 
@@ -190,11 +184,19 @@ def _sine_fit(px: FloatArray, z: FloatArray) -> FloatArray:
     for k in (0.5, 1.0, 1.5, 2.0, 3.0):
         b1 = k * np.pi / 2.0 / span
         x0 = np.array([amp, b1, np.pi / 2, 0.01 * amp, 2 * b1, 0.0, 0.01 * amp, 3 * b1, 0.0])
-        sol = least_squares(lambda th: model(th) - z, x0, jac=jac, method="lm", max_nfev=2000)
+        sol = least_squares(
+            lambda th: _sine_model(th, px) - z, x0, jac=jac, method="lm", max_nfev=2000
+        )
         if sol.cost < best_cost:
             best, best_cost = sol.x, sol.cost
     assert best is not None
     return best.reshape(3, 3)
+
+
+def _sine_model(theta: FloatArray, px: FloatArray) -> FloatArray:
+    """(n,) the three-sine model's ``p_z`` at ``px`` (n,) [m]; ``θ`` is (a, b, c) per term."""
+    a, b, c = theta[0::3], theta[1::3], theta[2::3]
+    return np.asarray(np.sum(a[:, None] * np.sin(b[:, None] * px[None, :] + c[:, None]), axis=0))
 
 
 def _sine_jacobian(theta: FloatArray, px: FloatArray) -> FloatArray:
@@ -234,11 +236,9 @@ def straight_length_sd(
     B = _bernstein_design(l, degree, norm)
     px = B @ params.x_coeffs
     theta = params.sine.reshape(-1)
+    var_z = prediction_var(_sine_jacobian(theta, px), z - _sine_model(theta, px))
     a, b, c = theta[0::3], theta[1::3], theta[2::3]
-    arg = b[:, None] * px[None, :] + c[:, None]
-    J = _sine_jacobian(theta, px)
-    var_z = prediction_var(J, z - np.sum(a[:, None] * np.sin(arg), axis=0))
-    slope = float(np.sum(a * b * np.cos(arg[:, first])))  # dp_z/dp_x at the smallest cable
+    slope = float(np.sum(a * b * np.cos(b * px[first] + c)))  # dp_z/dp_x at the smallest cable
     var_x = prediction_var(B, xb - px)
     return float(np.sqrt(var_z + slope**2 * var_x))
 
