@@ -60,15 +60,23 @@ def test_the_flange_pose_is_the_arm_models_to_the_last_bit(make_arm):
         assert np.array_equal(pose(q.tolist()), arm.chain(q)[0])
 
 
-def reference_tip(p: TruthCDMParameters, effective: float) -> tuple[np.ndarray, np.ndarray]:
-    """The true CDM's tip and tip rotation as TruthCDM first computed them (numpy throughout)."""
+def reference_tip(p: TruthCDMParameters, effective: float) -> tuple[np.ndarray, np.ndarray, bool]:
+    """The true CDM's tip and tip rotation as TruthCDM first computed them (numpy throughout).
+
+    And whether numpy's exponential, sine and cosine gave libm's values, which the compiled
+    kernel and TruthCDM's ``math.exp`` take: on a CPU with AVX-512 numpy has its own SIMD code
+    (for one value too), which may differ from libm's in the last bit.
+    """
     share = np.exp(-p.friction * np.arange(p.n_joints) / p.n_joints)
     share = share / share.sum()
     tau = p.tau_m * (1.0 + p.manufacturing)
     scale = 1.0 - np.exp(-p.cable_max_m / tau)
 
+    exponents: list[float] = []
+
     def law(l: float) -> float:
-        return float(np.pi * (1.0 - np.exp(-max(l, 0.0) / tau)) / scale)
+        exponents.append(-max(l, 0.0) / tau)
+        return float(np.pi * (1.0 - np.exp(exponents[-1])) / scale)
 
     th = law(effective)
     bend = law(effective - p.plastic_per_rad2 * th * th)
@@ -80,12 +88,24 @@ def reference_tip(p: TruthCDMParameters, effective: float) -> tuple[np.ndarray, 
     ct, st = np.cos(p.twist_rad), np.sin(p.twist_rad)
     c, s = np.cos(bend), np.sin(bend)
     rotation = np.array([[ct * c, -st, ct * s], [st * c, ct, st * s], [-s, 0.0, c]])
-    return np.array([ct * x, st * x, z]), rotation
+    angles = [*heading.tolist(), float(bend)]
+    libm = (
+        np.sin(angles).tolist() == [math.sin(a) for a in angles]
+        and np.cos(angles).tolist() == [math.cos(a) for a in angles]
+        and [float(np.exp(e)) for e in exponents] == [math.exp(e) for e in exponents]
+    )
+    return np.array([ct * x, st * x, z]), rotation, libm
 
 
 def test_the_true_tip_is_the_reference_computation_to_the_last_bit():
-    """Any joint count, friction and cable length: the same tip and rotation, bit for bit."""
+    """Any joint count, friction and cable length: the same tip and rotation, bit for bit.
+
+    Where numpy's functions are not libm's (AVX-512), to the last bits of the sums: within
+    4e-15 of the CDM's length, 4e-15 in the rotation (measured: 5.5e-16 and 8.6e-16, in 50 of
+    2,000 cases on an AVX-512 host).
+    """
     rng = np.random.default_rng(1)
+    exact = 0
     for k in range(400):
         p = (
             TruthCDMParameters()
@@ -97,9 +117,15 @@ def test_the_true_tip_is_the_reference_computation_to_the_last_bit():
         cdm = TruthCDM(p)
         motor = float(rng.uniform(0.0, p.cable_max_m))
         cdm.reset(motor)
-        tip, rotation = reference_tip(p, max(0.0, motor - 0.5 * p.backlash_m))
-        assert np.array_equal(cdm.tip(), tip)
-        assert np.array_equal(cdm.tip_rotation(), rotation)
+        tip, rotation, libm = reference_tip(p, max(0.0, motor - 0.5 * p.backlash_m))
+        if libm:
+            exact += 1
+            assert np.array_equal(cdm.tip(), tip)
+            assert np.array_equal(cdm.tip_rotation(), rotation)
+        else:
+            assert np.allclose(cdm.tip(), tip, rtol=0.0, atol=4e-15 * p.length_m)
+            assert np.allclose(cdm.tip_rotation(), rotation, rtol=0.0, atol=4e-15)
+    assert exact >= 200  # most cases: the same functions give the same bits on any CPU
 
 
 def test_numpy_sum_adds_in_numpys_order():

@@ -97,7 +97,7 @@ class TruthCDM:
         """Total bend Θ [rad] at the current effective cable length."""
         tau, scale = self._tau, self._scale
 
-        def law(l: float) -> float:  # math.exp: libm's exp, as np.exp on a float here
+        def law(l: float) -> float:  # math.exp: libm's (np.exp's too, but with AVX-512)
             return float(math.pi * (1.0 - math.exp(-max(l, 0.0) / tau)) / scale)
 
         th = law(self._effective)
