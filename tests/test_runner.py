@@ -30,7 +30,22 @@ from tandem.sim.world import SimDeviceSettings
 ROOT = Path(__file__).resolve().parents[1]
 SIM_TOML = ROOT / "examples" / "sim.toml"
 DQ_COLUMNS = [*(f"dq{i}_rad" for i in range(1, 7)), "dcable_mm"]
+Q_COLUMNS = [*(f"q{i}_rad" for i in range(1, 7)), "cable_mm"]
 FAULT_AT_S = 1.5
+
+
+def assert_held_still(during: pd.DataFrame) -> None:
+    """Ticks that held: the arm stays put; all it is sent is the brake on its lagging servo.
+
+    The brake (``Supervisor.hold_step``) cancels the coast of the servo's last velocity, and
+    leaves it about -0.3 times as fast (the simulated servo), so each tick's is smaller.
+    """
+    assert (during["dcable_mm"] == 0.0).all()
+    brakes = during[DQ_COLUMNS[:6]].abs().to_numpy()
+    assert (brakes[1:] <= 0.35 * brakes[:-1] + 1e-300).all()
+    count = 2.0 * np.pi / 2**20  # the simulated encoders' resolution
+    assert (np.ptp(during[Q_COLUMNS[:6]].to_numpy(), axis=0) <= 2.0 * count).all()
+    assert np.ptp(during["cable_mm"].to_numpy()) == 0.0
 
 
 @pytest.fixture(scope="module")
@@ -156,7 +171,7 @@ def test_a_reflection_is_held_through_and_never_reaches_the_controller(
     assert len(during) > 20
     assert (during["supervision"] == "hold").all()
     assert (during["status"] == "tracker_lost").all()
-    assert (during[DQ_COLUMNS] == 0.0).all(axis=None)
+    assert_held_still(during)
     assert during["goal_index"].nunique() == 1  # no waypoint passed on the jumped tip
     # meta.json says why it held, and when (ticks.csv says only tracker_lost / hold).
     holds = RunLog.read(run_dir).meta["holds"]
@@ -178,7 +193,7 @@ def test_a_dropout_shorter_than_the_hold_limit_holds_then_completes(tmp_path, sh
     during = table[(table["time_s"] > 1.6) & (table["time_s"] < 2.3)]
     assert (during["status"] == "tracker_lost").all()
     assert (during["supervision"] == "hold").all()
-    assert (during[DQ_COLUMNS] == 0.0).all(axis=None)
+    assert_held_still(during)
     assert len(during) > 80  # 0.7 s at 125 Hz
     after = table[table["time_s"] > 2.5]
     assert (after["supervision"] == "run").any()

@@ -118,3 +118,75 @@ def test_a_bad_arm_velocity_holds_with_a_clear_reason(scene, kin):
     st = kin.state(np.array(scene.q_home, dtype=float))
     r = ctrl.solve(st, np.zeros(3), dt=DT, arm_velocity=np.full(6, np.nan))
     assert r.status is Status.INVALID_INPUT and "arm_velocity" in r.message
+
+
+class _Truth:
+    """Every tick: the supervisor's verdict, what was commanded, and the true arm at its start."""
+
+    def __init__(self, world) -> None:
+        self.world = world
+        self.ticks: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]] = []
+
+    def on_start(self, context) -> None:
+        del context
+
+    def on_tick(self, tick) -> None:
+        arm = self.world.arm
+        self.ticks.append((tick.verdict.action.value, tick.dq_sent, arm.q.copy(), arm.qd.copy()))
+
+    def on_end(self, outcome) -> None:
+        del outcome
+
+
+def test_a_tick_that_holds_leaves_the_lagging_arm_where_it_was(scene):
+    """Holding brakes the arm: the true arm ends the period where it began, not ``c·qd·dt`` on.
+
+    The tip marker drops out of sight mid-path, at the tip's speed, and the controller holds. A
+    zero command would let the arm coast on by the lag's share of its last velocity (the
+    previous step's plan, ending at a boundary, does not cover that).
+    """
+    from tandem.kinematics import default_cdm
+    from tandem.sim.experiment import ExperimentSettings, build_trial
+    from tandem.sim.faults import FaultSchedule
+    from tandem.sim.paths import paper_path
+    from tandem.sim.world import SimDeviceSettings
+
+    dropout = FaultSchedule(tracker_dropout_at_s=6.0, tracker_dropout_s=0.5)
+    cfg = ExperimentSettings(time_limit_s=8.0, devices=SimDeviceSettings(faults=dropout))
+    trial = build_trial(paper_path("paper1", default_cdm()), seed=2, scene=scene, settings=cfg)
+    truth = _Truth(trial.world)
+    trial.runner.observers.append(truth)
+    trial.runner.run()
+    lag = trial.world.arm.servo_lag
+    assert trial.runner.supervisor.settings.servo_lag == lag > 0.2
+    held = 0
+    for (action, dq, q0, qd0), (_, _, q1, _) in zip(truth.ticks, truth.ticks[1:], strict=False):
+        if action != "hold":
+            continue
+        coast = lag * DT * np.abs(qd0).max()  # what a zero command would have let it move
+        if coast < 1e-7:
+            continue  # at rest already (the approach's first ticks)
+        held += 1
+        assert np.abs(q1 - q0).max() <= 1e-9 * coast, (q1 - q0, coast)
+        # The brake is the command that cancels the coast, within the speeds the arm had.
+        assert np.allclose(dq[:6], -lag / (1.0 - lag) * DT * qd0, rtol=1e-12, atol=0.0)
+        assert dq[6] == 0.0
+    assert held >= 5, held  # the case occurs: holds while the arm moves
+
+
+def test_the_hold_step_cancels_the_coast_and_falls_back_to_zero(scene, kin):
+    fixtures = paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis)
+    lagged = Supervisor(kin, fixtures, DT, SupervisorSettings(servo_lag=LAG))
+    plain = Supervisor(kin, fixtures, DT, SupervisorSettings())
+    speed = next(f for f in fixtures if isinstance(f, JointVelocityLimits)).upper_speed[:6]
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        qd = rng.uniform(-1.0, 1.0, 6) * speed
+        hold = lagged.hold_step(qd)
+        assert np.allclose(_realised(hold, qd, LAG), 0.0, atol=1e-18)
+        assert lagged.check_dq(kin.state(np.array(scene.q_home)), np.array(scene.q_home), hold)
+        assert not plain.hold_step(qd).any()  # an arm without a lag: zero
+    assert not lagged.hold_step(None).any()
+    assert not lagged.hold_step(np.full(6, np.nan)).any()
+    # A measured velocity so far beyond the limits that its brake would be too: zero, as before.
+    assert not lagged.hold_step(10.0 * speed).any()

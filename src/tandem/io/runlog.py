@@ -108,8 +108,6 @@ _ROW_PIECES_FORMAT = (
 )
 _NAN3 = (float("nan"),) * 3
 _NAN_EXTRA = _EXTRA_FORMAT % _NAN3
-_ZERO_STEP = np.zeros(7)  # the step logged for a tick that sent none (TickEvent.dq_sent)
-_ZERO_STEP.flags.writeable = False
 #: The writer hands its rows to the OS at least this often [s of wall time], and at close.
 FLUSH_INTERVAL_S = 0.1
 #: ... and whenever this many rows are waiting.
@@ -420,7 +418,7 @@ class RunLogObserver:
         self._marker_text = ""
         self._period_s = 0.0
         self._origin_s: float | None = None  # the time a row's time_s counts from [s]
-        # The ticks that sent nothing, as episodes of one reason each (meta.json "holds").
+        # The ticks that held (sent no step), as episodes of one reason each (meta.json "holds").
         self.holds: list[dict[str, Any]] = []
         self._hold: dict[str, Any] | None = None
         self._holds_left_out = 0
@@ -456,7 +454,7 @@ class RunLogObserver:
         self.writer._append(
             tick.time_s - self._origin_s,
             tick.q,
-            step.dq if tick.sent else _ZERO_STEP,
+            tick.dq_sent,
             self._marker_text,
             None if tip is None else self._R @ tip + self._t,
             self._true_tip() if self._true_tip is not None else None,
@@ -471,7 +469,7 @@ class RunLogObserver:
         )
 
     def _held(self, time_s: float, tick: TickEvent) -> None:
-        """A tick that sent nothing: extend the hold episode of its reason, or start one."""
+        """A tick that held (sent no step): extend the hold episode of its reason, or start one."""
         time_s = round(time_s, 6)  # (a sum of periods: 2.0320000000000014)
         verdict = tick.verdict
         reason = (

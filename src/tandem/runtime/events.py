@@ -15,6 +15,10 @@ from tandem.kinematics.coupled import CoupledKinematics, CoupledState
 
 FloatArray = NDArray[np.float64]
 
+#: The hold of an arm that follows its command at once (and of a stop): zero motion, read-only.
+HOLD_STILL = np.zeros(7)
+HOLD_STILL.flags.writeable = False
+
 
 class RunStatus(Enum):
     """How a run ended."""
@@ -101,6 +105,9 @@ class TickEvent:
         step: the control step's output.
         verdict: the supervisor's verdict.
         sent: whether ``step.dq`` was commanded (False: held still or stopped).
+        hold_dq: (7,) what a tick that holds commanded instead [rad, m]: zeros, or with a servo
+            lag the command that brakes the arm where it is
+            (:meth:`~tandem.runtime.supervisor.Supervisor.hold_step`); zeros when stopped.
         active: the fixtures with an active row this tick (``step.result.active``, computed
             once).
 
@@ -115,11 +122,12 @@ class TickEvent:
     step: StepOutput
     verdict: Verdict
     sent: bool
+    hold_dq: FloatArray = field(default_factory=lambda: HOLD_STILL)
 
     @property
     def dq_sent(self) -> FloatArray:
-        """(7,) the step actually commanded (zeros when held)."""
-        return self.step.dq if self.sent else np.zeros(7)
+        """(7,) the step actually commanded (``hold_dq`` when held)."""
+        return self.step.dq if self.sent else self.hold_dq
 
     active = _Active()
 

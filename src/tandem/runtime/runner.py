@@ -49,6 +49,7 @@ from tandem.hardware.interfaces import (
 from tandem.kinematics.coupled import CoupledState
 from tandem.runtime import signals
 from tandem.runtime.events import (
+    HOLD_STILL,
     LoopTiming,
     Observer,
     RunContext,
@@ -325,6 +326,7 @@ class Runner:
                 c7 = clock()
                 supervisor_s += (c4 - c3) + (c7 - c6)
                 sent = False
+                hold = HOLD_STILL
                 if verdict.action is Supervision.STOP:
                     status, reason = RunStatus.STOPPED, verdict.reason
                     self._hold_all(None)
@@ -334,17 +336,18 @@ class Runner:
                             dev.arm.command_velocity(out.dq[:6] / dt)
                             dev.cable.command_length(float(q[6] + out.dq[6]))
                             sent = True
-                        else:
-                            dev.arm.command_velocity(np.zeros(6))
+                        else:  # still: a lagging arm is braked, not left to coast
+                            hold = self.supervisor.hold_step(arm.qd)
+                            dev.arm.command_velocity(hold[:6] / dt)
                             dev.cable.command_length(float(q[6]))
                     except DeviceError as exc:
                         status, reason = RunStatus.STOPPED, f"device error: {exc}"
                         verdict = Verdict(Supervision.STOP, reason)
-                        sent = False
+                        sent, hold = False, HOLD_STILL  # the zero of the stop is in force
                         self._hold_all(exc.device)
                 c8 = clock()
                 devices_s += c8 - c7
-                event = _tick_event(ticks, t, q, frame, marker, out, verdict, sent)
+                event = _tick_event(ticks, t, q, frame, marker, out, verdict, sent, hold)
                 ticks += 1
                 for obs, name in observed:
                     obs.on_tick(event)
@@ -475,6 +478,7 @@ def _tick_event(
     out: StepOutput,
     verdict: Verdict,
     sent: bool,
+    hold: FloatArray,
 ) -> TickEvent:
     """The tick's event (built without the frozen dataclass's per-field ``__init__``)."""
     return frozen_new(
@@ -489,6 +493,7 @@ def _tick_event(
             "step": out,
             "verdict": verdict,
             "sent": sent,
+            "hold_dq": hold,
         },
     )
 

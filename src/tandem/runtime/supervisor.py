@@ -472,6 +472,29 @@ class Supervisor:
             move[:6] += (c * self.period_s) * arm_velocity
         return self.check_dq(state, q, out.dq, move)
 
+    def hold_step(self, arm_velocity: FloatArray | None) -> FloatArray:
+        """(7,) the command that holds the arm still this period [rad, m] (a tick that holds).
+
+        Without a servo lag, zero. With one, a zero command still moves the arm ``c·qd·dt``
+        (``arm_velocity`` (6,) ``qd`` [rad/s]): the coast that the last step's plan, which ended
+        at an active boundary, does not cover. The command ``-c/(1 - c)·qd·dt`` cancels it, so
+        the period's motion ``(1 - c)·dq + c·qd·dt`` is zero and the arm ends where it starts:
+        a state already checked. Its speeds are ``c/(1 - c) < 1`` times the measured ones, so
+        within the velocity limits where those are; where not (or where ``qd`` is not finite,
+        or None: at rest), zero, as without a lag. The cable's part is zero: it holds its length.
+        """
+        c = self.settings.servo_lag
+        hold = np.zeros(7)
+        if c == 0.0 or arm_velocity is None:
+            return hold
+        qd = np.asarray(arm_velocity, dtype=np.float64)
+        if qd.shape != (6,) or not np.isfinite(qd).all():
+            return hold
+        hold[:6] = (-c / (1.0 - c) * self.period_s) * qd + 0.0  # (+0: no -0 at rest)
+        if self._check_speeds(hold).action is not Supervision.RUN:
+            return np.zeros(7)
+        return hold
+
     def check_dq(
         self, state: CoupledState, q: FloatArray, dq: FloatArray, move: FloatArray | None = None
     ) -> Verdict:
