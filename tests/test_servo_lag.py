@@ -15,6 +15,7 @@ import pytest
 from tandem.control import Controller, ControllerSettings, Status, paper_fixtures
 from tandem.fixtures.base import Hardness
 from tandem.fixtures.joint_limits import JointVelocityLimits
+from tandem.runtime.events import Supervision
 from tandem.runtime.supervisor import Supervisor, SupervisorSettings
 from tandem.sim.devices import ArmSimParameters, SimulatedArm
 
@@ -180,13 +181,22 @@ def test_the_hold_step_cancels_the_coast_and_falls_back_to_zero(scene, kin):
     plain = Supervisor(kin, fixtures, DT, SupervisorSettings())
     speed = next(f for f in fixtures if isinstance(f, JointVelocityLimits)).upper_speed[:6]
     rng = np.random.default_rng(5)
+    q = np.array(scene.q_home, dtype=float)
+    st = kin.state(q)
     for _ in range(50):
         qd = rng.uniform(-1.0, 1.0, 6) * speed
         hold = lagged.hold_step(qd)
         assert np.allclose(_realised(hold, qd, LAG), 0.0, atol=1e-18)
-        assert lagged.check_dq(kin.state(np.array(scene.q_home)), np.array(scene.q_home), hold)
+        verdict = lagged.check_dq(st, q, hold, _realised(hold, qd, LAG))
+        assert verdict.action is Supervision.RUN, verdict.reason
         assert not plain.hold_step(qd).any()  # an arm without a lag: zero
     assert not lagged.hold_step(None).any()
     assert not lagged.hold_step(np.full(6, np.nan)).any()
-    # A measured velocity so far beyond the limits that its brake would be too: zero, as before.
-    assert not lagged.hold_step(10.0 * speed).any()
+    # A measured velocity a reading may show (up to 1.5 times the limits) is braked; one beyond
+    # it is not a velocity this arm can have, and nothing is built from it: zero, as before.
+    factor = lagged.settings.reading_speed_factor
+    assert lagged.hold_step(0.99 * factor * speed).any()
+    assert not lagged.hold_step(1.01 * factor * speed).any()
+    one_fast = 0.5 * speed
+    one_fast[2] = -1.01 * factor * speed[2]
+    assert not lagged.hold_step(one_fast).any()

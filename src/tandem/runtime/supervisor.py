@@ -479,9 +479,13 @@ class Supervisor:
         (``arm_velocity`` (6,) ``qd`` [rad/s]): the coast that the last step's plan, which ended
         at an active boundary, does not cover. The command ``-c/(1 - c)·qd·dt`` cancels it, so
         the period's motion ``(1 - c)·dq + c·qd·dt`` is zero and the arm ends where it starts:
-        a state already checked. Its speeds are ``c/(1 - c) < 1`` times the measured ones, so
-        within the velocity limits where those are; where not (or where ``qd`` is not finite,
-        or None: at rest), zero, as without a lag. The cable's part is zero: it holds its length.
+        a state already checked (exactly so for a first-order servo whose lag is ``c``).
+
+        The brake is built only from a plausible velocity: finite, and no joint faster than a
+        reading may move (``reading_speed_factor`` times the speed it may be commanded). Else
+        (or None: at rest) the hold is zero, as without a lag, and so is a brake beyond the
+        velocity limits (``c/(1 - c)`` times a plausible velocity: within them for c < 0.4).
+        The cable's part is zero: it holds its length.
         """
         c = self.settings.servo_lag
         hold = np.zeros(7)
@@ -490,6 +494,9 @@ class Supervisor:
         qd = np.asarray(arm_velocity, dtype=np.float64)
         if qd.shape != (6,) or not np.isfinite(qd).all():
             return hold
+        self._reading_bounds()
+        if (np.abs(qd) * self.period_s > self._max_reading_step).any():
+            return hold  # not a velocity this arm can have: nothing is built from it
         hold[:6] = (-c / (1.0 - c) * self.period_s) * qd + 0.0  # (+0: no -0 at rest)
         if self._check_speeds(hold).action is not Supervision.RUN:
             return np.zeros(7)
