@@ -9,6 +9,9 @@ motion; the supervisor checks the same state.
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
+
 import numpy as np
 import pytest
 
@@ -161,7 +164,7 @@ def test_a_tick_that_holds_leaves_the_lagging_arm_where_it_was(scene):
     lag = trial.world.arm.servo_lag
     assert trial.runner.supervisor.settings.servo_lag == lag > 0.2
     held = 0
-    for (action, dq, q0, qd0), (_, _, q1, _) in zip(truth.ticks, truth.ticks[1:], strict=False):
+    for (action, dq, q0, qd0), (_, _, q1, _) in itertools.pairwise(truth.ticks):
         if action != "hold":
             continue
         coast = lag * DT * np.abs(qd0).max()  # what a zero command would have let it move
@@ -200,3 +203,82 @@ def test_the_hold_step_cancels_the_coast_and_falls_back_to_zero(scene, kin):
     one_fast = 0.5 * speed
     one_fast[2] = -1.01 * factor * speed[2]
     assert not lagged.hold_step(one_fast).any()
+
+
+def test_a_hold_right_after_pressing_a_boundary_takes_none_of_its_true_margin(
+    tmp_path, monkeypatch
+):
+    """No "no safe step" hold right after a pressed boundary lowers a true margin.
+
+    Fast teleoperation into the lesion's wall, with holds put right after ticks that pressed a
+    fixture: on the true setup no hold lowers the RCM's, the cone's or the wall's margin, where
+    the coast of a zero command would have (the case occurs).
+    """
+    import tandem.runtime.runner as runner_module
+    from tandem.config.loading import load_config
+    from tandem.control.result import TickResult
+    from tandem.kinematics.coupled import CoupledState
+    from tandem.teleop.inputs import open_input
+    from tandem.teleop.session import TeleopSession, input_settings
+
+    rng = np.random.default_rng(7)
+    original = runner_module.control_step
+    seen = {"pressed": False, "left": 0, "held": 0}
+
+    def pressed_then_held(*args, **kwargs):
+        out = original(*args, **kwargs)
+        pressed = out.status.moves and bool(out.result.active)
+        if seen["left"] or (seen["pressed"] and out.status.moves and rng.random() < 0.3):
+            seen["left"] = seen["left"] - 1 if seen["left"] else int(rng.integers(0, 3))
+            seen["held"] += 1
+            hold = TickResult.hold(Status.INFEASIBLE, "injected: no safe step")
+            out = dataclasses.replace(out, dq=np.zeros(7), result=hold)
+            pressed = False
+        seen["pressed"] = pressed
+        return out
+
+    monkeypatch.setattr(runner_module, "control_step", pressed_then_held)
+    script = tmp_path / "fast.csv"
+    script.write_text("t_s,vx_mm_s,vy_mm_s,vz_mm_s\n0,20,0,0\n2,0,20,0\n4,0,0,20\n6,0,0,0\n")
+    cfg = load_config(None, ['teleop.lesion="synthetic"', "teleop.max_speed_mm_s=20"])
+    spec = f"script:{script}"
+    session = TeleopSession.open_teleop(cfg, open_input(spec, **input_settings(spec, cfg)))
+    world, scorer = session.trial.world, session.trial.scorer
+    judged = [f for f in scorer.judged if f.name in ("rcm", "axis_cone", "wall")]
+    ticks: list[tuple[str, dict[str, float], dict[str, float]]] = []
+    lag = world.arm.servo_lag
+
+    class Margins:
+        def on_start(self, context) -> None:
+            del context
+
+        def on_tick(self, tick) -> None:
+            q = world.true_q()
+            coast = q.copy()
+            coast[:6] += lag * DT * world.arm.qd  # where a zero command would leave the arm
+            at, coasted = world.true_state, CoupledState.build(world.kin_true, coast)
+            ticks.append(
+                (
+                    tick.verdict.action.value,
+                    {f.name: f.margin(at) for f in judged},
+                    {f.name: f.margin(coasted) for f in judged},
+                )
+            )
+
+        def on_end(self, outcome) -> None:
+            del outcome
+
+    try:
+        summary = session.run(observers=[Margins()])
+    finally:
+        session.close()
+    assert summary["constraint_violations"] == 0
+    assert seen["held"] >= 20, seen
+    coast_would_take = 0
+    for (action, before, coasted), (_, after, _) in itertools.pairwise(ticks):
+        if action != "hold":
+            continue
+        for name, margin in before.items():
+            assert after[name] >= margin - 1e-12, (name, margin, after[name])
+        coast_would_take += any(coasted[n] < before[n] - 1e-6 for n in before)
+    assert coast_would_take >= 5, coast_would_take
