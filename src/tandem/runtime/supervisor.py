@@ -484,7 +484,7 @@ class Supervisor:
         The brake is built only from a plausible velocity: finite, and no joint faster than a
         reading may move (``reading_speed_factor`` times the speed it may be commanded). Else
         (or None: at rest) the hold is zero, as without a lag, and so is a brake beyond the
-        velocity limits (``c/(1 - c)`` times a plausible velocity: within them for c < 0.4).
+        velocity limits (``c/(1 - c)`` times a plausible velocity: within them for c ≤ 0.4).
         The cable's part is zero: it holds its length.
         """
         c = self.settings.servo_lag
