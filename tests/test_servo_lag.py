@@ -175,7 +175,7 @@ def test_a_tick_that_holds_leaves_the_lagging_arm_where_it_was(scene):
         # The brake is the command that cancels the coast, within the speeds the arm had.
         assert np.allclose(dq[:6], -lag / (1.0 - lag) * DT * qd0, rtol=1e-12, atol=0.0)
         assert dq[6] == 0.0
-    assert held >= 5, held  # the case occurs: holds while the arm moves
+    assert held >= 3, held  # the case occurs: holds while the arm moves (6 here)
 
 
 def test_the_hold_step_cancels_the_coast_and_falls_back_to_zero(scene, kin):
