@@ -125,7 +125,10 @@ def test_a_bad_arm_velocity_holds_with_a_clear_reason(scene, kin):
 
 
 class _Truth:
-    """Every tick: the supervisor's verdict, what was commanded, and the true arm at its start."""
+    """Every tick: the verdict, what was commanded, the true joints, cable and arm velocity.
+
+    The true state is the tick's start: joints and cable (7,), the arm's velocity (6,).
+    """
 
     def __init__(self, world) -> None:
         self.world = world
@@ -135,8 +138,9 @@ class _Truth:
         del context
 
     def on_tick(self, tick) -> None:
-        arm = self.world.arm
-        self.ticks.append((tick.verdict.action.value, tick.dq_sent, arm.q.copy(), arm.qd.copy()))
+        world = self.world
+        verdict = tick.verdict.action.value
+        self.ticks.append((verdict, tick.dq_sent, world.true_q(), world.arm.qd.copy()))
 
     def on_end(self, outcome) -> None:
         del outcome
@@ -171,7 +175,7 @@ def test_a_tick_that_holds_leaves_the_lagging_arm_where_it_was(scene):
         if coast < 1e-7:
             continue  # at rest already (the approach's first ticks)
         held += 1
-        assert np.abs(q1 - q0).max() <= 1e-9 * coast, (q1 - q0, coast)
+        assert np.abs(q1[:6] - q0[:6]).max() <= 1e-9 * coast, (q1 - q0, coast)
         # The brake is the command that cancels the coast, within the speeds the arm had.
         assert np.allclose(dq[:6], -lag / (1.0 - lag) * DT * qd0, rtol=1e-12, atol=0.0)
         assert dq[6] == 0.0
@@ -245,40 +249,28 @@ def test_a_hold_right_after_pressing_a_boundary_takes_none_of_its_true_margin(
     session = TeleopSession.open_teleop(cfg, open_input(spec, **input_settings(spec, cfg)))
     world, scorer = session.trial.world, session.trial.scorer
     judged = [f for f in scorer.judged if f.name in ("rcm", "axis_cone", "wall")]
-    ticks: list[tuple[str, dict[str, float], dict[str, float]]] = []
-    lag = world.arm.servo_lag
-
-    class Margins:
-        def on_start(self, context) -> None:
-            del context
-
-        def on_tick(self, tick) -> None:
-            q = world.true_q()
-            coast = q.copy()
-            coast[:6] += lag * DT * world.arm.qd  # where a zero command would leave the arm
-            at, coasted = world.true_state, CoupledState.build(world.kin_true, coast)
-            ticks.append(
-                (
-                    tick.verdict.action.value,
-                    {f.name: f.margin(at) for f in judged},
-                    {f.name: f.margin(coasted) for f in judged},
-                )
-            )
-
-        def on_end(self, outcome) -> None:
-            del outcome
-
+    truth = _Truth(world)
     try:
-        summary = session.run(observers=[Margins()])
+        summary = session.run(observers=[truth])
     finally:
         session.close()
     assert summary["constraint_violations"] == 0
     assert seen["held"] >= 20, seen
+
+    def margins(q: np.ndarray) -> dict[str, float]:
+        state = CoupledState.build(world.kin_true, q)
+        return {f.name: f.margin(state) for f in judged}
+
+    lag = world.arm.servo_lag
     coast_would_take = 0
-    for (action, before, coasted), (_, after, _) in itertools.pairwise(ticks):
+    for (action, _, q0, qd0), (_, _, q1, _) in itertools.pairwise(truth.ticks):
         if action != "hold":
             continue
+        before, after = margins(q0), margins(q1)
         for name, margin in before.items():
             assert after[name] >= margin - 1e-12, (name, margin, after[name])
-        coast_would_take += any(coasted[n] < before[n] - 1e-6 for n in before)
+        coasted = q0.copy()
+        coasted[:6] += lag * DT * qd0  # where a zero command would have left the arm
+        coasted_margins = margins(coasted)
+        coast_would_take += any(coasted_margins[n] < before[n] - 1e-6 for n in before)
     assert coast_would_take >= 5, coast_would_take
