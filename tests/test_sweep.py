@@ -9,6 +9,8 @@ import os
 import re
 import signal
 import socket
+import subprocess
+import sys
 import time
 import warnings
 from pathlib import Path
@@ -24,6 +26,7 @@ from tandem.sweep import (
     Backend,
     BackendUnavailableError,
     SweepError,
+    backends,
     load_sweep,
     run_sweep,
     run_trial,
@@ -818,9 +821,16 @@ def test_a_killed_worker_fails_only_its_own_trial_and_the_sweep_ends(tmp_path, t
     assert "the worker process running this trial died (killed by SIGKILL" in by_seed[1]["error"]
 
 
-def test_a_ray_sweep_on_a_local_two_cpu_ray(tmp_path, three):
-    """A local Ray (2 CPUs, started and stopped by tandem) runs the trials like the serial run."""
+@pytest.mark.parametrize("start", ["lean head", "ray.init"])
+def test_a_ray_sweep_on_a_local_two_cpu_ray(tmp_path, three, start, monkeypatch):
+    """A local Ray (2 CPUs, started and stopped by tandem) runs the trials like the serial run.
+
+    Both ways of starting it: tandem's lean head, and ``ray.init`` (where this Ray's node class
+    does not fit the lean head's).
+    """
     ray = pytest.importorskip("ray", reason="ray is not installed (pip install 'ray>=2.11,<3')")
+    if start == "ray.init":
+        monkeypatch.setattr(backends, "_lean_head", lambda num_cpus: None)
     sweep = three["sweep"]
     try:
         outcome = run_sweep(sweep, tmp_path / "out", backend=Backend.RAY, workers=2, report=False)
@@ -832,6 +842,97 @@ def test_a_ray_sweep_on_a_local_two_cpu_ray(tmp_path, three):
         for t in sweep.trials
     ]
     assert [comparable(r) for r in outcome.records] == [comparable(r) for r in serial]
+
+
+_SIGTERM_AFTER_THE_FIRST_RECORD = """
+import os, signal, sys
+from tandem.sweep import Backend, BackendUnavailableError, load_sweep, run_sweep
+
+sweep = load_sweep(sys.argv[1])
+try:
+    out = run_sweep(
+        sweep, sys.argv[2], backend=Backend.RAY, workers=2, report=False,
+        on_record=lambda record: os.kill(os.getpid(), signal.SIGTERM),
+    )
+except BackendUnavailableError as exc:
+    print("unavailable:", exc)
+else:
+    print("interrupted:", out.interrupted, len(out.ran), len(out.not_run))
+"""
+
+
+def test_sigterm_stops_a_ray_sweep_cleanly(tmp_path):
+    """ray.init put its own SIGTERM handler in the driver, which killed it mid-sweep."""
+    pytest.importorskip("ray", reason="ray is not installed (pip install 'ray>=2.11,<3')")
+    path = tmp_path / "short.csv"  # 20 waypoints: trials long enough to be running at the signal
+    save_path_csv(path, paper_path("paper2", default_cdm())[:20])
+    seeds = ", ".join(str(seed) for seed in range(8))
+    f = write(tmp_path, f'paths = ["{path}"]\nseeds = [{seeds}]\n')
+    done = subprocess.run(
+        [sys.executable, "-c", _SIGTERM_AFTER_THE_FIRST_RECORD, str(f), str(tmp_path / "out")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    if done.stdout.startswith("unavailable:"):
+        pytest.skip(f"Ray cannot start here: {done.stdout}")
+    assert done.returncode == 0, done.stderr[-2000:]
+    name, ran, not_run = done.stdout.split()[-3:]
+    assert name == "SIGTERM" and int(ran) >= 1 and int(not_run) >= 1, done.stdout
+    assert len(list((tmp_path / "out" / "trials").glob("*.json"))) == int(ran)
+
+
+def _ray_processes() -> dict[int, str]:
+    """The descendants of this process that Ray started: pid -> command line."""
+    import psutil
+
+    found = {}
+    for child in psutil.Process().children(recursive=True):
+        try:
+            found[child.pid] = " ".join(child.cmdline())
+        except psutil.NoSuchProcess:
+            continue
+    return {pid: line for pid, line in found.items() if "ray" in line}
+
+
+def test_the_local_ray_starts_only_what_a_sweep_uses_and_stops_all_of_it(monkeypatch):
+    """A local Ray starts no autoscaler monitor, log monitor or dashboard server, and stops it all.
+
+    Each of the three took about 0.7 CPU-s on the cores the trials share, and ``ray.shutdown``
+    waited 1 s for the monitor.
+    """
+    import psutil
+
+    ray = pytest.importorskip("ray", reason="ray is not installed (pip install 'ray>=2.11,<3')")
+    if ray.is_initialized():
+        pytest.skip("another test left a Ray connected in this process")
+    heads: list[object] = []
+    lean_head = backends._lean_head
+    monkeypatch.setattr(backends, "_lean_head", lambda n: heads.append(lean_head(n)) or heads[-1])
+    before = _ray_processes()
+    try:
+        stop = backends._start_ray(ray, 2, None)
+    except BackendUnavailableError as exc:
+        pytest.skip(f"Ray cannot start here: {exc}")
+    assert stop is not None  # tandem started it: tandem stops it
+    try:
+        started = {pid: line for pid, line in _ray_processes().items() if pid not in before}
+        assert ray.cluster_resources().get("CPU") == 2
+        worker = ray.get(ray.remote(num_cpus=1)(lambda: os.getpid()).remote())
+    finally:
+        stop()
+    assert not ray.is_initialized()
+    if heads == [None]:
+        pytest.skip(f"Ray {ray.__version__}'s node class does not fit the lean head: ray.init ran")
+    lines = " ".join(started.values())
+    assert "gcs_server" in lines and "raylet" in lines, lines
+    for left_out in ("autoscaler/_private/monitor.py", "log_monitor.py", "dashboard/dashboard.py"):
+        assert left_out not in lines, left_out
+    assert worker in started  # the task ran in a worker of this head
+    alive = [pid for pid in started if psutil.pid_exists(pid)]
+    zombies = [pid for pid in alive if psutil.Process(pid).status() == psutil.STATUS_ZOMBIE]
+    assert alive == zombies, {pid: started[pid] for pid in alive}
 
 
 @pytest.mark.parametrize("waypoints", [0, 7])
@@ -906,6 +1007,25 @@ def test_a_backend_that_cannot_start_leaves_no_out_behind(tmp_path, tiny_csv, mo
     with pytest.raises(BackendUnavailableError):
         run_sweep(sweep, tmp_path / "out", backend=Backend.SERIAL, report=False)
     assert not (tmp_path / "out").exists()
+
+
+def test_the_sweep_benchmark_times_the_serial_trials_before_and_after_the_parallel_ones(capsys):
+    """A VM's speed drifted 1.6x within minutes: the share comes from both ends, drift named."""
+    from tandem.sweep.bench import _print, bench
+
+    result = bench(trials=3, waypoints=7, workers=2, ray=False, start_methods=("fork",))
+    s = result["serial"]
+    # 3 trials: one before the pool's run, two after it.
+    assert s["trial_sum_s"] == pytest.approx(s["mean_before_s"] + 2 * s["mean_after_s"])
+    assert s["drift"] == pytest.approx(s["mean_after_s"] / s["mean_before_s"])
+    assert result["core_share_s"] == pytest.approx(s["trial_sum_s"] / 2)
+    (fork,) = result["runs"].values()
+    assert fork["ratio"] == pytest.approx(fork["wall_s"] / result["core_share_s"])
+    assert fork["contention"] == pytest.approx(fork["trial_sum_s"] / s["trial_sum_s"])
+    _print(result)
+    out = " ".join(capsys.readouterr().out.split())
+    assert f"{s['mean_before_s']:.2f} s on average before the parallel runs" in out
+    assert ("the host's speed changed by" in out) == (abs(s["drift"] - 1) > 0.10)
 
 
 def test_the_sweep_benchmark_refuses_a_negative_waypoint_count(capsys):

@@ -59,6 +59,18 @@ def catching() -> Iterator[None]:
                 signal.signal(s, h)
 
 
+def reassert() -> None:
+    """Inside :func:`catching`: install its handler again over one put in its place below Python.
+
+    Ray's driver installs its own SIGTERM handler in ``ray.init`` (through ``sigaction``, so
+    Python still reports its own), which ends the process: the sweep was killed mid-trial
+    instead of stopping. Outside :func:`catching`, or off the main thread, nothing changes.
+    """
+    if _state["depth"] and threading.current_thread() is threading.main_thread():
+        for s in STOP_SIGNALS:
+            signal.signal(s, _handler)
+
+
 def requested() -> str | None:
     """The name of the signal received inside :func:`catching` (None if none)."""
     name = _state["name"]

@@ -12,13 +12,16 @@ running ones end at their next tick with the status ``interrupted`` (a rerun run
   measured on the 2-core machine (``python -m tandem.sweep.bench``), the two run 40 trials within
   10 % of each other, so the safe one is the default.
 - ``ray``: ``@ray.remote`` tasks (one CPU each) on a running cluster (``address``), or on a local
-  Ray started with ``num_cpus = workers`` and no dashboard, shut down at the end. Ray is optional:
+  Ray of ``num_cpus = workers`` that tandem starts and stops: a lean head (:func:`_lean_head`:
+  no autoscaler, log monitor or dashboard; the workers' output stays in Ray's session folder),
+  or ``ray.init``'s where this Ray's node class does not fit it. Ray is optional:
   ``pip install "ray>=2.11,<3"``. On a cluster, every node needs tandem installed and the
   sweep's CSV and calibration files at the same paths.
 """
 
 from __future__ import annotations
 
+import inspect
 import logging
 import multiprocessing
 import os
@@ -282,28 +285,84 @@ def _import_ray() -> Any:
     return ray
 
 
-def _start_ray(ray: Any, workers: int | None, address: str | None) -> bool:
-    """Connect to ``address`` or start a local Ray; returns whether tandem started (owns) it."""
+def _start_ray(ray: Any, workers: int | None, address: str | None) -> Callable[[], None] | None:
+    """Connect to ``address`` or start a local Ray; returns how to stop it when tandem owns it."""
     if ray.is_initialized():
-        return False
+        return None
     if address is not None:
         check_reachable(address)
     try:
         if address is not None:
             ray.init(address=address, logging_level=logging.WARNING, log_to_driver=True)
-        else:
-            ray.init(
-                num_cpus=workers or available_cores(),
-                include_dashboard=False,
-                logging_level=logging.WARNING,
-            )
+            return None
+        cpus = workers or available_cores()
+        lean = _start_lean_ray(ray, cpus)
+        if lean is not None:
+            return lean
+        ray.init(num_cpus=cpus, include_dashboard=False, logging_level=logging.WARNING)
     except Exception as exc:
         where = f"connect to the Ray cluster at {address}" if address else "start a local Ray"
         raise BackendUnavailableError(
             f"cannot {where}: {type(exc).__name__}: {exc}"
             + ("" if address else "; try --backend process")
         ) from None
-    return True
+    shutdown: Callable[[], None] = ray.shutdown
+    return shutdown
+
+
+def _lean_head(num_cpus: int) -> Any | None:
+    """A local Ray head node without the processes a sweep does not use, or ``None``.
+
+    ``ray.init`` starts, beside the GCS, the raylet (with its dashboard and runtime-env agents)
+    and the workers: the autoscaler's monitor, the log monitor and the dashboard's server, each a
+    Python process importing Ray (about 0.7 CPU-seconds each, on the cores the trials share), and
+    ``ray.shutdown`` waits about 1 s for the monitor. This head leaves those three out: with one
+    node of ``num_cpus`` CPUs there is nothing to autoscale and no dashboard to serve, and the
+    trials' output stays in the workers' files in Ray's session folder (``log_to_driver``
+    off). It is started through Ray's own node class (``ray._private``, not a public API): where
+    this Ray's differs, ``None``, and :func:`_start_ray` falls back to ``ray.init``. Without a
+    dashboard server the node's web address is ``None``, as Ray itself leaves it when that
+    server fails to start.
+    """
+    try:
+        from ray._private.node import Node
+        from ray._private.parameter import RayParams
+
+        params = RayParams(
+            num_cpus=num_cpus, include_dashboard=False, no_monitor=True, include_log_monitor=False
+        )
+        options = {"head": True, "shutdown_at_exit": False, "spawn_reaper": True}
+        inspect.signature(Node).bind(params, **options)
+        if not callable(getattr(Node, "start_api_server", None)):
+            return None
+    except (ImportError, AttributeError, TypeError):
+        return None
+
+    class _Head(Node):  # type: ignore[misc]  # Ray has no type hints here
+        def start_api_server(self, *args: Any, **kwargs: Any) -> None:
+            self._webui_url = None
+
+    return _Head(params, **options)
+
+
+def _start_lean_ray(ray: Any, num_cpus: int) -> Callable[[], None] | None:
+    """Start :func:`_lean_head` and connect to it; returns how to stop both (``None``: no head)."""
+    head = _lean_head(num_cpus)
+    if head is None:
+        return None
+
+    def stop() -> None:
+        try:
+            ray.shutdown()
+        finally:
+            head.kill_all_processes(check_alive=False, allow_graceful=True, wait=True)
+
+    try:
+        ray.init(address=head.address, logging_level=logging.WARNING, log_to_driver=False)
+    except BaseException:
+        stop()
+        raise
+    return stop
 
 
 def check_reachable(address: str) -> None:
@@ -370,13 +429,14 @@ def _ray(
     address: str | None,
 ) -> Records:
     ray = _import_ray()
-    owned = _start_ray(ray, workers, address)
-    return _ray_loop(ray, owned, specs, fn, stop)
+    owner = _start_ray(ray, workers, address)
+    signals.reassert()  # ray.init put its own SIGTERM handler, which kills this process
+    return _ray_loop(ray, owner, specs, fn, stop)
 
 
 def _ray_loop(
     ray: Any,
-    owned: bool,
+    owner: Callable[[], None] | None,
     specs: Sequence[TrialSpec],
     fn: TrialFunction,
     stop: Callable[[], bool],
@@ -409,8 +469,8 @@ def _ray_loop(
     finally:
         for ref in pending:
             ray.cancel(ref, force=True)
-        if owned:
+        if owner is not None:
             deadline = time.monotonic() + 10.0
             while pending and time.monotonic() < deadline:
                 _, pending = ray.wait(pending, num_returns=len(pending), timeout=_POLL_S)
-            ray.shutdown()
+            owner()

@@ -4,7 +4,10 @@ It runs the same trials (``--trials``, default 40: the whole of paper2, 66 waypo
 90 s simulated, one seed each; ``--waypoints N`` keeps only the first N) serially to time each
 trial, then on the process pool (``spawn`` and ``fork``) and on a local Ray (when installed),
 and prints each backend's wall time against the slowest core's share: the sum of the serial
-trial times split over the workers. Issue 13's target is a ratio <= 1.2 with the process pool
+trial times split over the workers. The serial trials run in two halves, one before the
+parallel runs and one after, so that a host whose speed drifts during the benchmark (a VM's
+did by up to 1.6x within minutes) gives a share from both ends; the two halves' mean trial
+times are printed, and a drift of more than 10 % is named as the ratios' error. Issue 13's target is a ratio <= 1.2 with the process pool
 and with Ray (2 cores, 40 trials). The wall times include starting and stopping the backend (the
 pool's workers, ``ray.init`` and ``ray.shutdown``); "after start" leaves Ray's start out. The
 table and report are not written.
@@ -13,13 +16,14 @@ The ratio is the product of three factors, printed too: ``engine`` (wall time / 
 worker's summed trial times: what the pool or Ray adds), ``balance`` (the busiest worker /
 an even split of the parallel trial times) and ``contention`` (the trials' summed times in
 parallel / serially: trials slowed by sharing the machine, or by the machine's speed drifting
-between the serial run and this one; 1.0 on steady idle cores). On a machine that other jobs
+between the serial runs and this one; 1.0 on steady idle cores). On a machine that other jobs
 load, only the first two say anything about the engine.
 
 The engine's cost is about fixed per sweep: the pool's workers import tandem (under a second
 each, in parallel; nothing with ``fork``), and a local Ray starts and stops its own processes
-(``ray.init`` 3-5 s and ``ray.shutdown`` about 1.4 s on 2 cores, whose CPU it takes from the
-trials while it starts). Its share of the wall time therefore falls as the trials get longer:
+(about 2 s to the first task on 2 cores, whose CPU it takes from the trials while it starts,
+and 0.2 s to stop; ``ray.init``'s full set took 3-5 s and 1.4 s: see
+:func:`tandem.sweep.backends._lean_head`). Its share of the wall time therefore falls as the trials get longer:
 the README gives the figures for whole paper2 trials and for 30-waypoint ones.
 """
 
@@ -31,6 +35,7 @@ import os
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +49,8 @@ __all__ = ["bench", "main"]
 
 #: paper2's waypoints: ``--waypoints`` keeps the first N of them.
 PAPER2_WAYPOINTS = 66
+#: A change of the serial trials' mean time, between before and after, that is named [fraction].
+DRIFT_WARNING = 0.10
 
 
 def _sweep(folder: Path, trials: int, waypoints: int) -> tuple[Sweep, int]:
@@ -90,6 +97,31 @@ def _timed(sweep: Sweep, out: Path, backend: Backend, **kw: Any) -> dict[str, An
     }
 
 
+def _halves(sweep: Sweep) -> tuple[Sweep, Sweep | None]:
+    """The first and second half of the trials (one trial: all of it, and ``None``)."""
+    if len(sweep.trials) < 2:
+        return sweep, None
+    half = len(sweep.trials) // 2
+    return replace(sweep, trials=sweep.trials[:half]), replace(sweep, trials=sweep.trials[half:])
+
+
+def _joined(
+    before: dict[str, Any], after: dict[str, Any] | None, halves: tuple[Sweep, Sweep | None]
+) -> dict[str, Any]:
+    """The serial figures of both halves, with each half's mean trial time and their ratio."""
+    mean_before = before["trial_sum_s"] / len(halves[0].trials)
+    if after is None or halves[1] is None:
+        return {**before, "mean_before_s": mean_before, "mean_after_s": None, "drift": None}
+    mean_after = after["trial_sum_s"] / len(halves[1].trials)
+    joined = {k: before[k] + after[k] for k in ("wall_s", "trial_sum_s", "trial_cpu_sum_s")}
+    return {
+        **joined,
+        "mean_before_s": mean_before,
+        "mean_after_s": mean_after,
+        "drift": mean_after / mean_before,  # > 1: the host was slower at the end
+    }
+
+
 def bench(
     *,
     trials: int = 40,
@@ -110,10 +142,8 @@ def bench(
     with tempfile.TemporaryDirectory(prefix="tandem-sweep-bench-") as tmp:
         folder = Path(tmp)
         sweep, out["waypoints"] = _sweep(folder, trials, waypoints)
-        serial = _timed(sweep, folder / "serial", Backend.SERIAL)
-        share = serial["trial_sum_s"] / n
-        out["serial"] = serial
-        out["core_share_s"] = share
+        halves = _halves(sweep)
+        before = _timed(halves[0], folder / "serial-before", Backend.SERIAL)
         runs: dict[str, dict[str, Any]] = {}
         for method in start_methods:
             r = _timed(
@@ -128,6 +158,11 @@ def bench(
             else:
                 r = _timed(sweep, folder / "ray", Backend.RAY, workers=n)
                 runs["Ray"] = r
+        after = _timed(halves[1], folder / "serial-after", Backend.SERIAL) if halves[1] else None
+        serial = _joined(before, after, halves)
+        share = serial["trial_sum_s"] / n
+        out["serial"] = serial
+        out["core_share_s"] = share
         for r in runs.values():
             r["ratio"] = r["wall_s"] / share
             r["ratio_after_start"] = r["after_start_s"] / share
@@ -191,6 +226,19 @@ def _print(result: dict[str, Any]) -> None:
         f"{result['load_average_start'][0]:.1f} at the start, {result['load_average_end'][0]:.1f} "
         "at the end."
     )
+    if s["drift"] is not None:
+        drift = s["drift"]
+        console.print(
+            f"serial trials: {s['mean_before_s']:.2f} s on average before the parallel runs, "
+            f"{s['mean_after_s']:.2f} s after them ({drift:.2f}x)"
+            + (
+                f": the host's speed changed by {abs(drift - 1):.0%} during the benchmark, and "
+                "the ratios carry an error of that order"
+                if abs(drift - 1) > DRIFT_WARNING
+                else ""
+            )
+            + "."
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
