@@ -146,6 +146,43 @@ def test_trial_ids_follow_the_scoring_rules_and_the_calibration_files(tmp_path, 
     assert input_digests(cfg)["calibration.handeye"] != before["calibration.handeye"]
 
 
+def test_trial_ids_follow_what_the_files_say_not_how_they_are_written(tmp_path):
+    """A trailing blank line in the path file ran every trial of it again (its bytes were hashed).
+
+    The same waypoints written another way (trailing zeros, spaces, blank lines, CRLF) and a JSON
+    file re-indented keep the ids; another value, or another waypoint order, changes them.
+    """
+    from tandem.sweep.design import content_digest
+
+    rows = [[round(v, 1) for v in p] for p in (paper_path("paper2", default_cdm())[:12:4] * 1e3)]
+    path = tmp_path / "p.csv"
+
+    def lines(points, fmt="{:.1f},{:.1f},{:.1f}", head="x_mm,y_mm,z_mm", end="\n"):
+        return end.join([head, *(fmt.format(*p) for p in points)]) + end
+
+    path.write_text(lines(rows))
+    f = write(tmp_path, f'paths = ["{path}"]\nseeds = [0, 1]\n')
+    ids = [t.trial_id for t in load_sweep(f).trials]
+    path.write_text(lines(rows, "{:.3f}, {:.2f} ,{:.4f}", "x_mm, y_mm, z_mm", "\r\n") + "\r\n")
+    assert [t.trial_id for t in load_sweep(f).trials] == ids
+    moved = [row[:] for row in rows]
+    moved[1][2] += 0.1
+    for other in (moved, rows[::-1]):  # one value; the order
+        path.write_text(lines(other))
+        assert not set(ids) & {t.trial_id for t in load_sweep(f).trials}, other
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text('{"x": [1, 2.5], "name": "cdm"}')
+    b.write_text('{\n  "name": "cdm",\n  "x": [1, 2.5]\n}\n')
+    assert content_digest(a) == content_digest(b)
+    b.write_text('{"name": "cdm", "x": [1, 2.25]}')
+    assert content_digest(a) != content_digest(b)
+    # Neither a path file (as read) nor JSON: the bytes; a missing file: "unreadable".
+    a.write_text("not json\n")
+    b.write_text("not json \n")
+    assert content_digest(a) != content_digest(b)
+    assert content_digest(tmp_path / "missing.csv", waypoints=True) == "unreadable"
+
+
 def test_random_design_is_reproducible_by_its_seed(tmp_path, tiny_csv):
     """The same random_seed draws the same points; ranges, log ranges, integers and choices hold."""
     text = f"""

@@ -17,10 +17,11 @@ A sweep is a design over run-configuration keys, crossed with paths and seeds::
 Trials are the parameter points (the grid's product, or the random draws) × paths × seeds, in
 that order; every path and seed sees the same points. Each trial's whole run configuration is
 built and checked here, before anything runs, so that a typo in a key or a value out of range
-fails at once and names the key. A trial's id is a hash of that configuration, of the contents
-of the files it reads (a path CSV, a CDM model, calibration files) and of the scorer's version:
-a rerun of the same sweep finds the trials it has already finished, and reruns those whose
-files, or whose scoring rules, have changed.
+fails at once and names the key. A trial's id is a hash of that configuration, of what the
+files it reads say (a path CSV's waypoints, a CDM model's and calibration files' JSON content:
+:func:`content_digest`) and of the scorer's version: a rerun of the same sweep finds the trials
+it has already finished, and reruns those whose files' values, or whose scoring rules, have
+changed.
 """
 
 from __future__ import annotations
@@ -403,11 +404,12 @@ def trial_id(config: RunConfig, inputs: dict[str, str] | None = None) -> str:
 
 
 def input_digests(config: RunConfig, cache: dict[str, str] | None = None) -> dict[str, str]:
-    """Per configuration key naming a file the trial reads, its SHA-256.
+    """Per configuration key naming a file the trial reads, a SHA-256 of what the file says.
 
     The path CSV, the CDM model and, with ``calibration.source = "files"``, the hand-eye and
     pivot results. Built-in names (``paper1``, ``standin``) read no file. ``cache`` holds digests
-    by file name (a sweep reads each file once).
+    by file name (a sweep reads each file once). See :func:`content_digest`: a file written
+    again with the same values (a blank line, a comment, another layout) keeps its trials' ids.
     """
     named = files_read(config)
     keys = ["run.path", "calibration.cdm"]
@@ -420,12 +422,41 @@ def input_digests(config: RunConfig, cache: dict[str, str] | None = None) -> dic
         if name is None:
             continue
         if name not in memo:
-            try:
-                memo[name] = hashlib.sha256(Path(name).read_bytes()).hexdigest()
-            except OSError:
-                memo[name] = "unreadable"  # the trial's own check names the file and the error
+            memo[name] = content_digest(name, waypoints=key == "run.path")
         out[key] = memo[name]
     return out
+
+
+def content_digest(name: str | Path, *, waypoints: bool = False) -> str:
+    """SHA-256 of what a file says: a path file's waypoints as read, a JSON file's content.
+
+    ``waypoints``: ``name`` is a path CSV; its digest is that of the (N, 3) waypoints in metres
+    (float64), so rows written ``1.0`` or ``1.00``, comments and blank lines change nothing. A
+    JSON file's is that of its canonical form (keys sorted, no spaces). A file neither reads as
+    is digested byte for byte, and one that cannot be read is ``"unreadable"`` (the trial's own
+    check names the file and the error).
+    """
+    try:
+        data = Path(name).read_bytes()
+    except OSError:
+        return "unreadable"
+    if waypoints:
+        from tandem.sim.paths import load_path_csv
+
+        try:
+            points = np.ascontiguousarray(load_path_csv(name), dtype="<f8")
+        except (InvalidInputError, OSError, ValueError):
+            pass
+        else:
+            return hashlib.sha256(
+                f"waypoints {points.shape}".encode() + points.tobytes()
+            ).hexdigest()
+    try:
+        value = json.loads(data)
+    except (ValueError, UnicodeDecodeError):
+        return hashlib.sha256(data).hexdigest()
+    text = json.dumps(value, sort_keys=True, separators=(",", ":"), ensure_ascii=False)
+    return hashlib.sha256(b"json " + text.encode("utf-8")).hexdigest()
 
 
 def _format(exc: ValidationError, source: str) -> str:
