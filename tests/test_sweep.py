@@ -181,6 +181,10 @@ def test_trial_ids_follow_what_the_files_say_not_how_they_are_written(tmp_path):
     b.write_text("not json \n")
     assert content_digest(a) != content_digest(b)
     assert content_digest(tmp_path / "missing.csv", waypoints=True) == "unreadable"
+    # Odd JSON: a lone surrogate (tandem's loaders read it) and nesting beyond Python's stack.
+    a.write_text('{"note": "\\ud800"}')
+    b.write_text("[" * 100_000 + "]" * 100_000)
+    assert len({content_digest(a), content_digest(b), content_digest(tmp_path)}) == 3
 
 
 def test_random_design_is_reproducible_by_its_seed(tmp_path, tiny_csv):
@@ -903,7 +907,7 @@ def test_sigterm_stops_a_ray_sweep_cleanly(tmp_path):
     pytest.importorskip("ray", reason="ray is not installed (pip install 'ray>=2.11,<3')")
     path = tmp_path / "short.csv"  # 20 waypoints: trials long enough to be running at the signal
     save_path_csv(path, paper_path("paper2", default_cdm())[:20])
-    seeds = ", ".join(str(seed) for seed in range(8))
+    seeds = ", ".join(str(seed) for seed in range(32))  # (trials not started cost nothing)
     f = write(tmp_path, f'paths = ["{path}"]\nseeds = [{seeds}]\n')
     done = subprocess.run(
         [sys.executable, "-c", _SIGTERM_AFTER_THE_FIRST_RECORD, str(f), str(tmp_path / "out")],
@@ -941,6 +945,8 @@ def test_the_local_ray_starts_only_what_a_sweep_uses_and_stops_all_of_it(monkeyp
     """
     import psutil
 
+    from tandem.runtime import signals
+
     ray = pytest.importorskip("ray", reason="ray is not installed (pip install 'ray>=2.11,<3')")
     if ray.is_initialized():
         pytest.skip("another test left a Ray connected in this process")
@@ -948,17 +954,18 @@ def test_the_local_ray_starts_only_what_a_sweep_uses_and_stops_all_of_it(monkeyp
     lean_head = backends._lean_head
     monkeypatch.setattr(backends, "_lean_head", lambda n: heads.append(lean_head(n)) or heads[-1])
     before = _ray_processes()
-    try:
-        stop = backends._start_ray(ray, 2, None)
-    except BackendUnavailableError as exc:
-        pytest.skip(f"Ray cannot start here: {exc}")
-    assert stop is not None  # tandem started it: tandem stops it
-    try:
-        started = {pid: line for pid, line in _ray_processes().items() if pid not in before}
-        assert ray.cluster_resources().get("CPU") == 2
-        worker = ray.get(ray.remote(num_cpus=1)(lambda: os.getpid()).remote())
-    finally:
-        stop()
+    with signals.catching():  # as a sweep does: Ray's signal handlers do not outlive it
+        try:
+            stop = backends._start_ray(ray, 2, None)
+        except BackendUnavailableError as exc:
+            pytest.skip(f"Ray cannot start here: {exc}")
+        assert stop is not None  # tandem started it: tandem stops it
+        try:
+            assert ray.cluster_resources().get("CPU") == 2
+            worker = ray.get(ray.remote(num_cpus=1)(lambda: os.getpid()).remote())
+            started = {pid: line for pid, line in _ray_processes().items() if pid not in before}
+        finally:
+            stop()
     assert not ray.is_initialized()
     if heads == [None]:
         pytest.skip(f"Ray {ray.__version__}'s node class does not fit the lean head: ray.init ran")
@@ -967,9 +974,65 @@ def test_the_local_ray_starts_only_what_a_sweep_uses_and_stops_all_of_it(monkeyp
     for left_out in ("autoscaler/_private/monitor.py", "log_monitor.py", "dashboard/dashboard.py"):
         assert left_out not in lines, left_out
     assert worker in started  # the task ran in a worker of this head
-    alive = [pid for pid in started if psutil.pid_exists(pid)]
-    zombies = [pid for pid in alive if psutil.Process(pid).status() == psutil.STATUS_ZOMBIE]
-    assert alive == zombies, {pid: started[pid] for pid in alive}
+    processes = []
+    for pid in started:
+        try:
+            processes.append(psutil.Process(pid))
+        except psutil.NoSuchProcess:
+            continue
+    _, alive = psutil.wait_procs(processes, timeout=10)  # (a stopped one may still be reaped)
+    assert not alive, {p.pid: started[p.pid] for p in alive}
+
+
+def test_a_lean_head_that_fails_half_way_stops_what_it_started_and_ray_init_runs(
+    tmp_path, three, monkeypatch
+):
+    """A head that failed after its GCS started left the GCS running, and the sweep failed."""
+    ray = pytest.importorskip("ray", reason="ray is not installed (pip install 'ray>=2.11,<3')")
+    from ray._private.node import Node
+
+    if ray.is_initialized():
+        pytest.skip("another test left a Ray connected in this process")
+    real = Node.start_ray_processes
+    calls = []
+
+    def failing_once(self):
+        calls.append(self)
+        if len(calls) == 1:
+            raise RuntimeError("the raylet did not start (made up by the test)")
+        return real(self)
+
+    monkeypatch.setattr(Node, "start_ray_processes", failing_once)
+    before = _ray_processes()
+    try:
+        with pytest.warns(RuntimeWarning, match=r"lean local Ray did not start .*made up by the"):
+            outcome = run_sweep(
+                three["sweep"], tmp_path / "out", backend=Backend.RAY, workers=2, report=False
+            )
+    except BackendUnavailableError as exc:
+        pytest.skip(f"Ray cannot start here: {exc}")
+    assert len(calls) == 2  # the lean head's, then ray.init's
+    assert [r["status"] for r in outcome.records] == ["completed", "completed", "failed"]
+    assert not ray.is_initialized()
+    import psutil
+
+    left = [psutil.Process(pid) for pid in set(_ray_processes()) - set(before)]
+    _, alive = psutil.wait_procs(left, timeout=10)
+    assert not alive, [p.cmdline() for p in alive]
+
+
+def test_closing_the_ray_records_before_the_first_one_stops_ray(three):
+    """Ray started with execute() and stayed up when its records were closed unread."""
+    ray = pytest.importorskip("ray", reason="ray is not installed (pip install 'ray>=2.11,<3')")
+    if ray.is_initialized():
+        pytest.skip("another test left a Ray connected in this process")
+    try:
+        records = backends.execute(three["sweep"].trials, backend=Backend.RAY, workers=2)
+    except BackendUnavailableError as exc:
+        pytest.skip(f"Ray cannot start here: {exc}")
+    assert ray.is_initialized()
+    records.close()
+    assert not ray.is_initialized()
 
 
 @pytest.mark.parametrize("waypoints", [0, 7])
@@ -1046,11 +1109,23 @@ def test_a_backend_that_cannot_start_leaves_no_out_behind(tmp_path, tiny_csv, mo
     assert not (tmp_path / "out").exists()
 
 
-def test_the_sweep_benchmark_times_the_serial_trials_before_and_after_the_parallel_ones(capsys):
+def test_the_sweep_benchmark_times_the_serial_trials_before_and_after_the_parallel_ones(
+    capsys, monkeypatch
+):
     """A VM's speed drifted 1.6x within minutes: the share comes from both ends, drift named."""
+    from tandem.sweep import bench as bench_module
     from tandem.sweep.bench import _print, bench
 
+    order = []
+    timed = bench_module._timed
+
+    def recorded(sweep, out, backend, **kw):
+        order.append((backend.value, len(sweep.trials)))
+        return timed(sweep, out, backend, **kw)
+
+    monkeypatch.setattr(bench_module, "_timed", recorded)
     result = bench(trials=3, waypoints=7, workers=2, ray=False, start_methods=("fork",))
+    assert order == [("serial", 1), ("process", 3), ("serial", 2)]
     s = result["serial"]
     # 3 trials: one before the pool's run, two after it.
     assert s["trial_sum_s"] == pytest.approx(s["mean_before_s"] + 2 * s["mean_after_s"])

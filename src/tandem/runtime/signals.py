@@ -60,10 +60,10 @@ def catching() -> Iterator[None]:
 
 
 def reassert() -> None:
-    """Inside :func:`catching`: install its handler again over one put in its place below Python.
+    """Inside :func:`catching`: install its handler again over those a library put in its place.
 
-    Ray's driver installs its own SIGTERM handler in ``ray.init`` (through ``sigaction``, so
-    Python still reports its own), which ends the process: the sweep was killed mid-trial
+    ``ray.init`` installs, in the driver, a Python SIGTERM handler that exits the process
+    (``sys.exit``) and, below Python, its core worker's own: the sweep was killed mid-trial
     instead of stopping. Outside :func:`catching`, or off the main thread, nothing changes.
     """
     if _state["depth"] and threading.current_thread() is threading.main_thread():

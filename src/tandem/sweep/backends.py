@@ -28,6 +28,7 @@ import os
 import signal
 import socket
 import time
+import warnings
 from collections.abc import Callable, Generator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -286,20 +287,28 @@ def _import_ray() -> Any:
 
 
 def _start_ray(ray: Any, workers: int | None, address: str | None) -> Callable[[], None] | None:
-    """Connect to ``address`` or start a local Ray; returns how to stop it when tandem owns it."""
+    """Connect to ``address`` or start a local Ray; returns how to stop it when tandem owns it.
+
+    Either way, SIGINT/SIGTERM stay the stop requests of :func:`tandem.runtime.signals.catching`
+    (``ray.init`` puts its own handlers in their place, whose SIGTERM ends this process).
+    """
     if ray.is_initialized():
         return None
     if address is not None:
         check_reachable(address)
     try:
         if address is not None:
-            ray.init(address=address, logging_level=logging.WARNING, log_to_driver=True)
+            with signals.blocked():  # a connecting driver starts no process to inherit the block
+                ray.init(address=address, logging_level=logging.WARNING, log_to_driver=True)
+                signals.reassert()
             return None
         cpus = workers or available_cores()
         lean = _start_lean_ray(ray, cpus)
         if lean is not None:
             return lean
+        # Ray's processes would inherit a block: its handlers are replaced after the start.
         ray.init(num_cpus=cpus, include_dashboard=False, logging_level=logging.WARNING)
+        signals.reassert()
     except Exception as exc:
         where = f"connect to the Ray cluster at {address}" if address else "start a local Ray"
         raise BackendUnavailableError(
@@ -315,14 +324,14 @@ def _lean_head(num_cpus: int) -> Any | None:
 
     ``ray.init`` starts, beside the GCS, the raylet (with its dashboard and runtime-env agents)
     and the workers: the autoscaler's monitor, the log monitor and the dashboard's server, each a
-    Python process importing Ray (about 0.7 CPU-seconds each, on the cores the trials share), and
+    Python process importing Ray (0.6-0.8 CPU-seconds each, on the cores the trials share), and
     ``ray.shutdown`` waits about 1 s for the monitor. This head leaves those three out: with one
     node of ``num_cpus`` CPUs there is nothing to autoscale and no dashboard to serve, and the
     trials' output stays in the workers' files in Ray's session folder (``log_to_driver``
     off). It is started through Ray's own node class (``ray._private``, not a public API): where
     this Ray's differs, ``None``, and :func:`_start_ray` falls back to ``ray.init``. Without a
     dashboard server the node's web address is ``None``, as Ray itself leaves it when that
-    server fails to start.
+    server fails to start. A head that fails half-way stops what it had started, and raises.
     """
     try:
         from ray._private.node import Node
@@ -337,17 +346,50 @@ def _lean_head(num_cpus: int) -> Any | None:
             return None
     except (ImportError, AttributeError, TypeError):
         return None
+    _ensure_auth_token()
 
     class _Head(Node):  # type: ignore[misc]  # Ray has no type hints here
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            try:
+                super().__init__(*args, **kwargs)
+            except BaseException:
+                if getattr(self, "all_processes", None):
+                    self.kill_all_processes(check_alive=False, allow_graceful=False, wait=True)
+                raise
+
         def start_api_server(self, *args: Any, **kwargs: Any) -> None:
             self._webui_url = None
 
     return _Head(params, **options)
 
 
+def _ensure_auth_token() -> None:
+    """What ``ray.init`` does before it starts a cluster: make the token token auth needs."""
+    try:
+        from ray._private.authentication.authentication_token_setup import (
+            ensure_token_if_auth_enabled,
+        )
+    except ImportError:  # a Ray without token authentication
+        return
+    ensure_token_if_auth_enabled(None, create_token_if_missing=True)
+
+
 def _start_lean_ray(ray: Any, num_cpus: int) -> Callable[[], None] | None:
-    """Start :func:`_lean_head` and connect to it; returns how to stop both (``None``: no head)."""
-    head = _lean_head(num_cpus)
+    """Start :func:`_lean_head` and connect to it; returns how to stop both.
+
+    ``None``: this Ray has no such head, or it failed to start (a warning says why), and
+    nothing of it is left running; :func:`_start_ray` then starts Ray through ``ray.init``.
+    """
+    try:
+        head = _lean_head(num_cpus)
+    except Exception as exc:
+        warnings.warn(
+            f"the lean local Ray did not start ({type(exc).__name__}: {exc}); starting Ray "
+            "through ray.init",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        return None
     if head is None:
         return None
 
@@ -355,10 +397,15 @@ def _start_lean_ray(ray: Any, num_cpus: int) -> Callable[[], None] | None:
         try:
             ray.shutdown()
         finally:
-            head.kill_all_processes(check_alive=False, allow_graceful=True, wait=True)
+            try:
+                head.destroy_external_storage()  # (ray.shutdown does it for a head only)
+            finally:
+                head.kill_all_processes(check_alive=False, allow_graceful=True, wait=True)
 
     try:
-        ray.init(address=head.address, logging_level=logging.WARNING, log_to_driver=False)
+        with signals.blocked():  # a connecting driver starts no process to inherit the block
+            ray.init(address=head.address, logging_level=logging.WARNING, log_to_driver=False)
+            signals.reassert()
     except BaseException:
         stop()
         raise
@@ -430,8 +477,9 @@ def _ray(
 ) -> Records:
     ray = _import_ray()
     owner = _start_ray(ray, workers, address)
-    signals.reassert()  # ray.init put its own SIGTERM handler, which kills this process
-    return _ray_loop(ray, owner, specs, fn, stop)
+    records = _ray_loop(ray, owner, specs, fn, stop)
+    next(records)  # submitted, and inside its ``try``: closing it now stops Ray too
+    return records
 
 
 def _ray_loop(
@@ -449,6 +497,7 @@ def _ray_loop(
         task = ray.remote(num_cpus=1, max_retries=0)(_ray_call)
         refs = {task.remote(fn, spec): spec for spec in specs}
         pending = list(refs)
+        yield {}  # the priming step (:func:`_ray` takes it): no record
         stopping = False
         while pending:
             done, pending = ray.wait(pending, num_returns=len(pending), timeout=_POLL_S)

@@ -22,8 +22,9 @@ load, only the first two say anything about the engine.
 The engine's cost is about fixed per sweep: the pool's workers import tandem (under a second
 each, in parallel; nothing with ``fork``), and a local Ray starts and stops its own processes
 (about 2 s to the first task on 2 cores, whose CPU it takes from the trials while it starts,
-and 0.2 s to stop; ``ray.init``'s full set took 3-5 s and 1.4 s: see
-:func:`tandem.sweep.backends._lean_head`). Its share of the wall time therefore falls as the trials get longer:
+and 0.1-0.4 s to stop; ``ray.init``'s full set took 3-5 s and 1.4 s: see
+:func:`tandem.sweep.backends._lean_head`). Each worker's first trial also loads the compiled
+kernels; the serial run's is paid by an untimed trial before it. Its share of the wall time therefore falls as the trials get longer:
 the README gives the figures for whole paper2 trials and for 30-waypoint ones.
 """
 
@@ -44,6 +45,7 @@ from tandem.provenance import machine_info
 from tandem.sweep.backends import Backend, available_cores
 from tandem.sweep.campaign import run_sweep
 from tandem.sweep.design import SeedRange, Sweep, SweepFile, plan_sweep
+from tandem.sweep.runner import run_trial
 
 __all__ = ["bench", "main"]
 
@@ -143,6 +145,9 @@ def bench(
         folder = Path(tmp)
         sweep, out["waypoints"] = _sweep(folder, trials, waypoints)
         halves = _halves(sweep)
+        # Untimed: a process's first trial loads the compiled kernels (about a second), which
+        # would count in the share and bias the drift (the pool's and Ray's workers pay it).
+        run_trial(sweep.trials[0])
         before = _timed(halves[0], folder / "serial-before", Backend.SERIAL)
         runs: dict[str, dict[str, Any]] = {}
         for method in start_methods:

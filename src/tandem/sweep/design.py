@@ -452,11 +452,11 @@ def content_digest(name: str | Path, *, waypoints: bool = False) -> str:
                 f"waypoints {points.shape}".encode() + points.tobytes()
             ).hexdigest()
     try:
-        value = json.loads(data)
-    except (ValueError, UnicodeDecodeError):
-        return hashlib.sha256(data).hexdigest()
-    text = json.dumps(value, sort_keys=True, separators=(",", ":"), ensure_ascii=False)
-    return hashlib.sha256(b"json " + text.encode("utf-8")).hexdigest()
+        value = json.loads(data.decode("utf-8"))  # as tandem's loaders read it (no BOM, UTF-8)
+    except (ValueError, RecursionError):  # (UnicodeDecodeError is a ValueError)
+        return hashlib.sha256(b"bytes " + data).hexdigest()
+    text = json.dumps(value, sort_keys=True, separators=(",", ":"))  # ASCII, with \u escapes
+    return hashlib.sha256(b"json " + text.encode("ascii")).hexdigest()
 
 
 def _format(exc: ValidationError, source: str) -> str:
