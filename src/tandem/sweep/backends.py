@@ -331,14 +331,22 @@ def _lean_head(num_cpus: int) -> Any | None:
     off). It is started through Ray's own node class (``ray._private``, not a public API): where
     this Ray's differs, ``None``, and :func:`_start_ray` falls back to ``ray.init``. Without a
     dashboard server the node's web address is ``None``, as Ray itself leaves it when that
-    server fails to start. A head that fails half-way stops what it had started, and raises.
+    server fails to start. Its workers start with it (Ray's ``enable_worker_prestart``). A head
+    that fails half-way stops what it had started, and raises.
     """
     try:
         from ray._private.node import Node
         from ray._private.parameter import RayParams
 
         params = RayParams(
-            num_cpus=num_cpus, include_dashboard=False, no_monitor=True, include_log_monitor=False
+            num_cpus=num_cpus,
+            include_dashboard=False,
+            no_monitor=True,
+            include_log_monitor=False,
+            # The workers start with the raylet, not once the driver has connected: on 2
+            # cores, from `import ray` to two tasks done, 2.7-3.2 s against 3.1-3.5 s (five
+            # runs each, in turn).
+            _system_config={"enable_worker_prestart": True},
         )
         options = {"head": True, "shutdown_at_exit": False, "spawn_reaper": True}
         inspect.signature(Node).bind(params, **options)
