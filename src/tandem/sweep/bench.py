@@ -7,10 +7,10 @@ and prints each backend's wall time against the slowest core's share: the sum of
 trial times split over the workers. The serial trials run in two halves, one before the
 parallel runs and one after, so that a host whose speed drifts during the benchmark (a VM's
 did by up to 1.6x within minutes) gives a share from both ends; the two halves' mean trial
-times are printed, and a drift of more than 10 % is named as the ratios' error. Issue 13's target is a ratio <= 1.2 with the process pool
-and with Ray (2 cores, 40 trials). The wall times include starting and stopping the backend (the
-pool's workers, ``ray.init`` and ``ray.shutdown``); "after start" leaves Ray's start out. The
-table and report are not written.
+times are printed, and a drift of more than 10 % is named as the ratios' error. Issue 13's
+target is a ratio <= 1.2 with the process pool and with Ray (2 cores, 40 trials). The wall
+times include starting and stopping the backend (the pool's workers, Ray's processes); "after
+start" leaves Ray's start out. The table and report are not written.
 
 The ratio is the product of three factors, printed too: ``engine`` (wall time / the busiest
 worker's summed trial times: what the pool or Ray adds), ``balance`` (the busiest worker /
@@ -24,8 +24,9 @@ each, in parallel; nothing with ``fork``), and a local Ray starts and stops its 
 (about 2 s to the first task on 2 cores, whose CPU it takes from the trials while it starts,
 and 0.1-0.4 s to stop; ``ray.init``'s full set took 3-5 s and 1.4 s: see
 :func:`tandem.sweep.backends._lean_head`). Each worker's first trial also loads the compiled
-kernels; the serial run's is paid by an untimed trial before it. Its share of the wall time therefore falls as the trials get longer:
-the README gives the figures for whole paper2 trials and for 30-waypoint ones.
+kernels (the serial run's is paid by an untimed trial before it). The engine's share of the
+wall time therefore falls as the trials get longer: the README gives the figures for whole
+paper2 trials and for 30-waypoint ones.
 """
 
 from __future__ import annotations
