@@ -287,19 +287,41 @@ def test_bad_sweep_files_are_refused_naming_the_key(tmp_path, text, words):
         assert word in str(e.value)
 
 
-def test_a_sweep_may_cross_the_calibration_source_with_a_key_one_source_reads(tmp_path, tiny_csv):
-    """A sweep may cross calibration.source with calibration.confidence.
+@pytest.mark.parametrize("key", ["calibration.confidence", "calibration.seed"])
+def test_a_sweep_may_cross_the_calibration_source_with_a_key_one_source_reads(
+    tmp_path, tiny_csv, key, capsys
+):
+    """A sweep may cross calibration.source with a key only the simulated calibration reads.
 
-    The confidence matters only with a simulated calibration; one configuration that sets it
-    with the truth source is refused, but a sweep's trials may differ in both.
+    One configuration that sets it with the truth source is refused, but a sweep's trials may
+    differ in both. The truth source's trials ran once per value of the key, identically (and
+    counted as that many trials in the table): each now runs once, and the plan says so.
     """
+    values = {"calibration.confidence": "[0.99, 0.999]", "calibration.seed": "[1, 2]"}[key]
     f = write(
         tmp_path,
-        f'paths = ["{tiny_csv}"]\n[parameters]\n"calibration.source" = ["truth", "simulated"]\n'
-        '"calibration.confidence" = [0.99, 0.999]\n',
+        f'paths = ["{tiny_csv}"]\nseeds = [0, 1]\n[parameters]\n'
+        f'"calibration.source" = ["truth", "simulated"]\n"{key}" = {values}\n',
         "cross.toml",
     )
-    assert len(load_sweep(f).trials) == 4
+    sweep = load_sweep(f)
+    sources = [t.parameters["calibration.source"] for t in sweep.trials]
+    assert sources.count("truth") == 2 and sources.count("simulated") == 4  # x 2 seeds
+    assert sweep.duplicates == 2
+    assert len({t.trial_id for t in sweep.trials}) == 6
+    # The truth source's trials are those of a sweep that does not set the key at all.
+    g = write(
+        tmp_path,
+        f'paths = ["{tiny_csv}"]\nseeds = [0, 1]\n[parameters]\n"calibration.source" = ["truth"]\n',
+        "truth.toml",
+    )
+    truth = {t.trial_id for t in sweep.trials if t.parameters["calibration.source"] == "truth"}
+    assert truth == {t.trial_id for t in load_sweep(g).trials}
+    code, text = cli("--config", str(f), "--dry-run")
+    assert code == 0
+    assert "6 trials (2 repeated trials run once: a draw again, or calibration keys" in " ".join(
+        text.split()
+    )
 
 
 @pytest.mark.parametrize(

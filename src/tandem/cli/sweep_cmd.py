@@ -134,7 +134,12 @@ def _plan(args: argparse.Namespace, console: Console) -> tuple[Sweep, Backend, P
     check_available(backend)
     ResultStore.check(out, sweep.source, [t.trial_id for t in sweep.trials])
     n = len(sweep.trials)
-    extra = f" ({sweep.duplicates} repeated draws run once)" if sweep.duplicates else ""
+    extra = (
+        f" ({sweep.duplicates} repeated trials run once: a draw again, or calibration keys "
+        "their calibration.source does not read)"
+        if sweep.duplicates
+        else ""
+    )
     console.print(
         f"sweep {escape(str(sweep.source))}: {n} trials{extra} = "
         f"{_points(sweep)} points x {len({t.path for t in sweep.trials})} paths x "

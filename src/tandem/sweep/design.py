@@ -351,7 +351,9 @@ class Sweep:
     file: SweepFile
     parameters: tuple[str, ...]
     trials: tuple[TrialSpec, ...]
-    duplicates: int = 0  # random draws that repeated an earlier trial (run once)
+    # Trials that repeat an earlier one (run once): a random draw again, or a point that differs
+    # only in calibration keys its calibration.source does not read (effective_config).
+    duplicates: int = 0
     overrides: tuple[str, ...] = ()  # the command's --set items (every trial has them)
 
     @property
@@ -383,6 +385,33 @@ def toml_literal(value: Any) -> str:
             + "}"
         )
     raise SweepError(f"the value {value!r} ({type(value).__name__}) cannot be a run setting")
+
+
+def effective_config(config: RunConfig) -> RunConfig:
+    """``config`` with the calibration keys its source does not read at their defaults.
+
+    Those of ``calibration`` that its ``calibration.source`` ignores, and ``sim.calibration``'s
+    unless the source is ``simulated``. A trial's id is that of its effective configuration: a sweep that crosses the source with
+    ``calibration.seed`` runs each truth-source trial once, not once per seed (the same trial,
+    which counted twice in the table), and a CDM file a simulated calibration does not read is
+    not hashed. ``config`` itself when nothing is unread.
+    """
+    unread = config.unused_calibration_keys()
+    sim_unread = (
+        config.calibration.source != "simulated"
+        and config.sim.calibration != SimCalibrationSection()
+    )
+    if not unread and not sim_unread:
+        return config
+    default = CalibrationSection()
+    update: dict[str, Any] = {
+        "calibration": config.calibration.model_copy(
+            update={k: getattr(default, k) for k in unread}
+        )
+    }
+    if sim_unread:
+        update["sim"] = config.sim.model_copy(update={"calibration": SimCalibrationSection()})
+    return config.model_copy(update=update)
 
 
 def trial_id(config: RunConfig, inputs: dict[str, str] | None = None) -> str:
@@ -581,6 +610,7 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
     points = _points(file)
     trials: list[TrialSpec] = []
     seen: dict[str, str] = {}  # trial id -> the point that gave it first
+    seen_written: set[str] = set()  # the ids of the trials as written (unread keys and all)
     duplicates = 0
     checked: dict[tuple[Any, ...], str | None] = {}
     digests: dict[str, str] = {}
@@ -597,16 +627,19 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
         error = _path_error(cfg, checked)
         if error is not None:
             errors[entry].append(f"({shown}; seed {seed}): {error}")
-        tid = trial_id(cfg, input_digests(cfg, digests))
+        written = trial_id(cfg, input_digests(cfg, digests))
+        used = effective_config(cfg)
+        tid = written if used is cfg else trial_id(used, input_digests(used, digests))
         if tid in seen:
-            if file.design == "grid":  # a grid's points are the user's: none may vanish
+            if file.design == "grid" and written in seen_written:  # none of a grid's may vanish
                 raise SweepError(
                     f"{label} [parameters]: ({shown}) gives the same trial as ({seen[tid]}) "
                     f"(path {name}, seed {seed}): the same settings written twice; list each once"
                 )
-            duplicates += 1
+            duplicates += 1  # a draw again, or another value of a key its source does not read
             continue
         seen[tid] = shown
+        seen_written.add(written)
         config = cfg.model_dump(mode="json")
         trials.append(TrialSpec(tid, len(trials), name, seed, dict(point), config))
     # One configuration is refused for a calibration key its source does not read (load_config);
