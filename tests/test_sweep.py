@@ -324,6 +324,39 @@ def test_a_sweep_may_cross_the_calibration_source_with_a_key_one_source_reads(
     )
 
 
+def test_a_cdm_file_keeps_its_simulated_calibrations_trials_apart(tmp_path):
+    """The simulated source's trials of two CDM files were merged: the second never ran.
+
+    Its controller gets the fitted CDM, but the simulator's true CDM and paper2's waypoints are
+    the file's (the merged trial's waypoints differed by 1.7 mm, its error and margins too).
+    """
+    standin = json.loads((ROOT / "src/tandem/kinematics/data/cdm_standin.json").read_text())
+    standin["x_bernstein_m"] = [1.08 * v for v in standin["x_bernstein_m"]]
+    cdm = tmp_path / "cdm.json"
+    cdm.write_text(json.dumps(standin))
+    f = write(
+        tmp_path,
+        'paths = ["paper2"]\n[parameters]\n"calibration.source" = ["simulated", "truth"]\n'
+        f'"calibration.cdm" = ["standin", {json.dumps(str(cdm))}]\n',
+    )
+    sweep = load_sweep(f)
+    assert len(sweep.trials) == 4 and sweep.duplicates == 0
+    assert len({t.trial_id for t in sweep.trials}) == 4
+
+
+def test_a_grid_point_written_twice_is_refused_after_one_that_repeats_another(tmp_path, tiny_csv):
+    """A point written twice passed where the first of them repeated an earlier trial."""
+    f = write(
+        tmp_path,
+        f'paths = ["{tiny_csv}"]\n[parameters]\n"calibration" = [\n'
+        '  {source = "truth", seed = 1}, {source = "truth", seed = 2},\n'
+        '  {source = "truth", seed = 2, confidence = 0.999},\n'  # the default: the same again
+        '  {source = "simulated", seed = 1},\n]\n',
+    )
+    with pytest.raises(SweepError, match=r"gives the same trial as .*written twice"):
+        load_sweep(f)
+
+
 @pytest.mark.parametrize(
     ("text", "words"),
     [
@@ -1004,6 +1037,28 @@ def test_the_local_ray_starts_only_what_a_sweep_uses_and_stops_all_of_it(monkeyp
             continue
     _, alive = psutil.wait_procs(processes, timeout=10)  # (a stopped one may still be reaped)
     assert not alive, {p.pid: started[p.pid] for p in alive}
+
+
+def test_the_lean_heads_workers_start_with_it():
+    """Its workers started once the driver had connected: 0.35 s later to the first tasks."""
+    pytest.importorskip("ray", reason="ray is not installed (pip install 'ray>=2.11,<3')")
+    try:
+        head = backends._lean_head(2)
+    except Exception as exc:
+        pytest.skip(f"Ray cannot start here: {exc}")
+    if head is None:
+        pytest.skip("this Ray's node class does not fit the lean head")
+    workers = 0
+    try:
+        deadline = time.monotonic() + 20
+        while workers < 2 and time.monotonic() < deadline:
+            lines = _ray_processes().values()
+            workers = sum(line.startswith("ray::IDLE") for line in lines)
+            time.sleep(0.2)
+    finally:
+        head.kill_all_processes(check_alive=False, allow_graceful=True, wait=True)
+    assert workers == 2  # with no driver connected
+    assert "RAY_enable_worker_prestart" not in os.environ  # (set while the head started)
 
 
 def test_a_lean_head_that_fails_half_way_stops_what_it_started_and_ray_init_runs(

@@ -29,9 +29,10 @@ import signal
 import socket
 import time
 import warnings
-from collections.abc import Callable, Generator, Sequence
+from collections.abc import Callable, Generator, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
 from enum import Enum
 from typing import Any
 
@@ -331,8 +332,8 @@ def _lean_head(num_cpus: int) -> Any | None:
     off). It is started through Ray's own node class (``ray._private``, not a public API): where
     this Ray's differs, ``None``, and :func:`_start_ray` falls back to ``ray.init``. Without a
     dashboard server the node's web address is ``None``, as Ray itself leaves it when that
-    server fails to start. Its workers start with it (Ray's ``enable_worker_prestart``). A head
-    that fails half-way stops what it had started, and raises.
+    server fails to start. Its workers start with it (:data:`_PRESTART`). A head that fails
+    half-way stops what it had started, and raises.
     """
     try:
         from ray._private.node import Node
@@ -343,10 +344,6 @@ def _lean_head(num_cpus: int) -> Any | None:
             include_dashboard=False,
             no_monitor=True,
             include_log_monitor=False,
-            # The workers start with the raylet, not once the driver has connected: on 2
-            # cores, from `import ray` to two tasks done, 2.7-3.2 s against 3.1-3.5 s (five
-            # runs each, in turn).
-            _system_config={"enable_worker_prestart": True},
         )
         options = {"head": True, "shutdown_at_exit": False, "spawn_reaper": True}
         inspect.signature(Node).bind(params, **options)
@@ -359,7 +356,8 @@ def _lean_head(num_cpus: int) -> Any | None:
     class _Head(Node):  # type: ignore[misc]  # Ray has no type hints here
         def __init__(self, *args: Any, **kwargs: Any) -> None:
             try:
-                super().__init__(*args, **kwargs)
+                with _environment(_PRESTART):
+                    super().__init__(*args, **kwargs)
             except BaseException:
                 if getattr(self, "all_processes", None):
                     self.kill_all_processes(check_alive=False, allow_graceful=False, wait=True)
@@ -369,6 +367,28 @@ def _lean_head(num_cpus: int) -> Any | None:
             self._webui_url = None
 
     return _Head(params, **options)
+
+
+#: The workers start with the raylet, not once the driver has connected: on 2 cores, from
+#: ``import ray`` to two tasks done, 2.7-3.2 s against 3.1-3.5 s (five runs each, in turn). As
+#: the raylet's environment, which a Ray without the setting ignores (in ``_system_config`` the
+#: GCS of such a Ray would refuse it, and the head would fail after 30 s).
+_PRESTART = {"RAY_enable_worker_prestart": "1"}
+
+
+@contextmanager
+def _environment(values: dict[str, str]) -> Iterator[None]:
+    """``values`` in this process's environment while inside (the processes started inherit)."""
+    before = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in before.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def _ensure_auth_token() -> None:

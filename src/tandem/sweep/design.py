@@ -391,12 +391,14 @@ def effective_config(config: RunConfig) -> RunConfig:
     """``config`` with the calibration keys its source does not read at their defaults.
 
     Those of ``calibration`` that its ``calibration.source`` ignores, and ``sim.calibration``'s
-    unless the source is ``simulated``. A trial's id is that of its effective configuration: a sweep that crosses the source with
-    ``calibration.seed`` runs each truth-source trial once, not once per seed (the same trial,
-    which counted twice in the table), and a CDM file a simulated calibration does not read is
-    not hashed. ``config`` itself when nothing is unread.
+    unless the source is ``simulated``; ``calibration.cdm`` whatever the source (a simulated
+    calibration's controller does not get it, but the simulator's true CDM and the built-in
+    paths are made from it). A trial's id is that of its effective configuration: a sweep that
+    crosses the source with ``calibration.seed`` runs each truth-source trial once, not once per
+    seed (the same trial, which counted twice in the table). ``config`` itself when nothing is
+    unread.
     """
-    unread = config.unused_calibration_keys()
+    unread = [k for k in config.unused_calibration_keys() if k != "cdm"]
     sim_unread = (
         config.calibration.source != "simulated"
         and config.sim.calibration != SimCalibrationSection()
@@ -610,7 +612,7 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
     points = _points(file)
     trials: list[TrialSpec] = []
     seen: dict[str, str] = {}  # trial id -> the point that gave it first
-    seen_written: set[str] = set()  # the ids of the trials as written (unread keys and all)
+    seen_written: dict[str, str] = {}  # the same, of the trials as written (unread keys too)
     duplicates = 0
     checked: dict[tuple[Any, ...], str | None] = {}
     digests: dict[str, str] = {}
@@ -628,18 +630,19 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
         if error is not None:
             errors[entry].append(f"({shown}; seed {seed}): {error}")
         written = trial_id(cfg, input_digests(cfg, digests))
+        if file.design == "grid" and written in seen_written:  # none of a grid's may vanish
+            raise SweepError(
+                f"{label} [parameters]: ({shown}) gives the same trial as "
+                f"({seen_written[written]}) (path {name}, seed {seed}): the same settings "
+                "written twice; list each once"
+            )
+        seen_written.setdefault(written, shown)
         used = effective_config(cfg)
         tid = written if used is cfg else trial_id(used, input_digests(used, digests))
         if tid in seen:
-            if file.design == "grid" and written in seen_written:  # none of a grid's may vanish
-                raise SweepError(
-                    f"{label} [parameters]: ({shown}) gives the same trial as ({seen[tid]}) "
-                    f"(path {name}, seed {seed}): the same settings written twice; list each once"
-                )
             duplicates += 1  # a draw again, or another value of a key its source does not read
             continue
         seen[tid] = shown
-        seen_written.add(written)
         config = cfg.model_dump(mode="json")
         trials.append(TrialSpec(tid, len(trials), name, seed, dict(point), config))
     # One configuration is refused for a calibration key its source does not read (load_config);
