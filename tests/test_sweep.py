@@ -344,6 +344,63 @@ def test_a_cdm_file_keeps_its_simulated_calibrations_trials_apart(tmp_path):
     assert len({t.trial_id for t in sweep.trials}) == 4
 
 
+#: Per calibration.source, a value for each key its trials' id leaves out (effective_config).
+UNREAD = {
+    "truth": {
+        "calibration.seed": 7,
+        "calibration.confidence": 0.9,
+        "calibration.handeye": "no-such-handeye.json",  # read, it would fail the trial
+        "calibration.pivot": "no-such-pivot.json",
+        "calibration.entry_axis_ref": [0.1, 0.0, 1.0],
+        "calibration.cup_x_axis_ref": [1.0, 0.1, 0.0],
+        "sim.calibration.tracker_noise_mm": 0.9,
+        "sim.calibration.pivot_poses": 40,
+    },
+    "simulated": {
+        "calibration.handeye": "no-such-handeye.json",
+        "calibration.pivot": "no-such-pivot.json",
+        "calibration.entry_axis_ref": [0.1, 0.0, 1.0],
+        "calibration.cup_x_axis_ref": [1.0, 0.1, 0.0],
+    },
+}
+
+
+@pytest.mark.parametrize("source", list(UNREAD))
+def test_the_keys_a_trials_id_leaves_out_change_nothing_it_runs(tiny_csv, source):
+    """Trials that share an id run once: each key the id leaves out must change nothing.
+
+    Each such key at another value gives the same id and the same record, timings aside; a key
+    that the trial did read (a calibration file, the CDM) would change the record or fail it.
+    """
+    from tandem.config import RunConfig, load_config
+    from tandem.sweep.design import TrialSpec, effective_config, input_digests, trial_id
+
+    base = load_config(
+        None, [f"run.path={json.dumps(str(tiny_csv))}", f"calibration.source='{source}'"]
+    )
+
+    def trial(config: dict) -> tuple[str, dict]:
+        cfg = RunConfig.model_validate(config)
+        used = effective_config(cfg)
+        tid = trial_id(used, input_digests(used))
+        record = run_trial(TrialSpec(tid, 0, str(tiny_csv), 0, {}, config))
+        assert record["status"] == "completed", record["error"]
+        return tid, comparable(record)
+
+    first = trial(base.model_dump(mode="json"))
+    for key, value in UNREAD[source].items():
+        config = base.model_dump(mode="json")
+        *tables, name = key.split(".")
+        section = config
+        for table in tables:
+            section = section[table]
+        assert section[name] != value
+        section[name] = value
+        tid, record = trial(config)
+        assert tid == first[0], key
+        assert {**record, "config": None} == {**first[1], "config": None}, key
+
+
 def test_a_grid_point_written_twice_is_refused_after_one_that_repeats_another(tmp_path, tiny_csv):
     """A point written twice passed where the first of them repeated an earlier trial."""
     f = write(
