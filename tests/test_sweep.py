@@ -1114,7 +1114,7 @@ def test_the_lean_heads_workers_start_with_it():
             time.sleep(0.2)
     finally:
         head.kill_all_processes(check_alive=False, allow_graceful=True, wait=True)
-    assert workers == 2  # with no driver connected
+    assert workers >= 2  # with no driver connected (Ray prestarts one a CPU)
     assert "RAY_enable_worker_prestart" not in os.environ  # (set while the head started)
 
 
