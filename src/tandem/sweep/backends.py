@@ -299,9 +299,7 @@ def _start_ray(ray: Any, workers: int | None, address: str | None) -> Callable[[
         check_reachable(address)
     try:
         if address is not None:
-            with signals.blocked():  # a connecting driver starts no process to inherit the block
-                ray.init(address=address, logging_level=logging.WARNING, log_to_driver=True)
-                signals.reassert()
+            _connect(ray, address, log_to_driver=True)
             return None
         cpus = workers or available_cores()
         lean = _start_lean_ray(ray, cpus)
@@ -318,6 +316,17 @@ def _start_ray(ray: Any, workers: int | None, address: str | None) -> Callable[[
         ) from None
     shutdown: Callable[[], None] = ray.shutdown
     return shutdown
+
+
+def _connect(ray: Any, address: str, *, log_to_driver: bool) -> None:
+    """``ray.init(address)`` as a driver; SIGINT/SIGTERM stay tandem's stop requests.
+
+    Held back while it connects (a connecting driver starts no process to inherit the block),
+    then handed to :func:`tandem.runtime.signals.catching`'s handler over ``ray.init``'s own.
+    """
+    with signals.blocked():
+        ray.init(address=address, logging_level=logging.WARNING, log_to_driver=log_to_driver)
+        signals.reassert()
 
 
 def _lean_head(num_cpus: int) -> Any | None:
@@ -431,9 +440,7 @@ def _start_lean_ray(ray: Any, num_cpus: int) -> Callable[[], None] | None:
                 head.kill_all_processes(check_alive=False, allow_graceful=True, wait=True)
 
     try:
-        with signals.blocked():  # a connecting driver starts no process to inherit the block
-            ray.init(address=head.address, logging_level=logging.WARNING, log_to_driver=False)
-            signals.reassert()
+        _connect(ray, head.address, log_to_driver=False)
     except BaseException:
         stop()
         raise
