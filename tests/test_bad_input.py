@@ -312,7 +312,7 @@ def test_row_03_a_segment_leaving_the_workspace_is_refused(tmp_path, capsys):
 @pytest.mark.parametrize(
     ("setting", "words"),
     [
-        (["--cable-max-mm", "1"], "needs 2.71 mm of cable (see --cable-max-mm)"),
+        (["--cable-max-mm", "1"], "needs 2.71 mm of cable (fixtures.cable_max_mm, --cable-max-mm)"),
         (["--set", "fixtures.wall_depth_mm=9.5"], "mm outside"),
     ],
 )

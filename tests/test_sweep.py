@@ -6,6 +6,7 @@ import faulthandler
 import json
 import math
 import os
+import platform
 import re
 import signal
 import socket
@@ -19,6 +20,7 @@ import pytest
 from rich.console import Console
 
 from tandem.cli.main import main
+from tandem.config import RunConfig
 from tandem.config.model import NoEffectWarning
 from tandem.kinematics import default_cdm
 from tandem.sim.paths import paper_path, save_path_csv
@@ -31,6 +33,7 @@ from tandem.sweep import (
     run_sweep,
     run_trial,
 )
+from tandem.sweep.design import UNREADABLE, trial_id
 from tandem.sweep.results import CSV_FILE, REPORT_FILE, TABLE_FILE
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -195,7 +198,7 @@ design = "random"
 samples = 6
 random_seed = SEED
 [parameters]
-"sim.truth.backlash_mm" = {{low = 0.0, high = 0.8}}
+"sim.truth.backlash_mm" = {{low = 0.001, high = 0.8}}
 "sim.tracker.noise_rms_mm" = {{low = 0.05, high = 1.0, log = true}}
 "fixtures.rcm_planes" = {{low = 8, high = 32, integer = true}}
 "controller.jacobian" = ["static", "adaptive"]
@@ -209,7 +212,7 @@ random_seed = SEED
     assert [t.trial_id for t in one.trials] == [t.trial_id for t in again.trials]
     assert points != [t.parameters for t in other.trials]
     for p in points:
-        assert 0.0 <= p["sim.truth.backlash_mm"] <= 0.8
+        assert 0.001 <= p["sim.truth.backlash_mm"] <= 0.8
         assert 0.05 <= p["sim.tracker.noise_rms_mm"] <= 1.0
         assert isinstance(p["fixtures.rcm_planes"], int) and 8 <= p["fixtures.rcm_planes"] <= 32
         assert p["controller.jacobian"] in ("static", "adaptive")
@@ -285,6 +288,57 @@ def test_bad_sweep_files_are_refused_naming_the_key(tmp_path, text, words):
         load_sweep(write(tmp_path, text))
     for word in words:
         assert word in str(e.value)
+
+
+@pytest.mark.parametrize(
+    "params",
+    [
+        '"sim.truth.backlash_mm" = [0.0, 0.4]\nsim.truth.backlash_mm = [0.8]\n',
+        'sim.truth.backlash_mm = [0.8]\n"sim.truth.backlash_mm" = [0.0, 0.4]\n',
+        '" sim.truth.backlash_mm" = [0.0]\n[parameters.sim.truth]\nbacklash_mm = [0.8, 1.2]\n',
+    ],
+)
+def test_a_key_written_twice_in_two_spellings_is_refused(tmp_path, tiny_csv, params):
+    """A quoted and a dotted key (or a table) are two TOML keys: one list replaced the other."""
+    f = write(tmp_path, f'paths = ["{tiny_csv}"]\n[parameters]\n{params}')
+    with pytest.raises(SweepError, match=r"sim\.truth\.backlash_mm is given twice"):
+        load_sweep(f)
+
+
+@pytest.mark.parametrize(
+    ("param", "words"),
+    [
+        # 0 is no play, and 0.001 mm the least one: a draw between was refused mid-plan, by seed.
+        ('"sim.truth.backlash_mm" = {low = 0.0, high = 0.8}', ["at least 0.001 mm", "low = 0.0"]),
+        # An integer setting's range without integer = true: its ends are whole numbers.
+        ('"fixtures.rcm_planes" = {low = 8, high = 32}', ["valid integer", "integer = true"]),
+    ],
+)
+def test_a_range_whose_inside_the_setting_refuses_is_refused_whatever_the_seed(
+    tmp_path, tiny_csv, param, words
+):
+    """Checked at its ends only, such a range planned with some seeds and was refused with others."""
+    for seed in (1, 35):
+        text = (
+            f'paths = ["{tiny_csv}"]\ndesign = "random"\nsamples = 2\nrandom_seed = {seed}\n'
+            f"[parameters]\n{param}\n"
+        )
+        with pytest.raises(SweepError) as e:
+            load_sweep(write(tmp_path, text))
+        for word in words:
+            assert word in str(e.value)
+
+
+def test_a_draw_rounded_for_the_table_stays_within_its_range(tmp_path, tiny_csv):
+    """Rounded to 6 significant digits, draws of a narrow range fell outside [low, high]."""
+    low, high = 0.1234561, 0.1234569
+    f = write(
+        tmp_path,
+        f'paths = ["{tiny_csv}"]\ndesign = "random"\nsamples = 40\n[parameters]\n'
+        f'"sim.truth.backlash_mm" = {{low = {low}, high = {high}}}\n',
+    )
+    drawn = [t.parameters["sim.truth.backlash_mm"] for t in load_sweep(f).trials]
+    assert drawn and all(low <= v <= high for v in drawn), drawn
 
 
 @pytest.mark.parametrize("key", ["calibration.confidence", "calibration.seed"])
@@ -816,6 +870,49 @@ def test_a_rerun_runs_only_the_missing_trials(tmp_path, tiny_csv):
     assert EXECUTED == []
 
 
+def test_a_sweep_folder_moved_or_copied_keeps_its_trials(tmp_path, tiny_csv):
+    """A sweep file beside its path CSV, the folder renamed: the rerun runs nothing.
+
+    Trial ids hashed the CSV's absolute name, so the moved sweep was refused as another
+    sweep's (and a copy into a new --out ran every trial again, under new ids).
+    """
+    folder = tmp_path / "study"
+    folder.mkdir()
+    (folder / "p.csv").write_bytes(tiny_csv.read_bytes())
+    default_cdm().params.save(folder / "cdm.json")
+    write(
+        folder,
+        'paths = ["p.csv"]\nseeds = [0, 1]\n[parameters]\n'
+        '"calibration.cdm" = ["standin", "cdm.json"]\n',
+    )
+    out = tmp_path / "out"
+    EXECUTED.clear()
+    first = run_sweep(
+        load_sweep(folder / "sweep.toml"),
+        out,
+        backend=Backend.SERIAL,
+        fn=counting_trial,
+        report=False,
+    )
+    assert len(first.ran) == 4
+    moved = folder.rename(tmp_path / "study-renamed")
+    again = load_sweep(moved / "sweep.toml")
+    assert [t.trial_id for t in again.trials] == first.ran
+    assert all(str(moved) in t.config["run"]["path"] for t in again.trials)  # runs the new files
+    EXECUTED.clear()
+    second = run_sweep(again, out, backend=Backend.SERIAL, fn=counting_trial, report=False)
+    assert EXECUTED == [] and sorted(second.skipped) == sorted(first.ran)
+    # Another file's content is another trial; a missing file keeps its name in the id.
+    save_path_csv(moved / "p.csv", paper_path("paper2", default_cdm())[1:5])
+    assert not {t.trial_id for t in load_sweep(moved / "sweep.toml").trials} & set(first.ran)
+    config = again.trials[0].config
+    gone = {**config, "run": {**config["run"], "path": str(moved / "elsewhere.csv")}}
+    missing = [
+        trial_id(RunConfig.model_validate(c), {"run.path": UNREADABLE}) for c in (config, gone)
+    ]
+    assert missing[0] != missing[1]
+
+
 def test_a_path_file_whose_waypoints_changed_is_run_again(tmp_path):
     """The same file name with other waypoints: new trial ids, and a rerun runs them.
 
@@ -940,18 +1037,28 @@ def test_the_process_backend_gives_the_serial_records(tmp_path, three):
 
 
 def dying_trial(spec):
-    """run_trial, but seed 1's worker is killed as the out-of-memory killer would (SIGKILL)."""
+    """run_trial, but seed 1's worker is killed as the out-of-memory killer would (SIGKILL).
+
+    The killed worker's process id goes to the file ``$DYING_PID_FILE`` names, where set.
+    """
     if spec.seed == 1:
+        where = os.environ.get("DYING_PID_FILE")
+        if where:
+            Path(where).write_text(str(os.getpid()))
         os.kill(os.getpid(), signal.SIGKILL)
     return run_trial(spec)
 
 
-def test_a_killed_worker_fails_only_its_own_trial_and_the_sweep_ends(tmp_path, tiny_csv):
+def test_a_killed_worker_fails_only_its_own_trial_and_the_sweep_ends(
+    tmp_path, tiny_csv, monkeypatch
+):
     """A worker killed mid-trial failed every queued trial, then the driver hung for ever.
 
     The others (running in the other worker, or queued) run in a new pool; the trial whose
-    worker died is failed, naming the signal.
+    worker died is failed, naming the signal and the worker (its record named the driver).
     """
+    pid_file = tmp_path / "killed.pid"
+    monkeypatch.setenv("DYING_PID_FILE", str(pid_file))
     f = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [0, 1, 2, 3]\n')
     sweep = load_sweep(f)
     faulthandler.dump_traceback_later(300, exit=True)  # a hang ends the suite, with a traceback
@@ -972,6 +1079,7 @@ def test_a_killed_worker_fails_only_its_own_trial_and_the_sweep_ends(tmp_path, t
     assert all(status != "failed" for status in others), others
     assert by_seed[1]["status"] == "failed"
     assert "the worker process running this trial died (killed by SIGKILL" in by_seed[1]["error"]
+    assert by_seed[1]["worker"] == f"{platform.node()}:{pid_file.read_text()}"
 
 
 @pytest.mark.parametrize("start", ["lean head", "ray.init"])
@@ -1389,7 +1497,7 @@ def test_a_random_designs_bound_beside_anothers_draw_is_no_trial(tmp_path, tiny_
         tmp_path,
         f'paths = ["{tiny_csv}"]\nseeds = [0]\ndesign = "random"\nsamples = 2\n'
         "random_seed = 1\n[parameters]\n"
-        '"fixtures.cable_min_mm" = {low = 0.0, high = 2.0}\n'
+        '"fixtures.cable_min_mm" = {low = 0.01, high = 2.0}\n'
         '"fixtures.cable_max_mm" = {low = 1.5, high = 5.0}\n',
     )
     trials = load_sweep(f).trials
@@ -1479,3 +1587,32 @@ def test_an_empty_table_keeps_the_fixed_columns_types(tmp_path):
     assert schema.field("seed").type == pa.int64()
     assert schema.field("trial_wall_s").type == pa.float64()
     assert schema.field("trial_id").type == pa.string()
+
+
+def test_a_set_item_without_effect_in_any_trial_is_refused(tmp_path, tiny_csv):
+    """``--set controller.tracker_noise_mm`` with the static Jacobian only changed the ids.
+
+    Accepted, it ran every trial again, the same trials; a swept key like it was refused. Where
+    some trial uses it (an adaptive one), or it sets the value the base has, it is accepted.
+    """
+    static = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [0, 1]\n', "static.toml")
+    with pytest.raises(SweepError, match=r"--set controller\.tracker_noise_mm=0\.5 has no effect"):
+        load_sweep(static, ["controller.tracker_noise_mm=0.5"])
+    path_tracking = [
+        "controller.tracker_noise_mm=0.35",
+        "controller.kd=0.3",
+        "controller.tracking=path",
+    ]
+    with warnings.catch_warnings():  # (the base warns of kd with path tracking, as a run does)
+        warnings.simplefilter("ignore", NoEffectWarning)
+        with pytest.raises(SweepError, match=r"--set controller\.kd=0\.3 has no effect"):
+            load_sweep(static, path_tracking)
+    same = load_sweep(static, ["controller.tracker_noise_mm=0.35"])  # the default: no change
+    assert [t.trial_id for t in same.trials] == [t.trial_id for t in load_sweep(static).trials]
+    both = write(
+        tmp_path,
+        f'paths = ["{tiny_csv}"]\n[parameters]\n"controller.jacobian" = ["static", "adaptive"]\n',
+        "both.toml",
+    )
+    assert len(load_sweep(both, ["controller.tracker_noise_mm=0.5"]).trials) == 2
+    assert len(load_sweep(static, ["controller.kp=0.5"]).trials) == 2

@@ -128,7 +128,9 @@ def _plan(args: argparse.Namespace, console: Console) -> tuple[Sweep, Backend, P
             f"--workers {args.workers} has no effect with --backend serial (one trial after "
             "the other, in this process); use --backend process"
         )
-    out = Path(args.out) if args.out else default_out(sweep.name)
+    if args.out is not None and not args.out.strip():
+        raise SweepError("--out is empty: give a folder for the table and the page")
+    out = Path(args.out) if args.out is not None else default_out(sweep.name)
     # Refused before the plan is printed, as every other bad input (--dry-run too: a plan it
     # passes must be one the run takes).
     check_available(backend)
@@ -164,7 +166,7 @@ def _run(
         TextColumn("{task.description}"),
         BarColumn(),
         MofNCompleteColumn(),
-        TextColumn("trials, {task.fields[failed]} failed"),
+        TextColumn("trials run now, {task.fields[failed]} failed"),
         TimeElapsedColumn(),
         TextColumn("left"),
         TimeRemainingColumn(),
@@ -184,7 +186,7 @@ def _run(
                 label = f"ray ({args.address})"
             else:
                 label = f"{backend.value} ({n} {where[backend] if n != 1 else where[backend][:-1]})"
-            resumed = f", {done} done before" if done else ""
+            resumed = f", {done} finished earlier" if done else ""
             progress.update(task, total=to_run, description=f"{label}{resumed}")
 
         def on_record(record: dict[str, Any]) -> None:
@@ -275,7 +277,9 @@ def _print_summary(console: Console, outcome: SweepOutcome, wall_s: float) -> No
         float(r.get("trial_wall_s") or 0.0) for r in records if r["trial_id"] in set(outcome.ran)
     )
     on = (
-        "serial"
+        "nothing ran"
+        if not outcome.ran
+        else "serial"
         if outcome.backend.value == "serial"
         else f"{outcome.backend.value}, {outcome.workers} worker{'s' if outcome.workers != 1 else ''}"
     )
@@ -303,6 +307,13 @@ def _exit_status(console: Console, outcome: SweepOutcome) -> int:
         console.print(line, highlight=False)
     if len(problems) > _SHOWN_PROBLEMS:
         console.print(f"... and {len(problems) - _SHOWN_PROBLEMS} more (see sweep.html)")
+    ran = set(outcome.ran)
+    earlier = sum(r.get("status") == "failed" and r["trial_id"] not in ran for r in outcome.records)
+    if earlier:
+        console.print(
+            f"{earlier} failed trial(s) of an earlier run kept: a rerun runs them again with "
+            "--retry-failed"
+        )
     return 1 if problems else 0
 
 

@@ -220,7 +220,7 @@ def check_reachable(
     def needs(k: int) -> str:
         cable = float(wide.cable_m[k])
         if wide.reachable[k] and cable > anatomy.cable_range_m[1]:
-            return f", needs {cable * 1e3:.2f} mm of cable (see --cable-max-mm)"
+            return f", needs {cable * 1e3:.2f} mm of cable (fixtures.cable_max_mm, --cable-max-mm)"
         return ""
 
     shown = ", ".join(

@@ -238,7 +238,8 @@ def _pool_round(
                 elif isinstance(exc, BrokenProcessPool):
                     if ended is None:
                         ended = end_broken(pool)
-                    code = ended.get(started[spec.index]) if started[spec.index] else None
+                    pid = started[spec.index] or None
+                    code = ended.get(pid) if pid is not None else None
                     started[spec.index] = 0
                     if code is not None:
                         yield failed_record(
@@ -246,6 +247,7 @@ def _pool_round(
                             exc,
                             f"the worker process running this trial died ({_ended(code)}: "
                             "killed for memory?): ",
+                            worker=pid,
                         )
                     elif last:
                         yield failed_record(

@@ -181,6 +181,24 @@ class Parameter(_Model):
             return [math.ceil(lo), math.floor(hi)]
         return [lo, hi]
 
+    def inside(self) -> list[float]:
+        """Draws of a range of real numbers to check beside its ends (where they are new values).
+
+        The draws nearest each end, and one between that is no whole number. A setting may be allowed at a range's ends but not inside it (a play of 0, or at least
+        0.001 mm; an integer's range without ``integer``): checked with the ends, a refusal is
+        the range's, said before anything is drawn, whatever the seed.
+        """
+        if self.values is not None or self.integer:
+            return []
+        lo, hi = self._bounds()
+        near = [math.nextafter(lo, hi), lo + (hi - lo) * _INNER, math.nextafter(hi, lo)]
+        return [v for v in dict.fromkeys(map(self._rounded, near)) if v not in (lo, hi)]
+
+    def _rounded(self, x: float) -> float:
+        """A draw ``x`` as the table gives it: 6 significant digits, within the range."""
+        lo, hi = self._bounds()
+        return min(max(float(f"{x:.6g}"), lo), hi)  # (rounding may leave it: the end, then)
+
     def draw(self, rng: np.random.Generator) -> Any:
         """One random value: a uniform choice, or uniform (log-uniform with ``log``) in the range."""
         if self.values is not None:
@@ -194,7 +212,12 @@ class Parameter(_Model):
             x = math.exp(rng.uniform(math.log(lo_i - 0.5), math.log(hi_i + 0.5)))
             return int(min(max(round(x), lo_i), hi_i))
         x = math.exp(rng.uniform(math.log(lo), math.log(hi))) if self.log else rng.uniform(lo, hi)
-        return float(f"{x:.6g}")  # 6 significant digits: readable tables, exact round trips
+        return self._rounded(x)  # 6 significant digits: readable tables, exact round trips
+
+
+#: Where between a range's ends :meth:`Parameter.inside` checks a draw (irrational: no whole
+#: number or round value between whole-numbered ends).
+_INNER = (3.0 - math.sqrt(5.0)) / 2.0
 
 
 class SeedRange(_Model):
@@ -309,16 +332,24 @@ def _flatten_parameters(table: dict[str, Any], prefix: str) -> dict[str, Any]:
     for k, v in table.items():
         key = f"{prefix}.{k.strip()}" if prefix else k.strip()
         if isinstance(v, dict) and not set(v) & _RANGE_KEYS:
-            out.update(_flatten_parameters(v, key))
+            found = _flatten_parameters(v, key)
         elif isinstance(v, list):
-            out[key] = {"values": v}
+            found = {key: {"values": v}}
         elif isinstance(v, dict):
-            out[key] = v
+            found = {key: v}
         else:
             raise ValueError(
                 f"parameters.{key} = {v!r}: give a list of values or a range {{low, high}}; "
                 "a constant belongs in the base configuration or --set"
             )
+        twice = next((name for name in found if name in out), None)
+        if twice is not None:  # TOML keeps "a.b" (quoted), a.b (dotted) and [a] b apart
+            raise ValueError(
+                f"{twice} is given twice, written in two ways (a quoted key, a "
+                "dotted key, a table or spaces around the name): one list would silently "
+                "replace the other; give it once"
+            )
+        out.update(found)
     return out
 
 
@@ -335,7 +366,7 @@ class TrialSpec:
 
     def set_items(self) -> list[str]:
         """The ``--set KEY=VALUE`` items of this trial (``tandem run`` reproduces it with them)."""
-        items = [f"{k}={toml_literal(v)}" for k, v in self.parameters.items()]
+        items = _items(self.parameters)
         return [
             *items,
             f"run.path={toml_literal(self.config['run']['path'])}",
@@ -419,14 +450,22 @@ def effective_config(config: RunConfig) -> RunConfig:
 def trial_id(config: RunConfig, inputs: dict[str, str] | None = None) -> str:
     """A stable id of a trial: 16 hex digits of the SHA-256 of its configuration and inputs.
 
-    ``inputs``: the digests of the files it reads (:func:`input_digests`). The scorer's version
+    ``inputs``: the digests of the files it reads (:func:`input_digests`), keyed by the setting
+    that names each. A file's digest stands for its name: a sweep folder moved or renamed, or a
+    copy of its files, keeps its trials' ids (an unreadable file's name is kept: two of them are
+    two trials, each failing with its own name). The scorer's version
     (:data:`~tandem.sim.scoring.SCORING_VERSION`) is hashed too: records scored by other rules
     are not reused.
     """
     from tandem.sim.scoring import SCORING_VERSION
 
+    dumped = config.model_dump(mode="json")
+    for key, digest in (inputs or {}).items():
+        if digest != UNREADABLE:
+            table, name = key.split(".")
+            dumped[table][name] = "file"
     record = {
-        "config": config.model_dump(mode="json"),
+        "config": dumped,
         "inputs": inputs or {},
         "scoring": SCORING_VERSION,
     }
@@ -458,6 +497,10 @@ def input_digests(config: RunConfig, cache: dict[str, str] | None = None) -> dic
     return out
 
 
+#: :func:`content_digest` of a file that cannot be read.
+UNREADABLE = "unreadable"
+
+
 def content_digest(name: str | Path, *, waypoints: bool = False) -> str:
     """SHA-256 of what a file says: a path file's waypoints as read, a JSON file's content.
 
@@ -470,7 +513,7 @@ def content_digest(name: str | Path, *, waypoints: bool = False) -> str:
     try:
         data = Path(name).read_bytes()
     except OSError:
-        return "unreadable"
+        return UNREADABLE
     if waypoints:
         from tandem.sim.paths import load_path_csv
 
@@ -574,16 +617,9 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
         why = override_without_effect([item], {table: _RESERVED[table] for table in _NOT_SET})
         if why is not None:
             raise SweepError(f"--set {why}")
-    try:  # calibration keys that a trial's source does not read: checked over the trials, below
-        base = load_config(base_path, overrides, check_unused=False)
-    except ConfigError as exc:
-        raise SweepError(f"{label}: base: {exc}") from None
+    base, base_raw = _base(base_path, overrides, label)
     # The base's [igtl] and [teleop] are dropped (a base may be a lab's run file): said so.
     warn_unread_tables(base, {t: _RESERVED[t] for t in ("igtl", "teleop")}, "tandem sweep", 3)
-    base = resolve_paths(base, Path.cwd())  # --set file names are the current folder's
-    base_raw = base.model_dump(mode="python")
-    base_raw["devices"] = {}  # the simulator's devices, whatever the base names
-    base_raw["igtl"] = {**base_raw["igtl"], "port": None}
     paths = [_path(folder, p) for p in (file.paths or [base.run.path])]
     resolved = [str(Path(where).resolve()) if where != name else name for name, where in paths]
     twice = [paths[i][0] for i, r in enumerate(resolved) if r in resolved[:i]]
@@ -592,10 +628,21 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
     keys = tuple(file.parameters)
     for key, param in file.parameters.items():  # each key and value on its own: a clear message
         for value in param.corners():
-            item = f"{key}={toml_literal(value)}"
-            with warnings.catch_warnings():  # (no trial: its settings' warnings are the trials')
-                warnings.simplefilter("ignore", NoEffectWarning)
-                _config(base_raw, [item], f"{label} [parameters]", folder)
+            _check_value(base_raw, key, value, f"{label} [parameters]", folder)
+        for value in param.inside():
+            try:
+                _check_value(base_raw, key, value, f"{label} [parameters]", folder)
+            except SweepError as exc:
+                hint = (
+                    "; for whole numbers, add integer = true to the range"
+                    if "integer" in str(exc)
+                    else ""
+                )
+                raise SweepError(
+                    f"{exc} (a value that a draw of {key} = {{low = {param.low!r}, high = "
+                    f"{param.high!r}}} may take: the range holds values the setting refuses; "
+                    f"start and end it where every value is allowed{hint})"
+                ) from None
     # The base's own seed where the file lists none (as its path where the file lists none).
     seeds = file.seed_list() if "seeds" in file.model_fields_set else [base.run.seed]
     n_points = (
@@ -621,7 +668,7 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
     for point, (entry, (name, resolved)), seed in itertools.product(
         points, enumerate(paths), seeds
     ):
-        items = [f"{k}={toml_literal(v)}" for k, v in point.items()]
+        items = _items(point)
         items += [f"run.path={toml_literal(resolved)}", f"run.seed={seed}"]
         shown = ", ".join(f"{k} = {v!r}" for k, v in point.items()) or "no parameters"
         cfg = _config(base_raw, items, f"{label} trial ({shown}; path {name}, seed {seed})", folder)
@@ -656,6 +703,9 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
             "not read it; remove it, or set (or sweep) calibration.source"
         )
     _refuse_keys_without_effect(file, label, base_raw, folder, points, paths[0][1], seeds[0])
+    _refuse_overrides_without_effect(
+        overrides, base_path, base_raw, label, folder, points, paths[0][1], seeds[0]
+    )
     # A path no trial can run is a bad file, refused now; one that only some settings cannot
     # reach is a result, and those trials run (and are recorded as failed, with the reason).
     bad = [k for k in range(len(paths)) if len(errors[k]) == len(points) * len(seeds)]
@@ -716,6 +766,70 @@ def _contexts(file: SweepFile, key: str, points: list[dict[str, Any]]) -> list[d
     ]
 
 
+def _base(
+    base_path: Path | None, overrides: Sequence[str], label: str
+) -> tuple[RunConfig, dict[str, Any]]:
+    """The base configuration with the ``--set`` items, and its raw table for the trials."""
+    try:  # calibration keys that a trial's source does not read: checked over the trials
+        base = load_config(base_path, overrides, check_unused=False)
+    except ConfigError as exc:
+        raise SweepError(f"{label}: base: {exc}") from None
+    base = resolve_paths(base, Path.cwd())  # --set file names are the current folder's
+    raw = base.model_dump(mode="python")
+    raw["devices"] = {}  # the simulator's devices, whatever the base names
+    raw["igtl"] = {**raw["igtl"], "port": None}
+    return base, raw
+
+
+def _refuse_overrides_without_effect(
+    overrides: Sequence[str],
+    base_path: Path | None,
+    base_raw: dict[str, Any],
+    label: str,
+    folder: Path,
+    points: list[dict[str, Any]],
+    path: str,
+    seed: int,
+) -> None:
+    """Refuse a ``--set`` item that changes no trial's settings in effect (as a swept key).
+
+    Each is tried at the sweep's first :data:`EFFECT_POINTS` points: the trials with and
+    without it, in :func:`~tandem.config.build.settings_in_effect`. Else it would only change
+    the trials' ids, and a rerun would run the same trials again.
+    """
+    from tandem.config.build import settings_in_effect
+
+    fixed = [f"run.path={toml_literal(path)}", f"run.seed={seed}"]
+
+    def differs(items: list[str], unset: dict[str, Any]) -> bool:
+        with warnings.catch_warnings():  # (a trial's own warnings are its run's)
+            warnings.simplefilter("ignore")
+            try:
+                a, b = (_config(raw, items, label, folder) for raw in (unset, base_raw))
+            except SweepError:  # no trial without it: it has an effect
+                return True
+        return settings_in_effect(a) != settings_in_effect(b)
+
+    for item in overrides:
+        with warnings.catch_warnings():  # (the base's warnings were said with the base)
+            warnings.simplefilter("ignore")
+            unset = _base(base_path, [o for o in overrides if o is not item], label)[1]
+        if unset == base_raw:  # the value the base has already: the same trials, the same ids
+            continue
+        tried = points[:EFFECT_POINTS] or [{}]
+        if not any(differs([*_items(p), *fixed], unset) for p in tried):
+            raise SweepError(
+                f"--set {item} has no effect in these trials: they run the same settings "
+                "without it (an adaptive Jacobian's key with the static one, controller.kd with "
+                "path tracking, ...); remove it, or set (or sweep) what it depends on"
+            )
+
+
+def _items(point: dict[str, Any]) -> list[str]:
+    """A point's settings as ``--set`` items."""
+    return [f"{k}={toml_literal(v)}" for k, v in point.items()]
+
+
 def _refuse_keys_without_effect(
     file: SweepFile,
     label: str,
@@ -746,7 +860,7 @@ def _refuse_keys_without_effect(
             seen = []
             for value in values:
                 tried = {k: value if k == key else context[k] for k in file.parameters}
-                items = [f"{k}={toml_literal(v)}" for k, v in tried.items()] + fixed
+                items = _items(tried) + fixed
                 with warnings.catch_warnings():  # (a trial's own warnings are its run's)
                     warnings.simplefilter("ignore")
                     try:
@@ -818,6 +932,13 @@ def _path_error(cfg: RunConfig, checked: dict[tuple[Any, ...], str | None]) -> s
         else:
             warn_if_within_tolerance(points, tolerance_m, name)
     return checked[key]
+
+
+def _check_value(base_raw: dict[str, Any], key: str, value: Any, source: str, folder: Path) -> None:
+    """Refuse a swept key's value that the configuration refuses on its own."""
+    with warnings.catch_warnings():  # (no trial: its settings' warnings are the trials')
+        warnings.simplefilter("ignore", NoEffectWarning)
+        _config(base_raw, [f"{key}={toml_literal(value)}"], source, folder)
 
 
 def _config(base_raw: dict[str, Any], items: list[str], source: str, folder: Path) -> RunConfig:

@@ -91,11 +91,19 @@ def run_trial(spec: TrialSpec) -> dict[str, Any]:
     return record
 
 
-def failed_record(spec: TrialSpec, exc: BaseException, note: str = "") -> dict[str, Any]:
-    """The record of a trial whose backend lost it (a worker died, a task failed to start)."""
+def failed_record(
+    spec: TrialSpec, exc: BaseException, note: str = "", *, worker: int | None = None
+) -> dict[str, Any]:
+    """The record of a trial whose backend lost it (a worker died, a task failed to start).
+
+    ``worker``: the process id of the worker that ran it on this machine, where known (else the
+    record names this process, which made it).
+    """
     record = _record(spec)
     message = str(exc) or repr(exc)
     record.update(error_type=type(exc).__name__, error=f"{note}{message}")
+    if worker is not None:
+        record["worker"] = f"{platform.node()}:{worker}"
     return record
 
 
