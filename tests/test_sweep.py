@@ -373,9 +373,9 @@ def test_a_sweep_may_cross_the_calibration_source_with_a_key_one_source_reads(
     assert truth == {t.trial_id for t in load_sweep(g).trials}
     code, text = cli("--config", str(f), "--dry-run")
     assert code == 0
-    assert "6 trials (2 repeated trials run once: a draw again, or calibration keys" in " ".join(
-        text.split()
-    )
+    shown = " ".join(text.split())
+    assert "6 trials (2 repeated trials run once: a draw again, or settings that change" in shown
+    assert "calibration keys their calibration.source does not read" in shown
 
 
 def test_a_cdm_file_keeps_its_simulated_calibrations_trials_apart(tmp_path):
@@ -398,9 +398,14 @@ def test_a_cdm_file_keeps_its_simulated_calibrations_trials_apart(tmp_path):
     assert len({t.trial_id for t in sweep.trials}) == 4
 
 
-#: Per calibration.source, a value for each key its trials' id leaves out (effective_config).
+#: Per base (a calibration.source, or path tracking), a value for each key its trials' id
+#: leaves out (effective_config).
 UNREAD = {
     "truth": {
+        # The static Jacobian (the default) reads none of the adaptive one's; auto is waypoint.
+        "controller.tracker_noise_mm": 0.9,
+        "controller.max_play_mm": 2.0,
+        "controller.tracking": "waypoint",
         "calibration.seed": 7,
         "calibration.confidence": 0.9,
         "calibration.handeye": "no-such-handeye.json",  # read, it would fail the trial
@@ -416,6 +421,13 @@ UNREAD = {
         "calibration.entry_axis_ref": [0.1, 0.0, 1.0],
         "calibration.cup_x_axis_ref": [1.0, 0.1, 0.0],
     },
+    "path tracking": {"controller.kd": 0.5, "controller.tracking": "path"},
+}
+#: The settings of each base of UNREAD.
+BASES = {
+    "truth": ["calibration.source='truth'"],
+    "simulated": ["calibration.source='simulated'"],
+    "path tracking": ["controller.jacobian='adaptive'"],  # auto: path tracking
 }
 
 
@@ -429,15 +441,15 @@ def test_the_keys_a_trials_id_leaves_out_change_nothing_it_runs(tiny_csv, source
     from tandem.config import RunConfig, load_config
     from tandem.sweep.design import TrialSpec, effective_config, input_digests, trial_id
 
-    base = load_config(
-        None, [f"run.path={json.dumps(str(tiny_csv))}", f"calibration.source='{source}'"]
-    )
+    base = load_config(None, [f"run.path={json.dumps(str(tiny_csv))}", *BASES[source]])
 
     def trial(config: dict) -> tuple[str, dict]:
-        cfg = RunConfig.model_validate(config)
-        used = effective_config(cfg)
-        tid = trial_id(used, input_digests(used))
-        record = run_trial(TrialSpec(tid, 0, str(tiny_csv), 0, {}, config))
+        with warnings.catch_warnings():  # (a key without effect warns of it, as in a run)
+            warnings.simplefilter("ignore", NoEffectWarning)
+            cfg = RunConfig.model_validate(config)
+            used = effective_config(cfg)
+            tid = trial_id(used, input_digests(used))
+            record = run_trial(TrialSpec(tid, 0, str(tiny_csv), 0, {}, config))
         assert record["status"] == "completed", record["error"]
         return tid, comparable(record)
 
@@ -1458,10 +1470,15 @@ def test_a_swept_key_without_effect_in_any_trial_is_refused(tmp_path, tiny_csv, 
         warnings.simplefilter("ignore", NoEffectWarning)  # (the key's own, where there is one)
         with pytest.raises(SweepError, match=rf"{re.escape(idle)} has no effect in these trials"):
             load_sweep(f)
-        # Where it has an effect at some points (the adaptive Jacobian's), the sweep is planned.
+        # Where it has an effect at some points (the adaptive Jacobian's), the sweep is planned;
+        # its static trials are one trial, run once (their values change nothing there).
         if "max_play" in parameters or "noise" in parameters:
             f.write_text(f.read_text() + '"controller.jacobian" = ["static", "adaptive"]\n')
-            assert len(load_sweep(f).trials) == (4 if "noise" in parameters else 3)
+            sweep = load_sweep(f)
+            jacobians = [t.parameters["controller.jacobian"] for t in sweep.trials]
+            static = jacobians.count("static")
+            assert static == 1 if "noise" in parameters else static <= 1  # (random: as drawn)
+            assert len(sweep.trials) + sweep.duplicates == (4 if "noise" in parameters else 3)
 
 
 @pytest.mark.parametrize("backlash", [16, 40])  # 32 and 80 settings of the other keys
@@ -1483,7 +1500,9 @@ def test_a_key_with_an_effect_after_a_grids_first_points_is_not_refused(
     )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", NoEffectWarning)
-        assert len(load_sweep(f).trials) == 4 * backlash
+        sweep = load_sweep(f)
+    # Each static trial once (the noise changes nothing there), each adaptive one per noise.
+    assert len(sweep.trials) == 3 * backlash and sweep.duplicates == backlash
 
 
 def test_a_random_designs_bound_beside_anothers_draw_is_no_trial(tmp_path, tiny_csv):
@@ -1520,7 +1539,7 @@ def test_a_key_checked_on_its_own_warns_only_where_a_trial_has_no_use_for_it(tmp
     with pytest.warns(
         NoEffectWarning, match=r"max_play_mm = [0-9.]+ has no effect with the static"
     ):
-        assert len(load_sweep(f).trials) == 4
+        assert len(load_sweep(f).trials) == 3  # the static trials are one
 
 
 def test_a_bases_streaming_and_teleoperation_settings_are_warned_about(tmp_path, tiny_csv):

@@ -137,8 +137,9 @@ def _plan(args: argparse.Namespace, console: Console) -> tuple[Sweep, Backend, P
     ResultStore.check(out, sweep.source, [t.trial_id for t in sweep.trials])
     n = len(sweep.trials)
     extra = (
-        f" ({sweep.duplicates} repeated trials run once: a draw again, or calibration keys "
-        "their calibration.source does not read)"
+        f" ({sweep.duplicates} repeated trials run once: a draw again, or settings that change "
+        "nothing in them, such as calibration keys their calibration.source does not read or "
+        "the adaptive Jacobian's with the static one)"
         if sweep.duplicates
         else ""
     )

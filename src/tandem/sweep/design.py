@@ -61,7 +61,12 @@ from tandem.config.loading import (
     validate,
     warn_unread_tables,
 )
-from tandem.config.model import CalibrationSection, NoEffectWarning, SimCalibrationSection
+from tandem.config.model import (
+    CalibrationSection,
+    ControllerSection,
+    NoEffectWarning,
+    SimCalibrationSection,
+)
 from tandem.errors import InvalidInputError
 from tandem.sweep.exceptions import SweepError
 
@@ -383,7 +388,7 @@ class Sweep:
     parameters: tuple[str, ...]
     trials: tuple[TrialSpec, ...]
     # Trials that repeat an earlier one (run once): a random draw again, or a point that differs
-    # only in calibration keys its calibration.source does not read (effective_config).
+    # only in keys that change nothing it runs (effective_config).
     duplicates: int = 0
     overrides: tuple[str, ...] = ()  # the command's --set items (every trial has them)
 
@@ -419,32 +424,50 @@ def toml_literal(value: Any) -> str:
 
 
 def effective_config(config: RunConfig) -> RunConfig:
-    """``config`` with the calibration keys its source does not read at their defaults.
+    """``config`` with the keys that change nothing its trial runs at their defaults.
 
     Those of ``calibration`` that its ``calibration.source`` ignores, and ``sim.calibration``'s
     unless the source is ``simulated``; ``calibration.cdm`` whatever the source (a simulated
     calibration's controller does not get it, but the simulator's true CDM and the built-in
-    paths are made from it). A trial's id is that of its effective configuration: a sweep that
-    crosses the source with ``calibration.seed`` runs each truth-source trial once, not once per
-    seed (the same trial, which counted twice in the table). ``config`` itself when nothing is
-    unread.
+    paths are made from it). Of the controller's, as
+    :func:`~tandem.config.build.settings_in_effect` leaves them out: the tracking mode as
+    ``auto`` chooses it, the adaptive Jacobian's keys with the static one, and ``kd`` with path
+    tracking. A trial's id is that of its effective configuration: a sweep that crosses the
+    source with ``calibration.seed``, or the Jacobian with ``controller.tracking`` or
+    ``controller.tracker_noise_mm``, runs each trial once, not once per such value (the same
+    trial, which counted twice in the table). ``config`` itself when nothing changes.
     """
     unread = [k for k in config.unused_calibration_keys() if k != "cdm"]
-    sim_unread = (
-        config.calibration.source != "simulated"
-        and config.sim.calibration != SimCalibrationSection()
-    )
-    if not unread and not sim_unread:
-        return config
-    default = CalibrationSection()
-    update: dict[str, Any] = {
-        "calibration": config.calibration.model_copy(
+    update: dict[str, Any] = {}
+    if unread:
+        default = CalibrationSection()
+        update["calibration"] = config.calibration.model_copy(
             update={k: getattr(default, k) for k in unread}
         )
-    }
-    if sim_unread:
+    if (
+        config.calibration.source != "simulated"
+        and config.sim.calibration != SimCalibrationSection()
+    ):
         update["sim"] = config.sim.model_copy(update={"calibration": SimCalibrationSection()})
-    return config.model_copy(update=update)
+    controller = _controller_in_effect(config.controller)
+    if controller != config.controller:
+        update["controller"] = controller
+    return config.model_copy(update=update) if update else config
+
+
+def _controller_in_effect(c: ControllerSection) -> ControllerSection:
+    """``c`` with its keys that change nothing at their defaults, ``auto`` tracking resolved."""
+    default = ControllerSection()
+    update: dict[str, Any] = {"tracking": "path" if c.path_tracking else "waypoint"}
+    if c.jacobian == "static":
+        update |= {k: getattr(default, k) for k in ADAPTIVE_ONLY}
+    if c.path_tracking:
+        update["kd"] = default.kd
+    return c.model_copy(update=update)
+
+
+#: The controller's keys only the adaptive Jacobian reads.
+ADAPTIVE_ONLY = ("tracker_noise_mm", "max_play_mm")
 
 
 def trial_id(config: RunConfig, inputs: dict[str, str] | None = None) -> str:
