@@ -40,6 +40,7 @@ from tandem.calibration.cdm_fit import write_samples_csv
 from tandem.calibration.exceptions import CalibrationInputError
 from tandem.calibration.pivot import PoorFitWarning
 from tandem.cli.main import main
+from tandem.config.model import NoEffectWarning
 from tandem.control import Status, TickResult
 from tandem.errors import InvalidInputError
 from tandem.io.runlog import COLUMNS, RunLog, RunLogWriter
@@ -1208,6 +1209,35 @@ def test_the_finite_check_finds_any_non_finite_element(shape, bad):
         assert not all_finite(broken.T)  # a non-contiguous view too
 
 
+def test_a_configurations_igtl_host_or_rate_without_a_port_is_warned_about(tmp_path, capsys):
+    """[igtl] host = "0.0.0.0" with no port streamed nothing, silently (--igtl-host is refused)."""
+    cfg = tmp_path / "c.toml"
+    path = REPO / "examples" / "short-path.csv"
+    cfg.write_text(f'[run]\npath = "{path}"\n[igtl]\nhost = "0.0.0.0"\n')
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", NoEffectWarning)  # shown, not raised
+        _, _, err = cli(capsys, "run", "--config", cfg, "--set", "run.time_limit_s=0.5")
+    assert "igtl.host = '0.0.0.0' has no effect without igtl.port" in flat(err)
+    # The default host beside a port commented out (examples/sim.toml): no word.
+    _, _, err = cli(
+        capsys, "run", "--config", REPO / "examples" / "sim.toml", "--set", "run.time_limit_s=0.5"
+    )
+    assert "has no effect" not in flat(err)
+
+
+@pytest.mark.parametrize("command", ["run", "experiment", "compare"])
+def test_force_without_an_output_file_is_refused(tmp_path, capsys, command):
+    """--force without --json changed nothing and was accepted (run --check refused it)."""
+    argv = {
+        "run": ["run", "--config", REPO / "examples" / "sim.toml"],
+        "experiment": ["experiment", "--path", "paper2", "--no-figures"],
+        "compare": ["compare", "--path", "paper2"],
+    }[command]
+    code, out, err = cli(capsys, *argv, "--force")
+    assert code == 2 and "--force has no effect without --json" in flat(err)
+    assert out == ""
+
+
 @pytest.mark.parametrize("command", ["run", "teleop"])
 def test_an_igtl_host_without_a_port_is_refused(tmp_path, capsys, command):
     """--igtl-host alone would stream nothing: refused before anything runs, naming the option."""
@@ -1784,3 +1814,11 @@ def test_an_empty_output_name_is_refused_as_empty(tmp_path, capsys, flag, what):
     code, _, err = cli(capsys, "experiment", "--path", write_path(tmp_path / "p.csv"), flag, "")
     assert code == 2
     assert f"{flag} is empty (''); give {what}" in flat(err)
+
+
+def test_an_output_file_under_a_file_says_so(tmp_path, capsys):
+    """--json afile/x.json said "the folder afile does not exist", though afile is there."""
+    (tmp_path / "afile").write_text("")
+    target = tmp_path / "afile" / "x.json"
+    code, _, err = cli(capsys, "experiment", "--path", "paper2", "--no-figures", "--json", target)
+    assert code == 2 and f"{tmp_path / 'afile'} is a file, not a folder" in flat(err)

@@ -169,3 +169,27 @@ def test_arms_that_differ_only_in_what_has_no_effect_are_refused(tmp_path: Path,
         assert "sim.calibration.pivot_poses = 10 set with calibration.source = 'truth'" in err
         return
     assert "differ only in settings that have no effect here" in err
+
+
+def test_a_shipped_run_file_that_sets_the_jacobian_is_refused_saying_what_to_do(capsys) -> None:
+    """examples/sim.toml sets the static Jacobian: the message named arm A's equal default."""
+    argv = ["compare", "--config", str(ROOT / "examples" / "sim.toml"), "--path", SHORT]
+    assert main(argv) == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert "controller.jacobian is a setting the default arms make" in err
+    assert "A controller.jacobian=static; B controller.jacobian=adaptive" in err
+    assert "name both arms with --a and --b" in err
+
+
+def test_one_arm_named_says_the_other_keeps_its_default(tmp_path: Path) -> None:
+    """--a controller.kp=0.5 alone: B stayed adaptive at kp 0.8, two changes, without a word."""
+    from rich.console import Console
+
+    console = Console(record=True, width=300)
+    argv = ["compare", "--path", SHORT, "--a", "controller.kp=0.5", "--set", "run.time_limit_s=2"]
+    main(argv, console=console)
+    text = " ".join(console.export_text().split())
+    assert (
+        "arm B keeps its default (controller.jacobian=adaptive), beside --a (controller.kp=0.5)"
+        in text
+    )

@@ -100,6 +100,9 @@ def test_a_key_in_the_wrong_table_names_the_table_it_belongs_to():
         load_config(None, ["fixtures.tracker_noise_mm=0.3"])
     with pytest.raises(ConfigError, match=r"did you mean 'rate_hz'\?$"):
         load_config(None, ["run.rate_hx=100"])
+    # A key of another kind of the same table: which kind has it (the hint named the key again).
+    with pytest.raises(ConfigError, match=r"host is a key of devices\.arm with kind = 'ur_rtde'$"):
+        load_config(None, ["devices.arm.kind='sim'", "devices.arm.host='1.2.3.4'"])
 
 
 def test_a_confidence_given_as_a_percentage_says_so():

@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -17,7 +18,7 @@ import pytest
 from tandem.cli.main import main
 from tandem.control.setup import JacobianMode
 from tandem.errors import InvalidInputError
-from tandem.io.runlog import COLUMNS, RunLog, RunLogWriter, run_directories
+from tandem.io.runlog import COLUMNS, DamagedLogWarning, RunLog, RunLogWriter, run_directories
 from tandem.kinematics import default_cdm
 from tandem.report import write_report
 from tandem.sim.campaign import TrialSpec, run_plan
@@ -707,3 +708,86 @@ def test_two_paths_of_one_name_are_both_drawn_with_their_digests(tmp_path):
     shifted = [k for k in goals if k.startswith("p (sha256 ")]
     assert len(shifted) == 2
     np.testing.assert_allclose(goals[shifted[1]] - goals[shifted[0]], [[0.0, 0.0, 0.001]] * 2)
+
+
+class _FullDisk:
+    """A text file that takes ``room`` characters, then fails as a full disk does (ENOSPC)."""
+
+    def __init__(self, file, room: int) -> None:
+        self._file, self._room = file, room
+
+    def write(self, text: str) -> int:
+        if len(text) > self._room:
+            raise OSError(28, "No space left on device")
+        self._room -= len(text)
+        return self._file.write(text)
+
+    def __getattr__(self, name):
+        return getattr(self._file, name)
+
+
+def _full_after(room: int):
+    """``open`` for the run log, whose ``ticks.csv`` fills the disk after ``room`` characters."""
+    real = open
+
+    def fake_open(path, mode="r", *args, **kwargs):
+        file = real(path, mode, *args, **kwargs)
+        return _FullDisk(file, room) if str(path).endswith("ticks.csv") and "w" in mode else file
+
+    return fake_open
+
+
+def test_a_full_disk_mid_run_stops_it_says_why_and_keeps_what_was_written(tmp_path, monkeypatch):
+    """The table's write failed: a traceback, no --json, and meta.json left "running".
+
+    Now the run stops at that tick (nothing more is commanded), the error is one line naming
+    the file (exit 1), the --json (elsewhere) and meta.json say "stopped" and why, and the rows
+    handed over before stay readable.
+    """
+    from tandem.io import runlog
+
+    monkeypatch.setattr(runlog, "FLUSH_ROWS", 50)
+    monkeypatch.setattr(runlog, "open", _full_after(60_000), raising=False)
+    out, summary = tmp_path / "out", tmp_path / "summary.json"
+    argv = ["run", "--config", "examples/sim.toml", "--path", "examples/short-path.csv"]
+    assert main([*argv, "--out", str(out), "--json", str(summary)]) == 1
+    record = json.loads(summary.read_text())
+    assert record["status"] == "stopped"
+    assert "ticks.csv: No space left on device" in record["stop_reason"]
+    (run,) = run_directories([out])
+    meta = json.loads((run / "meta.json").read_text())
+    assert meta["status"] == "stopped" and "No space left" in meta["stop_reason"]
+    with pytest.warns(DamagedLogWarning, match=r"the table is cut short"):  # (said on reading)
+        log = RunLog.read(run)
+    assert 0 < len(log) < record["ticks"]  # the rows before, whole; none after
+    times = log.column("time_s")  # every row kept is whole, and none is missing between
+    assert np.isfinite(times).all() and np.allclose(np.diff(times), times[0])
+
+
+def test_a_run_directory_that_cannot_be_written_is_refused_and_left_nowhere(tmp_path, monkeypatch):
+    """A disk full at the start left an empty run directory, with a traceback (exit 1)."""
+    from tandem.io import runlog
+
+    def no_room(path, data):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(runlog, "write_json_atomic", no_room)
+    with pytest.raises(InvalidInputError, match=r"cannot write the run directory .*No space"):
+        RunLogWriter(tmp_path / "run", {}, np.zeros((2, 3)))
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_long_path_name_makes_a_short_run_directory(tmp_path):
+    """A path file of a 250-character name: File name too long, a traceback, an --out left."""
+    from tandem.io.runlog import MAX_NAME, file_name
+
+    name = "b" * 250
+    path = tmp_path / f"{name}.csv"
+    path.write_bytes(Path("examples/short-path.csv").read_bytes())
+    out = tmp_path / "out"
+    argv = ["experiment", "--path", str(path), "--no-figures", "--out", str(out)]
+    assert main([*argv, "--set", "run.time_limit_s=1"]) in (0, 1)
+    (run,) = run_directories([out])
+    assert run.name == f"trial-01-{file_name(name)}-seed0"
+    assert len(file_name(name).encode()) == MAX_NAME and file_name(name) != file_name(name + "c")
+    assert file_name("paper1") == "paper1"

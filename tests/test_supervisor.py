@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -618,3 +620,67 @@ def test_the_configuration_refuses_the_same_waits(capsys):
     assert code == 2
     err = " ".join(capsys.readouterr().err.split())
     assert "supervisor.tracker_max_age_s = 200" in err and "less than or equal to 1" in err
+
+
+def moving_step(q: np.ndarray, kin: CoupledKinematics, goal: PathState) -> StepOutput:
+    """A solved (moving) step of zero motion towards ``goal``'s current waypoint."""
+    result = TickResult(dq=np.zeros(7), status=Status.SOLVED, message="")
+    state = kin.state(q)
+    return StepOutput(np.zeros(7), goal, TipTracking(), result, state.p_tip, goal.point, state)
+
+
+def test_a_path_whose_steps_leave_the_tip_still_stops_after_the_stall_limit(setup):
+    """Held short of a waypoint by the fixtures, every tick solved: it sat until the time limit.
+
+    Still for the limit: it stops, naming the waypoint and the limit. Motion of more than 0.1 mm,
+    a new waypoint, or a tick that holds starts the count again; goals without waypoints
+    (teleoperation) are not judged.
+    """
+    scene, kin = setup
+    q = inside(scene)
+    sup = make_supervisor(setup, stall_stop_s=1.0)
+    goal = PathState.start(np.array([[0.0, 0.0, 0.1], [0.0, 0.01, 0.1]]))
+    still = moving_step(q, kin, goal)
+    ticks = int(1.0 / DT)
+    for k in range(ticks + 1):  # 1 s of still steps: within the limit
+        assert sup.check_step(k * DT, q, still).action is Supervision.RUN, k
+    v = sup.check_step((ticks + 2) * DT, q, still)
+    assert v.action is Supervision.STOP
+    assert "no progress for 1.0" in v.reason and "supervisor.stall_stop_s" in v.reason
+    assert "waypoint 1 of 2" in v.reason
+    # Each of these starts the count again.
+    moved = base_shifted(kin, q, np.array([0.0, 0.0, 2e-4]))
+    held = held_step(Status.INFEASIBLE, "no step", q, kin)
+    for reset in (
+        moving_step(moved, kin, goal),
+        moving_step(q, kin, dataclasses.replace(goal, index=1)),
+        held,
+    ):
+        sup = make_supervisor(setup, stall_stop_s=1.0)
+        t = 0.0
+        for _ in range(ticks):
+            assert sup.check_step(t, q, still).action is Supervision.RUN
+            t += DT
+        sup.check_step(t, reset.state.q if reset is not held else q, reset)
+        t += DT
+        for _ in range(ticks - 2):  # (less than the limit since the reset: float sums)
+            assert sup.check_step(t, q, moving_step(q, kin, reset.goal)).action is Supervision.RUN
+            t += DT
+
+
+def test_the_reviewers_path_held_short_by_the_fixtures_stops_for_want_of_progress(tmp_path):
+    """A path the workspace check passes, whose second waypoint the fixtures hold 4 mm off."""
+    import json
+    from pathlib import Path
+
+    from tandem.cli.main import main
+
+    path = tmp_path / "chord.csv"
+    path.write_text("x_mm,y_mm,z_mm\n-11.9112,-3.1916,37.9050\n12,3,37.9\n")
+    summary = tmp_path / "s.json"
+    sim = Path(__file__).resolve().parents[1] / "examples" / "sim.toml"
+    assert main(["run", "--config", str(sim), "--path", str(path), "--json", str(summary)]) == 1
+    record = json.loads(summary.read_text())
+    assert record["status"] == "stopped"
+    assert record["stop_reason"].startswith("no progress for 20.0 s (limit 20 s")
+    assert record["duration_s"] < 150  # the time limit was 208 s

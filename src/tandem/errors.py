@@ -14,6 +14,13 @@ class InvalidInputError(TandemError, ValueError):
     """
 
 
+class OutputError(TandemError, OSError):
+    """An output file could not be written (a full or read-only disk) once a run had started.
+
+    The message names the file and the system's reason. What was written before stays.
+    """
+
+
 class UnknownNameError(TandemError, KeyError):
     """A name (arm model, solver, path) is not one tandem knows; the message lists the known ones."""
 

@@ -44,11 +44,11 @@ from tandem.control import (
     held_fixtures,
 )
 from tandem.control.roll import WristRoll
-from tandem.errors import InvalidInputError
+from tandem.errors import InvalidInputError, OutputError
 from tandem.fixtures.base import Fixture, Hardness
 from tandem.fixtures.lesion import LesionFixture
 from tandem.hardware.interfaces import TIP_TOOL, DeviceError
-from tandem.io.runlog import RunLogObserver, RunLogWriter, write_json_atomic
+from tandem.io.runlog import RunLogObserver, RunLogWriter, file_name, write_json_atomic
 from tandem.kinematics import CDMModel, arm_model
 from tandem.kinematics.coupled import CoupledState
 from tandem.kinematics.transforms import invert
@@ -447,7 +447,7 @@ class Session:
         if out_dir is not None:
             try:
                 writer = RunLogWriter(
-                    out_dir / f"run-{self.path_name}", self.meta, self.waypoints_cup
+                    out_dir / f"run-{file_name(self.path_name)}", self.meta, self.waypoints_cup
                 )
             except BaseException:
                 if streamer is not None:
@@ -468,14 +468,28 @@ class Session:
             if outcome is None:  # pragma: no cover - the runner returns on every exit path
                 outcome = RunOutcome(RunStatus.STOPPED, "internal error", 0, 0.0, 0, 0, {})
             summary = self._summary(outcome, tracked, time.perf_counter() - wall0)
+            log_error: OutputError | None = None
             if log is not None:
-                log.writer.close(
-                    summary, status=outcome.status.value, stop_reason=outcome.stop_reason
-                )
+                try:
+                    log.writer.close(
+                        summary, status=outcome.status.value, stop_reason=outcome.stop_reason
+                    )
+                except OutputError as exc:  # (a full disk): the --json file may be elsewhere
+                    log_error = exc
                 summary["run_directory"] = str(log.writer.directory)
             if json_file is not None:
-                write_json_atomic(json_file, summary)
+                try:
+                    write_json_atomic(json_file, summary)
+                except OSError as exc:
+                    raise OutputError(
+                        f"cannot write {json_file}: {exc.strerror or exc}"
+                        + (f"; and {log_error}" if log_error is not None else "")
+                    ) from None
                 summary["json_file"] = str(json_file)
+        if log_error is not None and (
+            outcome.error is None or isinstance(outcome.error, OutputError)
+        ):
+            raise log_error  # (it says the most: the table's error, and meta.json's where it failed)
         if outcome.error is not None:
             raise outcome.error
         return summary

@@ -10,7 +10,13 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from tandem.cli.common import non_negative_int, output_dir, output_file, warnings_shown
+from tandem.cli.common import (
+    non_negative_int,
+    output_dir,
+    output_file,
+    refuse_force_alone,
+    warnings_shown,
+)
 from tandem.errors import InvalidInputError
 
 EXIT_STATUS = (
@@ -200,6 +206,8 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         },
         "cdm": {"--samples": getattr(args, "samples", None)},
     }[args.what]
+    outputs = {"json": args.json_file, **({"out": args.out} if args.what == "cdm" else {})}
+    refuse_force_alone(args.force, **outputs)
     json_file = output_file(args.json_file, "--json", force=args.force, reads=reads)
     params_file = (
         output_file(args.out, "--out", force=args.force, reads=reads)

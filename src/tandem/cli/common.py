@@ -16,6 +16,7 @@ from rich.markup import escape
 
 from tandem._validate import MAX_SEED
 from tandem.config.loading import UnreadSettingWarning
+from tandem.config.model import IGTLSection, NoEffectWarning, changed_keys
 from tandem.errors import InvalidInputError
 
 if TYPE_CHECKING:
@@ -258,6 +259,16 @@ def _not_empty(value: str, flag: str, what: str) -> None:
         raise InvalidInputError(f"{flag} is empty ({value!r}); give {what}")
 
 
+def refuse_force_alone(force: bool, **outputs: str | None) -> None:
+    """Refuse ``--force`` without an output file to replace (``outputs``: option → value)."""
+    if force and all(v is None for v in outputs.values()):
+        names = " or ".join(f"--{k.replace('_', '-')}" for k in outputs)
+        raise InvalidInputError(
+            f"--force has no effect without {names}: it only lets {names} replace a file that "
+            "exists; leave it out, or give the file"
+        )
+
+
 def output_file(
     value: str | None,
     flag: str,
@@ -298,6 +309,9 @@ def output_file(
         )
     parent = p.parent if str(p.parent) else Path(".")
     if not parent.is_dir():
+        above = next((a for a in (parent, *parent.parents) if a.exists()), None)
+        if above is not None and not above.is_dir():
+            raise InvalidInputError(f"{flag} {value}: {above} is a file, not a folder")
         raise InvalidInputError(f"{flag} {value}: the folder {parent} does not exist")
     if not os.access(parent, os.W_OK) or (p.exists() and not os.access(p, os.W_OK)):
         raise InvalidInputError(f"{flag} {value}: cannot write there (permission denied)")
@@ -407,12 +421,24 @@ def view_address(args: argparse.Namespace, view: bool) -> tuple[str, int]:
 
 
 def refuse_host_without_port(args: argparse.Namespace, cfg: RunConfig) -> None:
-    """``--igtl-host`` streams nothing unless a port is set (``--igtl`` or ``igtl.port``)."""
+    """``--igtl-host`` streams nothing unless a port is set (``--igtl`` or ``igtl.port``).
+
+    The configuration's ``igtl.host`` or ``igtl.rate_hz`` without a port is warned about (a
+    run file may keep them beside a port commented out, as ``examples/sim.toml`` does).
+    """
     if args.igtl_host is not None and cfg.igtl.port is None:
         raise InvalidInputError(
             f"--igtl-host {args.igtl_host} has no effect without a port: the stream is off; "
             "give --igtl PORT (or igtl.port in the configuration)"
         )
+    if cfg.igtl.port is None:
+        for key in changed_keys("igtl", cfg.igtl, IGTLSection()):
+            warnings.warn(
+                f"{key} has no effect without igtl.port: the stream is off (give --igtl PORT, "
+                "or igtl.port in the configuration)",
+                NoEffectWarning,
+                stacklevel=2,
+            )
 
 
 def exit_status(summary: dict[str, Any]) -> int:

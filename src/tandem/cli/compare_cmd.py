@@ -25,6 +25,7 @@ from tandem.cli.common import (
     path_help,
     path_seed_items,
     refuse_conflicting,
+    refuse_force_alone,
     refuse_path_with_paper,
     refuse_unused_sets,
     run_overrides,
@@ -116,6 +117,15 @@ def _refuse_conflicts(
             for key in set_keys([item]):
                 if key not in against:
                     continue
+                if key in in_file and key not in shared:  # the file's, under the default arms
+                    defaults_shown = "; ".join(f"{a} {_label(arms[a])}" for a in defaults)
+                    raise InvalidInputError(
+                        f"{in_file[key]} is a setting the default arms make ({defaults_shown}): "
+                        f"the file's value would be replaced in "
+                        f"{'both' if len(defaults) == 2 else 'arm ' + defaults[0]}; remove it "
+                        "from the file, or name both arms with --a and --b (they replace the "
+                        "file's settings)"
+                    )
                 flag = f"--{k.lower()}"
                 given = flag if k not in defaults else f"{flag}'s default"
                 raise InvalidInputError(
@@ -195,6 +205,15 @@ def _run(args: argparse.Namespace, console: Console) -> int:
             "the arms would run the same trials"
         )
     labels = {k: f"{k}: {_label(v)}" for k, v in arms.items()}
+    kept = [k for k in arms if getattr(args, k.lower()) is None]
+    if len(kept) == 1:  # the other arm named: this one runs its default, maybe another change
+        (k,) = kept
+        given = "A" if k == "B" else "B"
+        console.print(
+            f"arm {k} keeps its default ({_label(arms[k])}), beside --{given.lower()} "
+            f"({_label(arms[given])}): B/A compares every setting the two differ in",
+            highlight=False,
+        )
     results: dict[str, Any] = {}
     dirs: dict[str, list[Path]] = {}
     # Both arms' plans first: a setting of arm B that cannot run is refused before arm A runs.
@@ -215,6 +234,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     reads = {"--path": args.path}
     for k, cfg in configs.items():
         reads.update({f"{name} (arm {k})": f for name, f in config_reads(args.config, cfg).items()})
+    refuse_force_alone(args.force, json=args.json_file)
     json_file = output_file(
         args.json_file, "--json", force=args.force, reads=reads, outside={"--out": args.out}
     )

@@ -27,6 +27,7 @@ from tandem.cli.common import (
     path_help,
     path_seed_items,
     refuse_conflicting,
+    refuse_force_alone,
     refuse_path_with_paper,
     refuse_unused_sets,
     run_overrides,
@@ -245,6 +246,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     )
     # Everything that can be refused is checked before --out is created (nothing is written).
     reads = {"--path": args.path, **config_reads(args.config, cfg)}
+    refuse_force_alone(args.force, json=args.json_file)
     json_file = output_file(
         args.json_file, "--json", force=args.force, reads=reads, outside={"--out": args.out}
     )

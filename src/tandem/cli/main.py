@@ -16,9 +16,11 @@ from rich.markup import escape
 from tandem import __version__
 from tandem.cli.common import forget_output_dirs, remove_unused_output_dirs, warnings_shown
 from tandem.cli.launch import interrupted
-from tandem.errors import TandemError
+from tandem.errors import OutputError, TandemError
 
 EXIT_BAD_INPUT = 2
+#: A run that started and failed (an output it could not write).
+EXIT_FAILED = 1
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -113,6 +115,9 @@ def main(argv: Sequence[str] | None = None, console: Console | None = None) -> i
     try:
         with warnings_shown(err):
             return _dispatch(args, console)
+    except OutputError as exc:  # a run that started: what it wrote is kept
+        err.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False)
+        return EXIT_FAILED
     except TandemError as exc:
         remove_unused_output_dirs()  # an --out made for a run that was refused: not left behind
         err.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False)

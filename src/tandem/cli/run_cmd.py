@@ -21,6 +21,7 @@ from tandem.cli.common import (
     output_file,
     path_help,
     path_seed_items,
+    refuse_force_alone,
     refuse_host_without_port,
     refuse_unused_sets,
     run_overrides,
@@ -87,6 +88,7 @@ def run_run_command(args: argparse.Namespace, console: Console) -> int:
     refuse_unused_sets(args.set, RUN_UNUSED)
     cfg = load_config(args.config, _overrides(args))
     refuse_host_without_port(args, cfg)
+    refuse_force_alone(args.force, json=args.json_file)
     json_file = output_file(
         args.json_file,
         "--json",

@@ -22,6 +22,7 @@ from tandem.cli.common import (
     igtl_overrides,
     output_dir,
     output_file,
+    refuse_force_alone,
     refuse_host_without_port,
     refuse_unused_sets,
     run_overrides,
@@ -119,6 +120,7 @@ def run_teleop_command(args: argparse.Namespace, console: Console) -> int:
     refuse_host_without_port(args, cfg)
     kind, script = parse_input_spec(args.input)
     reads = {"--input": script, **config_reads(args.config, cfg)}
+    refuse_force_alone(args.force, json=args.json_file)
     json_file = output_file(
         args.json_file, "--json", force=args.force, reads=reads, outside={"--out": args.out}
     )

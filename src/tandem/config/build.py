@@ -189,6 +189,7 @@ def supervisor_settings(cfg: RunConfig, servo_lag: float = 0.0) -> SupervisorSet
         tracker_max_age_s=s.tracker_max_age_s,
         tracker_loss_stop_s=s.tracker_loss_stop_s,
         hold_stop_s=s.hold_stop_s,
+        stall_stop_s=s.stall_stop_s,
         cable_speed_mps=s.cable_speed_mm_s * 1e-3,
         step_resolution_m=s.step_resolution_mm * 1e-3,
         servo_lag=servo_lag,

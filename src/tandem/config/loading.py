@@ -86,6 +86,25 @@ def _tag(model: type[BaseModel]) -> str | None:
     return str(args[0]) if args else None
 
 
+def _where(keys: Sequence[str]) -> str:
+    """A table's dotted name (``the top level`` for none)."""
+    return ".".join(keys) or "the top level"
+
+
+def _kinds_with(loc: Sequence[int | str], name: str) -> list[str]:
+    """The other ``kind`` values of the table at ``loc`` whose tables have the key ``name``.
+
+    ``loc`` ends in the tag of the kind given (``("devices", "arm", "sim")``); empty where the
+    table is no union by kind.
+    """
+    if len(loc) < 2:
+        return []
+    variants = _walk(loc[:-1])[1]
+    if not any(_tag(m) == loc[-1] for m in variants):
+        return []
+    return [t for m in variants if name in m.model_fields and (t := _tag(m)) is not None]
+
+
 def _describe(error: Any) -> str:
     loc = error["loc"]
     kind = error["type"]
@@ -97,10 +116,15 @@ def _describe(error: Any) -> str:
         close = difflib.get_close_matches(keys[-1], known, n=1)
         hint = f"; did you mean {close[0]!r}?" if close else ""
         elsewhere = [k for k in _all_keys(RunConfig) if k.rsplit(".", 1)[-1] == keys[-1]]
-        if elsewhere and not close:  # a key of another table (run.cable_max_mm)
+        kinds = _kinds_with(loc[:-1], keys[-1])
+        if kinds and not close:  # a key of another kind of this table (devices.arm.host)
+            hint = (
+                f"; {keys[-1]} is a key of {_where(parent)} with kind = "
+                f"{' or '.join(map(repr, kinds))}"
+            )
+        elif elsewhere and not close:  # a key of another table (run.cable_max_mm)
             hint = f"; it is a key of another table: {' or '.join(elsewhere)}"
-        where = ".".join(parent) or "the top level"
-        return f"unknown key {key} (known keys in {where}: {', '.join(known)}){hint}"
+        return f"unknown key {key} (known keys in {_where(parent)}: {', '.join(known)}){hint}"
     if kind in ("union_tag_invalid", "union_tag_not_found"):  # a table's ``kind``
         _, models = _walk(loc)
         tags = ", ".join(repr(t) for t in (_tag(m) for m in models) if t is not None)

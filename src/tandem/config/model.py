@@ -277,6 +277,13 @@ class SupervisorSection(Section):
         le=MOST_WAIT_S["hold_stop_s"],
         description="no safe step found this long stops the run",
     )
+    stall_stop_s: float = Field(
+        20.0,
+        gt=0,
+        le=MOST_WAIT_S["stall_stop_s"],
+        description="a path's tip may sit still (moving less than 0.1 mm), held short of its "
+        "waypoint by the fixtures while every tick solves, this long",
+    )
     cable_speed_mm_s: SpeedMMs = Field(
         10.0,
         le=100,

@@ -18,8 +18,10 @@ radians for joints); see ``docs/run-directory.md``.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import datetime as dt
+import hashlib
 import io
 import json
 import os
@@ -40,7 +42,7 @@ from numpy.typing import NDArray
 from tandem import __version__
 from tandem._validate import is_number
 from tandem.analysis.tracking import distance_to_polyline, tracked_sample_mask
-from tandem.errors import InvalidInputError
+from tandem.errors import InvalidInputError, OutputError
 from tandem.kinematics.transforms import invert
 
 if TYPE_CHECKING:  # annotations only: the run log is read without importing the runner
@@ -114,6 +116,28 @@ FLUSH_INTERVAL_S = 0.1
 FLUSH_ROWS = 512
 
 
+#: The longest file name :func:`file_name` makes (file systems allow 255 bytes).
+MAX_NAME = 100
+
+
+def file_name(text: str) -> str:
+    """``text`` (a path's name) as part of a file name: itself, or its start and a digest.
+
+    Where longer than :data:`MAX_NAME` bytes: its start and 12 hex digits of its SHA-256.
+    """
+    data = text.encode("utf-8", "surrogateescape")
+    if len(data) <= MAX_NAME:
+        return text
+    digest = hashlib.sha256(data).hexdigest()[:12]
+    head = data[: MAX_NAME - len(digest) - 1].decode("utf-8", "ignore")
+    return f"{head}-{digest}"
+
+
+def _reason(exc: OSError) -> str:
+    """The system's reason for an OSError (``No space left on device``)."""
+    return exc.strerror or str(exc)
+
+
 def jsonable(value: Any) -> Any:
     """``value`` as plain JSON data: enums by value, arrays as lists, nan as null, ±inf as text."""
     if isinstance(value, Enum):
@@ -180,14 +204,33 @@ class RunLogWriter:
         self, directory: str | Path, meta: dict[str, Any], waypoints_cup_m: FloatArray
     ) -> None:
         self.directory = Path(directory)
-        self.directory.parent.mkdir(parents=True, exist_ok=True)
         try:
+            self.directory.parent.mkdir(parents=True, exist_ok=True)
             self.directory.mkdir()
         except FileExistsError:
             raise InvalidInputError(
                 f"run directory {self.directory} already exists: another run wrote (or is writing) "
                 "there; choose a new --out or remove it"
             ) from None
+        except OSError as exc:
+            raise InvalidInputError(
+                f"cannot make the run directory {self.directory}: {_reason(exc)} (nothing ran)"
+            ) from None
+        try:
+            self._start(meta, waypoints_cup_m)
+        except OSError as exc:  # (a full disk): nothing of the run directory is left
+            for name in ("ticks.csv", "waypoints.csv", "meta.json"):
+                with contextlib.suppress(OSError):
+                    (self.directory / name).unlink(missing_ok=True)
+            with contextlib.suppress(OSError):
+                self.directory.rmdir()
+            raise InvalidInputError(
+                f"cannot write the run directory {self.directory}: {_reason(exc)} (nothing ran)"
+            ) from None
+
+    def _start(self, meta: dict[str, Any], waypoints_cup_m: FloatArray) -> None:
+        """Write the files a run directory starts with, and open the table."""
+        self._file: TextIO | None = None
         self.meta = {
             "format": FORMAT,
             "tandem_version": __version__,
@@ -201,9 +244,10 @@ class RunLogWriter:
             ",".join(f"{v * 1e3:.5f}" for v in p) for p in self._waypoints
         ]
         (self.directory / "waypoints.csv").write_text("\n".join(lines) + "\n")
-        self._file: TextIO = open(self.directory / "ticks.csv", "w", newline="")  # noqa: SIM115
+        self._file = open(self.directory / "ticks.csv", "w", newline="")  # noqa: SIM115
         self._file.write(",".join(COLUMNS) + "\n")
         self._file.flush()
+        self._failed: str | None = None  # why the table could not be written, once it could not
         self._pending: list[str] = []
         self._flushed_at = time.monotonic()
         # The last formatted pieces that repeat from tick to tick, with what they show.
@@ -339,13 +383,31 @@ class RunLogWriter:
         return self._marker_text
 
     def flush(self) -> None:
-        """Hand the rows written so far to the OS."""
-        if self._pending:
-            self._file.write("".join(self._pending))
+        """Hand the rows written so far to the OS.
+
+        Raises:
+            OutputError: they could not be written (a full disk); the rows handed over before
+                stay, and so does every later write's refusal.
+
+        """
+        if self._failed is not None:
+            raise OutputError(self._failed)
+        file = self._file
+        assert file is not None
+        try:
+            if self._pending:
+                file.write("".join(self._pending))
+            file.flush()
+        except OSError as exc:
+            self._failed = (
+                f"cannot write {self.directory / 'ticks.csv'}: {_reason(exc)} (its rows up to "
+                "the last one handed over before are kept)"
+            )
+            raise OutputError(self._failed) from None
+        finally:
             self._pending.clear()
             self._rows_pending = 0
-        self._file.flush()
-        self._flushed_at = time.monotonic()
+            self._flushed_at = time.monotonic()
 
     def close(
         self,
@@ -354,21 +416,43 @@ class RunLogWriter:
         status: str = "completed",
         stop_reason: str = "",
     ) -> None:
-        """Finish the run: close the table and record how it ended in ``meta.json``."""
-        if not self._file.closed:
-            self.flush()
-            self._file.close()
+        """Finish the run: close the table and record how it ended in ``meta.json``.
+
+        Raises:
+            OutputError: the table's last rows or ``meta.json`` could not be written (what could
+                be is; the table is closed either way).
+
+        """
+        failed = self._failed
+        file = self._file
+        if file is not None and not file.closed:
+            if failed is None:
+                with contextlib.suppress(OutputError):
+                    self.flush()
+                failed = self._failed
+            with contextlib.suppress(OSError):  # (its buffer was handed over or given up)
+                file.close()
         self.meta["status"] = status
         self.meta["stop_reason"] = stop_reason
+        if failed is not None and failed not in stop_reason:
+            self.meta["log_error"] = failed
         self.meta["ended"] = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
         if results is not None:
             self.meta["results"] = jsonable(results)
-        self._write_meta()
+        try:
+            self._write_meta()
+        except OSError as exc:
+            raise OutputError(
+                f"cannot write {self.directory / 'meta.json'}: {_reason(exc)} (it still says "
+                "the run is running)" + (f"; and {failed}" if failed else "")
+            ) from None
+        if failed is not None:
+            raise OutputError(failed)
 
     @property
     def closed(self) -> bool:
         """Whether :meth:`close` was called."""
-        return self._file.closed
+        return self._file is None or self._file.closed
 
     def __enter__(self) -> RunLogWriter:
         return self
@@ -379,7 +463,7 @@ class RunLogWriter:
         exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
-        if not self._file.closed:
+        if not self.closed:
             self.close(status="interrupted" if exc_type is not None else "completed")
 
 

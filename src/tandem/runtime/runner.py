@@ -37,6 +37,7 @@ from tandem.control.step import (
     TipTracking,
     control_step,
 )
+from tandem.errors import OutputError
 from tandem.hardware.interfaces import (
     TIP_TOOL,
     ArmDevice,
@@ -376,7 +377,12 @@ class Runner:
                     break
         except Exception as exc:  # a bug must still leave the devices stopped and the log closed
             status = RunStatus.STOPPED
-            reason = f"internal error: {type(exc).__name__}: {exc}"
+            # (an output that cannot be written, a full disk, is no bug: its message says which)
+            reason = (
+                str(exc)
+                if isinstance(exc, OutputError)
+                else (f"internal error: {type(exc).__name__}: {exc}")
+            )
             error = exc
             error.__traceback_text__ = traceback.format_exc()  # type: ignore[attr-defined]
             self._hold_all(None)  # zero velocity first: the last command must not stay in force

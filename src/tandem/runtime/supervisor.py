@@ -45,6 +45,10 @@ if TYPE_CHECKING:
 FloatArray = NDArray[np.float64]
 
 
+#: How far the model's tip must move for a path's steps to count as progress [m].
+STALL_MOTION_M = 1e-4
+
+
 @dataclass(frozen=True)
 class SupervisorSettings:
     """Limits of the supervisor.
@@ -107,6 +111,13 @@ class SupervisorSettings:
             checked. 1 mm: about three times the Polaris's 0.35 mm RMS (paper §IV); an
             assumption, not NDI's figure. The simulated tracker reports its noise as the fit
             error.
+        stall_stop_s: a path's steps may leave the model's tip within :data:`STALL_MOTION_M`
+            of where it was, heading for the same waypoint, this long [s]; longer, the run stops.
+            The fixtures (or the cable's range) hold the tip short of a waypoint they do not
+            allow, and every tick solves: a path the workspace check passed, which the tip
+            cannot follow there (it sat so until the time limit, minutes later). A tick that
+            holds starts the count again. Goals without waypoints (teleoperation) are not
+            judged. 20 s: the paper's tip speed covers 0.1 mm in 0.2 s.
 
     """
 
@@ -124,9 +135,10 @@ class SupervisorSettings:
     tip_jump_m: float | None = 0.005
     tip_drift_m: float | None = 0.008
     tracker_max_fit_error_m: float | None = 0.001
+    stall_stop_s: float = 20.0
 
     def __post_init__(self) -> None:
-        for name in ("tracker_max_age_s", "tracker_loss_stop_s", "hold_stop_s"):
+        for name in ("tracker_max_age_s", "tracker_loss_stop_s", "hold_stop_s", "stall_stop_s"):
             positive(f"supervisor.{name}", getattr(self, name))
         for name, most in MOST_WAIT_S.items():
             if getattr(self, name) > most:
@@ -216,6 +228,9 @@ class Supervisor:
         self._lost_since: float | None = None
         self._lost_why: str | None = None  # what started the loss (None: the marker out of sight)
         self._hold_since: float | None = None
+        # Since when the moving steps towards waypoint ``index`` left the model's tip near
+        # ``tip`` (base frame [m]): ``(index, tip, since)``.
+        self._stall: tuple[int, list[float], float] | None = None
         self._agreement_checked = self.settings.start_tip_agreement_m is None
         self._offset_mean: list[float] | None = None  # tracked less model tip, running mean
         self._offset_start: list[float] = []  # its reference: the first frames' mean
@@ -459,11 +474,15 @@ class Supervisor:
         arm will be depends on it; None: at rest).
         """
         if not out.status.moves:
+            self._stall = None
             return self._holding(time_s, out)
         self._hold_since = None
         state = out.state
         if state is None:  # pragma: no cover - a moving status always has a state
             return _stop("no kinematic state for a moving step")
+        stalled = self._judge_progress(time_s, out, state)
+        if stalled is not None:
+            return stalled
         c = self.settings.servo_lag
         if c == 0.0 or out.dq.shape != (7,):
             return self.check_dq(state, q, out.dq)
@@ -650,6 +669,40 @@ class Supervisor:
                         f"inside (the CDM moves {distance * 1e3:.3g} mm in one period)"
                     )
         return RUN
+
+    def _judge_progress(
+        self, time_s: float, out: StepOutput, state: CoupledState
+    ) -> Verdict | None:
+        """Stop a path whose steps leave the tip where it is (:attr:`~SupervisorSettings.stall_stop_s`)."""
+        index = getattr(out.goal, "index", None)
+        waypoints = getattr(out.goal, "waypoints", None)
+        if index is None or waypoints is None:
+            return None  # no waypoints: nothing to head for (teleoperation)
+        tip = state.p_tip.tolist()
+        if (
+            self._stall is None
+            or self._stall[0] != index
+            or math.dist(tip, self._stall[1]) > STALL_MOTION_M
+        ):
+            self._stall = (index, tip, time_s)
+            return None
+        still = time_s - self._stall[2]
+        limit = self.settings.stall_stop_s
+        if still <= limit:
+            return None
+        gap = (
+            f", {math.dist(out.tip_estimate.tolist(), out.goal_point.tolist()) * 1e3:.2f} mm from it"
+            if out.tip_estimate is not None and out.goal_point is not None
+            else ""
+        )
+        active = out.result.active
+        held = f" (active: {', '.join(active)})" if active else ""
+        return _stop(
+            f"no progress for {still:.1f} s (limit {limit:g} s, supervisor.stall_stop_s): the "
+            f"tip moved less than {STALL_MOTION_M * 1e3:g} mm heading for waypoint {index + 1} "
+            f"of {len(waypoints)}{gap}; the fixtures{held} hold it short of the path there: "
+            "check the path against the workspace and the fixtures' settings"
+        )
 
     def _holding(self, time_s: float, out: StepOutput) -> Verdict:
         status = out.status

@@ -18,8 +18,8 @@ from numpy.typing import NDArray
 from tandem._validate import MAX_SEED
 from tandem.anatomy import Anatomy
 from tandem.calibration.system import SystemCalibration
-from tandem.errors import InvalidInputError
-from tandem.io.runlog import RunLogObserver, RunLogWriter
+from tandem.errors import InvalidInputError, OutputError
+from tandem.io.runlog import RunLogObserver, RunLogWriter, file_name
 from tandem.kinematics import CDMModel
 from tandem.runtime.events import Observer, RunContext, RunOutcome, RunStatus, TickEvent
 from tandem.sim.experiment import (
@@ -110,8 +110,11 @@ def plan(
 
 
 def trial_directory_name(index: int, spec: TrialSpec) -> str:
-    """``trial-NN-PATH-seedS``: the run directory of the index-th trial (from 0)."""
-    return f"trial-{index + 1:02d}-{spec.path}-seed{spec.seed}"
+    """``trial-NN-PATH-seedS``: the run directory of the index-th trial (from 0).
+
+    A long path name is shortened (:func:`~tandem.io.runlog.file_name`).
+    """
+    return f"trial-{index + 1:02d}-{file_name(spec.path)}-seed{spec.seed}"
 
 
 def trial_meta(
@@ -239,12 +242,16 @@ def _run_one(
         time.perf_counter() - wall0,
         job.settings.mode,
     )
+    error = outcome.error
     if log is not None:
-        log.writer.close(
-            result.summary(), status=outcome.status.value, stop_reason=outcome.stop_reason
-        )
+        try:
+            log.writer.close(
+                result.summary(), status=outcome.status.value, stop_reason=outcome.stop_reason
+            )
+        except OutputError as exc:  # (a full disk): the trial's own error, unless it was the log's
+            error = exc if error is None or isinstance(error, OutputError) else error
     interrupted = outcome.status is RunStatus.INTERRUPTED
-    return _TrialDone(job.index, result, interrupted, directory, outcome.error)
+    return _TrialDone(job.index, result, interrupted, directory, error)
 
 
 def _run_in_worker(job: _Trial) -> _TrialDone | None:
