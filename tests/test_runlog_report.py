@@ -791,3 +791,18 @@ def test_a_long_path_name_makes_a_short_run_directory(tmp_path):
     assert run.name == f"trial-01-{file_name(name)}-seed0"
     assert len(file_name(name).encode()) == MAX_NAME and file_name(name) != file_name(name + "c")
     assert file_name("paper1") == "paper1"
+
+
+def test_a_full_disk_at_the_last_rows_says_so_in_the_json(tmp_path, monkeypatch):
+    """The table's last rows failed at close: meta.json said so, the --json "completed" only."""
+    from tandem.io import runlog
+
+    monkeypatch.setattr(runlog, "FLUSH_ROWS", 10**9)  # every row waits for the close
+    monkeypatch.setattr(runlog, "FLUSH_INTERVAL_S", 3600.0)
+    monkeypatch.setattr(runlog, "open", _full_after(2_000), raising=False)
+    summary = tmp_path / "summary.json"
+    argv = ["run", "--config", "examples/sim.toml", "--path", "examples/short-path.csv"]
+    assert main([*argv, "--out", str(tmp_path / "out"), "--json", str(summary)]) == 1
+    record = json.loads(summary.read_text())
+    assert record["status"] == "completed"  # the run did; its log did not
+    assert "ticks.csv: No space left on device" in record["log_error"]

@@ -644,7 +644,7 @@ def test_a_path_whose_steps_leave_the_tip_still_stops_after_the_stall_limit(setu
     ticks = int(1.0 / DT)
     for k in range(ticks + 1):  # 1 s of still steps: within the limit
         assert sup.check_step(k * DT, q, still).action is Supervision.RUN, k
-    v = sup.check_step((ticks + 2) * DT, q, still)
+    v = sup.check_step((ticks + 1) * DT, q, still)
     assert v.action is Supervision.STOP
     assert "no progress for 1.0" in v.reason and "supervisor.stall_stop_s" in v.reason
     assert "waypoint 1 of 2" in v.reason
@@ -684,3 +684,25 @@ def test_the_reviewers_path_held_short_by_the_fixtures_stops_for_want_of_progres
     assert record["status"] == "stopped"
     assert record["stop_reason"].startswith("no progress for 20.0 s (limit 20 s")
     assert record["duration_s"] < 150  # the time limit was 208 s
+
+
+def test_ticks_held_for_their_inputs_start_the_stall_count_again(setup):
+    """Ticks held for their inputs (a marker out of sight) start the count again.
+
+    The runner does not call check_step then: that time counted towards the stall, and the run
+    stopped on the marker's return.
+    """
+    scene, kin = setup
+    q = inside(scene)
+    sup = make_supervisor(setup, stall_stop_s=1.0)
+    goal = PathState.start(np.array([[0.0, 0.0, 0.1], [0.0, 0.01, 0.1]]))
+    still = moving_step(q, kin, goal)
+    ticks = int(1.0 / DT)
+    t = 0.0
+    for _ in range(ticks - 2):
+        assert sup.check_step(t, q, still).action is Supervision.RUN
+        t += DT
+    t += 10 * DT  # ten ticks held for their inputs
+    for _ in range(ticks - 2):
+        assert sup.check_step(t, q, still).action is Supervision.RUN
+        t += DT

@@ -1635,3 +1635,40 @@ def test_a_set_item_without_effect_in_any_trial_is_refused(tmp_path, tiny_csv):
     )
     assert len(load_sweep(both, ["controller.tracker_noise_mm=0.5"]).trials) == 2
     assert len(load_sweep(static, ["controller.kp=0.5"]).trials) == 2
+
+
+def test_a_set_item_is_tried_beside_every_value_of_the_swept_keys(tmp_path, tiny_csv):
+    """Only a grid's first 32 points were tried: all static there, the noise was refused."""
+    noise = ", ".join(f"{0.1 + 0.05 * i:.2f}" for i in range(6))
+    backlash = ", ".join(f"{0.1 * i:.1f}" for i in range(6))
+    f = write(
+        tmp_path,
+        f'paths = ["{tiny_csv}"]\n[parameters]\n"controller.jacobian" = ["static", "adaptive"]\n'
+        f'"sim.truth.backlash_mm" = [{backlash}]\n"sim.tracker.noise_rms_mm" = [{noise}]\n',
+    )
+    sweep = load_sweep(f, ["controller.tracker_noise_mm=0.5"])
+    assert len(sweep.trials) == 72
+
+
+def test_a_set_item_the_others_need_is_not_judged_without_it(tmp_path, tiny_csv):
+    """Tried without one --set item, the other's base was refused, and so was the sweep."""
+    f = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [0]\n')
+    items = ["supervisor.tracker_max_age_s=0.5", "sim.tracker.latency_ms=300"]
+    assert len(load_sweep(f, items).trials) == 1
+
+
+def test_two_path_files_with_the_same_waypoints_are_refused_saying_so(tmp_path, tiny_csv):
+    """A copy of a path file under another name is the same trials (their ids are its content).
+
+    A grid was refused as a point written twice (the message named the same point twice); a
+    random design dropped the copy's trials as repeated draws.
+    """
+    copy = tmp_path / "copy.csv"
+    copy.write_bytes(tiny_csv.read_bytes())
+    for design in ("", 'design = "random"\nsamples = 2\n'):
+        f = write(
+            tmp_path,
+            f'paths = ["{tiny_csv}", "{copy}"]\n{design}[parameters]\n"controller.kp" = [0.5, 0.6]\n',
+        )
+        with pytest.raises(SweepError, match=r"holds the same waypoints as .*tiny\.csv"):
+            load_sweep(f)

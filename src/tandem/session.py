@@ -476,6 +476,7 @@ class Session:
                     )
                 except OutputError as exc:  # (a full disk): the --json file may be elsewhere
                     log_error = exc
+                    summary["log_error"] = str(exc)  # (the run's own status stands)
                 summary["run_directory"] = str(log.writer.directory)
             if json_file is not None:
                 try:

@@ -205,15 +205,6 @@ def _run(args: argparse.Namespace, console: Console) -> int:
             "the arms would run the same trials"
         )
     labels = {k: f"{k}: {_label(v)}" for k, v in arms.items()}
-    kept = [k for k in arms if getattr(args, k.lower()) is None]
-    if len(kept) == 1:  # the other arm named: this one runs its default, maybe another change
-        (k,) = kept
-        given = "A" if k == "B" else "B"
-        console.print(
-            f"arm {k} keeps its default ({_label(arms[k])}), beside --{given.lower()} "
-            f"({_label(arms[given])}): B/A compares every setting the two differ in",
-            highlight=False,
-        )
     results: dict[str, Any] = {}
     dirs: dict[str, list[Path]] = {}
     # Both arms' plans first: a setting of arm B that cannot run is refused before arm A runs.
@@ -239,6 +230,15 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         args.json_file, "--json", force=args.force, reads=reads, outside={"--out": args.out}
     )
     out_dir = output_dir(args.out, "--out")  # created once nothing more can be refused
+    kept = [k for k in arms if getattr(args, k.lower()) is None]
+    if len(kept) == 1:  # the other arm named: this one runs its default, maybe another change
+        (k,) = kept
+        given = "A" if k == "B" else "B"
+        console.print(
+            f"arm {k} keeps its default ({_label(arms[k])}), beside --{given.lower()} "
+            f"({_label(arms[given])}): B/A compares every setting the two differ in",
+            highlight=False,
+        )
     wall0 = time.perf_counter()
     interrupted = False
     for k, cfg in configs.items():

@@ -231,6 +231,7 @@ class Supervisor:
         # Since when the moving steps towards waypoint ``index`` left the model's tip near
         # ``tip`` (base frame [m]): ``(index, tip, since)``.
         self._stall: tuple[int, list[float], float] | None = None
+        self._stall_last = -math.inf  # the time of the last moving step judged [s]
         self._agreement_checked = self.settings.start_tip_agreement_m is None
         self._offset_mean: list[float] | None = None  # tracked less model tip, running mean
         self._offset_start: list[float] = []  # its reference: the first frames' mean
@@ -679,14 +680,16 @@ class Supervisor:
         if index is None or waypoints is None:
             return None  # no waypoints: nothing to head for (teleoperation)
         tip = state.p_tip.tolist()
+        stall, last, self._stall_last = self._stall, self._stall_last, time_s
         if (
-            self._stall is None
-            or self._stall[0] != index
-            or math.dist(tip, self._stall[1]) > STALL_MOTION_M
+            stall is None
+            or stall[0] != index
+            or math.dist(tip, stall[1]) > STALL_MOTION_M
+            or time_s - last > 1.5 * self.period_s  # the tick before held (for its inputs)
         ):
             self._stall = (index, tip, time_s)
             return None
-        still = time_s - self._stall[2]
+        still = time_s - stall[2]
         limit = self.settings.stall_stop_s
         if still <= limit:
             return None
@@ -696,12 +699,17 @@ class Supervisor:
             else ""
         )
         active = out.result.active
-        held = f" (active: {', '.join(active)})" if active else ""
+        why = (
+            f"the fixtures (active: {', '.join(active)}) hold it short of the path there: check "
+            "the path against the workspace and the fixtures' settings"
+            if active
+            else "no fixture is active: the robot did not carry out the steps sent (a drive "
+            "that does not follow?), or they are too small to move it: check the devices"
+        )
         return _stop(
             f"no progress for {still:.1f} s (limit {limit:g} s, supervisor.stall_stop_s): the "
             f"tip moved less than {STALL_MOTION_M * 1e3:g} mm heading for waypoint {index + 1} "
-            f"of {len(waypoints)}{gap}; the fixtures{held} hold it short of the path there: "
-            "check the path against the workspace and the fixtures' settings"
+            f"of {len(waypoints)}{gap}; {why}"
         )
 
     def _holding(self, time_s: float, out: StepOutput) -> Verdict:

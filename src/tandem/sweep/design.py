@@ -648,6 +648,20 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
     twice = [paths[i][0] for i, r in enumerate(resolved) if r in resolved[:i]]
     if twice:
         raise SweepError(f"{label}: paths: {twice[0]!r} is listed twice (the same path)")
+    from tandem.sim.paths import BUILTIN_PATHS
+
+    digests: dict[str, str] = {}  # by file name: each file read once (input_digests)
+    said = {}
+    for name, where in paths:
+        if name not in BUILTIN_PATHS:
+            said[name] = digests[where] = content_digest(where, waypoints=True)
+    first: dict[str, str] = {}
+    for name, digest in said.items():  # (a trial's id is its path's content, not its name)
+        if digest != UNREADABLE and first.setdefault(digest, name) != name:
+            raise SweepError(
+                f"{label}: paths: {name!r} holds the same waypoints as {first[digest]!r} (the "
+                "same trials twice); list one of them"
+            )
     keys = tuple(file.parameters)
     for key, param in file.parameters.items():  # each key and value on its own: a clear message
         for value in param.corners():
@@ -685,7 +699,6 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
     seen_written: dict[str, str] = {}  # the same, of the trials as written (unread keys too)
     duplicates = 0
     checked: dict[tuple[Any, ...], str | None] = {}
-    digests: dict[str, str] = {}
     unread: dict[str, tuple[Any, set[str]] | None] = {}  # see _note_unread
     errors: list[list[str]] = [[] for _ in paths]  # per entry of paths, per trial
     for point, (entry, (name, resolved)), seed in itertools.product(
@@ -727,7 +740,7 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
         )
     _refuse_keys_without_effect(file, label, base_raw, folder, points, paths[0][1], seeds[0])
     _refuse_overrides_without_effect(
-        overrides, base_path, base_raw, label, folder, points, paths[0][1], seeds[0]
+        file, overrides, base_path, base_raw, label, folder, points, paths[0][1], seeds[0]
     )
     # A path no trial can run is a bad file, refused now; one that only some settings cannot
     # reach is a result, and those trials run (and are recorded as failed, with the reason).
@@ -805,6 +818,7 @@ def _base(
 
 
 def _refuse_overrides_without_effect(
+    file: SweepFile,
     overrides: Sequence[str],
     base_path: Path | None,
     base_raw: dict[str, Any],
@@ -816,9 +830,10 @@ def _refuse_overrides_without_effect(
 ) -> None:
     """Refuse a ``--set`` item that changes no trial's settings in effect (as a swept key).
 
-    Each is tried at the sweep's first :data:`EFFECT_POINTS` points: the trials with and
-    without it, in :func:`~tandem.config.build.settings_in_effect`. Else it would only change
-    the trials' ids, and a rerun would run the same trials again.
+    Each is tried at the swept keys' settings of :func:`_contexts` (each value of each key, and
+    others spread over the design): the trials with and without it, in
+    :func:`~tandem.config.build.settings_in_effect`. Else it would only change the trials' ids,
+    and a rerun would run the same trials again.
     """
     from tandem.config.build import settings_in_effect
 
@@ -833,13 +848,17 @@ def _refuse_overrides_without_effect(
                 return True
         return settings_in_effect(a) != settings_in_effect(b)
 
+    # The swept keys' settings tried: every value of each, and more spread over the design.
+    tried = _contexts(file, "", points) if file.parameters else [{}]
     for item in overrides:
         with warnings.catch_warnings():  # (the base's warnings were said with the base)
             warnings.simplefilter("ignore")
-            unset = _base(base_path, [o for o in overrides if o is not item], label)[1]
+            try:
+                unset = _base(base_path, [o for o in overrides if o is not item], label)[1]
+            except SweepError:  # the others are no configuration without it: it has an effect
+                continue
         if unset == base_raw:  # the value the base has already: the same trials, the same ids
             continue
-        tried = points[:EFFECT_POINTS] or [{}]
         if not any(differs([*_items(p), *fixed], unset) for p in tried):
             raise SweepError(
                 f"--set {item} has no effect in these trials: they run the same settings "
