@@ -629,18 +629,20 @@ def moving_step(q: np.ndarray, kin: CoupledKinematics, goal: PathState) -> StepO
     return StepOutput(np.zeros(7), goal, TipTracking(), result, state.p_tip, goal.point, state)
 
 
+def still_path(setup):
+    """A supervisor with a 1 s stall limit, the inside pose, and a still step on a 2-point path."""
+    scene, kin = setup
+    q = inside(scene)
+    goal = PathState.start(np.array([[0.0, 0.0, 0.1], [0.0, 0.01, 0.1]]))
+    return make_supervisor(setup, stall_stop_s=1.0), q, goal, moving_step(q, kin, goal)
+
+
 def test_a_path_whose_steps_leave_the_tip_still_stops_after_the_stall_limit(setup):
     """Held short of a waypoint by the fixtures, every tick solved: it sat until the time limit.
 
-    Still for the limit: it stops, naming the waypoint and the limit. Motion of more than 0.1 mm,
-    a new waypoint, or a tick that holds starts the count again; goals without waypoints
-    (teleoperation) are not judged.
+    Still for the limit: it stops, naming the waypoint and the limit.
     """
-    scene, kin = setup
-    q = inside(scene)
-    sup = make_supervisor(setup, stall_stop_s=1.0)
-    goal = PathState.start(np.array([[0.0, 0.0, 0.1], [0.0, 0.01, 0.1]]))
-    still = moving_step(q, kin, goal)
+    sup, q, _, still = still_path(setup)
     ticks = int(1.0 / DT)
     for k in range(ticks + 1):  # 1 s of still steps: within the limit
         assert sup.check_step(k * DT, q, still).action is Supervision.RUN, k
@@ -648,24 +650,48 @@ def test_a_path_whose_steps_leave_the_tip_still_stops_after_the_stall_limit(setu
     assert v.action is Supervision.STOP
     assert "no progress for 1.0" in v.reason and "supervisor.stall_stop_s" in v.reason
     assert "waypoint 1 of 2" in v.reason
-    # Each of these starts the count again.
-    moved = base_shifted(kin, q, np.array([0.0, 0.0, 2e-4]))
-    held = held_step(Status.INFEASIBLE, "no step", q, kin)
-    for reset in (
-        moving_step(moved, kin, goal),
-        moving_step(q, kin, dataclasses.replace(goal, index=1)),
-        held,
-    ):
-        sup = make_supervisor(setup, stall_stop_s=1.0)
-        t = 0.0
-        for _ in range(ticks):
-            assert sup.check_step(t, q, still).action is Supervision.RUN
-            t += DT
-        sup.check_step(t, reset.state.q if reset is not held else q, reset)
+
+
+@pytest.mark.parametrize("reset", ["motion", "next waypoint", "a hold", "held for its inputs"])
+def test_the_stall_count_starts_again(setup, reset):
+    """Motion, a new waypoint, a hold, and ticks held for their inputs start the count again.
+
+    Motion of more than 0.1 mm; for the inputs, a marker out of sight: the runner does not call
+    check_step, and that time counted towards the stall.
+    """
+    _, kin = setup
+    sup, q, goal, still = still_path(setup)
+    ticks = int(1.0 / DT)
+    t = 0.0
+    for _ in range(ticks):
+        assert sup.check_step(t, q, still).action is Supervision.RUN
         t += DT
-        for _ in range(ticks - 2):  # (less than the limit since the reset: float sums)
-            assert sup.check_step(t, q, moving_step(q, kin, reset.goal)).action is Supervision.RUN
-            t += DT
+    if reset == "motion":
+        moved = base_shifted(kin, q, np.array([0.0, 0.0, 2e-4]))
+        sup.check_step(t, moved, moving_step(moved, kin, goal))
+    elif reset == "next waypoint":
+        goal = dataclasses.replace(goal, index=1)
+        sup.check_step(t, q, moving_step(q, kin, goal))
+    elif reset == "a hold":
+        sup.check_step(t, q, held_step(Status.INFEASIBLE, "no step", q, kin))
+    else:
+        t += 10 * DT  # ten ticks held in check_inputs
+    t += DT
+    for _ in range(ticks - 2):  # (less than the limit since the reset: float sums)
+        assert sup.check_step(t, q, moving_step(q, kin, goal)).action is Supervision.RUN
+        t += DT
+
+
+def test_a_goal_without_waypoints_is_not_judged_for_progress(setup):
+    """Teleoperation's goals have no waypoints: an operator may hold the tip still."""
+    from tandem.teleop.goal import TeleopGoal
+
+    _, kin = setup
+    sup, q, _, still = still_path(setup)
+    goal = TeleopGoal(np.zeros(3))
+    step = dataclasses.replace(still, goal=goal)
+    for k in range(int(3.0 / DT)):
+        assert sup.check_step(k * DT, q, step).action is Supervision.RUN, k
 
 
 def test_the_reviewers_path_held_short_by_the_fixtures_stops_for_want_of_progress(tmp_path):
@@ -684,25 +710,3 @@ def test_the_reviewers_path_held_short_by_the_fixtures_stops_for_want_of_progres
     assert record["status"] == "stopped"
     assert record["stop_reason"].startswith("no progress for 20.0 s (limit 20 s")
     assert record["duration_s"] < 150  # the time limit was 208 s
-
-
-def test_ticks_held_for_their_inputs_start_the_stall_count_again(setup):
-    """Ticks held for their inputs (a marker out of sight) start the count again.
-
-    The runner does not call check_step then: that time counted towards the stall, and the run
-    stopped on the marker's return.
-    """
-    scene, kin = setup
-    q = inside(scene)
-    sup = make_supervisor(setup, stall_stop_s=1.0)
-    goal = PathState.start(np.array([[0.0, 0.0, 0.1], [0.0, 0.01, 0.1]]))
-    still = moving_step(q, kin, goal)
-    ticks = int(1.0 / DT)
-    t = 0.0
-    for _ in range(ticks - 2):
-        assert sup.check_step(t, q, still).action is Supervision.RUN
-        t += DT
-    t += 10 * DT  # ten ticks held for their inputs
-    for _ in range(ticks - 2):
-        assert sup.check_step(t, q, still).action is Supervision.RUN
-        t += DT
