@@ -189,9 +189,10 @@ class Parameter(_Model):
     def inside(self) -> list[float]:
         """Draws of a range of real numbers to check beside its ends (where they are new values).
 
-        The draws nearest each end, and one between that is no whole number. A setting may be allowed at a range's ends but not inside it (a play of 0, or at least
-        0.001 mm; an integer's range without ``integer``): checked with the ends, a refusal is
-        the range's, said before anything is drawn, whatever the seed.
+        The draws nearest each end, and one between that is no whole number. A setting may be
+        allowed at a range's ends but not inside it (a play of 0, or at least 0.001 mm; an
+        integer's range without ``integer``): checked with the ends, a refusal is the range's,
+        said before anything is drawn, whatever the seed.
         """
         if self.values is not None or self.integer:
             return []
