@@ -1822,3 +1822,25 @@ def test_an_output_file_under_a_file_says_so(tmp_path, capsys):
     target = tmp_path / "afile" / "x.json"
     code, _, err = cli(capsys, "experiment", "--path", "paper2", "--no-figures", "--json", target)
     assert code == 2 and f"{tmp_path / 'afile'} is a file, not a folder" in flat(err)
+
+
+def test_a_path_file_named_as_a_built_in_path_is_told_apart(tmp_path, monkeypatch):
+    """A path file named as a built-in path is told apart from it.
+
+    A file "paper1" here was silently not read (the built-in ran); "paper1.csv" was shown by the
+    built-in's name, its run directory too.
+    """
+    from tandem.sim.campaign import PathNameWarning, resolve_path
+    from tandem.sim.scene import default_scene
+
+    monkeypatch.chdir(tmp_path)
+    cdm, scene = default_cdm(), default_scene()
+    write_path(tmp_path / "paper1")
+    with pytest.warns(PathNameWarning, match=r"paper1 is a built-in path, which runs.*\./paper1"):
+        name, points = resolve_path("paper1", cdm, scene)
+    assert name == "paper1" and len(points) > 3  # the built-in's
+    assert resolve_path("./paper1", cdm, scene)[1].shape == (3, 3)  # the file's
+    write_path(tmp_path / "paper1.csv")
+    assert resolve_path("paper1.csv", cdm, scene)[0] == "paper1.csv"
+    write_path(tmp_path / "mine.csv")
+    assert resolve_path("mine.csv", cdm, scene)[0] == "mine"

@@ -7,6 +7,7 @@ the same results, logs and seeds either way.
 from __future__ import annotations
 
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -58,6 +59,10 @@ class TrialSpec:
     seed: int
 
 
+class PathNameWarning(UserWarning):
+    """A path name that is a built-in's and a file's: the built-in runs."""
+
+
 def resolve_path(
     name_or_file: str, cdm: CDMModel, scene: Scene | Anatomy
 ) -> tuple[str, FloatArray]:
@@ -67,6 +72,13 @@ def resolve_path(
     anything moves.
     """
     anatomy = scene if isinstance(scene, Anatomy) else scene.anatomy
+    if name_or_file in BUILTIN_PATHS and Path(name_or_file).is_file():
+        warnings.warn(
+            f"{name_or_file} is a built-in path, which runs; the file {name_or_file} in this "
+            f"folder is not read (give ./{name_or_file} for it)",
+            PathNameWarning,
+            stacklevel=2,
+        )
     if name_or_file in PAPER_PATHS or name_or_file in WIDE_PATHS:  # in this workspace too
         points = paper_path(name_or_file, cdm)
         check_path(points, cdm, anatomy)
@@ -77,7 +89,8 @@ def resolve_path(
         return name_or_file, points
     points = load_path_csv(name_or_file, builtins=BUILTIN_PATHS)
     check_path(points, cdm, anatomy)
-    return Path(name_or_file).stem, points
+    file = Path(name_or_file)  # named by its stem; by its whole name where that is a built-in's
+    return (file.name if file.stem in BUILTIN_PATHS else file.stem), points
 
 
 def plan(
