@@ -1606,6 +1606,13 @@ def test_an_empty_table_keeps_the_fixed_columns_types(tmp_path):
     assert schema.field("seed").type == pa.int64()
     assert schema.field("trial_wall_s").type == pa.float64()
     assert schema.field("trial_id").type == pa.string()
+    # A swept key's column takes its planned values' type (it was text before any trial ended).
+    planned = [{"controller.kp": 0.5, "fixtures.rcm_planes": 8, "controller.jacobian": "static"}]
+    write_tables([], list(planned[0]), tmp_path, planned)
+    schema = pq.read_schema(tmp_path / TABLE_FILE)
+    assert schema.field("controller.kp").type == pa.float64()
+    assert schema.field("fixtures.rcm_planes").type == pa.int64()
+    assert schema.field("controller.jacobian").type == pa.string()
 
 
 def test_a_set_item_without_effect_in_any_trial_is_refused(tmp_path, tiny_csv):
@@ -1672,3 +1679,15 @@ def test_two_path_files_with_the_same_waypoints_are_refused_saying_so(tmp_path, 
         )
         with pytest.raises(SweepError, match=r"holds the same waypoints as .*tiny\.csv"):
             load_sweep(f)
+
+
+def test_a_built_in_paths_name_that_is_also_a_file_beside_the_sweep_warns(tmp_path, tiny_csv):
+    """A sweep listing paper2 beside a file named paper2 ran the built-in, without a word."""
+    from tandem.sim.campaign import PathNameWarning
+
+    (tmp_path / "paper2").write_bytes(tiny_csv.read_bytes())
+    f = write(tmp_path, 'paths = ["paper2"]\nseeds = [0]\n')
+    with pytest.warns(PathNameWarning, match=r"paper2 is a built-in path, which runs"):
+        assert load_sweep(f).trials[0].path == "paper2"
+    f.write_text('paths = ["./paper2"]\nseeds = [0]\n')
+    assert load_sweep(f).trials[0].config["run"]["path"].endswith("paper2")

@@ -130,7 +130,8 @@ def run_sweep(
             outcome.interrupted = signals.requested()
         outcome.not_run = [t.trial_id for t in todo if t.trial_id not in new]
         outcome.records = [new.get(tid) or done[tid] for tid in ids if tid in new or tid in done]
-        outcome.files = write_tables(outcome.records, sweep.parameters, store.directory)
+        planned = [t.parameters for t in sweep.trials]
+        outcome.files = write_tables(outcome.records, sweep.parameters, store.directory, planned)
         info = _run_info(outcome, start_method)
         outcome.others = store.others(ids)
         info["--set (every trial)"] = "; ".join(sweep.overrides) or "-"

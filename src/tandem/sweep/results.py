@@ -254,9 +254,15 @@ def _cast(value: Any, kind: str) -> Any:
 
 
 def table_columns(
-    records: Sequence[dict[str, Any]], parameters: Sequence[str]
+    records: Sequence[dict[str, Any]],
+    parameters: Sequence[str],
+    planned: Sequence[dict[str, Any]] = (),
 ) -> tuple[dict[str, list[Any]], dict[str, str]]:
-    """The table as columns (one value per trial) and each column's type."""
+    """The table as columns (one value per trial) and each column's type.
+
+    ``planned``: every trial's parameters (``TrialSpec.parameters``), which type a swept key's
+    column where no record holds a value of it (no trial finished yet).
+    """
     rows = [flatten_record(r, parameters) for r in records]
     names: dict[str, None] = dict.fromkeys([*LEADING_COLUMNS, *parameters, *STATUS_COLUMNS])
     for row in rows:
@@ -265,18 +271,27 @@ def table_columns(
     kinds: dict[str, str] = {}
     for name in names:
         values = [row.get(name) for row in rows]
-        kinds[name] = (
-            _kind(values) if any(v is not None for v in values) else _EMPTY_KINDS.get(name, "str")
-        )
+        if any(v is not None for v in values):
+            kinds[name] = _kind(values)
+        elif name in parameters and any(name in p for p in planned):
+            kinds[name] = _kind([p.get(name) for p in planned])
+        else:
+            kinds[name] = _EMPTY_KINDS.get(name, "str")
         columns[name] = [_cast(v, kinds[name]) for v in values]
     return columns, kinds
 
 
 def write_tables(
-    records: Sequence[dict[str, Any]], parameters: Sequence[str], directory: Path
+    records: Sequence[dict[str, Any]],
+    parameters: Sequence[str],
+    directory: Path,
+    planned: Sequence[dict[str, Any]] = (),
 ) -> list[Path]:
-    """Write ``results.parquet`` (when pyarrow is installed) and ``results.csv``; returns them."""
-    columns, kinds = table_columns(records, parameters)
+    """Write ``results.parquet`` (when pyarrow is installed) and ``results.csv``; returns them.
+
+    ``planned``: as :func:`table_columns`'s.
+    """
+    columns, kinds = table_columns(records, parameters, planned)
     csv_path = directory / CSV_FILE
     try:
         import pyarrow as pa
