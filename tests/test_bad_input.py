@@ -772,7 +772,11 @@ def test_row_11_negative_cable_lengths_are_refused_by_line(tmp_path, capfd, whic
 
 
 def test_row_12_identical_poses_are_refused_by_every_method(tmp_path, pivot_T, capsys):
-    """pivot_ident.csv (ten identical poses): two-step refuses with the same message as aos."""
+    """pivot_ident.csv (ten identical poses): every method refuses it with the same message.
+
+    Read from a file, the repeats are refused as such (a tracker's noise never repeats a pose);
+    given as arrays, every method says the tool did not pivot.
+    """
     f = tmp_path / "pivot_ident.csv"
     write_poses_csv(f, np.repeat(pivot_T[:1], 10, axis=0))
     errors = {}
@@ -781,10 +785,11 @@ def test_row_12_identical_poses_are_refused_by_every_method(tmp_path, pivot_T, c
         assert code == 2, method
         assert "Pivot calibration" not in out
         errors[method] = flat(err)
-    assert errors["two-step"] == errors["aos"]
-    assert "pivoted about at least two different axes" in errors["aos"]
-    with pytest.raises(CalibrationInputError, match="two different axes"):
-        pivot_calibration(np.repeat(pivot_T[:1], 10, axis=0), PivotMethod.TWO_STEP)
+    assert len(set(errors.values())) == 1
+    assert "line 3 repeats line 2 to every digit" in errors["aos"]
+    for method in (PivotMethod.AOS, PivotMethod.TWO_STEP):
+        with pytest.raises(CalibrationInputError, match="two different axes"):
+            pivot_calibration(np.repeat(pivot_T[:1], 10, axis=0), method)
 
 
 # --- 13 -----------------------------------------------------------------------------------------

@@ -636,3 +636,38 @@ def test_the_straight_lengths_uncertainty_covers_its_error():
         z.append((length - 0.035) / p.straight_length_sd_m)  # the calibrated CDM is 35 mm straight
     stat = float(np.sum(np.square(z)))  # χ²₂₀ if the SDs are right
     assert chi2.ppf(0.001, 20) < stat < chi2.ppf(0.999, 20), z
+
+
+def test_a_tracker_file_without_orientation_or_with_repeats_is_refused(tmp_path, capsys):
+    """A jig tracked without its orientation crashed three of OpenCV's solvers (a traceback).
+
+    Rows copied twice counted as more measurements: the covariance shrank and the run's
+    minimum-pose checks passed. Both refused, naming what is wrong; a robot's file may repeat.
+    """
+    assert main(["calibrate", "simulate", "--out", str(tmp_path), "--seed", "4"]) == 0
+    robot, jig = tmp_path / "flange_poses.csv", tmp_path / "jig_poses.csv"
+    header, *rows = jig.read_text().splitlines()
+    flat = tmp_path / "flat.csv"
+    flat.write_text("\n".join([header, *("1,0,0,0," + r.split(",", 4)[4] for r in rows)]) + "\n")
+    for method in ("shah", "park", "tsai"):
+        argv = ["calibrate", "handeye", "--robot", str(robot), "--tracker", str(flat)]
+        assert main([*argv, "--method", method]) == 2, method
+        err = " ".join(capsys.readouterr().err.split())
+        assert "do not rotate as the robot's do" in err and "Traceback" not in err
+    twice = tmp_path / "twice.csv"
+    twice.write_text("\n".join([header, *rows, *rows]) + "\n")
+    robot_twice = tmp_path / "robot_twice.csv"
+    r_header, *r_rows = robot.read_text().splitlines()
+    robot_twice.write_text("\n".join([r_header, *r_rows, *r_rows]) + "\n")
+    argv = ["calibrate", "handeye", "--robot", str(robot_twice), "--tracker", str(twice)]
+    assert main(argv) == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert f"line {len(rows) + 2} repeats line 2 to every digit" in err and str(twice) in err
+    samples = tmp_path / "cdm_samples.csv"
+    s_header, *s_rows = samples.read_text().splitlines()
+    samples.write_text("\n".join([s_header, *s_rows, s_rows[0]]) + "\n")
+    assert (
+        main(["calibrate", "cdm", "--samples", str(samples), "--out", str(tmp_path / "c.json")])
+        == 2
+    )
+    assert "repeats line 2 to every digit" in " ".join(capsys.readouterr().err.split())

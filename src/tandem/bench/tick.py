@@ -322,7 +322,7 @@ def run(
             least :data:`COLD_COMPILE_MIN_TICKS`); the cached load is always measured.
 
     """
-    baseline_note = cvxpy_missing() if baseline_ticks > 0 else ""
+    baseline_note = cvxpy_missing() if baseline_ticks > 0 else "skipped (--baseline-ticks 0)"
     if baseline_note:
         baseline_ticks = 0
     scene = default_scene()

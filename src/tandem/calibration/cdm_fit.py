@@ -29,7 +29,12 @@ from numpy.typing import NDArray
 from tandem.calibration.exceptions import CalibrationInputError, PoorFitWarning
 from tandem.calibration.poses import SkippedRowsWarning
 from tandem.errors import InvalidInputError
-from tandem.io.csvfile import format_value, read_numeric_csv, write_numeric_csv
+from tandem.io.csvfile import (
+    format_value,
+    read_numeric_csv,
+    repeated_rows,
+    write_numeric_csv,
+)
 from tandem.kinematics.cdm import CDMForm, CDMModel, CDMParameters
 
 FloatArray = NDArray[np.float64]
@@ -86,6 +91,13 @@ def read_samples_csv(path: str | Path) -> tuple[FloatArray, FloatArray]:
         )
     except InvalidInputError as exc:
         raise CalibrationInputError(str(exc)) from None
+    twice = repeated_rows(data, lines)
+    if twice is not None:
+        raise CalibrationInputError(
+            f"CDM sample file {path}: line {twice[1]} repeats line {twice[0]} to every digit: a "
+            "tracker's noise never gives the same tip twice (a frozen tracker, or rows copied "
+            "twice?); it would count as a second measurement: remove the repeats"
+        )
     infinite = np.flatnonzero(np.any(np.isinf(data), axis=1))
     if infinite.size:
         i = int(infinite[0])

@@ -85,27 +85,45 @@ def _valid_pairs(A: FloatArray, B: FloatArray) -> tuple[FloatArray, FloatArray]:
             f"hand-eye needs at least {MIN_POSES} visible pose pairs; got {A.shape[0]}"
         )
     _check_rotation_spread(A)
+    # The jig turns with the flange (B = Y A X): where the robot's poses rotate and the tracked
+    # ones do not, the tracker's file holds no orientation (OpenCV's solvers then fail).
+    _check_rotation_spread(B, tracked=True)
     return A, B
 
 
-def _check_rotation_spread(A: FloatArray) -> None:
-    """The robot must rotate about at least two different axes between poses."""
+def _check_rotation_spread(A: FloatArray, *, tracked: bool = False) -> None:
+    """The poses must rotate about at least two different axes between them."""
     axes = []
     for i in range(1, A.shape[0]):
         w = rotation_log(A[0, :3, :3].T @ A[i, :3, :3])
         if np.linalg.norm(w) > np.deg2rad(1.0):
             axes.append(w / np.linalg.norm(w))
-    if len(axes) < 2:
+    sv = np.linalg.svd(np.array(axes), compute_uv=False) if len(axes) >= 2 else None
+    if tracked and (sv is None or sv[1] < 0.05 * sv[0]):
+        raise CalibrationInputError(
+            "the tracked jig poses (--tracker) do not rotate as the robot's do (at least 1° "
+            "about two different axes), though the jig turns with the flange: a tool tracked "
+            "without its orientation (quaternions all 1,0,0,0), a frozen tracker, or files that "
+            "do not pair?"
+        )
+    if sv is None:
         raise CalibrationInputError(
             "hand-eye needs the robot to rotate between poses (at least 1° about two different "
             "axes); these poses barely rotate"
         )
-    sv = np.linalg.svd(np.array(axes), compute_uv=False)
     if sv[1] < 0.05 * sv[0]:
         raise CalibrationInputError(
             "hand-eye is degenerate: every rotation between the robot poses is about (nearly) "
             "the same axis; rotate about at least two different axes"
         )
+
+
+def cv2_error() -> type[Exception]:
+    """OpenCV's error class (imported on first use)."""
+    import cv2
+
+    error: type[Exception] = cv2.error
+    return error
 
 
 def _initial(A: FloatArray, B: FloatArray, method: HandEyeMethod) -> tuple[FloatArray, FloatArray]:
@@ -195,7 +213,14 @@ def hand_eye(
             "given for both?): they come from two devices; the fit would be the identity with "
             "no residual"
         )
-    X, Y = _initial(A, B, method)
+    try:
+        X, Y = _initial(A, B, method)
+    except (np.linalg.LinAlgError, cv2_error()) as exc:
+        raise CalibrationInputError(
+            f"OpenCV's {method.value} solver found no solution for these poses ({exc}); check "
+            "that row i of --robot and row i of --tracker are the same moment, or try another "
+            "--method"
+        ) from None
     if not (np.all(np.isfinite(X)) and np.all(np.isfinite(Y))):
         raise CalibrationInputError(f"OpenCV's {method.value} solver returned no solution")
     if refine:
@@ -221,7 +246,8 @@ def hand_eye(
             f"hand-eye calibration ({method.value}): RMS residual {rms_m * 1e3:.3g} mm and "
             f"{np.rad2deg(rms_rad):.3g} deg, above {RMS_WARNING_M * 1e3:g} mm or "
             f"{np.rad2deg(RMS_WARNING_RAD):g} deg: a bad fit (are row i of the robot and tracker "
-            "files the same pose, did the jig slip, are both in mm?); check the poses",
+            "files the same pose, did the jig slip, are both in mm, are the quaternions in "
+            "the qw,qx,qy,qz order of the header?); check the poses",
             PoorFitWarning,
             stacklevel=2,
         )

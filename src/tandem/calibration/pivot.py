@@ -223,8 +223,9 @@ def pivot_calibration(
         hint = "" if method is PivotMethod.RANSAC else " or --method ransac for outliers"
         warnings.warn(
             f"pivot calibration ({method.value}): RMS residual {rms * 1e3:.3g} mm is above "
-            f"{RMS_WARNING_M * 1e3:g} mm, a bad fit (did the tip move in the hole, or are some "
-            f"poses outliers?); check the poses{hint}",
+            f"{RMS_WARNING_M * 1e3:g} mm, a bad fit (did the tip move in the hole, are some "
+            "poses outliers, are the quaternions in the qw,qx,qy,qz order of the header?); check "
+            f"the poses{hint}",
             PoorFitWarning,
             stacklevel=2,
         )

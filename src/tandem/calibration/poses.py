@@ -15,7 +15,12 @@ from numpy.typing import NDArray
 
 from tandem.calibration.exceptions import CalibrationInputError
 from tandem.errors import InvalidInputError
-from tandem.io.csvfile import format_value, read_numeric_csv, write_numeric_csv
+from tandem.io.csvfile import (
+    format_value,
+    read_numeric_csv,
+    repeated_rows,
+    write_numeric_csv,
+)
 from tandem.kinematics.transforms import scipy_rotation
 
 FloatArray = NDArray[np.float64]
@@ -99,12 +104,26 @@ def rows_from_transforms(T: FloatArray) -> FloatArray:
 METRES_SUSPECT_M = 0.005
 
 
-def read_poses_csv(path: str | Path) -> tuple[FloatArray, NDArray[np.bool_]]:
-    """Read a pose file: (N, 4, 4) transforms [m] (NaN where not visible) and the visible mask."""
+def read_poses_csv(
+    path: str | Path, *, tracked: bool = True
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """Read a pose file: (N, 4, 4) transforms [m] (NaN where not visible) and the visible mask.
+
+    ``tracked``: the poses are a tracker's, whose noise never repeats a pose: a row that repeats
+    another to every digit (a frozen tracker, rows copied twice) is refused. A robot's poses
+    (hand-eye's ``--robot``) may repeat.
+    """
     try:
         values, lines = read_numeric_csv(path, HEADER, what="pose file")
     except InvalidInputError as exc:
         raise CalibrationInputError(str(exc)) from None
+    twice = repeated_rows(values, lines) if tracked else None
+    if twice is not None:
+        raise CalibrationInputError(
+            f"pose file {path}: line {twice[1]} repeats line {twice[0]} to every digit: a "
+            "tracker's noise never gives the same pose twice (a frozen tracker, or rows copied "
+            "twice?); it would count as a second measurement: remove the repeats"
+        )
     T, visible = transforms_from_rows(values, source=f"pose file {path}", lines=lines)
     if visible.any():
         farthest = float(np.linalg.norm(T[visible, :3, 3], axis=1).max())

@@ -248,7 +248,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         )
     elif args.what == "handeye":
         handeye_method = HandEyeMethod.parse(args.method)
-        A, _ = read_poses_csv(args.robot)
+        A, _ = read_poses_csv(args.robot, tracked=False)
         B, _ = read_poses_csv(args.tracker)
         he = hand_eye(A, B, handeye_method, refine=not args.no_refine)
         cov = handeye_covariance(A, B, he.T_flange_jig, he.T_ref_base)

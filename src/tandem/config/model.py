@@ -627,10 +627,11 @@ class RunConfig(Section):
             unused += changed_keys("sim.calibration", self.sim.calibration, SimCalibrationSection())
         if not unused:
             return None
-        them = "it" if len(unused) == 1 else "them"
+        one = len(unused) == 1
+        them, they = ("it", "it") if one else ("them", "they")
         return (
             f"{', '.join(unused)} set with calibration.source = {source!r}, which does not use "
-            f"{them} ({_CALIBRATION_USES[source]}): {them} would have no effect; remove "
+            f"{them} ({_CALIBRATION_USES[source]}): {they} would have no effect; remove "
             f"{them}, or set calibration.source"
         )
 

@@ -126,3 +126,20 @@ def write_numeric_csv(
     """Write (N, len(header)) numbers under ``header``."""
     lines = [",".join(header)] + [",".join(fmt.format(v) for v in row) for row in np.asarray(rows)]
     Path(path).write_text("\n".join(lines) + "\n")
+
+
+def repeated_rows(values: NDArray[np.float64], lines: NDArray[np.int64]) -> tuple[int, int] | None:
+    """The file lines of the first row whose values all repeat an earlier row's, or None.
+
+    Rows with a NaN are never repeats (a value not measured). A tracker's noise never gives the
+    same pose, or the same tip, twice to every digit: a repeated row is a frozen tracker, or
+    rows copied twice, and would count as a second measurement.
+    """
+    seen: dict[bytes, int] = {}
+    finite = np.all(np.isfinite(values), axis=1)
+    for i in np.flatnonzero(finite):
+        key = np.ascontiguousarray(values[i]).tobytes()
+        if key in seen:
+            return int(lines[seen[key]]), int(lines[i])
+        seen[key] = int(i)
+    return None
