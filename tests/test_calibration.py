@@ -671,3 +671,17 @@ def test_a_tracker_file_without_orientation_or_with_repeats_is_refused(tmp_path,
         == 2
     )
     assert "repeats line 2 to every digit" in " ".join(capsys.readouterr().err.split())
+
+
+def test_cdm_samples_in_another_frame_are_warned_about(tmp_path, capsys):
+    """Tips 100 mm off along z (not in the CDM base frame) fitted silently, RMS unchanged."""
+    assert main(["calibrate", "simulate", "--out", str(tmp_path), "--seed", "5"]) == 0
+    samples = tmp_path / "cdm_samples.csv"
+    header, *rows = samples.read_text().splitlines()
+    moved = []
+    for row in rows:
+        cable, x, y, z = row.split(",")
+        moved.append(",".join([cable, x, y, z if z.strip() == "nan" else str(float(z) + 100.0)]))
+    samples.write_text("\n".join([header, *moved]) + "\n")
+    with pytest.warns(PoorFitWarning, match=r"135 mm from the CDM base, though the CDM is 35 mm"):
+        fit_cdm(*read_samples_csv(samples))

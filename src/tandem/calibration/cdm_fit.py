@@ -255,6 +255,11 @@ def straight_length_sd(
     return float(np.sqrt(var_z + slope**2 * var_x))
 
 
+#: The tip at the shortest cable may lie this factor nearer or farther from the CDM base than the
+#: CDM's length (it bends: nearer), else the samples are probably in another frame.
+LENGTH_AGREEMENT = 1.3
+
+
 def fit_cdm(
     cable_m: FloatArray,
     tip_m: FloatArray,
@@ -320,6 +325,16 @@ def fit_cdm(
             f"CDM fit: at the shortest cable ({l[first] * 1e3:.3g} mm) the tip lies "
             f"{abs(xb[first]) * 1e3:.3g} mm sideways and {z[first] * 1e3:.3g} mm along z: the "
             "straight CDM points along its base's z axis, so the x and z columns may be swapped",
+            PoorFitWarning,
+            stacklevel=2,
+        )
+    straight = float(np.linalg.norm(P[first]))
+    if not 1.0 / LENGTH_AGREEMENT <= straight / length_m <= LENGTH_AGREEMENT:
+        warnings.warn(
+            f"CDM fit: at the shortest cable ({l[first] * 1e3:.3g} mm) the tip lies "
+            f"{straight * 1e3:.3g} mm from the CDM base, though the CDM is "
+            f"{length_m * 1e3:g} mm long: are the tips in the CDM base frame (its origin at the "
+            "CDM's base, z along the straight CDM), not the tracker's or the flange's?",
             PoorFitWarning,
             stacklevel=2,
         )
