@@ -625,8 +625,8 @@ def test_runs_of_two_paths_of_one_name_or_two_calibrations_are_tabled_apart(tmp_
 def test_damaged_logs_are_refused_or_warned_about_as_view_does(tmp_path, scene):
     """Header-only ticks are refused by report as by view; a junk row is warned about.
 
-    All-nan ticks (a run stopped before its first reading logs one such) are reported without a
-    numpy warning, and not replayed.
+    All-nan ticks but their times (a run stopped before its first reading logs one such; its
+    time is the runner's clock) are reported without a numpy warning, and not replayed.
     """
     import shutil
     import warnings
@@ -642,7 +642,7 @@ def test_damaged_logs_are_refused_or_warned_about_as_view_does(tmp_path, scene):
         "nan": [lines[0]]
         + [
             ",".join(
-                v if c in text_columns else "nan"
+                v if c in text_columns or c == "time_s" else "nan"
                 for c, v in zip(header, row.split(","), strict=True)
             )
             for row in lines[1:]
@@ -806,3 +806,34 @@ def test_a_full_disk_at_the_last_rows_says_so_in_the_json(tmp_path, monkeypatch)
     record = json.loads(summary.read_text())
     assert record["status"] == "completed"  # the run did; its log did not
     assert "ticks.csv: No space left on device" in record["log_error"]
+
+
+@pytest.mark.parametrize(
+    ("damage", "words"),
+    [
+        ("drop marker_y_mm", "its header lacks marker_y_mm"),
+        ("nan time_s", "time_s is nan on line 2"),
+    ],
+)
+def test_a_damaged_column_is_refused_not_a_traceback(tmp_path, capsys, damage, words):
+    """One of a point's three columns missing, or no time in any row: report and view crashed."""
+    import csv
+
+    out = tmp_path / "out"
+    argv = ["run", "--config", "examples/sim.toml", "--path", "examples/short-path.csv"]
+    assert main([*argv, "--out", str(out), "--set", "run.time_limit_s=1"]) in (0, 1)
+    (run,) = run_directories([out])
+    with (run / "ticks.csv").open(newline="") as f:
+        rows = list(csv.reader(f))
+    if damage.startswith("drop"):
+        i = rows[0].index("marker_y_mm")
+        rows = [r[:i] + r[i + 1 :] for r in rows]
+    else:
+        for r in rows[1:]:
+            r[0] = "nan"
+    with (run / "ticks.csv").open("w", newline="") as f:
+        csv.writer(f).writerows(rows)
+    capsys.readouterr()
+    assert main(["report", str(run), "--out", str(tmp_path / "r.html")]) == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert words in err and "Traceback" not in err

@@ -741,3 +741,32 @@ def test_a_script_row_shorter_than_a_tick_is_warned_about(tmp_path: Path) -> Non
     with warnings.catch_warnings():
         warnings.simplefilter("error", ShortScriptRowWarning)
         run_script(tmp_path, [(0, 0, 0, 1.0), (0.2, 0, 0, 0)])  # 25 ticks: no word
+
+
+@pytest.mark.parametrize(
+    ("lesion", "item", "where"),
+    [
+        (
+            ["--lesion", "synthetic"],
+            "teleop.lesion_transform_mm=[[1,0,0,-100],[0,1,0,0],[0,0,1,0],[0,0,0,1]]",
+            "with the synthetic lesion",
+        ),
+        ([], "teleop.lesion_units='m'", "without a lesion (--lesion)"),
+        (["--lesion", "synthetic:3"], "teleop.lesion_lps=true", "with the synthetic lesion"),
+    ],
+)
+def test_a_mesh_files_settings_without_a_mesh_file_are_refused(
+    tmp_path: Path, capsys, lesion, item, where
+) -> None:
+    """A mesh file's settings with the synthetic lesion, or none, are refused.
+
+    They were ignored, and meta.json recorded the transform as if it had been applied.
+    """
+    script = tmp_path / "s.csv"
+    script.write_text("t_s,vx_mm_s,vy_mm_s,vz_mm_s\n0,1,0,0\n1,0,0,0\n")
+    out = tmp_path / "o"
+    argv = ["teleop", "--input", f"script:{script}", *lesion, "--set", item, "--out", str(out)]
+    assert main(argv) == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert f"{item.split('=')[0]} has no effect {where}" in err
+    assert not out.exists()

@@ -746,6 +746,15 @@ class RunLog:
             )
         if not len(self):
             raise InvalidInputError(f"{self.directory} has no ticks to {what}")
+        times = np.asarray(self.ticks["time_s"], dtype=np.float64)
+        bad = np.flatnonzero(~np.isfinite(times))
+        if bad.size:  # a tick's time is always a number: the rows are damaged
+            raise InvalidInputError(
+                f"{self.directory / 'ticks.csv'} is damaged: time_s is {float(times[bad[0]])!r} on line "
+                f"{int(bad[0]) + 2}" + (f" ({bad.size} rows)" if bad.size > 1 else "")
+            )
+        for prefix in ("marker", "tip", "true_tip", "goal"):
+            self.xyz(prefix)  # (three columns or none)
         if joints and "arm" not in self.meta["scene"]:
             raise InvalidInputError(
                 f"{self.directory / 'meta.json'} is damaged: it has no 'scene.arm', the arm to "
@@ -758,10 +767,23 @@ class RunLog:
             )
 
     def xyz(self, prefix: str) -> FloatArray:
-        """(T, 3) columns ``{prefix}_x_mm`` … ``{prefix}_z_mm`` (NaN when the log lacks them)."""
-        if f"{prefix}_x_mm" not in self.ticks:
+        """(T, 3) columns ``{prefix}_x_mm`` … ``{prefix}_z_mm`` (NaN when the log lacks them).
+
+        Raises:
+            InvalidInputError: the log has some of the three, not all (a damaged table).
+
+        """
+        names = [f"{prefix}_{a}_mm" for a in _XYZ]
+        present = [n in self.ticks for n in names]
+        if not any(present):
             return np.full((len(self), 3), np.nan)
-        return np.column_stack([self.ticks[f"{prefix}_{a}_mm"] for a in _XYZ]).astype(np.float64)
+        if not all(present):
+            lacking = ", ".join(n for n, p in zip(names, present, strict=True) if not p)
+            raise InvalidInputError(
+                f"{self.directory / 'ticks.csv'} is damaged: its header lacks {lacking} (the "
+                f"other columns of {prefix}_x_mm, _y_mm, _z_mm are there)"
+            )
+        return np.column_stack([self.ticks[n] for n in names]).astype(np.float64)
 
     def column(self, name: str) -> FloatArray:
         """A numeric column (NaN when the log lacks it)."""

@@ -166,6 +166,24 @@ def _warn_rows_shorter_than_a_tick(device: InputDevice, period_s: float) -> None
         )
 
 
+#: The settings that say how to read a lesion's mesh file.
+LESION_FILE_KEYS = ("lesion_transform_mm", "lesion_lps", "lesion_units")
+
+
+def refuse_file_keys(cfg: RunConfig, where: str) -> None:
+    """Refuse the mesh file's settings where no mesh file is read (``where``: why not)."""
+    from tandem.config.model import TeleopSection
+
+    default = TeleopSection()
+    given = [k for k in LESION_FILE_KEYS if getattr(cfg.teleop, k) != getattr(default, k)]
+    if given:
+        raise InvalidInputError(
+            f"{', '.join(f'teleop.{k}' for k in given)} {'has' if len(given) == 1 else 'have'} "
+            f"no effect {where}: {'it says' if len(given) == 1 else 'they say'} how to read a "
+            f"lesion's mesh file; remove {'it' if len(given) == 1 else 'them'}, or give the file"
+        )
+
+
 def load_lesion(spec: str, cfg: RunConfig) -> LesionMesh:
     """The lesion ``spec`` names: ``synthetic[:SEED]``, or a mesh file read with ``cfg.teleop``.
 
@@ -187,6 +205,7 @@ def load_lesion(spec: str, cfg: RunConfig) -> LesionMesh:
                 f"lesion {spec!r}: the synthetic lesion's seed must be a whole number >= 0, "
                 "as synthetic:7"
             )
+        refuse_file_keys(cfg, f"with the synthetic lesion ({spec}: made in the cup frame)")
         return synthetic_lesion(seed)
     t = cfg.teleop
     try:
@@ -286,6 +305,8 @@ class TeleopSession(Session):
         _warn_rows_shorter_than_a_tick(device, 1.0 / cfg.run.rate_hz)
         if lesion is None and cfg.teleop.lesion is not None:
             lesion = load_lesion(cfg.teleop.lesion, cfg)
+        elif lesion is None:
+            refuse_file_keys(cfg, "without a lesion (--lesion)")
         cdm = load_cdm(cfg)
         limit = _time_limit(cfg, device)
         if cfg.devices.simulated:
