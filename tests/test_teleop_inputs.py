@@ -193,7 +193,10 @@ BAD_SCRIPTS = {
     ),
     "header only": (H4, ["no rows"]),
     "short row": (H4 + "0,1,0\n1,0,0,0\n", ["line 2", "expected 4 values; got 3"]),
-    "not a number": (H4 + "0,0,0,0\n1,fast,0,0\n2,0,0,0\n", ["line 3", "must be numbers"]),
+    "not a number": (
+        H4 + "0,0,0,0\n1,fast,0,0\n2,0,0,0\n",
+        ["line 3", "must be numbers", "vx_mm_s is 'fast'"],
+    ),
     "nan": (H4 + "0,0,nan,0\n1,0,0,0\n", ["line 2", "vy_mm_s must be finite", "nan"]),
     "negative time": (H4 + "-1,0,0,1\n1,0,0,0\n", ["line 2", "t_s must be >= 0", "got -1.0"]),
     "time going back": (

@@ -60,10 +60,12 @@ def read_numeric_csv(
             raise InvalidInputError(
                 f"{what} {p} line {lineno}: expected {len(header)} values; got {len(row)}"
             )
-        if not all(_NUMBER.match(c) for c in row):  # float() also takes 1_0 and other digits
+        bad = next((i for i, c in enumerate(row) if not _NUMBER.match(c)), None)
+        if bad is not None:  # (float() also takes 1_0 and other digits)
+            shown = repr(row[bad]) if row[bad].strip() else "an empty field"
             raise InvalidInputError(
                 f"{what} {p} line {lineno}: values must be numbers (digits 0-9, a point, an "
-                f"exponent); got {','.join(row)}"
+                f"exponent); {header[bad]} is {shown} (the line: {','.join(row)})"
             )
         numbers = [float(c) for c in row]
         if row_needs is not None and all(math.isnan(v) for v in numbers):
