@@ -685,3 +685,12 @@ def test_cdm_samples_in_another_frame_are_warned_about(tmp_path, capsys):
     samples.write_text("\n".join([header, *moved]) + "\n")
     with pytest.warns(PoorFitWarning, match=r"135 mm from the CDM base, though the CDM is 35 mm"):
         fit_cdm(*read_samples_csv(samples))
+
+
+def test_the_hand_eye_help_states_the_pose_pairs_needed():
+    """The help's counts are the calibration's and the run's (written out: no import at start)."""
+    from tandem.calibration.handeye import MIN_POSES
+    from tandem.calibration.uncertainty import MIN_HANDEYE_POSES
+    from tandem.cli.calibrate_cmd import HANDEYE_LEAST, RUN_LEAST
+
+    assert (HANDEYE_LEAST, RUN_LEAST) == (MIN_POSES, MIN_HANDEYE_POSES)

@@ -750,7 +750,10 @@ def test_too_few_poses_to_estimate_the_uncertainty_are_refused(tmp_path):
     data["poses_used"] = 3
     he.write_text(json.dumps(data))
     cfg = load_config(SIM_TOML, [*files, "calibration.entry_axis_ref=[0.0, 0.0, 1.0]"])
-    with pytest.raises(InvalidInputError, match=r"handeye.*poses_used must be.*at least 4 pose"):
+    with pytest.raises(
+        InvalidInputError,
+        match=r"handeye: the calibration used 3 poses \(poses_used\); it needs at least 4 pose",
+    ):
         calibration_from_files(cfg, load_cdm(cfg))
     with pytest.raises(ConfigError, match="handeye_poses"):
         load_config(SIM_TOML, ["sim.calibration.handeye_poses=3"])
@@ -777,7 +780,10 @@ def test_a_sphere_pivot_file_counts_its_residuals_as_the_sphere_fit_has_them(tmp
     data["method"], data["poses_used"] = "sphere", 10
     pv.write_text(json.dumps(data))
     cfg = load_config(SIM_TOML, [*files, "calibration.entry_axis_ref=[0.0, 0.0, 1.0]"])
-    with pytest.raises(InvalidInputError, match=r"pivot.*at least 16 poses \(sphere\).*got 10"):
+    with pytest.raises(
+        InvalidInputError,
+        match=r"pivot: the calibration used 10 poses.*at least 16 poses \(sphere\)",
+    ):
         calibration_from_files(cfg, load_cdm(cfg))
     data["poses_used"] = 16
     pv.write_text(json.dumps(data))

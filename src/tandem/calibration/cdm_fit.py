@@ -132,8 +132,13 @@ def read_samples_csv(path: str | Path) -> tuple[FloatArray, FloatArray]:
         )
     ok = np.all(np.isfinite(data), axis=1)
     if (~ok).any():
+        skipped = lines[~ok]
+        shown = ", ".join(str(int(n)) for n in skipped[:5]) + (
+            f" and {skipped.size - 5} more" if skipped.size > 5 else ""
+        )
         warnings.warn(
-            f"CDM sample file {path}: {int((~ok).sum())} rows with NaN (tip not visible) were skipped",
+            f"CDM sample file {path}: {skipped.size} rows with NaN (tip not visible) were "
+            f"skipped (line{'s' if skipped.size > 1 else ''} {shown})",
             SkippedRowsWarning,
             stacklevel=2,
         )

@@ -26,6 +26,11 @@ EXIT_STATUS = (
 )
 
 
+#: calibration.handeye.MIN_POSES and calibration.uncertainty.MIN_HANDEYE_POSES, for the help
+#: (importing the calibration package would slow every command's start; a test keeps them equal).
+HANDEYE_LEAST, RUN_LEAST = 3, 4
+
+
 def add_parser(sub: Any) -> None:
     """Register ``calibrate`` and its subcommands."""
     cal = sub.add_parser(
@@ -68,9 +73,10 @@ def add_parser(sub: Any) -> None:
         help="hand-eye + robot-world calibration (F_Base and F_TR)",
         description="Hand-eye and robot-world calibration from one run: a jig seated in the CDM "
         "channel is tracked while the robot moves through poses rotated about at least two "
-        "different axes. Row i of the robot file pairs with row i of the tracker file. Gives "
-        "F_Base (T_flange_jig) and F_TR (T_tracker_base), translations in mm. "
-        f"{EXIT_STATUS}",
+        "different axes. Row i of the robot file pairs with row i of the tracker file: at "
+        f"least {HANDEYE_LEAST} visible pairs, {RUN_LEAST} for a run to tighten its fixtures by the "
+        "calibration's uncertainty (more give a tighter one). Gives F_Base (T_flange_jig) and "
+        f"F_TR (T_tracker_base), translations in mm. {EXIT_STATUS}",
     )
     he.add_argument(
         "--robot",

@@ -462,9 +462,9 @@ def _residual_dof(he: dict[str, Any], piv: dict[str, Any]) -> float | None:
             )
         if dof(n) < MIN_DOF:
             raise InvalidInputError(
-                f"{key}: poses_used must be the number of poses the calibration used, at least "
-                f"{least} to estimate its uncertainty (which tightens the fixtures); got {n!r}: "
-                "calibrate with more poses"
+                f"{key}: the calibration used {n!r} poses (poses_used); it needs at least "
+                f"{least} to estimate its uncertainty (which tightens the fixtures): calibrate "
+                "with more poses"
             )
         counts.append(dof(n))
     return float(min(counts))
