@@ -31,8 +31,9 @@ from tandem.calibration.poses import SkippedRowsWarning
 from tandem.errors import InvalidInputError
 from tandem.io.csvfile import (
     format_value,
+    lines_text,
     read_numeric_csv,
-    repeated_rows,
+    repeated_row,
     write_numeric_csv,
 )
 from tandem.kinematics.cdm import CDMForm, CDMModel, CDMParameters
@@ -91,13 +92,9 @@ def read_samples_csv(path: str | Path) -> tuple[FloatArray, FloatArray]:
         )
     except InvalidInputError as exc:
         raise CalibrationInputError(str(exc)) from None
-    twice = repeated_rows(data, lines)
-    if twice is not None:
-        raise CalibrationInputError(
-            f"CDM sample file {path}: line {twice[1]} repeats line {twice[0]} to every digit: a "
-            "tracker's noise never gives the same tip twice (a frozen tracker, or rows copied "
-            "twice?); it would count as a second measurement: remove the repeats"
-        )
+    repeated = repeated_row(data, lines, f"CDM sample file {path}", "tip")
+    if repeated is not None:
+        raise CalibrationInputError(repeated)
     infinite = np.flatnonzero(np.any(np.isinf(data), axis=1))
     if infinite.size:
         i = int(infinite[0])
@@ -132,13 +129,9 @@ def read_samples_csv(path: str | Path) -> tuple[FloatArray, FloatArray]:
         )
     ok = np.all(np.isfinite(data), axis=1)
     if (~ok).any():
-        skipped = lines[~ok]
-        shown = ", ".join(str(int(n)) for n in skipped[:5]) + (
-            f" and {skipped.size - 5} more" if skipped.size > 5 else ""
-        )
         warnings.warn(
-            f"CDM sample file {path}: {skipped.size} rows with NaN (tip not visible) were "
-            f"skipped (line{'s' if skipped.size > 1 else ''} {shown})",
+            f"CDM sample file {path}: {int((~ok).sum())} rows with NaN (tip not visible) were "
+            f"skipped ({lines_text(lines[~ok])})",
             SkippedRowsWarning,
             stacklevel=2,
         )

@@ -17,8 +17,9 @@ from tandem.calibration.exceptions import CalibrationInputError
 from tandem.errors import InvalidInputError
 from tandem.io.csvfile import (
     format_value,
+    lines_text,
     read_numeric_csv,
-    repeated_rows,
+    repeated_row,
     write_numeric_csv,
 )
 from tandem.kinematics.transforms import scipy_rotation
@@ -117,13 +118,9 @@ def read_poses_csv(
         values, lines = read_numeric_csv(path, HEADER, what="pose file")
     except InvalidInputError as exc:
         raise CalibrationInputError(str(exc)) from None
-    twice = repeated_rows(values, lines) if tracked else None
-    if twice is not None:
-        raise CalibrationInputError(
-            f"pose file {path}: line {twice[1]} repeats line {twice[0]} to every digit: a "
-            "tracker's noise never gives the same pose twice (a frozen tracker, or rows copied "
-            "twice?); it would count as a second measurement: remove the repeats"
-        )
+    repeated = repeated_row(values, lines, f"pose file {path}", "pose") if tracked else None
+    if repeated is not None:
+        raise CalibrationInputError(repeated)
     T, visible = transforms_from_rows(values, source=f"pose file {path}", lines=lines)
     if visible.any():
         farthest = float(np.linalg.norm(T[visible, :3, 3], axis=1).max())
@@ -137,18 +134,11 @@ def read_poses_csv(
     if hidden:
         warnings.warn(
             f"pose file {path}: {hidden} of {len(visible)} rows are NaN (tool not visible) and "
-            f"were skipped ({_lines_text(lines[~visible])})",
+            f"were skipped ({lines_text(lines[~visible])})",
             SkippedRowsWarning,
             stacklevel=2,
         )
     return T, visible
-
-
-def _lines_text(lines: NDArray[np.int64], shown: int = 5) -> str:
-    """``line 3`` / ``lines 3, 5, 9`` / ``lines 3, 5, 9, 10, 11 and 4 more``."""
-    head = ", ".join(str(int(n)) for n in lines[:shown])
-    more = f" and {len(lines) - shown} more" if len(lines) > shown else ""
-    return f"line{'s' if len(lines) > 1 else ''} {head}{more}"
 
 
 def write_poses_csv(path: str | Path, T: FloatArray) -> None:

@@ -130,18 +130,32 @@ def write_numeric_csv(
     Path(path).write_text("\n".join(lines) + "\n")
 
 
-def repeated_rows(values: NDArray[np.float64], lines: NDArray[np.int64]) -> tuple[int, int] | None:
-    """The file lines of the first row whose values all repeat an earlier row's, or None.
+def lines_text(lines: NDArray[np.int64], shown: int = 5) -> str:
+    """``line 3`` / ``lines 3, 5, 9`` / ``lines 3, 5, 9, 10, 11 and 4 more``."""
+    head = ", ".join(str(int(n)) for n in lines[:shown])
+    more = f" and {len(lines) - shown} more" if len(lines) > shown else ""
+    return f"line{'s' if len(lines) > 1 else ''} {head}{more}"
+
+
+def repeated_row(
+    values: NDArray[np.float64], lines: NDArray[np.int64], source: str, measured: str
+) -> str | None:
+    """Why a row whose values all repeat an earlier row's is refused, or None when none does.
 
     Rows with a NaN are never repeats (a value not measured). A tracker's noise never gives the
-    same pose, or the same tip, twice to every digit: a repeated row is a frozen tracker, or
-    rows copied twice, and would count as a second measurement.
+    same ``measured`` (a pose, a tip) twice to every digit: a repeated row is a frozen tracker,
+    or rows copied twice, and would count as a second measurement. ``source`` names the file.
     """
     seen: dict[bytes, int] = {}
     finite = np.all(np.isfinite(values), axis=1)
     for i in np.flatnonzero(finite):
         key = np.ascontiguousarray(values[i]).tobytes()
         if key in seen:
-            return int(lines[seen[key]]), int(lines[i])
+            return (
+                f"{source}: line {int(lines[i])} repeats line {int(lines[seen[key]])} to every "
+                f"digit: a tracker's noise never gives the same {measured} twice (a frozen "
+                "tracker, or rows copied twice?); it would count as a second measurement: "
+                "remove the repeats"
+            )
         seen[key] = int(i)
     return None

@@ -63,6 +63,17 @@ class PathNameWarning(UserWarning):
     """A path name that is a built-in's and a file's: the built-in runs."""
 
 
+def warn_if_shadowed(name: str, file: Path, *, stacklevel: int = 2) -> None:
+    """Warn where ``name`` is a built-in path's and ``file`` (where that name would be) exists."""
+    if name in BUILTIN_PATHS and file.is_file():
+        warnings.warn(
+            f"{name} is a built-in path, which runs; the file {file} is not read (give "
+            f"./{name} for it)",
+            PathNameWarning,
+            stacklevel=stacklevel,
+        )
+
+
 def resolve_path(
     name_or_file: str, cdm: CDMModel, scene: Scene | Anatomy
 ) -> tuple[str, FloatArray]:
@@ -72,13 +83,7 @@ def resolve_path(
     anything moves.
     """
     anatomy = scene if isinstance(scene, Anatomy) else scene.anatomy
-    if name_or_file in BUILTIN_PATHS and Path(name_or_file).is_file():
-        warnings.warn(
-            f"{name_or_file} is a built-in path, which runs; the file {name_or_file} in this "
-            f"folder is not read (give ./{name_or_file} for it)",
-            PathNameWarning,
-            stacklevel=2,
-        )
+    warn_if_shadowed(name_or_file, Path(name_or_file), stacklevel=3)
     if name_or_file in PAPER_PATHS or name_or_file in WIDE_PATHS:  # in this workspace too
         points = paper_path(name_or_file, cdm)
         check_path(points, cdm, anatomy)

@@ -1020,17 +1020,11 @@ def _file(folder: Path, name: str, key: str) -> Path:
 
 
 def _path(folder: Path, name: str) -> tuple[str, str]:
-    from tandem.sim.campaign import PathNameWarning
+    from tandem.sim.campaign import warn_if_shadowed
     from tandem.sim.paths import BUILTIN_PATHS
 
     if name in BUILTIN_PATHS:
-        if (folder / name).is_file():
-            warnings.warn(
-                f"paths: {name} is a built-in path, which runs; the file {folder / name} is not "
-                f"read (give ./{name} for it)",
-                PathNameWarning,
-                stacklevel=3,
-            )
+        warn_if_shadowed(name, folder / name, stacklevel=4)
         return name, name
     p = Path(name).expanduser()
     p = p if p.is_absolute() else folder / p
