@@ -6,7 +6,9 @@ The tests' oracle for :class:`tandem.fixtures.lesion.LesionFixture` (tests/test_
 :meth:`LesionMesh._closest_reference` underneath), copied unchanged but for those names, and
 for the later changes that the compiled rows made too: with ``point_speed_mps`` a point's reach
 is capped at √3 times its step limit, and the wall rows (one per group of nearby faces) took the
-place of the one row with a surface bound.
+place of the one row with a surface bound, and the body's point nearest the wall got rows as a
+sample point's (which point: the compiled fixture's :meth:`LesionFixture.row_fractions`; the
+rows at it are computed here).
 """
 
 from __future__ import annotations
@@ -61,16 +63,31 @@ class ReferenceLesionFixture(LesionFixture):
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
-        self._ref_bounds = _arc_bounds(kwargs["cdm"], [f for f in self.sample_fractions if f < 1.0])
+        self._cdm = kwargs["cdm"]
+        self._ref_bounds: dict[float, tuple[float, float]] = {}
+
+    def _bounds_at(self, fraction: float) -> tuple[float, float]:
+        if fraction not in self._ref_bounds:
+            self._ref_bounds[fraction] = _arc_bounds(self._cdm, [fraction])[0]
+        return self._ref_bounds[fraction]
 
     def sample_points(self, state: CoupledState) -> tuple[FloatArray, FloatArray]:
         """(k, 3) sample points and their (k, 3, 7) Jacobians, robot base frame."""
-        P = np.empty((self.n_points, 3))
-        J = np.empty((self.n_points, 3, N_Q))
+        return self._points_at(state, self.sample_fractions)
+
+    def row_points(self, state: CoupledState) -> tuple[FloatArray, FloatArray]:
+        """The points with rows: the sample points, then the compiled fixture's body point."""
+        return self._points_at(state, self.row_fractions(state)[0].tolist())
+
+    def _points_at(
+        self, state: CoupledState, fractions: Sequence[float]
+    ) -> tuple[FloatArray, FloatArray]:
+        P = np.empty((len(fractions), 3))
+        J = np.empty((len(fractions), 3, N_Q))
         R = state.T_base_cdmbase[:3, :3]
         rel = R.T @ (state.p_tip - state.p_base)
         dp = R.T @ state.cdm_column[:3]
-        for i, f in enumerate(self.sample_fractions):
+        for i, f in enumerate(fractions):
             if f == 1.0:
                 P[i], J[i] = state.p_tip, state.tip_position_jacobian
                 continue
@@ -88,7 +105,8 @@ class ReferenceLesionFixture(LesionFixture):
     def rows(self, ctx: FixtureContext) -> Rows:
         """``ROWS_PER_POINT`` rows a point: the nearest face's, then the wall's groups of faces."""
         st = ctx.state
-        P, J = self.sample_points(st)
+        fractions = self.row_fractions(st)[0].tolist()
+        P, J = self.row_points(st)
         P_cup = (P - self._t) @ self._R
         _, n_cup, s = self.mesh._closest_reference(P_cup)
         n = n_cup @ self._R.T
@@ -100,8 +118,8 @@ class ReferenceLesionFixture(LesionFixture):
         if d is None:
             return Rows(G, h)
         limit = None if self.point_speed_mps is None else self.point_speed_mps * ctx.dt
-        for i in range(self.n_points):
-            b_kin = self._kinematic_bound(st, i, P[i], d, ctx.cdm_bounds)
+        for i in range(self.n_row_points):
+            b_kin = self._kinematic_bound(st, fractions[i], P[i], d, ctx.cdm_bounds)
             # The point moves at most the largest |J_p dq| over the step box (and at most √3
             # times its step limit, which LesionStepLimits keeps).
             moves = (J[i] * d) @ _CORNERS.T
@@ -121,14 +139,14 @@ class ReferenceLesionFixture(LesionFixture):
     def _kinematic_bound(
         self,
         st: CoupledState,
-        i: int,
+        fraction: float,
         p: FloatArray,
         d: FloatArray,
         cdm_bounds: tuple[float, float],
     ) -> float:
-        if self.sample_fractions[i] == 1.0:
+        if fraction == 1.0:
             return tip_bound(st.O, p, d, *cdm_bounds)
-        d1, d2 = self._ref_bounds[i]
+        d1, d2 = self._bounds_at(fraction)
         dl = float(d[N_ARM])
         return (
             point_bound(st.O, p, d[:N_ARM]) + dl * d1 * float(d[:N_ARM].sum()) + 0.5 * dl * dl * d2

@@ -322,3 +322,33 @@ def test_paper_runs_its_own_paths_in_compare_too_and_a_files_path_is_warned_abou
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         warn_path_under_paper(load_config(None), "x")  # the default path: nothing to say
+
+
+@pytest.mark.parametrize(
+    ("argv", "option"),
+    [
+        (
+            ["teleop", "--input", "script:a.csv", "--lesion", "a.stl", "--lesion", "b.ply"],
+            "--lesion",
+        ),
+        (["teleop", "--input", "script:a.csv", "--input", "script:b.csv"], "--input"),
+        (["experiment", "--seed", "1", "--seed", "2"], "--seed"),
+        (["run", "--path", "paper1", "--path", "paper2"], "--path"),
+    ],
+)
+def test_an_option_given_twice_with_two_values_is_refused(capsys, argv, option):
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert f"argument {option}: given twice" in err and "give it once" in err
+
+
+def test_an_option_given_twice_with_one_value_and_repeated_set_items_are_kept(tmp_path):
+    from tandem.cli.main import _parser
+
+    args = _parser().parse_args(
+        ["experiment", "--seed", "3", "--seed", "3", "--set", "a=1", "--set", "b=2"]
+    )
+    assert args.seed == 3 and args.set == ["a=1", "b=2"]
+    assert not any(key.startswith("_tandem") for key in vars(args))

@@ -1268,3 +1268,31 @@ def test_an_empty_run_path_is_refused_by_name(tmp_path):
     config.write_text('[run]\npath = ""\n')
     with pytest.raises(ConfigError, match=r"run\.path = '': is empty"):
         load_config(config)
+
+
+def test_a_ctrl_c_that_breaks_off_a_connect_is_an_interruption_not_a_bad_host(
+    monkeypatch, tmp_path
+):
+    """ur_rtde's connect, interrupted by SIGINT, fails with "Interrupted system call".
+
+    That DeviceError was reported as "cannot reach the UR controller" (exit 2); the operator's
+    Ctrl-C is an interruption (an independent review).
+    """
+    import os
+    import signal
+
+    from tandem import session as session_module
+    from tandem.hardware import DeviceError, DeviceFault, ur
+    from tandem.runtime import signals
+
+    def arm_connects(settings):
+        os.kill(os.getpid(), signal.SIGINT)  # the handler of signals.catching sets the flag
+        raise DeviceError("ur", DeviceFault.DISCONNECTED, "read: Interrupted system call")
+
+    monkeypatch.setattr(ur, "URArm", arm_connects)
+    roms = [tmp_path / "reference.rom", tmp_path / "tip.rom"]
+    for rom in roms:
+        rom.write_bytes(b"NDI")
+    cfg = load_config(LAB_TOML, [f"devices.tracker.romfiles={[str(r) for r in roms]!r}"])
+    with signals.catching(), pytest.raises(KeyboardInterrupt, match="SIGINT received"):
+        session_module.open_devices(cfg)

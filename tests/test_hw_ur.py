@@ -19,7 +19,8 @@ import pytest
 
 from tandem.errors import InvalidInputError, TandemError
 from tandem.hardware import ArmDevice, DeviceError, DeviceFault, Pacer
-from tandem.hardware.ur import RobotMode, URArm, URPacer, URSeries, URSettings
+from tandem.hardware import ur as ur_module
+from tandem.hardware.ur import RobotMode, URArm, URPacer, URSeries, URSettings, probe_rtde
 
 NOT_RUNNING = "RTDEControlInterface: RTDE control script is not running!"
 _LIVE = object()
@@ -546,8 +547,12 @@ def test_connect_refuses_a_stopped_robot(
 
 
 def fake_modules(monkeypatch: pytest.MonkeyPatch, robot: Robot, control_error: str | None) -> list:
-    """Install fake rtde_receive/rtde_control modules; returns the constructor calls."""
+    """Install fake rtde_receive/rtde_control modules; returns the constructor calls.
+
+    The RTDE probe before them is recorded as ``("probe", host)`` (nothing is contacted).
+    """
     opened: list = []
+    monkeypatch.setattr(ur_module, "probe_rtde", lambda host: opened.append(("probe", host)))
 
     def receive_cls(host: str, frequency: float) -> FakeReceive:
         opened.append(("receive", host, frequency))
@@ -575,12 +580,16 @@ def test_connect_opens_receive_checks_then_control_at_the_rate(
     """Without injection both interfaces open at host and rate; receive first, checked first."""
     opened = fake_modules(monkeypatch, robot, None)
     arm = URArm(URSettings(host="10.0.0.2", series=URSeries.E_SERIES))
-    assert opened == [("receive", "10.0.0.2", 500.0), ("control", "10.0.0.2", 500.0)]
+    assert opened == [
+        ("probe", "10.0.0.2"),
+        ("receive", "10.0.0.2", 500.0),
+        ("control", "10.0.0.2", 500.0),
+    ]
     arm.command_velocity(np.zeros(6))
     robot.mode, opened[:] = RobotMode.POWER_OFF, []
     with pytest.raises(DeviceError):
         URArm(URSettings(host="10.0.0.2"))
-    assert opened == [("receive", "10.0.0.2", 125.0)]  # no control script uploaded
+    assert opened == [("probe", "10.0.0.2"), ("receive", "10.0.0.2", 125.0)]  # no control script
     assert robot.calls[-1] == "receive.disconnect"
 
 
@@ -644,6 +653,82 @@ def test_unreachable_host_with_the_real_library() -> None:
     assert time.monotonic() - start < 5.0
     assert info.value.fault is DeviceFault.DISCONNECTED
     assert "cannot reach the UR controller at 127.0.0.1" in str(info.value)
+
+
+def _serve_once(reply: bytes | None, close: bool = False):
+    """A one-connection TCP server on 127.0.0.1 that reads the request, then sends ``reply``.
+
+    ``reply`` None: sends nothing and keeps the connection open (until the test ends it).
+    Returns the port and a function that ends the server.
+    """
+    import threading
+
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+    done = threading.Event()
+
+    def serve() -> None:
+        conn, _ = server.accept()
+        with conn:
+            conn.recv(16)
+            if reply is not None:
+                conn.sendall(reply)
+            if not close:
+                done.wait(5.0)
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+
+    def stop() -> None:
+        done.set()
+        thread.join(5.0)
+        server.close()
+
+    return server.getsockname()[1], stop
+
+
+@pytest.mark.parametrize(
+    ("reply", "close", "message"),
+    [
+        (None, False, r"accepted the connection but sent nothing back within 0\.3 s"),
+        (b"\x00\x04", False, r"sent 2 byte\(s\) and stopped within 0\.3 s"),
+        (b"", True, r"accepted the connection but sent nothing back"),
+        (b"HTTP/1.1 400 Bad Request\r\n", False, r"does not speak RTDE .* begins 48545450"),
+    ],
+    ids=["silent", "short", "closes", "another-server"],
+)
+def test_a_host_that_does_not_answer_rtde_is_refused_within_the_probe_timeout(
+    reply, close, message
+) -> None:
+    """ur_rtde's constructors hung for ever on such a host (an independent review: 170 s)."""
+    port, stop = _serve_once(reply, close)
+    try:
+        start = time.monotonic()
+        with pytest.raises(DeviceError, match=message) as info:
+            probe_rtde("127.0.0.1", port, timeout_s=0.3)
+        assert time.monotonic() - start < 2.0
+        assert info.value.fault is DeviceFault.DISCONNECTED
+        assert f"127.0.0.1:{port}" in str(info.value)
+    finally:
+        stop()
+
+
+@pytest.mark.parametrize("accepted", [b"\x01", b"\x00"])
+def test_an_rtde_reply_passes_the_probe_accepted_or_not(accepted) -> None:
+    port, stop = _serve_once(b"\x00\x04V" + accepted)
+    try:
+        probe_rtde("127.0.0.1", port, timeout_s=2.0)
+    finally:
+        stop()
+
+
+def test_the_probe_names_a_port_with_nothing_listening() -> None:
+    with socket.socket() as s:  # a port that was free a moment ago
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with pytest.raises(DeviceError, match=f"cannot reach the UR controller at 127.0.0.1:{port}"):
+        probe_rtde("127.0.0.1", port, timeout_s=1.0)
 
 
 # -- pacing and recovery -------------------------------------------------------------------------

@@ -604,13 +604,15 @@ def test_rows_are_the_derivative_of_the_signed_distance(kin, scene, lesion, mesh
     G, h = lesion.rows(FixtureContext(kin.state(q), 0.008, np.zeros(N_Q)))
 
     def normals(state):
-        return mesh.closest((lesion.sample_points(state)[0] - lesion._t) @ lesion._R)[1]
+        return mesh.closest((lesion.row_points(state)[0] - lesion._t) @ lesion._R)[1]
 
     first = slice(None, None, ROWS_PER_POINT)  # each point's; without a step bound the others
     unused = np.ones(len(h), dtype=bool)  # are unused (zero rows that always hold)
     unused[first] = False
     assert np.all(G[unused] == 0.0) and np.all(h[unused] == UNUSED_H)
-    assert np.allclose(-h[first], -lesion.signed_distances(kin.state(q)) - lesion.margin_m)
+    st = kin.state(q)
+    distances = lesion.distances_at(st, lesion.row_fractions(st)[0])
+    assert np.allclose(-h[first], -distances - lesion.margin_m)
     eps = 1e-7
     fd = np.zeros_like(G)
     for i in range(N_Q):
@@ -645,10 +647,11 @@ def test_a_moved_cup_frame_moves_every_margin_and_a_bad_one_is_refused(kin, scen
     fixture = LesionFixture(mesh, scene.T_base_cup, cdm=kin.cdm)
     st = kin.state(home(scene))
     points, _ = fixture.sample_points(st)
+    body = fixture.body_points(st)
     revision = fixture.revision
     fixture.T_base_cup = make_transform(np.eye(3), [0.003, 0.0, 0.0]) @ scene.T_base_cup
     assert fixture.revision > revision  # a compiled check is rebuilt
-    assert fixture.margin_of_points(points) == pytest.approx(fixture.margin(st), abs=1e-12)
+    assert fixture.margin_of_points(points, body) == pytest.approx(fixture.margin(st), abs=1e-12)
     assert fixture.margin(st) != pytest.approx(
         LesionFixture(mesh, scene.T_base_cup, cdm=kin.cdm).margin(st)
     )
@@ -695,9 +698,8 @@ def test_the_centre_line_between_sample_points_counts_a_blade_it_crosses(kin, sc
     body = f.body_distances(st)
     assert np.diff(f.body_fractions).max() * kin.cdm.params.length_m <= BODY_SPACING_M + 1e-12
     assert 0.2e-3 < body.max() <= 0.5e-3 + 1e-9  # in the blade: at most half its width deep
-    assert f.margin(st) == pytest.approx(-body.max(), rel=1e-12)
-    dense = LesionFixture(blade, scene.T_base_cup, cdm=kin.cdm, sample_fractions=f.body_fractions)
-    points = [f.sample_points(st)[0], dense.sample_points(st)[0]]
+    assert f.margin(st) == pytest.approx(-body.max() - f.margin_m, rel=1e-12)
+    points = [f.sample_points(st)[0], f.body_points(st)]
     assert f.margin_of_points(points[0]) > 0.0
     assert f.margin_of_points(*points) == pytest.approx(f.margin(st), abs=1e-9)
     with pytest.raises(InvalidInputError, match=r"centre line at 8\d% of its length is 0\.\d+ mm"):
@@ -716,8 +718,11 @@ def test_check_contains_names_the_point_outside(kin, scene):
     expected = rf"CDM at 50% of its length \(at \(.*\) mm in the cup frame\) is {d[0] * 1e3:.3f} mm outside"
     with pytest.raises(InvalidInputError, match=expected) as err:
         f.check_contains(st)
-    assert "tip" not in str(err.value)  # the tip is well inside
-    assert "before motion each sample point must be at least 0.5 mm inside" in str(err.value)
+    assert "the tip (" not in str(err.value)  # the tip is well inside
+    assert (
+        "before motion each sample point, and the CDM's centre line from the first of them to "
+        "the tip, must be at least 0.5 mm inside"
+    ) in str(err.value)
     # Hard, it holds the robot; soft, it yields with slack.
     fixtures = paper_fixtures(kin, p_rcm=scene.p_rcm, entry_axis=scene.entry_axis)
     r = Controller(kin, [*fixtures, f]).solve(st, np.zeros(3), dt=0.008)
@@ -744,7 +749,8 @@ def test_check_contains_names_a_point_within_the_margin(kin, scene, mesh, lesion
 
 def test_sample_fractions_always_include_the_tip(kin, scene, mesh):
     f = LesionFixture(mesh, scene.T_base_cup, cdm=kin.cdm, sample_fractions=(0.25,))
-    assert f.sample_fractions == (0.25, 1.0) and f.n_rows == 2 * ROWS_PER_POINT
+    # (and the rows of the body's point nearest the wall)
+    assert f.sample_fractions == (0.25, 1.0) and f.n_rows == 3 * ROWS_PER_POINT
     with pytest.raises(InvalidInputError, match=r"sample_fractions must lie in \(0, 1\]"):
         LesionFixture(mesh, scene.T_base_cup, cdm=kin.cdm, sample_fractions=(0.0, 0.5))
 
@@ -767,6 +773,7 @@ def _push(kin, scene, lesion, q, direction_base, ticks, *, second_order=True):
     worst, active, first_contact, excess = -np.inf, 0, None, -np.inf
     for tick in range(ticks):
         st = kin.state(q)
+        fractions = lesion.row_fractions(st)[0].copy()  # the points with rows this tick
         bound = (
             lesion.rows(FixtureContext(st, 0.008, np.zeros(N_Q), step_bound)).h
             - lesion.rows(FixtureContext(st, 0.008, np.zeros(N_Q))).h
@@ -775,7 +782,7 @@ def _push(kin, scene, lesion, q, direction_base, ticks, *, second_order=True):
         if second_order:  # inside by more than a tick's remainder: holding still is allowed
             assert r.status.moves or r.status is Status.STUCK, r.message
         q = q + r.dq
-        s = lesion.signed_distances(kin.state(q))
+        s = lesion.distances_at(kin.state(q), fractions)
         worst = max(worst, float(s.max()))
         excess = max(excess, float(np.max(s + lesion.margin_m - bound)))
         if "lesion" in r.active:

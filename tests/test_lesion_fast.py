@@ -173,16 +173,17 @@ def test_rows_and_sample_points_equal_the_numpy_reference(
     options = {"cdm": kin.cdm, "sample_fractions": fractions, "point_speed_mps": point_speed}
     fast = LesionFixture(mesh, scene.T_base_cup, **options)
     ref = ReferenceLesionFixture(mesh, scene.T_base_cup, **options)
-    rows = ROWS_PER_POINT * len(fractions)
+    rows = ROWS_PER_POINT * (len(fractions) + 1)  # and the body's point nearest the wall
     used = []
     # (without step limits many faces are in reach: the reference's Python loop over them is slow)
     for st, d in _states(kin, scene, 120 if point_speed else 40, seed, spread=0.02):
         tip = fast.signed_distances(st)[-1]
         if point_speed is not None and tip < 0.0:  # the tip within the step limit's reach
             fast.margin_m = ref.margin_m = max(0.0, -tip - rng.uniform(0.0, 0.5e-3))
-        P, J = fast.sample_points(st)
-        Pr, Jr = ref.sample_points(st)
-        assert np.abs(P - Pr).max() <= TOL and np.abs(J - Jr).max() <= TOL
+        for points in ("sample_points", "row_points"):
+            P, J = getattr(fast, points)(st)
+            Pr, Jr = getattr(ref, points)(st)
+            assert np.abs(P - Pr).max() <= TOL and np.abs(J - Jr).max() <= TOL
         assert np.abs(fast.signed_distances(st) - ref.signed_distances(st)).max() <= TOL
         for bound in (None, d):
             ctx = FixtureContext(st, 0.008, np.zeros(N_Q), bound)

@@ -406,6 +406,10 @@ def test_a_signal_interrupts_the_run_cleanly(tmp_path, sig):
     assert log.meta["status"] == "interrupted" and "ended" in log.meta
     table = pd.read_csv(run_dir / "ticks.csv")
     assert len(table) == len(log) == s["ticks"] > 200
+    # The last row is the stop: nothing sent (the log's last row said "run" before).
+    last = table.iloc[-1]
+    assert last["supervision"] == "stop", last.to_dict()
+    assert all(last[f"dq{j}_rad"] == 0.0 for j in range(1, 7)) and last["dcable_mm"] == 0.0
 
 
 def test_a_second_signal_ends_a_wait_that_cannot_look_at_the_stop_request():

@@ -272,6 +272,29 @@ def test_guidance_law_spring_damper_cap_and_relaxation() -> None:
     assert np.isclose(np.linalg.norm(g.penetration_m), x0 * np.exp(-1.0), rtol=0.05)
 
 
+def test_guidance_does_not_wind_up_and_lets_go_in_free_motion() -> None:
+    s = GuidanceSettings(stiffness_n_per_m=1000.0, damping_n_s_per_m=500.0, force_limit_n=3.0)
+    dt = 0.008
+    blocked = np.array([0.002 * dt, 0.0, 0.0])
+    g = Guidance(s)
+    for _ in range(1500):  # 12 s against a wall: 24 mm of blocked command
+        g.update(blocked, np.zeros(3), dt, fixture_active=True)
+    # The penetration is what the capped spring renders, not the 24 mm pushed.
+    assert np.linalg.norm(g.penetration_m) <= s.force_limit_n / s.stiffness_n_per_m + 1e-15
+    # The push stops at the wall: the force falls below 1 N within tau ln 3 (one tick more).
+    ticks = 0
+    while np.linalg.norm(g.update(np.zeros(3), np.zeros(3), dt, fixture_active=True)) >= 1.0:
+        ticks += 1
+    assert ticks * dt <= s.relax_s * np.log(3.0) + dt
+    # The fixture lets go while the spring is at its cap: no force from the first free tick on.
+    g2 = Guidance(s)
+    for _ in range(1500):
+        g2.update(blocked, np.zeros(3), dt, fixture_active=True)
+    assert np.isclose(np.linalg.norm(g2.force_n), 3.0)
+    assert np.all(g2.update(blocked, blocked, dt, fixture_active=False) == 0.0)
+    assert np.all(g2.penetration_m == 0.0)
+
+
 def square_mesh(n: int) -> tuple[np.ndarray, np.ndarray]:
     """A 20 mm square in z = 0 cut into 2 n² triangles (vertices [m])."""
     g = np.linspace(0.0, 20e-3, n + 1)
@@ -368,14 +391,21 @@ def test_pressing_the_rcm_and_the_cone_together_crosses_neither_on_the_true_setu
     """A random operator's script that held the shaft on the RCM and the cone at once.
 
     Before the arm's servo lag was planned for, it exceeded the true cone by 0.034° (and 3 of 10
-    such scripts crossed it); the lesion was judged on the model's CDM, not the true one.
+    such scripts crossed it); the lesion was judged on the model's CDM, not the true one. Inside
+    ``synthetic:7`` the lesion now holds the CDM's body (from its base) before the shaft reaches
+    the RCM: the same script presses the RCM and the cone without a lesion, and the lesion there.
     """
-    summary, _ = run_script(tmp_path, PRESSING, lesion=synthetic_lesion(7))
+    summary, _ = run_script(tmp_path, PRESSING)
     assert summary["status"] == "completed"
     assert summary["constraint_violations"] == 0, summary["violation_kinds"]
     margins = summary["fixture_min_true_margin"]
     assert isinstance(margins, dict)
     assert margins["rcm_mm"] < 0.2 and margins["axis_cone_deg"] < 0.05  # both were pressed
+    summary, _ = run_script(tmp_path, PRESSING, lesion=synthetic_lesion(7))
+    assert summary["status"] == "completed"
+    assert summary["constraint_violations"] == 0, summary["violation_kinds"]
+    margins = summary["fixture_min_true_margin"]
+    assert isinstance(margins, dict) and margins["axis_cone_deg"] < 0.05
     assert summary["lesion_contact_ticks"] > 100
     assert summary["lesion_max_penetration_mm"] == 0.0
 
@@ -770,3 +800,48 @@ def test_a_mesh_files_settings_without_a_mesh_file_are_refused(
     err = " ".join(capsys.readouterr().err.split())
     assert f"{item.split('=')[0]} has no effect {where}" in err
     assert not out.exists()
+
+
+def _ball_with_plate(plate_mm: tuple[float, float, float], at_mm: tuple[float, float, float]):
+    """A 22 mm ball cavity about (0, 0, 25) mm with a thin box of bone (an island) inside it."""
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=22.0)
+    ball.apply_translation([0.0, 0.0, 25.0])
+    plate = trimesh.creation.box(plate_mm)
+    plate.apply_translation(at_mm)
+    V = np.vstack([ball.vertices, plate.vertices]) * 1e-3
+    F = np.vstack([ball.faces, np.asarray(plate.faces) + len(ball.vertices)])
+    return LesionMesh(V, F)
+
+
+def test_a_thin_plate_of_bone_between_two_sample_points_is_kept_off_by_the_body(
+    tmp_path: Path,
+) -> None:
+    """A 0.6 mm plate between the 50 % and 75 % points, swept by the CDM's middle.
+
+    Only the sample points had rows, and the centre line between them was checked with no
+    clearance: the true CDM cut 0.09 mm into the plate on 78 ticks before the check stopped the
+    run (an independent review). The body's point nearest the wall now has rows of its own and
+    keeps the margin, so the CDM rests against the plate and the run goes to its end.
+    """
+    plate = _ball_with_plate((14.0, 0.6, 3.0), (2.0, 5.0, 27.5))
+    summary, rec = run_script(tmp_path, [(0, 0, 2.0, 0), (12, 0, 0, 0)], lesion=plate)
+    assert summary["status"] == "completed", summary["stop_reason"]
+    assert summary["constraint_violations"] == 0, summary["violation_kinds"]
+    assert summary["lesion_max_penetration_mm"] == 0.0
+    assert sum("lesion" in a for a in rec.active) > 100  # it did rest against the plate
+
+
+def test_a_plate_of_bone_near_the_body_is_refused_before_motion(tmp_path: Path) -> None:
+    """A plate 0.9 mm from the CDM's centre line at 29 %, where the body must keep 2 mm.
+
+    With the first sample point at 20 % (the default's, 50 %, leaves the CDM before it unjudged).
+    """
+    plate = _ball_with_plate((7.0, 0.6, 5.0), (0.5, 1.2, 17.5))
+    message = r"centre line at 2\d% of its length is only 0\.\d+ mm inside the surface"
+    with pytest.raises(InvalidInputError, match=message):
+        run_script(
+            tmp_path,
+            [(0, 0, 2.0, 0), (1, 0, 0, 0)],
+            lesion=plate,
+            overrides=("teleop.sample_fractions=[0.2, 0.5, 0.75, 1.0]",),
+        )

@@ -726,6 +726,7 @@ def open_devices(cfg: RunConfig) -> Devices:
         return Devices(arm=arm, cable=cable, tracker=tracker, pacer=pacer)
     except DeviceError as exc:
         _close_all(opened)
+        _stop_if_requested()  # a connect that a Ctrl-C broke off ("Interrupted system call")
         raise InvalidInputError(f"{key}: {exc}") from None
     except BaseException:
         _close_all(opened)

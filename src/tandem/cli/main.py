@@ -16,6 +16,7 @@ from rich.markup import escape
 from tandem import __version__
 from tandem.cli.common import forget_output_dirs, remove_unused_output_dirs, warnings_shown
 from tandem.cli.launch import interrupted
+from tandem.cli.parser import Parser
 from tandem.errors import OutputError, TandemError
 
 EXIT_BAD_INPUT = 2
@@ -24,7 +25,7 @@ EXIT_FAILED = 1
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = Parser(
         prog="tandem",
         description=(
             "Concurrent constrained control of a UR5 arm and a cable-driven continuum manipulator "

@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import importlib
 import logging
+import socket
+import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -46,6 +48,12 @@ UR_JOINT_ACCELERATION_MAX_RAD_S2 = 40.0
 #: The watchdog's default rate [Hz]: no command for 50 ms stops the arm.
 DEFAULT_WATCHDOG_HZ = 20.0
 _INSTALL_HINT = "install it with pip install 'tandem[hardware]'"
+#: The controller's RTDE port, and how long the probe before ur_rtde's connection waits [s].
+RTDE_PORT = 30004
+PROBE_TIMEOUT_S = 3.0
+#: RTDE's "request protocol version" package (size 5, type 'V', version 2), and its reply's type.
+_RTDE_VERSION_REQUEST = struct.pack(">HBH", 5, ord("V"), 2)
+_RTDE_VERSION_REPLY = ord("V")
 
 
 class URSeries(Enum):
@@ -277,6 +285,52 @@ def _connect(host: str, factory: Callable[[], _T]) -> _T:
         raise DeviceError(NAME, fault, message) from exc
 
 
+def probe_rtde(host: str, port: int = RTDE_PORT, timeout_s: float = PROBE_TIMEOUT_S) -> None:
+    """Check that ``host:port`` answers RTDE's protocol request within ``timeout_s``.
+
+    ur_rtde's constructors wait without a deadline for a host that accepts the connection but
+    does not speak RTDE (another machine at that address, a port forwarded elsewhere): the run
+    would hang before anything moved. This asks the protocol version and closes; any RTDE reply
+    (accepted or not: ur_rtde negotiates its own) passes.
+
+    Raises:
+        DeviceError: DISCONNECTED, naming the host and what it did.
+
+    """
+    where = f"{host}:{port}"
+    reply = b""
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s) as sock:
+            sock.sendall(_RTDE_VERSION_REQUEST)
+            deadline = time.monotonic() + timeout_s
+            while len(reply) < 4:
+                sock.settimeout(max(deadline - time.monotonic(), 1e-3))
+                try:
+                    chunk = sock.recv(4 - len(reply))
+                except TimeoutError:
+                    break
+                if not chunk:
+                    break
+                reply += chunk
+    except OSError as exc:  # (refused, unreachable, a name that does not resolve, a timeout)
+        message = f"cannot reach the UR controller at {where}: {exc.strerror or exc}"
+        raise DeviceError(NAME, DeviceFault.DISCONNECTED, message) from exc
+    if len(reply) < 4:
+        what = "sent nothing back" if not reply else f"sent {len(reply)} byte(s) and stopped"
+        message = (
+            f"the host at {where} accepted the connection but {what} within {timeout_s:g} s of "
+            "RTDE's protocol request: is devices.arm.host a UR controller, and is it booted?"
+        )
+        raise DeviceError(NAME, DeviceFault.DISCONNECTED, message)
+    size, kind = struct.unpack(">HB", reply[:3])
+    if kind != _RTDE_VERSION_REPLY or size != 4:
+        message = (
+            f"the host at {where} does not speak RTDE (its reply to the protocol request begins "
+            f"{reply.hex()}): is devices.arm.host a UR controller?"
+        )
+        raise DeviceError(NAME, DeviceFault.DISCONNECTED, message)
+
+
 def _quietly(what: str, call: Callable[[], object]) -> None:
     """Call ``call`` and log whatever it raises, so a stop path always finishes."""
     try:
@@ -373,7 +427,7 @@ class URArm:
         self._watchdog_armed = False
         opened = receive is None
         if receive is None:
-            receive = self._open("rtde_receive", "RTDEReceiveInterface")
+            receive = self._open("rtde_receive", "RTDEReceiveInterface", probe=True)
         self._receive: RTDEReceive = receive
         try:
             self._check_ready()
@@ -498,10 +552,15 @@ class URArm:
     ) -> None:
         self.close()
 
-    def _open(self, module_name: str, class_name: str) -> Any:
-        """Open a ur_rtde interface to the settings' host at the settings' rate."""
+    def _open(self, module_name: str, class_name: str, *, probe: bool = False) -> Any:
+        """Open a ur_rtde interface to the settings' host at the settings' rate.
+
+        ``probe``: first check, with a deadline, that the host answers RTDE (:func:`probe_rtde`).
+        """
         cls = getattr(_load(module_name), class_name)
         host, rate_hz = self.settings.host, self.settings.rate_hz
+        if probe:
+            probe_rtde(host)
         return _connect(host, lambda: cls(host, rate_hz))
 
     def _latch(self, error: DeviceError) -> DeviceError:
@@ -638,4 +697,5 @@ __all__ = [
     "URPacer",
     "URSeries",
     "URSettings",
+    "probe_rtde",
 ]

@@ -5,9 +5,9 @@ device error, the time limit, SIGINT/SIGTERM, an exception — ends in ``stop()`
 and ``on_end`` to every observer with a status that says why; nothing is commanded after an error.
 
 A stop found outside a tick's own verdict (a device that fails when read, a missed deadline, the
-time limit) is told to the observers as one closing tick: the last measured joints, the last
-control step, the supervisor's STOP and nothing sent. So the last row of a run log always says
-how a stopped run stopped.
+time limit, a stop signal) is told to the observers as one closing tick: the last measured
+joints, the last control step, the supervisor's STOP and nothing sent. So the last row of a run
+log always says how a stopped run stopped.
 
 The loop times its parts (:class:`~tandem.runtime.events.LoopTiming`, in the outcome): the
 pacer, the device reads and commands, the control step, the supervisor, each observer, and the
@@ -257,6 +257,9 @@ class Runner:
                 if received is not None:
                     status, reason = RunStatus.INTERRUPTED, f"{received} received"
                     self._hold_all(None)
+                    if ticks:  # the log's last row says that the run stopped, and why
+                        self._closing_tick(ticks, t, q_last, out_last, goal, tracking, reason)
+                        ticks += 1
                     break
                 c0 = clock()
                 try:

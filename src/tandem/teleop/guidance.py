@@ -6,14 +6,17 @@ do is the blocked part of the command, as a velocity (cup frame):
     u = (dx_requested - dx_achieved) / dt,   dx_achieved = J_p m   (the QP's own tip motion,
                                                                 m the motion its step makes).
 
-In free motion (no fixture active) ``u`` is zero to solver precision and so is the force. While a
-fixture is active, the blocked command accumulates into a virtual penetration ``x`` (how far the
-surgeon's command has pushed past what the fixtures allow), which relaxes with time constant
-``τ`` once the command stops pushing; the force is a spring on ``x`` and a damper on ``u``,
-capped at the device's limit:
+In free motion (no fixture active) ``u`` is zero to solver precision and the force is zero: the
+hand is let go at once. While a fixture is active, the blocked command accumulates into a virtual
+penetration ``x`` (how far the surgeon's command has pushed past what the fixtures allow), which
+relaxes with time constant ``τ`` once the command stops pushing; the force is a spring on ``x``
+and a damper on ``u``, capped at the device's limit:
 
-    x ← x + u dt  (fixture active),   x ← x e^(-dt/τ)  (otherwise),
-    F = -(K x + B u),   |F| ≤ F_max,
+    x ← x + u dt  (pushing),   x ← x e^(-dt/τ)  (active, not pushing),   x ← 0  (free),
+    |x| ≤ F_max / K,   F = -(K x + B u),   |F| ≤ F_max,
+
+``x`` is held to what the capped spring can render (no wind-up): a long push against a wall does
+not leave a force that outlasts it.
 
 ``-u`` and ``-x`` point from the blocked command back toward the achievable motion, i.e. back into
 the safe set. ``K`` [N/m], ``B`` [N per m/s], ``τ`` [s] and ``F_max`` [N] come from the
@@ -84,10 +87,17 @@ class Guidance:
         u = (np.asarray(requested_cup_m, dtype=np.float64) - achieved_cup_m) / dt
         pushing = fixture_active and float(np.linalg.norm(u)) >= s.deadband_mps
         if pushing:
-            self.penetration_m = self.penetration_m + u * dt
-        else:
+            x = self.penetration_m + u * dt
+            reach = math.sqrt(float(x @ x)) * s.stiffness_n_per_m
+            if reach > s.force_limit_n:  # no wind-up beyond what the capped spring renders
+                x = x * (s.force_limit_n / reach)
+            self.penetration_m = x
+        elif fixture_active:
             u = np.zeros(3)
             self.penetration_m = self.penetration_m * math.exp(-dt / s.relax_s)
+        else:  # free motion: nothing holds the hand back
+            u = np.zeros(3)
+            self.penetration_m = np.zeros(3)
         f = -(s.stiffness_n_per_m * self.penetration_m + s.damping_n_s_per_m * u)
         norm = math.sqrt(float(f @ f))
         if norm > s.force_limit_n:
