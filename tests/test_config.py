@@ -1296,3 +1296,81 @@ def test_a_ctrl_c_that_breaks_off_a_connect_is_an_interruption_not_a_bad_host(
     cfg = load_config(LAB_TOML, [f"devices.tracker.romfiles={[str(r) for r in roms]!r}"])
     with signals.catching(), pytest.raises(KeyboardInterrupt, match="SIGINT received"):
         session_module.open_devices(cfg)
+
+
+def test_a_simulated_calibration_fits_the_cdm_over_the_cable_range_the_run_uses():
+    """``--calibrated --cable-max-mm 10`` was always refused: the simulated CDM fit covered 0-5 mm.
+
+    Its model was valid up to 5 mm only, and the path check named "tandem.units.m_from_mm"
+    rather than any setting (an independent review). The bending samples now cover the range.
+    """
+    from tandem.config.build import calibration_data, scene_for
+    from tandem.session import sim_calibration
+
+    assert calibration_data(load_config(None, [])).cdm_cable_max_m == 0.005
+    cfg = load_config(None, ["fixtures.cable_max_mm=10", "calibration.source='simulated'"])
+    assert calibration_data(cfg).cdm_cable_max_m == pytest.approx(0.010)
+    calibration = sim_calibration(cfg, scene_for(cfg), default_cdm())
+    assert calibration.cdm.params.cable_max_m >= 0.010
+
+
+@pytest.mark.parametrize(
+    ("module", "key"),
+    [("canopen", "devices.cable"), ("sksurgerynditracker.nditracker", "devices.tracker")],
+)
+def test_a_missing_device_library_is_named_before_the_arm_connects(
+    monkeypatch, tmp_path, module, key
+):
+    """A missing canopen was found only after the UR had connected (and uploaded its script)."""
+    import sys
+
+    from tandem import session as session_module
+    from tandem.hardware import ur
+
+    tried: list[str] = []
+    monkeypatch.setattr(ur, "URArm", lambda settings: tried.append(settings.host))
+    monkeypatch.setitem(sys.modules, module, None)  # import raises ImportError
+    roms = [tmp_path / "reference.rom", tmp_path / "tip.rom"]
+    for rom in roms:
+        rom.write_bytes(b"NDI")
+    cfg = load_config(LAB_TOML, [f"devices.tracker.romfiles={[str(r) for r in roms]!r}"])
+    with pytest.raises(InvalidInputError, match=rf"{key}: .*pip install 'tandem\[hardware\]'"):
+        session_module.open_devices(cfg)
+    assert tried == []
+
+
+def test_an_igtl_port_in_use_is_refused_before_any_device_connects(monkeypatch):
+    """The port was bound only once every device had connected (and the EPOS had homed)."""
+    import socket
+
+    from tandem import session as session_module
+    from tandem.config.build import step_settings
+    from tandem.control import PathState
+    from tandem.runtime.runner import GoalSource
+    from tandem.sim.experiment import default_scene, true_calibration
+
+    def connects(cfg):
+        raise AssertionError("a device connected before the port was checked")
+
+    monkeypatch.setattr(session_module, "open_devices", connects)
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen(1)
+        port = busy.getsockname()[1]
+        cfg = load_config(LAB_TOML, [f"igtl.port={port}"])
+        with pytest.raises(InvalidInputError, match=rf"igtl\.port: .*127\.0\.0\.1:{port}"):
+            session_module.hardware_runner(
+                cfg,
+                true_calibration(default_scene(), default_cdm()),
+                GoalSource(PathState.start(np.zeros((1, 3)))),
+                steps=step_settings(cfg),
+                time_limit_s=None,
+            )
+    # A free port is bound and let go: the run binds it again.
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        free = probe.getsockname()[1]
+    session_module._check_igtl_port(load_config(LAB_TOML, [f"igtl.port={free}"]))
+    with socket.socket() as again:
+        again.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        again.bind(("127.0.0.1", free))

@@ -303,3 +303,19 @@ def test_the_fast_estimator_gives_the_reference_outputs(kin, scene, settings, se
     assert fast.play.width_m > 0.0002  # found (or given)
     assert fast.play.effective_m == pytest.approx(ref.play.effective_m, abs=1e-15)
     assert fast.play.samples == ref.play.samples
+
+
+def test_a_play_estimate_held_at_its_bound_says_so(scene):
+    """The true play (0.4 mm) wider than ``max_width_m`` (0.3 mm): the record says at bound.
+
+    The width is taken only when it changes by 1 µm, so the estimate sat 0.9 µm under the bound
+    and ``play_at_bound`` read False (an independent review).
+    """
+    from tandem.control.estimation.adaptive import AdaptiveSettings
+    from tandem.control.estimation.backlash import PlaySettings
+
+    wp = paper_path("paper2", default_cdm())
+    adaptive = AdaptiveSettings(play=PlaySettings(max_width_m=0.0003))
+    s = ExperimentSettings(jacobian=JacobianMode.ADAPTIVE, adaptive=adaptive)
+    found = run_trial("p", wp, seed=0, scene=scene, settings=s).summary()["adaptive"]
+    assert found["play_width_mm"] == pytest.approx(0.3, abs=1e-3) and found["play_at_bound"]

@@ -437,3 +437,21 @@ def test_a_second_signal_ends_a_wait_that_cannot_look_at_the_stop_request():
 
     with signals.catching(), pytest.raises(KeyboardInterrupt, match="received twice"):
         connect_that_hangs()
+
+
+def test_a_fault_scheduled_after_the_run_ended_is_warned_about(tmp_path, short_path, capsys):
+    """``faults.arm_error_at_s = 1000`` on a run of seconds: "completed", exit 0, and nothing said."""
+    import warnings
+
+    from tandem.sim.faults import FaultNotReachedWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", FaultNotReachedWarning)  # (printed by the command)
+        code, s, _ = run(tmp_path, short_path, "faults.arm_error_at_s=1000")
+        err = " ".join(capsys.readouterr().err.split())
+        assert code == 0 and s["status"] == "completed"
+        assert "warning: faults.arm_error_at_s = 1000 s: the run ended at" in err
+        assert "never fired" in err
+        (tmp_path / "early").mkdir()
+        run(tmp_path / "early", short_path, "faults.tracker_dropout_at_s=1.0")
+        assert "never fired" not in capsys.readouterr().err

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -60,6 +61,7 @@ from tandem.runtime.runner import Devices, GoalSource, Runner
 from tandem.runtime.supervisor import Supervisor
 from tandem.sim.campaign import resolve_path
 from tandem.sim.experiment import SimTrial, build_trial, trial_result, true_calibration
+from tandem.sim.faults import FaultNotReachedWarning, FaultSchedule
 from tandem.sim.paths import warn_if_within_tolerance
 from tandem.sim.scene import Scene
 
@@ -521,6 +523,7 @@ class Session:
             "regularised_ticks": outcome.regularised_ticks,
         }
         if self.trial is not None:
+            _warn_faults_not_reached(self.trial.world.faults, outcome.duration_s)
             result = trial_result(
                 self.path_name,
                 self.cfg.run.seed,
@@ -585,6 +588,7 @@ def hardware_runner(
         ),
         extra_fixtures=extra_fixtures,
     )
+    _check_igtl_port(cfg)
     return Runner(
         devices=open_devices(cfg),
         controller=controller,
@@ -636,15 +640,42 @@ def _arm_name(cfg: RunConfig) -> str:
     return cfg.devices.arm.model if cfg.devices.arm.kind == "ur_rtde" else "ur5"
 
 
+def _warn_faults_not_reached(faults: FaultSchedule, end_s: float) -> None:
+    """Say which injected faults the run ended before (a supervisor test that tested nothing)."""
+    late = faults.not_reached(end_s)
+    if late:
+        warnings.warn(
+            f"{', '.join(late)} s: the run ended at {end_s:.3f} s, before this fault was due, so "
+            "it never fired; schedule it earlier (or slow the run down) to test it",
+            FaultNotReachedWarning,
+            stacklevel=2,
+        )
+
+
+def _check_igtl_port(cfg: RunConfig) -> None:
+    """Bind the OpenIGTLink port once, before any device connects (the run binds it again).
+
+    A port in use was refused only once every device had connected and the EPOS had homed.
+    """
+    if cfg.igtl.port is None:
+        return
+    from tandem.hardware.igtl import IGTLSettings, IGTLStreamer
+
+    streamer = IGTLStreamer(IGTLSettings(port=cfg.igtl.port, host=cfg.igtl.host))
+    try:
+        streamer.start()
+    except DeviceError as exc:
+        raise InvalidInputError(f"igtl.port: {exc}") from None
+    streamer.stop()
+
+
 def open_devices(cfg: RunConfig) -> Devices:
     """Connect to the real devices the configuration names (closing them again on failure).
 
     Every device's settings are checked first (rates, tools, ROM files, ...), so that a wrong
     value is named before any device is connected; then they connect, the arm first.
     """
-    from tandem.hardware.epos import EPOSCable
-    from tandem.hardware.ndi import NDITrackerDevice
-    from tandem.hardware.ur import URArm
+    from tandem.hardware import epos, ndi, ur
     from tandem.runtime.pacing import RealTimePacer
 
     d = cfg.devices
@@ -707,19 +738,25 @@ def open_devices(cfg: RunConfig) -> Devices:
         raise InvalidInputError(
             message if message.startswith(("devices.", "run.")) else f"{key}: {message}"
         ) from None
+    # Every device's library before the first connects (the arm's uploads its control script).
+    for key, module in (("devices.arm", ur), ("devices.cable", epos), ("devices.tracker", ndi)):
+        try:
+            module.require_library()
+        except DeviceError as exc:
+            raise InvalidInputError(f"{key}: {exc}") from None
     opened: list[Any] = []
     try:
         with signals.escalating():  # a connect that hangs: a second Ctrl-C ends it
             key = "devices.arm"
-            arm = URArm(arm_settings)
+            arm = ur.URArm(arm_settings)
             opened.append(arm)
             _stop_if_requested()
             key = "devices.cable"
-            cable = EPOSCable(cable_settings)
+            cable = epos.EPOSCable(cable_settings)
             opened.append(cable)
             _stop_if_requested()
             key = "devices.tracker"
-            tracker = NDITrackerDevice(tracker_settings)
+            tracker = ndi.NDITrackerDevice(tracker_settings)
             opened.append(tracker)
             _stop_if_requested()
         pacer = arm.pacer() if hasattr(arm, "pacer") else RealTimePacer(period)

@@ -212,10 +212,16 @@ def adaptive_settings(cfg: RunConfig) -> AdaptiveSettings:
 
 
 def calibration_data(cfg: RunConfig) -> CalibrationDataParameters:
-    """The simulated calibration runs' sizes and noise."""
+    """The simulated calibration runs' sizes and noise.
+
+    The CDM's bending samples cover the cable range the run uses (``fixtures.cable_max_mm``),
+    at least the paper's 0-5 mm: a model fitted over 0-5 mm is valid only there.
+    """
     c = cfg.sim.calibration
+    default = CalibrationDataParameters()
     return dataclasses.replace(
-        CalibrationDataParameters(),
+        default,
+        cdm_cable_max_m=max(default.cdm_cable_max_m, cfg.fixtures.cable_max_mm * 1e-3),
         noise_rms_m=c.tracker_noise_mm * 1e-3,
         rotation_noise_rms_rad=float(np.deg2rad(c.rotation_noise_deg)),
         pivot_poses=c.pivot_poses,

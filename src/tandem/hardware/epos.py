@@ -246,6 +246,11 @@ class EPOSSettings:
         return int(counts) / self.counts_per_m
 
 
+def require_library() -> None:
+    """Import canopen now (before any device connects), or say how to install it."""
+    _import_canopen()
+
+
 def _import_canopen() -> Any:
     try:
         import canopen
@@ -766,4 +771,5 @@ __all__ = [
     "EPOSSettings",
     "HomingMode",
     "describe_error_code",
+    "require_library",
 ]

@@ -537,6 +537,11 @@ def _relative_to(ref: ToolPose, tool: ToolPose) -> ToolPose:
     return ToolPose(T, max(ref.quality, tool.quality))
 
 
+def require_library() -> None:
+    """Import scikit-surgerynditracker now (before any device connects), or say how to install it."""
+    _library_factory()
+
+
 def _library_factory() -> TrackerFactory:
     """``NDITracker`` from scikit-surgerynditracker, imported only now."""
     try:
@@ -559,4 +564,5 @@ __all__ = [
     "NDITrackerDevice",
     "TrackerFactory",
     "library_settings",
+    "require_library",
 ]

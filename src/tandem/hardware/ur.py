@@ -270,6 +270,12 @@ def _load(module: str) -> Any:
         raise DeviceError(NAME, DeviceFault.CONFIGURATION, message) from exc
 
 
+def require_library() -> None:
+    """Import ur-rtde's modules now (before any device connects), or say how to install them."""
+    _load("rtde_receive")
+    _load("rtde_control")
+
+
 def _connect(host: str, factory: Callable[[], _T]) -> _T:
     """Call a ur-rtde constructor, turning its RuntimeError into a DeviceError."""
     try:
@@ -698,4 +704,5 @@ __all__ = [
     "URSeries",
     "URSettings",
     "probe_rtde",
+    "require_library",
 ]

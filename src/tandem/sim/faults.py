@@ -56,12 +56,26 @@ class FaultSchedule:
             if not isinstance(value, int | float) or not value >= 0.0 or value == float("inf"):
                 raise InvalidInputError(f"faults.{f.name} must be a finite {what}; got {value!r}")
 
+    def not_reached(self, end_s: float) -> list[str]:
+        """The faults scheduled after ``end_s`` [s], the run's end: ``faults.KEY = T`` each."""
+        return [
+            f"faults.{f.name} = {getattr(self, f.name):g}"
+            for f in fields(self)
+            if f.name.endswith("_at_s")
+            and getattr(self, f.name) is not None
+            and getattr(self, f.name) > end_s
+        ]
+
     @property
     def any(self) -> bool:
         """Whether any fault is scheduled."""
         return any(
             getattr(self, f.name) is not None for f in fields(self) if f.name.endswith("_at_s")
         )
+
+
+class FaultNotReachedWarning(UserWarning):
+    """A fault was scheduled after the run had ended: it never fired."""
 
 
 def due(at_s: float | None, time_s: float) -> bool:

@@ -116,7 +116,7 @@ class AdaptiveFeedback:
         width = self.play.width_m
         return {
             "play_width_mm": width * 1e3,
-            "play_at_bound": width >= self.settings.play.max_width_m * (1.0 - 1e-9),
+            "play_at_bound": self.play.at_bound,
             "filter_updates": self.filter.updates,
             "filter_rejected": self.filter.rejected,
             "filter_restarts": self.filter.restarts,

@@ -81,6 +81,8 @@ class PlayEstimator:
         self._mean = {1: 0.0, -1: 0.0}
         self._weight = {1: 0.0, -1: 0.0}
         self.samples = {1: 0, -1: 0}
+        #: Whether the last estimate reached ``max_width_m`` (and was held there).
+        self.at_bound = False
 
     def reset(self, motor_m: float) -> None:
         """Start with the play taken up on the pull side (the cable was last pulled)."""
@@ -147,6 +149,7 @@ class PlayEstimator:
         samples[direction] += 1
         if samples[1] >= s.min_samples and samples[-1] >= s.min_samples:
             width = mean[-1] - mean[1]
+            self.at_bound = width >= s.max_width_m  # the estimate is clipped: the play may be wider
             self.set_width(min(max(width, 0.0), s.max_width_m), motor_m)
 
     def set_width(self, width_m: float, motor_m: float) -> None:
