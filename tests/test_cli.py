@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 import types
@@ -352,3 +353,20 @@ def test_an_option_given_twice_with_one_value_and_repeated_set_items_are_kept(tm
     )
     assert args.seed == 3 and args.set == ["a=1", "b=2"]
     assert not any(key.startswith("_tandem") for key in vars(args))
+
+
+def test_a_run_that_cuts_the_path_by_more_than_the_tolerance_is_not_clean(capsys):
+    """At 20 mm/s the joint speed limits make the path tracker cut paper2's corners by ~2.5 mm.
+
+    Every waypoint was counted reached and the run exited 0 (an independent review).
+    """
+    import io
+
+    from rich.console import Console
+
+    out = io.StringIO()
+    argv = ["experiment", "--path", "paper2", "--seed", "211", "--jacobian", "adaptive"]
+    code = main([*argv, "--tip-speed-mm-s", "20", "--jobs", "1"], console=Console(file=out))
+    text = " ".join((out.getvalue() + capsys.readouterr().err).split())
+    assert code == 1
+    assert re.search(r"reached \d+ of 66 waypoints \(completed: \d+ passed farther than", text)

@@ -1290,6 +1290,8 @@ def test_a_ctrl_c_that_breaks_off_a_connect_is_an_interruption_not_a_bad_host(
         raise DeviceError("ur", DeviceFault.DISCONNECTED, "read: Interrupted system call")
 
     monkeypatch.setattr(ur, "URArm", arm_connects)
+    # The flag the signal sets outlives the block: the later tests must not see it.
+    monkeypatch.setitem(signals._state, "name", None)
     roms = [tmp_path / "reference.rom", tmp_path / "tip.rom"]
     for rom in roms:
         rom.write_bytes(b"NDI")

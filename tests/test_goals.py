@@ -151,3 +151,25 @@ def test_a_tip_beyond_the_last_waypoint_is_tracked_back_to_it():
         tracker, request = tracker.advance(tip, SETTINGS)
         assert request is not None and np.all(np.isfinite(request))
     assert tracker.progress_m == pytest.approx(wp[-1, 0])
+
+
+def test_waypoints_passed_far_off_the_path_are_not_reached():
+    """A tip held 2 mm beside a straight path passes every waypoint, and reaches none of them.
+
+    The progress counted them as reached however far off the tip went: a run at 20 mm/s that
+    cut a circle's corners by 3 mm reported every waypoint reached (an independent review).
+    """
+    wp = np.column_stack([np.linspace(0.0, 0.01, 11), np.zeros(11), np.zeros(11)])
+    tracker = PathTracker.start(wp)
+    tracker, _ = tracker.advance(wp[0], SETTINGS)  # onto the start
+    assert tracker.index == tracker.reached == 1
+    offset = np.array([0.0, 0.002, 0.0])  # 2 mm off: twice the waypoint tolerance
+    for x in np.linspace(0.0005, 0.0085, 9):
+        tracker, _ = tracker.advance(np.array([x, 0.0, 0.0]) + offset, SETTINGS)
+    assert tracker.index == 9 and tracker.missed == 8 and tracker.reached == 1
+    # On the path, the same passes count.
+    on = PathTracker.start(wp)
+    on, _ = on.advance(wp[0], SETTINGS)
+    for x in np.linspace(0.0005, 0.0085, 9):
+        on, _ = on.advance(np.array([x, 0.0, 0.0]), SETTINGS)
+    assert on.index == on.reached == 9 and on.missed == 0

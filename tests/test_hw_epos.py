@@ -129,7 +129,7 @@ def test_conversion_follows_gear_and_encoder() -> None:
     ],
 )
 def test_settings_validation_names_field_and_value(field: str, value: object) -> None:
-    with pytest.raises(InvalidInputError, match=rf"EPOSSettings\.{field} must be") as info:
+    with pytest.raises(InvalidInputError, match=rf"^{field} must be") as info:
         EPOSSettings(**{field: value})
     assert repr(value) in str(info.value)
 

@@ -384,8 +384,11 @@ def test_the_newest_tool_frame_number_is_the_frame(settings: NDISettings) -> Non
         ({"tool_names": (REF, "")}, r"tool_names\[1\] must be a non-empty string"),
         ({"reference_tool": "table"}, r"reference_tool must be one of .*got 'table'"),
         ({"model": NDIModel.VEGA, "serial_port": None}, r"ip_address must be .*got None"),
-        ({"model": NDIModel.VEGA, "ip_address": "10.0.0.2"}, r"serial_port must be None for vega"),
-        ({"ip_address": "10.0.0.2"}, r"ip_address must be None for polaris"),
+        (
+            {"model": NDIModel.VEGA, "ip_address": "10.0.0.2"},
+            r"serial_port must be None \(left out\) for vega",
+        ),
+        ({"ip_address": "10.0.0.2"}, r"ip_address must be None \(left out\) for polaris"),
         ({"port": 0}, r"port must be an integer in 1–65535; got 0"),
         ({"port": 65536}, r"port must be an integer in 1–65535; got 65536"),
         ({"port": True}, r"port must be an integer in 1–65535; got True"),

@@ -90,6 +90,11 @@ def run_script(
     return summary, rec
 
 
+#: For made-up cavities whose wall lies near the CDM's base, or behind it: the start says so
+#: (UnkeptBodyWarning, tested on its own below), which is not what these tests are about.
+UNKEPT_BODY_SAID = pytest.mark.filterwarnings("ignore::tandem.fixtures.lesion.UnkeptBodyWarning")
+
+
 @pytest.fixture(scope="module")
 def lesion() -> LesionMesh:
     return synthetic_lesion(5, subdivisions=3)
@@ -410,6 +415,7 @@ def test_pressing_the_rcm_and_the_cone_together_crosses_neither_on_the_true_setu
     assert summary["lesion_max_penetration_mm"] == 0.0
 
 
+@UNKEPT_BODY_SAID
 def test_the_lesion_is_judged_on_the_true_cdm_not_the_model(tmp_path: Path) -> None:
     """The judge counts the true CDM's points, which cross where the model's stay inside.
 
@@ -556,6 +562,7 @@ def _rough_sphere(seed: int) -> LesionMesh:
     return LesionMesh((np.array([0.0, 0.0, 25.0]) + u * r[:, None]) * 1e-3, np.asarray(s.faces))
 
 
+@UNKEPT_BODY_SAID
 @pytest.mark.parametrize("seed", [0, 3])
 def test_the_step_limits_let_the_tip_move_against_a_rough_wall(tmp_path: Path, seed: int) -> None:
     """Pushing +x at 2 mm/s inside a rough lesion: the tip moves towards the wall, inside it.
@@ -600,6 +607,7 @@ def test_the_tip_pushed_into_an_island_slides_around_it_to_the_script_s_end(
     assert summary["lesion_contact_ticks"] > 300
 
 
+@UNKEPT_BODY_SAID
 @pytest.mark.parametrize("seed", [0, 3])
 def test_the_tip_scrapes_a_rough_wall_to_the_script_s_end(tmp_path: Path, seed: int) -> None:
     """Into a wall with ±0.3 mm of noise on each vertex, then along it for 12 s: it goes on.
@@ -649,6 +657,7 @@ def test_a_bad_lesion_transform_names_its_key_and_how_far_off_it_is(tmp_path, ro
         load_lesion(str(path), cfg)
 
 
+@UNKEPT_BODY_SAID
 def test_the_tip_does_not_lurch_when_the_lesion_wall_engages(tmp_path: Path) -> None:
     """0.5 mm/s towards an ellipsoid's wall: the true tip moved 6 mm/s for 51 ticks.
 
@@ -845,3 +854,24 @@ def test_a_plate_of_bone_near_the_body_is_refused_before_motion(tmp_path: Path) 
             lesion=plate,
             overrides=("teleop.sample_fractions=[0.2, 0.5, 0.75, 1.0]",),
         )
+
+
+def test_a_cdm_in_bone_before_its_first_sample_point_is_warned_about(tmp_path: Path) -> None:
+    """A ball cavity that begins 12 mm deeper than the CDM's base (an independent review).
+
+    The stretch before the first sample point is neither kept nor judged: it ran with 0
+    violations and nothing said. Now the start says where it lies; a synthetic lesion, which
+    holds the whole CDM, says nothing.
+    """
+    from tandem.fixtures.lesion import UnkeptBodyWarning
+
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=14.0)
+    deep = LesionMesh(
+        np.asarray(ball.vertices) * 1e-3 + [0.002, 0.0, 0.032], np.asarray(ball.faces)
+    )
+    message = r"centre line at 0% of its length is 1\d\.\d+ mm outside the lesion; the CDM before"
+    with pytest.warns(UnkeptBodyWarning, match=message):
+        run_script(tmp_path, [(0, 0, 2.0, 0), (1, 0, 0, 0)], lesion=deep)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UnkeptBodyWarning)
+        run_script(tmp_path, [(0, 0, 2.0, 0), (1, 0, 0, 0)], lesion=synthetic_lesion(3))

@@ -45,6 +45,7 @@ from tandem.control import (
     held_fixtures,
 )
 from tandem.control.roll import WristRoll
+from tandem.control.setup import FIXTURE_KEYS
 from tandem.errors import InvalidInputError, OutputError
 from tandem.fixtures.base import Fixture, Hardness
 from tandem.fixtures.lesion import LesionFixture
@@ -69,16 +70,9 @@ FloatArray = NDArray[np.float64]
 
 #: How far outside a hard fixture the start pose may lie [m, rad] (encoder and rounding noise).
 START_POSE_TOLERANCE = 1e-5
+
+
 #: The configuration keys that set each of the paper's fixtures.
-_FIXTURE_KEYS = {
-    "position_limits": "fixtures.cable_min_mm, fixtures.cable_max_mm and the arm's joint limits",
-    "rcm": "fixtures.rcm_radius_mm",
-    "axis_cone": "fixtures.axis_tolerance_deg",
-    "wall": "fixtures.wall_depth_mm",
-    "lesion": "teleop.lesion (or --lesion), teleop.margin_mm and teleop.cdm_error_mm",
-}
-
-
 class Session:
     """Everything one configuration runs; build it with :meth:`open`, end it with :meth:`close`."""
 
@@ -372,7 +366,7 @@ class Session:
             if margin < -START_POSE_TOLERANCE:
                 shown = f.describe_margin(state, margin)
                 outside.append(
-                    f"{f.name!r} ({shown}; set by {_FIXTURE_KEYS.get(f.name, 'fixtures')})"
+                    f"{f.name!r} ({shown}; set by {FIXTURE_KEYS.get(f.name, 'fixtures')})"
                 )
         if outside:
             raise InvalidInputError(
@@ -382,6 +376,9 @@ class Session:
                 + ": nothing moved. Bring the robot inside (tandem run --check shows every "
                 "margin) or change the limits"
             )
+        for f in self.runner.controller.fixtures:  # (what no fixture keeps: said, not refused)
+            if f.enabled and isinstance(f, LesionFixture):
+                f.warn_if_unkept(state)
         cfg = self.cfg
         configured = fixture_settings(cfg)
         check_holdable(

@@ -416,9 +416,15 @@ def unclean_trials(results: Sequence[TrialResult], arm: str = "") -> list[str]:
                 f"{who}{r.path} seed {r.seed}: {r.constraint_violations} violations ({kinds})"
             )
         if r.waypoints_reached < r.waypoints_total:
+            why = s["stop_reason"] or "incomplete"
+            if s["status"] == "completed":  # to the end: some were passed too far off the path
+                why = (
+                    f"{r.waypoints_total - r.waypoints_reached} passed farther than the waypoint "
+                    "tolerance from the path"
+                )
             problems.append(
                 f"{who}{r.path} seed {r.seed}: reached {r.waypoints_reached} of "
-                f"{r.waypoints_total} waypoints ({s['status']}: {s['stop_reason'] or 'incomplete'})"
+                f"{r.waypoints_total} waypoints ({s['status']}: {why})"
             )
     return problems
 

@@ -50,7 +50,9 @@ class PathTracker:
         waypoints: (N, 3) the path.
         arc: (N,) arc length at each waypoint [m].
         progress_m: arc length of the closest point so far (never decreases).
-        index: waypoints reached (progress past them).
+        index: waypoints passed (progress past them).
+        missed: of those, the ones passed with the tip farther than the waypoint tolerance from
+            the path (not reached: a tip that cuts a corner by millimetres has not followed it).
         prev_error: the previous cross-track error (for ``k_d``).
 
     """
@@ -59,6 +61,7 @@ class PathTracker:
     arc: FloatArray
     progress_m: float = 0.0
     index: int = 0
+    missed: int = 0
     prev_error: FloatArray | None = None
     cross_track_time_s: float = 0.25
     start_tolerance_m: float = 0.0001
@@ -84,6 +87,11 @@ class PathTracker:
     def point(self) -> FloatArray | None:
         """The next waypoint ahead, or None when done."""
         return None if self.done else self.waypoints[self.index]
+
+    @property
+    def reached(self) -> int:
+        """Waypoints passed with the tip within the waypoint tolerance of the path."""
+        return self.index - self.missed
 
     def closest(
         self, tip: FloatArray, ahead_m: float = SEARCH_AHEAD_M
@@ -133,6 +141,9 @@ class PathTracker:
             if float((last - tip) @ (last - tip)) < tol * tol:
                 return replace(self, progress_m=progress, index=n), None
         error = p_close - tip
+        missed = self.missed
+        if index > self.index and float(error @ error) > tol * tol:
+            missed += index - self.index  # passed, but too far off the path to count
         correction = (settings.dt / self.cross_track_time_s) * error
         c2 = float(correction @ correction)
         cap = CROSS_TRACK_SHARE * budget
@@ -143,5 +154,5 @@ class PathTracker:
         remaining = float(self.arc[-1] - progress)
         # Near the end, head for the last waypoint itself.
         request = settings.kp * (last - tip) if remaining < budget else correction + along * tangent
-        nxt = replace(self, progress_m=progress, index=index, prev_error=error)
+        nxt = replace(self, progress_m=progress, index=index, missed=missed, prev_error=error)
         return nxt, request

@@ -153,6 +153,16 @@ class FixtureSettings:
         )
 
 
+#: The configuration keys that set each built-in fixture (for the messages that name them).
+FIXTURE_KEYS = {
+    "position_limits": "fixtures.cable_min_mm, fixtures.cable_max_mm and the arm's joint limits",
+    "rcm": "fixtures.rcm_radius_mm",
+    "axis_cone": "fixtures.axis_tolerance_deg",
+    "wall": "fixtures.wall_depth_mm",
+    "lesion": "teleop.lesion (or --lesion), teleop.margin_mm and teleop.cdm_error_mm",
+}
+
+
 def check_holdable(
     controller: Controller,
     state: CoupledState,
@@ -185,6 +195,11 @@ def check_holdable(
         f"speed limits allow in one period (fixtures.arm_speed_scale = {arm_speed_scale:g} of the "
         f"arm's rated joint speeds, at run.rate_hz = {rate_hz:g} Hz), which is too large for it; "
         "lower fixtures.arm_speed_scale or raise run.rate_hz"
+        + "".join(
+            f", or widen {f.name!r} ({FIXTURE_KEYS[f.name]})"
+            for f, _ in broken
+            if f.name in FIXTURE_KEYS
+        )
         + (
             " (a lesion's points: teleop.point_speed_factor > 0 limits their steps instead)"
             if any(isinstance(f, LesionFixture) and f.point_speed_mps is None for f, _ in broken)

@@ -111,7 +111,7 @@ class HomingMode(Enum):
 
 
 def _fail_field(name: str, value: object, allowed: str) -> InvalidInputError:
-    return InvalidInputError(f"EPOSSettings.{name} must be {allowed}; got {value!r}")
+    return InvalidInputError(f"{name} must be {allowed}; got {value!r}")
 
 
 def _check_int(name: str, value: object, lo: int, hi: int, allowed: str = "") -> None:
@@ -213,7 +213,11 @@ class EPOSSettings:
         if self.eds_file is not None and (
             not isinstance(self.eds_file, str) or not os.path.isfile(self.eds_file)
         ):
-            raise _fail_field("eds_file", self.eds_file, "None or the path of an existing file")
+            raise _fail_field(
+                "eds_file",
+                self.eds_file,
+                "the path of an existing EDS/DCF file (or left out: the objects are built in code)",
+            )
         _check_float("state_timeout_s", self.state_timeout_s, 1e-3, 60.0, "a time in [0.001, 60] s")
 
     @property

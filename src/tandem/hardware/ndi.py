@@ -185,13 +185,13 @@ class NDISettings:
                 )
             if self.serial_port is not None:
                 raise InvalidInputError(
-                    f"serial_port must be None for vega (it uses ip_address); "
+                    f"serial_port must be None (left out) for vega, which uses ip_address; "
                     f"got {self.serial_port!r}"
                 )
         elif self.ip_address is not None:
             raise InvalidInputError(
-                f"ip_address must be None for {self.model.value} (a serial device; use "
-                f"serial_port, or model=NDIModel.VEGA); got {self.ip_address!r}"
+                f"ip_address must be None (left out) for {self.model.value}, a serial device "
+                f'that uses serial_port (or set model = "vega"); got {self.ip_address!r}'
             )
         port = self.serial_port
         if port is not None and not (
