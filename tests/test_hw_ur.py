@@ -38,6 +38,7 @@ class Robot:
     connected: bool = True
     script_running: bool = True
     calls: list[str] = field(default_factory=list)
+    timestamp: float | None = None  # the controller's data time [s]; None: always fresh
 
     @property
     def accepts(self) -> bool:
@@ -156,6 +157,10 @@ class FakeReceive:
 
     def isConnected(self) -> bool:
         return self.robot.connected
+
+    def getTimestamp(self) -> float:
+        """The controller's clock: the host's, unless the test froze it."""
+        return time.monotonic() if self.robot.timestamp is None else self.robot.timestamp
 
     def disconnect(self) -> None:
         self.robot.calls.append("receive.disconnect")
@@ -857,3 +862,22 @@ def test_a_watchdog_slower_than_half_the_rate_is_refused() -> None:
     # A watchdog of 0.001 Hz (1,000 s) is no watchdog: refused, with 0 to switch it off.
     with pytest.raises(InvalidInputError, match=r"watchdog_hz must be at least 1 Hz.*or 0"):
         URSettings(host="ur5.test", watchdog_hz=0.001)
+
+
+def test_data_whose_timestamp_stands_still_are_stale(robot: Robot) -> None:
+    """A stalled RTDE stream keeps the socket up and the last joints readable: it must stop.
+
+    Nothing checked that the arm's data were fresh: the same joints every tick, as if the arm
+    stood still (an independent review). A repeated sample within the limit is fine.
+    """
+    arm, _ = make_arm(robot)
+    robot.timestamp = 12.5
+    arm.read()
+    arm.read()  # the same sample again at once: RTDE's rate and the loop's beat apart
+    time.sleep(0.08)  # more than max(50 ms, 5 periods of 8 ms)
+    with pytest.raises(DeviceError, match=r"timestamp has stayed at 12\.500 s for \d+ ms") as info:
+        arm.read()
+    assert info.value.fault is DeviceFault.DISCONNECTED
+    robot.timestamp = 12.6  # the error latches: fresh data do not undo it
+    with pytest.raises(DeviceError):
+        arm.command_velocity(np.zeros(6))

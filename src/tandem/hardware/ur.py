@@ -51,6 +51,9 @@ _INSTALL_HINT = "install it with pip install 'tandem[hardware]'"
 #: The controller's RTDE port, and how long the probe before ur_rtde's connection waits [s].
 RTDE_PORT = 30004
 PROBE_TIMEOUT_S = 3.0
+#: The arm's data are stale when the controller's timestamp has not moved for this long [s]
+#: (at least, and at least five control periods): a stalled RTDE stream keeps the socket up.
+STALE_DATA_S = 0.05
 #: RTDE's "request protocol version" package (size 5, type 'V', version 2), and its reply's type.
 _RTDE_VERSION_REQUEST = struct.pack(">HBH", 5, ord("V"), 2)
 _RTDE_VERSION_REPLY = ord("V")
@@ -240,6 +243,9 @@ class RTDEReceive(Protocol):
 
     def isConnected(self) -> bool:
         """Whether the RTDE connection is up."""
+
+    def getTimestamp(self) -> float:
+        """The controller's time of the data [s] (since it started)."""
 
     def disconnect(self) -> None:
         """Close the connection."""
@@ -431,6 +437,7 @@ class URArm:
         self._latched: DeviceError | None = None
         self._phase = _Phase.READY
         self._watchdog_armed = False
+        self._stamp: tuple[float, float] | None = None  # (controller's timestamp, host time seen)
         opened = receive is None
         if receive is None:
             receive = self._open("rtde_receive", "RTDEReceiveInterface", probe=True)
@@ -463,7 +470,29 @@ class URArm:
         self._check_safety()
         q = self._joints("getActualQ", self._receive.getActualQ)
         qd = self._joints("getActualQd", self._receive.getActualQd)
-        return ArmReading(q=q, qd=qd, time_s=time.monotonic())
+        now = time.monotonic()
+        self._check_fresh(self._ask(self._receive.getTimestamp), now)
+        return ArmReading(q=q, qd=qd, time_s=now)
+
+    def _check_fresh(self, stamp: float, now: float) -> None:
+        """Raise DISCONNECTED when the controller's timestamp has stood still too long.
+
+        A stalled RTDE stream (a controller that hangs, a link that stops forwarding) can keep
+        the socket up and the last data readable: the same joints every tick, as if the arm stood
+        still while it moves.
+        """
+        seen = self._stamp
+        if seen is None or stamp != seen[0]:
+            self._stamp = (stamp, now)
+            return
+        limit = max(STALE_DATA_S, 5.0 * self.settings.period_s)
+        if now - seen[1] > limit:
+            self._raise(
+                DeviceFault.DISCONNECTED,
+                f"the UR controller's data stopped: its timestamp has stayed at {stamp:.3f} s for "
+                f"{(now - seen[1]) * 1e3:.0f} ms (at most {limit * 1e3:.0f} ms); the RTDE stream "
+                f"from {self.settings.host} has stalled",
+            )
 
     def command_velocity(self, qd: npt.ArrayLike) -> None:
         """Send joint velocities for the next period with ``speedJ``.
