@@ -625,3 +625,12 @@ def test_the_real_library_without_a_device_is_disconnected(roms: tuple[str, str]
         NDITrackerDevice(s)
     assert info.value.fault is DeviceFault.DISCONNECTED
     assert port in str(info.value)
+
+
+def test_a_missing_ping_says_what_to_install(settings: NDISettings) -> None:
+    """The library pings a Vega first; without a ping binary its error named only the file."""
+    missing = FileNotFoundError(2, "No such file or directory")
+    missing.filename = "ping"
+    with pytest.raises(DeviceError, match=r"runs the system's ping .* iputils-ping") as info:
+        NDITrackerDevice(settings, tracker_factory=Factory(error=missing))
+    assert info.value.fault is DeviceFault.CONFIGURATION

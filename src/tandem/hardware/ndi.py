@@ -331,7 +331,15 @@ class NDITrackerDevice:
         try:
             return action()
         except FileNotFoundError as exc:  # an OSError, but a settings problem
-            raise DeviceError(self.name, DeviceFault.CONFIGURATION, f"{doing}: {exc}") from exc
+            hint = (
+                " (scikit-surgerynditracker runs the system's ping to find a Vega: install it, "
+                "e.g. apt-get install iputils-ping)"
+                if exc.filename == "ping"
+                else ""
+            )
+            raise DeviceError(
+                self.name, DeviceFault.CONFIGURATION, f"{doing}: {exc}{hint}"
+            ) from exc
         except OSError as exc:
             message = f"{doing}: no NDI {model} answered {_where(self._settings)}: {exc}"
             raise DeviceError(self.name, DeviceFault.DISCONNECTED, message) from exc
