@@ -173,3 +173,17 @@ def test_waypoints_passed_far_off_the_path_are_not_reached():
     for x in np.linspace(0.0005, 0.0085, 9):
         on, _ = on.advance(np.array([x, 0.0, 0.0]), SETTINGS)
     assert on.index == on.reached == 9 and on.missed == 0
+
+
+def test_one_outlying_tip_estimate_on_the_passing_tick_misses_no_waypoint():
+    """On the path throughout but for one 1.2 mm outlier on the tick that passes a waypoint.
+
+    Judged on that tick alone, the waypoint was missed and the run exited 1 (a code review).
+    """
+    wp = np.column_stack([np.linspace(0.0, 0.004, 5), np.zeros(5), np.zeros(5)])
+    tracker = PathTracker.start(wp)
+    tracker, _ = tracker.advance(wp[0], SETTINGS)
+    for x in (0.0003, 0.0006, 0.0009):
+        tracker, _ = tracker.advance(np.array([x, 0.0, 0.0]), SETTINGS)
+    tracker, _ = tracker.advance(np.array([0.0012, 0.0012, 0.0]), SETTINGS)  # passes waypoint 2
+    assert tracker.index == 2 and tracker.missed == 0

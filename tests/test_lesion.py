@@ -13,7 +13,7 @@ from lesion_reference import ReferenceLesionFixture
 from tandem.control import Controller, ControllerSettings, Status, paper_fixtures
 from tandem.errors import InvalidInputError
 from tandem.fixtures import FixtureContext, Hardness, LesionFixture, LesionMesh
-from tandem.fixtures.lesion import BODY_SPACING_M, ROWS_PER_POINT
+from tandem.fixtures.lesion import BODY_ROW_POINTS, BODY_SPACING_M, ROWS_PER_POINT
 from tandem.fixtures.lesion_kernels import UNUSED_H
 from tandem.fixtures.mesh import LesionPiecesWarning
 from tandem.kinematics.coupled import N_Q
@@ -749,8 +749,9 @@ def test_check_contains_names_a_point_within_the_margin(kin, scene, mesh, lesion
 
 def test_sample_fractions_always_include_the_tip(kin, scene, mesh):
     f = LesionFixture(mesh, scene.T_base_cup, cdm=kin.cdm, sample_fractions=(0.25,))
-    # (and the rows of the body's point nearest the wall)
-    assert f.sample_fractions == (0.25, 1.0) and f.n_rows == 3 * ROWS_PER_POINT
+    # (and the rows of the body's points nearest the wall)
+    assert f.sample_fractions == (0.25, 1.0)
+    assert f.n_rows == (2 + BODY_ROW_POINTS) * ROWS_PER_POINT
     with pytest.raises(InvalidInputError, match=r"sample_fractions must lie in \(0, 1\]"):
         LesionFixture(mesh, scene.T_base_cup, cdm=kin.cdm, sample_fractions=(0.0, 0.5))
 
@@ -782,8 +783,10 @@ def _push(kin, scene, lesion, q, direction_base, ticks, *, second_order=True):
         if second_order:  # inside by more than a tick's remainder: holding still is allowed
             assert r.status.moves or r.status is Status.STUCK, r.message
         q = q + r.dq
-        s = lesion.distances_at(kin.state(q), fractions)
-        worst = max(worst, float(s.max()))
+        after = kin.state(q)
+        s = lesion.distances_at(after, fractions)
+        # The body between the sample points too: its points with rows and the rest.
+        worst = max(worst, float(s.max()), float(lesion.body_distances(after).max()))
         excess = max(excess, float(np.max(s + lesion.margin_m - bound)))
         if "lesion" in r.active:
             active += 1

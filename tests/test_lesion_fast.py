@@ -10,7 +10,7 @@ from conftest import rough_sphere, with_island
 from lesion_reference import ReferenceLesionFixture
 from tandem.errors import InvalidInputError
 from tandem.fixtures import FixtureContext, LesionFixture, LesionMesh
-from tandem.fixtures.lesion import ROWS_PER_POINT
+from tandem.fixtures.lesion import BODY_ROW_POINTS, ROWS_PER_POINT
 from tandem.kinematics.coupled import N_Q
 from tandem.sim.lesion import synthetic_lesion
 
@@ -173,7 +173,7 @@ def test_rows_and_sample_points_equal_the_numpy_reference(
     options = {"cdm": kin.cdm, "sample_fractions": fractions, "point_speed_mps": point_speed}
     fast = LesionFixture(mesh, scene.T_base_cup, **options)
     ref = ReferenceLesionFixture(mesh, scene.T_base_cup, **options)
-    rows = ROWS_PER_POINT * (len(fractions) + 1)  # and the body's point nearest the wall
+    rows = ROWS_PER_POINT * (len(fractions) + BODY_ROW_POINTS)  # and the body's nearest the wall
     used = []
     # (without step limits many faces are in reach: the reference's Python loop over them is slow)
     for st, d in _states(kin, scene, 120 if point_speed else 40, seed, spread=0.02):

@@ -21,7 +21,7 @@ from tandem.fixtures.lesion import LesionMesh
 from tandem.runtime.events import RunContext, RunOutcome, TickEvent
 from tandem.sim.lesion import synthetic_lesion
 from tandem.teleop.goal import TeleopSource
-from tandem.teleop.guidance import Guidance, GuidanceSettings
+from tandem.teleop.guidance import FREE_TICKS, Guidance, GuidanceSettings
 from tandem.teleop.inputs import OperatorInput, open_input
 from tandem.teleop.session import (
     ClampedScriptWarning,
@@ -291,11 +291,19 @@ def test_guidance_does_not_wind_up_and_lets_go_in_free_motion() -> None:
     while np.linalg.norm(g.update(np.zeros(3), np.zeros(3), dt, fixture_active=True)) >= 1.0:
         ticks += 1
     assert ticks * dt <= s.relax_s * np.log(3.0) + dt
-    # The fixture lets go while the spring is at its cap: no force from the first free tick on.
+    # The fixture lets go while the spring is at its cap: no force once FREE_TICKS ticks in a row
+    # are free; before, it relaxes (an active set that flickers while sliding along a wall must
+    # not switch the force on and off every tick).
     g2 = Guidance(s)
     for _ in range(1500):
         g2.update(blocked, np.zeros(3), dt, fixture_active=True)
     assert np.isclose(np.linalg.norm(g2.force_n), 3.0)
+    for _ in range(FREE_TICKS - 1):
+        f = g2.update(blocked, blocked, dt, fixture_active=False)
+        assert 2.0 < np.linalg.norm(f) < 3.0
+    g2.update(blocked, np.zeros(3), dt, fixture_active=True)  # a flicker: active again
+    for _ in range(FREE_TICKS - 1):
+        assert np.linalg.norm(g2.update(blocked, blocked, dt, fixture_active=False)) > 1.5
     assert np.all(g2.update(blocked, blocked, dt, fixture_active=False) == 0.0)
     assert np.all(g2.penetration_m == 0.0)
 

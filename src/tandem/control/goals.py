@@ -52,7 +52,10 @@ class PathTracker:
         progress_m: arc length of the closest point so far (never decreases).
         index: waypoints passed (progress past them).
         missed: of those, the ones passed with the tip farther than the waypoint tolerance from
-            the path (not reached: a tip that cuts a corner by millimetres has not followed it).
+            the path on every tick since the waypoint before (not reached: a tip that cuts a
+            corner by millimetres has not followed it; one noisy estimate does not miss one).
+        nearest_m: the smallest distance of the tip from the path since the last waypoint
+            passed [m].
         prev_error: the previous cross-track error (for ``k_d``).
 
     """
@@ -62,6 +65,7 @@ class PathTracker:
     progress_m: float = 0.0
     index: int = 0
     missed: int = 0
+    nearest_m: float = math.inf
     prev_error: FloatArray | None = None
     cross_track_time_s: float = 0.25
     start_tolerance_m: float = 0.0001
@@ -141,9 +145,12 @@ class PathTracker:
             if float((last - tip) @ (last - tip)) < tol * tol:
                 return replace(self, progress_m=progress, index=n), None
         error = p_close - tip
-        missed = self.missed
-        if index > self.index and float(error @ error) > tol * tol:
-            missed += index - self.index  # passed, but too far off the path to count
+        off = math.sqrt(float(error @ error))
+        missed, nearest = self.missed, min(self.nearest_m, off)
+        if index > self.index:
+            if nearest > tol:
+                missed += index - self.index  # passed, but never near the path since the last
+            nearest = off
         correction = (settings.dt / self.cross_track_time_s) * error
         c2 = float(correction @ correction)
         cap = CROSS_TRACK_SHARE * budget
@@ -154,5 +161,12 @@ class PathTracker:
         remaining = float(self.arc[-1] - progress)
         # Near the end, head for the last waypoint itself.
         request = settings.kp * (last - tip) if remaining < budget else correction + along * tangent
-        nxt = replace(self, progress_m=progress, index=index, missed=missed, prev_error=error)
+        nxt = replace(
+            self,
+            progress_m=progress,
+            index=index,
+            missed=missed,
+            nearest_m=nearest,
+            prev_error=error,
+        )
         return nxt, request

@@ -264,7 +264,8 @@ class Runner:
                     status, reason = RunStatus.INTERRUPTED, f"{received} received"
                     self._hold_all(None)
                     if ticks:  # the log's last row says that the run stopped, and why
-                        self._closing_tick(ticks, t, q_last, out_last, goal, tracking, reason)
+                        at = t + dt  # (the tick that did not start)
+                        self._closing_tick(ticks, at, q_last, out_last, goal, tracking, reason)
                         ticks += 1
                     break
                 c0 = clock()

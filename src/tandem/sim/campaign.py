@@ -212,7 +212,8 @@ class _Progress:
         del context
 
     def on_tick(self, tick: TickEvent) -> None:
-        reached = int(getattr(tick.step.goal, "index", 0))
+        goal = tick.step.goal  # (a path tracker's waypoints passed too far off do not count)
+        reached = int(getattr(goal, "reached", getattr(goal, "index", 0)))
         if reached != self._shown:
             self._shown = reached
             self.report(self.index, reached)

@@ -6,14 +6,16 @@ do is the blocked part of the command, as a velocity (cup frame):
     u = (dx_requested - dx_achieved) / dt,   dx_achieved = J_p m   (the QP's own tip motion,
                                                                 m the motion its step makes).
 
-In free motion (no fixture active) ``u`` is zero to solver precision and the force is zero: the
-hand is let go at once. While a fixture is active, the blocked command accumulates into a virtual
-penetration ``x`` (how far the surgeon's command has pushed past what the fixtures allow), which
-relaxes with time constant ``τ`` once the command stops pushing; the force is a spring on ``x``
-and a damper on ``u``, capped at the device's limit:
+In free motion (no fixture active for :data:`FREE_TICKS` ticks in a row) ``u`` is zero to
+solver precision and the force is zero: the hand is let go. While a fixture is active, the
+blocked command accumulates into a virtual penetration ``x`` (how far the surgeon's command has
+pushed past what the fixtures allow), which relaxes with time constant ``τ`` once the command
+stops pushing (and on the first free ticks: sliding along a wall, the active set may flicker
+from one tick to the next, which must not switch the force on and off); the force is a spring
+on ``x`` and a damper on ``u``, capped at the device's limit:
 
-    x ← x + u dt  (pushing),   x ← x e^(-dt/τ)  (active, not pushing),   x ← 0  (free),
-    |x| ≤ F_max / K,   F = -(K x + B u),   |F| ≤ F_max,
+    x ← x + u dt  (pushing),   x ← x e^(-dt/τ)  (active, not pushing; free < FREE_TICKS),
+    x ← 0  (free for FREE_TICKS ticks),   |x| ≤ F_max / K,   F = -(K x + B u),   |F| ≤ F_max,
 
 ``x`` is held to what the capped spring can render (no wind-up): a long push against a wall does
 not leave a force that outlasts it.
@@ -36,6 +38,8 @@ from tandem.runtime.events import RunContext, RunOutcome, Supervision, TickEvent
 from tandem.teleop.inputs import InputDevice
 
 FloatArray = NDArray[np.float64]
+#: Ticks in a row with no fixture active that let the hand go (3: 24 ms at 125 Hz).
+FREE_TICKS = 3
 
 
 @dataclass(frozen=True)
@@ -73,6 +77,7 @@ class Guidance:
         self.penetration_m = np.zeros(3)
         self.force_n = np.zeros(3)
         self.max_force_n = 0.0
+        self._free_ticks = 0
 
     def update(
         self,
@@ -86,13 +91,14 @@ class Guidance:
         s = self.settings
         u = (np.asarray(requested_cup_m, dtype=np.float64) - achieved_cup_m) / dt
         pushing = fixture_active and float(np.linalg.norm(u)) >= s.deadband_mps
+        self._free_ticks = 0 if fixture_active else self._free_ticks + 1
         if pushing:
             x = self.penetration_m + u * dt
             reach = math.sqrt(float(x @ x)) * s.stiffness_n_per_m
             if reach > s.force_limit_n:  # no wind-up beyond what the capped spring renders
                 x = x * (s.force_limit_n / reach)
             self.penetration_m = x
-        elif fixture_active:
+        elif self._free_ticks < FREE_TICKS:
             u = np.zeros(3)
             self.penetration_m = self.penetration_m * math.exp(-dt / s.relax_s)
         else:  # free motion: nothing holds the hand back
