@@ -1111,3 +1111,32 @@ def test_pushed_into_a_narrow_cone_s_apex_the_tip_always_has_a_step(kin, scene, 
         contact += "lesion" in r.active
     assert worst <= -lesion.margin_m + SLACK
     assert contact > 100  # against the cone's sides, near its apex
+
+
+def test_the_body_points_with_rows_follow_the_fixture_when_it_changes(kin, scene):
+    """The choice is redone for the same state after the cup frame moved (it was kept before).
+
+    The points with rows are the body's point nearest the wall and its neighbours.
+    """
+    from tandem.kinematics.transforms import make_transform
+
+    st = kin.state(home(scene))
+    m = _fin_mesh_mm(33.0, 34.0)
+    f = LesionFixture(
+        LesionMesh(np.asarray(m.vertices) * 1e-3, np.asarray(m.faces)),
+        scene.T_base_cup,
+        cdm=kin.cdm,
+    )
+
+    def chosen():
+        rows = f.row_fractions(st)[0][f.n_points :].copy()
+        body = f.body_distances(st)
+        candidates = [i for i, b in enumerate(f.body_fractions) if b not in f.sample_fractions]
+        nearest = f.body_fractions[max(candidates, key=lambda i: body[i])]
+        return rows, nearest
+
+    rows, nearest = chosen()
+    assert len(rows) == BODY_ROW_POINTS and nearest in rows
+    f.T_base_cup = make_transform(np.eye(3), [0.0, 0.0, -0.007]) @ scene.T_base_cup
+    moved, nearest_now = chosen()
+    assert nearest_now != nearest and nearest_now in moved
