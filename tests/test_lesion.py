@@ -275,6 +275,11 @@ def _flat(tmp_path):
     return write(tmp_path / "flat.ply", v, np.array([[0, 1, 2], [0, 2, 1]]))
 
 
+def _folder(tmp_path):
+    """A folder (it said "has type ''")."""
+    return tmp_path
+
+
 def _missing(tmp_path):
     return tmp_path / "missing.stl"
 
@@ -323,6 +328,7 @@ def _wrong_type(tmp_path):
         (_flat, r"volume: 0 mm³.*degenerate"),
         (_wrong_type, r"has type '\.vtk'; allowed: \.stl, \.ply, \.obj"),
         (_missing, r"missing\.stl does not exist"),
+        (_folder, r"lesion mesh file: .* is a folder; give the path of an STL, PLY or OBJ file"),
     ],
     ids=lambda x: x.__name__[1:] if callable(x) else "",
 )

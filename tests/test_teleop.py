@@ -21,7 +21,7 @@ from tandem.fixtures.lesion import LesionMesh
 from tandem.runtime.events import RunContext, RunOutcome, TickEvent
 from tandem.sim.lesion import synthetic_lesion
 from tandem.teleop.goal import TeleopSource
-from tandem.teleop.guidance import FREE_TICKS, Guidance, GuidanceSettings
+from tandem.teleop.guidance import DAMPER_FILTER_S, FREE_TICKS, Guidance, GuidanceSettings
 from tandem.teleop.inputs import OperatorInput, open_input
 from tandem.teleop.session import (
     ClampedScriptWarning,
@@ -263,7 +263,8 @@ def test_guidance_law_spring_damper_cap_and_relaxation() -> None:
     dt = 0.008
     blocked = np.array([0.002 * dt, 0.0, 0.0])  # 2 mm/s requested along +x, none achieved
     f = g.update(blocked, np.zeros(3), dt, fixture_active=True)
-    assert np.allclose(f, [-(1000.0 * 0.002 * dt + 500.0 * 0.002), 0.0, 0.0])
+    share = dt / (DAMPER_FILTER_S + dt)  # the damper's blocked velocity, low-passed
+    assert np.allclose(f, [-(1000.0 * 0.002 * dt + 500.0 * 0.002 * share), 0.0, 0.0])
     for _ in range(2000):
         f = g.update(blocked, np.zeros(3), dt, fixture_active=True)
     assert np.isclose(np.linalg.norm(f), 3.0) and f[0] < 0  # capped, still pushing back
@@ -300,7 +301,7 @@ def test_guidance_does_not_wind_up_and_lets_go_in_free_motion() -> None:
     assert np.isclose(np.linalg.norm(g2.force_n), 3.0)
     for _ in range(FREE_TICKS - 1):
         f = g2.update(blocked, blocked, dt, fixture_active=False)
-        assert 2.0 < np.linalg.norm(f) < 3.0
+        assert 2.0 < np.linalg.norm(f) <= 3.0 + 1e-12
     g2.update(blocked, np.zeros(3), dt, fixture_active=True)  # a flicker: active again
     for _ in range(FREE_TICKS - 1):
         assert np.linalg.norm(g2.update(blocked, blocked, dt, fixture_active=False)) > 1.5
@@ -883,3 +884,20 @@ def test_a_cdm_in_bone_before_its_first_sample_point_is_warned_about(tmp_path: P
     with warnings.catch_warnings():
         warnings.simplefilter("error", UnkeptBodyWarning)
         run_script(tmp_path, [(0, 0, 2.0, 0), (1, 0, 0, 0)], lesion=synthetic_lesion(3))
+
+
+def test_the_damper_does_not_jump_with_an_active_set_that_flickers() -> None:
+    """Sliding along a rough wall, the active set alternates tick by tick (an independent review).
+
+    The damper on the one-tick blocked velocity made the force jump by over 1 N each tick
+    (0.38, 1.44, 0.03, 1.59 N); low-passed, it changes by a fraction of that.
+    """
+    s = GuidanceSettings(stiffness_n_per_m=0.0, damping_n_s_per_m=500.0, force_limit_n=3.0)
+    g, dt = Guidance(s), 0.008
+    blocked = np.array([0.003 * dt, 0.0, 0.0])  # 3 mm/s blocked on the ticks in contact
+    forces = [
+        float(np.linalg.norm(g.update(blocked, np.zeros(3), dt, fixture_active=k % 2 == 0)))
+        for k in range(40)
+    ]
+    steps = np.abs(np.diff(forces[10:]))
+    assert max(forces) > 0.3 and steps.max() < 0.35  # unfiltered: 1.5 N every tick

@@ -15,7 +15,11 @@ from one tick to the next, which must not switch the force on and off); the forc
 on ``x`` and a damper on ``u``, capped at the device's limit:
 
     x ← x + u dt  (pushing),   x ← x e^(-dt/τ)  (active, not pushing; free < FREE_TICKS),
-    x ← 0  (free for FREE_TICKS ticks),   |x| ≤ F_max / K,   F = -(K x + B u),   |F| ≤ F_max,
+    x ← 0  (free for FREE_TICKS ticks),   |x| ≤ F_max / K,   F = -(K x + B ū),   |F| ≤ F_max,
+
+``ū`` is ``u`` low-passed with time constant :data:`DAMPER_FILTER_S` (towards zero while not
+pushing; zero once free): the damper on the one-tick blocked velocity alone jumped by over 1 N
+from tick to tick while the active set flickered along a rough wall.
 
 ``x`` is held to what the capped spring can render (no wind-up): a long push against a wall does
 not leave a force that outlasts it.
@@ -40,6 +44,8 @@ from tandem.teleop.inputs import InputDevice
 FloatArray = NDArray[np.float64]
 #: Ticks in a row with no fixture active that let the hand go (3: 24 ms at 125 Hz).
 FREE_TICKS = 3
+#: The damper's low-pass on the blocked velocity [s] (three periods at 125 Hz).
+DAMPER_FILTER_S = 0.024
 
 
 @dataclass(frozen=True)
@@ -78,6 +84,7 @@ class Guidance:
         self.force_n = np.zeros(3)
         self.max_force_n = 0.0
         self._free_ticks = 0
+        self._blocked_mps = np.zeros(3)  # ū, the damper's filtered blocked velocity
 
     def update(
         self,
@@ -92,19 +99,21 @@ class Guidance:
         u = (np.asarray(requested_cup_m, dtype=np.float64) - achieved_cup_m) / dt
         pushing = fixture_active and float(np.linalg.norm(u)) >= s.deadband_mps
         self._free_ticks = 0 if fixture_active else self._free_ticks + 1
+        share = dt / (DAMPER_FILTER_S + dt)
         if pushing:
             x = self.penetration_m + u * dt
             reach = math.sqrt(float(x @ x)) * s.stiffness_n_per_m
             if reach > s.force_limit_n:  # no wind-up beyond what the capped spring renders
                 x = x * (s.force_limit_n / reach)
             self.penetration_m = x
+            self._blocked_mps = self._blocked_mps + share * (u - self._blocked_mps)
         elif self._free_ticks < FREE_TICKS:
-            u = np.zeros(3)
             self.penetration_m = self.penetration_m * math.exp(-dt / s.relax_s)
+            self._blocked_mps = self._blocked_mps * (1.0 - share)
         else:  # free motion: nothing holds the hand back
-            u = np.zeros(3)
             self.penetration_m = np.zeros(3)
-        f = -(s.stiffness_n_per_m * self.penetration_m + s.damping_n_s_per_m * u)
+            self._blocked_mps = np.zeros(3)
+        f = -(s.stiffness_n_per_m * self.penetration_m + s.damping_n_s_per_m * self._blocked_mps)
         norm = math.sqrt(float(f @ f))
         if norm > s.force_limit_n:
             f = f * (s.force_limit_n / norm)
