@@ -879,8 +879,18 @@ def test_a_cdm_in_bone_before_its_first_sample_point_is_warned_about(tmp_path: P
         np.asarray(ball.vertices) * 1e-3 + [0.002, 0.0, 0.032], np.asarray(ball.faces)
     )
     message = r"centre line at 0% of its length is 1\d\.\d+ mm outside the lesion; the CDM before"
-    with pytest.warns(UnkeptBodyWarning, match=message):
-        run_script(tmp_path, [(0, 0, 2.0, 0), (1, 0, 0, 0)], lesion=deep)
+    cfg = load_config(None, [])
+    device = open_input(
+        f"script:{write_script(tmp_path / 'in.csv', [(0, 0, 2.0, 0), (1, 0, 0, 0)])}"
+    )
+    session = TeleopSession.open_teleop(cfg, device, lesion=deep)
+    try:
+        with pytest.warns(UnkeptBodyWarning, match=message):
+            session.run(out_dir=tmp_path / "out")
+    finally:
+        session.close()
+    meta = json.loads((tmp_path / "out" / "run-teleop" / "meta.json").read_text())
+    assert len(meta["start_warnings"]) == 1 and re.search(message, meta["start_warnings"][0])
     with warnings.catch_warnings():
         warnings.simplefilter("error", UnkeptBodyWarning)
         run_script(tmp_path, [(0, 0, 2.0, 0), (1, 0, 0, 0)], lesion=synthetic_lesion(3))

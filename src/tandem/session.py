@@ -378,7 +378,9 @@ class Session:
             )
         for f in self.runner.controller.fixtures:  # (what no fixture keeps: said, not refused)
             if f.enabled and isinstance(f, LesionFixture):
-                f.warn_if_unkept(state)
+                said = f.warn_if_unkept(state)
+                if said is not None:  # (and kept in meta.json)
+                    self.meta.setdefault("start_warnings", []).append(said)
         cfg = self.cfg
         configured = fixture_settings(cfg)
         check_holdable(
