@@ -72,7 +72,6 @@ FloatArray = NDArray[np.float64]
 START_POSE_TOLERANCE = 1e-5
 
 
-#: The configuration keys that set each of the paper's fixtures.
 class Session:
     """Everything one configuration runs; build it with :meth:`open`, end it with :meth:`close`."""
 

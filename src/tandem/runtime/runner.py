@@ -99,22 +99,25 @@ class GoalSource:
         return previous
 
     def progress(self, goal: Goal) -> tuple[int, int]:
-        """``(waypoints reached, waypoints in all)`` (0, 0 for goals without waypoints).
-
-        A goal's ``reached`` where it has one (a path tracker's passed waypoints less those it
-        passed too far off the path), else its ``index``.
-        """
+        """``(waypoints reached, waypoints in all)`` (0, 0 for goals without waypoints)."""
         waypoints = getattr(goal, "waypoints", None)
         if waypoints is None:
             return 0, 0
-        reached = getattr(goal, "reached", None)
-        count = getattr(goal, "index", 0) if reached is None else reached
-        return int(count), int(waypoints.shape[0])
+        return waypoints_reached(goal), int(waypoints.shape[0])
 
     def points(self) -> FloatArray:
         """(N, 3) the path's points in the base frame [m], for logs and views."""
         waypoints = getattr(self.initial, "waypoints", None)
         return np.zeros((0, 3)) if waypoints is None else np.asarray(waypoints)
+
+
+def waypoints_reached(goal: Goal) -> int:
+    """The waypoints a goal has reached (0 for a goal without waypoints).
+
+    Its ``reached`` where it has one (a path tracker's passed waypoints less those it passed too
+    far off the path), else its ``index``.
+    """
+    return int(getattr(goal, "reached", getattr(goal, "index", 0)))
 
 
 @dataclass(frozen=True)

@@ -23,6 +23,7 @@ from tandem.errors import InvalidInputError, OutputError
 from tandem.io.runlog import RunLogObserver, RunLogWriter, file_name
 from tandem.kinematics import CDMModel
 from tandem.runtime.events import Observer, RunContext, RunOutcome, RunStatus, TickEvent
+from tandem.runtime.runner import waypoints_reached
 from tandem.sim.experiment import (
     ExperimentSettings,
     SimTrial,
@@ -212,8 +213,7 @@ class _Progress:
         del context
 
     def on_tick(self, tick: TickEvent) -> None:
-        goal = tick.step.goal  # (a path tracker's waypoints passed too far off do not count)
-        reached = int(getattr(goal, "reached", getattr(goal, "index", 0)))
+        reached = waypoints_reached(tick.step.goal)
         if reached != self._shown:
             self._shown = reached
             self.report(self.index, reached)
