@@ -97,6 +97,14 @@ def test_defaults_give_49152_counts_per_mm_both_ways() -> None:
     assert s.counts_from_m(0.4 * count_m) == 0 and s.counts_from_m(0.6 * count_m) == 1
 
 
+def test_a_count_coarser_than_a_micrometre_names_the_three_settings() -> None:
+    """cable_mm_per_rev = 1000 was accepted: 20 µm a count, five ticks' cable steps in one."""
+    EPOSSettings(encoder_counts_per_rev=2048, gear_ratio=1.0, cable_mm_per_rev=2.0)  # 0.98 µm
+    with pytest.raises(InvalidInputError, match=r"one count is 1\.03 µm") as info:
+        EPOSSettings(encoder_counts_per_rev=2048, gear_ratio=1.0, cable_mm_per_rev=2.1)
+    assert "encoder_counts_per_rev = 2048 and gear_ratio = 1" in str(info.value)
+
+
 def test_conversion_follows_gear_and_encoder() -> None:
     s = EPOSSettings(encoder_counts_per_rev=4000, gear_ratio=10.0, cable_mm_per_rev=2.0)
     assert s.counts_from_m(mm(1.0)) == 20_000  # 4000 · 10 / 2 mm
@@ -116,6 +124,7 @@ def test_conversion_follows_gear_and_encoder() -> None:
         ("gear_ratio", -24.0),
         ("gear_ratio", float("nan")),
         ("cable_mm_per_rev", 0.0),
+        ("cable_mm_per_rev", 1000.0),  # 20 µm a count (metres per revolution given as mm?)
         ("cable_min_mm", -1.0),
         ("cable_max_mm", 0.005),  # metres given as millimetres
         ("cable_max_mm", float("inf")),

@@ -75,6 +75,10 @@ CAN_BITRATES = (10_000, 20_000, 50_000, 125_000, 250_000, 500_000, 800_000, 1_00
 #: The highest profile velocity accepted [motor rpm]: the group's bend motor configuration
 #: (jhu-bigss/maxon_epos2_driver ``config/maxon_466087.json``).
 MAX_PROFILE_VELOCITY_RPM = 12_000
+#: The coarsest cable length per encoder count accepted [µm]: a tick's cable step at the
+#: paper's 0.5 mm/s and 125 Hz is 4 µm, which a coarser count would not resolve (the paper's
+#: drive: 2048 counts x 24 per mm, 0.02 µm).
+MAX_COUNT_UM = 1.0
 #: Plausible range of ``cable_max_mm`` [mm]; below it the value was probably given in metres.
 CABLE_MAX_PLAUSIBLE_MM = (0.1, 100.0)
 _U32_MAX = 2**32 - 1
@@ -183,6 +187,17 @@ class EPOSSettings:
         _check_int("encoder_counts_per_rev", self.encoder_counts_per_rev, 1, _I32_MAX)
         _check_float("gear_ratio", self.gear_ratio, 1e-6, 1e6, "a finite ratio > 0")
         _check_float("cable_mm_per_rev", self.cable_mm_per_rev, 1e-6, 1e3, "a finite length > 0 mm")
+        count_um = self.cable_mm_per_rev * 1e3 / (self.encoder_counts_per_rev * self.gear_ratio)
+        if count_um > MAX_COUNT_UM:
+            raise _fail_field(
+                "cable_mm_per_rev",
+                self.cable_mm_per_rev,
+                f"at most {MAX_COUNT_UM:g} µm of cable per encoder count; with "
+                f"encoder_counts_per_rev = {self.encoder_counts_per_rev} and gear_ratio = "
+                f"{self.gear_ratio:g} one count is {count_um:.3g} µm, coarser than the "
+                "controller's cable steps (a few µm a tick): check its units (mm per output "
+                "revolution) and the gear ratio",
+            )
         _check_float("cable_min_mm", self.cable_min_mm, 0.0, math.inf, "a finite length >= 0 mm")
         lo, hi = CABLE_MAX_PLAUSIBLE_MM
         _check_float(
