@@ -633,7 +633,8 @@ def test_calibration_files_tighten_the_fixtures_as_the_simulated_calibration_doe
 
     (The files once carried none, and a lab run used the configured fixtures untightened.) The
     same data calibrated in the simulator tighten the RCM and the cone alike; files without a
-    covariance are used with a warning that says the fixtures are not tightened.
+    covariance are used with a warning that says the fixtures are not tightened (in the
+    simulator; on real devices they are refused).
     """
     from tandem.calibration.system import SystemCalibration
     from tandem.config.build import UntightenedWarning, calibration_from_files, load_cdm
@@ -671,11 +672,25 @@ def test_calibration_files_tighten_the_fixtures_as_the_simulated_calibration_doe
     cdm_file.write_text(json.dumps(recorded))
     with pytest.warns(UntightenedWarning, match="the wall is tightened without the CDM fit"):
         calibration_from_files(with_cdm, load_cdm(with_cdm))
+    on_devices = _on_real_devices(with_cdm)
+    with pytest.raises(InvalidInputError, match=r"on real devices the wall must be tightened"):
+        calibration_from_files(on_devices, load_cdm(on_devices))
     old = json.loads(he.read_text())
     del old["covariance_rad_m"]
     he.write_text(json.dumps(old))
-    with pytest.warns(UntightenedWarning, match="the fixtures are NOT tightened"):
+    with pytest.warns(UntightenedWarning, match="handeye carries no .*the fixtures are NOT tight"):
         assert calibration_from_files(cfg, load_cdm(cfg)).uncertainty is None
+    # On real devices such a file is refused: one stderr line was the only sign (a review).
+    on_devices = _on_real_devices(cfg)
+    with pytest.raises(InvalidInputError, match=r"handeye carries no covariance .* on real dev"):
+        calibration_from_files(on_devices, load_cdm(on_devices))
+
+
+def _on_real_devices(cfg):
+    """``cfg`` with lab.toml's real devices in place of the simulated ones (nothing connects)."""
+    lab = load_config(LAB_TOML)
+    assert not lab.devices.simulated
+    return cfg.model_copy(update={"devices": lab.devices})
 
 
 @pytest.mark.parametrize(

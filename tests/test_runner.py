@@ -83,6 +83,10 @@ def test_a_short_path_completes_with_the_documented_summary(tmp_path, short_path
     table = pd.read_csv(run_dir / "ticks.csv")
     assert len(table) == len(log) == s["ticks"]
     assert table["status"].iloc[-1] == "path_complete"
+    # The run's duration ends at its last row (it was the time scored from the first waypoint,
+    # 0.09 s short); the scored time is traversal_s.
+    assert s["duration_s"] == pytest.approx(table["time_s"].iloc[-1], abs=1e-3)
+    assert 0.0 < s["traversal_s"] < s["duration_s"]
     assert table["goal_index"].iloc[-1] == 8
 
 

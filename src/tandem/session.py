@@ -531,7 +531,7 @@ class Session:
                 wall_s,
                 ControllerMode.parse(self.cfg.controller.mode),
             ).summary()
-            return {**result, **base, "duration_s": result["duration_s"]}
+            return {**result, **base}
         assert tracked is not None
         return {**base, **tracked.summary(), "constraint_violations": None}
 

@@ -16,7 +16,7 @@ TABLE_I_ROWS: tuple[tuple[str, str, str], ...] = (
     ("Stdev of Error (mm)", "std_error_mm", "{:.2f}"),
     ("True mean error (mm)", "true_mean_error_mm", "{:.2f}"),
     ("True max error (mm)", "true_max_error_mm", "{:.2f}"),
-    ("Traversal (s, simulated)", "duration_s", "{:.0f}"),
+    ("Traversal (s, simulated)", "traversal_s", "{:.0f}"),
     ("Waypoints reached", "waypoints_reached", "{}"),
     ("Constraint violations", "constraint_violations", "{}"),
 )

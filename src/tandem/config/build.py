@@ -391,21 +391,25 @@ def calibration_from_files(cfg: RunConfig, cdm: CDMModel) -> SystemCalibration:
             dof=_residual_dof(he, piv),
         )
         if cdm.params.straight_length_sd_m is None and not cdm.params.stand_in:
-            warnings.warn(
+            _untightened(
+                cfg,
                 "calibration.cdm carries no straight_length_sd_m (written by an older tandem "
-                "calibrate cdm): the wall is tightened without the CDM fit's uncertainty; write "
-                "it again with tandem calibrate cdm",
-                UntightenedWarning,
-                stacklevel=2,
+                "calibrate cdm)",
+                effect="the wall is tightened without the CDM fit's uncertainty",
+                needed="the wall must be tightened with the CDM fit's uncertainty",
+                fix="write it again with tandem calibrate cdm",
             )
     else:
         missing = [k for k, v in (("handeye", cov_he), ("pivot", cov_pv)) if v is None]
-        warnings.warn(
-            f"calibration.{' and calibration.'.join(missing)} carry no covariance (written by an "
-            "older tandem calibrate): the fixtures are NOT tightened by the calibration's "
-            "uncertainty; write them again with tandem calibrate",
-            UntightenedWarning,
-            stacklevel=2,
+        _untightened(
+            cfg,
+            f"calibration.{' and calibration.'.join(missing)} "
+            f"carr{'y' if len(missing) > 1 else 'ies'} no covariance (written by an older "
+            "tandem calibrate)",
+            effect="the fixtures are NOT tightened by the calibration's uncertainty (its "
+            "propagation needs both the hand-eye's and the pivot's covariance)",
+            needed="the fixtures must be tightened by the calibration's uncertainty",
+            fix=f"write {'them' if len(missing) > 1 else 'it'} again with tandem calibrate",
         )
     return compose(
         cdm=cdm,
@@ -435,6 +439,24 @@ class BoneNotJudgedWarning(UserWarning):
 
 class UntightenedWarning(UserWarning):
     """Calibration files without their covariance: the fixtures are used as configured."""
+
+
+def _untightened(cfg: RunConfig, lacking: str, *, effect: str, needed: str, fix: str) -> None:
+    """Refuse on real devices, warn in the simulator: fixtures not tightened by the uncertainty.
+
+    On real devices a fixture that the calibration's error may have moved guards the patient, so
+    every file must carry its uncertainty; the simulator runs such files, as a study, warning.
+    """
+    if not cfg.devices.simulated:
+        raise InvalidInputError(
+            f"{lacking}: on real devices {needed}; {fix} (the simulator runs such files, with "
+            "a warning)"
+        )
+    warnings.warn(
+        f"{lacking}: {effect}; {fix}",
+        UntightenedWarning,
+        stacklevel=3,
+    )
 
 
 def _residual_dof(he: dict[str, Any], piv: dict[str, Any]) -> float | None:

@@ -119,7 +119,8 @@ class TrialResult:
     true_errors_m: FloatArray
     marker_cup: FloatArray
     true_tip_cup: FloatArray
-    duration_s: float
+    duration_s: float  # the run's: from its start to its last tick [s]
+    traversal_s: float  # from the first waypoint reached to the run's end (the scored time) [s]
     wall_s: float
     waypoints_reached: int
     constraint_violations: int
@@ -160,6 +161,7 @@ class TrialResult:
             "true_mean_error_mm": float(te.mean()) if te.size else float("nan"),
             "true_max_error_mm": float(te.max()) if te.size else float("nan"),
             "duration_s": self.duration_s,
+            "traversal_s": self.traversal_s,
             "wall_s": self.wall_s,
             "waypoints_reached": self.waypoints_reached,
             "waypoints_total": self.waypoints_total,
@@ -496,7 +498,8 @@ def trial_result(
         true_errors_m=true_err,
         marker_cup=marker_arr,
         true_tip_cup=true_arr,
-        duration_s=sc.duration_s,
+        duration_s=outcome.duration_s,
+        traversal_s=sc.duration_s,
         wall_s=wall_s,
         waypoints_reached=outcome.waypoints_reached,
         constraint_violations=int(sum(sc.violation_kinds.values())),
