@@ -9,6 +9,7 @@ import re
 import shutil
 import socket
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -177,6 +178,35 @@ def test_a_start_pose_outside_a_hard_fixture_is_refused_and_nothing_moves(tmp_pa
         session.close()
 
 
+@pytest.mark.parametrize(
+    ("key", "host", "said"),
+    [
+        ("devices.arm.host", "192.168.1.300", "is not an IPv4 address (four numbers 0-255)"),
+        ("devices.arm.host", "192.168.1.10:30004", "without a port (the port is the adapter's"),
+        ("devices.arm.host", "http://192.168.1.10", "or a scheme (http://)"),
+        ("devices.arm.host", "ur5 lab", "or a host name, without a port"),
+        ("igtl.host", "0.0.0.0:18944", "without a port"),
+    ],
+)
+def test_a_malformed_host_is_refused_at_load_naming_its_key(key, host, said):
+    """192.168.1.300 or a host with its port reached the connect: "Name or service not known"."""
+    with pytest.raises(ConfigError, match=re.escape(f"{key} = {host!r}: ")) as info:
+        load_config(LAB_TOML, [f"{key}={json.dumps(host)}"])
+    assert said in str(info.value)
+
+
+def test_an_openigtlink_rate_above_the_tick_rate_is_refused():
+    """igtl.rate_hz = 1e6 was accepted: the stream sends one pose a tick at most (125 Hz)."""
+    with pytest.raises(ConfigError, match=r"igtl\.rate_hz = 1e\+06 is above run\.rate_hz = 125"):
+        load_config(SIM_TOML, ["igtl.port=18946", "igtl.rate_hz=1000000"])
+    assert load_config(SIM_TOML, ["igtl.port=18946", "igtl.rate_hz=125"]).igtl.rate_hz == 125
+
+
+def test_a_host_name_or_an_ipv6_address_is_a_host():
+    for host in ("ur5.local", "ur-5", "::1", "fe80::1", "10.0.0.2"):
+        assert load_config(LAB_TOML, [f"devices.arm.host={json.dumps(host)}"]).devices.arm.host
+
+
 def test_an_unreachable_ur_host_fails_at_the_arm_with_its_key(capsys, tmp_path):
     """lab.toml with its files present and host 127.0.0.1: the arm fails first, exit 2."""
     pytest.importorskip("rtde_control", reason="ur_rtde is not installed (tandem[hardware])")
@@ -209,6 +239,17 @@ def test_an_unreachable_ur_host_fails_at_the_arm_with_its_key(capsys, tmp_path):
     assert message.startswith("error: devices.arm: ur: disconnected:")
     assert "127.0.0.1" in message
     assert "devices.cable" not in message and "devices.tracker" not in message
+    assert "watchdog" not in err
+    # The watchdog switched off is said before the arm connects (it was silent: a review).
+    from tandem.session import WatchdogOffWarning
+
+    argv = ["--config", str(cfg_dir / "lab.toml"), "--set", "devices.arm.watchdog_hz=0"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", WatchdogOffWarning)  # (the suite makes warnings errors)
+        code, err = tandem_run(capsys, tmp_path, *argv)
+    assert code == 2
+    said = err.index("warning: devices.arm.watchdog_hz = 0 switches the UR's watchdog off")
+    assert said < err.index("error: devices.arm: ur: disconnected:")
 
 
 def test_a_malformed_toml_file_is_a_clear_error(capsys, tmp_path):
@@ -534,6 +575,15 @@ def test_a_simulated_tracker_noisier_than_the_fit_error_limit_is_refused():
     settings = supervisor_settings(raised)
     assert settings.tracker_max_fit_error_m == pytest.approx(0.0015)
     assert load_config(LAB_TOML, []).supervisor.tracker_max_fit_error_mm == 1.0  # real: no noise
+
+
+def test_the_reading_speed_factor_a_stop_names_is_a_key():
+    """An encoder glitch's stop named supervisor.reading_speed_factor, which was no key."""
+    assert supervisor_settings(load_config(SIM_TOML, [])).reading_speed_factor == 1.5
+    cfg = load_config(SIM_TOML, ["supervisor.reading_speed_factor=2"])
+    assert supervisor_settings(cfg).reading_speed_factor == 2.0
+    with pytest.raises(ConfigError, match=r"supervisor\.reading_speed_factor"):
+        load_config(SIM_TOML, ["supervisor.reading_speed_factor=0.5"])
 
 
 @pytest.mark.parametrize(

@@ -631,7 +631,23 @@ def hardware_meta(cfg: RunConfig, calibration: SystemCalibration, name: str) -> 
         "in_effect": {
             "fixtures": dataclasses.asdict(held_fixtures(fixture_settings(cfg), calibration))
         },
+        **({"start_warnings": [off]} if (off := watchdog_off(cfg)) is not None else {}),
     }
+
+
+class WatchdogOffWarning(UserWarning):
+    """``devices.arm.watchdog_hz = 0``: nothing stops the arm when the host stalls."""
+
+
+def watchdog_off(cfg: RunConfig) -> str | None:
+    """What a real arm's switched-off watchdog means, or None where it is on (or simulated)."""
+    if getattr(cfg.devices.arm, "watchdog_hz", None) != 0:
+        return None
+    return (
+        "devices.arm.watchdog_hz = 0 switches the UR's watchdog off: if this host stalls (a "
+        "hung process, a cable pulled), nothing on this side stops the arm at its last joint "
+        "speeds (only a protective or emergency stop does); leave it out for the default 20 Hz"
+    )
 
 
 def _arm_name(cfg: RunConfig) -> str:
@@ -688,6 +704,9 @@ def open_devices(cfg: RunConfig) -> Devices:
                 f"{cfg.run.rate_hz:g}: the loop runs at the arm's rate; set one of them"
             )
         arm_settings = arm_cfg.settings()
+        off = watchdog_off(cfg)
+        if off is not None:
+            warnings.warn(off, WatchdogOffWarning, stacklevel=2)
         if cfg.run.rate_hz > arm_settings.series.rate_hz:
             raise InvalidInputError(
                 f"run.rate_hz = {cfg.run.rate_hz:g} is above the {arm_settings.series.name} "

@@ -191,6 +191,7 @@ def supervisor_settings(cfg: RunConfig, servo_lag: float = 0.0) -> SupervisorSet
         hold_stop_s=s.hold_stop_s,
         stall_stop_s=s.stall_stop_s,
         cable_speed_mps=s.cable_speed_mm_s * 1e-3,
+        reading_speed_factor=s.reading_speed_factor,
         step_resolution_m=s.step_resolution_mm * 1e-3,
         servo_lag=servo_lag,
         start_tip_agreement_m=s.start_tip_agreement_mm * 1e-3,

@@ -7,11 +7,13 @@ adapters' own settings classes (SI) are built from them.
 
 from __future__ import annotations
 
+import ipaddress
+import re
 import types
 import typing
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
 from tandem._validate import is_number
 
@@ -25,6 +27,34 @@ def _numeric_or_flag(annotation: Any) -> type | None:
         kinds = {_numeric_or_flag(a) for a in args}
         return kinds.pop() if len(kinds) == 1 else None
     return annotation if annotation in (int, float, bool) else None
+
+
+#: One label of a host name (RFC 1123): letters, digits and hyphens, not at either end.
+_LABEL = re.compile(r"^(?!-)[A-Za-z0-9-]{1,63}(?<!-)$")
+
+
+def check_host(value: str) -> str:
+    """An IPv4 or IPv6 address or a host name, without a scheme or a port (else ValueError)."""
+    host = value.strip()
+    forms = "an IPv4 address (192.168.1.10), an IPv6 address or a host name, without a port"
+    if "://" in host or "/" in host:
+        raise ValueError(f"must be {forms} or a scheme (http://)")
+    try:
+        ipaddress.ip_address(host)
+        return host
+    except ValueError:
+        pass
+    if re.fullmatch(r"[\d.]+", host):
+        raise ValueError(f"is not an IPv4 address (four numbers 0-255); give {forms}")
+    if ":" in host:
+        raise ValueError(f"must be {forms} (the port is the adapter's own)")
+    if len(host) > 253 or not all(_LABEL.match(part) for part in host.split(".")):
+        raise ValueError(f"must be {forms}")
+    return host
+
+
+#: A device's or a server's address (:func:`check_host`).
+Host = Annotated[str, AfterValidator(check_host)]
 
 
 class Section(BaseModel):
@@ -79,7 +109,7 @@ class URArmConfig(Section):
     """A Universal Robots arm over RTDE (``ur-rtde``)."""
 
     kind: Literal["ur_rtde"]
-    host: str = Field(min_length=1, description="the robot controller's address")
+    host: Host = Field(min_length=1, description="the robot controller's address")
     series: Literal["cb3", "e_series"] = "cb3"
     frequency_hz: float | None = Field(None, gt=0, le=500)
     acceleration_rad_s2: float = Field(
@@ -177,7 +207,7 @@ class NDITrackerConfig(Section):
     tool_names: list[str] = Field(default_factory=lambda: ["reference", "tip"])
     reference_tool: str = "reference"
     serial_port: str | int | None = None
-    ip_address: str | None = None
+    ip_address: Host | None = None
     port: int = Field(8765, ge=1, le=65535)
 
     def settings(self) -> Any:

@@ -16,7 +16,7 @@ from pydantic import AfterValidator, BeforeValidator, Field, field_validator, mo
 
 from tandem._validate import MAX_SEED
 from tandem.anatomy import Anatomy
-from tandem.config.devices import DevicesSection, Section
+from tandem.config.devices import DevicesSection, Host, Section
 from tandem.runtime.limits import MAX_SUBSTEPS, MIN_RATE_HZ, MOST_WAIT_S
 
 
@@ -290,6 +290,13 @@ class SupervisorSection(Section):
         description="the fastest the cable drive can move; a cable reading that jumps more "
         "(1.5 times this, or the fixtures' cable speed where faster) in one period stops the run",
     )
+    reading_speed_factor: float = Field(
+        1.5,
+        ge=1.0,
+        le=10.0,
+        description="a joint or cable reading may move at most this times its velocity limit "
+        "in one period (a faster one is a glitch or a collision, and stops the run)",
+    )
     step_resolution_mm: float = Field(
         0.1,
         ge=0.001,
@@ -369,7 +376,7 @@ class IGTLSection(Section):
     """Streaming to 3D Slicer over OpenIGTLink."""
 
     port: int | None = Field(None, ge=1, le=65535, description="off when not set")
-    host: str = "127.0.0.1"
+    host: Host = "127.0.0.1"
     rate_hz: float | None = Field(None, gt=0)
 
 
@@ -518,6 +525,12 @@ class RunConfig(Section):
                 f"devices.cable.homing = {homing!r}: homing sets the cable's present length to 0 "
                 "mm, and the EPOS's software limits are the fixtures' cable range; home at the "
                 "cable's shortest length, or set devices.cable.homing = 'none'"
+            )
+        if self.igtl.rate_hz is not None and self.igtl.rate_hz > self.run.rate_hz:
+            raise ValueError(
+                f"igtl.rate_hz = {self.igtl.rate_hz:g} is above run.rate_hz = "
+                f"{self.run.rate_hz:g}: the stream sends at most one pose a tick; give at most "
+                f"{self.run.rate_hz:g}, or leave it out to send every tick"
             )
         simulated = [k for k, v in kinds.items() if v == "sim"]
         if simulated and len(simulated) != len(kinds):
