@@ -155,6 +155,12 @@ def test_an_injected_fault_stops_the_run_cleanly(tmp_path, short_path, sets, rea
     # The fault stopped it: the run went on until the fault (and its detection delay), no longer.
     assert FAULT_AT_S + delay_s <= last["time_s"] <= FAULT_AT_S + delay_s + 0.1
     assert (table["supervision"].iloc[:-1] != "stop").all()
+    # The log's statuses are the summary's: a closing row (a device's error, a deadline) is
+    # "stopped" with no solve; it copied the last tick's status and solve (a review).
+    counted = table["status"].value_counts().to_dict()
+    if last["status"] == "stopped":
+        assert last["iterations"] == 0 and counted.pop("stopped") == 1
+    assert counted == s["statuses"]
 
 
 @pytest.mark.parametrize("jacobian", ["static", "adaptive"])

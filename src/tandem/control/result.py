@@ -23,6 +23,7 @@ class Status(Enum):
     UNSAFE_STEP = "unsafe_step"  # the solver's step broke a hard row beyond tolerance
     TRACKER_LOST = "tracker_lost"  # holding still until the tip marker is seen again
     PATH_COMPLETE = "path_complete"
+    STOPPED = "stopped"  # a run's closing row: it stopped before this tick's step (none solved)
 
     @property
     def moves(self) -> bool:

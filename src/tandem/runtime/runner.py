@@ -450,12 +450,17 @@ class Runner:
         tracking: TipTracking,
         reason: str,
     ) -> None:
-        """Tell the observers about a stop that no tick's verdict carried (nothing was sent)."""
-        if out is None:  # stopped before any control step: a hold that says why
-            result = TickResult.hold(Status.INVALID_INPUT, reason)
-            out = StepOutput(np.zeros(7), goal, tracking, result, None, goal.point, None)
+        """Tell the observers about a stop that no tick's verdict carried (nothing was sent).
+
+        Its row is no control step: status ``stopped``, no solve (the last tick's solve and
+        status were copied into it, so that a device error's row read as a solved tick).
+        """
+        result = TickResult.hold(Status.STOPPED, reason)
+        state = out.state if out is not None else None
+        tip = out.tip_estimate if out is not None else None
+        closing = StepOutput(np.zeros(7), goal, tracking, result, tip, goal.point, state)
         stop = Verdict(Supervision.STOP, reason)
-        event = TickEvent(index, time_s, q, None, _NO_MARKER, out.state, out, stop, False)
+        event = TickEvent(index, time_s, q, None, _NO_MARKER, state, closing, stop, False)
         for obs in self.observers:
             obs.on_tick(event)
 
