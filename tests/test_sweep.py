@@ -970,6 +970,28 @@ def test_an_out_that_cannot_hold_a_sweep_is_refused_before_anything_is_printed(
     assert a_file.read_text() == "x"
 
 
+def test_a_resume_that_forgets_the_set_items_is_refused_before_it_runs(tmp_path, tiny_csv, capsys):
+    """The same file without its --set ran all its trials anew beside the first run's (a review).
+
+    With the same --set items it resumes; a sweep file whose trials changed (no --set) still
+    runs there.
+    """
+    f = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [0]\n', "s.toml")
+    out = tmp_path / "out"
+    base = ["--config", str(f), "--out", str(out), "--backend", "serial"]
+    assert cli(*base, "--set", "controller.kp=0.7")[0] == 0
+    before = sorted(p.name for p in (out / "trials").iterdir())
+    code, printed = cli(*base)
+    assert code == 2 and printed == ""
+    said = " ".join(capsys.readouterr().err.split())
+    assert "holds this sweep file's trials run with --set controller.kp=0.7" in said
+    assert "this run's, with no --set" in said
+    assert sorted(p.name for p in (out / "trials").iterdir()) == before
+    assert cli(*base, "--set", "controller.kp=0.8")[0] == 2  # other values: refused too
+    assert cli(*base, "--set", "controller.kp=0.7")[0] == 0  # the same: resumes, nothing to run
+    assert sorted(p.name for p in (out / "trials").iterdir()) == before
+
+
 def test_another_sweep_file_into_the_same_out_is_refused_before_it_runs(tmp_path, tiny_csv, capsys):
     """Its table, page and manifest would replace the first sweep's: exit 2, nothing written.
 
@@ -996,18 +1018,26 @@ def test_another_sweep_file_into_the_same_out_is_refused_before_it_runs(tmp_path
 
 
 def test_a_sweep_run_with_set_records_it_and_counts_the_trials_it_left_aside(tmp_path, tiny_csv):
-    """--set is in sweep.json and on the page; an earlier sweep's trials in --out are counted."""
+    """--set is in sweep.json and on the page; an earlier run's trials in --out are counted.
+
+    (The same file with other --set items into that --out is refused: a resume that forgot them.)
+    """
     f = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [0, 1]\n')
     out = tmp_path / "out"
-    first = run_sweep(load_sweep(f), out, backend=Backend.SERIAL, fn=counting_trial)
-    assert first.others == 0 and not first.sweep.overrides
     changed = load_sweep(f, ["sim.truth.backlash_mm=0.8"])
-    second = run_sweep(changed, out, backend=Backend.SERIAL, fn=counting_trial)
-    assert len(second.ran) == 2 and second.others == 2  # every trial's settings changed
+    first = run_sweep(changed, out, backend=Backend.SERIAL, fn=counting_trial)
+    assert first.others == 0 and first.sweep.overrides == ("sim.truth.backlash_mm=0.8",)
     manifest = json.loads((out / "sweep.json").read_text())
     assert manifest["overrides"] == ["sim.truth.backlash_mm=0.8"]
     assert "sim.truth.backlash_mm=0.8" in (out / REPORT_FILE).read_text()
     assert all(t.config["sim"]["truth"]["backlash_mm"] == 0.8 for t in changed.trials)
+    with pytest.raises(SweepError, match=r"run with --set sim\.truth\.backlash_mm=0\.8"):
+        run_sweep(load_sweep(f), out, backend=Backend.SERIAL, fn=counting_trial)
+    f.write_text(f'paths = ["{tiny_csv}"]\nseeds = [5, 6]\n')  # the file edited: other trials
+    second = run_sweep(
+        load_sweep(f, ["sim.truth.backlash_mm=0.8"]), out, backend=Backend.SERIAL, fn=counting_trial
+    )
+    assert len(second.ran) == 2 and second.others == 2
     code, text = cli("--config", str(f), "--out", str(out), "--set", "sim.truth.backlash_mm=0.8")
     assert code == 0 and "other trials in --out" in text and "backlash_mm=0.8" in text
 

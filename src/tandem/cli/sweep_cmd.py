@@ -134,7 +134,7 @@ def _plan(args: argparse.Namespace, console: Console) -> tuple[Sweep, Backend, P
     # Refused before the plan is printed, as every other bad input (--dry-run too: a plan it
     # passes must be one the run takes).
     check_available(backend)
-    ResultStore.check(out, sweep.source, [t.trial_id for t in sweep.trials])
+    ResultStore.check(out, sweep.source, [t.trial_id for t in sweep.trials], sweep.overrides)
     n = len(sweep.trials)
     extra = (
         f" ({sweep.duplicates} repeated trials run once: a draw again, or settings that change "
@@ -255,7 +255,10 @@ def _print_summary(console: Console, outcome: SweepOutcome, wall_s: float) -> No
     if outcome.sweep.overrides:
         t.add_row("--set (every trial)", escape("; ".join(outcome.sweep.overrides)))
     if outcome.others:
-        t.add_row("other trials in --out (another sweep's; not in the table)", str(outcome.others))
+        t.add_row(
+            "other trials in --out (earlier runs', not this sweep's; not in the table)",
+            str(outcome.others),
+        )
     t.add_row("run now / finished earlier", f"{len(outcome.ran)} / {len(outcome.skipped)}")
     for status, count in counts.items():
         t.add_row(status, str(count))

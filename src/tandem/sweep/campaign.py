@@ -86,7 +86,7 @@ def run_sweep(
     check_available(backend)
     ids = [t.trial_id for t in sweep.trials]
     made = not Path(directory).exists()
-    store = ResultStore.open(directory, sweep.source, ids)
+    store = ResultStore.open(directory, sweep.source, ids, sweep.overrides)
     with store.lock():  # one sweep at a time in a directory
         done = store.finished(ids)
         if retry_failed:

@@ -87,6 +87,7 @@ class ResultStore:
         directory: str | Path,
         sweep_file: Path | None = None,
         trial_ids: Sequence[str] = (),
+        overrides: Sequence[str] = (),
     ) -> ResultStore:
         """Create the directory, or reopen a sweep directory to resume it (:meth:`check` first).
 
@@ -94,7 +95,7 @@ class ResultStore:
             SweepError: as :meth:`check`, or the directory cannot be created.
 
         """
-        d = cls.check(directory, sweep_file, trial_ids)
+        d = cls.check(directory, sweep_file, trial_ids, overrides)
         try:
             (d / TRIALS_DIR).mkdir(parents=True, exist_ok=True)
         except OSError as exc:
@@ -106,12 +107,15 @@ class ResultStore:
         directory: str | Path,
         sweep_file: Path | None = None,
         trial_ids: Sequence[str] = (),
+        overrides: Sequence[str] = (),
     ) -> Path:
         """Whether ``directory`` can hold this sweep's results; changes nothing.
 
-        ``sweep_file`` and ``trial_ids``: the sweep to run there. A directory holding the table
-        and page of another sweep file none of whose trials this one shares is refused (they
-        would be replaced); a renamed, moved or extended sweep file resumes there.
+        ``sweep_file``, ``trial_ids`` and ``overrides`` (its ``--set`` items): the sweep to run
+        there. A directory holding the table and page of another sweep file none of whose
+        trials this one shares is refused (they would be replaced), and so is one of the same
+        file run with other ``--set`` items (a resume that forgot them); a renamed, moved or
+        extended sweep file resumes there.
 
         Raises:
             SweepError: the path is a file, a non-empty folder that is not a sweep's, another
@@ -126,17 +130,22 @@ class ResultStore:
                 f"--out {d} is not empty and is not a sweep directory (it has no {TRIALS_DIR}/); "
                 "choose a new directory, or the directory of an earlier run of this sweep"
             )
-        earlier, earlier_ids = _manifest_of(d / MANIFEST_FILE)
-        if (
-            sweep_file is not None
-            and earlier is not None
-            and earlier != str(sweep_file.resolve())
-            and not earlier_ids & set(trial_ids)
-        ):
+        earlier, earlier_ids, earlier_sets = _manifest_of(d / MANIFEST_FILE)
+        unshared = (
+            sweep_file is not None and earlier is not None and not earlier_ids & set(trial_ids)
+        )
+        if unshared and earlier != str(sweep_file.resolve()):  # type: ignore[union-attr]
             raise SweepError(
                 f"--out {d} holds the results of another sweep file, {earlier}, with none of "
                 "this sweep's trials (its table and page would be replaced); choose a new "
                 "directory for this sweep"
+            )
+        if unshared and earlier_sets is not None and sorted(earlier_sets) != sorted(overrides):
+            # The same file with other --set items: a resume that forgot them ran a new sweep.
+            raise SweepError(
+                f"--out {d} holds this sweep file's trials run with {_sets_text(earlier_sets)}, "
+                f"none of them this run's, with {_sets_text(overrides)}: to finish those, rerun "
+                "with the same --set items; for a new sweep, choose a new directory"
             )
         existing = next(p for p in (d, *d.absolute().parents) if p.exists())
         if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
@@ -335,12 +344,22 @@ def _write_csv(path: Path, columns: dict[str, list[Any]]) -> None:
     _tmp(path).replace(path)
 
 
-def _manifest_of(manifest: Path) -> tuple[str | None, set[str]]:
-    """The sweep file and trial ids an earlier run here recorded (None, {}: none or unreadable)."""
+def _sets_text(items: Sequence[str]) -> str:
+    return " ".join(f"--set {o}" for o in items) if items else "no --set"
+
+
+def _manifest_of(manifest: Path) -> tuple[str | None, set[str], list[str] | None]:
+    """The sweep file, trial ids and ``--set`` items an earlier run here recorded.
+
+    (None, {}, None): none, or unreadable; the items are None where the manifest has none.
+    """
     try:
         data = json.loads(manifest.read_text())
         name = data.get("sweep_file")
         ids = {str(t["trial_id"]) for t in data.get("trials", [])}
+        overrides = data.get("overrides")
     except (OSError, ValueError, AttributeError, KeyError, TypeError):
-        return None, set()
-    return (name if isinstance(name, str) else None), ids
+        return None, set(), None
+    if not (isinstance(overrides, list) and all(isinstance(o, str) for o in overrides)):
+        overrides = None
+    return (name if isinstance(name, str) else None), ids, overrides
