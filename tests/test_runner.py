@@ -465,3 +465,19 @@ def test_a_fault_scheduled_after_the_run_ended_is_warned_about(tmp_path, short_p
         (tmp_path / "early").mkdir()
         run(tmp_path / "early", short_path, "faults.tracker_dropout_at_s=1.0")
         assert "never fired" not in capsys.readouterr().err
+
+
+def test_tandem_experiment_warns_of_a_fault_its_trials_ended_before(tmp_path, short_path, capsys):
+    """``tandem run`` warned of it; ``tandem experiment`` said nothing (a review)."""
+    import warnings
+
+    from tandem.sim.faults import FaultNotReachedWarning
+
+    argv = ["experiment", "--path", str(short_path), "--trials", "2", "--jobs", "1"]
+    argv += ["--no-figures", "--set", "faults.arm_error_at_s=1000"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", FaultNotReachedWarning)  # (printed by the command)
+        assert main(argv, console=Console(file=io.StringIO())) == 0
+    err = " ".join(capsys.readouterr().err.split())
+    assert "warning: faults.arm_error_at_s = 1000 s: 2 of 2 trials ended before it" in err
+    assert err.count("never fired") == 1  # once for the campaign, not once a trial

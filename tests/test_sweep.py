@@ -451,6 +451,8 @@ def test_the_keys_a_trials_id_leaves_out_change_nothing_it_runs(tiny_csv, source
             tid = trial_id(used, input_digests(used))
             record = run_trial(TrialSpec(tid, 0, str(tiny_csv), 0, {}, config))
         assert record["status"] == "completed", record["error"]
+        said = record["warnings"]  # (the key's own warning that it has no effect differs)
+        record["warnings"] = [w for w in said if not re.search(r" has no effect (with|in)", w)]
         return tid, comparable(record)
 
     first = trial(base.model_dump(mode="json"))
@@ -1721,3 +1723,27 @@ def test_a_built_in_paths_name_that_is_also_a_file_beside_the_sweep_warns(tmp_pa
         assert load_sweep(f).trials[0].path == "paper2"
     f.write_text('paths = ["./paper2"]\nseeds = [0]\n')
     assert load_sweep(f).trials[0].config["run"]["path"].endswith("paper2")
+
+
+SET = "faults.arm_error_at_s=1000"
+
+
+@pytest.mark.parametrize("backend", ["serial", "process"])
+def test_a_trials_warnings_are_in_its_record_and_said_once_by_the_driver(
+    tmp_path, tiny_csv, capfd, backend
+):
+    """A worker's warnings printed themselves as Python's file:line across the progress bar."""
+    f = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [0, 1]\n')
+    out = tmp_path / "out"
+    argv = ["--config", str(f), "--out", str(out), "--backend", backend]
+    code, _ = cli(*argv, *(["--workers", "2"] if backend == "process" else []), "--set", SET)
+    assert code == 0
+    err = " ".join(capfd.readouterr().err.split())
+    records = [json.loads(p.read_text()) for p in (out / "trials").glob("*.json")]
+    said = [m for r in records for m in r["warnings"]]
+    assert len(said) == 2 and all(
+        "faults.arm_error_at_s = 1000 s: the run ended" in m for m in said
+    )
+    first = records[0]["warnings"][0]
+    assert "warning: trial " in err and " ".join(first.split()) in err
+    assert "FaultNotReachedWarning" not in err and ".py:" not in err  # nothing printed raw

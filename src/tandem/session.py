@@ -62,7 +62,7 @@ from tandem.runtime.runner import Devices, GoalSource, Runner
 from tandem.runtime.supervisor import Supervisor
 from tandem.sim.campaign import resolve_path
 from tandem.sim.experiment import SimTrial, build_trial, trial_result, true_calibration
-from tandem.sim.faults import FaultNotReachedWarning, FaultSchedule
+from tandem.sim.faults import warn_if_not_reached
 from tandem.sim.paths import warn_if_within_tolerance
 from tandem.sim.scene import Scene
 
@@ -521,7 +521,7 @@ class Session:
             "regularised_ticks": outcome.regularised_ticks,
         }
         if self.trial is not None:
-            _warn_faults_not_reached(self.trial.world.faults, outcome.duration_s)
+            warn_if_not_reached(self.trial.world.faults, [outcome.duration_s])
             result = trial_result(
                 self.path_name,
                 self.cfg.run.seed,
@@ -652,18 +652,6 @@ def watchdog_off(cfg: RunConfig) -> str | None:
 
 def _arm_name(cfg: RunConfig) -> str:
     return cfg.devices.arm.model if cfg.devices.arm.kind == "ur_rtde" else "ur5"
-
-
-def _warn_faults_not_reached(faults: FaultSchedule, end_s: float) -> None:
-    """Say which injected faults the run ended before (a supervisor test that tested nothing)."""
-    late = faults.not_reached(end_s)
-    if late:
-        warnings.warn(
-            f"{', '.join(late)} s: the run ended at {end_s:.3f} s, before this fault was due, so "
-            "it never fired; schedule it earlier (or slow the run down) to test it",
-            FaultNotReachedWarning,
-            stacklevel=2,
-        )
 
 
 def _check_igtl_port(cfg: RunConfig) -> None:

@@ -190,9 +190,20 @@ def _run(
             resumed = f", {done} finished earlier" if done else ""
             progress.update(task, total=to_run, description=f"{label}{resumed}")
 
+        said: set[str] = set()
+        err = Console(stderr=True)
+
         def on_record(record: dict[str, Any]) -> None:
             nonlocal failed
             failed += record.get("status") == "failed"
+            for message in record.get("warnings") or ():
+                if message not in said:  # each once (the first trial that gave it is named)
+                    said.add(message)
+                    err.print(  # (stderr, above the progress bar, as warnings_shown's)
+                        f"[yellow]warning:[/] trial {escape(str(record.get('trial_id')))}: "
+                        f"{escape(str(message))}",
+                        highlight=False,
+                    )
             progress.update(task, advance=1, failed=failed)
 
         outcome = run_sweep(

@@ -32,6 +32,7 @@ from tandem.sim.experiment import (
     trial_result,
     true_calibration,
 )
+from tandem.sim.faults import warn_if_not_reached
 from tandem.sim.paths import (
     BUILTIN_PATHS,
     PAPER_PATHS,
@@ -329,11 +330,12 @@ def run_plan(
         for d in done:
             if d.error is not None:
                 raise d.error
-        return CampaignResult(
+        finished = CampaignResult(
             [d.result for d in done],
             any(d.interrupted for d in done),
             [d.directory for d in done if d.directory is not None],
         )
+        return _faults_said(finished, settings)
     results: list[TrialResult] = []
     directories: list[Path] = []
     for job in trials:
@@ -345,5 +347,12 @@ def run_plan(
             raise d.error
         results.append(d.result)
         if d.interrupted:
-            return CampaignResult(results, True, directories)
-    return CampaignResult(results, False, directories)
+            return _faults_said(CampaignResult(results, True, directories), settings)
+    return _faults_said(CampaignResult(results, False, directories), settings)
+
+
+def _faults_said(result: CampaignResult, settings: ExperimentSettings) -> CampaignResult:
+    """``result``, once the faults its finished trials ended before are warned about."""
+    ends = [r.duration_s for r in result.results if r.status != RunStatus.INTERRUPTED.value]
+    warn_if_not_reached(settings.devices.faults, ends)
+    return result

@@ -21,6 +21,8 @@ The times are ``None`` (off) by default.
 
 from __future__ import annotations
 
+import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
 
 from tandem.errors import InvalidInputError
@@ -76,6 +78,29 @@ class FaultSchedule:
 
 class FaultNotReachedWarning(UserWarning):
     """A fault was scheduled after the run had ended: it never fired."""
+
+
+def warn_if_not_reached(faults: FaultSchedule, ends_s: Sequence[float]) -> None:
+    """Say which injected faults runs ended before (a supervisor test that tested nothing).
+
+    ``ends_s``: each run's end [s] (one: a run; several: a campaign's trials).
+    """
+    late = list(dict.fromkeys(k for end in ends_s for k in faults.not_reached(end)))
+    if not late:
+        return
+    early = [end for end in ends_s if faults.not_reached(end)]
+    when = (
+        f"the run ended at {early[0]:.3f} s"
+        if len(ends_s) == 1
+        else f"{len(early)} of {len(ends_s)} trials ended before it (the shortest at "
+        f"{min(early):.3f} s)"
+    )
+    warnings.warn(
+        f"{', '.join(late)} s: {when}, before this fault was due, so it never fired; schedule "
+        "it earlier (or slow the run down) to test it",
+        FaultNotReachedWarning,
+        stacklevel=3,
+    )
 
 
 def due(at_s: float | None, time_s: float) -> bool:

@@ -51,6 +51,7 @@ def _record(spec: TrialSpec) -> dict[str, Any]:
         "summary": None,
         "trial_wall_s": 0.0,  # the trial's wall time where it ran, building included [s]
         "trial_cpu_s": 0.0,  # its CPU time (the same on every backend, unlike the wall time)
+        "warnings": [],  # what the trial warned of, each once
         "worker": f"{platform.node()}:{os.getpid()}",
         "tandem_version": __version__,  # records of another release may share the folder
         "config": spec.config,  # the whole run configuration: `tandem run` can repeat the trial
@@ -65,15 +66,19 @@ def run_trial(spec: TrialSpec) -> dict[str, Any]:
 
     wall0, cpu0 = time.perf_counter(), time.process_time()
     record = _record(spec)
+    # The trial's warnings go into its record, which the driver shows once each: a worker's
+    # printed itself, as Python's file:line, across the progress bar.
+    caught: list[warnings.WarningMessage] = []
     try:
-        cfg = RunConfig.model_validate(spec.config)
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(record=True) as caught:  # (one more list, never None)
+            warnings.simplefilter("always")
             warnings.simplefilter("ignore", ShortPathWarning)  # the plan warned, once per path
+            cfg = RunConfig.model_validate(spec.config)
             session = Session.open(cfg)
-        try:
-            summary = session.run()
-        finally:
-            session.close()
+            try:
+                summary = session.run()
+            finally:
+                session.close()
     except Exception as exc:
         record.update(
             error_type=type(exc).__name__,
@@ -86,6 +91,7 @@ def run_trial(spec: TrialSpec) -> dict[str, Any]:
             status if status in {s.value for s in TrialStatus} else TrialStatus.STOPPED.value
         )
         record["summary"] = summary
+    record["warnings"] = list(dict.fromkeys(str(w.message) for w in caught))
     record["trial_wall_s"] = time.perf_counter() - wall0
     record["trial_cpu_s"] = time.process_time() - cpu0
     return record
