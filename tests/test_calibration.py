@@ -212,6 +212,9 @@ def test_pose_files_round_trip_and_skip_hidden_rows(tmp_path):
         ("qw,qx,qy,qz,x_mm,y_mm,z_mm\n1,0,0,0,0,0\n", "7 values"),
         ("qw,qx,qy,qz,x_mm,y_mm,z_mm\n2,0,0,0,0,0,0\n", "norm 2"),
         ("qw,qx,qy,qz,x_mm,y_mm,z_mm\n1,0,0,a,0,0,0\n", "numbers"),
+        # A spreadsheet's export in a locale with a decimal comma: say how the file is read.
+        ("qw;qx;qy;qz;x_mm;y_mm;z_mm\n1;0;0;0;0;0;0\n", "separated by ';': tandem reads comma-"),
+        ("qw\tqx\tqy\tqz\tx_mm\ty_mm\tz_mm\n", r"separated by '\\t'"),
     ],
 )
 def test_bad_pose_files(tmp_path, text, fragment):

@@ -75,8 +75,10 @@ def add_parser(sub: Any) -> None:
         "channel is tracked while the robot moves through poses rotated about at least two "
         "different axes. Row i of the robot file pairs with row i of the tracker file: at "
         f"least {HANDEYE_LEAST} visible pairs, {RUN_LEAST} for a run to tighten its fixtures by the "
-        "calibration's uncertainty (more give a tighter one). Gives F_Base (T_flange_jig) and "
-        f"F_TR (T_tracker_base), translations in mm. {EXIT_STATUS}",
+        "calibration's uncertainty (more give a tighter one). Gives T_flange_jig (the jig in the "
+        "flange frame, from which F_Base = T_flange_cdmbase follows) and T_ref_base (the robot's "
+        "base in the tracker's reference frame: the inverse of F_TR = T_base_ref; the file's key "
+        f"T_tracker_base), translations in mm. {EXIT_STATUS}",
     )
     he.add_argument(
         "--robot",
@@ -275,11 +277,11 @@ def _run(args: argparse.Namespace, console: Console) -> int:
             f"Hand-eye calibration ({he.method.value}{', refined' if he.refined else ''}, {he.n_poses} poses)",
             [
                 (
-                    "F_Base translation (mm)",
+                    "T_flange_jig translation (mm)",
                     ", ".join(f"{v:.3f}" for v in he.T_flange_jig[:3, 3] * 1e3),
                 ),
                 (
-                    "F_TR translation (mm)",
+                    "T_ref_base translation (mm; F_TR inverted)",
                     ", ".join(f"{v:.3f}" for v in he.T_ref_base[:3, 3] * 1e3),
                 ),
                 ("RMS residual (mm)", f"{record['rms_mm']:.3f}"),

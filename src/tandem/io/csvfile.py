@@ -47,7 +47,14 @@ def read_numeric_csv(
         raise InvalidInputError(f"{what} {p} is empty; expected the header {expected}")
     got = [h.strip() for h in rows[0]]
     if got != list(header):
-        raise InvalidInputError(f"{what} {p}: header must be {expected}; got {','.join(got)}")
+        sep = next((c for c in (";", "\t", "|") if len(got) == 1 and c in got[0]), None)
+        hint = (
+            f" (the columns are separated by {sep!r}: tandem reads comma-separated files, with a "
+            "decimal point)"
+            if sep is not None
+            else ""
+        )
+        raise InvalidInputError(f"{what} {p}: header must be {expected}; got {','.join(got)}{hint}")
     values: list[list[float]] = []
     lines: list[int] = []
     for lineno, row in enumerate(rows[1:], start=2):
