@@ -1174,9 +1174,19 @@ def test_row_26_the_sphere_fit_needs_four_poses(tmp_path, pivot_T, capsys):
 
 
 def test_row_26_a_bad_fit_is_warned_about(tmp_path, pivot_T, capsys):
-    """Poses whose tip moved by millimetres: the RMS is reported as a bad fit, on stderr."""
+    """Poses whose tip moved by millimetres: the RMS is reported as a bad fit, on stderr.
+
+    One whose tip moved by centimetres is no calibration: refused, nothing written.
+    """
     T = pivot_T.copy()
-    T[:, :3, 3] += np.random.default_rng(3).normal(scale=0.003, size=(len(T), 3))
+    gross = T.copy()
+    gross[:, :3, 3] += np.random.default_rng(3).normal(scale=0.01, size=(len(T), 3))
+    g = tmp_path / "pivot_gross.csv"
+    write_poses_csv(g, gross)
+    code, out, err = cli(capsys, "calibrate", "pivot", "--poses", g, "--json", tmp_path / "g.json")
+    assert code == 2 and "these poses give no calibration" in flat(err)
+    assert not (tmp_path / "g.json").exists()
+    T[:, :3, 3] += np.random.default_rng(3).normal(scale=0.0015, size=(len(T), 3))
     with pytest.warns(PoorFitWarning, match="bad fit"):
         pivot_calibration(T, PivotMethod.AOS)
     f = tmp_path / "pivot_moved.csv"

@@ -21,7 +21,7 @@ from tandem.calibration import (
     write_poses_csv,
 )
 from tandem.calibration.cdm_fit import read_samples_csv, write_samples_csv
-from tandem.calibration.exceptions import CalibrationInputError
+from tandem.calibration.exceptions import CalibrationInputError, GrossFitError
 from tandem.calibration.pivot import PoorFitWarning
 from tandem.calibration.poses import SkippedRowsWarning
 from tandem.cli.main import main
@@ -111,9 +111,21 @@ def test_ransac_rejects_gross_outliers(scene):
         oracle = pivot_calibration(T[clean])
         same += np.linalg.norm(r.pivot_point - oracle.pivot_point) < 1e-5
         ok += np.linalg.norm(r.pivot_point - truth) < 0.0006
-        with pytest.warns(PoorFitWarning, match="bad fit"):  # the ruined fit is flagged
-            aos = pivot_calibration(T)
-        bad_aos += np.linalg.norm(aos.pivot_point - truth) > 0.0006
+        # The ruined fit is flagged: warned of, or refused as no calibration at all.
+        with warnings.catch_warnings(record=True) as said:
+            warnings.simplefilter("always", PoorFitWarning)
+            try:
+                aos = pivot_calibration(T)
+            except GrossFitError as exc:
+                refused = str(exc)
+            else:
+                refused = ""
+        if refused:
+            assert "For outliers: --method ransac" in refused
+            bad_aos += 1
+        else:
+            assert any("bad fit" in str(w.message) for w in said)
+            bad_aos += np.linalg.norm(aos.pivot_point - truth) > 0.0006
     assert_rate(same, len(SEEDS), 0.95)
     assert_rate(ok, len(SEEDS), 0.8)
     assert_rate(bad_aos, len(SEEDS), 0.5)
@@ -365,10 +377,11 @@ def test_cdm_fit_switches_form_past_the_fold():
     assert near.params.form.value == "paper"
 
 
-def test_a_handeye_fit_of_mispaired_poses_is_warned_about(scene, tmp_path, capsys):
-    """Tracker rows shifted by one against the robot's: a bad fit, warned on stderr (exit 0).
+def test_a_handeye_fit_of_mispaired_poses_is_refused(scene, tmp_path, capsys):
+    """Tracker rows shifted by one against the robot's: no calibration, exit 2, nothing written.
 
-    A good fit of the same poses gives no warning.
+    It was warned of (exit 0), and its file written. A good fit of the same poses gives no
+    warning; a fit a few millimetres off is warned of (:func:`test_a_poor_handeye_fit_is_warned`).
     """
     import io
 
@@ -380,16 +393,53 @@ def test_a_handeye_fit_of_mispaired_poses_is_warned_about(scene, tmp_path, capsy
         good = hand_eye(A, B)
     assert good.rms_m < 1e-3
     shifted = np.roll(B, 1, axis=0)
-    with pytest.warns(PoorFitWarning, match=r"hand-eye calibration \(shah\): RMS residual"):
+    with pytest.raises(GrossFitError, match=r"hand-eye calibration \(shah\): RMS residual"):
         hand_eye(A, shifted)
     robot, tracker = tmp_path / "robot.csv", tmp_path / "tracker.csv"
     write_poses_csv(robot, A)
     write_poses_csv(tracker, shifted)
+    out = tmp_path / "he.json"
     argv = ["calibrate", "handeye", "--robot", str(robot), "--tracker", str(tracker)]
-    assert main(argv, console=Console(file=io.StringIO())) == 0
-    assert "a bad fit (are row i of the robot and tracker files the same pose" in " ".join(
-        capsys.readouterr().err.split()
-    )
+    assert main([*argv, "--json", str(out)], console=Console(file=io.StringIO())) == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert "these poses give no calibration" in err and "not shifted by a row" in err
+    assert "qx,qy,qz,qw" not in err  # no other order fits them
+    assert not out.exists()
+
+
+def test_a_poor_handeye_fit_is_warned(scene):
+    """Tracked positions off by 1.5 mm: a bad fit under the refusal's 5 mm, warned of."""
+    A, B = handeye_poses(scene, np.random.default_rng(4))
+    B = B.copy()
+    B[:, :3, 3] += np.random.default_rng(5).normal(scale=0.0015, size=(len(B), 3))
+    with pytest.warns(PoorFitWarning, match=r"hand-eye calibration \(shah\): RMS residual"):
+        r = hand_eye(A, B)
+    assert 0.002 < r.rms_m < 0.005
+
+
+@pytest.mark.parametrize("which", ["--tracker", "--robot", "both"])
+def test_quaternions_written_scalar_last_are_named_as_such(scene, tmp_path, capsys, which):
+    """A file exported as qx,qy,qz,qw under a qw,... header fitted with 26 mm, exit 0 (a review)."""
+    import io
+
+    from rich.console import Console
+
+    A, B = handeye_poses(scene, np.random.default_rng(4))
+    files = {"--robot": tmp_path / "robot.csv", "--tracker": tmp_path / "tracker.csv"}
+    for (flag, f), T in zip(files.items(), (A, B), strict=True):
+        write_poses_csv(f, T)
+        if which in (flag, "both"):  # the same numbers, the scalar moved last
+            lines = f.read_text().splitlines()
+            rows = [lines[0]] + [
+                ",".join([*r.split(",")[1:4], r.split(",")[0], *r.split(",")[4:]])
+                for r in lines[1:]
+            ]
+            f.write_text("\n".join(rows) + "\n")
+    argv = ["calibrate", "handeye", "--robot", str(files["--robot"]), "--tracker"]
+    assert main([*argv, str(files["--tracker"])], console=Console(file=io.StringIO())) == 2
+    err = " ".join(capsys.readouterr().err.split())
+    named = "--robot and --tracker files fit" if which == "both" else f"the {which} file fits"
+    assert "Read with its quaternions as qx,qy,qz,qw (the scalar last)" in err and named in err
 
 
 def test_a_pose_file_in_metres_is_refused_naming_the_unit(scene, tmp_path):

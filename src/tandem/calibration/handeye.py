@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tandem._validate import parse_enum
-from tandem.calibration.exceptions import CalibrationInputError, PoorFitWarning
+from tandem.calibration.exceptions import CalibrationInputError, GrossFitError, PoorFitWarning
 from tandem.kinematics.transforms import invert, rotation_log, scipy_rotation
 
 FloatArray = NDArray[np.float64]
@@ -33,6 +33,10 @@ MIN_POSES = 3
 #: ~0.25 mm, arm repeatability ~0.1 mm) fits within a few tenths of a millimetre and degree.
 RMS_WARNING_M = 0.002
 RMS_WARNING_RAD = float(np.deg2rad(1.0))
+#: RMS residuals above these [m, rad] are no calibration at all (quaternions in another order,
+#: inverted poses, rows shifted by one gave 20-100 mm and 18-25 deg): refused, nothing written.
+RMS_REFUSE_M = 0.005
+RMS_REFUSE_RAD = float(np.deg2rad(5.0))
 
 
 class HandEyeMethod(Enum):
@@ -241,6 +245,15 @@ def hand_eye(
     dp, dr = _errors(A, B, X, Y)
     rms_m = float(np.sqrt(np.mean(np.sum(dp**2, axis=1))))
     rms_rad = float(np.sqrt(np.mean(np.sum(dr**2, axis=1))))
+    if rms_m > RMS_REFUSE_M or rms_rad > RMS_REFUSE_RAD:
+        raise GrossFitError(
+            f"hand-eye calibration ({method.value}): RMS residual {rms_m * 1e3:.3g} mm and "
+            f"{np.rad2deg(rms_rad):.3g} deg, above {RMS_REFUSE_M * 1e3:g} mm or "
+            f"{np.rad2deg(RMS_REFUSE_RAD):g} deg: these poses give no calibration (noise gives "
+            "tenths of a mm). Is row i of the robot and tracker files the same pose (not shifted "
+            "by a row)? Are the robot's T_base_flange and the tracker's T_ref_jig, not their "
+            "inverses? Are both in mm, and the quaternions in the header's qw,qx,qy,qz order?"
+        )
     if rms_m > RMS_WARNING_M or rms_rad > RMS_WARNING_RAD:
         warnings.warn(
             f"hand-eye calibration ({method.value}): RMS residual {rms_m * 1e3:.3g} mm and "

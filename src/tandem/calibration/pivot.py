@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tandem._validate import parse_enum
-from tandem.calibration.exceptions import CalibrationInputError, PoorFitWarning
+from tandem.calibration.exceptions import CalibrationInputError, GrossFitError, PoorFitWarning
 
 FloatArray = NDArray[np.float64]
 MIN_POSES = 3
@@ -30,6 +30,9 @@ MIN_SPHERE_POSES = 4
 #: An RMS residual above this [m] means a bad fit (a seated 5 mm ball on a tracker of ~0.25 mm
 #: RMS noise fits within a few tenths of a millimetre): it is reported with a warning.
 RMS_WARNING_M = 0.001
+#: An RMS residual above this [m] is no calibration at all (quaternions in another order gave
+#: 20 mm): refused, nothing written.
+RMS_REFUSE_M = 0.005
 #: A pivot point whose standard uncertainty (its worst direction) exceeds this is warned about
 #: [m]: twice a well-tilted calibration's (0.2-0.3 mm in the simulator, 22-28° of tilt).
 PIVOT_SD_WARNING_M = 0.0005
@@ -219,6 +222,14 @@ def pivot_calibration(
                 break
             inliers = new
     rms = float(np.sqrt(np.mean(res[inliers] ** 2)))
+    if rms > RMS_REFUSE_M:
+        hint = "" if method is PivotMethod.RANSAC else " For outliers: --method ransac."
+        raise GrossFitError(
+            f"pivot calibration ({method.value}): RMS residual {rms * 1e3:.3g} mm, above "
+            f"{RMS_REFUSE_M * 1e3:g} mm: these poses give no calibration (noise gives tenths of "
+            "a mm). Did the tip stay seated in the hole? Are the poses the tracker's T_ref_tool "
+            f"in mm, and the quaternions in the header's qw,qx,qy,qz order?{hint}"
+        )
     if rms > RMS_WARNING_M:
         hint = "" if method is PivotMethod.RANSAC else " or --method ransac for outliers"
         warnings.warn(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -51,7 +52,8 @@ def add_parser(sub: Any) -> None:
         "axis into the cup), and the tip offset in the tool frame. At least 3 poses (4 for "
         "sphere), rotated about at least two different axes; a run's fixtures, tightened by "
         "the result's uncertainty, need at least 6 (16 for sphere, whose fit has one residual "
-        "per pose); an RMS residual above 1 mm is warned about as a bad fit. "
+        "per pose); an RMS residual above 1 mm is warned about as a bad fit, one above 5 mm "
+        "refused (no file is written). "
         f"{EXIT_STATUS}",
     )
     pv.add_argument(
@@ -78,7 +80,9 @@ def add_parser(sub: Any) -> None:
         "calibration's uncertainty (more give a tighter one). Gives T_flange_jig (the jig in the "
         "flange frame, from which F_Base = T_flange_cdmbase follows) and T_ref_base (the robot's "
         "base in the tracker's reference frame: the inverse of F_TR = T_base_ref; the file's key "
-        f"T_tracker_base), translations in mm. {EXIT_STATUS}",
+        "T_tracker_base), translations in mm. An RMS residual above 2 mm or 1 deg is warned about as "
+        "a bad fit, one above 5 mm or 5 deg refused (no file is written; where a file read with "
+        f"its quaternions' scalar last fits, the refusal says so). {EXIT_STATUS}",
     )
     he.add_argument(
         "--robot",
@@ -200,6 +204,7 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         read_poses_csv,
     )
     from tandem.calibration.cdm_fit import read_samples_csv
+    from tandem.calibration.exceptions import GrossFitError
     from tandem.calibration.pivot import warn_if_ill_conditioned
     from tandem.calibration.uncertainty import handeye_covariance, pivot_covariance
 
@@ -233,7 +238,13 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     if args.what == "pivot":
         pivot_method = PivotMethod.parse(args.method)
         T, visible = read_poses_csv(args.poses)
-        r = pivot_calibration(T, pivot_method)
+        try:
+            r = pivot_calibration(T, pivot_method)
+        except GrossFitError as exc:
+            _diagnose_order(
+                exc, {"--poses": T}, lambda P: pivot_calibration(P[0], pivot_method).rms_m
+            )
+            raise
         cov = pivot_covariance(T[visible][r.inliers], r.tip_offset, r.pivot_point, r.method)
         sd = warn_if_ill_conditioned(T[visible][r.inliers], cov, r.method)
         record = {
@@ -258,7 +269,15 @@ def _run(args: argparse.Namespace, console: Console) -> int:
         handeye_method = HandEyeMethod.parse(args.method)
         A, _ = read_poses_csv(args.robot, tracked=False)
         B, _ = read_poses_csv(args.tracker)
-        he = hand_eye(A, B, handeye_method, refine=not args.no_refine)
+        try:
+            he = hand_eye(A, B, handeye_method, refine=not args.no_refine)
+        except GrossFitError as exc:
+            _diagnose_order(
+                exc,
+                {"--robot": A, "--tracker": B},
+                lambda P: hand_eye(P[0], P[1], handeye_method, refine=not args.no_refine).rms_m,
+            )
+            raise
         cov = handeye_covariance(A, B, he.T_flange_jig, he.T_ref_base)
         record = {
             "T_flange_jig": _matrix_mm(he.T_flange_jig),
@@ -361,3 +380,45 @@ def _simulate(args: argparse.Namespace, console: Console) -> int:
     ):
         console.print(f"wrote {out / name}")
     return 0
+
+
+def _scalar_last(T: np.ndarray) -> np.ndarray:
+    """The poses as they are if the file's four quaternion columns were qx,qy,qz,qw."""
+    from scipy.spatial.transform import Rotation
+
+    out = T.copy()
+    ok = np.all(np.isfinite(T.reshape(len(T), -1)), axis=1)
+    read = Rotation.from_matrix(T[ok, :3, :3]).as_quat()  # x, y, z, w of (qw, qx, qy, qz) read
+    columns = np.column_stack([read[:, 3], read[:, 0], read[:, 1], read[:, 2]])  # c0..c3
+    out[ok, :3, :3] = Rotation.from_quat(columns).as_matrix()  # c0..c3 as x, y, z, w
+    return out
+
+
+def _diagnose_order(
+    exc: Exception,
+    poses: dict[str, np.ndarray],
+    fit: Callable[[Sequence[np.ndarray]], float],
+) -> None:
+    """Where a file read as qx,qy,qz,qw (the scalar last) fits well, refuse saying so."""
+    import itertools
+    import warnings
+
+    from tandem.calibration.exceptions import CalibrationInputError, PoorFitWarning
+
+    names = list(poses)
+    for n in range(1, len(names) + 1):
+        for swapped in itertools.combinations(names, n):
+            trial = [_scalar_last(poses[k]) if k in swapped else poses[k] for k in names]
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", PoorFitWarning)
+                    rms_m = fit(trial)
+            except CalibrationInputError:
+                continue
+            files = " and ".join(f"{k}" for k in swapped)
+            raise CalibrationInputError(
+                f"{exc}\nRead with its quaternions as qx,qy,qz,qw (the scalar last), the {files} "
+                f"file{'s' if n > 1 else ''} fit{'' if n > 1 else 's'} with an RMS residual of "
+                f"{rms_m * 1e3:.3g} mm: write the quaternions in the header's order, qw,qx,qy,qz "
+                "(the scalar first), and calibrate again"
+            ) from None
