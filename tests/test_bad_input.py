@@ -975,6 +975,15 @@ def test_row_19_a_zero_length_path_is_refused(tmp_path, capsys):
     assert "nan" not in out
 
 
+def test_row_19_a_waypoint_repeated_in_a_row_is_refused(tmp_path, capsys):
+    """A repeated waypoint counted as reached twice ("7/7 waypoints" of 6 points: a review)."""
+    rows = ["-11.9,-3.19,37.9", "-12.5,-3.19,37.9", "-12.5,-3.19,37.9", "-13.0,-3.0,37.5"]
+    f = write_rows(tmp_path / "dup.csv", "x_mm,y_mm,z_mm", rows)
+    code, out, err = cli(capsys, "experiment", "--path", f)
+    assert code == 2 and out == ""
+    assert f"path file {f} lines 3 and 4: the same waypoint twice in a row" in flat(err)
+
+
 def test_a_path_written_in_metres_is_refused_with_the_units_hint(tmp_path, capsys):
     """Two distinct waypoints 0.6 µm apart (metres in mm columns): not "the same point"."""
     f = write_rows(

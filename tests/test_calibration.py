@@ -519,16 +519,22 @@ def test_cdm_fit_refuses_repeated_or_metre_samples_and_warns_of_a_bad_fit():
         fit_cdm(cable, bad)
 
 
-def test_cdm_fit_refuses_a_tip_that_does_not_bend_and_warns_of_swapped_columns():
-    """A tip that does not move is refused; x and z swapped (the straight CDM along x) warns.
+def test_cdm_fit_refuses_a_tip_that_does_not_bend_or_swapped_columns():
+    """A tip that does not move is refused; so are x and z swapped (the straight CDM along x).
 
-    The first fitted with RMS 0 into a file every run refused; the second fitted silently.
+    The first fitted with RMS 0 into a file every run refused; the second fitted silently, then
+    with a warning, and wrote its file (a review). Samples that begin bent (at 3 mm of cable)
+    cannot tell: a warning.
     """
     cable, tips = cdm_samples(np.random.default_rng(6))
     with pytest.raises(CalibrationInputError, match="the tip does not bend with the cable"):
         fit_cdm(cable, np.tile([0.0, 0.0, 0.035], (cable.size, 1)))
-    with pytest.warns(PoorFitWarning, match="the x and z columns may be swapped"):
+    assert cable.min() <= 0.001
+    with pytest.raises(CalibrationInputError, match="the x and z columns look swapped"):
         fit_cdm(cable, tips[:, ::-1])
+    late = cable >= 0.003
+    with pytest.warns(PoorFitWarning, match="the x and z columns may be swapped"):
+        fit_cdm(cable[late], tips[late][:, ::-1])
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

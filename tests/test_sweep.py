@@ -265,6 +265,7 @@ def test_bad_parameters_are_refused_naming_the_key(tmp_path, tiny_csv, case):
     [
         ('design = "random"\n', ["samples"]),
         ("samples = 3\n", ["samples", "random"]),
+        ("random_seed = 4\n", ["random_seed is for design = 'random'"]),  # (was ignored)
         ("seeds = {count = 0}\n", ["seeds.count"]),
         ("seeds = [1, 1]\n", ["seeds", "twice"]),
         # A seed beyond 64 bits ran every trial, then crashed writing the table (no resume).
@@ -312,6 +313,11 @@ def test_a_key_written_twice_in_two_spellings_is_refused(tmp_path, tiny_csv, par
         ('"sim.truth.backlash_mm" = {low = 0.0, high = 0.8}', ["at least 0.001 mm", "low = 0.0"]),
         # An integer setting's range without integer = true: its ends are whole numbers.
         ('"fixtures.rcm_planes" = {low = 8, high = 32}', ["valid integer", "integer = true"]),
+        # One integer in the range: "has no effect" blamed the key (a review).
+        (
+            '"controller.kp" = {low = 0.3, high = 1.0, integer = true}',
+            ["only 1 lies in 0.3..1", "widen the range, or leave integer out"],
+        ),
     ],
 )
 def test_a_range_whose_inside_the_setting_refuses_is_refused_whatever_the_seed(

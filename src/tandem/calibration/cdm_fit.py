@@ -43,6 +43,9 @@ SAMPLES_HEADER = ("cable_mm", "x_mm", "y_mm", "z_mm")
 MIN_SAMPLES = 12
 #: The least sideways motion of the tip over the samples' cable range [m]: less is no bend.
 MIN_BEND_M = 5e-4
+#: At or below this cable [m] the CDM is nearly straight (a fifth of its stand-in's 5 mm, about
+#: 18 deg of bend): a tip that lies more sideways than along z there means swapped columns.
+SWAP_REFUSE_CABLE_M = 0.001
 #: A CDM whose every sampled tip lies this close to its base [m] was sampled in metres (the
 #: paper's CDM is 35 mm long).
 SHORTEST_CDM_M = 0.005
@@ -318,6 +321,14 @@ def fit_cdm(
             "mm expected); are these samples of the bending CDM, its tip marker tracked?"
         )
     first = int(np.argmin(l))
+    if z[first] <= abs(xb[first]) and l[first] <= SWAP_REFUSE_CABLE_M:
+        # Nearly straight, the tip lies along z: sideways, it cannot be (x and z swapped).
+        raise CalibrationInputError(
+            f"CDM fit: at the shortest cable ({l[first] * 1e3:.3g} mm, nearly straight) the tip "
+            f"lies {abs(xb[first]) * 1e3:.3g} mm sideways and {z[first] * 1e3:.3g} mm along z: "
+            "the straight CDM points along its base's z axis, so the x and z columns look "
+            "swapped (or the samples are in another frame); check the file's columns"
+        )
     if z[first] <= abs(xb[first]):
         warnings.warn(
             f"CDM fit: at the shortest cable ({l[first] * 1e3:.3g} mm) the tip lies "

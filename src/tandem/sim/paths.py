@@ -181,6 +181,15 @@ def load_path_csv(path: str | Path, *, builtins: tuple[str, ...] = ()) -> FloatA
             else f"its {len(values)} waypoints span {length_mm * 1e3:.3g} µm in all"
         )
         raise InvalidInputError(f"path file {path} has zero length: {same}{_metres_hint(values)}")
+    step = np.linalg.norm(np.diff(values, axis=0), axis=1)
+    repeated = np.flatnonzero(step < 1e-3)  # mm: within a micrometre of the waypoint before
+    if repeated.size:
+        i = int(repeated[0])
+        more = f" (and {repeated.size - 1} more)" if repeated.size > 1 else ""
+        raise InvalidInputError(
+            f"path file {path} lines {lines[i]} and {lines[i + 1]}: the same waypoint twice in a "
+            f"row{more}: it would count as reached twice; remove the repeat"
+        )
     return values / 1000.0
 
 

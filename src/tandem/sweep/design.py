@@ -156,6 +156,13 @@ class Parameter(_Model):
             raise ValueError(f"log = true needs low > 0; got low = {self.low:g}")
         if self.integer and math.ceil(self.low) > math.floor(self.high):
             raise ValueError(f"no integer lies in {self.low:g}..{self.high:g}")
+        if self.integer and math.ceil(self.low) == math.floor(self.high):
+            # Every draw would be that one value: "has no effect" blamed the key, not the range.
+            raise ValueError(
+                f"integer = true draws whole numbers, and only {math.ceil(self.low)} lies in "
+                f"{self.low:g}..{self.high:g}: every trial would get it; widen the range, or "
+                "leave integer out"
+            )
         return self
 
     @property
@@ -291,6 +298,11 @@ class SweepFile(_Model):
                 )
             if self.samples is not None:
                 raise ValueError("samples is for design = 'random'; a grid runs every combination")
+            if "random_seed" in self.model_fields_set:
+                raise ValueError(
+                    "random_seed is for design = 'random' (the seed of its draws); a grid draws "
+                    "nothing (the trials' own seeds are seeds = ...)"
+                )
         elif self.samples is None:
             raise ValueError("design = 'random' needs samples = N (the parameter points to draw)")
         leaves = {key: param.leaves(key) for key, param in self.parameters.items()}
