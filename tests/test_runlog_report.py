@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import html
 import json
 import os
 import signal
@@ -23,7 +24,7 @@ from tandem.kinematics import default_cdm
 from tandem.report import write_report
 from tandem.sim.campaign import TrialSpec, run_plan
 from tandem.sim.experiment import ExperimentSettings
-from tandem.sim.paths import paper_path
+from tandem.sim.paths import paper_path, save_path_csv
 from tandem.viz.viewer import RecordedRun
 
 
@@ -201,6 +202,27 @@ def test_a_trial_stopped_before_its_first_waypoint_is_reported_and_its_json_kept
     for f in (summary, out / "results.json"):  # strict JSON: no bare NaN (other readers refuse it)
         record = json.loads(f.read_text(), parse_constant=_refuse_constant)
         assert record["trials"][0]["mean_error_mm"] is None
+
+
+def test_the_report_names_why_a_run_stopped_and_leaves_it_out_of_the_t_test(tmp_path):
+    """It listed "stopped, 375 ticks" without the reason, and pooled the stopped run's errors."""
+    short = paper_path("paper2", default_cdm())[:12]
+    csv = tmp_path / "p.csv"
+    save_path_csv(csv, short)
+    out = tmp_path / "out"
+    argv = ["experiment", "--path", str(csv), "--trials", "2", "--jobs", "1", "--no-figures"]
+    assert main([*argv, "--out", str(out)]) == 0
+    stopped = tmp_path / "stopped"
+    argv += ["--seed", "5", "--set", "faults.arm_error_at_s=3"]
+    assert main([*argv, "--out", str(stopped)]) == 1
+    dirs = sorted(p for p in out.iterdir() if p.is_dir()) + sorted(
+        p for p in stopped.iterdir() if p.is_dir()
+    )
+    report = tmp_path / "r.html"
+    write_report(dirs, report)
+    page = html.unescape(report.read_text())
+    assert "stopped (device error: sim_arm: protective_stop" in page
+    assert f"Left out, did not complete: {dirs[2].name} (stopped)" in page
 
 
 def _refuse_constant(name):

@@ -243,8 +243,9 @@ def _t_tests(setups: Setups, logs: list[RunLog], tracked: list[Tracked]) -> str:
     errors = {id(log): e for log, (*_, e) in zip(logs, tracked, strict=True)}
     lines = []
     for what, all_members in setups.values():
-        # As Table I: a run never closed (killed: no results) is left out, not pooled in part.
-        members = [log for log in all_members if log.meta.get("results")]
+        # As Table I: a run never closed (killed: no results) is left out, not pooled in part;
+        # so is one that stopped or was interrupted (its errors are of part of a path).
+        members = [log for log in all_members if _completed(log)]
         pooled = np.concatenate([errors[id(log)] for log in members] or [np.empty(0)])
         test = (
             upper_bound_test(pooled).describe() if pooled.size > 1 else "Too few tracked samples."
@@ -252,8 +253,20 @@ def _t_tests(setups: Setups, logs: list[RunLog], tracked: list[Tracked]) -> str:
         left_out = [log.name for log in all_members if not log.meta.get("results")]
         if left_out:
             test += f" Left out, never closed (no results): {', '.join(left_out)}."
+        partial = [
+            f"{log.name} ({log.meta.get('status')})"
+            for log in all_members
+            if log.meta.get("results") and not _completed(log)
+        ]
+        if partial:
+            test += f" Left out, did not complete: {', '.join(partial)}."
         lines.append(f"<p>{html.escape(f'{what}: {test}' if what else test)}</p>")
     return "".join(lines)
+
+
+def _completed(log: RunLog) -> bool:
+    """Whether the run closed having reached the end of its path."""
+    return bool(log.meta.get("results")) and log.meta.get("status") == "completed"
 
 
 def _check_table_values(log: RunLog) -> None:
@@ -336,8 +349,9 @@ def write_report(run_dirs: list[Path], out: Path) -> list[Path]:
         else ""
     )
     runs = "".join(
-        f"<li>{html.escape(log.name)}: {html.escape(str(log.meta.get('status')))}, "
-        f"{len(log)} ticks, seed {html.escape(str(log.meta.get('seed')))}</li>"
+        f"<li>{html.escape(log.name)}: {html.escape(str(log.meta.get('status')))}"
+        + (f" ({html.escape(str(why))})" if (why := log.meta.get("stop_reason")) else "")
+        + f", {len(log)} ticks, seed {html.escape(str(log.meta.get('seed')))}</li>"
         for log in logs
     )
     body = f"""<h1>tandem run report</h1>
