@@ -1753,3 +1753,41 @@ def test_a_trials_warnings_are_in_its_record_and_said_once_by_the_driver(
     first = records[0]["warnings"][0]
     assert "warning: trial " in err and " ".join(first.split()) in err
     assert "FaultNotReachedWarning" not in err and ".py:" not in err  # nothing printed raw
+
+
+def test_a_trial_that_does_not_read_a_swept_key_is_left_out_of_its_plots(tmp_path, tiny_csv):
+    """The static trial, run once for both tracker noises, stood in the 0.2 box (a review).
+
+    That box then held the static Jacobian's errors beside an adaptive one's, and the plot showed
+    the tracker noise 0.2 seven times worse than 0.5.
+    """
+    f = write(
+        tmp_path,
+        f'paths = ["{tiny_csv}"]\n[parameters]\n"controller.jacobian" = ["static", "adaptive"]\n'
+        '"controller.tracker_noise_mm" = [0.2, 0.5]\n',
+    )
+    sweep = load_sweep(f)
+    unread = {
+        (t.parameters["controller.jacobian"], t.parameters[NOISE]): t.unread for t in sweep.trials
+    }
+    assert unread == {("static", 0.2): (NOISE,), ("adaptive", 0.2): (), ("adaptive", 0.5): ()}
+    outcome = run_sweep(sweep, tmp_path / "out", backend=Backend.SERIAL)
+    static = next(r for r in outcome.records if r["parameters"]["controller.jacobian"] == "static")
+    assert static["unread_parameters"] == [NOISE]
+    page = (tmp_path / "out" / REPORT_FILE).read_text()
+    assert (
+        f"1 trial whose settings do not read {NOISE} (it has no effect with them) is left out"
+        in page
+    )
+    assert page.count("whose settings do not read") == 1  # the Jacobian's plot holds every trial
+
+
+NOISE = "controller.tracker_noise_mm"
+
+
+def test_the_page_of_a_stopped_sweep_counts_the_trials_not_run(tmp_path, tiny_csv):
+    """Stopped early, its page began "1 trials: 1 completed" (or "0 trials: no trials")."""
+    f = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [0, 1, 2]\n')
+    run_sweep(load_sweep(f), tmp_path / "out", backend=Backend.SERIAL, fn=interrupting_trial)
+    page = (tmp_path / "out" / REPORT_FILE).read_text()
+    assert "<p>3 trials in the sweep, 1 finished (1 completed), 2 not run.</p>" in page

@@ -146,6 +146,7 @@ def run_sweep(
                     parameters=sweep.parameters,
                     orders=orders,
                     run_info=list(info.items()),
+                    planned=len(sweep.trials),
                 )
             )
         outcome.wall_s = time.perf_counter() - wall0

@@ -381,6 +381,9 @@ class TrialSpec:
     seed: int
     parameters: dict[str, Any]  # the swept keys' values
     config: dict[str, Any] = field(repr=False)  # the run configuration (JSON), checked
+    #: The swept keys this trial does not read (the static Jacobian's adaptive keys, ...): its
+    #: record holds their values as planned, which its results say nothing about.
+    unread: tuple[str, ...] = ()
 
     def set_items(self) -> list[str]:
         """The ``--set KEY=VALUE`` items of this trial (``tandem run`` reproduces it with them)."""
@@ -434,6 +437,13 @@ def toml_literal(value: Any) -> str:
             + "}"
         )
     raise SweepError(f"the value {value!r} ({type(value).__name__}) cannot be a run setting")
+
+
+def _at(tree: Any, key: str) -> Any:
+    """The value at a dotted ``key`` of nested dicts (None where a table lacks it)."""
+    for part in key.split("."):
+        tree = tree.get(part) if isinstance(tree, dict) else None
+    return tree
 
 
 def effective_config(config: RunConfig) -> RunConfig:
@@ -740,7 +750,9 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
             continue
         seen[tid] = shown
         config = cfg.model_dump(mode="json")
-        trials.append(TrialSpec(tid, len(trials), name, seed, dict(point), config))
+        in_effect = config if used is cfg else used.model_dump(mode="json")
+        ignored = tuple(k for k in point if _at(in_effect, k) != _at(config, k))
+        trials.append(TrialSpec(tid, len(trials), name, seed, dict(point), config, ignored))
     # One configuration is refused for a calibration key its source does not read (load_config);
     # a sweep, when no trial's source reads it: it may cross calibration.source with the key.
     key, never = next(((k, v) for k, v in unread.items() if v is not None), ("", None))

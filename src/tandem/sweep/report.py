@@ -43,6 +43,22 @@ def _value_of(record: dict[str, Any], key: str) -> Any:
     return (record.get("parameters") or {}).get(key)
 
 
+def _headline(finished: int, planned: int | None, status: str) -> str:
+    """The page's first line: the trials and how they ended, and those not run (stopped early)."""
+    if planned is None or planned == finished:
+        return f"{finished} trials: {status}"
+    ended = f" ({status})" if finished else ""
+    return (
+        f"{planned} trials in the sweep, {finished} finished{ended}, {planned - finished} not run"
+    )
+
+
+def _unread(record: dict[str, Any]) -> list[str]:
+    """The swept keys the trial does not read (none in a record of an older tandem)."""
+    keys = record.get("unread_parameters")
+    return [str(k) for k in keys] if isinstance(keys, list) else []
+
+
 def _metric(record: dict[str, Any], key: str) -> float | None:
     v = _number((record.get("summary") or {}).get(key))
     return v if v is not None and math.isfinite(v) else None
@@ -52,7 +68,9 @@ def _figure(records: Sequence[dict[str, Any]], key: str, order: Sequence[Any]) -
     plt = pyplot()
     import numpy as np
 
-    ran = [r for r in records if r.get("summary")]
+    # A trial that does not read the key (the static Jacobian's adaptive keys) says nothing
+    # about it: its errors at the planned value credited that value with another setting's.
+    ran = [r for r in records if r.get("summary") and key not in _unread(r)]
     xs = [_value_of(r, key) for r in ran]
     numeric = all(_number(x) is not None for x in xs)
     distinct = list(dict.fromkeys(str(x) for x in order)) or sorted({str(x) for x in xs})
@@ -145,10 +163,13 @@ def write_report(
     parameters: Sequence[str],
     orders: Mapping[str, Sequence[Any]],
     run_info: Sequence[tuple[str, Any]],
+    planned: int | None = None,
 ) -> Path:
     """Write the page; ``orders`` gives each listed parameter's values in the sweep file's order.
 
     A parameter without an entry in ``orders`` (a range) is drawn as a scatter plot.
+    ``planned``: the sweep's trials (None: those of ``records``); those without a record are
+    counted as not run.
     """
     counts: dict[str, int] = {}
     for r in records:
@@ -162,8 +183,16 @@ def write_report(
     if any(r.get("summary") for r in records):
         for key in keys:
             b64 = _figure(records, key, orders.get(key, ()))
+            aside = sum(key in _unread(r) for r in records if r.get("summary"))
+            note = (
+                f"<p>{aside} trial{'s' if aside > 1 else ''} whose settings do not read "
+                f"{html.escape(key)} (it has no effect with them) "
+                f"{'are' if aside > 1 else 'is'} left out of these plots.</p>"
+                if aside
+                else ""
+            )
             figures.append(
-                f"<h3>{html.escape(key)}</h3><img alt='errors against {html.escape(key)}' "
+                f"<h3>{html.escape(key)}</h3>{note}<img alt='errors against {html.escape(key)}' "
                 f"src='data:image/png;base64,{b64}'>"
             )
     status = ", ".join(f"{v} {k}" for k, v in sorted(counts.items())) or "no trials"
@@ -176,7 +205,7 @@ th, td {{ border: 1px solid #bbb; padding: 0.25em 0.7em; text-align: left; }}
 img {{ max-width: 100%; }}
 </style></head><body>
 <h1>{html.escape(title)}</h1>
-<p>{len(records)} trials: {html.escape(status)}.</p>
+<p>{html.escape(_headline(len(records), planned, status))}.</p>
 <h2>Errors against each swept parameter</h2>
 <p>Each point is one trial (completed in blue, stopped in orange); boxes span the quartiles of
 the trials at one value. True errors are the simulator's true tip against the path; the tracked

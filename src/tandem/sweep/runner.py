@@ -44,6 +44,7 @@ def _record(spec: TrialSpec) -> dict[str, Any]:
         "path": spec.path,
         "seed": spec.seed,
         "parameters": dict(spec.parameters),
+        "unread_parameters": list(spec.unread),  # swept keys this trial's settings do not read
         "status": TrialStatus.FAILED.value,
         "error_type": None,
         "error": None,
