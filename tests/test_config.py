@@ -594,6 +594,7 @@ def test_the_reading_speed_factor_a_stop_names_is_a_key():
             ["sim.tracker.noise_rms_mm=0.1", "sim.truth.backlash_mm=1"],
             ["sim.tracker.noise_rms_mm = 0.1", "sim.truth.backlash_mm = 1.0"],
         ),
+        (["run.seed=5"], ["run.seed = 5", "seeds the simulated devices' noise"]),  # (was silent)
     ],
 )
 def test_simulator_settings_with_real_devices_are_refused_naming_them(overrides, named):

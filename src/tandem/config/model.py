@@ -600,6 +600,11 @@ class RunConfig(Section):
                     f"{', '.join(unused)} set with real devices: [faults] and [sim] describe only "
                     "the simulator and would have no effect here; remove them"
                 )
+            if "seed" in self.run.model_fields_set:
+                raise ValueError(
+                    f"run.seed = {self.run.seed} set with real devices: it seeds the simulated "
+                    "devices' noise and would have no effect here; remove it"
+                )
         if not simulated and self.calibration.source != "files":
             raise ValueError(
                 f"calibration.source = {self.calibration.source!r} needs simulated devices; real "
