@@ -1442,3 +1442,16 @@ def test_an_igtl_port_in_use_is_refused_before_any_device_connects(monkeypatch):
     with socket.socket() as again:
         again.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         again.bind(("127.0.0.1", free))
+
+
+def test_a_calibration_file_given_with_set_says_where_it_was_looked_for(tmp_path, monkeypatch):
+    """--set calibration.handeye="../he.json" was read from the working directory, unsaid."""
+    from tandem.config.build import calibration_from_files, load_cdm
+
+    monkeypatch.chdir(tmp_path)
+    sets = ["calibration.source='files'", 'calibration.handeye="../nowhere/he.json"']
+    sets += ['calibration.pivot="pv.json"', "calibration.entry_axis_ref=[0, 0, 1]"]
+    cfg = load_config(SIM_TOML, sets)
+    with pytest.raises(InvalidInputError, match="cannot read it") as info:
+        calibration_from_files(cfg, load_cdm(cfg))
+    assert f"read from the working directory, {tmp_path}" in str(info.value)

@@ -294,7 +294,16 @@ def _read_json(key: str, name: str) -> dict[str, Any]:
     try:
         data = json.loads(Path(name).read_text(encoding="utf-8"))
     except OSError as exc:
-        raise InvalidInputError(f"{key} = {name!r}: cannot read it: {exc.strerror}") from None
+        # A --set value is read from the working directory, a file's from the file's folder.
+        where = (
+            f" (read from the working directory, {Path.cwd()}: a path in a configuration file "
+            "is read from the file's folder, one given with --set from here)"
+            if not Path(name).is_absolute()
+            else ""
+        )
+        raise InvalidInputError(
+            f"{key} = {name!r}: cannot read it: {exc.strerror}{where}"
+        ) from None
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise InvalidInputError(f"{key} = {name!r} is not valid JSON: {exc}") from None
     if not isinstance(data, dict):
