@@ -391,6 +391,8 @@ def test_check_on_sim_toml_prints_the_table_and_moves_nothing(capsys):
         assert ok
         tracker_row = ("devices.tracker (sim)", "ok", "frame 3, tip visible, RMS fit error 0.35 mm")
         assert tracker_row in rows
+        held = ("fixtures held", "ok", "as configured (the calibration carries no uncertainty, ")
+        assert any(r[:2] == held[:2] and r[2].startswith(held[2]) for r in rows)  # (the truth)
         assert np.array_equal(world.true_q(), q0)
         assert np.array_equal(world.arm.qd, np.zeros(6))
         # A marker the supervisor would not believe fails the check, naming the limit.
@@ -1442,6 +1444,20 @@ def test_an_igtl_port_in_use_is_refused_before_any_device_connects(monkeypatch):
     with socket.socket() as again:
         again.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         again.bind(("127.0.0.1", free))
+
+
+def test_check_shows_the_fixtures_as_the_calibration_tightens_them():
+    """The tightened fixtures were only in meta.json's in_effect (a review)."""
+    session = Session.open(load_config(SIM_TOML, ["calibration.source='simulated'"]))
+    try:
+        rows, _ = session.check()
+    finally:
+        session.close()
+    (row,) = [r for r in rows if r[0] == "fixtures held"]
+    assert re.match(
+        r"RCM radius 2 -> 0\.\d{3} mm, cone 12 -> 11\.\d{3} deg, wall 2 -> 2\.\d{3} mm", row[2]
+    )
+    assert "calibration.confidence = 0.999" in row[2]
 
 
 def test_a_calibration_file_given_with_set_says_where_it_was_looked_for(tmp_path, monkeypatch):

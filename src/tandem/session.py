@@ -45,7 +45,7 @@ from tandem.control import (
     held_fixtures,
 )
 from tandem.control.roll import WristRoll
-from tandem.control.setup import FIXTURE_KEYS
+from tandem.control.setup import FIXTURE_KEYS, tightening_text
 from tandem.errors import InvalidInputError, OutputError
 from tandem.fixtures.base import Fixture, Hardness
 from tandem.fixtures.lesion import LesionFixture
@@ -219,6 +219,9 @@ class Session:
                 f" ({self.cfg.calibration.source})",
             )
         )
+        configured = fixture_settings(self.cfg)
+        held = held_fixtures(configured, cal)
+        rows.append(("fixtures held", "ok", tightening_text(configured, held)))
         ok = ok_traffic and fits
         kin = self.runner.controller.kinematics
         try:

@@ -210,6 +210,18 @@ def check_holdable(
     )
 
 
+def tightening_text(configured: FixtureSettings, held: FixtureSettings) -> str:
+    """The RCM, cone and wall as configured and as held (tightened by the calibration)."""
+    if held == configured:
+        return "as configured (the calibration carries no uncertainty, or none that tightens)"
+    return (
+        f"RCM radius {configured.rcm_radius_m * 1e3:g} -> {held.rcm_radius_m * 1e3:.3f} mm, "
+        f"cone {np.rad2deg(configured.theta_tol_rad):g} -> {np.rad2deg(held.theta_tol_rad):.3f} "
+        f"deg, wall {configured.wall_depth_m * 1e3:g} -> {held.wall_depth_m * 1e3:.3f} mm past "
+        f"the hole (tightened at calibration.confidence = {configured.calibration_confidence!r})"
+    )
+
+
 def _tightening_note(configured: FixtureSettings | None, held: FixtureSettings | None) -> str:
     """What the calibration's margins left of the configured RCM, cone and wall ('' if nothing)."""
     if configured is None or held is None or held == configured:
