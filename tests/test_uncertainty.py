@@ -297,3 +297,26 @@ def test_the_too_uncertain_refusal_shows_the_confidence_as_given() -> None:
         r"calibration\.confidence",
     ):
         FixtureSettings(calibration_confidence=0.99999999999).tightened(margins)
+
+
+def test_the_pivot_covariance_covers_orientation_noise_along_the_tool_axis(scene):
+    """Orientation noise x the 160 mm tip offset: one variance for every residual understated
+    the pivot's variance along the tool's axis (a review: mean z^2 1.75 where 1 is honest).
+
+    The pose-clustered sandwich bounds it: the mean squared standardised error along the axis
+    is near 1 or below.
+    """
+    p = CalibrationDataParameters(
+        noise_rms_m=0.0001, rotation_noise_rms_rad=float(np.deg2rad(0.25))
+    )
+    T_ref_base = invert(scene.T_base_ref)
+    truth = T_ref_base[:3, :3] @ scene.p_rcm + T_ref_base[:3, 3]
+    z2 = []
+    for seed in range(300):
+        T = pivot_poses(scene, np.random.default_rng(seed), p)
+        r = pivot_calibration(T)
+        C = pivot_covariance(T, r.tip_offset, r.pivot_point, r.method)
+        axis = T[:, :3, 2].mean(axis=0)
+        axis /= np.linalg.norm(axis)
+        z2.append(float((r.pivot_point - truth) @ axis) ** 2 / float(axis @ C @ axis))
+    assert np.mean(z2) < 1.3, np.mean(z2)

@@ -173,13 +173,43 @@ def _one_step_matrix(T: FloatArray) -> FloatArray:
 
 
 def _one_step_covariance(T: FloatArray, tip: FloatArray, pivot: FloatArray) -> FloatArray:
-    """(3, 3) covariance of the one-step fit's pivot point [m²] from its residuals."""
+    """(3, 3) covariance of the one-step fit's pivot point [m²] from its residuals.
+
+    The larger, along every direction, of two estimates: the least squares' own (residuals
+    independent, of one variance) and the pose-clustered sandwich (each pose's three residuals
+    share its orientation's error, which the 160 mm tip offset turns into a residual across the
+    tool: the first alone understated the variance along the tool's axis by up to 1.75x where
+    the orientation's noise dominates, 1.3x with both; a review's Monte Carlo).
+    """
     n = T.shape[0]
     A = _one_step_matrix(T)
-    resid = (T[:, :3, :3] @ tip + T[:, :3, 3] - pivot).ravel()
+    r = T[:, :3, :3] @ tip + T[:, :3, 3] - pivot  # (n, 3) each pose's residual
+    resid = r.ravel()
     s2 = float(resid @ resid) / max(3 * n - 6, 1)
-    cov = np.linalg.pinv(A.T @ A) * s2
-    return np.asarray(cov[3:, 3:], dtype=np.float64)
+    bread = np.linalg.pinv(A.T @ A)
+    alike = (bread * s2)[3:, 3:]
+    if n < 3:
+        return np.asarray(alike, dtype=np.float64)
+    g = np.einsum("nki,nk->ni", A.reshape(n, 3, 6), r)  # (n, 6): each pose's A_i^T r_i
+    small_sample = n / (n - 1) * (3 * n - 1) / max(3 * n - 6, 1)
+    sandwich = (bread @ (g.T @ g) @ bread * small_sample)[3:, 3:]
+    return _covering(alike, sandwich)
+
+
+def _covering(C1: FloatArray, C2: FloatArray) -> FloatArray:
+    """A covariance at least as large as both along every direction (Loewner: above both).
+
+    In the frame where ``C1`` is the identity, the larger of its and ``C2``'s variance along
+    each of ``C2``'s principal axes; ``C1 + C2`` where ``C1`` is singular.
+    """
+    w1, V1 = np.linalg.eigh(C1)
+    if w1[0] <= 1e-12 * max(float(w1[-1]), 1e-300):
+        return np.asarray(C1 + C2, dtype=np.float64)
+    root = V1 @ np.diag(np.sqrt(w1)) @ V1.T
+    inv_root = V1 @ np.diag(1.0 / np.sqrt(w1)) @ V1.T
+    w, V = np.linalg.eigh(inv_root @ C2 @ inv_root)
+    out = root @ V @ np.diag(np.maximum(w, 1.0)) @ V.T @ root
+    return np.asarray((out + out.T) / 2.0, dtype=np.float64)
 
 
 @dataclass(frozen=True)
