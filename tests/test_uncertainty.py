@@ -300,11 +300,11 @@ def test_the_too_uncertain_refusal_shows_the_confidence_as_given() -> None:
 
 
 def test_the_pivot_covariance_covers_orientation_noise_along_the_tool_axis(scene):
-    """Orientation noise x the 160 mm tip offset: one variance for every residual understated
-    the pivot's variance along the tool's axis (a review: mean z^2 1.75 where 1 is honest).
+    """The pivot's variance along the tool's axis is not understated under orientation noise.
 
-    The pose-clustered sandwich bounds it: the mean squared standardised error along the axis
-    is near 1 or below.
+    Orientation noise times the 160 mm tip offset: one variance for every residual gave a mean
+    z^2 of 1.65 along the axis, where 1 is honest (a review found 1.75). The pose-clustered
+    sandwich bounds it: the mean squared standardised error there is near 1 or below.
     """
     p = CalibrationDataParameters(
         noise_rms_m=0.0001, rotation_noise_rms_rad=float(np.deg2rad(0.25))
