@@ -47,7 +47,8 @@ def add_parser(sub: Any) -> None:
         "--check",
         action="store_true",
         help="connect to every device, read one sample, check the calibration and the fixtures "
-        "against the current pose, print a table; moves nothing",
+        "against the current pose, print a table; moves nothing. Exit status 0: every row ok; "
+        "2: a row failed or is flagged (the table says which), or a bad configuration",
     )
     rn.add_argument("--out", help="a new directory for the run directory (meta, waypoints, ticks)")
     add_json_option(
