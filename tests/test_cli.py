@@ -345,6 +345,16 @@ def test_an_option_given_twice_with_two_values_is_refused(capsys, argv, option):
     assert f"argument {option}: given twice" in err and "give it once" in err
 
 
+def test_a_run_option_a_command_lacks_names_its_key(capsys):
+    """tandem sweep ... --jacobian adaptive said only "unrecognized arguments" (a review)."""
+    with pytest.raises(SystemExit) as exc:
+        main(["sweep", "--config", "x.toml", "--jacobian", "adaptive", "--tip-speed-mm-s=2"])
+    assert exc.value.code == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert "--jacobian stands for controller.jacobian: give --set controller.jacobian=VALUE" in err
+    assert "--tip-speed-mm-s stands for controller.tip_speed_mm_s" in err
+
+
 def test_an_option_given_twice_with_one_value_and_repeated_set_items_are_kept(tmp_path):
     from tandem.cli.main import _parser
 

@@ -1791,3 +1791,17 @@ def test_the_page_of_a_stopped_sweep_counts_the_trials_not_run(tmp_path, tiny_cs
     run_sweep(load_sweep(f), tmp_path / "out", backend=Backend.SERIAL, fn=interrupting_trial)
     page = (tmp_path / "out" / REPORT_FILE).read_text()
     assert "<p>3 trials in the sweep, 1 finished (1 completed), 2 not run.</p>" in page
+
+
+def test_report_on_a_sweep_folder_points_to_its_page(tmp_path, tiny_csv, capsys):
+    """tandem report DIR on a sweep's --out said only "holds no tandem run directory"."""
+    f = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [0]\n')
+    out = tmp_path / "out"
+    assert cli("--config", str(f), "--out", str(out), "--backend", "serial")[0] == 0
+    capsys.readouterr()
+    assert main(["report", str(out), "--out", str(tmp_path / "r.html")]) == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert (
+        f"it is a sweep's folder, whose trials keep no run logs: its page is {out / REPORT_FILE}"
+        in err
+    )

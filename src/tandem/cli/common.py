@@ -15,6 +15,7 @@ from rich.console import Console
 from rich.markup import escape
 
 from tandem._validate import MAX_SEED
+from tandem.cli.parser import OPTION_KEYS
 from tandem.config.loading import UnreadSettingWarning
 from tandem.config.model import IGTLSection, NoEffectWarning, changed_keys
 from tandem.errors import InvalidInputError
@@ -201,24 +202,12 @@ def run_overrides(args: argparse.Namespace, extra: Sequence[OptionItem] = ()) ->
     refused, naming both: neither would silently win.
     """
     options: list[OptionItem] = list(extra)
-    if args.controller is not None:
-        options.append((f"--controller {args.controller}", f"controller.mode='{args.controller}'"))
-    if args.jacobian is not None:
-        options.append((f"--jacobian {args.jacobian}", f"controller.jacobian='{args.jacobian}'"))
-    tracking, tip_speed = getattr(args, "tracking", None), getattr(args, "tip_speed_mm_s", None)
-    if tracking is not None:
-        options.append((f"--tracking {tracking}", f"controller.tracking='{tracking}'"))
-    if tip_speed is not None:
-        options.append(
-            (f"--tip-speed-mm-s {tip_speed!r}", f"controller.tip_speed_mm_s={tip_speed!r}")
-        )
-    if args.cable_max_mm is not None:
-        options.append(
-            (
-                f"--cable-max-mm {args.cable_max_mm!r}",
-                f"fixtures.cable_max_mm={args.cable_max_mm!r}",
-            )
-        )
+    for option, key in OPTION_KEYS.items():
+        value = getattr(args, option[2:].replace("-", "_"), None)
+        if value is not None:  # (a string as a TOML string; a number as itself, repr: no rounding)
+            shown = value if isinstance(value, str) else repr(value)
+            literal = f"'{value}'" if isinstance(value, str) else repr(value)
+            options.append((f"{option} {shown}", f"{key}={literal}"))
     given = [*options, *((f"--set {item}", item) for item in args.set)]
     refuse_conflicting(given)
     return given

@@ -35,6 +35,17 @@ class _StoreOnce(argparse._StoreAction):
         super().__call__(parser, namespace, values, option_string)
 
 
+#: The run options that stand for one configuration key each (``add_run_options``): a command
+#: without the option (``tandem sweep``) takes the key with ``--set``.
+OPTION_KEYS = {
+    "--controller": "controller.mode",
+    "--jacobian": "controller.jacobian",
+    "--tracking": "controller.tracking",
+    "--tip-speed-mm-s": "controller.tip_speed_mm_s",
+    "--cable-max-mm": "fixtures.cable_max_mm",
+}
+
+
 class Parser(argparse.ArgumentParser):
     """``argparse.ArgumentParser`` whose options refuse two different values (its subcommands' too)."""
 
@@ -42,6 +53,20 @@ class Parser(argparse.ArgumentParser):
         super().__init__(*args, **kwargs)
         self.register("action", None, _StoreOnce)
         self.register("action", "store", _StoreOnce)
+
+    def error(self, message: str) -> Any:  # (argparse's NoReturn: it exits)
+        """argparse's, naming the key of a run option this command does not take."""
+        if message.startswith("unrecognized arguments:"):
+            words = message.split(":", 1)[1].split()
+            hints = [
+                f"{w.split('=')[0]} stands for {OPTION_KEYS[w.split('=')[0]]}: give --set "
+                f"{OPTION_KEYS[w.split('=')[0]]}=VALUE where the command has no such option"
+                for w in words
+                if w.split("=")[0] in OPTION_KEYS
+            ]
+            if hints:
+                message += " (" + "; ".join(hints) + ")"
+        super().error(message)
 
     def parse_known_args(  # type: ignore[override]
         self, args: Sequence[str] | None = None, namespace: argparse.Namespace | None = None

@@ -1052,9 +1052,16 @@ def _run_directories(paths: list[str | Path]) -> Iterator[Path]:
                     if m.is_file() and not any(m.parent.is_relative_to(r) for r in found)
                 )
             if not found:
+                sweep = (
+                    f"; it is a sweep's folder, whose trials keep no run logs: its page is "
+                    f"{p / 'sweep.html'} (each trial's record in trials/ holds its whole run "
+                    "configuration, which tandem run repeats with a log)"
+                    if (p / "sweep.json").is_file()
+                    else ""
+                )
                 raise InvalidInputError(
                     f"{p} holds no tandem run directory (no meta.json up to {RUN_SEARCH_DEPTH} "
-                    "levels down)"
+                    f"levels down){sweep}"
                 )
             yield from found
         else:
