@@ -346,7 +346,7 @@ def test_an_option_given_twice_with_two_values_is_refused(capsys, argv, option):
 
 
 def test_a_run_option_a_command_lacks_names_its_key(capsys):
-    """tandem sweep ... --jacobian adaptive said only "unrecognized arguments" (a review)."""
+    """`tandem sweep ... --jacobian adaptive` said only "unrecognized arguments" (a review)."""
     with pytest.raises(SystemExit) as exc:
         main(["sweep", "--config", "x.toml", "--jacobian", "adaptive", "--tip-speed-mm-s=2"])
     assert exc.value.code == 2

@@ -1794,7 +1794,7 @@ def test_the_page_of_a_stopped_sweep_counts_the_trials_not_run(tmp_path, tiny_cs
 
 
 def test_report_on_a_sweep_folder_points_to_its_page(tmp_path, tiny_csv, capsys):
-    """tandem report DIR on a sweep's --out said only "holds no tandem run directory"."""
+    """`tandem report DIR` on a sweep's --out said only "holds no tandem run directory"."""
     f = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [0]\n')
     out = tmp_path / "out"
     assert cli("--config", str(f), "--out", str(out), "--backend", "serial")[0] == 0
