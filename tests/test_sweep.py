@@ -1805,3 +1805,16 @@ def test_report_on_a_sweep_folder_points_to_its_page(tmp_path, tiny_csv, capsys)
         f"it is a sweep's folder, whose trials keep no run logs: its page is {out / REPORT_FILE}"
         in err
     )
+
+
+def test_a_dry_run_on_a_started_out_says_which_trials_finished(tmp_path, tiny_csv):
+    """--dry-run listed every trial, not which a run would skip (a review)."""
+    f = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [0]\n')
+    out = tmp_path / "out"
+    assert cli("--config", str(f), "--out", str(out), "--backend", "serial")[0] == 0
+    f.write_text(f'paths = ["{tiny_csv}"]\nseeds = [0, 1]\n')  # one more seed
+    code, text = cli("--config", str(f), "--out", str(out), "--dry-run")
+    assert code == 0
+    flat = " ".join(text.split())
+    assert f"1 of them finished earlier in {out}: a run now would run 1" in flat
+    assert "completed" in text  # the finished trial's row

@@ -149,7 +149,19 @@ def _plan(args: argparse.Namespace, console: Console) -> tuple[Sweep, Backend, P
         f"{len({t.seed for t in sweep.trials})} seeds"
     )
     if args.dry_run:
-        _print_plan(console, sweep)
+        done = (
+            ResultStore(out).finished([t.trial_id for t in sweep.trials])
+            if (out / "trials").is_dir()
+            else {}
+        )
+        _print_plan(console, sweep, done)
+        if done:
+            retried = sum(r.get("status") == "failed" for r in done.values())
+            again = f" ({retried} failed, which --retry-failed runs again)" if retried else ""
+            console.print(
+                f"{len(done)} of them finished earlier in {escape(str(out))}{again}: a run now "
+                f"would run {len(sweep.trials) - len(done)}"
+            )
         return None
     return sweep, backend, out
 
@@ -233,9 +245,9 @@ def _points(sweep: Sweep) -> int:
     return len({tuple(sorted((k, repr(v)) for k, v in t.parameters.items())) for t in sweep.trials})
 
 
-def _print_plan(console: Console, sweep: Sweep) -> None:
+def _print_plan(console: Console, sweep: Sweep, done: dict[str, dict[str, Any]]) -> None:
     t = Table(title="Trials (dry run: nothing ran)")
-    for col in ("#", "id", "path", "seed", *sweep.parameters):
+    for col in ("#", "id", "path", "seed", *sweep.parameters, "in --out"):
         t.add_column(col)
     for spec in sweep.trials:
         t.add_row(
@@ -244,6 +256,7 @@ def _print_plan(console: Console, sweep: Sweep) -> None:
             spec.path,
             str(spec.seed),
             *[repr(spec.parameters[k]) for k in sweep.parameters],
+            str(done[spec.trial_id].get("status")) if spec.trial_id in done else "-",
         )
     console.print(t)
 
