@@ -1818,3 +1818,16 @@ def test_a_dry_run_on_a_started_out_says_which_trials_finished(tmp_path, tiny_cs
     flat = " ".join(text.split())
     assert f"1 of them finished earlier in {out}: a run now would run 1" in flat
     assert "completed" in text  # the finished trial's row
+
+
+def test_a_run_configuration_given_as_a_sweep_file_and_back_says_which_it_is(tmp_path):
+    """Each was "unknown key (known: ...)" once per table (a review)."""
+    sim_toml = Path(__file__).resolve().parents[1] / "examples" / "sim.toml"
+    with pytest.raises(SweepError, match=r"is a run configuration \(it has .*\[devices\]") as e:
+        load_sweep(sim_toml)
+    assert "base = " in str(e.value)
+    from tandem.config import ConfigError, load_config
+
+    small = sim_toml.parent / "sweep-small.toml"
+    with pytest.raises(ConfigError, match=r"is a sweep file .* tandem sweep --config"):
+        load_config(small)

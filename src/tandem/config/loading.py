@@ -363,6 +363,11 @@ def load_config(
     """
     raw = read_toml(path) if path is not None else {}
     source = str(path) if path is not None else "the default configuration"
+    if "paths" in raw and not set(raw) & set(RunConfig.model_fields):
+        raise ConfigError(
+            f"{source} is a sweep file (it has paths = [...]), not a run configuration: run it "
+            f"with tandem sweep --config {path}"
+        )
     if path is not None:
         config = resolve_paths(validate(raw, source), Path(path).resolve().parent)
         raw = config.model_dump(mode="python", exclude_unset=True)  # what the file set stays set

@@ -626,6 +626,13 @@ def load_sweep(path: str | Path, overrides: Sequence[str] = ()) -> Sweep:
         raw = read_toml(p)
     except ConfigError as exc:
         raise SweepError(str(exc).replace("config", "sweep file", 1)) from None
+    run_tables = sorted(set(raw) & set(RunConfig.model_fields) - set(SweepFile.model_fields))
+    if run_tables and "paths" not in raw:  # (a sweep file holds neither)
+        raise SweepError(
+            f"{p} is a run configuration (it has {', '.join(f'[{t}]' for t in run_tables)}), not a "
+            "sweep file: a sweep file lists paths = [...] and [parameters]; name this one in it "
+            f"as base = {toml_literal(str(p))} (see examples/sweep-small.toml)"
+        )
     try:
         file = SweepFile.model_validate(raw)
     except ValidationError as exc:
