@@ -1618,6 +1618,20 @@ def test_a_table_swept_whole_keeps_the_summary_key_of_its_name():
     assert "result.mean_error_mm" not in row
 
 
+def test_a_summary_table_null_in_some_trials_is_no_column_of_its_own():
+    """A static trial's "adaptive": null beside the adaptive ones' keys was an all-null column."""
+    from tandem.sweep.results import table_columns
+
+    def record(tid, adaptive):
+        summary = {"mean_error_mm": 0.3, "adaptive": adaptive}
+        return {"trial_id": tid, "path": "p", "seed": 0, "parameters": {}, "summary": summary}
+
+    columns, _ = table_columns([record("a", None), record("b", {"filter_updates": 433})], [])
+    assert "adaptive" not in columns and columns["adaptive.filter_updates"] == [None, 433]
+    columns, _ = table_columns([record("a", None)], [])
+    assert columns["adaptive"] == [None]  # no trial has its keys: the column says it is null
+
+
 def test_a_second_sweep_into_a_running_sweeps_out_is_refused(tmp_path, tiny_csv):
     """Both passed the manifest's check (written at the end); the last replaced the table."""
     from tandem.sweep.results import ResultStore

@@ -278,8 +278,15 @@ def table_columns(
         names.update(dict.fromkeys(row))
     columns: dict[str, list[Any]] = {}
     kinds: dict[str, str] = {}
+    fixed = {*LEADING_COLUMNS, *parameters, *STATUS_COLUMNS}
     for name in names:
         values = [row.get(name) for row in rows]
+        if (
+            name not in fixed
+            and all(v is None for v in values)
+            and any(n.startswith(name + ".") for n in names)
+        ):
+            continue  # a summary's table, null where a trial has none: its keys are columns
         if any(v is not None for v in values):
             kinds[name] = _kind(values)
         elif name in parameters and any(name in p for p in planned):
