@@ -753,3 +753,21 @@ def test_the_hand_eye_help_states_the_pose_pairs_needed():
     from tandem.cli.calibrate_cmd import HANDEYE_LEAST, RUN_LEAST
 
     assert (HANDEYE_LEAST, RUN_LEAST) == (MIN_POSES, MIN_HANDEYE_POSES)
+
+
+def test_a_bad_fit_names_the_poses_it_most_disagrees_with(scene):
+    """Two tracked poses off by 20 and 15 mm gave an RMS but named no row (a review)."""
+    T = pivot_poses(scene, np.random.default_rng(3))
+    T = T.copy()
+    T[[4, 11], :3, 3] += np.array([[0.02, 0.0, 0.0], [0.0, 0.015, 0.0]])
+    T[7] = np.nan  # not visible: the poses are still counted as in the file
+    with pytest.raises(GrossFitError) as info:
+        pivot_calibration(T)
+    said = str(info.value)
+    assert "The largest residuals (the files' poses counted from 1): pose 5 (" in said
+    assert "pose 12 (" in said
+    A, B = handeye_poses(scene, np.random.default_rng(4))
+    B = B.copy()
+    B[2, :3, 3] += 0.006  # one pose 10 mm off: a bad fit, warned of
+    with pytest.warns(PoorFitWarning, match=r"The largest residuals .*: pose 3 \("):
+        hand_eye(A, B)

@@ -23,7 +23,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tandem._validate import parse_enum
-from tandem.calibration.exceptions import CalibrationInputError, GrossFitError, PoorFitWarning
+from tandem.calibration.exceptions import (
+    CalibrationInputError,
+    GrossFitError,
+    PoorFitWarning,
+    largest_residuals,
+)
 from tandem.kinematics.transforms import invert, rotation_log, scipy_rotation
 
 FloatArray = NDArray[np.float64]
@@ -245,6 +250,11 @@ def hand_eye(
     dp, dr = _errors(A, B, X, Y)
     rms_m = float(np.sqrt(np.mean(np.sum(dp**2, axis=1))))
     rms_rad = float(np.sqrt(np.mean(np.sum(dr**2, axis=1))))
+    rows = np.flatnonzero(
+        np.all(np.isfinite(np.asarray(T_base_flange).reshape(len(T_base_flange), -1)), axis=1)
+        & np.all(np.isfinite(np.asarray(T_ref_jig).reshape(len(T_ref_jig), -1)), axis=1)
+    )
+    worst = largest_residuals(np.linalg.norm(dp, axis=1), rows)
     if rms_m > RMS_REFUSE_M or rms_rad > RMS_REFUSE_RAD:
         raise GrossFitError(
             f"hand-eye calibration ({method.value}): RMS residual {rms_m * 1e3:.3g} mm and "
@@ -252,7 +262,8 @@ def hand_eye(
             f"{np.rad2deg(RMS_REFUSE_RAD):g} deg: these poses give no calibration (noise gives "
             "tenths of a mm). Is row i of the robot and tracker files the same pose (not shifted "
             "by a row)? Are the robot's T_base_flange and the tracker's T_ref_jig, not their "
-            "inverses? Are both in mm, and the quaternions in the header's qw,qx,qy,qz order?"
+            f"inverses? Are both in mm, and the quaternions in the header's qw,qx,qy,qz order? "
+            f"{worst}"
         )
     if rms_m > RMS_WARNING_M or rms_rad > RMS_WARNING_RAD:
         warnings.warn(
@@ -260,7 +271,7 @@ def hand_eye(
             f"{np.rad2deg(rms_rad):.3g} deg, above {RMS_WARNING_M * 1e3:g} mm or "
             f"{np.rad2deg(RMS_WARNING_RAD):g} deg: a bad fit (are row i of the robot and tracker "
             "files the same pose, did the jig slip, are both in mm, are the quaternions in "
-            "the qw,qx,qy,qz order of the header?); check the poses",
+            f"the qw,qx,qy,qz order of the header?); check the poses. {worst}",
             PoorFitWarning,
             stacklevel=2,
         )

@@ -21,7 +21,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tandem._validate import parse_enum
-from tandem.calibration.exceptions import CalibrationInputError, GrossFitError, PoorFitWarning
+from tandem.calibration.exceptions import (
+    CalibrationInputError,
+    GrossFitError,
+    PoorFitWarning,
+    largest_residuals,
+)
 
 FloatArray = NDArray[np.float64]
 MIN_POSES = 3
@@ -222,13 +227,16 @@ def pivot_calibration(
                 break
             inliers = new
     rms = float(np.sqrt(np.mean(res[inliers] ** 2)))
+    given = np.asarray(T_tracker_tool, dtype=np.float64)
+    rows = np.flatnonzero(np.all(np.isfinite(given.reshape(len(given), -1)), axis=1))
+    worst = largest_residuals(res[inliers], rows[inliers]) if rms > RMS_WARNING_M else ""
     if rms > RMS_REFUSE_M:
         hint = "" if method is PivotMethod.RANSAC else " For outliers: --method ransac."
         raise GrossFitError(
             f"pivot calibration ({method.value}): RMS residual {rms * 1e3:.3g} mm, above "
             f"{RMS_REFUSE_M * 1e3:g} mm: these poses give no calibration (noise gives tenths of "
             "a mm). Did the tip stay seated in the hole? Are the poses the tracker's T_ref_tool "
-            f"in mm, and the quaternions in the header's qw,qx,qy,qz order?{hint}"
+            f"in mm, and the quaternions in the header's qw,qx,qy,qz order?{hint} {worst}"
         )
     if rms > RMS_WARNING_M:
         hint = "" if method is PivotMethod.RANSAC else " or --method ransac for outliers"
@@ -236,7 +244,7 @@ def pivot_calibration(
             f"pivot calibration ({method.value}): RMS residual {rms * 1e3:.3g} mm is above "
             f"{RMS_WARNING_M * 1e3:g} mm, a bad fit (did the tip move in the hole, are some "
             "poses outliers, are the quaternions in the qw,qx,qy,qz order of the header?); check "
-            f"the poses{hint}",
+            f"the poses{hint}. {worst}",
             PoorFitWarning,
             stacklevel=2,
         )
