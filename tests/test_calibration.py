@@ -771,3 +771,21 @@ def test_a_bad_fit_names_the_poses_it_most_disagrees_with(scene):
     B[2, :3, 3] += 0.006  # one pose 10 mm off: a bad fit, warned of
     with pytest.warns(PoorFitWarning, match=r"The largest residuals .*: pose 3 \("):
         hand_eye(A, B)
+
+
+def test_ransac_names_the_poses_it_left_out(scene, tmp_path):
+    """It printed "28 poses" but not which two it rejected (a review)."""
+    import io
+
+    from rich.console import Console
+
+    T = pivot_poses(scene, np.random.default_rng(3)).copy()
+    T[[3, 11], :3, 3] += 0.02
+    f = tmp_path / "pivot.csv"
+    write_poses_csv(f, T)
+    console = Console(file=io.StringIO(), width=200)
+    argv = ["calibrate", "pivot", "--poses", str(f), "--method", "ransac"]
+    assert main(argv, console=console) == 0
+    out = console.file.getvalue()
+    (row,) = [line for line in out.splitlines() if "left out as outliers" in line]
+    assert row.split("│")[-2].strip() == "4, 12"

@@ -263,6 +263,11 @@ def _run(args: argparse.Namespace, console: Console) -> int:
                 ("tip offset (mm)", ", ".join(f"{v:.3f}" for v in record["tip_offset_mm"])),
                 ("RMS residual (mm)", f"{record['rms_mm']:.3f}"),
                 ("pivot point 1σ, worst direction (mm)", f"{sd * 1e3:.3f}"),
+                *(
+                    [("left out as outliers (the file's poses from 1)", _outliers(visible, r))]
+                    if r.method is PivotMethod.RANSAC
+                    else []
+                ),
             ],
         )
     elif args.what == "handeye":
@@ -422,3 +427,9 @@ def _diagnose_order(
                 f"{rms_m * 1e3:.3g} mm: write the quaternions in the header's order, qw,qx,qy,qz "
                 "(the scalar first), and calibrate again"
             ) from None
+
+
+def _outliers(visible: np.ndarray, r: Any) -> str:
+    """The poses a RANSAC pivot fit left out, by their number among the file's poses."""
+    rows = np.flatnonzero(visible)[~np.asarray(r.inliers)]
+    return ", ".join(str(int(i) + 1) for i in rows) or "none"
