@@ -789,3 +789,17 @@ def test_ransac_names_the_poses_it_left_out(scene, tmp_path):
     out = console.file.getvalue()
     (row,) = [line for line in out.splitlines() if "left out as outliers" in line]
     assert row.split("│")[-2].strip() == "4, 12"
+
+
+def test_a_simulated_calibration_of_a_very_noisy_tracker_is_warned_of_not_refused(scene):
+    """sim.calibration allows 10 mm of noise: 8 mm gave a 7.7 mm hand-eye fit, then refused."""
+    from tandem.kinematics import default_cdm
+    from tandem.sim.calibrated import calibrate_setup
+    from tandem.sim.calibration_data import CalibrationDataParameters
+
+    data = CalibrationDataParameters(noise_rms_m=8e-3)
+    with warnings.catch_warnings(record=True) as said:
+        warnings.simplefilter("always", PoorFitWarning)
+        cal = calibrate_setup(scene, seed=0, data=data, cdm=default_cdm())
+    assert cal is not None
+    assert any("hand-eye calibration" in str(w.message) for w in said)

@@ -31,12 +31,15 @@ def test_compare_runs_both_arms_on_the_same_seeds_and_writes_one_json_and_one_pa
             assert key in trial
         assert trial["constraint_violations"] == 0
     # The ratio is B's mean over A's, path by path.
-    ratio = data["ratio_b_over_a"]["short-path"]["duration_s"]
-    mean = {
-        arm: sum(t["duration_s"] for t in data["arms"][arm]["trials"]) / 2 for arm in ("A", "B")
-    }
-    assert ratio == pytest.approx(mean["B"] / mean["A"])
-    assert ratio < 0.8  # twice the tip speed: a shorter traversal
+    for key in ("traversal_s", "duration_s"):  # Table I's traversal, and the whole run
+        ratio = data["ratio_b_over_a"]["short-path"][key]
+        mean = {arm: sum(t[key] for t in data["arms"][arm]["trials"]) / 2 for arm in ("A", "B")}
+        assert ratio == pytest.approx(mean["B"] / mean["A"])
+        assert ratio < 0.8  # twice the tip speed: a shorter traversal
+    page = (out / "compare.html").read_text()
+    # Table I's traversal row carries its ratio (it lost it to a renamed key)
+    row = page[page.index("Traversal (s, simulated)") :].split("</tr>")[0]
+    assert f"{data['ratio_b_over_a']['short-path']['traversal_s']:.2f}" in row
     from tandem import __version__
 
     machine = data["machine"]  # what produced the figures
@@ -146,9 +149,9 @@ def test_the_ratios_pair_the_seeds_both_arms_completed() -> None:
     a = [trial(4, "completed", 14.0), trial(5, "completed", 15.0), trial(6, "completed", 16.0)]
     b = [trial(4, "stopped", 0.0), trial(5, "completed", 24.0), trial(6, "interrupted", 4.7)]
     r = _ratios(a, b)
-    assert r["pairs"] == 1 and r["duration_s"] == pytest.approx(24.0 / 15.0)
+    assert r["pairs"] == 1 and r["traversal_s"] == pytest.approx(24.0 / 15.0)
     none = _ratios(a[:1], b[:1])
-    assert none["pairs"] == 0 and math.isnan(none["duration_s"])
+    assert none["pairs"] == 0 and math.isnan(none["traversal_s"])
 
 
 @pytest.mark.parametrize(

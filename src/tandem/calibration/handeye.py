@@ -211,8 +211,13 @@ def hand_eye(
     method: HandEyeMethod = HandEyeMethod.SHAH,
     *,
     refine: bool = True,
+    refuse_gross: bool = True,
 ) -> HandEyeResult:
-    """``T_flange_jig`` and ``T_ref_base`` from paired (N, 4, 4) poses [m]; NaN pairs are skipped."""
+    """``T_flange_jig`` and ``T_ref_base`` from paired (N, 4, 4) poses [m]; NaN pairs are skipped.
+
+    A fit above :data:`RMS_REFUSE_M` or :data:`RMS_REFUSE_RAD` raises :class:`GrossFitError`
+    (unless not ``refuse_gross``: the simulator's studies of very noisy trackers, warned of).
+    """
     from scipy.optimize import least_squares  # on first use (SciPy start-up cost)
 
     A, B = _valid_pairs(T_base_flange, T_ref_jig)
@@ -255,7 +260,7 @@ def hand_eye(
         & np.all(np.isfinite(np.asarray(T_ref_jig).reshape(len(T_ref_jig), -1)), axis=1)
     )
     worst = largest_residuals(np.linalg.norm(dp, axis=1), rows)
-    if rms_m > RMS_REFUSE_M or rms_rad > RMS_REFUSE_RAD:
+    if refuse_gross and (rms_m > RMS_REFUSE_M or rms_rad > RMS_REFUSE_RAD):
         raise GrossFitError(
             f"hand-eye calibration ({method.value}): RMS residual {rms_m * 1e3:.3g} mm and "
             f"{np.rad2deg(rms_rad):.3g} deg, above {RMS_REFUSE_M * 1e3:g} mm or "

@@ -171,6 +171,7 @@ def pivot_calibration(
     ransac_threshold_m: float = 0.0015,
     ransac_iterations: int = 200,
     seed: int = 0,
+    refuse_gross: bool = True,
 ) -> PivotResult:
     """Pivot point and tip offset from (N, 4, 4) tool poses [m] (NaN poses are ignored).
 
@@ -191,6 +192,9 @@ def pivot_calibration(
     Raises:
         CalibrationInputError: the poses cannot determine the pivot (too few, or not rotating
             about two different axes).
+
+        GrossFitError: the RMS residual exceeds :data:`RMS_REFUSE_M` (unless not
+            ``refuse_gross``: the simulator's studies of very noisy trackers, warned of).
 
     Warns:
         PoorFitWarning: the RMS residual exceeds :data:`RMS_WARNING_M`.
@@ -230,7 +234,7 @@ def pivot_calibration(
     given = np.asarray(T_tracker_tool, dtype=np.float64)
     rows = np.flatnonzero(np.all(np.isfinite(given.reshape(len(given), -1)), axis=1))
     worst = largest_residuals(res[inliers], rows[inliers]) if rms > RMS_WARNING_M else ""
-    if rms > RMS_REFUSE_M:
+    if refuse_gross and rms > RMS_REFUSE_M:
         hint = "" if method is PivotMethod.RANSAC else " For outliers: --method ransac."
         raise GrossFitError(
             f"pivot calibration ({method.value}): RMS residual {rms * 1e3:.3g} mm, above "

@@ -46,7 +46,8 @@ RATIO_KEYS = (
     "std_error_mm",
     "true_mean_error_mm",
     "true_max_error_mm",
-    "duration_s",
+    "traversal_s",  # Table I's row: from the first waypoint on
+    "duration_s",  # the whole run's
 )
 
 

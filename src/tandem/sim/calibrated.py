@@ -116,9 +116,10 @@ def calibrate_setup(
     rng = np.random.default_rng(seed)
     data = data or CalibrationDataParameters()
     flange, jig = handeye_poses(scene, rng, data)
-    he = hand_eye(flange, jig)
+    # Simulated noise, however large (sim.calibration allows 10 mm): a poor fit, not wrong poses.
+    he = hand_eye(flange, jig, refuse_gross=False)
     digitizer = pivot_poses(scene, rng, data)
-    piv = pivot_calibration(digitizer)
+    piv = pivot_calibration(digitizer, refuse_gross=False)
     fit = None
     if cdm is None:
         cable, tips = cdm_samples(rng, truth, data)
