@@ -1794,9 +1794,50 @@ def test_a_trial_that_does_not_read_a_swept_key_is_left_out_of_its_plots(tmp_pat
         in page
     )
     assert page.count("whose settings do not read") == 1  # the Jacobian's plot holds every trial
+    # Judged by the keys a trial reads, not by value: the default first, auto tracking, a table.
+    for params, key, expected in [
+        (f'"controller.jacobian" = ["static", "adaptive"]\n"{NOISE}" = [0.35, 0.7]', NOISE, 1),
+        ('"controller.tracking" = ["auto", "path", "waypoint"]', "controller.tracking", 0),
+        ('"controller" = [{jacobian = "static"}, {jacobian = "adaptive"}]', "controller", 0),
+    ]:
+        f.write_text(f'paths = ["{tiny_csv}"]\n[parameters]\n{params}\n')
+        flagged = [t for t in load_sweep(f).trials if key in t.unread]
+        assert len(flagged) == expected, params
 
 
 NOISE = "controller.tracker_noise_mm"
+
+
+@pytest.mark.parametrize(
+    "sets",
+    [
+        ["controller.jacobian='static'", "controller.tracker_noise_mm=0.35"],  # the default
+        ["controller.jacobian='static'", "controller.tracking='path'", "controller.kd=0.2"],
+        ["controller.jacobian='adaptive'", "controller.kd=0.2"],  # auto: path tracking
+        ["calibration.source='truth'", "sim.calibration.pivot_poses=12"],
+        ["controller.tracking='auto'"],
+    ],
+)
+def test_the_unread_keys_are_those_the_effective_configuration_resets(sets):
+    """A swept value equal to the default, auto tracking and tables were judged by value."""
+    from tandem.config import load_config
+    from tandem.sweep.design import _leaves, effective_config, unread_keys
+
+    cfg = load_config(None, sets, check_unused=False)
+    used = effective_config(cfg).model_dump(mode="json")
+    default = load_config(None, []).model_dump(mode="json")
+    unread = unread_keys(cfg)
+    for key in unread:  # each at its default in the effective configuration
+        section, *rest = key.split(".")
+        value, base = used[section], default[section]
+        for part in rest:
+            value, base = value[part], base[part]
+        assert value == base, key
+    assert "controller.tracking" not in unread
+    assert _leaves("controller", {"jacobian": "static", "kp": 0.5}) == {
+        "controller.jacobian",
+        "controller.kp",
+    }
 
 
 def test_the_page_of_a_stopped_sweep_counts_the_trials_not_run(tmp_path, tiny_csv):

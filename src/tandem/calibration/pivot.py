@@ -185,6 +185,8 @@ def pivot_calibration(
         ransac_threshold_m: RANSAC's inlier threshold [m].
         ransac_iterations: RANSAC's random triples.
         seed: RANSAC's random seed.
+        refuse_gross: raise :class:`GrossFitError` above :data:`RMS_REFUSE_M` (False: the
+            simulator's studies of very noisy trackers, warned of).
 
     Returns:
         The pivot point, the tip offset and the residuals.
@@ -192,9 +194,7 @@ def pivot_calibration(
     Raises:
         CalibrationInputError: the poses cannot determine the pivot (too few, or not rotating
             about two different axes).
-
-        GrossFitError: the RMS residual exceeds :data:`RMS_REFUSE_M` (unless not
-            ``refuse_gross``: the simulator's studies of very noisy trackers, warned of).
+        GrossFitError: the RMS residual exceeds :data:`RMS_REFUSE_M` (with ``refuse_gross``).
 
     Warns:
         PoorFitWarning: the RMS residual exceeds :data:`RMS_WARNING_M`.

@@ -439,11 +439,27 @@ def toml_literal(value: Any) -> str:
     raise SweepError(f"the value {value!r} ({type(value).__name__}) cannot be a run setting")
 
 
-def _at(tree: Any, key: str) -> Any:
-    """The value at a dotted ``key`` of nested dicts (None where a table lacks it)."""
-    for part in key.split("."):
-        tree = tree.get(part) if isinstance(tree, dict) else None
-    return tree
+def _leaves(key: str, value: Any) -> set[str]:
+    """The dotted keys a swept value sets: ``key`` itself, or a table's leaves under it."""
+    if not isinstance(value, dict) or not value:
+        return {key}
+    return {leaf for k, v in value.items() for leaf in _leaves(f"{key}.{k}", v)}
+
+
+def unread_keys(config: RunConfig) -> set[str]:
+    """The dotted keys :func:`effective_config` puts at their defaults: the trial reads none.
+
+    (``auto`` tracking, which it resolves, is read: it chooses the mode.) The two follow the
+    same rules; ``tests/test_sweep.py`` checks that they agree.
+    """
+    keys = {f"calibration.{k}" for k in config.unused_calibration_keys() if k != "cdm"}
+    if config.calibration.source != "simulated":
+        keys |= {f"sim.calibration.{k}" for k in SimCalibrationSection.model_fields}
+    if config.controller.jacobian == "static":
+        keys |= {f"controller.{k}" for k in ADAPTIVE_ONLY}
+    if config.controller.path_tracking:
+        keys.add("controller.kd")
+    return keys
 
 
 def effective_config(config: RunConfig) -> RunConfig:
@@ -757,8 +773,8 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
             continue
         seen[tid] = shown
         config = cfg.model_dump(mode="json")
-        in_effect = config if used is cfg else used.model_dump(mode="json")
-        ignored = tuple(k for k in point if _at(in_effect, k) != _at(config, k))
+        unread_here = unread_keys(cfg)
+        ignored = tuple(k for k in point if _leaves(k, point[k]) <= unread_here)
         trials.append(TrialSpec(tid, len(trials), name, seed, dict(point), config, ignored))
     # One configuration is refused for a calibration key its source does not read (load_config);
     # a sweep, when no trial's source reads it: it may cross calibration.source with the key.
