@@ -1752,20 +1752,26 @@ SET = "faults.arm_error_at_s=1000"
 def test_a_trials_warnings_are_in_its_record_and_said_once_by_the_driver(
     tmp_path, tiny_csv, capfd, backend
 ):
-    """A worker's warnings printed themselves as Python's file:line across the progress bar."""
-    f = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [0, 1]\n')
+    """A worker's warnings printed themselves as Python's file:line across the progress bar.
+
+    Each kind is said once (a fault's warning names each trial's end: one line a trial before).
+    """
+    from tandem.sim.faults import FaultNotReachedWarning
+
+    f = write(tmp_path, f'paths = ["{tiny_csv}"]\nseeds = [0, 1, 2]\n')
     out = tmp_path / "out"
     argv = ["--config", str(f), "--out", str(out), "--backend", backend]
-    code, _ = cli(*argv, *(["--workers", "2"] if backend == "process" else []), "--set", SET)
+    with warnings.catch_warnings():  # (the suite makes warnings errors; a worker has its own)
+        warnings.simplefilter("always", FaultNotReachedWarning)
+        code, _ = cli(*argv, *(["--workers", "2"] if backend == "process" else []), "--set", SET)
     assert code == 0
     err = " ".join(capfd.readouterr().err.split())
     records = [json.loads(p.read_text()) for p in (out / "trials").glob("*.json")]
     said = [m for r in records for m in r["warnings"]]
-    assert len(said) == 2 and all(
+    assert len(said) == 3 and all(
         "faults.arm_error_at_s = 1000 s: the run ended" in m for m in said
     )
-    first = records[0]["warnings"][0]
-    assert "warning: trial " in err and " ".join(first.split()) in err
+    assert err.count("warning: trial ") == 1 and "later trials' warnings like it" in err
     assert "FaultNotReachedWarning" not in err and ".py:" not in err  # nothing printed raw
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -92,6 +93,10 @@ def add_parser(sub: Any) -> None:
         metavar="KEY=VALUE",
         help="set a run-configuration key for every trial, e.g. --set run.time_limit_s=60",
     )
+
+
+#: A number in a warning (its kind is the message with each replaced by ``#``).
+_NUMBER = re.compile(r"-?\d+(?:\.\d+)?(?:e[-+]?\d+)?")
 
 
 def run_sweep_command(args: argparse.Namespace, console: Console) -> int:
@@ -209,11 +214,13 @@ def _run(
             nonlocal failed
             failed += record.get("status") == "failed"
             for message in record.get("warnings") or ():
-                if message not in said:  # each once (the first trial that gave it is named)
-                    said.add(message)
+                kind = _NUMBER.sub("#", str(message))  # (a fault's "ended at 10.3 s" differs)
+                if kind not in said:  # each kind once: the first trial that gave it is named
+                    said.add(kind)
                     err.print(  # (stderr, above the progress bar, as warnings_shown's)
                         f"[yellow]warning:[/] trial {escape(str(record.get('trial_id')))}: "
-                        f"{escape(str(message))}",
+                        f"{escape(str(message))} (later trials' warnings like it are in their "
+                        "records only)",
                         highlight=False,
                     )
             progress.update(task, advance=1, failed=failed)

@@ -71,8 +71,7 @@ def run_trial(spec: TrialSpec) -> dict[str, Any]:
     # printed itself, as Python's file:line, across the progress bar.
     caught: list[warnings.WarningMessage] = []
     try:
-        with warnings.catch_warnings(record=True) as caught:  # (one more list, never None)
-            warnings.simplefilter("always")
+        with warnings.catch_warnings(record=True) as caught:  # (the filters in force apply)
             warnings.simplefilter("ignore", ShortPathWarning)  # the plan warned, once per path
             cfg = RunConfig.model_validate(spec.config)
             session = Session.open(cfg)
