@@ -481,3 +481,14 @@ def test_tandem_experiment_warns_of_a_fault_its_trials_ended_before(tmp_path, sh
     err = " ".join(capsys.readouterr().err.split())
     assert "warning: faults.arm_error_at_s = 1000 s: 2 of 2 trials ended before it" in err
     assert err.count("never fired") == 1  # once for the campaign, not once a trial
+
+
+def test_the_experiments_t_test_leaves_out_the_trials_that_did_not_complete(tmp_path, short_path):
+    """It pooled a stopped trial's errors, where tandem report's left it out (a review)."""
+    summary = tmp_path / "s.json"
+    argv = ["experiment", "--path", str(short_path), "--trials", "2", "--jobs", "1"]
+    argv += ["--no-figures", "--json", str(summary), "--set", "faults.arm_error_at_s=3"]
+    console = Console(file=io.StringIO(), width=300)
+    assert main(argv, console=console) == 1
+    assert "(2 trial(s) that did not complete left out.)" in console.file.getvalue()
+    assert json.loads(summary.read_text())["t_test"]["samples"] == 0

@@ -327,10 +327,16 @@ def _run(args: argparse.Namespace, console: Console) -> int:
     wall = time.perf_counter() - wall0
     for t in table_one(results):
         console.print(t)
+    # As tandem report's: the trials that completed (a stopped one's errors are of part of a path).
+    pooled = [r for r in results if r.status == "completed"]
     test = upper_bound_test(
-        np.concatenate([r.errors_m for r in results]) * 1e3 if results else np.zeros(0)
+        np.concatenate([r.errors_m for r in pooled]) * 1e3 if pooled else np.zeros(0)
     )
-    console.print(test.describe())
+    left_out = len(results) - len(pooled)
+    console.print(
+        test.describe()
+        + (f" ({left_out} trial(s) that did not complete left out.)" if left_out else "")
+    )
     # Every tick's period (the approach to the first waypoint too, and a trial stopped early).
     simulated = sum(
         r.timing.ticks * settings.step.dt if r.timing is not None else r.duration_s for r in results
