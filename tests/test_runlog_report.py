@@ -859,3 +859,16 @@ def test_a_damaged_column_is_refused_not_a_traceback(tmp_path, capsys, damage, w
     assert main(["report", str(run), "--out", str(tmp_path / "r.html")]) == 2
     err = " ".join(capsys.readouterr().err.split())
     assert words in err and "Traceback" not in err
+
+
+def test_a_run_recorded_before_traversal_s_shows_its_traversal(tmp_path, scene):
+    """Its results' duration_s was the traversal: Table I's row showed a dash for it."""
+    run = short_trial(scene, tmp_path / "runs", paper_path("paper2", default_cdm())[:4])
+    meta = json.loads((run / "meta.json").read_text())
+    traversal = meta["results"].pop("traversal_s")
+    meta["results"]["duration_s"] = traversal  # as such a run recorded it
+    (run / "meta.json").write_text(json.dumps(meta))
+    report = tmp_path / "r.html"
+    write_report([run], report)
+    row = report.read_text().split("Traversal (s, simulated)")[1].split("</tr>")[0]
+    assert f"<td>{traversal:.0f}</td>" in row

@@ -229,7 +229,7 @@ def _table_one(setups: Setups) -> str:
             head = "".join(f"<th>Trial {i + 1}</th>" for i in range(len(rs)))
             body = ""
             for label, key, fmt in TABLE_I_ROWS:
-                cells = "".join(f"<td>{_cell(fmt, r.get(key))}</td>" for r in rs)
+                cells = "".join(f"<td>{_cell(fmt, _result(r, key))}</td>" for r in rs)
                 body += f"<tr><th>{html.escape(label)}</th>{cells}</tr>"
             title = f"Path {path}" + (f" ({what})" if what else "")
             parts.append(
@@ -264,6 +264,17 @@ def _t_tests(setups: Setups, logs: list[RunLog], tracked: list[Tracked]) -> str:
     return "".join(lines)
 
 
+#: Results keys of runs recorded before a key was renamed: the key then held the value.
+_EARLIER_KEYS = {"traversal_s": "duration_s"}  # (duration_s was the traversal until 2026-12-25)
+
+
+def _result(results: dict[str, Any], key: str) -> Any:
+    """``results[key]``, or the key it had in a run recorded before it was renamed."""
+    if key in results or key not in _EARLIER_KEYS:
+        return results.get(key)
+    return results.get(_EARLIER_KEYS[key])
+
+
 def _completed(log: RunLog) -> bool:
     """Whether the run closed having reached the end of its path."""
     return bool(log.meta.get("results")) and log.meta.get("status") == "completed"
@@ -273,7 +284,7 @@ def _check_table_values(log: RunLog) -> None:
     """Table I's values in meta.json are numbers (or null), before anything is written."""
     results = log.meta.get("results") or {}
     for _, key, _ in TABLE_I_ROWS:
-        value = results.get(key)
+        value = _result(results, key)
         if value is not None and (isinstance(value, bool) or not isinstance(value, int | float)):
             raise InvalidInputError(
                 f"{log.directory / 'meta.json'} is damaged: results.{key} must be a number or "

@@ -74,13 +74,18 @@ class TrackedError:
         return distance_to_polyline(np.array(self.markers_cup), wp)
 
     def summary(self) -> dict[str, Any]:
-        """``mean_error_mm``, ``max_error_mm``, ``std_error_mm``, ``tracker_samples``."""
+        """The tracked errors' ``mean_error_mm``, ``max_error_mm``, ``std_error_mm``.
+
+        With ``tracker_samples`` and ``traversal_s`` (from the first waypoint reached to the
+        end, as the simulator's).
+        """
         e = self.errors_m() * 1e3
         return {
             "mean_error_mm": float(e.mean()) if e.size else float("nan"),
             "max_error_mm": float(e.max()) if e.size else float("nan"),
             "std_error_mm": float(e.std(ddof=1)) if e.size > 1 else float("nan"),
             "tracker_samples": int(e.size),
+            "traversal_s": self.duration_s,
         }
 
 

@@ -439,13 +439,6 @@ def toml_literal(value: Any) -> str:
     raise SweepError(f"the value {value!r} ({type(value).__name__}) cannot be a run setting")
 
 
-def _leaves(key: str, value: Any) -> set[str]:
-    """The dotted keys a swept value sets: ``key`` itself, or a table's leaves under it."""
-    if not isinstance(value, dict) or not value:
-        return {key}
-    return {leaf for k, v in value.items() for leaf in _leaves(f"{key}.{k}", v)}
-
-
 def unread_keys(config: RunConfig) -> set[str]:
     """The dotted keys :func:`effective_config` puts at their defaults: the trial reads none.
 
@@ -774,7 +767,9 @@ def plan_sweep(file: SweepFile, *, source: Path, overrides: Sequence[str] = ()) 
         seen[tid] = shown
         config = cfg.model_dump(mode="json")
         unread_here = unread_keys(cfg)
-        ignored = tuple(k for k in point if _leaves(k, point[k]) <= unread_here)
+        ignored = tuple(
+            k for k in point if (leaves := _leaves(k, point[k])) <= unread_here and leaves
+        )
         trials.append(TrialSpec(tid, len(trials), name, seed, dict(point), config, ignored))
     # One configuration is refused for a calibration key its source does not read (load_config);
     # a sweep, when no trial's source reads it: it may cross calibration.source with the key.
