@@ -181,11 +181,13 @@ def test_a_start_pose_outside_a_hard_fixture_is_refused_and_nothing_moves(tmp_pa
 @pytest.mark.parametrize(
     ("key", "host", "said"),
     [
-        ("devices.arm.host", "192.168.1.300", "is not an IPv4 address (four numbers 0-255)"),
+        ("devices.arm.host", "192.168.1.300", "is not an IPv4 address (four numbers 0-255,"),
         ("devices.arm.host", "192.168.1.10:30004", "without a port (the port is the adapter's"),
         ("devices.arm.host", "http://192.168.1.10", "or a scheme (http://)"),
         ("devices.arm.host", "ur5 lab", "or a host name, without a port"),
         ("igtl.host", "0.0.0.0:18944", "without a port"),
+        ("devices.arm.host", "[::1]", "an IPv6 address without its brackets"),
+        ("devices.arm.host", "192.168.001.010", "without leading zeros"),
     ],
 )
 def test_a_malformed_host_is_refused_at_load_naming_its_key(key, host, said):
@@ -203,7 +205,7 @@ def test_an_openigtlink_rate_above_the_tick_rate_is_refused():
 
 
 def test_a_host_name_or_an_ipv6_address_is_a_host():
-    for host in ("ur5.local", "ur-5", "::1", "fe80::1", "10.0.0.2"):
+    for host in ("ur5.local", "ur-5", "::1", "fe80::1", "10.0.0.2", "ur5_lab", "robot.local."):
         assert load_config(LAB_TOML, [f"devices.arm.host={json.dumps(host)}"]).devices.arm.host
 
 

@@ -178,8 +178,9 @@ def _one_step_covariance(T: FloatArray, tip: FloatArray, pivot: FloatArray) -> F
     The larger, along every direction, of two estimates: the least squares' own (residuals
     independent, of one variance) and the pose-clustered sandwich (each pose's three residuals
     share its orientation's error, which the 160 mm tip offset turns into a residual across the
-    tool: the first alone understated the variance along the tool's axis by up to 1.75x where
-    the orientation's noise dominates, 1.3x with both; a review's Monte Carlo).
+    tool: the first alone gave a mean z^2 of 1.65-1.75 along the tool's axis, where 1 is
+    honest, under 0.25-0.3 deg of orientation noise; the larger of the two, 1.2-1.3; a review's
+    Monte Carlo and ``tests/test_uncertainty.py``).
     """
     n = T.shape[0]
     A = _one_step_matrix(T)

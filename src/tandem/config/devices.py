@@ -29,8 +29,9 @@ def _numeric_or_flag(annotation: Any) -> type | None:
     return annotation if annotation in (int, float, bool) else None
 
 
-#: One label of a host name (RFC 1123): letters, digits and hyphens, not at either end.
-_LABEL = re.compile(r"^(?!-)[A-Za-z0-9-]{1,63}(?<!-)$")
+#: One label of a host name (RFC 1123): letters, digits and hyphens, not at either end (and
+#: underscores, which /etc/hosts and container networks resolve).
+_LABEL = re.compile(r"^(?!-)[A-Za-z0-9_-]{1,63}(?<!-)$")
 
 
 def check_host(value: str) -> str:
@@ -45,10 +46,15 @@ def check_host(value: str) -> str:
     except ValueError:
         pass
     if re.fullmatch(r"[\d.]+", host):
-        raise ValueError(f"is not an IPv4 address (four numbers 0-255); give {forms}")
+        raise ValueError(
+            f"is not an IPv4 address (four numbers 0-255, without leading zeros); give {forms}"
+        )
+    if host.startswith("["):
+        raise ValueError(f"must be {forms}: an IPv6 address without its brackets")
     if ":" in host:
         raise ValueError(f"must be {forms} (the port is the adapter's own)")
-    if len(host) > 253 or not all(_LABEL.match(part) for part in host.split(".")):
+    name = host.removesuffix(".")  # (a fully qualified name may end with its root's dot)
+    if len(name) > 253 or not all(_LABEL.match(part) for part in name.split(".")):
         raise ValueError(f"must be {forms}")
     return host
 
