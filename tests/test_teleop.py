@@ -702,6 +702,21 @@ def test_the_tick_that_stops_the_run_sends_no_force(tmp_path: Path, lesion: Lesi
     assert np.all(np.array(rec.forces) == 0.0)
 
 
+def test_while_the_tracker_is_lost_the_hand_feels_the_robot_hold(tmp_path: Path) -> None:
+    """The force fell to 0 two ticks into a tracker-lost hold, the command still 2 mm/s (a review).
+
+    Nothing follows the hand while the robot holds: the guidance pushes back on the command.
+    """
+    sets = ("faults.tracker_dropout_at_s=1.0", "faults.tracker_dropout_s=0.5")
+    summary, rec = run_script(tmp_path, [(0, 1.0, 0, 0), (2, 0, 0, 0)], overrides=sets)
+    assert summary["status"] == "completed"
+    forces = np.array(rec.forces)
+    times = (np.arange(len(forces)) + 1) / 125.0
+    inside = (times > 1.25) & (times < 1.45)  # well within the dropout (and its latency)
+    assert inside.any()
+    assert np.all(forces[inside, 0] < -0.1), forces[inside]  # against the +x command
+
+
 def test_run_time_limit_is_said_to_have_no_effect_in_teleoperation(tmp_path: Path) -> None:
     """run.time_limit_s ran silently to the script's end: teleop.time_limit_s is its key."""
     from tandem.teleop.session import IgnoredSettingWarning

@@ -169,6 +169,8 @@ class GuidanceObserver:
             return
         step = tick.step
         commanded = getattr(step.goal, "commanded_m", None)
+        if commanded is None:  # a tick that held before taking the request (the tracker lost)
+            commanded = _velocity_request(step.goal, self.dt)
         requested = commanded if commanded is not None else step.request
         if requested is None:
             requested = np.zeros(3)
@@ -194,3 +196,19 @@ class GuidanceObserver:
         del outcome
         self.guidance.force_n = np.zeros(3)
         self.device.render_force(np.zeros(3))
+
+
+def _velocity_request(goal: object, dt: float) -> FloatArray | None:
+    """An operator's velocity command as this tick's motion [m], or None (a target, released).
+
+    A tick that holds before the control step takes the request (the tracker lost) leaves the
+    goal's ``commanded_m`` unset: the hand then felt nothing while the robot stood still.
+    """
+    v = getattr(goal, "velocity_mps", None)
+    if (
+        v is None
+        or not getattr(goal, "enabled", False)
+        or getattr(goal, "target_m", None) is not None
+    ):
+        return None
+    return np.asarray(v, dtype=np.float64) * dt
