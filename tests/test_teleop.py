@@ -926,3 +926,16 @@ def test_the_damper_does_not_jump_with_an_active_set_that_flickers() -> None:
     ]
     steps = np.abs(np.diff(forces[10:]))
     assert max(forces) > 0.3 and steps.max() < 0.35  # unfiltered: 1.5 N every tick
+
+
+@pytest.mark.parametrize("kind", ["script", "keyboard", "browser"])
+def test_a_dead_man_no_input_of_this_kind_reads_is_refused(kind: str) -> None:
+    """teleop.deadman = true with a script, the keyboard or the browser did nothing (a review)."""
+    from tandem.teleop.session import input_settings
+
+    cfg = load_config(None, ["teleop.deadman=true"])
+    with pytest.raises(
+        InvalidInputError, match=rf"teleop\.deadman = true has no effect with --input {kind}"
+    ):
+        input_settings(f"{kind}:x.csv" if kind == "script" else kind, cfg)
+    assert input_settings("spacemouse", cfg)["require_button"] is True

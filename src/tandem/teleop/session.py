@@ -227,6 +227,13 @@ def input_settings(spec: str, cfg: RunConfig) -> dict[str, Any]:
     """The input device's settings that come from ``[teleop]``."""
     kind, _ = parse_input_spec(spec)
     t = cfg.teleop
+    if t.deadman and kind is not InputKind.SPACEMOUSE:
+        # (A Touch always needs its button held; the others have no dead-man button.)
+        raise InvalidInputError(
+            f"teleop.deadman = true has no effect with --input {kind.value}: only the SpaceMouse "
+            "reads it (the Touch always needs its button held; a script, the keyboard and the "
+            "browser have no dead-man button); remove it"
+        )
     speed = t.max_speed_mm_s * 1e-3
     if kind is InputKind.SPACEMOUSE:
         return {"max_speed_mps": speed, "require_button": t.deadman}
