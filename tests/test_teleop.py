@@ -939,3 +939,19 @@ def test_a_dead_man_no_input_of_this_kind_reads_is_refused(kind: str) -> None:
     ):
         input_settings(f"{kind}:x.csv" if kind == "script" else kind, cfg)
     assert input_settings("spacemouse", cfg)["require_button"] is True
+
+
+def test_the_starts_warnings_are_kept_in_meta_json(tmp_path: Path) -> None:
+    """A clamped script row was warned of on stderr only; meta.json kept the start pose's alone."""
+    from tandem.cli.main import main
+    from tandem.teleop.session import ClampedScriptWarning
+
+    script = write_script(tmp_path / "fast.csv", [(0, 5, 0, 0), (0.5, 0, 0, 0)])
+    out = tmp_path / "out"
+    argv = ["teleop", "--input", f"script:{script}", "--out", str(out), "--no-figures"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", ClampedScriptWarning)  # (the suite makes warnings errors)
+        assert main(argv) == 0
+    (meta,) = out.glob("*/meta.json")
+    kept = json.loads(meta.read_text())["start_warnings"]
+    assert any("ask more than teleop.max_speed_mm_s = 2 mm/s" in w for w in kept), kept

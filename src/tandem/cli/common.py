@@ -444,6 +444,29 @@ def exit_status(summary: dict[str, Any]) -> int:
 
 
 @contextmanager
+def warnings_kept(into: list[str]) -> Iterator[None]:
+    """Warnings raised meanwhile are shown as before, and their messages added to ``into``."""
+    previous = warnings.showwarning
+
+    def keep(
+        message: Warning | str,
+        category: type[Warning],
+        filename: str,
+        lineno: int,
+        file: TextIO | None = None,
+        line: str | None = None,
+    ) -> None:
+        into.append(str(message))
+        previous(message, category, filename, lineno, file, line)
+
+    warnings.showwarning = keep
+    try:
+        yield
+    finally:
+        warnings.showwarning = previous
+
+
+@contextmanager
 def warnings_shown(err: Console, *, every: bool = False) -> Iterator[None]:
     """Warnings raised meanwhile print as ``warning: ...`` lines on ``err`` (stderr).
 

@@ -27,6 +27,7 @@ from tandem.cli.common import (
     refuse_unused_sets,
     run_overrides,
     view_address,
+    warnings_kept,
 )
 from tandem.config.model import TELEOP_UNUSED_KEYS
 from tandem.errors import TandemError
@@ -136,12 +137,16 @@ def run_teleop_command(args: argparse.Namespace, console: Console) -> int:
         session: TeleopSession | None = None
         live = None
         try:
-            device = open_input(args.input, **input_settings(args.input, cfg))
-            try:
-                session = TeleopSession.open_teleop(cfg, device, real_time=real_time)
-            except BaseException:
-                device.close()
-                raise
+            said: list[str] = []  # the start's warnings (a clamped script row, a mesh's pieces)
+            with warnings_kept(said):
+                device = open_input(args.input, **input_settings(args.input, cfg))
+                try:
+                    session = TeleopSession.open_teleop(cfg, device, real_time=real_time)
+                except BaseException:
+                    device.close()
+                    raise
+            if said:  # kept in meta.json, with those the start pose's check adds
+                session.meta.setdefault("start_warnings", []).extend(dict.fromkeys(said))
             observers = []
             if view:
                 from tandem.teleop.live import open_live_view
