@@ -399,6 +399,7 @@ PRESSING = [
 ]
 
 
+@UNKEPT_BODY_SAID  # (the CDM's base, not kept, leaves synthetic:7 by 1.3 mm: said, not judged)
 def test_pressing_the_rcm_and_the_cone_together_crosses_neither_on_the_true_setup(
     tmp_path: Path,
 ) -> None:
@@ -955,3 +956,33 @@ def test_the_starts_warnings_are_kept_in_meta_json(tmp_path: Path) -> None:
     (meta,) = out.glob("*/meta.json")
     kept = json.loads(meta.read_text())["start_warnings"]
     assert any("ask more than teleop.max_speed_mm_s = 2 mm/s" in w for w in kept), kept
+
+
+def test_the_unkept_stretch_leaving_the_lesion_is_reported(tmp_path: Path) -> None:
+    """The CDM before its first sample point, inside the lesion at the start, leaving it is said.
+
+    An ellipsoid with a narrow neck (a review): that stretch left it by 3 mm through its side,
+    and 0 violations and a penetration of 0.000 mm said nothing of it.
+    """
+    import trimesh
+
+    from tandem.fixtures.lesion import UnkeptBodyWarning
+
+    e = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
+    e.apply_scale([8, 8, 25])
+    e.apply_translation([4, 0, 30])
+    mesh = tmp_path / "ellip.stl"
+    e.export(mesh)
+    rows = [(0, -2, 0, 0), (6, 0, 2, 0), (12, 0, 0, -2), (18, 1.4, 0, 1.4), (20, 0, 0, 0)]
+    cfg = load_config(None, [f"teleop.lesion={json.dumps(str(mesh))}"])
+    device = open_input(f"script:{write_script(tmp_path / 'input.csv', rows)}")
+    with warnings.catch_warnings(record=True) as said:
+        warnings.simplefilter("always", UnkeptBodyWarning)
+        session = TeleopSession.open_teleop(cfg, device)
+        try:
+            summary = session.run()
+        finally:
+            session.close()
+    left = summary["lesion_unkept_body_left_mm"]
+    assert isinstance(left, float) and left > 1.0
+    assert any("inside it at the start, left it by" in str(w.message) for w in said)

@@ -150,6 +150,7 @@ class GuidanceObserver:
         self._R_cup_base = np.asarray(T_base_cup, dtype=np.float64)[:3, :3].T
         self.dt = positive("dt", dt)
         self.contact_ticks = 0
+        self._moved = False  # a step was sent: the robot has followed the hand since the start
 
     @property
     def force_n(self) -> FloatArray:
@@ -169,8 +170,9 @@ class GuidanceObserver:
             return
         step = tick.step
         commanded = getattr(step.goal, "commanded_m", None)
-        if commanded is None:  # a tick that held before taking the request (the tracker lost)
-            commanded = _velocity_request(step.goal, self.dt)
+        if commanded is None and self._moved:  # held before taking the request (tracker lost)
+            commanded = _velocity_request(step.goal, self.dt)  # (not the start's wait for it)
+        self._moved |= tick.sent
         requested = commanded if commanded is not None else step.request
         if requested is None:
             requested = np.zeros(3)

@@ -7,6 +7,9 @@
   reached by the centre line). Simulated devices only: it is measured on the
   simulator's *true* CDM against the true lesion in the true cup, which the controller never sees;
   on real devices nothing measures the whole CDM, and it is None;
+* ``lesion_unkept_body_left_mm`` — how far the true CDM's corners before the first sample
+  fraction (neither kept nor judged) that began inside the lesion got out of it (the channel's,
+  outside from the start, are no finding); simulated devices only, None on real devices;
 * ``lesion_contact_ticks`` — ticks on which the lesion fixture was active;
 * ``mean_velocity_tracking_error_mm_s`` — the commanded tip velocity against the achieved one,
   both averaged over ``window_s``, over windows in which no fixture was active and the command was
@@ -74,6 +77,12 @@ class TeleopScorer:
         n = 2 * world.truth.params.n_joints if world is not None else 0
         self._first = min(n, int(np.floor(sample_fraction * n)))
         self.max_penetration_m = 0.0
+        # The stretch before the first sample fraction (not kept): how far its corners that
+        # began inside the lesion got out of it (the channel it starts in is no finding).
+        self._unkept0: NDArray[np.bool_] | None = None  # the corners that began inside
+        self.unkept_left_m = 0.0
+        self.unkept_left_at: tuple[float, float] | None = None  # (time [s], fraction of length)
+        self._n_corners = n
         self.contact_ticks = 0
         self.coverage = CoverageMap(lesion.vertices_m, lesion.faces, reach_m) if lesion else None
         self.start_tip_cup: FloatArray | None = None
@@ -103,12 +112,29 @@ class TeleopScorer:
         if "lesion" in tick.step.result.active:
             self.contact_ticks += 1
         if self.lesion is not None and self.world is not None:
-            body = self.world.cdm_to_base(self.world.truth.centre_line()[self._first :])
+            body = self.world.cdm_to_base(self.world.truth.centre_line())
             _, _, signed = self.lesion.closest(body @ self._R.T + self._t)
-            self.max_penetration_m = max(self.max_penetration_m, float(signed.max()))
+            self.max_penetration_m = max(self.max_penetration_m, float(signed[self._first :].max()))
+            self._score_unkept(tick.time_s, signed[: self._first])
         if self.coverage is not None:
             self.coverage.update(tip)
         self._track_velocity(tick, tip, visible)
+
+    def _score_unkept(self, time_s: float, signed: FloatArray) -> None:
+        """How far the unkept stretch's corners that began inside the lesion got out of it.
+
+        Those that began outside lie in the channel to the lesion (the start says so), where
+        their distance to the mesh changes as the shaft moves: no finding.
+        """
+        if not signed.size:
+            return
+        if self._unkept0 is None:
+            self._unkept0 = signed <= 0.0
+        left = np.where(self._unkept0, signed, -np.inf)
+        i = int(np.argmax(left))
+        if left[i] > self.unkept_left_m:
+            self.unkept_left_m = float(left[i])
+            self.unkept_left_at = (time_s, i / max(self._n_corners, 1))
 
     def _track_velocity(self, tick: TickEvent, tip: FloatArray, visible: bool) -> None:
         free = visible and tick.sent and not tick.step.result.active
@@ -134,6 +160,11 @@ class TeleopScorer:
         return {
             "lesion_max_penetration_mm": (
                 max(self.max_penetration_m, 0.0) * 1e3
+                if self.lesion is not None and self.world is not None
+                else None
+            ),
+            "lesion_unkept_body_left_mm": (
+                self.unkept_left_m * 1e3
                 if self.lesion is not None and self.world is not None
                 else None
             ),

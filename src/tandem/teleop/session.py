@@ -38,7 +38,7 @@ from tandem.config.build import (
 )
 from tandem.errors import InvalidInputError
 from tandem.fixtures.base import Fixture
-from tandem.fixtures.lesion import LesionFixture, LesionMesh
+from tandem.fixtures.lesion import LesionFixture, LesionMesh, UnkeptBodyWarning
 from tandem.kinematics import CDMModel
 from tandem.runtime.events import Observer, RunOutcome, RunStatus
 from tandem.runtime.observers import TrackedError
@@ -123,6 +123,29 @@ def _warn_uncovered_model_error(cfg: RunConfig) -> None:
 
 class ClampedScriptWarning(UserWarning):
     """A script asks for speeds above ``teleop.max_speed_mm_s``: they are clamped to it."""
+
+
+#: The unkept stretch's exit from the lesion that is said (less: the mesh's facets, noise) [m].
+UNKEPT_LEFT_SAID_M = 1e-4
+
+
+def _warn_unkept_body_left(scorer: TeleopScorer, first_fraction: float) -> None:
+    """Say where the true CDM before the first sample point left the lesion during the run.
+
+    Nothing keeps or judges that stretch (it runs through the channel to the lesion), so the run
+    reported 0 violations while it went 3 mm out through the lesion's side (a review).
+    """
+    at = scorer.unkept_left_at
+    if at is None or scorer.unkept_left_m < UNKEPT_LEFT_SAID_M:
+        return
+    warnings.warn(
+        f"the true CDM before its first sample point ({first_fraction:.0%}: neither kept inside "
+        f"the lesion nor judged), inside it at the start, left it by "
+        f"{scorer.unkept_left_m * 1e3:.3f} mm at {at[0]:.3f} s, {at[1]:.0%} of its length; a lower first "
+        "teleop.sample_fractions keeps more of it inside (summary key lesion_unkept_body_left_mm)",
+        UnkeptBodyWarning,
+        stacklevel=3,
+    )
 
 
 def _warn_script_above_the_cap(device: InputDevice, cap_mm_s: float) -> None:
@@ -537,6 +560,7 @@ class TeleopSession(Session):
             summary["fixture_active_ticks"] = dict(sc.active_ticks)
             summary["fixture_min_true_margin"] = dict(sc.min_margins)
         summary.update(self.scorer.summary())
+        _warn_unkept_body_left(self.scorer, self.cfg.teleop.sample_fractions[0])
         return summary
 
     def close(self) -> None:
