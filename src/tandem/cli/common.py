@@ -6,7 +6,7 @@ import argparse
 import json
 import os
 import warnings
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
@@ -443,12 +443,10 @@ def exit_status(summary: dict[str, Any]) -> int:
     return 1
 
 
-@contextmanager
-def warnings_kept(into: list[str]) -> Iterator[None]:
-    """Warnings raised meanwhile are shown as before, and their messages added to ``into``."""
-    previous = warnings.showwarning
+def _shower(act: Callable[[Warning | str], None], then: Any = None) -> Any:
+    """A ``warnings.showwarning`` that calls ``act(message)``, then ``then`` (another one)."""
 
-    def keep(
+    def show(
         message: Warning | str,
         category: type[Warning],
         filename: str,
@@ -456,10 +454,18 @@ def warnings_kept(into: list[str]) -> Iterator[None]:
         file: TextIO | None = None,
         line: str | None = None,
     ) -> None:
-        into.append(str(message))
-        previous(message, category, filename, lineno, file, line)
+        act(message)
+        if then is not None:
+            then(message, category, filename, lineno, file, line)
 
-    warnings.showwarning = keep
+    return show
+
+
+@contextmanager
+def warnings_kept(into: list[str]) -> Iterator[None]:
+    """Warnings raised meanwhile are shown as before, and their messages added to ``into``."""
+    previous = warnings.showwarning
+    warnings.showwarning = _shower(lambda message: into.append(str(message)), previous)
     try:
         yield
     finally:
@@ -472,17 +478,9 @@ def warnings_shown(err: Console, *, every: bool = False) -> Iterator[None]:
 
     ``every``: each one, not only the first from its place (the default filters otherwise).
     """
-
-    def show(
-        message: Warning | str,
-        category: type[Warning],
-        filename: str,
-        lineno: int,
-        file: TextIO | None = None,
-        line: str | None = None,
-    ) -> None:
-        del category, filename, lineno, file, line
-        err.print(f"[yellow]warning:[/] {escape(str(message))}", highlight=False)
+    show = _shower(
+        lambda message: err.print(f"[yellow]warning:[/] {escape(str(message))}", highlight=False)
+    )
 
     with warnings.catch_warnings():
         if every:
