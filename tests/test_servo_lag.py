@@ -209,6 +209,9 @@ def test_the_hold_step_cancels_the_coast_and_falls_back_to_zero(scene, kin):
     assert not lagged.hold_step(one_fast).any()
 
 
+@pytest.mark.filterwarnings(
+    "ignore::tandem.fixtures.lesion.UnkeptBodyWarning"
+)  # (said, not judged)
 def test_a_hold_right_after_pressing_a_boundary_takes_none_of_its_true_margin(
     tmp_path, monkeypatch
 ):
