@@ -399,7 +399,6 @@ PRESSING = [
 ]
 
 
-@UNKEPT_BODY_SAID  # (the CDM's base, not kept, leaves synthetic:7 by 1.3 mm: said, not judged)
 def test_pressing_the_rcm_and_the_cone_together_crosses_neither_on_the_true_setup(
     tmp_path: Path,
 ) -> None:

@@ -8,8 +8,9 @@
   simulator's *true* CDM against the true lesion in the true cup, which the controller never sees;
   on real devices nothing measures the whole CDM, and it is None;
 * ``lesion_unkept_body_left_mm`` — how far the true CDM's corners before the first sample
-  fraction (neither kept nor judged) that began inside the lesion got out of it (the channel's,
-  outside from the start, are no finding); simulated devices only, None on real devices;
+  fraction (neither kept nor judged) that began inside the lesion got out of it, deeper along
+  the entry axis than the CDM's base began (the channel's, outside from the start, and a CDM
+  withdrawn into it are no finding); simulated devices only, None on real devices;
 * ``lesion_contact_ticks`` — ticks on which the lesion fixture was active;
 * ``mean_velocity_tracking_error_mm_s`` — the commanded tip velocity against the achieved one,
   both averaged over ``window_s``, over windows in which no fixture was active and the command was
@@ -80,6 +81,7 @@ class TeleopScorer:
         # The stretch before the first sample fraction (not kept): how far its corners that
         # began inside the lesion got out of it (the channel it starts in is no finding).
         self._unkept0: NDArray[np.bool_] | None = None  # the corners that began inside
+        self._base_depth0 = 0.0  # the CDM base's depth along the entry axis at the start [m]
         self.unkept_left_m = 0.0
         self.unkept_left_at: tuple[float, float] | None = None  # (time [s], fraction of length)
         self._n_corners = n
@@ -112,25 +114,29 @@ class TeleopScorer:
         if "lesion" in tick.step.result.active:
             self.contact_ticks += 1
         if self.lesion is not None and self.world is not None:
-            body = self.world.cdm_to_base(self.world.truth.centre_line())
-            _, _, signed = self.lesion.closest(body @ self._R.T + self._t)
+            body = self.world.cdm_to_base(self.world.truth.centre_line()) @ self._R.T + self._t
+            _, _, signed = self.lesion.closest(body)
             self.max_penetration_m = max(self.max_penetration_m, float(signed[self._first :].max()))
-            self._score_unkept(tick.time_s, signed[: self._first])
+            self._score_unkept(tick.time_s, signed[: self._first], body[: self._first, 2])
         if self.coverage is not None:
             self.coverage.update(tip)
         self._track_velocity(tick, tip, visible)
 
-    def _score_unkept(self, time_s: float, signed: FloatArray) -> None:
+    def _score_unkept(self, time_s: float, signed: FloatArray, depth: FloatArray) -> None:
         """How far the unkept stretch's corners that began inside the lesion got out of it.
 
         Those that began outside lie in the channel to the lesion (the start says so), where
-        their distance to the mesh changes as the shaft moves: no finding.
+        their distance to the mesh changes as the shaft moves: no finding; nor is a corner
+        shallower along the entry axis than the CDM's base began (``depth``, cup z [m]): the
+        CDM withdrawn back into the channel it came through.
         """
         if not signed.size:
             return
         if self._unkept0 is None:
             self._unkept0 = signed <= 0.0
-        left = np.where(self._unkept0, signed, -np.inf)
+            self._base_depth0 = float(depth[0])
+        judged = self._unkept0 & (depth > self._base_depth0)
+        left = np.where(judged, signed, -np.inf)
         i = int(np.argmax(left))
         if left[i] > self.unkept_left_m:
             self.unkept_left_m = float(left[i])
