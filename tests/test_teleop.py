@@ -985,3 +985,20 @@ def test_the_unkept_stretch_leaving_the_lesion_is_reported(tmp_path: Path) -> No
     left = summary["lesion_unkept_body_left_mm"]
     assert isinstance(left, float) and left > 1.0
     assert any("inside it at the start, left it by" in str(w.message) for w in said)
+
+
+def test_a_push_in_a_new_direction_lets_the_old_one_relax() -> None:
+    """A push in a new direction lets the old one's spring relax.
+
+    After a push down, a blocked push sideways kept 3 N pointing up for seconds (a review): the
+    capped spring's old direction never relaxed while the new command pushed.
+    """
+    s = GuidanceSettings(stiffness_n_per_m=1000.0, damping_n_s_per_m=500.0, force_limit_n=3.0)
+    dt = 0.008
+    g = Guidance(s)
+    for _ in range(1000):  # down into a wall, at the cap
+        g.update(np.array([0.0, 0.0, -0.002 * dt]), np.zeros(3), dt, fixture_active=True)
+    assert g.force_n[2] > 2.9
+    for _ in range(round(5 * s.relax_s / dt)):  # then sideways, blocked too
+        f = g.update(np.array([0.002 * dt, 0.0, 0.0]), np.zeros(3), dt, fixture_active=True)
+    assert abs(f[2]) < 0.1 and f[0] < -2.5, f  # against the blocked motion, not the old push

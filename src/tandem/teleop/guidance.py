@@ -14,7 +14,8 @@ stops pushing (and on the first free ticks: sliding along a wall, the active set
 from one tick to the next, which must not switch the force on and off); the force is a spring
 on ``x`` and a damper on ``u``, capped at the device's limit:
 
-    x ← x + u dt  (pushing),   x ← x e^(-dt/τ)  (active, not pushing; free < FREE_TICKS),
+    x ← x∥ + x⊥ e^(-dt/τ) + u dt  (pushing; x∥ the part of x along u, where positive),
+    x ← x e^(-dt/τ)  (active, not pushing; free < FREE_TICKS),
     x ← 0  (free for FREE_TICKS ticks),   |x| ≤ F_max / K,   F = -(K x + B ū),   |F| ≤ F_max,
 
 ``ū`` is ``u`` low-passed with time constant :data:`DAMPER_FILTER_S` (towards zero while not
@@ -101,7 +102,13 @@ class Guidance:
         self._free_ticks = 0 if fixture_active else self._free_ticks + 1
         share = dt / (DAMPER_FILTER_S + dt)
         if pushing:
-            x = self.penetration_m + u * dt
+            # What was pushed in another direction, or against this one, relaxes as a push that
+            # stopped does: after a push down, a push sideways still blocked kept the capped
+            # spring pointing up (along the new command's own upward part) for seconds.
+            x = self.penetration_m
+            along = u / math.sqrt(float(u @ u))
+            kept = max(float(x @ along), 0.0) * along
+            x = kept + (x - kept) * math.exp(-dt / s.relax_s) + u * dt
             reach = math.sqrt(float(x @ x)) * s.stiffness_n_per_m
             if reach > s.force_limit_n:  # no wind-up beyond what the capped spring renders
                 x = x * (s.force_limit_n / reach)
