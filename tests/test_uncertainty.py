@@ -320,3 +320,26 @@ def test_the_pivot_covariance_covers_orientation_noise_along_the_tool_axis(scene
         axis /= np.linalg.norm(axis)
         z2.append(float((r.pivot_point - truth) @ axis) ** 2 / float(axis @ C @ axis))
     assert np.mean(z2) < 1.3, np.mean(z2)
+
+
+def test_the_handeye_covariance_covers_the_pose_clustered_sandwich(scene, monkeypatch):
+    """The hand-eye covariance is at least the equal-variance estimate, and larger somewhere.
+
+    Each pose pair's six residuals share its errors: the sandwich clustered by pose widens the
+    estimate along some direction. (The equal-variance estimate alone let a review's Monte
+    Carlo exceed the wall's 99.9 % margin 4 times in 1000 and the cone's twice, where about 2
+    and 1 are expected; with the sandwich, 2 and 0.)
+    """
+    from tandem.calibration import hand_eye
+    from tandem.calibration import uncertainty as u
+    from tandem.sim.calibration_data import handeye_poses
+
+    p = CalibrationDataParameters(rotation_noise_rms_rad=float(np.deg2rad(0.3)))
+    A, B = handeye_poses(scene, np.random.default_rng(2), p)
+    r = hand_eye(A, B)
+    C = u.handeye_covariance(A, B, r.T_flange_jig, r.T_ref_base)
+    monkeypatch.setattr(u, "_covering", lambda alike, sandwich: alike)
+    alike = u.handeye_covariance(A, B, r.T_flange_jig, r.T_ref_base)
+    extra = np.linalg.eigvalsh(C - alike)
+    assert extra[0] > -1e-12 * np.abs(C).max()  # at least the equal-variance estimate
+    assert extra[-1] > 0.05 * np.linalg.eigvalsh(alike)[-1]  # and wider along some direction

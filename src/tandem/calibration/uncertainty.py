@@ -103,8 +103,19 @@ def handeye_covariance(
 
     J = _jacobian(weighted, np.zeros(12))
     dof = max(J.shape[0] - 12, 1)
-    s2 = float(np.sum(weighted(np.zeros(12)) ** 2)) / dof
-    return np.asarray(np.linalg.pinv(J.T @ J) * s2, dtype=np.float64)
+    res0 = weighted(np.zeros(12))
+    s2 = float(np.sum(res0**2)) / dof
+    bread = np.linalg.pinv(J.T @ J)
+    alike = np.asarray(bread * s2, dtype=np.float64)
+    n = len(A)
+    if n < 3:
+        return alike
+    # As the pivot's: each pose's six residuals share its errors (the robot's and the tracker's
+    # orientation, turned by the lever arms into positions): the pose-clustered sandwich, and the
+    # larger of the two along every direction.
+    g = np.einsum("nki,nk->ni", J.reshape(n, 6, 12), res0.reshape(n, 6))
+    small_sample = n / (n - 1) * (6 * n - 1) / max(6 * n - 12, 1)
+    return _covering(alike, bread @ (g.T @ g) @ bread * small_sample)
 
 
 def handeye_dof(n_poses: int) -> int:
