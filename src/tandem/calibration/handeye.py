@@ -74,7 +74,8 @@ class HandEyeResult:
     refined: bool
 
 
-def _valid_pairs(A: FloatArray, B: FloatArray) -> tuple[FloatArray, FloatArray]:
+def _valid_pairs(A: FloatArray, B: FloatArray) -> tuple[FloatArray, FloatArray, NDArray[np.intp]]:
+    """The visible pairs of poses, and each pair's index among those given."""
     A = np.asarray(A, dtype=np.float64)
     B = np.asarray(B, dtype=np.float64)
     for name, T in (("robot flange poses", A), ("tracked jig poses", B)):
@@ -85,10 +86,11 @@ def _valid_pairs(A: FloatArray, B: FloatArray) -> tuple[FloatArray, FloatArray]:
             f"hand-eye needs paired poses: {A.shape[0]} robot poses but {B.shape[0]} tracked poses "
             "(row i of one file pairs with row i of the other)"
         )
-    ok = np.all(np.isfinite(A.reshape(len(A), -1)), axis=1) & np.all(
-        np.isfinite(B.reshape(len(B), -1)), axis=1
+    rows = np.flatnonzero(
+        np.all(np.isfinite(A.reshape(len(A), -1)), axis=1)
+        & np.all(np.isfinite(B.reshape(len(B), -1)), axis=1)
     )
-    A, B = A[ok], B[ok]
+    A, B = A[rows], B[rows]
     if A.shape[0] < MIN_POSES:
         raise CalibrationInputError(
             f"hand-eye needs at least {MIN_POSES} visible pose pairs; got {A.shape[0]}"
@@ -97,7 +99,7 @@ def _valid_pairs(A: FloatArray, B: FloatArray) -> tuple[FloatArray, FloatArray]:
     # The jig turns with the flange (B = Y A X): where the robot's poses rotate and the tracked
     # ones do not, the tracker's file holds no orientation (OpenCV's solvers then fail).
     _check_rotation_spread(B, tracked=True)
-    return A, B
+    return A, B, rows
 
 
 def _check_rotation_spread(A: FloatArray, *, tracked: bool = False) -> None:
@@ -220,7 +222,7 @@ def hand_eye(
     """
     from scipy.optimize import least_squares  # on first use (SciPy start-up cost)
 
-    A, B = _valid_pairs(T_base_flange, T_ref_jig)
+    A, B, rows = _valid_pairs(T_base_flange, T_ref_jig)
     if np.array_equal(A, B):
         raise CalibrationInputError(
             "the robot's flange poses and the tracked jig's poses are the same poses (one file "
@@ -255,10 +257,6 @@ def hand_eye(
     dp, dr = _errors(A, B, X, Y)
     rms_m = float(np.sqrt(np.mean(np.sum(dp**2, axis=1))))
     rms_rad = float(np.sqrt(np.mean(np.sum(dr**2, axis=1))))
-    rows = np.flatnonzero(
-        np.all(np.isfinite(np.asarray(T_base_flange).reshape(len(T_base_flange), -1)), axis=1)
-        & np.all(np.isfinite(np.asarray(T_ref_jig).reshape(len(T_ref_jig), -1)), axis=1)
-    )
     worst = largest_residuals(np.linalg.norm(dp, axis=1), rows)
     if refuse_gross and (rms_m > RMS_REFUSE_M or rms_rad > RMS_REFUSE_RAD):
         raise GrossFitError(

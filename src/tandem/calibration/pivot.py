@@ -89,16 +89,18 @@ class PivotResult:
         return int(self.inliers.sum())
 
 
-def _check(T: FloatArray) -> FloatArray:
+def _check(T: FloatArray) -> tuple[FloatArray, NDArray[np.intp]]:
+    """The visible poses, and each one's index among those given."""
     T = np.asarray(T, dtype=np.float64)
     if T.ndim != 3 or T.shape[1:] != (4, 4):
         raise CalibrationInputError(f"pivot calibration needs (N, 4, 4) poses; got shape {T.shape}")
-    T = T[np.all(np.isfinite(T.reshape(T.shape[0], -1)), axis=1)]
+    rows = np.flatnonzero(np.all(np.isfinite(T.reshape(T.shape[0], -1)), axis=1))
+    T = T[rows]
     if T.shape[0] < MIN_POSES:
         raise CalibrationInputError(
             f"pivot calibration needs at least {MIN_POSES} visible poses; got {T.shape[0]}"
         )
-    return T
+    return T, rows
 
 
 def _residuals(T: FloatArray, tip: FloatArray, pivot: FloatArray) -> FloatArray:
@@ -200,7 +202,7 @@ def pivot_calibration(
         PoorFitWarning: the RMS residual exceeds :data:`RMS_WARNING_M`.
 
     """
-    T = _check(T_tracker_tool)
+    T, rows = _check(T_tracker_tool)
     if method is not PivotMethod.RANSAC:
         tip, pivot = _SOLVERS[method](T)
         res = _residuals(T, tip, pivot)
@@ -231,8 +233,6 @@ def pivot_calibration(
                 break
             inliers = new
     rms = float(np.sqrt(np.mean(res[inliers] ** 2)))
-    given = np.asarray(T_tracker_tool, dtype=np.float64)
-    rows = np.flatnonzero(np.all(np.isfinite(given.reshape(len(given), -1)), axis=1))
     worst = largest_residuals(res[inliers], rows[inliers]) if rms > RMS_WARNING_M else ""
     if refuse_gross and rms > RMS_REFUSE_M:
         hint = "" if method is PivotMethod.RANSAC else " For outliers: --method ransac."

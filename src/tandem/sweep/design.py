@@ -442,8 +442,7 @@ def toml_literal(value: Any) -> str:
 def unread_keys(config: RunConfig) -> set[str]:
     """The dotted keys :func:`effective_config` puts at their defaults: the trial reads none.
 
-    (``auto`` tracking, which it resolves, is read: it chooses the mode.) The two follow the
-    same rules; ``tests/test_sweep.py`` checks that they agree.
+    (``auto`` tracking, which it resolves, is read: it chooses the mode.)
     """
     keys = {f"calibration.{k}" for k in config.unused_calibration_keys() if k != "cdm"}
     if config.calibration.source != "simulated":
@@ -469,32 +468,32 @@ def effective_config(config: RunConfig) -> RunConfig:
     ``controller.tracker_noise_mm``, runs each trial once, not once per such value (the same
     trial, which counted twice in the table). ``config`` itself when nothing changes.
     """
-    unread = [k for k in config.unused_calibration_keys() if k != "cdm"]
+    unread = unread_keys(config)
     update: dict[str, Any] = {}
-    if unread:
+    calibration = _under(unread, "calibration")
+    if calibration:
         default = CalibrationSection()
         update["calibration"] = config.calibration.model_copy(
-            update={k: getattr(default, k) for k in unread}
+            update={k: getattr(default, k) for k in calibration}
         )
-    if (
-        config.calibration.source != "simulated"
-        and config.sim.calibration != SimCalibrationSection()
-    ):
+    if _under(unread, "sim.calibration") and config.sim.calibration != SimCalibrationSection():
         update["sim"] = config.sim.model_copy(update={"calibration": SimCalibrationSection()})
-    controller = _controller_in_effect(config.controller)
+    controller = _controller_in_effect(config.controller, _under(unread, "controller"))
     if controller != config.controller:
         update["controller"] = controller
     return config.model_copy(update=update) if update else config
 
 
-def _controller_in_effect(c: ControllerSection) -> ControllerSection:
-    """``c`` with its keys that change nothing at their defaults, ``auto`` tracking resolved."""
+def _under(keys: set[str], table: str) -> list[str]:
+    """The names of ``keys`` (dotted) that are ``table``'s own (``calibration.seed``: ``seed``)."""
+    return sorted(k[len(table) + 1 :] for k in keys if k.startswith(table + "."))
+
+
+def _controller_in_effect(c: ControllerSection, unread: list[str]) -> ControllerSection:
+    """``c`` with its ``unread`` keys at their defaults, ``auto`` tracking resolved."""
     default = ControllerSection()
     update: dict[str, Any] = {"tracking": "path" if c.path_tracking else "waypoint"}
-    if c.jacobian == "static":
-        update |= {k: getattr(default, k) for k in ADAPTIVE_ONLY}
-    if c.path_tracking:
-        update["kd"] = default.kd
+    update |= {k: getattr(default, k) for k in unread}
     return c.model_copy(update=update)
 
 
